@@ -1,0 +1,72 @@
+"""``phaser-ros``: the project's command line.
+
+Each sub-command lives in its own module and is imported only when it is
+called, so ``phaser-ros reproduce`` needs numpy/scipy only, never rclpy.
+
+Sub-commands
+------------
+reproduce   the paper's two experiments offline (no ROS)
+demo        the closed-loop demo over ROS 2 (actuator, controller, monitor,
+            setpoint as separate processes)
+node NAME   run one node (actuator, controller, monitor, setpoint) with
+            ``--ros-args ...`` passed through
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+__all__ = ["main"]
+
+#: sub-command -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "reproduce": ("phaser_ros.reproduce", "reproduce the paper's SMA and PZT experiments offline"),
+    "demo": ("phaser_ros.demo", "closed-loop demo on the simulated actuator over ROS 2"),
+}
+
+#: node name -> module with a ``main(args)`` entry point
+NODES: dict[str, str] = {
+    "actuator": "phaser_ros.nodes.actuator",
+    "controller": "phaser_ros.nodes.controller",
+    "monitor": "phaser_ros.nodes.monitor",
+    "setpoint": "phaser_ros.nodes.setpoint",
+}
+
+
+def _usage() -> str:
+    lines = ["usage: phaser-ros <command> [options]", "", "commands:"]
+    for name, (_, text) in COMMANDS.items():
+        lines.append(f"  {name:<11} {text}")
+    lines.append(f"  {'node NAME':<11} run one ROS 2 node: {', '.join(NODES)}")
+    lines.append("")
+    lines.append("'phaser-ros <command> --help' describes each command.")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Dispatch ``phaser-ros <command> ...``; return the process exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0 if argv else 2
+    command, rest = argv[0], argv[1:]
+    if command == "node":
+        if not rest or rest[0] not in NODES:
+            got = rest[0] if rest else "nothing"
+            print(f"phaser-ros node: expected one of {', '.join(NODES)}, got {got!r}",
+                  file=sys.stderr)
+            return 2
+        module = importlib.import_module(NODES[rest[0]])
+        # rclpy parses --ros-args itself; pass the node's own argv through.
+        result = module.main([f"phaser-ros-{rest[0]}", *rest[1:]])
+        return int(result or 0)
+    if command not in COMMANDS:
+        print(f"phaser-ros: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[command][0])
+    return int(module.main(rest) or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
