@@ -1,0 +1,307 @@
+"""Shared pytest set-up: an isolated ROS 2 graph per test session.
+
+At import (before any test module can import rclpy) this sets, in
+``os.environ``:
+
+* ``ROS_DOMAIN_ID``: a random domain in 1..101 that no local DDS participant
+  is using (probed by binding its discovery ports), so concurrent test runs
+  and stray nodes on the machine do not see each other.  Set
+  ``PHASER_TEST_DOMAIN_ID`` to force one.
+* ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``: discovery stays on this host.
+* ``ROS_HOME`` (if unset): ROS logs go to ``<venv>/var/ros``, not ``~/.ros``.
+
+Helpers for tests:
+
+* :func:`ros_env` / fixture ``ros_child_env``: environment for child
+  processes (keeps the ROS wheels bootstrapper's variables coherent).
+* :func:`spawn_node` / fixture ``spawn_node``: start a phaser_ros node in a
+  child process; every process it started is stopped at teardown.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+
+__all__ = ["REPO", "DOMAIN_ID", "ros_env", "spawn_node", "NodeProcess"]
+
+# --- session-wide ROS environment (must run before rclpy is imported) -------
+
+_BOOTSTRAP_FLAG = "_ROS_WHEELS_BOOTSTRAP_COMPLETE"
+
+
+def _domain_in_use(domain_id: int) -> bool:
+    """Return True if a local DDS participant holds ``domain_id``'s ports.
+
+    RTPS well-known ports (spec 9.6.1.1, PB=7400, DG=250): multicast
+    discovery ``7400 + 250 d`` and participant 0's unicast discovery
+    ``7410 + 250 d``.  Fast DDS binds both on 0.0.0.0; a bind without
+    SO_REUSEADDR fails while they are held.
+    """
+    for port in (7400 + 250 * domain_id, 7410 + 250 * domain_id):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.bind(("0.0.0.0", port))
+        except OSError:
+            return True
+        finally:
+            sock.close()
+    return False
+
+
+def _pick_domain_id() -> int:
+    """Choose this session's ROS_DOMAIN_ID (1..101, never 0)."""
+    forced = os.environ.get("PHASER_TEST_DOMAIN_ID")
+    if forced:
+        value = int(forced)
+        if not 1 <= value <= 232:
+            raise ValueError(f"PHASER_TEST_DOMAIN_ID={forced!r} is outside 1..232")
+        return value
+    rng = random.Random()  # seeded from the OS: differs between sessions
+    candidates = rng.sample(range(1, 102), 101)
+    for domain_id in candidates[:40]:
+        if not _domain_in_use(domain_id):
+            return domain_id
+    return candidates[0]
+
+
+DOMAIN_ID = _pick_domain_id()
+os.environ["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ.pop("ROS_STATIC_PEERS", None)
+os.environ.pop("ROS_LOCALHOST_ONLY", None)  # deprecated in Jazzy; would warn
+os.environ.setdefault("ROS_HOME", str(Path(sys.prefix) / "var" / "ros"))
+os.environ.setdefault("MPLCONFIGDIR", str(Path(sys.prefix) / "var" / "matplotlib"))
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+
+def pytest_report_header(config):  # noqa: D103 - pytest hook
+    return f"ROS_DOMAIN_ID={DOMAIN_ID} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST python={sys.executable}"
+
+
+# --- child processes ---------------------------------------------------------
+
+
+def ros_env(extra: dict[str, str] | None = None, **overrides: str) -> dict[str, str]:
+    """Return an environment for a child process on this session's ROS graph.
+
+    The ROS wheels' bootstrapper re-execs python with ``LD_LIBRARY_PATH`` set
+    and marks it with ``_ROS_WHEELS_BOOTSTRAP_COMPLETE``; a child inheriting
+    the mark without the library path cannot import rclpy.  The result keeps
+    both when the library path belongs to this venv, and drops both otherwise
+    (the child's own bootstrapper then recomputes them).
+
+    Parameters
+    ----------
+    extra, **overrides : str
+        Variables to set (a value of ``None`` in ``extra`` removes one).
+
+    Returns
+    -------
+    dict
+        A copy of ``os.environ`` with ROS_DOMAIN_ID, discovery range and
+        PYTHONUNBUFFERED=1 set.
+    """
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["PYTHONUNBUFFERED"] = "1"
+    changes = dict(extra or {})
+    changes.update(overrides)
+    for key, value in changes.items():
+        if value is None:
+            env.pop(key, None)
+        else:
+            env[key] = str(value)
+    venv_lib = str(Path(sys.prefix) / "lib")
+    ld_parts = env.get("LD_LIBRARY_PATH", "").split(os.pathsep)
+    if env.get(_BOOTSTRAP_FLAG) and venv_lib not in ld_parts:
+        env.pop(_BOOTSTRAP_FLAG, None)
+        env.pop("LD_LIBRARY_PATH", None)
+    return env
+
+
+class NodeProcess:
+    """A node running in a child process, its output captured to a file.
+
+    Attributes
+    ----------
+    name : str
+        Node module name (``phaser_ros.nodes.<name>``) or executable.
+    proc : subprocess.Popen
+        The child process.
+    log_path : pathlib.Path
+        File receiving the child's stdout and stderr.
+    """
+
+    def __init__(self, name: str, proc: subprocess.Popen, log_path: Path) -> None:
+        self.name = name
+        self.proc = proc
+        self.log_path = log_path
+
+    @property
+    def pid(self) -> int:
+        """Process id of the child."""
+        return self.proc.pid
+
+    def output(self) -> str:
+        """Return everything the child printed so far."""
+        try:
+            return self.log_path.read_text(errors="replace")
+        except FileNotFoundError:
+            return ""
+
+    def alive(self) -> bool:
+        """Return True while the child runs."""
+        return self.proc.poll() is None
+
+    def stop(self, timeout_s: float = 5.0) -> int:
+        """Stop the child: SIGINT (rclpy's clean shutdown), then SIGKILL.
+
+        Returns
+        -------
+        int
+            The child's exit code (negative: killed by that signal).
+        """
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+            try:
+                self.proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(self.proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                self.proc.wait(timeout=timeout_s)
+        return self.proc.returncode
+
+    def __repr__(self) -> str:
+        return f"NodeProcess({self.name!r}, pid={self.proc.pid}, returncode={self.proc.returncode})"
+
+
+_LOG_DIR = [None]  # set per session by the fixture below
+
+
+def spawn_node(
+    name: str,
+    *ros_args: str,
+    params: dict | None = None,
+    env: dict[str, str] | None = None,
+    executable: bool = False,
+    log_dir: Path | None = None,
+    registry: list | None = None,
+) -> NodeProcess:
+    """Start node ``name`` in a child process on this session's ROS graph.
+
+    Parameters
+    ----------
+    name : str
+        Node module under ``phaser_ros.nodes`` (``'controller'``,
+        ``'actuator'``, ``'monitor'``, ``'setpoint'``).
+    *ros_args : str
+        Arguments after ``--ros-args`` (e.g. ``'-r', '__node:=ctl'``,
+        ``'-p', 'rate_hz:=500.0'``).
+    params : dict, optional
+        Parameters, passed as ``-p key:=value`` (bool as ``true/false``).
+    env : dict, optional
+        Child environment; default :func:`ros_env()`.
+    executable : bool
+        Run the installed ``<venv>/lib/phaser_ros/<name>`` (what ``ros2 run``
+        starts) instead of ``sys.executable -c 'from phaser_ros.nodes.<name>
+        import main; main()'``.
+    log_dir : pathlib.Path, optional
+        Where the output file goes (default: a per-session temp dir).
+    registry : list, optional
+        Appended with the NodeProcess (the fixture uses it for teardown).
+
+    Returns
+    -------
+    NodeProcess
+    """
+    if not name.replace("_", "").isalnum():
+        raise ValueError(f"node name {name!r} is not a plain module name")
+    args = list(ros_args)
+    for key, value in (params or {}).items():
+        if isinstance(value, bool):
+            value = "true" if value else "false"
+        args += ["-p", f"{key}:={value}"]
+    tail = ["--ros-args", *args] if args else []
+    if executable:
+        cmd = [str(Path(sys.prefix) / "lib" / "phaser_ros" / name), *tail]
+    else:
+        code = (
+            "import sys\n"
+            f"from phaser_ros.nodes.{name} import main\n"
+            "sys.exit(main())\n"
+        )
+        cmd = [sys.executable, "-c", code, *tail]
+    if log_dir is None:
+        log_dir = _LOG_DIR[0] or Path(os.environ.get("TMPDIR", "/tmp"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    log_path = log_dir / f"{name}-{time.monotonic_ns()}.log"
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen(
+            cmd,
+            env=ros_env() if env is None else env,
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            cwd=str(REPO),
+            start_new_session=True,  # own process group: SIGINT reaches only it
+        )
+    node = NodeProcess(name, proc, log_path)
+    if registry is not None:
+        registry.append(node)
+    return node
+
+
+@pytest.fixture(scope="session")
+def ros_domain_id() -> int:
+    """This session's ROS_DOMAIN_ID."""
+    return DOMAIN_ID
+
+
+@pytest.fixture
+def ros_child_env():
+    """Return :func:`ros_env` (call it: ``ros_child_env(FOO='1')``)."""
+    return ros_env
+
+
+@pytest.fixture(scope="session")
+def _node_log_dir(tmp_path_factory):
+    path = tmp_path_factory.mktemp("node-logs")
+    _LOG_DIR[0] = path
+    return path
+
+
+@pytest.fixture(name="spawn_node")
+def spawn_node_fixture(_node_log_dir):
+    """Start node processes; stop all of them (SIGINT, then SIGKILL) at teardown.
+
+    Usage: ``node = spawn_node('controller', '-p', 'rate_hz:=500.0')``; same
+    arguments as :func:`spawn_node`.  On test failure the output of each node
+    is printed.
+    """
+    started: list[NodeProcess] = []
+
+    def _spawn(name: str, *ros_args: str, **kwargs) -> NodeProcess:
+        kwargs.setdefault("log_dir", _node_log_dir)
+        return spawn_node(name, *ros_args, registry=started, **kwargs)
+
+    yield _spawn
+    for node in reversed(started):
+        code = node.stop()
+        sys.stdout.write(f"\n--- {node!r} exit {code}; output:\n{node.output()[-4000:]}\n")
