@@ -41,7 +41,7 @@ from __future__ import annotations
 import functools
 import math
 from operator import mul
-from typing import Sequence, Tuple
+from typing import Tuple
 
 import numpy as np
 from scipy import optimize, signal
@@ -951,6 +951,11 @@ class LeadPhaser(Phaser):
     ``f2 <= fs/50`` (tested).  The gain over the band varies as
     ``(f/fc)**(angle/90)`` (Bode's gain-phase relation), e.g. a factor 2.6 up or down at
     the edges of a 2-decade band for 38 deg.
+
+    Roots near ``z = 1`` (band far below ``fs``) make the SOS coefficients
+    ill-conditioned: the response of the SOS cascade differs from the exact
+    zpk one by ~2e-8 (relative) at ``fs/f1 = 1e5`` and ~2.5e-6 at
+    ``fs/f1 = 1e6``; prefer a controller rate no higher than needed.
     """
 
     delay_s = 0.0

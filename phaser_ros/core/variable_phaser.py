@@ -385,10 +385,19 @@ class VariablePhaser:
 
     Notes
     -----
-    Per-sample cost (measured, 2-core test machine, CPython 3.11): see
-    ``tests/test_variable_phaser.py::test_step_cost``; about 5 us/step for
-    order 4 with the magnitude changing every sample, about 2 us when it is
-    unchanged (the loop estimator changes only at reversals).
+    Per-sample cost (CPython 3.11, shared 2-core machine, best of 5 x 20000
+    steps): order 4 about 5 us/step when the magnitude changes every sample
+    (``'instantaneous'``), about 0.8 us/step when it is unchanged (the
+    ``'loop'`` estimator changes only at reversals); order 8: 7.4 / 1.1 us.
+    Checked below 20 us by ``tests/test_variable_phaser.py::test_step_cost``.
+
+    With ``'instantaneous'`` (``|m|``) the coefficients move twice per input
+    period, much faster than the filter's slowest poles (near ``f1``): the
+    output then differs from the quasi-static response (the frozen filter at
+    the current magnitude).  For a piezo-like table (1.5..4 deg over 1:7) the
+    difference is about 4 % of the amplitude; for a 5..50 deg table it is of
+    the order of the signal itself.  The ``'loop'`` estimator (piecewise
+    constant magnitude) does not have this problem.
 
     Examples
     --------
