@@ -1,0 +1,490 @@
+"""Closed-loop phaser controller: ``u = sat(Φ[kff·r + R[K·(e + ωi ∫e)]])``.
+
+The paper's loop (Fig. 7 and Fig. 9 of Cruz-Hernández & Hayward, 2001) is
+``u = K · Φ[r − y]``: the phaser Φ sits *in tandem with the plant*, directly
+in front of it, so that phaser and plant together look lag-free to whatever
+drives them.  A loop that has to run on a real transducer needs three more
+things, all of which sit *inside* the phaser's input so that the tandem
+connection is kept for every path that reaches the plant:
+
+* **feed-forward** ``kff · r``: a piezo is static below its resonance, and
+  with one sample of delay a proportional loop around a static plant is
+  stable only for loop gain ``K·g < 1`` -- far too little to track.  The
+  feed-forward (``kff ≈ 1/g``, the inverse of the plant's in-band gain) does
+  the tracking; going through the phaser it is the paper's open-loop
+  compensation of Fig. 7, and the feedback corrects what is left;
+* **integral action** ``K · ωi ∫ e`` (``ωi = 2π · integral_hz``) removes the
+  static error that the feed-forward leaves (offsets, gain mismatch), with
+  **anti-windup** by conditional integration: while the command sits at a
+  limit the integrator does not integrate errors that push further into it;
+* an optional **high-frequency roll-off** ``R`` (Butterworth low-pass,
+  ``rolloff_hz``, order 1 or 2) on the feedback correction: a phase lead has
+  gain > 1 above its band, which a loop with little plant attenuation there
+  (a piezo up to its resonance) turns into chatter or instability.  ``R``
+  acts on the feedback only, so the feed-forward path -- which carries most
+  of the command and is smooth -- picks up none of its in-band lag; and it
+  sits before Φ so that there is still a single phaser in tandem with the
+  plant.
+
+``mode='gain_only'`` is the comparator: the same loop with Φ = 1.
+
+Timing is that of a sampled controller on hardware: at tick ``k`` the
+controller reads ``r[k]`` and the measurement ``y[k]`` (the plant's response
+to the command of tick ``k − 1``) and issues ``u[k]``, which the plant sees
+until the next tick -- one sample of delay around the loop.
+:func:`simulate_closed_loop` reproduces exactly that.
+
+Units: the reference ``r`` and feedback ``y`` are in plant *output* units,
+the command ``u`` in plant *input* units; ``loop_gain`` ``K`` and
+``feedforward_gain`` ``kff`` are therefore in input units per output unit.
+Frequencies in Hz, angles in degrees.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+import numpy as np
+
+__all__ = [
+    "MODES",
+    "MAGNITUDE_SOURCES",
+    "Rolloff",
+    "PhaserController",
+    "simulate_closed_loop",
+]
+
+#: controller modes; all but ``gain_only`` need a phaser object.
+MODES = ("variable", "fixed", "hilbert", "pd", "gain_only")
+
+#: what selects the variable phaser's angle (all in plant-input units):
+#: ``input`` the phaser's own input ``v = kff·r + K·e + I`` (causal, current),
+#: ``command`` the previous command ``u[k-1]``, ``reference`` ``kff·r`` alone.
+MAGNITUDE_SOURCES = ("input", "command", "reference")
+
+
+def _finite(name: str, value: float) -> float:
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return value
+
+
+class Rolloff:
+    """Butterworth low-pass of order 1 or 2, bilinear with pre-warping.
+
+    Parameters
+    ----------
+    cutoff_hz : float
+        -3 dB frequency in Hz, ``0 < cutoff_hz < fs_hz / 2``.
+    fs_hz : float
+        Sampling rate in Hz.
+    order : int
+        1 or 2.
+
+    Notes
+    -----
+    Unit DC gain.  Runs as one direct-form-II-transposed biquad on plain
+    Python floats.  In-band phase at ``f << cutoff_hz``: about
+    ``-f/cutoff_hz`` rad (order 1) or ``-sqrt(2) f/cutoff_hz`` rad (order 2).
+    """
+
+    def __init__(self, cutoff_hz: float, fs_hz: float, order: int = 2) -> None:
+        fs_hz = _finite("fs_hz", fs_hz)
+        cutoff_hz = _finite("cutoff_hz", cutoff_hz)
+        if fs_hz <= 0:
+            raise ValueError(f"fs_hz must be > 0, got {fs_hz!r}")
+        if not 0.0 < cutoff_hz < fs_hz / 2.0:
+            raise ValueError(
+                f"rolloff cutoff_hz must lie in (0, fs/2 = {fs_hz / 2.0!r}), got {cutoff_hz!r}")
+        if order not in (1, 2):
+            raise ValueError(f"rolloff order must be 1 or 2, got {order!r}")
+        self.cutoff_hz = cutoff_hz
+        self.fs_hz = fs_hz
+        self.order = int(order)
+        c = 1.0 / math.tan(math.pi * cutoff_hz / fs_hz)  # pre-warped s = c (z-1)/(z+1)
+        if order == 1:
+            a0 = 1.0 + c
+            self._b = (1.0 / a0, 1.0 / a0, 0.0)
+            self._a = ((1.0 - c) / a0, 0.0)
+        else:
+            q = math.sqrt(2.0)
+            a0 = c * c + q * c + 1.0
+            self._b = (1.0 / a0, 2.0 / a0, 1.0 / a0)
+            self._a = ((2.0 - 2.0 * c * c) / a0, (c * c - q * c + 1.0) / a0)
+        self.reset()
+
+    def reset(self, x0: float = 0.0) -> None:
+        """Set the steady state for a constant input ``x0`` (output ``x0``)."""
+        b0, b1, b2 = self._b
+        a1, a2 = self._a
+        x0 = float(x0)
+        # DF2T steady state with y = x = x0
+        self._s2 = (b2 - a2) * x0
+        self._s1 = (b1 - a1) * x0 + self._s2
+
+    def step(self, x: float) -> float:
+        """Filter one sample."""
+        b0, b1, b2 = self._b
+        a1, a2 = self._a
+        y = b0 * x + self._s1
+        self._s1 = b1 * x - a1 * y + self._s2
+        self._s2 = b2 * x - a2 * y
+        return y
+
+    def frequency_response(self, f_hz: Any) -> np.ndarray:
+        """Complex response of the discrete filter at ``f_hz`` (Hz)."""
+        f = np.asarray(f_hz, dtype=float)
+        z = np.exp(-2j * np.pi * f / self.fs_hz)  # z^-1
+        b0, b1, b2 = self._b
+        a1, a2 = self._a
+        return (b0 + b1 * z + b2 * z * z) / (1.0 + a1 * z + a2 * z * z)
+
+
+def _phaser_dc_gain(phaser: Any) -> float:
+    """DC gain of a streaming phaser (1.0 when it cannot be evaluated)."""
+    try:
+        if hasattr(phaser, "magnitude"):  # variable phaser: at its current magnitude
+            h = complex(np.asarray(phaser.frequency_response(np.array([0.0]),
+                                                             float(phaser.magnitude)))[0])
+        else:
+            h = complex(np.asarray(phaser.frequency_response(np.array([0.0])))[0])
+    except Exception:  # noqa: BLE001 - any phaser without a DC response
+        return 1.0
+    g = h.real
+    return g if math.isfinite(g) and abs(g) > 1e-12 else 1.0
+
+
+class PhaserController:
+    """Sampled phaser controller ``u = sat(Φ[kff·r + R[K·e + I]])``.
+
+    Parameters
+    ----------
+    phaser : Phaser or VariablePhaser or None
+        The streaming phaser Φ (``step(x)``, or ``step(x, magnitude_signal)``
+        for ``mode='variable'``).  Ignored (may be None) for ``gain_only``.
+    loop_gain : float
+        Proportional gain ``K`` >= 0, command units per output unit.
+    fs_hz : float
+        Controller rate in Hz; must equal the phaser's ``fs_hz``.
+    integral_hz : float, optional
+        PI corner ``fi`` in Hz: the integral term is ``K · 2π fi ∫ e dt``.
+        0 (default) disables integral action.
+    feedforward_gain : float, optional
+        ``kff``, command units per output unit (typically ``1/g`` with ``g``
+        the plant's in-band gain).  Default 0.
+    command_limits : (float, float), optional
+        ``(lo, hi)`` of the actuator driver, ``lo < hi``; the command is
+        saturated there (this is the driver's limit, reported by
+        :attr:`saturated`, not a silent clamp).  Default ``(-inf, inf)``.
+    rolloff_hz : float or None, optional
+        Cut-off of the low-pass ``R`` on the feedback correction, in Hz;
+        None: no roll-off.
+    rolloff_order : int, optional
+        1 or 2 (default 2).
+    mode : str, optional
+        One of :data:`MODES`; default ``'variable'``.
+    magnitude_source : str, optional
+        One of :data:`MAGNITUDE_SOURCES` (variable mode only); default ``'input'``.
+    anti_windup : bool, optional
+        Conditional integration while saturated (default True).
+
+    Notes
+    -----
+    With ``kff = 0``, ``integral_hz = 0`` and no roll-off this is exactly the
+    paper's ``u = K · Φ[r − y]``.  Everything that reaches the plant passes
+    the phaser, so the plant's lag is compensated for the feed-forward and the
+    feedback alike.  :meth:`step` uses plain floats only.
+    """
+
+    def __init__(
+        self,
+        phaser: Any,
+        loop_gain: float,
+        fs_hz: float,
+        integral_hz: float = 0.0,
+        feedforward_gain: float = 0.0,
+        command_limits: tuple[float, float] = (-math.inf, math.inf),
+        rolloff_hz: float | None = None,
+        mode: str = "variable",
+        rolloff_order: int = 2,
+        magnitude_source: str = "input",
+        anti_windup: bool = True,
+    ) -> None:
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if magnitude_source not in MAGNITUDE_SOURCES:
+            raise ValueError(
+                f"magnitude_source must be one of {MAGNITUDE_SOURCES}, got {magnitude_source!r}")
+        fs_hz = _finite("fs_hz", fs_hz)
+        if fs_hz <= 0:
+            raise ValueError(f"fs_hz must be > 0, got {fs_hz!r}")
+        loop_gain = _finite("loop_gain", loop_gain)
+        if loop_gain < 0:
+            raise ValueError(f"loop_gain must be >= 0, got {loop_gain!r}")
+        integral_hz = _finite("integral_hz", integral_hz)
+        if integral_hz < 0 or integral_hz >= fs_hz / 2:
+            raise ValueError(f"integral_hz must lie in [0, fs/2), got {integral_hz!r}")
+        feedforward_gain = _finite("feedforward_gain", feedforward_gain)
+        lo, hi = (float(command_limits[0]), float(command_limits[1]))
+        if math.isnan(lo) or math.isnan(hi) or not lo < hi:
+            raise ValueError(f"command_limits must satisfy lo < hi, got {command_limits!r}")
+        if mode != "gain_only":
+            if phaser is None:
+                raise ValueError(f"mode {mode!r} needs a phaser, got None")
+            pfs = getattr(phaser, "fs_hz", fs_hz)
+            if abs(float(pfs) - fs_hz) > 1e-9 * fs_hz:
+                raise ValueError(
+                    f"phaser fs_hz {pfs!r} differs from the controller's fs_hz {fs_hz!r}")
+            if mode == "variable" and not hasattr(phaser, "magnitude"):
+                raise ValueError("mode 'variable' needs a VariablePhaser "
+                                 f"(step(x, magnitude_signal)), got {type(phaser).__name__}")
+        self.phaser = phaser if mode != "gain_only" else None
+        self.mode = mode
+        self.fs_hz = fs_hz
+        self.loop_gain = loop_gain
+        self.integral_hz = integral_hz
+        self.feedforward_gain = feedforward_gain
+        self.command_limits = (lo, hi)
+        self.magnitude_source = magnitude_source
+        self.anti_windup = bool(anti_windup)
+        self.rolloff = None if rolloff_hz is None else Rolloff(rolloff_hz, fs_hz, rolloff_order)
+        self.rolloff_hz = None if rolloff_hz is None else float(rolloff_hz)
+        # integral increment per unit error per sample (Tustin-free forward Euler)
+        self._ki_dt = loop_gain * 2.0 * math.pi * integral_hz / fs_hz
+        self._variable = mode == "variable"
+        self._dc = 1.0 if self.phaser is None else _phaser_dc_gain(self.phaser)
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self, feedback: float = 0.0, command: float = 0.0) -> None:
+        """Bumpless reset: with ``reference == feedback`` the next command is ``command``.
+
+        Exact with integral action (the integrator absorbs the difference);
+        without it the filters are set to the steady state of ``kff·feedback``.
+
+        Parameters
+        ----------
+        feedback : float
+            Current plant output (output units).
+        command : float
+            Command currently applied to the plant (input units).
+        """
+        feedback = _finite("feedback", feedback)
+        command = _finite("command", command)
+        # steady state: Φ (DC gain dc) and R (DC gain 1) at constant input v0;
+        # only the integrator can hold an arbitrary command at zero error.
+        if self._ki_dt > 0.0:
+            v0 = command / self._dc
+            self._integral = v0 - self.feedforward_gain * feedback
+        else:
+            v0 = self.feedforward_gain * feedback
+            self._integral = 0.0
+        if self.phaser is not None:
+            try:
+                self.phaser.reset(v0)
+            except TypeError:
+                self.phaser.reset()
+        if self.rolloff is not None:
+            self.rolloff.reset(self._integral)
+        self._last_u = command
+        self._sat = 0  # -1 low, +1 high
+        self.last_input = v0
+
+    @property
+    def saturated(self) -> bool:
+        """True when the last command sat at one of ``command_limits``."""
+        return self._sat != 0
+
+    @property
+    def angle_deg(self) -> float:
+        """Current phaser angle in degrees (0 for ``gain_only``)."""
+        return 0.0 if self.phaser is None else float(self.phaser.angle_deg)
+
+    @property
+    def magnitude(self) -> float:
+        """Current magnitude estimate of the variable phaser (NaN otherwise)."""
+        if self._variable:
+            return float(self.phaser.magnitude)
+        return math.nan
+
+    @property
+    def integral(self) -> float:
+        """Current integrator state (command units, before the phaser)."""
+        return self._integral
+
+    # --------------------------------------------------------------- hot path
+    def step(self, reference: float, feedback: float, feedforward: float | None = None,
+             magnitude: float | None = None) -> float:
+        """One controller tick; return the command ``u`` (input units).
+
+        Parameters
+        ----------
+        reference, feedback : float
+            ``r[k]`` and ``y[k]`` in output units.
+        feedforward : float or None
+            If given, an already-phased feed-forward command added after the
+            phaser instead of ``kff·r`` before it (used to put the non-causal
+            ideal phaser, applied offline to the known reference, in the loop;
+            see :mod:`phaser_ros.reproduce`).
+        magnitude : float or None
+            If given, overrides the variable phaser's magnitude signal.
+        """
+        if not (math.isfinite(reference) and math.isfinite(feedback)):
+            raise ValueError(f"reference and feedback must be finite, got "
+                             f"{reference!r}, {feedback!r}")
+        e = reference - feedback
+        if self._ki_dt > 0.0:
+            if not (self.anti_windup and ((self._sat > 0 and e > 0.0) or (self._sat < 0 and e < 0.0))):
+                self._integral += self._ki_dt * e
+        fb = self.loop_gain * e + self._integral
+        if self.rolloff is not None:
+            fb = self.rolloff.step(fb)
+        if feedforward is None:
+            ffr = self.feedforward_gain * reference
+            v = ffr + fb
+            post = 0.0
+        else:
+            ffr = self.feedforward_gain * reference
+            v = fb
+            post = float(feedforward)
+        self.last_input = v
+        phaser = self.phaser
+        if phaser is None:
+            w = v
+        elif self._variable:
+            if magnitude is None:
+                src = self.magnitude_source
+                m = v if src == "input" else (self._last_u if src == "command" else ffr)
+            else:
+                m = magnitude
+            w = phaser.step(v, m)
+        else:
+            w = phaser.step(v)
+        w += post
+        lo, hi = self.command_limits
+        if w > hi:
+            u, self._sat = hi, 1
+        elif w < lo:
+            u, self._sat = lo, -1
+        else:
+            u, self._sat = w, 0
+        self._last_u = u
+        return u
+
+    # ------------------------------------------------------------ linear view
+    def frequency_response(self, f_hz: Any, magnitude: float | None = None) -> np.ndarray:
+        """Complex response ``u/e`` of the feedback path (no saturation), per Hz.
+
+        ``K (1 + fi/(j f)) R(f) Φ(f)``, the integrator in its discrete
+        forward-Euler form.  For a variable phaser ``magnitude``
+        selects the angle (required).
+        """
+        f = np.asarray(f_hz, dtype=float)
+        zinv = np.exp(-2j * np.pi * f / self.fs_hz)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            integ = self._ki_dt / (1.0 - zinv) if self._ki_dt > 0 else 0.0
+        c = self.loop_gain + integ
+        if self.phaser is not None:
+            if self._variable:
+                if magnitude is None:
+                    raise ValueError("a variable phaser's response needs a magnitude")
+                c = c * np.asarray(self.phaser.frequency_response(f, magnitude))
+            else:
+                c = c * np.asarray(self.phaser.frequency_response(f))
+        if self.rolloff is not None:
+            c = c * self.rolloff.frequency_response(f)
+        return c
+
+
+def simulate_closed_loop(
+    controller: PhaserController,
+    plant: Any,
+    reference: Any,
+    feedforward: Any = None,
+    magnitude: Any = None,
+    initial_command: float = 0.0,
+    record: bool = False,
+) -> dict[str, np.ndarray]:
+    """Run the sampled loop offline with one sample of delay, as on hardware.
+
+    At tick ``k`` the controller reads ``r[k]`` and ``y[k]`` and issues
+    ``u[k]``; the plant then advances one sample under ``u[k]`` and returns
+    ``y[k+1]``.  ``y[0]`` is the plant's output under ``initial_command``.
+    Both plant and controller are reset (bumplessly) first.
+
+    Parameters
+    ----------
+    controller : PhaserController
+    plant : object
+        With ``reset()`` and ``step(u) -> y`` (e.g. a ``Transducer``), run at
+        the controller's rate.
+    reference : array_like
+        ``r[k]``, output units; finite.
+    feedforward : array_like or None
+        Optional already-phased feed-forward command per tick
+        (see :meth:`PhaserController.step`).
+    magnitude : array_like or None
+        Optional magnitude signal per tick overriding the variable phaser's.
+    initial_command : float
+        Command applied before the first tick.
+    record : bool
+        Also return ``angle_deg`` and ``magnitude`` traces (variable mode).
+
+    Returns
+    -------
+    dict
+        ``t`` (s), ``r``, ``y`` (output units), ``u`` (input units),
+        ``e = r - y``, ``saturated`` (bool), and with ``record`` the
+        ``angle_deg`` and ``magnitude`` traces.
+    """
+    r = np.asarray(reference, dtype=float)
+    if r.ndim != 1 or r.size == 0:
+        raise ValueError(f"reference must be a non-empty 1-D array, got shape {r.shape}")
+    if not np.all(np.isfinite(r)):
+        raise ValueError("reference contains NaN or inf samples")
+    n = r.size
+    ff = None if feedforward is None else np.asarray(feedforward, dtype=float)
+    mg = None if magnitude is None else np.asarray(magnitude, dtype=float)
+    for name, arr in (("feedforward", ff), ("magnitude", mg)):
+        if arr is not None and arr.shape != r.shape:
+            raise ValueError(f"{name} must have the reference's shape {r.shape}, got {arr.shape}")
+        if arr is not None and not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name} contains NaN or inf samples")
+    pfs = getattr(plant, "fs_hz", controller.fs_hz)
+    if abs(float(pfs) - controller.fs_hz) > 1e-9 * controller.fs_hz:
+        raise ValueError(f"plant fs_hz {pfs!r} differs from the controller's {controller.fs_hz!r}")
+    plant.reset()
+    y_k = float(plant.step(float(initial_command)))
+    controller.reset(feedback=y_k, command=float(initial_command))
+    u = np.empty(n)
+    y = np.empty(n)
+    sat = np.zeros(n, dtype=bool)
+    ang = np.empty(n) if record else None
+    mag = np.empty(n) if record else None
+    rl = r.tolist()
+    ffl = None if ff is None else ff.tolist()
+    mgl = None if mg is None else mg.tolist()
+    cstep: Callable[..., float] = controller.step
+    pstep = plant.step
+    for k in range(n):
+        y[k] = y_k
+        if ffl is None and mgl is None:
+            u_k = cstep(rl[k], y_k)
+        else:
+            u_k = cstep(rl[k], y_k,
+                        None if ffl is None else ffl[k],
+                        None if mgl is None else mgl[k])
+        u[k] = u_k
+        sat[k] = controller._sat != 0
+        if record:
+            ang[k] = controller.angle_deg
+            mag[k] = controller.magnitude
+        y_k = float(pstep(u_k))
+    out = {"t": np.arange(n) / controller.fs_hz, "r": r, "y": y, "u": u, "e": r - y,
+           "saturated": sat}
+    if record:
+        out["angle_deg"] = ang
+        out["magnitude"] = mag
+    return out
