@@ -303,6 +303,11 @@ class GaussianEverett(_EverettBase):
         c_lo = self._c_lo
         c_hi = self._c_hi
         piece = self._piece
+        if s_lo == s_hi:
+            d1 = piece(a - h0 - m, s_lo, 0.0, t_max)
+            d2 = piece(m - b - h0, s_lo, 0.0, t_max)
+            e = self._cdf(a - h0) - self._cdf(b + h0) - d1 - d2
+            return self.weight * e if e > 0.0 else 0.0
         # D1: x(t) = a - h0 - t, on the high side of the centre for t < tau1.
         z1 = a - h0 - m
         tau1 = min(max(z1, 0.0), t_max)
