@@ -433,3 +433,19 @@ def test_measures_on_a_preisach_plant_if_available():
         assert r.M > 0
     assert out[0][0] == pytest.approx(out[1][0], rel=2e-2)
     assert out[0][1] == pytest.approx(out[1][1], abs=0.5)
+
+
+def test_bench_core_quick_smoke(tmp_path):
+    """bench/core.py --quick runs and reports the batch measures equal to the streaming ones."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parent.parent / "bench" / "core.py"
+    out = tmp_path / "bench.json"
+    subprocess.run([sys.executable, str(script), "--quick", "--json", str(out)], check=True,
+                   capture_output=True, timeout=120)
+    data = json.loads(out.read_text())
+    assert data["measures"]["stream_equals_batch"] is True
+    assert data["measures"]["loops"] > 900

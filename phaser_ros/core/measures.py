@@ -341,7 +341,8 @@ def _search_py(ul: list, pos: int, mode: int, h: float):
     return None
 
 
-_DENSE = 48  # segments shorter than this are searched in pure Python
+_DENSE = 48  # after a segment shorter than this, search the next one in pure Python
+_CHUNK_PY = 192  # ... within this many samples (then numpy windows)
 
 
 def _find_reversals(u: np.ndarray, h: float):
@@ -382,19 +383,17 @@ def _find_reversals(u: np.ndarray, h: float):
     conf.append(k)
     pos = k
     last = k
-    ul = None
     maximum_acc = np.maximum.accumulate
     minimum_acc = np.minimum.accumulate
     while True:
+        found = None
         if last < _DENSE:
-            if ul is None:
-                ul = u.tolist()
-            found = _search_py(ul, pos, mode, h)
-            if found is None:
-                return idx, kind, conf
-            turn, c = found
+            # dense reversals (noise above the dead band): plain Python on a short chunk
+            found = _search_py(u[pos:pos + _CHUNK_PY].tolist(), 0, mode, h)
+        if found is not None:
+            turn, c = pos + found[0], pos + found[1]
         else:
-            w = 2 * last + 16
+            w = max(2 * last + 16, 2 * _CHUNK_PY)
             while True:
                 end = pos + w
                 seg = u[pos:end]
@@ -674,6 +673,15 @@ def loop_measures(u: Any, y: Any, fs_hz: float, dead_band: float = 0.0,
     ValueError
         Non-finite samples, mismatched lengths, ``fs_hz <= 0``,
         ``dead_band < 0``, ``n_points < 2``.
+
+    Notes
+    -----
+    Vectorized: reversals are searched window by window with numpy and all
+    loops are measured together (in blocks of 2048).  10^6 samples with
+    about 1000 loops take about 0.1 s (``bench/core.py``).  The cost grows
+    with the number of loops: a dead band below the noise makes thousands of
+    spurious micro-loops (and meaningless measures) -- set ``dead_band``
+    above the input noise peak-to-peak.
 
     Examples
     --------
