@@ -149,6 +149,16 @@ def test_L_of_consecutive_loops_adds_up_to_record_length():
     assert sum(r.L for r in res) == pytest.approx(arc_length(x[s:e + 1], y[s:e + 1]), rel=1e-12)
 
 
+def test_flat_output_gives_nan_normalized_M_and_short_records_no_loops():
+    """output_pp = 0 -> M_normalized is NaN (not a silent 0); records without a closed loop -> []."""
+    x, _ = ellipse(1.0, 1.0, 0.0, 1.0, 100.0)
+    r = loop_measures(x, np.full(x.size, 2.0), 100.0)[0]
+    assert r.output_pp == 0.0 and math.isnan(r.M_normalized) and r.M < 1e-12
+    assert loop_measures(x[:120], x[:120], 100.0) == []
+    assert loop_measures([1.0], [1.0], 100.0) == []
+    assert loop_measures([], [], 100.0) == []
+
+
 def test_arc_length_simple():
     """arc_length of a 3-4-5 path is 9; fewer than 2 points give 0."""
     assert arc_length([0, 3, 3], [0, 4, 0]) == 9.0
