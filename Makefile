@@ -18,9 +18,8 @@ DEMO_ARGS ?=
 export PYTHON VENV JOBS
 export PIP_CACHE_DIR ?= $(CURDIR)/.cache/pip
 export WHEELS ?= $(CURDIR)/.cache/wheels
-# matplotlib's font cache and ROS logs stay in the venv, not in $HOME.
-export MPLCONFIGDIR ?= $(VENV)/var/matplotlib
-export ROS_HOME ?= $(VENV)/var/ros
+# (ROS logs and matplotlib's caches go to .venv/var: the venv's
+# _phaser_ros_env.pth sets ROS_HOME and MPLCONFIGDIR; see tools/install_ament_layout.py)
 
 # Started from a bootstrapped ROS python (of this or another venv)? Then these
 # describe that python's libraries; let our venv's bootstrapper recompute them.
@@ -60,7 +59,6 @@ $(STAMP): $(STAMP_MSGS) setup.py setup.cfg package.xml resource/phaser_ros tools
 		2> >(grep -v 'is ignored: it is neither a file nor a directory' >&2 || true)
 	$(VPY) tools/install_ament_layout.py
 	$(VPY) -c 'import numpy, scipy, matplotlib, yaml, rosbags, rclpy, std_msgs.msg, std_srvs.srv, diagnostic_msgs.msg, msg_defs.msg, phaser_ros'
-	mkdir -p $(MPLCONFIGDIR) $(ROS_HOME)
 	touch $@
 	@echo "venv ready: $(VENV)"
 

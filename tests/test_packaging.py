@@ -152,6 +152,16 @@ def test_ament_prefix_path_includes_the_venv_without_sourcing():
     assert sys.prefix in parts
 
 
+def test_venv_keeps_ros_logs_and_matplotlib_cache_inside_it():
+    code = "import os; print(os.environ['ROS_HOME']); print(os.environ['MPLCONFIGDIR'])"
+    env = ros_env(ROS_HOME=None, MPLCONFIGDIR=None)
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    for line in done.stdout.split():
+        assert Path(line).is_relative_to(sys.prefix), line
+
+
 def test_console_scripts_are_the_contracted_ones():
     eps = {ep.name: ep.value for ep in metadata.distribution("phaser_ros").entry_points
            if ep.group == "console_scripts"}

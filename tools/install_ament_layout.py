@@ -14,9 +14,11 @@ installs no ``data_files``.  This script, run with the venv's python after
 * ``share/ament_index/resource_index/packages/phaser_ros`` (the marker);
 * ``share/phaser_ros/package.xml``, ``config`` and ``launch`` as symlinks to
   the repo, so edits show without reinstalling (like an editable install);
-* ``lib/python3.11/site-packages/_phaser_ros_ament.pth``, which prepends the
-  venv to ``AMENT_PREFIX_PATH`` at interpreter start-up, so ament_index
-  look-ups (``get_package_share_directory``) work without sourcing anything.
+* ``site-packages/_phaser_ros_env.pth`` (+ ``_phaser_ros_env.py``), run at
+  interpreter start-up: prepends the venv to ``AMENT_PREFIX_PATH``, so
+  ament_index look-ups (``get_package_share_directory``) work without
+  sourcing anything, and defaults ``ROS_HOME``/``MPLCONFIGDIR`` to
+  ``<venv>/var`` so ROS logs and matplotlib caches stay in the venv.
 
 It is idempotent: rerunning rewrites the same files.  Usage:
 ``.venv/bin/python tools/install_ament_layout.py``
@@ -44,12 +46,33 @@ if __name__ == "__main__":
     sys.exit({attr}())
 """
 
-PTH = (
-    "import os, sys; "
-    "_p = os.environ.get('AMENT_PREFIX_PATH', ''); "
-    "os.environ['AMENT_PREFIX_PATH'] = _p if sys.prefix in _p.split(os.pathsep) "
-    "else os.pathsep.join([sys.prefix] + [x for x in _p.split(os.pathsep) if x])\n"
-)
+ENV_MODULE = """\
+\"\"\"Venv start-up defaults for phaser_ros (made by tools/install_ament_layout.py).
+
+Imported by _phaser_ros_env.pth at every interpreter start in this venv,
+before the ROS wheels' bootstrapper re-execs python, so children inherit it:
+
+* AMENT_PREFIX_PATH gets this venv prepended (ament_index look-ups such as
+  get_package_share_directory and ``ros2 run``'s resolution work unsourced);
+* ROS_HOME (ROS logs) and MPLCONFIGDIR (matplotlib's caches) default to
+  <venv>/var so nothing is written to the home directory.
+\"\"\"
+import os as _os
+import sys as _sys
+
+
+def _setup():
+    parts = [p for p in _os.environ.get("AMENT_PREFIX_PATH", "").split(_os.pathsep) if p]
+    if _sys.prefix not in parts:
+        _os.environ["AMENT_PREFIX_PATH"] = _os.pathsep.join([_sys.prefix] + parts)
+    var = _os.path.join(_sys.prefix, "var")
+    _os.environ.setdefault("ROS_HOME", _os.path.join(var, "ros"))
+    _os.environ.setdefault("MPLCONFIGDIR", _os.path.join(var, "matplotlib"))
+
+
+_setup()
+"""
+
 
 
 def write_if_changed(path: Path, text: str, mode: int | None = None) -> None:
@@ -109,7 +132,9 @@ def main() -> int:
             link(share / name, REPO / name)
 
     site = Path(sysconfig.get_paths()["purelib"])
-    write_if_changed(site / "_phaser_ros_ament.pth", PTH)
+    write_if_changed(site / "_phaser_ros_env.py", ENV_MODULE)
+    write_if_changed(site / "_phaser_ros_env.pth", "import _phaser_ros_env\n")
+    (site / "_phaser_ros_ament.pth").unlink(missing_ok=True)  # older name
 
     print(f"install_ament_layout: {len(wanted)} executables in {libdir}: {', '.join(sorted(wanted))}")
     return 0
