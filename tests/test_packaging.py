@@ -133,7 +133,7 @@ def test_ament_index_knows_msg_defs():
 
 
 def _ros2run_executable_paths(package: str) -> list[str]:
-    """ros2run.api.get_executable_paths (Jazzy), which is not available as a wheel."""
+    """ros2pkg.api.get_executable_paths (Jazzy; what `ros2 run` uses), not available as a wheel."""
     from ament_index_python.packages import get_package_prefix
 
     base = os.path.join(get_package_prefix(package), "lib", package)
