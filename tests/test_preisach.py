@@ -28,6 +28,7 @@ from phaser_ros.core.preisach import (
     GaussianEverett,
     PreisachOperator,
     RelayGridPreisach,
+    SumEverett,
     TabulatedEverett,
     UniformEverett,
     demagnetizing_sequence,
@@ -351,3 +352,19 @@ def test_tabulated_everett_validation_and_values():
         TabulatedEverett([0.1], [float("nan")], [1.0])
     with pytest.raises(ValueError, match="equal length"):
         TabulatedEverett([0.1, 0.2], [0.0], [1.0])
+
+
+def test_sum_everett_is_the_sum_of_its_parts():
+    """SumEverett: E and density add up; the operator output is the sum of the parts' outputs."""
+    a = GaussianEverett(**EVERETTS["asymmetric"])
+    b = GaussianEverett(**EVERETTS["symmetric"])
+    s = SumEverett(a, b)
+    assert (s.u_min, s.u_max) == (-1.0, 1.2)
+    assert s.value(0.7, -0.4) == pytest.approx(a.value(0.7, -0.4) + b.value(0.7, -0.4), abs=1e-15)
+    assert s.density(0.5, 0.1) == pytest.approx(a.density(0.5, 0.1) + b.density(0.5, 0.1))
+    u = np.random.default_rng(2).uniform(-1.3, 1.3, 400)
+    y = PreisachOperator(s).simulate(u)
+    y_parts = PreisachOperator(a).simulate(u) + PreisachOperator(b).simulate(u)
+    assert_allclose(y, y_parts, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="at least one"):
+        SumEverett()

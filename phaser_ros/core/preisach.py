@@ -45,6 +45,7 @@ __all__ = [
     "GaussianEverett",
     "UniformEverett",
     "TabulatedEverett",
+    "SumEverett",
     "PreisachOperator",
     "RelayGridPreisach",
     "demagnetizing_sequence",
@@ -448,6 +449,44 @@ class TabulatedEverett(_EverettBase):
         a = np.asarray(alpha, dtype=float)
         out = np.zeros(np.broadcast(a, np.asarray(beta, dtype=float)).shape)
         return float(out) if out.ndim == 0 else out
+
+
+class SumEverett(_EverettBase):
+    """Everett function of a sum of densities (e.g. a coercive and a Rayleigh part).
+
+    ``E = sum_i E_i``; the limiting triangle is the union of the parts'
+    (each part keeps its own truncation).
+
+    Parameters
+    ----------
+    *parts : Everett
+        At least one Everett object.
+    """
+
+    def __init__(self, *parts) -> None:
+        if not parts:
+            raise ValueError("SumEverett needs at least one part, got none")
+        for i, p in enumerate(parts):
+            if not (hasattr(p, "value") and hasattr(p, "u_min") and hasattr(p, "u_max")):
+                raise ValueError(f"part {i} is not an Everett function: {p!r}")
+        self.parts = tuple(parts)
+        self.u_min, self.u_max = _check_range(min(p.u_min for p in parts),
+                                              max(p.u_max for p in parts))
+        self._scalars = tuple(getattr(p, "scalar", None) or
+                              (lambda a, b, _v=p.value: float(_v(a, b))) for p in parts)
+
+    def __repr__(self) -> str:
+        return "SumEverett(" + ", ".join(repr(p) for p in self.parts) + ")"
+
+    def scalar(self, alpha: float, beta: float) -> float:
+        total = 0.0
+        for f in self._scalars:
+            total += f(alpha, beta)
+        return total
+
+    def density(self, alpha, beta):
+        out = sum(np.asarray(p.density(alpha, beta), dtype=float) for p in self.parts)
+        return float(out) if np.ndim(out) == 0 else out
 
 
 def demagnetizing_sequence(u_min: float, u_max: float, n_cycles: int = 100) -> list[float]:

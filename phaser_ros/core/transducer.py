@@ -19,7 +19,12 @@ Presets (:data:`PRESETS`, :func:`make_transducer`), calibrated with
   low-pass (the current heats the wires: it sits at the *input* of the
   hysteresis), asymmetric hysteresis-dominated loops, input dead band and
   output saturation both active at the nominal amplitude; quasistatic
-  first-harmonic lag 38 deg.
+  first-harmonic lag 38 deg.  As in a real SMA, the inside of the major
+  loop is flat: after a reversal the hysteretic output does not move until
+  the drive has travelled ``2 * coercivity`` (0.756); only the 0.05 linear
+  branch responds to smaller reversals, against a major-branch slope up to
+  2.4 -- a strongly amplitude-dependent local gain that a feedback loop
+  must tolerate.
 * ``piezo`` -- PZT bimorph: mostly linear (hysteresis a small fraction),
   symmetric Rayleigh-like loops whose lag grows from 1.5 deg to 4 deg over
   a 1:7 amplitude range, flat phase over more than two decades, then a
@@ -38,7 +43,7 @@ from typing import Any, Sequence
 import numpy as np
 from scipy import signal
 
-from .preisach import GaussianEverett, PreisachOperator
+from .preisach import GaussianEverett, PreisachOperator, SumEverett
 
 __all__ = [
     "discretize",
@@ -518,9 +523,16 @@ def _piezo_params() -> dict[str, Any]:
     )
 
 
+def _everett(spec):
+    """GaussianEverett from a dict of its arguments, SumEverett from a list of them."""
+    if isinstance(spec, dict):
+        return GaussianEverett(**spec)
+    return SumEverett(*(GaussianEverett(**part) for part in spec))
+
+
 def _build(name: str, params: dict[str, Any], fs_hz: float, noise_std: float,
            seed: int | None) -> Transducer:
-    op = PreisachOperator(GaussianEverett(**params["everett"]), initial=params["initial"])
+    op = PreisachOperator(_everett(params["everett"]), initial=params["initial"])
     if name == "sma":
         wc = 2.0 * math.pi * params["cutoff_hz"]
         return Transducer(op, linear_gain=params["linear_gain"], dynamics=([wc], [1.0, wc]),
@@ -558,7 +570,8 @@ PRESETS: dict[str, PresetInfo] = {
             "first-order low-pass 2 Hz -> asymmetric Preisach (split-normal bias, "
             "coercivity 0.378) + 0.05 linear -> output saturation (-0.68, 0.55). "
             "Quasistatic first-harmonic lag 38 deg at the nominal amplitude; the lag "
-            "falls with amplitude as the loops saturate. Hysteresis dominated."),
+            "falls with amplitude as the loops saturate. Hysteresis dominated; minor "
+            "reversals below 0.76 (drive units) see only the 0.05 linear slope."),
         lag_deg=(48.9, 42.8, 38.0, 31.4, 26.5),
         calibration_frequency_hz=0.01,
         output_limits=(-0.68, 0.55),
