@@ -14,7 +14,9 @@ connection is kept for every path that reaches the plant:
   the tracking; going through the phaser it is the paper's open-loop
   compensation of Fig. 7, and the feedback corrects what is left;
 * **integral action** ``K · ωi ∫ e`` (``ωi = 2π · integral_hz``) removes the
-  static error that the feed-forward leaves (offsets, gain mismatch), with
+  static error that the feed-forward leaves (offsets, gain mismatch) --
+  optionally leaky (``integral_leak_hz``), i.e. a lag compensator that
+  raises the loop gain in band without adding much phase there -- with
   **anti-windup** by conditional integration: while the command sits at a
   limit the integrator does not integrate errors that push further into it;
 * an optional **high-frequency roll-off** ``R`` (Butterworth low-pass,
@@ -58,9 +60,11 @@ __all__ = [
 #: controller modes; all but ``gain_only`` need a phaser object.
 MODES = ("variable", "fixed", "hilbert", "pd", "gain_only")
 
-#: what selects the variable phaser's angle (all in plant-input units):
-#: ``input`` the phaser's own input ``v = kff·r + K·e + I`` (causal, current),
-#: ``command`` the previous command ``u[k-1]``, ``reference`` ``kff·r`` alone.
+#: what selects the variable phaser's angle: ``reference`` the set point
+#: ``r`` itself (output units: the table must then be indexed by the output
+#: amplitude each input amplitude produces, as :mod:`.design` does), ``input``
+#: the phaser's own input ``v = kff·r + R[K·e + I]`` or ``command`` the
+#: previous command ``u[k-1]`` (both plant-input units).
 MAGNITUDE_SOURCES = ("input", "command", "reference")
 
 
@@ -186,9 +190,17 @@ class PhaserController:
     mode : str, optional
         One of :data:`MODES`; default ``'variable'``.
     magnitude_source : str, optional
-        One of :data:`MAGNITUDE_SOURCES` (variable mode only); default ``'input'``.
+        One of :data:`MAGNITUDE_SOURCES` (variable mode only); default
+        ``'reference'``.
     anti_windup : bool, optional
         Conditional integration while saturated (default True).
+    integral_leak_hz : float, optional
+        Leak ``fl`` of the integrator in Hz: the PI part becomes
+        ``K (1 + 2π fi / (s + 2π fl))``, a lag compensator with DC gain
+        ``K (1 + fi/fl)`` whose phase stays small above ``fl``.  0 (default):
+        pure integrator.  With a leak the reset is bumpless for the first
+        step only (the integrator then decays with time constant
+        ``1 / (2π fl)``).
 
     Notes
     -----
@@ -209,8 +221,9 @@ class PhaserController:
         rolloff_hz: float | None = None,
         mode: str = "variable",
         rolloff_order: int = 2,
-        magnitude_source: str = "input",
+        magnitude_source: str = "reference",
         anti_windup: bool = True,
+        integral_leak_hz: float = 0.0,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -245,6 +258,12 @@ class PhaserController:
         self.fs_hz = fs_hz
         self.loop_gain = loop_gain
         self.integral_hz = integral_hz
+        integral_leak_hz = _finite("integral_leak_hz", integral_leak_hz)
+        if integral_leak_hz < 0 or integral_leak_hz >= fs_hz / 2:
+            raise ValueError(f"integral_leak_hz must lie in [0, fs/2), got {integral_leak_hz!r}")
+        self.integral_leak_hz = integral_leak_hz
+        # leaky integrator I[k+1] = a I[k] + K ωi/fs e[k]; a = 1 for a pure integrator
+        self._leak = math.exp(-2.0 * math.pi * integral_leak_hz / fs_hz)
         self.feedforward_gain = feedforward_gain
         self.command_limits = (lo, hi)
         self.magnitude_source = magnitude_source
@@ -263,6 +282,11 @@ class PhaserController:
 
         Exact with integral action (the integrator absorbs the difference);
         without it the filters are set to the steady state of ``kff·feedback``.
+        A variable phaser's magnitude estimator is primed on the next
+        :meth:`step` with that tick's magnitude signal: the loop estimator
+        holds ``|m|`` of the first tick until it has seen two reversals
+        (exact for the set points of :mod:`phaser_ros.core.signals`, which
+        start at a reversal), instead of 0.
 
         Parameters
         ----------
@@ -290,6 +314,10 @@ class PhaserController:
             self.rolloff.reset(self._integral)
         self._last_u = command
         self._sat = 0  # -1 low, +1 high
+        # prime the variable phaser's magnitude estimator with the first sample
+        # of its scheduling signal (see step); signals that start at a
+        # reversal (phaser_ros.core.signals) then schedule right from the start
+        self._prime = self._variable
         self.last_input = v0
 
     @property
@@ -337,16 +365,14 @@ class PhaserController:
         e = reference - feedback
         if self._ki_dt > 0.0:
             if not (self.anti_windup and ((self._sat > 0 and e > 0.0) or (self._sat < 0 and e < 0.0))):
-                self._integral += self._ki_dt * e
+                self._integral = self._leak * self._integral + self._ki_dt * e
         fb = self.loop_gain * e + self._integral
         if self.rolloff is not None:
             fb = self.rolloff.step(fb)
         if feedforward is None:
-            ffr = self.feedforward_gain * reference
-            v = ffr + fb
+            v = self.feedforward_gain * reference + fb
             post = 0.0
         else:
-            ffr = self.feedforward_gain * reference
             v = fb
             post = float(feedforward)
         self.last_input = v
@@ -356,9 +382,14 @@ class PhaserController:
         elif self._variable:
             if magnitude is None:
                 src = self.magnitude_source
-                m = v if src == "input" else (self._last_u if src == "command" else ffr)
+                m = reference if src == "reference" else (v if src == "input" else self._last_u)
             else:
                 m = magnitude
+            if self._prime:
+                self._prime = False
+                est = getattr(phaser, "estimator", None)
+                if est is not None:
+                    est.reset(m)
             w = phaser.step(v, m)
         else:
             w = phaser.step(v)
@@ -384,7 +415,7 @@ class PhaserController:
         f = np.asarray(f_hz, dtype=float)
         zinv = np.exp(-2j * np.pi * f / self.fs_hz)
         with np.errstate(divide="ignore", invalid="ignore"):
-            integ = self._ki_dt / (1.0 - zinv) if self._ki_dt > 0 else 0.0
+            integ = self._ki_dt / (1.0 - self._leak * zinv) if self._ki_dt > 0 else 0.0
         c = self.loop_gain + integ
         if self.phaser is not None:
             if self._variable:
