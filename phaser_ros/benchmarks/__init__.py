@@ -1,0 +1,51 @@
+"""``phaser-ros bench``: benchmarks of the control loop over ROS 2 and of the numerical core.
+
+Sub-commands
+------------
+loop   the controller's fixed-rate loop against a plain ``create_timer``
+       baseline, both closing the loop on the simulated actuator over ROS 2
+       (:mod:`phaser_ros.benchmarks.loop`)
+core   Preisach, phaser and loop-measure micro-benchmarks, no ROS
+       (:mod:`phaser_ros.benchmarks.core`)
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+__all__ = ["main", "COMMANDS"]
+
+#: sub-command -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "loop": ("phaser_ros.benchmarks.loop",
+             "fixed-rate controller loop vs create_timer baseline over ROS 2"),
+    "core": ("phaser_ros.benchmarks.core",
+             "Preisach steps/s, phaser cost per sample, L/M over 10^6 samples"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: phaser-ros bench <benchmark> [options]", "", "benchmarks:"]
+    lines += [f"  {name:<6} {text}" for name, (_, text) in COMMANDS.items()]
+    lines.append("")
+    lines.append("'phaser-ros bench <benchmark> --help' describes its options.")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Dispatch ``phaser-ros bench loop|core ...``; return the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"phaser-ros bench: unknown benchmark {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    return int(module.main(rest, prog=f"phaser-ros bench {name}") or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,272 @@
+"""Micro-benchmarks of the numerical core, each beside a baseline measured in the same run.
+
+Run ``phaser-ros bench core [--json FILE] [--quick]`` (or the repository's
+``python bench/core.py ...``, a thin wrapper).  Machines are shared and
+noisy: compare the ratios printed on one line, not absolute times across
+runs.  Every figure is the best of a few repetitions.
+
+1. Preisach operator: steps/s of the turning-point stack
+   (:class:`PreisachOperator`) against a 100 x 100 :class:`RelayGridPreisach`.
+   "Equal accuracy": the stack runs on the grid's own relays
+   (``grid.tabulated_everett()``), so both compute the same model (their
+   outputs are compared); the closed-form Gaussian Everett stack is shown
+   too, with its distance to the grid (the grid's discretisation error).
+2. Phasers: cost per sample of ``step()`` (plain floats, the 1 kHz hot path)
+   and of the vectorised ``filter()`` for each kind, against a null step
+   (one Python method call doing one multiply) and the 1000 us budget of a
+   1 kHz loop.
+3. Loop measures L/M on 10^6 samples with ~1000 loops: batch
+   ``loop_measures`` (target <= 0.2 s) against the streaming
+   ``LoopMeasureAccumulator`` fed sample by sample (same results checked).
+
+The modules are imported lazily: a missing one is reported, not fatal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main", "bench_preisach", "bench_phasers", "bench_measures", "best_of"]
+
+
+def best_of(fn, repeat=3):
+    """Best wall time (s) of ``repeat`` calls of ``fn()``, and its last result."""
+    best = float("inf")
+    out = None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def preisach_input(n):
+    """Decaying alternating input with minor loops, in (-1.8, 1.8)."""
+    k = np.arange(n)
+    env = 1.6 * np.exp(-k / n * 1.5) + 0.2
+    return env * np.sin(2 * np.pi * k / 400.0) + 0.15 * np.sin(2 * np.pi * k / 37.0)
+
+
+def bench_preisach(quick):
+    try:
+        from phaser_ros.core.preisach import GaussianEverett, PreisachOperator, RelayGridPreisach
+    except ImportError as exc:  # pragma: no cover - other helper's module
+        return {"error": f"phaser_ros.core.preisach unavailable: {exc}"}
+    ev = GaussianEverett(weight=1.0, spread=0.5, coercivity=0.1, coercivity_scale=0.2,
+                         u_min=-2.0, u_max=2.0)
+    grid = RelayGridPreisach(ev, n=100)
+    stack_tab = PreisachOperator(grid.tabulated_everett())
+    stack_gauss = PreisachOperator(ev)
+    n_stack = 5000 if quick else 20000
+    n_grid = 500 if quick else 2000
+    u = preisach_input(n_stack).tolist()
+
+    def run(op, samples):
+        op.reset()
+        step = op.step
+        return [step(v) for v in samples]
+
+    t_tab, y_tab = best_of(lambda: run(stack_tab, u))
+    t_gauss, y_gauss = best_of(lambda: run(stack_gauss, u))
+    t_grid, y_grid = best_of(lambda: run(grid, u[:n_grid]))
+    y_grid = np.asarray(y_grid)
+    out = {
+        "relays": int(grid.weight.size),
+        "grid_steps_per_s": n_grid / t_grid,
+        "stack_tabulated_steps_per_s": n_stack / t_tab,
+        "stack_gaussian_steps_per_s": n_stack / t_gauss,
+        "speedup_tabulated_vs_grid": (n_stack / t_tab) / (n_grid / t_grid),
+        "max_abs_diff_tabulated_vs_grid": float(np.max(np.abs(np.asarray(y_tab[:n_grid]) - y_grid))),
+        "max_abs_diff_gaussian_vs_grid": float(np.max(np.abs(np.asarray(y_gauss[:n_grid]) - y_grid))),
+        "output_range": float(np.ptp(y_grid)),
+    }
+    # vectorised simulate() as well, where offered
+    ua = np.asarray(u)
+    t_sim, _ = best_of(lambda: (stack_gauss.reset(), stack_gauss.simulate(ua)))
+    out["stack_gaussian_simulate_steps_per_s"] = n_stack / t_sim
+    return out
+
+
+class _Null:
+    """Baseline: the cheapest possible step (one method call, one multiply)."""
+
+    def __init__(self):
+        self.g = 0.5
+
+    def step(self, x):
+        return self.g * x
+
+
+def bench_phasers(quick):
+    fs = 1000.0
+    n = 5000 if quick else 20000
+    x = np.sin(2 * np.pi * 2.0 * np.arange(n) / fs) + 0.3 * np.sin(2 * np.pi * 0.3 * np.arange(n) / fs)
+    xl = x.tolist()
+    rows = {}
+
+    def per_sample_step(obj, two_args=False):
+        if two_args:
+            step = obj.step
+            m = np.abs(x).tolist()
+            t, _ = best_of(lambda: [step(a, b) for a, b in zip(xl, m)])
+        else:
+            step = obj.step
+            t, _ = best_of(lambda: [step(a) for a in xl])
+        return t / n * 1e6
+
+    rows["null step (baseline)"] = {"step_us": per_sample_step(_Null())}
+    try:
+        from phaser_ros.core import phasers as ph
+    except ImportError as exc:  # pragma: no cover
+        return {"error": f"phaser_ros.core.phasers unavailable: {exc}", "rows": rows}
+    makers = [
+        ("IdealPhaser(30) [FFT, non-causal]", lambda: ph.IdealPhaser(30.0, fs)),
+        ("HilbertPhaser(30, 31 taps)", lambda: ph.HilbertPhaser(30.0, fs, numtaps=31)),
+        ("HilbertPhaser(30, 101 taps)", lambda: ph.HilbertPhaser(30.0, fs, numtaps=101)),
+        ("PDPhaser(30, 2 Hz)", lambda: ph.PDPhaser(30.0, 2.0, fs)),
+        ("LeadPhaser(30, order 4)", lambda: ph.LeadPhaser(30.0, (0.05, 20.0), 4, fs)),
+        ("LeadPhaser(30, order 8)", lambda: ph.LeadPhaser(30.0, (0.05, 20.0), 8, fs)),
+    ]
+    for name, make in makers:
+        try:
+            p = make()
+        except Exception as exc:  # report and continue
+            rows[name] = {"error": repr(exc)}
+            continue
+        row = {}
+        try:
+            row["step_us"] = per_sample_step(p)
+        except Exception as exc:
+            row["step_error"] = repr(exc)
+        try:
+            p.reset()
+            t, _ = best_of(lambda: p.filter(x))
+            row["filter_us"] = t / n * 1e6
+        except Exception as exc:
+            row["filter_error"] = repr(exc)
+        rows[name] = row
+    try:
+        from phaser_ros.core.variable_phaser import VariablePhaser
+        table = ([0.2, 0.8, 1.4], [1.5, 3.0, 4.0])
+        for est in ("loop", "instantaneous"):
+            name = f"VariablePhaser(order 4, {est})"
+            try:
+                vp = VariablePhaser(table, (0.05, 20.0), 4, fs, estimator=est)
+                rows[name] = {"step_us": per_sample_step(vp, two_args=True)}
+            except Exception as exc:
+                rows[name] = {"error": repr(exc)}
+    except ImportError as exc:  # pragma: no cover
+        rows["VariablePhaser"] = {"error": f"unavailable: {exc}"}
+    return {"rows": rows, "budget_us_at_1kHz": 1e6 / fs}
+
+
+def bench_measures(quick):
+    from phaser_ros.core.measures import LoopMeasureAccumulator, loop_measures
+
+    fs = 1000.0
+    n = 10 ** 6
+    rng = np.random.default_rng(0)
+    t = np.arange(n) / fs
+    # ~1000 loops, amplitude varying, light noise; output: lagged, saturating
+    u = (1.0 + 0.3 * np.sin(2 * np.pi * t / 97.0)) * np.sin(2 * np.pi * 1.0 * t)
+    u = u + 1e-3 * rng.standard_normal(n)
+    y = np.tanh(1.5 * np.roll(u, 40)) + 2e-3 * rng.standard_normal(n)
+    dead_band = 0.01
+    t_batch, res = best_of(lambda: loop_measures(u, y, fs, dead_band), repeat=5)
+    out = {"samples": n, "loops": len(res), "batch_s": t_batch, "target_s": 0.2,
+           "batch_meets_target": t_batch <= 0.2}
+    n_stream = n // 10 if quick else n
+    ul, yl = u[:n_stream].tolist(), y[:n_stream].tolist()
+
+    def stream():
+        acc = LoopMeasureAccumulator(fs, dead_band)
+        push = acc.push
+        return [r for a, b in zip(ul, yl) if (r := push(a, b)) is not None]
+
+    t_stream, sres = best_of(stream, repeat=1)
+    ref = loop_measures(u[:n_stream], y[:n_stream], fs, dead_band)
+    same = len(ref) == len(sres) and all(
+        (a.start, a.turn, a.end) == (b.start, b.turn, b.end)
+        and max(abs(a.L - b.L), abs(a.M - b.M), abs(a.lag_deg - b.lag_deg)) <= 1e-12
+        for a, b in zip(ref, sres))
+    out.update({
+        "stream_samples": n_stream,
+        "stream_s": t_stream,
+        "stream_us_per_push": t_stream / n_stream * 1e6,
+        "stream_equals_batch": bool(same),
+        "batch_us_per_sample": t_batch / n * 1e6,
+        "speedup_batch_vs_stream": (t_stream / n_stream) / (t_batch / n),
+    })
+    return out
+
+
+def main(argv=None, prog=None):
+    """Run the core benchmarks, print them (and write ``--json FILE``); return 0."""
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    ap.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    ap.add_argument("--quick", action="store_true", help="fewer samples (smoke test)")
+    args = ap.parse_args(argv)
+    import scipy
+
+    info = {"python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
+            "machine": platform.machine(), "cpus": os.cpu_count(), "quick": args.quick}
+    print(f"phaser_ros core bench  (Python {info['python']}, numpy {info['numpy']}, "
+          f"{info['cpus']} cpus{', quick' if args.quick else ''})")
+
+    print("\n1. Preisach operator, steps/s")
+    pr = bench_preisach(args.quick)
+    if "error" in pr:
+        print("   ", pr["error"])
+    else:
+        print(f"   RelayGridPreisach 100x100 ({pr['relays']} relays) baseline: "
+              f"{pr['grid_steps_per_s']:12,.0f} steps/s")
+        print(f"   stack, grid's relays (TabulatedEverett):      {pr['stack_tabulated_steps_per_s']:12,.0f}"
+              f" steps/s  x{pr['speedup_tabulated_vs_grid']:.0f}   max|diff| vs grid "
+              f"{pr['max_abs_diff_tabulated_vs_grid']:.1e}")
+        print(f"   stack, closed-form GaussianEverett:            {pr['stack_gaussian_steps_per_s']:12,.0f}"
+              f" steps/s        max|diff| vs grid {pr['max_abs_diff_gaussian_vs_grid']:.1e}"
+              f" (grid discretisation, output range {pr['output_range']:.2f})")
+        print(f"   stack Gaussian simulate():                     "
+              f"{pr['stack_gaussian_simulate_steps_per_s']:12,.0f} steps/s")
+
+    print("\n2. Phasers, cost per sample (us)   [budget at 1 kHz: 1000 us]")
+    phs = bench_phasers(args.quick)
+    if "error" in phs:
+        print("   ", phs["error"])
+    base = phs["rows"]["null step (baseline)"]["step_us"]
+    print(f"   {'kind':38s} {'step()':>9s} {'x null':>7s} {'filter()':>9s}")
+    for name, row in phs["rows"].items():
+        if "error" in row:
+            print(f"   {name:38s} error: {row['error']}")
+            continue
+        st = row.get("step_us")
+        fi = row.get("filter_us")
+        step_txt = f"{st:9.2f} {st / base:7.1f}" if st is not None else f"{'n/a':>9s} {'':>7s}"
+        print(f"   {name:38s} {step_txt} " + (f"{fi:9.3f}" if fi is not None else f"{'n/a':>9s}"))
+
+    print("\n3. Loop measures L/M on 10^6 samples")
+    me = bench_measures(args.quick)
+    print(f"   batch loop_measures: {me['batch_s']:.3f} s for {me['loops']} loops "
+          f"({me['batch_us_per_sample']:.3f} us/sample; target <= {me['target_s']} s: "
+          f"{'met' if me['batch_meets_target'] else 'NOT met'})")
+    print(f"   baseline, streaming LoopMeasureAccumulator: {me['stream_us_per_push']:.2f} us/push "
+          f"({me['stream_s']:.2f} s for {me['stream_samples']} samples), batch is "
+          f"x{me['speedup_batch_vs_stream']:.0f} faster; results equal: {me['stream_equals_batch']}")
+
+    if args.json:
+        Path(args.json).write_text(json.dumps({"info": info, "preisach": pr, "phasers": phs,
+                                               "measures": me}, indent=2, default=float) + "\n")
+        print(f"\nwrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
