@@ -23,6 +23,7 @@ __all__ = ["main"]
 COMMANDS: dict[str, tuple[str, str]] = {
     "reproduce": ("phaser_ros.reproduce", "reproduce the paper's SMA and PZT experiments offline"),
     "demo": ("phaser_ros.demo", "closed-loop demo on the simulated actuator over ROS 2"),
+    "bench": ("phaser_ros.benchmarks", "benchmarks: loop (vs create_timer baseline), core"),
 }
 
 #: node name -> module with a ``main(args)`` entry point

@@ -1,0 +1,837 @@
+"""Controller loop benchmark: the fixed-rate loop thread against a ``create_timer`` baseline.
+
+``phaser-ros bench loop [--rate-hz 1000] [--seconds 20] [--json FILE]``
+starts the actuator, the monitor and a setpoint generator as separate
+processes on a private ROS domain, then closes the loop twice over ROS 2, one
+phase after the other (never both at once), against the same actuator
+process:
+
+``ours``
+    the controller node (:mod:`phaser_ros.nodes.controller`): its loop on
+    its own thread sleeping to absolute deadlines
+    (:class:`phaser_ros.ros.loop.FixedRateLoop`), subscriptions served by the
+    events executor on another thread, latest-value handoff.
+``baseline``
+    the same controller computation (:class:`~phaser_ros.core.control.
+    PhaserController` built from the controller node's default parameters by
+    :func:`phaser_ros.core.design.make_controller`, as the node builds it, and
+    the same per-cycle work: stale-feedback check, ``step``, publish
+    ``command`` and ``controller_state``) in an ``rclpy`` ``create_timer``
+    callback on a ``SingleThreadedExecutor`` that also serves the
+    subscriptions, in its own process (:func:`baseline_main`).
+
+Figures (each phase; the window starts ``--warmup-s`` after the controller's
+first ``controller_state`` and lasts ``--seconds``)
+--------------------------------------------------------------------------
+achieved_hz
+    controller cycles per second from the loop's own cycle counter and
+    stamps in ``controller_state``: (last cycle - first cycle) / (last stamp
+    - first stamp); immune to messages the probe did not receive.
+overruns
+    skipped cycles in the window, as counted by the loop
+    (``controller_state.overruns``; the baseline counts them the same way
+    against its own absolute deadline grid: a callback that starts one or
+    more whole periods late skips those cycles).
+period_err_p50_us, period_err_p99_us, period_err_max_us
+    percentiles of ``|measured period - nominal period|`` in microseconds,
+    from the loop's own timestamps (``controller_state.period_error_us``,
+    start of one cycle to the start of the next, ``time.perf_counter``).
+    Cross-checked (``details``) from the receive times of
+    ``controller_state`` at an independent subscriber (this process), which
+    adds DDS and the subscriber's own scheduling jitter.
+latency_p50_us, latency_p99_us
+    displacement -> command latency: command publish time (the command's
+    ``header.stamp``, wall clock, taken just before ``publish``) minus the
+    ``header.stamp`` of the actuator's displacement sample the cycle used
+    (stamped just before the actuator publishes it; same machine, same
+    clock). It contains the transport actuator -> controller, the wait for
+    the controller's next cycle (the two loops are not phase-locked) and the
+    computation. Values are the loop's own ``controller_state.latency_us``;
+    cross-checked (``details``) by matching each cycle's ``feedback`` value
+    to the displacement sample with that value seen by this process and
+    subtracting that sample's stamp from the cycle's stamp.
+cpu_percent
+    CPU of the controller process (``ours``: the controller node;
+    ``baseline``: the baseline process) over the window, from
+    ``/proc/<pid>/stat`` utime + stime, in percent of one core. The other
+    processes' CPU is in ``details.cpu_percent``.
+
+Machines are shared and noisy: compare the two phases of one run, not runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import random
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = [
+    "main",
+    "baseline_main",
+    "RESULT_KEYS",
+    "cpu_seconds",
+    "machine_info",
+    "period_figures",
+    "pick_domain_id",
+]
+
+#: keys of ``ours`` and ``baseline`` in the JSON output
+RESULT_KEYS = ("rate_hz", "achieved_hz", "overruns", "period_err_p50_us", "period_err_p99_us",
+               "period_err_max_us", "latency_p50_us", "latency_p99_us", "cpu_percent")
+
+_BOOTSTRAP_FLAG = "_ROS_WHEELS_BOOTSTRAP_COMPLETE"
+_CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+# ----------------------------------------------------------------- utilities
+def pick_domain_id(rng: random.Random | None = None) -> int:
+    """Return a ROS_DOMAIN_ID in 1..101 whose RTPS discovery ports are free here.
+
+    RTPS well-known ports (PB=7400, DG=250): ``7400 + 250 d`` (multicast
+    discovery) and ``7410 + 250 d`` (participant 0 unicast); a bind fails
+    while a local participant holds them.
+    """
+    rng = rng or random.Random()
+    candidates = rng.sample(range(1, 102), 101)
+    for domain_id in candidates[:40]:
+        busy = False
+        for port in (7400 + 250 * domain_id, 7410 + 250 * domain_id):
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                sock.bind(("0.0.0.0", port))
+            except OSError:
+                busy = True
+            finally:
+                sock.close()
+            if busy:
+                break
+        if not busy:
+            return domain_id
+    return candidates[0]
+
+
+def child_env(domain_id: int, extra: dict[str, str] | None = None) -> dict[str, str]:
+    """Environment for a node process on ``domain_id`` (localhost discovery).
+
+    Keeps the ROS wheels bootstrapper's ``_ROS_WHEELS_BOOTSTRAP_COMPLETE`` and
+    ``LD_LIBRARY_PATH`` coherent: both kept when the library path is this
+    venv's, else both dropped so the child's bootstrapper recomputes them.
+    """
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.pop("ROS_STATIC_PEERS", None)
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    env["PYTHONUNBUFFERED"] = "1"
+    env.update(extra or {})
+    venv_lib = str(Path(sys.prefix) / "lib")
+    if env.get(_BOOTSTRAP_FLAG) and venv_lib not in env.get("LD_LIBRARY_PATH", "").split(os.pathsep):
+        env.pop(_BOOTSTRAP_FLAG, None)
+        env.pop("LD_LIBRARY_PATH", None)
+    return env
+
+
+def _descendants(pid: int) -> list[int]:
+    """``pid`` and all its descendant processes (via /proc/<pid>/task/*/children)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        try:
+            for task in os.listdir(f"/proc/{p}/task"):
+                with open(f"/proc/{p}/task/{task}/children") as f:
+                    todo.extend(int(c) for c in f.read().split())
+        except (FileNotFoundError, ProcessLookupError, PermissionError):
+            continue
+    return out
+
+
+def cpu_seconds(pid: int, children: bool = True) -> float:
+    """User + system CPU time (s) of process ``pid`` (all threads), from /proc/<pid>/stat.
+
+    With ``children``, its live descendants are added (in case a launcher
+    runs the node as a child rather than exec'ing it).
+    """
+    total = 0
+    for p in (_descendants(pid) if children else [pid]):
+        try:
+            with open(f"/proc/{p}/stat") as f:
+                stat = f.read()
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()
+        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14, 15)
+    return total / _CLK_TCK
+
+
+def thread_cpu_seconds(pid: int) -> dict[str, float]:
+    """CPU time (s) of each thread of ``pid``, keyed ``"<comm>/<tid>"`` (from /proc)."""
+    out = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except FileNotFoundError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                stat = f.read()
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        comm = stat[stat.index("(") + 1:stat.rindex(")")]
+        fields = stat[stat.rindex(")") + 2:].split()
+        out[f"{comm}/{tid}"] = (int(fields[11]) + int(fields[12])) / _CLK_TCK
+    return out
+
+
+def machine_info() -> dict:
+    """nproc, CPU model, kernel, load averages, Python: what the figures ran on."""
+    model = "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        load = os.getloadavg()
+    except OSError:
+        load = (math.nan,) * 3
+    try:
+        affinity = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        affinity = os.cpu_count()
+    return {"nproc": affinity, "cpu_count": os.cpu_count(), "cpu_model": model,
+            "kernel": platform.release(), "machine": platform.machine(),
+            "python": platform.python_version(), "loadavg_1_5_15": list(load),
+            "rmw": os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp (default)")}
+
+
+def _percentiles(values, qs=(50, 99)) -> list[float]:
+    import numpy as np
+
+    a = np.asarray(values, dtype=float)
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return [math.nan for _ in qs]
+    return [float(v) for v in np.percentile(a, qs)]
+
+
+def period_figures(period_error_us) -> dict:
+    """p50/p99/max of ``|period error|`` (us) of a sequence of period errors (NaN ignored)."""
+    import numpy as np
+
+    a = np.abs(np.asarray(period_error_us, dtype=float))
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return {"p50": math.nan, "p99": math.nan, "max": math.nan, "n": 0}
+    p50, p99 = np.percentile(a, (50, 99))
+    return {"p50": float(p50), "p99": float(p99), "max": float(a.max()), "n": int(a.size)}
+
+
+# ----------------------------------------------------------------- processes
+@dataclass
+class Child:
+    """A process this benchmark started (its own process group)."""
+
+    name: str
+    proc: subprocess.Popen
+    log_path: Path
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def output(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")
+        except FileNotFoundError:
+            return ""
+
+    def stop(self, timeout_s: float = 10.0) -> int:
+        """SIGINT (clean shutdown with the loop summary), then SIGKILL; return the exit code."""
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+            try:
+                self.proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(self.proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                self.proc.wait(timeout=timeout_s)
+        return self.proc.returncode
+
+
+def _spawn(name: str, code: str, args: list[str], env: dict, log_dir: Path) -> Child:
+    log_path = log_dir / f"{name}.log"
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen([sys.executable, "-c", code, *args], env=env,
+                                stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+    return Child(name, proc, log_path)
+
+
+def _node_code(module: str) -> str:
+    return f"import sys\nfrom phaser_ros.nodes.{module} import main\nsys.exit(main(sys.argv))\n"
+
+
+def _ros_params(params: dict) -> list[str]:
+    out = ["--ros-args"]
+    for key, value in params.items():
+        if isinstance(value, bool):
+            value = "true" if value else "false"
+        out += ["-p", f"{key}:={value}"]
+    return out
+
+
+# --------------------------------------------------------------------- probe
+class Probe:
+    """Independent subscriber (this process): receive times of the loop's messages.
+
+    Records, while :attr:`recording`, every ``controller_state`` (receive
+    time and the loop's own figures) and every ``displacement`` (receive time,
+    stamp, value). Callbacks only append a tuple.
+    """
+
+    def __init__(self, node) -> None:
+        from msg_defs.msg import ControllerState, StampedScalar
+        from phaser_ros.ros.qos import CONTROL_QOS, STATE_QOS
+
+        self.recording = False
+        self.states: list[tuple] = []
+        self.disps: list[tuple] = []
+        self.n_states = 0
+        self.n_disps = 0
+        node.create_subscription(ControllerState, "controller_state", self._on_state, STATE_QOS)
+        node.create_subscription(StampedScalar, "displacement", self._on_disp, CONTROL_QOS)
+
+    def _on_state(self, m) -> None:
+        t = time.perf_counter()
+        self.n_states += 1
+        if self.recording:
+            st = m.header.stamp
+            self.states.append((t, m.cycle, st.sec * 1_000_000_000 + st.nanosec,
+                                m.period_error_us, m.compute_time_us, m.overruns,
+                                m.latency_us, m.feedback))
+
+    def _on_disp(self, m) -> None:
+        ns = time.time_ns()
+        self.n_disps += 1
+        if self.recording:
+            st = m.header.stamp
+            self.disps.append((ns, st.sec * 1_000_000_000 + st.nanosec, m.value))
+
+    def clear(self) -> None:
+        self.states = []
+        self.disps = []
+
+
+def analyse(states: list[tuple], disps: list[tuple], rate_hz: float) -> dict:
+    """Figures of one phase from the probe's records (see the module docstring)."""
+    import numpy as np
+
+    nominal_us = 1e6 / rate_hz
+    out: dict = {"states_received": len(states), "displacements_received": len(disps)}
+    if len(states) < 3:
+        return out
+    s = np.array(states, dtype=float)
+    recv, cycle, stamp = s[:, 0], s[:, 1], s[:, 2]
+    span_s = (stamp[-1] - stamp[0]) * 1e-9
+    cycles = cycle[-1] - cycle[0]
+    out["cycles"] = int(cycles)
+    out["window_s"] = float(span_s)
+    out["achieved_hz"] = float(cycles / span_s) if span_s > 0 else math.nan
+    out["overruns"] = int(s[-1, 5] - s[0, 5])
+    # cycles the probe did not see (reliable depth 100: should be none)
+    out["states_missing"] = int(cycles + 1 - len(states))
+    out["skipped_from_counter"] = int(round(span_s * rate_hz) - cycles)
+    pf = period_figures(s[:, 3])
+    out.update(period_err_p50_us=pf["p50"], period_err_p99_us=pf["p99"],
+               period_err_max_us=pf["max"])
+    # cross-check: receive times of consecutive cycles at this subscriber
+    dc = np.diff(cycle)
+    dr = np.diff(recv) * 1e6
+    consecutive = dc == 1
+    rx = period_figures(dr[consecutive] - nominal_us)
+    out["rx_period_err_p50_us"], out["rx_period_err_p99_us"], out["rx_period_err_max_us"] = (
+        rx["p50"], rx["p99"], rx["max"])
+    comp = s[:, 4]
+    out["compute_mean_us"] = float(np.nanmean(comp))
+    out["compute_p99_us"], = _percentiles(comp, (99,))
+    out["compute_max_us"] = float(np.nanmax(comp))
+    lat = s[:, 6]
+    out["latency_p50_us"], out["latency_p99_us"] = _percentiles(lat)
+    out["latency_max_us"] = float(np.nanmax(lat[np.isfinite(lat)])) if np.isfinite(lat).any() else math.nan
+    # latency cross-check: feedback value -> stamp of the displacement carrying it
+    if disps:
+        by_value = {}
+        for _, st, v in disps:
+            by_value[v] = st  # latest sample with this value
+        xs = [(cs - by_value[fb]) * 1e-3 for _, _, cs, _, _, _, _, fb in states if fb in by_value]
+        out["latency_xcheck_matched"] = len(xs)
+        out["latency_xcheck_p50_us"], out["latency_xcheck_p99_us"] = _percentiles(xs)
+        d = np.array(disps, dtype=float)
+        transport = (d[:, 0] - d[:, 1]) * 1e-3
+        out["transport_p50_us"], out["transport_p99_us"] = _percentiles(transport)
+        if len(d) > 2:
+            dspan = (d[-1, 1] - d[0, 1]) * 1e-9
+            out["actuator_rx_hz"] = float((len(d) - 1) / dspan) if dspan > 0 else math.nan
+    return out
+
+
+# ------------------------------------------------------------------ baseline
+def baseline_main(argv: list[str] | None = None) -> int:
+    """Run the baseline controller: ``create_timer`` on a ``SingleThreadedExecutor``.
+
+    Same topics, QoS and messages as the controller node, the same
+    :class:`PhaserController` (built from the node's default parameters with
+    ``--rate-hz``) and the same per-cycle work. It counts skipped cycles
+    against its own absolute deadline grid, like :class:`FixedRateLoop`, and
+    prints a summary at shutdown (SIGINT).
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.node import Node
+    from std_msgs.msg import Float64
+
+    from msg_defs.msg import ControllerState, StampedScalar
+    from phaser_ros.core.design import ROS_PARAMETERS, ControllerConfig, make_controller
+    from phaser_ros.nodes.controller import PARAMETERS
+    from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, STATE_QOS
+
+    argv = list(sys.argv if argv is None else argv)
+    ap = argparse.ArgumentParser(prog="phaser_ros.benchmarks.loop baseline")
+    ap.add_argument("--rate-hz", type=float, default=1000.0)
+    args, ros_args = ap.parse_known_args(argv[1:])
+    values = {spec.name: spec.default for spec in PARAMETERS}
+    values["rate_hz"] = args.rate_hz
+    config = ControllerConfig.from_ros_params({k: values[k] for k in ROS_PARAMETERS})
+    ctrl = make_controller(config)
+    timeout_s = values["displacement_timeout_s"]
+    safe = values["safe_command"]
+    sp_lo, sp_hi = values["setpoint_min"], values["setpoint_max"]
+    rate = config.rate_hz
+    period = 1.0 / rate
+    nominal_us = 1e6 / rate
+
+    rclpy.init(args=[argv[0], *ros_args])
+    node = Node("controller_baseline")
+    cmd_pub = node.create_publisher(StampedScalar, "command", CONTROL_QOS)
+    state_pub = node.create_publisher(ControllerState, "controller_state", STATE_QOS)
+    st = {"r": 0.0, "disp": (0.0, 0, -math.inf), "u": 0.0, "stale": True, "cycles": 0,
+          "overruns": 0, "deadline": math.nan, "t_prev": math.nan, "compute_us": 0.0,
+          "periods": [], "lat": []}
+    cmd = StampedScalar()
+    state = ControllerState()
+    clock = time.perf_counter
+    now_ns = time.time_ns
+
+    def on_setpoint(msg):
+        r = msg.data
+        if math.isfinite(r) and sp_lo <= r <= sp_hi:
+            st["r"] = r
+
+    def on_displacement(msg):
+        y = msg.value
+        if math.isfinite(y):
+            s = msg.header.stamp
+            st["disp"] = (y, s.sec * 1_000_000_000 + s.nanosec, clock())
+
+    def on_timer():
+        t = clock()
+        if st["cycles"] == 0:
+            st["deadline"] = t
+        late = t - st["deadline"]
+        if late >= period:  # same rule as FixedRateLoop: whole periods late = skipped
+            missed = int(late / period)
+            st["overruns"] += missed
+            st["deadline"] += missed * period
+        y, y_ns, y_t = st["disp"]
+        r = st["r"]
+        if t - y_t > timeout_s:
+            st["stale"] = True
+            u = safe
+        elif st["stale"]:
+            st["stale"] = False
+            ctrl.reset(y, st["u"])
+            u = ctrl.step(r, y)
+        else:
+            u = ctrl.step(r, y)
+        st["u"] = u
+        ns = now_ns()
+        sec, nsec = divmod(ns, 1_000_000_000)
+        cmd.value = u
+        cmd.header.stamp.sec = sec
+        cmd.header.stamp.nanosec = nsec
+        cmd_pub.publish(cmd)
+        latency = (ns - y_ns) * 1e-3
+        p_us = (t - st["t_prev"]) * 1e6
+        state.header.stamp.sec = sec
+        state.header.stamp.nanosec = nsec
+        state.reference = r
+        state.feedback = y
+        state.error = r - y
+        state.output = u
+        state.phaser_angle_deg = ctrl.angle_deg
+        state.magnitude = ctrl.magnitude
+        state.saturated = ctrl.saturated
+        state.enabled = True
+        state.mode = config.mode
+        state.cycle = st["cycles"]
+        state.cycle_period_us = p_us
+        state.period_error_us = p_us - nominal_us
+        state.compute_time_us = st["compute_us"]
+        state.overruns = st["overruns"]
+        state.latency_us = latency
+        state.rejected_setpoints = 0
+        state_pub.publish(state)
+        st["cycles"] += 1
+        st["t_prev"] = t
+        st["deadline"] += period
+        st["compute_us"] = (clock() - t) * 1e6
+
+    node.create_subscription(Float64, "setpoint", on_setpoint, SETPOINT_QOS)
+    node.create_subscription(StampedScalar, "displacement", on_displacement, CONTROL_QOS)
+    node.create_timer(period, on_timer)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    print(f"baseline: {config.mode!r} PhaserController at {rate:g} Hz in a create_timer "
+          "callback on a SingleThreadedExecutor", flush=True)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        print(f"baseline: {st['cycles']} cycles, {st['overruns']} skipped", flush=True)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+# ---------------------------------------------------------------- benchmark
+@dataclass
+class Phase:
+    """One measured phase: its figures and the CPU of every process."""
+
+    name: str
+    figures: dict = field(default_factory=dict)
+    cpu_percent: dict = field(default_factory=dict)
+    summary_lines: list = field(default_factory=list)
+
+
+def _wait(pred, timeout_s: float, children: list[Child], what: str) -> None:
+    t_end = time.monotonic() + timeout_s
+    while not pred():
+        for c in children:
+            if not c.alive():
+                raise RuntimeError(f"{c.name} exited ({c.proc.returncode}) while waiting for "
+                                   f"{what}; its output:\n{c.output()[-3000:]}")
+        if time.monotonic() > t_end:
+            raise RuntimeError(f"timed out after {timeout_s:g} s waiting for {what}")
+        time.sleep(0.05)
+
+
+def _measure(phase: Phase, probe: Probe, ctl: Child, others: list[Child], args) -> None:
+    """Warm up, then record ``args.seconds`` of messages and CPU of every process."""
+    everyone = [ctl, *others]
+    n0 = probe.n_states
+    _wait(lambda: probe.n_states > n0 + 10, args.startup_timeout_s, everyone,
+          f"controller_state from {ctl.name}")
+    time.sleep(args.warmup_s)
+    probe.clear()
+    pids = {c.name: c.pid for c in everyone}
+    pids["bench (probe)"] = os.getpid()
+    c0 = {k: cpu_seconds(p, children=(p != os.getpid())) for k, p in pids.items()}
+    th0 = thread_cpu_seconds(ctl.pid)
+    t0 = time.monotonic()
+    probe.recording = True
+    time.sleep(args.seconds)
+    probe.recording = False
+    t1 = time.monotonic()
+    c1 = {k: cpu_seconds(p, children=(p != os.getpid())) for k, p in pids.items()}
+    th1 = thread_cpu_seconds(ctl.pid)
+    for c in everyone:
+        if not c.alive():
+            raise RuntimeError(f"{c.name} exited ({c.proc.returncode}) during the measurement; "
+                               f"its output:\n{c.output()[-3000:]}")
+    phase.cpu_percent = {k: 100.0 * (c1[k] - c0[k]) / (t1 - t0) for k in pids}
+    phase.figures = analyse(probe.states, probe.disps, args.rate_hz)
+    phase.figures["cpu_percent"] = phase.cpu_percent[ctl.name]
+    threads = {k: 100.0 * (th1[k] - th0.get(k, 0.0)) / (t1 - t0) for k in th1}
+    phase.figures["controller_threads_cpu_percent"] = {
+        k: round(v, 2) for k, v in sorted(threads.items(), key=lambda kv: -kv[1]) if v > 0.0}
+    phase.figures["rate_hz"] = args.rate_hz
+
+
+def _stop_and_collect(phase: Phase, ctl: Child, keywords: tuple[str, ...]) -> None:
+    code = ctl.stop()
+    phase.figures["exit_code"] = code
+    for line in ctl.output().splitlines():
+        if any(k in line for k in keywords):
+            phase.summary_lines.append(line.strip())
+
+
+def _fmt(v, spec=".1f") -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "n/a"
+    return format(v, spec)
+
+
+def _ratio(a, b) -> str:
+    try:
+        if not (math.isfinite(a) and math.isfinite(b)) or b == 0:
+            return "n/a"
+        return f"{a / b:.2f}"
+    except TypeError:
+        return "n/a"
+
+
+ROWS = (
+    ("achieved rate (Hz)", "achieved_hz", ".1f"),
+    ("skipped cycles (overruns)", "overruns", "d"),
+    ("|period error| p50 (us)", "period_err_p50_us", ".1f"),
+    ("|period error| p99 (us)", "period_err_p99_us", ".1f"),
+    ("|period error| max (us)", "period_err_max_us", ".1f"),
+    ("latency disp->cmd p50 (us)", "latency_p50_us", ".0f"),
+    ("latency disp->cmd p99 (us)", "latency_p99_us", ".0f"),
+    ("controller CPU (% of 1 core)", "cpu_percent", ".1f"),
+    ("compute per cycle mean (us)", "compute_mean_us", ".1f"),
+    ("compute per cycle p99 (us)", "compute_p99_us", ".1f"),
+    ("x-check rx |period err| p99 (us)", "rx_period_err_p99_us", ".1f"),
+    ("x-check rx |period err| max (us)", "rx_period_err_max_us", ".1f"),
+    ("x-check latency p50 (us)", "latency_xcheck_p50_us", ".0f"),
+    ("x-check latency p99 (us)", "latency_xcheck_p99_us", ".0f"),
+    ("transport actuator->probe p50 (us)", "transport_p50_us", ".0f"),
+    ("controller_state msgs not received", "states_missing", "d"),
+)
+
+
+def targets(ours: dict, base: dict, rate_hz: float) -> list[tuple[str, bool, str]]:
+    """The issue's targets (benchmark figures, not test assertions): (name, met, value)."""
+    out = []
+    a = ours.get("achieved_hz", math.nan)
+    out.append((f"achieved >= {rate_hz * 0.999:g} Hz", a >= rate_hz * 0.999, f"{a:.1f} Hz"))
+    o = ours.get("overruns", -1)
+    out.append(("zero skipped cycles", o == 0, f"{o}"))
+    p, pb = ours.get("period_err_p99_us", math.nan), base.get("period_err_p99_us", math.nan)
+    out.append(("p99 period error <= 0.5 x baseline", p <= 0.5 * pb,
+                f"{p:.1f} vs 0.5 x {pb:.1f} us (ratio {_ratio(p, pb)})"))
+    lat = ours.get("latency_p50_us", math.nan)
+    out.append(("latency p50 <= 500 us", lat <= 500.0, f"{lat:.0f} us"))
+    cpu = ours.get("cpu_percent", math.nan)
+    out.append(("controller CPU <= 25 % of one core", cpu <= 25.0, f"{cpu:.1f} %"))
+    return out
+
+
+def report(ours: Phase, base: Phase, info: dict, args, command: str) -> str:
+    """The side-by-side text report."""
+    o, b = ours.figures, base.figures
+    lines = [
+        f"phaser-ros bench loop: {args.rate_hz:g} Hz, {args.seconds:g} s per phase, "
+        f"ROS_DOMAIN_ID {args.domain_id}",
+        f"machine: {info['nproc']} cpus, {info['cpu_model']}, kernel {info['kernel']}, "
+        f"load average {' '.join(f'{x:.2f}' for x in info['loadavg_1_5_15'])} (at start)",
+        f"command: {command}",
+        "",
+        f"{'':36s} {'ours':>14s} {'baseline':>14s} {'ours/baseline':>14s}",
+        f"{'':36s} {'FixedRateLoop':>14s} {'create_timer':>14s}",
+    ]
+    for label, key, spec in ROWS:
+        vo, vb = o.get(key, math.nan), b.get(key, math.nan)
+        lines.append(f"{label:36s} {_fmt(vo, spec):>14s} {_fmt(vb, spec):>14s} "
+                     f"{_ratio(vo, vb):>14s}")
+    lines.append("")
+    lines.append("CPU per process over the window (% of one core):")
+    for phase in (ours, base):
+        cells = ", ".join(f"{k} {v:.1f}" for k, v in phase.cpu_percent.items())
+        lines.append(f"  {phase.name:9s} {cells}")
+    for phase in (ours, base):
+        th = phase.figures.get("controller_threads_cpu_percent", {})
+        cells = ", ".join(f"{k} {v:.1f}" for k, v in list(th.items())[:6])
+        lines.append(f"  {phase.name:9s} threads of the controller process: {cells}")
+    lines.append("")
+    lines.append("targets (benchmark figures on this machine, this run):")
+    for name, met, value in targets(o, b, args.rate_hz):
+        lines.append(f"  [{'met' if met else 'MISSED':6s}] {name}: {value}")
+    lines.append("")
+    lines.append("definitions: period error = |start-to-start period - nominal| from the loop's "
+                 "own timestamps;")
+    lines.append("  latency = command header.stamp (publish) - header.stamp of the displacement "
+                 "sample used (actuator publish);")
+    lines.append("  x-check rows: receive times / matched displacement stamps seen by this "
+                 "process (independent subscriber).")
+    for phase in (ours, base):
+        if phase.summary_lines:
+            lines.append(f"{phase.name} shutdown summary:")
+            lines.extend(f"  {line}" for line in phase.summary_lines)
+    return "\n".join(lines)
+
+
+def _json_safe(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    return x
+
+
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    """Run the loop benchmark (see the module docstring); return the exit code."""
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--rate-hz", type=float, default=1000.0, help="controller and actuator rate")
+    ap.add_argument("--seconds", type=float, default=20.0, help="measurement window per phase")
+    ap.add_argument("--json", metavar="FILE", help="write the figures as JSON")
+    ap.add_argument("--warmup-s", type=float, default=2.0,
+                    help="settling time after the controller's first message")
+    ap.add_argument("--startup-timeout-s", type=float, default=60.0)
+    ap.add_argument("--order", choices=("ours-first", "baseline-first"), default="ours-first")
+    ap.add_argument("--spin-us", type=float, default=0.0,
+                    help="busy-wait before each deadline (controller and actuator loops)")
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="SCHED_FIFO priority of the controller and actuator loop threads")
+    ap.add_argument("--setpoint-rate-hz", type=float, default=100.0,
+                    help="rate of the sine setpoint (1 Hz, amplitude 1)")
+    ap.add_argument("--noise-std", type=float, default=1e-4,
+                    help="actuator sensor noise (makes displacement values unique for the "
+                         "latency cross-check)")
+    ap.add_argument("--domain-id", type=int, default=None,
+                    help="ROS_DOMAIN_ID (default: a free one picked at random)")
+    ap.add_argument("--log-dir", default=None, help="node logs (default: a temp dir)")
+    args = ap.parse_args(argv)
+    if not (math.isfinite(args.rate_hz) and args.rate_hz > 0):
+        ap.error(f"--rate-hz must be > 0, got {args.rate_hz!r}")
+    if not (math.isfinite(args.seconds) and args.seconds > 0):
+        ap.error(f"--seconds must be > 0, got {args.seconds!r}")
+    if args.domain_id is None:
+        args.domain_id = pick_domain_id()
+    command = " ".join(["phaser-ros bench loop", *(argv if argv is not None else sys.argv[1:])])
+    info = machine_info()
+    log_dir = Path(args.log_dir or tempfile.mkdtemp(prefix="phaser-bench-loop-"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env = child_env(args.domain_id)
+
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    from phaser_ros.ros.runtime import make_executor
+
+    loop_params = {"spin_us": args.spin_us, "rt_priority": args.rt_priority}
+    children: list[Child] = []
+    rclpy.init(args=None, domain_id=args.domain_id,
+               signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node("bench_probe")
+    probe = Probe(node)
+    executor = make_executor()
+    executor.add_node(node)
+    spinning = [True]
+
+    def spin():
+        while spinning[0] and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+
+    spin_thread = threading.Thread(target=spin, name="probe-executor", daemon=True)
+    spin_thread.start()
+    phases: dict[str, Phase] = {}
+    try:
+        print(f"starting actuator, monitor, setpoint on ROS_DOMAIN_ID {args.domain_id} "
+              f"(logs in {log_dir})", flush=True)
+        act = _spawn("actuator", _node_code("actuator"), _ros_params(
+            {"rate_hz": args.rate_hz, "noise_std": args.noise_std, "seed": 1, **loop_params}),
+            env, log_dir)
+        mon = _spawn("monitor", _node_code("monitor"), _ros_params(
+            {"sample_rate_hz": args.rate_hz, "expected_rate_hz": args.rate_hz}), env, log_dir)
+        spt = _spawn("setpoint", _node_code("setpoint"), _ros_params(
+            {"kind": "sine", "amplitude": 1.0, "frequency_hz": 1.0,
+             "rate_hz": args.setpoint_rate_hz}), env, log_dir)
+        children += [act, mon, spt]
+        _wait(lambda: probe.n_disps > 100, args.startup_timeout_s, children, "displacement")
+        order = ["ours", "baseline"] if args.order == "ours-first" else ["baseline", "ours"]
+        for name in order:
+            phase = Phase(name)
+            if name == "ours":
+                ctl = _spawn("controller", _node_code("controller"), _ros_params(
+                    {"rate_hz": args.rate_hz, **loop_params}), env, log_dir)
+                keys = ("cycles ", "period mean", "compute mean", "latency", "scheduling",
+                        "SCHED")
+            else:
+                ctl = _spawn("baseline", "import sys\nfrom phaser_ros.benchmarks.loop import "
+                             "baseline_main\nsys.exit(baseline_main(sys.argv))\n",
+                             ["--rate-hz", str(args.rate_hz)], env, log_dir)
+                keys = ("baseline:",)
+            children.append(ctl)
+            print(f"phase {name}: {ctl.name} pid {ctl.pid}, measuring {args.seconds:g} s ...",
+                  flush=True)
+            _measure(phase, probe, ctl, [act, mon, spt], args)
+            _stop_and_collect(phase, ctl, keys)
+            phases[name] = phase
+            time.sleep(0.5)  # let the last messages of this phase drain
+    finally:
+        for c in reversed(children):
+            c.stop()
+        spinning[0] = False
+        spin_thread.join(2.0)
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+    ours, base = phases["ours"], phases["baseline"]
+    text = report(ours, base, info, args, command)
+    print()
+    print(text)
+    if args.json:
+        doc = {
+            "ours": {k: ours.figures.get(k) for k in RESULT_KEYS},
+            "baseline": {k: base.figures.get(k) for k in RESULT_KEYS},
+            "ratio_ours_over_baseline": {
+                k: (ours.figures[k] / base.figures[k]
+                    if isinstance(ours.figures.get(k), (int, float))
+                    and isinstance(base.figures.get(k), (int, float)) and base.figures[k]
+                    else None)
+                for k in RESULT_KEYS if k != "rate_hz"},
+            "details": {"ours": ours.figures, "baseline": base.figures,
+                        "cpu_percent": {"ours": ours.cpu_percent,
+                                        "baseline": base.cpu_percent},
+                        "summary_lines": {"ours": ours.summary_lines,
+                                          "baseline": base.summary_lines}},
+            "targets": [{"target": n, "met": bool(m), "value": v}
+                        for n, m, v in targets(ours.figures, base.figures, args.rate_hz)],
+            "settings": {"rate_hz": args.rate_hz, "seconds": args.seconds,
+                         "warmup_s": args.warmup_s, "order": args.order,
+                         "spin_us": args.spin_us, "rt_priority": args.rt_priority,
+                         "setpoint_rate_hz": args.setpoint_rate_hz,
+                         "noise_std": args.noise_std, "domain_id": args.domain_id},
+            "machine": info,
+            "command": command,
+            "logs": str(log_dir),
+        }
+        Path(args.json).write_text(json.dumps(_json_safe(doc), indent=2) + "\n")
+        print(f"\nwrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

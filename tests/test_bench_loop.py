@@ -1,0 +1,69 @@
+"""``phaser-ros bench loop``: a short smoke run over real DDS, and its helpers.
+
+No timing assertions: the figures depend on the machine and its load. The
+smoke run checks that both phases ran, the JSON has the documented keys and
+the values are physically sane (finite, non-negative, ordered percentiles).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import pytest
+
+from conftest import REPO, ros_env
+
+from phaser_ros.benchmarks.loop import RESULT_KEYS, cpu_seconds, period_figures, thread_cpu_seconds
+
+
+def test_period_figures_are_absolute_error_percentiles():
+    """p50/p99/max of |error|; NaN (the first cycle has no period) is ignored."""
+    fig = period_figures([math.nan, -3.0, 1.0, 2.0, -10.0])
+    assert fig["n"] == 4
+    assert fig["max"] == 10.0
+    assert fig["p50"] == pytest.approx(2.5)
+    assert fig["p50"] <= fig["p99"] <= fig["max"]
+    assert math.isnan(period_figures([math.nan])["p50"])
+
+
+def test_cpu_seconds_counts_this_process():
+    """utime + stime from /proc grows with work done (resolution: one clock tick)."""
+    c0 = cpu_seconds(os.getpid(), children=False)
+    x = 0
+    t_end = os.times().user + 0.05
+    while os.times().user < t_end:
+        x += 1
+    assert cpu_seconds(os.getpid(), children=False) >= c0
+    threads = thread_cpu_seconds(os.getpid())
+    assert threads and all(v >= 0.0 for v in threads.values())
+
+
+@pytest.mark.timeout(240)
+def test_bench_loop_smoke(tmp_path, ros_domain_id):
+    """bench/loop.py --seconds 2 runs both phases and writes ours/baseline with every key."""
+    out = tmp_path / "loop.json"
+    cmd = [sys.executable, str(REPO / "bench" / "loop.py"), "--seconds", "2", "--warmup-s", "0.5",
+           "--json", str(out), "--domain-id", str(ros_domain_id),
+           "--log-dir", str(tmp_path / "logs")]
+    proc = subprocess.run(cmd, env=ros_env(), capture_output=True, text=True, timeout=220)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "ours/baseline" in proc.stdout
+    data = json.loads(out.read_text())
+    for phase in ("ours", "baseline"):
+        fig = data[phase]
+        assert set(fig) == set(RESULT_KEYS), fig
+        assert fig["rate_hz"] == 1000.0
+        assert fig["achieved_hz"] > 0 and math.isfinite(fig["achieved_hz"])
+        assert isinstance(fig["overruns"], int) and fig["overruns"] >= 0
+        assert 0.0 <= fig["period_err_p50_us"] <= fig["period_err_p99_us"] <= fig["period_err_max_us"]
+        # the command answers an earlier displacement sample: latency is positive
+        assert 0.0 < fig["latency_p50_us"] <= fig["latency_p99_us"]
+        assert 0.0 < fig["cpu_percent"] < 100.0 * (os.cpu_count() or 1)
+        details = data["details"][phase]
+        assert details["states_received"] > 0
+    assert {"nproc", "cpu_model", "kernel"} <= set(data["machine"])
+    assert len(data["targets"]) == 5
