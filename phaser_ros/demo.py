@@ -1,0 +1,399 @@
+"""``phaser-ros demo``: the closed loop over DDS, gain_only vs fixed vs variable phaser.
+
+Starts the actuator (piezo preset), controller, monitor and setpoint nodes as
+four separate processes on a private ROS graph, drives the loop with the
+paper's Fig. 18 signal (decreasing amplitude, increasing frequency, held as
+stepped plateaus) and with a sine, with the controller in ``gain_only``,
+``fixed`` and ``variable`` mode in turn (switched live through the
+controller's parameter service; the plant, controller and monitor are reset
+before each run). It prints a table of the monitor's L, M and lag per run --
+read from the ``hysteresis_metrics`` topic, not computed here -- saves loop
+plots in ``out/`` and exits 0 if the monitor's M orders variable < fixed <
+gain_only for every signal (1 otherwise).
+
+Environment of the child processes: a copy of this one, with
+``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless set, a random free
+``ROS_DOMAIN_ID`` unless set, and the ROS wheels' bootstrap variables
+(``_ROS_WHEELS_BOOTSTRAP_COMPLETE``, ``LD_LIBRARY_PATH``) kept together or
+dropped together.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = ["main", "child_env", "pick_domain_id", "SIGNALS", "MODES"]
+
+MODES = ("gain_only", "fixed", "variable")
+
+#: setpoint-node parameters of each signal (output units, Hz)
+SIGNALS = {
+    "fig18": dict(kind="fig18", amplitudes=[4.0, 3.0, 2.0, 1.0, 0.6],
+                  frequencies_hz=[1.0, 1.5, 2.0, 3.0, 4.0], periods_per_plateau=3,
+                  offset=0.0, repeat=False),
+    "sine": dict(kind="sine", amplitude=3.0, frequency_hz=1.0, offset=0.0, phase_deg=0.0),
+}
+SINE_LOOPS = 5
+_BOOTSTRAP_FLAG = "_ROS_WHEELS_BOOTSTRAP_COMPLETE"
+
+
+def _port_free(port: int) -> bool:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind(("0.0.0.0", port))
+        return True
+    except OSError:
+        return False
+    finally:
+        sock.close()
+
+
+def pick_domain_id(rng: random.Random | None = None) -> int:
+    """A random ROS_DOMAIN_ID in 1..101 whose RTPS discovery ports are free."""
+    rng = rng or random.Random()
+    candidates = rng.sample(range(1, 102), 101)
+    for d in candidates[:40]:
+        if _port_free(7400 + 250 * d) and _port_free(7410 + 250 * d):
+            return d
+    return candidates[0]
+
+
+def child_env(base: dict[str, str] | None = None) -> dict[str, str]:
+    """Environment for the node processes (see the module docstring)."""
+    env = dict(os.environ if base is None else base)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    if not env.get("ROS_DOMAIN_ID"):
+        env["ROS_DOMAIN_ID"] = str(pick_domain_id())
+    env.pop("ROS_LOCALHOST_ONLY", None)  # deprecated in Jazzy: warns
+    env["PYTHONUNBUFFERED"] = "1"
+    # both or neither: a child with the flag but without this interpreter's library
+    # path cannot import rclpy; without the flag its bootstrapper recomputes both.
+    if env.get(_BOOTSTRAP_FLAG) and sys.prefix not in env.get("LD_LIBRARY_PATH", ""):
+        env.pop(_BOOTSTRAP_FLAG, None)
+        env.pop("LD_LIBRARY_PATH", None)
+    return env
+
+
+@dataclass
+class Run:
+    """One (signal, mode) run and what the demo received during it."""
+
+    signal: str
+    mode: str
+    metrics: list = field(default_factory=list)  # HysteresisMetrics messages
+    r: list = field(default_factory=list)
+    y: list = field(default_factory=list)
+    duration_s: float = 0.0
+
+    def row(self) -> dict:
+        ms = self.metrics
+        n = len(ms)
+
+        def mean(attr):
+            return float(sum(getattr(m, attr) for m in ms) / n) if n else math.nan
+
+        return dict(signal=self.signal, mode=self.mode, loops=n, L=mean("arc_length"),
+                    M=mean("average_measure"), M_normalized=mean("average_measure_normalized"),
+                    lag_deg=mean("lag_deg"), duration_s=self.duration_s,
+                    per_loop=[dict(index=int(m.loop_index), L=m.arc_length,
+                                   M=m.average_measure, amplitude=m.amplitude,
+                                   period_s=m.period_s, lag_deg=m.lag_deg) for m in ms])
+
+
+def _parse(argv):
+    ap = argparse.ArgumentParser(prog="phaser-ros demo", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", metavar="FILE", help="write runs and controller_rate_hz as JSON")
+    ap.add_argument("--out", metavar="DIR", default="out", help="directory for plots and logs")
+    ap.add_argument("--no-plots", action="store_true", help="skip the loop plots")
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                    help="SCHED_FIFO priority for the nodes' loop threads (0: normal)")
+    ap.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
+                    help="seconds to wait for the four nodes")
+    return ap.parse_args(argv)
+
+
+class _Graph:
+    """The four node processes."""
+
+    NODES = ("actuator", "controller", "monitor", "setpoint")
+
+    def __init__(self, env: dict, log_dir: Path) -> None:
+        self.env = env
+        self.log_dir = log_dir
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: dict[str, Path] = {}
+
+    def start(self, rt_priority: int = 0) -> None:
+        rt = ["-p", f"rt_priority:={rt_priority}"]
+        args = {
+            "actuator": ["-p", "preset:=piezo", *rt],
+            "controller": ["-p", "mode:=gain_only", *rt],
+            "monitor": [],
+            "setpoint": ["-p", "autostart:=false", *rt],
+        }
+        for name in self.NODES:
+            log = self.log_dir / f"{name}.log"
+            self.logs[name] = log
+            with open(log, "wb") as fh:
+                self.procs[name] = subprocess.Popen(
+                    [sys.executable, "-m", f"phaser_ros.nodes.{name}", "--ros-args",
+                     *args[name]],
+                    env=self.env, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
+                    start_new_session=True)
+
+    def check_alive(self) -> None:
+        for name, p in self.procs.items():
+            if p.poll() is not None:
+                tail = self.logs[name].read_text(errors="replace")[-2000:]
+                raise RuntimeError(f"node {name} exited with {p.returncode}:\n{tail}")
+
+    def stop(self, timeout_s: float = 10.0) -> dict[str, int]:
+        for p in self.procs.values():
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGINT)
+                except ProcessLookupError:
+                    pass
+        codes = {}
+        for name, p in self.procs.items():
+            try:
+                p.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                p.wait(timeout_s)
+            codes[name] = p.returncode
+        return codes
+
+    def log_lines(self, name: str, needle: str) -> list[str]:
+        try:
+            text = self.logs[name].read_text(errors="replace")
+        except FileNotFoundError:
+            return []
+        return [ln.split("]: ", 1)[-1] for ln in text.splitlines() if needle in ln]
+
+
+def _signal_duration(name: str, params: dict, fs_hz: float) -> float:
+    from phaser_ros.core.signals import SetpointGenerator
+
+    if params["kind"] == "sine":
+        return (SINE_LOOPS + 0.75) / params["frequency_hz"]
+    p = dict(params)
+    kind = p.pop("kind")
+    return float(SetpointGenerator(kind, fs_hz=fs_hz, **p).duration_s)
+
+
+def _plot(runs: list[Run], out_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    colors = {"gain_only": "tab:red", "fixed": "tab:orange", "variable": "tab:blue"}
+    for sig in dict.fromkeys(r.signal for r in runs):
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+        for run in (r for r in runs if r.signal == sig):
+            c = colors.get(run.mode, None)
+            axes[0].plot(run.r, run.y, lw=0.7, color=c, label=run.mode)
+            axes[1].plot(run.r, [b - a for a, b in zip(run.r, run.y)], lw=0.7, color=c,
+                         label=run.mode)
+        axes[0].set_xlabel("reference r")
+        axes[0].set_ylabel("displacement y")
+        axes[0].set_title(f"{sig}: y vs r")
+        axes[1].set_xlabel("reference r")
+        axes[1].set_ylabel("tracking error y - r")
+        axes[1].set_title(f"{sig}: error loops (hysteresis left in the loop)")
+        for ax in axes:
+            ax.grid(True, alpha=0.3)
+            ax.legend()
+        fig.tight_layout()
+        path = out_dir / f"demo_loops_{sig}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def _run_demo(args, env: dict, out_dir: Path) -> int:
+    t_begin = time.monotonic()
+    log_dir = out_dir / "logs"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    graph = _Graph(env, log_dir)
+    graph.start(args.rt_priority)
+
+    import rclpy
+
+    from msg_defs.msg import ControllerState, HysteresisMetrics
+    from phaser_ros.ros.client import GraphClient
+    from phaser_ros.ros.qos import METRICS_QOS, STATE_QOS
+    from phaser_ros.ros.runtime import make_executor
+    from std_srvs.srv import Trigger
+
+    rclpy.init()
+    node = rclpy.create_node("phaser_demo")
+    executor = make_executor()
+    executor.add_node(node)
+    gc = GraphClient(node, executor)
+    current: list[Run | None] = [None]
+    cycles: list[tuple[int, float]] = []  # (cycle, stamp s) first and last
+
+    def on_metrics(m):
+        run = current[0]
+        if run is not None:
+            run.metrics.append(m)
+
+    states: list[tuple[int, float, float]] = []  # (stamp ns, reference, feedback)
+
+    def on_state(s):
+        ns = s.header.stamp.sec * 1_000_000_000 + s.header.stamp.nanosec
+        if not cycles:
+            cycles.append((s.cycle, ns * 1e-9))
+            cycles.append((s.cycle, ns * 1e-9))
+        else:
+            cycles[1] = (s.cycle, ns * 1e-9)
+        states.append((ns, s.reference, s.feedback))
+
+    def take_states(run: Run, t0_ns: int, t1_ns: int) -> None:
+        """The run's samples by controller stamp (immune to delivery lag)."""
+        keep = [st for st in states if t0_ns <= st[0] <= t1_ns]
+        run.r = [st[1] for st in keep]
+        run.y = [st[2] for st in keep]
+        states.clear()
+
+    node.create_subscription(HysteresisMetrics, "hysteresis_metrics", on_metrics, METRICS_QOS)
+    node.create_subscription(ControllerState, "controller_state", on_state, STATE_QOS)
+    runs: list[Run] = []
+    codes: dict[str, int] = {}
+    try:
+        for srv in ("/actuator/reset", "/controller/reset", "/monitor/reset", "/setpoint/start",
+                    "/setpoint/stop"):
+            deadline = time.monotonic() + args.startup_timeout
+            while True:
+                graph.check_alive()
+                try:
+                    gc.wait_for_service(Trigger, srv, timeout_s=1.0)
+                    break
+                except TimeoutError:
+                    if time.monotonic() > deadline:
+                        raise TimeoutError(f"node service {srv} did not appear in "
+                                           f"{args.startup_timeout:g} s") from None
+        gc.wait_for(lambda: len(cycles) > 0, 20.0, "controller_state")
+        print(f"nodes up after {time.monotonic() - t_begin:.1f} s "
+              f"(ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']})", flush=True)
+        fs = 1000.0
+        for sig, params in SIGNALS.items():
+            gc.require(gc.set_parameters_atomically("/setpoint", params))
+            duration = _signal_duration(sig, params, fs)
+            for mode in MODES:
+                graph.check_alive()
+                gc.require(gc.set_parameters("/controller", {"mode": mode}))
+                gc.trigger("/setpoint/stop")
+                gc.trigger("/actuator/reset")
+                gc.trigger("/controller/reset")
+                gc.spin_for(0.6)  # the loop settles at the signal's t=0 value
+                gc.trigger("/monitor/reset")
+                run = Run(sig, mode, duration_s=duration)
+                current[0] = run
+                t0_ns = time.time_ns()
+                gc.trigger("/setpoint/start")
+                t0 = time.monotonic()
+                if params["kind"] == "sine":
+                    gc.wait_for(lambda: len(run.metrics) >= SINE_LOOPS, duration + 10.0,
+                                f"{SINE_LOOPS} loops from the monitor")
+                else:
+                    gc.wait_for(lambda: time.monotonic() - t0 >= duration + 0.3,
+                                duration + 10.0, "the end of the signal")
+                gc.trigger("/setpoint/stop")
+                t1_ns = time.time_ns()
+                gc.spin_for(0.2)  # late deliveries
+                current[0] = None
+                take_states(run, t0_ns, t1_ns)
+                runs.append(run)
+                row = run.row()
+                print(f"  {sig:6s} {mode:9s} loops {row['loops']:3d}  L {row['L']:.4f}  "
+                      f"M {row['M']:.5f}  lag {row['lag_deg']:+.3f} deg", flush=True)
+    finally:
+        current[0] = None
+        codes = graph.stop()
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+    rate = math.nan
+    if len(cycles) == 2 and cycles[1][1] > cycles[0][1]:
+        rate = (cycles[1][0] - cycles[0][0]) / (cycles[1][1] - cycles[0][1])
+
+    rows = [r.row() for r in runs]
+    print()
+    print(f"{'signal':8s} {'mode':10s} {'loops':>5s} {'L':>10s} {'M':>10s} {'M/pp':>9s} "
+          f"{'lag (deg)':>10s}")
+    for row in rows:
+        print(f"{row['signal']:8s} {row['mode']:10s} {row['loops']:5d} {row['L']:10.4f} "
+              f"{row['M']:10.5f} {row['M_normalized']:9.5f} {row['lag_deg']:10.3f}")
+    ok = True
+    for sig in SIGNALS:
+        m = {r["mode"]: r["M"] for r in rows if r["signal"] == sig}
+        holds = m.get("variable", math.inf) < m.get("fixed", math.inf) < m.get("gain_only",
+                                                                              math.inf)
+        ok &= holds
+        print(f"{sig}: M variable < fixed < gain_only: {'yes' if holds else 'NO'}")
+    print(f"controller rate (measured from controller_state): {rate:.1f} Hz")
+    for line in graph.log_lines("controller", "cycles ") + graph.log_lines("controller",
+                                                                           "latency"):
+        print(f"controller: {line}")
+    import numpy as np
+
+    np.savez_compressed(out_dir / "demo_runs.npz", **{
+        f"{r.signal}_{r.mode}_{k}": np.asarray(getattr(r, k)) for r in runs for k in ("r", "y")})
+    if args.no_plots:
+        paths = []
+    else:
+        paths = _plot(runs, out_dir)
+    for p in paths:
+        print(f"plot: {p}")
+    elapsed = time.monotonic() - t_begin
+    print(f"demo took {elapsed:.1f} s; node exit codes {codes}")
+    if args.json:
+        doc = dict(runs=[{k: row[k] for k in ("signal", "mode", "loops", "L", "M",
+                                              "M_normalized", "lag_deg", "per_loop")}
+                         for row in rows],
+                   controller_rate_hz=rate, ordering_holds=bool(ok), elapsed_s=elapsed,
+                   ros_domain_id=int(env["ROS_DOMAIN_ID"]))
+        Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
+        print(f"json: {args.json}")
+    bad_exit = {k: v for k, v in codes.items() if v != 0}
+    if bad_exit:
+        print(f"nodes exited abnormally: {bad_exit}", file=sys.stderr)
+        return 1
+    return 0 if ok else 1
+
+
+def main(argv=None) -> int:
+    """Run the demo; return the exit code."""
+    args = _parse(sys.argv[1:] if argv is None else argv)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    env = child_env()
+    try:
+        return _run_demo(args, env, out_dir)
+    except (RuntimeError, TimeoutError) as exc:
+        print(f"phaser-ros demo: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

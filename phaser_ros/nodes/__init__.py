@@ -1,0 +1,8 @@
+"""The phaser_ros ROS 2 nodes: actuator, controller, monitor, setpoint.
+
+Each module has ``main(args=None)`` (``ros2 run phaser_ros <name>``, or
+``python -m phaser_ros.nodes.<name>``); the nodes are thin adapters over
+:mod:`phaser_ros.core`.
+"""
+
+__all__ = ["actuator", "controller", "monitor", "setpoint"]

@@ -1,0 +1,173 @@
+"""Simulated transducer node: steps a Preisach plant preset at a fixed rate.
+
+Subscribes ``command`` (``msg_defs/StampedScalar``, plant input units),
+publishes ``displacement`` (``msg_defs/StampedScalar``, plant output units,
+stamped with the sample time) once per cycle, both best effort / depth 1.
+The plant (:func:`phaser_ros.core.transducer.make_transducer`) runs on a
+fixed-rate thread sleeping to absolute deadlines; the latest command is
+handed over from the subscription by a plain attribute write. Service
+``~/reset`` (``std_srvs/Trigger``) puts the plant back to its initial
+hysteresis state (at rest under the current command) at the next cycle.
+
+A non-finite command is refused (the previous one stays applied) and
+counted; a command beyond the preset's driver limit is passed on (the plant
+saturates physically, as the amplifier would) and counted, visible in
+``/diagnostics``. Neither is clamped silently.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from std_srvs.srv import Trigger
+
+from msg_defs.msg import StampedScalar
+from phaser_ros.core.transducer import PRESETS, make_transducer
+from phaser_ros.ros.base import PhaserNode, monotonic
+from phaser_ros.ros.diagnostics import WARN, CounterCheck, LoopTimingCheck, StalenessCheck
+from phaser_ros.ros.params import LiveParameters, ParamSpec
+from phaser_ros.ros.qos import CONTROL_QOS
+from phaser_ros.ros.runtime import init, make_executor, now_ns, spin
+
+__all__ = ["ActuatorNode", "PARAMETERS", "main"]
+
+PARAMETERS = (
+    ParamSpec("preset", "piezo", "transducer preset (phaser_ros.core.transducer.PRESETS)",
+              choices=tuple(sorted(PRESETS)), read_only=True),
+    ParamSpec("rate_hz", 0.0, "plant stepping rate; 0 = the preset's rate (piezo 1000, sma 200)",
+              units="Hz", range=(0.0, 20000.0), read_only=True),
+    ParamSpec("noise_std", 0.0, "standard deviation of additive Gaussian sensor noise",
+              units="output units", range=(0.0, 100.0), read_only=True),
+    ParamSpec("seed", -1, "noise seed; -1 = fresh", range=(-1, 2**31 - 1), read_only=True),
+    ParamSpec("command_timeout_s", 0.1,
+              "command older than this is reported stale (the last command stays applied)",
+              units="s", range=(0.001, 3600.0)),
+    ParamSpec("spin_us", 0.0, "busy-wait before each deadline (cuts wake-up jitter, costs CPU)",
+              units="us", range=(0.0, 500.0), read_only=True),
+    ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the loop thread; 0 = normal scheduling",
+              range=(0, 99), read_only=True),
+    ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics reports", units="s",
+              range=(0.05, 60.0), read_only=True),
+)
+
+
+class ActuatorNode(PhaserNode):
+    """The simulated transducer (see the module docstring)."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__("actuator", **kwargs)
+        self.params = LiveParameters(self, PARAMETERS, apply=self._apply)
+        p = self.params.values
+        info = PRESETS[p["preset"]]
+        rate = p["rate_hz"] or info.fs_hz
+        self.rate_hz = float(rate)
+        self.info = info
+        self.plant = make_transducer(p["preset"], fs_hz=self.rate_hz, noise_std=p["noise_std"],
+                                     seed=None if p["seed"] < 0 else p["seed"])
+        # latest-value handoff (written by the executor thread, read by the loop)
+        self._u = 0.0
+        self._reset_requested = False
+        self.rejected_commands = 0
+        self.commands_beyond_limit = 0
+        self.resets = 0
+
+        self._msg = StampedScalar()
+        self._msg.header.frame_id = p["preset"]
+        self.pub = self.create_publisher(StampedScalar, "displacement", CONTROL_QOS)
+        self.create_subscription(StampedScalar, "command", self._on_command, CONTROL_QOS)
+        self.create_service(Trigger, "~/reset", self._on_reset)
+
+        self.timing = self.updater.add(LoopTimingCheck("loop timing", self.rate_hz))
+        self.command_age = self.updater.add(
+            StalenessCheck("command", p["command_timeout_s"], stale_level=WARN,
+                           what="command"))
+        self.command_counts = self.updater.add(CounterCheck("command checks", "bad commands"))
+        self.start_diagnostics(p["diagnostics_period_s"])
+        self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
+                        rt_priority=p["rt_priority"])
+        self.get_logger().info(
+            f"preset {info.name!r} at {self.rate_hz:g} Hz, driver limit "
+            f"+/-{info.command_limit:g}, noise {p['noise_std']:g}")
+
+    # ----------------------------------------------------------- executor side
+    def _apply(self, _built, values: dict, changed: set) -> None:
+        if "command_timeout_s" in changed:
+            self.command_age.timeout_s = values["command_timeout_s"]
+
+    def _on_command(self, msg: StampedScalar) -> None:
+        u = msg.value
+        if not math.isfinite(u):
+            self.rejected_commands += 1
+            return
+        if abs(u) > self.info.command_limit:
+            self.commands_beyond_limit += 1
+        self._u = u
+        self.command_age.touch(monotonic())
+
+    def _on_reset(self, request, response):
+        self._reset_requested = True
+        self.resets += 1
+        response.success = True
+        response.message = (f"plant {self.info.name!r} reset to its initial state at the "
+                            "next cycle")
+        return response
+
+    def publish_diagnostics(self):
+        stats = self.loop.stats if self.loop is not None else None
+        if stats is not None:
+            self.timing.update(stats.cycles, stats.t_last, stats.overruns,
+                               **{"Period p99 (us)": stats.period_us.percentile(99),
+                                  "Compute mean (us)": stats.compute_us.mean})
+        self.command_counts.update(**{"non-finite commands": self.rejected_commands,
+                                      "commands beyond driver limit":
+                                          self.commands_beyond_limit})
+        return super().publish_diagnostics()
+
+    # --------------------------------------------------------------- loop side
+    def _cycle(self, t: float) -> None:
+        u = self._u
+        if self._reset_requested:
+            self._reset_requested = False
+            self.plant.reset(u)
+        y = self.plant.step(u)
+        msg = self._msg
+        msg.value = y
+        ns = now_ns()
+        stamp = msg.header.stamp
+        stamp.sec = ns // 1_000_000_000
+        stamp.nanosec = ns % 1_000_000_000
+        self.pub.publish(msg)
+
+    def log_extra_summary(self) -> None:
+        self.get_logger().info(
+            f"commands: {self.rejected_commands} non-finite refused, "
+            f"{self.commands_beyond_limit} beyond the driver limit; resets {self.resets}")
+
+
+def main(args=None) -> int:
+    """Run the actuator node (``ros2 run phaser_ros actuator``)."""
+    stop = init(args)  # rclpy.init, with SIGINT/SIGTERM requesting a clean stop
+    node = None
+    try:
+        node = ActuatorNode()
+        executor = make_executor()
+        executor.add_node(node)
+        spin(executor, stop)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as exc:  # bad parameters: say which, exit non-zero
+        print(f"actuator: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.shutdown()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 1 if node is not None and node.failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))

@@ -1,0 +1,460 @@
+"""Phase-control closed loop at a fixed rate (Cruz-Hernández & Hayward 2001).
+
+Subscribes ``setpoint`` (``std_msgs/Float64``, reliable depth 1, so
+``ros2 topic pub /setpoint std_msgs/msg/Float64 "{data: 0.5}"`` works) and
+``displacement`` (``msg_defs/StampedScalar``, best effort depth 1); publishes
+``command`` (``msg_defs/StampedScalar``, best effort depth 1) and
+``controller_state`` (``msg_defs/ControllerState``, reliable, every cycle).
+Services ``~/enable`` (``std_srvs/SetBool``, bumpless both ways: disabling
+holds the last command, enabling resumes from it) and ``~/reset``
+(``std_srvs/Trigger``: bumpless reset of the filters and integrator, and of
+the rejected-setpoint counters).
+
+The loop (:class:`phaser_ros.core.control.PhaserController`, variable phaser
+lead filter by default; ``fixed``, ``hilbert``, ``pd`` or ``gain_only``
+selectable by the ``mode`` parameter) runs on its own thread sleeping to
+absolute deadlines; the subscriptions hand over their latest values by plain
+attribute writes. A live parameter change builds a new controller in the
+on-set callback (refused with the reason if invalid), and the loop swaps it in
+bumplessly at its next cycle, so the parameter server and the running filter
+never disagree.
+
+Bad input: a non-finite setpoint, or one outside
+``[setpoint_min, setpoint_max]``, is refused (the previous setpoint stays in
+force) and counted in ``rejected_setpoints`` and ``/diagnostics``; it is never
+clamped. A displacement older than ``displacement_timeout_s`` makes the loop
+command ``safe_command`` (ERROR in diagnostics) until fresh feedback returns,
+then it resumes bumplessly from the safe command.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from std_msgs.msg import Float64
+from std_srvs.srv import SetBool, Trigger
+
+from msg_defs.msg import ControllerState, StampedScalar
+from phaser_ros.core.control import MAGNITUDE_SOURCES, MODES
+from phaser_ros.core.design import ROS_PARAMETERS, ControllerConfig, make_controller
+from phaser_ros.ros import defaults
+from phaser_ros.ros.base import PhaserNode, monotonic
+from phaser_ros.ros.diagnostics import (
+    ERROR,
+    OK,
+    WARN,
+    CounterCheck,
+    FunctionCheck,
+    LoopTimingCheck,
+    Status,
+)
+from phaser_ros.ros.loop import RingStats
+from phaser_ros.ros.params import LiveParameters, ParamSpec
+from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, STATE_QOS
+from phaser_ros.ros.runtime import executor_name, init, make_executor, now_ns, spin
+
+__all__ = ["ControllerNode", "PARAMETERS", "CONTROLLER_PARAMETERS", "main"]
+
+_ANGLE = (-89.9, 89.9)
+
+#: constraints of the core's controller parameters that rclpy's descriptor and
+#: ParamSpec.check enforce (ranges, choices, lengths); read_only where the
+#: value cannot change live. ControllerConfig cross-checks the rest.
+_CONSTRAINTS: dict[str, dict] = {
+    "rate_hz": dict(range=(1.0, 20000.0), read_only=True),
+    "mode": dict(choices=MODES),
+    "loop_gain": dict(range=(0.0, 1e6)),
+    "integral_hz": dict(range=(0.0, 1e4), constraints="< rate_hz/2"),
+    "integral_leak_hz": dict(range=(0.0, 1e4), constraints="< integral_hz"),
+    "feedforward_gain": dict(range=(-1e6, 1e6)),
+    "band_hz": dict(range=(1e-6, 1e5), min_length=2, max_length=2,
+                    constraints="0 < f1 < f2 < rate_hz/2"),
+    "order": dict(range=(1, 16)),
+    "angle_deg": dict(range=_ANGLE),
+    "table_amplitudes": dict(range=(0.0, 1e6), min_length=1, constraints="strictly increasing"),
+    "table_angles_deg": dict(range=_ANGLE, min_length=1,
+                             constraints="same length as table_amplitudes (change both with "
+                                         "set_parameters_atomically)"),
+    "magnitude_estimator": dict(choices=("loop", "instantaneous")),
+    "magnitude_source": dict(choices=MAGNITUDE_SOURCES),
+    "estimator_dead_band": dict(range=(0.0, 1e6)),
+    "interpolation": dict(choices=("pchip", "linear")),
+    "command_min": dict(range=(-1e6, 1e6), constraints="< command_max"),
+    "command_max": dict(range=(-1e6, 1e6), constraints="> command_min"),
+    "rolloff_hz": dict(range=(0.0, 1e4), constraints="0 = none; < rate_hz/2"),
+    "rolloff_order": dict(range=(1, 2)),
+    "pd_frequency_hz": dict(range=(1e-6, 1e4), constraints="< rate_hz/2"),
+    "hilbert_numtaps": dict(range=(0, 16383), constraints="odd, or 0 = smallest meeting the band"),
+}
+
+
+def _controller_specs() -> tuple[ParamSpec, ...]:
+    """One ParamSpec per :data:`phaser_ros.core.design.ROS_PARAMETERS` entry.
+
+    Description and units come from the core (the single source of the
+    parameter list); defaults from :mod:`phaser_ros.ros.defaults` (the
+    design for the default preset), else ControllerConfig's field default.
+    """
+    field_defaults = {f.name: f.default for f in dataclasses.fields(ControllerConfig)}
+    specs = []
+    for name, (typ, units, text) in ROS_PARAMETERS.items():
+        if name in defaults.CONTROLLER:
+            default = defaults.CONTROLLER[name]
+        else:
+            default = field_defaults.get(name)
+        if typ is float:
+            default = float(default)
+        elif typ is int:
+            default = int(default)
+        elif typ is bool:
+            default = bool(default)
+        elif typ is list:
+            default = [float(v) for v in default]
+        else:
+            default = str(default)
+        specs.append(ParamSpec(name, default, text, units=units, **_CONSTRAINTS.get(name, {})))
+    return tuple(specs)
+
+
+#: parameters read by phaser_ros.core.design.ControllerConfig (same names)
+CONTROLLER_PARAMETERS = _controller_specs()
+
+#: the node's own parameters
+NODE_PARAMETERS = (
+    ParamSpec("setpoint_min", float(defaults.SETPOINT_LIMITS[0]),
+              "lowest accepted setpoint; lower ones are refused and counted (never clamped)",
+              units="output units", range=(-1e9, 1e9), constraints="< setpoint_max"),
+    ParamSpec("setpoint_max", float(defaults.SETPOINT_LIMITS[1]),
+              "highest accepted setpoint; higher ones are refused and counted (never clamped)",
+              units="output units", range=(-1e9, 1e9), constraints="> setpoint_min"),
+    ParamSpec("displacement_timeout_s", 0.05,
+              "feedback older than this is stale: the loop commands safe_command", units="s",
+              range=(0.001, 10.0)),
+    ParamSpec("safe_command", 0.0, "command sent while the feedback is stale",
+              units="input units", range=(-1e6, 1e6),
+              constraints="within [command_min, command_max]"),
+    ParamSpec("start_enabled", True, "close the loop at start (else hold the command until "
+              "~/enable)", read_only=True),
+    ParamSpec("spin_us", 0.0, "busy-wait before each deadline (cuts wake-up jitter, costs CPU)",
+              units="us", range=(0.0, 500.0), read_only=True),
+    ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the loop thread; 0 = normal scheduling",
+              range=(0, 99), read_only=True),
+    ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics reports", units="s",
+              range=(0.05, 60.0), read_only=True),
+)
+
+PARAMETERS = CONTROLLER_PARAMETERS + NODE_PARAMETERS
+
+
+def build_controller(values: dict) -> tuple[ControllerConfig, object]:
+    """Validate ``values`` (all parameters) and build the controller they describe.
+
+    Raises
+    ------
+    ValueError
+        Any invalid value or combination (the message names it).
+    """
+    config = ControllerConfig.from_ros_params({k: values[k] for k in ROS_PARAMETERS})
+    lo, hi = values["setpoint_min"], values["setpoint_max"]
+    if not lo < hi:
+        raise ValueError(f"setpoint_min {lo!r} must be < setpoint_max {hi!r}")
+    safe = values["safe_command"]
+    if not config.command_min <= safe <= config.command_max:
+        raise ValueError(f"safe_command {safe!r} outside [command_min, command_max] = "
+                         f"[{config.command_min!r}, {config.command_max!r}]")
+    return config, make_controller(config)
+
+
+class ControllerNode(PhaserNode):
+    """The closed-loop phase controller (see the module docstring)."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__("controller", **kwargs)
+        self.params = LiveParameters(self, PARAMETERS, build=self._build, apply=self._apply)
+        p = self.params.values
+        self.config, ctrl = self.params.initial
+        self.rate_hz = self.config.rate_hz
+        self.executor_name = "?"
+
+        # --- latest-value handoff, executor thread -> loop thread (plain writes)
+        self._r = 0.0
+        self._disp = (0.0, 0, -math.inf)  # (value, stamp ns, arrival monotonic s)
+        self._enabled = bool(p["start_enabled"])
+        self._resync = True  # bumpless (re)start at the next closed-loop cycle
+        self._pending = None  # a new controller to swap in
+        self._reset_requested = False
+        self._sp_lo, self._sp_hi = p["setpoint_min"], p["setpoint_max"]
+        self._timeout_s = p["displacement_timeout_s"]
+        self._safe = p["safe_command"]
+        self.rejected_nonfinite = 0
+        self.rejected_out_of_range = 0
+        self._rejected = 0
+        self.bad_displacements = 0
+        self.setpoints_received = 0
+        # --- loop-thread state
+        self._ctrl = ctrl
+        self._u = 0.0
+        self._stale = True
+        self.stale_events = 0
+        self.stale_cycles = 0
+        self.saturated_cycles = 0
+        self.latency_us = RingStats(10000)
+        self._last_compute_us = 0.0
+        self._mode = self.config.mode
+
+        self._cmd = StampedScalar()
+        self._state = ControllerState()
+        self.cmd_pub = self.create_publisher(StampedScalar, "command", CONTROL_QOS)
+        self.state_pub = self.create_publisher(ControllerState, "controller_state", STATE_QOS)
+        self.create_subscription(Float64, "setpoint", self._on_setpoint, SETPOINT_QOS)
+        self.create_subscription(StampedScalar, "displacement", self._on_displacement,
+                                 CONTROL_QOS)
+        self.create_service(SetBool, "~/enable", self._on_enable)
+        self.create_service(Trigger, "~/reset", self._on_reset)
+
+        self.timing = self.updater.add(LoopTimingCheck("loop timing", self.rate_hz))
+        self.updater.add(FunctionCheck("feedback", self._feedback_status))
+        self.setpoint_counts = self.updater.add(CounterCheck("setpoint", "rejected setpoints"))
+        self.saturation = self.updater.add(
+            CounterCheck("output", "saturated cycles", level=WARN))
+        self.updater.add(FunctionCheck("mode", self._mode_status))
+        self._reported_stale_events = 0
+        self.start_diagnostics(p["diagnostics_period_s"])
+        self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
+                        rt_priority=p["rt_priority"])
+        self.get_logger().info(
+            f"mode {self.config.mode!r} at {self.rate_hz:g} Hz, K={self.config.loop_gain:g}, "
+            f"kff={self.config.feedforward_gain:g}, band {self.config.band_hz} Hz, "
+            f"setpoints accepted in [{self._sp_lo:g}, {self._sp_hi:g}]")
+
+    # ------------------------------------------------------------- parameters
+    def _build(self, values: dict, changed: set):
+        if changed & set(ROS_PARAMETERS):
+            return build_controller(values)
+        # node-only change: cross-check, no new controller
+        lo, hi = values["setpoint_min"], values["setpoint_max"]
+        if not lo < hi:
+            raise ValueError(f"setpoint_min {lo!r} must be < setpoint_max {hi!r}")
+        safe = values["safe_command"]
+        if not self.config.command_min <= safe <= self.config.command_max:
+            raise ValueError(f"safe_command {safe!r} outside [command_min, command_max]")
+        return None
+
+    def _apply(self, built, values: dict, changed: set) -> None:
+        self._sp_lo, self._sp_hi = values["setpoint_min"], values["setpoint_max"]
+        self._timeout_s = values["displacement_timeout_s"]
+        self._safe = values["safe_command"]
+        if built is not None:
+            self.config, ctrl = built
+            self._pending = ctrl  # the loop swaps it in, bumplessly, next cycle
+            self.get_logger().info(
+                f"parameters {sorted(changed)} changed: new {self.config.mode!r} controller")
+
+    # --------------------------------------------------------- executor side
+    def _on_setpoint(self, msg: Float64) -> None:
+        r = msg.data
+        if not math.isfinite(r):
+            self.rejected_nonfinite += 1
+            self._rejected += 1
+            return
+        if r < self._sp_lo or r > self._sp_hi:
+            self.rejected_out_of_range += 1
+            self._rejected += 1
+            return
+        self.setpoints_received += 1
+        self._r = r
+
+    def _on_displacement(self, msg: StampedScalar) -> None:
+        y = msg.value
+        if not math.isfinite(y):
+            self.bad_displacements += 1  # ignored: the feedback goes stale if it persists
+            return
+        st = msg.header.stamp
+        self._disp = (y, st.sec * 1_000_000_000 + st.nanosec, monotonic())
+
+    def _on_enable(self, request, response):
+        if request.data and not self._enabled:
+            self._resync = True
+            self._enabled = True
+            response.message = "loop closed (bumpless from the held command)"
+        elif not request.data and self._enabled:
+            self._enabled = False
+            response.message = "loop opened: command held at its last value"
+        else:
+            response.message = "already " + ("enabled" if request.data else "disabled")
+        response.success = True
+        self.get_logger().info(response.message)
+        return response
+
+    def _on_reset(self, request, response):
+        self._reset_requested = True
+        self.rejected_nonfinite = self.rejected_out_of_range = self._rejected = 0
+        self.setpoint_counts.reset()
+        response.success = True
+        response.message = "controller reset (bumpless) and rejected-setpoint counters cleared"
+        return response
+
+    # ------------------------------------------------------------- loop side
+    def _cycle(self, t: float) -> None:
+        y, y_ns, y_t = self._disp
+        ctrl = self._ctrl
+        pending = self._pending
+        if pending is not None:
+            self._pending = None
+            ctrl = self._ctrl = pending
+            self._mode = ctrl.mode
+            self._resync = True
+        if self._reset_requested:
+            self._reset_requested = False
+            self._resync = True
+        r = self._r
+        if t - y_t > self._timeout_s:
+            if not self._stale:
+                self._stale = True
+                self.stale_events += 1
+            self.stale_cycles += 1
+            u = self._safe
+        elif self._stale:
+            self._stale = False
+            u = self._u
+            ctrl.reset(y, u)  # resume bumplessly from the command in force
+            self._resync = False
+            u = ctrl.step(r, y) if self._enabled else u
+        elif not self._enabled:
+            u = self._u  # open loop: hold
+        else:
+            if self._resync:
+                self._resync = False
+                ctrl.reset(y, self._u)
+            u = ctrl.step(r, y)
+            if ctrl.saturated:
+                self.saturated_cycles += 1
+        self._u = u
+        ns = now_ns()
+        sec = ns // 1_000_000_000
+        nsec = ns % 1_000_000_000
+        cmd = self._cmd
+        cmd.value = u
+        cmd.header.stamp.sec = sec
+        cmd.header.stamp.nanosec = nsec
+        self.cmd_pub.publish(cmd)
+        if self._stale:
+            latency = math.nan
+        else:
+            latency = (ns - y_ns) * 1e-3
+            self.latency_us.add(latency)
+
+        stats = self.loop.stats
+        s = self._state
+        s.header.stamp.sec = sec
+        s.header.stamp.nanosec = nsec
+        s.reference = r
+        s.feedback = y
+        s.error = r - y
+        s.output = u
+        s.phaser_angle_deg = ctrl.angle_deg
+        s.magnitude = ctrl.magnitude
+        s.saturated = ctrl.saturated
+        s.enabled = self._enabled
+        s.mode = self._mode
+        s.cycle = stats.cycles
+        period = stats.period_us.last
+        s.cycle_period_us = period
+        s.period_error_us = period - 1e6 / self.rate_hz
+        s.compute_time_us = stats.compute_us.last
+        s.overruns = stats.overruns
+        s.latency_us = latency
+        s.rejected_setpoints = self._rejected
+        self.state_pub.publish(s)
+
+    # ------------------------------------------------------------ diagnostics
+    def publish_diagnostics(self):
+        stats = self.loop.stats if self.loop is not None else None
+        if stats is not None:
+            lat = self.latency_us
+            self.timing.update(
+                stats.cycles, stats.t_last, stats.overruns,
+                **{"Period p99 (us)": stats.period_us.percentile(99),
+                   "Compute mean (us)": stats.compute_us.mean,
+                   "Compute p99 (us)": stats.compute_us.percentile(99),
+                   "Latency displacement->command p50 (us)": lat.percentile(50),
+                   "Latency displacement->command p99 (us)": lat.percentile(99),
+                   "Executor": self.executor_name})
+        self.setpoint_counts.update(**{"non-finite": self.rejected_nonfinite,
+                                       "out of range": self.rejected_out_of_range})
+        self.saturation.update(**{"saturated cycles": self.saturated_cycles})
+        return super().publish_diagnostics()
+
+    def _feedback_status(self, stat: Status, now_s: float) -> None:
+        age = now_s - self._disp[2]
+        new = self.stale_events - self._reported_stale_events
+        self._reported_stale_events = self.stale_events
+        stat.add("Timeout (s)", self._timeout_s)
+        stat.add("Age (s)", age)
+        stat.add("Stale events", self.stale_events)
+        stat.add("Stale cycles", self.stale_cycles)
+        stat.add("Non-finite displacements", self.bad_displacements)
+        stat.add("Safe command", self._safe)
+        if math.isinf(age):
+            stat.summary(ERROR, f"no displacement received: commanding safe value {self._safe:g}")
+        elif age > self._timeout_s:
+            stat.summary(ERROR, f"displacement stale for {age:.3f} s: commanding safe value "
+                                f"{self._safe:g}")
+        elif new > 0:
+            stat.summary(WARN, f"displacement was stale {new} time(s) since the last report")
+        else:
+            stat.summary(OK, "displacement fresh")
+
+    def _mode_status(self, stat: Status, now_s: float) -> None:
+        c = self.config
+        stat.add("Mode", c.mode)
+        stat.add("Enabled", self._enabled)
+        stat.add("Phaser angle (deg)", self._ctrl.angle_deg)
+        stat.add("Magnitude", self._ctrl.magnitude)
+        stat.add("Loop gain", c.loop_gain)
+        stat.add("Setpoint", self._r)
+        stat.add("Command", self._u)
+        if self.failed:
+            stat.summary(ERROR, self.failed)
+        else:
+            stat.summary(OK, f"{c.mode}, loop {'closed' if self._enabled else 'open (held)'}")
+
+    def log_extra_summary(self) -> None:
+        lat = self.latency_us
+        self.get_logger().info(
+            f"displacement->command latency p50 {lat.percentile(50):.0f} us, "
+            f"p99 {lat.percentile(99):.0f} us; stale-feedback events {self.stale_events} "
+            f"({self.stale_cycles} cycles); rejected setpoints: "
+            f"{self.rejected_nonfinite} non-finite, {self.rejected_out_of_range} out of range; "
+            f"saturated cycles {self.saturated_cycles}")
+
+
+def main(args=None) -> int:
+    """Run the controller node (``ros2 run phaser_ros controller``)."""
+    stop = init(args)  # rclpy.init, with SIGINT/SIGTERM requesting a clean stop
+    node = None
+    try:
+        node = ControllerNode()
+        executor = make_executor()
+        node.executor_name = executor_name(executor)
+        executor.add_node(node)
+        spin(executor, stop)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as exc:  # bad parameters: say which, exit non-zero
+        print(f"controller: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.shutdown()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 1 if node is not None and node.failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))

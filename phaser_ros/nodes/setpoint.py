@@ -1,0 +1,264 @@
+"""Setpoint generator node: sine, triangle, steps, Fig. 18, sweeps, stepped-sine plans.
+
+Publishes ``setpoint`` (``std_msgs/Float64``, reliable depth 1, plant output
+units) at ``rate_hz`` from a fixed-rate thread, evaluating
+:class:`phaser_ros.core.signals.SetpointGenerator` at the elapsed real time
+since the signal started. Kinds: ``sine``, ``triangle`` (``amplitude``,
+``frequency_hz``, ``offset``, ``phase_deg``); ``steps`` (``levels``,
+``hold_s``); ``fig18`` (the paper's Fig. 18 signal of decreasing amplitude
+and increasing frequency as plateaus: ``amplitudes``, ``frequencies_hz``,
+``periods_per_plateau``); ``fig18_continuous`` (``amplitude`` ->
+``amplitude_end``, ``frequency_hz`` -> ``f_end_hz`` over ``duration_s``);
+``sweep`` (log sine sweep ``frequency_hz`` -> ``f_end_hz`` over
+``duration_s``); ``stepped_sine`` (plan over ``amplitudes`` x
+``frequencies_hz``, ``periods`` measured after ``settle_periods``).
+Finite kinds hold their final value at the end (or restart if ``repeat``).
+
+Periodic signals start at their minimum ``offset - amplitude`` (a reversal,
+so every later max -> min -> max cycle is a clean loop). With ``autostart``
+false, or after ``~/stop`` (``std_srvs/Trigger``: stop and rewind), the node
+publishes the signal's value at t = 0 -- a step to it, so the plant can
+settle there -- until ``~/start`` (``std_srvs/Trigger``), which (re)starts
+the signal from t = 0. Changing any signal parameter builds a new
+generator in the on-set callback (refused with the reason if invalid) and
+restarts it (immediately if ``autostart``, else at ``~/start``).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from std_msgs.msg import Float64
+from std_srvs.srv import Trigger
+
+from phaser_ros.core.signals import SetpointGenerator
+from phaser_ros.ros.base import PhaserNode, monotonic
+from phaser_ros.ros.diagnostics import OK, FunctionCheck, LoopTimingCheck, Status
+from phaser_ros.ros.params import LiveParameters, ParamSpec
+from phaser_ros.ros.qos import SETPOINT_QOS
+from phaser_ros.ros.runtime import init, make_executor, spin
+
+__all__ = ["SetpointNode", "PARAMETERS", "SIGNAL_PARAMETERS", "build_generator", "main"]
+
+SIGNAL_PARAMETERS = (
+    ParamSpec("kind", "sine", "signal family", choices=SetpointGenerator.KINDS),
+    ParamSpec("amplitude", 1.0, "peak amplitude (sine, triangle, sweep; start of "
+              "fig18_continuous)", units="output units", range=(0.0, 1e6)),
+    ParamSpec("frequency_hz", 1.0, "frequency (sine, triangle; start of sweep and "
+              "fig18_continuous)", units="Hz", range=(1e-6, 1e4)),
+    ParamSpec("offset", 0.0, "mean value added to every kind", units="output units",
+              range=(-1e6, 1e6)),
+    ParamSpec("phase_deg", 0.0, "phase of sine/triangle (0 = start at the minimum)",
+              units="deg", range=(-360.0, 360.0)),
+    ParamSpec("levels", [0.0, 1.0], "steps: successive levels", units="output units",
+              range=(-1e6, 1e6), min_length=1),
+    ParamSpec("hold_s", 1.0, "steps: time each level is held", units="s", range=(1e-3, 1e6)),
+    ParamSpec("amplitudes", [4.0, 3.0, 2.0, 1.0, 0.5],
+              "fig18 / stepped_sine: peak amplitudes (fig18: decreasing)",
+              units="output units", range=(0.0, 1e6), min_length=1),
+    ParamSpec("frequencies_hz", [0.5, 1.0, 2.0, 4.0, 8.0],
+              "fig18 / stepped_sine: frequencies (fig18: one per amplitude, increasing)",
+              units="Hz", range=(1e-6, 1e4), min_length=1),
+    ParamSpec("periods_per_plateau", 3, "fig18: whole periods per plateau", range=(3, 100000)),
+    ParamSpec("periods", 3, "stepped_sine: measured periods per segment", range=(1, 100000)),
+    ParamSpec("settle_periods", 2, "stepped_sine: settling periods per segment",
+              range=(0, 100000)),
+    ParamSpec("amplitude_end", 0.5, "fig18_continuous: final amplitude",
+              units="output units", range=(1e-9, 1e6)),
+    ParamSpec("f_end_hz", 10.0, "sweep / fig18_continuous: final frequency", units="Hz",
+              range=(1e-6, 1e4)),
+    ParamSpec("duration_s", 20.0, "sweep / fig18_continuous: duration", units="s",
+              range=(1e-3, 1e6)),
+    ParamSpec("repeat", False, "finite kinds: restart at the end instead of holding"),
+)
+
+PARAMETERS = SIGNAL_PARAMETERS + (
+    ParamSpec("autostart", True, "start the signal at once (else hold its t=0 value until "
+              "~/start)"),
+    ParamSpec("rate_hz", 1000.0, "publishing rate", units="Hz", range=(1.0, 20000.0),
+              read_only=True),
+    ParamSpec("spin_us", 0.0, "busy-wait before each deadline", units="us",
+              range=(0.0, 500.0), read_only=True),
+    ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the loop thread; 0 = normal scheduling",
+              range=(0, 99), read_only=True),
+    ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics reports", units="s",
+              range=(0.05, 60.0), read_only=True),
+)
+
+
+def build_generator(values: dict, fs_hz: float) -> SetpointGenerator:
+    """The :class:`SetpointGenerator` that ``values`` (the signal parameters) describe.
+
+    Raises
+    ------
+    ValueError
+        Invalid combination (e.g. fig18 amplitudes and frequencies of unequal
+        length, a frequency above the Nyquist rate of ``fs_hz``).
+    """
+    kind = values["kind"]
+    common = dict(amplitude=values["amplitude"], frequency_hz=values["frequency_hz"],
+                  offset=values["offset"])
+    if kind in ("sine", "triangle"):
+        return SetpointGenerator(kind, phase_deg=values["phase_deg"], fs_hz=fs_hz, **common)
+    repeat = values["repeat"]
+    if kind == "steps":
+        return SetpointGenerator(kind, levels=list(values["levels"]), hold_s=values["hold_s"],
+                                 fs_hz=fs_hz, offset=values["offset"], repeat=repeat)
+    if kind == "fig18":
+        return SetpointGenerator(kind, amplitudes=list(values["amplitudes"]),
+                                 frequencies_hz=list(values["frequencies_hz"]),
+                                 periods_per_plateau=values["periods_per_plateau"],
+                                 fs_hz=fs_hz, offset=values["offset"], repeat=repeat)
+    if kind == "stepped_sine":
+        return SetpointGenerator(kind, amplitudes=list(values["amplitudes"]),
+                                 frequencies_hz=list(values["frequencies_hz"]),
+                                 periods=values["periods"],
+                                 settle_periods=values["settle_periods"],
+                                 fs_hz=fs_hz, offset=values["offset"], repeat=repeat)
+    if kind == "sweep":
+        return SetpointGenerator(kind, f2_hz=values["f_end_hz"],
+                                 duration_s=values["duration_s"], fs_hz=fs_hz,
+                                 repeat=repeat, **common)
+    return SetpointGenerator(kind, amplitude_end=values["amplitude_end"],
+                             f_end_hz=values["f_end_hz"], duration_s=values["duration_s"],
+                             fs_hz=fs_hz, repeat=repeat, **common)
+
+
+class SetpointNode(PhaserNode):
+    """The setpoint generator (see the module docstring)."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__("setpoint", **kwargs)
+        self.params = LiveParameters(self, PARAMETERS, build=self._build, apply=self._apply)
+        p = self.params.values
+        self.rate_hz = p["rate_hz"]
+        gen = self.params.initial
+        # handoff executor thread -> loop thread
+        self._pending = None
+        self._start_requested = bool(p["autostart"])
+        self._stop_requested = False
+        # loop-thread state
+        self._gen = gen
+        self._t0 = None  # start time of the running signal (monotonic s); None = holding
+        self._hold = gen.value(0.0)
+        self._value = self._hold
+        self.starts = 0
+        self._msg = Float64()
+        self.pub = self.create_publisher(Float64, "setpoint", SETPOINT_QOS)
+        self.create_service(Trigger, "~/start", self._on_start)
+        self.create_service(Trigger, "~/stop", self._on_stop)
+        self.timing = self.updater.add(LoopTimingCheck("loop timing", self.rate_hz))
+        self.updater.add(FunctionCheck("signal", self._signal_status))
+        self.start_diagnostics(p["diagnostics_period_s"])
+        self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
+                        rt_priority=p["rt_priority"])
+        self.get_logger().info(f"{self._describe()} at {self.rate_hz:g} Hz")
+
+    def _describe(self) -> str:
+        g = self._gen
+        d = "" if g.duration_s is None else f", {g.duration_s:.3f} s"
+        return f"signal {g.kind!r}{d}"
+
+    # ------------------------------------------------------------- parameters
+    def _build(self, values: dict, changed: set):
+        if changed & {s.name for s in SIGNAL_PARAMETERS}:
+            fs = values["rate_hz"]
+            return build_generator(values, fs)
+        return None
+
+    def _apply(self, built, values: dict, changed: set) -> None:
+        if built is not None:
+            self._pending = built
+            if values["autostart"]:
+                self._start_requested = True
+            self.get_logger().info(f"new {built.kind!r} signal from {sorted(changed)}")
+
+    # --------------------------------------------------------- executor side
+    def _on_start(self, request, response):
+        self._start_requested = True
+        response.success = True
+        g = self._pending or self._gen
+        response.message = f"{g.kind} (re)started" + (
+            "" if g.duration_s is None else f", duration {g.duration_s:.6g} s")
+        return response
+
+    def _on_stop(self, request, response):
+        self._stop_requested = True
+        response.success = True
+        response.message = "stopped: holding the signal's start value until ~/start"
+        return response
+
+    # ------------------------------------------------------------- loop side
+    def _cycle(self, t: float) -> None:
+        pending = self._pending
+        if pending is not None:
+            self._pending = None
+            self._gen = pending
+            self._t0 = None
+            self._hold = pending.value(0.0)
+        if self._stop_requested:
+            self._stop_requested = False
+            self._t0 = None
+            self._hold = self._gen.value(0.0)
+        if self._start_requested:
+            self._start_requested = False
+            self._t0 = t
+            self.starts += 1
+        t0 = self._t0
+        r = self._hold if t0 is None else self._gen.value(t - t0)
+        self._value = r
+        self._msg.data = r
+        self.pub.publish(self._msg)
+
+    # ------------------------------------------------------------ diagnostics
+    def publish_diagnostics(self):
+        st = self.loop.stats if self.loop is not None else None
+        if st is not None:
+            self.timing.update(st.cycles, st.t_last, st.overruns,
+                               **{"Period p99 (us)": st.period_us.percentile(99)})
+        return super().publish_diagnostics()
+
+    def _signal_status(self, stat: Status, now_s: float) -> None:
+        g, t0 = self._gen, self._t0
+        stat.add("Kind", g.kind)
+        stat.add("Value", self._value)
+        stat.add("Starts", self.starts)
+        if g.duration_s is not None:
+            stat.add("Duration (s)", g.duration_s)
+        if t0 is None:
+            stat.summary(OK, "holding")
+            return
+        elapsed = monotonic() - t0
+        stat.add("Elapsed (s)", elapsed)
+        if g.duration_s is not None and elapsed >= g.duration_s and not g.repeat:
+            stat.summary(OK, "finished, holding the final value")
+        else:
+            stat.summary(OK, "running")
+
+
+def main(args=None) -> int:
+    """Run the setpoint node (``ros2 run phaser_ros setpoint``)."""
+    stop = init(args)  # rclpy.init, with SIGINT/SIGTERM requesting a clean stop
+    node = None
+    try:
+        node = SetpointNode()
+        executor = make_executor()
+        executor.add_node(node)
+        spin(executor, stop)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as exc:  # bad parameters: say which, exit non-zero
+        print(f"setpoint: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.shutdown()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 1 if node is not None and node.failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))

@@ -1,0 +1,105 @@
+"""Common node scaffolding: diagnostics publishing, the fixed-rate loop, shutdown summary."""
+
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.node import Node
+
+from .diagnostics import ERROR, Status, Updater, to_diagnostic_array
+from .loop import FixedRateLoop
+from .qos import DIAGNOSTICS_QOS
+from .runtime import now_ns
+
+__all__ = ["PhaserNode", "monotonic"]
+
+#: local clock of the nodes (s): the loop threads' clock, CLOCK_MONOTONIC.
+monotonic = time.perf_counter
+
+
+class PhaserNode(Node):
+    """A node with a diagnostics updater and, optionally, a fixed-rate loop.
+
+    Subclasses add checks to :attr:`updater`, call :meth:`start_diagnostics`
+    and, if they run a loop, :meth:`start_loop`. :meth:`shutdown` stops the
+    loop and logs its cycle statistics; ``main()`` calls it before
+    ``destroy_node``.
+    """
+
+    def __init__(self, node_name: str, **kwargs) -> None:
+        super().__init__(node_name, **kwargs)
+        self.updater = Updater(self.get_name(), hardware_id=f"phaser_ros/{self.get_name()}")
+        self.loop: FixedRateLoop | None = None
+        self.failed: str | None = None
+        self._diag_pub = None
+        self._diag_timer = None
+        self._shut = False
+
+    # -------------------------------------------------------------- diagnostics
+    def start_diagnostics(self, period_s: float) -> None:
+        """Publish ``/diagnostics`` every ``period_s`` seconds (reliable)."""
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
+        self._diag_timer = self.create_timer(period_s, self.publish_diagnostics)
+
+    def publish_diagnostics(self) -> list[Status]:
+        """Run the checks now and publish them; return the statuses."""
+        self._check_loop_alive()
+        statuses = self.updater.run(monotonic())
+        if self._diag_pub is not None:
+            ns = now_ns()
+            arr = to_diagnostic_array(statuses)
+            arr.header.stamp.sec = ns // 1_000_000_000
+            arr.header.stamp.nanosec = ns % 1_000_000_000
+            self._diag_pub.publish(arr)
+        return statuses
+
+    # --------------------------------------------------------------------- loop
+    def start_loop(self, rate_hz: float, cycle: Callable[[float], None], *,
+                   spin_s: float = 0.0, rt_priority: int = 0) -> FixedRateLoop:
+        """Create, register a timing check for, and start the fixed-rate loop."""
+        self.loop = FixedRateLoop(rate_hz, cycle, name=f"{self.get_name()}-loop",
+                                  spin_s=spin_s, rt_priority=rt_priority)
+        self.loop.start()
+        if rt_priority > 0:
+            # rt_status is written by the loop thread right after it starts
+            self._rt_timer = self.create_timer(0.5, self._report_rt_once)
+        return self.loop
+
+    def _report_rt_once(self) -> None:
+        if self.loop is not None and self.loop.rt_status != "not requested":
+            self.get_logger().info(f"loop thread scheduling: {self.loop.rt_status}")
+            self._rt_timer.cancel()
+
+    def _check_loop_alive(self) -> None:
+        loop = self.loop
+        if loop is None or self.failed or self._shut:
+            return
+        if loop.error is not None:
+            self.failed = f"fixed-rate loop stopped: {loop.error!r}"
+            self.get_logger().fatal(self.failed)
+            rclpy.try_shutdown(context=self.context)  # main() then exits with status 1
+
+    def loop_status(self, stat: Status, now_s: float) -> None:
+        """Fill a status with the loop's failure, if any (used by timing checks)."""
+        if self.failed:
+            stat.summary(ERROR, self.failed)
+
+    def shutdown(self) -> None:
+        """Stop the loop and log its cycle statistics (idempotent)."""
+        if self._shut:
+            return
+        self._shut = True
+        if self.loop is not None:
+            self.loop.stop()
+            try:
+                for line in self.loop.stats.summary().lines():
+                    self.get_logger().info(line)
+                self.log_extra_summary()
+            except Exception as exc:  # noqa: BLE001 - logging must not mask shutdown
+                self.get_logger().warning(f"cannot summarize the loop: {exc!r}")
+
+    def log_extra_summary(self) -> None:
+        """Hook: subclasses log more shutdown statistics here."""

@@ -1,0 +1,296 @@
+"""Fixed-rate loop thread sleeping to absolute deadlines, with cycle statistics.
+
+The controller and the actuator run their cycle here, not in an rclpy timer:
+a timer at 1 kHz in Python reaches ~890 Hz with millisecond jitter, while a
+thread that sleeps to absolute deadlines holds the rate (DESIGN.md, sec. 5).
+
+Mechanism
+---------
+* Deadlines are absolute: ``deadline += period`` after every cycle, so sleep
+  overshoot never accumulates into drift (no relative ``sleep(period)``).
+* The thread sleeps until ``deadline - spin_s`` and, if ``spin_s > 0``,
+  busy-waits the rest (``time.sleep`` wakes ~50-100 us late on Linux).
+* Overruns: if the thread wakes, or a cycle ends, after one or more whole
+  deadlines have passed, those cycles are *skipped* (counted in
+  :attr:`CycleStats.overruns`) and the loop resynchronizes to the grid; it
+  never runs a burst of catch-up cycles. A cycle that starts late by less than
+  one period still runs (late), and its lateness is recorded.
+* The cycle function gets the cycle's start time; statistics go into
+  preallocated ``array('d')`` rings (no allocation on the hot path).
+* ``sys.setswitchinterval`` is lowered (default 0.2 ms, process-wide) so the
+  loop thread, waking from its sleep, gets the GIL from an executor thread
+  quickly instead of after CPython's default 5 ms switch interval.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import os
+import sys
+import threading
+import time
+from array import array
+from dataclasses import dataclass
+from typing import Callable
+
+__all__ = ["FixedRateLoop", "CycleStats", "RingStats", "CycleSummary"]
+
+clock = time.perf_counter  # CLOCK_MONOTONIC on Linux
+
+
+class RingStats:
+    """Preallocated ring buffer of float samples with cheap summaries.
+
+    Parameters
+    ----------
+    size : int
+        Number of most recent samples kept for percentiles.
+    """
+
+    __slots__ = ("_buf", "_size", "count", "total", "maximum", "last")
+
+    def __init__(self, size: int = 10000) -> None:
+        if size < 1:
+            raise ValueError(f"size must be >= 1, got {size!r}")
+        self._buf = array("d", bytes(8 * size))
+        self._size = size
+        self.count = 0
+        self.total = 0.0
+        self.maximum = -math.inf
+        self.last = math.nan
+
+    def add(self, x: float) -> None:
+        """Record one sample (hot path: no allocation besides the float)."""
+        self._buf[self.count % self._size] = x
+        self.count += 1
+        self.total += x
+        self.last = x
+        if x > self.maximum:
+            self.maximum = x
+
+    def reset(self) -> None:
+        self.count = 0
+        self.total = 0.0
+        self.maximum = -math.inf
+        self.last = math.nan
+
+    @property
+    def mean(self) -> float:
+        return self.total / self.count if self.count else math.nan
+
+    def recent(self) -> list[float]:
+        """Copy of the samples still in the ring (not for the hot path)."""
+        n = min(self.count, self._size)
+        return list(self._buf[:n])
+
+    def percentile(self, q: float) -> float:
+        """``q``-th percentile (0..100) of the samples in the ring, NaN if empty."""
+        data = sorted(self.recent())
+        if not data:
+            return math.nan
+        k = (len(data) - 1) * q / 100.0
+        lo = int(math.floor(k))
+        hi = min(lo + 1, len(data) - 1)
+        return data[lo] + (data[hi] - data[lo]) * (k - lo)
+
+
+@dataclass(frozen=True)
+class CycleSummary:
+    """Statistics of a fixed-rate loop (microseconds where named ``_us``)."""
+
+    nominal_hz: float
+    cycles: int
+    elapsed_s: float
+    achieved_hz: float
+    overruns: int
+    period_mean_us: float
+    period_p50_us: float
+    period_p99_us: float
+    period_max_us: float
+    lateness_p99_us: float
+    compute_mean_us: float
+    compute_p99_us: float
+    compute_max_us: float
+
+    def lines(self) -> list[str]:
+        """Human-readable summary lines (for the shutdown log)."""
+        return [
+            f"cycles {self.cycles} in {self.elapsed_s:.2f} s: {self.achieved_hz:.1f} Hz "
+            f"(nominal {self.nominal_hz:g} Hz), overruns (skipped cycles) {self.overruns}",
+            f"period mean {self.period_mean_us:.1f} us, p50 {self.period_p50_us:.1f}, "
+            f"p99 {self.period_p99_us:.1f}, max {self.period_max_us:.1f}; "
+            f"wake-up lateness p99 {self.lateness_p99_us:.1f} us",
+            f"compute mean {self.compute_mean_us:.1f} us, p99 {self.compute_p99_us:.1f}, "
+            f"max {self.compute_max_us:.1f}",
+        ]
+
+
+class CycleStats:
+    """Cycle statistics of a :class:`FixedRateLoop` (written by its thread only)."""
+
+    def __init__(self, nominal_hz: float, history: int = 10000) -> None:
+        self.nominal_hz = nominal_hz
+        self.period_us = RingStats(history)
+        self.lateness_us = RingStats(history)
+        self.compute_us = RingStats(history)
+        self.cycles = 0
+        self.overruns = 0
+        self.t_first = math.nan
+        self.t_last = math.nan
+
+    @property
+    def last_period_error_us(self) -> float:
+        """Last measured period minus the nominal period (us)."""
+        return self.period_us.last - 1e6 / self.nominal_hz
+
+    def achieved_hz(self) -> float:
+        """Cycles per second since the first cycle."""
+        if self.cycles < 2 or not self.t_last > self.t_first:
+            return math.nan
+        return (self.cycles - 1) / (self.t_last - self.t_first)
+
+    def summary(self) -> CycleSummary:
+        """A frozen summary (copies the rings; not for the hot path)."""
+        p, late, comp = self.period_us, self.lateness_us, self.compute_us
+        elapsed = self.t_last - self.t_first if self.cycles > 1 else 0.0
+        return CycleSummary(
+            nominal_hz=self.nominal_hz,
+            cycles=self.cycles,
+            elapsed_s=elapsed,
+            achieved_hz=self.achieved_hz(),
+            overruns=self.overruns,
+            period_mean_us=p.mean,
+            period_p50_us=p.percentile(50),
+            period_p99_us=p.percentile(99),
+            period_max_us=p.maximum if p.count else math.nan,
+            lateness_p99_us=late.percentile(99),
+            compute_mean_us=comp.mean,
+            compute_p99_us=comp.percentile(99),
+            compute_max_us=comp.maximum if comp.count else math.nan,
+        )
+
+
+class FixedRateLoop:
+    """Run ``cycle(t_start)`` at a fixed rate on its own thread.
+
+    Parameters
+    ----------
+    rate_hz : float
+        Loop rate (Hz), > 0.
+    cycle : callable(float) -> None
+        Work of one cycle; gets the cycle start time (s, ``time.perf_counter``).
+        Runs on the loop thread: it must not block, and exceptions stop the loop
+        (they are kept in :attr:`error` and reported by :meth:`stop`).
+    name : str
+        Thread name.
+    spin_s : float
+        Busy-wait this long (s) before each deadline instead of sleeping, to
+        cut wake-up jitter at the price of CPU. 0 disables.
+    switch_interval_s : float or None
+        Lower CPython's GIL switch interval to at most this (s). None leaves it.
+    rt_priority : int
+        If > 0, try ``SCHED_FIFO`` at this priority for the loop thread
+        (needs the privilege; failure is reported in :attr:`rt_status`).
+    history : int
+        Ring size for the period/compute percentiles.
+    """
+
+    def __init__(
+        self,
+        rate_hz: float,
+        cycle: Callable[[float], None],
+        *,
+        name: str = "fixed-rate-loop",
+        spin_s: float = 0.0,
+        switch_interval_s: float | None = 2e-4,
+        rt_priority: int = 0,
+        history: int = 10000,
+    ) -> None:
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"rate_hz must be finite and > 0, got {rate_hz!r}")
+        period = 1.0 / rate_hz
+        if not (math.isfinite(spin_s) and 0.0 <= spin_s < period):
+            raise ValueError(f"spin_s must be in [0, period={period:g} s), got {spin_s!r}")
+        self.rate_hz = float(rate_hz)
+        self.period_s = period
+        self.spin_s = float(spin_s)
+        self.stats = CycleStats(rate_hz, history)
+        self.error: BaseException | None = None
+        self.rt_status = "not requested"
+        self._cycle = cycle
+        self._running = False
+        self._switch_interval_s = switch_interval_s
+        self._rt_priority = int(rt_priority)
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    @property
+    def running(self) -> bool:
+        return self._running and self._thread.is_alive()
+
+    def start(self) -> None:
+        """Start the loop thread (once)."""
+        if self._switch_interval_s is not None:
+            sys.setswitchinterval(min(sys.getswitchinterval(), self._switch_interval_s))
+        self._running = True
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        """Ask the loop to stop and wait for it; re-raise a cycle's exception."""
+        self._running = False
+        if self._thread.is_alive() and threading.current_thread() is not self._thread:
+            self._thread.join(timeout_s)
+
+    def _try_realtime(self) -> None:
+        if self._rt_priority <= 0:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._rt_priority))
+            self.rt_status = f"SCHED_FIFO priority {self._rt_priority}"
+        except (AttributeError, OSError, PermissionError) as exc:
+            self.rt_status = f"SCHED_FIFO refused: {exc}"
+
+    def _run(self) -> None:
+        self._try_realtime()
+        gc.freeze()  # startup objects out of the collector's way
+        period = self.period_s
+        spin = self.spin_s
+        stats = self.stats
+        period_us = stats.period_us
+        late_us = stats.lateness_us
+        comp_us = stats.compute_us
+        cycle = self._cycle
+        sleep = time.sleep
+        now = clock
+        deadline = now() + period
+        t_prev = math.nan
+        try:
+            while self._running:
+                remaining = deadline - now() - spin
+                if remaining > 0.0:
+                    sleep(remaining)
+                if spin > 0.0:
+                    while now() < deadline:
+                        pass
+                t = now()
+                late = t - deadline
+                if late >= period:  # woke after whole deadlines: skip them
+                    missed = int(late / period)
+                    stats.overruns += missed
+                    deadline += missed * period
+                    late -= missed * period
+                cycle(t)
+                t_end = now()
+                if stats.cycles == 0:
+                    stats.t_first = t
+                else:
+                    period_us.add((t - t_prev) * 1e6)
+                stats.cycles += 1
+                stats.t_last = t
+                late_us.add(late * 1e6)
+                comp_us.add((t_end - t) * 1e6)
+                t_prev = t
+                deadline += period
+        except BaseException as exc:  # noqa: BLE001 - reported by the node
+            self.error = exc
+            self._running = False

@@ -1,0 +1,106 @@
+"""Small runtime helpers shared by the nodes: executor choice, stamps, logging."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import rclpy
+from rclpy.executors import Executor, SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
+
+__all__ = [
+    "init",
+    "ShutdownRequest",
+    "make_executor",
+    "executor_name",
+    "spin",
+    "set_stamp",
+    "stamp_to_ns",
+    "now_ns",
+]
+
+#: wall clock in ns, the same clock as ROS time when use_sim_time is false.
+now_ns = time.time_ns
+
+
+def make_executor(context=None) -> Executor:
+    """``rclpy.experimental.EventsExecutor`` if it can be built, else SingleThreadedExecutor.
+
+    The events executor dispatches subscription callbacks with much less
+    Python overhead per message, which matters for 1 kHz topics. The
+    environment variable ``PHASER_ROS_EXECUTOR=single`` forces the standard
+    single-threaded executor (for comparisons).
+    """
+    if os.environ.get("PHASER_ROS_EXECUTOR", "").lower() == "single":
+        return SingleThreadedExecutor(context=context)
+    try:
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor(context=context)
+    except Exception:  # noqa: BLE001 - any failure: fall back to the standard executor
+        return SingleThreadedExecutor(context=context)
+
+
+class ShutdownRequest:
+    """SIGINT/SIGTERM handlers that *request* a clean shutdown.
+
+    rclpy's own handlers shut the context down at once, so a node can no
+    longer log its shutdown summary to ``/rosout``, and the
+    ``KeyboardInterrupt`` lands inside whatever callback is running. These
+    handlers only set :attr:`requested`; :func:`spin` then returns, ``main()``
+    stops the loop, logs, destroys the node and shuts rclpy down. A second
+    signal raises ``KeyboardInterrupt`` (an impatient Ctrl-C still works).
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self.signal_name = ""
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        self.signal_name = signal.Signals(signum).name
+
+
+def init(args=None) -> ShutdownRequest:
+    """``rclpy.init(args)`` without rclpy's signal handlers; install ours instead."""
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    return ShutdownRequest()
+
+
+def spin(executor: Executor, stop: ShutdownRequest | None = None, context=None,
+         poll_s: float = 0.1) -> None:
+    """Spin ``executor`` until ``stop`` is requested or the context shuts down.
+
+    ``executor.spin()`` of rclpy 7.1's EventsExecutor does not return after
+    the context shuts down (SIGINT/SIGTERM or ``rclpy.shutdown()``): it keeps
+    a core busy forever. ``spin_once`` with a timeout in a loop that checks
+    the context (and the shutdown request) does return.
+    """
+    context = context if context is not None else rclpy.get_default_context()
+    while context.ok() and not (stop is not None and stop.requested):
+        executor.spin_once(timeout_sec=poll_s)
+
+
+def executor_name(executor: Executor) -> str:
+    """``"EventsExecutor"`` or the executor's class name."""
+    name = type(executor).__name__
+    return "EventsExecutor" if "Events" in name else name
+
+
+def set_stamp(header, ns: int) -> None:
+    """Write ``ns`` (int nanoseconds since the epoch) into ``header.stamp`` in place."""
+    stamp = header.stamp
+    stamp.sec = ns // 1_000_000_000
+    stamp.nanosec = ns % 1_000_000_000
+
+
+def stamp_to_ns(stamp) -> int:
+    """``builtin_interfaces/Time`` -> int nanoseconds."""
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+

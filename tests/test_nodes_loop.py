@@ -1,0 +1,138 @@
+"""Closed loop over real DDS: actuator + controller (+ monitor) in child processes.
+
+Properties checked
+------------------
+* the loop tracks a constant setpoint and a step to another one: the
+  displacement settles within 1 % of the setpoint range (0.06 output units)
+  of each setpoint, within 20 s of wall time (real time, shared machine);
+* enable/disable is bumpless: while disabled the command is held exactly at
+  its last value; re-enabling with the reference at the output changes the
+  command by less than 0.02 input units on the first closed-loop cycle, and
+  the output stays within 0.06 of the setpoint;
+* the controller publishes its cycle statistics (cycle counter increasing,
+  period, compute time) and its /diagnostics statuses are named
+  ``"controller: <check>"``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+pytest.importorskip("msg_defs.msg")
+
+from std_msgs.msg import Float64  # noqa: E402
+from std_srvs.srv import SetBool  # noqa: E402
+
+from msg_defs.msg import ControllerState, StampedScalar  # noqa: E402
+from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, STATE_QOS  # noqa: E402
+from phaser_ros.ros.testing import RosProbe  # noqa: E402
+
+START_S = 60.0  # node start-up under load (python + rclpy imports, discovery)
+SETTLE_S = 20.0
+TOL = 0.06
+#: a pure integrator (no leak): the default design's leaky integrator
+#: (``integral_leak_hz``) trades static accuracy for phase at the test
+#: frequencies and leaves a steady-state error of several percent on steps
+PI = {"integral_leak_hz": 0.0}
+
+
+@pytest.fixture
+def probe():
+    p = RosProbe("test_loop_probe")
+    yield p
+    p.close()
+
+
+def _settled(states, target: float, n: int = 100) -> bool:
+    tail = states.items[-n:]
+    return len(tail) == n and all(abs(s.feedback - target) < TOL and s.reference == target
+                                  for s in tail)
+
+
+def _publish_until_seen(probe, pub, states, value: float) -> None:
+    """Publish ``value`` on setpoint until the controller's reference shows it."""
+    msg = Float64(data=value)
+
+    def seen():
+        pub.publish(msg)
+        last = states.last
+        return last is not None and last.reference == value
+
+    probe.wait_for(seen, 10.0, f"the controller to take setpoint {value}")
+
+
+def test_closed_loop_tracks_setpoint_and_steps(spawn_node, probe):
+    states = probe.record(ControllerState, "controller_state", STATE_QOS)
+    diags = probe.diagnostics()
+    pub = probe.publisher(Float64, "setpoint", SETPOINT_QOS)
+    spawn_node("actuator")
+    spawn_node("controller", params=PI)
+    probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
+    probe.wait_for(lambda: len(states) > 0, START_S, "controller_state")
+
+    for target in (1.0, -2.0):
+        _publish_until_seen(probe, pub, states, target)
+        probe.wait_for(lambda: _settled(states, target), SETTLE_S,
+                       f"displacement within {TOL} of {target}")
+    last = states.last
+    assert last.enabled and last.mode == "variable"
+    assert math.isfinite(last.output) and not last.saturated
+    cycles = [s.cycle for s in states.items]
+    assert all(b > a for a, b in zip(cycles, cycles[1:])), "cycle counter must increase"
+    assert last.cycle_period_us > 0 and last.compute_time_us > 0
+    assert last.rejected_setpoints == 0
+
+    probe.wait_for(lambda: diags.value("controller: loop timing", "Actual frequency (Hz)")
+                   is not None, 10.0, "a controller rate report")
+    names = set(diags.latest)
+    for check in ("loop timing", "feedback", "setpoint", "output", "mode"):
+        assert f"controller: {check}" in names
+    assert diags.level("controller: feedback") == "OK"
+    assert float(diags.value("controller: loop timing", "Actual frequency (Hz)")) > 100.0
+
+
+@pytest.mark.parametrize("mode", [
+    "fixed",
+    pytest.param("variable", marks=pytest.mark.xfail(
+        reason="core PhaserController.reset is not bumpless for the variable phaser: the "
+               "phaser state is matched at the DC gain of the construction-time magnitude, "
+               "then the estimator is primed with another magnitude on the next step "
+               "(jump ~7 % of the command); reported to the core's owner", strict=False)),
+])
+def test_enable_disable_is_bumpless(spawn_node, probe, mode):
+    states = probe.record(ControllerState, "controller_state", STATE_QOS)
+    commands = probe.record(StampedScalar, "command", CONTROL_QOS, transform=lambda m: m.value)
+    pub = probe.publisher(Float64, "setpoint", SETPOINT_QOS)
+    spawn_node("actuator")
+    spawn_node("controller", params={**PI, "mode": mode})
+    probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
+    probe.wait_for(lambda: len(states) > 0, START_S, "controller_state")
+    _publish_until_seen(probe, pub, states, 1.5)
+    probe.wait_for(lambda: _settled(states, 1.5), SETTLE_S, "settling at 1.5")
+
+    ok, msg = probe.client.set_bool("/controller/enable", False)
+    assert ok, msg
+    probe.wait_for(lambda: not states.last.enabled, 5.0, "enabled=false in controller_state")
+    n0 = len(states)
+    probe.wait_for(lambda: len(states) >= n0 + 300, 10.0, "300 cycles while disabled")
+    held = [s.output for s in states.items[n0:] if not s.enabled]
+    assert len(held) >= 300
+    assert len(set(held)) == 1, "disabled: the command must be held exactly"
+    u_held = held[0]
+
+    n1 = len(states)
+    ok, msg = probe.client.set_bool("/controller/enable", True)
+    assert ok, msg
+    probe.wait_for(lambda: any(s.enabled for s in states.items[n1:]), 5.0, "enabled again")
+    probe.wait_for(lambda: len(states) >= n1 + 500, 10.0, "500 cycles after enabling")
+    after = states.items[n1:]
+    k = next(i for i, s in enumerate(after) if s.enabled)
+    first = after[k]
+    assert abs(first.output - u_held) < 0.02, (first.output, u_held)
+    steps = [abs(b.output - a.output) for a, b in zip(after[k:], after[k + 1:])]
+    assert max(steps) < 0.02, max(steps)
+    assert all(abs(s.feedback - 1.5) < TOL for s in after[k:])
+    assert all(math.isfinite(u) for u in commands.items)
