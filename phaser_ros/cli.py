@@ -23,6 +23,9 @@ __all__ = ["main"]
 COMMANDS: dict[str, tuple[str, str]] = {
     "reproduce": ("phaser_ros.reproduce", "reproduce the paper's SMA and PZT experiments offline"),
     "demo": ("phaser_ros.demo", "closed-loop demo on the simulated actuator over ROS 2"),
+    "record": ("phaser_ros.bag.record", "record the graph's topics to a rosbag2 bag (MCAP/sqlite3)"),
+    "play": ("phaser_ros.bag.play", "replay a rosbag2 bag with its timing (optionally /clock)"),
+    "analyze": ("phaser_ros.bag.analyze", "offline L, M and lag per loop from a rosbag2 bag"),
     "bench": ("phaser_ros.benchmarks", "benchmarks: loop (vs create_timer baseline), core"),
 }
 

@@ -1,0 +1,639 @@
+"""Offline loop measures L and M from a rosbag2 bag (``phaser-ros analyze``).
+
+Reads one input and one output signal (``TOPIC[.field]``: any numeric scalar
+field of any decodable type -- ``msg_defs`` ControllerState / StampedScalar,
+``std_msgs/Float64`` and the like), and computes per loop (input max -> min
+-> max) the arc-length measure L, the average measure M and their companions
+with :func:`phaser_ros.core.measures.loop_measures`, exactly as the monitor
+node does online:
+
+* same samples: one (input, output) pair per message when both fields come
+  from one topic; with two topics, each output message paired with the
+  latest input message before it (bag time order), outputs before the first
+  input dropped -- the monitor's rule;  non-finite pairs are skipped;
+* same sample clock: sample ``k`` at ``k / sample_rate_hz`` (the monitor
+  does not use time stamps), same ``dead_band``, ``n_points``,
+  ``max_loop_s`` (defaults: the monitor's parameter defaults).
+
+So a bag recorded while the monitor ran gives the monitor's per-loop L and M
+to rounding (``LoopMeasureAccumulator`` equals ``loop_measures`` to 1e-12);
+when the bag holds the monitor's ``hysteresis_metrics`` the tool checks it
+and reports how many of the monitor's loops it reproduced (to 1e-9
+relative).  Without ``--input``/``--output`` the pair is the one named in
+those metrics, else ``/controller_state.reference`` -> ``.feedback`` (the
+monitor's default).
+
+Summary (``--json`` key ``summary``): the mean over loops of L, M and
+M normalized (paper eq. 22 over the loops of the record) and of the
+per-loop first-harmonic lag ``lag_deg`` (degrees, positive = output lags);
+``record_lag_deg`` is the lock-in lag over all whole loops at once.
+
+Bad input (missing or corrupt bag, absent topic, non-numeric field, unknown
+type, no closed loop) prints one line and exits with status 2.  Nothing is
+written into the bag; ``--json`` and ``--plots`` refuse paths inside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from phaser_ros.bag.io import (
+    BagError,
+    BagReader,
+    FieldSpec,
+    numeric_fields,
+    parse_spec,
+    resolve_field,
+)
+from phaser_ros.core.measures import LoopResult, first_harmonic_lag_deg, loop_measures
+
+__all__ = [
+    "Analysis",
+    "MonitorCheck",
+    "analyze_bag",
+    "load_pair",
+    "check_monitor",
+    "usable_signals",
+    "DEFAULT_INPUT",
+    "DEFAULT_OUTPUT",
+    "MONITOR_DEFAULTS",
+    "main",
+]
+
+#: the monitor node's default pair (its input_topic/field, output_topic/field)
+DEFAULT_INPUT = "/controller_state.reference"
+DEFAULT_OUTPUT = "/controller_state.feedback"
+#: the monitor node's parameter defaults that shape the measures
+MONITOR_DEFAULTS = {"sample_rate_hz": 1000.0, "dead_band": 0.0, "n_points": 100,
+                    "max_loop_s": 120.0}
+#: relative tolerance of the monitor check (the task's requirement)
+MONITOR_RTOL = 1e-9
+_METRICS_TYPE = "msg_defs/msg/HysteresisMetrics"
+_STATE_TYPE = "msg_defs/msg/ControllerState"
+
+
+@dataclass
+class MonitorCheck:
+    """How the monitor's published loops compare with the offline ones.
+
+    Attributes
+    ----------
+    topic : str
+        The ``HysteresisMetrics`` topic checked.
+    published : int
+        Monitor loops in the bag (for this input/output pair).
+    matched : int
+        Of those, how many equal an offline loop (L, M, amplitude, output
+        peak-to-peak, period) to ``MONITOR_RTOL`` relative.
+    unmatched : list of int
+        ``loop_index`` of the monitor loops without an offline twin (a loop
+        that began before the recording started, or after a monitor reset,
+        has different boundaries).
+    pairs : list of (int, int)
+        (monitor loop_index, offline index) of the matches, in bag order.
+    max_rel_diff : float
+        Largest relative difference of L or M over the matches.
+    """
+
+    topic: str
+    published: int = 0
+    matched: int = 0
+    unmatched: list = field(default_factory=list)
+    pairs: list = field(default_factory=list)
+    max_rel_diff: float = 0.0
+
+    def line(self) -> str:
+        """One-line report."""
+        if not self.published:
+            return f"monitor check: no loop of this pair in {self.topic}"
+        text = (f"monitor check: {self.matched}/{self.published} loops of {self.topic} "
+                f"reproduced (L, M to {MONITOR_RTOL:g} relative; largest difference "
+                f"{self.max_rel_diff:.1e})")
+        if self.unmatched:
+            shown = ", ".join(str(i) for i in self.unmatched[:8])
+            more = " ..." if len(self.unmatched) > 8 else ""
+            text += (f"; not reproduced: loop_index {shown}{more} (begun before the "
+                     "recording or across a monitor reset)")
+        return text
+
+
+@dataclass
+class Analysis:
+    """Result of :func:`analyze_bag`.
+
+    Attributes
+    ----------
+    bag : Path
+    input, output : FieldSpec
+    u, y : ndarray
+        The paired input and output samples fed to the measures.
+    t_ns : ndarray of int64
+        Bag timestamp (ns) of each pair (the output message's).
+    loops : list of LoopResult
+    summary : dict
+        ``L``, ``M``, ``M_normalized``, ``lag_deg`` (means over loops),
+        ``record_lag_deg``, ``loops``, ``samples``.
+    params : dict
+        sample_rate_hz, dead_band, n_points, max_loop_s used.
+    notes : list of str
+    monitor : MonitorCheck or None
+    """
+
+    bag: Path
+    input: FieldSpec
+    output: FieldSpec
+    u: np.ndarray
+    y: np.ndarray
+    t_ns: np.ndarray
+    loops: list
+    summary: dict
+    params: dict
+    notes: list = field(default_factory=list)
+    monitor: Optional[MonitorCheck] = None
+
+    def to_json(self) -> dict:
+        """The ``--json`` document."""
+        t0 = int(self.t_ns[0]) if self.t_ns.size else 0
+
+        def t_of(i: int) -> float:
+            return round((int(self.t_ns[i]) - t0) * 1e-9, 9)
+
+        doc = {
+            "bag": str(self.bag),
+            "input": str(self.input),
+            "output": str(self.output),
+            "params": self.params,
+            "loops": [{"index": r.index, "L": r.L, "M": r.M,
+                       "M_normalized": _num(r.M_normalized), "amplitude": r.amplitude,
+                       "output_pp": r.output_pp, "period_s": r.period_s,
+                       "lag_deg": r.lag_deg, "start": r.start, "turn": r.turn, "end": r.end,
+                       "t_start_s": t_of(r.start), "t_end_s": t_of(r.end)}
+                      for r in self.loops],
+            "summary": {k: _num(v) for k, v in self.summary.items()},
+            "notes": self.notes,
+        }
+        if self.monitor is not None:
+            m = self.monitor
+            doc["monitor_check"] = {"topic": m.topic, "published": m.published,
+                                    "matched": m.matched, "unmatched": m.unmatched,
+                                    "max_rel_diff": m.max_rel_diff, "rtol": MONITOR_RTOL}
+        return doc
+
+
+def _num(v):
+    """JSON-safe number: NaN/inf -> None."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+# --------------------------------------------------------------------------
+# picking the signals
+
+
+def usable_signals(reader: BagReader) -> list[str]:
+    """``TOPIC.field`` of every float scalar signal with messages in the bag."""
+    out = []
+    for name, t in sorted(reader.topics.items()):
+        if not t.decodable or t.count == 0 or t.msgtype == _METRICS_TYPE:
+            continue
+        store = reader.store_for(name)
+        out.extend(f"{name}.{p}" for p, _ in numeric_fields(store, t.msgtype, floats_only=True))
+    return out
+
+
+def _metrics_topics(reader: BagReader) -> list[str]:
+    return sorted(n for n, t in reader.topics.items()
+                  if t.msgtype == _METRICS_TYPE and t.decodable and t.count)
+
+
+def _default_pair(reader: BagReader, notes: list) -> tuple[str, str]:
+    """The monitor's pair from its recorded metrics, else the monitor's default."""
+    for topic in _metrics_topics(reader):
+        decode = reader.decoder(topic)
+        for _, _, raw in reader.messages([topic]):
+            m = decode(raw)
+            if m.input_topic and m.output_topic:
+                try:
+                    a, b = parse_spec(m.input_topic), parse_spec(m.output_topic)
+                except BagError:
+                    break
+                if a.topic in reader.topics and b.topic in reader.topics:
+                    notes.append(f"input/output from {topic}: {m.input_topic} -> "
+                                 f"{m.output_topic}")
+                    return m.input_topic, m.output_topic
+            break
+    return DEFAULT_INPUT, DEFAULT_OUTPUT
+
+
+def _no_signal_error(reader: BagReader, missing: str) -> BagError:
+    signals = usable_signals(reader)
+    if not signals:
+        listed = ", ".join(f"{n} ({t.msgtype}, {t.count})"
+                           for n, t in sorted(reader.topics.items())) or "none"
+        return BagError(f"{reader.path}: holds no usable numeric topic (no float field in any "
+                        f"topic with messages; topics: {listed})")
+    shown = ", ".join(signals[:12]) + (" ..." if len(signals) > 12 else "")
+    return BagError(f"{reader.path}: no topic {missing}; numeric signals in the bag: {shown} "
+                    "(choose with --input/--output)")
+
+
+def load_pair(reader: BagReader, input_spec: FieldSpec, output_spec: FieldSpec,
+              *, explicit: bool = True) -> tuple[FieldSpec, FieldSpec, np.ndarray, np.ndarray,
+                                                 np.ndarray, list]:
+    """Read the paired samples (the monitor's pairing rule; see the module notes).
+
+    Returns
+    -------
+    (input, output, u, y, t_ns, notes)
+        The resolved specs, the float64 sample arrays, the bag time of each
+        pair, and notes (skipped non-finite pairs, controller cycles missing).
+
+    Raises
+    ------
+    BagError
+        Absent topic, no messages, undecodable type, non-numeric field.
+    """
+    notes: list[str] = []
+    for spec in (input_spec, output_spec):
+        if spec.topic not in reader.topics:
+            if not explicit:
+                raise _no_signal_error(reader, spec.topic)
+            reader.topic(spec.topic)  # raises, naming the bag's topics
+        t = reader.topics[spec.topic]
+        if not t.decodable:
+            raise BagError(f"{reader.path}: cannot decode {spec.topic}: {t.note}")
+        if t.count == 0:
+            raise BagError(f"{reader.path}: {spec.topic} ({t.msgtype}) has no messages")
+    in_t = reader.topics[input_spec.topic]
+    out_t = reader.topics[output_spec.topic]
+    input_spec, get_u = resolve_field(reader.store_for(input_spec.topic), input_spec,
+                                      in_t.msgtype)
+    output_spec, get_y = resolve_field(reader.store_for(output_spec.topic), output_spec,
+                                       out_t.msgtype)
+    us: list[float] = []
+    ys: list[float] = []
+    ts: list[int] = []
+    bad = 0
+    isfinite = math.isfinite
+    if input_spec.topic == output_spec.topic:
+        decode = reader.decoder(input_spec.topic)
+        cycles = out_t.msgtype == _STATE_TYPE
+        last_cycle = None
+        missing = 0
+        for _, stamp, raw in reader.messages([input_spec.topic]):
+            m = decode(raw)
+            if cycles:
+                c = m.cycle
+                if last_cycle is not None and c > last_cycle + 1:
+                    missing += c - last_cycle - 1
+                last_cycle = c
+            x, v = float(get_u(m)), float(get_y(m))
+            if isfinite(x) and isfinite(v):
+                us.append(x)
+                ys.append(v)
+                ts.append(stamp)
+            else:
+                bad += 1
+        if missing:
+            notes.append(f"{missing} controller cycles missing from {input_spec.topic} "
+                         "(gaps in its cycle counter)")
+    else:
+        dec_in = reader.decoder(input_spec.topic)
+        dec_out = reader.decoder(output_spec.topic)
+        x = math.nan
+        for topic, stamp, raw in reader.messages([input_spec.topic, output_spec.topic]):
+            if topic == input_spec.topic:
+                x = float(get_u(dec_in(raw)))
+                continue
+            if math.isnan(x):
+                continue  # no input yet
+            v = float(get_y(dec_out(raw)))
+            if isfinite(x) and isfinite(v):
+                us.append(x)
+                ys.append(v)
+                ts.append(stamp)
+            else:
+                bad += 1
+        notes.append(f"two topics: each {output_spec.topic} sample paired with the latest "
+                     f"{input_spec.topic} sample in bag time order")
+    if bad:
+        notes.append(f"{bad} non-finite sample pairs skipped")
+    return (input_spec, output_spec, np.asarray(us, dtype=float), np.asarray(ys, dtype=float),
+            np.asarray(ts, dtype=np.int64), notes)
+
+
+# --------------------------------------------------------------------------
+# the monitor check
+
+
+def _rel(a: np.ndarray, b: float) -> np.ndarray:
+    return np.abs(a - b) / np.maximum(np.abs(b), 1e-300)
+
+
+def check_monitor(reader: BagReader, topic: str, loops: list, input_name: str,
+                  output_name: str) -> MonitorCheck:
+    """Compare the monitor loops recorded on ``topic`` with the offline ``loops``.
+
+    A monitor loop is reproduced when an offline loop has the same L and M
+    (to ``MONITOR_RTOL`` relative) and the same amplitude, output
+    peak-to-peak and period (same boundaries).  Only metrics naming the same
+    input/output pair are compared.
+    """
+    check = MonitorCheck(topic)
+    if not loops:
+        return check
+    L = np.array([r.L for r in loops])
+    M = np.array([r.M for r in loops])
+    A = np.array([r.amplitude for r in loops])
+    P = np.array([r.output_pp for r in loops])
+    T = np.array([r.period_s for r in loops])
+    decode = reader.decoder(topic)
+    for _, _, raw in reader.messages([topic]):
+        m = decode(raw)
+        if m.input_topic and (m.input_topic, m.output_topic) != (input_name, output_name):
+            continue
+        check.published += 1
+        dl, dm = _rel(L, m.arc_length), _rel(M, m.average_measure)
+        ok = ((dl <= MONITOR_RTOL) & (dm <= MONITOR_RTOL)
+              & (_rel(A, m.amplitude) <= MONITOR_RTOL)
+              & (_rel(P, m.output_peak_to_peak) <= MONITOR_RTOL)
+              & (np.abs(T - m.period_s) <= 1e-9 * max(1.0, abs(m.period_s))))
+        hits = np.flatnonzero(ok)
+        if hits.size:
+            j = int(hits[0])
+            check.matched += 1
+            check.pairs.append((int(m.loop_index), j))
+            check.max_rel_diff = max(check.max_rel_diff, float(dl[j]), float(dm[j]))
+        else:
+            check.unmatched.append(int(m.loop_index))
+    return check
+
+
+# --------------------------------------------------------------------------
+# the analysis
+
+
+def _monitor_name(spec: FieldSpec, msgtype: str) -> str:
+    """The name the monitor publishes for a signal (field only for ControllerState)."""
+    return str(spec) if msgtype == _STATE_TYPE else spec.topic
+
+
+def analyze_bag(path, input: Optional[str] = None, output: Optional[str] = None, *,
+                sample_rate_hz: float = MONITOR_DEFAULTS["sample_rate_hz"],
+                dead_band: float = MONITOR_DEFAULTS["dead_band"],
+                n_points: int = MONITOR_DEFAULTS["n_points"],
+                max_loop_s: Optional[float] = MONITOR_DEFAULTS["max_loop_s"],
+                reader: Optional[BagReader] = None) -> Analysis:
+    """Compute L, M and the lag per loop of a bag's input/output pair.
+
+    Parameters
+    ----------
+    path : str or Path
+        Bag directory or ``.mcap`` / ``.db3`` file.
+    input, output : str, optional
+        ``TOPIC[.field]`` of the input (defines the loops) and the output;
+        default: the pair of the bag's recorded monitor metrics, else
+        ``/controller_state.reference`` and ``.feedback``.
+    sample_rate_hz : float
+        Sample ``k`` is at ``k / sample_rate_hz`` seconds (> 0), Hz.
+    dead_band : float
+        Reversal dead band, input units (>= 0).
+    n_points : int
+        Time fractions per path for M (>= 2).
+    max_loop_s : float or None
+        Discard loops open longer than this, seconds (None or 0: keep all).
+    reader : BagReader, optional
+        An already open bag (``path`` is then only used in messages).
+
+    Returns
+    -------
+    Analysis
+
+    Raises
+    ------
+    BagError
+        Unreadable bag, absent topics, non-numeric fields, no closed loop.
+    ValueError
+        Bad numeric parameters.
+    """
+    for name, value, ok in (("sample_rate_hz", sample_rate_hz, sample_rate_hz > 0),
+                            ("dead_band", dead_band, dead_band >= 0),
+                            ("max_loop_s", max_loop_s, max_loop_s is None or max_loop_s >= 0)):
+        if value is not None and (not ok or not math.isfinite(value)):
+            raise ValueError(f"{name} must be finite and {'> 0' if name == 'sample_rate_hz' else '>= 0'}, "
+                             f"got {value!r}")
+    if int(n_points) != n_points or n_points < 2:
+        raise ValueError(f"n_points must be an integer >= 2, got {n_points!r}")
+    own = reader is None
+    reader = reader if reader is not None else BagReader(path)
+    try:
+        notes = [n for n in reader.notes]
+        explicit = input is not None or output is not None
+        if not explicit:
+            input, output = _default_pair(reader, notes)
+        else:
+            input = input if input is not None else DEFAULT_INPUT
+            output = output if output is not None else DEFAULT_OUTPUT
+        a, b, u, y, t_ns, more = load_pair(reader, parse_spec(input), parse_spec(output),
+                                           explicit=explicit)
+        notes.extend(more)
+        max_loop = max_loop_s if max_loop_s else None
+        params = {"sample_rate_hz": float(sample_rate_hz), "dead_band": float(dead_band),
+                  "n_points": int(n_points), "max_loop_s": float(max_loop_s or 0.0)}
+        loops: list[LoopResult] = (
+            loop_measures(u, y, sample_rate_hz, dead_band, int(n_points), max_loop_s=max_loop)
+            if u.size else [])
+        if not loops:
+            raise BagError(f"{reader.path}: no closed loop (max -> min -> max of the input "
+                           f"beyond dead band {dead_band:g}) in {u.size} samples of {a}")
+        mnorm = [r.M_normalized for r in loops if math.isfinite(r.M_normalized)]
+        if len(mnorm) < len(loops):
+            notes.append(f"{len(loops) - len(mnorm)} loops with a flat output have no "
+                         "normalized M")
+        summary = {
+            "L": float(np.mean([r.L for r in loops])),
+            "M": float(np.mean([r.M for r in loops])),
+            "M_normalized": float(np.mean(mnorm)) if mnorm else math.nan,
+            "lag_deg": float(np.mean([r.lag_deg for r in loops])),
+            "record_lag_deg": _record_lag(u, y, sample_rate_hz, dead_band),
+            "loops": len(loops),
+            "samples": int(u.size),
+        }
+        check = None
+        metrics = _metrics_topics(reader)
+        if metrics:
+            in_t, out_t = reader.topics[a.topic].msgtype, reader.topics[b.topic].msgtype
+            check = check_monitor(reader, metrics[0], loops, _monitor_name(a, in_t),
+                                  _monitor_name(b, out_t))
+        return Analysis(Path(path), a, b, u, y, t_ns, loops, summary, params, notes, check)
+    finally:
+        if own:
+            reader.close()
+
+
+def _record_lag(u: np.ndarray, y: np.ndarray, fs: float, dead_band: float) -> float:
+    try:
+        return first_harmonic_lag_deg(u, y, fs, dead_band=dead_band)
+    except ValueError:
+        return math.nan
+
+
+# --------------------------------------------------------------------------
+# output
+
+
+def _inside(path: Path, bag: Path) -> bool:
+    p = path.resolve()
+    b = bag.resolve()
+    if b.is_dir():
+        return p == b or b in p.parents
+    return p == b
+
+
+def write_plots(result: Analysis, out_dir: Path, max_loops: int = 60) -> list[Path]:
+    """Save ``loops.png`` (the loops in the input/output plane), ``measures.png``
+    (L, M and lag per loop) and ``signals.png`` (input and output against
+    time); return the paths.  At most ``max_loops`` loops are drawn, evenly
+    picked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    loops = result.loops
+    pick = loops if len(loops) <= max_loops else [
+        loops[int(i)] for i in np.linspace(0, len(loops) - 1, max_loops)]
+    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    cmap = plt.get_cmap("viridis")
+    for i, r in enumerate(pick):
+        sl = slice(r.start, r.end + 1)
+        ax.plot(result.u[sl], result.y[sl], lw=0.8, color=cmap(i / max(1, len(pick) - 1)),
+                label=f"loop {r.index}" if i in (0, len(pick) - 1) else None)
+    ax.set_xlabel(f"input {result.input}")
+    ax.set_ylabel(f"output {result.output}")
+    s = result.summary
+    ax.set_title(f"{len(loops)} loops: mean L {s['L']:.4g}, M {s['M']:.4g}, "
+                 f"lag {s['lag_deg']:.2f} deg", fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    p = out_dir / "loops.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    fig, axes = plt.subplots(3, 1, figsize=(6.4, 6.4), sharex=True)
+    idx = [r.index for r in loops]
+    for ax, key, label in zip(axes, ("L", "M", "lag_deg"), ("L", "M", "lag (deg)")):
+        ax.plot(idx, [getattr(r, key) for r in loops], "o-", ms=3, lw=0.8)
+        ax.set_ylabel(label)
+        ax.grid(True, alpha=0.3)
+    axes[-1].set_xlabel("loop index")
+    axes[0].set_title(f"{result.input} -> {result.output}", fontsize=9)
+    fig.tight_layout()
+    p = out_dir / "measures.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    fig, ax = plt.subplots(figsize=(8.0, 3.6))
+    t = np.arange(result.u.size) / result.params["sample_rate_hz"]
+    step = max(1, result.u.size // 20000)
+    ax.plot(t[::step], result.u[::step], lw=0.7, label=str(result.input))
+    ax.plot(t[::step], result.y[::step], lw=0.7, label=str(result.output))
+    ax.set_xlabel("sample index / sample_rate_hz (s)")
+    ax.legend(fontsize=8)
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    p = out_dir / "signals.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+    return paths
+
+
+def _parser() -> argparse.ArgumentParser:
+    d = MONITOR_DEFAULTS
+    p = argparse.ArgumentParser(
+        prog="phaser-ros analyze",
+        description="Offline L and M per loop, their summary and the first-harmonic lag of an "
+                    "input/output pair recorded in a rosbag2 bag (same numbers as the monitor "
+                    "node).")
+    p.add_argument("bag", metavar="BAG", help="bag directory, or a .mcap / .db3 file")
+    p.add_argument("--input", metavar="TOPIC[.field]",
+                   help=f"input signal (defines the loops); default {DEFAULT_INPUT} or the "
+                        "pair of the bag's hysteresis_metrics")
+    p.add_argument("--output", metavar="TOPIC[.field]",
+                   help=f"output signal; default {DEFAULT_OUTPUT}")
+    p.add_argument("--json", metavar="FILE", help="write loops and summary as JSON")
+    p.add_argument("--plots", metavar="DIR", help="write loop plots (PNG) into DIR")
+    p.add_argument("--sample-rate-hz", type=float, default=d["sample_rate_hz"],
+                   help=f"sample k is at k/rate (the monitor's sample_rate_hz, default "
+                        f"{d['sample_rate_hz']:g})")
+    p.add_argument("--dead-band", type=float, default=d["dead_band"],
+                   help=f"reversal dead band, input units (default {d['dead_band']:g})")
+    p.add_argument("--n-points", type=int, default=d["n_points"],
+                   help=f"time fractions per path for M (default {d['n_points']})")
+    p.add_argument("--max-loop-s", type=float, default=d["max_loop_s"],
+                   help=f"discard loops open longer, s; 0 = never (default {d['max_loop_s']:g})")
+    p.add_argument("-q", "--quiet", action="store_true", help="print the summary only")
+    return p
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    """``phaser-ros analyze BAG [--input ...] [--output ...] [--json FILE] [--plots DIR]``."""
+    args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
+    bag = Path(args.bag)
+    for what, value in (("--json", args.json), ("--plots", args.plots)):
+        if value and bag.exists() and _inside(Path(value), bag):
+            print(f"phaser-ros analyze: error: {what} {value} is inside the bag {bag}; "
+                  "nothing is written into a bag being read", file=sys.stderr)
+            return 2
+    try:
+        result = analyze_bag(bag, args.input, args.output, sample_rate_hz=args.sample_rate_hz,
+                             dead_band=args.dead_band, n_points=args.n_points,
+                             max_loop_s=args.max_loop_s)
+    except (BagError, ValueError) as exc:
+        print(f"phaser-ros analyze: error: {exc}", file=sys.stderr)
+        return 2
+    for note in result.notes:
+        print(f"note: {note}", file=sys.stderr)
+    s = result.summary
+    print(f"{result.bag}: {result.input} -> {result.output}, {s['samples']} samples, "
+          f"{s['loops']} loops")
+    if not args.quiet:
+        print(f"{'loop':>5} {'L':>12} {'M':>12} {'M/pp':>9} {'amplitude':>10} {'period s':>9} "
+              f"{'lag deg':>8}")
+        for r in result.loops:
+            print(f"{r.index:5d} {r.L:12.6g} {r.M:12.6g} {r.M_normalized:9.5f} "
+                  f"{r.amplitude:10.5g} {r.period_s:9.4f} {r.lag_deg:8.3f}")
+    print(f"summary: L {s['L']:.6g}  M {s['M']:.6g}  M/pp {s['M_normalized']:.5f}  "
+          f"lag {s['lag_deg']:.3f} deg (record lock-in {s['record_lag_deg']:.3f} deg)")
+    if result.monitor is not None:
+        print(result.monitor.line())
+    try:
+        if args.json:
+            Path(args.json).write_text(json.dumps(result.to_json(), indent=1) + "\n")
+            print(f"json: {args.json}")
+        if args.plots:
+            for p in write_plots(result, Path(args.plots)):
+                print(f"plot: {p}")
+    except OSError as exc:
+        print(f"phaser-ros analyze: error: cannot write output: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
