@@ -1,0 +1,312 @@
+"""Unit tests of the nodes' ROS helpers that need no ROS graph.
+
+Properties checked
+------------------
+* diagnostics checks (``phaser_ros.ros.diagnostics``): rate from a counter
+  over time with WARN/ERROR tolerances and STALE without data; staleness
+  against a timeout; thresholds; counters WARN only while they grow; the
+  updater names statuses ``"<node>: <check>"`` and turns a crashing check
+  into ERROR; the DiagnosticArray carries levels 0..3 as bytes;
+* the fixed-rate loop sleeps to absolute deadlines: no drift (cycle ``k``
+  starts within a few periods of ``k * period`` after 2 s), a 10-period
+  stall is counted as skipped cycles and followed by *one* late cycle, not
+  a burst;
+* ``RingStats`` percentiles match numpy's;
+* ``ParamSpec``: descriptor carries type, range, read-only; ``check``
+  refuses bad choices, non-finite and out-of-range array elements, wrong
+  lengths; ``spec_table`` escapes ``|``;
+* the demo's child environment keeps ``_ROS_WHEELS_BOOTSTRAP_COMPLETE`` and
+  ``LD_LIBRARY_PATH`` together or drops both, and respects a user's
+  ``ROS_DOMAIN_ID``;
+* ``build_controller`` / ``build_generator`` refuse invalid combinations
+  with ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from phaser_ros.ros.diagnostics import (
+    ERROR,
+    OK,
+    STALE,
+    WARN,
+    CounterCheck,
+    FrequencyCheck,
+    LoopTimingCheck,
+    StalenessCheck,
+    Status,
+    ThresholdCheck,
+    Updater,
+)
+from phaser_ros.ros.loop import FixedRateLoop, RingStats
+
+
+# ------------------------------------------------------------------ diagnostics
+def _run(check, now=0.0) -> Status:
+    st = Status()
+    check.run(st, now)
+    return st
+
+
+def test_frequency_check_levels():
+    c = FrequencyCheck("rate", 1000.0, warn_fraction=0.05, error_fraction=0.5)
+    assert _run(c).level == STALE  # no data
+    c.update(0, 0.0)
+    assert _run(c).level == OK  # first data: rate pending
+    for count, t, level in ((1000, 1.0, OK), (1960, 2.0, OK), (2860, 3.0, WARN),
+                            (3260, 4.0, ERROR), (3260, 5.0, STALE)):
+        c.update(count, t)
+        st = _run(c)
+        assert st.level == level, (count, t, st)
+    c.update(4260, 6.0)
+    st = _run(c)
+    assert st.level == OK and float(st.value("Actual frequency (Hz)")) == pytest.approx(1000.0)
+
+
+def test_loop_timing_check_warns_on_new_overruns_only():
+    c = LoopTimingCheck("loop timing", 100.0)
+    c.update(0, 0.0, 0)
+    _run(c)
+    c.update(100, 1.0, 3, **{"Period p99 (us)": 1.5})
+    st = _run(c)
+    assert st.level == WARN and "3 overruns" in st.message
+    assert st.value("Period p99 (us)") == "1.5"
+    c.update(200, 2.0, 3)
+    assert _run(c).level == OK
+
+
+def test_staleness_check():
+    c = StalenessCheck("feedback", 0.05, stale_level=ERROR, what="displacement")
+    assert _run(c, 1.0).level == ERROR  # never received
+    c.touch(1.0)
+    assert _run(c, 1.04).level == OK
+    assert _run(c, 1.06).level == ERROR
+    c2 = StalenessCheck("input", 1.0)
+    c2.touch(0.0)
+    assert _run(c2, 2.0).level == STALE
+
+
+def test_threshold_and_counter_checks():
+    t = ThresholdCheck("hysteresis", 0.02, 0.1, label="M normalized")
+    assert _run(t).level == OK
+    for v, level in ((0.01, OK), (0.05, WARN), (0.2, ERROR), (math.nan, ERROR)):
+        t.update(v)
+        assert _run(t).level == level
+    with pytest.raises(ValueError, match="warn"):
+        t.set_thresholds(0.2, 0.1)
+    c = CounterCheck("setpoint", "rejected setpoints")
+    c.update(**{"non-finite": 0})
+    assert _run(c).level == OK
+    c.update(**{"non-finite": 2})
+    st = _run(c)
+    assert st.level == WARN and "2 new" in st.message and st.value("non-finite") == "2"
+    assert _run(c).level == OK  # no new ones: clears, the total stays reported
+    assert _run(c).value("Total rejected setpoints") == "2"
+
+
+def test_updater_names_and_crashing_check():
+    class Broken(FrequencyCheck):
+        def run(self, stat, now_s):
+            raise RuntimeError("boom")
+
+    u = Updater("controller", checks=[StalenessCheck("feedback", 1.0),
+                                      Broken("loop timing", 10.0)])
+    out = u.run(0.0)
+    assert [s.name for s in out] == ["controller: feedback", "controller: loop timing"]
+    assert out[1].level == ERROR and "boom" in out[1].message
+
+
+def test_diagnostic_array_levels_are_bytes():
+    pytest.importorskip("diagnostic_msgs")
+    from phaser_ros.ros.diagnostics import to_diagnostic_array
+
+    sts = [Status(name=f"n: {i}", level=i, message="m", values=[("k", "v")]) for i in range(4)]
+    arr = to_diagnostic_array(sts)
+    assert [s.level for s in arr.status] == [b"\x00", b"\x01", b"\x02", b"\x03"]
+    assert arr.status[2].values[0].key == "k"
+
+
+# ------------------------------------------------------------------------ loop
+def test_fixed_rate_loop_holds_absolute_deadlines():
+    starts = []
+    loop = FixedRateLoop(200.0, starts.append, spin_s=0.0005)
+    loop.start()
+    time.sleep(2.0)
+    loop.stop()
+    assert loop.error is None
+    st = loop.stats
+    t0 = starts[0]
+    # cycle k (counting skipped ones) starts at t0 + k*period + lateness: no drift
+    k = len(starts) - 1 + st.overruns
+    assert starts[-1] - t0 == pytest.approx(k / 200.0, abs=3 / 200.0)
+    assert st.achieved_hz() == pytest.approx(200.0, rel=0.1)
+    summary = st.summary()
+    assert summary.cycles == len(starts) and summary.period_p50_us == pytest.approx(5000, rel=0.1)
+
+
+def test_fixed_rate_loop_skips_missed_cycles_without_burst():
+    starts = []
+
+    def cycle(t):
+        starts.append(t)
+        if len(starts) == 20:
+            time.sleep(0.0105)  # a stall of ten and a half periods
+
+    loop = FixedRateLoop(1000.0, cycle, spin_s=0.0002)
+    loop.start()
+    time.sleep(0.3)
+    loop.stop()
+    assert loop.error is None
+    assert loop.stats.overruns >= 9  # deadlines 21..29 passed during the stall
+    gaps = np.diff(starts[19:40])
+    # after the stall: one late cycle, then back on the grid -- never a run of
+    # back-to-back catch-up cycles
+    assert gaps[0] >= 0.0105
+    assert np.count_nonzero(gaps[1:] < 0.0003) <= 1
+
+
+def test_fixed_rate_loop_reports_cycle_exception():
+    def cycle(t):
+        raise ZeroDivisionError("in cycle")
+
+    loop = FixedRateLoop(1000.0, cycle)
+    loop.start()
+    deadline = time.monotonic() + 2.0
+    while loop.running and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert isinstance(loop.error, ZeroDivisionError)
+
+
+@pytest.mark.parametrize("bad", [dict(rate_hz=0.0), dict(rate_hz=math.nan),
+                                 dict(rate_hz=100.0, spin_s=0.02)])
+def test_fixed_rate_loop_rejects_bad_settings(bad):
+    rate = bad.pop("rate_hz")
+    with pytest.raises(ValueError):
+        FixedRateLoop(rate, lambda t: None, **bad)
+
+
+def test_ring_stats_percentiles():
+    rs = RingStats(size=100)
+    data = np.random.default_rng(1).normal(size=250)
+    for x in data:
+        rs.add(float(x))
+    recent = data[-100:]
+    for q in (0, 50, 99, 100):
+        assert rs.percentile(q) == pytest.approx(np.percentile(recent, q), rel=1e-12)
+    assert rs.count == 250 and rs.mean == pytest.approx(data.mean())
+    assert rs.maximum == data.max() and rs.last == data[-1]
+
+
+# ------------------------------------------------------------------ parameters
+def test_param_spec_descriptor_and_checks():
+    pytest.importorskip("rclpy")
+    from rclpy.parameter import Parameter
+
+    from phaser_ros.ros.params import ParamSpec, spec_table
+
+    s = ParamSpec("angle_deg", 2.0, "phaser angle", units="deg", range=(-89.9, 89.9))
+    d = s.descriptor()
+    assert d.type == Parameter.Type.DOUBLE.value and not d.dynamic_typing
+    assert d.floating_point_range[0].from_value == -89.9 and "[deg]" in d.description
+    assert s.check(1.0) is None and "finite" in s.check(math.inf)
+    ro = ParamSpec("rate_hz", 1000.0, "rate", read_only=True, range=(1.0, 2e4))
+    assert ro.descriptor().read_only
+    i = ParamSpec("order", 4, "order", range=(1, 16))
+    assert i.descriptor().integer_range[0].to_value == 16
+    band = ParamSpec("band_hz", [0.1, 10.0], "band", range=(1e-6, 1e5), min_length=2,
+                     max_length=2)
+    assert band.check([1.0, 2.0]) is None
+    assert "elements" in band.check([1.0])
+    assert "not finite" in band.check([1.0, math.nan])
+    assert "out of range" in band.check([1.0, 1e6])
+    mode = ParamSpec("mode", "fixed", "mode", choices=("fixed", "variable"))
+    assert "one of" in mode.check("other")
+    table = spec_table([mode], "controller")
+    assert "fixed, variable" in table and table.count("\n") == 2
+    pipe = spec_table([ParamSpec("x", "a", "a | b")])
+    assert "a \\| b" in pipe
+
+
+def test_declare_rejects_a_wrongly_typed_override():
+    rclpy = pytest.importorskip("rclpy")
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+    from rclpy.signals import SignalHandlerOptions
+
+    from phaser_ros.ros.params import LiveParameters, ParamSpec
+
+    ctx = Context()
+    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        node = rclpy.create_node("param_helper_test", context=ctx,
+                                 parameter_overrides=[Parameter("rate_hz", value=1000)])
+        with pytest.raises(ValueError, match="1000.0, not 1000"):
+            LiveParameters(node, [ParamSpec("rate_hz", 500.0, "rate", units="Hz")])
+        node.destroy_node()
+        node = rclpy.create_node("param_helper_test2", context=ctx,
+                                 parameter_overrides=[Parameter("mode", value="nope")])
+        with pytest.raises(ValueError, match="one of"):
+            LiveParameters(node, [ParamSpec("mode", "a", "m", choices=("a", "b"))])
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+# ------------------------------------------------------------------------ demo
+def test_child_env_keeps_bootstrap_variables_together(monkeypatch):
+    from phaser_ros.demo import child_env
+
+    good = {"_ROS_WHEELS_BOOTSTRAP_COMPLETE": "1",
+            "LD_LIBRARY_PATH": f"{sys.prefix}/lib/python3.11/site-packages/x.libs"}
+    env = child_env(dict(good))
+    assert env["_ROS_WHEELS_BOOTSTRAP_COMPLETE"] == "1" and env["LD_LIBRARY_PATH"]
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    assert 1 <= int(env["ROS_DOMAIN_ID"]) <= 101
+    env = child_env({"_ROS_WHEELS_BOOTSTRAP_COMPLETE": "1"})  # flag without the path
+    assert "_ROS_WHEELS_BOOTSTRAP_COMPLETE" not in env and "LD_LIBRARY_PATH" not in env
+    env = child_env({"_ROS_WHEELS_BOOTSTRAP_COMPLETE": "1", "LD_LIBRARY_PATH": "/elsewhere"})
+    assert "_ROS_WHEELS_BOOTSTRAP_COMPLETE" not in env and "LD_LIBRARY_PATH" not in env
+    env = child_env({"ROS_DOMAIN_ID": "42", "ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"})
+    assert env["ROS_DOMAIN_ID"] == "42" and env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"
+
+
+# ---------------------------------------------------------------- node builders
+def test_build_controller_refuses_invalid_combinations():
+    pytest.importorskip("rclpy")
+    pytest.importorskip("msg_defs.msg")
+    from phaser_ros.nodes.controller import PARAMETERS, build_controller
+
+    base = {s.name: s.default for s in PARAMETERS}
+    config, ctrl = build_controller(base)
+    assert ctrl.mode == config.mode == base["mode"]
+    for change, word in (({"band_hz": [5.0, 1.0]}, "band_hz"),
+                         ({"safe_command": 99.0}, "safe_command"),
+                         ({"setpoint_min": 9.0}, "setpoint_min"),
+                         ({"table_angles_deg": [1.0]}, "table")):
+        with pytest.raises(ValueError, match=word):
+            build_controller({**base, **change})
+
+
+def test_build_generator_matches_the_core_and_refuses_bad_plans():
+    pytest.importorskip("rclpy")
+    from phaser_ros.core.signals import SetpointGenerator
+    from phaser_ros.nodes.setpoint import PARAMETERS, build_generator
+
+    base = {s.name: s.default for s in PARAMETERS}
+    g = build_generator({**base, "kind": "fig18"}, 1000.0)
+    ref = SetpointGenerator("fig18", amplitudes=base["amplitudes"],
+                            frequencies_hz=base["frequencies_hz"], periods_per_plateau=3,
+                            fs_hz=1000.0)
+    assert g.duration_s == ref.duration_s
+    assert [g.value(k / 1000.0) for k in range(0, 5000, 97)] == \
+        [ref.value(k / 1000.0) for k in range(0, 5000, 97)]
+    with pytest.raises(ValueError):
+        build_generator({**base, "kind": "fig18", "frequencies_hz": [1.0, 2.0]}, 1000.0)
+    with pytest.raises(ValueError):
+        build_generator({**base, "kind": "sine", "frequency_hz": 600.0}, 1000.0)
