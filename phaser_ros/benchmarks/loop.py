@@ -313,7 +313,7 @@ class Probe:
     stamp, value). Callbacks only append a tuple.
     """
 
-    def __init__(self, node) -> None:
+    def __init__(self, node, displacements: bool = True) -> None:
         from msg_defs.msg import ControllerState, StampedScalar
         from phaser_ros.ros.qos import CONTROL_QOS, STATE_QOS
 
@@ -323,7 +323,8 @@ class Probe:
         self.n_states = 0
         self.n_disps = 0
         node.create_subscription(ControllerState, "controller_state", self._on_state, STATE_QOS)
-        node.create_subscription(StampedScalar, "displacement", self._on_disp, CONTROL_QOS)
+        if displacements:
+            node.create_subscription(StampedScalar, "displacement", self._on_disp, CONTROL_QOS)
 
     def _on_state(self, m) -> None:
         t = time.perf_counter()
@@ -395,7 +396,7 @@ def analyse(states: list[tuple], disps: list[tuple], rate_hz: float) -> dict:
         out["transport_p50_us"], out["transport_p99_us"] = _percentiles(transport)
         if len(d) > 2:
             dspan = (d[-1, 1] - d[0, 1]) * 1e-9
-            out["actuator_rx_hz"] = float((len(d) - 1) / dspan) if dspan > 0 else math.nan
+            out["displacement_rx_hz"] = float((len(d) - 1) / dspan) if dspan > 0 else math.nan
     return out
 
 
@@ -643,8 +644,9 @@ def targets(ours: dict, base: dict, rate_hz: float) -> list[tuple[str, bool, str
     return out
 
 
-def report(ours: Phase, base: Phase, info: dict, args, command: str) -> str:
-    """The side-by-side text report."""
+def report(ours: Phase, base: Phase, info: dict, args, command: str,
+           extra: tuple[Phase, ...] = ()) -> str:
+    """The side-by-side text report (``extra``: more shutdown summaries to show)."""
     o, b = ours.figures, base.figures
     lines = [
         f"phaser-ros bench loop: {args.rate_hz:g} Hz, {args.seconds:g} s per phase, "
@@ -652,6 +654,13 @@ def report(ours: Phase, base: Phase, info: dict, args, command: str) -> str:
         f"machine: {info['nproc']} cpus, {info['cpu_model']}, kernel {info['kernel']}, "
         f"load average {' '.join(f'{x:.2f}' for x in info['loadavg_1_5_15'])} (at start)",
         f"command: {command}",
+    ]
+    load = info["loadavg_1_5_15"][0]
+    if load > 0.25 * info["nproc"]:
+        lines.append(f"NOTE: the machine is not idle (1-min load {load:.2f} on {info['nproc']} "
+                     "cpus before this benchmark's own processes): the targets stated for an "
+                     "idle machine cannot be judged from this run.")
+    lines += [
         "",
         f"{'':36s} {'ours':>14s} {'baseline':>14s} {'ours/baseline':>14s}",
         f"{'':36s} {'FixedRateLoop':>14s} {'create_timer':>14s}",
@@ -680,7 +689,7 @@ def report(ours: Phase, base: Phase, info: dict, args, command: str) -> str:
                  "sample used (actuator publish);")
     lines.append("  x-check rows: receive times / matched displacement stamps seen by this "
                  "process (independent subscriber).")
-    for phase in (ours, base):
+    for phase in (ours, base, *extra):
         if phase.summary_lines:
             lines.append(f"{phase.name} shutdown summary:")
             lines.extend(f"  {line}" for line in phase.summary_lines)
@@ -717,6 +726,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     ap.add_argument("--noise-std", type=float, default=1e-4,
                     help="actuator sensor noise (makes displacement values unique for the "
                          "latency cross-check)")
+    ap.add_argument("--no-xcheck", action="store_true",
+                    help="do not subscribe to displacement here (drops the latency cross-check "
+                         "and the probe's 1 kHz displacement load)")
     ap.add_argument("--domain-id", type=int, default=None,
                     help="ROS_DOMAIN_ID (default: a free one picked at random)")
     ap.add_argument("--log-dir", default=None, help="node logs (default: a temp dir)")
@@ -745,7 +757,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     rclpy.init(args=None, domain_id=args.domain_id,
                signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("bench_probe")
-    probe = Probe(node)
+    probe = Probe(node, displacements=not args.no_xcheck)
     executor = make_executor()
     executor.add_node(node)
     spinning = [True]
@@ -769,7 +781,10 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             {"kind": "sine", "amplitude": 1.0, "frequency_hz": 1.0,
              "rate_hz": args.setpoint_rate_hz}), env, log_dir)
         children += [act, mon, spt]
-        _wait(lambda: probe.n_disps > 100, args.startup_timeout_s, children, "displacement")
+        _wait(lambda: args.no_xcheck or probe.n_disps > 100, args.startup_timeout_s, children,
+              "displacement")
+        if args.no_xcheck:
+            time.sleep(1.0)
         order = ["ours", "baseline"] if args.order == "ours-first" else ["baseline", "ours"]
         for name in order:
             phase = Phase(name)
@@ -799,7 +814,11 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         rclpy.try_shutdown()
 
     ours, base = phases["ours"], phases["baseline"]
-    text = report(ours, base, info, args, command)
+    actuator = Phase("actuator (whole run, both phases)")
+    for line in children[0].output().splitlines() if children else ():
+        if any(k in line for k in ("cycles ", "period mean", "compute mean", "SCHED")):
+            actuator.summary_lines.append(line.strip())
+    text = report(ours, base, info, args, command, extra=(actuator,))
     print()
     print(text)
     if args.json:
@@ -816,14 +835,16 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                         "cpu_percent": {"ours": ours.cpu_percent,
                                         "baseline": base.cpu_percent},
                         "summary_lines": {"ours": ours.summary_lines,
-                                          "baseline": base.summary_lines}},
+                                          "baseline": base.summary_lines,
+                                          "actuator": actuator.summary_lines}},
             "targets": [{"target": n, "met": bool(m), "value": v}
                         for n, m, v in targets(ours.figures, base.figures, args.rate_hz)],
             "settings": {"rate_hz": args.rate_hz, "seconds": args.seconds,
                          "warmup_s": args.warmup_s, "order": args.order,
                          "spin_us": args.spin_us, "rt_priority": args.rt_priority,
                          "setpoint_rate_hz": args.setpoint_rate_hz,
-                         "noise_std": args.noise_std, "domain_id": args.domain_id},
+                         "noise_std": args.noise_std, "domain_id": args.domain_id,
+                         "xcheck": not args.no_xcheck},
             "machine": info,
             "command": command,
             "logs": str(log_dir),
