@@ -6,7 +6,8 @@ Properties checked
   :class:`~phaser_ros.core.measures.LoopMeasureAccumulator`) equal
   :func:`phaser_ros.core.measures.loop_measures` run on exactly the samples
   the monitor consumed (echoed on ``~/samples``, reliable keep-all; the echo
-  is checked gapless), for every field, to 1e-12 relative -- for a synthetic
+  is checked gapless; samples timed by their stamps, as the monitor does), for
+  every field, to 1e-12 relative -- for a synthetic
   ``controller_state`` stream published by the test (the piezo preset driven
   by a sine) and for the real closed loop (actuator, controller, setpoint);
 * the monitor publishes ``/diagnostics`` statuses ``"monitor: <check>"``;
@@ -57,7 +58,9 @@ def _assert_online_equals_batch(samples, metrics, min_loops: int) -> None:
         "the sample echo has gaps: comparison not exact"
     x = np.array([p.point.x for p in echo])
     y = np.array([p.point.y for p in echo])
-    batch = loop_measures(x, y, FS)
+    ns = [p.header.stamp.sec * 1_000_000_000 + p.header.stamp.nanosec for p in echo]
+    t = np.array([(v - ns[0]) * 1e-9 for v in ns])  # the monitor's use_stamps timing
+    batch = loop_measures(x, y, FS, t_s=t)
     online = _since_last_reset(metrics.items, lambda m: m.loop_index)
     assert len(online) >= min_loops
     # every loop the monitor reported closed within the echoed samples

@@ -24,7 +24,10 @@ Bad input: a non-finite setpoint, or one outside
 force) and counted in ``rejected_setpoints`` and ``/diagnostics``; it is never
 clamped. A displacement older than ``displacement_timeout_s`` makes the loop
 command ``safe_command`` (ERROR in diagnostics) until fresh feedback returns,
-then it resumes bumplessly from the safe command.
+then it resumes bumplessly from the safe command. (If the loop thread itself
+was frozen longer than the timeout -- a scheduler stall -- it holds the
+command for one cycle first, so that its subscriptions can deliver what
+arrived meanwhile; such stalls are counted in diagnostics.)
 """
 
 from __future__ import annotations
@@ -201,6 +204,8 @@ class ControllerNode(PhaserNode):
         self._stale = True
         self.stale_events = 0
         self.stale_cycles = 0
+        self.self_stalls = 0
+        self._t_prev = math.inf
         self.saturated_cycles = 0
         self.latency_us = RingStats(10000)
         self._last_compute_us = 0.0
@@ -312,7 +317,15 @@ class ControllerNode(PhaserNode):
             self._reset_requested = False
             self._resync = True
         r = self._r
-        if t - y_t > self._timeout_s:
+        gap = t - self._t_prev
+        self._t_prev = t
+        if gap > self._timeout_s:
+            # this loop itself was frozen (scheduler stall) for longer than the
+            # timeout: its subscriptions have not run yet either, so the
+            # feedback's age says nothing; hold the command for one cycle
+            self.self_stalls += 1
+            u = self._u
+        elif t - y_t > self._timeout_s:
             if not self._stale:
                 self._stale = True
                 self.stale_events += 1
@@ -397,6 +410,7 @@ class ControllerNode(PhaserNode):
         stat.add("Age (s)", age)
         stat.add("Stale events", self.stale_events)
         stat.add("Stale cycles", self.stale_cycles)
+        stat.add("Loop stalls longer than the timeout", self.self_stalls)
         stat.add("Non-finite displacements", self.bad_displacements)
         stat.add("Safe command", self._safe)
         if math.isinf(age):
@@ -428,7 +442,8 @@ class ControllerNode(PhaserNode):
         self.get_logger().info(
             f"displacement->command latency p50 {lat.percentile(50):.0f} us, "
             f"p99 {lat.percentile(99):.0f} us; stale-feedback events {self.stale_events} "
-            f"({self.stale_cycles} cycles); rejected setpoints: "
+            f"({self.stale_cycles} cycles); loop stalls > timeout {self.self_stalls}; "
+            "rejected setpoints: "
             f"{self.rejected_nonfinite} non-finite, {self.rejected_out_of_range} out of range; "
             f"saturated cycles {self.saturated_cycles}")
 

@@ -6,7 +6,10 @@ computes the paper's arc-length measure L and average measure M online with
 ``msg_defs/HysteresisMetrics`` per closed loop on ``hysteresis_metrics``
 (reliable). Default pair: ``reference`` vs ``feedback`` of
 ``controller_state`` (one ``msg_defs/ControllerState`` per control cycle,
-subscribed reliably). Any other pair: ``input_topic``/``output_topic`` with
+subscribed reliably). Samples are timed by their header stamps
+(``use_stamps``; seconds since the first sample after a reset), so a dropped
+message or a skipped controller cycle does not distort the loop's time
+fractions. Any other pair: ``input_topic``/``output_topic`` with
 ``input_type``/``output_type`` ``ControllerState`` (field ``*_field``),
 ``StampedScalar`` or ``Float64``; with two different topics each output
 sample is paired with the latest input sample.
@@ -21,7 +24,8 @@ without samples), ``setpoints`` (WARN while the controller's
 ``rejected_setpoints`` grows). ``~/reset`` (``std_srvs/Trigger``) restarts
 the loop count. With ``publish_samples`` the node echoes every sample it fed
 to the accumulator on ``~/samples`` (``geometry_msgs/PointStamped``: x =
-input, y = output, z = sample index since reset), reliable keep-all, so the
+input, y = output, z = sample index since reset, stamp = the sample's
+stamp), reliable keep-all, so the
 online measures can be checked against the batch
 :func:`phaser_ros.core.measures.loop_measures` on exactly those samples.
 """
@@ -47,8 +51,8 @@ from phaser_ros.ros.diagnostics import (
     ThresholdCheck,
 )
 from phaser_ros.ros.params import LiveParameters, ParamSpec
-from phaser_ros.ros.qos import CONTROL_QOS, METRICS_QOS, SAMPLES_QOS, STATE_QOS
-from phaser_ros.ros.runtime import init, make_executor, spin
+from phaser_ros.ros.qos import METRICS_QOS, PAIR_QOS, SAMPLES_QOS, STATE_QOS
+from phaser_ros.ros.runtime import init, make_executor, now_ns, spin
 
 __all__ = ["MonitorNode", "PARAMETERS", "main"]
 
@@ -69,7 +73,11 @@ PARAMETERS = (
     ParamSpec("output_field", "feedback", "ControllerState field used as output",
               choices=STATE_FIELDS, read_only=True),
     ParamSpec("sample_rate_hz", 1000.0, "rate of the input samples (the controller rate); "
-              "sample k is at k/sample_rate_hz", units="Hz", range=(1e-3, 1e6), read_only=True),
+              "without use_stamps sample k is at k/sample_rate_hz", units="Hz",
+              range=(1e-3, 1e6), read_only=True),
+    ParamSpec("use_stamps", True, "time the samples by their header stamps (robust to dropped "
+              "messages and skipped cycles); else by their index at sample_rate_hz",
+              read_only=True),
     ParamSpec("dead_band", 0.0, "reversal dead band of the loop segmentation (noise)",
               units="input units", range=(0.0, 1e6), read_only=True),
     ParamSpec("n_points", 100, "time fractions per path for M", range=(2, 100000),
@@ -118,6 +126,8 @@ class MonitorNode(PhaserNode):
         in_topic, out_topic = p["input_topic"], p["output_topic"]
         self.input_name = self._resolve(in_topic, p["input_type"], p["input_field"])
         self.output_name = self._resolve(out_topic, p["output_type"], p["output_field"])
+        self.use_stamps = bool(p["use_stamps"])
+        self._t0_ns = 0
         self.samples = 0
         self.loops = 0
         self.dropped_cycles = 0
@@ -161,13 +171,14 @@ class MonitorNode(PhaserNode):
     def _sub_pair(self, topic: str, typ: str, field: str, handler) -> None:
         if typ == "ControllerState":
             self.create_subscription(ControllerState, topic,
-                                     lambda m: handler(getattr(m, field)), STATE_QOS)
+                                     lambda m: handler(getattr(m, field), _ns(m)), STATE_QOS)
         elif typ == "StampedScalar":
             # best effort: matches the best-effort command/displacement publishers too
-            self.create_subscription(StampedScalar, topic, lambda m: handler(m.value),
-                                     _pair_qos())
-        else:
-            self.create_subscription(Float64, topic, lambda m: handler(m.data), _pair_qos())
+            self.create_subscription(StampedScalar, topic, lambda m: handler(m.value, _ns(m)),
+                                     PAIR_QOS)
+        else:  # no header: time of arrival
+            self.create_subscription(Float64, topic, lambda m: handler(m.data, now_ns()),
+                                     PAIR_QOS)
 
     def _apply(self, _built, values: dict, changed: set) -> None:
         self.hysteresis.set_thresholds(values["m_warn"], values["m_error"])
@@ -191,27 +202,38 @@ class MonitorNode(PhaserNode):
                             "Controller compute time (us)": msg.compute_time_us,
                             "Cycles not received (gaps)": self.dropped_cycles})
         self.setpoints.update(rejected_setpoints=msg.rejected_setpoints)
-        self._push(getattr(msg, p["input_field"]), getattr(msg, p["output_field"]))
+        self._push(getattr(msg, p["input_field"]), getattr(msg, p["output_field"]),
+                   st.sec * 1_000_000_000 + st.nanosec)
 
-    def _on_input(self, x: float) -> None:
+    def _on_input(self, x: float, ns: int) -> None:
         self._x = x
 
-    def _on_output(self, y: float) -> None:
+    def _on_output(self, y: float, ns: int) -> None:
         if math.isnan(self._x):
             return  # no input yet
-        self._push(self._x, y)
+        self._push(self._x, y, ns)
 
-    def _push(self, x: float, y: float) -> None:
+    def _push(self, x: float, y: float, ns: int) -> None:
         if not (math.isfinite(x) and math.isfinite(y)):
             self.bad_samples += 1
             return
         k = self.acc.count
-        result = self.acc.push(x, y)
+        t = None
+        if self.use_stamps:
+            if k == 0:
+                self._t0_ns = ns
+            t = (ns - self._t0_ns) * 1e-9  # s since the first sample after reset
+        try:
+            result = self.acc.push(x, y, t)
+        except ValueError:  # a stamp not after the previous one (clock step): skip it
+            self.bad_samples += 1
+            return
         self.samples += 1
         self.freshness.touch(monotonic())
         if self.samples_pub is not None:
             pt = self._point
             pt.point.x, pt.point.y, pt.point.z = x, y, float(k)
+            pt.header.stamp.sec, pt.header.stamp.nanosec = divmod(ns, 1_000_000_000)
             self.samples_pub.publish(pt)
         if result is not None:
             self._publish(result)
@@ -252,11 +274,9 @@ class MonitorNode(PhaserNode):
             "non-finite samples ignored")
 
 
-def _pair_qos():
-    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                      reliability=ReliabilityPolicy.BEST_EFFORT)
+def _ns(msg) -> int:
+    st = msg.header.stamp
+    return st.sec * 1_000_000_000 + st.nanosec
 
 
 def main(args=None) -> int:

@@ -288,8 +288,12 @@ def spec_table(specs: Sequence[ParamSpec], node: str = "") -> str:
         default = s.default
         if isinstance(default, str):
             default = f"`{default!r}`"
+        elif isinstance(default, bool):
+            default = "true" if default else "false"
+        elif isinstance(default, float):
+            default = f"{default:.6g}"
         elif isinstance(default, (list, tuple)):
-            default = "[" + ", ".join(_fmt(v) if isinstance(v, float) else str(v)
+            default = "[" + ", ".join(f"{v:.4g}" if isinstance(v, float) else str(v)
                                       for v in default) + "]"
         cells = [node, f"`{s.name}`", _TYPE_NAMES.get(s.ptype, s.ptype.name), str(default),
                  s.units, s.constraint_text(), "no" if s.read_only else "yes", s.description]

@@ -37,6 +37,7 @@ __all__ = [
     "METRICS_QOS",
     "DIAGNOSTICS_QOS",
     "SAMPLES_QOS",
+    "PAIR_QOS",
 ]
 
 #: command / displacement: latest value wins (best effort, depth 1, volatile).
@@ -84,5 +85,14 @@ DIAGNOSTICS_QOS = QoSProfile(
 SAMPLES_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_ALL,
     reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+#: the monitor's subscriptions of an arbitrary input/output pair: best effort
+#: (matches best-effort and reliable publishers alike), a deep queue
+PAIR_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=100,
+    reliability=ReliabilityPolicy.BEST_EFFORT,
     durability=DurabilityPolicy.VOLATILE,
 )
