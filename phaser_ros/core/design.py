@@ -87,6 +87,8 @@ __all__ = [
     "make_controller",
     "design_controller",
     "loop_margins",
+    "plant_envelope",
+    "plant_rows",
 ]
 
 #: parameter name -> (python type, units, one-line description); the ROS
@@ -465,8 +467,7 @@ def loop_margins(loop_response: Any, f_hz: Any) -> dict[str, float]:
     for i in np.flatnonzero(s[:-1] * s[1:] < 0):
         w = (1.0 - mag[i]) / (mag[i + 1] - mag[i])
         phi = ph[i] + w * (ph[i + 1] - ph[i])
-        margin = math.degrees((phi + math.pi) % (2 * math.pi) - math.pi) + 180.0
-        margin = margin if margin <= 180.0 else margin - 360.0
+        margin = 180.0 - abs(math.degrees((phi + math.pi) % (2 * math.pi) - math.pi))
         if margin < pm:
             pm = margin
         if math.isnan(fc):
@@ -534,6 +535,53 @@ def plant_envelope(responses: Sequence[Any], f_grid: Any) -> np.ndarray:
     return env
 
 
+def plant_rows(response: Any, loop_responses: Sequence[Any], amplitude: float,
+               f_grid: Any) -> list[np.ndarray]:
+    """Plant describing functions on ``f_grid``, one per identified amplitude, for the margins.
+
+    One row per amplitude of the ``loop_responses`` runs (or of ``response``
+    when there are none), ordered with the row nearest to ``amplitude``
+    first.  A row is completed below its lowest measured frequency by
+    ``response`` at ``amplitude`` (interpolated between its amplitudes: the
+    quasistatic band) and above its highest one by its last value.  Each row
+    is a smooth curve with well-defined margins.
+    """
+    grid = np.asarray(f_grid, dtype=float)
+    base = _nominal_row(response, amplitude, grid)
+    known = np.flatnonzero(~np.isnan(base))
+    sources = list(loop_responses) if loop_responses else [response]
+    rows, dist = [], []
+    for resp in sources:
+        f = np.asarray(resp.frequencies_hz, dtype=float)
+        g = np.atleast_2d(np.asarray(resp.gain, dtype=float))
+        p = np.atleast_2d(np.asarray(resp.phase_deg, dtype=float))
+        for a, gi, pi in zip(np.atleast_1d(resp.amplitudes), g, p):
+            row = _row_on_grid(f, gi * np.exp(1j * np.radians(pi)), grid)
+            below = (grid < f.min() * (1 - 1e-9)) & ~np.isnan(base)
+            row[below] = base[below]
+            miss = np.isnan(row)
+            if np.any(miss):
+                ok_ = np.flatnonzero(~miss)
+                row[miss] = row[ok_[-1]] if ok_.size else (base[known[-1]] if known.size else 0)
+            rows.append(row)
+            dist.append(abs(math.log(float(a) / amplitude)) if a > 0 else math.inf)
+    order = np.argsort(dist, kind="stable")
+    return [rows[i] for i in order]
+
+
+def _worst(margins: Sequence[dict[str, float]]) -> dict[str, float]:
+    """Element-wise worst of several margin dictionaries."""
+    out = dict(margins[0])
+    for m in margins[1:]:
+        out["gain_margin"] = min(out["gain_margin"], m["gain_margin"])
+        out["phase_margin_deg"] = min(out["phase_margin_deg"], m["phase_margin_deg"])
+        out["sensitivity_peak"] = max(out["sensitivity_peak"], m["sensitivity_peak"])
+        if math.isnan(out["crossover_hz"]) or (not math.isnan(m["crossover_hz"])
+                                               and m["crossover_hz"] > out["crossover_hz"]):
+            out["crossover_hz"] = m["crossover_hz"]
+    return out
+
+
 def _nominal_row(response: Any, amplitude: float, grid: np.ndarray) -> np.ndarray:
     """Measured response interpolated at one input amplitude, on ``grid``."""
     amps = np.asarray(response.amplitudes, dtype=float)
@@ -579,9 +627,9 @@ def design_controller(
     operating_hz: tuple[float, float] | None = None,
     nominal_amplitude: float | None = None,
     command_limits: tuple[float, float] | None = None,
-    phase_margin_deg: float = 45.0,
-    gain_margin_db: float = 6.0,
-    sensitivity_peak_max: float = 2.0,
+    phase_margin_deg: float = 35.0,
+    gain_margin_db: float = 4.0,
+    sensitivity_peak_max: float = math.inf,
     max_controller_phase_deg: float = 20.0,
     angle_tolerance_deg: float | None = None,
     variable_threshold_deg: float = 1.0,
@@ -606,8 +654,8 @@ def design_controller(
         ``command_limit``, ``test_frequencies_hz``.
     loop_responses : sequence of FrequencyResponse
         Extra measurements for the stability margins (typically up to
-        Nyquist and up to the command limit in amplitude); the margins use
-        the worst case over ``response`` and these (:func:`plant_envelope`).
+        Nyquist and up to the command limit in amplitude); the margins must
+        hold for every amplitude row of these (:func:`plant_rows`).
     rate_hz : float, optional
         Controller rate (Hz); default ``preset.fs_hz`` then ``response.fs_hz``.
     band_hz : (float, float), optional
@@ -621,7 +669,15 @@ def design_controller(
     command_limits : (float, float), optional
         Driver limits; default ``±preset.command_limit``.
     phase_margin_deg, gain_margin_db, sensitivity_peak_max : float
-        Step 4's stability requirements on the describing-function loop.
+        Step 4's stability requirements (deg, dB, factor).  Describing-
+        function reasoning: a limit cycle of amplitude ``A`` needs
+        ``L_A(f) = -1``; the gain margin is therefore required of *every*
+        identified amplitude row up to the command limit (:func:`plant_rows`)
+        -- a plant with a dead band or saturation has its largest
+        high-frequency gain at a large amplitude, where a limit cycle would
+        live -- while the phase margin and sensitivity peak (damping) are
+        required at the design amplitude.  Defaults 35 deg, 4 dB; the
+        sensitivity peak is reported, not bounded, by default.
     max_controller_phase_deg : float
         Upper bound (deg) on the phase the controller's own PI part and
         roll-off may add at the operating frequencies; the bound actually used
@@ -782,7 +838,7 @@ def design_controller(
     grid = np.geomspace(min(f1, f_lo) / 3.0, 0.499 * fs, int(n_grid))
     p_nom = _nominal_row(response, a0, grid)
     p_nom = np.where(np.isnan(p_nom), 0.0, p_nom)
-    p_env = plant_envelope([response, *loop_responses], grid)
+    p_rows = plant_rows(response, loop_responses, a0, grid)
     zinv = np.exp(-2j * np.pi * grid / fs)
     f_meas_max = max(float(np.max(r.frequencies_hz)) for r in [response, *loop_responses])
 
@@ -856,15 +912,16 @@ def design_controller(
             if np.max(np.abs(np.angle(c_shape[op]))) > psi + 1e-12:
                 continue
 
-            def loops(k):
-                c = pi_part(k, fi, fl) * rr
-                return [c * ph * p_env * zinv for ph in phis], c
-
             def feasible(k):
-                ls, _ = loops(k)
-                res = [ok(L) for L in ls]
-                return all(r[0] for r in res), min((r[1] for r in res),
-                                                   key=lambda m: m["gain_margin"])
+                c = pi_part(k, fi, fl) * rr * zinv
+                for ph in phis:
+                    cp = c * ph
+                    if not ok(cp * p_rows[0])[0]:  # design amplitude: all margins
+                        return False, None
+                    for row in p_rows[1:]:  # every other amplitude: no limit cycle
+                        if loop_margins(cp * row, grid)["gain_margin"] < gm_req:
+                            return False, None
+                return True, None
 
             lo_k, hi_k = 0.0, k_auth
             good, _ = feasible(hi_k)
@@ -872,7 +929,7 @@ def design_controller(
                 k = hi_k
                 limit = "command authority"
             else:
-                for _ in range(40):
+                for _ in range(24):
                     mid = 0.5 * (lo_k + hi_k)
                     if feasible(mid)[0]:
                         lo_k = mid
@@ -894,9 +951,12 @@ def design_controller(
     sel = best[1]
     rr = one if sel["rolloff"] is None else Rolloff(sel["rolloff"], fs, 2).frequency_response(grid)
     c = pi_part(sel["k"], sel["fi"], sel["fl"]) * rr
-    m_phaser = min((loop_margins(c * ph * p_env * zinv, grid) for ph in phis),
-                   key=lambda m: m["gain_margin"])
-    m_gain = loop_margins(c * p_env * zinv, grid)
+    m_phaser = _worst([loop_margins(c * ph * p_rows[0] * zinv, grid) for ph in phis])
+    m_phaser["gain_margin"] = min(loop_margins(c * ph * row * zinv, grid)["gain_margin"]
+                                  for ph in phis for row in p_rows)
+    m_gain = loop_margins(c * p_rows[0] * zinv, grid)
+    m_gain["gain_margin"] = min(loop_margins(c * row * zinv, grid)["gain_margin"]
+                                for row in p_rows)
     l_nom = c * phi_nom * p_nom * zinv
     # table abscissa in the units of the scheduling signal
     if magnitude_source == "reference":
