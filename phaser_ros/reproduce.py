@@ -74,7 +74,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -82,6 +82,8 @@ import numpy as np
 __all__ = [
     "Plan",
     "FULL",
+    "identify",
+    "design_for",
     "QUICK",
     "sma_experiment",
     "piezo_experiment",
@@ -151,8 +153,9 @@ class Plan:
 #: the reproduction ``phaser-ros reproduce`` runs
 FULL = Plan()
 #: a reduced plan for the tests (seconds): fewer frequencies and periods
-QUICK = Plan(sma_id_hz=(0.02, 0.05), sma_lf_points=3, sma_hf_points=14, sma_periods=5, sma_bw_points=8,
-             piezo_id_hz=(0.3, 1.0, 3.0), piezo_lf_points=3, piezo_hf_points=16, piezo_point_periods=3,
+QUICK = Plan(sma_id_hz=(0.02, 0.05), sma_lf_points=3, sma_hf_points=14, sma_periods=5,
+             sma_bw_points=8, piezo_id_hz=(0.3, 1.0, 3.0), piezo_lf_points=3,
+             piezo_hf_points=16, piezo_point_periods=3,
              fig18_periods=3, fig18_hz=(1.0, 3.0), continuous_s=6.0,
              piezo_amplitudes=(0, 2, 4, 6))
 
@@ -284,13 +287,77 @@ def _quasistatic_gain(response: Any, q: Sequence[float]) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------
+# identification and design (shared with tools that write the ROS configs)
+# ---------------------------------------------------------------------------
+def identify(preset: str, plan: Plan = FULL) -> tuple[Any, Any]:
+    """Identify a preset transducer as the reproduction does (Sec. VIII-C step 1).
+
+    Returns ``(response, loop_response)``: the stepped-sine response at the
+    preset's amplitudes over the in-band plan frequencies (for the lag table
+    and the feed-forward), and the margin run -- the nominal amplitude, the
+    largest identified one (PZT) or a third of the command limit (SMA), and
+    the command limit, from the band's lower edge to near Nyquist (dense
+    around a resonance) -- for :func:`~phaser_ros.core.design.design_controller`'s
+    ``loop_responses``.
+    """
+    from .core.identification import stepped_sine
+    from .core.transducer import PRESETS, make_transducer
+
+    if preset not in ("sma", "piezo"):
+        raise ValueError(f"preset must be 'sma' or 'piezo', got {preset!r}")
+    info = PRESETS[preset]
+    fs = float(info.fs_hz)
+    plant = make_transducer(preset)
+    a0 = float(info.nominal_amplitude)
+    cmd = float(info.command_limit)
+    f1, f2 = (float(v) for v in info.band_hz)
+    if preset == "sma":
+        resp = stepped_sine(plant, info.amplitudes, plan.sma_id_hz, fs, settle_periods=1,
+                            measure_periods=2)
+        loop = _loop_response(plant, [a0, cmd / 3.0, cmd], np.geomspace(f1, f2, plan.sma_lf_points),
+                              np.geomspace(2.0 * f2, 0.475 * fs, plan.sma_hf_points), fs)
+        return resp, loop
+    amps_all = tuple(float(a) for a in info.amplitudes)
+    amps = amps_all if plan.piezo_amplitudes is None else tuple(
+        amps_all[i] for i in plan.piezo_amplitudes)
+    resp = stepped_sine(plant, amps, plan.piezo_id_hz, fs, settle_periods=1, measure_periods=2)
+    res_hz = float(info.resonance_hz or 0.3 * fs)
+    hf_f = np.union1d(np.geomspace(2.0 * f2, 0.49 * fs, plan.piezo_hf_points),
+                      np.linspace(0.75 * res_hz, min(1.3 * res_hz, 0.49 * fs), 23))
+    loop = _loop_response(plant, [a0, amps[-1], cmd], np.geomspace(f1, f2, plan.piezo_lf_points),
+                          hf_f[hf_f > f2 * 1.01], fs, high_settle=20, high_measure=5)
+    return resp, loop
+
+
+def design_for(preset: str, plan: Plan = FULL) -> tuple[Any, Any]:
+    """Identify and design as the reproduction does; return ``(response, ControllerConfig)``.
+
+    SMA: fixed phaser (the paper's SMA experiment), operating range the test
+    frequencies.  PZT: the design's own choice (a variable phaser), operating
+    range the Fig. 18 plateau frequencies and the test frequencies.
+    """
+    from .core.design import design_controller
+    from .core.transducer import PRESETS
+
+    info = PRESETS[preset] if preset in ("sma", "piezo") else None
+    resp, loop = identify(preset, plan)
+    tests = tuple(float(f) for f in info.test_frequencies_hz)
+    if preset == "sma":
+        return resp, design_controller(resp, info, loop_responses=[loop],
+                                       operating_hz=(min(tests), max(tests)), mode="fixed")
+    f_lo, f_hi = (float(v) for v in plan.fig18_hz)
+    op = (min(f_lo, min(tests)), max(f_hi, max(tests)))
+    return resp, design_controller(resp, info, loop_responses=[loop], operating_hz=op)
+
+
+# ---------------------------------------------------------------------------
 # SMA
 # ---------------------------------------------------------------------------
 def sma_experiment(plan: Plan = FULL, keep_traces: bool = False) -> dict[str, Any]:
     """Run the SMA experiment (Sec. VIII-A); return the ``sma`` result dictionary."""
     from .core.control import simulate_closed_loop
-    from .core.design import design_controller, make_controller
-    from .core.identification import lockin_gain_phase, stepped_sine
+    from .core.design import make_controller
+    from .core.identification import lockin_gain_phase
     from .core.measures import first_harmonic_lag_deg
     from .core.signals import sine
     from .core.transducer import PRESETS, make_transducer
@@ -301,13 +368,7 @@ def sma_experiment(plan: Plan = FULL, keep_traces: bool = False) -> dict[str, An
     a0 = float(info.nominal_amplitude)
     cmd = float(info.command_limit)
     tests = tuple(float(f) for f in info.test_frequencies_hz)
-    resp = stepped_sine(plant, info.amplitudes, plan.sma_id_hz, fs, settle_periods=1,
-                        measure_periods=2)
-    f1, f2 = (float(v) for v in info.band_hz)
-    hf = _loop_response(plant, [a0, cmd / 3.0, cmd], np.geomspace(f1, f2, plan.sma_lf_points),
-                        np.geomspace(2.0 * f2, 0.475 * fs, plan.sma_hf_points), fs)
-    cfg = design_controller(resp, info, loop_responses=[hf], operating_hz=(min(tests), max(tests)),
-                            mode="fixed")
+    resp, cfg = design_for("sma", plan)
     out: dict[str, Any] = {"identified_lag_deg": cfg.notes["lag_at_nominal_deg"],
                            "test_frequencies_hz": list(tests),
                            "nominal_amplitude": a0,
@@ -419,7 +480,8 @@ def sma_experiment(plan: Plan = FULL, keep_traces: bool = False) -> dict[str, An
                         "hf_ratio": float(max(go["hf"])),
                         "chatter_ratio": float(max(go["chatter"])),
                         "bandwidth_hz": bws[("gain_only", "limit")]["bandwidth_hz"],
-                        "bandwidth_hz_nominal_command": bws[("gain_only", "nominal")]["bandwidth_hz"]}
+                        "bandwidth_hz_nominal_command":
+                            bws[("gain_only", "nominal")]["bandwidth_hz"]}
     out["bandwidth_ratio"] = b["bandwidth_hz"] / bw_ol
     out["bandwidth_ratio_nominal"] = bws[("fixed", "nominal")]["bandwidth_hz"] / bw_ol
     out["command_headroom"] = cmd / a0
@@ -441,8 +503,7 @@ def piezo_experiment(plan: Plan = FULL, keep_traces: bool = False) -> dict[str, 
     from scipy.interpolate import PchipInterpolator
 
     from .core.control import simulate_closed_loop
-    from .core.design import design_controller, make_controller
-    from .core.identification import stepped_sine
+    from .core.design import make_controller
     from .core.phasers import IdealPhaser
     from .core.signals import fig18_continuous, fig18_plateaus, sine
     from .core.transducer import PRESETS, make_transducer
@@ -455,16 +516,8 @@ def piezo_experiment(plan: Plan = FULL, keep_traces: bool = False) -> dict[str, 
         amps_all[i] for i in plan.piezo_amplitudes)
     a0 = float(info.nominal_amplitude)
     cmd = float(info.command_limit)
-    resp = stepped_sine(plant, amps, plan.piezo_id_hz, fs, settle_periods=1, measure_periods=2)
-    res_hz = float(info.resonance_hz or 0.3 * fs)
-    hf_f = np.union1d(np.geomspace(2.0 * float(info.band_hz[1]), 0.49 * fs, plan.piezo_hf_points),
-                      np.linspace(0.75 * res_hz, 1.3 * res_hz, 23))
-    f1, f2 = (float(v) for v in info.band_hz)
-    hf = _loop_response(plant, [a0, amps[-1], cmd], np.geomspace(f1, f2, plan.piezo_lf_points),
-                        hf_f[hf_f > f2 * 1.01], fs, high_settle=20, high_measure=5)
+    resp, cfg = design_for("piezo", plan)
     f_lo, f_hi = (float(v) for v in plan.fig18_hz)
-    op = (min(f_lo, min(info.test_frequencies_hz)), max(f_hi, max(info.test_frequencies_hz)))
-    cfg = design_controller(resp, info, loop_responses=[hf], operating_hz=op)
     q = cfg.notes["quasistatic_hz"]
     t_amps = np.asarray(cfg.notes["identified_amplitudes"])
     t_lags = np.asarray(cfg.notes["identified_lag_deg"])
@@ -517,7 +570,8 @@ def piezo_experiment(plan: Plan = FULL, keep_traces: bool = False) -> dict[str, 
                           ("variable_instantaneous",
                            dict(mode="variable", magnitude_estimator="instantaneous"))):
             res = simulate_closed_loop(make_controller(cfg, **kw), plant, r)
-            row[f"M_{label}"], row[f"L_{label}"], row["n_loops"] = _mean_loops(r, res["y"], fs, keep)
+            m, l_, row["n_loops"] = _mean_loops(r, res["y"], fs, keep)
+            row[f"M_{label}"], row[f"L_{label}"] = m, l_
             runs[label] = res["y"]
         theta = lag_of(a_ex)
         ff = cfg.feedforward_gain * IdealPhaser(0.0).apply_variable(r, theta)

@@ -364,7 +364,8 @@ class PhaserController:
                              f"{reference!r}, {feedback!r}")
         e = reference - feedback
         if self._ki_dt > 0.0:
-            if not (self.anti_windup and ((self._sat > 0 and e > 0.0) or (self._sat < 0 and e < 0.0))):
+            pushing = (self._sat > 0 and e > 0.0) or (self._sat < 0 and e < 0.0)
+            if not (self.anti_windup and pushing):
                 self._integral = self._leak * self._integral + self._ki_dt * e
         fb = self.loop_gain * e + self._integral
         if self.rolloff is not None:

@@ -39,14 +39,17 @@ name                     type       meaning (units)
 ``order``                int        lead order (zero/pole pairs)
 ``refine``               bool       least-squares refinement of the lead roots
 ``angle_deg``            double     fixed phaser angle, positive = lead (deg)
-``table_amplitudes``     double[]   variable phaser: plant-input peak
-                                    amplitudes A_j (input units), increasing
+``table_amplitudes``     double[]   variable phaser: peak magnitudes of the
+                                    scheduling signal, increasing -- output
+                                    units (``g(A_j)·A_j``) when
+                                    ``magnitude_source`` is ``reference``,
+                                    input units (A_j) otherwise
 ``table_angles_deg``     double[]   variable phaser: angles θ_j at A_j (deg)
 ``magnitude_estimator``  string     ``loop`` (half peak-to-peak of the last two
                                     reversals) | ``instantaneous`` (|m|, Fig. 20)
 ``magnitude_source``     string     signal whose magnitude selects the angle:
+                                    ``reference`` (the set point r) |
                                     ``input`` (the phaser input) | ``command``
-                                    | ``reference`` (kff·r)
 ``estimator_dead_band``  double     reversal dead band of the loop estimator
                                     (input units)
 ``interpolation``        string     ``pchip`` | ``linear`` (angle over amplitude)
@@ -64,9 +67,21 @@ name                     type       meaning (units)
                                     0 = pure integrator (PI)
 =======================  =========  ==========================================
 
-The angles in the tables already include the compensation of the loop's own
-one-sample delay at the band's geometric centre (``360·fc/rate_hz`` deg, see
-:func:`design_controller`); the node applies them as they are.
+A node builds its controller with
+``make_controller(ControllerConfig.from_ros_params(params))``; the
+configuration validates itself (``ValueError`` naming the value), so a
+parameter change can be checked before it is applied.
+
+Example
+-------
+>>> cfg = ControllerConfig(rate_hz=1000.0, mode="fixed", loop_gain=0.5,
+...                        feedforward_gain=0.9, band_hz=(0.1, 10.0), angle_deg=2.5,
+...                        command_min=-5.0, command_max=5.0)
+>>> cfg.to_ros_params()["controller"]["ros__parameters"]["band_hz"]
+[0.1, 10.0]
+>>> ctl = make_controller(cfg)
+>>> round(ctl.step(0.0, 0.0), 12)
+0.0
 """
 
 from __future__ import annotations
@@ -87,7 +102,6 @@ __all__ = [
     "make_controller",
     "design_controller",
     "loop_margins",
-    "plant_envelope",
     "plant_rows",
 ]
 
@@ -155,7 +169,7 @@ class ControllerConfig:
     table_amplitudes: tuple[float, ...] = (1.0,)
     table_angles_deg: tuple[float, ...] = (0.0,)
     magnitude_estimator: str = "loop"
-    magnitude_source: str = "input"
+    magnitude_source: str = "reference"
     estimator_dead_band: float = 0.0
     interpolation: str = "pchip"
     command_min: float = -1.0
@@ -505,36 +519,6 @@ def _row_on_grid(f_data: np.ndarray, h: np.ndarray, grid: np.ndarray) -> np.ndar
     return out
 
 
-def plant_envelope(responses: Sequence[Any], f_grid: Any) -> np.ndarray:
-    """Worst-case first-harmonic plant response on ``f_grid``.
-
-    For every frequency, among all measured rows (each amplitude of each
-    :class:`~phaser_ros.core.identification.FrequencyResponse`) covering it,
-    the row of largest gain -- the describing function a limit cycle of some
-    amplitude would see.  Frequencies beyond every row's range get the last
-    measured value of the row reaching highest.
-    """
-    grid = np.asarray(f_grid, dtype=float)
-    rows = []
-    for resp in responses:
-        f = np.asarray(resp.frequencies_hz, dtype=float)
-        g = np.atleast_2d(np.asarray(resp.gain, dtype=float))
-        p = np.atleast_2d(np.asarray(resp.phase_deg, dtype=float))
-        for gi, pi in zip(g, p):
-            rows.append(_row_on_grid(f, gi * np.exp(1j * np.radians(pi)), grid))
-    if not rows:
-        raise ValueError("plant_envelope needs at least one measured response")
-    stack = np.array(rows)
-    mag = np.where(np.isnan(stack), -1.0, np.abs(stack))
-    best = np.argmax(mag, axis=0)
-    env = stack[best, np.arange(grid.size)]
-    missing = np.isnan(env)
-    if np.any(missing):
-        first = np.flatnonzero(missing)[0]
-        env[missing] = env[first - 1] if first > 0 else 0.0
-    return env
-
-
 def plant_rows(response: Any, loop_responses: Sequence[Any], amplitude: float,
                f_grid: Any) -> list[np.ndarray]:
     """Plant describing functions on ``f_grid``, one per identified amplitude, for the margins.
@@ -735,20 +719,31 @@ def design_controller(
     Fixed angle: the lag at the nominal amplitude; variable table: all lags.
 
     Step 4, the loop.  The controller is
-    ``u = sat(Φ[kff·r + R[K (e + 2π fi ∫_leak e)]])`` with
-    ``kff = 1/g`` (``g`` the in-band gain at the nominal amplitude).  Over a
-    small grid of structures -- roll-off ``R`` absent or at a few
-    frequencies above the band; integral action either slow (``fi`` a
-    twentieth of the lowest operating frequency, no leak) or a leaky
-    integrator (``fl = f_op,max / tan(max_controller_phase_deg)``, so the
-    controller adds at most that phase where the loops are measured) with
-    low-frequency boost ``1 + fi/fl`` in 2..128 -- the largest ``K`` meeting
-    the margins on the worst-case plant (and ``K`` at most the command
-    authority: a reference step of the full nominal range must not saturate
-    the proportional path on top of the feed-forward) is found by
+    ``u = sat(Φ[kff·r + R[K (e + 2π fi ∫_leak e)]])``
+    (:class:`~phaser_ros.core.control.PhaserController`) with ``kff = 1/g``,
+    ``g`` the quasistatic gain at the nominal amplitude: the feed-forward
+    carries the tracking, the phaser in tandem with the plant removes its
+    lag for the feed-forward and the feedback alike.  A small grid of
+    structures is searched:
+
+    * roll-off ``R`` on the feedback: none, or 2nd-order Butterworth at six
+      frequencies from ``max(3 f2, 10 f_op,max)`` to ``0.4 rate_hz``;
+    * integral action: slow and pure (``fi = f_op,min · tan(ψ/2)``), or a
+      leaky integrator -- a lag compensator -- with leak
+      ``fl = {1, 2, 4} · f_op,max / tan ψ`` and low-frequency boost
+      ``1 + fi/fl`` in 2..128;
+
+    where ``ψ`` is the in-band phase the controller may add (see
+    ``rotation_fraction``; structures whose PI part and roll-off exceed it
+    anywhere in the operating range are discarded).  For each, the largest
+    ``K`` meeting the margins (gain margin on every amplitude row, phase
+    margin and sensitivity at the design amplitude) and at most the command
+    authority -- a reference step over the nominal range must not saturate
+    the proportional path on top of the feed-forward -- is found by
     bisection; the structure with the largest ``min |1 + L|`` over the
-    operating range wins (ties to the simpler one).  The same loop without
-    the phaser (``gain_only``) is checked too and its margins recorded.
+    operating range wins (within 2 %, the simpler one).  The same loop
+    without the phaser (``gain_only``) is analysed too and its margins
+    recorded in ``notes``.
     """
     from .identification import phase_table
     from .phasers import LeadPhaser, HilbertPhaser, PDPhaser
@@ -768,7 +763,8 @@ def design_controller(
         operating_hz = (min(tf), max(tf)) if tf else band
     f_lo, f_hi = (_fin("operating_hz", v) for v in operating_hz)
     if not 0 < f_lo <= f_hi < fs / 2:
-        raise ValueError(f"operating_hz must satisfy 0 < lo <= hi < rate_hz/2, got {operating_hz!r}")
+        raise ValueError(
+            f"operating_hz must satisfy 0 < lo <= hi < rate_hz/2, got {operating_hz!r}")
     # step 2: the quasistatic range -- where the nominal-amplitude phase is
     # flat (within flat_tol_deg of its low-frequency value) -- inside the band
     fr_all = np.asarray(response.frequencies_hz, dtype=float)
