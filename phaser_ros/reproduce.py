@@ -280,6 +280,17 @@ def _loop_response(plant: Any, amplitudes: Sequence[float], low_hz: Sequence[flo
                              np.hstack([lo.phase_deg, hi.phase_deg])[:, order], fs)
 
 
+def _unsaturated_bw(freqs: Sequence[float], gains: Sequence[float], u_peak: Sequence[float],
+                    limit: float) -> float:
+    """Highest grid frequency up to which the gain is within -3 dB and the command below limit."""
+    f_ok = float(freqs[0])
+    for f, g, u in zip(freqs, gains, u_peak):
+        if g < gains[0] / math.sqrt(2.0) or u >= limit * (1 - 1e-9):
+            break
+        f_ok = float(f)
+    return f_ok
+
+
 def _quasistatic_gain(response: Any, q: Sequence[float]) -> np.ndarray:
     fr = np.asarray(response.frequencies_hz, dtype=float)
     sel = (fr >= q[0] * (1 - 1e-9)) & (fr <= q[1] * (1 + 1e-9))
@@ -458,6 +469,7 @@ def sma_experiment(plan: Plan = FULL, keep_traces: bool = False) -> dict[str, An
                                     peak_gain=float(np.max(np.asarray(g) / g[0])),
                                     command_peak_at_bandwidth=float(upk[min(i_bw, len(upk) - 1)]))
             curves[f"{mode}_{tag}"] = g
+            bws[(mode, tag)]["command_peak_by_frequency"] = [float(v) for v in upk]
     fx, go = cl["fixed"], cl["gain_only"]
     out["open_loop"] = {"M": float(np.mean(ol_m)), "L": float(np.mean(ol_l)),
                         "lag_deg": float(np.mean(ol_lag)), "bandwidth_hz": bw_ol,
@@ -469,6 +481,12 @@ def sma_experiment(plan: Plan = FULL, keep_traces: bool = False) -> dict[str, An
                           "residual_lag_deg": fx["lag"], "bandwidth_hz": b["bandwidth_hz"],
                           "bandwidth_reached": b["reached"], "peak_gain": b["peak_gain"],
                           "command_peak_at_bandwidth": b["command_peak_at_bandwidth"],
+                          "command_peak_by_frequency": b["command_peak_by_frequency"],
+                          "unsaturated_bandwidth_hz": _unsaturated_bw(
+                              bw_f, curves["fixed_limit"], b["command_peak_by_frequency"], cmd),
+                          "command_peak_at_10x_open_loop_bandwidth": float(np.interp(
+                              math.log(10.0 * bw_ol), np.log(bw_f),
+                              b["command_peak_by_frequency"])),
                           "hf_ratio": float(max(fx["hf"])), "hf_ratio_by_frequency": fx["hf"],
                           "chatter_ratio": float(max(fx["chatter"])),
                           "chatter_ratio_by_frequency": fx["chatter"],
@@ -722,10 +740,13 @@ def format_table(results: dict[str, Any]) -> str:
         lines.append(f"  {'command peak (phaser)':22s}" + _row(cl["command_peak"], 15, ".2f"))
         lines.append(f"  bandwidth (-3 dB): open loop {ol['bandwidth_hz']:.2f} Hz; closed, phaser "
                      f"{cl['bandwidth_hz']:.2f} Hz (peak gain {cl['peak_gain']:.2f}, command "
-                     f"{cl['command_peak_at_bandwidth']:.1f} of {s['command_limit']:g} there), "
+                     f"{cl['command_peak_at_bandwidth']:.1f} of {s['command_limit']:g} there; "
+                     f"unsaturated command up to {cl['unsaturated_bandwidth_hz']:.2f} Hz), "
                      f"gain_only {go['bandwidth_hz']:.2f} Hz")
         lines.append(f"  bandwidth ratio {s['bandwidth_ratio']:.1f} with the command limit "
-                     f"{s['command_limit']:g} ({s['command_headroom']:g}x the nominal amplitude); "
+                     f"{s['command_limit']:g} ({s['command_headroom']:g}x the nominal amplitude; "
+                     f"at 10x the open-loop bandwidth the command peaks at "
+                     f"{cl['command_peak_at_10x_open_loop_bandwidth']:.1f}); "
                      f"{s['bandwidth_ratio_nominal']:.1f} with the command limited to "
                      f"{s['nominal_command_limit']:g}")
         lines.append("")
