@@ -9,44 +9,45 @@ actuator:
     noise_std: 0.0
 
 # phaser_ros controller parameters (phaser_ros.core.design)
-# command_authority_gain: 1.77641
-# crossover_hz: 45.2337
+# command_authority_gain: 1.76697
+# crossover_hz: nan
 # delay_compensation_deg: 0
 # feedforward_gain_error_max: 0.143826
-# gain_margin_db: 8.10722
-# gain_only_gain_margin_db: 9.41883
-# gain_only_phase_margin_deg: 80.4906
+# gain_margin_db: 4
+# gain_only_gain_margin_db: 5.38582
+# gain_only_phase_margin_deg: inf
 # identified_amplitudes: [0.5, 1, 1.5, 2, 2.5, 3, 3.5]
-# identified_lag_deg: [1.51263, 2.50468, 3.16762, 3.59788, 3.8602, 3.99942, 4.04751]
+# identified_lag_deg: [1.54155, 2.53356, 3.19647, 3.62671, 3.889, 4.02819, 4.07626]
 # implementation: lead
-# inband_gain: 1.12598
-# lag_at_nominal_deg: 2.50468
+# inband_gain: 1.1263
+# lag_at_nominal_deg: 2.53356
 # loop_gain_limited_by: stability margins
 # low_frequency_boost: 2
 # margin_data_up_to_hz: 490
-# max_controller_phase_deg: 2.63019
-# min_return_difference_in_operating_range: 2.13034
-# operating_hz: [0.5, 1]
-# phase_margin_deg: 62.1177
-# quasistatic_hz: [0.1, 6.16155]
+# max_controller_phase_deg: 3.57504
+# min_return_difference_in_operating_range: 1.65712
+# operating_hz: [0.5, 2]
+# phase_margin_deg: inf
+# quasistatic_hz: [0.1, 10]
 # recommended_mode: variable
-# sensitivity_peak: 2
+# ros_extra_loop_delay_s: 0.003
+# sensitivity_peak: 1.4539
 controller:
   ros__parameters:
     rate_hz: 1000.0  # Hz
     mode: "variable"
-    loop_gain: 0.47767236110891476  # command/output
-    integral_hz: 43.53716143012254  # Hz
-    feedforward_gain: 0.8881168642751939  # command/output
+    loop_gain: 0.2423764384023086  # command/output
+    integral_hz: 128.04649399363174  # Hz
+    feedforward_gain: 0.8878654177148827  # command/output
     band_hz: [0.1, 10.0]  # Hz
     order: 4
     refine: true
-    angle_deg: 2.504683064077706  # deg
-    table_amplitudes: [0.5340453244144405, 1.1259779430223023, 1.7615719714837814, 2.4280069044937402, 3.114009384485815, 3.809921982419981, 4.507730166738074]  # input units
-    table_angles_deg: [1.512628605367754, 2.504683064077706, 3.1676216195193048, 3.597882795855242, 3.860200204825406, 3.9994209791077484, 4.047506722374424]  # deg
+    angle_deg: 2.533564791049055  # deg
+    table_amplitudes: [0.5341965088441981, 1.1262968238741862, 1.7620709384423794, 2.4286946518215116, 3.1148913657714985, 3.8110008827187922, 4.509006381650918]  # input units
+    table_angles_deg: [1.5415495061517739, 2.533564791049055, 3.1964716632416224, 3.6267055066666467, 3.8889976974776617, 4.0281939996883, 4.076255188103287]  # deg
     magnitude_estimator: "loop"
     magnitude_source: "reference"
-    estimator_dead_band: 0.005340453244144405  # input units
+    estimator_dead_band: 0.005341965088441981  # input units
     interpolation: "pchip"
     command_min: -5.0  # input units
     command_max: 5.0  # input units
@@ -55,7 +56,7 @@ controller:
     anti_windup: true
     pd_frequency_hz: 1.0  # Hz
     hilbert_numtaps: 0
-    integral_leak_hz: 43.53716143012254  # Hz
+    integral_leak_hz: 128.04649399363174  # Hz
     setpoint_min: -6.0
     setpoint_max: 6.0
     displacement_timeout_s: 0.05

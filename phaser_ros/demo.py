@@ -11,6 +11,18 @@ read from the ``hysteresis_metrics`` topic, not computed here -- saves loop
 plots in ``out/`` and exits 0 if the monitor's M orders variable < fixed <
 gain_only for every signal (1 otherwise).
 
+Summary per run (eq. 22 of the paper): the mean over the signal's plateaus
+of the mean over each plateau's loops. A loop is assigned to the plateau
+whose reference amplitude it has (within 2 %); the loops that span two
+plateaus of the Fig. 18 signal (max of one amplitude, min of the next) are
+transitions, not hysteresis measurements: they are counted and listed in the
+JSON but left out of the summary.
+
+Scheduling: the node processes ask for ``SCHED_FIFO`` (``--rt-priority``,
+default 10, through ``PHASER_ROS_RT_PRIORITY``) so that other work on the
+machine does not preempt the 1 kHz loops; without the privilege they log the
+refusal and run normally.
+
 Environment of the child processes: a copy of this one, with
 ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless set, a random free
 ``ROS_DOMAIN_ID`` unless set, and the ROS wheels' bootstrap variables
@@ -39,8 +51,10 @@ MODES = ("gain_only", "fixed", "variable")
 
 #: setpoint-node parameters of each signal (output units, Hz)
 SIGNALS = {
-    "fig18": dict(kind="fig18", amplitudes=[4.0, 3.0, 2.0, 1.0, 0.6],
-                  frequencies_hz=[1.0, 1.5, 2.0, 3.0, 4.0], periods_per_plateau=3,
+    # decreasing amplitude (1:7), increasing frequency over the design's operating
+    # range (0.5 .. 2 Hz, as phaser-ros reproduce), three whole loops per plateau
+    "fig18": dict(kind="fig18", amplitudes=[4.2, 3.0, 2.0, 1.2, 0.6],
+                  frequencies_hz=[0.5, 0.707, 1.0, 1.414, 2.0], periods_per_plateau=3,
                   offset=0.0, repeat=False),
     "sine": dict(kind="sine", amplitude=3.0, frequency_hz=1.0, offset=0.0, phase_deg=0.0),
 }
@@ -85,30 +99,56 @@ def child_env(base: dict[str, str] | None = None) -> dict[str, str]:
     return env
 
 
+#: a loop belongs to a plateau when its amplitude is within this fraction of
+#: the plateau's; loops spanning two plateaus (the transitions) are not
+#: hysteresis measurements and are excluded from the summary
+PLATEAU_TOLERANCE = 0.02
+
+
 @dataclass
 class Run:
     """One (signal, mode) run and what the demo received during it."""
 
     signal: str
     mode: str
+    plateaus: tuple = ()  # reference amplitudes of the signal's plateaus
     metrics: list = field(default_factory=list)  # HysteresisMetrics messages
     r: list = field(default_factory=list)
     y: list = field(default_factory=list)
     duration_s: float = 0.0
 
+    def plateau_of(self, m) -> int | None:
+        """Index of the plateau whose amplitude the loop has, None for a transition loop."""
+        for j, a in enumerate(self.plateaus):
+            if abs(m.amplitude - a) <= PLATEAU_TOLERANCE * a:
+                return j
+        return None
+
     def row(self) -> dict:
-        ms = self.metrics
-        n = len(ms)
+        """Summary: eq. 22 mean over the plateaus of the per-plateau mean (L, M, lag)."""
+        groups: dict[int, list] = {}
+        for m in self.metrics:
+            j = self.plateau_of(m)
+            if j is not None:
+                groups.setdefault(j, []).append(m)
 
-        def mean(attr):
-            return float(sum(getattr(m, attr) for m in ms) / n) if n else math.nan
+        def summary(attr):
+            if not groups:
+                return math.nan
+            return float(sum(sum(getattr(m, attr) for m in g) / len(g)
+                             for g in groups.values()) / len(groups))
 
-        return dict(signal=self.signal, mode=self.mode, loops=n, L=mean("arc_length"),
-                    M=mean("average_measure"), M_normalized=mean("average_measure_normalized"),
-                    lag_deg=mean("lag_deg"), duration_s=self.duration_s,
-                    per_loop=[dict(index=int(m.loop_index), L=m.arc_length,
-                                   M=m.average_measure, amplitude=m.amplitude,
-                                   period_s=m.period_s, lag_deg=m.lag_deg) for m in ms])
+        used = sum(len(g) for g in groups.values())
+        return dict(signal=self.signal, mode=self.mode, loops=used,
+                    transition_loops=len(self.metrics) - used, plateaus=len(groups),
+                    L=summary("arc_length"), M=summary("average_measure"),
+                    M_normalized=summary("average_measure_normalized"),
+                    lag_deg=summary("lag_deg"), duration_s=self.duration_s,
+                    per_loop=[dict(index=int(m.loop_index), plateau=self.plateau_of(m),
+                                   L=m.arc_length, M=m.average_measure,
+                                   M_normalized=m.average_measure_normalized,
+                                   amplitude=m.amplitude, period_s=m.period_s,
+                                   lag_deg=m.lag_deg) for m in self.metrics])
 
 
 def _parse(argv):
@@ -116,8 +156,9 @@ def _parse(argv):
     ap.add_argument("--json", metavar="FILE", help="write runs and controller_rate_hz as JSON")
     ap.add_argument("--out", metavar="DIR", default="out", help="directory for plots and logs")
     ap.add_argument("--no-plots", action="store_true", help="skip the loop plots")
-    ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                    help="SCHED_FIFO priority for the nodes' loop threads (0: normal)")
+    ap.add_argument("--rt-priority", type=int, default=10, metavar="N",
+                    help="ask SCHED_FIFO priority N for the node processes (default "
+                         "%(default)s; without the privilege they run normally; 0: never)")
     ap.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
                     help="seconds to wait for the four nodes")
     return ap.parse_args(argv)
@@ -135,7 +176,9 @@ class _Graph:
         self.logs: dict[str, Path] = {}
 
     def start(self, rt_priority: int = 0) -> None:
-        rt = ["-p", f"rt_priority:={rt_priority}"]
+        rt = []
+        if rt_priority > 0:
+            self.env = dict(self.env, PHASER_ROS_RT_PRIORITY=str(rt_priority))
         args = {
             "actuator": ["-p", "preset:=piezo", *rt],
             "controller": ["-p", "mode:=gain_only", *rt],
@@ -184,6 +227,12 @@ class _Graph:
         except FileNotFoundError:
             return []
         return [ln.split("]: ", 1)[-1] for ln in text.splitlines() if needle in ln]
+
+
+def _plateau_amplitudes(params: dict) -> tuple:
+    if params["kind"] == "fig18":
+        return tuple(float(a) for a in params["amplitudes"])
+    return (float(params["amplitude"]),)
 
 
 def _signal_duration(name: str, params: dict, fs_hz: float) -> float:
@@ -307,7 +356,8 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
                 gc.trigger("/controller/reset")
                 gc.spin_for(0.6)  # the loop settles at the signal's t=0 value
                 gc.trigger("/monitor/reset")
-                run = Run(sig, mode, duration_s=duration)
+                run = Run(sig, mode, plateaus=_plateau_amplitudes(params),
+                          duration_s=duration)
                 current[0] = run
                 t0_ns = time.time_ns()
                 gc.trigger("/setpoint/start")
@@ -315,18 +365,31 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
                 if params["kind"] == "sine":
                     gc.wait_for(lambda: len(run.metrics) >= SINE_LOOPS, duration + 10.0,
                                 f"{SINE_LOOPS} loops from the monitor")
+                    current[0] = None  # stopping (a step to the start value) is no loop
+                    del run.metrics[SINE_LOOPS:]
                 else:
+                    # the last plateau loop closes when ~/stop steps the reference
+                    # down to the signal's start value: keep listening until then
                     gc.wait_for(lambda: time.monotonic() - t0 >= duration + 0.3,
                                 duration + 10.0, "the end of the signal")
+                t1_ns = time.time_ns()  # the plots end here, before the step of ~/stop
                 gc.trigger("/setpoint/stop")
-                t1_ns = time.time_ns()
-                gc.spin_for(0.2)  # late deliveries
+                if params["kind"] == "fig18":
+                    want = len(params["amplitudes"]) * params["periods_per_plateau"]
+                    try:
+                        gc.wait_for(lambda: sum(run.plateau_of(m) is not None
+                                                for m in run.metrics) >= want, 3.0,
+                                    f"{want} plateau loops")
+                    except TimeoutError:
+                        pass  # reported as fewer loops in the table
+                gc.spin_for(0.1)  # late deliveries of the controller_state samples
                 current[0] = None
                 take_states(run, t0_ns, t1_ns)
                 runs.append(run)
                 row = run.row()
-                print(f"  {sig:6s} {mode:9s} loops {row['loops']:3d}  L {row['L']:.4f}  "
-                      f"M {row['M']:.5f}  lag {row['lag_deg']:+.3f} deg", flush=True)
+                print(f"  {sig:6s} {mode:9s} loops {row['loops']:3d} (+{row['transition_loops']} "
+                      f"transition)  L {row['L']:.4f}  M {row['M']:.5f}  "
+                      f"lag {row['lag_deg']:+.3f} deg", flush=True)
     finally:
         current[0] = None
         codes = graph.stop()
@@ -352,8 +415,8 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
         ok &= holds
         print(f"{sig}: M variable < fixed < gain_only: {'yes' if holds else 'NO'}")
     print(f"controller rate (measured from controller_state): {rate:.1f} Hz")
-    for line in graph.log_lines("controller", "cycles ") + graph.log_lines("controller",
-                                                                           "latency"):
+    for line in graph.log_lines("controller", "]: cycles ") + graph.log_lines(
+            "controller", "]: period mean") + graph.log_lines("controller", "latency p50"):
         print(f"controller: {line}")
     import numpy as np
 
@@ -369,7 +432,8 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     print(f"demo took {elapsed:.1f} s; node exit codes {codes}")
     if args.json:
         doc = dict(runs=[{k: row[k] for k in ("signal", "mode", "loops", "L", "M",
-                                              "M_normalized", "lag_deg", "per_loop")}
+                                              "M_normalized", "lag_deg", "plateaus",
+                                              "transition_loops", "per_loop")}
                          for row in rows],
                    controller_rate_hz=rate, ordering_holds=bool(ok), elapsed_s=elapsed,
                    ros_domain_id=int(env["ROS_DOMAIN_ID"]))

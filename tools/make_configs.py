@@ -2,9 +2,10 @@
 """Write config/<preset>.yaml and phaser_ros/ros/defaults.py from the core's design procedure.
 
 For each transducer preset: identify the simulated plant by stepped sine
-(in-band amplitudes x frequencies, plus a high-frequency run for the loop
-margins), run :func:`phaser_ros.core.design.design_controller` (the paper's
-Sec. VIII-C procedure) and write a ROS 2 parameter file for the four nodes
+(in-band amplitudes x frequencies, plus margin runs up to Nyquist, as
+``phaser-ros reproduce`` does), run
+:func:`phaser_ros.core.design.design_controller` (the paper's Sec. VIII-C
+procedure) with the ROS loop's extra delay in the margins, and write a ROS 2 parameter file for the four nodes
 (``ros2 run phaser_ros <node> --ros-args --params-file config/<preset>.yaml``,
 or the launch file). The controller node's built-in defaults
 (:mod:`phaser_ros.ros.defaults`) are the design for ``DEFAULT_PRESET``.
@@ -16,6 +17,7 @@ files on disk differ from what the design gives now, write nothing).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -25,35 +27,56 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from phaser_ros.core.design import design_controller  # noqa: E402
-from phaser_ros.core.identification import stepped_sine  # noqa: E402
-from phaser_ros.core.transducer import PRESETS, make_transducer  # noqa: E402
+from phaser_ros.core.transducer import PRESETS  # noqa: E402
 
 DEFAULT_PRESET = "piezo"
-
-#: identification plan per preset: in-band frequencies (Hz) and settling
-PLANS = {
-    "piezo": dict(freqs=np.geomspace(0.1, 20.0, 10), settle=1, measure=2, min_settle_s=0.1),
-    "sma": dict(freqs=np.geomspace(0.005, 1.0, 8), settle=1, measure=2, min_settle_s=2.0),
-}
 
 #: accepted setpoint range per preset (plant output units): the output the
 #: driver's command limit can reach, rounded inwards
 SETPOINT_LIMITS = {"piezo": (-6.0, 6.0), "sma": (-0.68, 0.55)}
 
 
-def design(preset: str):
-    """Identify ``preset`` and return its ControllerConfig."""
+#: loop delay over DDS beyond the one sample the core's design assumes (s):
+#: displacement transport + wait for the controller's tick + command transport +
+#: wait for the actuator's tick (two unsynchronized 1 kHz loops, ~0.5 ms
+#: transport each way) -- measured 1-2 samples, with margin for jitter
+EXTRA_DELAY_S = 0.003
+
+
+def delayed(response, delay_s: float):
+    """``response`` seen through a pure delay ``delay_s`` (phase - 360 f d)."""
+    f = np.asarray(response.frequencies_hz, dtype=float)
+    return dataclasses.replace(
+        response, phase_deg=np.asarray(response.phase_deg) - 360.0 * f[None, :] * delay_s)
+
+
+def design(preset: str, extra_delay_s: float = EXTRA_DELAY_S):
+    """Identify ``preset`` and return its ControllerConfig.
+
+    Identification and design choices are those of ``phaser-ros reproduce``
+    (:func:`phaser_ros.reproduce.identify`, and the operating range and mode
+    of :func:`phaser_ros.reproduce.design_for`). In addition the stability
+    margins are taken on the identified responses behind ``extra_delay_s`` of
+    pure delay (the ROS loop's transport and sampling delay), so the loop
+    stays stable over DDS; the phase-lag table comes from the plant alone.
+    """
+    from phaser_ros.reproduce import FULL, identify
+
     info = PRESETS[preset]
-    plan = PLANS[preset]
-    plant = make_transducer(preset)
-    fs = info.fs_hz
-    resp = stepped_sine(plant, info.amplitudes, plan["freqs"], fs,
-                        settle_periods=plan["settle"], measure_periods=plan["measure"],
-                        min_settle_s=plan["min_settle_s"])
-    f_hi = np.geomspace(max(plan["freqs"][-1], 1.0), 0.49 * fs, 12)
-    loop = stepped_sine(plant, (info.amplitudes[0], info.amplitudes[-1]), f_hi, fs,
-                        settle_periods=2, measure_periods=3, min_settle_s=plan["min_settle_s"])
-    return design_controller(resp, info, loop_responses=[loop])
+    resp, loop = identify(preset, FULL)
+    margins = [loop]
+    if extra_delay_s > 0:
+        margins += [delayed(resp, extra_delay_s), delayed(loop, extra_delay_s)]
+    tests = tuple(float(f) for f in info.test_frequencies_hz)
+    if preset == "sma":
+        config = design_controller(resp, info, loop_responses=margins,
+                                   operating_hz=(min(tests), max(tests)), mode="fixed")
+    else:
+        f_lo, f_hi = (float(v) for v in FULL.fig18_hz)
+        config = design_controller(resp, info, loop_responses=margins,
+                                   operating_hz=(min(f_lo, min(tests)), max(f_hi, max(tests))))
+    config.notes["ros_extra_loop_delay_s"] = extra_delay_s
+    return config
 
 
 def _yaml_value(v) -> str:
@@ -120,31 +143,22 @@ def defaults_py(preset: str, config) -> str:
         "#: the controller node's accepted setpoint range (plant output units)",
         f"SETPOINT_LIMITS = ({float(lo)!r}, {float(hi)!r})",
         "",
-        "#: design bookkeeping (margins, identified lags), for the record",
-        "NOTES = {",
+        "#: the design's bookkeeping (margins, identified lags) is in the YAML's comments",
+        f"CONFIG_FILE = 'config/{preset}.yaml'",
+        "",
     ]
-    lines += [f"    {k!r}: {_plain(v)!r}," for k, v in sorted(config.notes.items())]
-    lines += ["}", ""]
     return "\n".join(lines)
-
-
-def _plain(v):
-    if isinstance(v, (list, tuple, np.ndarray)):
-        return [_plain(x) for x in v]
-    if isinstance(v, (np.floating, float)):
-        return round(float(v), 6)
-    if isinstance(v, np.integer):
-        return int(v)
-    return v
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--check", action="store_true", help="compare, do not write")
+    ap.add_argument("--extra-delay-ms", type=float, default=EXTRA_DELAY_S * 1e3,
+                    help="loop delay beyond one sample for the margins (default %(default)g)")
     args = ap.parse_args(argv)
     outputs: dict[Path, str] = {}
     for preset in PRESETS:
-        config = design(preset)
+        config = design(preset, args.extra_delay_ms * 1e-3)
         outputs[REPO / "config" / f"{preset}.yaml"] = config_yaml(preset, config)
         if preset == DEFAULT_PRESET:
             outputs[REPO / "phaser_ros" / "ros" / "defaults.py"] = defaults_py(preset, config)

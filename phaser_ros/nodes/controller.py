@@ -454,6 +454,8 @@ def main(args=None) -> int:
     node = None
     try:
         node = ControllerNode()
+        if stop.rt_status:
+            node.get_logger().info(stop.rt_status)
         executor = make_executor()
         node.executor_name = executor_name(executor)
         executor.add_node(node)

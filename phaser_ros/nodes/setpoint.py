@@ -244,6 +244,8 @@ def main(args=None) -> int:
     node = None
     try:
         node = SetpointNode()
+        if stop.rt_status:
+            node.get_logger().info(stop.rt_status)
         executor = make_executor()
         executor.add_node(node)
         spin(executor, stop)

@@ -10,18 +10,18 @@ PRESET = 'piezo'
 CONTROLLER = {
     'rate_hz': 1000.0,
     'mode': 'variable',
-    'loop_gain': 0.47767236110891476,
-    'integral_hz': 43.53716143012254,
-    'feedforward_gain': 0.8881168642751939,
+    'loop_gain': 0.2423764384023086,
+    'integral_hz': 128.04649399363174,
+    'feedforward_gain': 0.8878654177148827,
     'band_hz': [0.1, 10.0],
     'order': 4,
     'refine': True,
-    'angle_deg': 2.504683064077706,
-    'table_amplitudes': [0.5340453244144405, 1.1259779430223023, 1.7615719714837814, 2.4280069044937402, 3.114009384485815, 3.809921982419981, 4.507730166738074],
-    'table_angles_deg': [1.512628605367754, 2.504683064077706, 3.1676216195193048, 3.597882795855242, 3.860200204825406, 3.9994209791077484, 4.047506722374424],
+    'angle_deg': 2.533564791049055,
+    'table_amplitudes': [0.5341965088441981, 1.1262968238741862, 1.7620709384423794, 2.4286946518215116, 3.1148913657714985, 3.8110008827187922, 4.509006381650918],
+    'table_angles_deg': [1.5415495061517739, 2.533564791049055, 3.1964716632416224, 3.6267055066666467, 3.8889976974776617, 4.0281939996883, 4.076255188103287],
     'magnitude_estimator': 'loop',
     'magnitude_source': 'reference',
-    'estimator_dead_band': 0.005340453244144405,
+    'estimator_dead_band': 0.005341965088441981,
     'interpolation': 'pchip',
     'command_min': -5.0,
     'command_max': 5.0,
@@ -30,34 +30,11 @@ CONTROLLER = {
     'anti_windup': True,
     'pd_frequency_hz': 1.0,
     'hilbert_numtaps': 0,
-    'integral_leak_hz': 43.53716143012254,
+    'integral_leak_hz': 128.04649399363174,
 }
 
 #: the controller node's accepted setpoint range (plant output units)
 SETPOINT_LIMITS = (-6.0, 6.0)
 
-#: design bookkeeping (margins, identified lags), for the record
-NOTES = {
-    'command_authority_gain': 1.77641,
-    'crossover_hz': 45.233736,
-    'delay_compensation_deg': 0.0,
-    'feedforward_gain_error_max': 0.143826,
-    'gain_margin_db': 8.107216,
-    'gain_only_gain_margin_db': 9.418828,
-    'gain_only_phase_margin_deg': 80.490576,
-    'identified_amplitudes': [0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5],
-    'identified_lag_deg': [1.512629, 2.504683, 3.167622, 3.597883, 3.8602, 3.999421, 4.047507],
-    'implementation': 'lead',
-    'inband_gain': 1.125978,
-    'lag_at_nominal_deg': 2.504683,
-    'loop_gain_limited_by': 'stability margins',
-    'low_frequency_boost': 2.0,
-    'margin_data_up_to_hz': 490.0,
-    'max_controller_phase_deg': 2.630191,
-    'min_return_difference_in_operating_range': 2.130339,
-    'operating_hz': [0.5, 1.0],
-    'phase_margin_deg': 62.117652,
-    'quasistatic_hz': [0.1, 6.16155],
-    'recommended_mode': 'variable',
-    'sensitivity_peak': 2.0,
-}
+#: the design's bookkeeping (margins, identified lags) is in the YAML's comments
+CONFIG_FILE = 'config/piezo.yaml'

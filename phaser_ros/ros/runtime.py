@@ -57,6 +57,7 @@ class ShutdownRequest:
     def __init__(self) -> None:
         self.requested = False
         self.signal_name = ""
+        self.rt_status = ""
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._handle)
 
@@ -67,10 +68,46 @@ class ShutdownRequest:
         self.signal_name = signal.Signals(signum).name
 
 
+#: environment variable: SCHED_FIFO priority for the whole node process
+RT_ENV = "PHASER_ROS_RT_PRIORITY"
+
+
+def realtime_process(priority: int) -> str:
+    """Try ``SCHED_FIFO`` at ``priority`` for the calling thread and the threads it starts.
+
+    Called before ``rclpy.init`` so that the middleware's threads (Fast DDS
+    receive and event threads) and the executor inherit it. Needs the
+    privilege (root or ``CAP_SYS_NICE`` / an rtprio limit); returns what
+    happened, for the log.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        return f"process scheduling SCHED_FIFO priority {int(priority)}"
+    except (AttributeError, OSError, ValueError) as exc:
+        return f"SCHED_FIFO priority {priority} refused ({exc}); normal scheduling"
+
+
 def init(args=None) -> ShutdownRequest:
-    """``rclpy.init(args)`` without rclpy's signal handlers; install ours instead."""
+    """``rclpy.init(args)`` without rclpy's signal handlers; install ours instead.
+
+    If ``PHASER_ROS_RT_PRIORITY`` is set to a positive integer the whole
+    process asks for ``SCHED_FIFO`` at that priority first (see
+    :func:`realtime_process`); the outcome is in :attr:`ShutdownRequest.rt_status`.
+    """
+    rt_status = ""
+    value = os.environ.get(RT_ENV, "").strip()
+    if value:
+        try:
+            prio = int(value)
+        except ValueError:
+            rt_status = f"{RT_ENV}={value!r} is not an integer; normal scheduling"
+        else:
+            if prio > 0:
+                rt_status = realtime_process(prio)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    return ShutdownRequest()
+    stop = ShutdownRequest()
+    stop.rt_status = rt_status
+    return stop
 
 
 def spin(executor: Executor, stop: ShutdownRequest | None = None, context=None,
