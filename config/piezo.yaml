@@ -70,3 +70,7 @@ monitor:
 setpoint:
   ros__parameters:
     rate_hz: 1000.0
+    kind: "sine"
+    amplitude: 3.0
+    frequency_hz: 1.0
+    offset: 0.0

@@ -70,3 +70,7 @@ monitor:
 setpoint:
   ros__parameters:
     rate_hz: 200.0
+    kind: "sine"
+    amplitude: 0.3
+    frequency_hz: 0.1
+    offset: -0.05

@@ -90,7 +90,8 @@ def test_closed_loop_tracks_setpoint_and_steps(spawn_node, probe):
     names = set(diags.latest)
     for check in ("loop timing", "feedback", "setpoint", "output", "mode"):
         assert f"controller: {check}" in names
-    assert diags.level("controller: feedback") == "OK"
+    probe.wait_for(lambda: diags.level("controller: feedback") == "OK", 10.0,
+                   "feedback OK in the controller's diagnostics")
     assert float(diags.value("controller: loop timing", "Actual frequency (Hz)")) > 100.0
 
 

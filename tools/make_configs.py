@@ -31,6 +31,10 @@ from phaser_ros.core.transducer import PRESETS  # noqa: E402
 
 DEFAULT_PRESET = "piezo"
 
+#: the setpoint node's default signal per preset (plant output units, Hz)
+SIGNALS = {"piezo": dict(kind="sine", amplitude=3.0, frequency_hz=1.0, offset=0.0),
+           "sma": dict(kind="sine", amplitude=0.3, frequency_hz=0.1, offset=-0.05)}
+
 #: accepted setpoint range per preset (plant output units): the output the
 #: driver's command limit can reach, rounded inwards
 SETPOINT_LIMITS = {"piezo": (-6.0, 6.0), "sma": (-0.68, 0.55)}
@@ -116,7 +120,7 @@ def config_yaml(preset: str, config) -> str:
         _node_yaml("actuator", {"preset": preset, "rate_hz": rate, "noise_std": 0.0}),
         controller,
         _node_yaml("monitor", {"sample_rate_hz": rate, "expected_rate_hz": rate}),
-        _node_yaml("setpoint", {"rate_hz": rate}),
+        _node_yaml("setpoint", {"rate_hz": rate, **SIGNALS[preset]}),
     ])
 
 

@@ -1,0 +1,51 @@
+"""``phaser-ros demo`` end to end: four node processes over DDS, three controller modes.
+
+Properties checked: the demo exits 0 within 3 minutes; its JSON lists one run
+per (signal, mode) with ``mode``, ``loops``, ``L``, ``M``, ``lag_deg`` read
+from the monitor, and the measured ``controller_rate_hz``; for both signals
+(Fig. 18 plateaus and a sine) the monitor's M orders variable < fixed <
+gain_only; the loop plots are written.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+
+pytest.importorskip("rclpy")
+pytest.importorskip("msg_defs.msg")
+
+import conftest  # noqa: E402
+
+LIMIT_S = 180.0
+
+
+def test_demo_orders_the_modes_and_writes_json(tmp_path):
+    out_json = tmp_path / "demo.json"
+    t0 = time.monotonic()
+    proc = subprocess.run(
+        [sys.executable, "-m", "phaser_ros.demo", "--json", str(out_json), "--out",
+         str(tmp_path / "out")],
+        env=conftest.ros_env(), cwd=str(conftest.REPO), capture_output=True, text=True,
+        timeout=LIMIT_S + 60)
+    elapsed = time.monotonic() - t0
+    print(proc.stdout[-4000:], proc.stderr[-2000:])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert elapsed < LIMIT_S
+    doc = json.loads(out_json.read_text())
+    runs = doc["runs"]
+    assert {(r["signal"], r["mode"]) for r in runs} == {
+        (s, m) for s in ("fig18", "sine") for m in ("gain_only", "fixed", "variable")}
+    for r in runs:
+        assert {"mode", "loops", "L", "M", "lag_deg"} <= set(r)
+        assert r["loops"] >= 5 and r["M"] > 0 and r["L"] > 0
+    for sig in ("fig18", "sine"):
+        m = {r["mode"]: r["M"] for r in runs if r["signal"] == sig}
+        assert m["variable"] < m["fixed"] < m["gain_only"], (sig, m)
+    assert doc["controller_rate_hz"] > 500.0
+    assert sorted(p.name for p in (tmp_path / "out").glob("demo_loops_*.png")) == [
+        "demo_loops_fig18.png", "demo_loops_sine.png"]
