@@ -103,6 +103,7 @@ def test_stale_displacement_commands_safe_value_and_reports_error(spawn_node, pr
     assert set(commands.items) == {safe}
     probe.wait_for(lambda: diags.level("controller: feedback") == "ERROR", 10.0,
                    "feedback ERROR without an actuator")
+    assert states.items and {s.output for s in states.items} == {safe}
 
     actuator = spawn_node("actuator")
     probe.wait_for(lambda: diags.level("controller: feedback") == "OK", START_S,

@@ -236,7 +236,7 @@ class FixedRateLoop:
         self._thread.start()
 
     def stop(self, timeout_s: float = 2.0) -> None:
-        """Ask the loop to stop and wait for it; re-raise a cycle's exception."""
+        """Ask the loop to stop and wait for it (a cycle's exception stays in :attr:`error`)."""
         self._running = False
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout_s)

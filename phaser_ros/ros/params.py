@@ -21,8 +21,8 @@ running filter.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Sequence
 
 from rcl_interfaces.msg import (
     FloatingPointRange,
