@@ -14,7 +14,8 @@ would publish it and ``phaser-ros record`` would store it:
 * ``/hysteresis_metrics`` (``msg_defs/HysteresisMetrics``): what the monitor
   publishes for ``reference`` -> ``feedback`` -- computed with the
   monitor's own :class:`~phaser_ros.core.measures.LoopMeasureAccumulator`
-  and parameter defaults (sample_rate_hz 1000, dead band 0, 100 points).
+  and parameter defaults (samples timed by their header stamps, dead band 0,
+  100 points, sample_rate_hz 1000).
 
 Messages are CDR-serialized with rosbags (the same bytes rclpy publishes,
 checked by tests/test_bag_record.py), stamped at a fixed start time, with the
@@ -134,7 +135,8 @@ def main(argv: list[str]) -> int:
         w.write("/displacement", dns + 80_000,
                 ser(Scalar(header=Header(stamp=dstamp, frame_id=""), value=float(y[k])),
                     "msg_defs/msg/StampedScalar"))
-        res = acc.push(float(r[k]), float(y[k]))
+        # the monitor (use_stamps): t = header stamp, s since the first sample
+        res = acc.push(float(r[k]), float(y[k]), (ns - START_NS) * 1e-9)
         if res is not None:
             mns = ns + 300_000
             m = Metrics(header=Header(stamp=Time(sec=mns // 1_000_000_000,

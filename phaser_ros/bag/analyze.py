@@ -11,9 +11,14 @@ node does online:
   from one topic; with two topics, each output message paired with the
   latest input message before it (bag time order), outputs before the first
   input dropped -- the monitor's rule;  non-finite pairs are skipped;
-* same sample clock: sample ``k`` at ``k / sample_rate_hz`` (the monitor
-  does not use time stamps), same ``dead_band``, ``n_points``,
-  ``max_loop_s`` (defaults: the monitor's parameter defaults).
+* same times: by default (the monitor's ``use_stamps``) each pair is timed by
+  the output message's header stamp, in seconds since the first pair's, and a
+  pair whose stamp is not after the previous one is skipped; messages
+  without a header (``std_msgs/Float64``) are timed by their bag (receive)
+  time, as the monitor times them by arrival.  With ``--no-stamps`` pair
+  ``k`` is at ``k / sample_rate_hz``;
+* same ``dead_band``, ``n_points``, ``max_loop_s`` and ``sample_rate_hz``
+  (defaults: the monitor's parameter defaults).
 
 So a bag recorded while the monitor ran gives the monitor's per-loop L and M
 to rounding (``LoopMeasureAccumulator`` equals ``loop_measures`` to 1e-12);
@@ -25,8 +30,9 @@ monitor's default).
 
 Summary (``--json`` key ``summary``): the mean over loops of L, M and
 M normalized (paper eq. 22 over the loops of the record) and of the
-per-loop first-harmonic lag ``lag_deg`` (degrees, positive = output lags);
-``record_lag_deg`` is the lock-in lag over all whole loops at once.
+per-loop first-harmonic lag ``lag_deg`` (degrees, positive = output lags; a
+lock-in over each loop taken as one period, so it follows a varying
+frequency or amplitude).
 
 Bad input (missing or corrupt bag, absent topic, non-numeric field, unknown
 type, no closed loop) prints one line and exits with status 2.  Nothing is
@@ -41,7 +47,7 @@ import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 
@@ -53,7 +59,7 @@ from phaser_ros.bag.io import (
     parse_spec,
     resolve_field,
 )
-from phaser_ros.core.measures import LoopResult, first_harmonic_lag_deg, loop_measures
+from phaser_ros.core.measures import LoopResult, loop_measures
 
 __all__ = [
     "Analysis",
@@ -72,8 +78,8 @@ __all__ = [
 DEFAULT_INPUT = "/controller_state.reference"
 DEFAULT_OUTPUT = "/controller_state.feedback"
 #: the monitor node's parameter defaults that shape the measures
-MONITOR_DEFAULTS = {"sample_rate_hz": 1000.0, "dead_band": 0.0, "n_points": 100,
-                    "max_loop_s": 120.0}
+MONITOR_DEFAULTS = {"sample_rate_hz": 1000.0, "use_stamps": True, "dead_band": 0.0,
+                    "n_points": 100, "max_loop_s": 120.0}
 #: relative tolerance of the monitor check (the task's requirement)
 MONITOR_RTOL = 1e-9
 _METRICS_TYPE = "msg_defs/msg/HysteresisMetrics"
@@ -101,6 +107,17 @@ class MonitorCheck:
         (monitor loop_index, offline index) of the matches, in bag order.
     max_rel_diff : float
         Largest relative difference of L or M over the matches.
+    before_recording : list of int
+        Of ``unmatched``, the loops that began before the first recorded
+        input sample (received less than their period after it).
+    after_recording : list of int
+        Of ``unmatched``, the loops the monitor closed on a sample the
+        recording stopped before (received after the last input sample).
+    monitor_gaps : int or None
+        Controller cycles the monitor said it did not receive (its
+        ``/diagnostics`` value "Cycles not received (gaps)", largest seen in
+        the bag); None when the bag holds no such diagnostics.  A monitor loop
+        missing samples the bag has cannot be reproduced.
     """
 
     topic: str
@@ -109,6 +126,15 @@ class MonitorCheck:
     unmatched: list = field(default_factory=list)
     pairs: list = field(default_factory=list)
     max_rel_diff: float = 0.0
+    before_recording: list = field(default_factory=list)
+    after_recording: list = field(default_factory=list)
+    monitor_gaps: Optional[int] = None
+
+    @property
+    def unexplained(self) -> list:
+        """Unmatched loops not cut by the start or the end of the recording."""
+        cut = set(self.before_recording) | set(self.after_recording)
+        return [i for i in self.unmatched if i not in cut]
 
     def line(self) -> str:
         """One-line report."""
@@ -117,11 +143,21 @@ class MonitorCheck:
         text = (f"monitor check: {self.matched}/{self.published} loops of {self.topic} "
                 f"reproduced (L, M to {MONITOR_RTOL:g} relative; largest difference "
                 f"{self.max_rel_diff:.1e})")
-        if self.unmatched:
-            shown = ", ".join(str(i) for i in self.unmatched[:8])
-            more = " ..." if len(self.unmatched) > 8 else ""
-            text += (f"; not reproduced: loop_index {shown}{more} (begun before the "
-                     "recording or across a monitor reset)")
+        if self.before_recording:
+            text += (f"; begun before the recording: loop_index "
+                     f"{', '.join(str(i) for i in self.before_recording)}")
+        if self.after_recording:
+            text += (f"; closed after the recording stopped: loop_index "
+                     f"{', '.join(str(i) for i in self.after_recording)}")
+        other = self.unexplained
+        if other:
+            shown = ", ".join(str(i) for i in other[:8])
+            more = " ..." if len(other) > 8 else ""
+            why = "across a monitor reset, or on samples the bag and the monitor do not share"
+            if self.monitor_gaps:
+                why += (f"; the monitor reported {self.monitor_gaps} controller cycles it did "
+                        "not receive")
+            text += f"; not reproduced: loop_index {shown}{more} ({why})"
         return text
 
 
@@ -136,11 +172,12 @@ class Analysis:
     u, y : ndarray
         The paired input and output samples fed to the measures.
     t_ns : ndarray of int64
-        Bag timestamp (ns) of each pair (the output message's).
+        Time stamp (ns) of each pair: the output message's header stamp, or
+        its bag time for messages without a header.
     loops : list of LoopResult
     summary : dict
         ``L``, ``M``, ``M_normalized``, ``lag_deg`` (means over loops),
-        ``record_lag_deg``, ``loops``, ``samples``.
+        ``loops``, ``samples``.
     params : dict
         sample_rate_hz, dead_band, n_points, max_loop_s used.
     notes : list of str
@@ -184,7 +221,10 @@ class Analysis:
             m = self.monitor
             doc["monitor_check"] = {"topic": m.topic, "published": m.published,
                                     "matched": m.matched, "unmatched": m.unmatched,
-                                    "max_rel_diff": m.max_rel_diff, "rtol": MONITOR_RTOL}
+                                    "max_rel_diff": m.max_rel_diff, "rtol": MONITOR_RTOL,
+                                    "before_recording": m.before_recording,
+                                    "after_recording": m.after_recording,
+                                    "monitor_gaps": m.monitor_gaps}
         return doc
 
 
@@ -246,6 +286,20 @@ def _no_signal_error(reader: BagReader, missing: str) -> BagError:
                     "(choose with --input/--output)")
 
 
+def _stamp_getter(store, msgtype: str) -> Optional[Callable[[object], int]]:
+    """``msg -> header stamp (ns)`` if ``msgtype`` has a std_msgs/Header ``header``."""
+    fields = dict(store.fielddefs.get(msgtype, ((), ()))[1])
+    desc = fields.get("header")
+    if desc is None or desc[1] != "std_msgs/msg/Header":
+        return None
+
+    def stamp(msg) -> int:
+        st = msg.header.stamp
+        return st.sec * 1_000_000_000 + st.nanosec
+
+    return stamp
+
+
 def load_pair(reader: BagReader, input_spec: FieldSpec, output_spec: FieldSpec,
               *, explicit: bool = True) -> tuple[FieldSpec, FieldSpec, np.ndarray, np.ndarray,
                                                  np.ndarray, list]:
@@ -254,8 +308,9 @@ def load_pair(reader: BagReader, input_spec: FieldSpec, output_spec: FieldSpec,
     Returns
     -------
     (input, output, u, y, t_ns, notes)
-        The resolved specs, the float64 sample arrays, the bag time of each
-        pair, and notes (skipped non-finite pairs, controller cycles missing).
+        The resolved specs, the float64 sample arrays, the time stamp of each
+        pair (int ns: the output message's header stamp, else its bag time),
+        and notes (skipped non-finite pairs, controller cycles missing).
 
     Raises
     ------
@@ -275,10 +330,14 @@ def load_pair(reader: BagReader, input_spec: FieldSpec, output_spec: FieldSpec,
             raise BagError(f"{reader.path}: {spec.topic} ({t.msgtype}) has no messages")
     in_t = reader.topics[input_spec.topic]
     out_t = reader.topics[output_spec.topic]
+    out_store = reader.store_for(output_spec.topic)
     input_spec, get_u = resolve_field(reader.store_for(input_spec.topic), input_spec,
                                       in_t.msgtype)
-    output_spec, get_y = resolve_field(reader.store_for(output_spec.topic), output_spec,
-                                       out_t.msgtype)
+    output_spec, get_y = resolve_field(out_store, output_spec, out_t.msgtype)
+    get_stamp = _stamp_getter(out_store, out_t.msgtype)
+    if get_stamp is None:
+        notes.append(f"{output_spec.topic} ({out_t.msgtype}) has no header: its samples are "
+                     "timed by their bag (receive) time")
     us: list[float] = []
     ys: list[float] = []
     ts: list[int] = []
@@ -289,7 +348,7 @@ def load_pair(reader: BagReader, input_spec: FieldSpec, output_spec: FieldSpec,
         cycles = out_t.msgtype == _STATE_TYPE
         last_cycle = None
         missing = 0
-        for _, stamp, raw in reader.messages([input_spec.topic]):
+        for _, bag_ns, raw in reader.messages([input_spec.topic]):
             m = decode(raw)
             if cycles:
                 c = m.cycle
@@ -300,7 +359,7 @@ def load_pair(reader: BagReader, input_spec: FieldSpec, output_spec: FieldSpec,
             if isfinite(x) and isfinite(v):
                 us.append(x)
                 ys.append(v)
-                ts.append(stamp)
+                ts.append(get_stamp(m) if get_stamp is not None else bag_ns)
             else:
                 bad += 1
         if missing:
@@ -310,17 +369,18 @@ def load_pair(reader: BagReader, input_spec: FieldSpec, output_spec: FieldSpec,
         dec_in = reader.decoder(input_spec.topic)
         dec_out = reader.decoder(output_spec.topic)
         x = math.nan
-        for topic, stamp, raw in reader.messages([input_spec.topic, output_spec.topic]):
+        for topic, bag_ns, raw in reader.messages([input_spec.topic, output_spec.topic]):
             if topic == input_spec.topic:
                 x = float(get_u(dec_in(raw)))
                 continue
             if math.isnan(x):
                 continue  # no input yet
-            v = float(get_y(dec_out(raw)))
+            m = dec_out(raw)
+            v = float(get_y(m))
             if isfinite(x) and isfinite(v):
                 us.append(x)
                 ys.append(v)
-                ts.append(stamp)
+                ts.append(get_stamp(m) if get_stamp is not None else bag_ns)
             else:
                 bad += 1
         notes.append(f"two topics: each {output_spec.topic} sample paired with the latest "
@@ -331,6 +391,22 @@ def load_pair(reader: BagReader, input_spec: FieldSpec, output_spec: FieldSpec,
             np.asarray(ts, dtype=np.int64), notes)
 
 
+def _monotonic(u: np.ndarray, y: np.ndarray, t_ns: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Drop pairs whose stamp is not after the previous kept one (as the monitor does)."""
+    if t_ns.size == 0:
+        return u, y, t_ns, 0
+    keep = np.empty(t_ns.size, dtype=bool)
+    last = None
+    for i, ns in enumerate(t_ns.tolist()):
+        ok = last is None or ns > last
+        keep[i] = ok
+        if ok:
+            last = ns
+    dropped = int(t_ns.size - keep.sum())
+    return u[keep], y[keep], t_ns[keep], dropped
+
+
 # --------------------------------------------------------------------------
 # the monitor check
 
@@ -339,8 +415,12 @@ def _rel(a: np.ndarray, b: float) -> np.ndarray:
     return np.abs(a - b) / np.maximum(np.abs(b), 1e-300)
 
 
+#: delivery delays allowed when deciding that a loop began before the recording
+_START_SLACK_NS = 100_000_000
+
+
 def check_monitor(reader: BagReader, topic: str, loops: list, input_name: str,
-                  output_name: str) -> MonitorCheck:
+                  output_name: str, input_topic: str = "") -> MonitorCheck:
     """Compare the monitor loops recorded on ``topic`` with the offline ``loops``.
 
     A monitor loop is reproduced when an offline loop has the same L and M
@@ -357,7 +437,11 @@ def check_monitor(reader: BagReader, topic: str, loops: list, input_name: str,
     P = np.array([r.output_pp for r in loops])
     T = np.array([r.period_s for r in loops])
     decode = reader.decoder(topic)
-    for _, _, raw in reader.messages([topic]):
+    first_input_ns = last_input_ns = 0
+    for _, ts, _ in reader.messages([input_topic]):
+        first_input_ns = first_input_ns or ts
+        last_input_ns = ts
+    for _, recv_ns, raw in reader.messages([topic]):
         m = decode(raw)
         if m.input_topic and (m.input_topic, m.output_topic) != (input_name, output_name):
             continue
@@ -375,7 +459,36 @@ def check_monitor(reader: BagReader, topic: str, loops: list, input_name: str,
             check.max_rel_diff = max(check.max_rel_diff, float(dl[j]), float(dm[j]))
         else:
             check.unmatched.append(int(m.loop_index))
+            if recv_ns - m.period_s * 1e9 <= first_input_ns + _START_SLACK_NS:
+                check.before_recording.append(int(m.loop_index))
+            elif recv_ns >= last_input_ns - _START_SLACK_NS:
+                check.after_recording.append(int(m.loop_index))
+    check.monitor_gaps = _monitor_gaps(reader)
     return check
+
+
+_GAPS_KEY = "Cycles not received (gaps)"
+
+
+def _monitor_gaps(reader: BagReader) -> Optional[int]:
+    """Largest "Cycles not received (gaps)" in the bag's /diagnostics, or None."""
+    found: Optional[int] = None
+    for name, t in reader.topics.items():
+        if t.msgtype != "diagnostic_msgs/msg/DiagnosticArray" or not t.decodable or not t.count:
+            continue
+        decode = reader.decoder(name)
+        for _, _, raw in reader.messages([name]):
+            for status in decode(raw).status:
+                if not status.name.endswith("controller loop rate"):
+                    continue
+                for kv in status.values:
+                    if kv.key == _GAPS_KEY:
+                        try:
+                            value = int(kv.value)
+                        except ValueError:
+                            continue
+                        found = value if found is None else max(found, value)
+    return found
 
 
 # --------------------------------------------------------------------------
@@ -389,6 +502,7 @@ def _monitor_name(spec: FieldSpec, msgtype: str) -> str:
 
 def analyze_bag(path, input: Optional[str] = None, output: Optional[str] = None, *,
                 sample_rate_hz: float = MONITOR_DEFAULTS["sample_rate_hz"],
+                use_stamps: bool = MONITOR_DEFAULTS["use_stamps"],
                 dead_band: float = MONITOR_DEFAULTS["dead_band"],
                 n_points: int = MONITOR_DEFAULTS["n_points"],
                 max_loop_s: Optional[float] = MONITOR_DEFAULTS["max_loop_s"],
@@ -404,7 +518,10 @@ def analyze_bag(path, input: Optional[str] = None, output: Optional[str] = None,
         default: the pair of the bag's recorded monitor metrics, else
         ``/controller_state.reference`` and ``.feedback``.
     sample_rate_hz : float
-        Sample ``k`` is at ``k / sample_rate_hz`` seconds (> 0), Hz.
+        Sample rate, Hz (> 0): with ``use_stamps`` false sample ``k`` is at
+        ``k / sample_rate_hz``; it also counts ``max_loop_s`` in samples.
+    use_stamps : bool
+        Time the pairs by their stamps (the monitor's default), else by index.
     dead_band : float
         Reversal dead band, input units (>= 0).
     n_points : int
@@ -446,11 +563,19 @@ def analyze_bag(path, input: Optional[str] = None, output: Optional[str] = None,
         a, b, u, y, t_ns, more = load_pair(reader, parse_spec(input), parse_spec(output),
                                            explicit=explicit)
         notes.extend(more)
+        t_s = None
+        if use_stamps:
+            u, y, t_ns, dropped = _monotonic(u, y, t_ns)
+            if dropped:
+                notes.append(f"{dropped} pairs skipped: stamp not after the previous one")
+            t_s = (t_ns - t_ns[0]).astype(float) * 1e-9 if t_ns.size else None
         max_loop = max_loop_s if max_loop_s else None
-        params = {"sample_rate_hz": float(sample_rate_hz), "dead_band": float(dead_band),
-                  "n_points": int(n_points), "max_loop_s": float(max_loop_s or 0.0)}
+        params = {"sample_rate_hz": float(sample_rate_hz), "use_stamps": bool(use_stamps),
+                  "dead_band": float(dead_band), "n_points": int(n_points),
+                  "max_loop_s": float(max_loop_s or 0.0)}
         loops: list[LoopResult] = (
-            loop_measures(u, y, sample_rate_hz, dead_band, int(n_points), max_loop_s=max_loop)
+            loop_measures(u, y, sample_rate_hz, dead_band, int(n_points), t_s=t_s,
+                          max_loop_s=max_loop)
             if u.size else [])
         if not loops:
             raise BagError(f"{reader.path}: no closed loop (max -> min -> max of the input "
@@ -464,7 +589,6 @@ def analyze_bag(path, input: Optional[str] = None, output: Optional[str] = None,
             "M": float(np.mean([r.M for r in loops])),
             "M_normalized": float(np.mean(mnorm)) if mnorm else math.nan,
             "lag_deg": float(np.mean([r.lag_deg for r in loops])),
-            "record_lag_deg": _record_lag(u, y, sample_rate_hz, dead_band),
             "loops": len(loops),
             "samples": int(u.size),
         }
@@ -473,18 +597,11 @@ def analyze_bag(path, input: Optional[str] = None, output: Optional[str] = None,
         if metrics:
             in_t, out_t = reader.topics[a.topic].msgtype, reader.topics[b.topic].msgtype
             check = check_monitor(reader, metrics[0], loops, _monitor_name(a, in_t),
-                                  _monitor_name(b, out_t))
+                                  _monitor_name(b, out_t), a.topic)
         return Analysis(Path(path), a, b, u, y, t_ns, loops, summary, params, notes, check)
     finally:
         if own:
             reader.close()
-
-
-def _record_lag(u: np.ndarray, y: np.ndarray, fs: float, dead_band: float) -> float:
-    try:
-        return first_harmonic_lag_deg(u, y, fs, dead_band=dead_band)
-    except ValueError:
-        return math.nan
 
 
 # --------------------------------------------------------------------------
@@ -548,11 +665,16 @@ def write_plots(result: Analysis, out_dir: Path, max_loops: int = 60) -> list[Pa
     paths.append(p)
 
     fig, ax = plt.subplots(figsize=(8.0, 3.6))
-    t = np.arange(result.u.size) / result.params["sample_rate_hz"]
+    if result.params.get("use_stamps", True) and result.t_ns.size == result.u.size:
+        t = (result.t_ns - result.t_ns[0]) * 1e-9
+        xlabel = "time since the first sample (s, stamps)"
+    else:
+        t = np.arange(result.u.size) / result.params["sample_rate_hz"]
+        xlabel = "sample index / sample_rate_hz (s)"
     step = max(1, result.u.size // 20000)
     ax.plot(t[::step], result.u[::step], lw=0.7, label=str(result.input))
     ax.plot(t[::step], result.y[::step], lw=0.7, label=str(result.output))
-    ax.set_xlabel("sample index / sample_rate_hz (s)")
+    ax.set_xlabel(xlabel)
     ax.legend(fontsize=8)
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
@@ -579,8 +701,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE", help="write loops and summary as JSON")
     p.add_argument("--plots", metavar="DIR", help="write loop plots (PNG) into DIR")
     p.add_argument("--sample-rate-hz", type=float, default=d["sample_rate_hz"],
-                   help=f"sample k is at k/rate (the monitor's sample_rate_hz, default "
-                        f"{d['sample_rate_hz']:g})")
+                   help=f"the monitor's sample_rate_hz (default {d['sample_rate_hz']:g}): "
+                        "timing with --no-stamps, and max-loop-s in samples")
+    p.add_argument("--no-stamps", dest="use_stamps", action="store_false",
+                   help="time pair k at k/sample-rate-hz instead of by its header stamp "
+                        "(the monitor's use_stamps:=false)")
     p.add_argument("--dead-band", type=float, default=d["dead_band"],
                    help=f"reversal dead band, input units (default {d['dead_band']:g})")
     p.add_argument("--n-points", type=int, default=d["n_points"],
@@ -602,7 +727,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             return 2
     try:
         result = analyze_bag(bag, args.input, args.output, sample_rate_hz=args.sample_rate_hz,
-                             dead_band=args.dead_band, n_points=args.n_points,
+                             use_stamps=args.use_stamps, dead_band=args.dead_band, n_points=args.n_points,
                              max_loop_s=args.max_loop_s)
     except (BagError, ValueError) as exc:
         print(f"phaser-ros analyze: error: {exc}", file=sys.stderr)
@@ -619,7 +744,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             print(f"{r.index:5d} {r.L:12.6g} {r.M:12.6g} {r.M_normalized:9.5f} "
                   f"{r.amplitude:10.5g} {r.period_s:9.4f} {r.lag_deg:8.3f}")
     print(f"summary: L {s['L']:.6g}  M {s['M']:.6g}  M/pp {s['M_normalized']:.5f}  "
-          f"lag {s['lag_deg']:.3f} deg (record lock-in {s['record_lag_deg']:.3f} deg)")
+          f"lag {s['lag_deg']:.3f} deg")
     if result.monitor is not None:
         print(result.monitor.line())
     try:

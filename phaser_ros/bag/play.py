@@ -25,8 +25,9 @@ all agree; otherwise the rosbag2 default, reliable and volatile), with keep
 last history of depth ``max(recorded depth, 1000)`` so that a slow reliable
 subscriber loses nothing in a fast replay.  ``--wait-for-subscribers S``
 (not in ros2 bag play) waits up to S seconds until every played topic has a
-subscriber before starting, so that a replay into freshly started nodes
-does not lose its first messages to discovery.
+subscriber, then 0.5 s more for the subscribers to discover the player,
+before starting, so that a replay into freshly started nodes does not lose
+its first messages to discovery.
 
 Topics whose message type is not installed for Python are skipped with a
 note.  The bag is only read.
@@ -51,6 +52,9 @@ __all__ = ["Player", "PlaySummary", "rclpy_qos", "parse_remaps", "main"]
 DEFAULT_CLOCK_HZ = 40.0
 #: minimum keep-last depth of the replay publishers
 MIN_DEPTH = 1000
+#: with --wait-for-subscribers: time left for the subscribers to discover the
+#: player once it sees them (s); see Player._wait_subscribers
+SUBSCRIBER_SETTLE_S = 0.5
 
 
 def parse_remaps(items: Iterable[str]) -> dict[str, str]:
@@ -302,6 +306,12 @@ class Player:
         while not self.stop_event.is_set():
             waiting = [p.topic_name for p in pubs if p.get_subscription_count() < 1]
             if not waiting:
+                # DDS matching is asymmetric: the publisher sees the subscriber
+                # before the subscriber has discovered the publisher, and a
+                # reader drops samples of a writer it does not know yet (seen:
+                # the first ~100 ms of a replay lost).  There is no event for
+                # the far side; give it SUBSCRIBER_SETTLE_S.
+                self.stop_event.wait(SUBSCRIBER_SETTLE_S)
                 return
             if time.monotonic() >= deadline:
                 self.summary.notes.append(

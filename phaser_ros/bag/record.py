@@ -27,11 +27,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import queue
 import re
 import signal
 import sys
 import threading
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Optional
@@ -131,6 +133,71 @@ def _hidden(name: str) -> bool:
     return any(part.startswith("_") for part in name.split("/") if part)
 
 
+class _WriterThread:
+    """A :class:`BagWriter` owned by one thread, fed through a queue.
+
+    The sqlite3 storage may only be used from the thread that opened it,
+    and the subscription callbacks should only hand the bytes over: the
+    writer thread does the storage work.  Write errors are kept in
+    :attr:`error` (the first one) and reported at close.
+    """
+
+    def __init__(self, path: Path, storage: str, **options) -> None:
+        self._q: "queue.SimpleQueue" = queue.SimpleQueue()
+        self.error: Optional[BaseException] = None
+        ready: Future = Future()
+        self._thread = threading.Thread(target=self._run, args=(path, storage, options, ready),
+                                        name="phaser-bag-writer", daemon=True)
+        self._thread.start()
+        ready.result()  # BagError if the bag cannot be created
+
+    def _run(self, path: Path, storage: str, options: dict, ready: Future) -> None:
+        try:
+            writer = BagWriter(path, storage, **options)
+        except BaseException as exc:  # noqa: BLE001 - handed to the constructor
+            ready.set_exception(exc)
+            return
+        ready.set_result(None)
+        get = self._q.get
+        while True:
+            op = get()
+            if op[0] == "w":
+                try:
+                    writer.write(op[1], op[2], op[3])
+                except Exception as exc:  # noqa: BLE001 - first one reported at close
+                    if self.error is None:
+                        self.error = exc
+            elif op[0] == "a":
+                fut = op[-1]
+                try:
+                    fut.set_result(writer.add_topic(*op[1:-1]))
+                except BaseException as exc:  # noqa: BLE001
+                    fut.set_exception(exc)
+            else:
+                try:
+                    writer.close()
+                    op[1].set_result(None)
+                except BaseException as exc:  # noqa: BLE001
+                    op[1].set_exception(exc)
+                return
+
+    def add_topic(self, name: str, msgtype: str, offered, type_hash: str) -> str:
+        fut: Future = Future()
+        self._q.put(("a", name, msgtype, offered, type_hash, fut))
+        return fut.result()
+
+    def write(self, name: str, timestamp_ns: int, data: bytes) -> None:
+        self._q.put(("w", name, timestamp_ns, data))
+
+    def close(self) -> None:
+        fut: Future = Future()
+        self._q.put(("c", fut))
+        fut.result()
+        self._thread.join(timeout=10.0)
+        if self.error is not None:
+            raise BagError(f"writing the bag failed: {self.error}")
+
+
 @dataclass
 class RecordSummary:
     """What a recording holds: path, per-topic counts, duration, notes."""
@@ -220,8 +287,8 @@ class Recorder:
         self.context = context
         self.node_name = node_name
         self._log = log or (lambda line: None)
-        self._writer = BagWriter(self.path, storage, compression_mode=compression_mode,
-                                 storage_preset=storage_preset)
+        self._writer = _WriterThread(self.path, storage, compression_mode=compression_mode,
+                                     storage_preset=storage_preset)
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self._subs: dict[str, object] = {}
@@ -293,7 +360,10 @@ class Recorder:
                         self._node.destroy_node()
                     except Exception:  # noqa: BLE001 - context already gone: nothing to free
                         pass
-                self._writer.close()
+                try:
+                    self._writer.close()
+                except BagError as exc:
+                    self.error = exc
                 for name in sorted(self.topics or ()):
                     if name not in self._subs:
                         why = self._skipped.get(name, "no publisher appeared")
