@@ -26,6 +26,7 @@ child process: ``phaser-ros record BAG`` stops cleanly on SIGINT/SIGTERM.
 from __future__ import annotations
 
 import argparse
+import collections
 import importlib
 import queue
 import re
@@ -134,22 +135,41 @@ def _hidden(name: str) -> bool:
 
 
 class _WriterThread:
-    """A :class:`BagWriter` owned by one thread, fed through a queue.
+    """A :class:`BagWriter` owned by one thread.
 
-    The sqlite3 storage may only be used from the thread that opened it,
-    and the subscription callbacks should only hand the bytes over: the
-    writer thread does the storage work.  Write errors are kept in
-    :attr:`error` (the first one) and reported at close.
+    The sqlite3 storage may only be used from the thread that opened it, and
+    the subscription callbacks should do as little as possible: they append
+    ``(topic, stamp, bytes)`` to a deque (atomic, no lock), which this thread
+    drains every ``period_s`` into the storage.  Topic declarations and the
+    close go through a queue and are answered with futures.  Write errors
+    are kept in :attr:`error` (the first one) and raised at close.
     """
 
-    def __init__(self, path: Path, storage: str, **options) -> None:
-        self._q: "queue.SimpleQueue" = queue.SimpleQueue()
+    def __init__(self, path: Path, storage: str, period_s: float = 0.005, **options) -> None:
+        self._ops: "queue.SimpleQueue" = queue.SimpleQueue()
+        self._pending: "collections.deque" = collections.deque()
+        self.append = self._pending.append  # the callbacks' only call
+        self.period_s = period_s
         self.error: Optional[BaseException] = None
         ready: Future = Future()
         self._thread = threading.Thread(target=self._run, args=(path, storage, options, ready),
                                         name="phaser-bag-writer", daemon=True)
         self._thread.start()
         ready.result()  # BagError if the bag cannot be created
+
+    def _drain(self, writer: BagWriter) -> None:
+        pop = self._pending.popleft
+        write = writer.write
+        while True:
+            try:
+                name, ts, data = pop()
+            except IndexError:
+                return
+            try:
+                write(name, ts, data)
+            except Exception as exc:  # noqa: BLE001 - first one reported at close
+                if self.error is None:
+                    self.error = exc
 
     def _run(self, path: Path, storage: str, options: dict, ready: Future) -> None:
         try:
@@ -158,16 +178,14 @@ class _WriterThread:
             ready.set_exception(exc)
             return
         ready.set_result(None)
-        get = self._q.get
         while True:
-            op = get()
-            if op[0] == "w":
-                try:
-                    writer.write(op[1], op[2], op[3])
-                except Exception as exc:  # noqa: BLE001 - first one reported at close
-                    if self.error is None:
-                        self.error = exc
-            elif op[0] == "a":
+            try:
+                op = self._ops.get(timeout=self.period_s)
+            except queue.Empty:
+                self._drain(writer)
+                continue
+            self._drain(writer)  # messages before a declaration or the close
+            if op[0] == "a":
                 fut = op[-1]
                 try:
                     fut.set_result(writer.add_topic(*op[1:-1]))
@@ -183,15 +201,12 @@ class _WriterThread:
 
     def add_topic(self, name: str, msgtype: str, offered, type_hash: str) -> str:
         fut: Future = Future()
-        self._q.put(("a", name, msgtype, offered, type_hash, fut))
+        self._ops.put(("a", name, msgtype, offered, type_hash, fut))
         return fut.result()
-
-    def write(self, name: str, timestamp_ns: int, data: bytes) -> None:
-        self._q.put(("w", name, timestamp_ns, data))
 
     def close(self) -> None:
         fut: Future = Future()
-        self._q.put(("c", fut))
+        self._ops.put(("c", fut))
         fut.result()
         self._thread.join(timeout=10.0)
         if self.error is not None:
@@ -290,7 +305,7 @@ class Recorder:
         self._writer = _WriterThread(self.path, storage, compression_mode=compression_mode,
                                      storage_preset=storage_preset)
         self._lock = threading.Lock()
-        self._cond = threading.Condition(self._lock)
+        self._open_gate = [True]
         self._subs: dict[str, object] = {}
         self._skipped: dict[str, str] = {}
         self.counts: dict[str, int] = {}
@@ -351,6 +366,7 @@ class Recorder:
         with self._lock:
             if not self._closed:
                 self._closed = True
+                self._open_gate[0] = False
                 self._t1 = time.monotonic()
                 if self._node is not None:
                     try:
@@ -432,21 +448,15 @@ class Recorder:
         qos = _request_qos(endpoints, self.depth)
         sim = self.use_sim_time
         clock = node.get_clock()
-        write = self._writer.write
-        lock = self._lock
+        append = self._writer.append
         counts = self.counts
-        cond = self._cond
-
         now_ns = time.time_ns
+        gate = self._open_gate  # [True] until stop(): no lock per message
 
         def on_message(data: bytes, _name=name) -> None:
-            ts = clock.now().nanoseconds if sim else now_ns()
-            with lock:
-                if self._closed:
-                    return
-                write(_name, ts, data)
+            if gate[0]:
+                append((_name, clock.now().nanoseconds if sim else now_ns(), data))
                 counts[_name] += 1
-                cond.notify_all()
 
         self._subs[name] = node.create_subscription(cls, name, on_message, qos, raw=True)
         self._log(f"subscribed to {name} ({msgtype}, "
@@ -477,12 +487,10 @@ class Recorder:
         """Block until ``count`` messages of ``name`` are recorded (True) or timeout."""
         name = name if name.startswith("/") else "/" + name
         deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while self.counts.get(name, 0) < count:
-                left = deadline - time.monotonic()
-                if left <= 0 or self._closed:
-                    return False
-                self._cond.wait(min(left, 0.1))
+        while self.counts.get(name, 0) < count:
+            if time.monotonic() > deadline or self._closed:
+                return False
+            time.sleep(0.01)
         return True
 
 
