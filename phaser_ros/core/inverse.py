@@ -1,0 +1,931 @@
+"""Inverse-Preisach feed-forward compensation: a Preisach model from data, inverted online.
+
+This is the classical alternative to phase control (the compensator a user
+would otherwise pick): identify a Preisach model of the actuator from
+measured input/output data, and drive the actuator with the model's inverse
+so that the cascade *inverse -> actuator* is (ideally) the identity.
+
+Model
+-----
+The model output for a command ``u`` (input units) is
+
+.. math:: \\hat y = c + k\\,u + H[u],\\qquad
+          H[u](t) = \\iint_{\\alpha \\ge \\beta} \\mu(\\alpha, \\beta)\\,
+          \\gamma_{\\alpha\\beta}[u](t)\\, d\\alpha\\, d\\beta ,
+
+with ``c`` an offset, ``k >= 0`` a linear (reversible) gain and ``H`` a
+Preisach operator whose density ``mu >= 0`` is **piecewise constant** on a
+uniform ``n x n`` grid of cells over the input range ``[u_lo, u_hi]`` seen in
+the identification data (:class:`GridEverett`).  Relays are ``-1/+1`` as in
+:mod:`phaser_ros.core.preisach`.  A piecewise-constant density has an
+Everett function that is piecewise *quadratic* in each corner coordinate, so
+
+* the model output along any monotone branch is continuous and piecewise
+  quadratic in ``u`` between grid nodes, and
+* the inverse along a branch is found *exactly*: bisection over the grid
+  nodes of the branch (O(log n) Everett evaluations), then the root of one
+  quadratic (:class:`InversePreisach`).
+
+Identification (:func:`fit_preisach`)
+-------------------------------------
+From a record ``(u, y)`` (e.g. the stepped-sine identification run of
+``phaser-ros identify``, at quasistatic frequencies only, where the actuator
+is rate independent): the relay memory (stack of dominant extrema) is
+tracked along the whole input, and every selected sample gives one row of a
+linear least-squares problem in the unknowns ``(mu_cells, k, c)`` -- the
+signed area of the relays that are *up* in each cell is a known function of
+the input history.  Non-negativity ``mu >= 0``, ``k >= 0`` is enforced
+(:func:`scipy.optimize.lsq_linear`), with a small smoothness penalty on
+neighbouring cells (the stepped sine only excites symmetric loops, so the
+data alone do not pin every cell).  Only samples taken after the input has
+visited both extremes of the record are used: from then on the state of
+every relay inside the grid is a function of the input history alone,
+whatever the actuator's state before the record (wiping-out property); the
+relays outside the grid never switch and sit in the offset ``c``.  The true
+parameters of a simulated actuator are never read.
+
+Inversion (:class:`InversePreisach`)
+------------------------------------
+Per sample, for a desired output ``y_d``: if it lies above the current model
+output the inverse ascends, else it descends.  Ascending from the last
+minimum, the model output at the previous stored maximum is known (return
+point memory); while ``y_d`` lies beyond it the two extrema are wiped out
+(exactly what the operator will do), then the branch equation
+``c + k u + H_0 + 2 E(u, beta_0) = y_d`` is solved on the remaining branch.
+The model is then stepped with the solution, so the inverse carries the
+model's memory sample by sample.  Targets beyond the model's saturation are
+reached through the linear part ``k u`` alone (``k > 0``) or, with ``k = 0``,
+not at all: the inverse then returns the grid edge and counts it
+(:attr:`InversePreisach.out_of_range`).
+
+Closed loop (:class:`InverseFeedforwardController`)
+---------------------------------------------------
+``u = sat(Inv[r] + R[K (e + I)])``: the same loop as
+:class:`~phaser_ros.core.control.PhaserController` in ``gain_only`` mode
+(same loop gain, integral action, roll-off, limits and one-sample delay),
+with its feed-forward ``kff r`` replaced by the inverse model applied to the
+reference.  Nothing else is tuned.
+
+Units: input units for ``u`` and the grid, output units for ``y`` and
+``c``, output units per input unit for ``k``, output units per input unit
+squared for the density.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_left, bisect_right
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from .control import PhaserController
+
+__all__ = [
+    "GridEverett",
+    "GridPreisach",
+    "PreisachModel",
+    "FitReport",
+    "fit_preisach",
+    "InversePreisach",
+    "InverseFeedforwardController",
+    "INITIAL_STATES",
+]
+
+#: accepted ``initial`` states of :class:`GridPreisach` / :class:`InversePreisach`
+INITIAL_STATES = ("negative_saturation", "positive_saturation", "demagnetized")
+
+
+def _finite(name: str, value: Any) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a real number, got {value!r}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return v
+
+
+def _check_initial(initial: str) -> str:
+    if initial not in INITIAL_STATES:
+        raise ValueError(f"initial must be one of {INITIAL_STATES}, got {initial!r}")
+    return initial
+
+
+# ---------------------------------------------------------------------------
+# Everett function of a piecewise-constant density
+# ---------------------------------------------------------------------------
+class GridEverett:
+    """Everett function of a density that is constant on each cell of a uniform grid.
+
+    Cell ``(i, j)`` covers ``alpha in [x_i, x_{i+1}]``, ``beta in [x_j, x_{j+1}]``
+    with ``x_i = u_lo + i h``, ``h = (u_hi - u_lo) / n``; only ``i >= j`` carries
+    weight, and a diagonal cell ``(i, i)`` only on its half ``beta <= alpha``.
+
+    Parameters
+    ----------
+    u_lo, u_hi : float
+        Grid range (input units), ``u_lo < u_hi``.
+    density : array_like, shape (n, n)
+        Density per cell (output units per input unit squared), ``>= 0``,
+        finite; entries above the diagonal (``j > i``) must be 0.
+
+    Attributes
+    ----------
+    u_min, u_max : float
+        The grid range (the Everett protocol of :mod:`phaser_ros.core.preisach`).
+    n : int
+        Cells per axis.
+    edges : ndarray
+        Grid nodes ``x_0 .. x_n``.
+
+    Notes
+    -----
+    ``E(alpha, beta)`` (the density's integral over the triangle
+    ``beta <= b <= a <= alpha``) costs O(1): four look-ups in a 2-D prefix-sum
+    table of the off-diagonal cells and one in the diagonal's.  For a fixed
+    ``beta`` it is quadratic in ``alpha`` inside each cell, and vice versa.
+
+    Examples
+    --------
+    >>> ev = GridEverett(-1.0, 1.0, [[0.5, 0.0], [0.5, 0.5]])
+    >>> round(ev.value(1.0, -1.0), 12)   # 0.5 * (0.5 + 1 + 0.5) = total mass 1.0
+    1.0
+    """
+
+    def __init__(self, u_lo: float, u_hi: float, density: Any) -> None:
+        lo = _finite("u_lo", u_lo)
+        hi = _finite("u_hi", u_hi)
+        if not lo < hi:
+            raise ValueError(f"u_lo must be < u_hi, got u_lo={lo!r}, u_hi={hi!r}")
+        m = np.array(density, dtype=float)
+        if m.ndim != 2 or m.shape[0] != m.shape[1] or m.shape[0] < 1:
+            raise ValueError(f"density must be a square (n, n) array, got shape {m.shape}")
+        if not np.all(np.isfinite(m)):
+            raise ValueError("density must be finite")
+        if np.any(m < 0.0):
+            i, j = np.argwhere(m < 0.0)[0]
+            raise ValueError(f"density must be >= 0, got {m[i, j]!r} in cell ({i}, {j})")
+        if np.any(np.triu(m, 1) != 0.0):
+            i, j = np.argwhere(np.triu(m, 1) != 0.0)[0]
+            raise ValueError(f"density above the diagonal must be 0 (alpha >= beta), got "
+                             f"{m[i, j]!r} in cell ({i}, {j})")
+        self.u_min = self.u_lo = lo
+        self.u_max = self.u_hi = hi
+        n = m.shape[0]
+        self.n = n
+        self.h = (hi - lo) / n
+        self.edges = lo + self.h * np.arange(n + 1)
+        self._m = m
+        off = np.tril(m, -1)
+        pref = np.zeros((n + 1, n + 1))
+        pref[1:, 1:] = off.cumsum(axis=0).cumsum(axis=1)
+        self._p = pref.tolist()
+        self._pd = np.concatenate([[0.0], np.cumsum(np.diag(m))]).tolist()
+        self._ml = m.tolist()
+        self._edges = self.edges.tolist()
+        self.total = self.scalar(hi, lo)
+
+    @property
+    def density_table(self) -> np.ndarray:
+        """Copy of the ``(n, n)`` density table (output units / input units**2)."""
+        return self._m.copy()
+
+    def __repr__(self) -> str:
+        return f"GridEverett(u_lo={self.u_lo!r}, u_hi={self.u_hi!r}, n={self.n}, total={self.total:.6g})"
+
+    def _cell(self, x: float) -> int:
+        i = int((x - self.u_lo) / self.h)
+        return 0 if i < 0 else (self.n - 1 if i >= self.n else i)
+
+    def scalar(self, alpha: float, beta: float) -> float:
+        """Plain-float ``E(alpha, beta)`` (output units); 0 for ``alpha <= beta``."""
+        lo, hi = self.u_lo, self.u_hi
+        a = hi if alpha > hi else (lo if alpha < lo else alpha)
+        b = hi if beta > hi else (lo if beta < lo else beta)
+        if a <= b:
+            return 0.0
+        h = self.h
+        p = self._cell(a)
+        q = self._cell(b)
+        m = self._ml
+        if p == q:
+            d = a - b
+            return 0.5 * m[p][p] * d * d
+        e = self._edges
+        ar = a - e[p]
+        br = e[q + 1] - b
+        P = self._p
+        # off-diagonal cells: full rows q<i<p x full cols q<j<i, row p, col q, corner (p, q)
+        r1 = P[p][p] - P[q + 1][p] - P[p][q + 1] + P[q + 1][q + 1]
+        r2 = P[p + 1][p] - P[p][p] - P[p + 1][q + 1] + P[p][q + 1]
+        r3 = P[p][q + 1] - P[q + 1][q + 1] - P[p][q] + P[q + 1][q]
+        s = h * h * r1 + h * ar * r2 + h * br * r3 + ar * br * m[p][q]
+        pd = self._pd
+        d = 0.5 * h * h * (pd[p] - pd[q + 1]) + 0.5 * (m[p][p] * ar * ar + m[q][q] * br * br)
+        return s + d
+
+    def value(self, alpha: Any, beta: Any) -> Any:
+        """Vectorised ``E(alpha, beta)`` (output units); see :meth:`scalar`."""
+        a = np.asarray(alpha, dtype=float)
+        b = np.asarray(beta, dtype=float)
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+            raise ValueError("alpha and beta must be finite")
+        if a.ndim == 0 and b.ndim == 0:
+            return self.scalar(float(a), float(b))
+        a, b = np.broadcast_arrays(a, b)
+        out = np.fromiter((self.scalar(x, y) for x, y in zip(a.ravel().tolist(),
+                                                             b.ravel().tolist())),
+                          dtype=float, count=a.size)
+        return out.reshape(a.shape)
+
+    def density(self, alpha: Any, beta: Any) -> Any:
+        """Density at ``(alpha, beta)`` (0 outside the grid or for ``alpha < beta``)."""
+        a = np.asarray(alpha, dtype=float)
+        b = np.asarray(beta, dtype=float)
+        i = np.clip(((a - self.u_lo) / self.h).astype(int), 0, self.n - 1)
+        j = np.clip(((b - self.u_lo) / self.h).astype(int), 0, self.n - 1)
+        inside = (a >= self.u_lo) & (a <= self.u_hi) & (b >= self.u_lo) & (b <= self.u_hi) & (a >= b)
+        out = np.where(inside, self._m[i, j], 0.0)
+        return float(out) if out.ndim == 0 else out
+
+    def cell_areas(self, alpha: float, beta: float) -> np.ndarray:
+        """Area of ``T(alpha, beta)`` inside each cell, shape ``(n, n)`` (input units**2).
+
+        ``E(alpha, beta) == sum(density * cell_areas(alpha, beta))``; the basis of
+        :func:`fit_preisach`.
+        """
+        return _cell_areas(self._edges, self.n, self.h, self.u_lo, self.u_hi, alpha, beta)
+
+
+def _cell_areas(edges: Sequence[float], n: int, h: float, lo: float, hi: float,
+                alpha: float, beta: float) -> np.ndarray:
+    e = np.asarray(edges)
+    a = min(max(alpha, lo), hi)
+    b = min(max(beta, lo), hi)
+    out = np.zeros((n, n))
+    if a <= b:
+        return out
+    la = np.clip(a - e[:-1], 0.0, h)
+    lb = np.clip(e[1:] - b, 0.0, h)
+    out = np.tril(np.outer(la, lb), -1)
+    top = np.minimum(a, e[1:])
+    bot = np.maximum(b, e[:-1])
+    d = np.clip(top - bot, 0.0, None)
+    out[np.diag_indices(n)] = 0.5 * d * d
+    return out
+
+
+# ---------------------------------------------------------------------------
+# operator on the grid Everett
+# ---------------------------------------------------------------------------
+class GridPreisach:
+    """Preisach operator (stack of dominant extrema) on a :class:`GridEverett`.
+
+    Same algorithm and output convention as
+    :class:`phaser_ros.core.preisach.PreisachOperator` (relays ``-1/+1``,
+    inputs beyond the grid saturate it); kept here so that
+    :class:`InversePreisach` can read the stack it inverts.
+
+    Parameters
+    ----------
+    everett : GridEverett
+    initial : {'negative_saturation', 'positive_saturation', 'demagnetized'}
+        State after :meth:`reset`: all relays down (input at ``u_lo``), all
+        up (at ``u_hi``), or AC-demagnetised (alternating extrema decaying
+        linearly to the centre of the grid over ``demag_cycles`` cycles).
+    demag_cycles : int
+        Cycles of the demagnetising sequence.
+    """
+
+    def __init__(self, everett: GridEverett, initial: str = "demagnetized",
+                 demag_cycles: int = 100) -> None:
+        if not isinstance(everett, GridEverett):
+            raise ValueError(f"everett must be a GridEverett, got {everett!r}")
+        self.everett = everett
+        self._E = everett.scalar
+        self.lo = everett.u_lo
+        self.hi = everett.u_hi
+        self._e0 = everett.total
+        self.initial = _check_initial(initial)
+        self.demag_cycles = int(demag_cycles)
+        if self.demag_cycles < 1:
+            raise ValueError(f"demag_cycles must be >= 1, got {demag_cycles!r}")
+        self.reset()
+
+    def reset(self, initial: str | None = None, u0: float | None = None) -> None:
+        """Reset to ``initial`` (default the constructor's), then move the input to ``u0``."""
+        init = self.initial if initial is None else _check_initial(initial)
+        e0 = self._e0
+        if init == "positive_saturation":
+            self.pts, self.cum, self.dir, self.u, self.y = [self.hi], [e0], -1, self.hi, e0
+        else:
+            self.pts, self.cum, self.dir, self.u, self.y = [self.lo], [-e0], 1, self.lo, -e0
+            if init == "demagnetized":
+                c = 0.5 * (self.lo + self.hi)
+                r = 0.5 * (self.hi - self.lo)
+                n = self.demag_cycles
+                for k in range(n):
+                    a = 1.0 - k / n
+                    self.step(c + r * a)
+                    self.step(c - r * a)
+                self.step(c)
+        if u0 is not None:
+            self.step(_finite("u0", u0))
+
+    @property
+    def output(self) -> float:
+        """Current hysteresis output ``H`` (output units)."""
+        return self.y
+
+    @property
+    def turning_points(self) -> tuple[float, ...]:
+        """Stored dominant extrema, oldest first (saturation corner excluded)."""
+        return tuple(self.pts[1:])
+
+    def step(self, u: float) -> float:
+        """Advance one sample (input units, finite); return ``H`` (output units)."""
+        lo, hi = self.lo, self.hi
+        x = hi if u > hi else (lo if u < lo else u)
+        cur = self.u
+        if x == cur:
+            return self.y
+        pts, cum, d = self.pts, self.cum, self.dir
+        if (x > cur) != (d > 0):
+            pts.append(cur)
+            cum.append(self.y)
+            d = -d
+            self.dir = d
+        self.u = x
+        if d > 0:
+            while len(pts) >= 2 and x >= pts[-2]:
+                del pts[-2:]
+                del cum[-2:]
+            if not pts:
+                pts.append(lo)
+                cum.append(-self._e0)
+            y = cum[-1] + 2.0 * self._E(x, pts[-1])
+        else:
+            while len(pts) >= 2 and x <= pts[-2]:
+                del pts[-2:]
+                del cum[-2:]
+            if not pts:
+                pts.append(hi)
+                cum.append(self._e0)
+            y = cum[-1] - 2.0 * self._E(pts[-1], x)
+        self.y = y
+        return y
+
+    def simulate(self, u: Any) -> np.ndarray:
+        """Run over an input array (state carries over); ``ValueError`` on NaN/inf."""
+        x = np.asarray(u, dtype=float).ravel()
+        if not np.all(np.isfinite(x)):
+            i = int(np.flatnonzero(~np.isfinite(x))[0])
+            raise ValueError(f"input sample must be finite, got {x[i]!r} at index {i}")
+        step = self.step
+        return np.fromiter((step(v) for v in x.tolist()), dtype=float, count=x.size)
+
+
+# ---------------------------------------------------------------------------
+# the identified model
+# ---------------------------------------------------------------------------
+@dataclass
+class FitReport:
+    """Quality of a :func:`fit_preisach` fit.
+
+    Attributes
+    ----------
+    rows : int
+        Samples used as least-squares rows.
+    rms_residual : float
+        RMS of ``y - model`` over those rows (output units).
+    relative_rms : float
+        ``rms_residual`` over the RMS of ``y - mean(y)`` on the rows.
+    conditioning_index : int
+        First sample after which both input extremes had been visited.
+    """
+
+    rows: int
+    rms_residual: float
+    relative_rms: float
+    conditioning_index: int
+
+
+@dataclass
+class PreisachModel:
+    """Identified actuator model ``y = c + k u + H[u]`` (see the module docstring).
+
+    Attributes
+    ----------
+    everett : GridEverett
+        Hysteresis part (piecewise-constant density on the grid).
+    linear_gain : float
+        ``k >= 0`` (output units per input unit).
+    offset : float
+        ``c`` (output units).
+    report : FitReport or None
+        How well it fits the identification data.
+    """
+
+    everett: GridEverett
+    linear_gain: float = 0.0
+    offset: float = 0.0
+    report: FitReport | None = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.everett, GridEverett):
+            raise ValueError(f"everett must be a GridEverett, got {self.everett!r}")
+        self.linear_gain = _finite("linear_gain", self.linear_gain)
+        if self.linear_gain < 0.0:
+            raise ValueError(f"linear_gain must be >= 0, got {self.linear_gain!r}")
+        self.offset = _finite("offset", self.offset)
+
+    @property
+    def u_range(self) -> tuple[float, float]:
+        """Input range of the hysteresis grid (input units)."""
+        return (self.everett.u_lo, self.everett.u_hi)
+
+    def operator(self, initial: str = "demagnetized") -> GridPreisach:
+        """A fresh hysteresis operator ``H`` of the model."""
+        return GridPreisach(self.everett, initial)
+
+    def simulate(self, u: Any, initial: str = "demagnetized") -> np.ndarray:
+        """Model output for a command record, from the state ``initial``."""
+        x = np.asarray(u, dtype=float).ravel()
+        op = self.operator(initial)
+        return self.offset + self.linear_gain * x + op.simulate(x)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready description (``from_dict`` inverts it)."""
+        m = self.everett.density_table
+        i, j = np.tril_indices(self.everett.n)
+        out = {"u_lo": self.everett.u_lo, "u_hi": self.everett.u_hi, "n": self.everett.n,
+               "density_lower": m[i, j].tolist(), "linear_gain": self.linear_gain,
+               "offset": self.offset}
+        if self.report is not None:
+            out["fit"] = {"rows": self.report.rows, "rms_residual": self.report.rms_residual,
+                          "relative_rms": self.report.relative_rms,
+                          "conditioning_index": self.report.conditioning_index}
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "PreisachModel":
+        """Rebuild a model from :meth:`to_dict` output (``ValueError`` if malformed)."""
+        try:
+            n = int(data["n"])
+            vals = np.asarray(data["density_lower"], dtype=float)
+            lo, hi = float(data["u_lo"]), float(data["u_hi"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"not a Preisach model description: {exc!r}") from None
+        if n < 1 or vals.size != n * (n + 1) // 2:
+            raise ValueError(f"density_lower needs n(n+1)/2 = {n * (n + 1) // 2} values for "
+                             f"n={n}, got {vals.size}")
+        m = np.zeros((n, n))
+        m[np.tril_indices(n)] = vals
+        rep = data.get("fit")
+        report = None if not rep else FitReport(int(rep["rows"]), float(rep["rms_residual"]),
+                                                 float(rep["relative_rms"]),
+                                                 int(rep["conditioning_index"]))
+        return cls(GridEverett(lo, hi, m), float(data.get("linear_gain", 0.0)),
+                   float(data.get("offset", 0.0)), report)
+
+
+def _leg_basis(edges, n, h, lo, hi, pts, cur_u, cur_dir) -> np.ndarray:
+    """Cell-area basis of ``H`` for a stack state (see :func:`fit_preisach`)."""
+    ca = _cell_areas
+    if pts[0] == lo:
+        phi = -ca(edges, n, h, lo, hi, hi, lo)
+        sign = 2.0
+    else:
+        phi = ca(edges, n, h, lo, hi, hi, lo)
+        sign = -2.0
+    seq = list(pts) + [cur_u]
+    for a, b in zip(seq[:-1], seq[1:]):
+        if sign > 0:  # ascending leg a (min) -> b (max)
+            phi += sign * ca(edges, n, h, lo, hi, b, a)
+        else:  # descending leg a (max) -> b (min)
+            phi += sign * ca(edges, n, h, lo, hi, a, b)
+        sign = -sign
+    return phi
+
+
+def fit_preisach(u: Any, y: Any, n: int = 24, rows: Any = None, max_rows: int = 6000,
+                 smoothing: float = 1e-2) -> PreisachModel:
+    """Identify ``y = c + k u + H[u]`` (piecewise-constant density) from a record.
+
+    Parameters
+    ----------
+    u, y : array_like
+        Command (input units) and measured output (output units), 1-D, equal
+        length, finite, in time order.  The record must reach its largest and
+        smallest input before the rows used (e.g. a conditioning cycle at the
+        largest amplitude first).
+    n : int
+        Grid cells per axis (``>= 2``); ``n (n + 1) / 2`` density unknowns.
+    rows : array_like of bool or int, optional
+        Samples usable as rows (mask or indices), e.g. those of the quasistatic
+        segments; default all.  Only those after both extremes were visited are
+        used; at most ``max_rows`` of them, evenly spaced.
+    max_rows : int
+        Cap on the least-squares rows.
+    smoothing : float
+        Weight (``>= 0``) of the penalty on density differences between
+        neighbouring cells, relative to the data term.
+
+    Returns
+    -------
+    PreisachModel
+        With :attr:`PreisachModel.report` filled in.
+
+    Raises
+    ------
+    ValueError
+        Bad input, a constant input, or no usable row after conditioning.
+
+    Notes
+    -----
+    The grid spans the input range up to the last row.  Each row is the
+    cell-area basis of the relay state at that sample (the signed sum of
+    :meth:`GridEverett.cell_areas` over the legs of the stack), plus ``u``
+    and ``1``; columns are scaled to unit RMS and solved with
+    :func:`scipy.optimize.lsq_linear` under ``mu >= 0, k >= 0``.
+    """
+    from scipy.optimize import lsq_linear
+
+    ua = np.asarray(u, dtype=float).ravel()
+    ya = np.asarray(y, dtype=float).ravel()
+    if ua.size != ya.size or ua.size < 3:
+        raise ValueError(f"u and y must have equal lengths >= 3, got {ua.size} and {ya.size}")
+    for name, arr in (("u", ua), ("y", ya)):
+        if not np.all(np.isfinite(arr)):
+            i = int(np.flatnonzero(~np.isfinite(arr))[0])
+            raise ValueError(f"{name} must be finite, got {arr[i]!r} at index {i}")
+    if isinstance(n, bool) or int(n) != n or n < 2:
+        raise ValueError(f"n must be an integer >= 2, got {n!r}")
+    n = int(n)
+    if not (math.isfinite(smoothing) and smoothing >= 0.0):
+        raise ValueError(f"smoothing must be finite and >= 0, got {smoothing!r}")
+    if isinstance(max_rows, bool) or int(max_rows) != max_rows or max_rows < 10:
+        raise ValueError(f"max_rows must be an integer >= 10, got {max_rows!r}")
+    if rows is None:
+        cand = np.arange(ua.size)
+    else:
+        r = np.asarray(rows)
+        if r.dtype == bool:
+            if r.size != ua.size:
+                raise ValueError(f"rows mask has {r.size} entries for {ua.size} samples")
+            cand = np.flatnonzero(r)
+        else:
+            cand = np.unique(r.astype(int))
+            if cand.size and (cand[0] < 0 or cand[-1] >= ua.size):
+                raise ValueError(f"rows indices must lie in [0, {ua.size}), got {cand[0]}..{cand[-1]}")
+    if cand.size == 0:
+        raise ValueError("no rows selected")
+    last = int(cand[-1])
+    lo = float(ua[:last + 1].min())
+    hi = float(ua[:last + 1].max())
+    if not hi > lo:
+        raise ValueError(f"the input is constant ({lo!r}) up to the last row: nothing to fit")
+    i_hi = int(np.argmax(ua[:last + 1] >= hi))
+    i_lo = int(np.argmax(ua[:last + 1] <= lo))
+    cond = max(i_hi, i_lo)
+    cand = cand[cand > cond]
+    if cand.size == 0:
+        raise ValueError(f"no row after the input visited both extremes (sample {cond}); "
+                         "start the record with a cycle at the largest amplitude")
+    if cand.size > max_rows:
+        cand = cand[np.round(np.linspace(0, cand.size - 1, int(max_rows))).astype(int)]
+    ev0 = GridEverett(lo, hi, np.zeros((n, n)))
+    edges, h = ev0._edges, ev0.h
+    # track the stack along the input (plain floats) and snapshot it at each row
+    want = set(cand.tolist())
+    pts, d, cur = [lo], 1, lo
+    basis = []
+    ul = ua[:last + 1].tolist()
+    for k, v in enumerate(ul):
+        x = hi if v > hi else (lo if v < lo else v)
+        if x != cur:
+            if (x > cur) != (d > 0):
+                pts.append(cur)
+                d = -d
+            cur = x
+            if d > 0:
+                while len(pts) >= 2 and x >= pts[-2]:
+                    del pts[-2:]
+                if not pts:
+                    pts.append(lo)
+            else:
+                while len(pts) >= 2 and x <= pts[-2]:
+                    del pts[-2:]
+                if not pts:
+                    pts.append(hi)
+        if k in want:
+            basis.append(_leg_basis(edges, n, h, lo, hi, pts, cur, d))
+    ii, jj = np.tril_indices(n)
+    a_cells = np.array([b[ii, jj] for b in basis])
+    a = np.column_stack([a_cells, ua[cand], np.ones(cand.size)])
+    b = ya[cand]
+    scale = np.sqrt(np.mean(a * a, axis=0))
+    scale[scale == 0.0] = 1.0
+    a_s = a / scale
+    n_cells = ii.size
+    # smoothness: differences of the density between neighbouring cells
+    index = {(i, j): c for c, (i, j) in enumerate(zip(ii.tolist(), jj.tolist()))}
+    reg = []
+    for (i, j), c in index.items():
+        for nb in ((i + 1, j), (i, j + 1)):
+            c2 = index.get(nb)
+            if c2 is not None:
+                reg.append((c, c2))
+    if smoothing > 0 and reg:
+        w = smoothing * math.sqrt(cand.size / len(reg)) * float(np.std(b) or 1.0)
+        # penalty on density values: x_unscaled = x_scaled / scale
+        dens_scale = 1.0 / np.mean(1.0 / scale[:n_cells])
+        r_mat = np.zeros((len(reg), a.shape[1]))
+        for row, (c1, c2) in enumerate(reg):
+            r_mat[row, c1] = w * dens_scale / scale[c1]
+            r_mat[row, c2] = -w * dens_scale / scale[c2]
+        a_full = np.vstack([a_s, r_mat])
+        b_full = np.concatenate([b, np.zeros(len(reg))])
+    else:
+        a_full, b_full = a_s, b
+    lb = np.zeros(a.shape[1])
+    ub = np.full(a.shape[1], np.inf)
+    lb[-1] = -np.inf
+    sol = lsq_linear(a_full, b_full, bounds=(lb, ub), method="bvls", lsmr_tol="auto",
+                     max_iter=2000)
+    x = sol.x / scale
+    x[:-1] = np.maximum(x[:-1], 0.0)
+    dens = np.zeros((n, n))
+    dens[ii, jj] = x[:n_cells]
+    resid = b - a @ x
+    rms = float(np.sqrt(np.mean(resid * resid)))
+    spread = float(np.sqrt(np.mean((b - b.mean()) ** 2))) or 1.0
+    report = FitReport(int(cand.size), rms, rms / spread, int(cond))
+    return PreisachModel(GridEverett(lo, hi, dens), float(x[n_cells]), float(x[n_cells + 1]),
+                         report)
+
+
+# ---------------------------------------------------------------------------
+# online inverse
+# ---------------------------------------------------------------------------
+class InversePreisach:
+    """Online inverse of a :class:`PreisachModel`, carrying the model's memory.
+
+    Parameters
+    ----------
+    model : PreisachModel
+    initial : str
+        Initial state of the model's memory (see :class:`GridPreisach`);
+        ``'demagnetized'`` by default (the state of an actuator whose history
+        is unknown, after AC demagnetisation).
+    u0 : float
+        Command at rest after :meth:`reset` (input units).
+
+    Attributes
+    ----------
+    out_of_range : int
+        Targets the model cannot reach (``k = 0`` and beyond its saturation);
+        the grid edge was returned for them.
+
+    Notes
+    -----
+    :meth:`step` costs O(log n) Everett evaluations plus one quadratic (about
+    20-40 us in CPython); exact up to rounding: the model driven by the
+    returned command outputs the target (tests: 1e-9).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> ev = GridEverett(-1.0, 1.0, np.tril(np.full((8, 8), 0.2)))
+    >>> inv = InversePreisach(PreisachModel(ev, linear_gain=0.5))
+    >>> u = inv.step(0.3)
+    >>> round(inv.model_output, 12)
+    0.3
+    """
+
+    def __init__(self, model: PreisachModel, initial: str = "demagnetized", u0: float = 0.0) -> None:
+        if not isinstance(model, PreisachModel):
+            raise ValueError(f"model must be a PreisachModel, got {model!r}")
+        self.model = model
+        self.initial = _check_initial(initial)
+        self._op = GridPreisach(model.everett, initial)
+        self._E = model.everett.scalar
+        self._k = model.linear_gain
+        self._c = model.offset
+        self._nodes = model.everett.edges.tolist()
+        self.out_of_range = 0
+        self.reset(u0)
+
+    def reset(self, u0: float = 0.0) -> None:
+        """Memory back to ``initial``, command at ``u0`` (input units)."""
+        u0 = _finite("u0", u0)
+        self._op.reset(u0=u0)
+        self._u = u0
+        self.out_of_range = 0
+
+    @property
+    def command(self) -> float:
+        """Last command returned (input units)."""
+        return self._u
+
+    @property
+    def model_output(self) -> float:
+        """Model output for the last command (output units)."""
+        return self._c + self._k * self._u + self._op.y
+
+    def _total(self, u: float, h_out: float) -> float:
+        return self._c + self._k * u + h_out
+
+    def _solve(self, g, a: float, b: float, target: float) -> float:
+        """Root of the increasing piecewise-quadratic ``g`` on ``[a, b]`` (breaks at grid nodes).
+
+        Both branch functions are increasing in ``u``: ascending
+        ``... + 2 E(u, beta_0)``, descending ``... - 2 E(alpha_0, u)``.
+        """
+        nodes = self._nodes
+        i0 = bisect_right(nodes, a)
+        i1 = bisect_left(nodes, b)
+        pts = [a] + nodes[i0:i1] + [b]
+        lo_i, hi_i = 0, len(pts) - 1
+        # g(pts[lo_i]) on one side of the target, g(pts[hi_i]) on the other
+        while hi_i - lo_i > 1:
+            mid = (lo_i + hi_i) // 2
+            gm = g(pts[mid])
+            if gm < target:
+                lo_i = mid
+            else:
+                hi_i = mid
+        x0, x1 = pts[lo_i], pts[hi_i]
+        g0, g1 = g(x0), g(x1)
+        gm = g(0.5 * (x0 + x1))
+        cq = 2.0 * (g1 - 2.0 * gm + g0)
+        bq = g1 - g0 - cq
+        dy = target - g0
+        disc = bq * bq + 4.0 * cq * dy
+        if disc < 0.0:
+            disc = 0.0
+        den = bq + math.copysign(math.sqrt(disc), bq) if bq != 0.0 else math.sqrt(disc)
+        t = 2.0 * dy / den if den != 0.0 else 0.5
+        t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+        return x0 + t * (x1 - x0)
+
+    def step(self, target: float) -> float:
+        """Command (input units) that makes the model output ``target`` (output units).
+
+        Raises
+        ------
+        ValueError
+            If ``target`` is NaN or infinite.
+        """
+        if not math.isfinite(target):
+            raise ValueError(f"target must be finite, got {target!r}")
+        op = self._op
+        u_cur = self._u
+        y_cur = self._c + self._k * u_cur + op.y
+        if target == y_cur:
+            return u_cur
+        lo, hi, E, k, c = op.lo, op.hi, self._E, self._k, self._c
+        pts = list(op.pts)
+        cum = list(op.cum)
+        x_cur = op.u  # current input, clipped to the grid
+        rising = target > y_cur
+        if rising:
+            if op.dir < 0:
+                pts.append(x_cur)
+                cum.append(op.y)
+            # wipe out stored maxima the target passes (return-point memory)
+            while len(pts) >= 2 and target >= c + k * pts[-2] + cum[-2]:
+                del pts[-2:]
+                del cum[-2:]
+            if not pts:
+                pts, cum = [lo], [-op._e0]
+            beta0, h0 = pts[-1], cum[-1]
+            ceil = pts[-2] if len(pts) >= 2 else hi
+            start = max(x_cur, beta0) if op.dir > 0 else x_cur
+
+            def g(x, _b=beta0, _h=h0):
+                return c + k * x + _h + 2.0 * E(x, _b)
+
+            g_ceil = g(ceil)
+            if target > g_ceil:  # beyond saturation: only the linear part moves
+                if k > 0.0:
+                    u = ceil + (target - g_ceil) / k
+                else:
+                    u = ceil
+                    self.out_of_range += 1
+            else:
+                a0 = start if start < ceil else ceil
+                # below the grid the hysteresis is saturated: only k u moves there
+                if u_cur < lo and k > 0.0:
+                    g_lo = g(lo)
+                    if target <= g_lo:
+                        u = u_cur + (target - y_cur) / k
+                        return self._apply(u)
+                    a0 = lo
+                u = self._solve(g, a0, ceil, target)
+        else:
+            if op.dir > 0:
+                pts.append(x_cur)
+                cum.append(op.y)
+            while len(pts) >= 2 and target <= c + k * pts[-2] + cum[-2]:
+                del pts[-2:]
+                del cum[-2:]
+            if not pts:
+                pts, cum = [hi], [op._e0]
+            alpha0, h0 = pts[-1], cum[-1]
+            floor = pts[-2] if len(pts) >= 2 else lo
+            start = min(x_cur, alpha0) if op.dir < 0 else x_cur
+
+            def g(x, _a=alpha0, _h=h0):
+                return c + k * x + _h - 2.0 * E(_a, x)
+
+            g_floor = g(floor)
+            if target < g_floor:
+                if k > 0.0:
+                    u = floor + (target - g_floor) / k
+                else:
+                    u = floor
+                    self.out_of_range += 1
+            else:
+                b0 = start if start > floor else floor
+                if u_cur > hi and k > 0.0:
+                    g_hi = g(hi)
+                    if target >= g_hi:
+                        u = u_cur + (target - y_cur) / k
+                        return self._apply(u)
+                    b0 = hi
+                u = self._solve(g, floor, b0, target)
+        return self._apply(u)
+
+    def _apply(self, u: float) -> float:
+        self._op.step(u)
+        self._u = u
+        return u
+
+    def simulate(self, targets: Any) -> np.ndarray:
+        """Commands for a target record (state carries over)."""
+        x = np.asarray(targets, dtype=float).ravel()
+        if not np.all(np.isfinite(x)):
+            i = int(np.flatnonzero(~np.isfinite(x))[0])
+            raise ValueError(f"target must be finite, got {x[i]!r} at index {i}")
+        step = self.step
+        return np.fromiter((step(v) for v in x.tolist()), dtype=float, count=x.size)
+
+
+class InverseFeedforwardController(PhaserController):
+    """``u = sat(Inv[r] + R[K (e + I)])``: inverse-model feed-forward, phaser-free feedback.
+
+    A :class:`~phaser_ros.core.control.PhaserController` in ``gain_only`` mode
+    whose feed-forward ``kff r`` is replaced by :class:`InversePreisach` applied to
+    the reference; same loop gain, integral action, roll-off, limits and
+    anti-windup (pass them as for the phaser controller, or use
+    :meth:`from_config`).
+
+    Parameters
+    ----------
+    inverse : InversePreisach
+    loop_gain, fs_hz : float
+    **kwargs
+        ``integral_hz``, ``command_limits``, ``rolloff_hz``, ``rolloff_order``,
+        ``anti_windup``, ``integral_leak_hz`` as for ``PhaserController``
+        (``feedforward_gain``, ``mode`` and ``phaser`` are fixed here).
+    """
+
+    name = "inverse_preisach"
+
+    def __init__(self, inverse: InversePreisach, loop_gain: float, fs_hz: float, **kwargs: Any) -> None:
+        if not isinstance(inverse, InversePreisach):
+            raise ValueError(f"inverse must be an InversePreisach, got {inverse!r}")
+        for bad in ("feedforward_gain", "mode", "phaser", "magnitude_source"):
+            if bad in kwargs:
+                raise ValueError(f"{bad!r} is fixed by InverseFeedforwardController")
+        self.inverse = inverse
+        super().__init__(None, loop_gain, fs_hz, feedforward_gain=0.0, mode="gain_only", **kwargs)
+
+    @classmethod
+    def from_config(cls, config: Any, model: PreisachModel, initial: str = "demagnetized"
+                    ) -> "InverseFeedforwardController":
+        """The loop of a :class:`~phaser_ros.core.design.ControllerConfig` with the inverse feed-forward."""
+        return cls(InversePreisach(model, initial), config.loop_gain, config.rate_hz,
+                   integral_hz=config.integral_hz,
+                   command_limits=(config.command_min, config.command_max),
+                   rolloff_hz=config.rolloff_hz if config.rolloff_hz > 0 else None,
+                   rolloff_order=config.rolloff_order, anti_windup=config.anti_windup,
+                   integral_leak_hz=config.integral_leak_hz)
+
+    def reset(self, feedback: float = 0.0, command: float = 0.0) -> None:
+        """Bumpless reset of the loop; the inverse restarts from its initial memory at ``command``."""
+        super().reset(feedback, command)
+        if getattr(self, "inverse", None) is not None:
+            self.inverse.reset(command)
+
+    def step(self, reference: float, feedback: float, feedforward: float | None = None,
+             magnitude: float | None = None) -> float:
+        """One tick: ``Inv[reference]`` plus the feedback correction (see the class)."""
+        if feedforward is None:
+            if not math.isfinite(reference):
+                raise ValueError(f"reference must be finite, got {reference!r}")
+            feedforward = self.inverse.step(reference)
+        return super().step(reference, feedback, feedforward=feedforward)
