@@ -9,8 +9,9 @@ record    :class:`~phaser_ros.bag.record.Recorder` and ``phaser-ros record``.
 play      :class:`~phaser_ros.bag.play.Player` and ``phaser-ros play``.
 analyze   offline loop measures L and M (``phaser-ros analyze``); no rclpy.
 
-Only :mod:`io` and :mod:`analyze` are imported eagerly by nothing: import
-the module you need (``record`` and ``play`` import rclpy).
+Nothing is imported here: import the module you need.  ``io`` and
+``analyze`` need no ROS (numpy, rosbags, zstandard); ``record`` and ``play``
+import rclpy when they run.
 """
 
 __all__: list[str] = []
