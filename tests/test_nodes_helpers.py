@@ -10,7 +10,8 @@ Properties checked
 * the fixed-rate loop sleeps to absolute deadlines: no drift (cycle ``k``
   starts within a few periods of ``k * period`` after 2 s), a 10-period
   stall is counted as skipped cycles and followed by *one* late cycle, not
-  a burst;
+  a burst; with a phase, cycles start that long after multiples of the
+  period on the monotonic clock (median within 0.1 ms);
 * ``RingStats`` percentiles match numpy's;
 * ``ParamSpec``: descriptor carries type, range, read-only; ``check``
   refuses bad choices, non-finite and out-of-range array elements, wrong
@@ -148,6 +149,20 @@ def test_fixed_rate_loop_holds_absolute_deadlines():
     assert st.achieved_hz() == pytest.approx(200.0, rel=0.1)
     summary = st.summary()
     assert summary.cycles == len(starts) and summary.period_p50_us == pytest.approx(5000, rel=0.1)
+
+
+def test_fixed_rate_loop_phase_aligns_to_the_monotonic_clock():
+    starts = []
+    loop = FixedRateLoop(500.0, starts.append, spin_s=0.0003, phase_s=0.0007)
+    loop.start()
+    time.sleep(0.5)
+    loop.stop()
+    # cycle starts sit 0.7 ms after multiples of 2 ms of time.perf_counter
+    # (CLOCK_MONOTONIC, shared by all processes): only wake-up lateness on top
+    offsets = np.array([(t % 0.002) - 0.0007 for t in starts])
+    assert np.median(offsets) == pytest.approx(0.0, abs=1e-4)
+    with pytest.raises(ValueError, match="phase_s"):
+        FixedRateLoop(500.0, starts.append, phase_s=0.003)
 
 
 def test_fixed_rate_loop_skips_missed_cycles_without_burst():

@@ -47,6 +47,10 @@ PARAMETERS = (
               units="s", range=(0.001, 3600.0)),
     ParamSpec("spin_us", 0.0, "busy-wait before each deadline (cuts wake-up jitter, costs CPU)",
               units="us", range=(0.0, 500.0), read_only=True),
+    ParamSpec("phase_us", 0.0,
+              "loop phase: deadlines phase_us after each multiple of the period on the "
+              "host's CLOCK_MONOTONIC (a fixed timing relative to the controller); -1 = not "
+              "aligned", units="us", range=(-1.0, 1e6), read_only=True),
     ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the loop thread; 0 = normal scheduling",
               range=(0, 99), read_only=True),
     ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics reports", units="s",
@@ -87,7 +91,7 @@ class ActuatorNode(PhaserNode):
         self.command_counts = self.updater.add(CounterCheck("command checks", "bad commands"))
         self.start_diagnostics(p["diagnostics_period_s"])
         self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
-                        rt_priority=p["rt_priority"])
+                        rt_priority=p["rt_priority"], phase_us=p["phase_us"])
         self.get_logger().info(
             f"preset {info.name!r} at {self.rate_hz:g} Hz, driver limit "
             f"+/-{info.command_limit:g}, noise {p['noise_std']:g}")

@@ -144,6 +144,12 @@ NODE_PARAMETERS = (
               "~/enable)", read_only=True),
     ParamSpec("spin_us", 0.0, "busy-wait before each deadline (cuts wake-up jitter, costs CPU)",
               units="us", range=(0.0, 500.0), read_only=True),
+    ParamSpec("phase_us", 600.0,
+              "loop phase: deadlines phase_us after each multiple of the period on the "
+              "host's CLOCK_MONOTONIC, i.e. this long after the actuator and setpoint "
+              "(phase 0) published: their samples have arrived and the command reaches the "
+              "actuator before its next tick; -1 = not aligned", units="us",
+              range=(-1.0, 1e6), read_only=True),
     ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the loop thread; 0 = normal scheduling",
               range=(0, 99), read_only=True),
     ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics reports", units="s",
@@ -230,7 +236,7 @@ class ControllerNode(PhaserNode):
         self._reported_stale_events = 0
         self.start_diagnostics(p["diagnostics_period_s"])
         self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
-                        rt_priority=p["rt_priority"])
+                        rt_priority=p["rt_priority"], phase_us=p["phase_us"])
         self.get_logger().info(
             f"mode {self.config.mode!r} at {self.rate_hz:g} Hz, K={self.config.loop_gain:g}, "
             f"kff={self.config.feedforward_gain:g}, band {self.config.band_hz} Hz, "

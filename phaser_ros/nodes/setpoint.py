@@ -81,6 +81,10 @@ PARAMETERS = SIGNAL_PARAMETERS + (
               read_only=True),
     ParamSpec("spin_us", 0.0, "busy-wait before each deadline", units="us",
               range=(0.0, 500.0), read_only=True),
+    ParamSpec("phase_us", 0.0,
+              "loop phase: deadlines phase_us after each multiple of the period on the "
+              "host's CLOCK_MONOTONIC; -1 = not aligned", units="us", range=(-1.0, 1e6),
+              read_only=True),
     ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the loop thread; 0 = normal scheduling",
               range=(0, 99), read_only=True),
     ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics reports", units="s",
@@ -153,7 +157,7 @@ class SetpointNode(PhaserNode):
         self.updater.add(FunctionCheck("signal", self._signal_status))
         self.start_diagnostics(p["diagnostics_period_s"])
         self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
-                        rt_priority=p["rt_priority"])
+                        rt_priority=p["rt_priority"], phase_us=p["phase_us"])
         self.get_logger().info(f"{self._describe()} at {self.rate_hz:g} Hz")
 
     def _describe(self) -> str:

@@ -58,10 +58,16 @@ class PhaserNode(Node):
 
     # --------------------------------------------------------------------- loop
     def start_loop(self, rate_hz: float, cycle: Callable[[float], None], *,
-                   spin_s: float = 0.0, rt_priority: int = 0) -> FixedRateLoop:
-        """Create, register a timing check for, and start the fixed-rate loop."""
+                   spin_s: float = 0.0, rt_priority: int = 0,
+                   phase_us: float = -1.0) -> FixedRateLoop:
+        """Create and start the fixed-rate loop (``phase_us < 0``: not aligned)."""
+        period_us = 1e6 / rate_hz
+        if phase_us >= period_us:
+            raise ValueError(f"phase_us {phase_us!r} must be below the period "
+                             f"{period_us:g} us (or -1: not aligned)")
         self.loop = FixedRateLoop(rate_hz, cycle, name=f"{self.get_name()}-loop",
-                                  spin_s=spin_s, rt_priority=rt_priority)
+                                  spin_s=spin_s, rt_priority=rt_priority,
+                                  phase_s=None if phase_us < 0 else phase_us * 1e-6)
         self.loop.start()
         if rt_priority > 0:
             # rt_status is written by the loop thread right after it starts

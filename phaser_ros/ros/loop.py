@@ -6,8 +6,10 @@ thread that sleeps to absolute deadlines holds the rate (DESIGN.md, sec. 5).
 
 Mechanism
 ---------
-* Deadlines are absolute: ``deadline += period`` after every cycle, so sleep
+* Deadlines are absolute: deadline ``k`` is ``base + k * period``, so sleep
   overshoot never accumulates into drift (no relative ``sleep(period)``).
+  With ``phase_s`` the grid is aligned to the host's ``CLOCK_MONOTONIC``,
+  giving loops in different processes a fixed phase relation.
 * The thread sleeps until ``deadline - spin_s`` and, if ``spin_s > 0``,
   busy-waits the rest (``time.sleep`` wakes ~50-100 us late on Linux).
 * Overruns: if the thread wakes, or a cycle ends, after one or more whole
@@ -194,6 +196,13 @@ class FixedRateLoop:
         (needs the privilege; failure is reported in :attr:`rt_status`).
     history : int
         Ring size for the period/compute percentiles.
+    phase_s : float or None
+        None: deadlines count from the start time. Otherwise they sit
+        ``phase_s`` after each multiple of the period on ``CLOCK_MONOTONIC``,
+        which all processes of a host share: loops in different processes
+        then keep a fixed relative timing (e.g. the controller ticks a fixed
+        time after the actuator published its sample), instead of a random
+        one that changes from run to run.
     """
 
     def __init__(
@@ -206,14 +215,19 @@ class FixedRateLoop:
         switch_interval_s: float | None = 2e-4,
         rt_priority: int = 0,
         history: int = 10000,
+        phase_s: float | None = None,
     ) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be finite and > 0, got {rate_hz!r}")
         period = 1.0 / rate_hz
         if not (math.isfinite(spin_s) and 0.0 <= spin_s < period):
             raise ValueError(f"spin_s must be in [0, period={period:g} s), got {spin_s!r}")
+        if phase_s is not None and not (math.isfinite(phase_s) and 0.0 <= phase_s < period):
+            raise ValueError(f"phase_s must be None or in [0, period={period:g} s), "
+                             f"got {phase_s!r}")
         self.rate_hz = float(rate_hz)
         self.period_s = period
+        self.phase_s = None if phase_s is None else float(phase_s)
         self.spin_s = float(spin_s)
         self.stats = CycleStats(rate_hz, history)
         self.error: BaseException | None = None
@@ -262,7 +276,14 @@ class FixedRateLoop:
         cycle = self._cycle
         sleep = time.sleep
         now = clock
-        deadline = now() + period
+        # deadline k = base + k * period (a product, no accumulated rounding)
+        if self.phase_s is None:
+            base = now()
+        else:  # on the shared CLOCK_MONOTONIC grid: phase_s past a multiple of the period
+            t0 = now()
+            base = (math.floor(t0 / period) + 1) * period + self.phase_s
+        k = 1
+        deadline = base + period
         t_prev = math.nan
         try:
             while self._running:
@@ -277,8 +298,9 @@ class FixedRateLoop:
                 if late >= period:  # woke after whole deadlines: skip them
                     missed = int(late / period)
                     stats.overruns += missed
-                    deadline += missed * period
-                    late -= missed * period
+                    k += missed
+                    deadline = base + k * period
+                    late = t - deadline
                 cycle(t)
                 t_end = now()
                 if stats.cycles == 0:
@@ -290,7 +312,8 @@ class FixedRateLoop:
                 late_us.add(late * 1e6)
                 comp_us.add((t_end - t) * 1e6)
                 t_prev = t
-                deadline += period
+                k += 1
+                deadline = base + k * period
         except BaseException as exc:  # noqa: BLE001 - reported by the node
             self.error = exc
             self._running = False
