@@ -162,7 +162,9 @@ class ParamSpec:
 
 
 def _fmt(x: float) -> str:
-    if isinstance(x, float) and math.isinf(x):
+    if isinstance(x, int):
+        return str(x)
+    if math.isinf(x):
         return "inf" if x > 0 else "-inf"
     return f"{x:g}"
 
