@@ -211,7 +211,8 @@ class ControllerNode(PhaserNode):
         self.stale_events = 0
         self.stale_cycles = 0
         self.self_stalls = 0
-        self._t_prev = math.inf
+        self._t_prev = math.nan  # no previous cycle: gap NaN (not > the timeout)
+        self._nominal_us = 1e6 / self.rate_hz
         self.saturated_cycles = 0
         self.latency_us = RingStats(10000)
         self._last_compute_us = 0.0
@@ -381,10 +382,10 @@ class ControllerNode(PhaserNode):
         s.enabled = self._enabled
         s.mode = self._mode
         s.cycle = stats.cycles
-        period = stats.period_us.last
+        period = gap * 1e6  # this cycle's period (start to start)
         s.cycle_period_us = period
-        s.period_error_us = period - 1e6 / self.rate_hz
-        s.compute_time_us = stats.compute_us.last
+        s.period_error_us = period - self._nominal_us
+        s.compute_time_us = stats.compute_us.last  # the previous cycle's (this one runs)
         s.overruns = stats.overruns
         s.latency_us = latency
         s.rejected_setpoints = self._rejected
