@@ -2,7 +2,10 @@
 
 Subscribes ``command`` (``msg_defs/StampedScalar``, plant input units),
 publishes ``displacement`` (``msg_defs/StampedScalar``, plant output units,
-stamped with the sample time) once per cycle, both best effort / depth 1.
+stamped with the sample time) once per cycle, both best effort / depth 1,
+and ``command_applied`` (``msg_defs/StampedScalar``): the command the plant
+was stepped with in that cycle, with the displacement's stamp -- exact
+(command, displacement) pairs for identification (``phaser-ros identify``).
 The plant (:func:`phaser_ros.core.transducer.make_transducer`) runs on a
 fixed-rate thread sleeping to absolute deadlines; the latest command is
 handed over from the subscription by a plain attribute write. Service
@@ -81,6 +84,9 @@ class ActuatorNode(PhaserNode):
         self._msg = StampedScalar()
         self._msg.header.frame_id = p["preset"]
         self.pub = self.create_publisher(StampedScalar, "displacement", CONTROL_QOS)
+        self._applied = StampedScalar()
+        self._applied.header.frame_id = p["preset"]
+        self.pub_applied = self.create_publisher(StampedScalar, "command_applied", CONTROL_QOS)
         self.create_subscription(StampedScalar, "command", self._on_command, CONTROL_QOS)
         self.create_service(Trigger, "~/reset", self._on_reset)
 
@@ -144,6 +150,11 @@ class ActuatorNode(PhaserNode):
         stamp.sec = ns // 1_000_000_000
         stamp.nanosec = ns % 1_000_000_000
         self.pub.publish(msg)
+        applied = self._applied
+        applied.value = u
+        applied.header.stamp.sec = stamp.sec
+        applied.header.stamp.nanosec = stamp.nanosec
+        self.pub_applied.publish(applied)
 
     def log_extra_summary(self) -> None:
         self.get_logger().info(
