@@ -27,6 +27,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "play": ("phaser_ros.bag.play", "replay a rosbag2 bag with its timing (optionally /clock)"),
     "analyze": ("phaser_ros.bag.analyze", "offline L, M and lag per loop from a rosbag2 bag"),
     "bench": ("phaser_ros.benchmarks", "benchmarks: loop (vs create_timer baseline), core"),
+    "identify": ("phaser_ros.identify",
+                 "identify an actuator (over ROS, from a bag, or offline) and write a controller YAML"),
+    "compare": ("phaser_ros.compare",
+                "gain_only vs fixed vs variable phaser vs inverse-Preisach feed-forward"),
 }
 
 #: node name -> module with a ``main(args)`` entry point

@@ -1,0 +1,465 @@
+"""Tests of ``phaser-ros identify`` (phaser_ros.identify).
+
+Offline (no ROS):
+
+* the default plan is the reproduction's (same amplitudes, frequencies,
+  periods, margin runs, design options) and is a continuous chain of whole
+  periods starting and ending at zero;
+* one continuous run of the plan (conditioning cycle, increasing amplitudes)
+  gives the per-run stepped sine's phases to 1e-3 deg and the same design;
+* the lock-in over irregular (stamped) samples equals the analytic phase;
+* pairing: exact on equal stamps with an applied-command echo, inferred by
+  time without one; lost samples are counted and refused above the limit;
+* the consistency checks refuse (and say why): no flat band, phi(A) not
+  monotonic, too noisy; nothing is written then (exit status 1).
+
+Over ROS (real actuator node in a child process, real DDS):
+
+* a reduced plan on the piezo recovers the quasistatic lags of the offline
+  run of the same plan within 0.5 deg (the requirement is 1 deg); the YAML
+  it writes is accepted by the controller node (``--params-file``) and its
+  closed loop's M is within 10 % of the offline design's; the bag it saved
+  gives the same response through ``--from-bag`` (1e-12);
+* the SMA on a time-compressed plan (x50 faster: 0.5 and 1 Hz at 200 Hz);
+* safety: exceeding ``--max-displacement`` aborts (status 3) and ramps the
+  command to rest; SIGINT during a run does the same; a stalled actuator
+  aborts and the rest command is still published.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from phaser_ros import identify as I
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+#: margin runs of the reduced piezo plans: up to near Nyquist, through the resonance
+MARGINS = ["--margin-amplitudes", "2.0", "5.0", "--margin-frequencies", "20", "60", "120", "170",
+           "200", "230", "300", "450"]
+
+
+# ---------------------------------------------------------------------------
+# offline
+# ---------------------------------------------------------------------------
+def test_default_plan_mirrors_the_reproduction():
+    """Same grids and periods as reproduce.identify / design_for."""
+    from phaser_ros import reproduce
+    from phaser_ros.core.transducer import PRESETS
+
+    for preset in ("piezo", "sma"):
+        plan = I.default_plan(preset)
+        info = PRESETS[preset]
+        ids = plan.of_kind("id")
+        assert sorted({s.amplitude for s in ids}) == list(info.amplitudes)
+        want_f = reproduce.FULL.piezo_id_hz if preset == "piezo" else reproduce.FULL.sma_id_hz
+        assert sorted({s.frequency_hz for s in ids}) == list(want_f)
+        assert {(s.settle_periods, s.measure_periods) for s in ids} == {(1, 2)}
+        m_amps = sorted({s.amplitude for s in plan.of_kind("margin")})
+        assert m_amps[-1] == info.command_limit
+        assert plan.of_kind("condition")[0].amplitude == max(info.amplitudes)
+        assert plan.fs_hz == info.fs_hz and plan.band_hz == info.band_hz
+    assert I.default_plan("sma").design["mode"] == "fixed"
+
+
+def test_plan_is_a_continuous_chain_of_whole_periods():
+    plan = I.custom_plan(1000.0, [0.5, 1.0], [1.0, 2.5], (0.1, 10.0), margin_amplitudes=[2.0],
+                         margin_lf_hz=[0.5], margin_hf_hz=[50.0], precondition=(1.0, 0.5))
+    t_end = 0.0
+    for s in plan.segments:
+        assert s.t0_s == pytest.approx(t_end, abs=1e-12)
+        t_end = s.t0_s + s.duration_s
+        for tau in (s.t0_s + 1e-9, s.t0_s + s.duration_s - 1e-9):
+            assert abs(plan.command(tau)[0]) < 1e-5 * max(1.0, s.amplitude)
+    t = plan.samples()
+    u, idx = plan.commands(t)
+    scalar = [plan.command(x) for x in t[::97]]
+    np.testing.assert_allclose(u[::97], [v for v, _ in scalar], atol=1e-12)
+    assert idx[::97].tolist() == [i for _, i in scalar]
+    kinds = [s.kind for s in plan.segments]
+    assert kinds[0] == "condition" and kinds.count("precondition") == kinds.count("margin") == 2
+    assert plan.command(-1.0) == (0.0, -1) and plan.command(plan.duration_s + 1.0) == (0.0, -1)
+
+
+def test_label_round_trip():
+    seg = I.Segment(7, "margin", 2.5, 123.456789, 20, 5, 12.5)
+    parsed, t0_ns = I.parse_label(I.segment_label(seg, 1_000_000_000))
+    assert parsed == I.Segment(7, "margin", 2.5, 123.456789, 20, 5, 0.0)
+    assert t0_ns == 1_000_000_000 + 12_500_000_000
+    assert I.parse_label("phaser_ros.identify:rest") is None
+    assert I.parse_label("piezo") is None
+
+
+def test_lockin_over_irregular_samples():
+    """Stamped, jittered, gappy samples: the ratio's phase is exact (1e-9 deg)."""
+    rng = np.random.default_rng(0)
+    t = np.sort(rng.uniform(0.0, 4.0, 3000))
+    u = 2.0 * np.sin(2 * np.pi * 1.0 * t + 0.3)
+    y = 1.5 * np.sin(2 * np.pi * 1.0 * t + 0.3 - math.radians(3.7)) + 0.2
+    U, _ = I.lockin(t, u, 1.0)
+    Y, rms = I.lockin(t, y, 1.0, harmonics=3)
+    assert math.degrees(np.angle(Y / U)) == pytest.approx(-3.7, abs=1e-9)
+    assert abs(Y / U) == pytest.approx(0.75, rel=1e-12)
+    assert rms < 1e-12
+
+
+def test_one_run_equals_fresh_stepped_sines():
+    """Conditioning + increasing amplitudes == per-run stepped sine (1e-3 deg), both presets."""
+    from phaser_ros.core.identification import stepped_sine
+    from phaser_ros.core.transducer import PRESETS, make_transducer
+
+    for preset, freqs in (("piezo", [0.5, 2.0]), ("sma", [0.02, 0.05])):
+        info = PRESETS[preset]
+        plan = I.custom_plan(info.fs_hz, info.amplitudes[::2], freqs, info.band_hz, preset=preset)
+        ident = I.offline_identification(preset, plan)
+        ref = stepped_sine(make_transducer(preset), info.amplitudes[::2], freqs, info.fs_hz,
+                           settle_periods=1, measure_periods=2)
+        np.testing.assert_allclose(ident.response.phase_deg, ref.phase_deg, atol=1e-3)
+        np.testing.assert_allclose(ident.response.gain, ref.gain, rtol=1e-5)
+
+
+def test_design_equals_the_reproduction_quick_plan():
+    """The offline twin of the default (quick) plan designs the reproduction's controller."""
+    from phaser_ros import reproduce
+
+    ident = I.offline_identification("piezo", I.default_plan("piezo", quick=True))
+    cfg = I.design(ident)
+    _, ref = reproduce.design_for("piezo", reproduce.QUICK)
+    assert cfg.mode == ref.mode
+    assert cfg.loop_gain == pytest.approx(ref.loop_gain, rel=0.02)
+    assert cfg.feedforward_gain == pytest.approx(ref.feedforward_gain, rel=1e-4)
+    np.testing.assert_allclose(cfg.table_angles_deg, ref.table_angles_deg, atol=0.01)
+
+
+def _sent_and_disp(n: int, fs: float, lat_ns: int, start_ns: int = 10**18, late=()):
+    """Synthetic run: the reply to sample k is excitation sample k, applied at cycle k + 1
+    (k + 2 when k is in ``late``: the actuator holds the previous command one cycle)."""
+    period = int(1e9 / fs)
+    disp, sent, applied = [], [], []
+    cur = 0.0
+    pending = {}
+    for k in range(n):
+        stamp = start_ns + k * period
+        if k in pending:
+            cur = pending.pop(k)
+        disp.append((stamp, stamp + lat_ns, float(k)))
+        applied.append((stamp, cur))
+        v = float(k) + 0.5
+        delay = 2 if k in late else 1
+        sent.append((stamp + lat_ns + 50_000 + (period if delay == 2 else 0), start_ns + k * period,
+                     v, 0))
+        pending[k + delay] = v
+    return disp, applied, sent, start_ns
+
+
+def test_pairing_exact_with_echo_and_inferred_without():
+    """Pairs carry the excitation time of the applied command; holds are dropped and counted."""
+    disp, applied, sent, t0 = _sent_and_disp(200, 1000.0, 300_000)
+    rec = I.pair_samples(disp, applied, sent, t0, 1000.0, "ros")
+    assert rec.stats["pairing"].startswith("exact")
+    assert rec.u.size == 199  # the first sample ran under the rest command
+    np.testing.assert_array_equal(rec.u, np.arange(199) + 0.5)
+    np.testing.assert_array_equal(rec.y, np.arange(1, 200))
+    np.testing.assert_allclose(rec.t, np.arange(199) * 1e-3, atol=1e-12)
+    rec2 = I.pair_samples(disp, [], sent, t0, 1000.0, "ros")
+    assert rec2.stats["pairing"].startswith("inferred")
+    np.testing.assert_array_equal(rec2.u, rec.u)
+    assert rec2.stats["uncertain"] == 0
+    # lost displacement messages: fewer pairs, never misaligned ones
+    lossy = [d for i, d in enumerate(disp) if i % 10 != 3]
+    rec3 = I.pair_samples(lossy, applied, sent, t0, 1000.0, "ros")
+    assert rec3.u.size == 179 and np.all(rec3.y - rec3.u == 0.5)
+    # a late reply: the actuator holds the previous command one cycle, then the late one is
+    # overwritten by the next (depth 1, latest wins): the held sample is dropped and counted,
+    # the skipped excitation sample is missing -- nothing is mispaired
+    disp, applied, sent, t0 = _sent_and_disp(50, 1000.0, 300_000, late={20})
+    rec4 = I.pair_samples(disp, applied, sent, t0, 1000.0, "ros")
+    assert rec4.stats["holds"] == 1
+    assert rec4.u.size == 48 and 20.5 not in rec4.u.tolist()
+    assert rec4.y[rec4.u.tolist().index(21.5)] == 22.0
+
+
+def _noisy_ident(noise: float):
+    plan = I.custom_plan(1000.0, [0.5, 1.0, 2.0], [0.5, 1.0, 2.0], (0.1, 10.0), preset="piezo")
+    return I.offline_identification("piezo", plan, noise_std=noise, seed=1)
+
+
+def test_checks_pass_on_clean_data():
+    c = I.check(_noisy_ident(0.0), nominal_amplitude=1.0, min_margin_fraction=None)
+    assert c["ok"], c["problems"]
+    assert c["monotonic"] == "increasing"
+    assert c["flat_points"] == 3
+
+
+def test_refuses_noisy_data():
+    c = I.check(_noisy_ident(0.2), nominal_amplitude=1.0, min_margin_fraction=None)
+    assert not c["ok"]
+    assert any(p.startswith("too noisy") for p in c["problems"])
+
+
+def test_refuses_without_flat_band():
+    """SMA at 0.5-2 Hz: the thermal lag moves the phase by degrees -> no quasistatic range."""
+    plan = I.custom_plan(200.0, [0.85, 1.0], [0.5, 1.0, 2.0], (0.005, 5.0), preset="sma")
+    c = I.check(I.offline_identification("sma", plan), nominal_amplitude=1.0, min_margin_fraction=None)
+    assert not c["ok"] and c["problems"][0].startswith("no flat band")
+
+
+def test_refuses_non_monotonic_phase():
+    ident = _noisy_ident(0.0)
+    ph = np.array(ident.response.phase_deg)
+    ph[1] -= 5.0  # the middle amplitude lags 5 deg more than its neighbours
+    ident.response = dataclasses.replace(ident.response, phase_deg=ph)
+    c = I.check(ident, nominal_amplitude=1.0, min_margin_fraction=None)
+    assert not c["ok"] and any(p.startswith("phase not monotonic") for p in c["problems"])
+
+
+def test_refuses_without_data_near_nyquist():
+    """No margin runs: the design's stability margins would be extrapolated -> refused."""
+    c = I.check(_noisy_ident(0.0), nominal_amplitude=1.0)
+    assert not c["ok"] and c["problems"][0].startswith("no data above 2 Hz")
+
+
+def test_refuses_lost_samples():
+    ident = _noisy_ident(0.0)
+    rec = ident.record
+    keep = np.ones(rec.t.size, dtype=bool)
+    keep[::8] = False  # 12.5 % lost everywhere
+    rec2 = I.Record(rec.t[keep], rec.u[keep], rec.y[keep], rec.fs_hz)
+    c = I.check(I.analyse(rec2, ident.plan), nominal_amplitude=1.0, min_margin_fraction=None)
+    assert not c["ok"] and c["problems"][0].startswith("too many lost samples")
+    assert c["max_drop_percent"] == pytest.approx(12.5, abs=0.5)
+
+
+def test_main_offline_writes_yaml_json_plots_and_refuses_noise(tmp_path, capsys):
+    import yaml
+
+    from phaser_ros.core.design import ControllerConfig
+
+    out = tmp_path / "piezo.yaml"
+    args = ["--offline", "piezo", "--amplitudes", "0.5", "1.0", "2.0", "--frequencies", "0.5",
+            "1.0", "2.0", "--band-hz", "0.1", "10", *MARGINS, "--out", str(out),
+            "--plots", str(tmp_path)]
+    assert I.main(args) == 0
+    cfg = ControllerConfig.from_ros_params(yaml.safe_load(out.read_text()))
+    assert cfg.mode == "variable" and cfg.rate_hz == 1000.0
+    assert "# preset: piezo" in out.read_text()
+    data = json.loads(out.with_suffix(".identification.json").read_text())
+    assert data["checks"]["ok"] and data["preisach_model"]["n"] == 24
+    assert (tmp_path / "identify_bode.png").exists() and (tmp_path / "identify_phi_of_A.png").exists()
+    # a plan above the amplitude limit is refused before anything runs
+    assert I.main(args[:2] + ["--amplitudes", "6.0", "--frequencies", "1.0", "--band-hz", "0.1",
+                              "10"]) == 2
+    assert "above the amplitude limit" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------
+# over ROS
+# ---------------------------------------------------------------------------
+PIEZO_PLAN = ["--amplitudes", "0.5", "2.0", "3.5", "--frequencies", "1", "2", "4",
+              "--band-hz", "0.1", "10", *MARGINS]
+#: the shared test machine runs 1 kHz Python nodes under load: the actuator skips cycles and
+#: replies are held; the drop check itself is tested offline (test_refuses_lost_samples)
+LOADED = ["--max-drop-percent", "30"]
+
+
+def _wait_actuator(proc, timeout_s: float = 60.0) -> None:
+    """Wait for the actuator's start-up log line (an event, with a timeout)."""
+    end = time.monotonic() + timeout_s
+    while "preset" not in proc.output():
+        if not proc.alive():
+            raise RuntimeError(f"actuator exited: {proc.output()[-2000:]}")
+        if time.monotonic() > end:
+            raise TimeoutError("actuator did not start")
+        time.sleep(0.05)
+
+
+def _lags(data: dict) -> np.ndarray:
+    return np.asarray(data["checks"]["lag_deg"])
+
+
+@pytest.fixture
+def piezo_actuator(spawn_node):
+    proc = spawn_node("actuator", "-p", "preset:=piezo")
+    _wait_actuator(proc)
+    return proc
+
+
+@pytest.mark.timeout(400)
+def test_ros_identification_piezo(piezo_actuator, spawn_node, tmp_path):
+    """Reduced plan over ROS vs the same plan offline; YAML into the controller; bag replay."""
+    import yaml
+
+    from phaser_ros.core.control import simulate_closed_loop
+    from phaser_ros.core.design import ControllerConfig, make_controller
+    from phaser_ros.core.measures import loop_measures
+    from phaser_ros.core.signals import sine
+    from phaser_ros.core.transducer import make_transducer
+    from phaser_ros.ros.testing import RosProbe
+
+    out = tmp_path / "ros.yaml"
+    bag = tmp_path / "run_bag"
+    code = I.main(PIEZO_PLAN + LOADED + ["--out", str(out), "--save-bag", str(bag),
+                                         "--no-progress"])
+    ros_data = json.loads(out.with_suffix(".identification.json").read_text())
+    assert code == 0, ros_data["checks"]["problems"]
+    off_yaml = tmp_path / "off.yaml"
+    assert I.main(["--offline", "piezo", *PIEZO_PLAN, "--out", str(off_yaml)]) == 0
+    off_data = json.loads(off_yaml.with_suffix(".identification.json").read_text())
+    np.testing.assert_allclose(_lags(ros_data), _lags(off_data), atol=0.5)
+    tr = ros_data["transport"]
+    assert tr["paired"] >= 0.7 * 16000  # of the plan's 16 s at 1 kHz (the rest held or lost)
+    assert "holds" in tr and "pairing" in tr
+    # the bag gives the same response (same samples, same pairing)
+    js = tmp_path / "bag.json"
+    assert I.main(["--from-bag", str(bag), "--json", str(js), *LOADED]) == 0
+    bag_data = json.loads(js.read_text())
+    np.testing.assert_allclose(bag_data["response"]["phase_deg"], ros_data["response"]["phase_deg"],
+                               atol=1e-9)
+    # the controller node accepts the file
+    ctl_node = spawn_node("controller", "--params-file", str(out))
+    cfg = ControllerConfig.from_ros_params(yaml.safe_load(out.read_text()))
+    with RosProbe("test_identify_probe") as probe:
+        names = ["mode", "loop_gain", "table_angles_deg", "rate_hz"]
+        probe.client.wait_for_service(__import__("rcl_interfaces.srv", fromlist=["GetParameters"])
+                                      .GetParameters, "/controller/get_parameters", timeout_s=60.0)
+        got = probe.client.get_parameters("/controller", names)
+    assert got["mode"] == cfg.mode and got["loop_gain"] == pytest.approx(cfg.loop_gain)
+    np.testing.assert_allclose(got["table_angles_deg"], cfg.table_angles_deg)
+    assert ctl_node.alive()
+    # closed loop of the ROS design vs the offline design: M within 10 %
+    off_cfg = ControllerConfig.from_ros_params(yaml.safe_load(off_yaml.read_text()))
+    plant = make_transducer("piezo")
+    _, r = sine(2.0, 1.0, 4.0, 1000.0)
+    ms = []
+    for c in (cfg, off_cfg):
+        res = simulate_closed_loop(make_controller(c), plant, r)
+        ms.append(np.mean([lp.M for lp in loop_measures(r, res["y"], 1000.0)[1:]]))
+    assert ms[0] == pytest.approx(ms[1], rel=0.10)
+
+
+@pytest.mark.timeout(300)
+def test_ros_identification_sma_time_compressed(spawn_node, tmp_path):
+    """SMA at 200 Hz on a plan 50x faster than the paper's (0.5, 1 Hz): lags as offline (1 deg).
+
+    The thermal lag is several degrees at these frequencies, so the flat
+    tolerance is widened to 20 deg for this plan; the real plan (0.01 Hz)
+    is checked offline (tests of reproduce and above).
+    """
+    proc = spawn_node("actuator", "-p", "preset:=sma")
+    _wait_actuator(proc)
+    plan = ["--amplitudes", "0.85", "1.0", "1.2", "--frequencies", "0.5", "1.0", "--band-hz",
+            "0.1", "5", "--flat-tol-deg", "20", "--allow-extrapolated-margins"]
+    js = tmp_path / "sma_ros.json"
+    assert I.main(plan + LOADED + ["--json", str(js), "--no-progress"]) == 0
+    js2 = tmp_path / "sma_off.json"
+    assert I.main(["--offline", "sma", *plan, "--json", str(js2)]) == 0
+    a = json.loads(js.read_text())
+    b = json.loads(js2.read_text())
+    np.testing.assert_allclose(a["response"]["phase_deg"], b["response"]["phase_deg"], atol=1.0)
+
+
+def _command_recorder():
+    from msg_defs.msg import StampedScalar
+    from phaser_ros.ros.qos import CONTROL_QOS
+    from phaser_ros.ros.testing import RosProbe
+
+    probe = RosProbe("test_identify_cmd_probe")
+    rec = probe.record(StampedScalar, "command", CONTROL_QOS, transform=lambda m: m.value)
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            probe.executor.spin_once(timeout_sec=0.05)
+
+    th = threading.Thread(target=spin, daemon=True)
+    th.start()
+
+    def close():
+        stop.set()
+        th.join(2.0)
+        probe.close()
+
+    return rec, close
+
+
+@pytest.mark.timeout(200)
+def test_abort_on_excessive_displacement_returns_to_rest(piezo_actuator, tmp_path):
+    rec, close = _command_recorder()
+    try:
+        out = tmp_path / "never.yaml"
+        code = I.main(PIEZO_PLAN + ["--max-displacement", "0.3", "--out", str(out), "--no-progress",
+                                    "--ramp-s", "0.2"])
+        time.sleep(0.3)  # let the probe drain its queue (bounded; the run has ended)
+    finally:
+        close()
+    assert code == 3
+    assert not out.exists()
+    vals = rec.items
+    assert vals and max(abs(v) for v in vals) > 0.1  # it did excite
+    assert vals[-5:] == [0.0] * 5  # and ended at rest
+
+
+@pytest.mark.timeout(200)
+def test_sigint_returns_to_rest(piezo_actuator, ros_child_env, tmp_path):
+    rec, close = _command_recorder()
+    try:
+        cmd = [sys.executable, "-m", "phaser_ros.identify", *PIEZO_PLAN, "--no-progress",
+               "--out", str(tmp_path / "x.yaml")]
+        proc = subprocess.Popen(cmd, env=ros_child_env(), cwd=str(REPO), stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            end = time.monotonic() + 90.0
+            while not any(abs(v) > 0.2 for v in rec.items):
+                assert proc.poll() is None, proc.stdout.read().decode()
+                assert time.monotonic() < end, "identify never started exciting"
+                time.sleep(0.05)
+            proc.send_signal(signal.SIGINT)
+            output = proc.communicate(timeout=60)[0].decode()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        time.sleep(0.3)
+    finally:
+        close()
+    assert proc.returncode == 3, output
+    assert "interrupted" in output
+    assert rec.items[-5:] == [0.0] * 5
+    assert not (tmp_path / "x.yaml").exists()
+
+
+@pytest.mark.timeout(200)
+def test_stalled_actuator_aborts(spawn_node, tmp_path):
+    proc = spawn_node("actuator", "-p", "preset:=piezo")
+    _wait_actuator(proc)
+    rec, close = _command_recorder()
+    result = {}
+
+    def run():
+        result["code"] = I.main(PIEZO_PLAN + ["--no-progress", "--stall-timeout-s", "0.5"])
+
+    th = threading.Thread(target=run)
+    try:
+        th.start()
+        end = time.monotonic() + 90.0
+        while not any(abs(v) > 0.2 for v in rec.items):
+            assert time.monotonic() < end, "identify never started exciting"
+            time.sleep(0.05)
+        proc.proc.kill()  # the actuator dies mid-run
+        th.join(30.0)
+        time.sleep(0.3)
+    finally:
+        close()
+    assert result.get("code") == 3
+    assert rec.items[-5:] == [0.0] * 5
