@@ -230,3 +230,112 @@ def test_gain_only_is_the_same_loop_without_phaser():
                                               mode="fixed", **kw),
                              FirstOrderPlant(g, 20.0, FS), r)
     np.testing.assert_allclose(a["u"], b["u"], atol=1e-12)
+
+
+# ------------------------------------------------------------ bumpless reset
+def _phaser_for(mode: str, estimator: str = "loop"):
+    from phaser_ros.core.phasers import HilbertPhaser, PDPhaser
+    from phaser_ros.core.variable_phaser import VariablePhaser
+
+    if mode == "gain_only":
+        return None
+    if mode == "fixed":
+        return LeadPhaser(30.0, (0.1, 10.0), 4, FS)
+    if mode == "pd":
+        return PDPhaser(20.0, 2.0, FS)
+    if mode == "hilbert":
+        return HilbertPhaser(20.0, FS, numtaps=201)
+    # angles 5..40 deg over 0.5..3.5: the phaser's DC gain changes by far more
+    # than the tolerance between the construction-time and the reset magnitude
+    # (a dead band above the command's wiggle after a reset: with 0 the loop
+    # estimator takes them for reversals and schedules on a tiny magnitude)
+    return VariablePhaser(([0.5, 1.5, 3.5], [5.0, 20.0, 40.0]), (0.1, 10.0), 4, FS,
+                          estimator=estimator, dead_band=0.05)
+
+
+BUMPLESS_CASES = [
+    ("gain_only", "loop", "reference"),
+    ("fixed", "loop", "reference"),
+    ("pd", "loop", "reference"),
+    ("hilbert", "loop", "reference"),
+    ("variable", "loop", "reference"),
+    ("variable", "instantaneous", "reference"),
+    ("variable", "loop", "command"),
+    ("variable", "instantaneous", "input"),
+    ("variable", "loop", "input"),
+]
+
+
+@pytest.mark.parametrize("mode,estimator,source", BUMPLESS_CASES)
+@pytest.mark.parametrize("rolloff_hz", [None, 50.0])
+def test_bumpless_reset_every_mode(mode, estimator, source, rolloff_hz):
+    """reset(y, u) then step(r=y, y) returns u to 1e-9 on every tick (pure integrator).
+
+    The variable phaser's DC gain depends on the magnitude: the reset must
+    match the phaser state and the integrator at the magnitude the next step
+    schedules on, not at the construction-time one.
+    """
+    c = PhaserController(_phaser_for(mode, estimator), 0.5, FS, integral_hz=0.5,
+                         feedforward_gain=0.8, rolloff_hz=rolloff_hz, mode=mode,
+                         magnitude_source=source)
+    for y, u in ((1.5, 1.18), (-0.7, 2.3), (0.0, -0.4)):
+        c.reset(feedback=y, command=u)
+        for k in range(300):
+            out = c.step(y, y)
+            assert abs(out - u) < 1e-9, (k, out, u)
+
+
+@pytest.mark.parametrize("mode,estimator,source", BUMPLESS_CASES)
+def test_bumpless_reset_mid_run_continues_smoothly(mode, estimator, source):
+    """Reset in the middle of a running loop: no bump, the loop goes on smoothly.
+
+    After 2 s at a constant set point the loop is reset from its own
+    (feedback, command) pair and the set point is moved to the feedback (the
+    ROS controller's re-enable): the first command equals the command in
+    force (1e-9 relative) and no later tick moves the command by more than
+    2e-3 (the old reset of the variable phaser jumped by ~7 %, 0.08 here).
+    """
+    g = 1.2
+    c = PhaserController(_phaser_for(mode, estimator), 0.3, FS, integral_hz=1.0,
+                         feedforward_gain=1 / g, rolloff_hz=40.0, mode=mode,
+                         magnitude_source=source)
+    plant = FirstOrderPlant(g, 20.0, FS)
+    y = 0.0
+    for _ in range(2000):
+        u = c.step(1.5, y)
+        y = plant.step(u)
+    u_in_force, r = u, y
+    c.reset(feedback=y, command=u_in_force)
+    out = []
+    for _ in range(500):
+        out.append(c.step(r, y))
+        y = plant.step(out[-1])
+    assert abs(out[0] - u_in_force) < 1e-9 * max(1.0, abs(u_in_force)), (out[0], u_in_force)
+    assert np.abs(np.diff(out)).max() < 2e-3
+
+
+def test_bumpless_reset_with_leak_first_step_exact_then_smooth():
+    """With a leaky integrator the first command is exact, then it decays smoothly.
+
+    The change per tick stays below 0.01 (the old reset jumped by ~0.08):
+    the integrator leaks by ``1 - exp(-2π fl/fs)`` per tick and the phaser
+    follows.
+    """
+    c = PhaserController(_phaser_for("variable"), 0.5, FS, integral_hz=0.5,
+                         feedforward_gain=0.8, rolloff_hz=50.0, mode="variable",
+                         integral_leak_hz=0.05)
+    c.reset(feedback=1.5, command=1.18)
+    out = [c.step(1.5, 1.5) for _ in range(200)]
+    assert abs(out[0] - 1.18) < 1e-9
+    steps = np.abs(np.diff(out))
+    assert steps.max() < 0.01
+
+
+def test_reset_without_integral_holds_feedforward_steady_state():
+    """No integrator: the next command is Φ(0)·kff·feedback (nothing can hold another)."""
+    c = PhaserController(_phaser_for("variable"), 0.5, FS, feedforward_gain=0.8,
+                         mode="variable")
+    c.reset(feedback=1.5, command=1.18)
+    first = c.step(1.5, 1.5)
+    for _ in range(100):
+        assert abs(c.step(1.5, 1.5) - first) < 1e-9

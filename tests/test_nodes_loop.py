@@ -97,11 +97,7 @@ def test_closed_loop_tracks_setpoint_and_steps(spawn_node, probe):
 
 @pytest.mark.parametrize("mode", [
     "fixed",
-    pytest.param("variable", marks=pytest.mark.xfail(
-        reason="core PhaserController.reset is not bumpless for the variable phaser: the "
-               "phaser state is matched at the DC gain of the construction-time magnitude, "
-               "then the estimator is primed with another magnitude on the next step "
-               "(jump ~7 % of the command); reported to the core's owner", strict=False)),
+    "variable",
 ])
 def test_enable_disable_is_bumpless(spawn_node, probe, mode):
     states = probe.record(ControllerState, "controller_state", STATE_QOS)

@@ -146,18 +146,47 @@ class Rolloff:
         return (b0 + b1 * z + b2 * z * z) / (1.0 + a1 * z + a2 * z * z)
 
 
-def _phaser_dc_gain(phaser: Any) -> float:
-    """DC gain of a streaming phaser (1.0 when it cannot be evaluated)."""
+def _phaser_dc_gain(phaser: Any, magnitude: float | None = None) -> float:
+    """DC gain of a streaming phaser (1.0 when it cannot be evaluated).
+
+    A variable phaser is evaluated at ``magnitude`` (default: its current
+    magnitude estimate).
+    """
     try:
-        if hasattr(phaser, "magnitude"):  # variable phaser: at its current magnitude
-            h = complex(np.asarray(phaser.frequency_response(np.array([0.0]),
-                                                             float(phaser.magnitude)))[0])
+        if hasattr(phaser, "magnitude"):  # variable phaser: at the given magnitude
+            a = float(phaser.magnitude) if magnitude is None else float(magnitude)
+            sos_at = getattr(phaser, "sos_at", None)
+            if sos_at is not None:  # exact DC gain of the streaming sections
+                g = 1.0
+                for b0, b1, b2, _a0, a1, a2 in np.asarray(sos_at(a)).tolist():
+                    g *= (b0 + b1 + b2) / (1.0 + a1 + a2)
+                return g if math.isfinite(g) and abs(g) > 1e-12 else 1.0
+            h = complex(np.asarray(phaser.frequency_response(np.array([0.0]), a))[0])
         else:
             h = complex(np.asarray(phaser.frequency_response(np.array([0.0])))[0])
     except Exception:  # noqa: BLE001 - any phaser without a DC response
         return 1.0
     g = h.real
     return g if math.isfinite(g) and abs(g) > 1e-12 else 1.0
+
+
+def _streaming_dc_gain(phaser: Any, magnitude: float = 0.0) -> float:
+    """DC gain of the streaming phaser as it computes it: its steady state for input 1.
+
+    Resets the phaser (the caller resets it again).  Exact to rounding for the
+    filter as it runs, which the analytic response is not for poles close to
+    ``z = 1``; falls back to :func:`_phaser_dc_gain`.
+    """
+    try:
+        if hasattr(phaser, "magnitude"):
+            phaser.reset(1.0, magnitude)
+            g = float(phaser.step(1.0, magnitude))
+        else:
+            phaser.reset(1.0)
+            g = float(phaser.step(1.0))
+    except Exception:  # noqa: BLE001 - a phaser without streaming steady state
+        return _phaser_dc_gain(phaser, magnitude if hasattr(phaser, "magnitude") else None)
+    return g if math.isfinite(g) and abs(g) > 1e-12 else _phaser_dc_gain(phaser)
 
 
 class PhaserController:
@@ -277,16 +306,32 @@ class PhaserController:
         self.reset()
 
     # ------------------------------------------------------------------ state
-    def reset(self, feedback: float = 0.0, command: float = 0.0) -> None:
+    def reset(self, feedback: float = 0.0, command: float = 0.0,
+              magnitude: float | None = None) -> None:
         """Bumpless reset: with ``reference == feedback`` the next command is ``command``.
 
-        Exact with integral action (the integrator absorbs the difference);
-        without it the filters are set to the steady state of ``kff·feedback``.
-        A variable phaser's magnitude estimator is primed on the next
-        :meth:`step` with that tick's magnitude signal: the loop estimator
-        holds ``|m|`` of the first tick until it has seen two reversals
-        (exact for the set points of :mod:`phaser_ros.core.signals`, which
-        start at a reversal), instead of 0.
+        Exact (to rounding) with integral action, in every mode: the
+        integrator absorbs the difference between ``command`` and what the
+        feed-forward alone would give, the phaser and the roll-off are set to
+        the steady state of the constant input ``v0`` that produces
+        ``command`` (``v0 = command / Φ(0)``), and with a leaky integrator the
+        integrator is pre-scaled so that it holds the right value *after* the
+        first step's leak (with a leak the command then decays with time
+        constant ``1 / (2π fl)``, as the loop would).  Without integral action
+        no state can hold an arbitrary command at zero error: the filters are
+        set to the steady state of ``kff·feedback`` and the next command is
+        ``Φ(0)·kff·feedback``.
+
+        In ``variable`` mode ``Φ(0)`` and the phaser's steady state are those
+        at the magnitude the next step will schedule on: ``magnitude`` if
+        given, else what :attr:`magnitude_source` gives when
+        ``reference == feedback`` (``|feedback|`` for ``reference``,
+        ``|command|`` for ``command``, ``|v0|`` for ``input``).  The magnitude
+        estimator is then primed on the next :meth:`step` with that tick's
+        magnitude signal: the loop estimator holds ``|m|`` of the first tick
+        until it has seen two reversals (exact for the set points of
+        :mod:`phaser_ros.core.signals`, which start at a reversal), instead
+        of 0.
 
         Parameters
         ----------
@@ -294,24 +339,60 @@ class PhaserController:
             Current plant output (output units).
         command : float
             Command currently applied to the plant (input units).
+        magnitude : float or None, optional
+            Variable mode only: magnitude signal of the next step (units of
+            :attr:`magnitude_source`); default as described above.
         """
         feedback = _finite("feedback", feedback)
         command = _finite("command", command)
+        if magnitude is not None:
+            magnitude = _finite("magnitude", magnitude)
+        kff_y = self.feedforward_gain * feedback
+        integ = self._ki_dt > 0.0
+        m0 = 0.0
+        if self._variable:
+            src = self.magnitude_source
+            if magnitude is not None:
+                m0 = magnitude
+            elif src == "reference":
+                m0 = feedback
+            elif src == "command":
+                m0 = command
+            elif integ:  # 'input': v0 = command / dc(|v0|), a fixed point
+                m0 = command
+                for _ in range(20):
+                    nxt = command / _streaming_dc_gain(self.phaser, abs(m0))
+                    if abs(nxt - m0) <= 1e-13 * max(1.0, abs(nxt)):
+                        m0 = nxt
+                        break
+                    m0 = nxt
+            else:
+                m0 = kff_y
+        if self.phaser is not None:
+            self._dc = _streaming_dc_gain(self.phaser, abs(m0))
         # steady state: Φ (DC gain dc) and R (DC gain 1) at constant input v0;
         # only the integrator can hold an arbitrary command at zero error.
-        if self._ki_dt > 0.0:
+        if integ:
             v0 = command / self._dc
-            self._integral = v0 - self.feedforward_gain * feedback
+            held = v0 - kff_y  # integrator value after the first step (e = 0)
+            self._integral = held / self._leak
         else:
-            v0 = self.feedforward_gain * feedback
+            v0 = kff_y
+            held = 0.0
             self._integral = 0.0
         if self.phaser is not None:
-            try:
-                self.phaser.reset(v0)
-            except TypeError:
-                self.phaser.reset()
+            if self._variable:
+                try:
+                    self.phaser.reset(v0, m0)
+                except TypeError:
+                    self.phaser.reset(v0)
+            else:
+                try:
+                    self.phaser.reset(v0)
+                except TypeError:
+                    self.phaser.reset()
         if self.rolloff is not None:
-            self.rolloff.reset(self._integral)
+            self.rolloff.reset(held)
         self._last_u = command
         self._sat = 0  # -1 low, +1 high
         # prime the variable phaser's magnitude estimator with the first sample
