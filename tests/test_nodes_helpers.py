@@ -7,11 +7,12 @@ Properties checked
   against a timeout; thresholds; counters WARN only while they grow; the
   updater names statuses ``"<node>: <check>"`` and turns a crashing check
   into ERROR; the DiagnosticArray carries levels 0..3 as bytes;
-* the fixed-rate loop sleeps to absolute deadlines: no drift (cycle ``k``
-  starts within a few periods of ``k * period`` after 2 s), a 10-period
-  stall is counted as skipped cycles and followed by *one* late cycle, not
-  a burst; with a phase, cycles start that long after multiples of the
-  period on the monotonic clock (median within 0.1 ms);
+* the fixed-rate loop sleeps to absolute deadlines -- checked with an
+  injected fake clock, no wall-clock timing assertion (the machine is
+  shared): jittery wake-ups cause no drift, a 10.5-period stall is counted
+  as 9 skipped cycles and followed by *one* late cycle, not a burst; with a
+  phase, cycles start that long after multiples of the period of the clock;
+  a smoke run on the real clock checks only the skip accounting;
 * ``RingStats`` percentiles match numpy's;
 * ``ParamSpec``: descriptor carries type, range, read-only; ``check``
   refuses bad choices, non-finite and out-of-range array elements, wrong
@@ -134,56 +135,126 @@ def test_diagnostic_array_levels_are_bytes():
 
 
 # ------------------------------------------------------------------------ loop
-def test_fixed_rate_loop_holds_absolute_deadlines():
+class FakeTime:
+    """A fake clock/sleep pair for FixedRateLoop: time moves only when slept or stalled.
+
+    ``oversleep(i)`` (s) is added to the i-th sleep: wake-up jitter without
+    a wall clock.  No timing assertion in the suite depends on the machine.
+    """
+
+    def __init__(self, t0: float = 100.0, oversleep=lambda i: 0.0) -> None:
+        self.t = t0
+        self.n_sleeps = 0
+        self._over = oversleep
+
+    def clock(self) -> float:
+        return self.t
+
+    def sleep(self, d: float) -> None:
+        self.t += d + self._over(self.n_sleeps)
+        self.n_sleeps += 1
+
+
+def _run_fake(rate_hz, n_cycles, fake, work=None, **kw):
+    """Run a FixedRateLoop on the calling thread with ``fake`` time for ``n_cycles``."""
     starts = []
-    loop = FixedRateLoop(200.0, starts.append, spin_s=0.0005)
-    loop.start()
-    time.sleep(2.0)
-    loop.stop()
-    assert loop.error is None
-    st = loop.stats
-    t0 = starts[0]
-    # cycle k (counting skipped ones) starts at t0 + k*period + lateness: no drift
-    k = len(starts) - 1 + st.overruns
-    assert starts[-1] - t0 == pytest.approx(k / 200.0, abs=3 / 200.0)
-    assert st.achieved_hz() == pytest.approx(200.0, rel=0.1)
-    summary = st.summary()
-    assert summary.cycles == len(starts) and summary.period_p50_us == pytest.approx(5000, rel=0.1)
-
-
-def test_fixed_rate_loop_phase_aligns_to_the_monotonic_clock():
-    starts = []
-    loop = FixedRateLoop(500.0, starts.append, spin_s=0.0003, phase_s=0.0007)
-    loop.start()
-    time.sleep(0.5)
-    loop.stop()
-    # cycle starts sit 0.7 ms after multiples of 2 ms of time.perf_counter
-    # (CLOCK_MONOTONIC, shared by all processes): only wake-up lateness on top
-    offsets = np.array([(t % 0.002) - 0.0007 for t in starts])
-    assert np.median(offsets) == pytest.approx(0.0, abs=1e-4)
-    with pytest.raises(ValueError, match="phase_s"):
-        FixedRateLoop(500.0, starts.append, phase_s=0.003)
-
-
-def test_fixed_rate_loop_skips_missed_cycles_without_burst():
-    starts = []
+    loop = None
 
     def cycle(t):
         starts.append(t)
-        if len(starts) == 20:
-            time.sleep(0.0105)  # a stall of ten and a half periods
+        if work is not None:
+            work(len(starts), fake)
+        if len(starts) >= n_cycles:
+            loop._running = False
 
-    loop = FixedRateLoop(1000.0, cycle, spin_s=0.0002)
+    loop = FixedRateLoop(rate_hz, cycle, clock=fake.clock, sleep=fake.sleep,
+                         switch_interval_s=None, **kw)
+    base = fake.t
+    loop._running = True
+    loop._run()  # synchronously: deterministic
+    assert loop.error is None
+    return loop, base, np.array(starts)
+
+
+def test_fixed_rate_loop_holds_absolute_deadlines():
+    """Deadlines are absolute: jittery wake-ups never accumulate into drift.
+
+    Each sleep oversleeps by 0..0.9 period (deterministic pseudo-jitter):
+    cycle ``k`` still starts at ``base + k * period + jitter_k`` exactly, no
+    cycle is skipped (jitter < 1 period) and the loop's own counters agree.
+    """
+    rate, n = 200.0, 400
+    p = 1.0 / rate
+    rng = np.random.default_rng(3)
+    jitter = rng.uniform(0.0, 0.9 * p, size=n + 10)
+    fake = FakeTime(oversleep=lambda i: float(jitter[i]))
+    loop, base, starts = _run_fake(rate, n, fake)
+    st = loop.stats
+    k = np.arange(1, n + 1)
+    late = starts - (base + k * p)
+    assert np.all(late >= -1e-9) and np.all(late < p)
+    np.testing.assert_allclose(late, jitter[:n], atol=1e-9)
+    assert st.overruns == 0 and st.cycles == n and len(starts) == n
+    summary = st.summary()
+    assert summary.cycles == n
+    # the period percentiles come from the start times it saw
+    assert summary.period_p50_us == pytest.approx(np.median(np.diff(starts)) * 1e6, rel=1e-3)
+
+
+def test_fixed_rate_loop_smoke_on_the_real_clock():
+    """The loop runs on its thread with the real clock (no timing bound but a gross one)."""
+    starts = []
+    loop = FixedRateLoop(200.0, starts.append, spin_s=0.0005)
     loop.start()
-    time.sleep(0.3)
+    time.sleep(1.0)
     loop.stop()
     assert loop.error is None
-    assert loop.stats.overruns >= 9  # deadlines 21..29 passed during the stall
-    gaps = np.diff(starts[19:40])
-    # after the stall: one late cycle, then back on the grid -- never a run of
-    # back-to-back catch-up cycles
-    assert gaps[0] >= 0.0105
-    assert np.count_nonzero(gaps[1:] < 0.0003) <= 1
+    st = loop.stats
+    assert st.cycles == len(starts) > 0
+    # cycle k (counting skipped ones) starts at t0 + k*period + lateness < 1 period
+    # after the skip accounting: holds whatever the load
+    k = len(starts) - 1 + st.overruns
+    assert starts[-1] - starts[0] == pytest.approx(k / 200.0, abs=2.5 / 200.0)
+
+
+def test_fixed_rate_loop_phase_aligns_to_the_monotonic_clock():
+    """With a phase, deadlines sit ``phase_s`` after multiples of the period of the clock."""
+    fake = FakeTime(t0=1234.56789)
+    loop, base, starts = _run_fake(500.0, 50, fake, phase_s=0.0007)
+    offsets = np.array([((t - 0.0007) / 0.002) % 1.0 for t in starts])
+    offsets = np.minimum(offsets, 1.0 - offsets)
+    np.testing.assert_allclose(offsets, 0.0, atol=1e-6)
+    assert base < starts[0] <= base + 2 * 0.002 + 0.0007
+    with pytest.raises(ValueError, match="phase_s"):
+        FixedRateLoop(500.0, lambda t: None, phase_s=0.003)
+
+
+def test_fixed_rate_loop_skips_missed_cycles_without_burst():
+    """A stall of 10.5 periods: 9 deadlines skipped and counted, one late cycle, no burst.
+
+    Checked on the loop's own logic with a fake clock: the deadline index of
+    every cycle (``(t - base) / period``) increases by exactly 1 except once,
+    by 10 (deadlines 21..29 skipped); ``stats.overruns`` equals the number of
+    skipped deadlines; the cycle after the stall is half a period late and the
+    next ones are back on the grid.
+    """
+    p = 1e-3
+
+    def stall(i, fake):
+        if i == 20:
+            fake.t += 10.5 * p  # the 20th cycle's work takes ten and a half periods
+
+    fake = FakeTime()
+    loop, base, starts = _run_fake(1000.0, 40, fake, work=stall)
+    idx = np.floor((starts - base) / p + 1e-6).astype(int)
+    steps = np.diff(idx)
+    assert list(idx[:20]) == list(range(1, 21))
+    assert np.count_nonzero(steps != 1) == 1 and steps[19] == 10
+    assert loop.stats.overruns == 9 == int(steps[19]) - 1
+    lateness = starts - (base + idx * p)
+    assert lateness[20] == pytest.approx(0.5 * p, abs=1e-9)
+    np.testing.assert_allclose(lateness[21:], 0.0, atol=1e-9)
+    assert loop.stats.cycles == 40
 
 
 def test_fixed_rate_loop_reports_cycle_exception():

@@ -203,6 +203,12 @@ class FixedRateLoop:
         then keep a fixed relative timing (e.g. the controller ticks a fixed
         time after the actuator published its sample), instead of a random
         one that changes from run to run.
+    clock : callable() -> float or None
+        Time source (s); default ``time.perf_counter`` (CLOCK_MONOTONIC).
+        Tests inject a fake clock together with ``sleep`` to check the
+        scheduling deterministically.
+    sleep : callable(float) -> None or None
+        Sleep function (s); default ``time.sleep``.
     """
 
     def __init__(
@@ -216,6 +222,8 @@ class FixedRateLoop:
         rt_priority: int = 0,
         history: int = 10000,
         phase_s: float | None = None,
+        clock: Callable[[], float] | None = None,
+        sleep: Callable[[float], None] | None = None,
     ) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be finite and > 0, got {rate_hz!r}")
@@ -233,6 +241,8 @@ class FixedRateLoop:
         self.error: BaseException | None = None
         self.rt_status = "not requested"
         self._cycle = cycle
+        self._clock = globals()["clock"] if clock is None else clock
+        self._sleep = time.sleep if sleep is None else sleep
         self._running = False
         self._switch_interval_s = switch_interval_s
         self._rt_priority = int(rt_priority)
@@ -274,8 +284,8 @@ class FixedRateLoop:
         late_us = stats.lateness_us
         comp_us = stats.compute_us
         cycle = self._cycle
-        sleep = time.sleep
-        now = clock
+        sleep = self._sleep
+        now = self._clock
         # deadline k = base + k * period (a product, no accumulated rounding)
         if self.phase_s is None:
             base = now()
