@@ -59,6 +59,11 @@ SIGNALS = {
     "sine": dict(kind="sine", amplitude=3.0, frequency_hz=1.0, offset=0.0, phase_deg=0.0),
 }
 SINE_LOOPS = 5
+#: what ``--record`` records: enough to replay into a monitor and to analyse
+#: offline (the 1 kHz command/displacement pair is left out: a Python recorder
+#: on two loaded cores would fall behind four topics at 1 kHz)
+RECORD_TOPICS = ("/controller_state", "/hysteresis_metrics", "/diagnostics",
+                 "/parameter_events")
 _BOOTSTRAP_FLAG = "_ROS_WHEELS_BOOTSTRAP_COMPLETE"
 
 
@@ -161,6 +166,9 @@ def _parse(argv):
                          "%(default)s; without the privilege they run normally; 0: never)")
     ap.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
                     help="seconds to wait for the four nodes")
+    ap.add_argument("--record", metavar="BAG",
+                    help="record the run to the rosbag2 directory BAG (MCAP) with "
+                         "'phaser-ros record' in a child process: " + " ".join(RECORD_TOPICS))
     return ap.parse_args(argv)
 
 
@@ -227,6 +235,47 @@ class _Graph:
         except FileNotFoundError:
             return []
         return [ln.split("]: ", 1)[-1] for ln in text.splitlines() if needle in ln]
+
+
+class _Recorder:
+    """``phaser-ros record BAG --topics ...`` as a child process on the demo's graph."""
+
+    def __init__(self, bag: Path, env: dict, log: Path) -> None:
+        self.bag, self.log = bag, log
+        with open(log, "wb") as fh:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "phaser_ros.cli", "record", str(bag), "--topics",
+                 *RECORD_TOPICS],
+                env=env, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
+                start_new_session=True)
+
+    def wait_subscribed(self, topics, timeout_s: float, spin) -> None:
+        """Wait until the recorder logs a subscription to each of ``topics``."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            text = self.log.read_text(errors="replace")
+            missing = [t for t in topics if f"subscribed to {t} " not in text]
+            if not missing:
+                return
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"recorder exited with {self.proc.returncode}:\n{text[-2000:]}")
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"recorder not subscribed to {missing} after {timeout_s:g} s "
+                                   f"(log {self.log})")
+            spin(0.1)
+
+    def stop(self, timeout_s: float = 20.0) -> int:
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+        try:
+            return self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(timeout_s)
+            return -9
 
 
 def _plateau_amplitudes(params: dict) -> tuple:
@@ -328,6 +377,8 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     node.create_subscription(ControllerState, "controller_state", on_state, STATE_QOS)
     runs: list[Run] = []
     codes: dict[str, int] = {}
+    recorder: _Recorder | None = None
+    record_code: int | None = None
     try:
         for srv in ("/actuator/reset", "/controller/reset", "/monitor/reset", "/setpoint/start",
                     "/setpoint/stop"):
@@ -342,6 +393,11 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
                         raise TimeoutError(f"node service {srv} did not appear in "
                                            f"{args.startup_timeout:g} s") from None
         gc.wait_for(lambda: len(cycles) > 0, 20.0, "controller_state")
+        if args.record:
+            recorder = _Recorder(Path(args.record), env, log_dir / "record.log")
+            recorder.wait_subscribed(("/controller_state", "/hysteresis_metrics"),
+                                     args.startup_timeout, gc.spin_for)
+            print(f"recording {' '.join(RECORD_TOPICS)} to {args.record}", flush=True)
         print(f"nodes up after {time.monotonic() - t_begin:.1f} s "
               f"(ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']})", flush=True)
         fs = 1000.0
@@ -392,6 +448,8 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
                       f"lag {row['lag_deg']:+.3f} deg", flush=True)
     finally:
         current[0] = None
+        if recorder is not None:
+            record_code = recorder.stop()
         codes = graph.stop()
         node.destroy_node()
         rclpy.try_shutdown()
@@ -439,6 +497,10 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
                    ros_domain_id=int(env["ROS_DOMAIN_ID"]))
         Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
         print(f"json: {args.json}")
+    if recorder is not None:
+        print(f"bag: {args.record} (recorder exit code {record_code}; "
+              f"'phaser-ros analyze {args.record}' reproduces the monitor's loops)")
+        codes = dict(codes, recorder=record_code)
     bad_exit = {k: v for k, v in codes.items() if v != 0}
     if bad_exit:
         print(f"nodes exited abnormally: {bad_exit}", file=sys.stderr)

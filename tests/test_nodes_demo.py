@@ -4,7 +4,9 @@ Properties checked: the demo exits 0 within 3 minutes; its JSON lists one run
 per (signal, mode) with ``mode``, ``loops``, ``L``, ``M``, ``lag_deg`` read
 from the monitor, and the measured ``controller_rate_hz``; for both signals
 (Fig. 18 plateaus and a sine) the monitor's M orders variable < fixed <
-gain_only; the loop plots are written.
+gain_only; the loop plots are written.  With ``--record`` the run is
+recorded to a bag, and ``phaser-ros analyze`` of that bag reproduces the
+monitor's published loops (L and M to 1e-9 relative).
 """
 
 from __future__ import annotations
@@ -26,10 +28,11 @@ LIMIT_S = 180.0
 
 def test_demo_orders_the_modes_and_writes_json(tmp_path):
     out_json = tmp_path / "demo.json"
+    bag = tmp_path / "demo_bag"
     t0 = time.monotonic()
     proc = subprocess.run(
         [sys.executable, "-m", "phaser_ros.demo", "--json", str(out_json), "--out",
-         str(tmp_path / "out")],
+         str(tmp_path / "out"), "--record", str(bag)],
         env=conftest.ros_env(), cwd=str(conftest.REPO), capture_output=True, text=True,
         timeout=LIMIT_S + 60)
     elapsed = time.monotonic() - t0
@@ -49,3 +52,22 @@ def test_demo_orders_the_modes_and_writes_json(tmp_path):
     assert doc["controller_rate_hz"] > 500.0
     assert sorted(p.name for p in (tmp_path / "out").glob("demo_loops_*.png")) == [
         "demo_loops_fig18.png", "demo_loops_sine.png"]
+
+    # round trip: the recorded bag, analysed offline, gives the monitor's loops
+    assert (bag / "metadata.yaml").is_file()
+    analysis_json = tmp_path / "analysis.json"
+    ana = subprocess.run(
+        [sys.executable, "-m", "phaser_ros.cli", "analyze", str(bag), "--json",
+         str(analysis_json)],
+        env=conftest.ros_env(), cwd=str(conftest.REPO), capture_output=True, text=True,
+        timeout=300)
+    print(ana.stdout[-3000:], ana.stderr[-2000:])
+    assert ana.returncode == 0, ana.stderr[-2000:]
+    check = json.loads(analysis_json.read_text())["monitor_check"]
+    published_in_runs = sum(len(r["per_loop"]) for r in runs)
+    assert check["published"] >= published_in_runs
+    assert check["max_rel_diff"] <= 1e-9
+    # every loop the recording holds whole is reproduced, unless the recorder
+    # itself lost samples under load (then analyze names them; allow a few)
+    cut = len(check["before_recording"]) + len(check["after_recording"])
+    assert check["matched"] >= 0.8 * (check["published"] - cut), check
