@@ -16,11 +16,21 @@ A non-finite command is refused (the previous one stays applied) and
 counted; a command beyond the preset's driver limit is passed on (the plant
 saturates physically, as the amplifier would) and counted, visible in
 ``/diagnostics``. Neither is clamped silently.
+
+Command timeout: no valid command for longer than ``command_timeout_s``
+(controller killed, hung or disconnected; also before the first command)
+makes the plant apply ``safe_command`` until commands return, reported in
+``actuator: command`` (WARN, with the safe value) and the shutdown log.
+Shutdown (SIGINT/SIGTERM): the loop stops, the plant is stepped once more
+with ``safe_command`` (published on ``displacement`` and
+``command_applied``), the final statistics are logged and the process
+exits 0 -- the actuator is left at the safe value.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import sys
 
 import rclpy
@@ -30,7 +40,14 @@ from std_srvs.srv import Trigger
 from msg_defs.msg import StampedScalar
 from phaser_ros.core.transducer import PRESETS, make_transducer
 from phaser_ros.ros.base import PhaserNode, monotonic
-from phaser_ros.ros.diagnostics import WARN, CounterCheck, LoopTimingCheck, StalenessCheck
+from phaser_ros.ros.diagnostics import (
+    OK,
+    WARN,
+    CounterCheck,
+    FunctionCheck,
+    LoopTimingCheck,
+    Status,
+)
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS
 from phaser_ros.ros.runtime import init, make_executor, now_ns, spin
@@ -46,8 +63,10 @@ PARAMETERS = (
               units="output units", range=(0.0, 100.0), read_only=True),
     ParamSpec("seed", -1, "noise seed; -1 = fresh", range=(-1, 2**31 - 1), read_only=True),
     ParamSpec("command_timeout_s", 0.1,
-              "command older than this is reported stale (the last command stays applied)",
+              "no valid command for longer than this: apply safe_command (reported)",
               units="s", range=(0.001, 3600.0)),
+    ParamSpec("safe_command", 0.0, "command applied on a command timeout and at shutdown",
+              units="input units", range=(-1e6, 1e6)),
     ParamSpec("spin_us", 0.0, "busy-wait before each deadline (cuts wake-up jitter, costs CPU)",
               units="us", range=(0.0, 500.0), read_only=True),
     ParamSpec("phase_us", 0.0,
@@ -76,6 +95,13 @@ class ActuatorNode(PhaserNode):
                                      seed=None if p["seed"] < 0 else p["seed"])
         # latest-value handoff (written by the executor thread, read by the loop)
         self._u = 0.0
+        self._u_t = -math.inf  # arrival of the last valid command (monotonic s)
+        self._safe = float(p["safe_command"])
+        self._cmd_timeout_s = float(p["command_timeout_s"])
+        self._timed_out = False
+        self.command_timeouts = 0
+        self.safe_cycles = 0
+        self.applied = 0.0
         self._reset_requested = False
         self.rejected_commands = 0
         self.commands_beyond_limit = 0
@@ -91,9 +117,7 @@ class ActuatorNode(PhaserNode):
         self.create_service(Trigger, "~/reset", self._on_reset)
 
         self.timing = self.updater.add(LoopTimingCheck("loop timing", self.rate_hz))
-        self.command_age = self.updater.add(
-            StalenessCheck("command", p["command_timeout_s"], stale_level=WARN,
-                           what="command"))
+        self.updater.add(FunctionCheck("command", self._command_status))
         self.command_counts = self.updater.add(CounterCheck("command checks", "bad commands"))
         self.start_diagnostics(p["diagnostics_period_s"])
         self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
@@ -104,8 +128,8 @@ class ActuatorNode(PhaserNode):
 
     # ----------------------------------------------------------- executor side
     def _apply(self, _built, values: dict, changed: set) -> None:
-        if "command_timeout_s" in changed:
-            self.command_age.timeout_s = values["command_timeout_s"]
+        self._cmd_timeout_s = float(values["command_timeout_s"])
+        self._safe = float(values["safe_command"])
 
     def _on_command(self, msg: StampedScalar) -> None:
         u = msg.value
@@ -115,7 +139,7 @@ class ActuatorNode(PhaserNode):
         if abs(u) > self.info.command_limit:
             self.commands_beyond_limit += 1
         self._u = u
-        self.command_age.touch(monotonic())
+        self._u_t = monotonic()
 
     def _on_reset(self, request, response):
         self._reset_requested = True
@@ -136,9 +160,37 @@ class ActuatorNode(PhaserNode):
                                           self.commands_beyond_limit})
         return super().publish_diagnostics()
 
+    def _command_status(self, stat: Status, now_s: float) -> None:
+        age = now_s - self._u_t
+        stat.add("Timeout (s)", self._cmd_timeout_s)
+        stat.add("Age (s)", age)
+        stat.add("Safe command", self._safe)
+        stat.add("Applied command", self.applied)
+        stat.add("Command timeouts", self.command_timeouts)
+        stat.add("Safe cycles", self.safe_cycles)
+        if math.isinf(age):
+            stat.summary(WARN, f"no command received: applying safe command {self._safe:g}")
+        elif age > self._cmd_timeout_s:
+            stat.summary(WARN, f"command stale for {age:.3f} s: applying safe command "
+                               f"{self._safe:g}")
+        else:
+            stat.summary(OK, "command fresh")
+
     # --------------------------------------------------------------- loop side
     def _cycle(self, t: float) -> None:
-        u = self._u
+        if t - self._u_t > self._cmd_timeout_s:
+            if not self._timed_out:
+                self._timed_out = True
+                self.command_timeouts += 1
+            self.safe_cycles += 1
+            u = self._safe
+        else:
+            self._timed_out = False
+            u = self._u
+        self._step_publish(u)
+
+    def _step_publish(self, u: float) -> None:
+        self.applied = u
         if self._reset_requested:
             self._reset_requested = False
             self.plant.reset(u)
@@ -159,15 +211,44 @@ class ActuatorNode(PhaserNode):
     def log_extra_summary(self) -> None:
         self.get_logger().info(
             f"commands: {self.rejected_commands} non-finite refused, "
-            f"{self.commands_beyond_limit} beyond the driver limit; resets {self.resets}")
+            f"{self.commands_beyond_limit} beyond the driver limit; resets {self.resets}; "
+            f"command timeouts {self.command_timeouts} ({self.safe_cycles} cycles at the safe "
+            "command)")
+
+    def shutdown(self) -> None:
+        """Stop the loop, leave the plant at ``safe_command`` (published) and log it."""
+        if self._shut:
+            return
+        super().shutdown()
+        try:
+            self._step_publish(self._safe)
+            self.get_logger().info(f"shutdown: actuator left at the safe command {self._safe:g}")
+        except Exception as exc:  # noqa: BLE001 - shutdown must complete
+            self.get_logger().warning(f"cannot apply the safe command at shutdown: {exc!r}")
+
+
+def _default_discovery() -> str:
+    """Set ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` if unset (before rclpy.init).
+
+    Returns the line to log: localhost-only discovery is the default, an
+    explicit value (``SUBNET``, ``OFF``, ...) is respected.
+    """
+    value = os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "")
+    if value:
+        return f"ROS_AUTOMATIC_DISCOVERY_RANGE={value} (set by the environment)"
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    return ("ROS_AUTOMATIC_DISCOVERY_RANGE was unset: discovery restricted to LOCALHOST "
+            "(set it to SUBNET to reach other hosts)")
 
 
 def main(args=None) -> int:
     """Run the actuator node (``ros2 run phaser_ros actuator``)."""
+    discovery = _default_discovery()
     stop = init(args)  # rclpy.init, with SIGINT/SIGTERM requesting a clean stop
     node = None
     try:
         node = ActuatorNode()
+        node.get_logger().info(discovery)
         if stop.rt_status:
             node.get_logger().info(stop.rt_status)
         executor = make_executor()

@@ -24,16 +24,38 @@ Bad input: a non-finite setpoint, or one outside
 force) and counted in ``rejected_setpoints`` and ``/diagnostics``; it is never
 clamped. A displacement older than ``displacement_timeout_s`` makes the loop
 command ``safe_command`` (ERROR in diagnostics) until fresh feedback returns,
-then it resumes bumplessly from the safe command. (If the loop thread itself
+then it resumes bumplessly from the safe command: filters and integrator are
+re-initialized from the fresh feedback and the command in force
+(:meth:`PhaserController.reset`), so an actuator killed and restarted does
+not see a command jump. (If the loop thread itself
 was frozen longer than the timeout -- a scheduler stall -- it holds the
 command for one cycle first, so that its subscriptions can deliver what
 arrived meanwhile; such stalls are counted in diagnostics.)
+
+Stale reference: with ``reference_timeout_s`` > 0, no accepted setpoint for
+longer than that (counted from the node's start) opens the loop:
+``reference_timeout_action`` ``'hold'`` holds the command in force
+(``controller: reference`` WARN), ``'safe'`` commands ``safe_command``
+(ERROR); ``controller_state.enabled`` is false meanwhile. The next accepted
+setpoint closes the loop again bumplessly. ``0`` = never time out.
+
+Restart (bumpless hand-over rule): a controller starts with its feedback
+stale, so it commands ``safe_command``; the actuator applies its own
+``safe_command`` once commands stop for ``command_timeout_s``, so with the
+two safe values equal (both default 0) a restarted controller finds the
+actuator at the command it starts from and closes the loop from it
+bumplessly at its first fresh displacement.
+
+SIGINT/SIGTERM: the loop stops, the final statistics are logged and the
+process exits 0. ``ROS_AUTOMATIC_DISCOVERY_RANGE`` unset at start is set to
+``LOCALHOST`` (logged); an explicit value is respected.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import sys
 
 import rclpy
@@ -63,6 +85,9 @@ from phaser_ros.ros.runtime import executor_name, init, make_executor, now_ns, s
 __all__ = ["ControllerNode", "PARAMETERS", "CONTROLLER_PARAMETERS", "main"]
 
 _ANGLE = (-89.9, 89.9)
+
+#: what a reference timeout does: hold the command in force, or command safe_command
+REFERENCE_ACTIONS = ("hold", "safe")
 
 #: constraints of the core's controller parameters that rclpy's descriptor and
 #: ParamSpec.check enforce (ranges, choices, lengths); read_only where the
@@ -140,6 +165,12 @@ NODE_PARAMETERS = (
     ParamSpec("safe_command", 0.0, "command sent while the feedback is stale",
               units="input units", range=(-1e6, 1e6),
               constraints="within [command_min, command_max]"),
+    ParamSpec("reference_timeout_s", 0.0,
+              "no accepted setpoint for longer than this opens the loop "
+              "(reference_timeout_action); 0 = never", units="s", range=(0.0, 3600.0)),
+    ParamSpec("reference_timeout_action", "hold",
+              "on a reference timeout: 'hold' the command in force (WARN) or command "
+              "safe_command (ERROR)", choices=REFERENCE_ACTIONS),
     ParamSpec("start_enabled", True, "close the loop at start (else hold the command until "
               "~/enable)", read_only=True),
     ParamSpec("spin_us", 0.0, "busy-wait before each deadline (cuts wake-up jitter, costs CPU)",
@@ -199,6 +230,12 @@ class ControllerNode(PhaserNode):
         self._sp_lo, self._sp_hi = p["setpoint_min"], p["setpoint_max"]
         self._timeout_s = p["displacement_timeout_s"]
         self._safe = p["safe_command"]
+        self._ref_timeout_s = p["reference_timeout_s"]
+        self._ref_action = p["reference_timeout_action"]
+        self._r_t = monotonic()  # arrival of the last accepted setpoint (start: now)
+        self._ref_stale = False
+        self.reference_timeouts = 0
+        self.reference_stale_cycles = 0
         self.rejected_nonfinite = 0
         self.rejected_out_of_range = 0
         self._rejected = 0
@@ -230,6 +267,7 @@ class ControllerNode(PhaserNode):
 
         self.timing = self.updater.add(LoopTimingCheck("loop timing", self.rate_hz))
         self.updater.add(FunctionCheck("feedback", self._feedback_status))
+        self.updater.add(FunctionCheck("reference", self._reference_status))
         self.setpoint_counts = self.updater.add(CounterCheck("setpoint", "rejected setpoints"))
         self.saturation = self.updater.add(
             CounterCheck("output", "saturated cycles", level=WARN))
@@ -260,6 +298,8 @@ class ControllerNode(PhaserNode):
         self._sp_lo, self._sp_hi = values["setpoint_min"], values["setpoint_max"]
         self._timeout_s = values["displacement_timeout_s"]
         self._safe = values["safe_command"]
+        self._ref_timeout_s = values["reference_timeout_s"]
+        self._ref_action = values["reference_timeout_action"]
         if built is not None:
             self.config, ctrl = built
             self._pending = ctrl  # the loop swaps it in, bumplessly, next cycle
@@ -279,6 +319,7 @@ class ControllerNode(PhaserNode):
             return
         self.setpoints_received += 1
         self._r = r
+        self._r_t = monotonic()
 
     def _on_displacement(self, msg: StampedScalar) -> None:
         y = msg.value
@@ -344,6 +385,21 @@ class ControllerNode(PhaserNode):
             ctrl.reset(y, u)  # resume bumplessly from the command in force
             self._resync = False
             u = ctrl.step(r, y) if self._enabled else u
+        elif 0.0 < self._ref_timeout_s < t - self._r_t:
+            if not self._ref_stale:
+                self._ref_stale = True
+                self.reference_timeouts += 1
+            self.reference_stale_cycles += 1
+            u = self._safe if self._ref_action == "safe" else self._u
+        elif self._ref_stale:
+            self._ref_stale = False  # a fresh setpoint: close the loop bumplessly
+            if self._enabled:
+                ctrl.reset(y, self._u)
+                self._resync = False
+                u = ctrl.step(r, y)
+            else:
+                self._resync = True
+                u = self._u
         elif not self._enabled:
             u = self._u  # open loop: hold
         else:
@@ -379,7 +435,7 @@ class ControllerNode(PhaserNode):
         s.phaser_angle_deg = ctrl.angle_deg
         s.magnitude = ctrl.magnitude
         s.saturated = ctrl.saturated
-        s.enabled = self._enabled
+        s.enabled = self._enabled and not self._ref_stale
         s.mode = self._mode
         s.cycle = stats.cycles
         period = gap * 1e6  # this cycle's period (start to start)
@@ -430,6 +486,27 @@ class ControllerNode(PhaserNode):
         else:
             stat.summary(OK, "displacement fresh")
 
+    def _reference_status(self, stat: Status, now_s: float) -> None:
+        timeout = self._ref_timeout_s
+        age = now_s - self._r_t
+        stat.add("Timeout (s)", timeout)
+        stat.add("Action", self._ref_action)
+        stat.add("Age (s)", age)
+        stat.add("Reference timeouts", self.reference_timeouts)
+        stat.add("Reference stale cycles", self.reference_stale_cycles)
+        stat.add("Setpoints received", self.setpoints_received)
+        if timeout <= 0.0:
+            stat.summary(OK, "no reference timeout")
+        elif age > timeout or self._ref_stale:
+            if self._ref_action == "safe":
+                stat.summary(ERROR, f"no setpoint for {age:.3f} s (> {timeout:g} s): "
+                                    f"commanding safe value {self._safe:g}")
+            else:
+                stat.summary(WARN, f"no setpoint for {age:.3f} s (> {timeout:g} s): "
+                                   "holding the command")
+        else:
+            stat.summary(OK, "setpoint fresh")
+
     def _mode_status(self, stat: Status, now_s: float) -> None:
         c = self.config
         stat.add("Mode", c.mode)
@@ -452,15 +529,32 @@ class ControllerNode(PhaserNode):
             f"({self.stale_cycles} cycles); loop stalls > timeout {self.self_stalls}; "
             "rejected setpoints: "
             f"{self.rejected_nonfinite} non-finite, {self.rejected_out_of_range} out of range; "
-            f"saturated cycles {self.saturated_cycles}")
+            f"saturated cycles {self.saturated_cycles}; reference timeouts "
+            f"{self.reference_timeouts} ({self.reference_stale_cycles} cycles)")
+
+
+def _default_discovery() -> str:
+    """Set ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` if unset (before rclpy.init).
+
+    Returns the line to log: localhost-only discovery is the default, an
+    explicit value (``SUBNET``, ``OFF``, ...) is respected.
+    """
+    value = os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "")
+    if value:
+        return f"ROS_AUTOMATIC_DISCOVERY_RANGE={value} (set by the environment)"
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    return ("ROS_AUTOMATIC_DISCOVERY_RANGE was unset: discovery restricted to LOCALHOST "
+            "(set it to SUBNET to reach other hosts)")
 
 
 def main(args=None) -> int:
     """Run the controller node (``ros2 run phaser_ros controller``)."""
+    discovery = _default_discovery()
     stop = init(args)  # rclpy.init, with SIGINT/SIGTERM requesting a clean stop
     node = None
     try:
         node = ControllerNode()
+        node.get_logger().info(discovery)
         if stop.rt_status:
             node.get_logger().info(stop.rt_status)
         executor = make_executor()

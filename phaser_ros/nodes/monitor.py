@@ -33,6 +33,7 @@ online measures can be checked against the batch
 from __future__ import annotations
 
 import math
+import os
 import sys
 
 import rclpy
@@ -279,12 +280,28 @@ def _ns(msg) -> int:
     return st.sec * 1_000_000_000 + st.nanosec
 
 
+def _default_discovery() -> str:
+    """Set ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` if unset (before rclpy.init).
+
+    Returns the line to log: localhost-only discovery is the default, an
+    explicit value (``SUBNET``, ``OFF``, ...) is respected.
+    """
+    value = os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "")
+    if value:
+        return f"ROS_AUTOMATIC_DISCOVERY_RANGE={value} (set by the environment)"
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    return ("ROS_AUTOMATIC_DISCOVERY_RANGE was unset: discovery restricted to LOCALHOST "
+            "(set it to SUBNET to reach other hosts)")
+
+
 def main(args=None) -> int:
     """Run the monitor node (``ros2 run phaser_ros monitor``)."""
+    discovery = _default_discovery()
     stop = init(args)  # rclpy.init, with SIGINT/SIGTERM requesting a clean stop
     node = None
     try:
         node = MonitorNode()
+        node.get_logger().info(discovery)
         if stop.rt_status:
             node.get_logger().info(stop.rt_status)
         executor = make_executor()
