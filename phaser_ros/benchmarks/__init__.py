@@ -7,6 +7,8 @@ loop   the controller's fixed-rate loop against a plain ``create_timer``
        (:mod:`phaser_ros.benchmarks.loop`)
 core   Preisach, phaser and loop-measure micro-benchmarks, no ROS
        (:mod:`phaser_ros.benchmarks.core`)
+soak   the whole graph at 1 kHz for N minutes: RSS growth, overruns, rejected
+       inputs per node, crashes (:mod:`phaser_ros.benchmarks.soak`)
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
              "fixed-rate controller loop vs create_timer baseline over ROS 2"),
     "core": ("phaser_ros.benchmarks.core",
              "Preisach steps/s, phaser cost per sample, L/M over 10^6 samples"),
+    "soak": ("phaser_ros.benchmarks.soak",
+             "whole graph at 1 kHz for --minutes N: RSS growth, overruns, rejected inputs"),
 }
 
 
@@ -34,7 +38,7 @@ def _usage() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Dispatch ``phaser-ros bench loop|core ...``; return the exit code."""
+    """Dispatch ``phaser-ros bench loop|core|soak ...``; return the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())

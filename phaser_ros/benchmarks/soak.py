@@ -1,0 +1,308 @@
+"""Soak test: the whole graph at 1 kHz for N minutes; memory growth, overruns, rejected inputs.
+
+``phaser-ros bench soak --minutes N [--json FILE]`` starts the actuator, the
+controller, the monitor and a setpoint generator (``fig18_continuous``,
+repeating: amplitude and frequency change all the time) as separate
+processes on a private ROS domain (localhost discovery), lets them run for
+``--warmup-s`` and then ``--minutes``, and stops them with SIGINT.
+
+Figures, per node
+-----------------
+rss_first_mib, rss_last_mib, rss_growth_mib
+    ``VmRSS`` of the node process from ``/proc/<pid>/status``, sampled every
+    ``--sample-s`` after the warm-up. Growth = mean of the samples of the
+    last window minus mean of the first window, the window being one minute
+    (or a third of the run, if the run is shorter than three minutes).
+cycles, achieved_hz, overruns
+    the fixed-rate loop's own shutdown statistics (whole run including the
+    warm-up; the monitor has no loop: its samples and loops instead).
+rejected_inputs
+    controller: refused setpoints (non-finite + out of range); actuator:
+    refused non-finite commands; monitor: non-finite samples ignored.
+exit_code
+    the node's exit status after SIGINT (0 = clean shutdown).
+
+``crashes`` counts nodes that exited before the end, or did not exit 0.
+``setpoints_changed`` counts changes of value seen on ``setpoint`` by this
+process (it subscribes to ``setpoint`` at the generator's rate, 100 Hz by
+default, and to nothing at 1 kHz).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from .loop import (
+    Child,
+    _node_code,
+    _ros_params,
+    _spawn,
+    child_env,
+    machine_info,
+    pick_domain_id,
+)
+
+__all__ = ["main", "rss_kib", "rss_growth", "parse_log"]
+
+NODES = ("actuator", "controller", "monitor", "setpoint")
+
+_CYCLES = re.compile(r"cycles (\d+) in ([\d.]+) s: ([\d.]+) Hz .*?overruns \(skipped cycles\) "
+                     r"(\d+)")
+_CTL_REJECTED = re.compile(r"rejected setpoints: (\d+) non-finite, (\d+) out of range")
+_ACT_REJECTED = re.compile(r"commands: (\d+) non-finite refused")
+_MON = re.compile(r"(\d+) samples, (\d+) loops since the last reset, (\d+) controller cycles "
+                  r"not received, (\d+) non-finite samples ignored")
+
+
+def rss_kib(pid: int) -> float:
+    """``VmRSS`` of process ``pid`` in KiB (NaN if it is gone)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return float(line.split()[1])
+    except (FileNotFoundError, ProcessLookupError):
+        pass
+    return math.nan
+
+
+def rss_growth(samples: list[tuple[float, float]], window_s: float) -> float:
+    """Mean RSS of the last ``window_s`` minus the mean of the first ``window_s`` (same units).
+
+    ``samples`` are ``(t_s, rss)`` in time order; NaN if fewer than two.
+    """
+    good = [(t, v) for t, v in samples if math.isfinite(v)]
+    if len(good) < 2:
+        return math.nan
+    t0, t1 = good[0][0], good[-1][0]
+    first = [v for t, v in good if t <= t0 + window_s] or [good[0][1]]
+    last = [v for t, v in good if t >= t1 - window_s] or [good[-1][1]]
+    return sum(last) / len(last) - sum(first) / len(first)
+
+
+def parse_log(name: str, text: str) -> dict:
+    """Shutdown statistics of node ``name`` from its log (missing figures: None)."""
+    out: dict = {"cycles": None, "achieved_hz": None, "overruns": None,
+                 "rejected_inputs": None}
+    m = _CYCLES.search(text)
+    if m:
+        out.update(cycles=int(m.group(1)), achieved_hz=float(m.group(3)),
+                   overruns=int(m.group(4)))
+    if name == "controller":
+        m = _CTL_REJECTED.search(text)
+        if m:
+            out["rejected_inputs"] = int(m.group(1)) + int(m.group(2))
+    elif name == "actuator":
+        m = _ACT_REJECTED.search(text)
+        if m:
+            out["rejected_inputs"] = int(m.group(1))
+    elif name == "monitor":
+        m = _MON.search(text)
+        if m:
+            out.update(samples=int(m.group(1)), loops=int(m.group(2)),
+                       cycles_not_received=int(m.group(3)), rejected_inputs=int(m.group(4)))
+    elif name == "setpoint":
+        out["rejected_inputs"] = 0  # no inputs
+    return out
+
+
+def _json_safe(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    return x
+
+
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    """Run the soak (see the module docstring); return 0 if nothing crashed."""
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--minutes", type=float, default=10.0, help="measured duration")
+    ap.add_argument("--warmup-s", type=float, default=10.0,
+                    help="run this long before the first RSS sample")
+    ap.add_argument("--sample-s", type=float, default=1.0, help="RSS sampling period")
+    ap.add_argument("--rate-hz", type=float, default=1000.0, help="controller and actuator rate")
+    ap.add_argument("--setpoint-rate-hz", type=float, default=100.0)
+    ap.add_argument("--json", metavar="FILE", help="write the report as JSON")
+    ap.add_argument("--startup-timeout-s", type=float, default=60.0)
+    ap.add_argument("--domain-id", type=int, default=None)
+    ap.add_argument("--log-dir", default=None, help="node logs (default: a temp dir)")
+    args = ap.parse_args(argv)
+    for name in ("minutes", "sample_s", "rate_hz", "setpoint_rate_hz"):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and v > 0):
+            ap.error(f"--{name.replace('_', '-')} must be > 0, got {v!r}")
+    if not (math.isfinite(args.warmup_s) and args.warmup_s >= 0):
+        ap.error(f"--warmup-s must be >= 0, got {args.warmup_s!r}")
+    if args.domain_id is None:
+        args.domain_id = pick_domain_id()
+    command = " ".join(["phaser-ros bench soak", *(argv if argv is not None else sys.argv[1:])])
+    log_dir = Path(args.log_dir or tempfile.mkdtemp(prefix="phaser-bench-soak-"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env = child_env(args.domain_id)
+
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+    from std_msgs.msg import Float64
+
+    from phaser_ros.ros.qos import SETPOINT_QOS
+    from phaser_ros.ros.runtime import make_executor
+
+    rclpy.init(args=None, domain_id=args.domain_id,
+               signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node("soak_probe")
+    seen = {"n": 0, "changes": 0, "last": None}
+
+    def on_setpoint(msg) -> None:
+        seen["n"] += 1
+        if seen["last"] is not None and msg.data != seen["last"]:
+            seen["changes"] += 1
+        seen["last"] = msg.data
+
+    node.create_subscription(Float64, "setpoint", on_setpoint, SETPOINT_QOS)
+    executor = make_executor()
+    executor.add_node(node)
+    spinning = [True]
+
+    def spin() -> None:
+        while spinning[0] and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+
+    spin_thread = threading.Thread(target=spin, name="soak-probe", daemon=True)
+    spin_thread.start()
+    rate = args.rate_hz
+    params = {
+        "actuator": {"rate_hz": rate},
+        "controller": {"rate_hz": rate},
+        "monitor": {"sample_rate_hz": rate, "expected_rate_hz": rate},
+        "setpoint": {"kind": "fig18_continuous", "repeat": True,
+                     "rate_hz": args.setpoint_rate_hz},
+    }
+    children: dict[str, Child] = {}
+    samples: dict[str, list[tuple[float, float]]] = {n: [] for n in NODES}
+    died_early: dict[str, float] = {}
+    t_start = time.monotonic()
+    status = 0
+    try:
+        print(f"soak: {' '.join(NODES)} on ROS_DOMAIN_ID {args.domain_id} (logs in {log_dir})",
+              flush=True)
+        for name in NODES:
+            children[name] = _spawn(name, _node_code(name), _ros_params(params[name]), env,
+                                    log_dir)
+        deadline = time.monotonic() + args.startup_timeout_s
+        while seen["n"] < 10:
+            if time.monotonic() > deadline:
+                raise RuntimeError("no setpoint received from the graph within "
+                                   f"{args.startup_timeout_s:g} s")
+            for name, c in children.items():
+                if not c.alive():
+                    raise RuntimeError(f"{name} exited during start-up ({c.proc.returncode}):\n"
+                                       f"{c.output()[-2000:]}")
+            time.sleep(0.1)
+        time.sleep(args.warmup_s)
+        duration_s = args.minutes * 60.0
+        t0 = time.monotonic()
+        next_t = t0
+        while True:
+            now = time.monotonic()
+            for name, c in children.items():
+                if name in died_early:
+                    continue
+                if not c.alive():
+                    died_early[name] = now - t0
+                    print(f"soak: {name} exited after {now - t0:.1f} s "
+                          f"({c.proc.returncode})", file=sys.stderr, flush=True)
+                    continue
+                samples[name].append((now - t0, rss_kib(c.pid)))
+            if now - t0 >= duration_s:
+                break
+            next_t += args.sample_s
+            time.sleep(max(0.0, min(next_t, t0 + duration_s) - time.monotonic()))
+        measured_s = time.monotonic() - t0
+    except RuntimeError as exc:
+        print(f"soak: {exc}", file=sys.stderr)
+        status = 1
+        measured_s = time.monotonic() - t_start
+    finally:
+        # stop in dependency order: inputs first, then the loop, the plant last
+        codes = {}
+        for name in ("setpoint", "monitor", "controller", "actuator"):
+            if name in children:
+                codes[name] = children[name].stop()
+        spinning[0] = False
+        spin_thread.join(timeout=5.0)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    if status:
+        return status
+
+    window_s = min(60.0, measured_s / 3.0)
+    nodes = {}
+    for name in NODES:
+        s = samples[name]
+        rss = [v for _, v in s if math.isfinite(v)]
+        figures = {
+            "pid": children[name].pid,
+            "exit_code": codes.get(name),
+            "died_after_s": died_early.get(name),
+            "rss_samples": len(rss),
+            "rss_first_mib": rss[0] / 1024.0 if rss else math.nan,
+            "rss_last_mib": rss[-1] / 1024.0 if rss else math.nan,
+            "rss_max_mib": max(rss) / 1024.0 if rss else math.nan,
+            "rss_growth_mib": rss_growth(s, window_s) / 1024.0,
+            "log": str(children[name].log_path),
+        }
+        figures.update(parse_log(name, children[name].output()))
+        nodes[name] = figures
+    crashes = sum(1 for name in NODES
+                  if name in died_early or nodes[name]["exit_code"] != 0)
+    report = {
+        "command": command,
+        "duration_s": measured_s,
+        "warmup_s": args.warmup_s,
+        "rss_window_s": window_s,
+        "rate_hz": rate,
+        "crashes": crashes,
+        "setpoints_received": seen["n"],
+        "setpoints_changed": seen["changes"],
+        "nodes": nodes,
+        "machine": machine_info(),
+    }
+    print(f"soak: {measured_s:.1f} s measured after {args.warmup_s:g} s warm-up at "
+          f"{rate:g} Hz; crashes {crashes}; setpoint changes seen {seen['changes']}")
+    print(f"{'node':<11}{'RSS first':>11}{'last':>9}{'growth':>9}{'cycles':>9}{'Hz':>8}"
+          f"{'overruns':>10}{'rejected':>10}{'exit':>6}")
+
+    def f(v, spec):
+        return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) \
+            else format(v, spec)
+
+    for name, n in nodes.items():
+        print(f"{name:<11}{f(n['rss_first_mib'], '.1f'):>11}{f(n['rss_last_mib'], '.1f'):>9}"
+              f"{f(n['rss_growth_mib'], '+.2f'):>9}{f(n['cycles'], 'd'):>9}"
+              f"{f(n['achieved_hz'], '.1f'):>8}{f(n['overruns'], 'd'):>10}"
+              f"{f(n['rejected_inputs'], 'd'):>10}{f(n['exit_code'], 'd'):>6}")
+    print(f"(RSS in MiB; growth = mean of the last {window_s:.0f} s minus mean of the first "
+          f"{window_s:.0f} s; cycles/overruns over the whole run incl. warm-up)")
+    if args.json:
+        Path(args.json).write_text(json.dumps(_json_safe(report), indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0 if crashes == 0 else 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,275 @@
+"""Reliability over real DDS: killed, restarted and signalled nodes; stale reference; soak.
+
+Properties checked (each test fails if its behaviour regresses)
+----------------------------------------------------------------
+* actuator SIGKILLed: the controller commands ``safe_command`` and reports
+  ``controller: feedback`` ERROR; actuator restarted: the loop closes again
+  from the safe command without a jump (filters and integrator re-initialized
+  from the feedback). With ``feedforward_gain`` 0 and the setpoint at 0 the
+  command settles far from the safe value, so a loop resuming from its old
+  integrator state would jump by that much at recovery;
+* no setpoint for longer than ``reference_timeout_s``: ``'safe'`` commands
+  ``safe_command`` (ERROR), ``'hold'`` holds the command (WARN), both with
+  ``controller_state.enabled`` false; a new setpoint closes the loop again;
+* monitor SIGKILLed mid-run: the controller keeps cycling and publishing,
+  its overruns do not jump;
+* controller SIGKILLed: the actuator applies its ``safe_command`` after
+  ``command_timeout_s`` (reported); a new controller resumes from it without
+  a jump;
+* SIGTERM: every node exits 0 with its final statistics in the log; the
+  actuator's last applied command is its safe value; a node started without
+  ``ROS_AUTOMATIC_DISCOVERY_RANGE`` sets LOCALHOST (logged), an explicit value
+  is respected;
+* ``phaser-ros bench soak --minutes 0.2 --json``: report keys and sanity.
+
+Event-driven: every wait is a condition with a timeout; no timing assertions.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+pytest.importorskip("msg_defs.msg")
+
+from std_msgs.msg import Float64  # noqa: E402
+from std_srvs.srv import SetBool, Trigger  # noqa: E402
+
+from conftest import REPO, ros_env  # noqa: E402
+from msg_defs.msg import ControllerState, StampedScalar  # noqa: E402
+from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, STATE_QOS  # noqa: E402
+from phaser_ros.ros.testing import RosProbe  # noqa: E402
+
+START_S = 60.0
+SAFE = 0.3
+#: largest command change between consecutive cycles accepted as "no jump";
+#: a loop resuming from its stale integrator would jump by |settled - SAFE| > 2 JUMP
+JUMP = 0.1
+#: controller parameters making a bump visible: no feed-forward step, setpoint 0
+BUMP_VISIBLE = {"safe_command": SAFE, "feedforward_gain": 0.0,
+                "displacement_timeout_s": 0.05}
+
+
+@pytest.fixture
+def probe():
+    p = RosProbe("test_reliability_probe")
+    yield p
+    p.close()
+
+
+def _kill(node, sig=signal.SIGKILL) -> None:
+    os.killpg(node.pid, sig)
+    node.proc.wait(timeout=30)
+
+
+def _settled_away_from_safe(states) -> bool:
+    """The last 100 closed-loop cycles all more than 2 JUMP away from SAFE."""
+    last = states.items[-100:]
+    return len(last) == 100 and all(abs(s.output - SAFE) > 2 * JUMP for s in last)
+
+
+def _first_jump(values, start: int, n: int = 50):
+    """Largest |change| over ``values[start-1 : start+n]`` (start-1: the last safe one)."""
+    seg = values[max(start - 1, 0):start + n]
+    return max(abs(b - a) for a, b in zip(seg, seg[1:]))
+
+
+def test_actuator_sigkill_commands_safe_and_restart_resumes_without_jump(spawn_node, probe):
+    states = probe.record(ControllerState, "controller_state", STATE_QOS)
+    diags = probe.diagnostics()
+    actuator = spawn_node("actuator", params={"safe_command": SAFE})
+    spawn_node("controller", params=BUMP_VISIBLE)
+    probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
+    probe.wait_for(lambda: diags.level("controller: feedback") == "OK", START_S, "feedback OK")
+    probe.wait_for(lambda: _settled_away_from_safe(states), 30.0,
+                   "closed loop settled away from the safe command")
+    _kill(actuator)
+    n_kill = len(states)
+    probe.wait_for(lambda: len(states) > n_kill + 100 and states.last.output == SAFE, 10.0,
+                   "safe command after the actuator was killed")
+    probe.wait_for(lambda: diags.level("controller: feedback") == "ERROR", 10.0,
+                   "feedback ERROR after SIGKILL")
+    assert int(diags.value("controller: feedback", "Stale events")) >= 1
+    # every cycle after the first safe one is safe while the actuator is dead
+    k_safe = next(i for i in range(n_kill, len(states)) if states.items[i].output == SAFE)
+    assert all(s.output == SAFE for s in states.items[k_safe:])
+
+    n_restart = len(states)
+    spawn_node("actuator", params={"safe_command": SAFE})
+    probe.wait_for(lambda: any(s.output != SAFE for s in states.items[n_restart:])
+                   and len(states) > n_restart + 300, START_S, "loop closed after restart")
+    probe.wait_for(lambda: diags.level("controller: feedback") == "OK", 10.0, "feedback OK")
+    outputs = [s.output for s in states.items]
+    k = next(i for i in range(n_restart, len(outputs)) if outputs[i] != SAFE)
+    jump = _first_jump(outputs, k)
+    assert abs(outputs[k] - SAFE) < JUMP and jump < JUMP, \
+        f"command jump at recovery: first {outputs[k]!r} after {SAFE}, max step {jump!r}"
+    assert all(math.isfinite(u) for u in outputs)
+
+
+def test_reference_timeout_safe_then_hold(spawn_node, probe):
+    states = probe.record(ControllerState, "controller_state", STATE_QOS)
+    diags = probe.diagnostics()
+    pub = probe.publisher(Float64, "setpoint", SETPOINT_QOS)
+    spawn_node("actuator")
+    spawn_node("controller", params={"safe_command": SAFE, "reference_timeout_s": 0.3,
+                                     "reference_timeout_action": "safe"})
+    probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
+    # no setpoint since the start: timed out, safe value, loop open
+    probe.wait_for(lambda: states.items and not states.last.enabled
+                   and states.last.output == SAFE, START_S, "reference timeout at start")
+    probe.wait_for(lambda: diags.level("controller: reference") == "ERROR", 10.0,
+                   "reference ERROR (safe)")
+
+    def feed_until_closed(value: float) -> None:
+        def closed():
+            pub.publish(Float64(data=value))
+            return states.last.enabled and states.last.reference == value
+        probe.wait_for(closed, 20.0, f"loop closed by setpoint {value}")
+
+    feed_until_closed(0.5)
+    probe.wait_for(lambda: diags.level("controller: reference") == "OK"
+                   or not states.last.enabled, 10.0, "reference OK while fed")
+    # stop publishing: the timeout opens the loop again, at the safe value
+    n = len(states)
+    probe.wait_for(lambda: any(not s.enabled for s in states.items[n:]), 10.0,
+                   "reference timeout after the setpoints stopped")
+    probe.wait_for(lambda: states.last.output == SAFE, 5.0, "safe command")
+    timeouts = int(diags.value("controller: reference", "Reference timeouts") or 0)
+    probe.wait_for(lambda: int(diags.value("controller: reference", "Reference timeouts")
+                               or 0) >= 2, 10.0, "two timeouts counted")
+    assert timeouts >= 1
+
+    probe.client.require(probe.client.set_parameters(
+        "/controller", {"reference_timeout_action": "hold"}))
+    feed_until_closed(0.5)
+    probe.wait_for(lambda: len([s for s in states.items[-50:] if s.enabled]) == 50, 10.0,
+                   "closed loop")
+    held = states.last.output
+    n = len(states)
+    probe.wait_for(lambda: len([s for s in states.items[n:] if not s.enabled]) > 50, 10.0,
+                   "reference timeout (hold)")
+    k = next(i for i in range(n, len(states)) if not states.items[i].enabled)
+    opened = [s.output for s in states.items[k:] if not s.enabled]
+    assert len(set(opened)) == 1, "hold must keep one command while the reference is stale"
+    assert opened[0] != SAFE and abs(opened[0] - held) < JUMP
+    probe.wait_for(lambda: diags.level("controller: reference") == "WARN", 10.0,
+                   "reference WARN (hold)")
+
+
+def test_monitor_sigkill_leaves_controller_rate_and_output_alone(spawn_node, probe):
+    states = probe.record(ControllerState, "controller_state", STATE_QOS)
+    diags = probe.diagnostics()
+    spawn_node("actuator")
+    controller = spawn_node("controller")
+    monitor = spawn_node("monitor")
+    probe.client.wait_for_service(Trigger, "/monitor/reset", START_S)
+    probe.wait_for(lambda: diags.level("monitor: controller loop rate") is not None, START_S,
+                   "monitor reporting")
+    probe.wait_for(lambda: len(states) > 1000, 30.0, "1000 controller states")
+    a = states.last
+    probe.wait_for(lambda: states.last.cycle > a.cycle + 1000, 30.0, "1000 more cycles")
+    b = states.last
+    _kill(monitor)
+    probe.wait_for(lambda: states.last.cycle > b.cycle + 2000, 30.0,
+                   "2000 cycles after the monitor was killed")
+    c = states.last
+    assert controller.alive()
+    before = (b.overruns - a.overruns) / (b.cycle - a.cycle)
+    after = (c.overruns - b.overruns) / (c.cycle - b.cycle)
+    assert after <= 3 * before + 0.02, f"overrun fraction {before:.4f} -> {after:.4f}"
+    assert all(math.isfinite(s.output) for s in states.items)
+
+
+def test_controller_sigkill_actuator_safe_and_new_controller_resumes_without_jump(
+        spawn_node, probe):
+    applied = probe.record(StampedScalar, "command_applied", CONTROL_QOS,
+                           transform=lambda m: m.value)
+    states = probe.record(ControllerState, "controller_state", STATE_QOS)
+    diags = probe.diagnostics()
+    spawn_node("actuator", params={"safe_command": SAFE, "command_timeout_s": 0.1})
+    first = spawn_node("controller", params=BUMP_VISIBLE)
+    probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
+    probe.wait_for(lambda: _settled_away_from_safe(states), START_S,
+                   "closed loop settled away from the safe command")
+    _kill(first)
+    n = len(applied)
+    probe.wait_for(lambda: len(applied) > n + 100 and applied.items[-100:] == [SAFE] * 100,
+                   10.0, "actuator at its safe command after the controller was killed")
+    probe.wait_for(lambda: (diags.level("actuator: command") == "WARN"
+                            and "safe" in diags.latest["actuator: command"][1]), 10.0,
+                   "actuator reports the safe command")
+    assert float(diags.value("actuator: command", "Applied command")) == SAFE
+
+    n = len(applied)
+    spawn_node("controller", params=BUMP_VISIBLE)
+    probe.wait_for(lambda: len(applied) > n + 300 and any(u != SAFE for u in applied.items[n:]),
+                   START_S, "the new controller's commands applied")
+    k = next(i for i in range(n, len(applied)) if applied.items[i] != SAFE)
+    jump = _first_jump(applied.items, k)
+    assert abs(applied.items[k] - SAFE) < JUMP and jump < JUMP, \
+        f"command jump at controller restart: first {applied.items[k]!r}, max step {jump!r}"
+
+
+def test_sigterm_stops_every_node_cleanly_actuator_left_safe(spawn_node, probe):
+    applied = probe.record(StampedScalar, "command_applied", CONTROL_QOS,
+                           transform=lambda m: m.value)
+    states = probe.record(ControllerState, "controller_state", STATE_QOS)
+    safe = 0.2
+    no_range = ros_env(ROS_AUTOMATIC_DISCOVERY_RANGE=None)
+    actuator = spawn_node("actuator", params={"safe_command": safe}, env=no_range)
+    controller = spawn_node("controller")
+    monitor = spawn_node("monitor")
+    probe.client.wait_for_service(Trigger, "/monitor/reset", START_S)
+    probe.client.wait_for_service(Trigger, "/actuator/reset", START_S)
+    probe.wait_for(lambda: len(states) > 500 and len(applied) > 500, START_S, "graph running")
+
+    for node, stats in ((controller, "displacement->command latency"),
+                        (monitor, "controller cycles not received")):
+        _kill(node, signal.SIGTERM)
+        assert node.proc.returncode == 0, node.output()[-2000:]
+        assert stats in node.output(), node.output()[-2000:]
+    assert "cycles " in controller.output() and "overruns" in controller.output()
+    n = len(applied)
+    probe.wait_for(lambda: len(applied) > n + 50 and applied.items[-50:] == [safe] * 50,
+                   10.0, "actuator at its safe command once the controller stopped")
+    _kill(actuator, signal.SIGTERM)
+    out = actuator.output()
+    assert actuator.proc.returncode == 0, out[-2000:]
+    assert f"left at the safe command {safe:g}" in out and "cycles " in out, out[-2000:]
+    assert "command timeouts" in out
+    assert applied.last == safe
+    # discovery: unset -> LOCALHOST (logged); explicit value respected
+    assert "discovery restricted to LOCALHOST" in out
+    assert "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (set by the environment)" in \
+        controller.output()
+
+
+def test_bench_soak_smoke(tmp_path):
+    out = tmp_path / "soak.json"
+    proc = subprocess.run(
+        [sys.executable, "-c", "import sys\nfrom phaser_ros.benchmarks import main\n"
+         "sys.exit(main(sys.argv[1:]))", "soak", "--minutes", "0.2", "--warmup-s", "2",
+         "--json", str(out)],
+        env=ros_env(), cwd=str(REPO), capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    report = json.loads(out.read_text())
+    assert report["crashes"] == 0
+    assert report["duration_s"] > 0
+    for name in ("controller", "actuator", "setpoint", "monitor"):
+        node = report["nodes"][name]
+        assert node["exit_code"] == 0
+        assert node["rss_samples"] >= 2
+        assert node["rss_first_mib"] > 0 and node["rss_last_mib"] > 0
+        assert math.isfinite(node["rss_growth_mib"])
+    ctl = report["nodes"]["controller"]
+    assert ctl["cycles"] > 0 and ctl["overruns"] >= 0 and ctl["rejected_inputs"] == 0
+    assert report["nodes"]["actuator"]["overruns"] >= 0
+    assert report["setpoints_changed"] > 1
