@@ -80,7 +80,8 @@ from phaser_ros.ros.diagnostics import (
 from phaser_ros.ros.loop import RingStats
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, STATE_QOS
-from phaser_ros.ros.runtime import executor_name, init, make_executor, now_ns, spin
+from phaser_ros.ros.runtime import (default_discovery, executor_name, init, make_executor,
+                                     now_ns, spin)
 
 __all__ = ["ControllerNode", "PARAMETERS", "CONTROLLER_PARAMETERS", "main"]
 
@@ -533,23 +534,10 @@ class ControllerNode(PhaserNode):
             f"{self.reference_timeouts} ({self.reference_stale_cycles} cycles)")
 
 
-def _default_discovery() -> str:
-    """Set ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` if unset (before rclpy.init).
-
-    Returns the line to log: localhost-only discovery is the default, an
-    explicit value (``SUBNET``, ``OFF``, ...) is respected.
-    """
-    value = os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "")
-    if value:
-        return f"ROS_AUTOMATIC_DISCOVERY_RANGE={value} (set by the environment)"
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    return ("ROS_AUTOMATIC_DISCOVERY_RANGE was unset: discovery restricted to LOCALHOST "
-            "(set it to SUBNET to reach other hosts)")
-
 
 def main(args=None) -> int:
     """Run the controller node (``ros2 run phaser_ros controller``)."""
-    discovery = _default_discovery()
+    discovery = default_discovery()
     stop = init(args)  # rclpy.init, with SIGINT/SIGTERM requesting a clean stop
     node = None
     try:

@@ -38,7 +38,7 @@ from phaser_ros.ros.base import PhaserNode, monotonic
 from phaser_ros.ros.diagnostics import OK, FunctionCheck, LoopTimingCheck, Status
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import SETPOINT_QOS
-from phaser_ros.ros.runtime import init, make_executor, spin
+from phaser_ros.ros.runtime import default_discovery, init, make_executor, spin
 
 __all__ = ["SetpointNode", "PARAMETERS", "SIGNAL_PARAMETERS", "build_generator", "main"]
 
@@ -244,10 +244,12 @@ class SetpointNode(PhaserNode):
 
 def main(args=None) -> int:
     """Run the setpoint node (``ros2 run phaser_ros setpoint``)."""
+    discovery = default_discovery()
     stop = init(args)  # rclpy.init, with SIGINT/SIGTERM requesting a clean stop
     node = None
     try:
         node = SetpointNode()
+        node.get_logger().info(discovery)
         if stop.rt_status:
             node.get_logger().info(stop.rt_status)
         executor = make_executor()

@@ -19,6 +19,7 @@ __all__ = [
     "set_stamp",
     "stamp_to_ns",
     "now_ns",
+    "default_discovery",
 ]
 
 #: wall clock in ns, the same clock as ROS time when use_sim_time is false.
@@ -85,6 +86,20 @@ def realtime_process(priority: int) -> str:
         return f"process scheduling SCHED_FIFO priority {int(priority)}"
     except (AttributeError, OSError, ValueError) as exc:
         return f"SCHED_FIFO priority {priority} refused ({exc}); normal scheduling"
+
+
+def default_discovery() -> str:
+    """Set ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` if unset (call before rclpy.init).
+
+    Returns the line to log: localhost-only discovery is the default, an
+    explicit value (``SUBNET``, ``OFF``, ...) is respected.
+    """
+    value = os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "")
+    if value:
+        return f"ROS_AUTOMATIC_DISCOVERY_RANGE={value} (set by the environment)"
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    return ("ROS_AUTOMATIC_DISCOVERY_RANGE was unset: discovery restricted to LOCALHOST "
+            "(set it to SUBNET to reach other hosts)")
 
 
 def init(args=None) -> ShutdownRequest:
