@@ -142,10 +142,9 @@ def test_reference_timeout_safe_then_hold(spawn_node, probe):
     probe.wait_for(lambda: any(not s.enabled for s in states.items[n:]), 10.0,
                    "reference timeout after the setpoints stopped")
     probe.wait_for(lambda: states.last.output == SAFE, 5.0, "safe command")
-    timeouts = int(diags.value("controller: reference", "Reference timeouts") or 0)
+    # diagnostics come at 1 Hz: wait for the report that counts this timeout
     probe.wait_for(lambda: int(diags.value("controller: reference", "Reference timeouts")
                                or 0) >= 2, 10.0, "two timeouts counted")
-    assert timeouts >= 1
 
     probe.client.require(probe.client.set_parameters(
         "/controller", {"reference_timeout_action": "hold"}))
