@@ -33,6 +33,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -272,3 +273,42 @@ def test_bench_soak_smoke(tmp_path):
     assert ctl["cycles"] > 0 and ctl["overruns"] >= 0 and ctl["rejected_inputs"] == 0
     assert report["nodes"]["actuator"]["overruns"] >= 0
     assert report["setpoints_changed"] > 1
+
+
+def test_setpoint_burst_with_huge_values_never_reaches_command_and_loop_keeps_rate(
+        spawn_node, probe):
+    """10 000 setpoints in about a second, a third of them bad (NaN, inf, 1e300, out of
+    range): every command stays finite and inside the driver limits, the bad ones
+    that reached the controller are counted, and the loop keeps cycling at its rate
+    (counted cycles, generous bound: this is a safety check, not a benchmark)."""
+    states = probe.record(ControllerState, "controller_state", STATE_QOS)
+    commands = probe.record(StampedScalar, "command", CONTROL_QOS, transform=lambda m: m.value)
+    pub = probe.publisher(Float64, "setpoint", SETPOINT_QOS)
+    spawn_node("actuator")
+    spawn_node("controller", params={"setpoint_min": -3.0, "setpoint_max": 3.0,
+                                     "command_min": -5.0, "command_max": 5.0})
+    probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
+    probe.wait_for(lambda: len(states) > 0 and pub.get_subscription_count() > 0, START_S,
+                   "controller_state and the setpoint subscription")
+    bad = (math.nan, math.inf, -math.inf, 1e300, -1e300, 3.5)
+    first = states.last
+    t0 = time.monotonic()
+    for k in range(10_000):
+        value = bad[k % len(bad)] if k % 3 == 0 else 2.0 * math.sin(k * 1e-3)
+        pub.publish(Float64(data=value))
+        if k % 500 == 0:
+            probe.spin_for(0.001)  # keep the probe's subscriptions served
+    burst_s = time.monotonic() - t0
+    pub.publish(Float64(data=0.5))
+    probe.wait_for(lambda: states.last.reference == 0.5, 20.0, "the last setpoint taken")
+    probe.wait_for(lambda: states.last.cycle > first.cycle + 1000, 20.0, "1000 more cycles")
+    last = states.last
+    assert last.rejected_setpoints > first.rejected_setpoints, "no bad setpoint was counted"
+    assert all(math.isfinite(u) and -5.0 <= u <= 5.0 for u in commands.items), \
+        "an unbounded value reached command"
+    assert all(math.isfinite(s.reference) and -3.0 <= s.reference <= 3.0
+               for s in states.items), "a refused setpoint became the reference"
+    # the loop kept cycling through the burst: at least a quarter of the nominal rate
+    elapsed = (last.header.stamp.sec + last.header.stamp.nanosec * 1e-9) - (
+        first.header.stamp.sec + first.header.stamp.nanosec * 1e-9)
+    assert last.cycle - first.cycle >= 0.25 * 1000.0 * elapsed, (burst_s, elapsed)
