@@ -41,35 +41,44 @@ per-run stepped sine (:func:`phaser_ros.core.identification.stepped_sine`,
 ``phaser-ros reproduce``).  Settling periods are discarded; the measurement
 window spans whole periods.
 
-The *actuator's* timing defines the samples.  The identify node generates
-the command **reactively**: when displacement sample ``k`` (stamped by the
-actuator with its own sample time ``t_k``) arrives, it publishes the command
-for the actuator's next sample, ``u(t_k + 1/rate)``, stamped with that target
-time.  The lock-in then uses (command actually applied, displacement) pairs
-with the actuator's stamps as time: a least-squares fit of
-``1, cos, sin`` at the stamp times (so lost samples and jitter are just
-irregular sampling, not a phase error), and the same time base for the
-command and the displacement, so that whatever timing error remains is
-common to both and cancels in the ratio ``Y1/U1``.
+The *actuator's* timing defines the samples.  The excitation has its own
+clock: sample ``n`` of the plan is ``u(n / rate)``.  When a displacement
+sample arrives fresh (early enough for a reply to reach the actuator before
+its next cycle: within a period minus twice the transport latency floor of
+its stamp), the identify node publishes the next excitation sample, stamped
+with its excitation time; a stale sample (this process running behind) gets
+no reply, and an actuator stall simply pauses the excitation.  Either way
+the actuator *holds* its command for a cycle rather than receiving the
+excitation late or skipping part of it -- for a rate-independent hysteresis
+a hold changes nothing, while a skipped sample near a reversal would change
+the memory.  The lock-in is a least-squares fit of ``1, cos, sin`` (plus
+harmonics for the noise estimate) over the (command actually applied,
+displacement) pairs against the excitation time of the applied command,
+for the command and the displacement alike, so lost samples are irregular
+sampling, not a phase error.
 
 Pairing
 -------
 * If the actuator publishes the command it applied at each cycle on
-  ``--applied-topic`` (stamp equal to the displacement's), pairs are joined
-  on equal stamps: exact.
+  ``--applied-topic`` (``command_applied``, stamp equal to the
+  displacement's; the simulated actuator node does), pairs are exact: the
+  echoed value is the latest published command with that value before the
+  stamp.
 * Otherwise the applied command is inferred by time: the latest command
-  whose publication time plus the one-way latency (measured on the
-  displacement stream: receive time minus stamp, median) precedes the
-  displacement's stamp.  Pairings within one latency spread (10-90 %) of a
-  cycle boundary are counted as *uncertain*; the phase error of a wrong
-  pairing is one sample, ``360 f / rate`` degrees (0.036 deg at 0.1 Hz and
-  1 kHz), so the quasistatic lags are insensitive to it but the margin runs
-  near Nyquist are not: the report says how many there were.
+  whose publication time plus the transport latency (median of receive
+  time minus stamp over the displacement samples received without backlog)
+  precedes the displacement's stamp.  Pairs within one latency spread of a
+  cycle boundary are counted as *uncertain* and refused above
+  ``--max-uncertain-percent``; a wrong pairing is an error of one excitation
+  sample, ``360 f / rate`` degrees (0.036 deg at 0.1 Hz and 1 kHz, 18 deg at
+  50 Hz), i.e. a lag growing with the frequency.
 
-Dropped samples: each measurement window expects ``duration * rate``
-samples; pairs missing (displacement or applied message lost, or an
-actuator cycle skipped) are counted per window; more than
-``--max-drop-percent`` (default 5 %) in any window refuses the design.
+A sample at which the actuator held the previous command (same excitation
+time) is dropped and counted (``holds``).  Each measurement window expects
+``duration * rate`` excitation samples; those never applied (lost
+displacement or echo messages, a command overwritten by the next one) are
+counted per window, and more than ``--max-drop-percent`` (default 5 %)
+missing in any window refuses the design.
 
 Safety
 ------
@@ -470,7 +479,9 @@ class Record:
     Attributes
     ----------
     t : ndarray
-        Sample times from the plan start (s): the actuator's stamps.
+        Excitation time of the command applied at each sample, from the plan
+        start (s): the stamp the identify node put on that command
+        (``k / rate`` offline).  Strictly increasing (held samples dropped).
     u : ndarray
         Command applied at each sample (input units).
     y : ndarray
@@ -481,6 +492,9 @@ class Record:
         'offline', 'ros' or 'bag'.
     stats : dict
         Transport statistics (received, paired, uncertain, latency ...).
+    held_t : ndarray
+        Excitation times of the samples dropped as holds (the actuator
+        applied the previous command again), counted against each window.
     """
 
     t: np.ndarray
@@ -489,6 +503,7 @@ class Record:
     fs_hz: float
     source: str = "offline"
     stats: dict = field(default_factory=dict)
+    held_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass
@@ -509,13 +524,21 @@ class SegmentResult:
     received: int
     y_min: float
     y_max: float
+    held: int = 0
 
     @property
     def drop_fraction(self) -> float:
-        """Missing samples over expected ones; one sample of window-edge rounding is no loss."""
+        """Missing or held samples over expected ones (one sample of window-edge rounding is no loss).
+
+        A hold (the actuator applying the previous command again because the
+        next one came late) is counted with the losses: it is harmless for a
+        rate-independent hysteresis but distorts what the plant's own dynamics
+        see (a resonance rings, the phase shifts by tenths of a degree at 10 %
+        holds on the piezo at 10 Hz).
+        """
         if not self.expected:
             return 1.0
-        return max(0, self.expected - self.received - 1) / self.expected
+        return (max(0, self.expected - self.received - 1) + self.held) / self.expected
 
 
 def lockin(t: np.ndarray, x: np.ndarray, f_hz: float, harmonics: int = 1
@@ -550,24 +573,31 @@ def lockin(t: np.ndarray, x: np.ndarray, f_hz: float, harmonics: int = 1
 
 
 def _segment_result(seg: Segment, t: np.ndarray, u: np.ndarray, y: np.ndarray,
-                    fs: float) -> SegmentResult | None:
+                    fs: float, held_t: np.ndarray | None = None) -> SegmentResult | None:
     a, b = seg.window_s
     i0, i1 = np.searchsorted(t, [a - 1e-9, b - 1e-9])
     expected = int(round((b - a) * fs))
     n = i1 - i0
+    held = 0
+    if held_t is not None and held_t.size:
+        h0, h1 = np.searchsorted(held_t, [a - 1e-9, b - 1e-9])
+        held = int(h1 - h0)
     if n < 8:
-        return SegmentResult(seg, math.nan, math.nan, math.inf, expected, int(n), math.nan, math.nan)
+        return SegmentResult(seg, math.nan, math.nan, math.inf, expected, int(n), math.nan, math.nan,
+                             held)
     ts, us, ys = t[i0:i1], u[i0:i1], y[i0:i1]
     f = seg.frequency_hz
     U, _ = lockin(ts, us, f)
     n_h = max(1, min(10, int(0.5 * fs / f) - 1, (n - 2) // 2 - 1))
     Y, ry = lockin(ts, ys, f, harmonics=n_h)
     if abs(U) == 0.0:
-        return SegmentResult(seg, math.nan, math.nan, math.inf, expected, int(n), math.nan, math.nan)
+        return SegmentResult(seg, math.nan, math.nan, math.inf, expected, int(n), math.nan, math.nan,
+                             held)
     r = Y / U
     phase = math.degrees(math.atan2(r.imag, r.real))
     std = math.degrees(ry / (abs(Y) * math.sqrt(n / 2.0))) if abs(Y) > 0 else math.inf
-    return SegmentResult(seg, abs(r), phase, std, expected, int(n), float(ys.min()), float(ys.max()))
+    return SegmentResult(seg, abs(r), phase, std, expected, int(n), float(ys.min()), float(ys.max()),
+                         held)
 
 
 @dataclass
@@ -629,11 +659,12 @@ def analyse(record: Record, plan: Plan) -> Identification:
     t, u, y, fs = record.t, record.u, record.y, record.fs_hz
     order = np.argsort(t, kind="stable")
     t, u, y = t[order], u[order], y[order]
+    held_t = np.sort(np.asarray(record.held_t, dtype=float))
     results = []
     for seg in plan.segments:
         if seg.kind in ("condition", "precondition"):
             continue
-        results.append(_segment_result(seg, t, u, y, fs))
+        results.append(_segment_result(seg, t, u, y, fs, held_t))
     ids = [r for r in results if r.segment.kind == "id"]
     if not ids:
         raise IdentificationError("the plan has no identification segment")
@@ -712,10 +743,11 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
     if worst.drop_fraction * 100.0 > max_drop_percent:
         s = worst.segment
         problems.append(
-            f"too many lost samples: {100 * worst.drop_fraction:.1f} % missing in the window "
-            f"A={s.amplitude:g}, f={s.frequency_hz:g} Hz ({worst.received} of {worst.expected}; "
-            f"limit {max_drop_percent:g} %) -- the actuator skipped cycles or messages were lost; "
-            "rerun on a quieter machine or lower the rate")
+            f"too many lost samples: {100 * worst.drop_fraction:.1f} % missing or held in the window "
+            f"A={s.amplitude:g}, f={s.frequency_hz:g} Hz ({worst.received} of {worst.expected} "
+            f"applied, {worst.held} held; limit {max_drop_percent:g} %) -- commands reached the "
+            "actuator late or were lost; rerun on a quieter machine (or with --rt-priority), or "
+            "lower the rate")
     st = ident.record.stats
     if st.get("paired"):
         unc = 100.0 * st.get("uncertain", 0) / st["paired"]
@@ -1336,7 +1368,8 @@ def pair_samples(disp: Sequence[tuple[int, int, float]], applied: Sequence[tuple
     stats["holds"] = int(np.sum(~first))
     stats["paired"] = int(np.sum(first))
     stats["stale_replies_skipped"] = stats.get("stale_replies_skipped", 0)
-    return Record(tau_ns[first] * 1e-9, s_val[w][first], y[first], fs_hz, source, stats)
+    return Record(tau_ns[first] * 1e-9, s_val[w][first], y[first], fs_hz, source, stats,
+                  tau_ns[~first] * 1e-9)
 
 
 def _bisect_indexed(values: list, idx: list[int], x: int) -> int:
@@ -1468,7 +1501,7 @@ def summary_dict(ident: Identification, checks: dict, config: Any = None, model:
            "segments": [dict(index=r.segment.index, kind=r.segment.kind,
                              amplitude=r.segment.amplitude, frequency_hz=r.segment.frequency_hz,
                              gain=r.gain, phase_deg=r.phase_deg, phase_std_deg=r.phase_std_deg,
-                             expected=r.expected, received=r.received,
+                             expected=r.expected, received=r.received, held=r.held,
                              drop_percent=100 * r.drop_fraction, y_min=r.y_min, y_max=r.y_max)
                         for r in ident.results]}
     if config is not None:
@@ -1526,23 +1559,28 @@ def make_plots(ident: Identification, checks: dict, directory: str, config: Any 
 
     os.makedirs(directory, exist_ok=True)
     paths = []
-    fig, (axg, axp) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
+    fig, (axg, axp, axz) = plt.subplots(3, 1, figsize=(8, 9.5), sharex=True,
+                                        gridspec_kw=dict(height_ratios=(1.0, 1.0, 0.8)))
     for resp, style, tag in ((ident.response, "o-", ""), (ident.loop_response, ".:", " (margin run)")):
         if resp is None:
             continue
         for a, g, p in zip(resp.amplitudes, np.asarray(resp.gain), np.asarray(resp.phase_deg)):
             axg.loglog(resp.frequencies_hz, g, style, lw=1, ms=4, label=f"A={a:g}{tag}")
-            axp.semilogx(resp.frequencies_hz, p, style, lw=1, ms=4, label=f"A={a:g}{tag}")
+            axp.semilogx(resp.frequencies_hz, np.degrees(np.unwrap(np.radians(p))), style, lw=1,
+                         ms=4, label=f"A={a:g}{tag}")
+            if tag == "":
+                axz.semilogx(resp.frequencies_hz, p, style, lw=1, ms=4, label=f"A={a:g}")
     q = checks.get("quasistatic_hz")
     if q and q[0] == q[0]:
-        for ax in (axg, axp):
+        for ax in (axg, axp, axz):
             ax.axvspan(q[0], q[1], color="g", alpha=0.1, label="flat (quasistatic) range")
     axg.set_ylabel("first-harmonic gain (output/input)")
-    axp.set_ylabel("phase (deg, negative = lag)")
-    axp.set_xlabel("frequency (Hz)")
-    axg.set_title(f"Bode plot ({ident.record.source} identification)")
+    axp.set_ylabel("phase (deg, unwrapped)")
+    axz.set_ylabel("phase, identification grid (deg)")
+    axz.set_xlabel("frequency (Hz)")
+    axg.set_title(f"Bode plot ({ident.record.source} identification; negative phase = lag)")
     axg.legend(fontsize=7, ncol=2)
-    for ax in (axg, axp):
+    for ax in (axg, axp, axz):
         ax.grid(alpha=0.3, which="both")
     fig.tight_layout()
     paths.append(os.path.join(directory, "identify_bode.png"))
@@ -1633,6 +1671,9 @@ def _parser() -> argparse.ArgumentParser:
     saf.add_argument("--ramp-s", type=float, default=0.5)
     saf.add_argument("--stall-timeout-s", type=float, default=1.0)
     saf.add_argument("--discovery-timeout-s", type=float, default=20.0)
+    p.add_argument("--rt-priority", type=int, default=0, metavar="P",
+                   help="ROS run: ask for SCHED_FIFO priority P for this process (0 = normal); "
+                        "cuts late commands on a loaded machine, needs the privilege")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -1806,6 +1847,10 @@ def main(argv: list[str] | None = None) -> int:
 
             record = simulate_plan(make_transducer(preset, fs_hz=plan.fs_hz), plan)
         elif not args.from_bag:
+            if args.rt_priority > 0:
+                from .ros.runtime import realtime_process
+
+                print(f"identify: {realtime_process(args.rt_priority)}", file=sys.stderr)
             print(f"identify: {preset or 'unknown'} actuator at {plan.fs_hz:g} Hz, "
                   f"{len(plan.segments)} segments, {_hms(plan.duration_s)} of excitation "
                   f"(max amplitude {plan.max_amplitude:g})", file=sys.stderr)
