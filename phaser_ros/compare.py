@@ -348,21 +348,30 @@ def verdict(results: dict[str, Any]) -> list[str]:
     if all(n in results["fig18"] for n in names):
         cases.append(("Fig. 18", {n: results["fig18"][n]["M"] for n in names}))
 
-    def tally(a: str, b: str) -> tuple[list[str], list[str]]:
-        win = [c for c, m in cases if m[a] < m[b]]
-        lose = [c for c, m in cases if m[a] >= m[b]]
-        return win, lose
+    def tally(a: str, b: str) -> tuple[list[str], list[str], list[str]]:
+        """Cases where ``a`` has a lower / equal (within 1 %) / higher M than ``b``."""
+        win, tie, lose = [], [], []
+        for c, m in cases:
+            if abs(m[a] - m[b]) <= 0.01 * max(m[a], m[b]):
+                tie.append(c)
+            elif m[a] < m[b]:
+                win.append(c)
+            else:
+                lose.append(c)
+        return win, tie, lose
 
     pairs = [("variable", "gain_only"), ("fixed", "gain_only"), ("variable", "fixed"),
              ("variable", "inverse_preisach"), ("fixed", "inverse_preisach")]
     for a, b in pairs:
         if a in names and b in names:
-            win, lose = tally(a, b)
+            win, tie, lose = tally(a, b)
             text = f"{a} beats {b} (lower M) in {len(win)} of {len(cases)} cases"
+            if tie:
+                text += f", ties (within 1 %) in {len(tie)}"
             if lose and len(lose) <= 4:
-                text += "; not in: " + "; ".join(lose)
+                text += "; loses in: " + "; ".join(lose)
             elif lose:
-                text += f"; not in {len(lose)} (e.g. {lose[0]})"
+                text += f"; loses in {len(lose)} (e.g. {lose[0]})"
             lines.append(text)
     best = min(results["controllers"], key=lambda c: c["M"] if math.isfinite(c["M"]) else math.inf)
     lines.append(f"lowest eq. 22 M: {best['name']} ({best['M']:.4g})")
