@@ -1615,8 +1615,10 @@ def _parser() -> argparse.ArgumentParser:
     src.add_argument("--from-bag", metavar="BAG", help="analyse a rosbag2 bag of an identify run")
     src.add_argument("--offline", metavar="PRESET", choices=("sma", "piezo"),
                      help="run the plan on the simulated preset in-process (no ROS)")
-    src.add_argument("--command-topic", default="command", metavar="T")
-    src.add_argument("--displacement-topic", default="displacement", metavar="T")
+    src.add_argument("--command-topic", default="command", metavar="T",
+                     help="topic the actuator takes its command from (default command)")
+    src.add_argument("--displacement-topic", default="displacement", metavar="T",
+                     help="topic of the stamped displacement (default displacement)")
     src.add_argument("--applied-topic", default="command_applied", metavar="T",
                      help="the actuator's echo of the applied command, if it publishes one "
                           "(exact pairing); otherwise the pairing is inferred by time")
@@ -1631,8 +1633,10 @@ def _parser() -> argparse.ArgumentParser:
     plan.add_argument("--band-hz", type=float, nargs=2, metavar=("F1", "F2"),
                       help="operational band of the phaser (Hz)")
     plan.add_argument("--rate-hz", type=float, help="the actuator's sample rate (Hz)")
-    plan.add_argument("--settle-periods", type=int, default=1)
-    plan.add_argument("--measure-periods", type=int, default=2)
+    plan.add_argument("--settle-periods", type=int, default=1,
+                      help="identification: periods discarded per cell (default 1)")
+    plan.add_argument("--measure-periods", type=int, default=2,
+                      help="identification: whole periods integrated per cell (default 2)")
     plan.add_argument("--margin-amplitudes", type=float, nargs="*", metavar="A",
                       help="margin-run amplitudes (empty: no margin runs)")
     plan.add_argument("--margin-frequencies", type=float, nargs="*", metavar="F",
@@ -1645,12 +1649,17 @@ def _parser() -> argparse.ArgumentParser:
     des = p.add_argument_group("design")
     des.add_argument("--mode", choices=("auto", "fixed", "variable"), default=None,
                      help="phaser: auto = the design's choice (default: the preset's, as reproduce)")
-    des.add_argument("--operating-hz", type=float, nargs=2, metavar=("F1", "F2"))
-    des.add_argument("--nominal-amplitude", type=float)
+    des.add_argument("--operating-hz", type=float, nargs=2, metavar=("F1", "F2"),
+                     help="frequencies the loop must serve (Hz; default the preset's tests)")
+    des.add_argument("--nominal-amplitude", type=float,
+                     help="design amplitude, peak command (input units)")
     des.add_argument("--command-limit", type=float, help="the driver's limit on |u| (input units)")
-    des.add_argument("--flat-tol-deg", type=float, default=1.0)
-    des.add_argument("--max-phase-std-deg", type=float, default=0.25)
-    des.add_argument("--max-drop-percent", type=float, default=5.0)
+    des.add_argument("--flat-tol-deg", type=float, default=1.0,
+                     help="flatness tolerance of the quasistatic range (deg, default 1)")
+    des.add_argument("--max-phase-std-deg", type=float, default=0.25,
+                     help="refuse when a quasistatic phase is noisier than this (deg)")
+    des.add_argument("--max-drop-percent", type=float, default=5.0,
+                     help="refuse when a window lost or held more samples than this (%%)")
     des.add_argument("--max-uncertain-percent", type=float, default=5.0,
                      help="refuse when more inferred pairs than this are uncertain (no echo)")
     des.add_argument("--allow-extrapolated-margins", action="store_true",
@@ -1667,14 +1676,18 @@ def _parser() -> argparse.ArgumentParser:
                      help="refuse plans above this peak command (default: the driver limit)")
     saf.add_argument("--max-displacement", type=float,
                      help="abort when |y - y_rest| exceeds this (output units)")
-    saf.add_argument("--rest-command", type=float, default=0.0)
-    saf.add_argument("--ramp-s", type=float, default=0.5)
-    saf.add_argument("--stall-timeout-s", type=float, default=1.0)
-    saf.add_argument("--discovery-timeout-s", type=float, default=20.0)
+    saf.add_argument("--rest-command", type=float, default=0.0,
+                     help="command at rest (input units, default 0)")
+    saf.add_argument("--ramp-s", type=float, default=0.5,
+                     help="ramp to rest on exit, abort or Ctrl-C (s, default 0.5)")
+    saf.add_argument("--stall-timeout-s", type=float, default=1.0,
+                     help="abort when no displacement arrives for this long (s)")
+    saf.add_argument("--discovery-timeout-s", type=float, default=20.0,
+                     help="wait this long for the actuator (s)")
     p.add_argument("--rt-priority", type=int, default=0, metavar="P",
                    help="ROS run: ask for SCHED_FIFO priority P for this process (0 = normal); "
                         "cuts late commands on a loaded machine, needs the privilege")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     return p
 
 
