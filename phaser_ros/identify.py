@@ -1899,7 +1899,8 @@ def main(argv: list[str] | None = None) -> int:
             config = design(ident, mode=mode if mode else "auto",
                             operating_hz=tuple(args.operating_hz) if args.operating_hz else None,
                             nominal_amplitude=args.nominal_amplitude,
-                            command_limit=args.command_limit)
+                            command_limit=args.command_limit or (
+                                None if preset else args.max_amplitude))
         except ValueError as exc:
             checks["ok"] = False
             checks["problems"] = [f"the design failed: {exc}"]

@@ -130,6 +130,26 @@ def test_one_run_equals_fresh_stepped_sines():
         np.testing.assert_allclose(ident.response.gain, ref.gain, rtol=1e-5)
 
 
+def test_unknown_actuator_plan_and_design():
+    """No preset: the plan comes from the arguments and the design needs the driver limit."""
+    args = I._parser().parse_args(["--rate-hz", "1000", "--amplitudes", "0.5", "1", "2",
+                                   "--frequencies", "0.5", "1", "--band-hz", "0.1", "10",
+                                   *MARGINS])
+    plan = I._build_plan(args, None, None)
+    assert plan.preset is None and plan.fs_hz == 1000.0
+    assert sorted({s.amplitude for s in plan.of_kind("margin")}) == [2.0, 5.0]
+    assert all(s.settle_periods >= 0.1 * s.frequency_hz for s in plan.of_kind("margin"))
+    from phaser_ros.core.transducer import make_transducer
+
+    ident = I.analyse(I.simulate_plan(make_transducer("piezo"), plan), plan)
+    with pytest.raises(ValueError, match="command_limits is required"):
+        I.design(ident)
+    cfg = I.design(ident, command_limit=5.0)
+    assert (cfg.command_min, cfg.command_max) == (-5.0, 5.0)
+    with pytest.raises(I.IdentificationError, match="--band-hz is required"):
+        I._build_plan(I._parser().parse_args(["--rate-hz", "1000", "--amplitudes", "1"]), None, None)
+
+
 def test_design_equals_the_reproduction_quick_plan():
     """The offline twin of the default (quick) plan designs the reproduction's controller."""
     from phaser_ros import reproduce
