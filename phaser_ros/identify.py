@@ -1873,11 +1873,25 @@ def main(argv: list[str] | None = None) -> int:
                                    stall_timeout_s=args.stall_timeout_s,
                                    discovery_timeout_s=args.discovery_timeout_s,
                                    save_bag=args.save_bag, progress=not args.no_progress)
+            import signal
+
+            def _terminate(signum, frame):  # SIGTERM: the same clean stop as Ctrl-C
+                raise KeyboardInterrupt
+
+            main_thread = threading.current_thread() is threading.main_thread()
+            previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
             try:
                 record = runner.run()
             except IdentificationError as exc:
                 print(f"phaser-ros identify: {exc}", file=sys.stderr)
                 return 3 if runner.abort_reason else 2
+            except KeyboardInterrupt:  # before the plan started: nothing moved yet
+                print("phaser-ros identify: interrupted before the run; the actuator was sent "
+                      "the rest command", file=sys.stderr)
+                return 3
+            finally:
+                if main_thread:
+                    signal.signal(signal.SIGTERM, previous)
     except (IdentificationError, ValueError) as exc:
         print(f"phaser-ros identify: {exc}", file=sys.stderr)
         return 2

@@ -460,7 +460,9 @@ def test_abort_on_excessive_displacement_returns_to_rest(piezo_actuator, tmp_pat
 
 
 @pytest.mark.timeout(200)
-def test_sigint_returns_to_rest(piezo_actuator, ros_child_env, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_sigint_returns_to_rest(piezo_actuator, ros_child_env, tmp_path, sig):
+    """Ctrl-C (SIGINT) or SIGTERM mid-run: status 3, the command ramps back to rest."""
     rec, close = _command_recorder()
     try:
         cmd = [sys.executable, "-m", "phaser_ros.identify", *PIEZO_PLAN, "--no-progress",
@@ -471,7 +473,7 @@ def test_sigint_returns_to_rest(piezo_actuator, ros_child_env, tmp_path):
             _wait_until(lambda: any(abs(v) > 0.2 for v in rec.items) or proc.poll() is not None,
                         90.0, "identify to start exciting")
             assert proc.poll() is None, proc.stdout.read().decode()
-            proc.send_signal(signal.SIGINT)
+            proc.send_signal(sig)
             output = proc.communicate(timeout=60)[0].decode()
         finally:
             if proc.poll() is None:
