@@ -554,6 +554,12 @@ def prepare(preset: str | None = None, config_path: str | None = None, quick: bo
         if config is None:
             # one design for all: the variable phaser's, whose margins cover every angle used
             config = ident_mod.design(ident, mode="variable")
+    notes = []
+    if config.mode not in ("variable", "gain_only"):
+        notes.append(f"the configuration was designed for mode {config.mode!r}: its stability margins "
+                     "were checked for that phaser's angle only, not for the variable phaser's range")
+        for n in notes:
+            log(f"note: {n}")
     tests = _PRESET_TESTS.get(preset, {})
     amps = None
     if quick:
@@ -566,7 +572,7 @@ def prepare(preset: str | None = None, config_path: str | None = None, quick: bo
                        band_edge_hz=float(info.band_hz[1]),
                        nominal_amplitude=float(info.nominal_amplitude))
     return dict(preset=preset, plant=plant, config=config, model=model, plan=plan_t,
-                source=source, quasistatic_hz=q)
+                source=source, quasistatic_hz=q, notes=notes)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -605,6 +611,7 @@ def main(argv: list[str] | None = None) -> int:
                              keep_traces=bool(args.plots))
     results["preset"] = setup["preset"]
     results["source"] = setup["source"]
+    results["notes"] = setup["notes"]
     results["design"] = {"mode": cfg.mode, "loop_gain": cfg.loop_gain, "integral_hz": cfg.integral_hz,
                          "integral_leak_hz": cfg.integral_leak_hz,
                          "feedforward_gain": cfg.feedforward_gain, "rolloff_hz": cfg.rolloff_hz,
