@@ -123,7 +123,8 @@ def _quasistatic_gain(response: Any, q: Sequence[float]) -> np.ndarray:
 
 def test_plan(response: Any, quasistatic_hz: Sequence[float], frequencies_hz: Sequence[float],
               fs_hz: float, *, output_range: tuple[float, float], periods: int = 5,
-              fig18_hz: tuple[float, float] | None = None, amplitudes: Sequence[float] | None = None,
+              fig18_hz: tuple[float, float] | None = None,
+              amplitudes: Sequence[float] | None = None,
               band_edge_hz: float | None = None, nominal_amplitude: float | None = None
               ) -> TestPlan:
     """Build the test plan from an identification (see the module docstring).
@@ -181,7 +182,8 @@ def test_plan(response: Any, quasistatic_hz: Sequence[float], frequencies_hz: Se
     beyond = float(min(1.3 * float(g[-1] * amps[-1]), cap))
     if beyond > 1.05 * top:
         extra.append(dict(label="beyond range", amplitude=1.3 * float(amps[-1]),
-                          reference_amplitude=beyond, frequency_hz=max(freqs), periods=int(periods)))
+                          reference_amplitude=beyond, frequency_hz=max(freqs),
+                          periods=int(periods)))
     if band_edge_hz is not None:
         a_n = float(nominal_amplitude) if nominal_amplitude is not None else float(
             amps[len(amps) // 2])
@@ -215,7 +217,8 @@ def _measure(r: np.ndarray, y: np.ndarray, fs: float, keep) -> dict[str, float]:
     loops = [lp for lp in loop_measures(r, y, fs) if keep(lp)]
     if not loops:
         return dict(M=math.nan, M_normalized=math.nan, L=math.nan, max_error=math.nan, loops=0)
-    err = max(float(np.max(np.abs(r[lp.start:lp.end + 1] - y[lp.start:lp.end + 1]))) for lp in loops)
+    err = max(float(np.max(np.abs(r[lp.start:lp.end + 1] - y[lp.start:lp.end + 1])))
+              for lp in loops)
     return dict(M=float(np.mean([lp.M for lp in loops])),
                 M_normalized=float(np.mean([lp.M_normalized for lp in loops])),
                 L=float(np.mean([lp.L for lp in loops])), max_error=err, loops=len(loops))
@@ -245,8 +248,8 @@ def run_comparison(plant: Any, config: Any, model: Any, plan: TestPlan,
     cells_out = []
     extra_out = []
     traces: dict[str, Any] = {}
-    per_ctl: dict[str, dict[str, list]] = {c: {"M": [], "M_normalized": [], "L": [], "max_error": []}
-                                           for c in controllers}
+    per_ctl: dict[str, dict[str, list]] = {
+        c: {"M": [], "M_normalized": [], "L": [], "max_error": []} for c in controllers}
 
     def run_cell(cell: dict) -> dict:
         f, a_ref, n_per = cell["frequency_hz"], cell["reference_amplitude"], cell["periods"]
@@ -259,7 +262,8 @@ def run_comparison(plant: Any, config: Any, model: Any, plan: TestPlan,
             res = simulate_closed_loop(ctl, plant, r)
             row[name] = _measure(r, res["y"], fs, lambda lp, _f=first: lp.start >= _f)
             if keep_traces:
-                traces[(cell.get("label", ""), cell["amplitude"], f, name)] = (r, res["y"], res["u"])
+                key = (cell.get("label", ""), cell["amplitude"], f, name)
+                traces[key] = (r, res["y"], res["u"])
             if progress:
                 progress(f"{cell.get('label', '')} A={cell['amplitude']:g} f={f:g} Hz {name}: "
                          f"M={row[name]['M']:.4g}")
@@ -274,7 +278,8 @@ def run_comparison(plant: Any, config: Any, model: Any, plan: TestPlan,
     for cell in plan.extra:
         extra_out.append(run_cell(cell))
     fig = plan.fig18
-    fig_out: dict[str, Any] = {"amplitudes": fig["amplitudes"], "frequencies_hz": fig["frequencies_hz"]}
+    fig_out: dict[str, Any] = {"amplitudes": fig["amplitudes"],
+                               "frequencies_hz": fig["frequencies_hz"]}
     if len(fig["amplitudes"]) >= 1:
         _, r, plats = fig18_plateaus(fig["amplitudes"], fig["frequencies_hz"], fig["periods"],
                                      fs_hz=fs, offset=plan.centre)
@@ -297,8 +302,9 @@ def run_comparison(plant: Any, config: Any, model: Any, plan: TestPlan,
         errs = [e for e in vals["max_error"] if math.isfinite(e)]
         if name in fig_out and math.isfinite(fig_out[name]["max_error"]):
             errs.append(fig_out[name]["max_error"])
-        summary.append(dict(name=name, M=_summary(vals["M"]), M_normalized=_summary(vals["M_normalized"]),
-                            L=_summary(vals["L"]), max_error=max(errs) if errs else math.nan))
+        summary.append(dict(name=name, M=_summary(vals["M"]),
+                            M_normalized=_summary(vals["M_normalized"]), L=_summary(vals["L"]),
+                            max_error=max(errs) if errs else math.nan))
     cost = step_cost_us(config, model, controllers, fs)
     for entry in summary:
         entry["step_cost_us"] = cost[entry["name"]]
@@ -377,8 +383,9 @@ def verdict(results: dict[str, Any]) -> list[str]:
     lines.append(f"lowest eq. 22 M: {best['name']} ({best['M']:.4g})")
     for cell in results.get("extra", []):
         ranking = sorted(names, key=lambda n: cell[n]["M"])
-        lines.append(f"{cell['label']} (A={cell['amplitude']:g}, ref {cell['reference_amplitude']:.3g}, "
-                     f"{cell['frequency_hz']:g} Hz): best {ranking[0]}, then "
+        lines.append(f"{cell['label']} (A={cell['amplitude']:g}, ref "
+                     f"{cell['reference_amplitude']:.3g}, {cell['frequency_hz']:g} Hz): best "
+                     f"{ranking[0]}, then "
                      + ", ".join(ranking[1:]))
     costs = {c["name"]: c.get("step_cost_us") for c in results["controllers"]}
     if all(v is not None for v in costs.values()):
@@ -400,7 +407,8 @@ def format_table(results: dict[str, Any], title: str = "") -> str:
     lines.append("  M per cell (output units):")
     lines.append(f"  {'A (ref) f':28s}" + "".join(f"{n[:12]:>13s}" for n in names))
     for cell in results["cells"]:
-        tag = f"{cell['amplitude']:g} ({cell['reference_amplitude']:.3g}) {cell['frequency_hz']:g} Hz"
+        tag = (f"{cell['amplitude']:g} ({cell['reference_amplitude']:.3g}) "
+               f"{cell['frequency_hz']:g} Hz")
         lines.append(f"  {tag:28s}" + "".join(f"{cell[n]['M']:13.5f}" for n in names))
     if all(n in results["fig18"] for n in names):
         lines.append(f"  {'Fig. 18 plateaus':28s}" + "".join(f"{results['fig18'][n]['M']:13.5f}"
@@ -436,7 +444,9 @@ def make_plots(results: dict[str, Any], directory: str, prefix: str = "compare")
     w = 0.8 / len(names)
     fig, ax = plt.subplots(figsize=(max(7, 0.9 * len(labels) + 3), 4.5))
     for k, n in enumerate(names):
-        vals = [c[n]["M"] for c in results["cells"]] + ([results["fig18"][n]["M"]] if have18 else [])
+        vals = [c[n]["M"] for c in results["cells"]]
+        if have18:
+            vals.append(results["fig18"][n]["M"])
         ax.bar(x + (k - (len(names) - 1) / 2) * w, vals, w, label=n)
     ax.set_xticks(x)
     ax.set_xticklabels(labels, rotation=45, ha="right", fontsize=8)
@@ -556,8 +566,9 @@ def prepare(preset: str | None = None, config_path: str | None = None, quick: bo
             config = ident_mod.design(ident, mode="variable")
     notes = []
     if config.mode not in ("variable", "gain_only"):
-        notes.append(f"the configuration was designed for mode {config.mode!r}: its stability margins "
-                     "were checked for that phaser's angle only, not for the variable phaser's range")
+        notes.append(f"the configuration was designed for mode {config.mode!r}: its stability "
+                     "margins were checked for that phaser's angle only, not for the variable "
+                     "phaser's range")
         for n in notes:
             log(f"note: {n}")
     tests = _PRESET_TESTS.get(preset, {})
@@ -612,7 +623,8 @@ def main(argv: list[str] | None = None) -> int:
     results["preset"] = setup["preset"]
     results["source"] = setup["source"]
     results["notes"] = setup["notes"]
-    results["design"] = {"mode": cfg.mode, "loop_gain": cfg.loop_gain, "integral_hz": cfg.integral_hz,
+    results["design"] = {"mode": cfg.mode, "loop_gain": cfg.loop_gain,
+                         "integral_hz": cfg.integral_hz,
                          "integral_leak_hz": cfg.integral_leak_hz,
                          "feedforward_gain": cfg.feedforward_gain, "rolloff_hz": cfg.rolloff_hz,
                          "angle_deg": cfg.angle_deg, "table_angles_deg": list(cfg.table_angles_deg)}
@@ -622,7 +634,8 @@ def main(argv: list[str] | None = None) -> int:
                                  "linear_gain": setup["model"].linear_gain,
                                  "fit_relative_rms": None if rep is None else rep.relative_rms}
     results["runtime_s"] = time.perf_counter() - t0
-    title = (f"{setup['preset']}: one design (K {cfg.loop_gain:.4g}, integral {cfg.integral_hz:.4g} Hz, "
+    title = (f"{setup['preset']}: one design (K {cfg.loop_gain:.4g}, integral "
+             f"{cfg.integral_hz:.4g} Hz, "
              f"kff {cfg.feedforward_gain:.4g}) for all four; {setup['source']}")
     print(format_table(results, title))
     print(f"runtime {results['runtime_s']:.1f} s")

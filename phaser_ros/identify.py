@@ -394,7 +394,8 @@ def custom_plan(fs_hz: float, amplitudes: Sequence[float], frequencies_hz: Seque
     freqs = _check_grid("frequencies_hz", frequencies_hz)
     f1, f2 = (float(v) for v in band_hz)
     if not (0.0 < f1 < f2 < 0.5 * fs):
-        raise ValueError(f"band_hz must satisfy 0 < f1 < f2 < rate/2 = {0.5 * fs!r}, got {band_hz!r}")
+        raise ValueError(f"band_hz must satisfy 0 < f1 < f2 < rate/2 = {0.5 * fs!r}, "
+                         f"got {band_hz!r}")
     if int(settle_periods) != settle_periods or settle_periods < 0:
         raise ValueError(f"settle_periods must be an integer >= 0, got {settle_periods!r}")
     if int(measure_periods) != measure_periods or measure_periods < 1:
@@ -407,7 +408,8 @@ def custom_plan(fs_hz: float, amplitudes: Sequence[float], frequencies_hz: Seque
     if precondition is not None:
         depth, dur = (float(v) for v in precondition)
         if not (math.isfinite(depth) and depth > 0 and math.isfinite(dur) and dur > 0):
-            raise ValueError(f"precondition must be (depth > 0, duration_s > 0), got {precondition!r}")
+            raise ValueError(f"precondition must be (depth > 0, duration_s > 0), "
+                             f"got {precondition!r}")
     if len(margin_amplitudes):
         m_amps = _check_grid("margin_amplitudes", sorted(set(float(a) for a in margin_amplitudes)))
         for a in m_amps:
@@ -528,7 +530,7 @@ class SegmentResult:
 
     @property
     def drop_fraction(self) -> float:
-        """Missing or held samples over expected ones (one sample of window-edge rounding is no loss).
+        """Missing or held samples over expected ones (one sample of edge rounding is no loss).
 
         A hold (the actuator applying the previous command again because the
         next one came late) is counted with the losses: it is harmless for a
@@ -583,21 +585,21 @@ def _segment_result(seg: Segment, t: np.ndarray, u: np.ndarray, y: np.ndarray,
         h0, h1 = np.searchsorted(held_t, [a - 1e-9, b - 1e-9])
         held = int(h1 - h0)
     if n < 8:
-        return SegmentResult(seg, math.nan, math.nan, math.inf, expected, int(n), math.nan, math.nan,
-                             held)
+        return SegmentResult(seg, math.nan, math.nan, math.inf, expected, int(n), math.nan,
+                             math.nan, held)
     ts, us, ys = t[i0:i1], u[i0:i1], y[i0:i1]
     f = seg.frequency_hz
     U, _ = lockin(ts, us, f)
     n_h = max(1, min(10, int(0.5 * fs / f) - 1, (n - 2) // 2 - 1))
     Y, ry = lockin(ts, ys, f, harmonics=n_h)
     if abs(U) == 0.0:
-        return SegmentResult(seg, math.nan, math.nan, math.inf, expected, int(n), math.nan, math.nan,
-                             held)
+        return SegmentResult(seg, math.nan, math.nan, math.inf, expected, int(n), math.nan,
+                             math.nan, held)
     r = Y / U
     phase = math.degrees(math.atan2(r.imag, r.real))
     std = math.degrees(ry / (abs(Y) * math.sqrt(n / 2.0))) if abs(Y) > 0 else math.inf
-    return SegmentResult(seg, abs(r), phase, std, expected, int(n), float(ys.min()), float(ys.max()),
-                         held)
+    return SegmentResult(seg, abs(r), phase, std, expected, int(n), float(ys.min()),
+                         float(ys.max()), held)
 
 
 @dataclass
@@ -743,8 +745,9 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
     if worst.drop_fraction * 100.0 > max_drop_percent:
         s = worst.segment
         problems.append(
-            f"too many lost samples: {100 * worst.drop_fraction:.1f} % missing or held in the window "
-            f"A={s.amplitude:g}, f={s.frequency_hz:g} Hz ({worst.received} of {worst.expected} "
+            f"too many lost samples: {100 * worst.drop_fraction:.1f} % missing or held in the "
+            f"window A={s.amplitude:g}, f={s.frequency_hz:g} Hz ({worst.received} of "
+            f"{worst.expected} "
             f"applied, {worst.held} held; limit {max_drop_percent:g} %) -- commands reached the "
             "actuator late or were lost; rerun on a quieter machine (or with --rt-priority), or "
             "lower the rate")
@@ -754,8 +757,9 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
         out["uncertain_percent"] = unc
         if unc > max_uncertain_percent:
             problems.append(
-                f"pairing uncertain: {unc:.1f} % of the (command, displacement) pairs were inferred "
-                f"within one latency spread of a cycle boundary (limit {max_uncertain_percent:g} %) "
+                f"pairing uncertain: {unc:.1f} % of the (command, displacement) pairs were "
+                "inferred within one latency spread of a cycle boundary (limit "
+                f"{max_uncertain_percent:g} %) "
                 "-- the actuator publishes no applied-command echo and the transport is too "
                 "irregular to pair by time; have the driver publish the command it applied, or "
                 "lower the rate")
@@ -790,7 +794,8 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
     std = np.asarray(ident.phase_std_deg)[:, sel]
     out["max_phase_std_deg"] = float(np.max(std))
     if not np.all(np.isfinite(std)) or float(np.max(std)) > max_phase_std_deg:
-        i, j = np.unravel_index(int(np.nanargmax(np.where(np.isfinite(std), std, np.inf))), std.shape)
+        worst_ij = int(np.nanargmax(np.where(np.isfinite(std), std, np.inf)))
+        i, j = np.unravel_index(worst_ij, std.shape)
         problems.append(
             f"too noisy: phase standard deviation {std[i, j]:.3g} deg at A={amps[i]:g}, "
             f"f={freqs[sel][j]:g} Hz exceeds {max_phase_std_deg:g} deg -- raise the amplitude or "
@@ -927,7 +932,9 @@ class _Progress:
 
 def _hms(s: float) -> str:
     s = int(round(s))
-    return f"{s // 3600:d}:{(s % 3600) // 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60:d}:{s % 60:02d}"
+    if s >= 3600:
+        return f"{s // 3600:d}:{(s % 3600) // 60:02d}:{s % 60:02d}"
+    return f"{s // 60:d}:{s % 60:02d}"
 
 
 class RosIdentifier:
@@ -964,7 +971,8 @@ class RosIdentifier:
                  log=None) -> None:
         self.plan = plan
         self.topics = (command_topic, displacement_topic, applied_topic)
-        if max_displacement is not None and not (math.isfinite(max_displacement) and max_displacement > 0):
+        if max_displacement is not None and not (math.isfinite(max_displacement)
+                                                 and max_displacement > 0):
             raise ValueError(f"max_displacement must be finite and > 0, got {max_displacement!r}")
         self.max_displacement = max_displacement
         self.rest_command = float(rest_command)
@@ -1266,7 +1274,8 @@ class RosIdentifier:
     # ------------------------------------------------------------- pairing
     def record(self) -> Record:
         """Pair the logs into a :class:`Record` (see "Pairing" in the module docstring)."""
-        rec = pair_samples(self.disp, self.applied, self.sent, self.start_ns, self.plan.fs_hz, "ros")
+        rec = pair_samples(self.disp, self.applied, self.sent, self.start_ns, self.plan.fs_hz,
+                           "ros")
         rec.stats["stale_replies_skipped"] = self.stale
         return rec
 
@@ -1474,7 +1483,8 @@ def _response_dict(resp: Any) -> dict[str, Any] | None:
         return None
     return {"amplitudes": np.asarray(resp.amplitudes).tolist(),
             "frequencies_hz": np.asarray(resp.frequencies_hz).tolist(),
-            "gain": np.asarray(resp.gain).tolist(), "phase_deg": np.asarray(resp.phase_deg).tolist(),
+            "gain": np.asarray(resp.gain).tolist(),
+            "phase_deg": np.asarray(resp.phase_deg).tolist(),
             "fs_hz": resp.fs_hz}
 
 
@@ -1486,7 +1496,8 @@ def response_from_dict(d: dict[str, Any] | None):
         return None
     return FrequencyResponse(np.asarray(d["amplitudes"], dtype=float),
                              np.asarray(d["frequencies_hz"], dtype=float),
-                             np.asarray(d["gain"], dtype=float), np.asarray(d["phase_deg"], dtype=float),
+                             np.asarray(d["gain"], dtype=float),
+                             np.asarray(d["phase_deg"], dtype=float),
                              float(d.get("fs_hz", 0.0)))
 
 
@@ -1521,8 +1532,8 @@ def format_report(ident: Identification, checks: dict, config: Any = None) -> st
     if "pairing" in st:
         lines.append(f"  pairing: {st['pairing']}; paired {st.get('paired', 0)} of "
                      f"{st.get('received', 0)} displacement samples, uncertain "
-                     f"{st.get('uncertain', 0)}; worst window {checks.get('max_drop_percent', 0):.2f} % "
-                     "lost")
+                     f"{st.get('uncertain', 0)}; worst window "
+                     f"{checks.get('max_drop_percent', 0):.2f} % lost or held")
     freqs = np.asarray(resp.frequencies_hz)
     lines.append("  phase (deg) per amplitude (rows) and frequency (columns, Hz):")
     lines.append("  " + f"{'A':>8s}" + "".join(f"{f:>10g}" for f in freqs))
@@ -1542,15 +1553,18 @@ def format_report(ident: Identification, checks: dict, config: Any = None) -> st
         lines.extend(f"   - {p}" for p in checks["problems"])
     if config is not None:
         n = config.notes
-        lines.append(f"  design: {config.mode} ({n.get('implementation')}) order {config.order} over "
-                     f"{config.band_hz[0]:g}-{config.band_hz[1]:g} Hz, angle {config.angle_deg:.3f} deg, "
+        lines.append(f"  design: {config.mode} ({n.get('implementation')}) order {config.order} "
+                     f"over {config.band_hz[0]:g}-{config.band_hz[1]:g} Hz, angle "
+                     f"{config.angle_deg:.3f} deg, "
                      f"K {config.loop_gain:.4g}, integral {config.integral_hz:.4g} Hz, kff "
-                     f"{config.feedforward_gain:.4g}; GM {n.get('gain_margin_db', math.nan):.1f} dB, "
+                     f"{config.feedforward_gain:.4g}; GM "
+                     f"{n.get('gain_margin_db', math.nan):.1f} dB, "
                      f"PM {n.get('phase_margin_deg', math.nan):.0f} deg")
     return "\n".join(lines)
 
 
-def make_plots(ident: Identification, checks: dict, directory: str, config: Any = None) -> list[str]:
+def make_plots(ident: Identification, checks: dict, directory: str, config: Any = None
+               ) -> list[str]:
     """Bode plot (gain and phase per amplitude) and phi(A); return the PNG paths."""
     import matplotlib
 
@@ -1561,7 +1575,8 @@ def make_plots(ident: Identification, checks: dict, directory: str, config: Any 
     paths = []
     fig, (axg, axp, axz) = plt.subplots(3, 1, figsize=(8, 9.5), sharex=True,
                                         gridspec_kw=dict(height_ratios=(1.0, 1.0, 0.8)))
-    for resp, style, tag in ((ident.response, "o-", ""), (ident.loop_response, ".:", " (margin run)")):
+    for resp, style, tag in ((ident.response, "o-", ""),
+                             (ident.loop_response, ".:", " (margin run)")):
         if resp is None:
             continue
         for a, g, p in zip(resp.amplitudes, np.asarray(resp.gain), np.asarray(resp.phase_deg)):
@@ -1648,7 +1663,8 @@ def _parser() -> argparse.ArgumentParser:
     plan.add_argument("--quick", action="store_true", help="the reduced plan (reproduce --quick)")
     des = p.add_argument_group("design")
     des.add_argument("--mode", choices=("auto", "fixed", "variable"), default=None,
-                     help="phaser: auto = the design's choice (default: the preset's, as reproduce)")
+                     help="phaser: auto = the design's choice (default: the preset's, "
+                          "as reproduce)")
     des.add_argument("--operating-hz", type=float, nargs=2, metavar=("F1", "F2"),
                      help="frequencies the loop must serve (Hz; default the preset's tests)")
     des.add_argument("--nominal-amplitude", type=float,
@@ -1691,7 +1707,8 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _detect_preset(args, command_topic: str, displacement_topic: str) -> tuple[str | None, float | None]:
+def _detect_preset(args, command_topic: str, displacement_topic: str
+                   ) -> tuple[str | None, float | None]:
     """Preset and rate from the actuator's displacement frame_id and stamps (ROS)."""
     import rclpy
     from rclpy.context import Context
@@ -1710,9 +1727,10 @@ def _detect_preset(args, command_topic: str, displacement_topic: str) -> tuple[s
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                          reliability=ReliabilityPolicy.BEST_EFFORT,
                          durability=DurabilityPolicy.VOLATILE)
-        node.create_subscription(StampedScalar, displacement_topic,
-                                 lambda m: seen.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
-                                                        m.header.frame_id)), qos)
+        def on_sample(m) -> None:
+            seen.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, m.header.frame_id))
+
+        node.create_subscription(StampedScalar, displacement_topic, on_sample, qos)
         ex = make_executor(context=ctx)
         ex.add_node(node)
         end = time.monotonic() + args.discovery_timeout_s
@@ -1740,7 +1758,8 @@ def _build_plan(args, preset: str | None, fs: float | None) -> Plan:
         nominal = PRESETS[preset].fs_hz
         if abs(fs / nominal - 1.0) > 0.2:
             raise IdentificationError(
-                f"the {preset} actuator delivers {fs:.4g} samples/s, its preset rate is {nominal:g} Hz: "
+                f"the {preset} actuator delivers {fs:.4g} samples/s, its preset rate is "
+                f"{nominal:g} Hz: "
                 "an overloaded machine (skipped cycles) or a different rate_hz; pass --rate-hz "
                 "(and a plan) if the rate is intended")
         fs = nominal
@@ -1748,7 +1767,8 @@ def _build_plan(args, preset: str | None, fs: float | None) -> Plan:
         plan = default_plan(preset, quick=args.quick)
         if args.rate_hz is not None and abs(args.rate_hz - plan.fs_hz) > 1e-6 * plan.fs_hz:
             raise IdentificationError(
-                f"--rate-hz {args.rate_hz:g} differs from the {preset} plan's {plan.fs_hz:g} Hz: pass "
+                f"--rate-hz {args.rate_hz:g} differs from the {preset} plan's {plan.fs_hz:g} Hz: "
+                "pass "
                 "the plan explicitly (--amplitudes, --frequencies, --band-hz)")
         if args.settle_periods != 1 or args.measure_periods != 2:
             plan = custom_plan(plan.fs_hz, sorted({s.amplitude for s in plan.of_kind("id")}),
@@ -1846,13 +1866,14 @@ def main(argv: list[str] | None = None) -> int:
         if limit is None:
             lim = args.command_limit or (PRESETS[preset].command_limit if preset else None)
             if lim is None and not args.from_bag:
-                print("phaser-ros identify: --max-amplitude (or --command-limit) is required for an "
-                      "unknown actuator", file=sys.stderr)
+                print("phaser-ros identify: --max-amplitude (or --command-limit) is required for "
+                      "an unknown actuator", file=sys.stderr)
                 return 2
             limit = lim
         if limit is not None and plan.max_amplitude > limit * (1 + 1e-12) and not args.from_bag:
-            print(f"phaser-ros identify: the plan reaches {plan.max_amplitude:g}, above the amplitude "
-                  f"limit {limit:g}; refusing (lower the amplitudes or raise --max-amplitude)",
+            print(f"phaser-ros identify: the plan reaches {plan.max_amplitude:g}, above the "
+                  f"amplitude limit {limit:g}; refusing (lower the amplitudes or raise "
+                  "--max-amplitude)",
                   file=sys.stderr)
             return 2
         if args.offline:
@@ -1919,8 +1940,9 @@ def main(argv: list[str] | None = None) -> int:
             checks["ok"] = False
             checks["problems"] = [f"the design failed: {exc}"]
         if config is not None:
-            config = config.replace(notes={"identified_by": f"phaser-ros identify ({record.source})",
-                                           "preset": preset or "unknown"})
+            config = config.replace(notes={
+                "identified_by": f"phaser-ros identify ({record.source})",
+                "preset": preset or "unknown"})
             try:
                 model = fit_model(ident, tuple(checks["quasistatic_hz"]))
             except (ValueError, IdentificationError) as exc:

@@ -193,7 +193,8 @@ class GridEverett:
         return self._m.copy()
 
     def __repr__(self) -> str:
-        return f"GridEverett(u_lo={self.u_lo!r}, u_hi={self.u_hi!r}, n={self.n}, total={self.total:.6g})"
+        return (f"GridEverett(u_lo={self.u_lo!r}, u_hi={self.u_hi!r}, n={self.n}, "
+                f"total={self.total:.6g})")
 
     def _cell(self, x: float) -> int:
         i = int((x - self.u_lo) / self.h)
@@ -246,7 +247,8 @@ class GridEverett:
         b = np.asarray(beta, dtype=float)
         i = np.clip(((a - self.u_lo) / self.h).astype(int), 0, self.n - 1)
         j = np.clip(((b - self.u_lo) / self.h).astype(int), 0, self.n - 1)
-        inside = (a >= self.u_lo) & (a <= self.u_hi) & (b >= self.u_lo) & (b <= self.u_hi) & (a >= b)
+        inside = ((a >= self.u_lo) & (a <= self.u_hi) & (b >= self.u_lo) & (b <= self.u_hi)
+                  & (a >= b))
         out = np.where(inside, self._m[i, j], 0.0)
         return float(out) if out.ndim == 0 else out
 
@@ -579,7 +581,8 @@ def fit_preisach(u: Any, y: Any, n: int = 24, rows: Any = None, max_rows: int = 
         else:
             cand = np.unique(r.astype(int))
             if cand.size and (cand[0] < 0 or cand[-1] >= ua.size):
-                raise ValueError(f"rows indices must lie in [0, {ua.size}), got {cand[0]}..{cand[-1]}")
+                raise ValueError(f"rows indices must lie in [0, {ua.size}), "
+                                 f"got {cand[0]}..{cand[-1]}")
     if cand.size == 0:
         raise ValueError("no rows selected")
     last = int(cand[-1])
@@ -705,7 +708,8 @@ class InversePreisach:
     0.3
     """
 
-    def __init__(self, model: PreisachModel, initial: str = "demagnetized", u0: float = 0.0) -> None:
+    def __init__(self, model: PreisachModel, initial: str = "demagnetized",
+                 u0: float = 0.0) -> None:
         if not isinstance(model, PreisachModel):
             raise ValueError(f"model must be a PreisachModel, got {model!r}")
         self.model = model
@@ -895,7 +899,8 @@ class InverseFeedforwardController(PhaserController):
 
     name = "inverse_preisach"
 
-    def __init__(self, inverse: InversePreisach, loop_gain: float, fs_hz: float, **kwargs: Any) -> None:
+    def __init__(self, inverse: InversePreisach, loop_gain: float, fs_hz: float,
+                 **kwargs: Any) -> None:
         if not isinstance(inverse, InversePreisach):
             raise ValueError(f"inverse must be an InversePreisach, got {inverse!r}")
         for bad in ("feedforward_gain", "mode", "phaser", "magnitude_source"):
@@ -907,7 +912,7 @@ class InverseFeedforwardController(PhaserController):
     @classmethod
     def from_config(cls, config: Any, model: PreisachModel, initial: str = "demagnetized"
                     ) -> "InverseFeedforwardController":
-        """The loop of a :class:`~phaser_ros.core.design.ControllerConfig` with the inverse feed-forward."""
+        """The loop of a :class:`~phaser_ros.core.design.ControllerConfig`, inverse feed-forward."""
         return cls(InversePreisach(model, initial), config.loop_gain, config.rate_hz,
                    integral_hz=config.integral_hz,
                    command_limits=(config.command_min, config.command_max),
@@ -916,7 +921,7 @@ class InverseFeedforwardController(PhaserController):
                    integral_leak_hz=config.integral_leak_hz)
 
     def reset(self, feedback: float = 0.0, command: float = 0.0) -> None:
-        """Bumpless reset of the loop; the inverse restarts from its initial memory at ``command``."""
+        """Bumpless reset of the loop; the inverse restarts from its memory at ``command``."""
         super().reset(feedback, command)
         if getattr(self, "inverse", None) is not None:
             self.inverse.reset(command)
