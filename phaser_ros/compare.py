@@ -479,9 +479,15 @@ def make_plots(results: dict[str, Any], directory: str, prefix: str = "compare")
         if ("fig18", names[0]) in tr:
             fig, ax = plt.subplots(figsize=(9, 4))
             fs = results["plan"]["fs_hz"]
+            top = 0.0
             for n in names:
                 r, y, _ = tr[("fig18", n)]
-                ax.plot(np.arange(r.size) / fs, y - r, lw=0.6, label=n)
+                e = y - r
+                ax.plot(np.arange(r.size) / fs, e, lw=0.6, label=n)
+                k0 = int(2.0 * fs / results["fig18"]["frequencies_hz"][0])  # after the start-up
+                top = max(top, float(np.max(np.abs(e[k0:]))) if e.size > k0 else 0.0)
+            if top > 0:
+                ax.set_ylim(-1.2 * top, 1.2 * top)  # the start-up jump is off scale
             ax.set_xlabel("time (s)")
             ax.set_ylabel("y - r (output units)")
             ax.set_title("Fig. 18 signal: tracking error")
