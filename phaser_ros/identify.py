@@ -999,6 +999,9 @@ class RosIdentifier:
         self._ramp_t0: int | None = None
         self._last_u = self.rest_command
         self.stale = 0
+        self.keep_alive_sent = 0
+        self._pub_lock = threading.Lock()
+        self._last_pub = None
         self._lat_floor = 10**9
         self._n = 0
         fs = float(plan.fs_hz)
@@ -1007,15 +1010,35 @@ class RosIdentifier:
 
     # -------------------------------------------------------------- callbacks
     def _publish(self, value: float, target_ns: int, seg: int, label: str) -> None:
-        msg = self._msg
-        msg.value = float(value)
-        msg.header.stamp.sec = target_ns // 1_000_000_000
-        msg.header.stamp.nanosec = target_ns % 1_000_000_000
-        msg.header.frame_id = label
-        t_pub = time.time_ns()
-        self.pub.publish(msg)
-        self._last_u = value
-        self.sent.append((t_pub, target_ns, float(value), seg))
+        with self._pub_lock:
+            msg = self._msg
+            msg.value = float(value)
+            msg.header.stamp.sec = target_ns // 1_000_000_000
+            msg.header.stamp.nanosec = target_ns % 1_000_000_000
+            msg.header.frame_id = label
+            t_pub = time.time_ns()
+            self.pub.publish(msg)
+            self._last_u = value
+            self._last_pub = (value, target_ns, seg, label, time.monotonic())
+            self.sent.append((t_pub, target_ns, float(value), seg))
+
+    def _keep_alive(self) -> None:
+        """Re-send the last command while the actuator sends no samples (its loop stalled).
+
+        The reactive excitation publishes only in reply to samples; an
+        actuator whose loop stalls longer than its command timeout would then
+        apply its safe command when it resumes -- a jump that rewrites the
+        hysteresis memory.  Re-sending the same command (same excitation
+        time) keeps it fresh: to the plant that is a hold.
+        """
+        period = max(0.02, 4.0 / self.plan.fs_hz)
+        while not self._stop.wait(period):
+            last = self._last_pub
+            if last is None or self.state not in ("probing", "running", "ramping"):
+                continue
+            if time.monotonic() - last[4] >= period:
+                self._publish(last[0], last[1], last[2], last[3])
+                self.keep_alive_sent += 1
 
     def _on_applied(self, msg) -> None:
         st = msg.header.stamp
@@ -1139,6 +1162,8 @@ class RosIdentifier:
         spinner = threading.Thread(target=self._spin, args=(executor, ctx), daemon=True,
                                    name="identify-executor")
         spinner.start()
+        keeper = threading.Thread(target=self._keep_alive, daemon=True, name="identify-keep-alive")
+        keeper.start()
         progress = _Progress(self.plan.duration_s) if self.show_progress else None
         interrupted = 0
         try:
@@ -1160,9 +1185,11 @@ class RosIdentifier:
         finally:
             if progress is not None:
                 progress.close()
+            self.state = "done"  # no more replies or keep-alive re-sends: rest only
             self._rest_now()
             self._stop.set()
             spinner.join(2.0)
+            keeper.join(2.0)
             node.destroy_node()
             rclpy.try_shutdown(context=ctx)
             if self.save_bag:
@@ -1277,6 +1304,7 @@ class RosIdentifier:
         rec = pair_samples(self.disp, self.applied, self.sent, self.start_ns, self.plan.fs_hz,
                            "ros")
         rec.stats["stale_replies_skipped"] = self.stale
+        rec.stats["keep_alive_resent"] = self.keep_alive_sent
         return rec
 
 
