@@ -71,7 +71,10 @@ def _assert_online_equals_batch(samples, metrics, min_loops: int) -> None:
                           (m.average_measure_normalized, b.M_normalized),
                           (m.amplitude, b.amplitude), (m.output_peak_to_peak, b.output_pp),
                           (m.period_s, b.period_s), (m.lag_deg, b.lag_deg)):
-            assert got == pytest.approx(want, rel=REL, abs=REL), (m.loop_index, got, want)
+            # NaN where the loop has no defined value (e.g. the lag of a start-up loop):
+            # online and batch must agree on that too
+            assert got == pytest.approx(want, rel=REL, abs=REL, nan_ok=True), \
+                (m.loop_index, got, want)
 
 
 def _wait_matched(probe, samples, metrics, pub=None) -> None:

@@ -275,6 +275,16 @@ def test_bench_soak_smoke(tmp_path):
     assert report["setpoints_changed"] > 1
 
 
+def _publish_until_taken(probe, pub, states, value: float, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        pub.publish(Float64(data=value))
+        probe.spin_for(0.1)
+        if states.items and states.last.reference == value:
+            return
+    raise AssertionError(f"setpoint {value} never reached controller_state in {timeout_s} s")
+
+
 def test_setpoint_burst_with_huge_values_never_reaches_command_and_loop_keeps_rate(
         spawn_node, probe):
     """10 000 setpoints in about a second, a third of them bad (NaN, inf, 1e300, out of
@@ -290,6 +300,9 @@ def test_setpoint_burst_with_huge_values_never_reaches_command_and_loop_keeps_ra
     probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
     probe.wait_for(lambda: len(states) > 0 and pub.get_subscription_count() > 0, START_S,
                    "controller_state and the setpoint subscription")
+    # end-to-end handshake: a matched publisher count does not mean the reader has
+    # matched this writer yet; a setpoint seen in controller_state proves it has
+    _publish_until_taken(probe, pub, states, 0.25)
     bad = (math.nan, math.inf, -math.inf, 1e300, -1e300, 3.5)
     first = states.last
     t0 = time.monotonic()
@@ -299,6 +312,12 @@ def test_setpoint_burst_with_huge_values_never_reaches_command_and_loop_keeps_ra
         if k % 500 == 0:
             probe.spin_for(0.001)  # keep the probe's subscriptions served
     burst_s = time.monotonic() - t0
+    # depth-1 setpoints: the controller sees a subsample of the burst, which may hold no
+    # bad value; one NaN on its own after the burst must be counted all the same
+    probe.spin_for(0.05)
+    pub.publish(Float64(data=math.nan))
+    probe.wait_for(lambda: states.last.rejected_setpoints > first.rejected_setpoints, 20.0,
+                   "the NaN after the burst counted")
     pub.publish(Float64(data=0.5))
     probe.wait_for(lambda: states.last.reference == 0.5, 20.0, "the last setpoint taken")
     probe.wait_for(lambda: states.last.cycle > first.cycle + 1000, 20.0, "1000 more cycles")
