@@ -257,6 +257,54 @@ def test_fixed_rate_loop_skips_missed_cycles_without_burst():
     assert loop.stats.cycles == 40
 
 
+def test_fixed_rate_loop_splits_input_wait_from_compute_and_reports_period_error():
+    """A cycle that waits for its input returns when it was ready: the wait and the
+    compute time are recorded apart; period error is ``|T - T0|`` over the ring."""
+    p = 1e-3
+    fake = FakeTime(oversleep=lambda i: (i % 4) * 1e-5)  # 0, 10, 20, 30 us late
+    waits = []
+
+    def cycle(t):
+        wait = 1e-4 + 1e-5 * (len(waits) % 3)  # 100..120 us for the input
+        waits.append(wait)
+        fake.t += wait
+        ready = fake.t
+        fake.t += 5e-5  # 50 us of work
+        if len(waits) >= 200:
+            loop._running = False
+        return ready
+
+    loop = FixedRateLoop(1000.0, cycle, clock=fake.clock, sleep=fake.sleep,
+                         switch_interval_s=None)
+    loop._running = True
+    loop._run()
+    assert loop.error is None
+    st = loop.stats
+    np.testing.assert_allclose(st.input_wait_us.recent(), np.array(waits) * 1e6, atol=1e-6)
+    np.testing.assert_allclose(st.compute_us.recent(), 50.0, atol=1e-6)
+    errors = np.abs(np.array(st.period_us.recent()) - 1e6 * p)
+    assert st.period_error_us(100) == pytest.approx(errors.max()) == pytest.approx(30.0)
+    assert st.period_error_us(50) == pytest.approx(np.median(errors))
+    summary = st.summary()
+    assert summary.input_wait_mean_us == pytest.approx(np.mean(waits) * 1e6)
+    assert summary.period_error_max_us == pytest.approx(30.0)
+    assert any(line.startswith("input wait mean") for line in summary.lines())
+
+
+def test_fixed_rate_loop_reports_its_scheduling():
+    """The loop thread always says how it is scheduled (normal, FIFO or refused, affinity,
+    timer slack), whether or not real-time scheduling was asked for."""
+    loop = FixedRateLoop(200.0, lambda t: None, cpu=0)
+    assert loop.rt_status == "not started"
+    loop.start()
+    deadline = time.monotonic() + 5.0
+    while loop.rt_status == "not started" and time.monotonic() < deadline:
+        time.sleep(0.01)
+    loop.stop()
+    assert loop.rt_status.startswith("normal scheduling (rt_priority 0)")
+    assert "CPU 0" in loop.rt_status and "timer slack" in loop.rt_status
+
+
 def test_fixed_rate_loop_reports_cycle_exception():
     def cycle(t):
         raise ZeroDivisionError("in cycle")

@@ -64,12 +64,16 @@ def _publish_until_seen(probe, pub, states, value: float) -> None:
     probe.wait_for(seen, 10.0, f"the controller to take setpoint {value}")
 
 
-def test_closed_loop_tracks_setpoint_and_steps(spawn_node, probe):
+@pytest.mark.parametrize("inputs", [
+    {"input_mode": "loop"},  # the default: the loop thread takes its inputs
+    {"input_mode": "executor", "phase_us": 600.0},
+], ids=["inputs-taken-by-loop", "inputs-by-executor"])
+def test_closed_loop_tracks_setpoint_and_steps(spawn_node, probe, inputs):
     states = probe.record(ControllerState, "controller_state", STATE_QOS)
     diags = probe.diagnostics()
     pub = probe.publisher(Float64, "setpoint", SETPOINT_QOS)
     spawn_node("actuator")
-    spawn_node("controller", params=PI)
+    ctl = spawn_node("controller", params={**PI, **inputs})
     probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
     probe.wait_for(lambda: len(states) > 0, START_S, "controller_state")
 
@@ -93,6 +97,14 @@ def test_closed_loop_tracks_setpoint_and_steps(spawn_node, probe):
     probe.wait_for(lambda: diags.level("controller: feedback") == "OK", 10.0,
                    "feedback OK in the controller's diagnostics")
     assert float(diags.value("controller: loop timing", "Actual frequency (Hz)")) > 100.0
+    assert diags.value("controller: loop timing", "Input mode") == inputs["input_mode"]
+    for key in ("Period error p50 (us)", "Period error p99 (us)", "Period error max (us)"):
+        assert float(diags.value("controller: loop timing", key)) >= 0.0
+    # the loop thread's scheduling is logged even when nothing was asked for
+    ctl.stop()
+    out = ctl.output()
+    assert "loop thread scheduling: normal scheduling (rt_priority 0)" in out, out[-2000:]
+    assert "period error |T - T0| p50" in out
 
 
 @pytest.mark.parametrize("mode", [
@@ -133,3 +145,11 @@ def test_enable_disable_is_bumpless(spawn_node, probe, mode):
     assert max(steps) < 0.02, max(steps)
     assert all(abs(s.feedback - 1.5) < TOL for s in after[k:])
     assert all(math.isfinite(u) for u in commands.items)
+
+
+def test_feedback_wait_beyond_the_period_is_refused_at_start(spawn_node):
+    """phase_us + feedback_wait_us must leave the cycle time to compute and publish."""
+    ctl = spawn_node("controller", params={"phase_us": 300.0, "feedback_wait_us": 800.0})
+    ctl.proc.wait(timeout=START_S)
+    assert ctl.proc.returncode == 2
+    assert "feedback_wait_us" in ctl.output() and "below the period" in ctl.output()

@@ -7,8 +7,12 @@ and ``command_applied`` (``msg_defs/StampedScalar``): the command the plant
 was stepped with in that cycle, with the displacement's stamp -- exact
 (command, displacement) pairs for identification (``phaser-ros identify``).
 The plant (:func:`phaser_ros.core.transducer.make_transducer`) runs on a
-fixed-rate thread sleeping to absolute deadlines; the latest command is
-handed over from the subscription by a plain attribute write. Service
+fixed-rate thread sleeping to absolute deadlines; at each tick it takes the
+latest command from the middleware itself (``input_mode`` ``loop``, the
+default: no executor thread woken per 1 kHz command,
+:mod:`phaser_ros.ros.direct`), or, with ``input_mode`` ``executor``, the
+subscription callback hands the latest command over by a plain attribute
+write. Service
 ``~/reset`` (``std_srvs/Trigger``) puts the plant back to its initial
 hysteresis state (at rest under the current command) at the next cycle.
 
@@ -40,6 +44,7 @@ from std_srvs.srv import Trigger
 from msg_defs.msg import StampedScalar
 from phaser_ros.core.transducer import PRESETS, make_transducer
 from phaser_ros.ros.base import PhaserNode, monotonic
+from phaser_ros.ros.direct import DirectSubscription
 from phaser_ros.ros.diagnostics import (
     OK,
     WARN,
@@ -75,6 +80,12 @@ PARAMETERS = (
               "aligned", units="us", range=(-1.0, 1e6), read_only=True),
     ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the loop thread; 0 = normal scheduling",
               range=(0, 99), read_only=True),
+    ParamSpec("loop_cpu", -1, "pin the loop thread to this CPU; -1 = no affinity",
+              range=(-1, 1023), read_only=True),
+    ParamSpec("input_mode", "loop",
+              "'loop': the loop thread takes the latest command at each tick; 'executor': "
+              "the subscription callback hands it over", choices=("loop", "executor"),
+              read_only=True),
     ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics reports", units="s",
               range=(0.05, 60.0), read_only=True),
 )
@@ -113,7 +124,12 @@ class ActuatorNode(PhaserNode):
         self._applied = StampedScalar()
         self._applied.header.frame_id = p["preset"]
         self.pub_applied = self.create_publisher(StampedScalar, "command_applied", CONTROL_QOS)
-        self.create_subscription(StampedScalar, "command", self._on_command, CONTROL_QOS)
+        self.input_mode = p["input_mode"]
+        self._cmd_sub = None
+        if self.input_mode == "loop":
+            self._cmd_sub = DirectSubscription(self, StampedScalar, "command", CONTROL_QOS)
+        else:
+            self.create_subscription(StampedScalar, "command", self._on_command, CONTROL_QOS)
         self.create_service(Trigger, "~/reset", self._on_reset)
 
         self.timing = self.updater.add(LoopTimingCheck("loop timing", self.rate_hz))
@@ -121,7 +137,8 @@ class ActuatorNode(PhaserNode):
         self.command_counts = self.updater.add(CounterCheck("command checks", "bad commands"))
         self.start_diagnostics(p["diagnostics_period_s"])
         self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
-                        rt_priority=p["rt_priority"], phase_us=p["phase_us"])
+                        rt_priority=p["rt_priority"], cpu=p["loop_cpu"],
+                        phase_us=p["phase_us"])
         self.get_logger().info(
             f"preset {info.name!r} at {self.rate_hz:g} Hz, driver limit "
             f"+/-{info.command_limit:g}, noise {p['noise_std']:g}")
@@ -178,6 +195,13 @@ class ActuatorNode(PhaserNode):
 
     # --------------------------------------------------------------- loop side
     def _cycle(self, t: float) -> None:
+        sub = self._cmd_sub
+        if sub is not None:
+            for _ in range(64):  # depth 1: normally at most one
+                m = sub.take()
+                if m is None:
+                    break
+                self._on_command(m)
         if t - self._u_t > self._cmd_timeout_s:
             if not self._timed_out:
                 self._timed_out = True
@@ -225,6 +249,12 @@ class ActuatorNode(PhaserNode):
             self.get_logger().info(f"shutdown: actuator left at the safe command {self._safe:g}")
         except Exception as exc:  # noqa: BLE001 - shutdown must complete
             self.get_logger().warning(f"cannot apply the safe command at shutdown: {exc!r}")
+
+    def destroy_node(self):
+        self.shutdown()  # the loop thread must not take from a destroyed reader
+        if self._cmd_sub is not None:
+            self._cmd_sub.destroy()
+        return super().destroy_node()
 
 
 

@@ -13,8 +13,19 @@ the rejected-setpoint counters).
 The loop (:class:`phaser_ros.core.control.PhaserController`, variable phaser
 lead filter by default; ``fixed``, ``hilbert``, ``pd`` or ``gain_only``
 selectable by the ``mode`` parameter) runs on its own thread sleeping to
-absolute deadlines; the subscriptions hand over their latest values by plain
-attribute writes. A live parameter change builds a new controller in the
+absolute deadlines. Inputs (``input_mode``): ``loop`` (default) -- the loop
+thread takes the latest setpoint and displacement from the middleware itself
+at each cycle and, if this period's displacement has not arrived yet, waits
+for it up to ``feedback_wait_us`` (``rcl_wait``, GIL released): the command
+follows the sample by the transport time plus one computation, and no
+executor thread wakes per 1 kHz message (:mod:`phaser_ros.ros.direct`);
+``executor`` -- subscriptions served by the executor thread hand over their
+latest values by plain attribute writes (then use ``phase_us`` ~600 so the
+sample has arrived when the loop ticks). Services and parameters are always
+served by the executor (``rclpy.experimental.EventsExecutor``) on the main
+thread; with ``rt_priority`` > 1 that thread runs at ``SCHED_FIFO``
+``rt_priority - 1``, so that holding the GIL it is not preempted by normal
+processes while the loop thread waits for it. A live parameter change builds a new controller in the
 on-set callback (refused with the reason if invalid), and the loop swaps it in
 bumplessly at its next cycle, so the parameter server and the running filter
 never disagree.
@@ -68,6 +79,7 @@ from phaser_ros.core.control import MAGNITUDE_SOURCES, MODES
 from phaser_ros.core.design import ROS_PARAMETERS, ControllerConfig, make_controller
 from phaser_ros.ros import defaults
 from phaser_ros.ros.base import PhaserNode, monotonic
+from phaser_ros.ros.direct import DirectSubscription
 from phaser_ros.ros.diagnostics import (
     ERROR,
     OK,
@@ -81,7 +93,7 @@ from phaser_ros.ros.loop import RingStats
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, STATE_QOS
 from phaser_ros.ros.runtime import (default_discovery, executor_name, init, make_executor,
-                                     now_ns, spin)
+                                     now_ns, realtime_thread, spin)
 
 __all__ = ["ControllerNode", "PARAMETERS", "CONTROLLER_PARAMETERS", "main"]
 
@@ -176,14 +188,26 @@ NODE_PARAMETERS = (
               "~/enable)", read_only=True),
     ParamSpec("spin_us", 0.0, "busy-wait before each deadline (cuts wake-up jitter, costs CPU)",
               units="us", range=(0.0, 500.0), read_only=True),
-    ParamSpec("phase_us", 600.0,
+    ParamSpec("phase_us", 200.0,
               "loop phase: deadlines phase_us after each multiple of the period on the "
               "host's CLOCK_MONOTONIC, i.e. this long after the actuator and setpoint "
-              "(phase 0) published: their samples have arrived and the command reaches the "
-              "actuator before its next tick; -1 = not aligned", units="us",
-              range=(-1.0, 1e6), read_only=True),
-    ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the loop thread; 0 = normal scheduling",
-              range=(0, 99), read_only=True),
+              "(phase 0) ticked, so the command reaches the actuator before its next tick "
+              "(input_mode executor: ~600, the sample must have arrived); -1 = not aligned",
+              units="us", range=(-1.0, 1e6), read_only=True),
+    ParamSpec("input_mode", "loop",
+              "'loop': the loop thread takes setpoint and displacement itself and waits for "
+              "this period's displacement up to feedback_wait_us; 'executor': executor "
+              "callbacks hand the latest values over", choices=("loop", "executor"),
+              read_only=True),
+    ParamSpec("feedback_wait_us", 500.0,
+              "input_mode loop: longest wait for this period's displacement before the cycle "
+              "runs on the previous one (counted); 0 = never wait", units="us",
+              range=(0.0, 1e6), read_only=True, constraints="phase_us + feedback_wait_us < "
+              "the period"),
+    ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the loop thread (the executor thread "
+              "gets rt_priority - 1); 0 = normal scheduling", range=(0, 99), read_only=True),
+    ParamSpec("loop_cpu", -1, "pin the loop thread to this CPU; -1 = no affinity",
+              range=(-1, 1023), read_only=True),
     ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics reports", units="s",
               range=(0.05, 60.0), read_only=True),
 )
@@ -242,6 +266,14 @@ class ControllerNode(PhaserNode):
         self._rejected = 0
         self.bad_displacements = 0
         self.setpoints_received = 0
+        self.feedback_wait_timeouts = 0
+        self.input_mode = p["input_mode"]
+        period_us = 1e6 / self.rate_hz
+        self._wait_s = p["feedback_wait_us"] * 1e-6 if self.input_mode == "loop" else 0.0
+        if self._wait_s > 0.0 and max(p["phase_us"], 0.0) + p["feedback_wait_us"] >= period_us:
+            raise ValueError(f"phase_us {p['phase_us']:g} + feedback_wait_us "
+                             f"{p['feedback_wait_us']:g} must be below the period "
+                             f"{period_us:g} us")
         # --- loop-thread state
         self._ctrl = ctrl
         self._u = 0.0
@@ -260,9 +292,15 @@ class ControllerNode(PhaserNode):
         self._state = ControllerState()
         self.cmd_pub = self.create_publisher(StampedScalar, "command", CONTROL_QOS)
         self.state_pub = self.create_publisher(ControllerState, "controller_state", STATE_QOS)
-        self.create_subscription(Float64, "setpoint", self._on_setpoint, SETPOINT_QOS)
-        self.create_subscription(StampedScalar, "displacement", self._on_displacement,
-                                 CONTROL_QOS)
+        self._sp_sub = self._disp_sub = None
+        if self.input_mode == "loop":  # taken by the loop thread (module docstring)
+            self._sp_sub = DirectSubscription(self, Float64, "setpoint", SETPOINT_QOS)
+            self._disp_sub = DirectSubscription(self, StampedScalar, "displacement",
+                                                CONTROL_QOS)
+        else:
+            self.create_subscription(Float64, "setpoint", self._on_setpoint, SETPOINT_QOS)
+            self.create_subscription(StampedScalar, "displacement", self._on_displacement,
+                                     CONTROL_QOS)
         self.create_service(SetBool, "~/enable", self._on_enable)
         self.create_service(Trigger, "~/reset", self._on_reset)
 
@@ -276,11 +314,14 @@ class ControllerNode(PhaserNode):
         self._reported_stale_events = 0
         self.start_diagnostics(p["diagnostics_period_s"])
         self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
-                        rt_priority=p["rt_priority"], phase_us=p["phase_us"])
+                        rt_priority=p["rt_priority"], cpu=p["loop_cpu"],
+                        phase_us=p["phase_us"])
         self.get_logger().info(
             f"mode {self.config.mode!r} at {self.rate_hz:g} Hz, K={self.config.loop_gain:g}, "
             f"kff={self.config.feedforward_gain:g}, band {self.config.band_hz} Hz, "
-            f"setpoints accepted in [{self._sp_lo:g}, {self._sp_hi:g}]")
+            f"setpoints accepted in [{self._sp_lo:g}, {self._sp_hi:g}]; inputs taken by the "
+            + ("loop thread (feedback wait "
+               f"{p['feedback_wait_us']:g} us)" if self.input_mode == "loop" else "executor"))
 
     # ------------------------------------------------------------- parameters
     def _build(self, values: dict, changed: set):
@@ -353,7 +394,32 @@ class ControllerNode(PhaserNode):
         return response
 
     # ------------------------------------------------------------- loop side
-    def _cycle(self, t: float) -> None:
+    def _take_inputs(self) -> None:
+        """input_mode loop: take the latest setpoint and displacement (loop thread)."""
+        sp = self._sp_sub
+        for _ in range(64):  # depth 1: normally at most one
+            m = sp.take()
+            if m is None:
+                break
+            self._on_setpoint(m)
+        d = self._disp_sub
+        m = d.take()
+        if m is None and self._wait_s > 0.0:
+            # this period's sample is not there yet: wait for it, bounded
+            if d.wait(self._wait_s):
+                m = d.take()
+            else:
+                self.feedback_wait_timeouts += 1
+        while m is not None:
+            self._on_displacement(m)
+            m = d.take()
+
+    def _cycle(self, t: float) -> float:
+        if self._disp_sub is not None:
+            self._take_inputs()
+            t_ready = monotonic()
+        else:
+            t_ready = t
         y, y_ns, y_t = self._disp
         ctrl = self._ctrl
         pending = self._pending
@@ -447,6 +513,7 @@ class ControllerNode(PhaserNode):
         s.latency_us = latency
         s.rejected_setpoints = self._rejected
         self.state_pub.publish(s)
+        return t_ready
 
     # ------------------------------------------------------------ diagnostics
     def publish_diagnostics(self):
@@ -456,6 +523,12 @@ class ControllerNode(PhaserNode):
             self.timing.update(
                 stats.cycles, stats.t_last, stats.overruns,
                 **{"Period p99 (us)": stats.period_us.percentile(99),
+                   "Period error p50 (us)": stats.period_error_us(50),
+                   "Period error p99 (us)": stats.period_error_us(99),
+                   "Period error max (us)": stats.period_error_us(100),
+                   "Input mode": self.input_mode,
+                   "Feedback wait mean (us)": stats.input_wait_us.mean,
+                   "Feedback wait timeouts": self.feedback_wait_timeouts,
                    "Compute mean (us)": stats.compute_us.mean,
                    "Compute p99 (us)": stats.compute_us.percentile(99),
                    "Latency displacement->command p50 (us)": lat.percentile(50),
@@ -531,7 +604,15 @@ class ControllerNode(PhaserNode):
             "rejected setpoints: "
             f"{self.rejected_nonfinite} non-finite, {self.rejected_out_of_range} out of range; "
             f"saturated cycles {self.saturated_cycles}; reference timeouts "
-            f"{self.reference_timeouts} ({self.reference_stale_cycles} cycles)")
+            f"{self.reference_timeouts} ({self.reference_stale_cycles} cycles); "
+            f"feedback wait timeouts {self.feedback_wait_timeouts}")
+
+    def destroy_node(self):
+        self.shutdown()  # the loop thread must not take from a destroyed reader
+        for sub in (self._sp_sub, self._disp_sub):
+            if sub is not None:
+                sub.destroy()
+        return super().destroy_node()
 
 
 
@@ -545,6 +626,9 @@ def main(args=None) -> int:
         node.get_logger().info(discovery)
         if stop.rt_status:
             node.get_logger().info(stop.rt_status)
+        rt = node.params.values["rt_priority"]
+        if rt > 1:
+            node.get_logger().info("executor thread: " + realtime_thread(rt - 1))
         executor = make_executor()
         node.executor_name = executor_name(executor)
         executor.add_node(node)

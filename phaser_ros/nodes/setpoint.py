@@ -87,6 +87,8 @@ PARAMETERS = SIGNAL_PARAMETERS + (
               read_only=True),
     ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the loop thread; 0 = normal scheduling",
               range=(0, 99), read_only=True),
+    ParamSpec("loop_cpu", -1, "pin the loop thread to this CPU; -1 = no affinity",
+              range=(-1, 1023), read_only=True),
     ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics reports", units="s",
               range=(0.05, 60.0), read_only=True),
 )
@@ -157,7 +159,8 @@ class SetpointNode(PhaserNode):
         self.updater.add(FunctionCheck("signal", self._signal_status))
         self.start_diagnostics(p["diagnostics_period_s"])
         self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
-                        rt_priority=p["rt_priority"], phase_us=p["phase_us"])
+                        rt_priority=p["rt_priority"], cpu=p["loop_cpu"],
+                        phase_us=p["phase_us"])
         self.get_logger().info(f"{self._describe()} at {self.rate_hz:g} Hz")
 
     def _describe(self) -> str:

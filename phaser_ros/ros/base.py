@@ -57,25 +57,28 @@ class PhaserNode(Node):
         return statuses
 
     # --------------------------------------------------------------------- loop
-    def start_loop(self, rate_hz: float, cycle: Callable[[float], None], *,
-                   spin_s: float = 0.0, rt_priority: int = 0,
+    def start_loop(self, rate_hz: float, cycle: Callable[[float], float | None], *,
+                   spin_s: float = 0.0, rt_priority: int = 0, cpu: int = -1,
                    phase_us: float = -1.0) -> FixedRateLoop:
-        """Create and start the fixed-rate loop (``phase_us < 0``: not aligned)."""
+        """Create and start the fixed-rate loop (``phase_us < 0``: not aligned).
+
+        The loop thread's scheduling (SCHED_FIFO or not, affinity, timer
+        slack) is logged once it is known, also when nothing was requested.
+        """
         period_us = 1e6 / rate_hz
         if phase_us >= period_us:
             raise ValueError(f"phase_us {phase_us!r} must be below the period "
                              f"{period_us:g} us (or -1: not aligned)")
         self.loop = FixedRateLoop(rate_hz, cycle, name=f"{self.get_name()}-loop",
-                                  spin_s=spin_s, rt_priority=rt_priority,
+                                  spin_s=spin_s, rt_priority=rt_priority, cpu=cpu,
                                   phase_s=None if phase_us < 0 else phase_us * 1e-6)
         self.loop.start()
-        if rt_priority > 0:
-            # rt_status is written by the loop thread right after it starts
-            self._rt_timer = self.create_timer(0.5, self._report_rt_once)
+        # rt_status is written by the loop thread right after it starts
+        self._rt_timer = self.create_timer(0.2, self._report_rt_once)
         return self.loop
 
     def _report_rt_once(self) -> None:
-        if self.loop is not None and self.loop.rt_status != "not requested":
+        if self.loop is not None and self.loop.rt_status != "not started":
             self.get_logger().info(f"loop thread scheduling: {self.loop.rt_status}")
             self._rt_timer.cancel()
 

@@ -18,7 +18,13 @@ Mechanism
   never runs a burst of catch-up cycles. A cycle that starts late by less than
   one period still runs (late), and its lateness is recorded.
 * The cycle function gets the cycle's start time; statistics go into
-  preallocated ``array('d')`` rings (no allocation on the hot path).
+  preallocated ``array('d')`` rings (no allocation on the hot path). A cycle
+  that first waits for its input (the controller waiting for the sample the
+  actuator published this period) returns the time its input was ready: the
+  wait goes to :attr:`CycleStats.input_wait_us`, the rest to the compute time.
+* The loop thread asks for a 1 ns timer slack (``PR_SET_TIMERSLACK``; the
+  default 50 us slack of normal threads is wake-up jitter), optionally
+  ``SCHED_FIFO`` and a CPU affinity; what it got is in :attr:`rt_status`.
 * ``sys.setswitchinterval`` is lowered (default 0.2 ms, process-wide) so the
   loop thread, waking from its sleep, gets the GIL from an executor thread
   quickly instead of after CPython's default 5 ms switch interval.
@@ -26,6 +32,7 @@ Mechanism
 
 from __future__ import annotations
 
+import ctypes
 import gc
 import math
 import os
@@ -114,6 +121,11 @@ class CycleSummary:
     compute_mean_us: float
     compute_p99_us: float
     compute_max_us: float
+    period_error_p50_us: float = math.nan
+    period_error_p99_us: float = math.nan
+    period_error_max_us: float = math.nan
+    input_wait_mean_us: float = math.nan
+    input_wait_p99_us: float = math.nan
 
     def lines(self) -> list[str]:
         """Human-readable summary lines (for the shutdown log)."""
@@ -123,9 +135,12 @@ class CycleSummary:
             f"period mean {self.period_mean_us:.1f} us, p50 {self.period_p50_us:.1f}, "
             f"p99 {self.period_p99_us:.1f}, max {self.period_max_us:.1f}; "
             f"wake-up lateness p99 {self.lateness_p99_us:.1f} us",
+            f"period error |T - T0| p50 {self.period_error_p50_us:.1f} us, "
+            f"p99 {self.period_error_p99_us:.1f}, max {self.period_error_max_us:.1f}",
             f"compute mean {self.compute_mean_us:.1f} us, p99 {self.compute_p99_us:.1f}, "
             f"max {self.compute_max_us:.1f}",
-        ]
+        ] + ([f"input wait mean {self.input_wait_mean_us:.1f} us, "
+              f"p99 {self.input_wait_p99_us:.1f}"] if self.input_wait_mean_us > 0 else [])
 
 
 class CycleStats:
@@ -136,10 +151,22 @@ class CycleStats:
         self.period_us = RingStats(history)
         self.lateness_us = RingStats(history)
         self.compute_us = RingStats(history)
+        self.input_wait_us = RingStats(history)
         self.cycles = 0
         self.overruns = 0
         self.t_first = math.nan
         self.t_last = math.nan
+
+    def period_error_us(self, q: float) -> float:
+        """``q``-th percentile (0..100) of ``|period - nominal|`` (us) over the ring."""
+        nominal = 1e6 / self.nominal_hz
+        data = sorted(abs(p - nominal) for p in self.period_us.recent())
+        if not data:
+            return math.nan
+        k = (len(data) - 1) * q / 100.0
+        lo = int(math.floor(k))
+        hi = min(lo + 1, len(data) - 1)
+        return data[lo] + (data[hi] - data[lo]) * (k - lo)
 
     @property
     def last_period_error_us(self) -> float:
@@ -170,6 +197,11 @@ class CycleStats:
             compute_mean_us=comp.mean,
             compute_p99_us=comp.percentile(99),
             compute_max_us=comp.maximum if comp.count else math.nan,
+            period_error_p50_us=self.period_error_us(50),
+            period_error_p99_us=self.period_error_us(99),
+            period_error_max_us=self.period_error_us(100),
+            input_wait_mean_us=self.input_wait_us.mean,
+            input_wait_p99_us=self.input_wait_us.percentile(99),
         )
 
 
@@ -180,10 +212,12 @@ class FixedRateLoop:
     ----------
     rate_hz : float
         Loop rate (Hz), > 0.
-    cycle : callable(float) -> None
+    cycle : callable(float) -> float or None
         Work of one cycle; gets the cycle start time (s, ``time.perf_counter``).
-        Runs on the loop thread: it must not block, and exceptions stop the loop
-        (they are kept in :attr:`error` and reported by :meth:`stop`).
+        Runs on the loop thread: it must not block (beyond a bounded wait for
+        its input), and exceptions stop the loop (they are kept in
+        :attr:`error` and reported by :meth:`stop`). It may return the time
+        (same clock) its input was ready after such a wait; None = at once.
     name : str
         Thread name.
     spin_s : float
@@ -194,6 +228,9 @@ class FixedRateLoop:
     rt_priority : int
         If > 0, try ``SCHED_FIFO`` at this priority for the loop thread
         (needs the privilege; failure is reported in :attr:`rt_status`).
+    cpu : int
+        If >= 0, pin the loop thread to this CPU (``sched_setaffinity``;
+        failure is reported in :attr:`rt_status`). -1 = no affinity.
     history : int
         Ring size for the period/compute percentiles.
     phase_s : float or None
@@ -220,6 +257,7 @@ class FixedRateLoop:
         spin_s: float = 0.0,
         switch_interval_s: float | None = 2e-4,
         rt_priority: int = 0,
+        cpu: int = -1,
         history: int = 10000,
         phase_s: float | None = None,
         clock: Callable[[], float] | None = None,
@@ -239,7 +277,8 @@ class FixedRateLoop:
         self.spin_s = float(spin_s)
         self.stats = CycleStats(rate_hz, history)
         self.error: BaseException | None = None
-        self.rt_status = "not requested"
+        self.rt_status = "not started"
+        self._cpu = int(cpu)
         self._cycle = cycle
         self._clock = globals()["clock"] if clock is None else clock
         self._sleep = time.sleep if sleep is None else sleep
@@ -266,13 +305,25 @@ class FixedRateLoop:
             self._thread.join(timeout_s)
 
     def _try_realtime(self) -> None:
-        if self._rt_priority <= 0:
-            return
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._rt_priority))
-            self.rt_status = f"SCHED_FIFO priority {self._rt_priority}"
-        except (AttributeError, OSError, PermissionError) as exc:
-            self.rt_status = f"SCHED_FIFO refused: {exc}"
+        """Scheduling of the loop thread (runs on it); the outcome goes to :attr:`rt_status`."""
+        parts = []
+        if self._rt_priority > 0:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._rt_priority))
+                parts.append(f"SCHED_FIFO priority {self._rt_priority}")
+            except (AttributeError, OSError, PermissionError) as exc:
+                parts.append(f"SCHED_FIFO priority {self._rt_priority} refused ({exc}): "
+                             "normal scheduling")
+        else:
+            parts.append("normal scheduling (rt_priority 0)")
+        if self._cpu >= 0:
+            try:
+                os.sched_setaffinity(0, {self._cpu})
+                parts.append(f"pinned to CPU {self._cpu}")
+            except (AttributeError, OSError, ValueError) as exc:
+                parts.append(f"CPU {self._cpu} affinity refused ({exc})")
+        parts.append(set_timer_slack_ns(1))
+        self.rt_status = "; ".join(parts)
 
     def _run(self) -> None:
         self._try_realtime()
@@ -283,6 +334,7 @@ class FixedRateLoop:
         period_us = stats.period_us
         late_us = stats.lateness_us
         comp_us = stats.compute_us
+        wait_us = stats.input_wait_us
         cycle = self._cycle
         sleep = self._sleep
         now = self._clock
@@ -311,7 +363,7 @@ class FixedRateLoop:
                     k += missed
                     deadline = base + k * period
                     late = t - deadline
-                cycle(t)
+                ready = cycle(t)
                 t_end = now()
                 if stats.cycles == 0:
                     stats.t_first = t
@@ -320,10 +372,33 @@ class FixedRateLoop:
                 stats.cycles += 1
                 stats.t_last = t
                 late_us.add(late * 1e6)
-                comp_us.add((t_end - t) * 1e6)
+                if ready is None:
+                    comp_us.add((t_end - t) * 1e6)
+                else:
+                    wait_us.add((ready - t) * 1e6)
+                    comp_us.add((t_end - ready) * 1e6)
                 t_prev = t
                 k += 1
                 deadline = base + k * period
         except BaseException as exc:  # noqa: BLE001 - reported by the node
             self.error = exc
             self._running = False
+
+
+_PR_SET_TIMERSLACK = 29  # <linux/prctl.h>
+
+
+def set_timer_slack_ns(ns: int) -> str:
+    """``prctl(PR_SET_TIMERSLACK, ns)`` for the calling thread; returns what happened.
+
+    Normal threads get 50 us of slack by default, i.e. a ``sleep`` may end up
+    to 50 us late so the kernel can batch wake-ups; ``SCHED_FIFO`` threads
+    have none anyway.
+    """
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(int(ns)), 0, 0, 0) != 0:
+            return f"timer slack unchanged (errno {ctypes.get_errno()})"
+        return f"timer slack {int(ns)} ns"
+    except (OSError, AttributeError) as exc:
+        return f"timer slack unchanged ({exc})"

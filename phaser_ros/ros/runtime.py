@@ -20,6 +20,7 @@ __all__ = [
     "stamp_to_ns",
     "now_ns",
     "default_discovery",
+    "realtime_thread",
 ]
 
 #: wall clock in ns, the same clock as ROS time when use_sim_time is false.
@@ -84,6 +85,20 @@ def realtime_process(priority: int) -> str:
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
         return f"process scheduling SCHED_FIFO priority {int(priority)}"
+    except (AttributeError, OSError, ValueError) as exc:
+        return f"SCHED_FIFO priority {priority} refused ({exc}); normal scheduling"
+
+
+def realtime_thread(priority: int) -> str:
+    """``SCHED_FIFO`` at ``priority`` for the calling thread only (after ``rclpy.init``).
+
+    For the executor thread of a node whose loop thread runs at a higher FIFO
+    priority: the two share the GIL, and a normally scheduled executor thread
+    preempted while holding it keeps the loop waiting (priority inversion).
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        return f"SCHED_FIFO priority {int(priority)}"
     except (AttributeError, OSError, ValueError) as exc:
         return f"SCHED_FIFO priority {priority} refused ({exc}); normal scheduling"
 

@@ -1,0 +1,74 @@
+"""A subscription the fixed-rate loop thread takes from directly, without an executor.
+
+Why: at 1 kHz an executor thread woken for every message costs ~140 us of CPU
+per message (EventsExecutor; ~420 us SingleThreadedExecutor) and, holding the
+GIL meanwhile, delays the loop thread. The loop takes the latest sample itself
+at its cycle (``rcl_take``, ~1 us when nothing is there) and, if the sample of
+this period has not arrived yet, waits for it in ``rcl_wait`` (the GIL is
+released) up to a bounded time. The subscription is an ordinary DDS reader
+(same QoS, visible in the graph, remapped like any other), but it is not in
+the node's entity lists, so no executor serves it.
+
+This uses rclpy's C extension (``rclpy.impl.implementation_singleton``),
+which ``rclpy.Node.create_subscription`` and ``rclpy.wait_for_message`` are
+built on; it is not a public API, so the node keeps the executor path as an
+option (``input_mode: executor``).
+"""
+
+from __future__ import annotations
+
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.qos import QoSProfile
+from rclpy.type_support import check_for_type_support
+
+__all__ = ["DirectSubscription"]
+
+
+class DirectSubscription:
+    """Latest-sample reader for one topic, taken from the calling thread.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        Owner (name, namespace, remapping, context).
+    msg_type : type
+        Message class.
+    topic : str
+        Topic name (relative names resolve in the node's namespace).
+    qos : rclpy.qos.QoSProfile
+        Reader QoS.
+    """
+
+    def __init__(self, node, msg_type, topic: str, qos: QoSProfile) -> None:
+        check_for_type_support(msg_type)
+        self.msg_type = msg_type
+        with node.handle:
+            self._handle = _rclpy.Subscription(node.handle, msg_type, topic,
+                                               qos.get_c_qos_profile())
+        self.topic_name = self._handle.get_topic_name()
+        self._wait_set = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, node.context.handle)
+        self._closed = False
+
+    def take(self):
+        """The next sample, or None if the reader holds none (never blocks)."""
+        taken = self._handle.take_message(self.msg_type, False)
+        return None if taken is None else taken[0]
+
+    def wait(self, timeout_s: float) -> bool:
+        """Block (GIL released) until a sample is there or ``timeout_s`` passes."""
+        ws = self._wait_set
+        ws.clear_entities()
+        ws.add_subscription(self._handle)
+        ws.wait(max(0, int(timeout_s * 1e9)))
+        return bool(ws.get_ready_entities("subscription"))
+
+    def get_publisher_count(self) -> int:
+        """Number of matched publishers."""
+        return self._handle.get_publisher_count()
+
+    def destroy(self) -> None:
+        """Release the reader (idempotent); call after the loop thread stopped."""
+        if not self._closed:
+            self._closed = True
+            self._wait_set.destroy_when_not_in_use()
+            self._handle.destroy_when_not_in_use()

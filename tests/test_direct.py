@@ -1,0 +1,102 @@
+"""DirectSubscription (phaser_ros.ros.direct) over real DDS, in this process.
+
+Properties checked: an empty reader gives None and never blocks; ``wait``
+returns False after its timeout when nothing comes and True as soon as a
+sample is there (also when it was published from another thread while
+waiting, the GIL released meanwhile); ``take`` gives the sample, once; the
+topic resolves in the node's namespace like an ordinary subscription and
+the reader is matched (publisher count, and the publisher sees it); no
+executor serves it; destroy is idempotent.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+pytest.importorskip("rclpy")
+pytest.importorskip("msg_defs.msg")
+
+from msg_defs.msg import StampedScalar  # noqa: E402
+from phaser_ros.ros.direct import DirectSubscription  # noqa: E402
+from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS  # noqa: E402
+from phaser_ros.ros.testing import RosProbe  # noqa: E402
+
+
+def _matched(pub, sub, timeout_s=20.0) -> None:
+    end = time.monotonic() + timeout_s
+    while not (pub.get_subscription_count() > 0 and sub.get_publisher_count() > 0):
+        assert time.monotonic() < end, "publisher and direct reader never matched"
+        time.sleep(0.02)
+
+
+def test_take_wait_and_graph():
+    with RosProbe("test_direct_probe") as probe:
+        node = probe.node
+        sub = DirectSubscription(node, StampedScalar, "direct_test", CONTROL_QOS)
+        assert sub.topic_name == "/direct_test"
+        assert sub.take() is None
+        t0 = time.monotonic()
+        assert sub.wait(0.05) is False
+        assert time.monotonic() - t0 >= 0.04
+        pub = node.create_publisher(StampedScalar, "direct_test", CONTROL_QOS)
+        _matched(pub, sub)
+        # not in the node's entity lists: no executor would serve it
+        assert all(s.topic_name != "/direct_test" for s in node.subscriptions)
+
+        msg = StampedScalar(value=2.5)
+        got = None
+        for _ in range(100):  # best effort: the first samples may precede the match
+            pub.publish(msg)
+            if sub.wait(0.1):
+                got = sub.take()
+                break
+        assert got is not None and got.value == 2.5
+        assert sub.take() is None  # taken once
+
+        # a sample published while the reader waits wakes it (and the GIL was free)
+        counter = [0]
+
+        def publish_later():
+            for _ in range(20000):
+                counter[0] += 1
+            pub.publish(StampedScalar(value=-1.0))
+
+        th = threading.Thread(target=publish_later)
+        t0 = time.monotonic()
+        th.start()
+        assert sub.wait(5.0) is True
+        assert time.monotonic() - t0 < 5.0
+        th.join()
+        assert counter[0] == 20000
+        got = sub.take()
+        assert got is not None and got.value == -1.0
+        sub.destroy()
+        sub.destroy()
+
+
+def test_namespace_resolution_reliable_depth_one():
+    with RosProbe("test_direct_ns_probe") as probe:
+        import rclpy
+
+        node = rclpy.create_node("direct_ns", namespace="/bench", context=probe.context)
+        try:
+            sub = DirectSubscription(node, StampedScalar, "setpoint_like", SETPOINT_QOS)
+            assert sub.topic_name == "/bench/setpoint_like"
+            pub = probe.node.create_publisher(StampedScalar, "/bench/setpoint_like",
+                                              SETPOINT_QOS)
+            _matched(pub, sub)
+            for v in (1.0, 2.0, 3.0):  # reliable, depth 1: only the latest is kept
+                pub.publish(StampedScalar(value=v))
+            end = time.monotonic() + 5.0
+            last = None
+            while time.monotonic() < end and (last is None or last.value != 3.0):
+                sub.wait(0.1)
+                m = sub.take()
+                last = m if m is not None else last
+            assert last is not None and last.value == 3.0
+            sub.destroy()
+        finally:
+            node.destroy_node()
