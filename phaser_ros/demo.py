@@ -164,6 +164,9 @@ def _parse(argv):
     ap.add_argument("--rt-priority", type=int, default=10, metavar="N",
                     help="ask SCHED_FIFO priority N for the node processes (default "
                          "%(default)s; without the privilege they run normally; 0: never)")
+    ap.add_argument("--params-file", metavar="YAML",
+                    help="controller --params-file (e.g. written by 'phaser-ros identify' for "
+                         "the piezo preset); the demo still switches the mode itself")
     ap.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
                     help="seconds to wait for the four nodes")
     ap.add_argument("--record", metavar="BAG",
@@ -183,13 +186,14 @@ class _Graph:
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, Path] = {}
 
-    def start(self, rt_priority: int = 0) -> None:
+    def start(self, rt_priority: int = 0, params_file: str | None = None) -> None:
         rt = []
+        ctl_file = ["--params-file", str(params_file)] if params_file else []
         if rt_priority > 0:
             self.env = dict(self.env, PHASER_ROS_RT_PRIORITY=str(rt_priority))
         args = {
             "actuator": ["-p", "preset:=piezo", *rt],
-            "controller": ["-p", "mode:=gain_only", *rt],
+            "controller": [*ctl_file, "-p", "mode:=gain_only", *rt],
             "monitor": [],
             "setpoint": ["-p", "autostart:=false", *rt],
         }
@@ -332,7 +336,10 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     log_dir.mkdir(parents=True, exist_ok=True)
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     graph = _Graph(env, log_dir)
-    graph.start(args.rt_priority)
+    if args.params_file and not Path(args.params_file).is_file():
+        print(f"phaser-ros demo: --params-file {args.params_file}: no such file", file=sys.stderr)
+        return 2
+    graph.start(args.rt_priority, args.params_file)
 
     import rclpy
 
@@ -494,6 +501,7 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
                                               "transition_loops", "per_loop")}
                          for row in rows],
                    controller_rate_hz=rate, ordering_holds=bool(ok), elapsed_s=elapsed,
+                   params_file=args.params_file,
                    ros_domain_id=int(env["ROS_DOMAIN_ID"]))
         Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
         print(f"json: {args.json}")

@@ -16,8 +16,9 @@ Sources of data
   ``--command-topic`` and subscribes ``--displacement-topic`` (and, if some
   node publishes it, ``--applied-topic``) with the nodes' control QoS
   (:data:`phaser_ros.ros.qos.CONTROL_QOS`: best effort, volatile; the
-  subscriptions keep a deeper queue so that a slow callback does not lose
-  samples).
+  readers keep a deeper queue so that a busy moment does not lose samples).
+  A receive thread takes the samples itself (:mod:`phaser_ros.ros.direct`,
+  no executor) and replies to each at once.
 * ``--from-bag BAG``: the same analysis on a rosbag2 bag of those topics
   (recorded with ``--save-bag`` or ``phaser-ros record`` during an identify
   run: every command message carries its plan segment in
@@ -101,6 +102,7 @@ from __future__ import annotations
 
 import argparse
 import bisect
+import gc
 import json
 import math
 import os
@@ -985,7 +987,7 @@ class RosIdentifier:
         self.node_name = node_name
         self.log = log if log is not None else (lambda text: print(text, file=sys.stderr))
         self.period_ns = int(round(1e9 / plan.fs_hz))
-        # logs (appended by the executor thread only)
+        # logs (appended by the receive thread only)
         self.disp: list[tuple[int, int, float]] = []  # (stamp, receive, value)
         self.applied: list[tuple[int, float, int]] = []  # (stamp, value, receive)
         self.sent: list[tuple[int, int, float, int]] = []  # (publish, target stamp, value, seg)
@@ -1142,8 +1144,8 @@ class RosIdentifier:
         from rclpy.signals import SignalHandlerOptions
 
         from msg_defs.msg import StampedScalar
+        from .ros.direct import DirectSubscription
         from .ros.qos import CONTROL_QOS
-        from .ros.runtime import make_executor
 
         ctx = Context()
         rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
@@ -1155,17 +1157,26 @@ class RosIdentifier:
         sub_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                              reliability=ReliabilityPolicy.BEST_EFFORT,
                              durability=DurabilityPolicy.VOLATILE)
-        node.create_subscription(StampedScalar, self.topics[1], self._on_disp, sub_qos)
-        node.create_subscription(StampedScalar, self.topics[2], self._on_applied, sub_qos)
-        executor = make_executor(context=ctx)
-        executor.add_node(node)
-        spinner = threading.Thread(target=self._spin, args=(executor, ctx), daemon=True,
-                                   name="identify-executor")
+        # taken by a receive thread that sleeps in rcl_wait (GIL released) and replies the
+        # moment a sample is there: an executor adds ~140 us of CPU per message and its
+        # scheduling jitter, and every reply later than the actuator's next tick is a hold
+        self._disp_sub = DirectSubscription(node, StampedScalar, self.topics[1], sub_qos)
+        self._applied_sub = DirectSubscription(node, StampedScalar, self.topics[2], sub_qos)
+        spinner = threading.Thread(target=self._receive, args=(ctx,), daemon=True,
+                                   name="identify-receive")
         spinner.start()
         keeper = threading.Thread(target=self._keep_alive, daemon=True, name="identify-keep-alive")
         keeper.start()
         progress = _Progress(self.plan.duration_s) if self.show_progress else None
         interrupted = 0
+        # the reply to each sample must leave within a fraction of a period: a full
+        # collection over the growing sample logs (10^5..10^6 tuples) stalls all threads for
+        # milliseconds, i.e. held commands. The run creates no reference cycles: collect
+        # once, freeze what exists, and collect again after the run.
+        gc_was_enabled = gc.isenabled()
+        gc.collect()
+        gc.freeze()
+        gc.disable()
         try:
             self._wait_for_actuator(node)
             self._probe_i0 = len(self.disp)
@@ -1183,6 +1194,9 @@ class RosIdentifier:
                     else:
                         break
         finally:
+            if gc_was_enabled:
+                gc.enable()
+            gc.unfreeze()
             if progress is not None:
                 progress.close()
             self.state = "done"  # no more replies or keep-alive re-sends: rest only
@@ -1190,6 +1204,10 @@ class RosIdentifier:
             self._stop.set()
             spinner.join(2.0)
             keeper.join(2.0)
+            if not spinner.is_alive():
+                self._drain()  # the echoes of the last samples
+                self._disp_sub.destroy()
+                self._applied_sub.destroy()
             node.destroy_node()
             rclpy.try_shutdown(context=ctx)
             if self.save_bag:
@@ -1202,15 +1220,26 @@ class RosIdentifier:
                                       f"was returned to rest ({self.rest_command:g})")
         return record
 
-    def _spin(self, executor, ctx) -> None:
+    def _receive(self, ctx) -> None:
+        """Receive thread: wait for displacement samples, reply to each, log the echoes."""
         while not self._stop.is_set() and ctx.ok():
             try:
-                executor.spin_once(timeout_sec=0.05)
+                self._disp_sub.wait(0.05)
+                self._drain()
             except Exception as exc:  # noqa: BLE001 - stop the run, report it
-                self.abort(f"executor error: {exc!r}")
+                self.abort(f"receive error: {exc!r}")
                 if self.state != "ramping":
                     self.state = "done"
                 time.sleep(0.01)
+
+    def _drain(self) -> None:
+        """Handle every displacement sample and applied-command echo waiting."""
+        for sub, handle in ((self._disp_sub, self._on_disp),
+                            (self._applied_sub, self._on_applied)):
+            m = sub.take()
+            while m is not None:
+                handle(m)
+                m = sub.take()
 
     def _wait_for_actuator(self, node) -> None:
         end = time.monotonic() + self.discovery_timeout_s

@@ -32,7 +32,10 @@ def test_demo_orders_the_modes_and_writes_json(tmp_path):
     t0 = time.monotonic()
     proc = subprocess.run(
         [sys.executable, "-m", "phaser_ros.demo", "--json", str(out_json), "--out",
-         str(tmp_path / "out"), "--record", str(bag)],
+         str(tmp_path / "out"), "--record", str(bag),
+         # the shipped design for the piezo preset (the node defaults are the same design):
+         # exercises the path of a YAML written by identify
+         "--params-file", str(conftest.REPO / "config" / "piezo.yaml")],
         env=conftest.ros_env(), cwd=str(conftest.REPO), capture_output=True, text=True,
         timeout=LIMIT_S + 60)
     elapsed = time.monotonic() - t0
@@ -50,6 +53,7 @@ def test_demo_orders_the_modes_and_writes_json(tmp_path):
         m = {r["mode"]: r["M"] for r in runs if r["signal"] == sig}
         assert m["variable"] < m["fixed"] < m["gain_only"], (sig, m)
     assert doc["controller_rate_hz"] > 500.0
+    assert doc["params_file"].endswith("piezo.yaml")
     assert sorted(p.name for p in (tmp_path / "out").glob("demo_loops_*.png")) == [
         "demo_loops_fig18.png", "demo_loops_sine.png"]
 
@@ -71,3 +75,13 @@ def test_demo_orders_the_modes_and_writes_json(tmp_path):
     # itself lost samples under load (then analyze names them; allow a few)
     cut = len(check["before_recording"]) + len(check["after_recording"])
     assert check["matched"] >= 0.8 * (check["published"] - cut), check
+
+
+def test_demo_refuses_a_missing_params_file(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "phaser_ros.demo", "--params-file", str(tmp_path / "nope.yaml"),
+         "--out", str(tmp_path / "out")],
+        env=conftest.ros_env(), cwd=str(conftest.REPO), capture_output=True, text=True,
+        timeout=120)
+    assert proc.returncode == 2
+    assert "no such file" in proc.stderr and "Traceback" not in proc.stderr

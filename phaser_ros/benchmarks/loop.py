@@ -9,8 +9,12 @@ process:
 ``ours``
     the controller node (:mod:`phaser_ros.nodes.controller`): its loop on
     its own thread sleeping to absolute deadlines
-    (:class:`phaser_ros.ros.loop.FixedRateLoop`), subscriptions served by the
-    events executor on another thread, latest-value handoff.
+    (:class:`phaser_ros.ros.loop.FixedRateLoop`); with ``--input-mode loop``
+    (default, the node's default) the loop thread takes setpoint and
+    displacement itself and waits, bounded, for this period's sample; with
+    ``--input-mode executor`` subscriptions are served by the events executor
+    on another thread with a latest-value handoff. Services and parameters
+    are on the executor in both.
 ``baseline``
     the same controller computation (:class:`~phaser_ros.core.control.
     PhaserController` built from the controller node's default parameters by
@@ -721,6 +725,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                     help="busy-wait before each deadline (controller and actuator loops)")
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="SCHED_FIFO priority of the controller and actuator loop threads")
+    ap.add_argument("--input-mode", choices=("loop", "executor"), default="loop",
+                    help="controller and actuator input_mode (executor: phase_us 600 for the "
+                         "controller, its documented setting)")
     ap.add_argument("--setpoint-rate-hz", type=float, default=100.0,
                     help="rate of the sine setpoint (1 Hz, amplitude 1)")
     ap.add_argument("--noise-std", type=float, default=1e-4,
@@ -773,7 +780,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         print(f"starting actuator, monitor, setpoint on ROS_DOMAIN_ID {args.domain_id} "
               f"(logs in {log_dir})", flush=True)
         act = _spawn("actuator", _node_code("actuator"), _ros_params(
-            {"rate_hz": args.rate_hz, "noise_std": args.noise_std, "seed": 1, **loop_params}),
+            {"rate_hz": args.rate_hz, "noise_std": args.noise_std, "seed": 1,
+             "input_mode": args.input_mode, **loop_params}),
             env, log_dir)
         mon = _spawn("monitor", _node_code("monitor"), _ros_params(
             {"sample_rate_hz": args.rate_hz, "expected_rate_hz": args.rate_hz}), env, log_dir)
@@ -789,10 +797,13 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         for name in order:
             phase = Phase(name)
             if name == "ours":
+                extra = {"input_mode": args.input_mode}
+                if args.input_mode == "executor":
+                    extra["phase_us"] = 600.0
                 ctl = _spawn("controller", _node_code("controller"), _ros_params(
-                    {"rate_hz": args.rate_hz, **loop_params}), env, log_dir)
-                keys = ("cycles ", "period mean", "compute mean", "latency", "scheduling",
-                        "SCHED")
+                    {"rate_hz": args.rate_hz, **loop_params, **extra}), env, log_dir)
+                keys = ("cycles ", "period mean", "period error", "compute mean", "input wait",
+                        "latency", "scheduling", "SCHED")
             else:
                 ctl = _spawn("baseline", "import sys\nfrom phaser_ros.benchmarks.loop import "
                              "baseline_main\nsys.exit(baseline_main(sys.argv))\n",
@@ -842,6 +853,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             "settings": {"rate_hz": args.rate_hz, "seconds": args.seconds,
                          "warmup_s": args.warmup_s, "order": args.order,
                          "spin_us": args.spin_us, "rt_priority": args.rt_priority,
+                         "input_mode": args.input_mode,
                          "setpoint_rate_hz": args.setpoint_rate_hz,
                          "noise_std": args.noise_std, "domain_id": args.domain_id,
                          "xcheck": not args.no_xcheck},
