@@ -79,7 +79,14 @@ time) is dropped and counted (``holds``).  Each measurement window expects
 ``duration * rate`` excitation samples; those never applied (lost
 displacement or echo messages, a command overwritten by the next one) are
 counted per window, and more than ``--max-drop-percent`` (default 5 %)
-missing in any window refuses the design.
+missing in any window refuses the design. Windows shorter than
+:data:`MIN_DROP_WINDOW` samples (the margin runs near Nyquist: 10-40
+samples, where one late command is 3-10 %) are judged together per run
+(kind and amplitude): one hold there is not 5 % of anything the design uses.
+(Measured on the piezo over ROS at 1 kHz: 0.6 % of the commands held,
+spread over the run; with every window judged alone a 24-sample window at
+205 Hz with 2 holds refused a design that equals the offline one to
+1e-4 in gain and 0.004 deg in the phaser table.)
 
 Safety
 ------
@@ -718,6 +725,37 @@ def _quasistatic_run(freqs: np.ndarray, phase: np.ndarray, band: tuple[float, fl
     return float(fq[0]), float(fq[k - 1]), k
 
 
+#: windows with fewer expected samples are judged pooled per run (kind, amplitude)
+MIN_DROP_WINDOW = 100
+
+
+def _worst_drop(results: Sequence[SegmentResult]) -> tuple[float, str]:
+    """Largest lost-or-held fraction over the judged units, and where (see the module doc)."""
+    units: list[tuple[float, str]] = []
+    short: dict[tuple[str, float], list[SegmentResult]] = {}
+    for r in results:
+        if r.expected >= MIN_DROP_WINDOW:
+            s = r.segment
+            units.append((r.drop_fraction, f"the window A={s.amplitude:g}, f={s.frequency_hz:g} "
+                                           f"Hz ({r.received} of {r.expected} applied, {r.held} "
+                                           "held"))
+        else:
+            short.setdefault((r.segment.kind, r.segment.amplitude), []).append(r)
+    for (kind, amp), rs in short.items():
+        expected = sum(r.expected for r in rs)
+        lost = sum(r.drop_fraction * r.expected for r in rs)
+        held = sum(r.held for r in rs)
+        f_lo = min(r.segment.frequency_hz for r in rs)
+        f_hi = max(r.segment.frequency_hz for r in rs)
+        units.append((lost / expected if expected else 1.0,
+                      f"the {len(rs)} windows under {MIN_DROP_WINDOW} samples of the {kind} run "
+                      f"A={amp:g} ({f_lo:g}-{f_hi:g} Hz: {expected} samples expected, "
+                      f"{round(lost)} missing or held, {held} held"))
+    if not units:
+        return 0.0, "no window"
+    return max(units, key=lambda u: u[0])
+
+
 def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent: float = 5.0,
           max_phase_std_deg: float = 0.25, monotonic_tol_deg: float | None = None,
           nominal_amplitude: float | None = None, max_uncertain_percent: float = 5.0,
@@ -725,7 +763,8 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
     """Consistency checks of an identification; ``{'ok': bool, 'problems': [...], ...}``.
 
     * **drops**: in every analysed window at most ``max_drop_percent`` of the
-      expected samples missing;
+      expected samples missing (windows under :data:`MIN_DROP_WINDOW` samples
+      pooled per run);
     * **pairing**: without the actuator's applied-command echo, at most
       ``max_uncertain_percent`` of the pairs inferred near a cycle boundary;
     * **margin data**: measurements up to at least ``min_margin_fraction``
@@ -742,17 +781,13 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
     """
     problems: list[str] = []
     out: dict[str, Any] = {}
-    worst = max(ident.results, key=lambda r: r.drop_fraction)
-    out["max_drop_percent"] = 100.0 * worst.drop_fraction
-    if worst.drop_fraction * 100.0 > max_drop_percent:
-        s = worst.segment
+    fraction, where = _worst_drop(ident.results)
+    out["max_drop_percent"] = 100.0 * fraction
+    if fraction * 100.0 > max_drop_percent:
         problems.append(
-            f"too many lost samples: {100 * worst.drop_fraction:.1f} % missing or held in the "
-            f"window A={s.amplitude:g}, f={s.frequency_hz:g} Hz ({worst.received} of "
-            f"{worst.expected} "
-            f"applied, {worst.held} held; limit {max_drop_percent:g} %) -- commands reached the "
-            "actuator late or were lost; rerun on a quieter machine (or with --rt-priority), or "
-            "lower the rate")
+            f"too many lost samples: {100 * fraction:.1f} % missing or held in {where}; "
+            f"limit {max_drop_percent:g} %) -- commands reached the actuator late or were "
+            "lost; rerun on a quieter machine (or with --rt-priority), or lower the rate")
     st = ident.record.stats
     if st.get("paired"):
         unc = 100.0 * st.get("uncertain", 0) / st["paired"]

@@ -267,6 +267,24 @@ def test_refuses_lost_samples():
     assert c3["max_drop_percent"] == pytest.approx(10.0, abs=0.5)
 
 
+def test_short_windows_are_judged_per_run():
+    """2 holds in a 24-sample margin window (8 %) are judged with the run's other short
+    windows; a long window with 8 % is refused alone; a whole short run at 8 % is refused."""
+    def res(kind, amp, f, expected, held):
+        seg = I.Segment(index=0, kind=kind, amplitude=amp, frequency_hz=f, settle_periods=1,
+                        measure_periods=2, t0_s=0.0)
+        return I.SegmentResult(seg, 1.0, 0.0, 0.0, expected, expected + 1, -1.0, 1.0, held)
+
+    short_run = [res("margin", 1.0, f, 24, 0) for f in (150.0, 170.0, 190.0, 210.0, 230.0)]
+    short_run[3] = res("margin", 1.0, 210.0, 24, 2)
+    fraction, where = I._worst_drop(short_run + [res("id", 1.0, 1.0, 1000, 10)])
+    assert fraction == pytest.approx(2 / 120) and "5 windows under 100 samples" in where
+    fraction, where = I._worst_drop(short_run + [res("id", 1.0, 1.0, 1000, 80)])
+    assert fraction == pytest.approx(0.08) and "f=1 Hz" in where
+    fraction, where = I._worst_drop([res("margin", 5.0, f, 24, 2) for f in (200.0, 300.0)])
+    assert fraction == pytest.approx(4 / 48) and "margin run A=5" in where
+
+
 def test_main_offline_writes_yaml_json_plots_and_refuses_noise(tmp_path, capsys):
     import yaml
 
