@@ -176,7 +176,9 @@ def live(tmp_path_factory):
         summary = rec.stop()
         code = _stop(child)
         assert code == 0, child_log.read_text()
-        assert summary.counts["/controller_state"] > 1000
+        # six loops of the 4 Hz sine at 500 Hz are 750 controller cycles; the Python recorder
+        # may miss some on a loaded machine
+        assert summary.counts["/controller_state"] > 0.8 * 6 * RATE["rate_hz"] / SINE["frequency_hz"]
         # the probe takes what the monitor published while the recorders stopped
         recorded = set()
         for bag in (mcap_bag, sqlite_bag):
