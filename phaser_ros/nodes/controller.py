@@ -267,6 +267,7 @@ class ControllerNode(PhaserNode):
         self.bad_displacements = 0
         self.setpoints_received = 0
         self.feedback_wait_timeouts = 0
+        self._prev_pub_ns = 0  # wall time of the last command (ns): fresher samples are new
         self.input_mode = p["input_mode"]
         period_us = 1e6 / self.rate_hz
         self._wait_s = p["feedback_wait_us"] * 1e-6 if self.input_mode == "loop" else 0.0
@@ -403,16 +404,25 @@ class ControllerNode(PhaserNode):
                 break
             self._on_setpoint(m)
         d = self._disp_sub
-        m = d.take()
-        if m is None and self._wait_s > 0.0:
-            # this period's sample is not there yet: wait for it, bounded
+        newest, rx = d.take_received()
+        while newest is not None:  # depth 1: normally at most one
+            m, m_rx = d.take_received()
+            if m is None:
+                break
+            newest, rx = m, m_rx
+        if self._wait_s > 0.0 and (newest is None or rx < self._prev_pub_ns):
+            # nothing received since the last command went out: this period's sample is
+            # still to come (a sample that arrived while the last cycle ran is the previous
+            # period's -- taking it would leave the loop one period behind for good)
+            if newest is not None:
+                self._on_displacement(newest)  # the fallback if none comes in time
+                newest = None
             if d.wait(self._wait_s):
-                m = d.take()
+                newest, rx = d.take_received()
             else:
                 self.feedback_wait_timeouts += 1
-        while m is not None:
-            self._on_displacement(m)
-            m = d.take()
+        if newest is not None:
+            self._on_displacement(newest)
 
     def _cycle(self, t: float) -> float:
         if self._disp_sub is not None:
@@ -478,6 +488,7 @@ class ControllerNode(PhaserNode):
                 self.saturated_cycles += 1
         self._u = u
         ns = now_ns()
+        self._prev_pub_ns = ns
         sec = ns // 1_000_000_000
         nsec = ns % 1_000_000_000
         cmd = self._cmd

@@ -54,6 +54,14 @@ class DirectSubscription:
         taken = self._handle.take_message(self.msg_type, False)
         return None if taken is None else taken[0]
 
+    def take_received(self):
+        """``(sample, received_ns)``: the next sample and when this host's middleware received
+        it (wall clock, ns); ``(None, 0)`` if the reader holds none (never blocks)."""
+        taken = self._handle.take_message(self.msg_type, False)
+        if taken is None:
+            return None, 0
+        return taken[0], taken[1].get("received_timestamp") or 0
+
     def wait(self, timeout_s: float) -> bool:
         """Block (GIL released) until a sample is there or ``timeout_s`` passes."""
         ws = self._wait_set
