@@ -17,8 +17,7 @@ import pytest
 
 from conftest import REPO, ros_env
 
-from phaser_ros.benchmarks.loop import (RESULT_KEYS, cpu_seconds, machine_cpu_seconds,
-                                        period_figures, thread_cpu_seconds)
+from phaser_ros.benchmarks.loop import RESULT_KEYS, cpu_seconds, period_figures, thread_cpu_seconds
 
 
 def test_period_figures_are_absolute_error_percentiles():
@@ -41,16 +40,6 @@ def test_cpu_seconds_counts_this_process():
     assert cpu_seconds(os.getpid(), children=False) >= c0
     threads = thread_cpu_seconds(os.getpid())
     assert threads and all(v >= 0.0 for v in threads.values())
-
-
-def test_machine_cpu_seconds_counts_busy_time():
-    busy0, steal0 = machine_cpu_seconds()
-    end = os.times().elapsed + 0.3
-    while os.times().elapsed < end:
-        pass
-    busy1, steal1 = machine_cpu_seconds()
-    assert busy1 - busy0 >= 0.2  # this process alone spun 0.3 s
-    assert steal1 >= steal0 >= 0.0
 
 
 @pytest.mark.timeout(240)

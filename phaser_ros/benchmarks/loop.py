@@ -180,23 +180,6 @@ def cpu_seconds(pid: int, children: bool = True) -> float:
     return total / _CLK_TCK
 
 
-def machine_cpu_seconds() -> tuple[float, float]:
-    """(busy, steal) CPU seconds of the whole machine so far, from ``/proc/stat``.
-
-    busy = user + nice + system + irq + softirq (all CPUs); steal = time the
-    hypervisor ran something else while this VM wanted a CPU: a loop stalled
-    by the hypervisor shows up here, not in any process's CPU.
-    """
-    try:
-        with open("/proc/stat") as f:
-            fields = f.readline().split()[1:]
-    except OSError:
-        return math.nan, math.nan
-    v = [int(x) for x in fields] + [0] * 8
-    user, nice, system, _idle, _iowait, irq, softirq, steal = v[:8]
-    return (user + nice + system + irq + softirq) / _CLK_TCK, steal / _CLK_TCK
-
-
 def thread_cpu_seconds(pid: int) -> dict[str, float]:
     """CPU time (s) of each thread of ``pid``, keyed ``"<comm>/<tid>"`` (from /proc)."""
     out = {}
@@ -585,7 +568,6 @@ def _measure(phase: Phase, probe: Probe, ctl: Child, others: list[Child], args) 
     pids["bench (probe)"] = os.getpid()
     c0 = {k: cpu_seconds(p, children=(p != os.getpid())) for k, p in pids.items()}
     th0 = thread_cpu_seconds(ctl.pid)
-    m0 = machine_cpu_seconds()
     t0 = time.monotonic()
     probe.recording = True
     time.sleep(args.seconds)
@@ -593,7 +575,6 @@ def _measure(phase: Phase, probe: Probe, ctl: Child, others: list[Child], args) 
     t1 = time.monotonic()
     c1 = {k: cpu_seconds(p, children=(p != os.getpid())) for k, p in pids.items()}
     th1 = thread_cpu_seconds(ctl.pid)
-    m1 = machine_cpu_seconds()
     for c in everyone:
         if not c.alive():
             raise RuntimeError(f"{c.name} exited ({c.proc.returncode}) during the measurement; "
@@ -605,8 +586,6 @@ def _measure(phase: Phase, probe: Probe, ctl: Child, others: list[Child], args) 
     phase.figures["controller_threads_cpu_percent"] = {
         k: round(v, 2) for k, v in sorted(threads.items(), key=lambda kv: -kv[1]) if v > 0.0}
     phase.figures["rate_hz"] = args.rate_hz
-    phase.figures["machine_busy_percent"] = 100.0 * (m1[0] - m0[0]) / (t1 - t0)
-    phase.figures["machine_steal_ms"] = 1e3 * (m1[1] - m0[1])
 
 
 def _stop_and_collect(phase: Phase, ctl: Child, keywords: tuple[str, ...]) -> None:
@@ -649,8 +628,6 @@ ROWS = (
     ("x-check latency p99 (us)", "latency_xcheck_p99_us", ".0f"),
     ("transport actuator->probe p50 (us)", "transport_p50_us", ".0f"),
     ("controller_state msgs not received", "states_missing", "d"),
-    ("machine CPU, all cores (% of 1)", "machine_busy_percent", ".1f"),
-    ("hypervisor steal (ms)", "machine_steal_ms", ".0f"),
 )
 
 
