@@ -441,8 +441,14 @@ def _command_recorder():
     from phaser_ros.ros.qos import CONTROL_QOS
     from phaser_ros.ros.testing import RosProbe
 
+    from rclpy.qos import QoSProfile
+
     probe = RosProbe("test_identify_cmd_probe")
-    rec = probe.record(StampedScalar, "command", CONTROL_QOS, transform=lambda m: m.value)
+    # CONTROL_QOS with a deep queue: with depth 1 a probe thread slowed by a loaded machine
+    # takes only the newest command now and then, and may see fewer than 5 of the final rests
+    deep = QoSProfile(history=CONTROL_QOS.history, depth=1000,
+                      reliability=CONTROL_QOS.reliability, durability=CONTROL_QOS.durability)
+    rec = probe.record(StampedScalar, "command", deep, transform=lambda m: m.value)
     stop = threading.Event()
 
     def spin():
