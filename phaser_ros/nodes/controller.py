@@ -277,7 +277,7 @@ class ControllerNode(PhaserNode):
                              f"{period_us:g} us")
         # --- loop-thread state
         self._ctrl = ctrl
-        self._u = 0.0
+        self._u = self._safe  # the command in force at start: stale feedback -> safe
         self._stale = True
         self.stale_events = 0
         self.stale_cycles = 0
