@@ -531,12 +531,13 @@ class ControllerNode(PhaserNode):
         stats = self.loop.stats if self.loop is not None else None
         if stats is not None:
             lat = self.latency_us
+            err_p50, err_p99, err_max = stats.period_errors_us((50, 99, 100))
             self.timing.update(
                 stats.cycles, stats.t_last, stats.overruns,
                 **{"Period p99 (us)": stats.period_us.percentile(99),
-                   "Period error p50 (us)": stats.period_error_us(50),
-                   "Period error p99 (us)": stats.period_error_us(99),
-                   "Period error max (us)": stats.period_error_us(100),
+                   "Period error p50 (us)": err_p50,
+                   "Period error p99 (us)": err_p99,
+                   "Period error max (us)": err_max,
                    "Input mode": self.input_mode,
                    "Feedback wait mean (us)": stats.input_wait_us.mean,
                    "Feedback wait timeouts": self.feedback_wait_timeouts,

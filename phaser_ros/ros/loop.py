@@ -95,13 +95,17 @@ class RingStats:
 
     def percentile(self, q: float) -> float:
         """``q``-th percentile (0..100) of the samples in the ring, NaN if empty."""
-        data = sorted(self.recent())
-        if not data:
-            return math.nan
-        k = (len(data) - 1) * q / 100.0
-        lo = int(math.floor(k))
-        hi = min(lo + 1, len(data) - 1)
-        return data[lo] + (data[hi] - data[lo]) * (k - lo)
+        return sorted_percentile(sorted(self.recent()), q)
+
+
+def sorted_percentile(data: list[float], q: float) -> float:
+    """``q``-th percentile (0..100) of ascending ``data``, linear interpolation; NaN if empty."""
+    if not data:
+        return math.nan
+    k = (len(data) - 1) * q / 100.0
+    lo = int(math.floor(k))
+    hi = min(lo + 1, len(data) - 1)
+    return data[lo] + (data[hi] - data[lo]) * (k - lo)
 
 
 @dataclass(frozen=True)
@@ -157,16 +161,15 @@ class CycleStats:
         self.t_first = math.nan
         self.t_last = math.nan
 
-    def period_error_us(self, q: float) -> float:
-        """``q``-th percentile (0..100) of ``|period - nominal|`` (us) over the ring."""
+    def period_errors_us(self, qs) -> list[float]:
+        """Percentiles ``qs`` (0..100) of ``|period - nominal|`` (us) over the ring (one sort)."""
         nominal = 1e6 / self.nominal_hz
         data = sorted(abs(p - nominal) for p in self.period_us.recent())
-        if not data:
-            return math.nan
-        k = (len(data) - 1) * q / 100.0
-        lo = int(math.floor(k))
-        hi = min(lo + 1, len(data) - 1)
-        return data[lo] + (data[hi] - data[lo]) * (k - lo)
+        return [sorted_percentile(data, q) for q in qs]
+
+    def period_error_us(self, q: float) -> float:
+        """``q``-th percentile (0..100) of ``|period - nominal|`` (us) over the ring."""
+        return self.period_errors_us((q,))[0]
 
     @property
     def last_period_error_us(self) -> float:
@@ -183,6 +186,7 @@ class CycleStats:
         """A frozen summary (copies the rings; not for the hot path)."""
         p, late, comp = self.period_us, self.lateness_us, self.compute_us
         elapsed = self.t_last - self.t_first if self.cycles > 1 else 0.0
+        err_p50, err_p99, err_max = self.period_errors_us((50, 99, 100))
         return CycleSummary(
             nominal_hz=self.nominal_hz,
             cycles=self.cycles,
@@ -197,9 +201,9 @@ class CycleStats:
             compute_mean_us=comp.mean,
             compute_p99_us=comp.percentile(99),
             compute_max_us=comp.maximum if comp.count else math.nan,
-            period_error_p50_us=self.period_error_us(50),
-            period_error_p99_us=self.period_error_us(99),
-            period_error_max_us=self.period_error_us(100),
+            period_error_p50_us=err_p50,
+            period_error_p99_us=err_p99,
+            period_error_max_us=err_max,
             input_wait_mean_us=self.input_wait_us.mean,
             input_wait_p99_us=self.input_wait_us.percentile(99),
         )
