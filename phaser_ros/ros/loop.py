@@ -312,12 +312,7 @@ class FixedRateLoop:
         """Scheduling of the loop thread (runs on it); the outcome goes to :attr:`rt_status`."""
         parts = []
         if self._rt_priority > 0:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._rt_priority))
-                parts.append(f"SCHED_FIFO priority {self._rt_priority}")
-            except (AttributeError, OSError, PermissionError) as exc:
-                parts.append(f"SCHED_FIFO priority {self._rt_priority} refused ({exc}): "
-                             "normal scheduling")
+            parts.append(set_fifo(self._rt_priority))
         else:
             parts.append("normal scheduling (rt_priority 0)")
         if self._cpu >= 0:
@@ -387,6 +382,19 @@ class FixedRateLoop:
         except BaseException as exc:  # noqa: BLE001 - reported by the node
             self.error = exc
             self._running = False
+
+
+def set_fifo(priority: int) -> str:
+    """``SCHED_FIFO`` at ``priority`` for the calling thread (and the threads it starts later).
+
+    Needs the privilege (root or ``CAP_SYS_NICE`` / an rtprio limit); returns
+    what happened, for the log.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        return f"SCHED_FIFO priority {int(priority)}"
+    except (AttributeError, OSError, ValueError) as exc:
+        return f"SCHED_FIFO priority {priority} refused ({exc}); normal scheduling"
 
 
 _PR_SET_TIMERSLACK = 29  # <linux/prctl.h>

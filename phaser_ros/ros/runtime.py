@@ -10,6 +10,8 @@ import rclpy
 from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
+from .loop import set_fifo
+
 __all__ = [
     "init",
     "ShutdownRequest",
@@ -82,11 +84,8 @@ def realtime_process(priority: int) -> str:
     privilege (root or ``CAP_SYS_NICE`` / an rtprio limit); returns what
     happened, for the log.
     """
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
-        return f"process scheduling SCHED_FIFO priority {int(priority)}"
-    except (AttributeError, OSError, ValueError) as exc:
-        return f"SCHED_FIFO priority {priority} refused ({exc}); normal scheduling"
+    status = set_fifo(priority)
+    return status if "refused" in status else f"process scheduling {status}"
 
 
 def realtime_thread(priority: int) -> str:
@@ -96,11 +95,7 @@ def realtime_thread(priority: int) -> str:
     priority: the two share the GIL, and a normally scheduled executor thread
     preempted while holding it keeps the loop waiting (priority inversion).
     """
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
-        return f"SCHED_FIFO priority {int(priority)}"
-    except (AttributeError, OSError, ValueError) as exc:
-        return f"SCHED_FIFO priority {priority} refused ({exc}); normal scheduling"
+    return set_fifo(priority)
 
 
 def default_discovery() -> str:
