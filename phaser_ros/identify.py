@@ -1269,12 +1269,8 @@ class RosIdentifier:
 
     def _drain(self) -> None:
         """Handle every displacement sample and applied-command echo waiting."""
-        for sub, handle in ((self._disp_sub, self._on_disp),
-                            (self._applied_sub, self._on_applied)):
-            m = sub.take()
-            while m is not None:
-                handle(m)
-                m = sub.take()
+        self._disp_sub.drain(self._on_disp, limit=10**6)
+        self._applied_sub.drain(self._on_applied, limit=10**6)
 
     def _wait_for_actuator(self, node) -> None:
         end = time.monotonic() + self.discovery_timeout_s

@@ -100,3 +100,31 @@ def test_namespace_resolution_reliable_depth_one():
             sub.destroy()
         finally:
             node.destroy_node()
+
+
+def test_drain_hands_every_waiting_sample_over_in_order():
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    deep = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    with RosProbe("test_direct_drain_probe") as probe:
+        sub = DirectSubscription(probe.node, StampedScalar, "direct_drain", deep)
+        pub = probe.node.create_publisher(StampedScalar, "direct_drain", deep)
+        _matched(pub, sub)
+        for v in (1.0, 2.0, 3.0):
+            pub.publish(StampedScalar(value=v))
+        got = []
+        end = time.monotonic() + 5.0
+        while len(got) < 3 and time.monotonic() < end:
+            sub.wait(0.1)
+            sub.drain(lambda m: got.append(m.value))
+        assert got == [1.0, 2.0, 3.0]
+        assert sub.drain(got.append) == 0  # nothing left; never blocks
+        for v in (4.0, 5.0, 6.0):
+            pub.publish(StampedScalar(value=v))
+        end = time.monotonic() + 5.0
+        taken = []
+        while len(taken) < 1 and time.monotonic() < end:
+            sub.wait(0.1)
+            sub.drain(lambda m: taken.append(m.value), limit=1)
+        assert taken == [4.0]  # at most `limit` per call
+        sub.destroy()

@@ -195,13 +195,8 @@ class ActuatorNode(PhaserNode):
 
     # --------------------------------------------------------------- loop side
     def _cycle(self, t: float) -> None:
-        sub = self._cmd_sub
-        if sub is not None:
-            for _ in range(64):  # depth 1: normally at most one
-                m = sub.take()
-                if m is None:
-                    break
-                self._on_command(m)
+        if self._cmd_sub is not None:
+            self._cmd_sub.drain(self._on_command)  # depth 1: normally one
         if t - self._u_t > self._cmd_timeout_s:
             if not self._timed_out:
                 self._timed_out = True

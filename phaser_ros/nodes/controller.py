@@ -397,12 +397,7 @@ class ControllerNode(PhaserNode):
     # ------------------------------------------------------------- loop side
     def _take_inputs(self) -> None:
         """input_mode loop: take the latest setpoint and displacement (loop thread)."""
-        sp = self._sp_sub
-        for _ in range(64):  # depth 1: normally at most one
-            m = sp.take()
-            if m is None:
-                break
-            self._on_setpoint(m)
+        self._sp_sub.drain(self._on_setpoint)  # each one checked and counted
         d = self._disp_sub
         newest, rx = d.take_received()
         while newest is not None:  # depth 1: normally at most one

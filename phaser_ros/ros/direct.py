@@ -54,6 +54,17 @@ class DirectSubscription:
         taken = self._handle.take_message(self.msg_type, False)
         return None if taken is None else taken[0]
 
+    def drain(self, handle, limit: int = 64) -> int:
+        """Pass every sample the reader holds to ``handle`` (at most ``limit``); return how many."""
+        n = 0
+        while n < limit:
+            taken = self._handle.take_message(self.msg_type, False)
+            if taken is None:
+                break
+            handle(taken[0])
+            n += 1
+        return n
+
     def take_received(self):
         """``(sample, received_ns)``: the next sample and when this host's middleware received
         it (wall clock, ns); ``(None, 0)`` if the reader holds none (never blocks)."""
