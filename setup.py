@@ -24,6 +24,8 @@ setup(
     license="Apache-2.0",
     python_requires=">=3.10",
     packages=find_packages(include=[package_name, package_name + ".*"]),
+    # the Fast DDS profiles the nodes load (phaser_ros/ros/runtime.py)
+    package_data={package_name: ["ros/*.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),

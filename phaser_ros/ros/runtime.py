@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import signal
 import time
+from pathlib import Path
 
 import rclpy
 from rclpy.executors import Executor, SingleThreadedExecutor
@@ -22,6 +23,8 @@ __all__ = [
     "stamp_to_ns",
     "now_ns",
     "default_discovery",
+    "configure_middleware",
+    "fastdds_profile_path",
     "realtime_thread",
 ]
 
@@ -98,18 +101,91 @@ def realtime_thread(priority: int) -> str:
     return set_fifo(priority)
 
 
-def default_discovery() -> str:
-    """Set ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` if unset (call before rclpy.init).
+#: environment variable: ``off`` keeps Fast DDS's default transports (shared memory + UDP)
+PROFILE_ENV = "PHASER_ROS_FASTDDS_PROFILE"
+#: the user's own Fast DDS configuration: when any is set, the nodes' profile stays out
+USER_FASTDDS_ENV = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE",
+                    "FASTDDS_BUILTIN_TRANSPORTS", "ROS_STATIC_PEERS")
+_PROFILES = {"LOCALHOST": "fastdds_localhost.xml", "SUBNET": "fastdds_udp.xml"}
 
-    Returns the line to log: localhost-only discovery is the default, an
-    explicit value (``SUBNET``, ``OFF``, ...) is respected.
+
+def fastdds_profile_path(discovery_range: str) -> Path:
+    """The Fast DDS XML profile shipped for ``discovery_range`` (``LOCALHOST`` or ``SUBNET``)."""
+    try:
+        name = _PROFILES[discovery_range]
+    except KeyError:
+        raise ValueError(f"no phaser_ros Fast DDS profile for discovery range "
+                         f"{discovery_range!r} (known: {sorted(_PROFILES)})") from None
+    return Path(__file__).resolve().with_name(name)
+
+
+def configure_middleware(env=None) -> str:
+    """Discovery range and Fast DDS transports of a node (call before ``rclpy.init``).
+
+    * ``ROS_AUTOMATIC_DISCOVERY_RANGE`` unset: discovery restricted to the
+      local host; an explicit value is respected.
+    * Transports: UDPv4 only, no shared memory, through the XML profile
+      shipped beside this module (``fastdds_localhost.xml`` /
+      ``fastdds_udp.xml``, pointed to by ``FASTRTPS_DEFAULT_PROFILES_FILE``).
+      Fast DDS's shared-memory transport lets a writer wait ~333 ms for the
+      port health check of a peer that exited abruptly (eProsima/Fast-DDS
+      issue 6535) -- a loop stall in the node that publishes. rmw_fastrtps
+      8.4 replaces a profile's transports by UDP + shared memory for
+      ``LOCALHOST``, so localhost discovery is done by the profile itself and
+      rmw is handed ``SUBNET`` (the profile keeps discovery and traffic on
+      127.0.0.1).
+    * Left alone (Fast DDS defaults, shared memory included) when the user
+      configured Fast DDS (``FASTRTPS_DEFAULT_PROFILES_FILE``,
+      ``FASTDDS_DEFAULT_PROFILES_FILE``, ``FASTDDS_BUILTIN_TRANSPORTS``),
+      set ``ROS_STATIC_PEERS``, uses another RMW, another range (``OFF``,
+      ``SYSTEM_DEFAULT``), or ``PHASER_ROS_FASTDDS_PROFILE=off``.
+
+    Parameters
+    ----------
+    env : MutableMapping, optional
+        The environment to edit; default ``os.environ``.
+
+    Returns
+    -------
+    str
+        The line to log (what was set and why).
     """
-    value = os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "")
+    env = os.environ if env is None else env
+    value = env.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "")
     if value:
-        return f"ROS_AUTOMATIC_DISCOVERY_RANGE={value} (set by the environment)"
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    return ("ROS_AUTOMATIC_DISCOVERY_RANGE was unset: discovery restricted to LOCALHOST "
-            "(set it to SUBNET to reach other hosts)")
+        line = f"ROS_AUTOMATIC_DISCOVERY_RANGE={value} (set by the environment)"
+        wanted = value.upper()
+    else:
+        line = ("ROS_AUTOMATIC_DISCOVERY_RANGE was unset: discovery restricted to LOCALHOST "
+                "(set it to SUBNET to reach other hosts)")
+        wanted = "LOCALHOST"
+    rmw = env.get("RMW_IMPLEMENTATION", "") or "rmw_fastrtps_cpp"
+    user = [k for k in USER_FASTDDS_ENV if env.get(k)]
+    if env.get(PROFILE_ENV, "").lower() == "off":
+        why = f"{PROFILE_ENV}=off"
+    elif rmw != "rmw_fastrtps_cpp":
+        why = f"RMW_IMPLEMENTATION={rmw}"
+    elif user:
+        why = ", ".join(user) + " set by the environment"
+    elif wanted not in _PROFILES:
+        why = f"no phaser_ros profile for range {wanted}"
+    else:
+        path = fastdds_profile_path(wanted)
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(path)
+        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"  # the profile does LOCALHOST itself
+        return (f"{line}; Fast DDS transports: UDPv4 only"
+                f"{' on 127.0.0.1' if wanted == 'LOCALHOST' else ''} ({path.name}: no shared "
+                "memory, whose port health check stalls a publisher ~333 ms when a peer "
+                f"exits abruptly; {PROFILE_ENV}=off restores the defaults)")
+    if wanted == "LOCALHOST" and not value:
+        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    return (f"{line}; Fast DDS transports left to the middleware ({why}): with shared memory "
+            "a peer that exits abruptly can stall the loop ~333 ms")
+
+
+def default_discovery() -> str:
+    """Alias of :func:`configure_middleware` (the nodes' ``main()`` call it first)."""
+    return configure_middleware()
 
 
 def init(args=None) -> ShutdownRequest:
