@@ -71,16 +71,66 @@ def test_frequency_check_levels():
     assert st.level == OK and float(st.value("Actual frequency (Hz)")) == pytest.approx(1000.0)
 
 
-def test_loop_timing_check_warns_on_new_overruns_only():
-    c = LoopTimingCheck("loop timing", 100.0)
+def test_loop_timing_check_levels_by_skipped_fraction_and_stalls():
+    """Level from the fraction of skipped cycles in the window (OK <= 1 % < WARN <= 10 % <
+    ERROR), not WARN for a single skip; a stall that ended in the window is ERROR once."""
+    c = LoopTimingCheck("loop timing", 1000.0, stall_threshold_s=0.05)
     c.update(0, 0.0, 0)
     _run(c)
-    c.update(100, 1.0, 3, **{"Period p99 (us)": 1.5})
+    c.update(999, 1.0, 1, **{"Period p99 (us)": 1.5})  # one skip in 1000 cycles: 0.1 %
     st = _run(c)
-    assert st.level == WARN and "3 overruns" in st.message
-    assert st.value("Period p99 (us)") == "1.5"
-    c.update(200, 2.0, 3)
-    assert _run(c).level == OK
+    assert st.level == OK, st
+    assert st.value("Period p99 (us)") == "1.5" and st.value("Skipped cycles in window") == "1"
+    c.update(1969, 2.0, 31)  # 30 skipped of 1000: 3 %
+    st = _run(c)
+    assert st.level == WARN and "30 cycles skipped" in st.message, st
+    assert float(st.value("Skipped fraction in window (%)")) == pytest.approx(3.0)
+    c.update(2769, 3.0, 231)  # 200 skipped of 1000: 20 %
+    assert _run(c).level == ERROR
+    c.update(3769, 4.0, 231, stalls=[0.3342])  # a 334 ms stall ended in this window
+    st = _run(c)
+    assert st.level == ERROR and "334.2 ms" in st.message, st
+    assert st.value("Stalls in window") == "1" and st.value("Stalls total") == "1"
+    c.update(4769, 5.0, 231)
+    st = _run(c)
+    assert st.level == OK and st.value("Stalls total") == "1", st
+    with pytest.raises(ValueError, match="skip_warn_fraction"):
+        LoopTimingCheck("x", 10.0, skip_warn_fraction=0.2, skip_error_fraction=0.1)
+
+
+def test_fixed_rate_loop_queues_stalls_and_window_max():
+    """A period longer than ``stall_threshold_s`` is counted and queued with its length
+    (the node logs it); shorter late cycles are not; ``recent_max`` sees the window."""
+    fake = FakeTime()
+
+    def work(i, fake):
+        if i == 50:
+            fake.t += 0.3342  # this cycle blocks 334.2 ms (a health-check wait)
+        elif i == 120:
+            fake.t += 0.020  # 20 ms: late, below the 50 ms threshold
+
+    loop = FixedRateLoop(1000.0, lambda t: None, clock=fake.clock, sleep=fake.sleep,
+                         switch_interval_s=None)
+    loop.stats.stall_threshold_s = 0.05
+    starts = []
+
+    def cycle(t):
+        starts.append(t)
+        work(len(starts), fake)
+        if len(starts) >= 200:
+            loop._running = False
+
+    loop._cycle = cycle
+    loop._running = True
+    loop._run()
+    st = loop.stats
+    assert loop.error is None and st.stall_count == 1
+    (t0, dt), = st.pop_stalls()
+    assert t0 == pytest.approx(starts[49]) and dt == pytest.approx(starts[50] - starts[49])
+    assert dt == pytest.approx(0.3342, abs=1e-3) and st.pop_stalls() == []
+    assert st.period_us.recent_max(10) < 1.5e3  # the last 10 periods are nominal
+    assert st.period_us.recent_max(100) == pytest.approx((starts[120] - starts[119]) * 1e6)
+    assert st.period_us.recent_max(10**6) == pytest.approx(dt * 1e6)
 
 
 def test_staleness_check():

@@ -203,9 +203,9 @@ def test_controller_sigkill_actuator_safe_and_new_controller_resumes_without_jum
     n = len(applied)
     probe.wait_for(lambda: len(applied) > n + 100 and applied.items[-100:] == [SAFE] * 100,
                    10.0, "actuator at its safe command after the controller was killed")
-    probe.wait_for(lambda: (diags.level("actuator: command") == "WARN"
+    probe.wait_for(lambda: (diags.level("actuator: command") == "ERROR"
                             and "safe" in diags.latest["actuator: command"][1]), 10.0,
-                   "actuator reports the safe command")
+                   "actuator reports the safe command (ERROR: commands were received before)")
     assert float(diags.value("actuator: command", "Applied command")) == SAFE
 
     n = len(applied)

@@ -21,10 +21,21 @@ counted; a command beyond the preset's driver limit is passed on (the plant
 saturates physically, as the amplifier would) and counted, visible in
 ``/diagnostics``. Neither is clamped silently.
 
-Command timeout: no valid command for longer than ``command_timeout_s``
-(controller killed, hung or disconnected; also before the first command)
-makes the plant apply ``safe_command`` until commands return, reported in
-``actuator: command`` (WARN, with the safe value) and the shutdown log.
+Late command, command timeout: while the latest valid command is younger
+than ``command_timeout_s`` (default 0.5 s) the plant keeps being stepped
+with it -- a controller that stalls for less than that (scheduler, a
+middleware hiccup) leaves the plant where its last command put it, and when
+commands resume the plant moves only by the command's own change (a
+rate-independent hysteretic plant under a constant input does not move, and
+its Preisach memory is not rewritten). Older than that (controller killed,
+hung or disconnected; also before the first command) the plant gets
+``safe_command`` until commands return: a dead controller still leaves the
+actuator safe. Each such safe-command episode is logged when it ends, with
+its length, at WARN (INFO for the one before the first command) and makes
+the next ``actuator: command`` report ERROR; while it lasts the report is
+ERROR too (WARN before any command was received). Loop stalls -- periods
+longer than 50 ms -- are logged at WARN with their length and make the next
+``actuator: loop timing`` report ERROR.
 Shutdown (SIGINT/SIGTERM): the loop stops, the plant is stepped once more
 with ``safe_command`` (published on ``displacement`` and
 ``command_applied``), the final statistics are logged and the process
@@ -36,6 +47,7 @@ from __future__ import annotations
 import math
 import os
 import sys
+from collections import deque
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
@@ -46,6 +58,7 @@ from phaser_ros.core.transducer import PRESETS, make_transducer
 from phaser_ros.ros.base import PhaserNode, monotonic
 from phaser_ros.ros.direct import DirectSubscription
 from phaser_ros.ros.diagnostics import (
+    ERROR,
     OK,
     WARN,
     CounterCheck,
@@ -67,8 +80,9 @@ PARAMETERS = (
     ParamSpec("noise_std", 0.0, "standard deviation of additive Gaussian sensor noise",
               units="output units", range=(0.0, 100.0), read_only=True),
     ParamSpec("seed", -1, "noise seed; -1 = fresh", range=(-1, 2**31 - 1), read_only=True),
-    ParamSpec("command_timeout_s", 0.1,
-              "no valid command for longer than this: apply safe_command (reported)",
+    ParamSpec("command_timeout_s", 0.5,
+              "grace for a late command: the last one is held this long, then safe_command "
+              "is applied (reported)",
               units="s", range=(0.001, 3600.0)),
     ParamSpec("safe_command", 0.0, "command applied on a command timeout and at shutdown",
               units="input units", range=(-1e6, 1e6)),
@@ -112,6 +126,14 @@ class ActuatorNode(PhaserNode):
         self._timed_out = False
         self.command_timeouts = 0
         self.safe_cycles = 0
+        self._episode_t0 = 0.0  # loop clock (s) at the start of the safe-command episode
+        self._episode_c0 = 0  # safe_cycles then
+        self._before_first_command = True
+        #: ended safe-command episodes (length s, cycles, before the first command?);
+        #: the loop appends, the diagnostics timer pops
+        self._episodes: deque[tuple[float, int, bool]] = deque(maxlen=256)
+        self._episode_error = ""  # the next command report is ERROR with this message
+        self.safe_episodes = 0  # ended after the first command
         self.applied = 0.0
         self._reset_requested = False
         self.rejected_commands = 0
@@ -166,11 +188,29 @@ class ActuatorNode(PhaserNode):
                             "next cycle")
         return response
 
+    def _take_episodes(self) -> None:
+        """Log the safe-command episodes that ended (executor thread, not the loop)."""
+        while self._episodes:
+            length, cycles, initial = self._episodes.popleft()
+            if initial:
+                self.get_logger().info(
+                    f"first command after {length:.3f} s at the safe command {self._safe:g} "
+                    f"({cycles} cycles)")
+                continue
+            self.safe_episodes += 1
+            self._episode_error = (f"safe command {self._safe:g} was applied for {length:.3f} s "
+                                   f"({cycles} cycles): no command for longer than "
+                                   f"{self._cmd_timeout_s:g} s")
+            self.get_logger().warning(self._episode_error + "; commands back")
+
     def publish_diagnostics(self):
         stats = self.loop.stats if self.loop is not None else None
+        self._take_episodes()
         if stats is not None:
             self.timing.update(stats.cycles, stats.t_last, stats.overruns,
-                               **{"Period p99 (us)": stats.period_us.percentile(99),
+                               stalls=self.take_loop_stalls(),
+                               **{"Period max in window (us)": self.window_period_max_us(),
+                                  "Period p99 (us)": stats.period_us.percentile(99),
                                   "Compute mean (us)": stats.compute_us.mean})
         self.command_counts.update(**{"non-finite commands": self.rejected_commands,
                                       "commands beyond driver limit":
@@ -185,11 +225,15 @@ class ActuatorNode(PhaserNode):
         stat.add("Applied command", self.applied)
         stat.add("Command timeouts", self.command_timeouts)
         stat.add("Safe cycles", self.safe_cycles)
+        stat.add("Safe-command episodes after the first command", self.safe_episodes)
+        episode, self._episode_error = self._episode_error, ""
         if math.isinf(age):
             stat.summary(WARN, f"no command received: applying safe command {self._safe:g}")
         elif age > self._cmd_timeout_s:
-            stat.summary(WARN, f"command stale for {age:.3f} s: applying safe command "
-                               f"{self._safe:g}")
+            stat.summary(ERROR, f"command stale for {age:.3f} s: applying safe command "
+                                f"{self._safe:g}")
+        elif episode:
+            stat.summary(ERROR, episode)
         else:
             stat.summary(OK, "command fresh")
 
@@ -201,10 +245,16 @@ class ActuatorNode(PhaserNode):
             if not self._timed_out:
                 self._timed_out = True
                 self.command_timeouts += 1
+                self._episode_t0 = t
+                self._episode_c0 = self.safe_cycles
             self.safe_cycles += 1
             u = self._safe
         else:
-            self._timed_out = False
+            if self._timed_out:
+                self._timed_out = False
+                self._episodes.append((t - self._episode_t0, self.safe_cycles - self._episode_c0,
+                                       self._before_first_command))
+                self._before_first_command = False
             u = self._u
         self._step_publish(u)
 
@@ -232,7 +282,7 @@ class ActuatorNode(PhaserNode):
             f"commands: {self.rejected_commands} non-finite refused, "
             f"{self.commands_beyond_limit} beyond the driver limit; resets {self.resets}; "
             f"command timeouts {self.command_timeouts} ({self.safe_cycles} cycles at the safe "
-            "command)")
+            f"command; {self.safe_episodes} episodes after the first command)")
 
     def shutdown(self) -> None:
         """Stop the loop, leave the plant at ``safe_command`` (published) and log it."""

@@ -316,7 +316,7 @@ class ControllerNode(PhaserNode):
         self.start_diagnostics(p["diagnostics_period_s"])
         self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
                         rt_priority=p["rt_priority"], cpu=p["loop_cpu"],
-                        phase_us=p["phase_us"])
+                        phase_us=p["phase_us"], stall_threshold_s=self._timeout_s)
         self.get_logger().info(
             f"mode {self.config.mode!r} at {self.rate_hz:g} Hz, K={self.config.loop_gain:g}, "
             f"kff={self.config.feedforward_gain:g}, band {self.config.band_hz} Hz, "
@@ -340,6 +340,7 @@ class ControllerNode(PhaserNode):
     def _apply(self, built, values: dict, changed: set) -> None:
         self._sp_lo, self._sp_hi = values["setpoint_min"], values["setpoint_max"]
         self._timeout_s = values["displacement_timeout_s"]
+        self.set_stall_threshold(self._timeout_s)
         self._safe = values["safe_command"]
         self._ref_timeout_s = values["reference_timeout_s"]
         self._ref_action = values["reference_timeout_action"]
@@ -528,8 +529,9 @@ class ControllerNode(PhaserNode):
             lat = self.latency_us
             err_p50, err_p99, err_max = stats.period_errors_us((50, 99, 100))
             self.timing.update(
-                stats.cycles, stats.t_last, stats.overruns,
-                **{"Period p99 (us)": stats.period_us.percentile(99),
+                stats.cycles, stats.t_last, stats.overruns, stalls=self.take_loop_stalls(),
+                **{"Period max in window (us)": self.window_period_max_us(),
+                   "Period p99 (us)": stats.period_us.percentile(99),
                    "Period error p50 (us)": err_p50,
                    "Period error p99 (us)": err_p99,
                    "Period error max (us)": err_max,

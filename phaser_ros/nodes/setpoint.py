@@ -223,7 +223,7 @@ class SetpointNode(PhaserNode):
     def publish_diagnostics(self):
         st = self.loop.stats if self.loop is not None else None
         if st is not None:
-            self.timing.update(st.cycles, st.t_last, st.overruns,
+            self.timing.update(st.cycles, st.t_last, st.overruns, stalls=self.take_loop_stalls(),
                                **{"Period p99 (us)": st.period_us.percentile(99)})
         return super().publish_diagnostics()
 

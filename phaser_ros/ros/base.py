@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Callable
 
@@ -37,6 +38,7 @@ class PhaserNode(Node):
         self._diag_pub = None
         self._diag_timer = None
         self._shut = False
+        self._window_cycles = 0  # loop cycle count at the last window_period_max_us call
 
     # -------------------------------------------------------------- diagnostics
     def start_diagnostics(self, period_s: float) -> None:
@@ -59,8 +61,13 @@ class PhaserNode(Node):
     # --------------------------------------------------------------------- loop
     def start_loop(self, rate_hz: float, cycle: Callable[[float], float | None], *,
                    spin_s: float = 0.0, rt_priority: int = 0, cpu: int = -1,
-                   phase_us: float = -1.0) -> FixedRateLoop:
+                   phase_us: float = -1.0,
+                   stall_threshold_s: float | None = None) -> FixedRateLoop:
         """Create and start the fixed-rate loop (``phase_us < 0``: not aligned).
+
+        A period longer than ``stall_threshold_s`` (default: 50 ms or 10
+        periods, whichever is longer) is a stall: logged at WARN with its
+        length by :meth:`take_loop_stalls`, ERROR in the next loop-timing report.
 
         The loop thread's scheduling (SCHED_FIFO or not, affinity, timer
         slack) is logged once it is known, also when nothing was requested.
@@ -72,10 +79,49 @@ class PhaserNode(Node):
         self.loop = FixedRateLoop(rate_hz, cycle, name=f"{self.get_name()}-loop",
                                   spin_s=spin_s, rt_priority=rt_priority, cpu=cpu,
                                   phase_s=None if phase_us < 0 else phase_us * 1e-6)
+        self.set_stall_threshold(stall_threshold_s if stall_threshold_s is not None
+                                 else max(0.05, 10.0 / rate_hz))
         self.loop.start()
         # rt_status is written by the loop thread right after it starts
         self._rt_timer = self.create_timer(0.2, self._report_rt_once)
         return self.loop
+
+    def set_stall_threshold(self, seconds: float) -> None:
+        """A loop period longer than ``seconds`` is a stall (logged, ERROR in diagnostics)."""
+        if not seconds > 0:
+            raise ValueError(f"stall threshold must be > 0 s, got {seconds!r}")
+        if self.loop is not None:
+            self.loop.stats.stall_threshold_s = float(seconds)
+        timing = getattr(self, "timing", None)
+        if timing is not None:
+            timing.stall_threshold_s = float(seconds)
+
+    def take_loop_stalls(self) -> list[float]:
+        """Log each loop stall that ended since the last call at WARN; return their lengths (s).
+
+        Called from the diagnostics timer (executor thread): the loop thread
+        only queues ``(start, length)``; logging stays off the loop.
+        """
+        if self.loop is None:
+            return []
+        stats = self.loop.stats
+        out = []
+        for _t0, dt in stats.pop_stalls():
+            skipped = max(int(round(dt * self.loop.rate_hz)) - 1, 0)
+            self.get_logger().warning(
+                f"loop stalled: one cycle period lasted {dt * 1e3:.1f} ms (stall threshold "
+                f"{stats.stall_threshold_s * 1e3:g} ms, about {skipped} cycles skipped)")
+            out.append(dt)
+        return out
+
+    def window_period_max_us(self) -> float:
+        """Longest loop period (us) since the previous call (NaN if no cycle ran)."""
+        if self.loop is None:
+            return math.nan
+        stats = self.loop.stats
+        cycles = stats.cycles
+        n, self._window_cycles = cycles - self._window_cycles, cycles
+        return stats.period_us.recent_max(n)
 
     def _report_rt_once(self) -> None:
         if self.loop is not None and self.loop.rt_status != "not started":

@@ -324,41 +324,98 @@ class CounterCheck(Check):
 
 
 class LoopTimingCheck(FrequencyCheck):
-    """Fixed-rate loop health: achieved rate plus overruns (skipped cycles).
+    """Fixed-rate loop health: achieved rate, skipped cycles and stalls in the window.
 
-    ``update(cycles, t_s, overruns, **extra)``: the loop's cycle counter and
-    its time (s), its cumulative overrun count, and extra float key/values to
-    report (period p99, compute time, latency ...). The level is the worse of
-    the rate check (:class:`FrequencyCheck`) and WARN if overruns increased
-    since the last report.
+    ``update(cycles, t_s, overruns, stalls=(), **extra)``: the loop's cycle
+    counter and its time (s), its cumulative overrun (skipped-cycle) count,
+    the lengths (s) of the stalls -- periods longer than
+    :attr:`stall_threshold_s` -- that ended since the last update, and extra
+    key/values to report (period p99, compute time, latency ...).
+
+    The level is the worst of: the rate check (:class:`FrequencyCheck`);
+    the fraction of skipped cycles in the window since the last report,
+    ``skipped / (run + skipped)``, against tolerance bands as
+    diagnostic_updater's frequency status does (WARN above
+    ``skip_warn_fraction``, ERROR above ``skip_error_fraction``) -- a single
+    skipped cycle on a normal machine is not a warning; ERROR if a stall
+    ended in the window (the node logs each at WARN with its length).
+
+    Parameters
+    ----------
+    name : str
+        Check name.
+    expected_hz : float
+        Nominal loop rate (Hz).
+    warn_fraction, error_fraction : float
+        Rate tolerance bands (fractions of ``expected_hz``).
+    skip_warn_fraction, skip_error_fraction : float
+        Skipped-cycle fraction bands (0 <= warn <= error < 1); default 1 % and 10 %.
+    stall_threshold_s : float
+        A period longer than this (s) is a stall (reported only; the loop
+        detects them); ``inf`` = none.
     """
 
     def __init__(self, name: str, expected_hz: float, warn_fraction: float = 0.05,
-                 error_fraction: float = 0.5) -> None:
+                 error_fraction: float = 0.5, skip_warn_fraction: float = 0.01,
+                 skip_error_fraction: float = 0.1, stall_threshold_s: float = math.inf) -> None:
         super().__init__(name, expected_hz, warn_fraction, error_fraction)
+        if not (0.0 <= skip_warn_fraction <= skip_error_fraction < 1.0):
+            raise ValueError(f"need 0 <= skip_warn_fraction <= skip_error_fraction < 1, got "
+                             f"{skip_warn_fraction!r}, {skip_error_fraction!r}")
+        if not stall_threshold_s > 0:
+            raise ValueError(f"stall_threshold_s must be > 0, got {stall_threshold_s!r}")
+        self.skip_warn_fraction = float(skip_warn_fraction)
+        self.skip_error_fraction = float(skip_error_fraction)
+        self.stall_threshold_s = float(stall_threshold_s)
         self.overruns = 0
         self._reported_overruns = 0
+        self._stalls: list[float] = []
+        self.stalls_total = 0
         self.extra: dict[str, object] = {}
 
-    def update(self, count: int, t_s: float, overruns: int = 0, **extra: object) -> None:
+    def update(self, count: int, t_s: float, overruns: int = 0, stalls=(),
+               **extra: object) -> None:
         super().update(count, t_s)
         self.overruns = int(overruns)
+        self._stalls.extend(float(d) for d in stalls)
         self.extra = extra
 
     def reset(self) -> None:
         super().reset()
         self.overruns = self._reported_overruns = 0
+        self._stalls = []
+        self.stalls_total = 0
         self.extra = {}
 
     def run(self, stat: Status, now_s: float) -> None:
+        previous, latest = self._previous, self._latest
         super().run(stat, now_s)
-        new = self.overruns - self._reported_overruns
+        skipped = self.overruns - self._reported_overruns
         self._reported_overruns = self.overruns
+        ran = latest[0] - previous[0] if previous is not None and latest is not None else 0
+        total = max(ran, 0) + skipped
+        fraction = skipped / total if total > 0 else 0.0
+        stalls, self._stalls = self._stalls, []
+        self.stalls_total += len(stalls)
         stat.add("Overruns (skipped cycles)", self.overruns)
+        stat.add("Skipped cycles in window", skipped)
+        stat.add("Skipped fraction in window (%)", 100.0 * fraction)
+        stat.add("Skipped fraction WARN / ERROR above (%)",
+                 f"{100 * self.skip_warn_fraction:g} / {100 * self.skip_error_fraction:g}")
+        stat.add("Stall threshold (ms)", 1e3 * self.stall_threshold_s)
+        stat.add("Stalls in window", len(stalls))
+        stat.add("Longest stall in window (ms)", 1e3 * max(stalls) if stalls else 0.0)
+        stat.add("Stalls total", self.stalls_total)
         for k, v in self.extra.items():
             stat.add(k, v)
-        if new > 0:
-            stat.merge(WARN, f"{new} overruns since the last report")
+        if stalls:
+            stat.merge(ERROR, f"loop stalled {len(stalls)} time(s) since the last report, "
+                              f"longest {1e3 * max(stalls):.1f} ms (> "
+                              f"{1e3 * self.stall_threshold_s:g} ms)")
+        if fraction > self.skip_error_fraction:
+            stat.merge(ERROR, f"{skipped} cycles skipped ({100 * fraction:.1f} % of the window)")
+        elif fraction > self.skip_warn_fraction:
+            stat.merge(WARN, f"{skipped} cycles skipped ({100 * fraction:.1f} % of the window)")
 
 
 class Updater:

@@ -40,6 +40,7 @@ import sys
 import threading
 import time
 from array import array
+from collections import deque
 from dataclasses import dataclass
 from typing import Callable
 
@@ -96,6 +97,16 @@ class RingStats:
     def percentile(self, q: float) -> float:
         """``q``-th percentile (0..100) of the samples in the ring, NaN if empty."""
         return sorted_percentile(sorted(self.recent()), q)
+
+    def recent_max(self, n: int) -> float:
+        """Largest of the last ``n`` samples (at most the ring's size); NaN if none."""
+        n = min(int(n), self.count, self._size)
+        if n <= 0:
+            return math.nan
+        end = self.count % self._size
+        if n <= end:
+            return max(self._buf[end - n:end])
+        return max(max(self._buf[:end], default=-math.inf), max(self._buf[self._size - (n - end):]))
 
 
 def sorted_percentile(data: list[float], q: float) -> float:
@@ -160,6 +171,21 @@ class CycleStats:
         self.overruns = 0
         self.t_first = math.nan
         self.t_last = math.nan
+        #: a period longer than this (s) is a stall: counted and queued in :attr:`stalls`
+        self.stall_threshold_s = math.inf
+        self.stall_count = 0
+        #: (start of the stalled period (s, loop clock), its length (s)), oldest first;
+        #: the loop appends, the node's executor pops (deque: both atomic)
+        self.stalls: deque[tuple[float, float]] = deque(maxlen=256)
+
+    def pop_stalls(self) -> list[tuple[float, float]]:
+        """Remove and return the queued stalls (another thread than the loop's may call it)."""
+        out = []
+        while True:
+            try:
+                out.append(self.stalls.popleft())
+            except IndexError:
+                return out
 
     def period_errors_us(self, qs) -> list[float]:
         """Percentiles ``qs`` (0..100) of ``|period - nominal|`` (us) over the ring (one sort)."""
@@ -367,7 +393,11 @@ class FixedRateLoop:
                 if stats.cycles == 0:
                     stats.t_first = t
                 else:
-                    period_us.add((t - t_prev) * 1e6)
+                    dt = t - t_prev
+                    period_us.add(dt * 1e6)
+                    if dt > stats.stall_threshold_s:
+                        stats.stall_count += 1
+                        stats.stalls.append((t_prev, dt))
                 stats.cycles += 1
                 stats.t_last = t
                 late_us.add(late * 1e6)

@@ -1,0 +1,226 @@
+"""Real time under real use, over real DDS: peers that come and go, stalled controllers.
+
+Properties checked (each test fails if its behaviour regresses)
+----------------------------------------------------------------
+* twelve peers that leave abruptly -- a process that publishes one setpoint
+  and ``os._exit``s, one that reads a controller parameter and ``os._exit``s,
+  one that subscribes ``command`` and ``controller_state`` and is killed with
+  SIGKILL, four of each -- do not stall the controller's or the actuator's
+  loop: no loop period longer than the stall threshold (the controller's
+  ``displacement_timeout_s``, 50 ms; the actuator's 50 ms) -- with Fast DDS's
+  shared-memory transport each such peer could cost a ~333 ms stall (port
+  health check, eProsima/Fast-DDS issue 6535) --, no command timeout and no
+  safe command at the actuator; and the peers really talked to the nodes
+  (setpoints counted, parameter read, messages received). The longest period
+  seen is printed (the <= 10 ms target is a benchmark figure: ``phaser-ros
+  bench soak`` with peer churn, not a timed assertion here);
+* a controller frozen (SIGSTOP) for 0.25 s, less than the actuator's
+  ``command_timeout_s`` (0.5 s): the actuator holds the last command (no safe
+  command, no jump beyond the command's own change), the controller logs the
+  stall at WARN with its length and its next loop-timing report is ERROR;
+  frozen for 1 s: the actuator applies its safe command and, when commands
+  return, logs the episode at WARN with its length and reports ERROR once.
+
+Event-driven: every wait is a condition with a timeout; the only durations
+the test sets are the freezes, with >= 0.25 s of margin to the thresholds.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+pytest.importorskip("msg_defs.msg")
+
+from std_srvs.srv import SetBool  # noqa: E402
+
+from conftest import REPO, ros_env  # noqa: E402
+from msg_defs.msg import ControllerState, StampedScalar  # noqa: E402
+from phaser_ros.ros.qos import CONTROL_QOS, STATE_QOS  # noqa: E402
+from phaser_ros.ros.testing import RosProbe  # noqa: E402
+
+START_S = 60.0
+
+#: the three kinds of abrupt peers (the issue's script, a parameter read, a SIGKILLed subscriber)
+PEER_CODE = {
+    "setpoint": """
+import os, time, rclpy
+from std_msgs.msg import Float64
+rclpy.init(); n = rclpy.create_node("peer_setpoint_once")
+pub = n.create_publisher(Float64, "setpoint", 10)
+t0 = time.monotonic()
+while pub.get_subscription_count() == 0 and time.monotonic() - t0 < 30: time.sleep(0.01)
+pub.publish(Float64(data=0.5))
+time.sleep(0.2)  # let the reliable sample be acknowledged, then vanish without cleanup
+print("published", flush=True)
+os._exit(0)
+""",
+    "param": """
+import os, rclpy
+from rcl_interfaces.srv import GetParameters
+rclpy.init(); n = rclpy.create_node("peer_param_read")
+c = n.create_client(GetParameters, "controller/get_parameters")
+assert c.wait_for_service(30.0)
+f = c.call_async(GetParameters.Request(names=["loop_gain"]))
+rclpy.spin_until_future_complete(n, f, timeout_sec=30.0)
+print("loop_gain", f.result().values[0].double_value, flush=True)
+os._exit(0)
+""",
+    "sub": """
+import os, signal, time, rclpy
+from msg_defs.msg import ControllerState, StampedScalar
+from phaser_ros.ros.qos import CONTROL_QOS, STATE_QOS
+rclpy.init(); n = rclpy.create_node("peer_subscriber")
+got = {"command": 0, "controller_state": 0}
+def count(key):
+    def cb(msg): got[key] += 1
+    return cb
+n.create_subscription(StampedScalar, "command", count("command"), CONTROL_QOS)
+n.create_subscription(ControllerState, "controller_state", count("controller_state"), STATE_QOS)
+t0 = time.monotonic()
+while min(got.values()) < 50 and time.monotonic() - t0 < 30: rclpy.spin_once(n, timeout_sec=0.05)
+print("received", got["command"], got["controller_state"], flush=True)
+os.kill(os.getpid(), signal.SIGKILL)
+""",
+}
+
+
+@pytest.fixture
+def probe():
+    p = RosProbe("test_realtime_probe")
+    yield p
+    p.close()
+
+
+def _value(diags, name: str, key: str) -> float:
+    v = diags.value(name, key)
+    assert v is not None, f"{name!r} has no {key!r}: {diags.latest.get(name)}"
+    return float(v)
+
+
+def _peer(kind: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", PEER_CODE[kind]], env=ros_env(),
+                            cwd=str(REPO), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def test_peers_leaving_abruptly_do_not_stall_the_loops(spawn_node, probe):
+    diags = probe.diagnostics()
+    states = probe.record(ControllerState, "controller_state", STATE_QOS,
+                          transform=lambda m: m.cycle_period_us)
+    spawn_node("actuator")
+    spawn_node("controller")
+    probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
+    probe.wait_for(lambda: len(states) > 1000
+                   and diags.value("actuator: loop timing", "Stalls total") is not None
+                   and diags.value("controller: loop timing", "Stalls total") is not None
+                   and diags.level("controller: feedback") == "OK", START_S, "loop running")
+    before = {
+        "ctl_stalls": _value(diags, "controller: loop timing", "Stalls total"),
+        "act_stalls": _value(diags, "actuator: loop timing", "Stalls total"),
+        "self_stalls": _value(diags, "controller: feedback", "Loop stalls longer than the timeout"),
+        "timeouts": _value(diags, "actuator: command", "Command timeouts"),
+        "setpoints": _value(diags, "controller: reference", "Setpoints received"),
+    }
+    n0 = len(states)
+    outputs = []
+    for i in range(12):  # one after the other: each reuses the participant id of the last
+        kind = ("setpoint", "param", "sub")[i % 3]
+        proc = _peer(kind)
+        deadline = time.monotonic() + 60.0
+        while proc.poll() is None and time.monotonic() < deadline:
+            probe.spin_for(0.05)
+        out = proc.communicate(timeout=10)[0]
+        outputs.append((kind, proc.returncode, out))
+        expected = -signal.SIGKILL if kind == "sub" else 0
+        assert proc.returncode == expected, f"peer {i} {kind}: {out[-2000:]}"
+    assert sum("received" in o and int(o.split()[-1]) >= 50 for k, _, o in outputs
+               if k == "sub") == 4
+    assert sum("loop_gain" in o for k, _, o in outputs if k == "param") == 4
+    # two more diagnostics reports after the last peer left: every stall that ended is in them
+    probe.spin_for(0.5)
+    reports = len(diags.history)
+    probe.wait_for(lambda: len(diags.history) > reports + 2 * len(diags.latest), 10.0,
+                   "two more diagnostics rounds")
+    after = {
+        "ctl_stalls": _value(diags, "controller: loop timing", "Stalls total"),
+        "act_stalls": _value(diags, "actuator: loop timing", "Stalls total"),
+        "self_stalls": _value(diags, "controller: feedback", "Loop stalls longer than the timeout"),
+        "timeouts": _value(diags, "actuator: command", "Command timeouts"),
+        "setpoints": _value(diags, "controller: reference", "Setpoints received"),
+    }
+    periods = states.items[n0:]
+    print(f"\n12 abrupt peers: controller max period {max(periods) / 1e3:.1f} ms over "
+          f"{len(periods)} cycles; counters before {before}, after {after}")
+    assert after["setpoints"] - before["setpoints"] == 4, (before, after)
+    assert after["ctl_stalls"] == before["ctl_stalls"], (before, after)
+    assert after["self_stalls"] == before["self_stalls"], (before, after)
+    assert after["act_stalls"] == before["act_stalls"], (before, after)
+    assert after["timeouts"] == before["timeouts"], (before, after)
+    assert _value(diags, "actuator: command",
+                  "Safe-command episodes after the first command") == 0
+    assert diags.level("actuator: command") == "OK"
+
+
+def _freeze(node, seconds: float) -> None:
+    os.killpg(node.pid, signal.SIGSTOP)
+    try:
+        time.sleep(seconds)
+    finally:
+        os.killpg(node.pid, signal.SIGCONT)
+
+
+def test_frozen_controller_held_by_the_actuator_then_safe_when_dead(spawn_node, probe):
+    safe = 0.3
+    applied = probe.record(StampedScalar, "command_applied", CONTROL_QOS,
+                           transform=lambda m: m.value)
+    diags = probe.diagnostics()
+    actuator = spawn_node("actuator", params={"safe_command": safe})
+    controller = spawn_node("controller", params={"feedforward_gain": 0.0,
+                                                  "safe_command": safe})
+    probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
+    probe.wait_for(lambda: len(applied) > 200 and all(abs(u - safe) > 0.2
+                                                      for u in applied.items[-100:]),
+                   START_S, "closed loop settled away from the safe command")
+    probe.wait_for(lambda: diags.level("actuator: command") == "OK", 10.0, "command OK")
+    n = len(applied)
+    step_before = max(abs(b - a) for a, b in zip(applied.items[n - 100:n],
+                                                  applied.items[n - 99:n]))
+    _freeze(controller, 0.25)  # < command_timeout_s 0.5 s: a stall, not a dead controller
+    probe.wait_for(lambda: "loop stalled" in controller.output(), 10.0, "stall logged")
+    line = next(x for x in controller.output().splitlines() if "loop stalled" in x)
+    assert "WARN" in line, line
+    ms = float(line.split("lasted ")[1].split(" ms")[0])
+    assert ms >= 250.0, line
+    probe.wait_for(lambda: diags.level("controller: loop timing") == "ERROR"
+                   and "loop stalled" in diags.latest["controller: loop timing"][1], 10.0,
+                   "controller loop timing ERROR after the stall")
+    probe.wait_for(lambda: len(applied) > n + 500, 10.0, "commands after the stall")
+    held = applied.items[n:]
+    assert safe not in held, "the actuator applied its safe command during a 0.25 s stall"
+    jump = max(abs(b - a) for a, b in zip(held, held[1:]))
+    assert jump <= max(3 * step_before, 0.05), (jump, step_before)
+    assert _value(diags, "actuator: command",
+                  "Safe-command episodes after the first command") == 0
+    probe.wait_for(lambda: diags.level("controller: loop timing") != "ERROR", 10.0,
+                   "loop timing no longer ERROR once the stall is reported")
+
+    _freeze(controller, 1.0)  # > command_timeout_s: the actuator goes safe
+    probe.wait_for(lambda: "safe command 0.3 was applied for" in actuator.output(), 10.0,
+                   "safe-command episode logged when it ended")
+    line = next(x for x in actuator.output().splitlines() if "was applied for" in x)
+    assert "WARN" in line, line
+    assert 0.3 <= float(line.split("applied for ")[1].split(" s")[0]) <= 1.0, line
+    probe.wait_for(lambda: diags.level("actuator: command") == "ERROR"
+                   and "was applied for" in diags.latest["actuator: command"][1], 10.0,
+                   "actuator command ERROR after the episode")
+    assert _value(diags, "actuator: command",
+                  "Safe-command episodes after the first command") == 1
+    probe.wait_for(lambda: diags.level("actuator: command") == "OK", 10.0,
+                   "command OK again after one report")
