@@ -224,3 +224,50 @@ def test_frozen_controller_held_by_the_actuator_then_safe_when_dead(spawn_node, 
                   "Safe-command episodes after the first command") == 1
     probe.wait_for(lambda: diags.level("actuator: command") == "OK", 10.0,
                    "command OK again after one report")
+
+
+def test_parameter_change_designed_off_the_loop_then_swapped_bumplessly(spawn_node, probe):
+    """``order`` 12 answers at once (the design runs in a worker process), no loop stall,
+    the new controller swaps in without a command jump; a design that fails in the worker
+    (a 3-tap Hilbert phaser cannot meet the band) is reported and the parameters revert."""
+    applied = probe.record(StampedScalar, "command", CONTROL_QOS, transform=lambda m: m.value)
+    diags = probe.diagnostics()
+    spawn_node("actuator")
+    controller = spawn_node("controller", params={"mode": "fixed"})
+    probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
+    probe.wait_for(lambda: len(applied) > 500
+                   and diags.value("controller: loop timing", "Stalls total") is not None
+                   and diags.level("controller: feedback") == "OK", START_S, "loop running")
+    stalls = _value(diags, "controller: loop timing", "Stalls total")
+    n = len(applied)
+    step_before = max(abs(b - a) for a, b in zip(applied.items[n - 300:n],
+                                                  applied.items[n - 299:n]))
+    t0 = time.monotonic()
+    (result,) = probe.client.set_parameters("/controller", {"order": 12}, timeout_s=5.0)
+    answered_s = time.monotonic() - t0
+    assert result.successful, result.reason
+    probe.wait_for(lambda: "in force: designed in" in controller.output(), 120.0,
+                   "order-12 controller designed and swapped in")
+    line = next(x for x in controller.output().splitlines() if "in force: designed in" in x)
+    print(f"\norder 12: parameter service answered in {answered_s * 1e3:.0f} ms; {line}")
+    probe.wait_for(lambda: len(applied) > n + 2000, 20.0, "commands after the swap")
+    seg = applied.items[n:]
+    jump = max(abs(b - a) for a, b in zip(seg, seg[1:]))
+    assert jump <= max(3 * step_before, 0.05), (jump, step_before)
+    reports = len(diags.history)
+    probe.wait_for(lambda: len(diags.history) > reports + 2 * len(diags.latest), 10.0,
+                   "two more diagnostics rounds")
+    assert _value(diags, "controller: loop timing", "Stalls total") == stalls
+
+    result = probe.client.set_parameters_atomically(
+        "/controller", {"mode": "hilbert", "hilbert_numtaps": 3}, timeout_s=5.0)
+    assert result.successful, result.reason  # valid on its face; the design fails
+    probe.wait_for(lambda: "failed" in controller.output(), 120.0, "failed design logged")
+    line = next(x for x in controller.output().splitlines() if "design for parameters" in x)
+    assert "ERROR" in line and "reverted" in line, line
+    probe.wait_for(lambda: probe.client.get_parameters(
+        "/controller", ["mode", "hilbert_numtaps", "order"]) ==
+        {"mode": "fixed", "hilbert_numtaps": 0, "order": 12}, 10.0, "parameters reverted")
+    probe.wait_for(lambda: diags.level("controller: mode") == "ERROR"
+                   and "failed" in diags.latest["controller: mode"][1], 10.0,
+                   "mode ERROR after the failed design")

@@ -25,10 +25,17 @@ sample has arrived when the loop ticks). Services and parameters are always
 served by the executor (``rclpy.experimental.EventsExecutor``) on the main
 thread; with ``rt_priority`` > 1 that thread runs at ``SCHED_FIFO``
 ``rt_priority - 1``, so that holding the GIL it is not preempted by normal
-processes while the loop thread waits for it. A live parameter change builds a new controller in the
-on-set callback (refused with the reason if invalid), and the loop swaps it in
-bumplessly at its next cycle, so the parameter server and the running filter
-never disagree.
+processes while the loop thread waits for it. A live parameter change is
+validated in the on-set callback (refused with the reason if invalid, at
+once); the new controller -- a lead-phaser design that takes seconds for a
+high order -- is then designed in a worker process
+(:mod:`phaser_ros.ros.design_worker`), so neither the parameter service nor
+the loop waits for it, and the loop swaps it in bumplessly at its next cycle
+once it is ready (logged with the design time; ``controller: mode`` shows a
+design in progress). The running controller stays in force meanwhile. A
+design that fails in the worker is logged and reported (ERROR) and the
+parameters are set back to the running controller's, so the parameter server
+and the running filter never disagree for longer than the design takes.
 
 Bad input: a non-finite setpoint, or one outside
 ``[setpoint_min, setpoint_max]``, is refused (the previous setpoint stays in
@@ -71,6 +78,7 @@ import sys
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
+from rclpy.parameter import Parameter
 from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 
@@ -79,6 +87,7 @@ from phaser_ros.core.control import MAGNITUDE_SOURCES, MODES
 from phaser_ros.core.design import ROS_PARAMETERS, ControllerConfig, make_controller
 from phaser_ros.ros import defaults
 from phaser_ros.ros.base import PhaserNode, monotonic
+from phaser_ros.ros.design_worker import DesignWorker
 from phaser_ros.ros.direct import DirectSubscription
 from phaser_ros.ros.diagnostics import (
     ERROR,
@@ -215,8 +224,8 @@ NODE_PARAMETERS = (
 PARAMETERS = CONTROLLER_PARAMETERS + NODE_PARAMETERS
 
 
-def build_controller(values: dict) -> tuple[ControllerConfig, object]:
-    """Validate ``values`` (all parameters) and build the controller they describe.
+def validate_config(values: dict) -> ControllerConfig:
+    """Validate ``values`` (all parameters) and return the controller configuration (fast).
 
     Raises
     ------
@@ -231,7 +240,28 @@ def build_controller(values: dict) -> tuple[ControllerConfig, object]:
     if not config.command_min <= safe <= config.command_max:
         raise ValueError(f"safe_command {safe!r} outside [command_min, command_max] = "
                          f"[{config.command_min!r}, {config.command_max!r}]")
+    return config
+
+
+def build_controller(values: dict) -> tuple[ControllerConfig, object]:
+    """Validate ``values`` (all parameters) and build the controller they describe (slow:
+    the lead phasers' design; the node does it in a worker process on a live change).
+
+    Raises
+    ------
+    ValueError
+        Any invalid value or combination (the message names it).
+    """
+    config = validate_config(values)
     return config, make_controller(config)
+
+
+def _as_parameter(name: str, value):
+    """A ControllerConfig field value as the ROS parameter value of the same name."""
+    typ = ROS_PARAMETERS[name][0]
+    if typ is list:
+        return [float(v) for v in value]
+    return typ(value)
 
 
 class ControllerNode(PhaserNode):
@@ -239,9 +269,13 @@ class ControllerNode(PhaserNode):
 
     def __init__(self, **kwargs) -> None:
         super().__init__("controller", **kwargs)
+        self._worker = DesignWorker()
+        self._building: tuple[int, list[str], float] | None = None  # (generation, names, t0)
+        self._build_error = ""  # the next mode report is ERROR with this
         self.params = LiveParameters(self, PARAMETERS, build=self._build, apply=self._apply)
         p = self.params.values
-        self.config, ctrl = self.params.initial
+        self.config = self.params.initial
+        ctrl = make_controller(self.config)  # at start-up, before the loop runs
         self.rate_hz = self.config.rate_hz
         self.executor_name = "?"
 
@@ -314,6 +348,7 @@ class ControllerNode(PhaserNode):
         self.updater.add(FunctionCheck("mode", self._mode_status))
         self._reported_stale_events = 0
         self.start_diagnostics(p["diagnostics_period_s"])
+        self.create_timer(0.05, self._poll_build)
         self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
                         rt_priority=p["rt_priority"], cpu=p["loop_cpu"],
                         phase_us=p["phase_us"], stall_threshold_s=self._timeout_s)
@@ -327,7 +362,7 @@ class ControllerNode(PhaserNode):
     # ------------------------------------------------------------- parameters
     def _build(self, values: dict, changed: set):
         if changed & set(ROS_PARAMETERS):
-            return build_controller(values)
+            return validate_config(values)  # the design itself: a worker process (_apply)
         # node-only change: cross-check, no new controller
         lo, hi = values["setpoint_min"], values["setpoint_max"]
         if not lo < hi:
@@ -344,11 +379,44 @@ class ControllerNode(PhaserNode):
         self._safe = values["safe_command"]
         self._ref_timeout_s = values["reference_timeout_s"]
         self._ref_action = values["reference_timeout_action"]
-        if built is not None:
-            self.config, ctrl = built
-            self._pending = ctrl  # the loop swaps it in, bumplessly, next cycle
-            self.get_logger().info(
-                f"parameters {sorted(changed)} changed: new {self.config.mode!r} controller")
+        if built is None:
+            return
+        if built == self.config:  # back to the running design (or a revert): nothing to build
+            if self._building is not None:
+                self._worker.close()
+                self._building = None
+            return
+        gen = self._worker.submit(built)
+        self._building = (gen, sorted(changed), monotonic())
+        self.get_logger().info(
+            f"parameters {sorted(changed)} changed: designing the new {built.mode!r} controller "
+            "in a worker process (the running one stays in force until it is ready)")
+
+    def _poll_build(self) -> None:
+        """Executor timer: swap in a finished design (bumplessly), or revert a failed one."""
+        if self._building is None:
+            return
+        r = self._worker.result()
+        if r is None:
+            return
+        gen, names, _t0 = self._building
+        if r.generation != gen:
+            return
+        self._building = None
+        if r.error:
+            self._build_error = (f"design for parameters {names} failed ({r.error}); "
+                                 "parameters reverted to the running controller's")
+            self.get_logger().error(self._build_error)
+            running = self.config
+            self.set_parameters([Parameter(n, value=_as_parameter(n, getattr(running, n)))
+                                 for n in ROS_PARAMETERS
+                                 if getattr(running, n) != getattr(r.config, n)])
+            return
+        self.config = r.config
+        self._pending = r.controller  # the loop swaps it in, bumplessly, next cycle
+        self.get_logger().info(
+            f"new {r.config.mode!r} controller for parameters {names} in force: designed in "
+            f"{r.seconds:.2f} s in a worker process, swapped in bumplessly")
 
     # --------------------------------------------------------- executor side
     def _on_setpoint(self, msg: Float64) -> None:
@@ -599,8 +667,14 @@ class ControllerNode(PhaserNode):
         stat.add("Loop gain", c.loop_gain)
         stat.add("Setpoint", self._r)
         stat.add("Command", self._u)
+        building = self._building
+        stat.add("Design in progress", "no" if building is None else
+                 f"parameters {building[1]} for {monotonic() - building[2]:.1f} s")
+        error, self._build_error = self._build_error, ""
         if self.failed:
             stat.summary(ERROR, self.failed)
+        elif error:
+            stat.summary(ERROR, error)
         else:
             stat.summary(OK, f"{c.mode}, loop {'closed' if self._enabled else 'open (held)'}")
 
@@ -617,6 +691,7 @@ class ControllerNode(PhaserNode):
             f"feedback wait timeouts {self.feedback_wait_timeouts}")
 
     def destroy_node(self):
+        self._worker.close()
         self.shutdown()  # the loop thread must not take from a destroyed reader
         for sub in (self._sp_sub, self._disp_sub):
             if sub is not None:
