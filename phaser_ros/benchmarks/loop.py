@@ -19,8 +19,10 @@ process:
     the same controller computation (:class:`~phaser_ros.core.control.
     PhaserController` built from the controller node's default parameters by
     :func:`phaser_ros.core.design.make_controller`, as the node builds it, and
-    the same per-cycle work: stale-feedback check, ``step``, publish
-    ``command`` and ``controller_state``) in an ``rclpy`` ``create_timer``
+    the same per-cycle work: the node's supervisory logic
+    (:class:`~phaser_ros.core.supervisor.LoopSupervisor`: stale feedback,
+    self-stall, reference timeout), ``step``, publish ``command`` and
+    ``controller_state``) in an ``rclpy`` ``create_timer``
     callback on a ``SingleThreadedExecutor`` that also serves the
     subscriptions, in its own process (:func:`baseline_main`).
 
@@ -421,8 +423,10 @@ def baseline_main(argv: list[str] | None = None) -> int:
 
     from msg_defs.msg import ControllerState, StampedScalar
     from phaser_ros.core.design import ROS_PARAMETERS, ControllerConfig, make_controller
+    from phaser_ros.core.supervisor import LoopSupervisor
     from phaser_ros.nodes.controller import PARAMETERS
     from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, STATE_QOS
+    from phaser_ros.ros.runtime import configure_middleware
 
     argv = list(sys.argv if argv is None else argv)
     ap = argparse.ArgumentParser(prog="phaser_ros.benchmarks.loop baseline")
@@ -439,11 +443,18 @@ def baseline_main(argv: list[str] | None = None) -> int:
     period = 1.0 / rate
     nominal_us = 1e6 / rate
 
+    print("baseline: " + configure_middleware(), flush=True)  # the nodes' transports
     rclpy.init(args=[argv[0], *ros_args])
     node = Node("controller_baseline")
     cmd_pub = node.create_publisher(StampedScalar, "command", CONTROL_QOS)
     state_pub = node.create_publisher(ControllerState, "controller_state", STATE_QOS)
-    st = {"r": 0.0, "disp": (0.0, 0, -math.inf), "u": 0.0, "stale": True, "cycles": 0,
+    # the node's supervisory logic (stale feedback, self-stall, reference timeout)
+    sup = LoopSupervisor(ctrl, safe_command=safe, displacement_timeout_s=timeout_s,
+                         t_start=time.perf_counter(),
+                         reference_timeout_s=values["reference_timeout_s"],
+                         reference_action=values["reference_timeout_action"],
+                         enabled=bool(values["start_enabled"]))
+    st = {"r": 0.0, "r_t": -math.inf, "disp": (0.0, 0, -math.inf), "cycles": 0,
           "overruns": 0, "deadline": math.nan, "t_prev": math.nan, "compute_us": 0.0,
           "periods": [], "lat": []}
     cmd = StampedScalar()
@@ -455,6 +466,7 @@ def baseline_main(argv: list[str] | None = None) -> int:
         r = msg.data
         if math.isfinite(r) and sp_lo <= r <= sp_hi:
             st["r"] = r
+            st["r_t"] = clock()
 
     def on_displacement(msg):
         y = msg.value
@@ -473,16 +485,7 @@ def baseline_main(argv: list[str] | None = None) -> int:
             st["deadline"] += missed * period
         y, y_ns, y_t = st["disp"]
         r = st["r"]
-        if t - y_t > timeout_s:
-            st["stale"] = True
-            u = safe
-        elif st["stale"]:
-            st["stale"] = False
-            ctrl.reset(y, st["u"])
-            u = ctrl.step(r, y)
-        else:
-            u = ctrl.step(r, y)
-        st["u"] = u
+        u = sup.cycle(t, r, st["r_t"], y, y_t)
         ns = now_ns()
         sec, nsec = divmod(ns, 1_000_000_000)
         cmd.value = u
@@ -500,7 +503,7 @@ def baseline_main(argv: list[str] | None = None) -> int:
         state.phaser_angle_deg = ctrl.angle_deg
         state.magnitude = ctrl.magnitude
         state.saturated = ctrl.saturated
-        state.enabled = True
+        state.enabled = sup.closed
         state.mode = config.mode
         state.cycle = st["cycles"]
         state.cycle_period_us = p_us

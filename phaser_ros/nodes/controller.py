@@ -85,6 +85,7 @@ from std_srvs.srv import SetBool, Trigger
 from msg_defs.msg import ControllerState, StampedScalar
 from phaser_ros.core.control import MAGNITUDE_SOURCES, MODES
 from phaser_ros.core.design import ROS_PARAMETERS, ControllerConfig, make_controller
+from phaser_ros.core.supervisor import REFERENCE_ACTIONS, LoopSupervisor
 from phaser_ros.ros import defaults
 from phaser_ros.ros.base import PhaserNode, monotonic
 from phaser_ros.ros.design_worker import DesignWorker
@@ -108,8 +109,6 @@ __all__ = ["ControllerNode", "PARAMETERS", "CONTROLLER_PARAMETERS", "main"]
 
 _ANGLE = (-89.9, 89.9)
 
-#: what a reference timeout does: hold the command in force, or command safe_command
-REFERENCE_ACTIONS = ("hold", "safe")
 
 #: constraints of the core's controller parameters that rclpy's descriptor and
 #: ParamSpec.check enforce (ranges, choices, lengths); read_only where the
@@ -282,19 +281,14 @@ class ControllerNode(PhaserNode):
         # --- latest-value handoff, executor thread -> loop thread (plain writes)
         self._r = 0.0
         self._disp = (0.0, 0, -math.inf)  # (value, stamp ns, arrival monotonic s)
-        self._enabled = bool(p["start_enabled"])
-        self._resync = True  # bumpless (re)start at the next closed-loop cycle
-        self._pending = None  # a new controller to swap in
-        self._reset_requested = False
         self._sp_lo, self._sp_hi = p["setpoint_min"], p["setpoint_max"]
-        self._timeout_s = p["displacement_timeout_s"]
-        self._safe = p["safe_command"]
-        self._ref_timeout_s = p["reference_timeout_s"]
-        self._ref_action = p["reference_timeout_action"]
-        self._r_t = monotonic()  # arrival of the last accepted setpoint (start: now)
-        self._ref_stale = False
-        self.reference_timeouts = 0
-        self.reference_stale_cycles = 0
+        self._r_t = -math.inf  # arrival of the last accepted setpoint (none yet)
+        # --- the supervisory logic (core, no clock of its own: times are arguments)
+        self.sup = LoopSupervisor(
+            ctrl, safe_command=p["safe_command"],
+            displacement_timeout_s=p["displacement_timeout_s"], t_start=monotonic(),
+            reference_timeout_s=p["reference_timeout_s"],
+            reference_action=p["reference_timeout_action"], enabled=bool(p["start_enabled"]))
         self.rejected_nonfinite = 0
         self.rejected_out_of_range = 0
         self._rejected = 0
@@ -310,18 +304,9 @@ class ControllerNode(PhaserNode):
                              f"{p['feedback_wait_us']:g} must be below the period "
                              f"{period_us:g} us")
         # --- loop-thread state
-        self._ctrl = ctrl
-        self._u = self._safe  # the command in force at start: stale feedback -> safe
-        self._stale = True
-        self.stale_events = 0
-        self.stale_cycles = 0
-        self.self_stalls = 0
-        self._t_prev = math.nan  # no previous cycle: gap NaN (not > the timeout)
+        self._t_prev = math.nan  # no previous cycle: period NaN
         self._nominal_us = 1e6 / self.rate_hz
-        self.saturated_cycles = 0
         self.latency_us = RingStats(10000)
-        self._last_compute_us = 0.0
-        self._mode = self.config.mode
 
         self._cmd = StampedScalar()
         self._state = ControllerState()
@@ -351,7 +336,8 @@ class ControllerNode(PhaserNode):
         self.create_timer(0.05, self._poll_build)
         self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
                         rt_priority=p["rt_priority"], cpu=p["loop_cpu"],
-                        phase_us=p["phase_us"], stall_threshold_s=self._timeout_s)
+                        phase_us=p["phase_us"],
+                        stall_threshold_s=p["displacement_timeout_s"])
         self.get_logger().info(
             f"mode {self.config.mode!r} at {self.rate_hz:g} Hz, K={self.config.loop_gain:g}, "
             f"kff={self.config.feedforward_gain:g}, band {self.config.band_hz} Hz, "
@@ -374,11 +360,11 @@ class ControllerNode(PhaserNode):
 
     def _apply(self, built, values: dict, changed: set) -> None:
         self._sp_lo, self._sp_hi = values["setpoint_min"], values["setpoint_max"]
-        self._timeout_s = values["displacement_timeout_s"]
-        self.set_stall_threshold(self._timeout_s)
-        self._safe = values["safe_command"]
-        self._ref_timeout_s = values["reference_timeout_s"]
-        self._ref_action = values["reference_timeout_action"]
+        self.sup.configure(safe_command=values["safe_command"],
+                           displacement_timeout_s=values["displacement_timeout_s"],
+                           reference_timeout_s=values["reference_timeout_s"],
+                           reference_action=values["reference_timeout_action"])
+        self.set_stall_threshold(values["displacement_timeout_s"])
         if built is None:
             return
         if built == self.config:  # back to the running design (or a revert): nothing to build
@@ -413,7 +399,7 @@ class ControllerNode(PhaserNode):
                                  if getattr(running, n) != getattr(r.config, n)])
             return
         self.config = r.config
-        self._pending = r.controller  # the loop swaps it in, bumplessly, next cycle
+        self.sup.swap(r.controller)  # the loop swaps it in, bumplessly, next cycle
         self.get_logger().info(
             f"new {r.config.mode!r} controller for parameters {names} in force: designed in "
             f"{r.seconds:.2f} s in a worker process, swapped in bumplessly")
@@ -442,21 +428,13 @@ class ControllerNode(PhaserNode):
         self._disp = (y, st.sec * 1_000_000_000 + st.nanosec, monotonic())
 
     def _on_enable(self, request, response):
-        if request.data and not self._enabled:
-            self._resync = True
-            self._enabled = True
-            response.message = "loop closed (bumpless from the held command)"
-        elif not request.data and self._enabled:
-            self._enabled = False
-            response.message = "loop opened: command held at its last value"
-        else:
-            response.message = "already " + ("enabled" if request.data else "disabled")
+        response.message = self.sup.enable(bool(request.data))
         response.success = True
         self.get_logger().info(response.message)
         return response
 
     def _on_reset(self, request, response):
-        self._reset_requested = True
+        self.sup.request_reset()
         self.rejected_nonfinite = self.rejected_out_of_range = self._rejected = 0
         self.setpoint_counts.reset()
         response.success = True
@@ -495,62 +473,12 @@ class ControllerNode(PhaserNode):
         else:
             t_ready = t
         y, y_ns, y_t = self._disp
-        ctrl = self._ctrl
-        pending = self._pending
-        if pending is not None:
-            self._pending = None
-            ctrl = self._ctrl = pending
-            self._mode = ctrl.mode
-            self._resync = True
-        if self._reset_requested:
-            self._reset_requested = False
-            self._resync = True
+        sup = self.sup
+        u = sup.cycle(t, self._r, self._r_t, y, y_t)
+        ctrl = sup.controller
         r = self._r
         gap = t - self._t_prev
         self._t_prev = t
-        if gap > self._timeout_s:
-            # this loop itself was frozen (scheduler stall) for longer than the
-            # timeout: its subscriptions have not run yet either, so the
-            # feedback's age says nothing; hold the command for one cycle
-            self.self_stalls += 1
-            u = self._u
-        elif t - y_t > self._timeout_s:
-            if not self._stale:
-                self._stale = True
-                self.stale_events += 1
-            self.stale_cycles += 1
-            u = self._safe
-        elif self._stale:
-            self._stale = False
-            u = self._u
-            ctrl.reset(y, u)  # resume bumplessly from the command in force
-            self._resync = False
-            u = ctrl.step(r, y) if self._enabled else u
-        elif 0.0 < self._ref_timeout_s < t - self._r_t:
-            if not self._ref_stale:
-                self._ref_stale = True
-                self.reference_timeouts += 1
-            self.reference_stale_cycles += 1
-            u = self._safe if self._ref_action == "safe" else self._u
-        elif self._ref_stale:
-            self._ref_stale = False  # a fresh setpoint: close the loop bumplessly
-            if self._enabled:
-                ctrl.reset(y, self._u)
-                self._resync = False
-                u = ctrl.step(r, y)
-            else:
-                self._resync = True
-                u = self._u
-        elif not self._enabled:
-            u = self._u  # open loop: hold
-        else:
-            if self._resync:
-                self._resync = False
-                ctrl.reset(y, self._u)
-            u = ctrl.step(r, y)
-            if ctrl.saturated:
-                self.saturated_cycles += 1
-        self._u = u
         ns = now_ns()
         self._prev_pub_ns = ns
         sec = ns // 1_000_000_000
@@ -560,7 +488,7 @@ class ControllerNode(PhaserNode):
         cmd.header.stamp.sec = sec
         cmd.header.stamp.nanosec = nsec
         self.cmd_pub.publish(cmd)
-        if self._stale:
+        if sup.stale:
             latency = math.nan
         else:
             latency = (ns - y_ns) * 1e-3
@@ -577,8 +505,8 @@ class ControllerNode(PhaserNode):
         s.phaser_angle_deg = ctrl.angle_deg
         s.magnitude = ctrl.magnitude
         s.saturated = ctrl.saturated
-        s.enabled = self._enabled and not self._ref_stale
-        s.mode = self._mode
+        s.enabled = sup.closed
+        s.mode = ctrl.mode
         s.cycle = stats.cycles
         period = gap * 1e6  # this cycle's period (start to start)
         s.cycle_period_us = period
@@ -613,45 +541,45 @@ class ControllerNode(PhaserNode):
                    "Executor": self.executor_name})
         self.setpoint_counts.update(**{"non-finite": self.rejected_nonfinite,
                                        "out of range": self.rejected_out_of_range})
-        self.saturation.update(**{"saturated cycles": self.saturated_cycles})
+        self.saturation.update(**{"saturated cycles": self.sup.saturated_cycles})
         return super().publish_diagnostics()
 
     def _feedback_status(self, stat: Status, now_s: float) -> None:
         age = now_s - self._disp[2]
-        new = self.stale_events - self._reported_stale_events
-        self._reported_stale_events = self.stale_events
-        stat.add("Timeout (s)", self._timeout_s)
+        new = self.sup.stale_events - self._reported_stale_events
+        self._reported_stale_events = self.sup.stale_events
+        stat.add("Timeout (s)", self.sup.displacement_timeout_s)
         stat.add("Age (s)", age)
-        stat.add("Stale events", self.stale_events)
-        stat.add("Stale cycles", self.stale_cycles)
-        stat.add("Loop stalls longer than the timeout", self.self_stalls)
+        stat.add("Stale events", self.sup.stale_events)
+        stat.add("Stale cycles", self.sup.stale_cycles)
+        stat.add("Loop stalls longer than the timeout", self.sup.self_stalls)
         stat.add("Non-finite displacements", self.bad_displacements)
-        stat.add("Safe command", self._safe)
+        stat.add("Safe command", self.sup.safe_command)
         if math.isinf(age):
-            stat.summary(ERROR, f"no displacement received: commanding safe value {self._safe:g}")
-        elif age > self._timeout_s:
+            stat.summary(ERROR, f"no displacement received: commanding safe value {self.sup.safe_command:g}")
+        elif age > self.sup.displacement_timeout_s:
             stat.summary(ERROR, f"displacement stale for {age:.3f} s: commanding safe value "
-                                f"{self._safe:g}")
+                                f"{self.sup.safe_command:g}")
         elif new > 0:
             stat.summary(WARN, f"displacement was stale {new} time(s) since the last report")
         else:
             stat.summary(OK, "displacement fresh")
 
     def _reference_status(self, stat: Status, now_s: float) -> None:
-        timeout = self._ref_timeout_s
-        age = now_s - self._r_t
+        timeout = self.sup.reference_timeout_s
+        age = now_s - max(self._r_t, self.sup.t_start)  # counted from the start until the first
         stat.add("Timeout (s)", timeout)
-        stat.add("Action", self._ref_action)
+        stat.add("Action", self.sup.reference_action)
         stat.add("Age (s)", age)
-        stat.add("Reference timeouts", self.reference_timeouts)
-        stat.add("Reference stale cycles", self.reference_stale_cycles)
+        stat.add("Reference timeouts", self.sup.reference_timeouts)
+        stat.add("Reference stale cycles", self.sup.reference_stale_cycles)
         stat.add("Setpoints received", self.setpoints_received)
         if timeout <= 0.0:
             stat.summary(OK, "no reference timeout")
-        elif age > timeout or self._ref_stale:
-            if self._ref_action == "safe":
+        elif age > timeout or self.sup.reference_stale:
+            if self.sup.reference_action == "safe":
                 stat.summary(ERROR, f"no setpoint for {age:.3f} s (> {timeout:g} s): "
-                                    f"commanding safe value {self._safe:g}")
+                                    f"commanding safe value {self.sup.safe_command:g}")
             else:
                 stat.summary(WARN, f"no setpoint for {age:.3f} s (> {timeout:g} s): "
                                    "holding the command")
@@ -661,12 +589,12 @@ class ControllerNode(PhaserNode):
     def _mode_status(self, stat: Status, now_s: float) -> None:
         c = self.config
         stat.add("Mode", c.mode)
-        stat.add("Enabled", self._enabled)
-        stat.add("Phaser angle (deg)", self._ctrl.angle_deg)
-        stat.add("Magnitude", self._ctrl.magnitude)
+        stat.add("Enabled", self.sup.enabled)
+        stat.add("Phaser angle (deg)", self.sup.controller.angle_deg)
+        stat.add("Magnitude", self.sup.controller.magnitude)
         stat.add("Loop gain", c.loop_gain)
         stat.add("Setpoint", self._r)
-        stat.add("Command", self._u)
+        stat.add("Command", self.sup.command)
         building = self._building
         stat.add("Design in progress", "no" if building is None else
                  f"parameters {building[1]} for {monotonic() - building[2]:.1f} s")
@@ -676,18 +604,18 @@ class ControllerNode(PhaserNode):
         elif error:
             stat.summary(ERROR, error)
         else:
-            stat.summary(OK, f"{c.mode}, loop {'closed' if self._enabled else 'open (held)'}")
+            stat.summary(OK, f"{c.mode}, loop {'closed' if self.sup.enabled else 'open (held)'}")
 
     def log_extra_summary(self) -> None:
         lat = self.latency_us
         self.get_logger().info(
             f"displacement->command latency p50 {lat.percentile(50):.0f} us, "
-            f"p99 {lat.percentile(99):.0f} us; stale-feedback events {self.stale_events} "
-            f"({self.stale_cycles} cycles); loop stalls > timeout {self.self_stalls}; "
+            f"p99 {lat.percentile(99):.0f} us; stale-feedback events {self.sup.stale_events} "
+            f"({self.sup.stale_cycles} cycles); loop stalls > timeout {self.sup.self_stalls}; "
             "rejected setpoints: "
             f"{self.rejected_nonfinite} non-finite, {self.rejected_out_of_range} out of range; "
-            f"saturated cycles {self.saturated_cycles}; reference timeouts "
-            f"{self.reference_timeouts} ({self.reference_stale_cycles} cycles); "
+            f"saturated cycles {self.sup.saturated_cycles}; reference timeouts "
+            f"{self.sup.reference_timeouts} ({self.sup.reference_stale_cycles} cycles); "
             f"feedback wait timeouts {self.feedback_wait_timeouts}")
 
     def destroy_node(self):

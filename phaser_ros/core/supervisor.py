@@ -1,0 +1,216 @@
+"""Supervisory logic of the closed loop: which command goes out each cycle, and why.
+
+:class:`LoopSupervisor` decides, once per cycle, between the controller's
+output and a held or safe command, from the cycle's start time, the latest
+accepted reference with its arrival time and the latest feedback with its
+arrival time. It has no clock of its own: every time is an argument (the
+caller's clock -- the controller node's loop clock, a benchmark's, a test's
+synthetic one), so each case is reproducible offline.
+
+Rules, in order of precedence (all times in seconds)
+----------------------------------------------------
+1. **Self-stall**: the cycle starts more than ``displacement_timeout_s``
+   after the previous one -- the loop itself was frozen (scheduler, a
+   middleware wait), so the feedback's age says nothing yet: hold the command
+   in force for this cycle (counted in :attr:`self_stalls`).
+2. **Stale feedback**: feedback older than ``displacement_timeout_s`` (or
+   none yet): command ``safe_command`` (:attr:`stale_events`,
+   :attr:`stale_cycles`). When fresh feedback returns, the controller is
+   re-initialized from it and the command in force (``reset(y, u)``) and the
+   loop resumes bumplessly (if enabled; else it holds).
+3. **Stale reference**: with ``reference_timeout_s`` > 0, no accepted
+   reference for longer than that (counted from ``t_start`` until the first
+   one): ``reference_action`` ``'hold'`` holds the command, ``'safe'``
+   commands ``safe_command``; the loop counts as open
+   (:attr:`closed` false). A fresh reference closes it bumplessly.
+4. **Disabled**: hold the command in force (open loop).
+5. **Closed loop**: ``controller.step(r, y)``; after a swap, a reset request
+   or an enable, first ``controller.reset(y, u)`` (bumpless).
+
+The controller is any object with ``reset(y, u)``, ``step(r, y) -> u`` and
+a ``saturated`` attribute (:class:`phaser_ros.core.control.PhaserController`).
+Requests from another thread (:meth:`enable`, :meth:`request_reset`,
+:meth:`swap`, :meth:`configure`) are plain attribute writes that the next
+:meth:`cycle` picks up.
+"""
+
+from __future__ import annotations
+
+import math
+
+__all__ = ["LoopSupervisor", "REFERENCE_ACTIONS"]
+
+#: what a reference timeout does: hold the command in force, or command safe_command
+REFERENCE_ACTIONS = ("hold", "safe")
+
+
+class LoopSupervisor:
+    """Choose each cycle's command (see the module docstring for the rules).
+
+    Parameters
+    ----------
+    controller : object
+        ``reset(y, u)``, ``step(r, y) -> u``, ``saturated``.
+    safe_command : float
+        Command for stale feedback (and a ``'safe'`` reference timeout), input units.
+        It is also the command in force at start.
+    displacement_timeout_s : float
+        Feedback older than this is stale; a cycle gap longer than this is a self-stall (s), > 0.
+    t_start : float
+        Start time (s, the caller's clock): the reference age counts from it
+        until the first reference arrives.
+    reference_timeout_s : float
+        0 = never; else the reference is stale after this long (s).
+    reference_action : {'hold', 'safe'}
+        What a stale reference does.
+    enabled : bool
+        Start with the loop closed (True) or open, holding (False).
+
+    Raises
+    ------
+    ValueError
+        A non-finite or non-positive timeout, a negative reference timeout, an
+        unknown action, a non-finite safe command.
+    """
+
+    def __init__(self, controller, *, safe_command: float, displacement_timeout_s: float,
+                 t_start: float, reference_timeout_s: float = 0.0,
+                 reference_action: str = "hold", enabled: bool = True) -> None:
+        self.configure(safe_command=safe_command, displacement_timeout_s=displacement_timeout_s,
+                       reference_timeout_s=reference_timeout_s,
+                       reference_action=reference_action)
+        if not math.isfinite(t_start):
+            raise ValueError(f"t_start must be finite, got {t_start!r}")
+        self.controller = controller
+        self.enabled = bool(enabled)
+        self.command = self.safe_command  # in force at start: stale feedback -> safe
+        self.stale = True
+        self.reference_stale = False
+        self.t_start = float(t_start)
+        self._t_prev = math.nan
+        self._resync = True
+        self._pending = None
+        self._reset_requested = False
+        self.self_stalls = 0
+        self.stale_events = 0
+        self.stale_cycles = 0
+        self.reference_timeouts = 0
+        self.reference_stale_cycles = 0
+        self.saturated_cycles = 0
+        self.swaps = 0
+
+    # ------------------------------------------------------------- requests
+    def configure(self, *, safe_command: float, displacement_timeout_s: float,
+                  reference_timeout_s: float, reference_action: str) -> None:
+        """Set the supervisory parameters (validated; effective at the next cycle)."""
+        if not math.isfinite(safe_command):
+            raise ValueError(f"safe_command must be finite, got {safe_command!r}")
+        if not (math.isfinite(displacement_timeout_s) and displacement_timeout_s > 0):
+            raise ValueError(f"displacement_timeout_s must be finite and > 0, got "
+                             f"{displacement_timeout_s!r}")
+        if not (math.isfinite(reference_timeout_s) and reference_timeout_s >= 0):
+            raise ValueError(f"reference_timeout_s must be finite and >= 0, got "
+                             f"{reference_timeout_s!r}")
+        if reference_action not in REFERENCE_ACTIONS:
+            raise ValueError(f"reference_action must be one of {REFERENCE_ACTIONS}, got "
+                             f"{reference_action!r}")
+        self.safe_command = float(safe_command)
+        self.displacement_timeout_s = float(displacement_timeout_s)
+        self.reference_timeout_s = float(reference_timeout_s)
+        self.reference_action = reference_action
+
+    def enable(self, on: bool) -> str:
+        """Close (bumpless from the held command) or open (hold) the loop; return what happened."""
+        if on and not self.enabled:
+            self._resync = True
+            self.enabled = True
+            return "loop closed (bumpless from the held command)"
+        if not on and self.enabled:
+            self.enabled = False
+            return "loop opened: command held at its last value"
+        return "already " + ("enabled" if on else "disabled")
+
+    def request_reset(self) -> None:
+        """Re-initialize the controller from the feedback and the command at the next cycle."""
+        self._reset_requested = True
+
+    def swap(self, controller) -> None:
+        """Use ``controller`` from the next cycle on, bumplessly."""
+        self._pending = controller
+
+    @property
+    def closed(self) -> bool:
+        """The loop is closed: enabled and the reference not stale."""
+        return self.enabled and not self.reference_stale
+
+    # ------------------------------------------------------------ the cycle
+    def cycle(self, t: float, r: float, r_t: float, y: float, y_t: float) -> float:
+        """The command for the cycle starting at ``t``.
+
+        Parameters
+        ----------
+        t : float
+            Start of this cycle (s).
+        r, r_t : float
+            Latest accepted reference (output units) and its arrival time (s);
+            ``r_t`` = -inf if none yet.
+        y, y_t : float
+            Latest feedback (output units) and its arrival time (s); -inf if none yet.
+
+        Returns
+        -------
+        float
+            The command (input units), also kept in :attr:`command`.
+        """
+        ctrl = self.controller
+        pending = self._pending
+        if pending is not None:
+            self._pending = None
+            ctrl = self.controller = pending
+            self.swaps += 1
+            self._resync = True
+        if self._reset_requested:
+            self._reset_requested = False
+            self._resync = True
+        timeout = self.displacement_timeout_s
+        gap = t - self._t_prev
+        self._t_prev = t
+        u = self.command
+        if gap > timeout:
+            self.self_stalls += 1  # hold: the inputs have not been looked at since
+        elif t - y_t > timeout:
+            if not self.stale:
+                self.stale = True
+                self.stale_events += 1
+            self.stale_cycles += 1
+            u = self.safe_command
+        elif self.stale:
+            self.stale = False
+            ctrl.reset(y, u)  # resume bumplessly from the command in force
+            self._resync = False
+            if self.enabled:
+                u = ctrl.step(r, y)
+        elif 0.0 < self.reference_timeout_s < t - max(r_t, self.t_start):
+            if not self.reference_stale:
+                self.reference_stale = True
+                self.reference_timeouts += 1
+            self.reference_stale_cycles += 1
+            if self.reference_action == "safe":
+                u = self.safe_command
+        elif self.reference_stale:
+            self.reference_stale = False  # a fresh reference: close the loop bumplessly
+            if self.enabled:
+                ctrl.reset(y, u)
+                self._resync = False
+                u = ctrl.step(r, y)
+            else:
+                self._resync = True
+        elif self.enabled:
+            if self._resync:
+                self._resync = False
+                ctrl.reset(y, u)
+            u = ctrl.step(r, y)
+            if ctrl.saturated:
+                self.saturated_cycles += 1
+        self.command = u
+        return u

@@ -1,0 +1,178 @@
+"""LoopSupervisor offline, case by case, on synthetic time (no ROS, no clock).
+
+Each test states the rule it checks (module docstring of
+:mod:`phaser_ros.core.supervisor`). ``Integrator`` is a deterministic
+controller: ``step`` returns the command in force plus ``k (r - y)`` and
+``reset(y, u)`` makes the command in force ``u`` -- so a bumpless resume is
+visible as a first command equal to ``u + k (r - y)``, and a resume from a
+stale state as anything else. One test uses the real core controller.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from phaser_ros.core.supervisor import LoopSupervisor
+
+DT = 1e-3  # cycle period (s)
+TIMEOUT = 0.05
+SAFE = 0.3
+K = 0.5
+
+
+class Integrator:
+    def __init__(self, k: float = K, limit: float = math.inf, mode: str = "test") -> None:
+        self.k, self.limit, self.mode = k, limit, mode
+        self.u = 0.0
+        self.saturated = False
+        self.resets: list[tuple[float, float]] = []
+
+    def reset(self, y: float, u: float) -> None:
+        self.resets.append((y, u))
+        self.u = u
+
+    def step(self, r: float, y: float) -> float:
+        u = self.u + self.k * (r - y)
+        self.saturated = abs(u) > self.limit
+        self.u = max(-self.limit, min(self.limit, u))
+        return self.u
+
+
+def _sup(ctrl=None, **kw) -> LoopSupervisor:
+    args = dict(safe_command=SAFE, displacement_timeout_s=TIMEOUT, t_start=0.0)
+    args.update(kw)
+    return LoopSupervisor(ctrl or Integrator(), **args)
+
+
+def _run(sup, t0, n, r=1.0, r_t=0.0, y=0.0, y_t=None):
+    """n cycles from t0 with feedback arriving each cycle (y_t=None) or frozen at y_t."""
+    out = []
+    for i in range(n):
+        t = t0 + i * DT
+        out.append(sup.cycle(t, r, r_t, y, t if y_t is None else y_t))
+    return out
+
+
+def test_no_feedback_yet_commands_safe_then_resumes_bumplessly_from_it():
+    ctrl = Integrator()
+    sup = _sup(ctrl)
+    assert sup.command == SAFE
+    assert _run(sup, 0.0, 5, y_t=-math.inf) == [SAFE] * 5
+    assert sup.stale and sup.stale_cycles == 5 and sup.stale_events == 0  # stale from start
+    (u,) = _run(sup, 5 * DT, 1, r=1.0, y=0.2)
+    assert ctrl.resets == [(0.2, SAFE)] and u == pytest.approx(SAFE + K * 0.8)
+    assert not sup.stale
+
+
+def test_stale_feedback_safe_counted_once_then_bumpless_resume():
+    ctrl = Integrator()
+    sup = _sup(ctrl)
+    _run(sup, 0.0, 10, r=1.0, y=0.5)
+    held = sup.command
+    last_y_t = 9 * DT
+    # feedback stops; after the timeout the command is safe, one event, many cycles
+    us = _run(sup, 10 * DT, 100, r=1.0, y=0.5, y_t=last_y_t)
+    k = next(i for i, u in enumerate(us) if u == SAFE)
+    assert 10 * DT + k * DT - last_y_t > TIMEOUT  # not before the timeout
+    assert all(u == SAFE for u in us[k:]) and sup.stale_events == 1
+    assert all(u != SAFE for u in us[:k])
+    assert held != SAFE
+    n_resets = len(ctrl.resets)
+    (u,) = _run(sup, 110 * DT, 1, r=1.0, y=0.9)
+    assert ctrl.resets[n_resets:] == [(0.9, SAFE)] and u == pytest.approx(SAFE + K * 0.1)
+
+
+def test_self_stall_holds_for_one_cycle_instead_of_going_safe():
+    sup = _sup()
+    _run(sup, 0.0, 10, y=0.5)
+    held = sup.command
+    # the loop itself was frozen 0.3 s: the feedback looks 0.3 s old but is not judged yet
+    u = sup.cycle(9 * DT + 0.3, 1.0, 0.0, 0.5, 9 * DT)
+    assert u == held and sup.self_stalls == 1 and not sup.stale
+    # next cycle, feedback still old: now it is stale
+    assert sup.cycle(9 * DT + 0.301, 1.0, 0.0, 0.5, 9 * DT) == SAFE and sup.stale
+
+
+def test_reference_timeout_counts_from_start_hold_or_safe_and_closes_bumplessly():
+    ctrl = Integrator()
+    sup = _sup(ctrl, reference_timeout_s=0.1, reference_action="hold")
+    # no reference ever: fine until 0.1 s after t_start, then held (loop open)
+    us = _run(sup, 0.0, 150, r=0.0, r_t=-math.inf, y=0.0)
+    assert sup.reference_stale and not sup.closed and sup.reference_timeouts == 1
+    k = next(i for i in range(150) if i * DT > 0.1)
+    assert len(set(us[k:])) == 1  # held
+    # a fresh reference closes the loop from the held command
+    n = len(ctrl.resets)
+    u = sup.cycle(0.15, 1.0, 0.15, 0.0, 0.15)
+    assert ctrl.resets[n:] == [(0.0, us[-1])] and u == pytest.approx(us[-1] + K)
+    assert sup.closed
+    sup.configure(safe_command=SAFE, displacement_timeout_s=TIMEOUT, reference_timeout_s=0.1,
+                  reference_action="safe")
+    us = _run(sup, 0.151, 200, r=1.0, r_t=0.15, y=0.0)
+    assert us[-1] == SAFE and sup.reference_timeouts == 2
+
+
+def test_disabled_holds_and_enable_resumes_from_the_held_command():
+    ctrl = Integrator()
+    sup = _sup(ctrl, enabled=False)
+    us = _run(sup, 0.0, 20, r=1.0, y=0.0)
+    assert us[1:] == [us[1]] * 19 and us[1] == SAFE  # first fresh cycle: held safe, reset
+    assert sup.enable(True).startswith("loop closed") and sup.enable(True) == "already enabled"
+    n = len(ctrl.resets)
+    (u,) = _run(sup, 20 * DT, 1, r=1.0, y=0.0)
+    assert ctrl.resets[n:] == [(0.0, SAFE)] and u == pytest.approx(SAFE + K)
+    assert sup.enable(False).startswith("loop opened")
+    assert _run(sup, 21 * DT, 3, r=1.0, y=0.0) == [u] * 3
+
+
+def test_swap_and_reset_request_reinitialize_bumplessly():
+    a, b = Integrator(mode="a"), Integrator(k=2.0, mode="b")
+    sup = _sup(a)
+    _run(sup, 0.0, 10, r=1.0, y=0.5)
+    u_in_force = sup.command
+    sup.swap(b)
+    u = sup.cycle(10 * DT, 1.0, 0.0, 0.5, 10 * DT)
+    assert sup.controller is b and sup.swaps == 1
+    assert b.resets == [(0.5, u_in_force)] and u == pytest.approx(u_in_force + 2.0 * 0.5)
+    sup.request_reset()
+    sup.cycle(11 * DT, 1.0, 0.0, 0.5, 11 * DT)
+    assert len(b.resets) == 2
+
+
+def test_saturated_cycles_counted():
+    sup = _sup(Integrator(k=10.0, limit=1.0))
+    _run(sup, 0.0, 10, r=1.0, y=0.0)
+    assert sup.saturated_cycles >= 8
+
+
+def test_real_controller_resumes_without_a_jump():
+    """With the core's PhaserController: after stale feedback the first closed-loop command
+    equals the safe command plus one step's worth of proportional action, not the
+    integrator state accumulated before."""
+    from phaser_ros.core.design import ControllerConfig, make_controller
+
+    ctrl = make_controller(ControllerConfig(mode="gain_only", rate_hz=1000.0, loop_gain=0.2,
+                                            integral_hz=20.0, integral_leak_hz=0.0,
+                                            feedforward_gain=0.0))
+    sup = _sup(ctrl)
+    _run(sup, 0.0, 500, r=1.0, y=0.0)  # error integrates far away from SAFE
+    assert abs(sup.command - SAFE) > 0.2
+    _run(sup, 0.5, 100, r=1.0, y=0.0, y_t=0.499)  # stale: safe
+    assert sup.command == SAFE
+    (u,) = _run(sup, 0.6, 1, r=0.0, y=0.0)  # zero error at resume: stays at SAFE
+    assert u == pytest.approx(SAFE, abs=1e-9)
+
+
+@pytest.mark.parametrize("kw,match", [
+    (dict(displacement_timeout_s=0.0), "displacement_timeout_s"),
+    (dict(displacement_timeout_s=math.nan), "displacement_timeout_s"),
+    (dict(reference_timeout_s=-1.0), "reference_timeout_s"),
+    (dict(reference_action="drop"), "reference_action"),
+    (dict(safe_command=math.inf), "safe_command"),
+    (dict(t_start=math.nan), "t_start"),
+])
+def test_invalid_settings_are_refused(kw, match):
+    with pytest.raises(ValueError, match=match):
+        _sup(**kw)
