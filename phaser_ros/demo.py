@@ -109,6 +109,34 @@ def child_env(base: dict[str, str] | None = None) -> dict[str, str]:
 #: hysteresis measurements and are excluded from the summary
 PLATEAU_TOLERANCE = 0.02
 
+#: the timing error budget's bands (Hz): the tracking error's content below LOW
+#: (the loop's job) against above HIGH (what skipped cycles and late samples ring)
+ERROR_BAND_LOW_HZ = 50.0
+ERROR_BAND_HIGH_HZ = 100.0
+
+
+def error_band_peaks(r, y, fs_hz: float) -> tuple[float, float]:
+    """Peak |r - y| below ``ERROR_BAND_LOW_HZ`` and above ``ERROR_BAND_HIGH_HZ`` (output units).
+
+    Zero-phase 4th-order Butterworth low-pass / high-pass (``sosfiltfilt``)
+    of the tracking error sampled at ``fs_hz`` (the controller's
+    ``controller_state`` samples, one per cycle); the first and last 0.1 s
+    are left out (filter transients). NaN, NaN if fewer than 0.5 s of samples.
+    """
+    import numpy as np
+    from scipy.signal import butter, sosfiltfilt
+
+    e = np.asarray(r, dtype=float) - np.asarray(y, dtype=float)
+    e = e[np.isfinite(e)]
+    if not fs_hz > 2 * ERROR_BAND_HIGH_HZ:
+        raise ValueError(f"fs_hz {fs_hz!r} must exceed {2 * ERROR_BAND_HIGH_HZ:g} Hz")
+    edge = int(0.1 * fs_hz)
+    if e.size < int(0.5 * fs_hz):
+        return math.nan, math.nan
+    low = sosfiltfilt(butter(4, ERROR_BAND_LOW_HZ, "lowpass", fs=fs_hz, output="sos"), e)
+    high = sosfiltfilt(butter(4, ERROR_BAND_HIGH_HZ, "highpass", fs=fs_hz, output="sos"), e)
+    return float(np.max(np.abs(low[edge:-edge]))), float(np.max(np.abs(high[edge:-edge])))
+
 
 @dataclass
 class Run:
@@ -144,7 +172,9 @@ class Run:
                              for g in groups.values()) / len(groups))
 
         used = sum(len(g) for g in groups.values())
+        err_low, err_high = error_band_peaks(self.r, self.y, 1000.0)
         return dict(signal=self.signal, mode=self.mode, loops=used,
+                    error_peak_below_50hz=err_low, error_peak_above_100hz=err_high,
                     transition_loops=len(self.metrics) - used, plateaus=len(groups),
                     L=summary("arc_length"), M=summary("average_measure"),
                     M_normalized=summary("average_measure_normalized"),
@@ -468,10 +498,13 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     rows = [r.row() for r in runs]
     print()
     print(f"{'signal':8s} {'mode':10s} {'loops':>5s} {'L':>10s} {'M':>10s} {'M/pp':>9s} "
-          f"{'lag (deg)':>10s}")
+          f"{'lag (deg)':>10s} {'|e|<50Hz':>9s} {'|e|>100Hz':>10s}")
     for row in rows:
         print(f"{row['signal']:8s} {row['mode']:10s} {row['loops']:5d} {row['L']:10.4f} "
-              f"{row['M']:10.5f} {row['M_normalized']:9.5f} {row['lag_deg']:10.3f}")
+              f"{row['M']:10.5f} {row['M_normalized']:9.5f} {row['lag_deg']:10.3f} "
+              f"{row['error_peak_below_50hz']:9.4f} {row['error_peak_above_100hz']:10.4f}")
+    print("(|e|<50Hz, |e|>100Hz: peak tracking error r - y below 50 Hz and above 100 Hz, "
+          "zero-phase Butterworth; the timing error budget asks >100 Hz <= <50 Hz)")
     ok = True
     for sig in SIGNALS:
         m = {r["mode"]: r["M"] for r in rows if r["signal"] == sig}
@@ -498,6 +531,8 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     if args.json:
         doc = dict(runs=[{k: row[k] for k in ("signal", "mode", "loops", "L", "M",
                                               "M_normalized", "lag_deg", "plateaus",
+                                              "error_peak_below_50hz",
+                                              "error_peak_above_100hz",
                                               "transition_loops", "per_loop")}
                          for row in rows],
                    controller_rate_hz=rate, ordering_holds=bool(ok), elapsed_s=elapsed,

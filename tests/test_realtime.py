@@ -47,48 +47,9 @@ from phaser_ros.ros.testing import RosProbe  # noqa: E402
 
 START_S = 60.0
 
-#: the three kinds of abrupt peers (the issue's script, a parameter read, a SIGKILLed subscriber)
-PEER_CODE = {
-    "setpoint": """
-import os, time, rclpy
-from std_msgs.msg import Float64
-rclpy.init(); n = rclpy.create_node("peer_setpoint_once")
-pub = n.create_publisher(Float64, "setpoint", 10)
-t0 = time.monotonic()
-while pub.get_subscription_count() == 0 and time.monotonic() - t0 < 30: time.sleep(0.01)
-pub.publish(Float64(data=0.5))
-time.sleep(0.2)  # let the reliable sample be acknowledged, then vanish without cleanup
-print("published", flush=True)
-os._exit(0)
-""",
-    "param": """
-import os, rclpy
-from rcl_interfaces.srv import GetParameters
-rclpy.init(); n = rclpy.create_node("peer_param_read")
-c = n.create_client(GetParameters, "controller/get_parameters")
-assert c.wait_for_service(30.0)
-f = c.call_async(GetParameters.Request(names=["loop_gain"]))
-rclpy.spin_until_future_complete(n, f, timeout_sec=30.0)
-print("loop_gain", f.result().values[0].double_value, flush=True)
-os._exit(0)
-""",
-    "sub": """
-import os, signal, time, rclpy
-from msg_defs.msg import ControllerState, StampedScalar
-from phaser_ros.ros.qos import CONTROL_QOS, STATE_QOS
-rclpy.init(); n = rclpy.create_node("peer_subscriber")
-got = {"command": 0, "controller_state": 0}
-def count(key):
-    def cb(msg): got[key] += 1
-    return cb
-n.create_subscription(StampedScalar, "command", count("command"), CONTROL_QOS)
-n.create_subscription(ControllerState, "controller_state", count("controller_state"), STATE_QOS)
-t0 = time.monotonic()
-while min(got.values()) < 50 and time.monotonic() - t0 < 30: rclpy.spin_once(n, timeout_sec=0.05)
-print("received", got["command"], got["controller_state"], flush=True)
-os.kill(os.getpid(), signal.SIGKILL)
-""",
-}
+#: the three kinds of abrupt peers (the issue's script, a parameter read, a SIGKILLed
+#: subscriber): the same code as the soak's peer churn
+from phaser_ros.benchmarks.soak import PEER_CODE, PEER_KINDS, peer_ok  # noqa: E402
 
 
 @pytest.fixture
@@ -131,18 +92,14 @@ def test_peers_leaving_abruptly_do_not_stall_the_loops(spawn_node, probe):
     n0 = len(states)
     outputs = []
     for i in range(12):  # one after the other: each reuses the participant id of the last
-        kind = ("setpoint", "param", "sub")[i % 3]
+        kind = PEER_KINDS[i % 3]
         proc = _peer(kind)
         deadline = time.monotonic() + 60.0
         while proc.poll() is None and time.monotonic() < deadline:
             probe.spin_for(0.05)
         out = proc.communicate(timeout=10)[0]
         outputs.append((kind, proc.returncode, out))
-        expected = -signal.SIGKILL if kind == "sub" else 0
-        assert proc.returncode == expected, f"peer {i} {kind}: {out[-2000:]}"
-    assert sum("received" in o and int(o.split()[-1]) >= 50 for k, _, o in outputs
-               if k == "sub") == 4
-    assert sum("loop_gain" in o for k, _, o in outputs if k == "param") == 4
+        assert peer_ok(kind, proc.returncode, out), f"peer {i} {kind}: {out[-2000:]}"
     # two more diagnostics reports after the last peer left: every stall that ended is in them
     probe.spin_for(0.5)
     reports = len(diags.history)

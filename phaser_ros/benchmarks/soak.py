@@ -22,6 +22,23 @@ rejected_inputs
 exit_code
     the node's exit status after SIGINT (0 = clean shutdown).
 
+max_period_ms, loop_stalls (controller, actuator)
+    the longest loop period after the warm-up (from each node's
+    ``/diagnostics`` "Period max in window (us)") and the loop stalls --
+    periods longer than the stall threshold (50 ms) -- counted after the
+    warm-up ("Stalls total").
+safe_episodes (actuator)
+    safe-command episodes after the first command (a controller silent for
+    longer than the actuator's ``command_timeout_s``).
+
+Peer churn (``--churn-s``, default 3 s; 0 = none): every that many seconds
+a peer process joins the graph and leaves abruptly, in turn one that
+publishes one setpoint (the value the generator published last) and
+``os._exit``s, one that reads a controller parameter and ``os._exit``s, and
+one that subscribes ``command`` and ``controller_state`` and is killed by
+SIGKILL -- ordinary ROS use (command-line tools, scripts that just end).
+``peers`` counts them, ``peer_failures`` those that did not do their job.
+
 ``crashes`` counts nodes that exited before the end, or did not exit 0.
 ``setpoints_changed`` counts changes of value seen on ``setpoint`` by this
 process (it subscribes to ``setpoint`` at the generator's rate, 100 Hz by
@@ -51,7 +68,104 @@ from .loop import (
     pick_domain_id,
 )
 
-__all__ = ["main", "rss_kib", "rss_growth", "parse_log"]
+__all__ = ["main", "rss_kib", "rss_growth", "parse_log", "PEER_CODE", "PEER_KINDS"]
+
+#: peers that join and leave abruptly (run as ``python -c CODE [arg]``); each prints what
+#: it did before it goes
+PEER_CODE = {
+    "setpoint": """
+import os, sys, time, rclpy
+from std_msgs.msg import Float64
+rclpy.init(); n = rclpy.create_node("peer_setpoint_once")
+pub = n.create_publisher(Float64, "setpoint", 10)
+t0 = time.monotonic()
+while pub.get_subscription_count() == 0 and time.monotonic() - t0 < 30: time.sleep(0.01)
+pub.publish(Float64(data=float(sys.argv[1]) if len(sys.argv) > 1 else 0.5))
+time.sleep(0.2)  # let the reliable sample be acknowledged, then vanish without cleanup
+print("published", flush=True)
+os._exit(0)
+""",
+    "param": """
+import os, rclpy
+from rcl_interfaces.srv import GetParameters
+rclpy.init(); n = rclpy.create_node("peer_param_read")
+c = n.create_client(GetParameters, "controller/get_parameters")
+assert c.wait_for_service(30.0)
+f = c.call_async(GetParameters.Request(names=["loop_gain"]))
+rclpy.spin_until_future_complete(n, f, timeout_sec=30.0)
+print("loop_gain", f.result().values[0].double_value, flush=True)
+os._exit(0)
+""",
+    "sub": """
+import os, signal, time, rclpy
+from msg_defs.msg import ControllerState, StampedScalar
+from phaser_ros.ros.qos import CONTROL_QOS, STATE_QOS
+rclpy.init(); n = rclpy.create_node("peer_subscriber")
+got = {"command": 0, "controller_state": 0}
+def count(key):
+    def cb(msg): got[key] += 1
+    return cb
+n.create_subscription(StampedScalar, "command", count("command"), CONTROL_QOS)
+n.create_subscription(ControllerState, "controller_state", count("controller_state"), STATE_QOS)
+t0 = time.monotonic()
+while min(got.values()) < 50 and time.monotonic() - t0 < 30: rclpy.spin_once(n, timeout_sec=0.05)
+print("received", got["command"], got["controller_state"], flush=True)
+os.kill(os.getpid(), signal.SIGKILL)
+""",
+}
+PEER_KINDS = ("setpoint", "param", "sub")
+
+
+def peer_ok(kind: str, returncode: int, output: str) -> bool:
+    """Did a peer of ``kind`` do its job (and leave the way it should)?"""
+    if kind == "sub":
+        return returncode == -9 and "received" in output and int(output.split()[-1]) >= 50
+    if kind == "param":
+        return returncode == 0 and "loop_gain" in output
+    return returncode == 0 and "published" in output
+
+
+class PeerChurn:
+    """A thread starting one abrupt peer every ``period_s`` (kinds in turn) until stopped."""
+
+    def __init__(self, period_s: float, env: dict, value=lambda: 0.5) -> None:
+        self.period_s = period_s
+        self.env = env
+        self.value = value
+        self.peers = 0
+        self.failures: list[str] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="peer-churn", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=60.0)
+
+    def _run(self) -> None:
+        import subprocess
+
+        i = 0
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            kind = PEER_KINDS[i % len(PEER_KINDS)]
+            extra = [repr(float(self.value()))] if kind == "setpoint" else []
+            proc = subprocess.Popen([sys.executable, "-c", PEER_CODE[kind], *extra],
+                                    env=self.env, stdin=subprocess.DEVNULL,
+                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            try:
+                out = proc.communicate(timeout=60.0)[0]
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                out = proc.communicate()[0] + " (timed out)"
+            self.peers += 1
+            if not peer_ok(kind, proc.returncode, out):
+                self.failures.append(f"{kind}: exit {proc.returncode}: {out[-300:]}")
+            i += 1
+            next_t += self.period_s
+            self._stop.wait(max(0.0, next_t - time.monotonic()))
 
 NODES = ("actuator", "controller", "monitor", "setpoint")
 
@@ -115,6 +229,18 @@ def parse_log(name: str, text: str) -> dict:
     return out
 
 
+def _stalls(loops: dict, name: str) -> int:
+    """'Stalls total' of ``name``'s latest loop-timing report (0 if none yet)."""
+    v = loops[name].get("loop timing", {}).get("Stalls total")
+    return int(float(v)) if v is not None else 0
+
+
+def _episodes(loops: dict) -> int:
+    """The actuator's safe-command episodes after its first command (latest report)."""
+    v = loops["actuator"].get("command", {}).get("Safe-command episodes after the first command")
+    return int(float(v)) if v is not None else 0
+
+
 def _json_safe(x):
     if isinstance(x, float) and not math.isfinite(x):
         return None
@@ -135,6 +261,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     ap.add_argument("--sample-s", type=float, default=1.0, help="RSS sampling period")
     ap.add_argument("--rate-hz", type=float, default=1000.0, help="controller and actuator rate")
     ap.add_argument("--setpoint-rate-hz", type=float, default=100.0)
+    ap.add_argument("--churn-s", type=float, default=3.0,
+                    help="a peer joins and leaves abruptly every this many seconds (0 = none)")
     ap.add_argument("--json", metavar="FILE", help="write the report as JSON")
     ap.add_argument("--startup-timeout-s", type=float, default=60.0)
     ap.add_argument("--domain-id", type=int, default=None)
@@ -144,6 +272,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         v = getattr(args, name)
         if not (math.isfinite(v) and v > 0):
             ap.error(f"--{name.replace('_', '-')} must be > 0, got {v!r}")
+    if not (math.isfinite(args.churn_s) and args.churn_s >= 0):
+        ap.error(f"--churn-s must be >= 0, got {args.churn_s!r}")
     if not (math.isfinite(args.warmup_s) and args.warmup_s >= 0):
         ap.error(f"--warmup-s must be >= 0, got {args.warmup_s!r}")
     if args.domain_id is None:
@@ -174,6 +304,30 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         seen["last"] = msg.data
 
     node.create_subscription(Float64, "setpoint", on_setpoint, SETPOINT_QOS)
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from phaser_ros.ros.qos import DIAGNOSTICS_QOS
+
+    loops = {"controller": {}, "actuator": {}}  # latest loop-timing / command values
+    measuring = [False]
+    max_period_us = {"controller": 0.0, "actuator": 0.0}
+
+    def on_diagnostics(arr) -> None:
+        for st in arr.status:
+            name, _, check = st.name.partition(": ")
+            if name not in loops:
+                continue
+            values = {kv.key: kv.value for kv in st.values}
+            loops[name][check] = values
+            if check == "loop timing" and measuring[0]:
+                try:
+                    v = float(values.get("Period max in window (us)", "nan"))
+                except ValueError:
+                    v = math.nan
+                if math.isfinite(v):
+                    max_period_us[name] = max(max_period_us[name], v)
+
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, DIAGNOSTICS_QOS)
     executor = make_executor()
     executor.add_node(node)
     spinning = [True]
@@ -197,6 +351,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     died_early: dict[str, float] = {}
     t_start = time.monotonic()
     status = 0
+    churn = None
     try:
         print(f"soak: {' '.join(NODES)} on ROS_DOMAIN_ID {args.domain_id} (logs in {log_dir})",
               flush=True)
@@ -214,6 +369,12 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                                        f"{c.output()[-2000:]}")
             time.sleep(0.1)
         time.sleep(args.warmup_s)
+        measuring[0] = True
+        stalls0 = {n: _stalls(loops, n) for n in loops}
+        episodes0 = _episodes(loops)
+        if args.churn_s > 0:
+            churn = PeerChurn(args.churn_s, env, value=lambda: seen["last"] or 0.0)
+            churn.start()
         duration_s = args.minutes * 60.0
         t0 = time.monotonic()
         next_t = t0
@@ -233,11 +394,18 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             next_t += args.sample_s
             time.sleep(max(0.0, min(next_t, t0 + duration_s) - time.monotonic()))
         measured_s = time.monotonic() - t0
+        if churn is not None:
+            churn.stop()
+        time.sleep(2.5)  # two more diagnostics reports: stalls that just ended are in them
+        stalls = {n: _stalls(loops, n) - stalls0[n] for n in loops}
+        episodes = _episodes(loops) - episodes0
     except RuntimeError as exc:
         print(f"soak: {exc}", file=sys.stderr)
         status = 1
         measured_s = time.monotonic() - t_start
     finally:
+        if churn is not None:
+            churn.stop()
         # stop in dependency order: inputs first, then the loop, the plant last
         codes = {}
         for name in ("setpoint", "monitor", "controller", "actuator"):
@@ -279,11 +447,23 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         "crashes": crashes,
         "setpoints_received": seen["n"],
         "setpoints_changed": seen["changes"],
+        "churn_s": args.churn_s,
+        "peers": churn.peers if churn is not None else 0,
+        "peer_failures": churn.failures if churn is not None else [],
+        "max_period_ms": {n: max_period_us[n] / 1e3 for n in max_period_us},
+        "loop_stalls": stalls,
+        "safe_episodes": episodes,
         "nodes": nodes,
         "machine": machine_info(),
     }
     print(f"soak: {measured_s:.1f} s measured after {args.warmup_s:g} s warm-up at "
           f"{rate:g} Hz; crashes {crashes}; setpoint changes seen {seen['changes']}")
+    print(f"soak: peers joined and left abruptly: {report['peers']} (every {args.churn_s:g} s; "
+          f"{len(report['peer_failures'])} did not do their job); after the warm-up: max loop "
+          f"period controller {report['max_period_ms']['controller']:.2f} ms, actuator "
+          f"{report['max_period_ms']['actuator']:.2f} ms; loop stalls (> 50 ms) controller "
+          f"{stalls['controller']}, actuator {stalls['actuator']}; actuator safe-command "
+          f"episodes {episodes}")
     print(f"{'node':<11}{'RSS first':>11}{'last':>9}{'growth':>9}{'cycles':>9}{'Hz':>8}"
           f"{'overruns':>10}{'rejected':>10}{'exit':>6}")
 
