@@ -14,5 +14,7 @@ variable_phaser Magnitude-scheduled lead phaser and magnitude estimators.
 measures        Loop measures L and M (batch and streaming), eq. 22 summary.
 signals         Reference signals (sine, triangle, Fig. 18, sweeps).
 control         Closed-loop phaser controller (PI + phaser + feed-forward).
+supervisor      Per-cycle supervisory logic: stale feedback, self-stall, reference
+                timeout, enable/disable, bumpless resync (times as arguments).
 design          The paper's design procedure -> controller configuration.
 """

@@ -6,7 +6,9 @@ qos          QoS profiles of the topics, with the rationale.
 params       Parameter declaration with descriptors; validated live changes.
 loop         Fixed-rate loop thread sleeping to absolute deadlines; cycle statistics.
 diagnostics  Diagnostics checks as small classes; DiagnosticArray conversion.
-runtime      Executor choice, clean SIGINT/SIGTERM shutdown, stamps.
+runtime      Executor choice, clean SIGINT/SIGTERM shutdown, stamps; transports
+             (Fast DDS profiles fastdds_localhost.xml / fastdds_udp.xml).
+design_worker  Controller designs in a worker process (live parameter changes).
 base         Node base class: diagnostics publishing, loop, shutdown summary.
 client       Parameter and service calls to other nodes (demo, tests).
 testing      Private-context probe for the node tests.
