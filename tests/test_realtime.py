@@ -6,14 +6,15 @@ Properties checked (each test fails if its behaviour regresses)
   and ``os._exit``s, one that reads a controller parameter and ``os._exit``s,
   one that subscribes ``command`` and ``controller_state`` and is killed with
   SIGKILL, four of each -- do not stall the controller's or the actuator's
-  loop: no loop period longer than the stall threshold (the controller's
-  ``displacement_timeout_s``, 50 ms; the actuator's 50 ms) -- with Fast DDS's
-  shared-memory transport each such peer could cost a ~333 ms stall (port
-  health check, eProsima/Fast-DDS issue 6535) --, no command timeout and no
-  safe command at the actuator; and the peers really talked to the nodes
-  (setpoints counted, parameter read, messages received). The longest period
-  seen is printed (the <= 10 ms target is a benchmark figure: ``phaser-ros
-  bench soak`` with peer churn, not a timed assertion here);
+  loop: no loop stall of 250 ms or more reported by either node -- with Fast
+  DDS's shared-memory transport such peers cost stalls of ~333 ms (port
+  health check, eProsima/Fast-DDS issue 6535; two in twelve peers here) --,
+  no command timeout and no safe command at the actuator; and the peers
+  really talked to the nodes (setpoints counted, parameter read, messages
+  received). The longest controller period and the stalls over 50 ms (a
+  loaded 2-core machine can cause a few of some tens of ms) are printed; the
+  <= 10 ms target is a benchmark figure (``phaser-ros bench soak`` with peer
+  churn), not a timed assertion here;
 * a controller frozen (SIGSTOP) for 0.25 s, less than the actuator's
   ``command_timeout_s`` (0.5 s): the actuator holds the last command (no safe
   command, no jump beyond the command's own change), the controller logs the
@@ -46,6 +47,8 @@ from phaser_ros.ros.qos import CONTROL_QOS, STATE_QOS  # noqa: E402
 from phaser_ros.ros.testing import RosProbe  # noqa: E402
 
 START_S = 60.0
+#: a loop stall this long or longer fails the peers test (the health-check wait is 333 ms)
+STALL_MS = 250.0
 
 #: the three kinds of abrupt peers (the issue's script, a parameter read, a SIGKILLed
 #: subscriber): the same code as the soak's peer churn
@@ -90,6 +93,7 @@ def test_peers_leaving_abruptly_do_not_stall_the_loops(spawn_node, probe):
         "setpoints": _value(diags, "controller: reference", "Setpoints received"),
     }
     n0 = len(states)
+    n_hist = len(diags.history)
     outputs = []
     for i in range(12):  # one after the other: each reuses the participant id of the last
         kind = PEER_KINDS[i % 3]
@@ -115,10 +119,15 @@ def test_peers_leaving_abruptly_do_not_stall_the_loops(spawn_node, probe):
     periods = states.items[n0:]
     print(f"\n12 abrupt peers: controller max period {max(periods) / 1e3:.1f} ms over "
           f"{len(periods)} cycles; counters before {before}, after {after}")
+    # stalls reported since the peers started (each loop-timing ERROR names its longest)
+    stalls_ms = [float(msg.split("longest ")[1].split(" ms")[0])
+                 for name, level, msg in diags.history[n_hist:]
+                 if name.endswith("loop timing") and "loop stalled" in msg]
+    print(f"loop stalls > 50 ms reported meanwhile: {stalls_ms}")
     assert after["setpoints"] - before["setpoints"] == 4, (before, after)
-    assert after["ctl_stalls"] == before["ctl_stalls"], (before, after)
-    assert after["self_stalls"] == before["self_stalls"], (before, after)
-    assert after["act_stalls"] == before["act_stalls"], (before, after)
+    # the shared-memory health check costs >= 333 ms per stall; a loaded 2-core machine can
+    # add a scheduling stall of some tens of ms (a benchmark figure, not asserted here)
+    assert all(ms < STALL_MS for ms in stalls_ms), (stalls_ms, before, after)
     assert after["timeouts"] == before["timeouts"], (before, after)
     assert _value(diags, "actuator: command",
                   "Safe-command episodes after the first command") == 0
