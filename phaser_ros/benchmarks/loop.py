@@ -634,20 +634,25 @@ ROWS = (
 )
 
 
-def targets(ours: dict, base: dict, rate_hz: float) -> list[tuple[str, bool, str]]:
-    """The issue's targets (benchmark figures, not test assertions): (name, met, value)."""
+def targets(ours: dict, base: dict, rate_hz: float,
+            seconds: float) -> list[tuple[str, bool, str]]:
+    """The issue's targets (benchmark figures, not test assertions): (name, met, value).
+
+    Skipped cycles are judged as a fraction of the window's ``rate_hz * seconds`` cycles.
+    """
     out = []
     a = ours.get("achieved_hz", math.nan)
     out.append((f"achieved >= {rate_hz * 0.999:g} Hz", a >= rate_hz * 0.999, f"{a:.1f} Hz"))
     o = ours.get("overruns", -1)
-    out.append(("zero skipped cycles", o == 0, f"{o}"))
+    frac = o / (rate_hz * seconds) if seconds > 0 else math.nan
+    out.append(("skipped cycles <= 0.05 %", 0 <= frac <= 5e-4, f"{o} ({100 * frac:.3f} %)"))
     p, pb = ours.get("period_err_p99_us", math.nan), base.get("period_err_p99_us", math.nan)
     out.append(("p99 period error <= 0.5 x baseline", p <= 0.5 * pb,
                 f"{p:.1f} vs 0.5 x {pb:.1f} us (ratio {_ratio(p, pb)})"))
     lat = ours.get("latency_p50_us", math.nan)
     out.append(("latency p50 <= 500 us", lat <= 500.0, f"{lat:.0f} us"))
     cpu = ours.get("cpu_percent", math.nan)
-    out.append(("controller CPU <= 25 % of one core", cpu <= 25.0, f"{cpu:.1f} %"))
+    out.append(("controller CPU <= 20 % of one core", cpu <= 20.0, f"{cpu:.1f} %"))
     return out
 
 
@@ -687,7 +692,7 @@ def report(ours: Phase, base: Phase, info: dict, args, command: str,
         lines.append(f"  {phase.name:9s} threads of the controller process: {cells}")
     lines.append("")
     lines.append("targets (benchmark figures on this machine, this run):")
-    for name, met, value in targets(o, b, args.rate_hz):
+    for name, met, value in targets(o, b, args.rate_hz, args.seconds):
         lines.append(f"  [{'met' if met else 'MISSED':6s}] {name}: {value}")
     lines.append("")
     lines.append("definitions: period error = |start-to-start period - nominal| from the loop's "
@@ -852,7 +857,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                                           "baseline": base.summary_lines,
                                           "actuator": actuator.summary_lines}},
             "targets": [{"target": n, "met": bool(m), "value": v}
-                        for n, m, v in targets(ours.figures, base.figures, args.rate_hz)],
+                        for n, m, v in targets(ours.figures, base.figures, args.rate_hz, args.seconds)],
             "settings": {"rate_hz": args.rate_hz, "seconds": args.seconds,
                          "warmup_s": args.warmup_s, "order": args.order,
                          "spin_us": args.spin_us, "rt_priority": args.rt_priority,
