@@ -393,8 +393,10 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
             run.metrics.append(m)
 
     states: list[tuple[int, float, float]] = []  # (stamp ns, reference, feedback)
+    running_mode = [""]  # the mode of the controller in force (controller_state.mode)
 
     def on_state(s):
+        running_mode[0] = s.mode
         ns = s.header.stamp.sec * 1_000_000_000 + s.header.stamp.nanosec
         if not cycles:
             cycles.append((s.cycle, ns * 1e-9))
@@ -444,6 +446,8 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
             for mode in MODES:
                 graph.check_alive()
                 gc.require(gc.set_parameters("/controller", {"mode": mode}))
+                # the new controller is designed in a worker process: wait until it runs
+                gc.wait_for(lambda: running_mode[0] == mode, 60.0, f"controller in {mode!r} mode")
                 gc.trigger("/setpoint/stop")
                 gc.trigger("/actuator/reset")
                 gc.trigger("/controller/reset")

@@ -6,7 +6,8 @@ seconds of CPU (seven table angles, each refined). Built in the parameter
 callback it blocked the parameter service that long, and the loop thread
 waited for the GIL behind it. :class:`DesignWorker` runs each build in a
 fresh child process (``python -m phaser_ros.ros.design_worker``: numpy and
-scipy only, no rclpy, ``nice`` 10 so the loops keep the CPU) fed the pickled
+scipy only, no rclpy, normal scheduling even when the node runs SCHED_FIFO,
+``nice`` 10 so the loops keep the CPU) fed the pickled
 :class:`~phaser_ros.core.design.ControllerConfig` on stdin; the child writes
 the pickled controller (or the error) on stdout. The node polls
 :meth:`DesignWorker.result` from its executor and swaps the controller in
@@ -126,6 +127,12 @@ class DesignWorker:
 def main(argv=None) -> int:
     """Child side: read a pickled ControllerConfig on stdin, write (ok, controller | error)."""
     argv = sys.argv[1:] if argv is None else argv
+    # a child inherits its parent thread's policy: a node run with SCHED_FIFO would design
+    # at real-time priority, holding a CPU against the loops for the whole design
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
     if argv:
         os.nice(int(argv[0]))
     from phaser_ros.core.design import make_controller
