@@ -7,15 +7,29 @@
   <maintainer email="phaser_ros@example.com">phaser_ros maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- Every package the Python code and the launch file import
+       (checked by tests/test_manifest.py against an import scan). -->
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>msg_defs</exec_depend>
+  <!-- launch/phaser_demo.launch.py, run by `ros2 launch` (ros2launch) -->
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+  <exec_depend>ros2launch</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <!-- bags without rosbag2: rosbags (pip), zstd-compressed bags, metadata.yaml as rosbag2 writes it -->
+  <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>python3-zstandard</exec_depend>
+  <exec_depend>python3-ruamel.yaml</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

@@ -5,13 +5,63 @@ On a ROS 2 Jazzy install: put the repo in a workspace's ``src/`` with
 to ``lib/phaser_ros`` where ``ros2 run phaser_ros <exe>`` finds them.  With
 pip (the project's ``make venv``) console scripts land in ``bin/`` and
 tools/install_ament_layout.py adds the ``lib/phaser_ros`` entries.
+
+``lib/phaser_ros`` holds the nodes only (what ``ros2 pkg executables
+phaser_ros`` lists); the ``phaser-ros`` command-line tool is not a node, so
+under colcon it goes to ``<prefix>/bin`` (on PATH once ``install/setup.bash``
+is sourced): the two commands below redirect it there when the script
+directory is setup.cfg's ``lib/phaser_ros``.
 """
 
+import os
 from glob import glob
 
 from setuptools import find_packages, setup
+from setuptools.command.develop import develop
+from setuptools.command.install_scripts import install_scripts
 
 package_name = "phaser_ros"
+# console scripts that are tools, not nodes: installed to <prefix>/bin, not lib/<package>
+TOOL_SCRIPTS = ("phaser-ros",)
+
+
+def _tool_dir(script_dir):
+    """``<prefix>/bin`` for a script dir ``<prefix>/lib/phaser_ros``, else ``script_dir``."""
+    head, leaf = os.path.split(os.path.normpath(script_dir))
+    if leaf == package_name and os.path.basename(head) == "lib":
+        return os.path.join(os.path.dirname(head), "bin")
+    return script_dir
+
+
+class InstallScripts(install_scripts):
+    """``setup.py install`` (colcon): tool scripts to ``<prefix>/bin``."""
+
+    def write_script(self, script_name, *args, **kwargs):
+        if script_name not in TOOL_SCRIPTS:
+            return super().write_script(script_name, *args, **kwargs)
+        saved = self.install_dir
+        self.install_dir = _tool_dir(saved)
+        os.makedirs(self.install_dir, exist_ok=True)
+        try:
+            return super().write_script(script_name, *args, **kwargs)
+        finally:
+            self.install_dir = saved
+
+
+class Develop(develop):
+    """``setup.py develop`` (colcon ``--symlink-install``): tool scripts to ``<prefix>/bin``."""
+
+    def write_script(self, script_name, *args, **kwargs):
+        if script_name not in TOOL_SCRIPTS:
+            return super().write_script(script_name, *args, **kwargs)
+        saved = self.script_dir
+        self.script_dir = _tool_dir(saved)
+        os.makedirs(self.script_dir, exist_ok=True)
+        try:
+            return super().write_script(script_name, *args, **kwargs)
+        finally:
+            self.script_dir = saved
+
 
 setup(
     name=package_name,
@@ -34,6 +84,7 @@ setup(
     # ROS install and from requirements.txt in the venv.
     install_requires=["setuptools"],
     zip_safe=False,
+    cmdclass={"install_scripts": InstallScripts, "develop": Develop},
     maintainer="phaser_ros maintainers",
     maintainer_email="phaser_ros@example.com",
     tests_require=["pytest"],

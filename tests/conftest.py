@@ -8,7 +8,8 @@ At import (before any test module can import rclpy) this sets, in
   and stray nodes on the machine do not see each other.  Set
   ``PHASER_TEST_DOMAIN_ID`` to force one.
 * ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``: discovery stays on this host.
-* ``ROS_HOME`` (if unset): ROS logs go to ``<venv>/var/ros``, not ``~/.ros``.
+* ``ROS_HOME`` (if neither it nor ``ROS_LOG_DIR`` is set): ROS logs go to
+  ``<venv>/var/ros``, not ``~/.ros``.
 
 Helpers for tests:
 
@@ -80,7 +81,8 @@ os.environ["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.pop("ROS_STATIC_PEERS", None)
 os.environ.pop("ROS_LOCALHOST_ONLY", None)  # deprecated in Jazzy; would warn
-os.environ.setdefault("ROS_HOME", str(Path(sys.prefix) / "var" / "ros"))
+if not os.environ.get("ROS_HOME") and not os.environ.get("ROS_LOG_DIR"):
+    os.environ["ROS_HOME"] = str(Path(sys.prefix) / "var" / "ros")
 os.environ.setdefault("MPLCONFIGDIR", str(Path(sys.prefix) / "var" / "matplotlib"))
 os.environ.setdefault("MPLBACKEND", "Agg")
 

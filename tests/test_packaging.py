@@ -8,12 +8,14 @@ Properties checked:
 * The ament index on ``AMENT_PREFIX_PATH`` (set by the venv's .pth, no
   sourcing) knows ``msg_defs`` and ``phaser_ros``; ``ros2 run phaser_ros
   <exe>``'s look-up (re-implemented here from ros2run, which is not a wheel)
-  finds an executable ``lib/phaser_ros/<exe>`` for every console script, and
-  each one's entry point imports.
+  finds an executable ``lib/phaser_ros/<exe>`` for every node, and each
+  console script's entry point imports.
 * Each node executable starts (stays up or exits 0) and stops cleanly on
   SIGINT.
 * The ament_python layout colcon relies on: ``setup.py install`` honours
-  setup.cfg (scripts in ``lib/phaser_ros``) and installs the data files.
+  setup.cfg (node scripts in ``lib/phaser_ros``, the ``phaser-ros`` tool in
+  ``bin``) and installs the data files; ``tools/install_ament_layout.py``
+  lays out the same share tree.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import pytest
 from conftest import REPO, ros_env
 
 NODES = ("actuator", "controller", "monitor", "setpoint")
-EXECUTABLES = ("phaser-ros",) + NODES
+EXECUTABLES = NODES  # in lib/phaser_ros; the phaser-ros tool is in bin/
 
 HEADER = "std_msgs/Header"
 EXPECTED_FIELDS = {
@@ -154,7 +156,7 @@ def test_ament_prefix_path_includes_the_venv_without_sourcing():
 
 def test_venv_keeps_ros_logs_and_matplotlib_cache_inside_it():
     code = "import os; print(os.environ['ROS_HOME']); print(os.environ['MPLCONFIGDIR'])"
-    env = ros_env(ROS_HOME=None, MPLCONFIGDIR=None)
+    env = ros_env({"ROS_HOME": None, "ROS_LOG_DIR": None, "MPLCONFIGDIR": None})
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                           text=True, timeout=60)
     assert done.returncode == 0, done.stderr
@@ -190,8 +192,9 @@ def test_share_directory_has_package_xml_and_config():
 
     share = Path(get_package_share_directory("phaser_ros"))
     assert (share / "package.xml").is_file()
-    if (REPO / "config").is_dir():
-        assert (share / "config").resolve() == (REPO / "config").resolve()
+    assert (share / "config").is_dir() and not (share / "config").is_symlink()
+    for yaml_file in sorted((REPO / "config").glob("*.yaml")):
+        assert (share / "config" / yaml_file.name).read_text() == yaml_file.read_text()
 
 
 def test_every_entry_point_imports_in_a_child_process():
@@ -213,8 +216,8 @@ def test_every_entry_point_imports_in_a_child_process():
     assert done.stdout.strip() == "ok"
 
 
-def test_phaser_ros_command_runs_from_lib():
-    exe = Path(sys.prefix) / "lib" / "phaser_ros" / "phaser-ros"
+def test_phaser_ros_command_runs_from_bin():
+    exe = Path(sys.prefix) / "bin" / "phaser-ros"
     done = subprocess.run([str(exe), "--help"], env=ros_env(), capture_output=True,
                           text=True, timeout=60)
     assert done.returncode == 0, done.stderr
@@ -305,13 +308,28 @@ def test_setuptools_install_gives_the_colcon_layout(tmp_path):
          "--single-version-externally-managed"],
         cwd=src, env=env, capture_output=True, text=True, timeout=180)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    for exe in EXECUTABLES:
-        path = prefix / "lib" / "phaser_ros" / exe
-        assert path.is_file() and os.access(path, os.X_OK), path
-    assert not (prefix / "bin").exists() or not any((prefix / "bin").iterdir())
+    lib = prefix / "lib" / "phaser_ros"
+    assert sorted(p.name for p in lib.iterdir()) == sorted(NODES)
+    for exe in NODES:
+        assert os.access(lib / exe, os.X_OK), exe
+    assert sorted(p.name for p in (prefix / "bin").iterdir()) == ["phaser-ros"]
+    assert os.access(prefix / "bin" / "phaser-ros", os.X_OK)
     assert (prefix / "share" / "ament_index" / "resource_index" / "packages" / "phaser_ros").is_file()
     assert (prefix / "share" / "phaser_ros" / "package.xml").is_file()
     for yaml_file in sorted((REPO / "config").glob("*.yaml")):
         assert (prefix / "share" / "phaser_ros" / "config" / yaml_file.name).is_file()
     site = prefix / "lib" / f"python{sys.version_info[0]}.{sys.version_info[1]}" / "site-packages"
     assert (site / "phaser_ros" / "__init__.py").is_file()
+
+    # the pip venv's layout (tools/install_ament_layout.py) has the same share tree
+    venv_like = tmp_path / "ament_layout"
+    done = subprocess.run([sys.executable, str(REPO / "tools" / "install_ament_layout.py"),
+                           "--prefix", str(venv_like), "--source", str(REPO)],
+                          env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+
+    def tree(root):
+        return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
+
+    assert tree(venv_like / "share") == tree(prefix / "share")
+    assert tree(venv_like / "lib" / "phaser_ros") == tree(lib)

@@ -8,24 +8,42 @@ exactly that from setup.py/setup.cfg, but pip puts console scripts in
 installs no ``data_files``.  This script, run with the venv's python after
 ``pip install -e .``, adds to the venv (``sys.prefix``):
 
-* ``lib/phaser_ros/<exe>`` for every console script of the distribution: a
-  small executable Python script (shebang: the venv's python) calling the
-  entry point, as colcon would install it;
+* ``lib/phaser_ros/<exe>`` for every node console script of the
+  distribution (not the ``phaser-ros`` command-line tool, which stays in
+  ``bin/``, as setup.py's install_scripts puts it under colcon; ``ros2 pkg
+  executables phaser_ros`` lists the nodes): a small executable Python script
+  (shebang: the venv's python) calling the entry point, as colcon would
+  install it;
 * ``share/ament_index/resource_index/packages/phaser_ros`` (the marker);
-* ``share/phaser_ros/package.xml``, ``config`` and ``launch`` as symlinks to
-  the repo, so edits show without reinstalling (like an editable install);
+* ``share/phaser_ros/package.xml`` as a symlink to the repo's, and
+  ``share/phaser_ros/config`` and ``share/phaser_ros/launch`` as real
+  folders holding one symlink per file (setup.py's data_files), as colcon's
+  ``--symlink-install`` lays them out: edits show without reinstalling, and
+  ``ros2 launch phaser_ros <file>`` finds the launch file (ros2launch
+  searches the share folder with ``os.walk``, which does not enter
+  directory symlinks);
 * ``site-packages/_phaser_ros_env.pth`` (+ ``_phaser_ros_env.py``), run at
   interpreter start-up: prepends the venv to ``AMENT_PREFIX_PATH``, so
   ament_index look-ups (``get_package_share_directory``) work without
-  sourcing anything, and defaults ``ROS_HOME``/``MPLCONFIGDIR`` to
-  ``<venv>/var`` so ROS logs and matplotlib caches stay in the venv.
+  sourcing anything, and, unless the user set ``ROS_HOME`` or
+  ``ROS_LOG_DIR``, sets ``ROS_HOME`` to ``<venv>/var/ros`` (and
+  ``MPLCONFIGDIR``, if unset, to ``<venv>/var/matplotlib``) so ROS logs and
+  matplotlib caches stay in the venv.
 
-It is idempotent: rerunning rewrites the same files.  Usage:
-``.venv/bin/python tools/install_ament_layout.py``
+It is idempotent: rerunning rewrites the same files and removes links to
+files that are gone.  Usage::
+
+    .venv/bin/python tools/install_ament_layout.py [--prefix DIR] [--source REPO]
+
+``--prefix`` (default: the running venv) lays the tree out elsewhere (the
+start-up .pth is only written into the running venv); ``--source`` (default:
+the repository holding this script) is where the links point.
 """
 
 from __future__ import annotations
 
+import argparse
+import glob
 import os
 import sys
 import sysconfig
@@ -54,8 +72,10 @@ before the ROS wheels' bootstrapper re-execs python, so children inherit it:
 
 * AMENT_PREFIX_PATH gets this venv prepended (ament_index look-ups such as
   get_package_share_directory and ``ros2 run``'s resolution work unsourced);
-* ROS_HOME (ROS logs) and MPLCONFIGDIR (matplotlib's caches) default to
-  <venv>/var so nothing is written to the home directory.
+* ROS_HOME (ROS logs) defaults to <venv>/var/ros unless the user set
+  ROS_HOME or ROS_LOG_DIR (both are respected), and MPLCONFIGDIR
+  (matplotlib's caches) to <venv>/var/matplotlib, so nothing is written to
+  the home directory.
 \"\"\"
 import os as _os
 import sys as _sys
@@ -66,7 +86,8 @@ def _setup():
     if _sys.prefix not in parts:
         _os.environ["AMENT_PREFIX_PATH"] = _os.pathsep.join([_sys.prefix] + parts)
     var = _os.path.join(_sys.prefix, "var")
-    _os.environ.setdefault("ROS_HOME", _os.path.join(var, "ros"))
+    if not _os.environ.get("ROS_HOME") and not _os.environ.get("ROS_LOG_DIR"):
+        _os.environ["ROS_HOME"] = _os.path.join(var, "ros")
     _os.environ.setdefault("MPLCONFIGDIR", _os.path.join(var, "matplotlib"))
 
 
@@ -85,8 +106,15 @@ def write_if_changed(path: Path, text: str, mode: int | None = None) -> None:
         path.chmod(mode)
 
 
+# share/phaser_ros/<folder>: the files setup.py's data_files install there
+SHARE_FILES = {
+    "config": ("*.yaml",),
+    "launch": ("*.py", "*.xml", "*.yaml"),
+}
+
+
 def link(path: Path, target: Path) -> None:
-    """Make ``path`` a symlink to ``target`` (replacing what was there)."""
+    """Make ``path`` a symlink to ``target`` (replacing a file or link there)."""
     if path.is_symlink() and Path(os.readlink(path)) == target:
         return
     if path.is_symlink() or path.is_file():
@@ -96,20 +124,61 @@ def link(path: Path, target: Path) -> None:
     path.symlink_to(target)
 
 
-def main() -> int:
-    prefix = Path(sys.prefix)
-    if prefix == Path(sys.base_prefix):
+def link_folder(folder: Path, source: Path, patterns: tuple[str, ...]) -> list[str]:
+    """Make ``folder`` a real directory with one symlink per matching file of ``source``.
+
+    A directory symlink left by an older version is replaced; links in
+    ``folder`` to files no longer wanted are removed (other files are kept).
+    Returns the names linked.
+    """
+    if folder.is_symlink() or folder.is_file():
+        folder.unlink()
+    folder.mkdir(parents=True, exist_ok=True)
+    wanted = sorted({os.path.basename(f) for pattern in patterns
+                     for f in glob.glob(str(source / pattern)) if os.path.isfile(f)})
+    for name in wanted:
+        link(folder / name, source / name)
+    for entry in folder.iterdir():
+        if entry.is_symlink() and entry.name not in wanted:
+            entry.unlink()
+    return wanted
+
+
+def node_scripts(dist) -> list:
+    """Console scripts of ``dist`` that are nodes (entry point in phaser_ros.nodes)."""
+    return [ep for ep in dist.entry_points if ep.group == "console_scripts"
+            and ep.value.strip().startswith(PACKAGE + ".nodes.")]
+
+
+def parse_args(argv):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--prefix", type=Path, default=None,
+                        help="install prefix (default: the running venv, sys.prefix)")
+    parser.add_argument("--source", type=Path, default=REPO,
+                        help="repository the share links point to (default: %(default)s)")
+    return parser.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    venv = Path(sys.prefix)
+    if venv == Path(sys.base_prefix):
         print("install_ament_layout: refusing to run outside a venv", file=sys.stderr)
         return 2
+    prefix = (args.prefix or venv).absolute()
+    source = args.source.resolve()
+    if not (source / "package.xml").is_file():
+        print(f"install_ament_layout: no package.xml in --source {source}", file=sys.stderr)
+        return 2
     dist = metadata.distribution(PACKAGE)
-    scripts = [ep for ep in dist.entry_points if ep.group == "console_scripts"]
+    scripts = node_scripts(dist)
     if not scripts:
-        print(f"install_ament_layout: {PACKAGE} declares no console scripts", file=sys.stderr)
+        print(f"install_ament_layout: {PACKAGE} declares no node console scripts", file=sys.stderr)
         return 1
 
     libdir = prefix / "lib" / PACKAGE
     libdir.mkdir(parents=True, exist_ok=True)
-    python = prefix / "bin" / "python"
+    python = venv / "bin" / "python"
     wanted = set()
     for ep in scripts:
         module, _, attr = ep.value.partition(":")
@@ -117,26 +186,29 @@ def main() -> int:
         text = WRAPPER.format(python=python, value=ep.value, module=module.strip(), attr=attr)
         write_if_changed(libdir / ep.name, text, 0o755)
         wanted.add(ep.name)
-    for stale in libdir.iterdir():  # entry points removed from setup.py
+    for stale in libdir.iterdir():  # entry points removed, or not nodes (the CLI)
         if stale.name not in wanted and stale.is_file() and "install_ament_layout" in stale.read_text():
             stale.unlink()
 
     index = prefix / "share" / "ament_index" / "resource_index" / "packages"
     index.mkdir(parents=True, exist_ok=True)
-    write_if_changed(index / PACKAGE, (REPO / "resource" / PACKAGE).read_text())
+    write_if_changed(index / PACKAGE, (source / "resource" / PACKAGE).read_text())
 
     share = prefix / "share" / PACKAGE
     share.mkdir(parents=True, exist_ok=True)
-    for name in ("package.xml", "config", "launch"):
-        if (REPO / name).exists():
-            link(share / name, REPO / name)
+    link(share / "package.xml", source / "package.xml")
+    linked = []
+    for folder, patterns in SHARE_FILES.items():
+        linked += [f"{folder}/{name}" for name in link_folder(share / folder, source / folder, patterns)]
 
-    site = Path(sysconfig.get_paths()["purelib"])
-    write_if_changed(site / "_phaser_ros_env.py", ENV_MODULE)
-    write_if_changed(site / "_phaser_ros_env.pth", "import _phaser_ros_env\n")
-    (site / "_phaser_ros_ament.pth").unlink(missing_ok=True)  # older name
+    if prefix == venv.absolute():
+        site = Path(sysconfig.get_paths()["purelib"])
+        write_if_changed(site / "_phaser_ros_env.py", ENV_MODULE)
+        write_if_changed(site / "_phaser_ros_env.pth", "import _phaser_ros_env\n")
+        (site / "_phaser_ros_ament.pth").unlink(missing_ok=True)  # older name
 
-    print(f"install_ament_layout: {len(wanted)} executables in {libdir}: {', '.join(sorted(wanted))}")
+    print(f"install_ament_layout: {len(wanted)} executables in {libdir}: {', '.join(sorted(wanted))}; "
+          f"share {share}: {', '.join(linked)} -> {source}")
     return 0
 
 

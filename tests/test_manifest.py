@@ -1,0 +1,296 @@
+"""ROS-native packaging: launch by package name, complete manifest, executables, logs.
+
+Properties checked:
+
+* ``ros2 launch phaser_ros <file>``'s look-up (ros2launch's
+  ``get_share_file_path_from_package``, re-implemented here: ros2launch is
+  not a wheel) finds the launch file and the parameter files in the share
+  folder of the package found through the ament index, both in a prefix laid
+  out by ``tools/install_ament_layout.py`` and in the venv; the folders are
+  real (``os.walk`` does not enter directory symlinks), as setup.py's
+  data_files install them under colcon.
+* A launch argument overrides the preset's YAML only when given.
+* ``package.xml`` declares every package the Python code and the launch file
+  import (an ast scan of all imports, lazy ones included), and the LICENSE
+  it names is there.
+* ``ros2 pkg executables phaser_ros`` (ros2pkg's look-up, re-implemented)
+  lists the four nodes, not the ``phaser-ros`` tool.
+* ROS logs go where the user's ``ROS_LOG_DIR`` / ``ROS_HOME`` say; the venv
+  default applies only when neither is set.
+"""
+
+from __future__ import annotations
+
+import ast
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from conftest import REPO, ros_env
+
+NODES = ("actuator", "controller", "monitor", "setpoint")
+INSTALLER = REPO / "tools" / "install_ament_layout.py"
+
+# rosdep keys of the non-ROS Python modules the code imports; every other
+# non-stdlib import must be a ROS package of the same name.
+PYTHON_KEYS = {
+    "numpy": "python3-numpy",
+    "scipy": "python3-scipy",
+    "matplotlib": "python3-matplotlib",
+    "yaml": "python3-yaml",
+    "rosbags": "python3-rosbags-pip",
+    "zstandard": "python3-zstandard",
+    "ruamel": "python3-ruamel.yaml",
+}
+
+
+# --- look-ups re-implemented from ros2cli packages (not wheels) ----------------
+
+
+def ros2launch_share_file(package: str, file_name: str) -> str:
+    """ros2launch.api.get_share_file_path_from_package (Jazzy), verbatim logic."""
+    from ament_index_python.packages import get_package_share_directory
+
+    share = get_package_share_directory(package)
+    matches = []
+    for root, _dirs, files in os.walk(share):
+        for name in files:
+            if name == file_name:
+                matches.append(os.path.join(root, name))
+    if not matches:
+        raise FileNotFoundError(
+            f"file '{file_name}' was not found in the share directory of package '{package}' "
+            f"which is at '{share}'")
+    if len(matches) > 1:
+        raise RuntimeError(f"file '{file_name}' was found more than once: {matches}")
+    return matches[0]
+
+
+def ros2pkg_executables(package: str) -> list[str]:
+    """ros2pkg.api.get_executable_paths (what ``ros2 pkg executables`` prints)."""
+    from ament_index_python.packages import get_package_prefix
+
+    base = os.path.join(get_package_prefix(package), "lib", package)
+    names = []
+    for dirpath, dirnames, filenames in os.walk(base):
+        dirnames[:] = [d for d in dirnames if not d.startswith(".")]
+        for filename in filenames:
+            path = os.path.join(dirpath, filename)
+            if os.access(path, os.X_OK):
+                names.append(os.path.relpath(path, base))
+    return sorted(names)
+
+
+def _install(prefix: Path) -> str:
+    done = subprocess.run([sys.executable, str(INSTALLER), "--prefix", str(prefix), "--source", str(REPO)],
+                          env=ros_env(), capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return done.stdout
+
+
+@pytest.fixture
+def laid_out(tmp_path, monkeypatch):
+    """A prefix laid out by the installer over an old-style one (directory symlinks, the CLI in lib)."""
+    prefix = tmp_path / "prefix"
+    share = prefix / "share" / "phaser_ros"
+    share.mkdir(parents=True)
+    for name in ("config", "launch"):
+        (share / name).symlink_to(REPO / name)  # what the installer made before
+    (prefix / "lib" / "phaser_ros").mkdir(parents=True)
+    old_cli = prefix / "lib" / "phaser_ros" / "phaser-ros"
+    old_cli.write_text("#!/bin/sh\n# made by install_ament_layout\n")
+    old_cli.chmod(0o755)
+    _install(prefix)
+    monkeypatch.setenv("AMENT_PREFIX_PATH", str(prefix))
+    return prefix
+
+
+# --- 1: ros2 launch phaser_ros phaser_demo.launch.py -----------------------------
+
+
+def test_ros2launch_finds_launch_and_config_files_in_an_installed_prefix(laid_out):
+    share = laid_out / "share" / "phaser_ros"
+    for folder in ("launch", "config"):
+        assert (share / folder).is_dir() and not (share / folder).is_symlink()
+    launch_file = ros2launch_share_file("phaser_ros", "phaser_demo.launch.py")
+    assert Path(launch_file) == share / "launch" / "phaser_demo.launch.py"
+    assert Path(launch_file).resolve() == (REPO / "launch" / "phaser_demo.launch.py").resolve()
+    for yaml_file in sorted((REPO / "config").glob("*.yaml")):
+        found = Path(ros2launch_share_file("phaser_ros", yaml_file.name))
+        assert found == share / "config" / yaml_file.name
+        assert found.read_text() == yaml_file.read_text()
+
+
+def test_installer_is_idempotent_and_drops_links_to_removed_files(laid_out):
+    share = laid_out / "share" / "phaser_ros"
+    stale = share / "config" / "gone.yaml"
+    stale.symlink_to(REPO / "config" / "gone.yaml")
+    before = sorted(p.relative_to(laid_out) for p in laid_out.rglob("*"))
+    _install(laid_out)
+    after = sorted(p.relative_to(laid_out) for p in laid_out.rglob("*"))
+    assert not stale.is_symlink()
+    assert after == [p for p in before if p != stale.relative_to(laid_out)]
+
+
+def test_ros2launch_finds_the_launch_file_in_the_venv():
+    """The venv itself (``make venv`` runs the installer): ``ros2 launch phaser_ros ...`` resolves."""
+    from ament_index_python.packages import get_package_share_directory
+
+    share = Path(get_package_share_directory("phaser_ros"))
+    assert not (share / "launch").is_symlink(), f"{share / 'launch'} is a directory symlink: rerun make venv"
+    found = Path(ros2launch_share_file("phaser_ros", "phaser_demo.launch.py"))
+    assert found.is_file() and found.parent == share / "launch"
+    assert Path(ros2launch_share_file("phaser_ros", "piezo.yaml")).parent == share / "config"
+
+
+def _launch_arguments() -> dict[str, str]:
+    """DeclareLaunchArgument(name, default_value=...) calls of the launch file, by ast."""
+    tree = ast.parse((REPO / "launch" / "phaser_demo.launch.py").read_text())
+    found = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and getattr(node.func, "id", "") == "DeclareLaunchArgument":
+            name = ast.literal_eval(node.args[0])
+            kw = {k.arg: k.value for k in node.keywords}
+            found[name] = ast.literal_eval(kw["default_value"])
+    return found
+
+
+def test_launch_arguments_override_the_yaml_only_when_given(laid_out):
+    from ament_index_python.packages import get_package_share_directory
+
+    from phaser_ros.launch_args import NODES as LAUNCHED, OVERRIDES, node_parameters
+
+    args = _launch_arguments()
+    assert set(OVERRIDES) | {"preset"} == set(args)
+    assert all(args[name] == "" for name in OVERRIDES), args  # "" = not given
+    share = get_package_share_directory("phaser_ros")
+    sma = os.path.join(share, "config", "sma.yaml")
+    with open(sma) as fh:
+        assert yaml.safe_load(fh)["controller"]["ros__parameters"]["mode"] == "fixed"
+
+    defaults = node_parameters(share, "sma", {name: args[name] for name in OVERRIDES})
+    assert set(defaults) == set(LAUNCHED) == set(NODES)
+    assert all(params == [sma] for params in defaults.values()), defaults  # the file's mode: fixed stands
+
+    given = node_parameters(share, "sma", {"mode": "variable", "kind": ""})
+    assert given["controller"] == [sma, {"mode": "variable"}]  # later entries win in launch_ros
+    assert given["setpoint"] == [sma]
+
+    with pytest.raises(ValueError, match="presets: piezo, sma"):
+        node_parameters(share, "nosuch", {})
+    with pytest.raises(ValueError, match="unknown launch override"):
+        node_parameters(share, "piezo", {"rate_hz": "5"})
+
+
+# --- 2: package.xml run dependencies, LICENSE -----------------------------------
+
+
+def _imported_top_level_modules() -> dict[str, set[str]]:
+    files = sorted((REPO / "phaser_ros").rglob("*.py")) + sorted((REPO / "launch").glob("*.py"))
+    found: dict[str, set[str]] = {}
+    for path in files:
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module]
+            else:
+                continue
+            for name in names:
+                found.setdefault(name.split(".")[0], set()).add(str(path.relative_to(REPO)))
+    return found
+
+
+def test_package_xml_declares_every_imported_package():
+    from catkin_pkg.package import parse_package
+
+    pkg = parse_package(str(REPO / "package.xml"))
+    declared = {d.name for d in pkg.exec_depends}
+    imported = _imported_top_level_modules()
+    assert {"rclpy", "geometry_msgs", "launch_ros", "numpy"} <= set(imported)  # the scan sees them
+    missing = {}
+    for module, files in sorted(imported.items()):
+        if module in sys.stdlib_module_names or module == "phaser_ros":
+            continue
+        key = PYTHON_KEYS.get(module, module)  # a ROS package's module is its name
+        if key not in declared:
+            missing[key] = sorted(files)
+    assert not missing, f"imported but not an exec_depend of package.xml: {missing}"
+    unused = declared - {PYTHON_KEYS.get(m, m) for m in imported} - {"ros2launch"}
+    assert not unused, f"exec_depend nothing imports: {sorted(unused)}"
+
+
+def test_license_file_is_the_apache_2_text_package_xml_names():
+    from catkin_pkg.package import parse_package
+
+    pkg = parse_package(str(REPO / "package.xml"))
+    assert [str(lic) for lic in pkg.licenses] == ["Apache-2.0"]
+    text = (REPO / "LICENSE").read_text()
+    assert text.split()[:4] == ["Apache", "License", "Version", "2.0,"]
+    assert "TERMS AND CONDITIONS FOR USE, REPRODUCTION, AND DISTRIBUTION" in text
+    assert "9. Accepting Warranty or Additional Liability." in text
+    assert "END OF TERMS AND CONDITIONS" in text
+
+
+# --- 6: ros2 pkg executables; logs ------------------------------------------------
+
+
+def test_ros2_pkg_executables_lists_the_nodes_in_an_installed_prefix(laid_out):
+    assert ros2pkg_executables("phaser_ros") == sorted(NODES)
+
+
+def test_ros2_pkg_executables_lists_the_nodes_in_the_venv():
+    assert ros2pkg_executables("phaser_ros") == sorted(NODES)
+
+
+def _env_module_text() -> str:
+    code = f"import runpy; print(runpy.run_path({str(INSTALLER)!r})['ENV_MODULE'])"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    return done.stdout
+
+
+@pytest.mark.parametrize("given", [{}, {"ROS_HOME": "/elsewhere/ros"}, {"ROS_LOG_DIR": "/elsewhere/log"}])
+def test_venv_start_up_defaults_ros_home_only_when_the_user_set_neither(given):
+    """The start-up module the installer writes, run without site (no installed .pth first).
+
+    Without site, ``sys.prefix`` is the base interpreter's: set it to the venv's.
+    """
+    env = ros_env({"ROS_HOME": None, "ROS_LOG_DIR": None, **given})
+    code = (f"import sys; sys.prefix = {sys.prefix!r}\n" + _env_module_text()
+            + "\nimport os; print(os.environ.get('ROS_HOME'))\n")
+    done = subprocess.run([sys.executable, "-S", "-c", code], env=env, capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    ros_home = done.stdout.split()[-1]
+    if not given:
+        assert Path(ros_home) == Path(sys.prefix) / "var" / "ros"
+    elif "ROS_HOME" in given:
+        assert ros_home == given["ROS_HOME"]
+    else:
+        assert ros_home == "None"  # ROS_LOG_DIR alone decides where logs go
+
+
+def test_installed_start_up_module_is_the_installers():
+    import sysconfig
+
+    installed = Path(sysconfig.get_paths()["purelib"]) / "_phaser_ros_env.py"
+    assert installed.read_text() == _env_module_text()[:-1], "stale venv start-up module: rerun make venv"
+
+
+@pytest.mark.parametrize("variable", ["ROS_HOME", "ROS_LOG_DIR"])
+def test_node_logs_go_where_the_user_says(tmp_path, variable):
+    target = tmp_path / "user"
+    env = ros_env({"ROS_HOME": None, "ROS_LOG_DIR": None, variable: str(target)})
+    code = ("import rclpy\nrclpy.init()\nn = rclpy.create_node('logtest')\n"
+            "n.get_logger().info('hello')\nn.destroy_node()\nrclpy.shutdown()\n")
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0, done.stderr
+    log_dir = target / "log" if variable == "ROS_HOME" else target
+    logs = list(log_dir.glob("*.log"))
+    assert logs and any("hello" in p.read_text() for p in logs), sorted(tmp_path.rglob("*"))
