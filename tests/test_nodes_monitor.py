@@ -10,6 +10,8 @@ Properties checked
   every field, to 1e-12 relative -- for a synthetic
   ``controller_state`` stream published by the test (the piezo preset driven
   by a sine) and for the real closed loop (actuator, controller, setpoint);
+* each ``hysteresis_metrics`` message is stamped with the stamp of the sample
+  that closed its loop (the inputs' time base, not the monitor's clock);
 * the monitor publishes ``/diagnostics`` statuses ``"monitor: <check>"``;
   its ``input`` check is STALE once the stream stops.
 """
@@ -113,6 +115,11 @@ def test_online_measures_equal_batch_on_synthetic_stream(spawn_node, probe):
                    20.0, "the sample echo")
     probe.spin_for(0.3)
     _assert_online_equals_batch(samples, metrics, min_loops=6)
+    # each metrics message carries the stamp of the sample that closed its loop: the
+    # stream's time base (year 2001 here), not the monitor's clock
+    echoed = {(p.header.stamp.sec, p.header.stamp.nanosec) for p in samples.items}
+    for m in metrics.items:
+        assert (m.header.stamp.sec, m.header.stamp.nanosec) in echoed, m.header.stamp
     # the measured loop is the piezo's: a small positive lag, M > 0
     assert all(0.0 < m.lag_deg < 10.0 and m.average_measure > 0.0 for m in metrics.items)
 

@@ -28,6 +28,13 @@ input, y = output, z = sample index since reset, stamp = the sample's
 stamp), reliable keep-all, so the
 online measures can be checked against the batch
 :func:`phaser_ros.core.measures.loop_measures` on exactly those samples.
+
+Time stamps: each ``hysteresis_metrics`` message carries the stamp of the
+sample at which its loop was found closed, i.e. the time base of the inputs
+(the host clock of the live loop nodes, or the recorded stamps of a replayed
+bag, whatever ``use_sim_time`` says), so metrics and the samples they measure
+never mix two clocks. ``Float64`` inputs (no header) are timed by their
+arrival on the host clock.
 """
 
 from __future__ import annotations
@@ -237,11 +244,13 @@ class MonitorNode(PhaserNode):
             pt.header.stamp.sec, pt.header.stamp.nanosec = divmod(ns, 1_000_000_000)
             self.samples_pub.publish(pt)
         if result is not None:
-            self._publish(result)
+            self._publish(result, ns)
 
-    def _publish(self, r) -> None:
+    def _publish(self, r, ns: int) -> None:
         m = self._metrics
-        m.header.stamp = self.get_clock().now().to_msg()
+        # the stamp of the sample that closed the loop: the inputs' time base
+        # (live: the host clock the loop nodes stamp with; replay: the bag's)
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(ns, 1_000_000_000)
         m.loop_index = r.index
         m.arc_length = r.L
         m.average_measure = r.M

@@ -12,7 +12,6 @@ from rclpy.node import Node
 from .diagnostics import ERROR, Status, Updater, to_diagnostic_array
 from .loop import FixedRateLoop
 from .qos import DIAGNOSTICS_QOS
-from .runtime import now_ns
 
 __all__ = ["PhaserNode", "monotonic"]
 
@@ -49,10 +48,8 @@ class PhaserNode(Node):
         self._check_loop_alive()
         statuses = self.updater.run(monotonic())
         if self._diag_pub is not None:
-            ns = now_ns()
-            arr = to_diagnostic_array(statuses)
-            arr.header.stamp.sec = ns // 1_000_000_000
-            arr.header.stamp.nanosec = ns % 1_000_000_000
+            # /diagnostics is read against the ROS clock (aggregators, rqt): the node's
+            arr = to_diagnostic_array(statuses, stamp=self.get_clock().now().to_msg())
             self._diag_pub.publish(arr)
         return statuses
 
@@ -73,6 +70,12 @@ class PhaserNode(Node):
                                   spin_s=spin_s, rt_priority=rt_priority, cpu=cpu,
                                   phase_s=None if phase_us < 0 else phase_us * 1e-6)
         self.loop.start()
+        if self.get_parameter("use_sim_time").value:
+            self.get_logger().warning(
+                "use_sim_time is true, but this node's loop is paced by the host's monotonic "
+                "clock and stamps its samples with the host system clock, not /clock (a "
+                "real-time loop cannot follow a simulated clock); only /diagnostics uses the "
+                "ROS clock")
         # rt_status is written by the loop thread right after it starts
         self._rt_timer = self.create_timer(0.2, self._report_rt_once)
         return self.loop
