@@ -266,7 +266,8 @@ def _default_pair(reader: BagReader, notes: list) -> tuple[str, str]:
                     a, b = parse_spec(m.input_topic), parse_spec(m.output_topic)
                 except BagError:
                     break
-                if a.topic in reader.topics and b.topic in reader.topics:
+                if reader.resolve_topic(a.topic) in reader.topics and \
+                        reader.resolve_topic(b.topic) in reader.topics:
                     notes.append(f"input/output from {topic}: {m.input_topic} -> "
                                  f"{m.output_topic}")
                     return m.input_topic, m.output_topic
@@ -277,10 +278,15 @@ def _default_pair(reader: BagReader, notes: list) -> tuple[str, str]:
 def _no_signal_error(reader: BagReader, missing: str) -> BagError:
     signals = usable_signals(reader)
     if not signals:
-        listed = ", ".join(f"{n} ({t.msgtype}, {t.count})"
+        def why(t) -> str:
+            if not t.decodable:
+                return ": skipped (unknown type)"
+            return ": no messages" if not t.count else ""
+
+        listed = ", ".join(f"{n} ({t.msgtype}, {t.count}{why(t)})"
                            for n, t in sorted(reader.topics.items())) or "none"
         return BagError(f"{reader.path}: holds no usable numeric topic (no float field in any "
-                        f"topic with messages; topics: {listed})")
+                        f"decodable topic with messages; topics: {listed})")
     shown = ", ".join(signals[:12]) + (" ..." if len(signals) > 12 else "")
     return BagError(f"{reader.path}: no topic {missing}; numeric signals in the bag: {shown} "
                     "(choose with --input/--output)")
@@ -318,6 +324,9 @@ def load_pair(reader: BagReader, input_spec: FieldSpec, output_spec: FieldSpec,
         Absent topic, no messages, undecodable type, non-numeric field.
     """
     notes: list[str] = []
+    # the bag's own spelling of the names (relative names such as ``AAA`` stay relative)
+    input_spec = FieldSpec(reader.resolve_topic(input_spec.topic), input_spec.field)
+    output_spec = FieldSpec(reader.resolve_topic(output_spec.topic), output_spec.field)
     for spec in (input_spec, output_spec):
         if spec.topic not in reader.topics:
             if not explicit:

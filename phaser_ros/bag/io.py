@@ -36,7 +36,9 @@ from __future__ import annotations
 
 import heapq
 import io as _io
+import math
 import operator
+import re
 import os
 import sys
 import tempfile
@@ -206,14 +208,77 @@ def _resolvable(store, msgtype: str) -> bool:
     return True
 
 
+def _renamed(types: dict, names: dict[str, str]) -> dict:
+    """``types`` with the type names in ``names`` (keys and references) replaced."""
+    from rosbags.typesys.base import Nodetype
+
+    def fix(desc):
+        kind, detail = desc
+        if kind == Nodetype.NAME:
+            return kind, names.get(detail, detail)
+        if kind in (Nodetype.ARRAY, Nodetype.SEQUENCE):
+            return kind, (fix(detail[0]), detail[1])
+        return desc
+
+    return {names.get(k, k): (consts, [(n, fix(d)) for n, d in fields])
+            for k, (consts, fields) in types.items()}
+
+
+#: rosidl's service event message (rosidl_generator_type_description / service_msgs, Jazzy)
+_EVENT_MSG = ("service_msgs/msg/ServiceEventInfo info\n"
+              "{base}_Request[<=1] request\n{base}_Response[<=1] response\n")
+
+
+def _stored_service_types(msgtype: str, data: str) -> dict:
+    """Types of a service's request, response and event from a stored ``.srv`` text.
+
+    rosbag2 stores the service definition (``request --- response``, then
+    ``MSG:`` blocks of the types they use) for a ``pkg/srv/Name_Event``
+    topic (``*/_service_event``).  The event is rosidl's:
+    ``service_msgs/ServiceEventInfo info``, ``Name_Request[<=1] request``,
+    ``Name_Response[<=1] response``.  rosbags parses ``msg`` text only, so
+    the parts are parsed under ``pkg/msg/...`` names and renamed.
+    """
+    from rosbags.typesys import get_types_from_msg
+
+    pkg, _, name = msgtype.split("/")
+    service = name.rsplit("_", 1)[0]
+    main, *deps = data.split(_SEP)
+    request, sep, response = main.partition("\n---\n")
+    if not sep:
+        if main.strip().startswith("---"):
+            request, response = "", main.strip()[3:]
+        else:
+            raise ValueError(f"stored definition of {msgtype} is not a service (no '---')")
+    tmp = f"{pkg}/msg/{service}"
+    real = f"{pkg}/srv/{service}"
+    types: dict = {}
+    for part in deps:  # "MSG: pkg/msg/Type\n<definition>"
+        head, _, body = part.partition("\n")
+        if head.startswith("MSG: "):
+            types.update(get_types_from_msg(body, head[5:].strip()))
+    types.update(get_types_from_msg(request, f"{tmp}_Request"))
+    types.update(get_types_from_msg(response, f"{tmp}_Response"))
+    types.update(get_types_from_msg(_EVENT_MSG.format(base=tmp), f"{tmp}_Event"))
+    return _renamed(types, {f"{tmp}_{k}": f"{real}_{k}" for k in ("Request", "Response", "Event")})
+
+
 def _stored_types(msgtype: str, msgdef) -> dict:
-    """Types described by a bag's stored message definition (``ros2msg`` or IDL)."""
+    """Types described by a bag's stored message definition (``ros2msg`` or IDL).
+
+    A service type (``pkg/srv/Name_Event``, ``_Request``, ``_Response``) is
+    read from the stored ``.srv`` text (:func:`_stored_service_types`).
+    """
     from rosbags.interfaces import MessageDefinitionFormat
     from rosbags.typesys import get_types_from_idl, get_types_from_msg
 
     fmt, data = msgdef.format, msgdef.data
     if not data.strip():
         return {}
+    parts = msgtype.split("/")
+    if (fmt == MessageDefinitionFormat.MSG and len(parts) == 3 and parts[1] == "srv"
+            and parts[2].rsplit("_", 1)[-1] in ("Event", "Request", "Response")):
+        return _stored_service_types(msgtype, data)
     if fmt == MessageDefinitionFormat.MSG:
         return get_types_from_msg(data, msgtype)
     if fmt == MessageDefinitionFormat.IDL:
@@ -288,6 +353,20 @@ def _walk_fields(store, msgtype: str, prefix: str, depth: int,
                 out.append((path, typ))
         elif kind == Nodetype.NAME and detail not in _TIME_TYPES and detail != "std_msgs/msg/Header":
             _walk_fields(store, detail, path + ".", depth + 1, out, floats_only)
+        elif _optional_message(kind, detail):
+            _walk_fields(store, detail[0][1], path + ".", depth + 1, out, floats_only)
+
+
+def _optional_message(kind, detail) -> bool:
+    """True for a bounded sequence of at most one message (``T[<=1]``).
+
+    That is how rosidl makes a field optional: a service event's
+    ``request`` and ``response``.  Its fields are read as ``name.field``
+    (NaN when the sequence is empty, so the sample is skipped).
+    """
+    from rosbags.typesys.base import Nodetype
+
+    return kind == Nodetype.SEQUENCE and detail[1] == 1 and detail[0][0] == Nodetype.NAME
 
 
 def numeric_fields(store, msgtype: str, floats_only: bool = False) -> list[tuple[str, str]]:
@@ -307,7 +386,8 @@ def resolve_field(store, spec: FieldSpec, msgtype: str) -> tuple[FieldSpec, Call
 
     With no field, the message's only float field (``std_msgs/Float64.data``,
     ``msg_defs/StampedScalar.value``) is taken; several candidates are an error
-    that lists them.
+    that lists them.  A field inside an optional message (``T[<=1]``, e.g. a
+    service event's ``request.float64_value``) reads NaN when it is absent.
 
     Returns
     -------
@@ -335,6 +415,7 @@ def resolve_field(store, spec: FieldSpec, msgtype: str) -> tuple[FieldSpec, Call
                            f"name a field: {listed}")
     current = msgtype
     parts = spec.field.split(".")
+    optional: list[int] = []  # indices of parts that are T[<=1] sequences
     for i, name in enumerate(parts):
         _, fields = store.fielddefs[current]
         desc = dict(fields).get(name)
@@ -358,10 +439,27 @@ def resolve_field(store, spec: FieldSpec, msgtype: str) -> tuple[FieldSpec, Call
                 raise BagError(f"field {where!r} of {spec.topic} ({msgtype}) is a message "
                                f"({detail}), not a number")
             current = detail
+        elif _optional_message(kind, detail) and not last:
+            optional.append(i)
+            current = detail[0][1]
         else:
             raise BagError(f"field {where!r} of {spec.topic} ({msgtype}) is an array, "
                            "not a scalar number")
-    return spec, operator.attrgetter(spec.field)
+    if not optional:
+        return spec, operator.attrgetter(spec.field)
+    steps = [(name, i in optional) for i, name in enumerate(parts)]
+
+    def get(msg) -> float:
+        value = msg
+        for name, opt in steps:
+            value = getattr(value, name)
+            if opt:
+                if not len(value):
+                    return math.nan
+                value = value[0]
+        return value
+
+    return spec, get
 
 
 # --------------------------------------------------------------------------
@@ -409,6 +507,25 @@ def _storage_kind(path: Path) -> Optional[tuple[str, bool]]:
     if name.endswith(".db3"):
         return "sqlite3", compressed
     return None
+
+
+_SPLIT_RE = re.compile(r"^(?P<stem>.*)_(?P<index>\d+)\.(mcap|db3)(\.zstd)?$")
+
+
+def _split_index(path: Path) -> int:
+    m = _SPLIT_RE.match(path.name)
+    return int(m.group("index")) if m else -1
+
+
+def _split_names(files: Sequence[Path]) -> bool:
+    """True if ``files`` are named as rosbag2 names the parts of one split bag:
+    ``<name>_0``, ``<name>_1``, ... (same name, consecutive from 0)."""
+    matches = [_SPLIT_RE.match(f.name) for f in files]
+    if not all(matches):
+        return False
+    if len({m.group("stem") for m in matches}) != 1:
+        return False
+    return sorted(int(m.group("index")) for m in matches) == list(range(len(files)))
 
 
 def _check_magic(path: Path, kind: str, compressed: bool) -> None:
@@ -504,6 +621,7 @@ class BagReader:
         if not p.exists():
             raise BagError(f"{p}: no such file or directory")
         meta_topics: dict[str, dict] = {}
+        split_check = False
         if p.is_dir():
             meta = p / "metadata.yaml"
             if meta.is_file():
@@ -521,8 +639,16 @@ class BagReader:
                 if len(kinds) > 1:
                     raise BagError(f"{p}: no metadata.yaml and both .mcap and .db3 files; "
                                    "give one file")
+                if len(entries) > 1 and not _split_names([f for f, _, _ in entries]):
+                    names = ", ".join(f.name for f, _, _ in entries[:6])
+                    raise BagError(
+                        f"{p}: no metadata.yaml and {len(entries)} data files ({names}"
+                        f"{', ...' if len(entries) > 6 else ''}) that are not the parts of one "
+                        "split bag (<name>_0, <name>_1, ...): give one file, e.g. "
+                        f"{entries[0][0]}")
                 self.notes.append(f"{p} has no metadata.yaml: reading "
                                   f"{', '.join(f.name for f, _, _ in entries)} directly")
+                split_check = len(entries) > 1
         elif p.is_file():
             kind = _storage_kind(p)
             if kind is None:
@@ -534,7 +660,22 @@ class BagReader:
         self.storage = entries[0][1]
         for f, kind, compressed in entries:
             self._open_storage(f, kind, compressed)
+        if split_check:
+            self._check_split_times()
         self._collect_topics(meta_topics)
+
+    def _check_split_times(self) -> None:
+        """Parts of a split bag follow each other in time; refuse files that overlap."""
+        spans = []
+        for f, reader in self._storages:
+            meta = reader.metadata
+            if meta.message_count:
+                spans.append((meta.start_time, meta.end_time, f))
+        spans.sort(key=lambda item: _split_index(item[2]))
+        for (_, end, f0), (start, _, f1) in zip(spans, spans[1:]):
+            if start < end:
+                raise BagError(f"{self.path}: no metadata.yaml, and {f1.name} starts before "
+                               f"{f0.name} ends: not the parts of one split bag; give one file")
 
     def _read_metadata(self, meta: Path):
         from ruamel.yaml import YAML
@@ -691,7 +832,7 @@ class BagReader:
                 return
         t.decodable = False
         t.note = f"unknown message type {t.msgtype} (no usable definition installed or stored)"
-        self.notes.append(f"skipping {t.name}: {t.note}")
+        self.notes.append(f"skipping {t.name}: {t.note}: skipped (unknown type)")
 
     def _alt_store(self, t: TopicInfo):
         from rosbags.typesys import Stores, get_typestore
@@ -728,8 +869,19 @@ class BagReader:
         """The typestore decoding this bag's messages."""
         return self._store
 
+    def resolve_topic(self, name: str) -> str:
+        """The bag's name for topic ``name``: itself, or the same name with or
+        without the leading ``/`` (bags written by other tools may hold
+        relative names such as ``AAA``; :func:`parse_spec` makes names
+        absolute).  Returns ``name`` when neither is in the bag."""
+        if name in self.topics:
+            return name
+        other = name[1:] if name.startswith("/") else "/" + name
+        return other if other in self.topics else name
+
     def topic(self, name: str) -> TopicInfo:
         """Return the TopicInfo of ``name``; BagError naming the bag's topics if absent."""
+        name = self.resolve_topic(name)
         t = self.topics.get(name)
         if t is None:
             have = ", ".join(sorted(self.topics)) or "none"
@@ -751,7 +903,7 @@ class BagReader:
         BagError
             Corrupt data met while reading (names the file).
         """
-        wanted = None if topics is None else set(topics)
+        wanted = None if topics is None else {self.resolve_topic(t) for t in topics}
         iters = []
         for order, (f, reader) in enumerate(self._storages):
             conns = [c for c in reader.connections
@@ -811,7 +963,7 @@ class BagReader:
         t = self.topic(topic)
         if not t.decodable:
             raise BagError(f"{self.path}: cannot decode {topic}: {t.note}")
-        store, msgtype = self._decoders[topic]
+        store, msgtype = self._decoders[t.name]
         deser = store.deserialize_cdr
 
         def decode(raw: bytes) -> Any:
@@ -826,7 +978,7 @@ class BagReader:
     def store_for(self, topic: str):
         """The typestore used for ``topic`` (for field resolution)."""
         self.decoder(topic)
-        return self._decoders[topic][0]
+        return self._decoders[self.resolve_topic(topic)][0]
 
 
 def _mcap_type_hash(reader, channel_id: int) -> str:
