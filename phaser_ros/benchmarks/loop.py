@@ -286,10 +286,11 @@ class Child:
         return self.proc.returncode
 
 
-def _spawn(name: str, code: str, args: list[str], env: dict, log_dir: Path) -> Child:
+def _spawn(name: str, code: str, args: list[str], env: dict, log_dir: Path,
+           prefix: tuple[str, ...] = ()) -> Child:
     log_path = log_dir / f"{name}.log"
     with open(log_path, "wb") as log:
-        proc = subprocess.Popen([sys.executable, "-c", code, *args], env=env,
+        proc = subprocess.Popen([*prefix, sys.executable, "-c", code, *args], env=env,
                                 stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                                 start_new_session=True)
     return Child(name, proc, log_path)
@@ -739,6 +740,14 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     ap.add_argument("--domain-id", type=int, default=None,
                     help="ROS_DOMAIN_ID (default: a free one picked at random)")
     ap.add_argument("--log-dir", default=None, help="node logs (default: a temp dir)")
+    ap.add_argument("--actuator-netns", metavar="NS", default=None,
+                    help="run the actuator in network namespace NS (`ip netns exec NS`, root): "
+                         "the loop over a network link; see the README, 'Across machines'")
+    ap.add_argument("--static-peers", metavar="ADDRS", default=None,
+                    help="ROS_STATIC_PEERS of this side (probe, controller, monitor, setpoint): "
+                         "the actuator's address, for unicast discovery across the link")
+    ap.add_argument("--actuator-static-peers", metavar="ADDRS", default=None,
+                    help="ROS_STATIC_PEERS of the actuator: this side's address")
     args = ap.parse_args(argv)
     if not (math.isfinite(args.rate_hz) and args.rate_hz > 0):
         ap.error(f"--rate-hz must be > 0, got {args.rate_hz!r}")
@@ -752,7 +761,12 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     log_dir.mkdir(parents=True, exist_ok=True)
     os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env = child_env(args.domain_id)
+    peers = {"ROS_STATIC_PEERS": args.static_peers} if args.static_peers else {}
+    os.environ.update(peers)
+    env = child_env(args.domain_id, peers)
+    act_env = child_env(args.domain_id, {"ROS_STATIC_PEERS": args.actuator_static_peers}
+                        if args.actuator_static_peers else None)
+    act_prefix = ("ip", "netns", "exec", args.actuator_netns) if args.actuator_netns else ()
 
     import rclpy
     from rclpy.signals import SignalHandlerOptions
@@ -777,12 +791,13 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     spin_thread.start()
     phases: dict[str, Phase] = {}
     try:
-        print(f"starting actuator, monitor, setpoint on ROS_DOMAIN_ID {args.domain_id} "
+        where = f" (actuator in network namespace {args.actuator_netns})" if args.actuator_netns else ""
+        print(f"starting actuator{where}, monitor, setpoint on ROS_DOMAIN_ID {args.domain_id} "
               f"(logs in {log_dir})", flush=True)
         act = _spawn("actuator", _node_code("actuator"), _ros_params(
             {"rate_hz": args.rate_hz, "noise_std": args.noise_std, "seed": 1,
              "input_mode": args.input_mode, **loop_params}),
-            env, log_dir)
+            act_env, log_dir, act_prefix)
         mon = _spawn("monitor", _node_code("monitor"), _ros_params(
             {"sample_rate_hz": args.rate_hz, "expected_rate_hz": args.rate_hz}), env, log_dir)
         spt = _spawn("setpoint", _node_code("setpoint"), _ros_params(
@@ -856,7 +871,12 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                          "input_mode": args.input_mode,
                          "setpoint_rate_hz": args.setpoint_rate_hz,
                          "noise_std": args.noise_std, "domain_id": args.domain_id,
-                         "xcheck": not args.no_xcheck},
+                         "xcheck": not args.no_xcheck,
+                         "actuator_netns": args.actuator_netns,
+                         "static_peers": args.static_peers,
+                         "actuator_static_peers": args.actuator_static_peers,
+                         "fastdds_builtin_transports":
+                             os.environ.get("FASTDDS_BUILTIN_TRANSPORTS", "")},
             "machine": info,
             "command": command,
             "logs": str(log_dir),
