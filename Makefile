@@ -18,8 +18,9 @@ DEMO_ARGS ?=
 export PYTHON VENV JOBS
 export PIP_CACHE_DIR ?= $(CURDIR)/.cache/pip
 export WHEELS ?= $(CURDIR)/.cache/wheels
-# (ROS logs and matplotlib's caches go to .venv/var: the venv's
-# _phaser_ros_env.pth sets ROS_HOME and MPLCONFIGDIR; see tools/install_ament_layout.py)
+# (ROS logs and matplotlib's caches go to .venv/var: the venv's _phaser_ros_env.pth
+# sets ROS_HOME unless ROS_HOME or ROS_LOG_DIR is set, and MPLCONFIGDIR if unset;
+# see tools/install_ament_layout.py)
 
 # Started from a bootstrapped ROS python (of this or another venv)? Then these
 # describe that python's libraries; let our venv's bootstrapper recompute them.
@@ -54,7 +55,7 @@ $(STAMP_MSGS): $(STAMP_DEPS) msg_defs/CMakeLists.txt msg_defs/package.xml $(wild
 	touch $@
 
 $(STAMP): $(STAMP_MSGS) setup.py setup.cfg package.xml resource/phaser_ros tools/install_ament_layout.py \
-		$(wildcard config launch)
+		$(wildcard config/*.yaml launch/*.py launch/*.xml launch/*.yaml)
 	$(VPY) -m pip install -q --no-deps --no-build-isolation --use-pep517 -e . \
 		2> >(grep -v 'is ignored: it is neither a file nor a directory' >&2 || true)
 	$(VPY) tools/install_ament_layout.py

@@ -294,3 +294,43 @@ def test_node_logs_go_where_the_user_says(tmp_path, variable):
     log_dir = target / "log" if variable == "ROS_HOME" else target
     logs = list(log_dir.glob("*.log"))
     assert logs and any("hello" in p.read_text() for p in logs), sorted(tmp_path.rglob("*"))
+
+
+# --- 3: the README's colcon block, which tools/colcon_check.sh runs -------------------
+
+
+def _readme_colcon_block() -> list[str]:
+    """The bash block after the ``colcon-check:`` comment (as tools/colcon_check.sh extracts it)."""
+    lines = (REPO / "README.md").read_text().splitlines()
+    start = next(i for i, line in enumerate(lines) if "<!-- colcon-check:" in line)
+    begin = next(i for i in range(start, len(lines)) if lines[i].startswith("```bash"))
+    end = next(i for i in range(begin + 1, len(lines)) if lines[i].startswith("```"))
+    return lines[begin + 1:end]
+
+
+def test_colcon_check_runs_the_readme_block():
+    script = (REPO / "tools" / "colcon_check.sh").read_text()
+    assert "<!-- colcon-check:" in script and "README.md" in script
+    block = _readme_colcon_block()
+    assert any(line.startswith("colcon build") for line in block), block
+    assert "source install/setup.bash" in block
+
+
+def test_readme_workspace_has_both_packages_where_colcon_finds_them(tmp_path):
+    """Run the block's lines up to the build, then colcon's discovery rule: a folder
+    holding package.xml is a package and is not searched further (nested ones are ignored)."""
+    if subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True).returncode:
+        pytest.skip("not a git checkout: the README's git clone cannot be followed")
+    block = _readme_colcon_block()
+    setup = block[:next(i for i, line in enumerate(block) if "/opt/ros/" in line)]
+    script = "set -e\n" + "\n".join(line.replace("<this repo>", str(REPO)) for line in setup)
+    env = dict(os.environ, HOME=str(tmp_path))
+    done = subprocess.run(["bash", "-c", script], env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    found = {}
+    for root, dirs, files in os.walk(tmp_path / "ws" / "src"):
+        if "package.xml" in files:
+            found[os.path.basename(root)] = os.path.relpath(root, tmp_path / "ws" / "src")
+            dirs[:] = []
+    assert found == {"phaser_ros": "phaser_ros", "msg_defs": "msg_defs"}, found
