@@ -451,9 +451,9 @@ def find_reversals(u: Any, dead_band: float = 0.0) -> tuple[np.ndarray, np.ndarr
 
 
 def _loops_from_reversals(idx, kind, conf, max_n):
-    """Loops (start, turn, end) from alternating reversals; optional length cut."""
+    """Loops (start, turn, end, confirmed_at) from alternating reversals; optional length cut."""
     if not idx:
-        return np.empty((0, 3), dtype=np.intp)
+        return np.empty((0, 4), dtype=np.intp)
     r = np.asarray(idx, dtype=np.intp)
     c = np.asarray(conf, dtype=np.intp)
     first = 0 if kind[0] == 1 else 1
@@ -461,13 +461,13 @@ def _loops_from_reversals(idx, kind, conf, max_n):
     c = c[first:]
     m = (r.size - 1) // 2
     if m <= 0:
-        return np.empty((0, 3), dtype=np.intp)
+        return np.empty((0, 4), dtype=np.intp)
     s = r[0:2 * m:2]
     t = r[1:2 * m:2]
     e = r[2:2 * m + 1:2]
-    out = np.stack([s, t, e], axis=1)
+    ce = c[2:2 * m + 1:2]
+    out = np.stack([s, t, e, ce], axis=1)
     if max_n is not None:
-        ce = c[2:2 * m + 1:2]
         out = out[(ce - 1 - s) < max_n]
     return out
 
@@ -512,33 +512,136 @@ def segment_loops(u: Any, dead_band: float = 0.0, *,
         max_n = _max_loop_samples(max_loop_s, _check_fs(fs_hz))
     idx, kind, conf = _find_reversals(a, h)
     loops = _loops_from_reversals(idx, kind, conf, max_n)
-    return [tuple(row) for row in loops.tolist()]
+    return [tuple(row[:3]) for row in loops.tolist()]
+
+
+# --------------------------------------------------------------------------
+# continuous-time loop geometry: reversal instants between samples, paths
+# interpolated in continuous time
+
+_MARGIN = 2  # samples kept before a loop's opening maximum (left neighbour + cubic stencil)
+
+
+def _plateau_ends(x: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Last index of the run of samples exactly equal to ``x[r]`` from ``r`` on
+    (held samples at an extremum), never beyond ``c - 1``."""
+    rr = r.copy()
+    held = np.flatnonzero(x[np.minimum(r + 1, c)] == x[r])
+    for i in held.tolist():
+        k, stop, v = int(r[i]), int(c[i]) - 1, x[r[i]]
+        while k < stop and x[k + 1] == v:
+            k += 1
+        rr[i] = k
+    return rr
+
+
+def _coord(g: np.ndarray, ref: np.ndarray, t: Optional[np.ndarray]) -> np.ndarray:
+    """Coordinate of samples ``g`` relative to sample ``ref``: index units when
+    uniformly sampled, seconds when time-stamped."""
+    if t is None:
+        return (g - ref).astype(float)
+    return t[g] - t[ref]
+
+
+def _reversal_instants(x: np.ndarray, r: np.ndarray, c: np.ndarray, first: int,
+                       ref: np.ndarray, t: Optional[np.ndarray]) -> np.ndarray:
+    """Instants of the input extrema at samples ``r`` (confirmed at ``c``), between samples.
+
+    The extremum is the vertex of the parabola through the sample before the
+    extreme run, the centre of the run (one sample, or the held samples equal
+    to the extreme value) and the sample after it.  Returned relative to
+    sample ``ref`` (see :func:`_coord`).  A reversal on the first available
+    sample (``r == first``) keeps its sample instant.
+    """
+    re = _plateau_ends(x, r, c)
+    has_left = r > first
+    a = np.where(has_left, r - 1, r)
+    ta = _coord(a, ref, t)
+    tb = 0.5 * (_coord(r, ref, t) + _coord(re, ref, t))
+    tc = _coord(re + 1, ref, t)
+    va, vb, vc = x[a], x[r], x[re + 1]
+    da, dc = tb - ta, tc - tb          # > 0
+    ga, gc = vb - va, vb - vc          # same sign (the run is a strict extremum)
+    den = da * gc + dc * ga
+    with np.errstate(divide="ignore", invalid="ignore"):
+        shift = 0.5 * (dc * dc * ga - da * da * gc) / den
+    shift = np.where(has_left & (den != 0.0), shift, 0.0)
+    return np.where(has_left, np.clip(tb + shift, ta, tc), tb)
+
+
+def _lagrange4(x_list, g0: np.ndarray, q: np.ndarray, ref: np.ndarray,
+               t: Optional[np.ndarray]):
+    """Cubic (4-point Lagrange) interpolation of each signal in ``x_list`` at
+    coordinates ``q`` (relative to ``ref``), stencil ``g0 .. g0 + 3``."""
+    if t is None:
+        s = q - (g0 - ref[:, None])  # position in the stencil, 0..3
+        w0 = -(s - 1.0) * (s - 2.0) * (s - 3.0) / 6.0
+        w1 = s * (s - 2.0) * (s - 3.0) / 2.0
+        w2 = -s * (s - 1.0) * (s - 3.0) / 2.0
+        w3 = s * (s - 1.0) * (s - 2.0) / 6.0
+    else:
+        n0, n1, n2, n3 = (t[g0 + j] - t[ref][:, None] for j in range(4))
+        d0, d1, d2, d3 = q - n0, q - n1, q - n2, q - n3
+        w0 = d1 * d2 * d3 / ((n0 - n1) * (n0 - n2) * (n0 - n3))
+        w1 = d0 * d2 * d3 / ((n1 - n0) * (n1 - n2) * (n1 - n3))
+        w2 = d0 * d1 * d3 / ((n2 - n0) * (n2 - n1) * (n2 - n3))
+        w3 = d0 * d1 * d2 / ((n3 - n0) * (n3 - n1) * (n3 - n2))
+    return [v[g0] * w0 + v[g0 + 1] * w1 + v[g0 + 2] * w2 + v[g0 + 3] * w3 for v in x_list]
+
+
+def _locate(q: np.ndarray, ref: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+            t: Optional[np.ndarray]) -> np.ndarray:
+    """Index k of the sample interval [k, k+1] holding coordinate q (clipped to [lo, hi-1])."""
+    if t is None:
+        k = np.floor(q).astype(np.intp) + ref[:, None]
+    else:
+        tq = q + t[ref][:, None]
+        k = np.searchsorted(t, tq, side="right") - 1
+    return np.clip(k, lo[:, None], (hi - 1)[:, None])
+
+
+def _partial_chord(x, y, r, p, ref, t):
+    """Signed polygonal arc length from sample ``r`` to coordinate ``p`` (relative to ``ref``).
+
+    Positive when ``p`` is after sample ``r``.  One chord when ``p`` lies in a
+    neighbouring sample interval (the usual case, vectorized); longer walks
+    (``p`` beyond a run of held samples) sample by sample.
+    """
+    pr = _coord(r, ref, t)
+    fwd = p >= pr
+    j = np.where(fwd, r + 1, r - 1)
+    pj = _coord(j, ref, t)
+    seg = np.sqrt((x[j] - x[r]) ** 2 + (y[j] - y[r]) ** 2)
+    out = seg * (p - pr) / (pj - pr)
+    far = np.flatnonzero(np.where(fwd, p > pj, p < pj))
+    for i in far.tolist():
+        k, pk, step = int(r[i]), float(pr[i]), 1 if fwd[i] else -1
+        pi, total = float(p[i]), 0.0
+        while True:
+            jj = k + step
+            pjj = float(_coord(np.array([jj]), ref[i:i + 1], t)[0])
+            seg_i = math.sqrt((x[jj] - x[k]) ** 2 + (y[jj] - y[k]) ** 2)
+            if (pjj >= pi) if step > 0 else (pjj <= pi):
+                total += seg_i * (pi - pk) / (pjj - pk)
+                break
+            total += seg_i
+            k, pk = jj, pjj
+        out[i] = step * total
+    return out
 
 
 # --------------------------------------------------------------------------
 # per-loop computations, vectorized over loops
 
 
-def _interp_index(v: np.ndarray, base: np.ndarray, span: np.ndarray, frac: np.ndarray):
-    """v interpolated at base + frac*span (uniform sampling, local arithmetic)."""
-    pos = frac[None, :] * span[:, None].astype(float)
-    k = np.minimum(np.floor(pos).astype(np.intp), (span - 1)[:, None])
-    fr = pos - k
-    g = base[:, None] + k
-    return v[g] + fr * (v[g + 1] - v[g]), g, fr
+def _measure_arrays(x, y, s, tn, e, ce, first, fs_hz, n, t=None):
+    """All per-loop quantities for loops (s, tn, e) (index arrays into x, y).
 
-
-def _interp_time(t: np.ndarray, v_list, base, stop, frac):
-    t0 = t[base]
-    tq = t0[:, None] + frac[None, :] * (t[stop] - t0)[:, None]
-    k = np.searchsorted(t, tq, side="right") - 1
-    k = np.clip(k, base[:, None], (stop - 1)[:, None])
-    fr = (tq - t[k]) / (t[k + 1] - t[k])
-    return [v[k] + fr * (v[k + 1] - v[k]) for v in v_list]
-
-
-def _measure_arrays(x, y, s, tn, e, fs_hz, n, t=None):
-    """All per-loop quantities for loops (s, tn, e) (index arrays into x, y)."""
+    ``ce`` is the sample that confirmed each closing maximum, ``first`` the
+    index of the record's first sample: the computation of a loop reads
+    samples ``max(first, s - _MARGIN) .. ce`` only, so the streaming
+    accumulator (which holds exactly those) and the batch agree.
+    """
     m = s.size
     lo = int(s[0])
     hi = int(e[-1])
@@ -567,19 +670,27 @@ def _measure_arrays(x, y, s, tn, e, fs_hz, n, t=None):
     ymin = np.minimum(np.minimum.reduceat(ys, b)[0::2], ys[el])
     amplitude = 0.5 * (xmax - xmin)
     output_pp = ymax - ymin
-    # M
+    # reversal instants between samples, coordinates relative to each loop's start sample
+    lo_k = np.maximum(s - _MARGIN, first)
+    ts_ = _reversal_instants(x, s, ce, first, s, t)
+    tt_ = _reversal_instants(x, tn, ce, first, s, t)
+    te_ = _reversal_instants(x, e, ce, first, s, t)
+    ok = (ts_ < tt_) & (tt_ < te_)
+    if not np.all(ok):  # degenerate micro-loop: fall back to the sample instants
+        ts_ = np.where(ok, ts_, 0.0)
+        tt_ = np.where(ok, tt_, _coord(tn, s, t))
+        te_ = np.where(ok, te_, _coord(e, s, t))
+    L = L + _partial_chord(x, y, e, te_, s, t) - _partial_chord(x, y, s, ts_, s, t)
+    # M: both paths resampled at n equal fractions of continuous time (cubic interpolation)
     fa = np.arange(1, n + 1) / n
     fd = np.arange(n - 1, -1, -1) / n
-    if t is None:
-        xa, ga, fra = _interp_index(x, tn, e - tn, fa)
-        ya = y[ga] + fra * (y[ga + 1] - y[ga])
-        xd, gd, frd = _interp_index(x, s, tn - s, fd)
-        yd = y[gd] + frd * (y[gd + 1] - y[gd])
-        period = (e - s) / fs_hz
-    else:
-        xa, ya = _interp_time(t, (x, y), tn, e, fa)
-        xd, yd = _interp_time(t, (x, y), s, tn, fd)
-        period = t[e] - t[s]
+    qa = tt_[:, None] + fa[None, :] * (te_ - tt_)[:, None]
+    qd = ts_[:, None] + fd[None, :] * (tt_ - ts_)[:, None]
+    ga = np.clip(_locate(qa, s, lo_k, ce, t) - 1, lo_k[:, None], (ce - 3)[:, None])
+    gd = np.clip(_locate(qd, s, lo_k, ce, t) - 1, lo_k[:, None], (ce - 3)[:, None])
+    xa, ya = _lagrange4((x, y), ga, qa, s, t)
+    xd, yd = _lagrange4((x, y), gd, qd, s, t)
+    period = (te_ - ts_) if t is not None else (te_ - ts_) / fs_hz
     M = np.sum(_dist(xa - xd, ya - yd), axis=1) / n
     # first-harmonic lag over samples s .. e-1 (one period)
     N = e - s
@@ -633,7 +744,7 @@ _CHUNK = 2048  # loops per vectorized block (bounds memory of the M resampling)
 def _results(loops: np.ndarray, arrays, index0: int = 0, offset: int = 0) -> list[LoopResult]:
     L, M, mn, amp, opp, per, lag = (np.asarray(a).tolist() for a in arrays)
     out = []
-    for i, (s, tn, e) in enumerate(loops.tolist()):
+    for i, (s, tn, e) in enumerate(loops[:, :3].tolist()):
         out.append(LoopResult(index0 + i, s + offset, e + offset, L[i], M[i], mn[i],
                               amp[i], opp[i], per[i], lag[i], tn + offset))
     return out
@@ -705,7 +816,8 @@ def loop_measures(u: Any, y: Any, fs_hz: float, dead_band: float = 0.0,
     out: list[LoopResult] = []
     for c0 in range(0, loops.shape[0], _CHUNK):
         part = loops[c0:c0 + _CHUNK]
-        arrays = _measure_arrays(a, b, part[:, 0], part[:, 1], part[:, 2], fs, n, t)
+        arrays = _measure_arrays(a, b, part[:, 0], part[:, 1], part[:, 2], part[:, 3], 0,
+                                 fs, n, t)
         out.extend(_results(part, arrays, index0=c0))
     return out
 
@@ -799,6 +911,10 @@ class LoopMeasureAccumulator:
         return self._start >= 0
 
     def _trim(self, keep_from: int) -> None:
+        """Drop samples before ``keep_from - _MARGIN`` (the margin: neighbours a
+        loop starting at ``keep_from`` needs for its reversal instant and the
+        cubic interpolation)."""
+        keep_from = max(keep_from - _MARGIN, 0)
         cut = keep_from - self._base
         if cut > 0:
             del self._xs[:cut]
@@ -818,15 +934,16 @@ class LoopMeasureAccumulator:
         if keep > self._base:
             self._trim(keep)
 
-    def _close(self, e: int) -> LoopResult:
+    def _close(self, e: int, k: int) -> LoopResult:
+        """Measure the loop closing at maximum ``e``, confirmed by sample ``k``."""
         s, tn, base = self._start, self._turn, self._base
-        stop = e - base + 1
+        stop = k - base + 1
         x = np.array(self._xs[:stop])
         y = np.array(self._ys[:stop])
         t = None if self._ts is None else np.array(self._ts[:stop])
         loops = np.array([[s - base, tn - base, e - base]], dtype=np.intp)
         arrays = _measure_arrays(x, y, loops[:, 0], loops[:, 1], loops[:, 2],
-                                 self.fs_hz, self.n_points, t)
+                                 np.array([k - base]), -base, self.fs_hz, self.n_points, t)
         res = _results(loops, arrays, self._index, base)[0]
         self._index += 1
         self.last_result = res
@@ -916,7 +1033,7 @@ class LoopMeasureAccumulator:
         e = self._ihi
         result = None
         if self._start >= 0 and self._turn >= 0:
-            result = self._close(e)
+            result = self._close(e, k)
         self._start = e
         self._turn = -1
         self._trim(e)
