@@ -24,7 +24,7 @@ from phaser_ros.core.measures import (
 )
 
 FIELDS = ("index", "start", "turn", "end", "L", "M", "M_normalized", "amplitude",
-          "output_pp", "period_s", "lag_deg")
+          "output_pp", "period_s", "lag_deg", "t_start_s", "t_turn_s", "t_end_s")
 
 
 def ellipse(A, B, phi_deg, f_hz, fs_hz, periods=4):
@@ -116,15 +116,15 @@ def test_lag_sign_positive_when_output_lags():
     assert loop_measures(x, y, 1000.0)[0].lag_deg == pytest.approx(-10.0, abs=1e-6)
 
 
-def test_average_measure_function_equals_loop_M():
-    """average_measure on the two paths of a loop is exactly the loop's M."""
-    rng = np.random.default_rng(3)
+def test_average_measure_function_equals_loop_M_when_samples_sit_on_the_reversals():
+    """average_measure on the two sample paths of a loop equals the loop's M to 1e-4
+    relative when a sample sits on every reversal (then only the interpolation
+    order differs: linear on the given samples, cubic in loop_measures)."""
     x, y = ellipse(1.0, 2.0, 20.0, 1.0, 1000.0)
-    y = y + 0.01 * rng.standard_normal(y.size)
     for r in loop_measures(x, y, 1000.0, n_points=57):
         m = average_measure(x[r.turn:r.end + 1], y[r.turn:r.end + 1],
                             x[r.start:r.turn + 1], y[r.start:r.turn + 1], n_points=57)
-        assert m == r.M
+        assert m == pytest.approx(r.M, rel=1e-4)
 
 
 def test_M_is_zero_iff_paths_overlap_and_positive_otherwise():
@@ -272,8 +272,14 @@ def test_accumulator_equals_batch_with_jittered_time_stamps():
     _assert_same(batch, stream)
     untimed = loop_measures(u, y, 1000.0, 0.05)
     assert [r.start for r in untimed] == [r.start for r in batch]
-    # periods come from the stamps
-    assert_allclose([r.period_s for r in batch], [t[r.end] - t[r.start] for r in batch])
+    # periods come from the stamps: between the reversal instants, which lie on
+    # the stamps' time base near their samples; consecutive loops share them
+    for r in batch:
+        assert r.period_s == pytest.approx(r.t_end_s - r.t_start_s, rel=1e-12)
+        for k, inst in ((r.start, r.t_start_s), (r.turn, r.t_turn_s), (r.end, r.t_end_s)):
+            assert t[max(k - 65, 0)] <= inst <= t[k + 65]
+    for a, b in zip(batch, batch[1:]):
+        assert a.t_end_s == b.t_start_s
 
 
 def test_accumulator_memory_bounded_by_one_loop():
@@ -285,18 +291,18 @@ def test_accumulator_memory_bounded_by_one_loop():
     for k, v in enumerate(u.tolist()):
         acc.push(v, 0.5 * v)
         peak = max(peak, acc.buffered_samples)
-    assert peak <= 400 + 2
+    assert peak <= 400 + 2 + 65  # + 65 samples before the loop (its opening reversal's fit window)
     # a stalled input keeps its loop open; max_loop_s bounds the buffer
     acc = LoopMeasureAccumulator(fs, max_loop_s=1.0)
     peak = 0
     for v in np.concatenate([u[:700], np.full(5000, u[699]), u[700:2000]]).tolist():
         acc.push(v, v)
         peak = max(peak, acc.buffered_samples)
-    assert peak <= 1000 + 1
+    assert peak <= 1000 + 1 + 65
     acc.reset()
     for _ in range(5000):  # constant from the start: no loop open
         acc.push(0.0, 0.0)
-    assert acc.buffered_samples <= 1000 + 1
+    assert acc.buffered_samples <= 1000 + 1 + 65
 
 
 def test_max_loop_s_discards_stalled_loops_identically():
@@ -318,7 +324,7 @@ def test_max_loop_s_discards_stalled_loops_identically():
             stream.append(r)
     _assert_same([LoopResult(*(getattr(r, f) for f in LoopResult.__dataclass_fields__))
                   for r in batch], [r for r in stream])
-    assert peak <= 2.0 * fs + 1
+    assert peak <= 2.0 * fs + 1 + 65
     assert segment_loops(u, max_loop_s=2.0, fs_hz=fs) == [(r.start, r.turn, r.end) for r in batch]
 
 

@@ -122,6 +122,11 @@ class LoopResult:
         (-180, 180]; positive when the output lags.
     turn : int
         Sample index of the input minimum splitting the loop.
+    t_start_s, t_turn_s, t_end_s : float
+        Instants of the opening maximum, the minimum and the closing maximum,
+        seconds, located between samples (see the module notes); on the
+        record's time base (``k / fs_hz``, or the time stamps given).
+        ``period_s = t_end_s - t_start_s``.
     """
 
     index: int
@@ -135,6 +140,9 @@ class LoopResult:
     period_s: float
     lag_deg: float
     turn: int = -1
+    t_start_s: float = math.nan
+    t_turn_s: float = math.nan
+    t_end_s: float = math.nan
 
 
 # --------------------------------------------------------------------------
@@ -519,20 +527,9 @@ def segment_loops(u: Any, dead_band: float = 0.0, *,
 # continuous-time loop geometry: reversal instants between samples, paths
 # interpolated in continuous time
 
-_MARGIN = 2  # samples kept before a loop's opening maximum (left neighbour + cubic stencil)
-
-
-def _plateau_ends(x: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Last index of the run of samples exactly equal to ``x[r]`` from ``r`` on
-    (held samples at an extremum), never beyond ``c - 1``."""
-    rr = r.copy()
-    held = np.flatnonzero(x[np.minimum(r + 1, c)] == x[r])
-    for i in held.tolist():
-        k, stop, v = int(r[i]), int(c[i]) - 1, x[r[i]]
-        while k < stop and x[k + 1] == v:
-            k += 1
-        rr[i] = k
-    return rr
+_WINDOW = 64  # most samples on either side of an extremum its instant is fitted to
+_MARGIN = _WINDOW + 1  # samples kept before a loop's opening maximum (streaming)
+_STENCIL = 2  # samples before a loop's opening maximum the cubic stencil may use
 
 
 def _coord(g: np.ndarray, ref: np.ndarray, t: Optional[np.ndarray]) -> np.ndarray:
@@ -544,29 +541,77 @@ def _coord(g: np.ndarray, ref: np.ndarray, t: Optional[np.ndarray]) -> np.ndarra
 
 
 def _reversal_instants(x: np.ndarray, r: np.ndarray, c: np.ndarray, first: int,
-                       ref: np.ndarray, t: Optional[np.ndarray]) -> np.ndarray:
+                       ref: np.ndarray, t: Optional[np.ndarray], sign: float,
+                       h: float) -> np.ndarray:
     """Instants of the input extrema at samples ``r`` (confirmed at ``c``), between samples.
 
-    The extremum is the vertex of the parabola through the sample before the
-    extreme run, the centre of the run (one sample, or the held samples equal
-    to the extreme value) and the sample after it.  Returned relative to
-    sample ``ref`` (see :func:`_coord`).  A reversal on the first available
-    sample (``r == first``) keeps its sample instant.
+    The *top* of an extremum is the contiguous run of samples around ``r``
+    within the dead band ``h`` of the extreme value (``x >= x[r] - h`` for a
+    maximum, ``sign = +1``; ``x <= x[r] + h`` for a minimum, ``sign = -1``),
+    at most ``_WINDOW`` samples on either side; the instant is the vertex of
+    the least-squares parabola through the top and the first sample outside
+    it on each side.  With ``h = 0`` and a single extreme sample that is the
+    parabola through three samples; held samples (a flat top) give its
+    centre.  Returned relative to sample ``ref`` (see :func:`_coord`); a
+    reversal on the first available sample keeps its sample instant.  Only
+    samples ``max(first, r - _WINDOW - 1) .. c`` are read.
     """
-    re = _plateau_ends(x, r, c)
+    r = np.asarray(r, dtype=np.intp)
+    out = np.empty(r.size)
+    if r.size == 0:
+        return out
+    xr = x[r]
     has_left = r > first
     a = np.where(has_left, r - 1, r)
-    ta = _coord(a, ref, t)
-    tb = 0.5 * (_coord(r, ref, t) + _coord(re, ref, t))
-    tc = _coord(re + 1, ref, t)
-    va, vb, vc = x[a], x[r], x[re + 1]
-    da, dc = tb - ta, tc - tb          # > 0
-    ga, gc = vb - va, vb - vc          # same sign (the run is a strict extremum)
-    den = da * gc + dc * ga
-    with np.errstate(divide="ignore", invalid="ignore"):
-        shift = 0.5 * (dc * dc * ga - da * da * gc) / den
-    shift = np.where(has_left & (den != 0.0), shift, 0.0)
-    return np.where(has_left, np.clip(tb + shift, ta, tc), tb)
+    nxt = np.minimum(r + 1, c)
+    thr = xr - sign * h
+    # common case: both neighbours already outside the top -> three-point parabola
+    simple = has_left & (sign * (x[a] - thr) < 0.0) & (sign * (x[nxt] - thr) < 0.0)
+    if h == 0.0:
+        simple = has_left & (x[a] != xr) & (x[nxt] != xr)
+    i3 = np.flatnonzero(simple)
+    if i3.size:
+        rr, ref3 = r[i3], ref[i3]
+        ta = _coord(rr - 1, ref3, t)
+        tb = _coord(rr, ref3, t)
+        tc = _coord(rr + 1, ref3, t)
+        va, vb, vc = x[rr - 1], x[rr], x[rr + 1]
+        da, dc = tb - ta, tc - tb
+        ga, gc = vb - va, vb - vc  # same sign: a strict extremum
+        den = da * gc + dc * ga
+        with np.errstate(divide="ignore", invalid="ignore"):
+            shift = 0.5 * (dc * dc * ga - da * da * gc) / den
+        shift = np.where(den != 0.0, shift, 0.0)
+        out[i3] = np.clip(tb + shift, ta, tc)
+    for i in np.flatnonzero(~simple).tolist():
+        k, ci = int(r[i]), int(c[i])
+        if k <= first:
+            out[i] = _coord(r[i:i + 1], ref[i:i + 1], t)[0]
+            continue
+        lo = max(first, k - _WINDOW - 1)
+        left = sign * (x[lo:k] - thr[i])  # < 0 outside the top
+        out_left = np.flatnonzero(left < 0.0) if h > 0.0 else np.flatnonzero(x[lo:k] != xr[i])
+        g0 = lo + int(out_left[-1]) if out_left.size else lo
+        hi = min(ci, k + _WINDOW + 1)
+        right = sign * (x[k + 1:hi + 1] - thr[i])
+        out_right = np.flatnonzero(right < 0.0) if h > 0.0 else np.flatnonzero(x[k + 1:hi + 1] != xr[i])
+        g1 = k + 1 + int(out_right[0]) if out_right.size else hi
+        g = np.arange(g0, g1 + 1)
+        tau = _coord(g, np.full(g.size, k), t)
+        v = x[g] - xr[i]
+        # least-squares v = p0 + p1 tau + p2 tau^2 (normal equations, centred tau)
+        tm = tau.mean()
+        z = tau - tm
+        A = np.stack([np.ones_like(z), z, z * z], axis=1)
+        coef = np.linalg.lstsq(A, v, rcond=None)[0]
+        p1, p2 = coef[1], coef[2]
+        if sign * p2 < 0.0:  # concave for a maximum, convex for a minimum
+            vertex = tm - p1 / (2.0 * p2)
+        else:
+            vertex = 0.5 * (tau[0] + tau[-1])
+        vertex = min(max(vertex, tau[0]), tau[-1])
+        out[i] = vertex + _coord(r[i:i + 1], ref[i:i + 1], t)[0]
+    return out
 
 
 def _lagrange4(x_list, g0: np.ndarray, q: np.ndarray, ref: np.ndarray,
@@ -612,7 +657,7 @@ def _partial_chord(x, y, r, p, ref, t):
     j = np.where(fwd, r + 1, r - 1)
     pj = _coord(j, ref, t)
     seg = np.sqrt((x[j] - x[r]) ** 2 + (y[j] - y[r]) ** 2)
-    out = seg * (p - pr) / (pj - pr)
+    out = seg * (p - pr) / np.abs(pj - pr)
     far = np.flatnonzero(np.where(fwd, p > pj, p < pj))
     for i in far.tolist():
         k, pk, step = int(r[i]), float(pr[i]), 1 if fwd[i] else -1
@@ -634,7 +679,7 @@ def _partial_chord(x, y, r, p, ref, t):
 # per-loop computations, vectorized over loops
 
 
-def _measure_arrays(x, y, s, tn, e, ce, first, fs_hz, n, t=None):
+def _measure_arrays(x, y, s, tn, e, ce, first, fs_hz, n, t=None, h=0.0, offset=0):
     """All per-loop quantities for loops (s, tn, e) (index arrays into x, y).
 
     ``ce`` is the sample that confirmed each closing maximum, ``first`` the
@@ -671,10 +716,10 @@ def _measure_arrays(x, y, s, tn, e, ce, first, fs_hz, n, t=None):
     amplitude = 0.5 * (xmax - xmin)
     output_pp = ymax - ymin
     # reversal instants between samples, coordinates relative to each loop's start sample
-    lo_k = np.maximum(s - _MARGIN, first)
-    ts_ = _reversal_instants(x, s, ce, first, s, t)
-    tt_ = _reversal_instants(x, tn, ce, first, s, t)
-    te_ = _reversal_instants(x, e, ce, first, s, t)
+    lo_k = np.maximum(s - _STENCIL, first)
+    ts_ = _reversal_instants(x, s, ce, first, s, t, 1.0, h)
+    tt_ = _reversal_instants(x, tn, ce, first, s, t, -1.0, h)
+    te_ = _reversal_instants(x, e, ce, first, s, t, 1.0, h)
     ok = (ts_ < tt_) & (tt_ < te_)
     if not np.all(ok):  # degenerate micro-loop: fall back to the sample instants
         ts_ = np.where(ok, ts_, 0.0)
@@ -735,18 +780,24 @@ def _measure_arrays(x, y, s, tn, e, ce, first, fs_hz, n, t=None):
     lag = np.degrees(np.arctan2(xc * ysn - xsn * yc, xc * yc + xsn * ysn))
     with np.errstate(divide="ignore", invalid="ignore"):
         mn = np.where(output_pp > 0.0, M / np.where(output_pp > 0.0, output_pp, 1.0), np.nan)
-    return L, M, mn, amplitude, output_pp, period, lag
+    if t is None:
+        t0 = (s + offset) / fs_hz
+        inst = (t0 + ts_ / fs_hz, t0 + tt_ / fs_hz, t0 + te_ / fs_hz)
+    else:
+        t0 = t[s]
+        inst = (t0 + ts_, t0 + tt_, t0 + te_)
+    return (L, M, mn, amplitude, output_pp, period, lag) + inst
 
 
 _CHUNK = 2048  # loops per vectorized block (bounds memory of the M resampling)
 
 
 def _results(loops: np.ndarray, arrays, index0: int = 0, offset: int = 0) -> list[LoopResult]:
-    L, M, mn, amp, opp, per, lag = (np.asarray(a).tolist() for a in arrays)
+    L, M, mn, amp, opp, per, lag, t0, t1, t2 = (np.asarray(a).tolist() for a in arrays)
     out = []
     for i, (s, tn, e) in enumerate(loops[:, :3].tolist()):
         out.append(LoopResult(index0 + i, s + offset, e + offset, L[i], M[i], mn[i],
-                              amp[i], opp[i], per[i], lag[i], tn + offset))
+                              amp[i], opp[i], per[i], lag[i], tn + offset, t0[i], t1[i], t2[i]))
     return out
 
 
@@ -817,7 +868,7 @@ def loop_measures(u: Any, y: Any, fs_hz: float, dead_band: float = 0.0,
     for c0 in range(0, loops.shape[0], _CHUNK):
         part = loops[c0:c0 + _CHUNK]
         arrays = _measure_arrays(a, b, part[:, 0], part[:, 1], part[:, 2], part[:, 3], 0,
-                                 fs, n, t)
+                                 fs, n, t, h)
         out.extend(_results(part, arrays, index0=c0))
     return out
 
@@ -943,7 +994,8 @@ class LoopMeasureAccumulator:
         t = None if self._ts is None else np.array(self._ts[:stop])
         loops = np.array([[s - base, tn - base, e - base]], dtype=np.intp)
         arrays = _measure_arrays(x, y, loops[:, 0], loops[:, 1], loops[:, 2],
-                                 np.array([k - base]), -base, self.fs_hz, self.n_points, t)
+                                 np.array([k - base]), -base, self.fs_hz, self.n_points, t,
+                                 self.dead_band, base)
         res = _results(loops, arrays, self._index, base)[0]
         self._index += 1
         self.last_result = res
