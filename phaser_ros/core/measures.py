@@ -530,6 +530,9 @@ def segment_loops(u: Any, dead_band: float = 0.0, *,
 _WINDOW = 64  # most samples on either side of an extremum its instant is fitted to
 _MARGIN = _WINDOW + 1  # samples kept before a loop's opening maximum (streaming)
 _STENCIL = 2  # samples before a loop's opening maximum the cubic stencil may use
+_OFF = np.arange(-_WINDOW - 1, _WINDOW + 2)  # fit window offsets around an extremum
+_OFF_F = _OFF.astype(float)
+_OFF_POW = _OFF_F[:, None] ** np.arange(5)[None, :]
 
 
 def _coord(g: np.ndarray, ref: np.ndarray, t: Optional[np.ndarray]) -> np.ndarray:
@@ -541,13 +544,14 @@ def _coord(g: np.ndarray, ref: np.ndarray, t: Optional[np.ndarray]) -> np.ndarra
 
 
 def _reversal_instants(x: np.ndarray, r: np.ndarray, c: np.ndarray, first: int,
-                       ref: np.ndarray, t: Optional[np.ndarray], sign: float,
+                       ref: np.ndarray, t: Optional[np.ndarray], sign: np.ndarray,
                        h: float) -> np.ndarray:
     """Instants of the input extrema at samples ``r`` (confirmed at ``c``), between samples.
 
     The *top* of an extremum is the contiguous run of samples around ``r``
     within the dead band ``h`` of the extreme value (``x >= x[r] - h`` for a
-    maximum, ``sign = +1``; ``x <= x[r] + h`` for a minimum, ``sign = -1``),
+    maximum, ``sign = +1``; ``x <= x[r] + h`` for a minimum, ``sign = -1``;
+    one sign per reversal),
     at most ``_WINDOW`` samples on either side; the instant is the vertex of
     the least-squares parabola through the top and the first sample outside
     it on each side.  With ``h = 0`` and a single extreme sample that is the
@@ -583,35 +587,72 @@ def _reversal_instants(x: np.ndarray, r: np.ndarray, c: np.ndarray, first: int,
             shift = 0.5 * (dc * dc * ga - da * da * gc) / den
         shift = np.where(den != 0.0, shift, 0.0)
         out[i3] = np.clip(tb + shift, ta, tc)
-    for i in np.flatnonzero(~simple).tolist():
-        k, ci = int(r[i]), int(c[i])
-        if k <= first:
-            out[i] = _coord(r[i:i + 1], ref[i:i + 1], t)[0]
-            continue
-        lo = max(first, k - _WINDOW - 1)
-        left = sign * (x[lo:k] - thr[i])  # < 0 outside the top
-        out_left = np.flatnonzero(left < 0.0) if h > 0.0 else np.flatnonzero(x[lo:k] != xr[i])
-        g0 = lo + int(out_left[-1]) if out_left.size else lo
-        hi = min(ci, k + _WINDOW + 1)
-        right = sign * (x[k + 1:hi + 1] - thr[i])
-        out_right = np.flatnonzero(right < 0.0) if h > 0.0 else np.flatnonzero(x[k + 1:hi + 1] != xr[i])
-        g1 = k + 1 + int(out_right[0]) if out_right.size else hi
-        g = np.arange(g0, g1 + 1)
-        tau = _coord(g, np.full(g.size, k), t)
-        v = x[g] - xr[i]
-        # least-squares v = p0 + p1 tau + p2 tau^2 (normal equations, centred tau)
-        tm = tau.mean()
-        z = tau - tm
-        A = np.stack([np.ones_like(z), z, z * z], axis=1)
-        coef = np.linalg.lstsq(A, v, rcond=None)[0]
-        p1, p2 = coef[1], coef[2]
-        if sign * p2 < 0.0:  # concave for a maximum, convex for a minimum
-            vertex = tm - p1 / (2.0 * p2)
-        else:
-            vertex = 0.5 * (tau[0] + tau[-1])
-        vertex = min(max(vertex, tau[0]), tau[-1])
-        out[i] = vertex + _coord(r[i:i + 1], ref[i:i + 1], t)[0]
+    iw = np.flatnonzero(~simple & has_left)
+    if iw.size:
+        out[iw] = _window_vertex(x, r[iw], c[iw], first, ref[iw], t, sign[iw], h)
+    i0 = np.flatnonzero(~has_left)
+    if i0.size:
+        out[i0] = _coord(r[i0], ref[i0], t)
     return out
+
+
+def _window_vertex(x, r, c, first, ref, t, sign, h):
+    """Vertex of the least-squares parabola through each extremum's top (vectorized).
+
+    The window runs from the first sample outside the top on the left to the
+    first outside it on the right (at most ``_WINDOW + 1`` away, never before
+    ``first`` nor after the confirming sample ``c``).
+    """
+    off = _OFF
+    g = r[:, None] + off[None, :]
+    valid = (g >= first) & (g <= c[:, None])
+    gv = np.minimum(np.maximum(g, first), c[:, None])
+    xv = x[gv]
+    xr = x[r][:, None]
+    sg = sign[:, None]
+    if h > 0.0:
+        inside = sg * (xv - (xr - sg * h)) >= 0.0
+    else:
+        inside = xv == xr
+    inside &= valid
+    centre = _WINDOW + 1
+    # nearest sample outside the top on each side (or the window's edge)
+    rows = np.arange(r.size)
+    left_out = ~inside[:, centre - 1::-1]
+    k_left = np.argmax(left_out, axis=1)
+    d_left = np.where(left_out[rows, k_left], k_left + 1, _WINDOW + 1)
+    right_out = ~inside[:, centre + 1:]
+    k_right = np.argmax(right_out, axis=1)
+    d_right = np.where(right_out[rows, k_right], k_right + 1, _WINDOW + 1)
+    lo_off = np.maximum(-d_left, first - r)
+    hi_off = np.minimum(d_right, c - r)
+    w = ((off >= lo_off[:, None]) & (off <= hi_off[:, None])).astype(float)
+    if t is None:
+        tau = _OFF_F
+        pw = _OFF_POW                                       # (width, 5): 1, tau .. tau^4
+        S = w @ pw                                          # (m, 5) moment sums
+        B = ((xv - xr) * w) @ pw[:, :3]                     # (m, 3)
+        t_lo, t_hi = tau[lo_off + centre], tau[hi_off + centre]
+    else:
+        tau = t[gv] - t[r][:, None]
+        pw = tau[:, :, None] ** np.arange(5)[None, None, :]
+        S = np.einsum("mk,mkp->mp", w, pw)
+        B = np.einsum("mk,mkp->mp", (xv - xr) * w, pw[:, :, :3])
+        t_lo, t_hi = tau[rows, lo_off + centre], tau[rows, hi_off + centre]
+    # normal equations [[S0 S1 S2] [S1 S2 S3] [S2 S3 S4]] p = B, by Cramer's rule
+    S0, S1, S2, S3, S4 = S.T
+    B0, B1, B2 = B.T
+    c00 = S2 * S4 - S3 * S3
+    c01 = S1 * S4 - S2 * S3
+    c02 = S1 * S3 - S2 * S2
+    det = S0 * c00 - S1 * c01 + S2 * c02
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p1 = (-B0 * c01 + B1 * (S0 * S4 - S2 * S2) - B2 * (S0 * S3 - S1 * S2)) / det
+        p2 = (B0 * c02 - B1 * (S0 * S3 - S2 * S1) + B2 * (S0 * S2 - S1 * S1)) / det
+        vertex = -p1 / (2.0 * p2)
+    good = (sign * p2 < 0.0) & np.isfinite(vertex)
+    vertex = np.where(good, vertex, 0.5 * (t_lo + t_hi))
+    return np.minimum(np.maximum(vertex, t_lo), t_hi) + _coord(r, ref, t)
 
 
 def _lagrange4(x_list, g0: np.ndarray, q: np.ndarray, ref: np.ndarray,
@@ -717,24 +758,28 @@ def _measure_arrays(x, y, s, tn, e, ce, first, fs_hz, n, t=None, h=0.0, offset=0
     output_pp = ymax - ymin
     # reversal instants between samples, coordinates relative to each loop's start sample
     lo_k = np.maximum(s - _STENCIL, first)
-    ts_ = _reversal_instants(x, s, ce, first, s, t, 1.0, h)
-    tt_ = _reversal_instants(x, tn, ce, first, s, t, -1.0, h)
-    te_ = _reversal_instants(x, e, ce, first, s, t, 1.0, h)
+    m3 = s.size
+    inst = _reversal_instants(x, np.concatenate([s, tn, e]), np.tile(ce, 3), first,
+                              np.tile(s, 3), t, np.repeat([1.0, -1.0, 1.0], m3), h)
+    ts_, tt_, te_ = inst[:m3], inst[m3:2 * m3], inst[2 * m3:]
     ok = (ts_ < tt_) & (tt_ < te_)
     if not np.all(ok):  # degenerate micro-loop: fall back to the sample instants
         ts_ = np.where(ok, ts_, 0.0)
         tt_ = np.where(ok, tt_, _coord(tn, s, t))
         te_ = np.where(ok, te_, _coord(e, s, t))
-    L = L + _partial_chord(x, y, e, te_, s, t) - _partial_chord(x, y, s, ts_, s, t)
+    pc = _partial_chord(x, y, np.concatenate([e, s]), np.concatenate([te_, ts_]),
+                        np.concatenate([s, s]), t)
+    L = L + pc[:m3] - pc[m3:]
     # M: both paths resampled at n equal fractions of continuous time (cubic interpolation)
     fa = np.arange(1, n + 1) / n
     fd = np.arange(n - 1, -1, -1) / n
     qa = tt_[:, None] + fa[None, :] * (te_ - tt_)[:, None]
     qd = ts_[:, None] + fd[None, :] * (tt_ - ts_)[:, None]
-    ga = np.clip(_locate(qa, s, lo_k, ce, t) - 1, lo_k[:, None], (ce - 3)[:, None])
-    gd = np.clip(_locate(qd, s, lo_k, ce, t) - 1, lo_k[:, None], (ce - 3)[:, None])
-    xa, ya = _lagrange4((x, y), ga, qa, s, t)
-    xd, yd = _lagrange4((x, y), gd, qd, s, t)
+    q = np.concatenate([qa, qd])
+    s2, lo2, ce2 = np.tile(s, 2), np.tile(lo_k, 2), np.tile(ce, 2)
+    g0 = np.minimum(np.maximum(_locate(q, s2, lo2, ce2, t) - 1, lo2[:, None]), (ce2 - 3)[:, None])
+    xq, yq = _lagrange4((x, y), g0, q, s2, t)
+    xa, ya, xd, yd = xq[:m3], yq[:m3], xq[m3:], yq[m3:]
     period = (te_ - ts_) if t is not None else (te_ - ts_) / fs_hz
     M = np.sum(_dist(xa - xd, ya - yd), axis=1) / n
     # first-harmonic lag over samples s .. e-1 (one period)
