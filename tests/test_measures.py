@@ -465,3 +465,162 @@ def test_bench_core_quick_smoke(tmp_path):
     data = json.loads(out.read_text())
     assert data["measures"]["stream_equals_batch"] is True
     assert data["measures"]["loops"] > 900
+
+
+# --------------------------------------------------------------------------
+# grid independence: reversals between samples (sub-sample instants, cubic paths)
+
+_N_TERM = (np.pi / 200) ** 2 / 3  # relative M error from n_points = 100
+
+
+def _shifted_ellipse(phi_deg, samples_per_period, shift, A=1.0, B=1.5, periods=4.3):
+    """u = A sin(2 pi t), y = B sin(2 pi t - phi), 1 Hz, sampled at t = (k + shift) / fs."""
+    fs = float(samples_per_period)
+    t = (np.arange(int(periods * fs)) + shift) / fs
+    return A * np.sin(2 * np.pi * t), B * np.sin(2 * np.pi * t - np.radians(phi_deg)), fs
+
+
+def _perimeter(A, B, phi_deg):
+    p = np.radians(phi_deg)
+    speed = lambda th: math.hypot(A * math.cos(th), B * math.cos(th - p))  # noqa: E731
+    return integrate.quad(speed, 0.0, 2 * np.pi, limit=400, epsabs=1e-13)[0]
+
+
+SHIFTS = [0.0, 0.5, *np.random.default_rng(2024).uniform(0.0, 1.0, 4).round(6).tolist()]
+
+
+@pytest.mark.parametrize("samples_per_period", [100, 333.3, 1000, 10000])
+@pytest.mark.parametrize("phi", [0.2, 1.0, 5.0, 20.0, 45.0])
+def test_ellipse_M_and_L_do_not_depend_on_the_sample_grid(phi, samples_per_period):
+    """Any grid shift in [0, 1), 100 to 10 000 samples per period, phi 0.2..45 deg:
+    M within 1 % of (4/pi) B sin(phi), L within 0.1 % of the ellipse's perimeter."""
+    expected = 4 / np.pi * 1.5 * np.sin(np.radians(phi))
+    perimeter = _perimeter(1.0, 1.5, phi)
+    for shift in SHIFTS:
+        u, y, fs = _shifted_ellipse(phi, samples_per_period, shift)
+        res = loop_measures(u, y, fs)
+        assert len(res) >= 3
+        for r in res:
+            assert r.M == pytest.approx(expected, rel=0.01), (shift, r)
+            assert r.L == pytest.approx(perimeter, rel=1e-3), (shift, r)
+            assert r.period_s == pytest.approx(1.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("samples_per_period", [100, 1000, 10000])
+def test_ellipse_M_of_a_tiny_lag_within_5_percent(samples_per_period):
+    """phi = 0.05 deg (M = 0.00167 for B = 1.5; the old measure read 1.4x-5.2x it)."""
+    expected = 4 / np.pi * 1.5 * np.sin(np.radians(0.05))
+    for shift in SHIFTS:
+        u, y, fs = _shifted_ellipse(0.05, samples_per_period, shift)
+        for r in loop_measures(u, y, fs):
+            assert r.M == pytest.approx(expected, rel=0.05), shift
+
+
+def _harmonic_loop(t, f=2.0):
+    w = 2 * np.pi * f
+    u = 0.8 * np.sin(w * t)
+    y = 1.5 * np.sin(w * t - np.radians(7.0)) + 0.12 * np.sin(3 * w * t - 0.4) + 0.05 * np.cos(2 * w * t)
+    return u, y
+
+
+def test_loop_with_harmonics_within_1_percent_of_continuous_time_at_250_samples_per_period():
+    """2nd and 3rd harmonics, 250 samples per period, any shift: M and L within 1 % / 0.1 %
+    of the continuous-time loop (the same closed-form signals sampled 400x denser)."""
+    f = 2.0
+    fs_dense = 250 * f * 400
+    t = np.arange(int(2.2 * fs_dense / f)) / fs_dense
+    dense = loop_measures(*_harmonic_loop(t, f), fs_dense)[0]
+    for shift in SHIFTS:
+        fs = 250 * f
+        t = (np.arange(int(4.3 * fs / f)) + shift) / fs
+        for r in loop_measures(*_harmonic_loop(t, f), fs):
+            assert r.M == pytest.approx(dense.M, rel=0.01), shift
+            assert r.L == pytest.approx(dense.L, rel=1e-3), shift
+
+
+def test_M_sampling_error_bound_falls_with_the_cube_of_the_spacing():
+    """The documented bound |M - exact| <= 0.05 B (2 pi/N)^3 + the n_points term holds at
+    20 samples per period (any shift), and the error falls >= 4x (square law or faster)
+    from 20 to 40 samples per period."""
+    B = 1.5
+    errors = {}
+    for N in (20, 40):
+        for phi in (0.2, 5.0, 45.0):
+            exact = 4 / np.pi * B * np.sin(np.radians(phi))
+            worst = 0.0
+            for shift in SHIFTS:
+                u, y, fs = _shifted_ellipse(phi, N, shift, B=B)
+                for r in loop_measures(u, y, fs):
+                    worst = max(worst, abs(r.M - exact))
+            assert worst <= 0.05 * B * (2 * np.pi / N) ** 3 + _N_TERM * exact, (N, phi)
+            errors[N, phi] = worst
+    for phi in (0.2, 5.0):
+        assert errors[20, phi] >= 4.0 * errors[40, phi], phi
+
+
+def test_jittered_time_stamps_measure_the_continuous_loop():
+    """Stamps with +-30 % jitter around 1 ms: M within 0.1 % of (4/pi) B sin(phi), period 1 s."""
+    rng = np.random.default_rng(11)
+    for phi in (0.5, 10.0):
+        t = 0.1234 + np.cumsum(1e-3 * (1 + 0.3 * rng.uniform(-1, 1, 4300)))
+        u, y = np.sin(2 * np.pi * t), 1.5 * np.sin(2 * np.pi * t - np.radians(phi))
+        res = loop_measures(u, y, 1000.0, t_s=t)
+        assert len(res) >= 3
+        for r in res:
+            assert r.M == pytest.approx(4 / np.pi * 1.5 * np.sin(np.radians(phi)), rel=1e-3)
+            assert r.period_s == pytest.approx(1.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("shift", [0.0, 0.37, 0.81])
+def test_reference_held_at_a_lower_rate_is_measured_as_held(shift):
+    """Setpoints at 100 Hz held into a 1 kHz loop: the held input lags its underlying sine
+    by its mean hold delay d (4.5 ms + the grid offset).  An output lagging the *held*
+    input by phi, i.e. B sin(w (t - d) - phi), gives (4/pi) B sin(phi) within 0.5 %; the
+    reversal instant sits inside the held extreme."""
+    fs = 1000.0
+    t = (np.arange(4300) + shift) / fs
+    t_hold = np.floor(t * 100.0 + 1e-9) / 100.0
+    d = float(np.mean(t - t_hold))
+    u = np.sin(2 * np.pi * t_hold)
+    for phi in (0.5, 2.0):
+        y = 1.5 * np.sin(2 * np.pi * (t - d) - np.radians(phi))
+        res = loop_measures(u, y, fs)
+        assert len(res) >= 3
+        for r in res:
+            assert r.M == pytest.approx(4 / np.pi * 1.5 * np.sin(np.radians(phi)), rel=5e-3)
+            held = np.flatnonzero(u == u[r.start])
+            assert t[held[0]] - 1e-3 <= r.t_start_s <= t[held[-1]] + 1e-3
+
+
+def test_dead_band_fit_averages_input_noise_at_the_reversals():
+    """Noisy input and output (sigma 0.002) with a dead band of 0.02: M within 12 % of the
+    noise-free value per loop, 5 % on average (sample-nearest instants gave 0.75x-2.9x)."""
+    rng = np.random.default_rng(0)
+    fs = 1000.0
+    t = (np.arange(8300) + 0.5) / fs
+    for phi in (1.0, 5.0):
+        expected = 4 / np.pi * 1.5 * np.sin(np.radians(phi))
+        u = np.sin(2 * np.pi * t) + 0.002 * rng.standard_normal(t.size)
+        y = 1.5 * np.sin(2 * np.pi * t - np.radians(phi)) + 0.002 * rng.standard_normal(t.size)
+        res = loop_measures(u, y, fs, dead_band=0.02)
+        assert len(res) >= 7
+        ratios = np.array([r.M / expected for r in res])
+        assert np.all(np.abs(ratios - 1) < 0.12), ratios
+        assert abs(ratios.mean() - 1) < 0.05, ratios
+
+
+def test_streaming_equals_batch_on_shifted_held_and_noisy_records():
+    """The accumulator reproduces the batch (1e-12) on the new cases: shifted grids, held
+    inputs (flat tops) and a dead-band fit window."""
+    fs = 1000.0
+    t = (np.arange(4300) + 0.37) / fs
+    held = np.sin(2 * np.pi * np.floor(t * 100.0 + 1e-9) / 100.0)
+    rng = np.random.default_rng(4)
+    noisy = np.sin(2 * np.pi * t) + 0.002 * rng.standard_normal(t.size)
+    y = 1.5 * np.sin(2 * np.pi * t - 0.02)
+    for u, h in ((np.sin(2 * np.pi * t), 0.0), (held, 0.0), (noisy, 0.02)):
+        batch = loop_measures(u, y, fs, h)
+        acc = LoopMeasureAccumulator(fs, h)
+        stream = [r for a, b in zip(u.tolist(), y.tolist()) if (r := acc.push(a, b)) is not None]
+        assert len(batch) >= 3
+        _assert_same(batch, stream)

@@ -28,46 +28,81 @@ Reversal detection
     direction; the first sample is a valid turning point (a signal starting at
     its minimum reports a minimum at index 0).  With ``h = 0`` every strict
     change of direction is a reversal.  Reversals strictly alternate.
+Reversal instants
+    A reversal's instant lies between samples in general.  The *top* of an
+    extremum at sample ``r`` is the contiguous run of samples around it
+    within the dead band of the extreme value (``x >= x[r] - h`` at a
+    maximum; with ``h = 0`` the samples exactly equal to ``x[r]``: one
+    sample, or a flat top of held samples), at most 64 samples on each
+    side.  The instant is the vertex of the least-squares parabola through
+    the top and the first sample outside it on each side: the parabola
+    through three samples for a sharp extremum, the centre of a flat top,
+    and a noise-averaging fit when the dead band spans many samples.
 Loop
     ``(start, turn, end)`` = (index of a confirmed maximum, index of the next
-    minimum, index of the next maximum).  Every confirmed maximum except the
-    last starts a loop, so consecutive loops share their boundary sample:
-    the closing maximum is the last point of one loop and the first point
-    of the next.  A loop is known only once its closing maximum is
-    confirmed, i.e. when the input has moved back by more than ``h``.
+    minimum, index of the next maximum), with instants ``t_start_s``,
+    ``t_turn_s``, ``t_end_s``.  Every confirmed maximum except the last
+    starts a loop, so consecutive loops share their boundary (sample and
+    instant).  A loop is known only once its closing maximum is confirmed,
+    i.e. when the input has moved back by more than ``h``; its measures read
+    only the samples from 65 before ``start`` to the confirming sample, so
+    the streaming accumulator reproduces the batch exactly.
 ``L``
-    ``sum_{k=start}^{end-1} hypot(x[k+1]-x[k], y[k+1]-y[k])`` (input and output
-    units combined, as in the paper: scale the signals first if they differ).
-    The paper's directed distance is positive when travelling forward in
-    time, so every segment counts positively.  Summing ``L`` over consecutive
-    loops gives the length of the whole record between the first and last
-    loop boundary, with no segment counted twice.
+    Length of the polygonal line through the loop's (input, output) samples
+    in time order, from the instant ``t_start_s`` to ``t_end_s`` (the
+    partial chords at both ends included pro rata; input and output units
+    combined, as in the paper: scale the signals first if they differ).  The
+    paper's directed distance is positive when travelling forward in time,
+    so every segment counts positively.  Summing ``L`` over consecutive
+    loops gives the length of the record between the first and last loop
+    instants, with nothing counted twice.
 ``M``
     Each path is resampled at ``n = n_points`` equal fractions of its
-    duration by linear interpolation in time: ascending ``a_i`` at fraction
-    ``i/n`` of ``[t_turn, t_end]``, descending ``d_j`` at fraction ``j/n`` of
-    ``[t_start, t_turn]``.  ``M = (1/n) sum_{i=1}^{n} ||a_i - d_{n-i}||``
-    (Euclidean in the (input, output) plane).  The ``i = 0`` term is omitted:
-    ``a_0`` and ``d_n`` are the same sample (the turning point), so it is
-    identically zero.  ``a_n`` is the closing maximum and ``d_0`` the opening
-    one; their distance measures how far the loop fails to close.  For input
+    duration in continuous time, the signals interpolated between samples
+    by local cubic (4-point Lagrange) interpolation: ascending ``a_i`` at
+    fraction ``i/n`` of ``[t_turn_s, t_end_s]``, descending ``d_j`` at
+    fraction ``j/n`` of ``[t_start_s, t_turn_s]``.
+    ``M = (1/n) sum_{i=1}^{n} ||a_i - d_{n-i}||`` (Euclidean in the
+    (input, output) plane).  The ``i = 0`` term is omitted: ``a_0`` and
+    ``d_n`` are the same point (the turning instant), so it is identically
+    zero.  ``a_n`` is the closing maximum and ``d_0`` the opening one; their
+    distance measures how far the loop fails to close.  For input
     ``A sin(wt)`` and output ``B sin(wt - phi)`` this converges to
-    ``(4/pi) B sin(phi)`` (relative error about ``(pi/2n)^2/3``).
+    ``(4/pi) B sin(phi)`` (relative error ``(pi/2n)^2/3`` from ``n``:
+    8.2e-5 at ``n = 100``).
 Other loop quantities
     ``amplitude`` = half the input peak-to-peak over the loop's samples
     ``start..end`` (inclusive); ``output_pp`` = output peak-to-peak over the
     same samples; ``M_normalized = M / output_pp`` (NaN when
-    ``output_pp == 0``); ``period_s = t_end - t_start``; ``lag_deg`` = phase of
-    the input's first harmonic minus that of the output, by lock-in (Fourier
-    correlation) over the loop's ``end - start`` samples ``start..end-1``
-    taken as one period — positive when the output lags the input.
-Accuracy
-    Loop ends are sample instants, up to half a sample from the true input
-    extrema, and the lock-in period is the integer loop length.  On the
-    ellipse check this limits ``M`` to about ``1.5 / (samples per period)``
-    relative error and the lag to about ``25 deg / (samples per period)``
-    (exact when a period is a whole number of samples); use >= 300 samples
-    per period for 0.5 % on ``M``.
+    ``output_pp == 0``); ``period_s = t_end_s - t_start_s``; ``lag_deg`` =
+    phase of the input's first harmonic minus that of the output, by lock-in
+    (Fourier correlation) over the loop's ``end - start`` samples
+    ``start..end-1`` taken as one period -- positive when the output lags.
+Accuracy (``N`` samples per period of a smooth periodic signal)
+    The parabola places a sharp reversal to ``O(N^-3)`` of the period and
+    the cubic interpolation is ``O(N^-4)``, so the sampling error of ``M``
+    falls with the cube of the sample spacing, wherever the reversals fall
+    between samples.  On the ellipse (any grid shift, measured):
+    ``|M - (4/pi) B sin(phi)| <= 0.05 B (2 pi / N)^3`` plus the ``n``
+    term above -- e.g. 1.5e-3 B at ``N = 20``, 1.2e-5 B at ``N = 100`` --
+    i.e. within 1 % for ``phi >= 0.2 deg`` from 100 samples per period.
+    ``L`` is a chord polygon: short by ``(2 pi / N)^2 / 24`` relative
+    (0.02 % at ``N = 100``).  The lag's lock-in runs over whole samples:
+    error up to about ``25 deg / N`` unless a period is a whole number of
+    samples.
+Time stamps, held inputs, dead band
+    With ``t_s`` (jittered sampling) instants, fits and interpolation use
+    the stamps: an ellipse sampled with +-30 % jitter gives ``M`` to 1e-4.
+    An input held over several samples (setpoints at 100 Hz into a 1 kHz
+    loop) is measured as the staircase it is: its reversal instants fall in
+    the centre of the held extreme, and the loop includes the hold's delay
+    (about half the hold) between the underlying reference and the output
+    -- at 1 Hz a 5 ms hold delay is 1.8 deg of lag, which ``M`` rightly
+    counts.  An output lagging the held input by ``phi`` gives
+    ``(4/pi) B sin(phi)`` to 1e-4.  With a dead band ``h`` above the input
+    noise, the fit over the top averages the noise on the reversal instant;
+    noise on the paths themselves still adds to ``M`` (filter input and
+    output with the same filter first, :func:`filter_pair`).
 """
 
 from __future__ import annotations
@@ -529,7 +564,6 @@ def segment_loops(u: Any, dead_band: float = 0.0, *,
 
 _WINDOW = 64  # most samples on either side of an extremum its instant is fitted to
 _MARGIN = _WINDOW + 1  # samples kept before a loop's opening maximum (streaming)
-_STENCIL = 2  # samples before a loop's opening maximum the cubic stencil may use
 _OFF = np.arange(-_WINDOW - 1, _WINDOW + 2)  # fit window offsets around an extremum
 _OFF_F = _OFF.astype(float)
 _OFF_POW = _OFF_F[:, None] ** np.arange(5)[None, :]
@@ -757,7 +791,7 @@ def _measure_arrays(x, y, s, tn, e, ce, first, fs_hz, n, t=None, h=0.0, offset=0
     amplitude = 0.5 * (xmax - xmin)
     output_pp = ymax - ymin
     # reversal instants between samples, coordinates relative to each loop's start sample
-    lo_k = np.maximum(s - _STENCIL, first)
+    lo_k = np.maximum(s - _MARGIN, first)
     m3 = s.size
     inst = _reversal_instants(x, np.concatenate([s, tn, e]), np.tile(ce, 3), first,
                               np.tile(s, 3), t, np.repeat([1.0, -1.0, 1.0], m3), h)
