@@ -95,7 +95,9 @@ def test_fig18_plateaus_hold_whole_clean_loops():
         assert inside[0].start == p.start and inside[-1].end == p.stop - 1
         for x in inside:
             assert x.amplitude == pytest.approx(a, abs=1e-12)
-            assert x.period_s == pytest.approx(1.0 / f, abs=1e-12)
+            # reversal instants are fitted between samples; at a plateau change two sines
+            # of different curvature meet at the maximum, which puts it within a sample
+            assert x.period_s == pytest.approx(1.0 / f, abs=1.0 / fs)
         assert p.frequency_hz == f == p.requested_frequency_hz and p.amplitude == a
         assert r[p.slice].max() == pytest.approx(0.2 + a, abs=1e-12)
     # decreasing amplitudes: loops between plateaus are transitions, one per change
