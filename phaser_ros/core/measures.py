@@ -107,6 +107,7 @@ Time stamps, held inputs, dead band
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -754,6 +755,16 @@ def _partial_chord(x, y, r, p, ref, t):
 # per-loop computations, vectorized over loops
 
 
+@functools.lru_cache(maxsize=16)
+def _lockin_table(n_len: int) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of one period over ``n_len`` samples (cached: loop lengths repeat)."""
+    ph = (2.0 * np.pi / n_len) * np.arange(n_len)
+    c, s = np.cos(ph), np.sin(ph)
+    c.flags.writeable = False
+    s.flags.writeable = False
+    return c, s
+
+
 def _measure_arrays(x, y, s, tn, e, ce, first, fs_hz, n, t=None, h=0.0, offset=0):
     """All per-loop quantities for loops (s, tn, e) (index arrays into x, y).
 
@@ -821,10 +832,7 @@ def _measure_arrays(x, y, s, tn, e, ce, first, fs_hz, n, t=None, h=0.0, offset=0
     if t is None:
         # cos/sin tables once per distinct loop length, sums per loop by reduceat
         # (per-segment sums do not depend on the other loops: batch == streaming)
-        tables = {}
-        for n_len in np.unique(N).tolist():
-            ph = (2.0 * np.pi / n_len) * np.arange(n_len)
-            tables[n_len] = (np.cos(ph), np.sin(ph))
+        tables = {n_len: _lockin_table(n_len) for n_len in np.unique(N).tolist()}
         Nl = N.tolist()
         c = np.concatenate([tables[v][0] for v in Nl])
         sn = np.concatenate([tables[v][1] for v in Nl])
