@@ -608,20 +608,24 @@ def _reversal_instants(x: np.ndarray, r: np.ndarray, c: np.ndarray, first: int,
     simple = has_left & (sign * (x[a] - thr) < 0.0) & (sign * (x[nxt] - thr) < 0.0)
     if h == 0.0:
         simple = has_left & (x[a] != xr) & (x[nxt] != xr)
-    i3 = np.flatnonzero(simple)
-    if i3.size:
-        rr, ref3 = r[i3], ref[i3]
-        ta = _coord(rr - 1, ref3, t)
-        tb = _coord(rr, ref3, t)
-        tc = _coord(rr + 1, ref3, t)
-        va, vb, vc = x[rr - 1], x[rr], x[rr + 1]
-        da, dc = tb - ta, tc - tb
-        ga, gc = vb - va, vb - vc  # same sign: a strict extremum
-        den = da * gc + dc * ga
-        with np.errstate(divide="ignore", invalid="ignore"):
-            shift = 0.5 * (dc * dc * ga - da * da * gc) / den
-        shift = np.where(den != 0.0, shift, 0.0)
-        out[i3] = np.clip(tb + shift, ta, tc)
+    # (ga, gc below are non-zero and of the same sign there: den != 0)
+    all_simple = bool(simple.all())
+    i3 = slice(None) if all_simple else np.flatnonzero(simple)
+    rr, ref3 = r[i3], ref[i3]
+    if rr.size:
+        vb = x[rr]
+        ga, gc = vb - x[rr - 1], vb - x[rr + 1]
+        if t is None:  # unit spacing
+            tb = (rr - ref3).astype(float)
+            shift = 0.5 * (ga - gc) / (ga + gc)
+            out[i3] = tb + shift
+        else:
+            tb = t[rr] - t[ref3]
+            da, dc = t[rr] - t[rr - 1], t[rr + 1] - t[rr]
+            shift = 0.5 * (dc * dc * ga - da * da * gc) / (da * gc + dc * ga)
+            out[i3] = tb + np.minimum(np.maximum(shift, -da), dc)
+    if all_simple:
+        return out
     iw = np.flatnonzero(~simple & has_left)
     if iw.size:
         out[iw] = _window_vertex(x, r[iw], c[iw], first, ref[iw], t, sign[iw], h)
@@ -701,12 +705,19 @@ def _lagrange4(x_list, g0: np.ndarray, q: np.ndarray, ref: np.ndarray,
         w2 = -s * (s - 1.0) * (s - 3.0) / 2.0
         w3 = s * (s - 1.0) * (s - 2.0) / 6.0
     else:
-        n0, n1, n2, n3 = (t[g0 + j] - t[ref][:, None] for j in range(4))
-        d0, d1, d2, d3 = q - n0, q - n1, q - n2, q - n3
-        w0 = d1 * d2 * d3 / ((n0 - n1) * (n0 - n2) * (n0 - n3))
-        w1 = d0 * d2 * d3 / ((n1 - n0) * (n1 - n2) * (n1 - n3))
-        w2 = d0 * d1 * d3 / ((n2 - n0) * (n2 - n1) * (n2 - n3))
-        w3 = d0 * d1 * d2 / ((n3 - n0) * (n3 - n1) * (n3 - n2))
+        tq = q + t[ref][:, None]
+        n0, n1, n2, n3 = t[g0], t[g0 + 1], t[g0 + 2], t[g0 + 3]
+        d0, d1, d2, d3 = tq - n0, tq - n1, tq - n2, tq - n3
+        a01, a02, a03 = n0 - n1, n0 - n2, n0 - n3
+        a12, a13, a23 = n1 - n2, n1 - n3, n2 - n3
+        d23 = d2 * d3
+        d01 = d0 * d1
+        w0 = d1 * d23 / (a01 * a02 * a03)
+        w1 = d0 * d23 / (a01 * a12 * a13)
+        w1 = -w1
+        w2 = d01 * d3 / (a02 * a12 * a23)
+        w3 = d01 * d2 / (a03 * a13 * a23)
+        w3 = -w3
     return [v[g0] * w0 + v[g0 + 1] * w1 + v[g0 + 2] * w2 + v[g0 + 3] * w3 for v in x_list]
 
 
@@ -804,8 +815,10 @@ def _measure_arrays(x, y, s, tn, e, ce, first, fs_hz, n, t=None, h=0.0, offset=0
     # reversal instants between samples, coordinates relative to each loop's start sample
     lo_k = np.maximum(s - _MARGIN, first)
     m3 = s.size
-    inst = _reversal_instants(x, np.concatenate([s, tn, e]), np.tile(ce, 3), first,
-                              np.tile(s, 3), t, np.repeat([1.0, -1.0, 1.0], m3), h)
+    sign3 = np.ones(3 * m3)
+    sign3[m3:2 * m3] = -1.0
+    inst = _reversal_instants(x, np.concatenate([s, tn, e]), np.concatenate([ce, ce, ce]), first,
+                              np.concatenate([s, s, s]), t, sign3, h)
     ts_, tt_, te_ = inst[:m3], inst[m3:2 * m3], inst[2 * m3:]
     ok = (ts_ < tt_) & (tt_ < te_)
     if not np.all(ok):  # degenerate micro-loop: fall back to the sample instants
@@ -821,7 +834,7 @@ def _measure_arrays(x, y, s, tn, e, ce, first, fs_hz, n, t=None, h=0.0, offset=0
     qa = tt_[:, None] + fa[None, :] * (te_ - tt_)[:, None]
     qd = ts_[:, None] + fd[None, :] * (tt_ - ts_)[:, None]
     q = np.concatenate([qa, qd])
-    s2, lo2, ce2 = np.tile(s, 2), np.tile(lo_k, 2), np.tile(ce, 2)
+    s2, lo2, ce2 = np.concatenate([s, s]), np.concatenate([lo_k, lo_k]), np.concatenate([ce, ce])
     g0 = np.minimum(np.maximum(_locate(q, s2, lo2, ce2, t) - 1, lo2[:, None]), (ce2 - 3)[:, None])
     xq, yq = _lagrange4((x, y), g0, q, s2, t)
     xa, ya, xd, yd = xq[:m3], yq[:m3], xq[m3:], yq[m3:]
