@@ -31,10 +31,11 @@ STAMP_DEPS := $(VENV)/.stamp-deps
 STAMP_MSGS := $(VENV)/.stamp-msg_defs
 STAMP := $(VENV)/.stamp-phaser_ros
 
-.PHONY: help venv test demo reproduce lock colcon-check clean clean-venv distclean
+.PHONY: help venv test test-core demo reproduce lock colcon-check clean clean-venv distclean
 
 help:
-	@echo "make test          set up .venv if needed, run pytest (PYTEST_ARGS=...)"
+	@echo "make test          set up .venv if needed, run pytest incl. doctests (PYTEST_ARGS=...)"
+	@echo "make test-core     the same without the ROS/DDS tests (marker ros)"
 	@echo "make demo          set up .venv if needed, run phaser-ros demo (DEMO_ARGS=...)"
 	@echo "make reproduce     set up .venv if needed, run phaser-ros reproduce"
 	@echo "make venv          only the set-up (idempotent; fast when done)"
@@ -63,7 +64,10 @@ $(STAMP): $(STAMP_MSGS) setup.py setup.cfg package.xml resource/phaser_ros tools
 	@echo "venv ready: $(VENV)"
 
 test: venv
-	$(VPY) -m pytest -q tests $(PYTEST_ARGS)
+	$(VPY) -m pytest -q --doctest-modules tests phaser_ros $(PYTEST_ARGS)
+
+test-core: venv
+	$(VPY) -m pytest -q --doctest-modules -m "not ros" tests phaser_ros $(PYTEST_ARGS)
 
 demo: venv
 	$(VENV)/bin/phaser-ros demo $(DEMO_ARGS)

@@ -89,6 +89,57 @@ def pytest_report_header(config):  # noqa: D103 - pytest hook
     return f"ROS_DOMAIN_ID={DOMAIN_ID} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST python={sys.executable}"
 
 
+# --- the `ros` marker, and CI refusing to skip the DDS tests ------------------
+
+_ROS_ROOTS = ("rclpy", "msg_defs", "std_msgs", "std_srvs", "diagnostic_msgs", "geometry_msgs",
+              "rcl_interfaces", "builtin_interfaces", "rosgraph_msgs",
+              "conftest")  # a module importing conftest uses its node helpers
+_ROS_FIXTURES = {"spawn_node", "ros_child_env"}
+
+
+def pytest_configure(config):  # noqa: D103 - pytest hook
+    config.addinivalue_line(
+        "markers", "ros: runs real ROS 2 nodes / DDS (deselect with -m 'not ros')")
+    if os.environ.get("CI"):
+        # In CI a missing rclpy would make every DDS test skip and the run pass green.
+        try:
+            import rclpy  # noqa: F401
+            import msg_defs.msg  # noqa: F401
+        except ImportError as exc:
+            raise pytest.UsageError(
+                f"CI is set but the ROS 2 layer does not import ({exc}); the DDS tests "
+                "would all be skipped. Run `make venv` first.") from exc
+
+
+def _imports_ros(module, _cache: dict = {}) -> bool:  # noqa: B006 - per-session cache
+    """True if the test module holds anything of the ROS layer (rclpy, message
+    packages, phaser_ros.nodes / phaser_ros.ros) or of the node helpers."""
+    key = module.__name__
+    if key not in _cache:
+        def from_ros(value) -> bool:
+            if isinstance(value, type(os)):
+                name = value.__name__
+            else:
+                name = getattr(value, "__module__", None) or ""
+            return (name.split(".")[0] in _ROS_ROOTS
+                    or name.startswith(("phaser_ros.nodes", "phaser_ros.ros"))
+                    or value is ros_env or value is spawn_node)
+        _cache[key] = any(from_ros(v) for v in list(vars(module).values()))
+    return _cache[key]
+
+
+def pytest_collection_modifyitems(config, items):  # noqa: D103 - pytest hook
+    """Mark ``ros`` every test of a module that uses the ROS layer or starts nodes
+    through the fixtures, so ``-m 'not ros'`` runs the numerical core alone."""
+    for item in items:
+        module = getattr(item, "module", None)
+        uses_ros = bool(_ROS_FIXTURES & set(getattr(item, "fixturenames", ())))
+        if not uses_ros and module is not None:
+            uses_ros = _imports_ros(module)
+        if uses_ros:
+            item.add_marker(pytest.mark.ros)
+
+
 # --- child processes ---------------------------------------------------------
 
 
