@@ -18,8 +18,9 @@ DEMO_ARGS ?=
 export PYTHON VENV JOBS
 export PIP_CACHE_DIR ?= $(CURDIR)/.cache/pip
 export WHEELS ?= $(CURDIR)/.cache/wheels
-# (ROS logs and matplotlib's caches go to .venv/var: the venv's
-# _phaser_ros_env.pth sets ROS_HOME and MPLCONFIGDIR; see tools/install_ament_layout.py)
+# (ROS logs and matplotlib's caches go to .venv/var: the venv's _phaser_ros_env.pth
+# sets ROS_HOME unless ROS_HOME or ROS_LOG_DIR is set, and MPLCONFIGDIR if unset;
+# see tools/install_ament_layout.py)
 
 # Started from a bootstrapped ROS python (of this or another venv)? Then these
 # describe that python's libraries; let our venv's bootstrapper recompute them.
@@ -31,10 +32,11 @@ STAMP_DEPS := $(VENV)/.stamp-deps
 STAMP_MSGS := $(VENV)/.stamp-msg_defs
 STAMP := $(VENV)/.stamp-phaser_ros
 
-.PHONY: help venv test demo reproduce lock colcon-check clean clean-venv distclean
+.PHONY: help venv test test-core demo reproduce lock colcon-check clean clean-venv distclean
 
 help:
-	@echo "make test          set up .venv if needed, run pytest (PYTEST_ARGS=...)"
+	@echo "make test          set up .venv if needed, run pytest incl. doctests (PYTEST_ARGS=...)"
+	@echo "make test-core     the same without the ROS/DDS tests (marker ros)"
 	@echo "make demo          set up .venv if needed, run phaser-ros demo (DEMO_ARGS=...)"
 	@echo "make reproduce     set up .venv if needed, run phaser-ros reproduce"
 	@echo "make venv          only the set-up (idempotent; fast when done)"
@@ -54,7 +56,7 @@ $(STAMP_MSGS): $(STAMP_DEPS) msg_defs/CMakeLists.txt msg_defs/package.xml $(wild
 	touch $@
 
 $(STAMP): $(STAMP_MSGS) setup.py setup.cfg package.xml resource/phaser_ros tools/install_ament_layout.py \
-		$(wildcard config launch)
+		$(wildcard config/*.yaml launch/*.py launch/*.xml launch/*.yaml)
 	$(VPY) -m pip install -q --no-deps --no-build-isolation --use-pep517 -e . \
 		2> >(grep -v 'is ignored: it is neither a file nor a directory' >&2 || true)
 	$(VPY) tools/install_ament_layout.py
@@ -63,7 +65,10 @@ $(STAMP): $(STAMP_MSGS) setup.py setup.cfg package.xml resource/phaser_ros tools
 	@echo "venv ready: $(VENV)"
 
 test: venv
-	$(VPY) -m pytest -q tests $(PYTEST_ARGS)
+	$(VPY) -m pytest -q --doctest-modules tests phaser_ros $(PYTEST_ARGS)
+
+test-core: venv
+	$(VPY) -m pytest -q --doctest-modules -m "not ros" tests phaser_ros $(PYTEST_ARGS)
 
 demo: venv
 	$(VENV)/bin/phaser-ros demo $(DEMO_ARGS)
