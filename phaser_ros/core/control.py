@@ -53,6 +53,8 @@ __all__ = [
     "MODES",
     "MAGNITUDE_SOURCES",
     "Rolloff",
+    "Notch",
+    "Lag",
     "PhaserController",
     "simulate_closed_loop",
 ]
@@ -146,6 +148,109 @@ class Rolloff:
         return (b0 + b1 * z + b2 * z * z) / (1.0 + a1 * z + a2 * z * z)
 
 
+class Notch:
+    """Notch on the feedback correction: ``(s² + 2ζz ω0 s + ω0²) / (s² + 2ζp ω0 s + ω0²)``.
+
+    Parameters
+    ----------
+    notch_hz : float
+        Centre ``ω0 / 2π`` in Hz, ``0 < notch_hz < fs_hz / 2`` (the identified
+        resonance).
+    fs_hz : float
+        Sampling rate in Hz.
+    zero_damping : float
+        ``ζz`` >= 0: the zeros' damping (that of the resonance it cancels; 0 = a
+        zero of transmission at ``notch_hz``).
+    pole_damping : float
+        ``ζp`` > ``ζz``: the poles' damping; the depth at ``notch_hz`` is
+        ``ζz / ζp`` and the width grows with ``ζp``.
+
+    Notes
+    -----
+    Unit DC and high-frequency gain.  Bilinear with pre-warping at
+    ``notch_hz`` (the centre is exact); one direct-form-II-transposed biquad
+    on plain floats, the same interface as :class:`Rolloff`.
+    """
+
+    def __init__(self, notch_hz: float, fs_hz: float, zero_damping: float = 0.05,
+                 pole_damping: float = 0.7) -> None:
+        fs_hz = _finite("fs_hz", fs_hz)
+        notch_hz = _finite("notch_hz", notch_hz)
+        zero_damping = _finite("zero_damping", zero_damping)
+        pole_damping = _finite("pole_damping", pole_damping)
+        if fs_hz <= 0:
+            raise ValueError(f"fs_hz must be > 0, got {fs_hz!r}")
+        if not 0.0 < notch_hz < fs_hz / 2.0:
+            raise ValueError(f"notch_hz must lie in (0, fs/2 = {fs_hz / 2.0!r}), got {notch_hz!r}")
+        if zero_damping < 0.0:
+            raise ValueError(f"notch zero_damping must be >= 0, got {zero_damping!r}")
+        if not pole_damping > zero_damping:
+            raise ValueError(f"notch pole_damping {pole_damping!r} must exceed zero_damping "
+                             f"{zero_damping!r}")
+        self.notch_hz, self.fs_hz = notch_hz, fs_hz
+        self.zero_damping, self.pole_damping = zero_damping, pole_damping
+        w0 = 2.0 * math.pi * notch_hz
+        c = w0 / math.tan(w0 / (2.0 * fs_hz))  # s = c (1 - z^-1) / (1 + z^-1), pre-warped
+        def quad(zeta):
+            return (c * c + 2 * zeta * w0 * c + w0 * w0, 2 * (w0 * w0 - c * c),
+                    c * c - 2 * zeta * w0 * c + w0 * w0)
+        b, a = quad(zero_damping), quad(pole_damping)
+        self._b = (b[0] / a[0], b[1] / a[0], b[2] / a[0])
+        self._a = (a[1] / a[0], a[2] / a[0])
+        self.reset()
+
+    reset = Rolloff.reset
+    step = Rolloff.step
+    frequency_response = Rolloff.frequency_response
+
+
+class Lag:
+    """Lag compensator on the feedback correction: ``(1/β) (s + ωz) / (s + ωz/β)``.
+
+    Unit DC gain, high-frequency gain ``1/β``: with the loop gain raised by
+    ``β`` it multiplies the low-frequency loop gain by up to ``β`` (below
+    ``lag_hz / β``) and leaves the crossover alone when ``lag_hz`` is well below
+    it -- more rejection at the operating frequencies for a few degrees of
+    phase margin.
+
+    Parameters
+    ----------
+    lag_hz : float
+        Zero ``ωz / 2π`` (Hz), ``0 < lag_hz < fs_hz / 2``; the pole is at ``lag_hz / ratio``.
+    fs_hz : float
+        Sampling rate in Hz.
+    ratio : float
+        ``β`` > 1, the low-frequency boost.
+
+    Notes
+    -----
+    Bilinear with pre-warping at ``lag_hz``; runs as :class:`Rolloff` does.
+    """
+
+    def __init__(self, lag_hz: float, fs_hz: float, ratio: float) -> None:
+        fs_hz = _finite("fs_hz", fs_hz)
+        lag_hz = _finite("lag_hz", lag_hz)
+        ratio = _finite("lag_ratio", ratio)
+        if fs_hz <= 0:
+            raise ValueError(f"fs_hz must be > 0, got {fs_hz!r}")
+        if not 0.0 < lag_hz < fs_hz / 2.0:
+            raise ValueError(f"lag_hz must lie in (0, fs/2 = {fs_hz / 2.0!r}), got {lag_hz!r}")
+        if not ratio > 1.0:
+            raise ValueError(f"lag_ratio must be > 1, got {ratio!r}")
+        self.lag_hz, self.fs_hz, self.ratio = lag_hz, fs_hz, ratio
+        wz = 2.0 * math.pi * lag_hz
+        wp = wz / ratio
+        c = wz / math.tan(wz / (2.0 * fs_hz))
+        d = ratio * (c + wp)
+        self._b = ((c + wz) / d, (wz - c) / d, 0.0)
+        self._a = ((wp - c) / (c + wp), 0.0)
+        self.reset()
+
+    reset = Rolloff.reset
+    step = Rolloff.step
+    frequency_response = Rolloff.frequency_response
+
+
 def _phaser_dc_gain(phaser: Any, magnitude: float | None = None) -> float:
     """DC gain of a streaming phaser (1.0 when it cannot be evaluated).
 
@@ -223,6 +328,12 @@ class PhaserController:
         ``'reference'``.
     anti_windup : bool, optional
         Conditional integration while saturated (default True).
+    notch : Notch or None, optional
+        A notch after the roll-off on the feedback correction (at an
+        identified resonance); None: none.
+    lag : Lag or None, optional
+        A lag compensator after the notch (unit DC gain, more low-frequency
+        loop gain); None: none.
     integral_leak_hz : float, optional
         Leak ``fl`` of the integrator in Hz: the PI part becomes
         ``K (1 + 2π fi / (s + 2π fl))``, a lag compensator with DC gain
@@ -253,6 +364,8 @@ class PhaserController:
         magnitude_source: str = "reference",
         anti_windup: bool = True,
         integral_leak_hz: float = 0.0,
+        notch: "Notch | None" = None,
+        lag: "Lag | None" = None,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -299,6 +412,16 @@ class PhaserController:
         self.anti_windup = bool(anti_windup)
         self.rolloff = None if rolloff_hz is None else Rolloff(rolloff_hz, fs_hz, rolloff_order)
         self.rolloff_hz = None if rolloff_hz is None else float(rolloff_hz)
+        if notch is not None and not isinstance(notch, Notch):
+            raise ValueError(f"notch must be a Notch or None, got {notch!r}")
+        if notch is not None and abs(notch.fs_hz - fs_hz) > 1e-9 * fs_hz:
+            raise ValueError(f"notch fs_hz {notch.fs_hz!r} differs from the controller's {fs_hz!r}")
+        self.notch = notch
+        if lag is not None and not isinstance(lag, Lag):
+            raise ValueError(f"lag must be a Lag or None, got {lag!r}")
+        if lag is not None and abs(lag.fs_hz - fs_hz) > 1e-9 * fs_hz:
+            raise ValueError(f"lag fs_hz {lag.fs_hz!r} differs from the controller's {fs_hz!r}")
+        self.lag = lag
         # integral increment per unit error per sample (Tustin-free forward Euler)
         self._ki_dt = loop_gain * 2.0 * math.pi * integral_hz / fs_hz
         self._variable = mode == "variable"
@@ -393,6 +516,10 @@ class PhaserController:
                     self.phaser.reset()
         if self.rolloff is not None:
             self.rolloff.reset(held)
+        if self.notch is not None:
+            self.notch.reset(held)
+        if self.lag is not None:
+            self.lag.reset(held)
         self._last_u = command
         self._sat = 0  # -1 low, +1 high
         # prime the variable phaser's magnitude estimator with the first sample
@@ -451,6 +578,10 @@ class PhaserController:
         fb = self.loop_gain * e + self._integral
         if self.rolloff is not None:
             fb = self.rolloff.step(fb)
+        if self.notch is not None:
+            fb = self.notch.step(fb)
+        if self.lag is not None:
+            fb = self.lag.step(fb)
         if feedforward is None:
             v = self.feedforward_gain * reference + fb
             post = 0.0
@@ -508,6 +639,10 @@ class PhaserController:
                 c = c * np.asarray(self.phaser.frequency_response(f))
         if self.rolloff is not None:
             c = c * self.rolloff.frequency_response(f)
+        if self.notch is not None:
+            c = c * self.notch.frequency_response(f)
+        if self.lag is not None:
+            c = c * self.lag.frequency_response(f)
         return c
 
 

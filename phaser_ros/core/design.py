@@ -28,7 +28,12 @@ name                     type       meaning (units)
 ``rate_hz``              double     controller rate (Hz); the phaser is
                                     discretized for it
 ``mode``                 string     ``variable`` | ``fixed`` | ``hilbert`` |
-                                    ``pd`` | ``gain_only``
+                                    ``pd`` | ``gain_only`` |
+                                    ``inverse_preisach`` (inverse-model
+                                    feed-forward, no phaser) |
+                                    ``inverse_preisach_fixed`` /
+                                    ``inverse_preisach_variable`` (the same
+                                    with the phaser on the feedback path)
 ``loop_gain``            double     proportional gain K (command units per
                                     output unit), >= 0
 ``integral_hz``          double     PI corner: integral term K·2π·f·∫e (Hz);
@@ -64,7 +69,23 @@ name                     type       meaning (units)
                                     0 = smallest meeting the band)
 ``integral_leak_hz``     double     leak ``fl`` of the integrator (Hz):
                                     ``C = K (1 + 2π fi / (s + 2π fl))``;
-                                    0 = pure integrator (PI)
+                                    0 = pure integrator (PI); with integral
+                                    action ``fl < fi`` (else the "integral"
+                                    is a low-pass with a DC boost below 2)
+``notch_hz``             double     notch on the feedback correction at an
+                                    identified resonance (Hz); 0 = none
+``notch_zero_damping``   double     damping of the notch's zeros (that of
+                                    the resonance), >= 0
+``notch_pole_damping``   double     damping of the notch's poles, > the
+                                    zeros' (depth ``ζz/ζp``)
+``lag_hz``               double     lag compensator on the feedback
+                                    correction: its zero (Hz); 0 = none
+``lag_ratio``            double     its low-frequency boost ``β`` > 1 (pole
+                                    at ``lag_hz/β``, unit DC gain)
+``model_file``           string     Preisach model for the ``inverse_preisach*``
+                                    modes: the ``.identification.json`` that
+                                    ``phaser-ros identify`` writes beside the
+                                    YAML (or a model JSON); "" = none
 =======================  =========  ==========================================
 
 A node builds its controller with
@@ -99,7 +120,14 @@ __all__ = [
     "ControllerConfig",
     "ROS_PARAMETERS",
     "make_phaser",
+    "make_notch",
+    "make_lag",
     "make_controller",
+    "load_model",
+    "CONFIG_MODES",
+    "INVERSE_MODES",
+    "NODE_PARAMETER_NAMES",
+    "phaser_mode",
     "design_controller",
     "loop_margins",
     "plant_rows",
@@ -109,7 +137,8 @@ __all__ = [
 #: controller node declares exactly these.
 ROS_PARAMETERS: dict[str, tuple[type, str, str]] = {
     "rate_hz": (float, "Hz", "controller rate"),
-    "mode": (str, "", "variable | fixed | hilbert | pd | gain_only"),
+    "mode": (str, "", "variable | fixed | hilbert | pd | gain_only | inverse_preisach | "
+                      "inverse_preisach_fixed | inverse_preisach_variable"),
     "loop_gain": (float, "command/output", "proportional loop gain K"),
     "integral_hz": (float, "Hz", "PI corner frequency (0: no integral action)"),
     "feedforward_gain": (float, "command/output", "feed-forward gain kff"),
@@ -130,8 +159,42 @@ ROS_PARAMETERS: dict[str, tuple[type, str, str]] = {
     "anti_windup": (bool, "", "conditional integration while saturated"),
     "pd_frequency_hz": (float, "Hz", "design frequency of the PD phaser"),
     "hilbert_numtaps": (int, "", "FIR length of the Hilbert phaser (odd; 0: from band_hz)"),
-    "integral_leak_hz": (float, "Hz", "leak of the integrator (0: pure integrator)"),
+    "integral_leak_hz": (float, "Hz", "leak of the integrator (0: pure integrator; "
+                                      "< integral_hz)"),
+    "notch_hz": (float, "Hz", "notch on the feedback correction (0: none)"),
+    "notch_zero_damping": (float, "", "damping of the notch's zeros"),
+    "notch_pole_damping": (float, "", "damping of the notch's poles (> the zeros')"),
+    "lag_hz": (float, "Hz", "lag compensator zero on the feedback correction (0: none)"),
+    "lag_ratio": (float, "", "lag compensator low-frequency boost (> 1)"),
+    "model_file": (str, "", "Preisach model (identification JSON) for the inverse_preisach "
+                            "modes; empty = none"),
 }
+
+#: modes whose feed-forward is the online inverse of a Preisach model
+#: (:class:`~phaser_ros.core.inverse.InverseFeedforwardController`); the
+#: suffix names the phaser on the feedback path
+INVERSE_MODES = ("inverse_preisach", "inverse_preisach_fixed", "inverse_preisach_variable")
+
+#: every mode a configuration (and the controller node) accepts
+CONFIG_MODES = MODES + INVERSE_MODES
+
+
+def phaser_mode(mode: str) -> str:
+    """The phaser a mode uses: ``'gain_only'`` (none), ``'fixed'``, ``'variable'``, ..."""
+    if mode == "inverse_preisach":
+        return "gain_only"
+    if mode in INVERSE_MODES:
+        return mode[len("inverse_preisach_"):]
+    return mode
+
+#: the controller node's own parameters (not the controller's design): a
+#: parameter file for the node may hold them beside the design
+#: (``phaser_ros.nodes.controller.NODE_PARAMETERS``, checked by the node tests)
+NODE_PARAMETER_NAMES = (
+    "setpoint_min", "setpoint_max", "displacement_timeout_s", "safe_command",
+    "reference_timeout_s", "reference_timeout_action", "start_enabled", "spin_us", "phase_us",
+    "input_mode", "feedback_wait_us", "rt_priority", "loop_cpu", "diagnostics_period_s",
+    "use_sim_time")
 
 ESTIMATORS = ("loop", "instantaneous")
 INTERPOLATIONS = ("pchip", "linear")
@@ -180,6 +243,12 @@ class ControllerConfig:
     pd_frequency_hz: float = 1.0
     hilbert_numtaps: int = 0
     integral_leak_hz: float = 0.0
+    notch_hz: float = 0.0
+    notch_zero_damping: float = 0.05
+    notch_pole_damping: float = 0.7
+    lag_hz: float = 0.0
+    lag_ratio: float = 10.0
+    model_file: str = ""
     notes: dict[str, Any] = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
@@ -191,8 +260,8 @@ class ControllerConfig:
         self.rate_hz = _fin("rate_hz", self.rate_hz)
         if self.rate_hz <= 0:
             raise ValueError(f"rate_hz must be > 0, got {self.rate_hz!r}")
-        if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.mode not in CONFIG_MODES:
+            raise ValueError(f"mode must be one of {CONFIG_MODES}, got {self.mode!r}")
         for name in ("loop_gain", "integral_hz", "feedforward_gain", "angle_deg",
                      "estimator_dead_band", "command_min", "command_max", "rolloff_hz",
                      "pd_frequency_hz"):
@@ -226,7 +295,7 @@ class ControllerConfig:
             raise ValueError(f"table_amplitudes must be >= 0 and strictly increasing, got {amps!r}")
         if any(abs(a) >= 90.0 for a in angs):
             raise ValueError(f"table_angles_deg must satisfy |angle| < 90, got {angs!r}")
-        if self.mode == "variable" and len(amps) < 2:
+        if phaser_mode(self.mode) == "variable" and len(amps) < 2:
             raise ValueError("mode 'variable' needs at least two table entries, got "
                              f"{len(amps)}")
         self.table_amplitudes, self.table_angles_deg = amps, angs
@@ -259,6 +328,28 @@ class ControllerConfig:
         if not 0.0 <= self.integral_leak_hz < nyq:
             raise ValueError(f"integral_leak_hz must lie in [0, rate_hz/2), "
                              f"got {self.integral_leak_hz!r}")
+        if self.integral_hz > 0.0 and not self.integral_leak_hz < self.integral_hz:
+            raise ValueError(f"integral_leak_hz {self.integral_leak_hz!r} must be < integral_hz "
+                             f"{self.integral_hz!r} (a leak at or above the corner turns the "
+                             "integral into a low-pass with a DC boost below 2)")
+        for name in ("notch_hz", "notch_zero_damping", "notch_pole_damping"):
+            setattr(self, name, _fin(name, getattr(self, name)))
+        if not 0.0 <= self.notch_hz < nyq:
+            raise ValueError(f"notch_hz must lie in [0, rate_hz/2) (0 = none), got {self.notch_hz!r}")
+        if self.notch_zero_damping < 0.0:
+            raise ValueError(f"notch_zero_damping must be >= 0, got {self.notch_zero_damping!r}")
+        if not self.notch_pole_damping > self.notch_zero_damping:
+            raise ValueError(f"notch_pole_damping {self.notch_pole_damping!r} must exceed "
+                             f"notch_zero_damping {self.notch_zero_damping!r}")
+        for name in ("lag_hz", "lag_ratio"):
+            setattr(self, name, _fin(name, getattr(self, name)))
+        if not 0.0 <= self.lag_hz < nyq:
+            raise ValueError(f"lag_hz must lie in [0, rate_hz/2) (0 = none), got {self.lag_hz!r}")
+        if not self.lag_ratio > 1.0:
+            raise ValueError(f"lag_ratio must be > 1, got {self.lag_ratio!r}")
+        if not isinstance(self.model_file, str):
+            raise ValueError(f"model_file must be a string (path or empty), got "
+                             f"{self.model_file!r}")
         self.hilbert_numtaps = int(n)
         self.refine = bool(self.refine)
         self.anti_windup = bool(self.anti_windup)
@@ -291,24 +382,54 @@ class ControllerConfig:
         return {node_name: {"ros__parameters": params}}
 
     @classmethod
-    def from_ros_params(cls, params: Mapping[str, Any]) -> "ControllerConfig":
+    def from_ros_params(cls, params: Mapping[str, Any], node_name: str = "controller",
+                        ignore: Any = None) -> "ControllerConfig":
         """Build a config from a parameter mapping.
 
-        Accepts the flat ``{name: value}`` dictionary or the nested
-        ``{node: {'ros__parameters': {...}}}`` form of :meth:`to_ros_params`.
-        Unknown keys raise ``ValueError``; missing keys take the defaults.
+        Accepts the flat ``{name: value}`` dictionary, the nested
+        ``{node: {'ros__parameters': {...}}}`` form of :meth:`to_ros_params`,
+        and a whole ROS 2 parameter file for several nodes (as
+        ``--params-file`` takes it): the sections for ``node_name`` (also
+        written ``/node_name``) and the wildcard ``/**`` are merged, the
+        node-specific one last.  Keys in ``ignore`` (default: the controller
+        node's own parameters, :data:`NODE_PARAMETER_NAMES`) are skipped when
+        the mapping is a parameter file; other unknown keys raise
+        ``ValueError``; missing keys take the defaults.
         """
-        if len(params) == 1:
-            (only,) = params.values()
-            if isinstance(only, Mapping) and "ros__parameters" in only:
-                params = only["ros__parameters"]
+        if not isinstance(params, Mapping):
+            raise ValueError(f"parameters must be a mapping, got {type(params).__name__}")
+        sections = {k: v for k, v in params.items()
+                    if isinstance(v, Mapping) and "ros__parameters" in v}
+        from_file = bool(sections)
+        if from_file:
+            merged: dict[str, Any] = {}
+            found = False
+            for key in ("/**", node_name, "/" + node_name.lstrip("/")):
+                sec = sections.get(key)
+                if sec is not None:
+                    found = True
+                    inner = sec["ros__parameters"]
+                    if not isinstance(inner, Mapping):
+                        raise ValueError(f"section {key!r}: ros__parameters must be a mapping")
+                    merged.update(inner)
+            if not found:
+                if len(sections) == 1:  # one node's file under another name (identify's YAML)
+                    merged = dict(next(iter(sections.values()))["ros__parameters"])
+                else:
+                    raise ValueError(f"no {node_name!r} section in the parameter file "
+                                     f"(sections: {sorted(sections)})")
+            skip = set(NODE_PARAMETER_NAMES if ignore is None else ignore)
+            params = {k: v for k, v in merged.items() if k not in skip}
         unknown = sorted(set(params) - set(ROS_PARAMETERS))
         if unknown:
             raise ValueError(f"unknown controller parameter(s): {unknown}")
         kwargs = {}
         for name, value in params.items():
             if ROS_PARAMETERS[name][0] is list:
-                value = tuple(float(v) for v in value)
+                try:
+                    value = tuple(float(v) for v in value)
+                except (TypeError, ValueError):
+                    raise ValueError(f"{name} must be a list of numbers, got {value!r}") from None
             kwargs[name] = value
         if "rate_hz" not in kwargs:
             raise ValueError("rate_hz is required")
@@ -375,14 +496,16 @@ def make_phaser(config: ControllerConfig, mode: str | None = None) -> Any:
     ----------
     config : ControllerConfig
     mode : str, optional
-        Override ``config.mode``.
+        Override ``config.mode``; an ``inverse_preisach*`` mode gives the
+        phaser of its feedback path (:func:`phaser_mode`).
     """
     from .phasers import HilbertPhaser, LeadPhaser, PDPhaser
     from .variable_phaser import VariablePhaser
 
     mode = config.mode if mode is None else mode
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if mode not in CONFIG_MODES:
+        raise ValueError(f"mode must be one of {CONFIG_MODES}, got {mode!r}")
+    mode = phaser_mode(mode)
     fs = config.rate_hz
     if mode == "gain_only":
         return None
@@ -401,9 +524,60 @@ def make_phaser(config: ControllerConfig, mode: str | None = None) -> Any:
                           dead_band=config.estimator_dead_band)
 
 
-def make_controller(config: ControllerConfig, mode: str | None = None, **overrides: Any
-                    ) -> PhaserController:
-    """Build the :class:`~phaser_ros.core.control.PhaserController` of a configuration.
+def make_notch(config: ControllerConfig) -> Any:
+    """The feedback notch of a configuration (None when ``notch_hz`` is 0)."""
+    from .control import Notch
+
+    if config.notch_hz <= 0.0:
+        return None
+    return Notch(config.notch_hz, config.rate_hz, config.notch_zero_damping,
+                 config.notch_pole_damping)
+
+
+def make_lag(config: ControllerConfig) -> Any:
+    """The feedback lag compensator of a configuration (None when ``lag_hz`` is 0)."""
+    from .control import Lag
+
+    if config.lag_hz <= 0.0:
+        return None
+    return Lag(config.lag_hz, config.rate_hz, config.lag_ratio)
+
+
+def load_model(path: Any) -> Any:
+    """Read a :class:`~phaser_ros.core.inverse.PreisachModel` from a JSON file.
+
+    Accepts the ``.identification.json`` that ``phaser-ros identify`` writes
+    (key ``preisach_model``) or a bare :meth:`PreisachModel.to_dict`.
+
+    Raises
+    ------
+    ValueError
+        Unreadable file, no model in it, or a bad model (the message says which).
+    """
+    import json
+
+    from .inverse import PreisachModel
+
+    if not path:
+        raise ValueError("no model_file given")
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"model_file {str(path)!r}: {exc}") from None
+    if isinstance(data, Mapping) and "preisach_model" in data:
+        data = data["preisach_model"]
+    if not isinstance(data, Mapping) or not data:
+        raise ValueError(f"model_file {str(path)!r} holds no Preisach model")
+    try:
+        return PreisachModel.from_dict(dict(data))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"model_file {str(path)!r}: bad Preisach model ({exc})") from None
+
+
+def make_controller(config: ControllerConfig, mode: str | None = None, model: Any = None,
+                    **overrides: Any) -> PhaserController:
+    """Build the controller of a configuration.
 
     Parameters
     ----------
@@ -411,14 +585,29 @@ def make_controller(config: ControllerConfig, mode: str | None = None, **overrid
     mode : str, optional
         Override ``config.mode`` (e.g. ``'gain_only'`` for the comparator: the
         same loop without the phaser).
+    model : PreisachModel, optional
+        For the ``inverse_preisach*`` modes; default read from
+        ``config.model_file`` (:func:`load_model`).
     **overrides
         Other fields to change first (``magnitude_estimator='instantaneous'``,
         ``angle_deg=...``); validated like the config itself.
+
+    Returns
+    -------
+    PhaserController
+        An :class:`~phaser_ros.core.inverse.InverseFeedforwardController` for
+        the inverse modes.
     """
     if mode is not None:
         overrides["mode"] = mode
     if overrides:
         config = config.replace(**overrides)
+    if config.mode in INVERSE_MODES:
+        from .inverse import InverseFeedforwardController
+
+        if model is None:
+            model = load_model(config.model_file)
+        return InverseFeedforwardController.from_config(config, model)
     return PhaserController(
         make_phaser(config),
         config.loop_gain,
@@ -432,6 +621,8 @@ def make_controller(config: ControllerConfig, mode: str | None = None, **overrid
         magnitude_source=config.magnitude_source,
         anti_windup=config.anti_windup,
         integral_leak_hz=config.integral_leak_hz,
+        notch=make_notch(config),
+        lag=make_lag(config),
     )
 
 
@@ -601,6 +792,111 @@ def _get(preset: Any, name: str, default: Any = None) -> Any:
     return getattr(preset, name, default)
 
 
+# ---------------------------------------------------------------------------
+# the design procedure, in pieces
+# ---------------------------------------------------------------------------
+def quasistatic_range(response: Any, band: tuple[float, float], amplitude: float,
+                      flat_tol_deg: float = 1.0) -> tuple[float, float]:
+    """Step 2's range: measured frequencies in ``band`` where the phase is flat.
+
+    The run of in-band frequencies, from the lowest up, where the phase of
+    the row nearest ``amplitude`` stays within ``flat_tol_deg`` of its value
+    at the lowest one (the hallmark of hysteresis: a flat phase).
+    """
+    fr = np.asarray(response.frequencies_hz, dtype=float)
+    amps = np.asarray(response.amplitudes, dtype=float)
+    i0 = int(np.argmin(np.abs(amps - amplitude)))
+    f1, f2 = band
+    in_b = (fr >= f1 * (1 - 1e-9)) & (fr <= f2 * (1 + 1e-9))
+    if not np.any(in_b):
+        raise ValueError(f"no measured frequency inside band_hz={band!r}")
+    fq = fr[in_b]
+    pq = np.atleast_2d(np.asarray(response.phase_deg, dtype=float))[i0][in_b]
+    srt = np.argsort(fq)
+    fq, pq = fq[srt], pq[srt]
+    n_flat = 1
+    while n_flat < fq.size and abs(pq[n_flat] - pq[0]) <= flat_tol_deg:
+        n_flat += 1
+    return float(fq[0]), float(fq[n_flat - 1])
+
+
+def inband_gains(response: Any, q: tuple[float, float]) -> np.ndarray:
+    """Mean gain per amplitude over the quasistatic range ``q`` (output/input units)."""
+    fr = np.asarray(response.frequencies_hz, dtype=float)
+    inband = (fr >= q[0] * (1 - 1e-9)) & (fr <= q[1] * (1 + 1e-9))
+    g_rows = np.atleast_2d(np.asarray(response.gain, dtype=float))
+    return np.array([float(np.mean(row[inband])) for row in g_rows])
+
+
+def choose_implementation(band: tuple[float, float], angles: Sequence[float],
+                          tol_deg: float) -> tuple[str, int]:
+    """Step 3: ``('pd' | 'hilbert' | 'lead', lead order)`` from the band ratio.
+
+    ``f2/f1 <= 1.25`` is one frequency (PD phaser), ``<= 4`` a small band
+    (FIR Hilbert), otherwise the phase lead of the smallest order meeting
+    ``tol_deg`` (:data:`~phaser_ros.core.phasers.LEAD_TOLERANCE_DEG_PER_DEG`).
+    """
+    ratio = band[1] / band[0]
+    order = _lead_order(angles, band, tol_deg)
+    if ratio <= 1.25:
+        return "pd", order
+    if ratio <= 4.0:
+        return "hilbert", order
+    return "lead", order
+
+
+def phaser_responses(implementation: str, mode: str, angles: Sequence[float], angle0: float,
+                     band: tuple[float, float], order: int, fs: float, grid: np.ndarray
+                     ) -> tuple[list[np.ndarray], np.ndarray]:
+    """Responses of the phaser(s) a mode uses on ``grid``: ``(for the margins, nominal)``.
+
+    ``gain_only``: 1; fixed (or PD / Hilbert): the phaser at ``angle0``;
+    variable: the leads at the smallest, nominal and largest angle (the
+    margins must hold for every angle the schedule can reach).
+    """
+    from .phasers import HilbertPhaser, LeadPhaser, PDPhaser
+
+    one = np.ones_like(grid, dtype=complex)
+    if mode == "gain_only":
+        return [one], one
+    if mode == "variable":
+        used = sorted({float(min(angles)), float(max(angles)), float(angle0)})
+        nom = LeadPhaser(angle0, band, order, fs, refine=True).frequency_response(grid)
+        return [LeadPhaser(a, band, order, fs, refine=True).frequency_response(grid)
+                for a in used], nom
+    if implementation == "pd":
+        h = PDPhaser(angle0, math.sqrt(band[0] * band[1]), fs).frequency_response(grid)
+        return [h], h
+    if implementation == "hilbert":
+        h = HilbertPhaser(angle0, fs, band_hz=band).frequency_response(grid)
+        return [h], h
+    nom = LeadPhaser(angle0, band, order, fs, refine=True).frequency_response(grid)
+    return [nom], nom
+
+
+def command_authority(kff: float, a_ref: float, phaser_peak: float,
+                      limits: tuple[float, float]) -> float:
+    """Largest proportional gain: a full-range reference step on top of the feed-forward.
+
+    ``(u_lim - kff a_ref |Φ|max) / (2 a_ref)``: a step of the reference across
+    the nominal output range ``2 a_ref`` must not saturate the proportional
+    path on top of the feed-forward (the integrator is protected by anti-windup).
+    """
+    u_lim = min(abs(limits[0]), abs(limits[1]))
+    ff_peak = kff * a_ref * phaser_peak
+    k = (u_lim - ff_peak) / (2.0 * a_ref)
+    if not k > 0:
+        raise ValueError(f"no command headroom: the feed-forward alone needs {ff_peak!r} of the "
+                         f"limit {u_lim!r}")
+    return k
+
+
+#: the modes the procedure designs: phaser none / fixed / variable, with the
+#: static feed-forward or (given a model) the inverse Preisach model
+SEARCHED_MODES = ("gain_only", "fixed", "variable", "inverse_preisach", "inverse_preisach_fixed",
+                  "inverse_preisach_variable")
+
+
 def design_controller(
     response: Any,
     preset: Any = None,
@@ -611,22 +907,26 @@ def design_controller(
     operating_hz: tuple[float, float] | None = None,
     nominal_amplitude: float | None = None,
     command_limits: tuple[float, float] | None = None,
-    phase_margin_deg: float = 35.0,
-    gain_margin_db: float = 4.0,
-    sensitivity_peak_max: float = math.inf,
-    max_controller_phase_deg: float = 20.0,
+    requirements: Any = None,
+    extra_delay_s: float | None = None,
     angle_tolerance_deg: float | None = None,
     variable_threshold_deg: float = 1.0,
-    compensate_delay: bool = False,
     magnitude_estimator: str = "loop",
     magnitude_source: str = "reference",
-    rotation_fraction: float = 1.0 / 3.0,
     estimator_dead_band: float | None = None,
     flat_tol_deg: float = 1.0,
     mode: str | None = None,
-    n_grid: int = 600,
-) -> ControllerConfig:
-    """Run the paper's design procedure (Sec. VIII-C) on identified Bode data.
+    modes: Sequence[str] | None = None,
+    model: Any = None,
+    model_file: str = "",
+    evaluation_hz: Sequence[float] | None = None,
+    output_range: tuple[float, float] | None = None,
+    n_simulated: int = 4,
+    n_grid: int = 500,
+    log: Any = None,
+    all_modes: bool = False,
+) -> Any:
+    """The one design procedure: the paper's Sec. VIII-C steps, then the loop search.
 
     Parameters
     ----------
@@ -637,117 +937,78 @@ def design_controller(
         Supplies defaults: ``fs_hz``, ``band_hz``, ``nominal_amplitude``,
         ``command_limit``, ``test_frequencies_hz``.
     loop_responses : sequence of FrequencyResponse
-        Extra measurements for the stability margins (typically up to
-        Nyquist and up to the command limit in amplitude); the margins must
-        hold for every amplitude row of these (:func:`plant_rows`).
-    rate_hz : float, optional
-        Controller rate (Hz); default ``preset.fs_hz`` then ``response.fs_hz``.
-    band_hz : (float, float), optional
-        Operational band (step 3); default ``preset.band_hz``.
-    operating_hz : (float, float), optional
-        Frequencies the loop must serve (the tests); default the range of
-        ``preset.test_frequencies_hz``, else ``band_hz``.
-    nominal_amplitude : float, optional
-        Design amplitude (input units); default ``preset.nominal_amplitude``,
-        else the middle of the table.
-    command_limits : (float, float), optional
-        Driver limits; default ``±preset.command_limit``.
-    phase_margin_deg, gain_margin_db, sensitivity_peak_max : float
-        Step 4's stability requirements (deg, dB, factor).  Describing-
-        function reasoning: a limit cycle of amplitude ``A`` needs
-        ``L_A(f) = -1``; the gain margin is therefore required of *every*
-        identified amplitude row up to the command limit (:func:`plant_rows`)
-        -- a plant with a dead band or saturation has its largest
-        high-frequency gain at a large amplitude, where a limit cycle would
-        live -- while the phase margin and sensitivity peak (damping) are
-        required at the design amplitude.  Defaults 35 deg, 4 dB; the
-        sensitivity peak is reported, not bounded, by default.
-    max_controller_phase_deg : float
-        Upper bound (deg) on the phase the controller's own PI part and
-        roll-off may add at the operating frequencies; the bound actually used
-        is the smaller of this and the rotation bound below.
-    rotation_fraction : float
-        The controller's in-band phase ``ψ`` turns the feed-forward's in-phase
-        error ``ε = kff·g(A) - 1`` (the plant gain depends on the amplitude)
-        into a loop lag of about ``ε sin ψ``, which the (r, y) loop shows like
-        hysteresis and no phaser can remove.  ``ψ`` is bounded so that this
-        stays below ``rotation_fraction`` times the smallest identified lag:
-        ``sin ψ <= rotation_fraction · φ_min / ε_max``.
+        Margin runs (to Nyquist, up to the command limit); with ``response``
+        they give the rows on which every requirement must hold
+        (:func:`~phaser_ros.core.loop_design.margin_rows`).
+    rate_hz, band_hz, operating_hz, nominal_amplitude, command_limits
+        Controller rate (Hz), operational band of the phaser (Hz), frequencies
+        the loop must serve (Hz; default the preset's test frequencies, else
+        the band), design amplitude (input units), driver limits (input units).
+    requirements : Requirements, optional
+        Margins and chatter bound (default GM 6 dB, PM 45 deg, Ms 2,
+        chatter 0.02; :class:`~phaser_ros.core.loop_design.Requirements`).
+    extra_delay_s : float, optional
+        Loop delay beyond one period (s); overrides ``requirements``'.
     angle_tolerance_deg : float, optional
-        Required phase accuracy of the lead over the band (deg); default
+        Phase accuracy of the lead over the band (deg); default
         ``max(0.05, 0.01 · max angle)``.  Selects the order.
     variable_threshold_deg : float
-        A variable phaser is chosen when the lags over the amplitudes differ
-        by more than this (deg).
-    compensate_delay : bool
-        Add the loop's one-sample delay at the operating centre,
-        ``360 · fc / rate_hz`` deg, to every angle (default False: the delay
-        is the loop's, frequency dependent, and left to the feedback).
-    magnitude_estimator, magnitude_source : str
-        Variable phaser scheduling (see :class:`ControllerConfig`).  With
-        ``magnitude_source='reference'`` (default) the table is indexed by
-        the output amplitude ``g(A_j)·A_j`` each identified input amplitude
-        produces, so the set point's own amplitude selects the angle.
-    estimator_dead_band : float, optional
-        Reversal dead band of the loop estimator (input units); default 2 %
-        of the smallest table amplitude.
+        The lag spread over the amplitudes (deg) above which the variable
+        phaser is the recommended phaser.
+    magnitude_estimator, magnitude_source, estimator_dead_band
+        Variable phaser scheduling (see :class:`ControllerConfig`); the dead
+        band defaults to 1 % of the smallest table amplitude.
     flat_tol_deg : float
         Flatness tolerance of the quasistatic range (deg).
-    mode : {'fixed', 'variable'}, optional
-        Force the fixed or variable phaser instead of letting the lag spread
-        decide (the margins are then checked for the angles that mode uses).
+    mode : str, optional
+        The mode whose design is returned; default the recommended one (the
+        lowest objective among those searched).
+    modes : sequence of str, optional
+        Modes to design (default :data:`SEARCHED_MODES`, the inverse ones only
+        with a ``model``; ``mode`` is always included).
+    model : PreisachModel, optional
+        The identified Preisach model: the objective is simulated on it (with
+        the fitted dynamics, :func:`~phaser_ros.core.loop_design.identified_plant`)
+        and the inverse modes use it.  Without one the loops are chosen in the
+        frequency domain (best ``min |1 + L|``) and no inverse mode is designed.
+    model_file : str
+        Written into the inverse modes' configurations (``model_file``).
+    evaluation_hz : sequence of float, optional
+        Frequencies of the objective's grid (default the ends of ``operating_hz``).
+    output_range : (float, float), optional
+        Output range at the largest identified amplitude (output units) for the
+        objective's references; default simulated on the model.
+    n_simulated : int
+        Best-ranked shapes per mode simulated for the objective.
     n_grid : int
         Log-spaced frequency points for the loop analysis.
+    log : callable, optional
+        Receives one line per simulated candidate.
+    all_modes : bool
+        Return ``{mode: ControllerConfig}`` for every designed mode instead.
 
     Returns
     -------
-    ControllerConfig
-        With ``notes`` recording the identified lags, margins, the loop gain
-        in the operating range and what limited the gain.
+    ControllerConfig or dict
+        ``notes`` hold the identified lags, the chosen structure and why, the
+        worst margins over every row, the objective (when simulated) and the
+        other modes' figures.
 
     Notes
     -----
-    Step 2, the lag(s): minus the mean phase, per amplitude, over the
-    quasistatic range -- the measured frequencies inside the band where the
-    nominal-amplitude phase stays within ``flat_tol_deg`` of its value at the
-    lowest measured frequency (the run starting there).  Step 3, the implementation: the
-    band ratio ``f2/f1`` <= 1.25 is "one frequency" -> PD phaser at
-    ``sqrt(f1 f2)``; <= 4 is a small band -> FIR Hilbert phaser (its delay
-    ``(N-1)/2`` samples enters the loop and the gain search sees it);
-    otherwise the phase lead, refined, of the smallest order meeting
-    ``angle_tolerance_deg`` (:data:`~phaser_ros.core.phasers.LEAD_TOLERANCE_DEG_PER_DEG`).
-    Fixed angle: the lag at the nominal amplitude; variable table: all lags.
-
-    Step 4, the loop.  The controller is
-    ``u = sat(Φ[kff·r + R[K (e + 2π fi ∫_leak e)]])``
-    (:class:`~phaser_ros.core.control.PhaserController`) with ``kff = 1/g``,
-    ``g`` the quasistatic gain at the nominal amplitude: the feed-forward
-    carries the tracking, the phaser in tandem with the plant removes its
-    lag for the feed-forward and the feedback alike.  A small grid of
-    structures is searched:
-
-    * roll-off ``R`` on the feedback: none, or 2nd-order Butterworth at six
-      frequencies from ``max(3 f2, 10 f_op,max)`` to ``0.4 rate_hz``;
-    * integral action: slow and pure (``fi = f_op,min · tan(ψ/2)``), or a
-      leaky integrator -- a lag compensator -- with leak
-      ``fl = {1, 2, 4} · f_op,max / tan ψ`` and low-frequency boost
-      ``1 + fi/fl`` in 2..128;
-
-    where ``ψ`` is the in-band phase the controller may add (see
-    ``rotation_fraction``; structures whose PI part and roll-off exceed it
-    anywhere in the operating range are discarded).  For each, the largest
-    ``K`` meeting the margins (gain margin on every amplitude row, phase
-    margin and sensitivity at the design amplitude) and at most the command
-    authority -- a reference step over the nominal range must not saturate
-    the proportional path on top of the feed-forward -- is found by
-    bisection; the structure with the largest ``min |1 + L|`` over the
-    operating range wins (within 2 %, the simpler one).  The same loop
-    without the phaser (``gain_only``) is analysed too and its margins
-    recorded in ``notes``.
+    Steps 2-3 (:func:`quasistatic_range`, :func:`choose_implementation`): the
+    lags are minus the mean phase per amplitude over the quasistatic range;
+    fixed angle the lag at the nominal amplitude, variable table all lags.
+    The feed-forward is ``kff = 1/g(A0)``, the quasistatic gain at the
+    nominal amplitude.  Step 4 is :mod:`phaser_ros.core.loop_design`.
     """
     from .identification import phase_table
-    from .phasers import LeadPhaser, HilbertPhaser, PDPhaser
+    from . import loop_design as ld
 
+    req = requirements if requirements is not None else ld.Requirements()
+    if extra_delay_s is not None:
+        req = ld.Requirements(req.gain_margin_db, req.phase_margin_deg, req.sensitivity_peak_max,
+                              float(extra_delay_s), req.chatter_ratio_max)
     fs = rate_hz if rate_hz is not None else _get(preset, "fs_hz",
                                                   getattr(response, "fs_hz", None))
     fs = _fin("rate_hz", fs)
@@ -765,196 +1026,35 @@ def design_controller(
     if not 0 < f_lo <= f_hi < fs / 2:
         raise ValueError(
             f"operating_hz must satisfy 0 < lo <= hi < rate_hz/2, got {operating_hz!r}")
-    # step 2: the quasistatic range -- where the nominal-amplitude phase is
-    # flat (within flat_tol_deg of its low-frequency value) -- inside the band
-    fr_all = np.asarray(response.frequencies_hz, dtype=float)
-    amps_all = np.asarray(response.amplitudes, dtype=float)
-    i0 = int(np.argmin(np.abs(amps_all - (nominal_amplitude if nominal_amplitude is not None
-                                         else _get(preset, "nominal_amplitude",
-                                                   float(np.median(amps_all)))))))
-    in_b = (fr_all >= f1 * (1 - 1e-9)) & (fr_all <= f2 * (1 + 1e-9))
-    if not np.any(in_b):
-        raise ValueError(f"no measured frequency inside band_hz={band!r}")
-    fq = fr_all[in_b]
-    pq = np.atleast_2d(np.asarray(response.phase_deg, dtype=float))[i0][in_b]
-    srt = np.argsort(fq)
-    fq, pq = fq[srt], pq[srt]
-    n_flat = 1
-    while n_flat < fq.size and abs(pq[n_flat] - pq[0]) <= flat_tol_deg:
-        n_flat += 1
-    q1, q2 = float(fq[0]), float(fq[n_flat - 1])
-    table = phase_table(response, (q1, q2))
-    amps = np.asarray(table.amplitudes, dtype=float)
-    lags = np.asarray(table.lag_deg, dtype=float)
-    a0 = nominal_amplitude if nominal_amplitude is not None else _get(
-        preset, "nominal_amplitude", float(amps[len(amps) // 2]))
-    a0 = _fin("nominal_amplitude", a0)
     if command_limits is None:
         lim = _get(preset, "command_limit")
         if lim is None:
             raise ValueError("command_limits is required (no preset given)")
         command_limits = (-float(lim), float(lim))
     c_lo, c_hi = (_fin("command_limits", v) for v in command_limits)
-    f_op_c = math.sqrt(f_lo * f_hi)
-    delay_deg = 360.0 * f_op_c / fs if compensate_delay else 0.0
+    amps_all = np.asarray(response.amplitudes, dtype=float)
+    a0 = nominal_amplitude if nominal_amplitude is not None else _get(
+        preset, "nominal_amplitude", float(np.median(amps_all)))
+    a0 = _fin("nominal_amplitude", a0)
+
+    # step 2: the lags over the quasistatic range
+    q1, q2 = quasistatic_range(response, band, a0, flat_tol_deg)
+    table = phase_table(response, (q1, q2))
+    amps = np.asarray(table.amplitudes, dtype=float)
+    lags = np.asarray(table.lag_deg, dtype=float)
     lag0 = float(np.interp(a0, amps, lags))
-    angles = lags + delay_deg
-    angle0 = lag0 + delay_deg
     spread = float(lags.max() - lags.min()) if lags.size > 1 else 0.0
-    auto_mode = "variable" if (lags.size > 1 and spread > variable_threshold_deg) else "fixed"
-    if mode is None:
-        mode = auto_mode
-    elif mode not in ("fixed", "variable"):
-        raise ValueError(f"mode must be None, 'fixed' or 'variable', got {mode!r}")
-    elif mode == "variable" and lags.size < 2:
-        raise ValueError("mode 'variable' needs a response with at least two amplitudes")
-
+    recommended_phaser = "variable" if (lags.size > 1 and spread > variable_threshold_deg) \
+        else "fixed"
     # step 3: implementation
-    ratio = f2 / f1
     if angle_tolerance_deg is None:
-        angle_tolerance_deg = max(0.05, 0.01 * float(np.max(np.abs(angles))))
-    order = _lead_order(angles, band, angle_tolerance_deg)
-    implementation = "lead"
-    if ratio <= 1.25:
-        implementation, mode = "pd", "pd"
-    elif ratio <= 4.0:
-        implementation, mode = "hilbert", "hilbert"
-
-    # in-band gain at the nominal amplitude -> feed-forward
-    fr = np.asarray(response.frequencies_hz, dtype=float)
-    inband = (fr >= q1 * (1 - 1e-9)) & (fr <= q2 * (1 + 1e-9))
-    g_rows = np.atleast_2d(np.asarray(response.gain, dtype=float))
-    g_band = np.array([float(np.mean(row[inband])) for row in g_rows])
+        angle_tolerance_deg = max(0.05, 0.01 * float(np.max(np.abs(lags))))
+    implementation, order = choose_implementation(band, lags, angle_tolerance_deg)
+    g_band = inband_gains(response, (q1, q2))
     g0 = float(np.interp(a0, amps, g_band)) if amps.size > 1 else float(g_band[0])
     if not g0 > 0:
         raise ValueError(f"in-band plant gain at the nominal amplitude must be > 0, got {g0!r}")
     kff = 1.0 / g0
-
-    # frequency grid and the plant (nominal for performance, worst case for margins)
-    grid = np.geomspace(min(f1, f_lo) / 3.0, 0.499 * fs, int(n_grid))
-    p_nom = _nominal_row(response, a0, grid)
-    p_nom = np.where(np.isnan(p_nom), 0.0, p_nom)
-    p_rows = plant_rows(response, loop_responses, a0, grid)
-    zinv = np.exp(-2j * np.pi * grid / fs)
-    f_meas_max = max(float(np.max(r.frequencies_hz)) for r in [response, *loop_responses])
-
-    # phasers: worst case over the angles used (largest and smallest angle)
-    if implementation == "lead":
-        used = {float(angles.min()), float(angles.max()), angle0} if mode == "variable" else {
-            angle0}
-        phis = [LeadPhaser(a, band, order, fs, refine=True).frequency_response(grid)
-                for a in sorted(used)]
-        phi_nom = LeadPhaser(angle0, band, order, fs, refine=True).frequency_response(grid)
-    elif implementation == "pd":
-        phi_nom = PDPhaser(angle0, math.sqrt(f1 * f2), fs).frequency_response(grid)
-        phis = [phi_nom]
-    else:
-        phi_nom = HilbertPhaser(angle0, fs, band_hz=band).frequency_response(grid)
-        phis = [phi_nom]
-    one = np.ones_like(grid, dtype=complex)
-    op = (grid >= f_lo * (1 - 1e-9)) & (grid <= f_hi * (1 + 1e-9))
-    if not np.any(op):
-        op = np.argmin(np.abs(grid - f_op_c)) == np.arange(grid.size)
-
-    # command authority on the proportional gain
-    a_ref = g0 * a0
-    u_lim = min(abs(c_lo), abs(c_hi))
-    ff_peak = kff * a_ref * float(np.max(np.abs(phi_nom[op])))
-    k_auth = (u_lim - ff_peak) / (2.0 * a_ref)
-    if not k_auth > 0:
-        raise ValueError(f"no command headroom: the feed-forward alone needs {ff_peak!r} of the "
-                         f"limit {u_lim!r}")
-
-    gm_req = 10.0 ** (gain_margin_db / 20.0)
-
-    def pi_part(k, fi, fl):
-        if fi <= 0:
-            return k * one
-        a = math.exp(-2 * math.pi * fl / fs)
-        return k + k * 2 * math.pi * fi / fs / (1.0 - a * zinv)
-
-    def ok(L):
-        m = loop_margins(L, grid)
-        return (m["gain_margin"] >= gm_req and m["phase_margin_deg"] >= phase_margin_deg
-                and m["sensitivity_peak"] <= sensitivity_peak_max), m
-
-    rolloffs: list[float | None] = [None]
-    lo_r = max(3.0 * f2, 10.0 * f_hi)
-    if lo_r < 0.4 * fs:
-        rolloffs += [float(v) for v in np.geomspace(lo_r, 0.4 * fs, 6)]
-    # bound on the controller's in-band phase (see rotation_fraction)
-    eps_max = float(np.max(np.abs(kff * g_band - 1.0)))
-    phi_min = float(np.min(np.abs(lags)))
-    psi_deg = float(max_controller_phase_deg)
-    if eps_max > 0 and phi_min > 0:
-        ratio_r = rotation_fraction * math.radians(phi_min) / eps_max
-        if ratio_r < 1.0:
-            psi_deg = min(psi_deg, math.degrees(math.asin(ratio_r)))
-    psi = math.radians(psi_deg)
-    fl_min = f_hi / math.tan(psi)
-    structures = [(f_lo * math.tan(psi / 2.0), 0.0, 1.0)]  # (fi, fl, boost): slow pure integral
-    for fl in (fl_min, 2.0 * fl_min, 4.0 * fl_min):
-        for b in (2, 4, 8, 16, 32, 64, 128):
-            structures.append(((b - 1) * fl, fl, float(b)))
-    from .control import Rolloff
-
-    best = None
-    for ro in rolloffs:
-        rr = one if ro is None else Rolloff(ro, fs, 2).frequency_response(grid)
-        for fi, fl, boost in structures:
-            if fi >= fs / 2 or fl >= fs / 2:
-                continue
-            c_shape = pi_part(1.0, fi, fl) * rr
-            if np.max(np.abs(np.angle(c_shape[op]))) > psi + 1e-12:
-                continue
-
-            def feasible(k):
-                c = pi_part(k, fi, fl) * rr * zinv
-                for ph in phis:
-                    cp = c * ph
-                    if not ok(cp * p_rows[0])[0]:  # design amplitude: all margins
-                        return False, None
-                    for row in p_rows[1:]:  # every other amplitude: no limit cycle
-                        if loop_margins(cp * row, grid)["gain_margin"] < gm_req:
-                            return False, None
-                return True, None
-
-            lo_k, hi_k = 0.0, k_auth
-            good, _ = feasible(hi_k)
-            if good:
-                k = hi_k
-                limit = "command authority"
-            else:
-                for _ in range(24):
-                    mid = 0.5 * (lo_k + hi_k)
-                    if feasible(mid)[0]:
-                        lo_k = mid
-                    else:
-                        hi_k = mid
-                k = lo_k
-                limit = "stability margins"
-            if k <= 0:
-                continue
-            c = pi_part(k, fi, fl) * rr
-            l_nom = c * phi_nom * p_nom * zinv
-            score = float(np.min(np.abs(1.0 + l_nom[op])))
-            key = (score, -(ro is not None), -boost)
-            if best is None or score > best[0][0] * 1.02 or (
-                    score >= best[0][0] / 1.02 and key[1:] > best[0][1:]):
-                best = (key, dict(k=k, fi=fi, fl=fl, boost=boost, rolloff=ro, limit=limit))
-    if best is None:
-        raise ValueError("no loop gain meets the stability margins on the measured plant")
-    sel = best[1]
-    rr = one if sel["rolloff"] is None else Rolloff(sel["rolloff"], fs, 2).frequency_response(grid)
-    c = pi_part(sel["k"], sel["fi"], sel["fl"]) * rr
-    m_phaser = _worst([loop_margins(c * ph * p_rows[0] * zinv, grid) for ph in phis])
-    m_phaser["gain_margin"] = min(loop_margins(c * ph * row * zinv, grid)["gain_margin"]
-                                  for ph in phis for row in p_rows)
-    m_gain = loop_margins(c * p_rows[0] * zinv, grid)
-    m_gain["gain_margin"] = min(loop_margins(c * row * zinv, grid)["gain_margin"]
-                                for row in p_rows)
-    l_nom = c * phi_nom * p_nom * zinv
-    # table abscissa in the units of the scheduling signal
     if magnitude_source == "reference":
         sched = g_band * amps
         if np.any(np.diff(sched) <= 0):
@@ -965,55 +1065,157 @@ def design_controller(
         sched = amps
     dead = (0.01 * float(sched.min()) if estimator_dead_band is None
             else _fin("estimator_dead_band", estimator_dead_band))
-    notes = {
+
+    # which modes
+    if modes is None:
+        modes = [m for m in SEARCHED_MODES if model is not None or m not in INVERSE_MODES]
+    modes = list(dict.fromkeys(list(modes) + ([mode] if mode else [])))
+    for m_ in modes:
+        if m_ not in CONFIG_MODES:
+            raise ValueError(f"mode must be one of {CONFIG_MODES}, got {m_!r}")
+        if m_ in INVERSE_MODES and model is None:
+            raise ValueError(f"mode {m_!r} needs the identified Preisach model (model=...)")
+        if phaser_mode(m_) == "variable" and lags.size < 2:
+            raise ValueError("mode 'variable' needs a response with at least two amplitudes")
+
+    def phaser_of(m_: str) -> str:
+        pm = phaser_mode(m_)
+        if pm == "fixed" and implementation != "lead":
+            return implementation
+        return pm
+
+    # step 4: the loop -- rows, delay, structures, gains
+    grid = np.geomspace(min(f1, f_lo) / 3.0, 0.499 * fs, int(n_grid))
+    rows, row_amps = ld.margin_rows([response, *loop_responses], grid)
+    delay = ld.loop_delay(grid, fs, req.extra_delay_s)
+    plant_loops = [row * delay for row in rows]
+    i_nom = int(np.argmin([abs(math.log(a / a0)) if a > 0 else math.inf for a in row_amps]))
+    order_rows = sorted(range(len(rows)), key=lambda i: (
+        -float(np.max(np.abs(rows[i]))), abs(math.log(max(row_amps[i], 1e-12) / a0))))
+    res = ld.resonance([rows[order_rows[0]]], grid) if loop_responses else None
+    nominal = plant_loops[i_nom]
+    op = (grid >= f_lo * (1 - 1e-9)) & (grid <= f_hi * (1 + 1e-9))
+    if not np.any(op):
+        op = np.arange(grid.size) == int(np.argmin(np.abs(grid - math.sqrt(f_lo * f_hi))))
+    shapes = ld.shapes_for(f_hi, f2, fs, res)
+    a_ref = g0 * a0
+    ranked: dict[str, list] = {}
+    k_auths: dict[str, float] = {}
+    for m_ in modes:
+        phs, ph_nom = phaser_responses(implementation, phaser_mode(m_), lags, lag0, band, order,
+                                       fs, grid)
+        ff = kff if m_ not in INVERSE_MODES else 0.0
+        k_auths[m_] = command_authority(ff, a_ref, float(np.max(np.abs(ph_nom[op]))),
+                                        (c_lo, c_hi))
+        ranked[m_] = ld.rank_shapes(shapes, plant_loops, phs, nominal * ph_nom, grid, op, fs,
+                                    req, k_auths[m_])
+        if not ranked[m_]:
+            raise ValueError(f"no loop meets the stability margins on the measured plant for "
+                             f"mode {m_!r}")
+
+    base = dict(rate_hz=fs, feedforward_gain=kff, band_hz=band, order=order, refine=True,
+                angle_deg=float(lag0), table_amplitudes=tuple(float(a) for a in sched),
+                table_angles_deg=tuple(float(a) for a in lags),
+                magnitude_estimator=magnitude_estimator, magnitude_source=magnitude_source,
+                estimator_dead_band=dead, interpolation="pchip", command_min=c_lo,
+                command_max=c_hi, rolloff_order=2, anti_windup=True,
+                pd_frequency_hz=math.sqrt(f1 * f2), hilbert_numtaps=0, integral_leak_hz=0.0)
+
+    def build(m_: str, ch: Any) -> ControllerConfig:
+        sh = ch.shape
+        nt = sh.notch
+        return ControllerConfig(mode=phaser_of(m_) if m_ not in INVERSE_MODES else m_,
+                                loop_gain=float(ch.loop_gain), integral_hz=float(sh.integral_hz),
+                                rolloff_hz=float(sh.rolloff_hz),
+                                notch_hz=float(nt[0]) if nt else 0.0,
+                                notch_zero_damping=float(nt[1]) if nt else 0.05,
+                                notch_pole_damping=float(nt[2]) if nt else 0.7,
+                                lag_hz=float(sh.lag[0]) if sh.lag else 0.0,
+                                lag_ratio=float(sh.lag[1]) if sh.lag else 10.0,
+                                model_file=model_file if m_ in INVERSE_MODES else "",
+                                **base)
+
+    evaluate = None
+    dyn = None
+    if model is not None:
+        f_top = max(float(np.max(r.frequencies_hz)) for r in [response, *loop_responses])
+        dyn = ld.fit_dynamics(rows[i_nom], grid, f_top)
+        plant = ld.identified_plant(model, dyn, fs, (c_lo, c_hi))
+        if output_range is None:
+            from .signals import sine
+
+            _, u = sine(float(amps[-1]), q1, 2.0 / q1, fs)
+            plant.reset()
+            y = plant.simulate(u)[int(fs / q1):]
+            output_range = (float(y.min()), float(y.max()))
+        ev_hz = list(evaluation_hz) if evaluation_hz else sorted({f_lo, f_hi})
+        pick = sorted({0, int(np.argmin(np.abs(amps - a0))), amps.size - 1})
+        cells, centre = ld.operating_cells(amps[pick], g_band[pick], ev_hz, output_range, 3)
+        nom_cell = min(cells, key=lambda c: (abs(c["reference_amplitude"] - a_ref),
+                                             -c["frequency_hz"]))
+        chatter_cell = dict(nom_cell, periods=6)
+
+        def evaluate(cfg: ControllerConfig) -> dict:
+            return ld.closed_loop_objective(lambda: make_controller(cfg, model=model), plant,
+                                            cells, centre, fs, chatter_cell)
+
+    best = ld.search_loops({m_: (lambda ch, m_=m_: build(m_, ch)) for m_ in modes}, ranked,
+                           evaluate, req, n_simulated=n_simulated, log=log)
+
+    def objective_of(m_):
+        return best[m_].objective.get("objective", -best[m_].score)
+
+    recommended = min(modes, key=objective_of)
+    common = {
         "implementation": implementation,
-        "recommended_mode": auto_mode,
+        "recommended_phaser": recommended_phaser,
+        "recommended_mode": recommended,
         "identified_amplitudes": [float(a) for a in amps],
         "identified_lag_deg": [float(v) for v in lags],
         "quasistatic_hz": [float(q1), float(q2)],
         "lag_at_nominal_deg": lag0,
-        "delay_compensation_deg": delay_deg,
         "inband_gain": g0,
         "operating_hz": [f_lo, f_hi],
-        "loop_gain_limited_by": sel["limit"],
-        "max_controller_phase_deg": psi_deg,
-        "feedforward_gain_error_max": eps_max,
-        "command_authority_gain": k_auth,
-        "low_frequency_boost": sel["boost"],
-        "min_return_difference_in_operating_range": float(np.min(np.abs(1 + l_nom[op]))),
-        "gain_margin_db": 20 * math.log10(m_phaser["gain_margin"]) if math.isfinite(
-            m_phaser["gain_margin"]) else math.inf,
-        "phase_margin_deg": m_phaser["phase_margin_deg"],
-        "crossover_hz": m_phaser["crossover_hz"],
-        "sensitivity_peak": m_phaser["sensitivity_peak"],
-        "gain_only_gain_margin_db": 20 * math.log10(m_gain["gain_margin"]) if math.isfinite(
-            m_gain["gain_margin"]) else math.inf,
-        "gain_only_phase_margin_deg": m_gain["phase_margin_deg"],
-        "margin_data_up_to_hz": f_meas_max,
+        "requirements": (f"GM >= {req.gain_margin_db:g} dB, PM >= {req.phase_margin_deg:g} deg, "
+                         f"Ms <= {req.sensitivity_peak_max:g} on every one of {len(rows)} "
+                         f"identified rows, loop delay 1/rate + {req.extra_delay_s * 1e3:g} ms; "
+                         f"chatter <= {req.chatter_ratio_max:g}"),
+        "identified_resonance": ("none" if res is None else
+                                 f"{res[0]:.4g} Hz, damping {res[1]:.3g}"),
+        "margin_data_up_to_hz": max(float(np.max(r.frequencies_hz))
+                                    for r in [response, *loop_responses]),
+        "objective": ("M + 0.5 max|r-y| (eq. 22, simulated on the identified model: Preisach "
+                      f"fit + {dyn[0]} dynamics)" if dyn else
+                      "min |1 + L| over the operating range (no model: frequency domain)"),
     }
-    return ControllerConfig(
-        rate_hz=fs,
-        mode=mode,
-        loop_gain=float(sel["k"]),
-        integral_hz=float(sel["fi"]),
-        integral_leak_hz=float(sel["fl"]),
-        feedforward_gain=kff,
-        band_hz=band,
-        order=order,
-        refine=True,
-        angle_deg=float(angle0),
-        table_amplitudes=tuple(float(a) for a in sched),
-        table_angles_deg=tuple(float(a) for a in angles),
-        magnitude_estimator=magnitude_estimator,
-        magnitude_source=magnitude_source,
-        estimator_dead_band=dead,
-        interpolation="pchip",
-        command_min=c_lo,
-        command_max=c_hi,
-        rolloff_hz=float(sel["rolloff"] or 0.0),
-        rolloff_order=2,
-        anti_windup=True,
-        pd_frequency_hz=math.sqrt(f1 * f2),
-        hilbert_numtaps=0,
-        notes=notes,
-    )
+    for m_ in modes:
+        ob = best[m_].objective
+        if ob:
+            common[f"design_{m_}"] = (f"M {ob['M']:.5g}, max|r-y| {ob['max_error']:.4g}, "
+                                      f"chatter {ob['chatter_ratio']:.3g}; "
+                                      f"{best[m_].shape.label()}, K {best[m_].loop_gain:.4g}")
+    out = {}
+    for m_ in modes:
+        ch = best[m_]
+        mg = ch.margins
+        cfg = build(m_, ch)
+        notes = dict(common)
+        notes.update({
+            "structure": ch.shape.label(),
+            "loop_gain_limited_by": ch.limit,
+            "command_authority_gain": k_auths[m_],
+            "gain_margin_db": 20 * math.log10(mg["gain_margin"]) if math.isfinite(
+                mg["gain_margin"]) else math.inf,
+            "phase_margin_deg": mg["phase_margin_deg"],
+            "crossover_hz": mg["crossover_hz"],
+            "sensitivity_peak": mg["sensitivity_peak"],
+            "min_return_difference_in_operating_range": ch.score,
+        })
+        if ch.objective:
+            notes.update({"objective_M": ch.objective["M"],
+                          "objective_max_error": ch.objective["max_error"],
+                          "objective_chatter_ratio": ch.objective["chatter_ratio"]})
+        out[m_] = cfg.replace(notes=notes)
+    if all_modes:
+        return out
+    return out[mode if mode else recommended]

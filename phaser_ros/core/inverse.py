@@ -879,52 +879,89 @@ class InversePreisach:
 
 
 class InverseFeedforwardController(PhaserController):
-    """``u = sat(Inv[r] + R[K (e + I)])``: inverse-model feed-forward, phaser-free feedback.
+    """``u = sat(Inv[r] + Φ[R[K (e + I)]])``: inverse-model feed-forward, feedback loop.
 
-    A :class:`~phaser_ros.core.control.PhaserController` in ``gain_only`` mode
-    whose feed-forward ``kff r`` is replaced by :class:`InversePreisach` applied to
-    the reference; same loop gain, integral action, roll-off, limits and
-    anti-windup (pass them as for the phaser controller, or use
-    :meth:`from_config`).
+    A :class:`~phaser_ros.core.control.PhaserController` whose feed-forward
+    ``kff r`` is replaced by :class:`InversePreisach` applied to the
+    reference, added after the phaser; same loop gain, integral action,
+    roll-off, notch, limits and anti-windup (pass them as for the phaser
+    controller, or use :meth:`from_config`).  Without a phaser
+    (``mode='gain_only'``, the default) the feedback is phaser-free; with one
+    (``'fixed'``, ``'variable'``) the phaser sits on the feedback path only,
+    in tandem with the plant for the correction the inverse leaves.
 
     Parameters
     ----------
     inverse : InversePreisach
     loop_gain, fs_hz : float
+    phaser : Phaser or VariablePhaser or None
+        The feedback path's phaser (``mode`` not ``gain_only``).
+    mode : str
+        Phaser mode of the feedback path (:data:`~phaser_ros.core.control.MODES`).
     **kwargs
         ``integral_hz``, ``command_limits``, ``rolloff_hz``, ``rolloff_order``,
-        ``anti_windup``, ``integral_leak_hz`` as for ``PhaserController``
-        (``feedforward_gain``, ``mode`` and ``phaser`` are fixed here).
+        ``anti_windup``, ``integral_leak_hz``, ``notch`` as for
+        ``PhaserController`` (``feedforward_gain`` is fixed to 0,
+        ``magnitude_source`` to ``reference``).
     """
 
     name = "inverse_preisach"
 
     def __init__(self, inverse: InversePreisach, loop_gain: float, fs_hz: float,
-                 **kwargs: Any) -> None:
+                 phaser: Any = None, mode: str = "gain_only", **kwargs: Any) -> None:
         if not isinstance(inverse, InversePreisach):
             raise ValueError(f"inverse must be an InversePreisach, got {inverse!r}")
-        for bad in ("feedforward_gain", "mode", "phaser", "magnitude_source"):
+        for bad in ("feedforward_gain", "magnitude_source"):
             if bad in kwargs:
                 raise ValueError(f"{bad!r} is fixed by InverseFeedforwardController")
         self.inverse = inverse
-        super().__init__(None, loop_gain, fs_hz, feedforward_gain=0.0, mode="gain_only", **kwargs)
+        super().__init__(phaser, loop_gain, fs_hz, feedforward_gain=0.0, mode=mode, **kwargs)
 
     @classmethod
     def from_config(cls, config: Any, model: PreisachModel, initial: str = "demagnetized"
                     ) -> "InverseFeedforwardController":
-        """The loop of a :class:`~phaser_ros.core.design.ControllerConfig`, inverse feed-forward."""
+        """The loop of a :class:`~phaser_ros.core.design.ControllerConfig`, inverse feed-forward.
+
+        The feedback path's phaser is that of ``config.mode``
+        (``inverse_preisach_fixed`` -> fixed, ``..._variable`` -> variable; any
+        other mode: none).
+        """
+        from .design import INVERSE_MODES, make_lag, make_notch, make_phaser, phaser_mode
+
+        pm = phaser_mode(config.mode) if config.mode in INVERSE_MODES else "gain_only"
+        if pm not in ("gain_only", "fixed", "variable"):
+            raise ValueError(f"no inverse mode with the {pm!r} phaser")
         return cls(InversePreisach(model, initial), config.loop_gain, config.rate_hz,
+                   phaser=make_phaser(config, pm), mode=pm,
                    integral_hz=config.integral_hz,
                    command_limits=(config.command_min, config.command_max),
                    rolloff_hz=config.rolloff_hz if config.rolloff_hz > 0 else None,
                    rolloff_order=config.rolloff_order, anti_windup=config.anti_windup,
-                   integral_leak_hz=config.integral_leak_hz)
+                   integral_leak_hz=config.integral_leak_hz, notch=make_notch(config),
+                   lag=make_lag(config))
 
-    def reset(self, feedback: float = 0.0, command: float = 0.0) -> None:
-        """Bumpless reset of the loop; the inverse restarts from its memory at ``command``."""
-        super().reset(feedback, command)
-        if getattr(self, "inverse", None) is not None:
-            self.inverse.reset(command)
+    def reset(self, feedback: float = 0.0, command: float = 0.0,
+              magnitude: float | None = None) -> None:
+        """Bumpless reset: with ``reference == feedback`` the next command is ``command``.
+
+        The inverse restarts from its memory at ``command`` and gives ``f0 =
+        Inv[feedback]`` for the first tick; the feedback path (integrator,
+        filters, phaser) is reset to hold ``command - f0`` (exact with
+        integral action; see :meth:`PhaserController.reset`).
+        """
+        inv = getattr(self, "inverse", None)
+        if inv is None:  # during PhaserController.__init__
+            super().reset(feedback, command, magnitude)
+            return
+        feedback = float(feedback)
+        command = float(command)
+        if not (math.isfinite(feedback) and math.isfinite(command)):
+            raise ValueError(f"feedback and command must be finite, got {feedback!r}, "
+                             f"{command!r}")
+        inv.reset(command)
+        f0 = inv.step(feedback)
+        super().reset(feedback, command - f0, magnitude)
+        self._last_u = command
 
     def step(self, reference: float, feedback: float, feedforward: float | None = None,
              magnitude: float | None = None) -> float:
@@ -933,4 +970,4 @@ class InverseFeedforwardController(PhaserController):
             if not math.isfinite(reference):
                 raise ValueError(f"reference must be finite, got {reference!r}")
             feedforward = self.inverse.step(reference)
-        return super().step(reference, feedback, feedforward=feedforward)
+        return super().step(reference, feedback, feedforward=feedforward, magnitude=magnitude)
