@@ -76,8 +76,12 @@ __all__ = [
     "main",
 ]
 
-#: the compared controllers, in report order
-CONTROLLERS = ("gain_only", "fixed", "variable", "inverse_preisach")
+#: the compared controllers, in report order: ``gain_only`` is the variable
+#: design's loop without its phaser; ``pi`` the best loop without any phaser or
+#: model, found by the same procedure under the same margins; the others are
+#: each the procedure's design for that mode
+CONTROLLERS = ("gain_only", "pi", "fixed", "variable", "inverse_preisach",
+               "inverse_preisach_fixed", "inverse_preisach_variable")
 
 #: periods per grid cell (the first loop is dropped) and Fig. 18 plateau frequencies per preset
 _PRESET_TESTS = {"sma": dict(periods=3, fig18_hz=(0.01, 0.1)),
@@ -194,20 +198,36 @@ def test_plan(response: Any, quasistatic_hz: Sequence[float], frequencies_hz: Se
     return TestPlan(float(fs_hz), cells, centre, fig, tuple(extra))
 
 
+def _config_for(name: str, config: Any) -> Any:
+    """The configuration row ``name`` runs: ``config`` itself or its entry in a dict of them."""
+    if isinstance(config, dict):
+        if name in config:
+            return config[name]
+        if name == "gain_only" and "variable" in config:
+            return config["variable"]
+        raise ValueError(f"no design for controller {name!r} (designs: {sorted(config)})")
+    return config
+
+
 def make_controller(name: str, config: Any, model: Any, initial: str = "demagnetized") -> Any:
-    """A fresh controller ``name`` (one of :data:`CONTROLLERS`) of one design."""
+    """A fresh controller ``name`` (one of :data:`CONTROLLERS`).
+
+    ``config`` is one :class:`~phaser_ros.core.design.ControllerConfig` (every
+    row runs its loop) or ``{name: config}`` (each row its own design).
+    """
     from .core import design
     from .core.inverse import InverseFeedforwardController
 
-    if name == "inverse_preisach":
-        return InverseFeedforwardController.from_config(config, model, initial)
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLERS}")
-    return design.make_controller(config, mode=name)
+    cfg = _config_for(name, config)
+    if name in design.INVERSE_MODES:
+        return InverseFeedforwardController.from_config(cfg.replace(mode=name), model, initial)
+    return design.make_controller(cfg, mode="gain_only" if name == "pi" else name)
 
 
 def make_controllers(config: Any, model: Any, initial: str = "demagnetized") -> dict[str, Any]:
-    """The four controllers of one design (fresh instances)."""
+    """The controllers of one design (fresh instances)."""
     return {n: make_controller(n, config, model, initial) for n in CONTROLLERS}
 
 
@@ -226,7 +246,7 @@ def _measure(r: np.ndarray, y: np.ndarray, fs: float, keep) -> dict[str, float]:
 
 def run_comparison(plant: Any, config: Any, model: Any, plan: TestPlan,
                    controllers: Sequence[str] = CONTROLLERS, keep_traces: bool = False,
-                   progress=None) -> dict[str, Any]:
+                   progress=None, with_cost: bool = True) -> dict[str, Any]:
     """Run every controller over the test plan; return the results dictionary.
 
     Returns
@@ -305,9 +325,10 @@ def run_comparison(plant: Any, config: Any, model: Any, plan: TestPlan,
         summary.append(dict(name=name, M=_summary(vals["M"]),
                             M_normalized=_summary(vals["M_normalized"]), L=_summary(vals["L"]),
                             max_error=max(errs) if errs else math.nan))
-    cost = step_cost_us(config, model, controllers, fs)
-    for entry in summary:
-        entry["step_cost_us"] = cost[entry["name"]]
+    if with_cost:
+        cost = step_cost_us(config, model, controllers, fs)
+        for entry in summary:
+            entry["step_cost_us"] = cost[entry["name"]]
     out = {"controllers": summary, "cells": cells_out, "fig18": fig_out, "extra": extra_out,
            "plan": {"fs_hz": fs, "centre": plan.centre, "cells": list(plan.cells), "fig18": fig,
                     "extra": list(plan.extra)}}
@@ -366,8 +387,9 @@ def verdict(results: dict[str, Any]) -> list[str]:
                 lose.append(c)
         return win, tie, lose
 
-    pairs = [("variable", "gain_only"), ("fixed", "gain_only"), ("variable", "fixed"),
-             ("variable", "inverse_preisach"), ("fixed", "inverse_preisach")]
+    pairs = [("variable", "gain_only"), ("variable", "pi"), ("fixed", "pi"), ("variable", "fixed"),
+             ("variable", "inverse_preisach"), ("inverse_preisach_variable", "inverse_preisach"),
+             ("inverse_preisach_fixed", "inverse_preisach")]
     for a, b in pairs:
         if a in names and b in names:
             win, tie, lose = tally(a, b)
@@ -501,6 +523,90 @@ def make_plots(results: dict[str, Any], directory: str, prefix: str = "compare")
 
 
 # ---------------------------------------------------------------------------
+# robustness: design on the nominal plant, run on a changed one
+# ---------------------------------------------------------------------------
+def changed_plants(preset: str) -> list[tuple[str, Any]]:
+    """The changed plants of the robustness section: ``[(label, Transducer), ...]``.
+
+    Hysteresis weight +-20 %, coercivity +-15 % (the relays' switching
+    spread: ``coercivity`` and ``coercivity_scale`` together), plant gain -10 %
+    (hysteresis weight and linear gain), resonance (piezo) or thermal corner
+    (SMA) -10 %, and sensor noise of 0.2 % of the largest identified output.
+    """
+    import copy
+
+    from .core.transducer import PRESETS, _build
+
+    info = PRESETS[preset]
+    fs = float(info.fs_hz)
+
+    def make(label, edit=None, noise=0.0):
+        params = copy.deepcopy(info.params)
+        if edit is not None:
+            edit(params)
+        return label, _build(preset, params, fs, noise, 1)
+
+    def ev(key, factor):
+        def edit(p):
+            parts = p["everett"] if isinstance(p["everett"], list) else [p["everett"]]
+            for part in parts:
+                for k in key:
+                    part[k] = part[k] * factor
+        return edit
+
+    def gain(p):
+        ev(("weight",), 0.9)(p)
+        p["linear_gain"] *= 0.9
+
+    def dyn(p):
+        if "resonance_hz" in p:
+            p["resonance_hz"] *= 0.9
+        else:
+            p["cutoff_hz"] *= 0.9
+
+    out_peak = float(info.amplitudes[-1]) * (1.2 if preset == "piezo" else 0.5)
+    return [make("nominal"),
+            make("hysteresis weight +20 %", ev(("weight",), 1.2)),
+            make("hysteresis weight -20 %", ev(("weight",), 0.8)),
+            make("coercivity +15 %", ev(("coercivity", "coercivity_scale"), 1.15)),
+            make("coercivity -15 %", ev(("coercivity", "coercivity_scale"), 0.85)),
+            make("gain -10 %", gain),
+            make("resonance -10 %" if preset == "piezo" else "thermal corner -10 %", dyn),
+            make("sensor noise", noise=0.002 * out_peak)]
+
+
+def run_robustness(preset: str, config: Any, model: Any, plan: TestPlan,
+                   controllers: Sequence[str] = CONTROLLERS) -> dict[str, Any]:
+    """Every design (made on the nominal plant) run on each changed plant over the grid.
+
+    Returns ``{plant label: {controller: eq. 22 M}}`` plus ``max_error`` per
+    plant and controller (grid cells only, no Fig. 18).
+    """
+    out: dict[str, Any] = {}
+    for label, plant in changed_plants(preset):
+        sub = TestPlan(plan.fs_hz, plan.cells, plan.centre,
+                       dict(plan.fig18, amplitudes=[]), ())
+        res = run_comparison(plant, config, model, sub, controllers, with_cost=False)
+        out[label] = {c["name"]: {"M": c["M"], "max_error": c["max_error"]}
+                      for c in res["controllers"]}
+    return out
+
+
+def format_robustness(rob: dict[str, Any]) -> str:
+    """The robustness section as text: eq. 22 M per changed plant and controller."""
+    labels = list(rob)
+    names = list(next(iter(rob.values())))
+    lines = ["robustness (designed on the nominal plant; eq. 22 M on the changed plant):",
+             f"  {'plant':26s}" + "".join(f"{n[:14]:>15s}" for n in names) + "   best"]
+    for lab in labels:
+        row = rob[lab]
+        best = min(names, key=lambda n: row[n]["M"] if math.isfinite(row[n]["M"]) else math.inf)
+        lines.append(f"  {lab:26s}" + "".join(f"{row[n]['M']:15.5f}" for n in names)
+                     + f"   {best}")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------
 # command line
 # ---------------------------------------------------------------------------
 def _output_range(ident_results: Sequence[dict], response: Any) -> tuple[float, float]:
@@ -567,11 +673,13 @@ def prepare(preset: str | None = None, config_path: str | None = None, quick: bo
                             frequency_hz=r.segment.frequency_hz, y_min=r.y_min, y_max=r.y_max)
                        for r in ident.results]
         source = "offline identification (phaser-ros identify --offline)"
-        if config is None:
-            # one design for all: the variable phaser's, whose margins cover every angle used
-            config = ident_mod.design(ident, mode="variable")
+        designs = ident_mod.design(ident, model=model, all_modes=True, log=log)
+        if config is None:  # each row its own design by the one procedure
+            config = {**designs, "pi": designs["gain_only"], "gain_only": designs["variable"]}
+        else:
+            config = {**{n: config for n in CONTROLLERS}, "pi": designs["gain_only"]}
     notes = []
-    if config.mode not in ("variable", "gain_only"):
+    if isinstance(config, ControllerConfig) and config.mode not in ("variable", "gain_only"):
         notes.append(f"the configuration was designed for mode {config.mode!r}: its stability "
                      "margins were checked for that phaser's angle only, not for the variable "
                      "phaser's range")
@@ -582,7 +690,7 @@ def prepare(preset: str | None = None, config_path: str | None = None, quick: bo
     if quick:
         all_a = np.asarray(response.amplitudes)
         amps = all_a[[0, len(all_a) // 2, len(all_a) - 1]] if all_a.size > 2 else all_a
-    plan_t = test_plan(response, q, info.test_frequencies_hz, config.rate_hz,
+    plan_t = test_plan(response, q, info.test_frequencies_hz, _config_for("variable", config).rate_hz,
                        output_range=_output_range(seg_results, response),
                        periods=3 if quick else tests.get("periods", 5),
                        fig18_hz=tests.get("fig18_hz"), amplitudes=amps,
@@ -607,6 +715,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="with --config: the simulated plant (default: the YAML's preset note)")
     p.add_argument("--json", metavar="FILE", help="write the results as JSON")
     p.add_argument("--plots", metavar="DIR", help="write the figures (PNG) into DIR")
+    p.add_argument("--robustness", action="store_true",
+                   help="also run every design on changed plants (hysteresis weight +-20 %%, "
+                        "coercivity +-15 %%, gain -10 %%, resonance -10 %%, sensor noise)")
     p.add_argument("--quick", action="store_true",
                    help="reduced identification and test plan (smoke tests)")
     return p
@@ -629,21 +740,36 @@ def main(argv: list[str] | None = None) -> int:
     results["preset"] = setup["preset"]
     results["source"] = setup["source"]
     results["notes"] = setup["notes"]
-    results["design"] = {"mode": cfg.mode, "loop_gain": cfg.loop_gain,
-                         "integral_hz": cfg.integral_hz,
-                         "integral_leak_hz": cfg.integral_leak_hz,
-                         "feedforward_gain": cfg.feedforward_gain, "rolloff_hz": cfg.rolloff_hz,
-                         "angle_deg": cfg.angle_deg, "table_angles_deg": list(cfg.table_angles_deg)}
+    results["design"] = {}
+    for name in CONTROLLERS:
+        c = _config_for(name, cfg)
+        results["design"][name] = {
+            "mode": c.mode, "structure": c.notes.get("structure", "(given)"),
+            "loop_gain": c.loop_gain, "integral_hz": c.integral_hz,
+            "integral_leak_hz": c.integral_leak_hz, "feedforward_gain": c.feedforward_gain,
+            "rolloff_hz": c.rolloff_hz, "notch_hz": c.notch_hz, "lag_hz": c.lag_hz,
+            "lag_ratio": c.lag_ratio, "angle_deg": c.angle_deg,
+            "table_angles_deg": list(c.table_angles_deg),
+            "gain_margin_db": c.notes.get("gain_margin_db"),
+            "phase_margin_deg": c.notes.get("phase_margin_deg"),
+            "sensitivity_peak": c.notes.get("sensitivity_peak")}
+    if args.robustness:
+        results["robustness"] = run_robustness(setup["preset"], cfg, setup["model"],
+                                               setup["plan"])
     rep = setup["model"].report
     results["preisach_model"] = {"grid": setup["model"].everett.n,
                                  "u_range": list(setup["model"].u_range),
                                  "linear_gain": setup["model"].linear_gain,
                                  "fit_relative_rms": None if rep is None else rep.relative_rms}
     results["runtime_s"] = time.perf_counter() - t0
-    title = (f"{setup['preset']}: one design (K {cfg.loop_gain:.4g}, integral "
-             f"{cfg.integral_hz:.4g} Hz, "
-             f"kff {cfg.feedforward_gain:.4g}) for all four; {setup['source']}")
+    title = f"{setup['preset']}: {setup['source']}; designs (margins on every identified row):"
+    for name, d in results["design"].items():
+        gm, pm, ms = d["gain_margin_db"], d["phase_margin_deg"], d["sensitivity_peak"]
+        title += (f"\n  {name:26s} {d['structure']}, K {d['loop_gain']:.4g}"
+                  + (f"; GM {gm:.2f} dB, PM {pm:.1f} deg, Ms {ms:.3f}" if gm is not None else ""))
     print(format_table(results, title))
+    if "robustness" in results:
+        print(format_robustness(results["robustness"]))
     print(f"runtime {results['runtime_s']:.1f} s")
     if args.json:
         from .identify import _jsonable

@@ -462,8 +462,7 @@ def default_plan(preset: str, quick: bool = False) -> Plan:
                            margin_hf_hz=np.geomspace(2.0 * f2, 0.475 * fs, plan.sma_hf_points),
                            margin_lf_periods=(1, 2), margin_hf_periods=(4, 4),
                            precondition=(1.5 * a0, 2.0), preset=preset,
-                           design_options=dict(operating_hz=(min(tests), max(tests)),
-                                               mode="fixed"))
+                           design_options=dict(operating_hz=(min(tests), max(tests))))
     amps_all = tuple(float(a) for a in info.amplitudes)
     amps = amps_all if plan.piezo_amplitudes is None else tuple(
         amps_all[i] for i in plan.piezo_amplitudes)
@@ -890,30 +889,48 @@ def fit_model(ident: Identification, quasistatic_hz: tuple[float, float] | None 
     return fit_preisach(rec.u[keep], rec.y[keep], n=n, rows=mask[keep], max_rows=max_rows)
 
 
-def design(ident: Identification, mode: str | None = "auto", **overrides: Any):
-    """Run :func:`~phaser_ros.core.design.design_controller` on an identification.
+#: loop delay of the ROS graph beyond the sampled loop's one period (s): the
+#: controller's displacement -> command latency p99 measured by
+#: ``phaser-ros bench loop`` (1113 us, loop input mode, README "Loop timing"),
+#: rounded up -- a command that misses the actuator's next tick waits one more
+#: period, which the margins must survive
+ROS_EXTRA_DELAY_S = 0.0012
 
-    The plan's design options (those of ``phaser-ros reproduce`` for a preset)
-    are used unless overridden; ``mode='auto'`` lets the design choose.
+
+def design(ident: Identification, mode: str | None = "auto", model: Any = None,
+           model_file: str = "", extra_delay_s: float = ROS_EXTRA_DELAY_S,
+           all_modes: bool = False, log: Any = None, **overrides: Any):
+    """The one design procedure (:func:`~phaser_ros.core.design.design_controller`) on an identification.
+
+    Used by ``phaser-ros identify``, ``phaser-ros compare`` and
+    ``tools/make_configs.py`` alike.  The plan's design options (those of
+    ``phaser-ros reproduce`` for a preset: operating range, nominal
+    amplitude) are used unless overridden; ``mode='auto'`` (or None) returns the
+    recommended mode -- the lowest objective among the searched ones; with a
+    ``model`` (:func:`fit_model`) the objective is simulated on the identified
+    model and the inverse-Preisach modes are designed too.  The margins are
+    taken behind ``extra_delay_s`` of delay beyond one period (the ROS loop's).
     """
     from .core.design import design_controller
     from .core.transducer import PRESETS
 
     opts = dict(ident.plan.design)
     opts.update({k: v for k, v in overrides.items() if v is not None})
-    if mode != "auto":
-        opts["mode"] = mode
+    opts.pop("mode", None)
     info = PRESETS.get(ident.plan.preset) if ident.plan.preset else None
     kwargs: dict[str, Any] = dict(rate_hz=ident.plan.fs_hz, band_hz=ident.plan.band_hz)
     lim = opts.pop("command_limit", None)
     if lim is not None:
         kwargs["command_limits"] = (-float(lim), float(lim))
-    for key in ("operating_hz", "mode", "nominal_amplitude"):
+    for key in ("operating_hz", "nominal_amplitude", "modes", "evaluation_hz", "output_range"):
         if key in opts:
             kwargs[key] = opts.pop(key)
+    if mode not in (None, "auto"):
+        kwargs["mode"] = mode
     loops = [ident.loop_response] if ident.loop_response is not None else []
-    cfg = design_controller(ident.response, info, loop_responses=loops, **kwargs)
-    return cfg
+    return design_controller(ident.response, info, loop_responses=loops, model=model,
+                             model_file=model_file, extra_delay_s=extra_delay_s,
+                             all_modes=all_modes, log=log, **kwargs)
 
 
 def offline_identification(preset: str, plan: Plan | None = None, noise_std: float | None = None,
@@ -1750,9 +1767,14 @@ def _parser() -> argparse.ArgumentParser:
                       help="margin runs: least settling time, s (resonance ring-down)")
     plan.add_argument("--quick", action="store_true", help="the reduced plan (reproduce --quick)")
     des = p.add_argument_group("design")
-    des.add_argument("--mode", choices=("auto", "fixed", "variable"), default=None,
-                     help="phaser: auto = the design's choice (default: the preset's, "
-                          "as reproduce)")
+    des.add_argument("--mode", choices=("auto", "gain_only", "fixed", "variable",
+                                        "inverse_preisach", "inverse_preisach_fixed",
+                                        "inverse_preisach_variable"), default=None,
+                     help="the mode whose design is written: auto = the recommended one "
+                          "(lowest simulated M + 0.5 max|r-y| among those searched)")
+    des.add_argument("--extra-delay-ms", type=float, default=ROS_EXTRA_DELAY_S * 1e3,
+                     help="loop delay beyond one period for the margins (ms; default "
+                          "%(default)g, the ROS graph's measured latency p99)")
     des.add_argument("--operating-hz", type=float, nargs=2, metavar=("F1", "F2"),
                      help="frequencies the loop must serve (Hz; default the preset's tests)")
     des.add_argument("--nominal-amplitude", type=float,
@@ -2019,7 +2041,16 @@ def main(argv: list[str] | None = None) -> int:
     if checks["ok"]:
         mode = args.mode if args.mode is not None else (plan.design.get("mode") or "auto")
         try:
-            config = design(ident, mode=mode if mode else "auto",
+            model = fit_model(ident, tuple(checks["quasistatic_hz"]))
+        except (ValueError, IdentificationError) as exc:
+            print(f"note: no Preisach model fitted ({exc}); the loop is chosen in the "
+                  "frequency domain and no inverse_preisach mode is designed", file=sys.stderr)
+        json_out = args.json or (str(Path(args.out).with_suffix(".identification.json"))
+                                 if args.out else None)
+        try:
+            config = design(ident, mode=mode if mode else "auto", model=model,
+                            model_file=str(Path(json_out).resolve()) if json_out else "",
+                            extra_delay_s=args.extra_delay_ms * 1e-3,
                             operating_hz=tuple(args.operating_hz) if args.operating_hz else None,
                             nominal_amplitude=args.nominal_amplitude,
                             command_limit=args.command_limit or (
@@ -2031,10 +2062,6 @@ def main(argv: list[str] | None = None) -> int:
             config = config.replace(notes={
                 "identified_by": f"phaser-ros identify ({record.source})",
                 "preset": preset or "unknown"})
-            try:
-                model = fit_model(ident, tuple(checks["quasistatic_hz"]))
-            except (ValueError, IdentificationError) as exc:
-                print(f"note: no Preisach model fitted ({exc})", file=sys.stderr)
     print(format_report(ident, checks, config))
     json_path = args.json or (str(Path(args.out).with_suffix(".identification.json"))
                               if args.out else None)

@@ -2,7 +2,8 @@
 
 Properties checked
 ------------------
-* the loop tracks a constant setpoint and a step to another one: the
+* with the shipped defaults (:mod:`phaser_ros.ros.defaults`, no hand patch)
+  the loop tracks a constant setpoint and a step to another one: the
   displacement settles within 1 % of the setpoint range (0.06 output units)
   of each setpoint, within 20 s of wall time (real time, shared machine);
 * enable/disable is bumpless: while disabled the command is held exactly at
@@ -33,10 +34,6 @@ from phaser_ros.ros.testing import RosProbe  # noqa: E402
 START_S = 60.0  # node start-up under load (python + rclpy imports, discovery)
 SETTLE_S = 20.0
 TOL = 0.06
-#: a pure integrator (no leak): the default design's leaky integrator
-#: (``integral_leak_hz``) trades static accuracy for phase at the test
-#: frequencies and leaves a steady-state error of several percent on steps
-PI = {"integral_leak_hz": 0.0}
 
 
 @pytest.fixture
@@ -73,7 +70,7 @@ def test_closed_loop_tracks_setpoint_and_steps(spawn_node, probe, inputs):
     diags = probe.diagnostics()
     pub = probe.publisher(Float64, "setpoint", SETPOINT_QOS)
     spawn_node("actuator")
-    ctl = spawn_node("controller", params={**PI, **inputs})
+    ctl = spawn_node("controller", params=dict(inputs))
     probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
     probe.wait_for(lambda: len(states) > 0, START_S, "controller_state")
 
@@ -116,7 +113,7 @@ def test_enable_disable_is_bumpless(spawn_node, probe, mode):
     commands = probe.record(StampedScalar, "command", CONTROL_QOS, transform=lambda m: m.value)
     pub = probe.publisher(Float64, "setpoint", SETPOINT_QOS)
     spawn_node("actuator")
-    spawn_node("controller", params={**PI, "mode": mode})
+    spawn_node("controller", params={"mode": mode})
     probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
     probe.wait_for(lambda: len(states) > 0, START_S, "controller_state")
     _publish_until_seen(probe, pub, states, 1.5)

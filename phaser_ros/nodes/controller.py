@@ -75,8 +75,8 @@ from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 
 from msg_defs.msg import ControllerState, StampedScalar
-from phaser_ros.core.control import MAGNITUDE_SOURCES, MODES
-from phaser_ros.core.design import ROS_PARAMETERS, ControllerConfig, make_controller
+from phaser_ros.core.control import MAGNITUDE_SOURCES
+from phaser_ros.core.design import CONFIG_MODES, ROS_PARAMETERS, ControllerConfig, make_controller
 from phaser_ros.ros import defaults
 from phaser_ros.ros.base import PhaserNode, monotonic
 from phaser_ros.ros.direct import DirectSubscription
@@ -107,10 +107,18 @@ REFERENCE_ACTIONS = ("hold", "safe")
 #: value cannot change live. ControllerConfig cross-checks the rest.
 _CONSTRAINTS: dict[str, dict] = {
     "rate_hz": dict(range=(1.0, 20000.0), read_only=True),
-    "mode": dict(choices=MODES),
+    "mode": dict(choices=CONFIG_MODES,
+                 constraints="inverse_preisach* modes need model_file"),
     "loop_gain": dict(range=(0.0, 1e6)),
     "integral_hz": dict(range=(0.0, 1e4), constraints="< rate_hz/2"),
-    "integral_leak_hz": dict(range=(0.0, 1e4), constraints="< integral_hz"),
+    "integral_leak_hz": dict(range=(0.0, 1e4), constraints="< integral_hz when integral_hz > 0"),
+    "notch_hz": dict(range=(0.0, 1e4), constraints="0 = none; < rate_hz/2"),
+    "notch_zero_damping": dict(range=(0.0, 10.0), constraints="< notch_pole_damping"),
+    "notch_pole_damping": dict(range=(1e-6, 10.0), constraints="> notch_zero_damping"),
+    "lag_hz": dict(range=(0.0, 1e4), constraints="0 = none; < rate_hz/2"),
+    "lag_ratio": dict(range=(1.0, 1e6), constraints="> 1"),
+    "model_file": dict(constraints="JSON with a Preisach model (phaser-ros identify's "
+                                   ".identification.json); read when the mode needs it"),
     "feedforward_gain": dict(range=(-1e6, 1e6)),
     "band_hz": dict(range=(1e-6, 1e5), min_length=2, max_length=2,
                     constraints="0 < f1 < f2 < rate_hz/2"),
