@@ -1,5 +1,6 @@
 # phaser_ros parameters for the 'piezo' preset: written by tools/make_configs.py
-# from phaser_ros.core.design.design_controller (do not edit by hand).
+# by the one design procedure, phaser_ros.identify.design (do not edit by hand;
+# CI: tools/make_configs.py --check).
 # PZT bimorph (paper Sec. VIII-B). Command: drive voltage (normalised), amplitudes 0.5..3.5 peak (1:7), amplifier limit 5.0. Chain: input saturation -> symmetric Rayleigh-like Preisach (Gaussian bias spread 3, coercivity scale 2, weight 2.2) + unit linear gain -> lightly damped resonance 200 Hz (zeta 0.05, +20 dB peak). Mostly linear: hysteresis is 6 % (A=0.5) to 22 % (A=3.5) of the output; lag 1.5 deg at A=0.5 rising to 4 deg at A=3.5, phase flat within 0.3 deg from DC to about 10 Hz.
 
 actuator:
@@ -9,54 +10,72 @@ actuator:
     noise_std: 0.0
 
 # phaser_ros controller parameters (phaser_ros.core.design)
-# command_authority_gain: 1.76697
-# crossover_hz: nan
-# delay_compensation_deg: 0
-# feedforward_gain_error_max: 0.143826
-# gain_margin_db: 4
-# gain_only_gain_margin_db: 5.38582
-# gain_only_phase_margin_deg: inf
+# command_authority_gain: 1.76708
+# crossover_hz: 44.8268
+# design_fixed: M 0.0020801, max|r-y| 0.01423, chatter 4.12e-10; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 22.51
+# design_gain_only: M 0.0021465, max|r-y| 0.01507, chatter 2.92e-10; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 24.92
+# design_inverse_preisach: M 0.00021654, max|r-y| 0.003674, chatter 2.85e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 8.94 Hz x100, K 23.62
+# design_inverse_preisach_fixed: M 0.00016069, max|r-y| 0.003488, chatter 2.65e-08; PI fi=52.9 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 20 Hz x10, K 3.39
+# design_inverse_preisach_variable: M 0.00023943, max|r-y| 0.003761, chatter 2.85e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 8.94 Hz x100, K 20.07
+# design_variable: M 0.0020933, max|r-y| 0.01364, chatter 3.04e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 21.15
+# gain_margin_db: 6.60619
 # identified_amplitudes: [0.5, 1, 1.5, 2, 2.5, 3, 3.5]
-# identified_lag_deg: [1.54155, 2.53356, 3.19647, 3.62671, 3.889, 4.02819, 4.07626]
+# identified_lag_deg: [1.54148, 2.53346, 3.19634, 3.62655, 3.88882, 4.028, 4.07604]
+# identified_resonance: 200 Hz, damping 0.0531
 # implementation: lead
 # inband_gain: 1.1263
-# lag_at_nominal_deg: 2.53356
+# lag_at_nominal_deg: 2.53346
 # loop_gain_limited_by: stability margins
-# low_frequency_boost: 2
 # margin_data_up_to_hz: 490
-# max_controller_phase_deg: 3.57504
-# min_return_difference_in_operating_range: 1.65712
+# margins_if_mode_fixed: GM 7.15 dB, PM 49.2 deg, Ms 1.895
+# margins_if_mode_gain_only: GM 8.06 dB, PM 49.6 deg, Ms 1.756
+# margins_if_mode_variable: GM 6.61 dB, PM 48.5 deg, Ms 2.000
+# min_return_difference_in_operating_range: 69.876
+# objective: M + 0.5 max|r-y| (eq. 22, simulated on the identified model: Preisach fit + resonance dynamics)
+# objective_M: 0.00209332
+# objective_chatter_ratio: 3.0415e-08
+# objective_max_error: 0.0136379
 # operating_hz: [0.5, 2]
-# phase_margin_deg: inf
+# phase_margin_deg: 48.4679
 # quasistatic_hz: [0.1, 10]
-# recommended_mode: variable
-# ros_extra_loop_delay_s: 0.003
-# sensitivity_peak: 1.4539
+# recommended_mode: inverse_preisach_fixed
+# recommended_phaser: variable
+# requirements: GM >= 6 dB, PM >= 45 deg, Ms <= 2 on every one of 10 identified rows, loop delay 1/rate + 1.2 ms; chatter <= 0.02
+# ros_extra_loop_delay_s: 0.0012
+# sensitivity_peak: 2
+# shipped_mode: variable: lowest objective of gain_only, fixed, variable (modes that need no model file)
+# structure: PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100
 controller:
   ros__parameters:
     rate_hz: 1000.0  # Hz
     mode: "variable"
-    loop_gain: 0.2423764384023086  # command/output
-    integral_hz: 128.04649399363174  # Hz
-    feedforward_gain: 0.8878654177148827  # command/output
+    loop_gain: 21.150044474465872  # command/output
+    integral_hz: 125.0  # Hz
+    feedforward_gain: 0.8878655061969329  # command/output
     band_hz: [0.1, 10.0]  # Hz
     order: 4
     refine: true
-    angle_deg: 2.533564791049055  # deg
-    table_amplitudes: [0.5341965088441981, 1.1262968238741862, 1.7620709384423794, 2.4286946518215116, 3.1148913657714985, 3.8110008827187922, 4.509006381650918]  # input units
-    table_angles_deg: [1.5415495061517739, 2.533564791049055, 3.1964716632416224, 3.6267055066666467, 3.8889976974776617, 4.0281939996883, 4.076255188103287]  # deg
+    angle_deg: 2.5334598350515223  # deg
+    table_amplitudes: [0.5341964869730706, 1.126296711630776, 1.7620706646202298, 2.4286941584328057, 3.114890609764732, 3.81099983305841, 4.509005017233363]  # input units
+    table_angles_deg: [1.5414844393269431, 2.5334598350515223, 3.1963375665650124, 3.6265485319775066, 3.88882138852014, 4.028000139521143, 4.076044544442371]  # deg
     magnitude_estimator: "loop"
     magnitude_source: "reference"
-    estimator_dead_band: 0.005341965088441981  # input units
+    estimator_dead_band: 0.005341964869730707  # input units
     interpolation: "pchip"
     command_min: -5.0  # input units
     command_max: 5.0  # input units
-    rolloff_hz: 50.362699649123236  # Hz
+    rolloff_hz: 0.0  # Hz
     rolloff_order: 2
     anti_windup: true
     pd_frequency_hz: 1.0  # Hz
     hilbert_numtaps: 0
-    integral_leak_hz: 128.04649399363174  # Hz
+    integral_leak_hz: 0.0  # Hz
+    notch_hz: 200.01133844807325  # Hz
+    notch_zero_damping: 0.1593537652850726
+    notch_pole_damping: 1.0
+    lag_hz: 8.944271909999161  # Hz
+    lag_ratio: 100.0
+    model_file: ""
     setpoint_min: -6.0
     setpoint_max: 6.0
     displacement_timeout_s: 0.05

@@ -1,5 +1,6 @@
 # phaser_ros parameters for the 'sma' preset: written by tools/make_configs.py
-# from phaser_ros.core.design.design_controller (do not edit by hand).
+# by the one design procedure, phaser_ros.identify.design (do not edit by hand;
+# CI: tools/make_configs.py --check).
 # Antagonist shape-memory-alloy pair (paper Sec. VIII-A). Command: normalised heating current, nominal amplitude 1.0 peak; the driver accepts up to 10.0 briefly (input saturation), i.e. headroom for a closed loop to push the slow thermal response. Chain: input saturation -> dead band 0.1 -> thermal first-order low-pass 2 Hz -> asymmetric Preisach (split-normal bias, coercivity 0.378) + 0.05 linear -> output saturation (-0.68, 0.55). Quasistatic first-harmonic lag 38 deg at the nominal amplitude; the lag falls with amplitude as the loops saturate. Hysteresis dominated; minor reversals below 0.76 (drive units) see only the 0.05 linear slope.
 
 actuator:
@@ -9,45 +10,57 @@ actuator:
     noise_std: 0.0
 
 # phaser_ros controller parameters (phaser_ros.core.design)
-# command_authority_gain: 5.72126
-# crossover_hz: 0.00245464
-# delay_compensation_deg: 0
-# feedforward_gain_error_max: 0.439615
-# gain_margin_db: 6.15644
-# gain_only_gain_margin_db: 19.9815
-# gain_only_phase_margin_deg: 45.0405
+# command_authority_gain: 5.72075
+# crossover_hz: 8.06184
+# design_fixed: M 0.011796, max|r-y| 0.07727, chatter 6.55e-07; PI fi=0.669 Hz, lag 0.894 Hz x100, K 86.95
+# design_gain_only: M 0.010818, max|r-y| 0.08003, chatter 3.78e-07; PI fi=0.2 Hz, lag 0.894 Hz x10, K 45.84
+# design_inverse_preisach: M 0.0011672, max|r-y| 0.015, chatter 1.88e-07; PI fi=0.2 Hz, lag 0.894 Hz x10, K 45.84
+# design_inverse_preisach_fixed: M 0.0012952, max|r-y| 0.01525, chatter 3.82e-08; PI fi=0.669 Hz, lag 0.894 Hz x100, K 86.95
+# design_inverse_preisach_variable: M 0.0013008, max|r-y| 0.01696, chatter 1.35e-07; PI fi=2.24 Hz, lag 0.2 Hz x10, K 4.375
+# design_variable: M 0.01398, max|r-y| 0.08483, chatter 9.91e-05; PI fi=2.24 Hz, lag 0.2 Hz x10, K 4.375
+# gain_margin_db: 10.4051
 # identified_amplitudes: [0.7, 0.85, 1, 1.2, 1.4]
 # identified_lag_deg: [49.0535, 42.8903, 38.172, 31.5768, 26.5919]
+# identified_resonance: none
 # implementation: lead
 # inband_gain: 0.757473
 # lag_at_nominal_deg: 38.172
 # loop_gain_limited_by: stability margins
-# low_frequency_boost: 64
 # margin_data_up_to_hz: 95
-# max_controller_phase_deg: 20
-# min_return_difference_in_operating_range: 2.93945
+# margins_if_mode_fixed: GM 10.41 dB, PM 45.0 deg, Ms 1.639
+# margins_if_mode_gain_only: GM -68.32 dB, PM 8.2 deg, Ms 7.310
+# margins_if_mode_variable: GM -48.13 dB, PM 36.9 deg, Ms 2.934
+# min_return_difference_in_operating_range: 53.9822
+# objective: M + 0.5 max|r-y| (eq. 22, simulated on the identified model: Preisach fit + lowpass dynamics)
+# objective_M: 0.0117964
+# objective_chatter_ratio: 6.55237e-07
+# objective_max_error: 0.0772744
 # operating_hz: [0.01, 0.1]
-# phase_margin_deg: 35.0001
+# phase_margin_deg: 45
 # quasistatic_hz: [0.01, 0.02]
-# recommended_mode: variable
-# ros_extra_loop_delay_s: 0.003
-# sensitivity_peak: 1.93702
+# recommended_mode: inverse_preisach
+# recommended_phaser: variable
+# requirements: GM >= 6 dB, PM >= 45 deg, Ms <= 2 on every one of 8 identified rows, loop delay 1/rate + 1.2 ms; chatter <= 0.02
+# ros_extra_loop_delay_s: 0.0012
+# sensitivity_peak: 1.63886
+# shipped_mode: fixed: lowest objective of gain_only, fixed, variable (modes that need no model file)
+# structure: PI fi=0.669 Hz, lag 0.894 Hz x100
 controller:
   ros__parameters:
     rate_hz: 200.0  # Hz
     mode: "fixed"
-    loop_gain: 0.07892519994458248  # command/output
-    integral_hz: 17.309107742564123  # Hz
-    feedforward_gain: 1.32017966079147  # command/output
+    loop_gain: 86.94677104666474  # command/output
+    integral_hz: 0.668740304976422  # Hz
+    feedforward_gain: 1.3201795949000519  # command/output
     band_hz: [0.005, 0.5]  # Hz
     order: 6
     refine: true
-    angle_deg: 38.171983891876245  # deg
-    table_amplitudes: [0.29713365255455454, 0.5893614573153975, 0.7574726605017404, 0.7705221508519279, 0.7747725311900204]  # input units
-    table_angles_deg: [49.053509432454696, 42.89027317337905, 38.171983891876245, 31.57683159893108, 26.59190467828973]  # deg
+    angle_deg: 38.171983450441815  # deg
+    table_amplitudes: [0.2971336525545545, 0.5893614573153977, 0.7574726983079207, 0.7705221508519277, 0.7747725311900204]  # input units
+    table_angles_deg: [49.05350943245471, 42.89027317337903, 38.171983450441815, 31.576831598931065, 26.591904678289723]  # deg
     magnitude_estimator: "loop"
     magnitude_source: "reference"
-    estimator_dead_band: 0.0029713365255455457  # input units
+    estimator_dead_band: 0.002971336525545545  # input units
     interpolation: "pchip"
     command_min: -10.0  # input units
     command_max: 10.0  # input units
@@ -56,7 +69,13 @@ controller:
     anti_windup: true
     pd_frequency_hz: 0.05  # Hz
     hilbert_numtaps: 0
-    integral_leak_hz: 0.27474774194546225  # Hz
+    integral_leak_hz: 0.0  # Hz
+    notch_hz: 0.0  # Hz
+    notch_zero_damping: 0.05
+    notch_pole_damping: 0.7
+    lag_hz: 0.8944271909999161  # Hz
+    lag_ratio: 100.0
+    model_file: ""
     setpoint_min: -0.68
     setpoint_max: 0.55
     displacement_timeout_s: 0.05

@@ -188,15 +188,15 @@ def test_design_amplitude_dependent_lag_gives_variable_phaser_in_output_units():
     amps, lags, gains = [0.5, 1.0, 2.0], [1.5, 2.5, 3.5], [1.0, 1.1, 1.2]
     resp = synthetic(amps, lags, gains, BAND_F)
     cfg = design_controller(resp, None, rate_hz=FS, band_hz=(0.1, 10.0), operating_hz=(0.5, 2.0),
-                            nominal_amplitude=1.0, command_limits=(-5.0, 5.0))
-    assert cfg.mode == "variable"
+                            nominal_amplitude=1.0, command_limits=(-5.0, 5.0), mode="variable")
+    assert cfg.mode == "variable" and cfg.notes["recommended_phaser"] == "variable"
     np.testing.assert_allclose(cfg.table_amplitudes, np.multiply(amps, gains))
     np.testing.assert_allclose(cfg.table_angles_deg, lags)
     assert cfg.angle_deg == pytest.approx(2.5)
     fixed = design_controller(resp, None, rate_hz=FS, band_hz=(0.1, 10.0), mode="fixed",
                               operating_hz=(0.5, 2.0), nominal_amplitude=1.0,
                               command_limits=(-5.0, 5.0))
-    assert fixed.mode == "fixed" and fixed.notes["recommended_mode"] == "variable"
+    assert fixed.mode == "fixed" and fixed.notes["recommended_phaser"] == "variable"
 
 
 @pytest.mark.parametrize("band, impl", [((0.9, 1.1), "pd"), ((0.5, 1.5), "hilbert"),
@@ -206,7 +206,7 @@ def test_design_implementation_follows_the_band(band, impl):
     freqs = sorted(set(BAND_F) | {band[0], math.sqrt(band[0] * band[1]), band[1]})
     resp = synthetic([1.0], [10.0], [1.0], freqs)
     cfg = design_controller(resp, None, rate_hz=FS, band_hz=band, nominal_amplitude=1.0,
-                            command_limits=(-5.0, 5.0))
+                            command_limits=(-5.0, 5.0), mode="fixed")
     assert cfg.notes["implementation"] == impl
     if impl != "lead":
         assert cfg.mode == impl

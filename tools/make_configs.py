@@ -4,8 +4,8 @@
 For each transducer preset: identify the simulated plant by stepped sine
 (in-band amplitudes x frequencies, plus margin runs up to Nyquist, as
 ``phaser-ros reproduce`` does), run
-:func:`phaser_ros.core.design.design_controller` (the paper's Sec. VIII-C
-procedure) with the ROS loop's extra delay in the margins, and write a ROS 2 parameter file for the four nodes
+the one design procedure (:func:`phaser_ros.identify.design`, as ``identify`` and
+``compare``) with the ROS loop's delay in the margins, and write a ROS 2 parameter file for the four nodes
 (``ros2 run phaser_ros <node> --ros-args --params-file config/<preset>.yaml``,
 or the launch file). The controller node's built-in defaults
 (:mod:`phaser_ros.ros.defaults`) are the design for ``DEFAULT_PRESET``.
@@ -17,7 +17,6 @@ files on disk differ from what the design gives now, write nothing).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
@@ -26,7 +25,6 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from phaser_ros.core.design import design_controller  # noqa: E402
 from phaser_ros.core.transducer import PRESETS  # noqa: E402
 
 DEFAULT_PRESET = "piezo"
@@ -40,47 +38,77 @@ SIGNALS = {"piezo": dict(kind="sine", amplitude=3.0, frequency_hz=1.0, offset=0.
 SETPOINT_LIMITS = {"piezo": (-6.0, 6.0), "sma": (-0.68, 0.55)}
 
 
-#: loop delay over DDS beyond the one sample the core's design assumes (s):
-#: displacement transport + wait for the controller's tick + command transport +
-#: wait for the actuator's tick (two unsynchronized 1 kHz loops, ~0.5 ms
-#: transport each way) -- measured 1-2 samples, with margin for jitter
-EXTRA_DELAY_S = 0.003
+#: the modes a shipped file may run without a model file (the node's defaults
+#: must start on any machine); the recommended mode overall -- possibly an
+#: inverse_preisach one -- is named in the YAML's comments with its figures
+SHIPPABLE = ("gain_only", "fixed", "variable")
 
 
-def delayed(response, delay_s: float):
-    """``response`` seen through a pure delay ``delay_s`` (phase - 360 f d)."""
-    f = np.asarray(response.frequencies_hz, dtype=float)
-    return dataclasses.replace(
-        response, phase_deg=np.asarray(response.phase_deg) - 360.0 * f[None, :] * delay_s)
+def design(preset: str, extra_delay_s: float | None = None, log=None):
+    """Identify ``preset`` offline and run the one design procedure; return the shipped config.
 
-
-def design(preset: str, extra_delay_s: float = EXTRA_DELAY_S):
-    """Identify ``preset`` and return its ControllerConfig.
-
-    Identification and design choices are those of ``phaser-ros reproduce``
-    (:func:`phaser_ros.reproduce.identify`, and the operating range and mode
-    of :func:`phaser_ros.reproduce.design_for`). In addition the stability
-    margins are taken on the identified responses behind ``extra_delay_s`` of
-    pure delay (the ROS loop's transport and sampling delay), so the loop
-    stays stable over DDS; the phase-lag table comes from the plant alone.
+    The identification is ``phaser-ros identify --offline <preset>``'s
+    (:func:`phaser_ros.identify.default_plan`, :func:`~phaser_ros.identify.offline_identification`,
+    :func:`~phaser_ros.identify.fit_model`) and the design is
+    :func:`phaser_ros.identify.design` -- the procedure ``identify`` and
+    ``compare`` use -- with the ROS loop's delay
+    (:data:`phaser_ros.identify.ROS_EXTRA_DELAY_S`: one period plus the
+    measured displacement -> command latency p99).  Of the designed modes the
+    one with the lowest simulated objective among :data:`SHIPPABLE` is
+    shipped; its margins if the mode is switched live to another phaser are
+    checked and written into the notes.
     """
-    from phaser_ros.reproduce import FULL, identify
+    from phaser_ros import identify as ident_mod
 
     info = PRESETS[preset]
-    resp, loop = identify(preset, FULL)
-    margins = [loop]
-    if extra_delay_s > 0:
-        margins += [delayed(resp, extra_delay_s), delayed(loop, extra_delay_s)]
-    tests = tuple(float(f) for f in info.test_frequencies_hz)
-    if preset == "sma":
-        config = design_controller(resp, info, loop_responses=margins,
-                                   operating_hz=(min(tests), max(tests)), mode="fixed")
-    else:
-        f_lo, f_hi = (float(v) for v in FULL.fig18_hz)
-        config = design_controller(resp, info, loop_responses=margins,
-                                   operating_hz=(min(f_lo, min(tests)), max(f_hi, max(tests))))
-    config.notes["ros_extra_loop_delay_s"] = extra_delay_s
+    plan = ident_mod.default_plan(preset)
+    ident = ident_mod.offline_identification(preset, plan)
+    checks = ident_mod.check(ident, nominal_amplitude=info.nominal_amplitude)
+    if not checks["ok"]:
+        raise SystemExit(f"{preset}: identification refused: {checks['problems']}")
+    model = ident_mod.fit_model(ident, tuple(checks["quasistatic_hz"]))
+    delay = ident_mod.ROS_EXTRA_DELAY_S if extra_delay_s is None else extra_delay_s
+    designs = ident_mod.design(ident, model=model, extra_delay_s=delay, all_modes=True, log=log)
+    ship = min(SHIPPABLE, key=lambda m: designs[m].notes["objective_M"]
+               + 0.5 * designs[m].notes["objective_max_error"])
+    config = designs[ship]
+    config.notes["shipped_mode"] = (f"{ship}: lowest objective of {', '.join(SHIPPABLE)} "
+                                    "(modes that need no model file)")
+    config.notes["ros_extra_loop_delay_s"] = delay
+    config.notes.update(_switch_margins(config, ident, delay))
     return config
+
+
+def _switch_margins(config, ident, delay_s: float) -> dict:
+    """Worst GM/PM/Ms of the shipped loop with each phaser mode (a live mode switch)."""
+    import math
+
+    from phaser_ros.core import loop_design as ld
+    from phaser_ros.core.design import make_controller
+
+    fs = config.rate_hz
+    grid = np.geomspace(config.band_hz[0] / 3.0, 0.499 * fs, 500)
+    rows, _ = ld.margin_rows([ident.response, ident.loop_response], grid)
+    delay = ld.loop_delay(grid, fs, delay_s)
+    out = {}
+    for mode in SHIPPABLE:
+        ctl = make_controller(config, mode=mode)
+        mags = (config.table_amplitudes if mode == "variable" else (None,))
+        worst = None
+        for a in mags:
+            c = ctl.frequency_response(grid, a) if a is not None else ctl.frequency_response(grid)
+            chk = ld.MarginCheck([c * row * delay for row in rows], grid, ld.Requirements())
+            m = chk.margins(1.0)
+            if worst is None:
+                worst = m
+            else:
+                worst = {k: (min(worst[k], m[k]) if k != "sensitivity_peak"
+                             else max(worst[k], m[k])) for k in m}
+        gm = 20 * math.log10(worst["gain_margin"]) if math.isfinite(worst["gain_margin"]) \
+            else math.inf
+        out[f"margins_if_mode_{mode}"] = (f"GM {gm:.2f} dB, PM {worst['phase_margin_deg']:.1f} "
+                                          f"deg, Ms {worst['sensitivity_peak']:.3f}")
+    return out
 
 
 def _yaml_value(v) -> str:
@@ -108,7 +136,8 @@ def config_yaml(preset: str, config) -> str:
     lo, hi = SETPOINT_LIMITS[preset]
     rate = float(config.rate_hz)
     head = (f"# phaser_ros parameters for the {preset!r} preset: written by tools/make_configs.py\n"
-            "# from phaser_ros.core.design.design_controller (do not edit by hand).\n"
+            "# by the one design procedure, phaser_ros.identify.design (do not edit by hand;\n"
+            "# CI: tools/make_configs.py --check).\n"
             f"# {info.description}\n")
     controller = config.to_yaml("controller")
     # the controller node's own parameters, after the designed ones
@@ -157,18 +186,21 @@ def defaults_py(preset: str, config) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--check", action="store_true", help="compare, do not write")
-    ap.add_argument("--extra-delay-ms", type=float, default=EXTRA_DELAY_S * 1e3,
-                    help="loop delay beyond one sample for the margins (default %(default)g)")
+    ap.add_argument("--extra-delay-ms", type=float, default=None,
+                    help="loop delay beyond one period for the margins (ms; default the "
+                         "measured ROS latency, phaser_ros.identify.ROS_EXTRA_DELAY_S)")
     args = ap.parse_args(argv)
     outputs: dict[Path, str] = {}
     for preset in PRESETS:
-        config = design(preset, args.extra_delay_ms * 1e-3)
+        config = design(preset, None if args.extra_delay_ms is None
+                        else args.extra_delay_ms * 1e-3)
         outputs[REPO / "config" / f"{preset}.yaml"] = config_yaml(preset, config)
         if preset == DEFAULT_PRESET:
             outputs[REPO / "phaser_ros" / "ros" / "defaults.py"] = defaults_py(preset, config)
-        print(f"{preset}: mode {config.mode}, K {config.loop_gain:.4g}, kff "
-              f"{config.feedforward_gain:.4g}, angle {config.angle_deg:.3f} deg, "
-              f"band {config.band_hz} Hz")
+        print(f"{preset}: mode {config.mode}, {config.notes['structure']}, K "
+              f"{config.loop_gain:.4g}, kff {config.feedforward_gain:.4g}, simulated M "
+              f"{config.notes['objective_M']:.4g}; recommended overall "
+              f"{config.notes['recommended_mode']}")
     stale = []
     for path, text in outputs.items():
         old = path.read_text() if path.exists() else None

@@ -1067,8 +1067,10 @@ def design_controller(
             else _fin("estimator_dead_band", estimator_dead_band))
 
     # which modes
-    if modes is None:
-        modes = [m for m in SEARCHED_MODES if model is not None or m not in INVERSE_MODES]
+    if modes is None:  # variable only with an amplitude-dependent lag and a lead
+        modes = [m for m in SEARCHED_MODES if (model is not None or m not in INVERSE_MODES)
+                 and (phaser_mode(m) != "variable" or (lags.size > 1 and
+                                                       implementation == "lead"))]
     modes = list(dict.fromkeys(list(modes) + ([mode] if mode else [])))
     for m_ in modes:
         if m_ not in CONFIG_MODES:
