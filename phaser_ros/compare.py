@@ -73,6 +73,10 @@ __all__ = [
     "make_plots",
     "step_cost_us",
     "prepare",
+    "read_config",
+    "changed_plants",
+    "run_robustness",
+    "format_robustness",
     "main",
 ]
 
@@ -626,6 +630,37 @@ def _output_range(ident_results: Sequence[dict], response: Any) -> tuple[float, 
     return best[1]
 
 
+def read_config(path: str) -> tuple[Any, str | None]:
+    """The controller configuration and the preset of any ``--params-file`` the node takes.
+
+    A file ``identify`` wrote (preset in its ``# preset:`` note) or one for
+    the whole graph (``config/<preset>.yaml``: the actuator section names the
+    preset); the controller node's own parameters in it are skipped.
+    Returns ``(ControllerConfig, preset or None)``.
+    """
+    import yaml
+
+    from .core.design import ControllerConfig
+    from .core.transducer import PRESETS
+
+    text = Path(path).read_text(encoding="utf-8")
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{path}: not YAML ({exc})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: not a ROS 2 parameter file")
+    config = ControllerConfig.from_ros_params(doc)
+    m = re.search(r"^#\s*preset:\s*(\S+)\s*$", text, re.M)
+    act = doc.get("actuator", {})
+    act = act.get("ros__parameters", {}) if isinstance(act, dict) else {}
+    if m and m.group(1) in PRESETS:
+        return config, m.group(1)
+    if act.get("preset") in PRESETS:
+        return config, act["preset"]
+    return config, None
+
+
 def prepare(preset: str | None = None, config_path: str | None = None, quick: bool = False,
             log=None) -> dict[str, Any]:
     """Plant, design, model and test plan for ``--preset`` or ``--config`` (see ``main``)."""
@@ -635,16 +670,12 @@ def prepare(preset: str | None = None, config_path: str | None = None, quick: bo
     from .core.transducer import PRESETS, make_transducer
 
     log = log or (lambda s: None)
-    config = None
+    config = user_cfg = None
     data = None
     if config_path is not None:
-        import yaml
-
-        text = Path(config_path).read_text(encoding="utf-8")
-        config = ControllerConfig.from_ros_params(yaml.safe_load(text))
-        m = re.search(r"^#\s*preset:\s*(\S+)\s*$", text, re.M)
-        if preset is None and m and m.group(1) in PRESETS:
-            preset = m.group(1)
+        config, found = read_config(config_path)
+        user_cfg = config
+        preset = preset or found
         side = Path(config_path).with_suffix(".identification.json")
         if side.exists():
             data = json.loads(side.read_text(encoding="utf-8"))
@@ -659,6 +690,9 @@ def prepare(preset: str | None = None, config_path: str | None = None, quick: bo
         q = tuple(data["checks"]["quasistatic_hz"])
         seg_results = data.get("segments", [])
         source = f"identification file ({data.get('source')})"
+        # every row runs the given loop (pi: the same loop without phaser -- the
+        # identification file holds no margin runs to design another)
+        config = {n: config for n in CONTROLLERS}
     else:
         plan = ident_mod.default_plan(preset, quick=quick)
         log(f"offline identification of {preset} ({plan.duration_s:.0f} s of excitation)")
@@ -673,14 +707,15 @@ def prepare(preset: str | None = None, config_path: str | None = None, quick: bo
                             frequency_hz=r.segment.frequency_hz, y_min=r.y_min, y_max=r.y_max)
                        for r in ident.results]
         source = "offline identification (phaser-ros identify --offline)"
-        designs = ident_mod.design(ident, model=model, all_modes=True, log=log)
+        designs = ident_mod.design(ident, model=model, all_modes=True, log=log,
+                                   n_simulated=2 if quick else None)
         if config is None:  # each row its own design by the one procedure
             config = {**designs, "pi": designs["gain_only"], "gain_only": designs["variable"]}
         else:
             config = {**{n: config for n in CONTROLLERS}, "pi": designs["gain_only"]}
     notes = []
-    if isinstance(config, ControllerConfig) and config.mode not in ("variable", "gain_only"):
-        notes.append(f"the configuration was designed for mode {config.mode!r}: its stability "
+    if user_cfg is not None and user_cfg.mode not in ("variable", "gain_only"):
+        notes.append(f"the configuration was designed for mode {user_cfg.mode!r}: its stability "
                      "margins were checked for that phaser's angle only, not for the variable "
                      "phaser's range")
         for n in notes:

@@ -922,7 +922,8 @@ def design(ident: Identification, mode: str | None = "auto", model: Any = None,
     lim = opts.pop("command_limit", None)
     if lim is not None:
         kwargs["command_limits"] = (-float(lim), float(lim))
-    for key in ("operating_hz", "nominal_amplitude", "modes", "evaluation_hz", "output_range"):
+    for key in ("operating_hz", "nominal_amplitude", "modes", "evaluation_hz", "output_range",
+                "n_simulated"):
         if key in opts:
             kwargs[key] = opts.pop(key)
     if mode not in (None, "auto"):
@@ -1780,6 +1781,11 @@ def _parser() -> argparse.ArgumentParser:
     des.add_argument("--nominal-amplitude", type=float,
                      help="design amplitude, peak command (input units)")
     des.add_argument("--command-limit", type=float, help="the driver's limit on |u| (input units)")
+    des.add_argument("--params-file", metavar="YAML",
+                     help="a parameter file the controller node takes (e.g. config/piezo.yaml, "
+                          "or one identify wrote): its controller section supplies the driver "
+                          "limit (the smaller of |command_min|, |command_max|) and the rate "
+                          "unless --command-limit / --rate-hz are given")
     des.add_argument("--flat-tol-deg", type=float, default=1.0,
                      help="flatness tolerance of the quasistatic range (deg, default 1)")
     des.add_argument("--max-phase-std-deg", type=float, default=0.25,
@@ -1929,6 +1935,24 @@ def _margin_kwargs(plan: Plan) -> dict[str, Any]:
     return out
 
 
+def _read_params_file(path: str):
+    """The controller configuration in a ``--params-file`` the controller node takes."""
+    import yaml
+
+    from .core.design import ControllerConfig
+
+    try:
+        doc = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+    except (OSError, yaml.YAMLError) as exc:
+        raise ValueError(f"--params-file {path}: {exc}") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"--params-file {path}: not a ROS 2 parameter file")
+    try:
+        return ControllerConfig.from_ros_params(doc)
+    except ValueError as exc:
+        raise ValueError(f"--params-file {path}: {exc}") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     """``phaser-ros identify ...`` (see ``--help``); exit 0 on a written design.
 
@@ -1940,6 +1964,16 @@ def main(argv: list[str] | None = None) -> int:
     from .core.transducer import PRESETS
 
     t_start = time.monotonic()
+    if args.params_file:
+        try:
+            base_cfg = _read_params_file(args.params_file)
+        except ValueError as exc:
+            print(f"phaser-ros identify: {exc}", file=sys.stderr)
+            return 2
+        if args.command_limit is None:
+            args.command_limit = min(abs(base_cfg.command_min), abs(base_cfg.command_max))
+        if args.rate_hz is None:
+            args.rate_hz = base_cfg.rate_hz
     try:
         if args.from_bag:
             from .bag.io import BagError

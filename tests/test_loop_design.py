@@ -231,6 +231,10 @@ def test_search_takes_the_lowest_objective_and_refuses_chatter():
     best = ld.search_loops({"m": lambda ch: ch.shape}, ranked, evaluate, ld.Requirements(),
                            n_simulated=3)
     assert best["m"].shape.integral_hz == 40.0  # 20 Hz is better but chatters
+    figures[10.0] = (0.205, 0.0)  # within 5 % of the best: the stronger loop (score) wins
+    best = ld.search_loops({"m": lambda ch: ch.shape}, ranked, evaluate, ld.Requirements(),
+                           n_simulated=3)
+    assert best["m"].shape.integral_hz == 10.0
     with pytest.raises(ValueError, match="chatters"):
         ld.search_loops({"m": lambda ch: ch.shape}, {"m": ranked["m"][1:2]}, evaluate,
                         ld.Requirements(), n_simulated=1)

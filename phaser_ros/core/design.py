@@ -1103,14 +1103,17 @@ def design_controller(
     a_ref = g0 * a0
     ranked: dict[str, list] = {}
     k_auths: dict[str, float] = {}
+    stable: dict[str, Any] = {}  # one margin search per phaser, shared by its modes
     for m_ in modes:
-        phs, ph_nom = phaser_responses(implementation, phaser_mode(m_), lags, lag0, band, order,
-                                       fs, grid)
+        pm_ = phaser_mode(m_)
+        phs, ph_nom = phaser_responses(implementation, pm_, lags, lag0, band, order, fs, grid)
+        if pm_ not in stable:
+            stable[pm_] = ld.stable_gains(shapes, plant_loops, phs, grid, fs, req)
         ff = kff if m_ not in INVERSE_MODES else 0.0
         k_auths[m_] = command_authority(ff, a_ref, float(np.max(np.abs(ph_nom[op]))),
                                         (c_lo, c_hi))
-        ranked[m_] = ld.rank_shapes(shapes, plant_loops, phs, nominal * ph_nom, grid, op, fs,
-                                    req, k_auths[m_])
+        ranked[m_] = ld.rank_shapes(shapes, stable[pm_], nominal * ph_nom, grid, op, fs,
+                                    k_auths[m_])
         if not ranked[m_]:
             raise ValueError(f"no loop meets the stability margins on the measured plant for "
                              f"mode {m_!r}")

@@ -192,16 +192,19 @@ def margin_rows(responses: Sequence[Any], grid: Any) -> tuple[list[np.ndarray], 
     Returns
     -------
     rows, amplitudes : list of complex ndarray, list of float
-        A row is the measured response where measured; below its lowest
-        frequency it holds its first value (quasistatic range); above its
-        highest one it follows the widest-reaching row (the margin run
-        nearest in amplitude), scaled to join continuously -- so a row
-        measured only in band still sees the resonance.
+        A row is the measured response where measured.  A margin run (a row
+        reaching the highest measured frequency) starting above the lowest
+        measured frequency is completed below by the in-band row nearest in
+        amplitude (interpolated in log f across any gap); a row measured only
+        in band follows, above its highest frequency, the completed margin run
+        nearest in amplitude, scaled to join it continuously -- so it sees the
+        resonance too.  Below its first frequency a row holds its first value
+        (the quasistatic range).
 
     Raises
     ------
     ValueError
-        No response, or no row reaching beyond the others.
+        No response.
     """
     g = np.asarray(grid, dtype=float)
     if not responses:
@@ -212,26 +215,44 @@ def margin_rows(responses: Sequence[Any], grid: Any) -> tuple[list[np.ndarray], 
         gain = np.atleast_2d(np.asarray(resp.gain, dtype=float))
         ph = np.atleast_2d(np.asarray(resp.phase_deg, dtype=float))
         for a, gi, pi in zip(np.atleast_1d(resp.amplitudes), gain, ph):
-            raw.append((float(a), float(f.max()), _row(f, gi * np.exp(1j * np.radians(pi)), g)))
-    top = max(r[1] for r in raw)
-    wide = [r for r in raw if r[1] >= top * (1 - 1e-9)]
-    rows, amps = [], []
-    for a, fmax, row in raw:
-        row = row.copy()
+            raw.append((float(a), f, gi * np.exp(1j * np.radians(pi))))
+    top = max(float(r[1].max()) for r in raw)
+    bottom = min(float(r[1].min()) for r in raw)
+    is_wide = [float(r[1].max()) >= top * (1 - 1e-9) for r in raw]
+
+    def dist(a, b):
+        return abs(math.log(max(a, 1e-12) / max(b, 1e-12)))
+
+    def hold(row):
         known = np.flatnonzero(~np.isnan(row))
-        if known.size == 0:
-            continue
         row[: known[0]] = row[known[0]]
-        if fmax < top * (1 - 1e-9):
-            ref = min(wide, key=lambda w: abs(math.log(max(w[0], 1e-12) / max(a, 1e-12))))[2]
-            j = known[-1]
-            if np.isnan(ref[j]):
-                raise ValueError("the widest-reaching response does not cover the others' range")
-            ratio = row[j] / ref[j]
-            row[j + 1:] = ref[j + 1:] * ratio
-        miss = np.isnan(row)
-        if miss.any():
-            row[miss] = row[np.flatnonzero(~miss)[-1]]
+        row[known[-1] + 1:] = row[known[-1]]
+        return row
+
+    narrow = [r for r, w in zip(raw, is_wide) if not w]
+    composite = {}
+    for k, (a, f, h) in enumerate(raw):
+        if not is_wide[k]:
+            continue
+        if f.min() > bottom * (1 + 1e-9) and narrow:
+            n = min(narrow, key=lambda r: dist(r[0], a))
+            lo = n[1] < f.min() * (1 - 1e-9)
+            f, h = np.concatenate([n[1][lo], f]), np.concatenate([n[2][lo], h])
+        composite[k] = hold(_row(f, h, g))
+    rows, amps = [], []
+    for k, (a, f, h) in enumerate(raw):
+        if is_wide[k]:
+            row = composite[k]
+        else:
+            row = _row(f, h, g)
+            known = np.flatnonzero(~np.isnan(row))
+            if known.size == 0:
+                continue
+            if composite:
+                ref = composite[min(composite, key=lambda i: dist(raw[i][0], a))]
+                jn = known[-1]
+                row[jn + 1:] = ref[jn + 1:] * (row[jn] / ref[jn])
+            row = hold(row)
         rows.append(row)
         amps.append(a)
     return rows, amps
@@ -327,7 +348,7 @@ class MarginCheck:
                 and m["sensitivity_peak"] <= self.req.sensitivity_peak_max)
 
 
-def largest_gain(check: MarginCheck, k_max: float, iterations: int = 30) -> tuple[float, str]:
+def largest_gain(check: MarginCheck, k_max: float, iterations: int = 22) -> tuple[float, str]:
     """Largest ``K`` in ``(0, k_max]`` meeting ``check`` (bisection); ``(0, ...)`` if none.
 
     Returns ``(K, limit)``, ``limit`` ``'command authority'`` when ``k_max``
@@ -341,6 +362,14 @@ def largest_gain(check: MarginCheck, k_max: float, iterations: int = 30) -> tupl
     if hi > 0 and check.ok(hi):
         return hi, ("command authority" if hi >= k_max else "stability margins")
     lo = 0.0
+    # bracket first (the answer is often decades below the bound): halve until feasible
+    for _ in range(60):
+        if hi <= 1e-12 * k_max:
+            return 0.0, "stability margins"
+        if check.ok(0.5 * hi):
+            lo = 0.5 * hi
+            break
+        hi *= 0.5
     for _ in range(int(iterations)):
         mid = 0.5 * (lo + hi)
         if check.ok(mid):
@@ -581,24 +610,43 @@ def shapes_for(f_op_hi: float, band_hi: float, fs_hz: float,
             for nt in notches for lg in lags]
 
 
-def rank_shapes(shapes: Sequence[Shape], plant_loops: Sequence[np.ndarray],
-                phasers: Sequence[np.ndarray], nominal: np.ndarray, grid: np.ndarray,
-                op: np.ndarray, fs_hz: float, req: Requirements, k_max: float
-                ) -> list[LoopChoice]:
-    """Largest gain per shape on every row x phaser; sorted best score first.
+def stable_gains(shapes: Sequence[Shape], plant_loops: Sequence[np.ndarray],
+                 phasers: Sequence[np.ndarray], grid: np.ndarray, fs_hz: float,
+                 req: Requirements, k_cap: float = 1e9) -> list[tuple[float, dict]]:
+    """Per shape: the largest ``K`` the margins allow on every row x phaser, and its margins.
 
-    ``plant_loops``: plant rows times the delay; ``phasers``: the phaser
-    responses the mode uses (worst case over them); ``nominal``: the nominal
-    plant row times delay times nominal phaser, for the score
-    ``min |1 + L|`` over the operating mask ``op``.
+    The feasible gains form an interval ``[0, K]`` (more gain only brings the
+    loop nearer -1), so a mode's command-authority bound is applied afterwards
+    by :func:`rank_shapes` as ``min(K, bound)`` -- one margin search serves
+    every mode with the same phasers.
     """
     out = []
     for shape in shapes:
         c = feedback_shape(shape, fs_hz, grid)
         check = MarginCheck([c * ph * row for ph in phasers for row in plant_loops], grid, req)
-        k, limit = largest_gain(check, k_max / shape.hf_gain)
+        k, _ = largest_gain(check, k_cap)
+        out.append((k, check))
+    return out
+
+
+def rank_shapes(shapes: Sequence[Shape], stable: Sequence[tuple[float, Any]],
+                nominal: np.ndarray, grid: np.ndarray, op: np.ndarray, fs_hz: float,
+                k_max: float) -> list[LoopChoice]:
+    """Shapes with their gain (margins and authority), best score first.
+
+    ``stable``: :func:`stable_gains` output; ``k_max``: the command-authority
+    bound on the proportional gain (divided by the shape's high-frequency
+    gain); ``nominal``: the nominal plant row x delay x nominal phaser, for
+    the score ``min |1 + L|`` over the operating mask ``op``.
+    """
+    out = []
+    for shape, (k_stab, check) in zip(shapes, stable):
+        bound = k_max / shape.hf_gain
+        k, limit = (bound, "command authority") if bound < k_stab else (k_stab,
+                                                                         "stability margins")
         if k <= 0:
             continue
+        c = feedback_shape(shape, fs_hz, grid)
         score = float(np.min(np.abs(1.0 + k * c[op] * nominal[op])))
         out.append(LoopChoice(shape, k, limit, check.margins(k), score))
     out.sort(key=lambda ch: -ch.score)
@@ -608,8 +656,8 @@ def rank_shapes(shapes: Sequence[Shape], plant_loops: Sequence[np.ndarray],
 def search_loops(modes: dict[str, Callable[[LoopChoice], Any]],
                  ranked: dict[str, list[LoopChoice]],
                  evaluate: Callable[[Any], dict] | None, req: Requirements,
-                 n_simulated: int = 4, log: Callable[[str], None] | None = None
-                 ) -> dict[str, LoopChoice]:
+                 n_simulated: int = 4, log: Callable[[str], None] | None = None,
+                 tie_tolerance: float = 0.05) -> dict[str, LoopChoice]:
     """Pick the best loop per mode: the top ``n_simulated`` ranked shapes, simulated.
 
     Parameters
@@ -622,6 +670,10 @@ def search_loops(modes: dict[str, Callable[[LoopChoice], Any]],
     evaluate : callable or None
         ``evaluate(config) -> closed_loop_objective dict``; None: the best
         score wins (frequency domain only).
+    tie_tolerance : float
+        Candidates whose objective is within this fraction of the lowest are
+        tied (model error and the M measure's own accuracy, a few per cent,
+        decide between them); of those the largest ``min |1 + L|`` wins.
     """
     best: dict[str, LoopChoice] = {}
     for mode, build in modes.items():
@@ -640,10 +692,19 @@ def search_loops(modes: dict[str, Callable[[LoopChoice], Any]],
                         f"chatter {chat:.3g}{' (refused)' if bad else ''}")
                 if bad:
                     continue
-                if chosen is None or ch.objective["objective"] < chosen.objective["objective"]:
-                    chosen = ch
-            else:
+            elif chosen is None:
                 chosen = ch
+        if evaluate is not None:
+            ok_ = [c for c in cands if c.objective and not (
+                math.isfinite(c.objective.get("chatter_ratio", math.nan))
+                and c.objective["chatter_ratio"] > req.chatter_ratio_max)]
+            if ok_:
+                low = min(c.objective["objective"] for c in ok_)
+                # objectives within tie_tolerance of the lowest are decided by the model's
+                # error and the sampling grid, not by the loop: the strongest loop
+                # (largest min |1 + L|) of those wins -- its rejection transfers to the plant
+                near = [c for c in ok_ if c.objective["objective"] <= low * (1 + tie_tolerance)]
+                chosen = max(near, key=lambda c: c.score)
         if chosen is None:
             raise ValueError(f"mode {mode!r}: every candidate loop chatters (chatter ratio > "
                              f"{req.chatter_ratio_max})")
