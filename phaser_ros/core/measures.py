@@ -28,50 +28,86 @@ Reversal detection
     direction; the first sample is a valid turning point (a signal starting at
     its minimum reports a minimum at index 0).  With ``h = 0`` every strict
     change of direction is a reversal.  Reversals strictly alternate.
+Reversal instants
+    A reversal's instant lies between samples in general.  The *top* of an
+    extremum at sample ``r`` is the contiguous run of samples around it
+    within the dead band of the extreme value (``x >= x[r] - h`` at a
+    maximum; with ``h = 0`` the samples exactly equal to ``x[r]``: one
+    sample, or a flat top of held samples), at most 64 samples on each
+    side.  The instant is the vertex of the least-squares parabola through
+    the top and the first sample outside it on each side: the parabola
+    through three samples for a sharp extremum, the centre of a flat top,
+    and a noise-averaging fit when the dead band spans many samples.
 Loop
     ``(start, turn, end)`` = (index of a confirmed maximum, index of the next
-    minimum, index of the next maximum).  Every confirmed maximum except the
-    last starts a loop, so consecutive loops share their boundary sample:
-    the closing maximum is the last point of one loop and the first point
-    of the next.  A loop is known only once its closing maximum is
-    confirmed, i.e. when the input has moved back by more than ``h``.
+    minimum, index of the next maximum), with instants ``t_start_s``,
+    ``t_turn_s``, ``t_end_s``.  Every confirmed maximum except the last
+    starts a loop, so consecutive loops share their boundary (sample and
+    instant).  A loop is known only once its closing maximum is confirmed,
+    i.e. when the input has moved back by more than ``h``; its measures read
+    only the samples from 65 before ``start`` to the confirming sample, so
+    the streaming accumulator reproduces the batch exactly.
 ``L``
-    ``sum_{k=start}^{end-1} hypot(x[k+1]-x[k], y[k+1]-y[k])`` (input and output
-    units combined, as in the paper: scale the signals first if they differ).
-    The paper's directed distance is positive when travelling forward in
-    time, so every segment counts positively.  Summing ``L`` over consecutive
-    loops gives the length of the whole record between the first and last
-    loop boundary, with no segment counted twice.
+    Length of the polygonal line through the loop's (input, output) samples
+    in time order, from the instant ``t_start_s`` to ``t_end_s`` (the
+    partial chords at both ends included pro rata; input and output units
+    combined, as in the paper: scale the signals first if they differ).  The
+    paper's directed distance is positive when travelling forward in time,
+    so every segment counts positively.  Summing ``L`` over consecutive
+    loops gives the length of the record between the first and last loop
+    instants, with nothing counted twice.
 ``M``
     Each path is resampled at ``n = n_points`` equal fractions of its
-    duration by linear interpolation in time: ascending ``a_i`` at fraction
-    ``i/n`` of ``[t_turn, t_end]``, descending ``d_j`` at fraction ``j/n`` of
-    ``[t_start, t_turn]``.  ``M = (1/n) sum_{i=1}^{n} ||a_i - d_{n-i}||``
-    (Euclidean in the (input, output) plane).  The ``i = 0`` term is omitted:
-    ``a_0`` and ``d_n`` are the same sample (the turning point), so it is
-    identically zero.  ``a_n`` is the closing maximum and ``d_0`` the opening
-    one; their distance measures how far the loop fails to close.  For input
+    duration in continuous time, the signals interpolated between samples
+    by local cubic (4-point Lagrange) interpolation: ascending ``a_i`` at
+    fraction ``i/n`` of ``[t_turn_s, t_end_s]``, descending ``d_j`` at
+    fraction ``j/n`` of ``[t_start_s, t_turn_s]``.
+    ``M = (1/n) sum_{i=1}^{n} ||a_i - d_{n-i}||`` (Euclidean in the
+    (input, output) plane).  The ``i = 0`` term is omitted: ``a_0`` and
+    ``d_n`` are the same point (the turning instant), so it is identically
+    zero.  ``a_n`` is the closing maximum and ``d_0`` the opening one; their
+    distance measures how far the loop fails to close.  For input
     ``A sin(wt)`` and output ``B sin(wt - phi)`` this converges to
-    ``(4/pi) B sin(phi)`` (relative error about ``(pi/2n)^2/3``).
+    ``(4/pi) B sin(phi)`` (relative error ``(pi/2n)^2/3`` from ``n``:
+    8.2e-5 at ``n = 100``).
 Other loop quantities
     ``amplitude`` = half the input peak-to-peak over the loop's samples
     ``start..end`` (inclusive); ``output_pp`` = output peak-to-peak over the
     same samples; ``M_normalized = M / output_pp`` (NaN when
-    ``output_pp == 0``); ``period_s = t_end - t_start``; ``lag_deg`` = phase of
-    the input's first harmonic minus that of the output, by lock-in (Fourier
-    correlation) over the loop's ``end - start`` samples ``start..end-1``
-    taken as one period — positive when the output lags the input.
-Accuracy
-    Loop ends are sample instants, up to half a sample from the true input
-    extrema, and the lock-in period is the integer loop length.  On the
-    ellipse check this limits ``M`` to about ``1.5 / (samples per period)``
-    relative error and the lag to about ``25 deg / (samples per period)``
-    (exact when a period is a whole number of samples); use >= 300 samples
-    per period for 0.5 % on ``M``.
+    ``output_pp == 0``); ``period_s = t_end_s - t_start_s``; ``lag_deg`` =
+    phase of the input's first harmonic minus that of the output, by lock-in
+    (Fourier correlation) over the loop's ``end - start`` samples
+    ``start..end-1`` taken as one period -- positive when the output lags.
+Accuracy (``N`` samples per period of a smooth periodic signal)
+    The parabola places a sharp reversal to ``O(N^-3)`` of the period and
+    the cubic interpolation is ``O(N^-4)``, so the sampling error of ``M``
+    falls with the cube of the sample spacing, wherever the reversals fall
+    between samples.  On the ellipse (any grid shift, measured):
+    ``|M - (4/pi) B sin(phi)| <= 0.05 B (2 pi / N)^3`` plus the ``n``
+    term above -- e.g. 1.5e-3 B at ``N = 20``, 1.2e-5 B at ``N = 100`` --
+    i.e. within 1 % for ``phi >= 0.2 deg`` from 100 samples per period.
+    ``L`` is a chord polygon: short by ``(2 pi / N)^2 / 24`` relative
+    (0.02 % at ``N = 100``).  The lag's lock-in runs over whole samples:
+    error up to about ``25 deg / N`` unless a period is a whole number of
+    samples.
+Time stamps, held inputs, dead band
+    With ``t_s`` (jittered sampling) instants, fits and interpolation use
+    the stamps: an ellipse sampled with +-30 % jitter gives ``M`` to 1e-4.
+    An input held over several samples (setpoints at 100 Hz into a 1 kHz
+    loop) is measured as the staircase it is: its reversal instants fall in
+    the centre of the held extreme, and the loop includes the hold's delay
+    (about half the hold) between the underlying reference and the output
+    -- at 1 Hz a 5 ms hold delay is 1.8 deg of lag, which ``M`` rightly
+    counts.  An output lagging the held input by ``phi`` gives
+    ``(4/pi) B sin(phi)`` to 1e-4.  With a dead band ``h`` above the input
+    noise, the fit over the top averages the noise on the reversal instant;
+    noise on the paths themselves still adds to ``M`` (filter input and
+    output with the same filter first, :func:`filter_pair`).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -122,6 +158,11 @@ class LoopResult:
         (-180, 180]; positive when the output lags.
     turn : int
         Sample index of the input minimum splitting the loop.
+    t_start_s, t_turn_s, t_end_s : float
+        Instants of the opening maximum, the minimum and the closing maximum,
+        seconds, located between samples (see the module notes); on the
+        record's time base (``k / fs_hz``, or the time stamps given).
+        ``period_s = t_end_s - t_start_s``.
     """
 
     index: int
@@ -135,6 +176,9 @@ class LoopResult:
     period_s: float
     lag_deg: float
     turn: int = -1
+    t_start_s: float = math.nan
+    t_turn_s: float = math.nan
+    t_end_s: float = math.nan
 
 
 # --------------------------------------------------------------------------
@@ -451,9 +495,9 @@ def find_reversals(u: Any, dead_band: float = 0.0) -> tuple[np.ndarray, np.ndarr
 
 
 def _loops_from_reversals(idx, kind, conf, max_n):
-    """Loops (start, turn, end) from alternating reversals; optional length cut."""
+    """Loops (start, turn, end, confirmed_at) from alternating reversals; optional length cut."""
     if not idx:
-        return np.empty((0, 3), dtype=np.intp)
+        return np.empty((0, 4), dtype=np.intp)
     r = np.asarray(idx, dtype=np.intp)
     c = np.asarray(conf, dtype=np.intp)
     first = 0 if kind[0] == 1 else 1
@@ -461,13 +505,13 @@ def _loops_from_reversals(idx, kind, conf, max_n):
     c = c[first:]
     m = (r.size - 1) // 2
     if m <= 0:
-        return np.empty((0, 3), dtype=np.intp)
+        return np.empty((0, 4), dtype=np.intp)
     s = r[0:2 * m:2]
     t = r[1:2 * m:2]
     e = r[2:2 * m + 1:2]
-    out = np.stack([s, t, e], axis=1)
+    ce = c[2:2 * m + 1:2]
+    out = np.stack([s, t, e, ce], axis=1)
     if max_n is not None:
-        ce = c[2:2 * m + 1:2]
         out = out[(ce - 1 - s) < max_n]
     return out
 
@@ -512,33 +556,223 @@ def segment_loops(u: Any, dead_band: float = 0.0, *,
         max_n = _max_loop_samples(max_loop_s, _check_fs(fs_hz))
     idx, kind, conf = _find_reversals(a, h)
     loops = _loops_from_reversals(idx, kind, conf, max_n)
-    return [tuple(row) for row in loops.tolist()]
+    return [tuple(row[:3]) for row in loops.tolist()]
+
+
+# --------------------------------------------------------------------------
+# continuous-time loop geometry: reversal instants between samples, paths
+# interpolated in continuous time
+
+_WINDOW = 64  # most samples on either side of an extremum its instant is fitted to
+_MARGIN = _WINDOW + 1  # samples kept before a loop's opening maximum (streaming)
+_OFF = np.arange(-_WINDOW - 1, _WINDOW + 2)  # fit window offsets around an extremum
+_OFF_F = _OFF.astype(float)
+_OFF_POW = _OFF_F[:, None] ** np.arange(5)[None, :]
+
+
+def _coord(g: np.ndarray, ref: np.ndarray, t: Optional[np.ndarray]) -> np.ndarray:
+    """Coordinate of samples ``g`` relative to sample ``ref``: index units when
+    uniformly sampled, seconds when time-stamped."""
+    if t is None:
+        return (g - ref).astype(float)
+    return t[g] - t[ref]
+
+
+def _reversal_instants(x: np.ndarray, r: np.ndarray, c: np.ndarray, first: int,
+                       ref: np.ndarray, t: Optional[np.ndarray], sign: np.ndarray,
+                       h: float) -> np.ndarray:
+    """Instants of the input extrema at samples ``r`` (confirmed at ``c``), between samples.
+
+    The *top* of an extremum is the contiguous run of samples around ``r``
+    within the dead band ``h`` of the extreme value (``x >= x[r] - h`` for a
+    maximum, ``sign = +1``; ``x <= x[r] + h`` for a minimum, ``sign = -1``;
+    one sign per reversal),
+    at most ``_WINDOW`` samples on either side; the instant is the vertex of
+    the least-squares parabola through the top and the first sample outside
+    it on each side.  With ``h = 0`` and a single extreme sample that is the
+    parabola through three samples; held samples (a flat top) give its
+    centre.  Returned relative to sample ``ref`` (see :func:`_coord`); a
+    reversal on the first available sample keeps its sample instant.  Only
+    samples ``max(first, r - _WINDOW - 1) .. c`` are read.
+    """
+    r = np.asarray(r, dtype=np.intp)
+    out = np.empty(r.size)
+    if r.size == 0:
+        return out
+    xr = x[r]
+    has_left = r > first
+    a = np.where(has_left, r - 1, r)
+    nxt = np.minimum(r + 1, c)
+    thr = xr - sign * h
+    # common case: both neighbours already outside the top -> three-point parabola
+    simple = has_left & (sign * (x[a] - thr) < 0.0) & (sign * (x[nxt] - thr) < 0.0)
+    if h == 0.0:
+        simple = has_left & (x[a] != xr) & (x[nxt] != xr)
+    i3 = np.flatnonzero(simple)
+    if i3.size:
+        rr, ref3 = r[i3], ref[i3]
+        ta = _coord(rr - 1, ref3, t)
+        tb = _coord(rr, ref3, t)
+        tc = _coord(rr + 1, ref3, t)
+        va, vb, vc = x[rr - 1], x[rr], x[rr + 1]
+        da, dc = tb - ta, tc - tb
+        ga, gc = vb - va, vb - vc  # same sign: a strict extremum
+        den = da * gc + dc * ga
+        with np.errstate(divide="ignore", invalid="ignore"):
+            shift = 0.5 * (dc * dc * ga - da * da * gc) / den
+        shift = np.where(den != 0.0, shift, 0.0)
+        out[i3] = np.clip(tb + shift, ta, tc)
+    iw = np.flatnonzero(~simple & has_left)
+    if iw.size:
+        out[iw] = _window_vertex(x, r[iw], c[iw], first, ref[iw], t, sign[iw], h)
+    i0 = np.flatnonzero(~has_left)
+    if i0.size:
+        out[i0] = _coord(r[i0], ref[i0], t)
+    return out
+
+
+def _window_vertex(x, r, c, first, ref, t, sign, h):
+    """Vertex of the least-squares parabola through each extremum's top (vectorized).
+
+    The window runs from the first sample outside the top on the left to the
+    first outside it on the right (at most ``_WINDOW + 1`` away, never before
+    ``first`` nor after the confirming sample ``c``).
+    """
+    off = _OFF
+    g = r[:, None] + off[None, :]
+    valid = (g >= first) & (g <= c[:, None])
+    gv = np.minimum(np.maximum(g, first), c[:, None])
+    xv = x[gv]
+    xr = x[r][:, None]
+    sg = sign[:, None]
+    if h > 0.0:
+        inside = sg * (xv - (xr - sg * h)) >= 0.0
+    else:
+        inside = xv == xr
+    inside &= valid
+    centre = _WINDOW + 1
+    # nearest sample outside the top on each side (or the window's edge)
+    rows = np.arange(r.size)
+    left_out = ~inside[:, centre - 1::-1]
+    k_left = np.argmax(left_out, axis=1)
+    d_left = np.where(left_out[rows, k_left], k_left + 1, _WINDOW + 1)
+    right_out = ~inside[:, centre + 1:]
+    k_right = np.argmax(right_out, axis=1)
+    d_right = np.where(right_out[rows, k_right], k_right + 1, _WINDOW + 1)
+    lo_off = np.maximum(-d_left, first - r)
+    hi_off = np.minimum(d_right, c - r)
+    w = ((off >= lo_off[:, None]) & (off <= hi_off[:, None])).astype(float)
+    if t is None:
+        tau = _OFF_F
+        pw = _OFF_POW                                       # (width, 5): 1, tau .. tau^4
+        S = w @ pw                                          # (m, 5) moment sums
+        B = ((xv - xr) * w) @ pw[:, :3]                     # (m, 3)
+        t_lo, t_hi = tau[lo_off + centre], tau[hi_off + centre]
+    else:
+        tau = t[gv] - t[r][:, None]
+        pw = tau[:, :, None] ** np.arange(5)[None, None, :]
+        S = np.einsum("mk,mkp->mp", w, pw)
+        B = np.einsum("mk,mkp->mp", (xv - xr) * w, pw[:, :, :3])
+        t_lo, t_hi = tau[rows, lo_off + centre], tau[rows, hi_off + centre]
+    # normal equations [[S0 S1 S2] [S1 S2 S3] [S2 S3 S4]] p = B, by Cramer's rule
+    S0, S1, S2, S3, S4 = S.T
+    B0, B1, B2 = B.T
+    c00 = S2 * S4 - S3 * S3
+    c01 = S1 * S4 - S2 * S3
+    c02 = S1 * S3 - S2 * S2
+    det = S0 * c00 - S1 * c01 + S2 * c02
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p1 = (-B0 * c01 + B1 * (S0 * S4 - S2 * S2) - B2 * (S0 * S3 - S1 * S2)) / det
+        p2 = (B0 * c02 - B1 * (S0 * S3 - S2 * S1) + B2 * (S0 * S2 - S1 * S1)) / det
+        vertex = -p1 / (2.0 * p2)
+    good = (sign * p2 < 0.0) & np.isfinite(vertex)
+    vertex = np.where(good, vertex, 0.5 * (t_lo + t_hi))
+    return np.minimum(np.maximum(vertex, t_lo), t_hi) + _coord(r, ref, t)
+
+
+def _lagrange4(x_list, g0: np.ndarray, q: np.ndarray, ref: np.ndarray,
+               t: Optional[np.ndarray]):
+    """Cubic (4-point Lagrange) interpolation of each signal in ``x_list`` at
+    coordinates ``q`` (relative to ``ref``), stencil ``g0 .. g0 + 3``."""
+    if t is None:
+        s = q - (g0 - ref[:, None])  # position in the stencil, 0..3
+        w0 = -(s - 1.0) * (s - 2.0) * (s - 3.0) / 6.0
+        w1 = s * (s - 2.0) * (s - 3.0) / 2.0
+        w2 = -s * (s - 1.0) * (s - 3.0) / 2.0
+        w3 = s * (s - 1.0) * (s - 2.0) / 6.0
+    else:
+        n0, n1, n2, n3 = (t[g0 + j] - t[ref][:, None] for j in range(4))
+        d0, d1, d2, d3 = q - n0, q - n1, q - n2, q - n3
+        w0 = d1 * d2 * d3 / ((n0 - n1) * (n0 - n2) * (n0 - n3))
+        w1 = d0 * d2 * d3 / ((n1 - n0) * (n1 - n2) * (n1 - n3))
+        w2 = d0 * d1 * d3 / ((n2 - n0) * (n2 - n1) * (n2 - n3))
+        w3 = d0 * d1 * d2 / ((n3 - n0) * (n3 - n1) * (n3 - n2))
+    return [v[g0] * w0 + v[g0 + 1] * w1 + v[g0 + 2] * w2 + v[g0 + 3] * w3 for v in x_list]
+
+
+def _locate(q: np.ndarray, ref: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+            t: Optional[np.ndarray]) -> np.ndarray:
+    """Index k of the sample interval [k, k+1] holding coordinate q (clipped to [lo, hi-1])."""
+    if t is None:
+        k = np.floor(q).astype(np.intp) + ref[:, None]
+    else:
+        tq = q + t[ref][:, None]
+        k = np.searchsorted(t, tq, side="right") - 1
+    return np.clip(k, lo[:, None], (hi - 1)[:, None])
+
+
+def _partial_chord(x, y, r, p, ref, t):
+    """Signed polygonal arc length from sample ``r`` to coordinate ``p`` (relative to ``ref``).
+
+    Positive when ``p`` is after sample ``r``.  One chord when ``p`` lies in a
+    neighbouring sample interval (the usual case, vectorized); longer walks
+    (``p`` beyond a run of held samples) sample by sample.
+    """
+    pr = _coord(r, ref, t)
+    fwd = p >= pr
+    j = np.where(fwd, r + 1, r - 1)
+    pj = _coord(j, ref, t)
+    seg = np.sqrt((x[j] - x[r]) ** 2 + (y[j] - y[r]) ** 2)
+    out = seg * (p - pr) / np.abs(pj - pr)
+    far = np.flatnonzero(np.where(fwd, p > pj, p < pj))
+    for i in far.tolist():
+        k, pk, step = int(r[i]), float(pr[i]), 1 if fwd[i] else -1
+        pi, total = float(p[i]), 0.0
+        while True:
+            jj = k + step
+            pjj = float(_coord(np.array([jj]), ref[i:i + 1], t)[0])
+            seg_i = math.sqrt((x[jj] - x[k]) ** 2 + (y[jj] - y[k]) ** 2)
+            if (pjj >= pi) if step > 0 else (pjj <= pi):
+                total += seg_i * (pi - pk) / (pjj - pk)
+                break
+            total += seg_i
+            k, pk = jj, pjj
+        out[i] = step * total
+    return out
 
 
 # --------------------------------------------------------------------------
 # per-loop computations, vectorized over loops
 
 
-def _interp_index(v: np.ndarray, base: np.ndarray, span: np.ndarray, frac: np.ndarray):
-    """v interpolated at base + frac*span (uniform sampling, local arithmetic)."""
-    pos = frac[None, :] * span[:, None].astype(float)
-    k = np.minimum(np.floor(pos).astype(np.intp), (span - 1)[:, None])
-    fr = pos - k
-    g = base[:, None] + k
-    return v[g] + fr * (v[g + 1] - v[g]), g, fr
+@functools.lru_cache(maxsize=16)
+def _lockin_table(n_len: int) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of one period over ``n_len`` samples (cached: loop lengths repeat)."""
+    ph = (2.0 * np.pi / n_len) * np.arange(n_len)
+    c, s = np.cos(ph), np.sin(ph)
+    c.flags.writeable = False
+    s.flags.writeable = False
+    return c, s
 
 
-def _interp_time(t: np.ndarray, v_list, base, stop, frac):
-    t0 = t[base]
-    tq = t0[:, None] + frac[None, :] * (t[stop] - t0)[:, None]
-    k = np.searchsorted(t, tq, side="right") - 1
-    k = np.clip(k, base[:, None], (stop - 1)[:, None])
-    fr = (tq - t[k]) / (t[k + 1] - t[k])
-    return [v[k] + fr * (v[k + 1] - v[k]) for v in v_list]
+def _measure_arrays(x, y, s, tn, e, ce, first, fs_hz, n, t=None, h=0.0, offset=0):
+    """All per-loop quantities for loops (s, tn, e) (index arrays into x, y).
 
-
-def _measure_arrays(x, y, s, tn, e, fs_hz, n, t=None):
-    """All per-loop quantities for loops (s, tn, e) (index arrays into x, y)."""
+    ``ce`` is the sample that confirmed each closing maximum, ``first`` the
+    index of the record's first sample: the computation of a loop reads
+    samples ``max(first, s - _MARGIN) .. ce`` only, so the streaming
+    accumulator (which holds exactly those) and the batch agree.
+    """
     m = s.size
     lo = int(s[0])
     hi = int(e[-1])
@@ -567,29 +801,38 @@ def _measure_arrays(x, y, s, tn, e, fs_hz, n, t=None):
     ymin = np.minimum(np.minimum.reduceat(ys, b)[0::2], ys[el])
     amplitude = 0.5 * (xmax - xmin)
     output_pp = ymax - ymin
-    # M
+    # reversal instants between samples, coordinates relative to each loop's start sample
+    lo_k = np.maximum(s - _MARGIN, first)
+    m3 = s.size
+    inst = _reversal_instants(x, np.concatenate([s, tn, e]), np.tile(ce, 3), first,
+                              np.tile(s, 3), t, np.repeat([1.0, -1.0, 1.0], m3), h)
+    ts_, tt_, te_ = inst[:m3], inst[m3:2 * m3], inst[2 * m3:]
+    ok = (ts_ < tt_) & (tt_ < te_)
+    if not np.all(ok):  # degenerate micro-loop: fall back to the sample instants
+        ts_ = np.where(ok, ts_, 0.0)
+        tt_ = np.where(ok, tt_, _coord(tn, s, t))
+        te_ = np.where(ok, te_, _coord(e, s, t))
+    pc = _partial_chord(x, y, np.concatenate([e, s]), np.concatenate([te_, ts_]),
+                        np.concatenate([s, s]), t)
+    L = L + pc[:m3] - pc[m3:]
+    # M: both paths resampled at n equal fractions of continuous time (cubic interpolation)
     fa = np.arange(1, n + 1) / n
     fd = np.arange(n - 1, -1, -1) / n
-    if t is None:
-        xa, ga, fra = _interp_index(x, tn, e - tn, fa)
-        ya = y[ga] + fra * (y[ga + 1] - y[ga])
-        xd, gd, frd = _interp_index(x, s, tn - s, fd)
-        yd = y[gd] + frd * (y[gd + 1] - y[gd])
-        period = (e - s) / fs_hz
-    else:
-        xa, ya = _interp_time(t, (x, y), tn, e, fa)
-        xd, yd = _interp_time(t, (x, y), s, tn, fd)
-        period = t[e] - t[s]
+    qa = tt_[:, None] + fa[None, :] * (te_ - tt_)[:, None]
+    qd = ts_[:, None] + fd[None, :] * (tt_ - ts_)[:, None]
+    q = np.concatenate([qa, qd])
+    s2, lo2, ce2 = np.tile(s, 2), np.tile(lo_k, 2), np.tile(ce, 2)
+    g0 = np.minimum(np.maximum(_locate(q, s2, lo2, ce2, t) - 1, lo2[:, None]), (ce2 - 3)[:, None])
+    xq, yq = _lagrange4((x, y), g0, q, s2, t)
+    xa, ya, xd, yd = xq[:m3], yq[:m3], xq[m3:], yq[m3:]
+    period = (te_ - ts_) if t is not None else (te_ - ts_) / fs_hz
     M = np.sum(_dist(xa - xd, ya - yd), axis=1) / n
     # first-harmonic lag over samples s .. e-1 (one period)
     N = e - s
     if t is None:
         # cos/sin tables once per distinct loop length, sums per loop by reduceat
         # (per-segment sums do not depend on the other loops: batch == streaming)
-        tables = {}
-        for n_len in np.unique(N).tolist():
-            ph = (2.0 * np.pi / n_len) * np.arange(n_len)
-            tables[n_len] = (np.cos(ph), np.sin(ph))
+        tables = {n_len: _lockin_table(n_len) for n_len in np.unique(N).tolist()}
         Nl = N.tolist()
         c = np.concatenate([tables[v][0] for v in Nl])
         sn = np.concatenate([tables[v][1] for v in Nl])
@@ -624,18 +867,24 @@ def _measure_arrays(x, y, s, tn, e, fs_hz, n, t=None):
     lag = np.degrees(np.arctan2(xc * ysn - xsn * yc, xc * yc + xsn * ysn))
     with np.errstate(divide="ignore", invalid="ignore"):
         mn = np.where(output_pp > 0.0, M / np.where(output_pp > 0.0, output_pp, 1.0), np.nan)
-    return L, M, mn, amplitude, output_pp, period, lag
+    if t is None:
+        t0 = (s + offset) / fs_hz
+        inst = (t0 + ts_ / fs_hz, t0 + tt_ / fs_hz, t0 + te_ / fs_hz)
+    else:
+        t0 = t[s]
+        inst = (t0 + ts_, t0 + tt_, t0 + te_)
+    return (L, M, mn, amplitude, output_pp, period, lag) + inst
 
 
 _CHUNK = 2048  # loops per vectorized block (bounds memory of the M resampling)
 
 
 def _results(loops: np.ndarray, arrays, index0: int = 0, offset: int = 0) -> list[LoopResult]:
-    L, M, mn, amp, opp, per, lag = (np.asarray(a).tolist() for a in arrays)
+    L, M, mn, amp, opp, per, lag, t0, t1, t2 = (np.asarray(a).tolist() for a in arrays)
     out = []
-    for i, (s, tn, e) in enumerate(loops.tolist()):
+    for i, (s, tn, e) in enumerate(loops[:, :3].tolist()):
         out.append(LoopResult(index0 + i, s + offset, e + offset, L[i], M[i], mn[i],
-                              amp[i], opp[i], per[i], lag[i], tn + offset))
+                              amp[i], opp[i], per[i], lag[i], tn + offset, t0[i], t1[i], t2[i]))
     return out
 
 
@@ -705,7 +954,8 @@ def loop_measures(u: Any, y: Any, fs_hz: float, dead_band: float = 0.0,
     out: list[LoopResult] = []
     for c0 in range(0, loops.shape[0], _CHUNK):
         part = loops[c0:c0 + _CHUNK]
-        arrays = _measure_arrays(a, b, part[:, 0], part[:, 1], part[:, 2], fs, n, t)
+        arrays = _measure_arrays(a, b, part[:, 0], part[:, 1], part[:, 2], part[:, 3], 0,
+                                 fs, n, t, h)
         out.extend(_results(part, arrays, index0=c0))
     return out
 
@@ -799,6 +1049,10 @@ class LoopMeasureAccumulator:
         return self._start >= 0
 
     def _trim(self, keep_from: int) -> None:
+        """Drop samples before ``keep_from - _MARGIN`` (the margin: neighbours a
+        loop starting at ``keep_from`` needs for its reversal instant and the
+        cubic interpolation)."""
+        keep_from = max(keep_from - _MARGIN, 0)
         cut = keep_from - self._base
         if cut > 0:
             del self._xs[:cut]
@@ -818,15 +1072,17 @@ class LoopMeasureAccumulator:
         if keep > self._base:
             self._trim(keep)
 
-    def _close(self, e: int) -> LoopResult:
+    def _close(self, e: int, k: int) -> LoopResult:
+        """Measure the loop closing at maximum ``e``, confirmed by sample ``k``."""
         s, tn, base = self._start, self._turn, self._base
-        stop = e - base + 1
+        stop = k - base + 1
         x = np.array(self._xs[:stop])
         y = np.array(self._ys[:stop])
         t = None if self._ts is None else np.array(self._ts[:stop])
         loops = np.array([[s - base, tn - base, e - base]], dtype=np.intp)
         arrays = _measure_arrays(x, y, loops[:, 0], loops[:, 1], loops[:, 2],
-                                 self.fs_hz, self.n_points, t)
+                                 np.array([k - base]), -base, self.fs_hz, self.n_points, t,
+                                 self.dead_band, base)
         res = _results(loops, arrays, self._index, base)[0]
         self._index += 1
         self.last_result = res
@@ -916,7 +1172,7 @@ class LoopMeasureAccumulator:
         e = self._ihi
         result = None
         if self._start >= 0 and self._turn >= 0:
-            result = self._close(e)
+            result = self._close(e, k)
         self._start = e
         self._turn = -1
         self._trim(e)
