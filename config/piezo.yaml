@@ -12,12 +12,12 @@ actuator:
 # phaser_ros controller parameters (phaser_ros.core.design)
 # command_authority_gain: 1.76708
 # crossover_hz: 44.8268
-# design_fixed: M 0.0020801, max|r-y| 0.01423, chatter 4.12e-10; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 22.51
-# design_gain_only: M 0.0021465, max|r-y| 0.01507, chatter 2.92e-10; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 24.92
-# design_inverse_preisach: M 0.00021654, max|r-y| 0.003674, chatter 2.85e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 8.94 Hz x100, K 23.62
-# design_inverse_preisach_fixed: M 0.00016069, max|r-y| 0.003488, chatter 2.65e-08; PI fi=52.9 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 20 Hz x10, K 3.39
-# design_inverse_preisach_variable: M 0.00023943, max|r-y| 0.003761, chatter 2.85e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 8.94 Hz x100, K 20.07
-# design_variable: M 0.0020933, max|r-y| 0.01364, chatter 3.04e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 21.15
+# design_fixed: M 0.0020814, max|r-y| 0.01423, chatter 4.12e-10; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 22.51
+# design_gain_only: M 0.0022238, max|r-y| 0.01522, chatter 9.1e-08; PI fi=52.9 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 20 Hz x10, K 3.872
+# design_inverse_preisach: M 0.00021714, max|r-y| 0.003674, chatter 2.85e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 8.94 Hz x100, K 23.62
+# design_inverse_preisach_fixed: M 0.00016147, max|r-y| 0.003488, chatter 2.65e-08; PI fi=52.9 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 20 Hz x10, K 3.39
+# design_inverse_preisach_variable: M 0.00024004, max|r-y| 0.003761, chatter 2.85e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 8.94 Hz x100, K 20.07
+# design_variable: M 0.0020944, max|r-y| 0.01364, chatter 3.04e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 21.15
 # gain_margin_db: 6.60619
 # identified_amplitudes: [0.5, 1, 1.5, 2, 2.5, 3, 3.5]
 # identified_lag_deg: [1.54148, 2.53346, 3.19634, 3.62655, 3.88882, 4.028, 4.07604]
@@ -32,8 +32,8 @@ actuator:
 # margins_if_mode_variable: GM 6.61 dB, PM 48.5 deg, Ms 2.000
 # min_return_difference_in_operating_range: 69.876
 # objective: M + 0.5 max|r-y| (eq. 22, simulated on the identified model: Preisach fit + resonance dynamics)
-# objective_M: 0.00209332
-# objective_chatter_ratio: 3.0415e-08
+# objective_M: 0.00209438
+# objective_chatter_ratio: 3.04151e-08
 # objective_max_error: 0.0136379
 # operating_hz: [0.5, 2]
 # phase_margin_deg: 48.4679
@@ -49,7 +49,7 @@ controller:
   ros__parameters:
     rate_hz: 1000.0  # Hz
     mode: "variable"
-    loop_gain: 21.150044474465872  # command/output
+    loop_gain: 21.150043735219526  # command/output
     integral_hz: 125.0  # Hz
     feedforward_gain: 0.8878655061969329  # command/output
     band_hz: [0.1, 10.0]  # Hz

@@ -49,7 +49,7 @@ controller:
   ros__parameters:
     rate_hz: 200.0  # Hz
     mode: "fixed"
-    loop_gain: 86.94677104666474  # command/output
+    loop_gain: 86.94676418898504  # command/output
     integral_hz: 0.668740304976422  # Hz
     feedforward_gain: 1.3201795949000519  # command/output
     band_hz: [0.005, 0.5]  # Hz

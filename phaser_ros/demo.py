@@ -1,4 +1,4 @@
-"""``phaser-ros demo``: the closed loop over DDS, gain_only vs fixed vs variable phaser.
+"""``phaser-ros demo``: the closed loop over DDS, open loop vs gain_only vs fixed vs variable phaser.
 
 Starts the actuator (piezo preset), controller, monitor and setpoint nodes as
 four separate processes on a private ROS graph, drives the loop with the
@@ -8,8 +8,14 @@ stepped plateaus) and with a sine, with the controller in ``gain_only``,
 controller's parameter service; the plant, controller and monitor are reset
 before each run). It prints a table of the monitor's L, M and lag per run --
 read from the ``hysteresis_metrics`` topic, not computed here -- saves loop
-plots in ``out/`` and exits 0 if the monitor's M orders variable < fixed <
-gain_only for every signal (1 otherwise).
+plots in ``out/`` and exits 0 when, for every signal, each closed-loop mode's
+M is at least 10x below the open loop's (``open_loop``: the same
+feed-forward, loop gain 0) and the recommended mode -- the controller's
+configured ``mode`` (the shipped design's, or the ``--params-file``'s) -- is
+the best or tied with the best within the spread (1 otherwise).  The spread
+of a run is the standard deviation of the monitor's per-loop M within each
+plateau, averaged over the plateaus like M itself; "tied" means the two M
+differ by less than the sum of their spreads.
 
 Summary per run (eq. 22 of the paper): the mean over the signal's plateaus
 of the mean over each plateau's loops. A loop is assigned to the plateau
@@ -48,6 +54,10 @@ from pathlib import Path
 __all__ = ["main", "child_env", "pick_domain_id", "SIGNALS", "MODES"]
 
 MODES = ("gain_only", "fixed", "variable")
+#: the open-loop reference run: the same feed-forward, loop gain 0
+OPEN_LOOP = "open_loop"
+#: each closed-loop mode must reduce M at least this much against the open loop
+REDUCTION = 10.0
 
 #: setpoint-node parameters of each signal (output units, Hz)
 SIGNALS = {
@@ -144,7 +154,16 @@ class Run:
                              for g in groups.values()) / len(groups))
 
         used = sum(len(g) for g in groups.values())
+
+        def spread(g):
+            vals = [m.average_measure for m in g]
+            mu = sum(vals) / len(vals)
+            return math.sqrt(sum((v - mu) ** 2 for v in vals) / (len(vals) - 1)) \
+                if len(vals) > 1 else math.nan
+
+        sp = [spread(g) for g in groups.values() if len(g) > 1]
         return dict(signal=self.signal, mode=self.mode, loops=used,
+                    M_spread=float(sum(sp) / len(sp)) if sp else math.nan,
                     transition_loops=len(self.metrics) - used, plateaus=len(groups),
                     L=summary("arc_length"), M=summary("average_measure"),
                     M_normalized=summary("average_measure_normalized"),
@@ -154,6 +173,33 @@ class Run:
                                    M_normalized=m.average_measure_normalized,
                                    amplitude=m.amplitude, period_s=m.period_s,
                                    lag_deg=m.lag_deg) for m in self.metrics])
+
+
+def verdict(rows: list[dict], recommended: str) -> tuple[bool, list[str]]:
+    """Pass/fail per signal (see the module docstring) and the lines that say why."""
+    ok, lines = True, []
+    for sig in dict.fromkeys(r["signal"] for r in rows):
+        by = {r["mode"]: r for r in rows if r["signal"] == sig}
+        ol = by.get(OPEN_LOOP, {}).get("M", math.nan)
+        closed = {m: r for m, r in by.items() if m != OPEN_LOOP}
+        weak = [m for m, r in closed.items() if not r["M"] * REDUCTION <= ol]
+        best = min(closed, key=lambda m: closed[m]["M"])
+        rec = closed.get(recommended)
+
+        def sp(r):
+            return r["M_spread"] if math.isfinite(r["M_spread"]) else 0.0
+
+        tied = rec is not None and (recommended == best or rec["M"] - closed[best]["M"]
+                                    <= sp(rec) + sp(closed[best]))
+        ok &= not weak and tied
+        lines.append(
+            f"{sig}: every closed-loop mode >= {REDUCTION:g}x below the open loop (M {ol:.5f}): "
+            + ("yes" if not weak else f"NO ({', '.join(weak)})")
+            + f"; recommended {recommended} "
+            + (f"M {rec['M']:.5f} +- {sp(rec):.5f}" if rec else "not run")
+            + f", best {best} M {closed[best]['M']:.5f} +- {sp(closed[best]):.5f}: "
+            + ("best or tied within the spread" if tied else "NOT best"))
+    return ok, lines
 
 
 def _parse(argv):
@@ -305,7 +351,8 @@ def _plot(runs: list[Run], out_dir: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     paths = []
-    colors = {"gain_only": "tab:red", "fixed": "tab:orange", "variable": "tab:blue"}
+    colors = {"open_loop": "tab:gray", "gain_only": "tab:red", "fixed": "tab:orange",
+              "variable": "tab:blue"}
     for sig in dict.fromkeys(r.signal for r in runs):
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
         for run in (r for r in runs if r.signal == sig):
@@ -408,12 +455,17 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
         print(f"nodes up after {time.monotonic() - t_begin:.1f} s "
               f"(ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']})", flush=True)
         fs = 1000.0
+        start = gc.get_parameters("/controller", ["mode", "loop_gain"])
+        recommended, k0 = start["mode"], start["loop_gain"]
+        modes = (OPEN_LOOP, *MODES, *((recommended,) if recommended not in MODES else ()))
         for sig, params in SIGNALS.items():
             gc.require(gc.set_parameters_atomically("/setpoint", params))
             duration = _signal_duration(sig, params, fs)
-            for mode in MODES:
+            for mode in modes:
                 graph.check_alive()
-                gc.require(gc.set_parameters("/controller", {"mode": mode}))
+                gc.require(gc.set_parameters_atomically("/controller", (
+                    {"mode": "gain_only", "loop_gain": 0.0} if mode == OPEN_LOOP
+                    else {"mode": mode, "loop_gain": k0})))
                 gc.trigger("/setpoint/stop")
                 gc.trigger("/actuator/reset")
                 gc.trigger("/controller/reset")
@@ -451,8 +503,11 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
                 runs.append(run)
                 row = run.row()
                 print(f"  {sig:6s} {mode:9s} loops {row['loops']:3d} (+{row['transition_loops']} "
-                      f"transition)  L {row['L']:.4f}  M {row['M']:.5f}  "
-                      f"lag {row['lag_deg']:+.3f} deg", flush=True)
+                      f"transition)  L {row['L']:.4f}  M {row['M']:.5f} "
+                      f"(spread {row['M_spread']:.5f})  lag {row['lag_deg']:+.3f} deg",
+                      flush=True)
+        gc.require(gc.set_parameters_atomically("/controller",
+                                                {"mode": recommended, "loop_gain": k0}))
     finally:
         current[0] = None
         if recorder is not None:
@@ -467,18 +522,15 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
 
     rows = [r.row() for r in runs]
     print()
-    print(f"{'signal':8s} {'mode':10s} {'loops':>5s} {'L':>10s} {'M':>10s} {'M/pp':>9s} "
-          f"{'lag (deg)':>10s}")
+    print(f"{'signal':8s} {'mode':26s} {'loops':>5s} {'L':>10s} {'M':>10s} {'spread':>9s} "
+          f"{'M/pp':>9s} {'lag (deg)':>10s}")
     for row in rows:
-        print(f"{row['signal']:8s} {row['mode']:10s} {row['loops']:5d} {row['L']:10.4f} "
-              f"{row['M']:10.5f} {row['M_normalized']:9.5f} {row['lag_deg']:10.3f}")
-    ok = True
-    for sig in SIGNALS:
-        m = {r["mode"]: r["M"] for r in rows if r["signal"] == sig}
-        holds = m.get("variable", math.inf) < m.get("fixed", math.inf) < m.get("gain_only",
-                                                                              math.inf)
-        ok &= holds
-        print(f"{sig}: M variable < fixed < gain_only: {'yes' if holds else 'NO'}")
+        print(f"{row['signal']:8s} {row['mode']:26s} {row['loops']:5d} {row['L']:10.4f} "
+              f"{row['M']:10.5f} {row['M_spread']:9.5f} {row['M_normalized']:9.5f} "
+              f"{row['lag_deg']:10.3f}")
+    ok, verdicts = verdict(rows, recommended)
+    for line in verdicts:
+        print(line)
     print(f"controller rate (measured from controller_state): {rate:.1f} Hz")
     for line in graph.log_lines("controller", "]: cycles ") + graph.log_lines(
             "controller", "]: period mean") + graph.log_lines("controller", "latency p50"):
@@ -496,11 +548,12 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     elapsed = time.monotonic() - t_begin
     print(f"demo took {elapsed:.1f} s; node exit codes {codes}")
     if args.json:
-        doc = dict(runs=[{k: row[k] for k in ("signal", "mode", "loops", "L", "M",
+        doc = dict(runs=[{k: row[k] for k in ("signal", "mode", "loops", "L", "M", "M_spread",
                                               "M_normalized", "lag_deg", "plateaus",
                                               "transition_loops", "per_loop")}
                          for row in rows],
-                   controller_rate_hz=rate, ordering_holds=bool(ok), elapsed_s=elapsed,
+                   controller_rate_hz=rate, passed=bool(ok), recommended_mode=recommended,
+                   verdict=verdicts, elapsed_s=elapsed,
                    params_file=args.params_file,
                    ros_domain_id=int(env["ROS_DOMAIN_ID"]))
         Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")

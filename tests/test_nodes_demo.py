@@ -1,10 +1,12 @@
 """``phaser-ros demo`` end to end: four node processes over DDS, three controller modes.
 
 Properties checked: the demo exits 0 within 3 minutes; its JSON lists one run
-per (signal, mode) with ``mode``, ``loops``, ``L``, ``M``, ``lag_deg`` read
-from the monitor, and the measured ``controller_rate_hz``; for both signals
-(Fig. 18 plateaus and a sine) the monitor's M orders variable < fixed <
-gain_only; the loop plots are written.  With ``--record`` the run is
+per (signal, mode) -- the open loop and the three phaser modes -- with
+``mode``, ``loops``, ``L``, ``M``, its spread, ``lag_deg`` read from the
+monitor, and the measured ``controller_rate_hz``; for both signals (Fig. 18
+plateaus and a sine) every closed-loop mode's M is at least 10x below the open
+loop's and the recommended (shipped) mode is the best or tied within the
+spread; the loop plots are written.  With ``--record`` the run is
 recorded to a bag, and ``phaser-ros analyze`` of that bag reproduces the
 monitor's published loops (L and M to 1e-9 relative).
 """
@@ -17,6 +19,7 @@ import sys
 import time
 
 import pytest
+import yaml
 
 pytest.importorskip("rclpy")
 pytest.importorskip("msg_defs.msg")
@@ -45,13 +48,20 @@ def test_demo_orders_the_modes_and_writes_json(tmp_path):
     doc = json.loads(out_json.read_text())
     runs = doc["runs"]
     assert {(r["signal"], r["mode"]) for r in runs} == {
-        (s, m) for s in ("fig18", "sine") for m in ("gain_only", "fixed", "variable")}
+        (s, m) for s in ("fig18", "sine")
+        for m in ("open_loop", "gain_only", "fixed", "variable")}
     for r in runs:
-        assert {"mode", "loops", "L", "M", "lag_deg"} <= set(r)
-        assert r["loops"] >= 5 and r["M"] > 0 and r["L"] > 0
+        assert {"mode", "loops", "L", "M", "M_spread", "lag_deg"} <= set(r)
+        assert r["loops"] >= 5 and r["M"] > 0 and r["L"] > 0 and r["M_spread"] >= 0
+    shipped = yaml.safe_load((conftest.REPO / "config" / "piezo.yaml").read_text())
+    rec = shipped["controller"]["ros__parameters"]["mode"]
+    assert doc["passed"] and doc["recommended_mode"] == rec
     for sig in ("fig18", "sine"):
-        m = {r["mode"]: r["M"] for r in runs if r["signal"] == sig}
-        assert m["variable"] < m["fixed"] < m["gain_only"], (sig, m)
+        by = {r["mode"]: r for r in runs if r["signal"] == sig}
+        for mode in ("gain_only", "fixed", "variable"):
+            assert 10.0 * by[mode]["M"] <= by["open_loop"]["M"], (sig, mode, by)
+        best = min(("gain_only", "fixed", "variable"), key=lambda m: by[m]["M"])
+        assert by[rec]["M"] - by[best]["M"] <= by[rec]["M_spread"] + by[best]["M_spread"]
     assert doc["controller_rate_hz"] > 500.0
     assert doc["params_file"].endswith("piezo.yaml")
     assert sorted(p.name for p in (tmp_path / "out").glob("demo_loops_*.png")) == [

@@ -79,6 +79,11 @@ REFUSED = [
     ("rate_hz", 500.0, "read-only"),
     ("command_min", 10.0, "command_min"),  # above command_max
     ("setpoint_min", 100.0, "setpoint_min"),  # above setpoint_max
+    ("integral_leak_hz", 200.0, "integral_leak_hz"),  # a leak above the integral corner
+    ("mode", "inverse_preisach", "model_file"),  # no model to invert
+    ("model_file", "/nonexistent/model.json", "model_file"),
+    ("notch_pole_damping", 0.01, "notch_pole_damping"),  # below the zeros' damping
+    ("lag_ratio", 0.5, "out of range"),
 ]
 
 
@@ -123,6 +128,39 @@ def test_table_of_new_length_is_accepted_atomically(controller):
     assert not result.successful
     got = probe.client.get_parameters("/controller", ["table_angles_deg"])
     assert got["table_angles_deg"] == [1.5, 3.0, 4.0]
+
+
+def test_inverse_preisach_modes_switch_live_from_a_model_file(controller, tmp_path):
+    """mode inverse_preisach(_variable) with the model beside the YAML: live, and back."""
+    import json
+
+    import numpy as np
+
+    from phaser_ros.core.inverse import GridEverett, PreisachModel
+
+    probe, states = controller
+    model = PreisachModel(GridEverett(-5.0, 5.0, np.tril(np.full((8, 8), 0.02))), 1.0)
+    path = tmp_path / "act.identification.json"
+    path.write_text(json.dumps({"preisach_model": model.to_dict()}))
+    for mode in ("inverse_preisach", "inverse_preisach_variable"):
+        result = probe.client.set_parameters_atomically(
+            "/controller", {"model_file": str(path), "mode": mode})
+        assert result.successful, result.reason
+        probe.wait_for(lambda m=mode: states.last.mode == m, 10.0, f"{mode} running")
+    (result,) = probe.client.set_parameters("/controller", {"mode": "fixed"})
+    assert result.successful, result.reason
+    probe.wait_for(lambda: states.last.mode == "fixed", 10.0, "fixed running again")
+    assert _running_angle(probe, states) == pytest.approx(ANGLE, abs=1e-12)
+    (result,) = probe.client.set_parameters("/controller", {"model_file": ""})
+    assert result.successful, result.reason
+
+
+def test_node_parameters_are_the_ones_a_params_file_may_hold_beside_the_design():
+    """ControllerConfig.from_ros_params skips exactly the node's own parameters."""
+    from phaser_ros.core.design import NODE_PARAMETER_NAMES
+    from phaser_ros.nodes.controller import NODE_PARAMETERS
+
+    assert {p.name for p in NODE_PARAMETERS} <= set(NODE_PARAMETER_NAMES)
 
 
 def test_mode_switch_is_live(controller):

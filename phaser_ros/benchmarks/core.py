@@ -18,6 +18,10 @@ runs.  Every figure is the best of a few repetitions.
 3. Loop measures L/M on 10^6 samples with ~1000 loops: batch
    ``loop_measures`` (target <= 0.2 s) against the streaming
    ``LoopMeasureAccumulator`` fed sample by sample (same results checked).
+4. Controller step per mode: the shipped design (:mod:`phaser_ros.ros.defaults`)
+   in every mode the node runs, the ``inverse_preisach*`` ones with a 24 x 24
+   Preisach model (the size ``identify`` fits), against the null step and the
+   1000 us budget of a 1 kHz loop.
 
 The modules are imported lazily: a missing one is reported, not fatal.
 """
@@ -34,7 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["main", "bench_preisach", "bench_phasers", "bench_measures", "best_of"]
+__all__ = ["main", "bench_preisach", "bench_phasers", "bench_measures", "bench_controllers",
+           "best_of"]
 
 
 def best_of(fn, repeat=3):
@@ -168,6 +173,42 @@ def bench_phasers(quick):
     return {"rows": rows, "budget_us_at_1kHz": 1e6 / fs}
 
 
+def bench_controllers(quick):
+    """Per-step cost (us) of the controller node's modes on the shipped design."""
+    from phaser_ros.core.design import ControllerConfig, make_controller
+    from phaser_ros.core.inverse import GridEverett, PreisachModel
+    from phaser_ros.ros import defaults
+
+    cfg = ControllerConfig.from_ros_params(dict(defaults.CONTROLLER))
+    lo, hi = cfg.command_min, cfg.command_max
+    n_grid = 24
+    dens = np.tril(np.full((n_grid, n_grid), 0.4 / n_grid))
+    model = PreisachModel(GridEverett(lo, hi, dens), 1.0)
+    fs = cfg.rate_hz
+    n = 3000 if quick else 20000
+    k = np.arange(n)
+    r = (2.0 * np.sin(2 * np.pi * 1.0 * k / fs) + 0.3 * np.sin(2 * np.pi * 7.0 * k / fs)).tolist()
+    y = [0.98 * v for v in r]
+    rows = {}
+    base = _Null().step
+    t, _ = best_of(lambda: [base(a) for a in r])
+    rows["null step (baseline)"] = t / n * 1e6
+    for mode in ("gain_only", "fixed", "variable", "inverse_preisach", "inverse_preisach_fixed",
+                 "inverse_preisach_variable"):
+        def run(mode=mode):
+            ctl = make_controller(cfg, mode=mode, model=model)
+            ctl.reset(0.0, 0.0)
+            step = ctl.step
+            t0 = time.perf_counter()
+            for a, b in zip(r, y):
+                step(a, b)
+            return time.perf_counter() - t0
+        rows[mode] = min(run() for _ in range(3)) / n * 1e6
+    return {"rows": rows, "budget_us_at_1kHz": 1e6 / fs,
+            "structure": f"K {cfg.loop_gain:.4g}, integral {cfg.integral_hz:.4g} Hz, notch "
+                         f"{cfg.notch_hz:.4g} Hz, lag {cfg.lag_hz:.4g} Hz x{cfg.lag_ratio:g}"}
+
+
 def bench_measures(quick):
     from phaser_ros.core.measures import LoopMeasureAccumulator, loop_measures
 
@@ -261,9 +302,18 @@ def main(argv=None, prog=None):
           f"({me['stream_s']:.2f} s for {me['stream_samples']} samples), batch is "
           f"x{me['speedup_batch_vs_stream']:.0f} faster; results equal: {me['stream_equals_batch']}")
 
+    print("\n4. Controller step per mode, shipped design (us)   [budget at 1 kHz: 1000 us]")
+    ct = bench_controllers(args.quick)
+    print(f"   ({ct['structure']})")
+    b0 = ct["rows"]["null step (baseline)"]
+    for name, us in ct["rows"].items():
+        print(f"   {name:38s} {us:9.2f} {us / b0:7.1f} x null, {us / ct['budget_us_at_1kHz']:.2%}"
+              " of the budget")
+
     if args.json:
         Path(args.json).write_text(json.dumps({"info": info, "preisach": pr, "phasers": phs,
-                                               "measures": me}, indent=2, default=float) + "\n")
+                                               "measures": me, "controllers": ct}, indent=2,
+                                              default=float) + "\n")
         print(f"\nwrote {args.json}")
     return 0
 

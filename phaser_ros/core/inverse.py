@@ -900,7 +900,7 @@ class InverseFeedforwardController(PhaserController):
         Phaser mode of the feedback path (:data:`~phaser_ros.core.control.MODES`).
     **kwargs
         ``integral_hz``, ``command_limits``, ``rolloff_hz``, ``rolloff_order``,
-        ``anti_windup``, ``integral_leak_hz``, ``notch`` as for
+        ``anti_windup``, ``integral_leak_hz``, ``notch``, ``lag`` as for
         ``PhaserController`` (``feedforward_gain`` is fixed to 0,
         ``magnitude_source`` to ``reference``).
     """
@@ -931,14 +931,17 @@ class InverseFeedforwardController(PhaserController):
         pm = phaser_mode(config.mode) if config.mode in INVERSE_MODES else "gain_only"
         if pm not in ("gain_only", "fixed", "variable"):
             raise ValueError(f"no inverse mode with the {pm!r} phaser")
-        return cls(InversePreisach(model, initial), config.loop_gain, config.rate_hz,
-                   phaser=make_phaser(config, pm), mode=pm,
+        ctl = cls(InversePreisach(model, initial), config.loop_gain, config.rate_hz,
+                  phaser=make_phaser(config, pm), mode=pm,
                    integral_hz=config.integral_hz,
                    command_limits=(config.command_min, config.command_max),
                    rolloff_hz=config.rolloff_hz if config.rolloff_hz > 0 else None,
                    rolloff_order=config.rolloff_order, anti_windup=config.anti_windup,
-                   integral_leak_hz=config.integral_leak_hz, notch=make_notch(config),
-                   lag=make_lag(config))
+                  integral_leak_hz=config.integral_leak_hz, notch=make_notch(config),
+                  lag=make_lag(config))
+        # the mode it reports (controller_state.mode): the configuration's
+        ctl.mode = config.mode if config.mode in INVERSE_MODES else "inverse_preisach"
+        return ctl
 
     def reset(self, feedback: float = 0.0, command: float = 0.0,
               magnitude: float | None = None) -> None:

@@ -10,9 +10,13 @@ holds the last command, enabling resumes from it) and ``~/reset``
 (``std_srvs/Trigger``: bumpless reset of the filters and integrator, and of
 the rejected-setpoint counters).
 
-The loop (:class:`phaser_ros.core.control.PhaserController`, variable phaser
-lead filter by default; ``fixed``, ``hilbert``, ``pd`` or ``gain_only``
-selectable by the ``mode`` parameter) runs on its own thread sleeping to
+The loop (:class:`phaser_ros.core.control.PhaserController`, the shipped
+design's mode by default; ``variable``, ``fixed``, ``hilbert``, ``pd``,
+``gain_only``, or -- with ``model_file`` naming the identification JSON that
+``phaser-ros identify`` writes beside its YAML -- ``inverse_preisach`` and
+``inverse_preisach_fixed`` / ``_variable`` (the online inverse of the
+identified Preisach model as feed-forward, the phaser on the feedback path),
+selectable live by the ``mode`` parameter) runs on its own thread sleeping to
 absolute deadlines. Inputs (``input_mode``): ``loop`` (default) -- the loop
 thread takes the latest setpoint and displacement from the middleware itself
 at each cycle and, if this period's displacement has not arrived yet, waits
@@ -76,7 +80,8 @@ from std_srvs.srv import SetBool, Trigger
 
 from msg_defs.msg import ControllerState, StampedScalar
 from phaser_ros.core.control import MAGNITUDE_SOURCES
-from phaser_ros.core.design import CONFIG_MODES, ROS_PARAMETERS, ControllerConfig, make_controller
+from phaser_ros.core.design import (CONFIG_MODES, ROS_PARAMETERS, ControllerConfig, load_model,
+                                    make_controller)
 from phaser_ros.ros import defaults
 from phaser_ros.ros.base import PhaserNode, monotonic
 from phaser_ros.ros.direct import DirectSubscription
@@ -239,7 +244,10 @@ def build_controller(values: dict) -> tuple[ControllerConfig, object]:
     if not config.command_min <= safe <= config.command_max:
         raise ValueError(f"safe_command {safe!r} outside [command_min, command_max] = "
                          f"[{config.command_min!r}, {config.command_max!r}]")
-    return config, make_controller(config)
+    # a model file is read (and refused if bad) when given, whatever the mode, so that
+    # a later live switch to an inverse_preisach mode cannot fail on it
+    model = load_model(config.model_file) if config.model_file else None
+    return config, make_controller(config, model=model)
 
 
 class ControllerNode(PhaserNode):
