@@ -708,7 +708,7 @@ def prepare(preset: str | None = None, config_path: str | None = None, quick: bo
                        for r in ident.results]
         source = "offline identification (phaser-ros identify --offline)"
         designs = ident_mod.design(ident, model=model, all_modes=True, log=log,
-                                   n_simulated=2 if quick else None)
+                                   n_simulated=2 if quick else None, switch_safe=False)
         if config is None:  # each row its own design by the one procedure
             config = {**designs, "pi": designs["gain_only"], "gain_only": designs["variable"]}
         else:

@@ -899,7 +899,8 @@ ROS_EXTRA_DELAY_S = 0.0012
 
 def design(ident: Identification, mode: str | None = "auto", model: Any = None,
            model_file: str = "", extra_delay_s: float = ROS_EXTRA_DELAY_S,
-           all_modes: bool = False, log: Any = None, **overrides: Any):
+           all_modes: bool = False, log: Any = None, switch_safe: bool = True,
+           **overrides: Any):
     """The one design procedure (:func:`~phaser_ros.core.design.design_controller`) on an identification.
 
     Used by ``phaser-ros identify``, ``phaser-ros compare`` and
@@ -909,7 +910,10 @@ def design(ident: Identification, mode: str | None = "auto", model: Any = None,
     recommended mode -- the lowest objective among the searched ones; with a
     ``model`` (:func:`fit_model`) the objective is simulated on the identified
     model and the inverse-Preisach modes are designed too.  The margins are
-    taken behind ``extra_delay_s`` of delay beyond one period (the ROS loop's).
+    taken behind ``extra_delay_s`` of delay beyond one period (the ROS loop's),
+    and by default (``switch_safe``) for every phaser the controller node can
+    switch to live, so the written YAML is safe in any mode; ``compare``
+    designs each mode at its own best (``switch_safe=False``).
     """
     from .core.design import design_controller
     from .core.transducer import PRESETS
@@ -931,7 +935,7 @@ def design(ident: Identification, mode: str | None = "auto", model: Any = None,
     loops = [ident.loop_response] if ident.loop_response is not None else []
     return design_controller(ident.response, info, loop_responses=loops, model=model,
                              model_file=model_file, extra_delay_s=extra_delay_s,
-                             all_modes=all_modes, log=log, **kwargs)
+                             all_modes=all_modes, log=log, switch_safe=switch_safe, **kwargs)
 
 
 def offline_identification(preset: str, plan: Plan | None = None, noise_std: float | None = None,

@@ -182,6 +182,18 @@ def test_resonance_and_dynamics_fit_recover_the_plant():
     assert ld.resonance([lp], grid) is None
 
 
+def test_drifted_rows_move_the_resonance_and_keep_the_quasistatic_range():
+    grid = np.geomspace(0.1, 499.0, 2000)
+    s = 2j * np.pi * grid
+    wn = 2 * np.pi * 200.0
+    row = 1.2 * wn * wn / (s * s + 2 * 0.05 * wn * s + wn * wn)
+    lo, hi = ld.drifted_rows([row], grid, 60.0)
+    for r, k in ((lo, 0.9), (hi, 1.1)):
+        assert ld.resonance([r], grid)[0] == pytest.approx(ld.resonance([row], grid)[0] * k,
+                                                           rel=5e-3)
+        np.testing.assert_array_equal(r[grid < 60.0], row[grid < 60.0])
+
+
 def test_shapes_cover_none_and_the_notch_at_the_resonance():
     shapes = ld.shapes_for(2.0, 10.0, FS, (200.0, 0.05))
     assert any(s.notch is None and s.lag is None and s.rolloff_hz == 0 for s in shapes)
@@ -231,10 +243,7 @@ def test_search_takes_the_lowest_objective_and_refuses_chatter():
     best = ld.search_loops({"m": lambda ch: ch.shape}, ranked, evaluate, ld.Requirements(),
                            n_simulated=3)
     assert best["m"].shape.integral_hz == 40.0  # 20 Hz is better but chatters
-    figures[10.0] = (0.205, 0.0)  # within 5 % of the best: the stronger loop (score) wins
-    best = ld.search_loops({"m": lambda ch: ch.shape}, ranked, evaluate, ld.Requirements(),
-                           n_simulated=3)
-    assert best["m"].shape.integral_hz == 10.0
+
     with pytest.raises(ValueError, match="chatters"):
         ld.search_loops({"m": lambda ch: ch.shape}, {"m": ranked["m"][1:2]}, evaluate,
                         ld.Requirements(), n_simulated=1)

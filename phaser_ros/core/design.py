@@ -925,6 +925,7 @@ def design_controller(
     n_grid: int = 500,
     log: Any = None,
     all_modes: bool = False,
+    switch_safe: bool = False,
 ) -> Any:
     """The one design procedure: the paper's Sec. VIII-C steps, then the loop search.
 
@@ -986,6 +987,13 @@ def design_controller(
         Receives one line per simulated candidate.
     all_modes : bool
         Return ``{mode: ControllerConfig}`` for every designed mode instead.
+    switch_safe : bool
+        Require the margins of every mode's loop with *every* phaser the
+        controller node can switch to live (none, fixed, variable) -- the
+        loop then stays within the requirements whatever ``mode`` a user sets
+        (a loop tuned with a 38 deg lead can be unstable without it).  False:
+        each mode at its own best, margins for its own phaser only (how
+        ``compare`` sets the structures against each other).
 
     Returns
     -------
@@ -1096,6 +1104,9 @@ def design_controller(
         -float(np.max(np.abs(rows[i]))), abs(math.log(max(row_amps[i], 1e-12) / a0))))
     res = ld.resonance([rows[order_rows[0]]], grid) if loop_responses else None
     nominal = plant_loops[i_nom]
+    if res is not None:  # the margins must survive a +-10 % drift of the resonance
+        plant_loops = plant_loops + [r * delay for r in ld.drifted_rows(rows, grid,
+                                                                         0.3 * res[0])]
     op = (grid >= f_lo * (1 - 1e-9)) & (grid <= f_hi * (1 + 1e-9))
     if not np.any(op):
         op = np.arange(grid.size) == int(np.argmin(np.abs(grid - math.sqrt(f_lo * f_hi))))
@@ -1104,11 +1115,18 @@ def design_controller(
     ranked: dict[str, list] = {}
     k_auths: dict[str, float] = {}
     stable: dict[str, Any] = {}  # one margin search per phaser, shared by its modes
+    union: list = []
+    if switch_safe:  # every phaser the node can switch to live, for every mode
+        for pm_ in ("gain_only", "fixed") + (("variable",) if lags.size > 1 else ()):
+            union += phaser_responses(implementation, pm_, lags, lag0, band, order, fs, grid)[0]
     for m_ in modes:
         pm_ = phaser_mode(m_)
         phs, ph_nom = phaser_responses(implementation, pm_, lags, lag0, band, order, fs, grid)
-        if pm_ not in stable:
-            stable[pm_] = ld.stable_gains(shapes, plant_loops, phs, grid, fs, req)
+        key = "switch-safe" if switch_safe else pm_
+        if key not in stable:
+            stable[key] = ld.stable_gains(shapes, plant_loops, union if switch_safe else phs,
+                                          grid, fs, req)
+        pm_ = key
         ff = kff if m_ not in INVERSE_MODES else 0.0
         k_auths[m_] = command_authority(ff, a_ref, float(np.max(np.abs(ph_nom[op]))),
                                         (c_lo, c_hi))
@@ -1183,8 +1201,12 @@ def design_controller(
         "operating_hz": [f_lo, f_hi],
         "requirements": (f"GM >= {req.gain_margin_db:g} dB, PM >= {req.phase_margin_deg:g} deg, "
                          f"Ms <= {req.sensitivity_peak_max:g} on every one of {len(rows)} "
-                         f"identified rows, loop delay 1/rate + {req.extra_delay_s * 1e3:g} ms; "
-                         f"chatter <= {req.chatter_ratio_max:g}"),
+                         "identified rows" + (" and on them with the resonance moved -10 % and "
+                                              "+10 %" if res is not None else "")
+                         + f", loop delay 1/rate + {req.extra_delay_s * 1e3:g} ms; "
+                         f"chatter <= {req.chatter_ratio_max:g}"
+                         + ("; with every phaser (none, fixed, variable): safe to switch live"
+                            if switch_safe else "; with the mode's own phaser")),
         "identified_resonance": ("none" if res is None else
                                  f"{res[0]:.4g} Hz, damping {res[1]:.3g}"),
         "margin_data_up_to_hz": max(float(np.max(r.frequencies_hz))

@@ -33,7 +33,10 @@ Requirements and why (:class:`Requirements`)
   phase perturbations, which the two margins alone do not);
 * on *every* identified amplitude row: a hysteretic plant's describing
   function depends on the amplitude, and a limit cycle of amplitude ``A``
-  needs ``L_A = -1``;
+  needs ``L_A = -1``; and, when a resonance is identified, on the same rows
+  with the resonance moved by -10 % and +10 % (:func:`drifted_rows`): a
+  notch tuned on the identified resonance must survive its drift with
+  temperature and load;
 * loop delay: the sampled loop's one period (the controller issues ``u[k]``
   from ``y[k]``; the actuator applies it at its next tick) plus the measured
   displacement -> command latency of the ROS graph (``extra_delay_s``; see
@@ -74,6 +77,7 @@ __all__ = [
     "MarginCheck",
     "loop_delay",
     "margin_rows",
+    "drifted_rows",
     "feedback_shape",
     "largest_gain",
     "resonance",
@@ -256,6 +260,32 @@ def margin_rows(responses: Sequence[Any], grid: Any) -> tuple[list[np.ndarray], 
         rows.append(row)
         amps.append(a)
     return rows, amps
+
+
+def drifted_rows(rows: Sequence[np.ndarray], grid: Any, f_from_hz: float,
+                 factors: Sequence[float] = (0.9, 1.1)) -> list[np.ndarray]:
+    """The rows with their dynamics above ``f_from_hz`` moved in frequency by each factor.
+
+    ``row'(f) = row(f / factor)``, joined continuously below ``f_from_hz``
+    (the quasistatic range is left alone): a resonance identified at
+    ``f_r`` sits at ``factor · f_r`` -- temperature and load move a mechanical
+    resonance by several per cent, and a notch tuned on the identified one
+    must not turn such a drift into instability.
+    """
+    g = np.asarray(grid, dtype=float)
+    lg = np.log(g)
+    out = []
+    for row in rows:
+        mag, ph = np.log(np.abs(row)), np.unwrap(np.angle(row))
+        for k in factors:
+            src = np.clip(lg - math.log(k), lg[0], lg[-1])
+            new = np.exp(np.interp(src, lg, mag) + 1j * np.interp(src, lg, ph))
+            below = g < f_from_hz
+            j = int(np.flatnonzero(~below)[0]) if np.any(~below) else g.size - 1
+            new = new * (row[j] / new[j])  # continuous at f_from_hz
+            new[below] = row[below]
+            out.append(new)
+    return out
 
 
 def feedback_shape(shape: Shape, fs_hz: float, f_hz: Any) -> np.ndarray:
@@ -656,8 +686,8 @@ def rank_shapes(shapes: Sequence[Shape], stable: Sequence[tuple[float, Any]],
 def search_loops(modes: dict[str, Callable[[LoopChoice], Any]],
                  ranked: dict[str, list[LoopChoice]],
                  evaluate: Callable[[Any], dict] | None, req: Requirements,
-                 n_simulated: int = 4, log: Callable[[str], None] | None = None,
-                 tie_tolerance: float = 0.05) -> dict[str, LoopChoice]:
+                 n_simulated: int = 4, log: Callable[[str], None] | None = None
+                 ) -> dict[str, LoopChoice]:
     """Pick the best loop per mode: the top ``n_simulated`` ranked shapes, simulated.
 
     Parameters
@@ -670,10 +700,6 @@ def search_loops(modes: dict[str, Callable[[LoopChoice], Any]],
     evaluate : callable or None
         ``evaluate(config) -> closed_loop_objective dict``; None: the best
         score wins (frequency domain only).
-    tie_tolerance : float
-        Candidates whose objective is within this fraction of the lowest are
-        tied (model error and the M measure's own accuracy, a few per cent,
-        decide between them); of those the largest ``min |1 + L|`` wins.
     """
     best: dict[str, LoopChoice] = {}
     for mode, build in modes.items():
@@ -692,19 +718,10 @@ def search_loops(modes: dict[str, Callable[[LoopChoice], Any]],
                         f"chatter {chat:.3g}{' (refused)' if bad else ''}")
                 if bad:
                     continue
+                if chosen is None or ch.objective["objective"] < chosen.objective["objective"]:
+                    chosen = ch
             elif chosen is None:
                 chosen = ch
-        if evaluate is not None:
-            ok_ = [c for c in cands if c.objective and not (
-                math.isfinite(c.objective.get("chatter_ratio", math.nan))
-                and c.objective["chatter_ratio"] > req.chatter_ratio_max)]
-            if ok_:
-                low = min(c.objective["objective"] for c in ok_)
-                # objectives within tie_tolerance of the lowest are decided by the model's
-                # error and the sampling grid, not by the loop: the strongest loop
-                # (largest min |1 + L|) of those wins -- its rejection transfers to the plant
-                near = [c for c in ok_ if c.objective["objective"] <= low * (1 + tie_tolerance)]
-                chosen = max(near, key=lambda c: c.score)
         if chosen is None:
             raise ValueError(f"mode {mode!r}: every candidate loop chatters (chatter ratio > "
                              f"{req.chatter_ratio_max})")
