@@ -11,14 +11,14 @@ actuator:
 
 # phaser_ros controller parameters (phaser_ros.core.design)
 # command_authority_gain: 1.76708
-# crossover_hz: 44.8268
-# design_fixed: M 0.0020814, max|r-y| 0.01423, chatter 4.12e-10; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 22.51
-# design_gain_only: M 0.0022238, max|r-y| 0.01522, chatter 9.1e-08; PI fi=52.9 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 20 Hz x10, K 3.872
-# design_inverse_preisach: M 0.00021714, max|r-y| 0.003674, chatter 2.85e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 8.94 Hz x100, K 23.62
-# design_inverse_preisach_fixed: M 0.00016147, max|r-y| 0.003488, chatter 2.65e-08; PI fi=52.9 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 20 Hz x10, K 3.39
-# design_inverse_preisach_variable: M 0.00024004, max|r-y| 0.003761, chatter 2.85e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 8.94 Hz x100, K 20.07
-# design_variable: M 0.0020944, max|r-y| 0.01364, chatter 3.04e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 21.15
-# gain_margin_db: 6.60619
+# crossover_hz: 42.6796
+# design_fixed: M 0.0023235, max|r-y| 0.01535, chatter 4.43e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 20.23
+# design_gain_only: M 0.0026617, max|r-y| 0.01785, chatter 2.24e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 20.23
+# design_inverse_preisach: M 0.00025907, max|r-y| 0.003729, chatter 2.31e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 8.94 Hz x100, K 19.48
+# design_inverse_preisach_fixed: M 0.00025018, max|r-y| 0.003758, chatter 2.76e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 8.94 Hz x100, K 19.48
+# design_inverse_preisach_variable: M 0.00024673, max|r-y| 0.003772, chatter 2.76e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 8.94 Hz x100, K 19.48
+# design_variable: M 0.0021933, max|r-y| 0.01403, chatter 4.43e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 20.23
+# gain_margin_db: 6.26231
 # identified_amplitudes: [0.5, 1, 1.5, 2, 2.5, 3, 3.5]
 # identified_lag_deg: [1.54148, 2.53346, 3.19634, 3.62655, 3.88882, 4.028, 4.07604]
 # identified_resonance: 200 Hz, damping 0.0531
@@ -27,20 +27,20 @@ actuator:
 # lag_at_nominal_deg: 2.53346
 # loop_gain_limited_by: stability margins
 # margin_data_up_to_hz: 490
-# margins_if_mode_fixed: GM 7.15 dB, PM 49.2 deg, Ms 1.895
-# margins_if_mode_gain_only: GM 8.06 dB, PM 49.6 deg, Ms 1.756
-# margins_if_mode_variable: GM 6.61 dB, PM 48.5 deg, Ms 2.000
-# min_return_difference_in_operating_range: 69.876
+# margins_if_mode_fixed: GM 7.54 dB, PM 50.0 deg, Ms 1.829
+# margins_if_mode_gain_only: GM 8.44 dB, PM 50.2 deg, Ms 1.704
+# margins_if_mode_variable: GM 6.99 dB, PM 49.5 deg, Ms 1.922
+# min_return_difference_in_operating_range: 66.7842
 # objective: M + 0.5 max|r-y| (eq. 22, simulated on the identified model: Preisach fit + resonance dynamics)
-# objective_M: 0.00209438
-# objective_chatter_ratio: 3.04151e-08
-# objective_max_error: 0.0136379
+# objective_M: 0.00219328
+# objective_chatter_ratio: 4.4266e-08
+# objective_max_error: 0.0140292
 # operating_hz: [0.5, 2]
-# phase_margin_deg: 48.4679
+# phase_margin_deg: 49.4808
 # quasistatic_hz: [0.1, 10]
-# recommended_mode: inverse_preisach_fixed
+# recommended_mode: inverse_preisach
 # recommended_phaser: variable
-# requirements: GM >= 6 dB, PM >= 45 deg, Ms <= 2 on every one of 10 identified rows, loop delay 1/rate + 1.2 ms; chatter <= 0.02
+# requirements: GM >= 6 dB, PM >= 45 deg, Ms <= 2 on every one of 10 identified rows and on them with the resonance moved -10 % and +10 %, loop delay 1/rate + 1.2 ms; chatter <= 0.02; with every phaser (none, fixed, variable): safe to switch live
 # ros_extra_loop_delay_s: 0.0012
 # sensitivity_peak: 2
 # shipped_mode: variable: lowest objective of gain_only, fixed, variable (modes that need no model file)
@@ -49,7 +49,7 @@ controller:
   ros__parameters:
     rate_hz: 1000.0  # Hz
     mode: "variable"
-    loop_gain: 21.150043735219526  # command/output
+    loop_gain: 20.227023197987187  # command/output
     integral_hz: 125.0  # Hz
     feedforward_gain: 0.8878655061969329  # command/output
     band_hz: [0.1, 10.0]  # Hz

@@ -11,14 +11,14 @@ actuator:
 
 # phaser_ros controller parameters (phaser_ros.core.design)
 # command_authority_gain: 5.72075
-# crossover_hz: 8.06184
-# design_fixed: M 0.011796, max|r-y| 0.07727, chatter 6.55e-07; PI fi=0.669 Hz, lag 0.894 Hz x100, K 86.95
-# design_gain_only: M 0.010818, max|r-y| 0.08003, chatter 3.78e-07; PI fi=0.2 Hz, lag 0.894 Hz x10, K 45.84
-# design_inverse_preisach: M 0.0011672, max|r-y| 0.015, chatter 1.88e-07; PI fi=0.2 Hz, lag 0.894 Hz x10, K 45.84
-# design_inverse_preisach_fixed: M 0.0012952, max|r-y| 0.01525, chatter 3.82e-08; PI fi=0.669 Hz, lag 0.894 Hz x100, K 86.95
-# design_inverse_preisach_variable: M 0.0013008, max|r-y| 0.01696, chatter 1.35e-07; PI fi=2.24 Hz, lag 0.2 Hz x10, K 4.375
-# design_variable: M 0.01398, max|r-y| 0.08483, chatter 9.91e-05; PI fi=2.24 Hz, lag 0.2 Hz x10, K 4.375
-# gain_margin_db: 10.4051
+# crossover_hz: 6.46461
+# design_fixed: M 0.026513, max|r-y| 0.09663, chatter 3.72e-06; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
+# design_gain_only: M 0.037841, max|r-y| 0.251, chatter 3.02e-08; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
+# design_inverse_preisach: M 0.002007, max|r-y| 0.02395, chatter 7.29e-07; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
+# design_inverse_preisach_fixed: M 0.0013712, max|r-y| 0.01912, chatter 3.16e-07; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
+# design_inverse_preisach_variable: M 0.0013554, max|r-y| 0.01826, chatter 2.01e-07; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
+# design_variable: M 0.026092, max|r-y| 0.08004, chatter 2.28e-05; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
+# gain_margin_db: 12.0443
 # identified_amplitudes: [0.7, 0.85, 1, 1.2, 1.4]
 # identified_lag_deg: [49.0535, 42.8903, 38.172, 31.5768, 26.5919]
 # identified_resonance: none
@@ -27,30 +27,30 @@ actuator:
 # lag_at_nominal_deg: 38.172
 # loop_gain_limited_by: stability margins
 # margin_data_up_to_hz: 95
-# margins_if_mode_fixed: GM 10.41 dB, PM 45.0 deg, Ms 1.639
-# margins_if_mode_gain_only: GM -68.32 dB, PM 8.2 deg, Ms 7.310
-# margins_if_mode_variable: GM -48.13 dB, PM 36.9 deg, Ms 2.934
-# min_return_difference_in_operating_range: 53.9822
+# margins_if_mode_fixed: GM 16.83 dB, PM 47.4 deg, Ms 1.558
+# margins_if_mode_gain_only: GM 32.67 dB, PM 46.2 deg, Ms 1.585
+# margins_if_mode_variable: GM 12.04 dB, PM 45.0 deg, Ms 1.788
+# min_return_difference_in_operating_range: 7.78266
 # objective: M + 0.5 max|r-y| (eq. 22, simulated on the identified model: Preisach fit + lowpass dynamics)
-# objective_M: 0.0117964
-# objective_chatter_ratio: 6.55237e-07
-# objective_max_error: 0.0772744
+# objective_M: 0.0260922
+# objective_chatter_ratio: 2.27838e-05
+# objective_max_error: 0.0800399
 # operating_hz: [0.01, 0.1]
 # phase_margin_deg: 45
 # quasistatic_hz: [0.01, 0.02]
-# recommended_mode: inverse_preisach
+# recommended_mode: inverse_preisach_variable
 # recommended_phaser: variable
-# requirements: GM >= 6 dB, PM >= 45 deg, Ms <= 2 on every one of 8 identified rows, loop delay 1/rate + 1.2 ms; chatter <= 0.02
+# requirements: GM >= 6 dB, PM >= 45 deg, Ms <= 2 on every one of 8 identified rows, loop delay 1/rate + 1.2 ms; chatter <= 0.02; with every phaser (none, fixed, variable): safe to switch live
 # ros_extra_loop_delay_s: 0.0012
-# sensitivity_peak: 1.63886
-# shipped_mode: fixed: lowest objective of gain_only, fixed, variable (modes that need no model file)
-# structure: PI fi=0.669 Hz, lag 0.894 Hz x100
+# sensitivity_peak: 1.78812
+# shipped_mode: variable: lowest objective of gain_only, fixed, variable (modes that need no model file)
+# structure: PI fi=0.2 Hz, lag 4 Hz x10
 controller:
   ros__parameters:
     rate_hz: 200.0  # Hz
-    mode: "fixed"
-    loop_gain: 86.94676418898504  # command/output
-    integral_hz: 0.668740304976422  # Hz
+    mode: "variable"
+    loop_gain: 3.385320570867661  # command/output
+    integral_hz: 0.2  # Hz
     feedforward_gain: 1.3201795949000519  # command/output
     band_hz: [0.005, 0.5]  # Hz
     order: 6
@@ -73,8 +73,8 @@ controller:
     notch_hz: 0.0  # Hz
     notch_zero_damping: 0.05
     notch_pole_damping: 0.7
-    lag_hz: 0.8944271909999161  # Hz
-    lag_ratio: 100.0
+    lag_hz: 4.0  # Hz
+    lag_ratio: 10.0
     model_file: ""
     setpoint_min: -0.68
     setpoint_max: 0.55

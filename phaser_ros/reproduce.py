@@ -290,7 +290,7 @@ def design_for(preset: str, plan: Plan = FULL) -> tuple[Any, Any]:
     """Identify and design as the reproduction does; return ``(response, ControllerConfig)``.
 
     SMA: fixed phaser (the paper's SMA experiment), operating range the test
-    frequencies.  PZT: the design's own choice (a variable phaser), operating
+    frequencies.  PZT: the variable phaser (the paper's PZT experiment), operating
     range the Fig. 18 plateau frequencies and the test frequencies.
     """
     from .core.design import design_controller
@@ -304,7 +304,8 @@ def design_for(preset: str, plan: Plan = FULL) -> tuple[Any, Any]:
                                        operating_hz=(min(tests), max(tests)), mode="fixed")
     f_lo, f_hi = (float(v) for v in plan.fig18_hz)
     op = (min(f_lo, min(tests)), max(f_hi, max(tests)))
-    return resp, design_controller(resp, info, loop_responses=[loop], operating_hz=op)
+    return resp, design_controller(resp, info, loop_responses=[loop], operating_hz=op,
+                                   mode="variable")
 
 
 # ---------------------------------------------------------------------------

@@ -71,7 +71,9 @@ def test_default_plan_mirrors_the_reproduction():
         assert m_amps[-1] == info.command_limit
         assert plan.of_kind("condition")[0].amplitude == max(info.amplitudes)
         assert plan.fs_hz == info.fs_hz and plan.band_hz == info.band_hz
-    assert I.default_plan("sma").design["mode"] == "fixed"
+    # the design options: the operating range; the mode is the procedure's choice
+    assert "mode" not in I.default_plan("sma").design
+    assert I.default_plan("sma").design["operating_hz"] == (0.01, 0.1)
 
 
 def test_plan_is_a_continuous_chain_of_whole_periods():
@@ -155,7 +157,8 @@ def test_design_equals_the_reproduction_quick_plan():
     from phaser_ros import reproduce
 
     ident = I.offline_identification("piezo", I.default_plan("piezo", quick=True))
-    cfg = I.design(ident)
+    # the same procedure with reproduce's settings: no ROS delay, the mode's own phaser
+    cfg = I.design(ident, mode="variable", extra_delay_s=0.0, switch_safe=False)
     _, ref = reproduce.design_for("piezo", reproduce.QUICK)
     assert cfg.mode == ref.mode
     assert cfg.loop_gain == pytest.approx(ref.loop_gain, rel=0.02)
@@ -296,8 +299,16 @@ def test_main_offline_writes_yaml_json_plots_and_refuses_noise(tmp_path, capsys)
             "--plots", str(tmp_path)]
     assert I.main(args) == 0
     cfg = ControllerConfig.from_ros_params(yaml.safe_load(out.read_text()))
-    assert cfg.mode == "variable" and cfg.rate_hz == 1000.0
+    assert cfg.rate_hz == 1000.0
     assert "# preset: piezo" in out.read_text()
+    assert f"# recommended_mode: {cfg.mode}" in out.read_text()  # the recommended design
+    if cfg.mode.startswith("inverse_preisach"):  # its model is the JSON beside the YAML
+        from pathlib import Path
+
+        from phaser_ros.core.design import make_controller
+
+        assert Path(cfg.model_file) == out.with_suffix(".identification.json").resolve()
+        assert make_controller(cfg).step(0.0, 0.0) == pytest.approx(0.0, abs=1e-6)
     data = json.loads(out.with_suffix(".identification.json").read_text())
     assert data["checks"]["ok"] and data["preisach_model"]["n"] == 24
     assert (tmp_path / "identify_bode.png").exists() and (tmp_path / "identify_phi_of_A.png").exists()

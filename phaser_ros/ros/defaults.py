@@ -10,7 +10,7 @@ PRESET = 'piezo'
 CONTROLLER = {
     'rate_hz': 1000.0,
     'mode': 'variable',
-    'loop_gain': 21.150043735219526,
+    'loop_gain': 20.227023197987187,
     'integral_hz': 125.0,
     'feedforward_gain': 0.8878655061969329,
     'band_hz': [0.1, 10.0],
