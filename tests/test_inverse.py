@@ -240,7 +240,8 @@ def test_inverse_feedforward_loop_tracks_its_own_model():
                            feedforward_gain=0.7, command_min=-5.0, command_max=5.0)
     ctl = InverseFeedforwardController.from_config(cfg, model)
     assert (ctl.loop_gain, ctl.integral_hz, ctl.feedforward_gain, ctl.mode) == (0.2, 5.0, 0.0,
-                                                                                 "gain_only")
+                                                                                 "inverse_preisach")
+    assert ctl.phaser is None  # a phaser mode's config: no phaser on the feedback path
     assert ctl.command_limits == (-5.0, 5.0)
     r = 1.0 * np.sin(2 * np.pi * 1.0 * np.arange(3000) / 1000.0)
     # feed-forward only (K = 0): y[k+1] = model(Inv(r[k])) = r[k] exactly
