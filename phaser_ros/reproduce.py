@@ -737,11 +737,9 @@ def _row(values: Sequence[float], width: int, fmt: str) -> str:
 
 def _design_line(part: dict[str, Any]) -> str:
     c, n = part["config"], part["design_notes"]
-    ro = f"roll-off {c['rolloff_hz']:.1f} Hz" if c["rolloff_hz"] > 0 else "no roll-off"
     return (f"{c['mode']} {n['implementation']} order {c['order']} over {c['band_hz'][0]:g}-"
-            f"{c['band_hz'][1]:g} Hz, K {c['loop_gain']:.3g}, integral {c['integral_hz']:.3g} Hz "
-            f"leak {c['integral_leak_hz']:.3g} Hz (boost {n['low_frequency_boost']:g}), kff "
-            f"{c['feedforward_gain']:.3g}, {ro}; margins GM {n['gain_margin_db']:.1f} dB PM "
+            f"{c['band_hz'][1]:g} Hz, K {c['loop_gain']:.3g}, {n['structure']}, kff "
+            f"{c['feedforward_gain']:.3g}; margins GM {n['gain_margin_db']:.1f} dB PM "
             f"{n['phase_margin_deg']:.0f} deg (worst case), |1+L| >= "
             f"{n['min_return_difference_in_operating_range']:.1f} in the operating range")
 

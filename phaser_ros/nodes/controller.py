@@ -123,7 +123,7 @@ _CONSTRAINTS: dict[str, dict] = {
     "lag_hz": dict(range=(0.0, 1e4), constraints="0 = none; < rate_hz/2"),
     "lag_ratio": dict(range=(1.0, 1e6), constraints="> 1"),
     "model_file": dict(constraints="JSON with a Preisach model (phaser-ros identify's "
-                                   ".identification.json); read when the mode needs it"),
+                                   ".identification.json); read and checked whenever set"),
     "feedforward_gain": dict(range=(-1e6, 1e6)),
     "band_hz": dict(range=(1e-6, 1e5), min_length=2, max_length=2,
                     constraints="0 < f1 < f2 < rate_hz/2"),
