@@ -239,7 +239,7 @@ class _Graph:
             self.env = dict(self.env, PHASER_ROS_RT_PRIORITY=str(rt_priority))
         args = {
             "actuator": ["-p", "preset:=piezo", *rt],
-            "controller": [*ctl_file, "-p", "mode:=gain_only", *rt],
+            "controller": [*ctl_file, *rt],  # its configured mode is the recommended one
             "monitor": [],
             "setpoint": ["-p", "autostart:=false", *rt],
         }

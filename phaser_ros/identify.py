@@ -927,7 +927,7 @@ def design(ident: Identification, mode: str | None = "auto", model: Any = None,
     if lim is not None:
         kwargs["command_limits"] = (-float(lim), float(lim))
     for key in ("operating_hz", "nominal_amplitude", "modes", "evaluation_hz", "output_range",
-                "n_simulated"):
+                "n_simulated", "elements"):
         if key in opts:
             kwargs[key] = opts.pop(key)
     if mode not in (None, "auto"):

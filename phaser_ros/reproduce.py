@@ -304,8 +304,11 @@ def design_for(preset: str, plan: Plan = FULL) -> tuple[Any, Any]:
                                        operating_hz=(min(tests), max(tests)), mode="fixed")
     f_lo, f_hi = (float(v) for v in plan.fig18_hz)
     op = (min(f_lo, min(tests)), max(f_hi, max(tests)))
+    # the paper's loop (Fig. 9: phaser in tandem, loop gain, here with integral action and
+    # a roll-off) -- no notch or lag compensator: with those the loop alone removes the
+    # piezo's 1.5-4 deg lag and the phasers tie (phaser-ros compare shows that)
     return resp, design_controller(resp, info, loop_responses=[loop], operating_hz=op,
-                                   mode="variable")
+                                   mode="variable", elements=("rolloff",))
 
 
 # ---------------------------------------------------------------------------

@@ -158,7 +158,8 @@ def test_design_equals_the_reproduction_quick_plan():
 
     ident = I.offline_identification("piezo", I.default_plan("piezo", quick=True))
     # the same procedure with reproduce's settings: no ROS delay, the mode's own phaser
-    cfg = I.design(ident, mode="variable", extra_delay_s=0.0, switch_safe=False)
+    cfg = I.design(ident, mode="variable", extra_delay_s=0.0, switch_safe=False,
+                   elements=("rolloff",))
     _, ref = reproduce.design_for("piezo", reproduce.QUICK)
     assert cfg.mode == ref.mode
     assert cfg.loop_gain == pytest.approx(ref.loop_gain, rel=0.02)

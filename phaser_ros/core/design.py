@@ -926,6 +926,7 @@ def design_controller(
     log: Any = None,
     all_modes: bool = False,
     switch_safe: bool = False,
+    elements: Sequence[str] = ("rolloff", "notch", "lag"),
 ) -> Any:
     """The one design procedure: the paper's Sec. VIII-C steps, then the loop search.
 
@@ -987,6 +988,9 @@ def design_controller(
         Receives one line per simulated candidate.
     all_modes : bool
         Return ``{mode: ControllerConfig}`` for every designed mode instead.
+    elements : sequence of str
+        The optional structure elements searched beside the PI
+        (:data:`~phaser_ros.core.loop_design.ELEMENTS`).
     switch_safe : bool
         Require the margins of every mode's loop with *every* phaser the
         controller node can switch to live (none, fixed, variable) -- the
@@ -1110,7 +1114,7 @@ def design_controller(
     op = (grid >= f_lo * (1 - 1e-9)) & (grid <= f_hi * (1 + 1e-9))
     if not np.any(op):
         op = np.arange(grid.size) == int(np.argmin(np.abs(grid - math.sqrt(f_lo * f_hi))))
-    shapes = ld.shapes_for(f_hi, f2, fs, res)
+    shapes = ld.shapes_for(f_hi, f2, fs, res, elements=elements)
     a_ref = g0 * a0
     ranked: dict[str, list] = {}
     k_auths: dict[str, float] = {}

@@ -606,9 +606,21 @@ class LoopChoice:
     objective: dict[str, Any] = field(default_factory=dict)
 
 
+#: the optional elements of a structure the search may add to the PI
+ELEMENTS = ("rolloff", "notch", "lag")
+
+
 def shapes_for(f_op_hi: float, band_hi: float, fs_hz: float,
-               res: tuple[float, float] | None, n_integral: int = 5) -> list[Shape]:
-    """The candidate structures (the reason for each range is in the comments)."""
+               res: tuple[float, float] | None, n_integral: int = 5,
+               elements: Sequence[str] = ELEMENTS) -> list[Shape]:
+    """The candidate structures (the reason for each range is in the comments).
+
+    ``elements``: which of :data:`ELEMENTS` may be added to the PI (e.g.
+    ``('rolloff',)`` for the paper's loop of Fig. 9 with integral action).
+    """
+    bad = set(elements) - set(ELEMENTS)
+    if bad:
+        raise ValueError(f"unknown structure elements {sorted(bad)}; choose from {ELEMENTS}")
     # integral corner: from 2x the highest operating frequency (the loop is
     # integral-dominated at the operating frequencies) up to fs/8 (beyond, the
     # integrator alone crosses over where one period of delay costs > 45 deg)
@@ -617,9 +629,9 @@ def shapes_for(f_op_hi: float, band_hi: float, fs_hz: float,
     # its lag) to 0.4 fs (still a filter below Nyquist)
     lo_r = max(3.0 * band_hi, 10.0 * f_op_hi)
     rolloffs = [0.0] + ([float(v) for v in np.geomspace(lo_r, 0.4 * fs_hz, 3)]
-                        if lo_r < 0.4 * fs_hz else [])
+                        if lo_r < 0.4 * fs_hz and "rolloff" in elements else [])
     notches: list[tuple[float, float, float] | None] = [None]
-    if res is not None and res[0] < 0.5 * fs_hz:
+    if res is not None and res[0] < 0.5 * fs_hz and "notch" in elements:
         f_r, z = res
         # zeros at the identified damping (cancels the peak) or 3x wider (a
         # resonance that drifts by 10 % stays inside the notch); poles at
@@ -632,7 +644,7 @@ def shapes_for(f_op_hi: float, band_hi: float, fs_hz: float,
     # 10 or 100 (the operating frequencies see up to that much more loop gain)
     lags: list[tuple[float, float] | None] = [None]
     hi_l = fs_hz / 50.0
-    if hi_l > 2.0 * f_op_hi:
+    if hi_l > 2.0 * f_op_hi and "lag" in elements:
         for fz in np.geomspace(2.0 * f_op_hi, hi_l, 3):
             for beta in (10.0, 100.0):
                 lags.append((float(fz), beta))
