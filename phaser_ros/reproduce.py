@@ -42,6 +42,12 @@ What is measured
   reversal has a jump there); ``chatter_ratio`` is the same with the
   harmonics of the test frequency left out, i.e. what is not locked to the
   reference -- a limit cycle or chatter.
+* ``PZT mean M_variable <= 0.7 x mean M_fixed`` (the paper's "the variable
+  phaser is better") holds only for a weak loop: with the strongest loop the
+  design procedure finds under GM 6 dB / PM 45 deg / Ms 2 (even without notch
+  and lag compensator) the feedback removes most of the 1.5-4 deg lag and
+  the two phasers come within a few per cent (measured ratio ~0.97); a known
+  failure, kept visible (``tests/test_reproduce.py``).
 * Bandwidth: the frequency where the first-harmonic gain (``|Y1/U1|`` open
   loop at the nominal input, ``|Y1/R1|`` closed loop at the test reference
   amplitude) first falls 3 dB below its low-frequency value, interpolated in

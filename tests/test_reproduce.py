@@ -127,7 +127,10 @@ def test_json_has_the_documented_keys(full_results):
 #: acceptance checks expected to fail, with the measured reason (see the module docstring of
 #: phaser_ros.reproduce): the command of any loop that removes most of the SMA's hysteresis
 #: holds the inverse's harmonics (gain_only's as well); chatter is checked apart.
-KNOWN_FAILURES = {"SMA hf_ratio <= 0.02 (all command content above 5 f)"}
+KNOWN_FAILURES = {"SMA hf_ratio <= 0.02 (all command content above 5 f)",
+                  # the paper's claim needs a weak loop; the strongest robust one (issue 11)
+                  # leaves the phasers within a few per cent (the reproduce docstring)
+                  "PZT mean M_variable <= 0.7 x mean M_fixed"}
 
 
 def test_full_reproduction_acceptance(full_results):
