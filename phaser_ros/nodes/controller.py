@@ -10,9 +10,13 @@ holds the last command, enabling resumes from it) and ``~/reset``
 (``std_srvs/Trigger``: bumpless reset of the filters and integrator, and of
 the rejected-setpoint counters).
 
-The loop (:class:`phaser_ros.core.control.PhaserController`, variable phaser
-lead filter by default; ``fixed``, ``hilbert``, ``pd`` or ``gain_only``
-selectable by the ``mode`` parameter) runs on its own thread sleeping to
+The loop (:class:`phaser_ros.core.control.PhaserController`, the shipped
+design's mode by default; ``variable``, ``fixed``, ``hilbert``, ``pd``,
+``gain_only``, or -- with ``model_file`` naming the identification JSON that
+``phaser-ros identify`` writes beside its YAML -- ``inverse_preisach`` and
+``inverse_preisach_fixed`` / ``_variable`` (the online inverse of the
+identified Preisach model as feed-forward, the phaser on the feedback path),
+selectable live by the ``mode`` parameter) runs on its own thread sleeping to
 absolute deadlines. Inputs (``input_mode``): ``loop`` (default) -- the loop
 thread takes the latest setpoint and displacement from the middleware itself
 at each cycle and, if this period's displacement has not arrived yet, waits
@@ -83,8 +87,9 @@ from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 
 from msg_defs.msg import ControllerState, StampedScalar
-from phaser_ros.core.control import MAGNITUDE_SOURCES, MODES
-from phaser_ros.core.design import ROS_PARAMETERS, ControllerConfig, make_controller
+from phaser_ros.core.control import MAGNITUDE_SOURCES
+from phaser_ros.core.design import (CONFIG_MODES, ROS_PARAMETERS, ControllerConfig, load_model,
+                                    make_controller)
 from phaser_ros.core.supervisor import REFERENCE_ACTIONS, LoopSupervisor
 from phaser_ros.ros import defaults
 from phaser_ros.ros.base import PhaserNode, monotonic
@@ -115,10 +120,18 @@ _ANGLE = (-89.9, 89.9)
 #: value cannot change live. ControllerConfig cross-checks the rest.
 _CONSTRAINTS: dict[str, dict] = {
     "rate_hz": dict(range=(1.0, 20000.0), read_only=True),
-    "mode": dict(choices=MODES),
+    "mode": dict(choices=CONFIG_MODES,
+                 constraints="inverse_preisach* modes need model_file"),
     "loop_gain": dict(range=(0.0, 1e6)),
     "integral_hz": dict(range=(0.0, 1e4), constraints="< rate_hz/2"),
-    "integral_leak_hz": dict(range=(0.0, 1e4), constraints="< integral_hz"),
+    "integral_leak_hz": dict(range=(0.0, 1e4), constraints="< integral_hz when integral_hz > 0"),
+    "notch_hz": dict(range=(0.0, 1e4), constraints="0 = none; < rate_hz/2"),
+    "notch_zero_damping": dict(range=(0.0, 10.0), constraints="< notch_pole_damping"),
+    "notch_pole_damping": dict(range=(1e-6, 10.0), constraints="> notch_zero_damping"),
+    "lag_hz": dict(range=(0.0, 1e4), constraints="0 = none; < rate_hz/2"),
+    "lag_ratio": dict(range=(1.0, 1e6), constraints="> 1"),
+    "model_file": dict(constraints="JSON with a Preisach model (phaser-ros identify's "
+                                   ".identification.json); read and checked whenever set"),
     "feedforward_gain": dict(range=(-1e6, 1e6)),
     "band_hz": dict(range=(1e-6, 1e5), min_length=2, max_length=2,
                     constraints="0 < f1 < f2 < rate_hz/2"),
@@ -239,6 +252,10 @@ def validate_config(values: dict) -> ControllerConfig:
     if not config.command_min <= safe <= config.command_max:
         raise ValueError(f"safe_command {safe!r} outside [command_min, command_max] = "
                          f"[{config.command_min!r}, {config.command_max!r}]")
+    # a model file is read (and refused if bad) when given, whatever the mode, so that
+    # a later live switch to an inverse_preisach mode cannot fail on it
+    if config.model_file:
+        load_model(config.model_file)
     return config
 
 
@@ -252,7 +269,8 @@ def build_controller(values: dict) -> tuple[ControllerConfig, object]:
         Any invalid value or combination (the message names it).
     """
     config = validate_config(values)
-    return config, make_controller(config)
+    model = load_model(config.model_file) if config.model_file else None
+    return config, make_controller(config, model=model)
 
 
 def _as_parameter(name: str, value):
