@@ -141,6 +141,7 @@ class MonitorNode(PhaserNode):
         self.dropped_cycles = 0
         self.bad_samples = 0
         self._last_cycle = None
+        self._last_state = None
         self._x = math.nan
         self._metrics = HysteresisMetrics(input_topic=self.input_name,
                                           output_topic=self.output_name)
@@ -203,15 +204,24 @@ class MonitorNode(PhaserNode):
         if self._last_cycle is not None and cycle > self._last_cycle + 1:
             self.dropped_cycles += cycle - self._last_cycle - 1
         self._last_cycle = cycle
+        self._last_state = msg  # read by the diagnostics report (only the latest counts)
         st = msg.header.stamp
-        self.rate.update(cycle, st.sec + st.nanosec * 1e-9, msg.overruns,
-                         **{"Controller mode": msg.mode,
-                            "Controller latency (us)": msg.latency_us,
-                            "Controller compute time (us)": msg.compute_time_us,
-                            "Cycles not received (gaps)": self.dropped_cycles})
-        self.setpoints.update(rejected_setpoints=msg.rejected_setpoints)
         self._push(getattr(msg, p["input_field"]), getattr(msg, p["output_field"]),
                    st.sec * 1_000_000_000 + st.nanosec)
+
+    def publish_diagnostics(self):
+        """Hand the latest controller state to its checks, then report (once per
+        report instead of once per 1 kHz sample)."""
+        msg = self._last_state
+        if msg is not None and self.rate is not None:
+            st = msg.header.stamp
+            self.rate.update(msg.cycle, st.sec + st.nanosec * 1e-9, msg.overruns,
+                             **{"Controller mode": msg.mode,
+                                "Controller latency (us)": msg.latency_us,
+                                "Controller compute time (us)": msg.compute_time_us,
+                                "Cycles not received (gaps)": self.dropped_cycles})
+            self.setpoints.update(rejected_setpoints=msg.rejected_setpoints)
+        return super().publish_diagnostics()
 
     def _on_input(self, x: float, ns: int) -> None:
         self._x = x
