@@ -170,14 +170,15 @@ def test_launch_arguments_override_the_yaml_only_when_given(laid_out):
     share = get_package_share_directory("phaser_ros")
     sma = os.path.join(share, "config", "sma.yaml")
     with open(sma) as fh:
-        assert yaml.safe_load(fh)["controller"]["ros__parameters"]["mode"] == "fixed"
+        yaml_mode = yaml.safe_load(fh)["controller"]["ros__parameters"]["mode"]
+    other = "fixed" if yaml_mode != "fixed" else "variable"  # a mode the file does not set
 
     defaults = node_parameters(share, "sma", {name: args[name] for name in OVERRIDES})
     assert set(defaults) == set(LAUNCHED) == set(NODES)
-    assert all(params == [sma] for params in defaults.values()), defaults  # the file's mode: fixed stands
+    assert all(params == [sma] for params in defaults.values()), defaults  # the file's mode stands
 
-    given = node_parameters(share, "sma", {"mode": "variable", "kind": ""})
-    assert given["controller"] == [sma, {"mode": "variable"}]  # later entries win in launch_ros
+    given = node_parameters(share, "sma", {"mode": other, "kind": ""})
+    assert given["controller"] == [sma, {"mode": other}]  # later entries win in launch_ros
     assert given["setpoint"] == [sma]
 
     with pytest.raises(ValueError, match="presets: piezo, sma"):

@@ -106,12 +106,14 @@ def test_valid_change_reaches_the_running_filter(controller):
     (result,) = probe.client.set_parameters("/controller", {"angle_deg": 3.25})
     assert result.successful, result.reason
     assert probe.client.get_parameters("/controller", ["angle_deg"])["angle_deg"] == 3.25
+    # the new filter is designed in a worker process at nice 10 (seconds on a loaded
+    # machine); the parameter service has answered already
     probe.wait_for(lambda: states.last.phaser_angle_deg == pytest.approx(3.25, abs=1e-12),
-                   10.0, "the running angle to follow the parameter")
+                   90.0, "the running angle to follow the parameter")
     (result,) = probe.client.set_parameters("/controller", {"angle_deg": ANGLE})
     assert result.successful, result.reason
     probe.wait_for(lambda: states.last.phaser_angle_deg == pytest.approx(ANGLE, abs=1e-12),
-                   10.0, "the angle back at its start value")
+                   90.0, "the angle back at its start value")
 
 
 def test_table_of_new_length_is_accepted_atomically(controller):

@@ -88,8 +88,8 @@ from std_srvs.srv import SetBool, Trigger
 
 from msg_defs.msg import ControllerState, StampedScalar
 from phaser_ros.core.control import MAGNITUDE_SOURCES
-from phaser_ros.core.design import (CONFIG_MODES, ROS_PARAMETERS, ControllerConfig, load_model,
-                                    make_controller)
+from phaser_ros.core.design import (CONFIG_MODES, INVERSE_MODES, ROS_PARAMETERS, ControllerConfig,
+                                    load_model, make_controller)
 from phaser_ros.core.supervisor import REFERENCE_ACTIONS, LoopSupervisor
 from phaser_ros.ros import defaults
 from phaser_ros.ros.base import PhaserNode, monotonic
@@ -254,8 +254,8 @@ def validate_config(values: dict) -> ControllerConfig:
                          f"[{config.command_min!r}, {config.command_max!r}]")
     # a model file is read (and refused if bad) when given, whatever the mode, so that
     # a later live switch to an inverse_preisach mode cannot fail on it
-    if config.model_file:
-        load_model(config.model_file)
+    if config.model_file or config.mode in INVERSE_MODES:
+        load_model(config.model_file)  # "no model_file given" for an inverse mode without one
     return config
 
 
