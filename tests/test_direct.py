@@ -128,3 +128,30 @@ def test_drain_hands_every_waiting_sample_over_in_order():
             sub.drain(lambda m: taken.append(m.value), limit=1)
         assert taken == [4.0]  # at most `limit` per call
         sub.destroy()
+
+
+# the private rclpy C-extension API this module stands on: fail loudly, naming what
+# changed, when an rclpy upgrade moves it (DirectSubscription is the only user)
+_PRIVATE_API = {
+    "Subscription": ("take_message", "get_topic_name", "get_publisher_count",
+                     "destroy_when_not_in_use"),
+    "WaitSet": ("clear_entities", "add_subscription", "wait", "get_ready_entities",
+                "destroy_when_not_in_use"),
+}
+
+
+def test_private_rclpy_api_used_by_direct_subscription_is_there():
+    """rclpy.impl.implementation_singleton.rclpy_implementation still has the classes and
+    methods ros/direct.py calls (rclpy 7.1.x, Jazzy); nothing else in phaser_ros uses it."""
+    from pathlib import Path
+
+    from rclpy.impl.implementation_singleton import rclpy_implementation as impl
+
+    missing = [f"{cls}.{m}" for cls, methods in _PRIVATE_API.items()
+               for m in ("",) + methods
+               if not hasattr(impl, cls) or (m and not hasattr(getattr(impl, cls), m))]
+    assert not missing, f"rclpy's private API changed; phaser_ros.ros.direct needs: {missing}"
+    pkg = Path(__file__).resolve().parent.parent / "phaser_ros"
+    users = sorted(str(p.relative_to(pkg)) for p in pkg.rglob("*.py")
+                   if "implementation_singleton" in p.read_text())
+    assert users == ["ros/direct.py"], users
