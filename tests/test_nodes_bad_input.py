@@ -10,10 +10,10 @@ Properties checked
   ``monitor: setpoints`` WARN too);
 * a setpoint outside ``[setpoint_min, setpoint_max]`` is refused and counted
   as out of range -- not clamped: the reference stays at the last valid one;
-* no displacement (actuator absent or stopped) for longer than
-  ``displacement_timeout_s``: the controller commands ``safe_command`` and
-  reports ``controller: feedback`` ERROR; it closes the loop again when the
-  feedback returns.
+* no displacement (actuator absent, or stopped for longer than
+  ``displacement_timeout_s + stale_hold_s``): the controller commands
+  ``safe_command`` and reports ``controller: feedback`` ERROR; it closes the
+  loop again when the feedback returns.
 """
 
 from __future__ import annotations
@@ -115,7 +115,8 @@ def test_stale_displacement_commands_safe_value_and_reports_error(spawn_node, pr
     actuator.stop()
     probe.wait_for(lambda: diags.level("controller: feedback") == "ERROR", 10.0,
                    "feedback ERROR after the actuator stopped")
+    # held for stale_hold_s (0.5 s, a stalled actuator would resume without a kick), then safe
     n = len(commands)
-    probe.wait_for(lambda: len(commands) > n + 50, 10.0, "commands after the stop")
-    assert set(commands.items[-50:]) == {safe}
+    probe.wait_for(lambda: len(commands) > n + 50 and set(commands.items[-50:]) == {safe}, 10.0,
+                   "safe command once the hold after the stop is over")
     assert int(diags.value("controller: feedback", "Stale events")) >= 1

@@ -307,6 +307,52 @@ def test_fixed_rate_loop_skips_missed_cycles_without_burst():
     assert loop.stats.cycles == 40
 
 
+def test_fixed_rate_loop_catches_up_a_single_late_wake_and_skips_a_stall():
+    """A cycle whose work overruns by 1.5 / 2.5 periods (the next deadline passed by at most
+    ``max_catch_up`` 2 whole periods): every deadline still gets its cycle -- the missed one
+    runs at once, for its own deadline (``deadline`` as the cycle sees it), counted in
+    ``caught_up``, none skipped; an overrun of 4.5 periods is a stall: 3 deadlines skipped
+    and counted, the loop back on the grid."""
+    p = 1e-3
+    late = {10: 1.5 * p, 20: 2.5 * p, 30: 4.5 * p}
+    fake = FakeTime()
+    deadlines = []
+    holder = []
+
+    def work(i, fake):
+        deadlines.append(holder[0].deadline)
+        fake.t += late.get(i, 0.0)
+
+    orig = FixedRateLoop.__init__
+
+    def init(self, *a, **kw):
+        orig(self, *a, **kw)
+        holder.append(self)
+
+    FixedRateLoop.__init__ = init
+    try:
+        loop, base, starts = _run_fake(1000.0, 45, fake, work=work)
+    finally:
+        FixedRateLoop.__init__ = orig
+    d = np.round((np.array(deadlines) - base) / p).astype(int)
+    steps = np.diff(d)
+    assert list(d[:30]) == list(range(1, 31))  # no deadline lost after the 1.5 / 2.5 overruns
+    assert np.count_nonzero(steps != 1) == 1 and steps[29] == 4  # 3 skipped after 4.5
+    assert loop.stats.overruns == 3
+    assert loop.stats.caught_up == 1  # deadline 21, 1.5 periods late
+    assert starts[10] == pytest.approx(base + 11.5 * p)  # half a period late: just late
+    assert starts[11] == pytest.approx(base + 12 * p)
+    assert starts[20] == pytest.approx(base + 22.5 * p)  # deadline 21, caught up
+    assert starts[21] == pytest.approx(base + 22.5 * p)  # deadline 22 at once
+    assert starts[22] == pytest.approx(base + 23 * p)  # back on the grid
+    assert all(s >= dl - 1e-12 for s, dl in zip(starts, deadlines))
+    assert "(caught up) 1" in loop.stats.summary().lines()[0]
+    with pytest.raises(ValueError, match="max_catch_up"):
+        FixedRateLoop(1000.0, lambda t: None, max_catch_up=-1)
+    with pytest.raises(ValueError, match="slice_s"):
+        FixedRateLoop(1000.0, lambda t: None, slice_s=1e-6)
+
+
 def test_fixed_rate_loop_splits_input_wait_from_compute_and_reports_period_error():
     """A cycle that waits for its input returns when it was ready: the wait and the
     compute time are recorded apart; period error is ``|T - T0|`` over the ring."""

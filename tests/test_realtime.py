@@ -20,7 +20,14 @@ Properties checked (each test fails if its behaviour regresses)
   command, no jump beyond the command's own change), the controller logs the
   stall at WARN with its length and its next loop-timing report is ERROR;
   frozen for 1 s: the actuator applies its safe command and, when commands
-  return, logs the episode at WARN with its length and reports ERROR once.
+  return, logs the episode at WARN with its length and reports ERROR once;
+* on the same graph, the *actuator* frozen for 0.25 s (its displacement stale
+  for longer than the controller's ``displacement_timeout_s`` 0.05 s, shorter
+  than that plus ``stale_hold_s`` 0.5 s): the controller holds its command
+  (never the safe command), so the actuator resumes at the command it last
+  applied (no jump beyond the command's own change), and the controller logs
+  the stale episode at WARN with its length; frozen for 1 s (a dead
+  actuator): the controller commands its safe command and logs that.
 
 Event-driven: every wait is a condition with a timeout; the only durations
 the test sets are the freezes, with >= 0.25 s of margin to the thresholds.
@@ -146,6 +153,7 @@ def test_frozen_controller_held_by_the_actuator_then_safe_when_dead(spawn_node, 
     safe = 0.3
     applied = probe.record(StampedScalar, "command_applied", CONTROL_QOS,
                            transform=lambda m: m.value)
+    commands = probe.record(StampedScalar, "command", CONTROL_QOS, transform=lambda m: m.value)
     diags = probe.diagnostics()
     actuator = spawn_node("actuator", params={"safe_command": safe})
     controller = spawn_node("controller", params={"feedforward_gain": 0.0,
@@ -190,6 +198,32 @@ def test_frozen_controller_held_by_the_actuator_then_safe_when_dead(spawn_node, 
                   "Safe-command episodes after the first command") == 1
     probe.wait_for(lambda: diags.level("actuator: command") == "OK", 10.0,
                    "command OK again after one report")
+
+    # the actuator frozen 0.25 s: the controller holds, the actuator resumes where it was
+    probe.wait_for(lambda: len(applied) > 300 and all(abs(u - safe) > 0.2
+                                                      for u in applied.items[-100:]),
+                   START_S, "closed loop settled again away from the safe command")
+    n, m = len(applied), len(commands)
+    step_before = max(abs(b - a) for a, b in zip(applied.items[n - 100:n],
+                                                  applied.items[n - 99:n]))
+    _freeze(actuator, 0.25)
+    probe.wait_for(lambda: "displacement was stale for" in controller.output(), 10.0,
+                   "stale episode logged by the controller")
+    line = next(x for x in controller.output().splitlines() if "displacement was stale" in x)
+    assert "WARN" in line and "no safe command" in line, line
+    assert 0.15 <= float(line.split("stale for ")[1].split(" s")[0]) < 0.5, line
+    probe.wait_for(lambda: len(applied) > n + 500, 10.0, "plant stepped after the freeze")
+    assert safe not in commands.items[m:], "the controller commanded safe for a 0.25 s stall"
+    seg = applied.items[n - 1:]
+    assert safe not in seg, "the actuator applied the safe command after a 0.25 s stall"
+    jump = max(abs(b - a) for a, b in zip(seg, seg[1:]))
+    assert jump <= max(3 * step_before, 0.05), (jump, step_before)
+
+    m = len(commands)
+    _freeze(actuator, 1.0)  # > displacement_timeout_s + stale_hold_s: dead, safe
+    probe.wait_for(lambda: "then the safe command" in controller.output(), 10.0,
+                   "stale episode that went safe logged")
+    assert safe in commands.items[m:]
 
 
 def test_parameter_change_designed_off_the_loop_then_swapped_bumplessly(spawn_node, probe):

@@ -84,6 +84,47 @@ def test_stale_feedback_safe_counted_once_then_bumpless_resume():
     assert ctrl.resets[n_resets:] == [(0.9, SAFE)] and u == pytest.approx(SAFE + K * 0.1)
 
 
+def test_stale_feedback_held_for_the_grace_then_safe_and_episodes_reported():
+    """stale_hold_s: a stale episode shorter than timeout + hold keeps the command in force
+    (a stalled actuator resumes without a kick) and resumes bumplessly from it; a longer
+    one (dead actuator) commands safe after timeout + hold. Each ended episode is queued
+    with its length and whether it went safe; the start-up one is marked initial."""
+    hold = 0.2
+    ctrl = Integrator()
+    sup = _sup(ctrl, stale_hold_s=hold)
+    _run(sup, 0.0, 10, r=1.0, y=0.5)
+    assert list(sup.stale_ended) == [(0.0, True, True)]  # start-up: safe, initial
+    sup.stale_ended.clear()
+    held = sup.command
+    assert held != SAFE
+    last_y_t = 9 * DT
+    # a 150 ms feedback gap (> timeout, < timeout + hold): the command is held throughout
+    us = _run(sup, 10 * DT, 150, r=1.0, y=0.5, y_t=last_y_t)
+    k0 = next(i for i in range(150) if 10 * DT + i * DT - last_y_t > TIMEOUT)
+    held = us[k0 - 1]  # the last command before the feedback went stale
+    assert us[k0:] == [held] * (150 - k0) and SAFE not in us
+    assert sup.stale and sup.stale_events == 1 and sup.stale_safe_events == 0
+    n_resets = len(ctrl.resets)
+    (u,) = _run(sup, 160 * DT, 1, r=1.0, y=0.6)
+    assert ctrl.resets[n_resets:] == [(0.6, held)] and u == pytest.approx(held + K * 0.4)
+    ((length, went_safe, initial),) = sup.stale_ended
+    assert not went_safe and not initial and TIMEOUT < length < TIMEOUT + hold
+    sup.stale_ended.clear()
+    # feedback gone for 0.5 s: held until timeout + hold, then safe; counted once
+    last_y_t = 160 * DT
+    us = _run(sup, 161 * DT, 500, r=1.0, y=0.6, y_t=last_y_t)
+    k = us.index(SAFE)
+    assert 161 * DT + k * DT - last_y_t > TIMEOUT + hold - 1e-9
+    assert 161 * DT + (k - 1) * DT - last_y_t <= TIMEOUT + hold + 1e-9
+    k0 = next(i for i in range(500) if 161 * DT + i * DT - last_y_t > TIMEOUT)
+    assert k0 < k and all(x == us[k0 - 1] != SAFE for x in us[k0:k])  # held, then safe
+    assert all(x == SAFE for x in us[k:])
+    assert sup.stale_safe_events == 1 and sup.stale_events == 2
+    _run(sup, 661 * DT, 1, r=1.0, y=0.6)
+    ((length, went_safe, initial),) = sup.stale_ended
+    assert went_safe and not initial and length > TIMEOUT + hold
+
+
 def test_self_stall_holds_for_one_cycle_instead_of_going_safe():
     sup = _sup()
     _run(sup, 0.0, 10, y=0.5)
@@ -172,6 +213,8 @@ def test_real_controller_resumes_without_a_jump():
     (dict(reference_action="drop"), "reference_action"),
     (dict(safe_command=math.inf), "safe_command"),
     (dict(t_start=math.nan), "t_start"),
+    (dict(stale_hold_s=-0.1), "stale_hold_s"),
+    (dict(stale_hold_s=math.inf), "stale_hold_s"),
 ])
 def test_invalid_settings_are_refused(kw, match):
     with pytest.raises(ValueError, match=match):

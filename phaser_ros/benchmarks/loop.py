@@ -454,7 +454,8 @@ def baseline_main(argv: list[str] | None = None) -> int:
                          t_start=time.perf_counter(),
                          reference_timeout_s=values["reference_timeout_s"],
                          reference_action=values["reference_timeout_action"],
-                         enabled=bool(values["start_enabled"]))
+                         enabled=bool(values["start_enabled"]),
+                         stale_hold_s=values["stale_hold_s"])
     st = {"r": 0.0, "r_t": -math.inf, "disp": (0.0, 0, -math.inf), "cycles": 0,
           "overruns": 0, "deadline": math.nan, "t_prev": math.nan, "compute_us": 0.0,
           "periods": [], "lat": []}

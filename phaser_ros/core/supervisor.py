@@ -13,11 +13,18 @@ Rules, in order of precedence (all times in seconds)
    after the previous one -- the loop itself was frozen (scheduler, a
    middleware wait), so the feedback's age says nothing yet: hold the command
    in force for this cycle (counted in :attr:`self_stalls`).
-2. **Stale feedback**: feedback older than ``displacement_timeout_s`` (or
-   none yet): command ``safe_command`` (:attr:`stale_events`,
-   :attr:`stale_cycles`). When fresh feedback returns, the controller is
-   re-initialized from it and the command in force (``reset(y, u)``) and the
-   loop resumes bumplessly (if enabled; else it holds).
+2. **Stale feedback**: feedback older than ``displacement_timeout_s``
+   (:attr:`stale_events`, :attr:`stale_cycles`): the loop is open. For the
+   first ``stale_hold_s`` of it the command in force is *held* -- the usual
+   cause is a stalled actuator or sensor process (scheduler, middleware),
+   and one that resumes within that grace finds the command it last applied,
+   not a jump to ``safe_command`` and back; older than ``displacement_timeout_s
+   + stale_hold_s`` (a dead actuator; also before any feedback):
+   ``safe_command`` (:attr:`stale_safe_events`). When fresh feedback returns,
+   the controller is re-initialized from it and the command in force
+   (``reset(y, u)``) and the loop resumes bumplessly (if enabled; else it
+   holds); the episode's ``(length s, went safe, initial)`` is appended to
+   :attr:`stale_ended` for the caller to report.
 3. **Stale reference**: with ``reference_timeout_s`` > 0, no accepted
    reference for longer than that (counted from ``t_start`` until the first
    one): ``reference_action`` ``'hold'`` holds the command, ``'safe'``
@@ -37,6 +44,7 @@ Requests from another thread (:meth:`enable`, :meth:`request_reset`,
 from __future__ import annotations
 
 import math
+from collections import deque
 
 __all__ = ["LoopSupervisor", "REFERENCE_ACTIONS"]
 
@@ -63,6 +71,9 @@ class LoopSupervisor:
         0 = never; else the reference is stale after this long (s).
     reference_action : {'hold', 'safe'}
         What a stale reference does.
+    stale_hold_s : float
+        Hold the command this long (s, >= 0) after the feedback went stale
+        before commanding ``safe_command``; 0 = safe at once.
     enabled : bool
         Start with the loop closed (True) or open, holding (False).
 
@@ -75,10 +86,11 @@ class LoopSupervisor:
 
     def __init__(self, controller, *, safe_command: float, displacement_timeout_s: float,
                  t_start: float, reference_timeout_s: float = 0.0,
-                 reference_action: str = "hold", enabled: bool = True) -> None:
+                 reference_action: str = "hold", enabled: bool = True,
+                 stale_hold_s: float = 0.0) -> None:
         self.configure(safe_command=safe_command, displacement_timeout_s=displacement_timeout_s,
                        reference_timeout_s=reference_timeout_s,
-                       reference_action=reference_action)
+                       reference_action=reference_action, stale_hold_s=stale_hold_s)
         if not math.isfinite(t_start):
             raise ValueError(f"t_start must be finite, got {t_start!r}")
         self.controller = controller
@@ -88,12 +100,21 @@ class LoopSupervisor:
         self.reference_stale = False
         self.t_start = float(t_start)
         self._t_prev = math.nan
+        #: start-to-start gap of the last cycle (s); NaN before the second cycle
+        self.gap_s = math.nan
         self._resync = True
         self._pending = None
         self._reset_requested = False
         self.self_stalls = 0
         self.stale_events = 0
         self.stale_cycles = 0
+        self.stale_safe_events = 0  # stale episodes that outlasted the hold: safe command
+        self._stale_t0 = self.t_start
+        self._stale_safe = True  # at start: the safe command is in force
+        self._stale_initial = True
+        #: ended stale-feedback episodes ``(length s, went safe, initial)``, oldest first;
+        #: appended by :meth:`cycle`, popped by the caller (deque: thread-safe ends)
+        self.stale_ended: deque[tuple[float, bool, bool]] = deque(maxlen=256)
         self.reference_timeouts = 0
         self.reference_stale_cycles = 0
         self.saturated_cycles = 0
@@ -101,7 +122,8 @@ class LoopSupervisor:
 
     # ------------------------------------------------------------- requests
     def configure(self, *, safe_command: float, displacement_timeout_s: float,
-                  reference_timeout_s: float, reference_action: str) -> None:
+                  reference_timeout_s: float, reference_action: str,
+                  stale_hold_s: float = 0.0) -> None:
         """Set the supervisory parameters (validated; effective at the next cycle)."""
         if not math.isfinite(safe_command):
             raise ValueError(f"safe_command must be finite, got {safe_command!r}")
@@ -111,6 +133,8 @@ class LoopSupervisor:
         if not (math.isfinite(reference_timeout_s) and reference_timeout_s >= 0):
             raise ValueError(f"reference_timeout_s must be finite and >= 0, got "
                              f"{reference_timeout_s!r}")
+        if not (math.isfinite(stale_hold_s) and stale_hold_s >= 0):
+            raise ValueError(f"stale_hold_s must be finite and >= 0, got {stale_hold_s!r}")
         if reference_action not in REFERENCE_ACTIONS:
             raise ValueError(f"reference_action must be one of {REFERENCE_ACTIONS}, got "
                              f"{reference_action!r}")
@@ -118,6 +142,7 @@ class LoopSupervisor:
         self.displacement_timeout_s = float(displacement_timeout_s)
         self.reference_timeout_s = float(reference_timeout_s)
         self.reference_action = reference_action
+        self.stale_hold_s = float(stale_hold_s)
 
     def enable(self, on: bool) -> str:
         """Close (bumpless from the held command) or open (hold) the loop; return what happened."""
@@ -173,19 +198,29 @@ class LoopSupervisor:
             self._reset_requested = False
             self._resync = True
         timeout = self.displacement_timeout_s
-        gap = t - self._t_prev
+        gap = self.gap_s = t - self._t_prev
         self._t_prev = t
         u = self.command
+        age = t - y_t
         if gap > timeout:
             self.self_stalls += 1  # hold: the inputs have not been looked at since
-        elif t - y_t > timeout:
+        elif age > timeout:
             if not self.stale:
                 self.stale = True
                 self.stale_events += 1
+                self._stale_t0 = t
+                self._stale_safe = False
+                self._stale_initial = False
             self.stale_cycles += 1
-            u = self.safe_command
+            if age > timeout + self.stale_hold_s:  # dead, not stalled: safe
+                if not self._stale_safe:
+                    self._stale_safe = True
+                    self.stale_safe_events += 1
+                u = self.safe_command
+            # else: hold the command in force (a stalled actuator resumes without a kick)
         elif self.stale:
             self.stale = False
+            self.stale_ended.append((t - self._stale_t0, self._stale_safe, self._stale_initial))
             ctrl.reset(y, u)  # resume bumplessly from the command in force
             self._resync = False
             if self.enabled:

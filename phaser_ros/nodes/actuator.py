@@ -211,7 +211,8 @@ class ActuatorNode(PhaserNode):
                                stalls=self.take_loop_stalls(),
                                **{"Period max in window (us)": self.window_period_max_us(),
                                   "Period p99 (us)": stats.period_us.percentile(99),
-                                  "Compute mean (us)": stats.compute_us.mean})
+                                  "Compute mean (us)": stats.compute_us.mean,
+                                  "Late cycles caught up": stats.caught_up})
         self.command_counts.update(**{"non-finite commands": self.rejected_commands,
                                       "commands beyond driver limit":
                                           self.commands_beyond_limit})

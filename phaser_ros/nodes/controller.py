@@ -22,7 +22,16 @@ thread takes the latest setpoint and displacement from the middleware itself
 at each cycle and, if this period's displacement has not arrived yet, waits
 for it up to ``feedback_wait_us`` (``rcl_wait``, GIL released): the command
 follows the sample by the transport time plus one computation, and no
-executor thread wakes per 1 kHz message (:mod:`phaser_ros.ros.direct`);
+executor thread wakes per 1 kHz message (:mod:`phaser_ros.ros.direct`).
+"This period's" sample is recognised by its stamp: with ``phase_us`` >= 0
+the actuator ticks at the multiples of the period on the host's
+``CLOCK_MONOTONIC`` (its ``phase_us`` 0, same host), so the sample for the
+cycle whose deadline is ``phase_us`` after a multiple is the one stamped
+after that multiple (the stamp, wall clock, is converted to the monotonic
+clock each cycle). A sample that arrives late is then taken as what it is,
+the previous period's, and the loop never settles one period behind; with
+``phase_us`` -1 (not aligned) a sample counts as new if it was received
+after the last command went out;
 ``executor`` -- subscriptions served by the executor thread hand over their
 latest values by plain attribute writes (then use ``phase_us`` ~600 so the
 sample has arrived when the loop ticks). Services and parameters are always
@@ -44,12 +53,17 @@ and the running filter never disagree for longer than the design takes.
 Bad input: a non-finite setpoint, or one outside
 ``[setpoint_min, setpoint_max]``, is refused (the previous setpoint stays in
 force) and counted in ``rejected_setpoints`` and ``/diagnostics``; it is never
-clamped. A displacement older than ``displacement_timeout_s`` makes the loop
-command ``safe_command`` (ERROR in diagnostics) until fresh feedback returns,
-then it resumes bumplessly from the safe command: filters and integrator are
-re-initialized from the fresh feedback and the command in force
+clamped. A displacement older than ``displacement_timeout_s`` opens the loop
+(ERROR in diagnostics): the command in force is *held* for ``stale_hold_s``
+(default 0.5 s) -- an actuator (or sensor) process that stalled, e.g. frozen
+by the scheduler, resumes at the command it last applied instead of being
+kicked to ``safe_command`` and back --, then, feedback still missing (the
+actuator is dead), ``safe_command`` is commanded. When fresh feedback returns
+the loop resumes bumplessly from the command in force: filters and integrator
+are re-initialized from the fresh feedback and that command
 (:meth:`PhaserController.reset`), so an actuator killed and restarted does
-not see a command jump. (If the loop thread itself
+not see a command jump. Each stale episode is logged at WARN with its length
+(and whether it went safe) when it ends. (If the loop thread itself
 was frozen longer than the timeout -- a scheduler stall -- it holds the
 command for one cycle first, so that its subscriptions can deliver what
 arrived meanwhile; such stalls are counted in diagnostics.)
@@ -196,9 +210,14 @@ NODE_PARAMETERS = (
     ParamSpec("displacement_timeout_s", 0.05,
               "feedback older than this is stale: the loop commands safe_command", units="s",
               range=(0.001, 10.0)),
-    ParamSpec("safe_command", 0.0, "command sent while the feedback is stale",
+    ParamSpec("safe_command", 0.0, "command sent once the feedback has been stale for "
+              "longer than stale_hold_s (a dead actuator), and before any feedback",
               units="input units", range=(-1e6, 1e6),
               constraints="within [command_min, command_max]"),
+    ParamSpec("stale_hold_s", 0.5,
+              "feedback stale: hold the command in force this long before commanding "
+              "safe_command (a stalled actuator resumes without a kick); 0 = safe at once",
+              units="s", range=(0.0, 3600.0)),
     ParamSpec("reference_timeout_s", 0.0,
               "no accepted setpoint for longer than this opens the loop "
               "(reference_timeout_action); 0 = never", units="s", range=(0.0, 3600.0)),
@@ -306,7 +325,8 @@ class ControllerNode(PhaserNode):
             ctrl, safe_command=p["safe_command"],
             displacement_timeout_s=p["displacement_timeout_s"], t_start=monotonic(),
             reference_timeout_s=p["reference_timeout_s"],
-            reference_action=p["reference_timeout_action"], enabled=bool(p["start_enabled"]))
+            reference_action=p["reference_timeout_action"], enabled=bool(p["start_enabled"]),
+            stale_hold_s=p["stale_hold_s"])
         self.rejected_nonfinite = 0
         self.rejected_out_of_range = 0
         self._rejected = 0
@@ -322,8 +342,10 @@ class ControllerNode(PhaserNode):
                              f"{p['feedback_wait_us']:g} must be below the period "
                              f"{period_us:g} us")
         # --- loop-thread state
-        self._t_prev = math.nan  # no previous cycle: period NaN
         self._nominal_us = 1e6 / self.rate_hz
+        self._period_s = 1.0 / self.rate_hz
+        #: aligned loops: this cycle's sample is stamped after deadline - phase (module doc)
+        self._phase_s = p["phase_us"] * 1e-6 if p["phase_us"] >= 0 else -1.0
         self.latency_us = RingStats(10000)
 
         self._cmd = StampedScalar()
@@ -381,7 +403,8 @@ class ControllerNode(PhaserNode):
         self.sup.configure(safe_command=values["safe_command"],
                            displacement_timeout_s=values["displacement_timeout_s"],
                            reference_timeout_s=values["reference_timeout_s"],
-                           reference_action=values["reference_timeout_action"])
+                           reference_action=values["reference_timeout_action"],
+                           stale_hold_s=values["stale_hold_s"])
         self.set_stall_threshold(values["displacement_timeout_s"])
         if built is None:
             return
@@ -464,6 +487,9 @@ class ControllerNode(PhaserNode):
         """input_mode loop: take the latest setpoint and displacement (loop thread)."""
         self._sp_sub.drain(self._on_setpoint)  # each one checked and counted
         d = self._disp_sub
+        if self._phase_s >= 0.0:
+            self._take_aligned(d)
+            return
         newest, rx = d.take_received()
         while newest is not None:  # depth 1: normally at most one
             m, m_rx = d.take_received()
@@ -484,6 +510,36 @@ class ControllerNode(PhaserNode):
         if newest is not None:
             self._on_displacement(newest)
 
+    def _take_aligned(self, d) -> None:
+        """Take the newest displacement; wait for this period's if the newest is older.
+
+        This period's sample is stamped (actuator, wall clock) at or after the
+        period boundary ``deadline - phase`` of this cycle (monotonic clock),
+        converted here to the wall clock with both clocks read now.
+        """
+        newest = d.take()
+        while newest is not None:  # depth 1: normally at most one
+            self._on_displacement(newest)
+            newest = d.take()
+        if self._wait_s <= 0.0:
+            return
+        boundary_ns = now_ns() - int((monotonic() - (self.loop.deadline - self._phase_s)) * 1e9)
+        if self._disp[1] >= boundary_ns:
+            return  # this period's (or a later one's, when catching up) is in
+        end = monotonic() + self._wait_s
+        remaining = self._wait_s
+        while d.wait(remaining):
+            newest = d.take()
+            while newest is not None:
+                self._on_displacement(newest)
+                newest = d.take()
+            if self._disp[1] >= boundary_ns:
+                return
+            remaining = end - monotonic()  # that was the previous period's, late: wait on
+            if remaining <= 0.0:
+                break
+        self.feedback_wait_timeouts += 1
+
     def _cycle(self, t: float) -> float:
         if self._disp_sub is not None:
             self._take_inputs()
@@ -495,8 +551,6 @@ class ControllerNode(PhaserNode):
         u = sup.cycle(t, self._r, self._r_t, y, y_t)
         ctrl = sup.controller
         r = self._r
-        gap = t - self._t_prev
-        self._t_prev = t
         ns = now_ns()
         self._prev_pub_ns = ns
         sec = ns // 1_000_000_000
@@ -526,7 +580,7 @@ class ControllerNode(PhaserNode):
         s.enabled = sup.closed
         s.mode = ctrl.mode
         s.cycle = stats.cycles
-        period = gap * 1e6  # this cycle's period (start to start)
+        period = sup.gap_s * 1e6  # this cycle's period (start to start), the supervisor's
         s.cycle_period_us = period
         s.period_error_us = period - self._nominal_us
         s.compute_time_us = stats.compute_us.last  # the previous cycle's (this one runs)
@@ -537,7 +591,26 @@ class ControllerNode(PhaserNode):
         return t_ready
 
     # ------------------------------------------------------------ diagnostics
+    def _take_stale_episodes(self) -> None:
+        """Log the stale-feedback episodes that ended (executor thread, not the loop)."""
+        ended = self.sup.stale_ended
+        while ended:
+            length, went_safe, initial = ended.popleft()
+            if initial:
+                self.get_logger().info(f"first displacement after {length:.3f} s at the safe "
+                                       f"command {self.sup.safe_command:g}")
+            elif went_safe:
+                self.get_logger().warning(
+                    f"displacement was stale for {length:.3f} s: command held "
+                    f"{self.sup.stale_hold_s:g} s, then the safe command "
+                    f"{self.sup.safe_command:g}; feedback back, loop resumed bumplessly")
+            else:
+                self.get_logger().warning(
+                    f"displacement was stale for {length:.3f} s (actuator or sensor stalled?): "
+                    "command held, no safe command; feedback back, loop resumed bumplessly")
+
     def publish_diagnostics(self):
+        self._take_stale_episodes()
         stats = self.loop.stats if self.loop is not None else None
         if stats is not None:
             lat = self.latency_us
@@ -552,6 +625,7 @@ class ControllerNode(PhaserNode):
                    "Input mode": self.input_mode,
                    "Feedback wait mean (us)": stats.input_wait_us.mean,
                    "Feedback wait timeouts": self.feedback_wait_timeouts,
+                   "Late cycles caught up": stats.caught_up,
                    "Compute mean (us)": stats.compute_us.mean,
                    "Compute p99 (us)": stats.compute_us.percentile(99),
                    "Latency displacement->command p50 (us)": lat.percentile(50),
@@ -570,14 +644,19 @@ class ControllerNode(PhaserNode):
         stat.add("Age (s)", age)
         stat.add("Stale events", self.sup.stale_events)
         stat.add("Stale cycles", self.sup.stale_cycles)
+        stat.add("Hold before safe (s)", self.sup.stale_hold_s)
+        stat.add("Stale episodes that went safe", self.sup.stale_safe_events)
         stat.add("Loop stalls longer than the timeout", self.sup.self_stalls)
         stat.add("Non-finite displacements", self.bad_displacements)
         stat.add("Safe command", self.sup.safe_command)
         if math.isinf(age):
             stat.summary(ERROR, f"no displacement received: commanding safe value {self.sup.safe_command:g}")
-        elif age > self.sup.displacement_timeout_s:
+        elif age > self.sup.displacement_timeout_s + self.sup.stale_hold_s:
             stat.summary(ERROR, f"displacement stale for {age:.3f} s: commanding safe value "
                                 f"{self.sup.safe_command:g}")
+        elif age > self.sup.displacement_timeout_s:
+            stat.summary(ERROR, f"displacement stale for {age:.3f} s: holding the command "
+                                f"(safe value after {self.sup.stale_hold_s:g} s more)")
         elif new > 0:
             stat.summary(WARN, f"displacement was stale {new} time(s) since the last report")
         else:

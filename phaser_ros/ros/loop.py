@@ -10,13 +10,18 @@ Mechanism
   overshoot never accumulates into drift (no relative ``sleep(period)``).
   With ``phase_s`` the grid is aligned to the host's ``CLOCK_MONOTONIC``,
   giving loops in different processes a fixed phase relation.
-* The thread sleeps until ``deadline - spin_s`` and, if ``spin_s > 0``,
-  busy-waits the rest (``time.sleep`` wakes ~50-100 us late on Linux).
-* Overruns: if the thread wakes, or a cycle ends, after one or more whole
-  deadlines have passed, those cycles are *skipped* (counted in
-  :attr:`CycleStats.overruns`) and the loop resynchronizes to the grid; it
-  never runs a burst of catch-up cycles. A cycle that starts late by less than
-  one period still runs (late), and its lateness is recorded.
+* The thread sleeps until ``deadline - spin_s`` with ``clock_nanosleep``
+  on ``CLOCK_MONOTONIC`` to that *absolute* time (``TIMER_ABSTIME``, the GIL
+  released), so a preemption between reading the clock and going to sleep
+  does not add to the sleep; if ``spin_s > 0`` it busy-waits the rest.
+* Late wakes: a cycle that starts late by less than one period runs (late),
+  its lateness recorded. Woken ``n`` whole periods late with ``n <=
+  max_catch_up`` (default 2), the missed cycles still run, back to back, each
+  for its own deadline (counted in :attr:`CycleStats.caught_up`): a single
+  late wake-up costs no cycle -- the controller's filters and integrator keep
+  one step per period of real time. Later than that (a stall), the missed
+  cycles are *skipped* (counted in :attr:`CycleStats.overruns`) and the loop
+  resynchronizes to the grid: never a long burst of catch-up cycles.
 * The cycle function gets the cycle's start time; statistics go into
   preallocated ``array('d')`` rings (no allocation on the hot path). A cycle
   that first waits for its input (the controller waiting for the sample the
@@ -25,6 +30,15 @@ Mechanism
 * The loop thread asks for a 1 ns timer slack (``PR_SET_TIMERSLACK``; the
   default 50 us slack of normal threads is wake-up jitter), optionally
   ``SCHED_FIFO`` and a CPU affinity; what it got is in :attr:`rt_status`.
+  Under normal scheduling it asks the kernel's EEVDF scheduler (Linux 6.12+)
+  for a short time slice (``slice_s``, default 100 us, through
+  ``sched_setattr``; no privilege needed): a thread with a short slice gets
+  an early virtual deadline when it wakes, so it preempts a CPU-bound task at
+  once instead of waiting for that task's slice (~1-3 ms) to end -- the
+  wake-up latency that made a normally scheduled 1 kHz loop skip cycles on a
+  busy machine. The thread still runs at normal priority and weight.
+* The cycle can read :attr:`FixedRateLoop.deadline`, the deadline it runs
+  for (a caught-up cycle's is in the past).
 * ``sys.setswitchinterval`` is lowered (default 0.2 ms, process-wide) so the
   loop thread, waking from its sleep, gets the GIL from an executor thread
   quickly instead of after CPython's default 5 ms switch interval.
@@ -33,6 +47,7 @@ Mechanism
 from __future__ import annotations
 
 import ctypes
+import errno
 import gc
 import math
 import os
@@ -43,6 +58,8 @@ from array import array
 from collections import deque
 from dataclasses import dataclass
 from typing import Callable
+
+import numpy as np
 
 __all__ = ["FixedRateLoop", "CycleStats", "RingStats", "CycleSummary"]
 
@@ -94,9 +111,24 @@ class RingStats:
         n = min(self.count, self._size)
         return list(self._buf[:n])
 
+    def view(self) -> np.ndarray:
+        """The samples still in the ring as a numpy array (a copy, ring order; not for the
+        hot path: the loop may write meanwhile, so one sample may be a newer one)."""
+        n = min(self.count, self._size)
+        return np.array(np.frombuffer(self._buf, dtype=np.float64, count=n))
+
+    def percentiles(self, qs) -> list[float]:
+        """Percentiles ``qs`` (0..100) of the samples in the ring (linear interpolation,
+        NaN samples ignored); NaN each if there are none."""
+        a = self.view()
+        a = a[np.isfinite(a)]
+        if a.size == 0:
+            return [math.nan for _ in qs]
+        return [float(v) for v in np.percentile(a, list(qs))]
+
     def percentile(self, q: float) -> float:
         """``q``-th percentile (0..100) of the samples in the ring, NaN if empty."""
-        return sorted_percentile(sorted(self.recent()), q)
+        return self.percentiles((q,))[0]
 
     def recent_max(self, n: int) -> float:
         """Largest of the last ``n`` samples (at most the ring's size); NaN if none."""
@@ -141,12 +173,14 @@ class CycleSummary:
     period_error_max_us: float = math.nan
     input_wait_mean_us: float = math.nan
     input_wait_p99_us: float = math.nan
+    caught_up: int = 0
 
     def lines(self) -> list[str]:
         """Human-readable summary lines (for the shutdown log)."""
         return [
             f"cycles {self.cycles} in {self.elapsed_s:.2f} s: {self.achieved_hz:.1f} Hz "
-            f"(nominal {self.nominal_hz:g} Hz), overruns (skipped cycles) {self.overruns}",
+            f"(nominal {self.nominal_hz:g} Hz), overruns (skipped cycles) {self.overruns}, "
+            f"late by whole periods but run (caught up) {self.caught_up}",
             f"period mean {self.period_mean_us:.1f} us, p50 {self.period_p50_us:.1f}, "
             f"p99 {self.period_p99_us:.1f}, max {self.period_max_us:.1f}; "
             f"wake-up lateness p99 {self.lateness_p99_us:.1f} us",
@@ -169,6 +203,8 @@ class CycleStats:
         self.input_wait_us = RingStats(history)
         self.cycles = 0
         self.overruns = 0
+        #: cycles that started one or more whole periods late and still ran (caught up)
+        self.caught_up = 0
         self.t_first = math.nan
         self.t_last = math.nan
         #: a period longer than this (s) is a stall: counted and queued in :attr:`stalls`
@@ -189,9 +225,11 @@ class CycleStats:
 
     def period_errors_us(self, qs) -> list[float]:
         """Percentiles ``qs`` (0..100) of ``|period - nominal|`` (us) over the ring (one sort)."""
-        nominal = 1e6 / self.nominal_hz
-        data = sorted(abs(p - nominal) for p in self.period_us.recent())
-        return [sorted_percentile(data, q) for q in qs]
+        a = self.period_us.view()
+        a = np.abs(a[np.isfinite(a)] - 1e6 / self.nominal_hz)
+        if a.size == 0:
+            return [math.nan for _ in qs]
+        return [float(v) for v in np.percentile(a, list(qs))]
 
     def period_error_us(self, q: float) -> float:
         """``q``-th percentile (0..100) of ``|period - nominal|`` (us) over the ring."""
@@ -232,6 +270,7 @@ class CycleStats:
             period_error_max_us=err_max,
             input_wait_mean_us=self.input_wait_us.mean,
             input_wait_p99_us=self.input_wait_us.percentile(99),
+            caught_up=self.caught_up,
         )
 
 
@@ -263,6 +302,14 @@ class FixedRateLoop:
         failure is reported in :attr:`rt_status`). -1 = no affinity.
     history : int
         Ring size for the period/compute percentiles.
+    max_catch_up : int
+        Woken up to this many whole periods late, run the missed cycles back
+        to back (counted in :attr:`CycleStats.caught_up`); later, skip them
+        (:attr:`CycleStats.overruns`). 0 = always skip, >= 0.
+    slice_s : float
+        Under normal scheduling (``rt_priority`` 0), the EEVDF time slice
+        asked for the loop thread (s; the kernel takes 100 us .. 100 ms;
+        Linux 6.12+, older kernels ignore it). 0 = the kernel's default.
     phase_s : float or None
         None: deadlines count from the start time. Otherwise they sit
         ``phase_s`` after each multiple of the period on ``CLOCK_MONOTONIC``,
@@ -289,6 +336,8 @@ class FixedRateLoop:
         rt_priority: int = 0,
         cpu: int = -1,
         history: int = 10000,
+        max_catch_up: int = 2,
+        slice_s: float = 1e-4,
         phase_s: float | None = None,
         clock: Callable[[], float] | None = None,
         sleep: Callable[[float], None] | None = None,
@@ -298,6 +347,10 @@ class FixedRateLoop:
         period = 1.0 / rate_hz
         if not (math.isfinite(spin_s) and 0.0 <= spin_s < period):
             raise ValueError(f"spin_s must be in [0, period={period:g} s), got {spin_s!r}")
+        if int(max_catch_up) != max_catch_up or max_catch_up < 0:
+            raise ValueError(f"max_catch_up must be an integer >= 0, got {max_catch_up!r}")
+        if not (math.isfinite(slice_s) and (slice_s == 0.0 or 1e-4 <= slice_s <= 0.1)):
+            raise ValueError(f"slice_s must be 0 or in [1e-4, 0.1] s, got {slice_s!r}")
         if phase_s is not None and not (math.isfinite(phase_s) and 0.0 <= phase_s < period):
             raise ValueError(f"phase_s must be None or in [0, period={period:g} s), "
                              f"got {phase_s!r}")
@@ -305,12 +358,18 @@ class FixedRateLoop:
         self.period_s = period
         self.phase_s = None if phase_s is None else float(phase_s)
         self.spin_s = float(spin_s)
+        self.max_catch_up = int(max_catch_up)
+        self.slice_s = float(slice_s)
+        #: the deadline (s, loop clock) of the cycle running now; the cycle may read it
+        self.deadline = math.nan
         self.stats = CycleStats(rate_hz, history)
         self.error: BaseException | None = None
         self.rt_status = "not started"
         self._cpu = int(cpu)
         self._cycle = cycle
         self._clock = globals()["clock"] if clock is None else clock
+        # real clock: sleep to the absolute deadline (clock_nanosleep); injected: relative
+        self._sleep_until = (_abs_sleeper() if clock is None and sleep is None else None)
         self._sleep = time.sleep if sleep is None else sleep
         self._running = False
         self._switch_interval_s = switch_interval_s
@@ -341,6 +400,9 @@ class FixedRateLoop:
             parts.append(set_fifo(self._rt_priority))
         else:
             parts.append("normal scheduling (rt_priority 0)")
+        if "SCHED_FIFO priority" not in parts[0] or "refused" in parts[0]:
+            if self.slice_s > 0.0:
+                parts.append(set_fair_slice_ns(int(round(self.slice_s * 1e9))))
         if self._cpu >= 0:
             try:
                 os.sched_setaffinity(0, {self._cpu})
@@ -362,6 +424,8 @@ class FixedRateLoop:
         wait_us = stats.input_wait_us
         cycle = self._cycle
         sleep = self._sleep
+        sleep_until = self._sleep_until
+        max_catch_up = self.max_catch_up
         now = self._clock
         # deadline k = base + k * period (a product, no accumulated rounding)
         if self.phase_s is None:
@@ -374,20 +438,27 @@ class FixedRateLoop:
         t_prev = math.nan
         try:
             while self._running:
-                remaining = deadline - now() - spin
-                if remaining > 0.0:
-                    sleep(remaining)
+                if sleep_until is not None:
+                    sleep_until(deadline - spin)  # returns at once if that is past
+                else:
+                    remaining = deadline - now() - spin
+                    if remaining > 0.0:
+                        sleep(remaining)
                 if spin > 0.0:
                     while now() < deadline:
                         pass
                 t = now()
                 late = t - deadline
-                if late >= period:  # woke after whole deadlines: skip them
+                if late >= period:  # woke after whole deadlines
                     missed = int(late / period)
-                    stats.overruns += missed
-                    k += missed
-                    deadline = base + k * period
-                    late = t - deadline
+                    if missed <= max_catch_up:
+                        stats.caught_up += 1  # run it now; the next ones follow at once
+                    else:  # a stall: skip them, back on the grid
+                        stats.overruns += missed
+                        k += missed
+                        deadline = base + k * period
+                        late = t - deadline
+                self.deadline = deadline
                 ready = cycle(t)
                 t_end = now()
                 if stats.cycles == 0:
@@ -412,6 +483,87 @@ class FixedRateLoop:
         except BaseException as exc:  # noqa: BLE001 - reported by the node
             self.error = exc
             self._running = False
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+_CLOCK_MONOTONIC = 1
+_TIMER_ABSTIME = 1
+
+
+def _abs_sleeper() -> Callable[[float], None] | None:
+    """``sleep_until(t)``: ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` to ``t`` (s on
+    ``time.perf_counter``'s clock), GIL released; None if the clock or libc call is missing
+    (the loop then sleeps relative with ``time.sleep``)."""
+    info = time.get_clock_info("perf_counter")
+    if "CLOCK_MONOTONIC" not in info.implementation or "RAW" in info.implementation:
+        return None
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.clock_nanosleep
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Timespec),
+                   ctypes.POINTER(_Timespec)]
+    fn.restype = ctypes.c_int
+    ts = _Timespec()
+    ref = ctypes.byref(ts)
+
+    def sleep_until(t: float) -> None:
+        ns = int(t * 1e9)
+        ts.tv_sec = ns // 1_000_000_000
+        ts.tv_nsec = ns % 1_000_000_000
+        while fn(_CLOCK_MONOTONIC, _TIMER_ABSTIME, ref, None) == errno.EINTR:
+            pass  # a signal: sleep on to the same absolute time
+
+    return sleep_until
+
+
+class _SchedAttr(ctypes.Structure):
+    _fields_ = [("size", ctypes.c_uint32), ("sched_policy", ctypes.c_uint32),
+                ("sched_flags", ctypes.c_uint64), ("sched_nice", ctypes.c_int32),
+                ("sched_priority", ctypes.c_uint32), ("sched_runtime", ctypes.c_uint64),
+                ("sched_deadline", ctypes.c_uint64), ("sched_period", ctypes.c_uint64),
+                ("sched_util_min", ctypes.c_uint32), ("sched_util_max", ctypes.c_uint32)]
+
+
+_SYS_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274}
+
+
+def set_fair_slice_ns(ns: int) -> str:
+    """Ask EEVDF (Linux 6.12+) for a time slice of ``ns`` for the calling thread; report it.
+
+    ``sched_setattr`` with ``SCHED_OTHER`` and ``sched_runtime = ns`` keeps
+    the thread's policy, nice value and weight; the short slice gives it an
+    early virtual deadline at each wake-up, so it preempts the running task
+    at once. The result is read back from ``/proc/thread-self/sched``
+    (``se.slice``): kernels without custom slices ignore the request.
+    """
+    nr = _SYS_SCHED_SETATTR.get(os.uname().machine)
+    if nr is None:
+        return f"EEVDF slice not requested (no sched_setattr number for {os.uname().machine})"
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        attr = _SchedAttr(size=ctypes.sizeof(_SchedAttr), sched_policy=os.SCHED_OTHER,
+                          sched_nice=os.getpriority(os.PRIO_PROCESS, threading.get_native_id()),
+                          sched_runtime=int(ns))
+        if libc.syscall(nr, 0, ctypes.byref(attr), 0) != 0:
+            return f"EEVDF slice {ns / 1e3:g} us refused (errno {ctypes.get_errno()})"
+    except (OSError, AttributeError) as exc:
+        return f"EEVDF slice {ns / 1e3:g} us not set ({exc})"
+    try:
+        with open("/proc/thread-self/sched") as f:
+            for line in f:
+                if line.startswith("se.slice"):
+                    got = int(line.split(":")[1])
+                    if got == int(ns):
+                        return f"EEVDF slice {got / 1e3:g} us"
+                    return f"EEVDF slice request {ns / 1e3:g} us ignored (slice {got / 1e3:g} us)"
+    except (OSError, ValueError):
+        pass
+    return f"EEVDF slice {ns / 1e3:g} us requested (not readable back)"
 
 
 def set_fifo(priority: int) -> str:
