@@ -34,6 +34,7 @@ import pytest
 from conftest import REPO, ros_env
 
 NODES = ("actuator", "controller", "monitor", "setpoint")
+READY_MARK = "ROS_AUTOMATIC_DISCOVERY_RANGE="  # logged by every node once constructed
 EXECUTABLES = NODES  # in lib/phaser_ros; the phaser-ros tool is in bin/
 
 HEADER = "std_msgs/Header"
@@ -244,13 +245,19 @@ def test_node_executables_start_and_stop_on_sigint(spawn_node):
     KeyboardInterrupt, destroy the node, try_shutdown).
     """
     nodes = [spawn_node(name, "-r", f"__node:=pkgtest_{name}", executable=True) for name in NODES]
-    deadline = time.monotonic() + 20.0
-    settle_s = 3.0
-    t0 = time.monotonic()
-    while time.monotonic() < deadline and time.monotonic() - t0 < settle_s:
+    # SIGINT only once every node is up: each logs its discovery line after
+    # construction (on a loaded CI machine importing scipy alone took > 3 s,
+    # and a Ctrl-C during imports is Python's KeyboardInterrupt, not ours).
+    deadline = time.monotonic() + 90.0
+    while time.monotonic() < deadline:
         if any(not n.alive() and n.proc.returncode != 0 for n in nodes):
             break
+        if all(not n.alive() or READY_MARK in n.output() for n in nodes):
+            break
         time.sleep(0.1)
+    not_ready = [n.name for n in nodes if n.alive() and READY_MARK not in n.output()]
+    assert not not_ready, f"not started within 90 s: {not_ready}"
+    time.sleep(1.0)  # a second of running (timers, spin) before the stop
     problems = []
     for node in nodes:
         if not node.alive() and node.proc.returncode != 0:
