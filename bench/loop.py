@@ -2,7 +2,7 @@
 """Controller loop benchmark: thin wrapper of ``phaser-ros bench loop``.
 
 Run ``python bench/loop.py [--rate-hz 1000] [--seconds 20] [--json FILE]``
-from a checkout; the benchmark lives in :mod:`phaser_ros.benchmarks.loop`.
+from a checkout; the benchmark lives in :mod:`phaser_ros.apps.bench.loop`.
 """
 
 import sys
@@ -10,7 +10,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from phaser_ros.benchmarks.loop import main  # noqa: E402
+from phaser_ros.apps.bench.loop import main  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(main())

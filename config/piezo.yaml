@@ -1,5 +1,5 @@
 # phaser_ros parameters for the 'piezo' preset: written by tools/make_configs.py
-# by the one design procedure, phaser_ros.identify.design (do not edit by hand;
+# by the one design procedure, phaser_ros.core.actuator_id.design (do not edit by hand;
 # CI: tools/make_configs.py --check).
 # PZT bimorph (paper Sec. VIII-B). Command: drive voltage (normalised), amplitudes 0.5..3.5 peak (1:7), amplifier limit 5.0. Chain: input saturation -> symmetric Rayleigh-like Preisach (Gaussian bias spread 3, coercivity scale 2, weight 2.2) + unit linear gain -> lightly damped resonance 200 Hz (zeta 0.05, +20 dB peak). Mostly linear: hysteresis is 6 % (A=0.5) to 22 % (A=3.5) of the output; lag 1.5 deg at A=0.5 rising to 4 deg at A=3.5, phase flat within 0.3 deg from DC to about 10 Hz.
 

@@ -1,5 +1,5 @@
 # phaser_ros parameters for the 'sma' preset: written by tools/make_configs.py
-# by the one design procedure, phaser_ros.identify.design (do not edit by hand;
+# by the one design procedure, phaser_ros.core.actuator_id.design (do not edit by hand;
 # CI: tools/make_configs.py --check).
 # Antagonist shape-memory-alloy pair (paper Sec. VIII-A). Command: normalised heating current, nominal amplitude 1.0 peak; the driver accepts up to 10.0 briefly (input saturation), i.e. headroom for a closed loop to push the slow thermal response. Chain: input saturation -> dead band 0.1 -> thermal first-order low-pass 2 Hz -> asymmetric Preisach (split-normal bias, coercivity 0.378) + 0.05 linear -> output saturation (-0.68, 0.55). Quasistatic first-harmonic lag 38 deg at the nominal amplitude; the lag falls with amplitude as the loops saturate. Hysteresis dominated; minor reversals below 0.76 (drive units) see only the 0.05 linear slope.
 

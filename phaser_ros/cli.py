@@ -21,15 +21,15 @@ __all__ = ["main"]
 
 #: sub-command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "reproduce": ("phaser_ros.reproduce", "reproduce the paper's SMA and PZT experiments offline"),
-    "demo": ("phaser_ros.demo", "closed-loop demo on the simulated actuator over ROS 2"),
+    "reproduce": ("phaser_ros.apps.reproduce", "reproduce the paper's SMA and PZT experiments offline"),
+    "demo": ("phaser_ros.apps.demo", "closed-loop demo on the simulated actuator over ROS 2"),
     "record": ("phaser_ros.bag.record", "record the graph's topics to a rosbag2 bag (MCAP/sqlite3)"),
     "play": ("phaser_ros.bag.play", "replay a rosbag2 bag with its timing (optionally /clock)"),
     "analyze": ("phaser_ros.bag.analyze", "offline L, M and lag per loop from a rosbag2 bag"),
-    "bench": ("phaser_ros.benchmarks", "benchmarks: loop (vs create_timer baseline), core"),
-    "identify": ("phaser_ros.identify",
+    "bench": ("phaser_ros.apps.bench", "benchmarks: loop (vs create_timer baseline), core"),
+    "identify": ("phaser_ros.apps.identify",
                  "identify an actuator (over ROS, from a bag, or offline) and write a controller YAML"),
-    "compare": ("phaser_ros.compare",
+    "compare": ("phaser_ros.apps.compare",
                 "gain_only vs fixed vs variable phaser vs inverse-Preisach feed-forward"),
 }
 

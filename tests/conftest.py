@@ -22,43 +22,20 @@ Helpers for tests:
 from __future__ import annotations
 
 import os
-import random
-import signal
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
 
+from phaser_ros.ros import processes
+from phaser_ros.ros.processes import NodeProcess, child_env, node_command, pick_domain_id, spawn
+
 REPO = Path(__file__).resolve().parent.parent
 
 __all__ = ["REPO", "DOMAIN_ID", "ros_env", "spawn_node", "NodeProcess"]
 
 # --- session-wide ROS environment (must run before rclpy is imported) -------
-
-_BOOTSTRAP_FLAG = "_ROS_WHEELS_BOOTSTRAP_COMPLETE"
-
-
-def _domain_in_use(domain_id: int) -> bool:
-    """Return True if a local DDS participant holds ``domain_id``'s ports.
-
-    RTPS well-known ports (spec 9.6.1.1, PB=7400, DG=250): multicast
-    discovery ``7400 + 250 d`` and participant 0's unicast discovery
-    ``7410 + 250 d``.  Fast DDS binds both on 0.0.0.0; a bind without
-    SO_REUSEADDR fails while they are held.
-    """
-    for port in (7400 + 250 * domain_id, 7410 + 250 * domain_id):
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            sock.bind(("0.0.0.0", port))
-        except OSError:
-            return True
-        finally:
-            sock.close()
-    return False
-
 
 def _pick_domain_id() -> int:
     """Choose this session's ROS_DOMAIN_ID (1..101, never 0)."""
@@ -68,12 +45,7 @@ def _pick_domain_id() -> int:
         if not 1 <= value <= 232:
             raise ValueError(f"PHASER_TEST_DOMAIN_ID={forced!r} is outside 1..232")
         return value
-    rng = random.Random()  # seeded from the OS: differs between sessions
-    candidates = rng.sample(range(1, 102), 101)
-    for domain_id in candidates[:40]:
-        if not _domain_in_use(domain_id):
-            return domain_id
-    return candidates[0]
+    return pick_domain_id()
 
 
 DOMAIN_ID = _pick_domain_id()
@@ -165,84 +137,9 @@ def ros_env(extra: dict[str, str] | None = None, **overrides: str) -> dict[str, 
         A copy of ``os.environ`` with ROS_DOMAIN_ID, discovery range and
         PYTHONUNBUFFERED=1 set.
     """
-    env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env["PYTHONUNBUFFERED"] = "1"
     changes = dict(extra or {})
     changes.update(overrides)
-    for key, value in changes.items():
-        if value is None:
-            env.pop(key, None)
-        else:
-            env[key] = str(value)
-    venv_lib = str(Path(sys.prefix) / "lib")
-    ld_parts = env.get("LD_LIBRARY_PATH", "").split(os.pathsep)
-    if env.get(_BOOTSTRAP_FLAG) and venv_lib not in ld_parts:
-        env.pop(_BOOTSTRAP_FLAG, None)
-        env.pop("LD_LIBRARY_PATH", None)
-    return env
-
-
-class NodeProcess:
-    """A node running in a child process, its output captured to a file.
-
-    Attributes
-    ----------
-    name : str
-        Node module name (``phaser_ros.nodes.<name>``) or executable.
-    proc : subprocess.Popen
-        The child process.
-    log_path : pathlib.Path
-        File receiving the child's stdout and stderr.
-    """
-
-    def __init__(self, name: str, proc: subprocess.Popen, log_path: Path) -> None:
-        self.name = name
-        self.proc = proc
-        self.log_path = log_path
-
-    @property
-    def pid(self) -> int:
-        """Process id of the child."""
-        return self.proc.pid
-
-    def output(self) -> str:
-        """Return everything the child printed so far."""
-        try:
-            return self.log_path.read_text(errors="replace")
-        except FileNotFoundError:
-            return ""
-
-    def alive(self) -> bool:
-        """Return True while the child runs."""
-        return self.proc.poll() is None
-
-    def stop(self, timeout_s: float = 5.0) -> int:
-        """Stop the child: SIGINT (rclpy's clean shutdown), then SIGKILL.
-
-        Returns
-        -------
-        int
-            The child's exit code (negative: killed by that signal).
-        """
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGINT)
-            except ProcessLookupError:
-                pass
-            try:
-                self.proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(self.proc.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                self.proc.wait(timeout=timeout_s)
-        return self.proc.returncode
-
-    def __repr__(self) -> str:
-        return f"NodeProcess({self.name!r}, pid={self.proc.pid}, returncode={self.proc.returncode})"
+    return child_env(DOMAIN_ID, changes)
 
 
 _LOG_DIR = [None]  # set per session by the fixture below
@@ -284,38 +181,11 @@ def spawn_node(
     -------
     NodeProcess
     """
-    if not name.replace("_", "").isalnum():
-        raise ValueError(f"node name {name!r} is not a plain module name")
-    args = list(ros_args)
-    for key, value in (params or {}).items():
-        if isinstance(value, bool):
-            value = "true" if value else "false"
-        args += ["-p", f"{key}:={value}"]
-    tail = ["--ros-args", *args] if args else []
-    if executable:
-        cmd = [str(Path(sys.prefix) / "lib" / "phaser_ros" / name), *tail]
-    else:
-        code = (
-            "import sys\n"
-            f"from phaser_ros.nodes.{name} import main\n"
-            "sys.exit(main())\n"
-        )
-        cmd = [sys.executable, "-c", code, *tail]
+    cmd = node_command(name, processes.ros_args(params, *ros_args), executable=executable)
     if log_dir is None:
         log_dir = _LOG_DIR[0] or Path(os.environ.get("TMPDIR", "/tmp"))
-    log_dir.mkdir(parents=True, exist_ok=True)
-    log_path = log_dir / f"{name}-{time.monotonic_ns()}.log"
-    with open(log_path, "wb") as log:
-        proc = subprocess.Popen(
-            cmd,
-            env=ros_env() if env is None else env,
-            stdin=subprocess.DEVNULL,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            cwd=str(REPO),
-            start_new_session=True,  # own process group: SIGINT reaches only it
-        )
-    node = NodeProcess(name, proc, log_path)
+    node = spawn(name, cmd, ros_env() if env is None else env,
+                 log_dir / f"{name}-{time.monotonic_ns()}.log", cwd=str(REPO))
     if registry is not None:
         registry.append(node)
     return node

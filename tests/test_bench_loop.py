@@ -17,7 +17,7 @@ import pytest
 
 from conftest import REPO, ros_env
 
-from phaser_ros.benchmarks.loop import RESULT_KEYS, cpu_seconds, period_figures, thread_cpu_seconds
+from phaser_ros.apps.bench.loop import RESULT_KEYS, cpu_seconds, period_figures, thread_cpu_seconds
 
 
 def test_period_figures_are_absolute_error_percentiles():

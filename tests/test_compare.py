@@ -1,4 +1,4 @@
-"""Tests of ``phaser-ros compare`` (phaser_ros.compare).
+"""Tests of ``phaser-ros compare`` (phaser_ros.apps.compare).
 
 Properties checked:
 
@@ -32,8 +32,8 @@ import json
 import numpy as np
 import pytest
 
-from phaser_ros import compare as C
-from phaser_ros import identify as I
+from phaser_ros.apps import compare as C
+from phaser_ros.apps import identify as I
 from phaser_ros.core.identification import FrequencyResponse
 
 

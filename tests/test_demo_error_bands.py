@@ -9,7 +9,7 @@ reference.
 import numpy as np
 import pytest
 
-from phaser_ros.demo import error_band_peaks
+from phaser_ros.apps.demo import error_band_peaks
 
 
 def test_error_band_peaks_separate_the_two_tones():

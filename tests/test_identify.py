@@ -1,4 +1,4 @@
-"""Tests of ``phaser-ros identify`` (phaser_ros.identify).
+"""Tests of ``phaser-ros identify`` (phaser_ros.apps.identify).
 
 Offline (no ROS):
 
@@ -41,7 +41,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from phaser_ros import identify as I
+from phaser_ros.apps import identify as I
+from phaser_ros.core import actuator_id as A
+from phaser_ros.core import excitation as X
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -56,15 +58,14 @@ MARGINS = ["--margin-amplitudes", "2.0", "5.0", "--margin-frequencies", "20", "6
 # ---------------------------------------------------------------------------
 def test_default_plan_mirrors_the_reproduction():
     """Same grids and periods as reproduce.identify / design_for."""
-    from phaser_ros import reproduce
     from phaser_ros.core.transducer import PRESETS
 
     for preset in ("piezo", "sma"):
-        plan = I.default_plan(preset)
+        plan = X.default_plan(preset)
         info = PRESETS[preset]
         ids = plan.of_kind("id")
         assert sorted({s.amplitude for s in ids}) == list(info.amplitudes)
-        want_f = reproduce.FULL.piezo_id_hz if preset == "piezo" else reproduce.FULL.sma_id_hz
+        want_f = X.FULL.piezo_id_hz if preset == "piezo" else X.FULL.sma_id_hz
         assert sorted({s.frequency_hz for s in ids}) == list(want_f)
         assert {(s.settle_periods, s.measure_periods) for s in ids} == {(1, 2)}
         m_amps = sorted({s.amplitude for s in plan.of_kind("margin")})
@@ -72,12 +73,12 @@ def test_default_plan_mirrors_the_reproduction():
         assert plan.of_kind("condition")[0].amplitude == max(info.amplitudes)
         assert plan.fs_hz == info.fs_hz and plan.band_hz == info.band_hz
     # the design options: the operating range; the mode is the procedure's choice
-    assert "mode" not in I.default_plan("sma").design
-    assert I.default_plan("sma").design["operating_hz"] == (0.01, 0.1)
+    assert "mode" not in X.default_plan("sma").design
+    assert X.default_plan("sma").design["operating_hz"] == (0.01, 0.1)
 
 
 def test_plan_is_a_continuous_chain_of_whole_periods():
-    plan = I.custom_plan(1000.0, [0.5, 1.0], [1.0, 2.5], (0.1, 10.0), margin_amplitudes=[2.0],
+    plan = X.custom_plan(1000.0, [0.5, 1.0], [1.0, 2.5], (0.1, 10.0), margin_amplitudes=[2.0],
                          margin_lf_hz=[0.5], margin_hf_hz=[50.0], precondition=(1.0, 0.5))
     t_end = 0.0
     for s in plan.segments:
@@ -96,12 +97,12 @@ def test_plan_is_a_continuous_chain_of_whole_periods():
 
 
 def test_label_round_trip():
-    seg = I.Segment(7, "margin", 2.5, 123.456789, 20, 5, 12.5)
-    parsed, t0_ns = I.parse_label(I.segment_label(seg, 1_000_000_000))
-    assert parsed == I.Segment(7, "margin", 2.5, 123.456789, 20, 5, 0.0)
+    seg = X.ExcitationSegment(7, "margin", 2.5, 123.456789, 20, 5, 12.5)
+    parsed, t0_ns = X.parse_label(X.segment_label(seg, 1_000_000_000))
+    assert parsed == X.ExcitationSegment(7, "margin", 2.5, 123.456789, 20, 5, 0.0)
     assert t0_ns == 1_000_000_000 + 12_500_000_000
-    assert I.parse_label("phaser_ros.identify:rest") is None
-    assert I.parse_label("piezo") is None
+    assert X.parse_label("phaser_ros.identify:rest") is None
+    assert X.parse_label("piezo") is None
 
 
 def test_lockin_over_irregular_samples():
@@ -110,8 +111,8 @@ def test_lockin_over_irregular_samples():
     t = np.sort(rng.uniform(0.0, 4.0, 3000))
     u = 2.0 * np.sin(2 * np.pi * 1.0 * t + 0.3)
     y = 1.5 * np.sin(2 * np.pi * 1.0 * t + 0.3 - math.radians(3.7)) + 0.2
-    U, _ = I.lockin(t, u, 1.0)
-    Y, rms = I.lockin(t, y, 1.0, harmonics=3)
+    U, _ = A.lockin(t, u, 1.0)
+    Y, rms = A.lockin(t, y, 1.0, harmonics=3)
     assert math.degrees(np.angle(Y / U)) == pytest.approx(-3.7, abs=1e-9)
     assert abs(Y / U) == pytest.approx(0.75, rel=1e-12)
     assert rms < 1e-12
@@ -124,8 +125,8 @@ def test_one_run_equals_fresh_stepped_sines():
 
     for preset, freqs in (("piezo", [0.5, 2.0]), ("sma", [0.02, 0.05])):
         info = PRESETS[preset]
-        plan = I.custom_plan(info.fs_hz, info.amplitudes[::2], freqs, info.band_hz, preset=preset)
-        ident = I.offline_identification(preset, plan)
+        plan = X.custom_plan(info.fs_hz, info.amplitudes[::2], freqs, info.band_hz, preset=preset)
+        ident = A.offline_identification(preset, plan)
         ref = stepped_sine(make_transducer(preset), info.amplitudes[::2], freqs, info.fs_hz,
                            settle_periods=1, measure_periods=2)
         np.testing.assert_allclose(ident.response.phase_deg, ref.phase_deg, atol=1e-3)
@@ -143,24 +144,24 @@ def test_unknown_actuator_plan_and_design():
     assert all(s.settle_periods >= 0.1 * s.frequency_hz for s in plan.of_kind("margin"))
     from phaser_ros.core.transducer import make_transducer
 
-    ident = I.analyse(I.simulate_plan(make_transducer("piezo"), plan), plan)
+    ident = A.analyse(A.simulate_plan(make_transducer("piezo"), plan), plan)
     with pytest.raises(ValueError, match="command_limits is required"):
-        I.design(ident)
-    cfg = I.design(ident, command_limit=5.0)
+        A.design(ident)
+    cfg = A.design(ident, command_limit=5.0)
     assert (cfg.command_min, cfg.command_max) == (-5.0, 5.0)
-    with pytest.raises(I.IdentificationError, match="--band-hz is required"):
+    with pytest.raises(A.IdentificationError, match="--band-hz is required"):
         I._build_plan(I._parser().parse_args(["--rate-hz", "1000", "--amplitudes", "1"]), None, None)
 
 
 def test_design_equals_the_reproduction_quick_plan():
     """The offline twin of the default (quick) plan designs the reproduction's controller."""
-    from phaser_ros import reproduce
+    from phaser_ros.apps import reproduce
 
-    ident = I.offline_identification("piezo", I.default_plan("piezo", quick=True))
+    ident = A.offline_identification("piezo", X.default_plan("piezo", quick=True))
     # the same procedure with reproduce's settings: no ROS delay, the mode's own phaser
-    cfg = I.design(ident, mode="variable", extra_delay_s=0.0, switch_safe=False,
+    cfg = A.design(ident, mode="variable", extra_delay_s=0.0, switch_safe=False,
                    elements=("rolloff",))
-    _, ref = reproduce.design_for("piezo", reproduce.QUICK)
+    _, ref = reproduce.design_for("piezo", X.QUICK)
     assert cfg.mode == ref.mode
     assert cfg.loop_gain == pytest.approx(ref.loop_gain, rel=0.02)
     assert cfg.feedforward_gain == pytest.approx(ref.feedforward_gain, rel=1e-4)
@@ -191,52 +192,52 @@ def _sent_and_disp(n: int, fs: float, lat_ns: int, start_ns: int = 10**18, late=
 def test_pairing_exact_with_echo_and_inferred_without():
     """Pairs carry the excitation time of the applied command; holds are dropped and counted."""
     disp, applied, sent, t0 = _sent_and_disp(200, 1000.0, 300_000)
-    rec = I.pair_samples(disp, applied, sent, t0, 1000.0, "ros")
+    rec = A.pair_samples(disp, applied, sent, t0, 1000.0, "ros")
     assert rec.stats["pairing"].startswith("exact")
     assert rec.u.size == 199  # the first sample ran under the rest command
     np.testing.assert_array_equal(rec.u, np.arange(199) + 0.5)
     np.testing.assert_array_equal(rec.y, np.arange(1, 200))
     np.testing.assert_allclose(rec.t, np.arange(199) * 1e-3, atol=1e-12)
-    rec2 = I.pair_samples(disp, [], sent, t0, 1000.0, "ros")
+    rec2 = A.pair_samples(disp, [], sent, t0, 1000.0, "ros")
     assert rec2.stats["pairing"].startswith("inferred")
     np.testing.assert_array_equal(rec2.u, rec.u)
     assert rec2.stats["uncertain"] == 0
     # lost displacement messages: fewer pairs, never misaligned ones
     lossy = [d for i, d in enumerate(disp) if i % 10 != 3]
-    rec3 = I.pair_samples(lossy, applied, sent, t0, 1000.0, "ros")
+    rec3 = A.pair_samples(lossy, applied, sent, t0, 1000.0, "ros")
     assert rec3.u.size == 179 and np.all(rec3.y - rec3.u == 0.5)
     # a late reply: the actuator holds the previous command one cycle, then the late one is
     # overwritten by the next (depth 1, latest wins): the held sample is dropped and counted,
     # the skipped excitation sample is missing -- nothing is mispaired
     disp, applied, sent, t0 = _sent_and_disp(50, 1000.0, 300_000, late={20})
-    rec4 = I.pair_samples(disp, applied, sent, t0, 1000.0, "ros")
+    rec4 = A.pair_samples(disp, applied, sent, t0, 1000.0, "ros")
     assert rec4.stats["holds"] == 1
     assert rec4.u.size == 48 and 20.5 not in rec4.u.tolist()
     assert rec4.y[rec4.u.tolist().index(21.5)] == 22.0
 
 
 def _noisy_ident(noise: float):
-    plan = I.custom_plan(1000.0, [0.5, 1.0, 2.0], [0.5, 1.0, 2.0], (0.1, 10.0), preset="piezo")
-    return I.offline_identification("piezo", plan, noise_std=noise, seed=1)
+    plan = X.custom_plan(1000.0, [0.5, 1.0, 2.0], [0.5, 1.0, 2.0], (0.1, 10.0), preset="piezo")
+    return A.offline_identification("piezo", plan, noise_std=noise, seed=1)
 
 
 def test_checks_pass_on_clean_data():
-    c = I.check(_noisy_ident(0.0), nominal_amplitude=1.0, min_margin_fraction=None)
+    c = A.check(_noisy_ident(0.0), nominal_amplitude=1.0, min_margin_fraction=None)
     assert c["ok"], c["problems"]
     assert c["monotonic"] == "increasing"
     assert c["flat_points"] == 3
 
 
 def test_refuses_noisy_data():
-    c = I.check(_noisy_ident(0.2), nominal_amplitude=1.0, min_margin_fraction=None)
+    c = A.check(_noisy_ident(0.2), nominal_amplitude=1.0, min_margin_fraction=None)
     assert not c["ok"]
     assert any(p.startswith("too noisy") for p in c["problems"])
 
 
 def test_refuses_without_flat_band():
     """SMA at 0.5-2 Hz: the thermal lag moves the phase by degrees -> no quasistatic range."""
-    plan = I.custom_plan(200.0, [0.85, 1.0], [0.5, 1.0, 2.0], (0.005, 5.0), preset="sma")
-    c = I.check(I.offline_identification("sma", plan), nominal_amplitude=1.0, min_margin_fraction=None)
+    plan = X.custom_plan(200.0, [0.85, 1.0], [0.5, 1.0, 2.0], (0.005, 5.0), preset="sma")
+    c = A.check(A.offline_identification("sma", plan), nominal_amplitude=1.0, min_margin_fraction=None)
     assert not c["ok"] and c["problems"][0].startswith("no flat band")
 
 
@@ -245,13 +246,13 @@ def test_refuses_non_monotonic_phase():
     ph = np.array(ident.response.phase_deg)
     ph[1] -= 5.0  # the middle amplitude lags 5 deg more than its neighbours
     ident.response = dataclasses.replace(ident.response, phase_deg=ph)
-    c = I.check(ident, nominal_amplitude=1.0, min_margin_fraction=None)
+    c = A.check(ident, nominal_amplitude=1.0, min_margin_fraction=None)
     assert not c["ok"] and any(p.startswith("phase not monotonic") for p in c["problems"])
 
 
 def test_refuses_without_data_near_nyquist():
     """No margin runs: the design's stability margins would be extrapolated -> refused."""
-    c = I.check(_noisy_ident(0.0), nominal_amplitude=1.0)
+    c = A.check(_noisy_ident(0.0), nominal_amplitude=1.0)
     assert not c["ok"] and c["problems"][0].startswith("no data above 2 Hz")
 
 
@@ -260,13 +261,13 @@ def test_refuses_lost_samples():
     rec = ident.record
     keep = np.ones(rec.t.size, dtype=bool)
     keep[::8] = False  # 12.5 % lost everywhere
-    rec2 = I.Record(rec.t[keep], rec.u[keep], rec.y[keep], rec.fs_hz)
-    c = I.check(I.analyse(rec2, ident.plan), nominal_amplitude=1.0, min_margin_fraction=None)
+    rec2 = A.Record(rec.t[keep], rec.u[keep], rec.y[keep], rec.fs_hz)
+    c = A.check(A.analyse(rec2, ident.plan), nominal_amplitude=1.0, min_margin_fraction=None)
     assert not c["ok"] and c["problems"][0].startswith("too many lost samples")
     assert c["max_drop_percent"] == pytest.approx(12.5, abs=0.5)
     # held samples (the actuator applied the previous command again) count as well
-    rec3 = I.Record(rec.t, rec.u, rec.y, rec.fs_hz, held_t=rec.t[::10] + 1e-4)
-    c3 = I.check(I.analyse(rec3, ident.plan), nominal_amplitude=1.0, min_margin_fraction=None)
+    rec3 = A.Record(rec.t, rec.u, rec.y, rec.fs_hz, held_t=rec.t[::10] + 1e-4)
+    c3 = A.check(A.analyse(rec3, ident.plan), nominal_amplitude=1.0, min_margin_fraction=None)
     assert not c3["ok"] and "held" in c3["problems"][0]
     assert c3["max_drop_percent"] == pytest.approx(10.0, abs=0.5)
 
@@ -275,17 +276,17 @@ def test_short_windows_are_judged_per_run():
     """2 holds in a 24-sample margin window (8 %) are judged with the run's other short
     windows; a long window with 8 % is refused alone; a whole short run at 8 % is refused."""
     def res(kind, amp, f, expected, held):
-        seg = I.Segment(index=0, kind=kind, amplitude=amp, frequency_hz=f, settle_periods=1,
+        seg = X.ExcitationSegment(index=0, kind=kind, amplitude=amp, frequency_hz=f, settle_periods=1,
                         measure_periods=2, t0_s=0.0)
-        return I.SegmentResult(seg, 1.0, 0.0, 0.0, expected, expected + 1, -1.0, 1.0, held)
+        return A.SegmentResult(seg, 1.0, 0.0, 0.0, expected, expected + 1, -1.0, 1.0, held)
 
     short_run = [res("margin", 1.0, f, 24, 0) for f in (150.0, 170.0, 190.0, 210.0, 230.0)]
     short_run[3] = res("margin", 1.0, 210.0, 24, 2)
-    fraction, where = I._worst_drop(short_run + [res("id", 1.0, 1.0, 1000, 10)])
+    fraction, where = A._worst_drop(short_run + [res("id", 1.0, 1.0, 1000, 10)])
     assert fraction == pytest.approx(2 / 120) and "5 windows under 100 samples" in where
-    fraction, where = I._worst_drop(short_run + [res("id", 1.0, 1.0, 1000, 80)])
+    fraction, where = A._worst_drop(short_run + [res("id", 1.0, 1.0, 1000, 80)])
     assert fraction == pytest.approx(0.08) and "f=1 Hz" in where
-    fraction, where = I._worst_drop([res("margin", 5.0, f, 24, 2) for f in (200.0, 300.0)])
+    fraction, where = A._worst_drop([res("margin", 5.0, f, 24, 2) for f in (200.0, 300.0)])
     assert fraction == pytest.approx(4 / 48) and "margin run A=5" in where
 
 
@@ -501,7 +502,7 @@ def test_sigint_returns_to_rest(piezo_actuator, ros_child_env, tmp_path, sig):
     """Ctrl-C (SIGINT) or SIGTERM mid-run: status 3, the command ramps back to rest."""
     rec, close = _command_recorder()
     try:
-        cmd = [sys.executable, "-m", "phaser_ros.identify", *PIEZO_PLAN, "--no-progress",
+        cmd = [sys.executable, "-m", "phaser_ros.apps.identify", *PIEZO_PLAN, "--no-progress",
                "--out", str(tmp_path / "x.yaml")]
         proc = subprocess.Popen(cmd, env=ros_child_env(), cwd=str(REPO), stdout=subprocess.PIPE,
                                 stderr=subprocess.STDOUT, start_new_session=True)

@@ -177,12 +177,13 @@ def test_fit_piezo_from_the_identification_record():
     The model's loops at each identified amplitude have the plant's
     first-harmonic lag within 0.1 deg; relative RMS residual < 1 %.
     """
-    from phaser_ros import identify
+    from phaser_ros.core import actuator_id as identify
+    from phaser_ros.core import excitation
     from phaser_ros.core.measures import loop_measures
     from phaser_ros.core.signals import sine
     from phaser_ros.core.transducer import make_transducer
 
-    plan = identify.custom_plan(1000.0, [0.5, 2.0, 3.5], [0.5, 1.0], (0.1, 10.0), preset="piezo")
+    plan = excitation.custom_plan(1000.0, [0.5, 2.0, 3.5], [0.5, 1.0], (0.1, 10.0), preset="piezo")
     ident = identify.offline_identification("piezo", plan)
     model = identify.fit_model(ident, (0.5, 1.0))
     assert model.report.relative_rms < 0.01

@@ -34,7 +34,7 @@ def test_demo_orders_the_modes_and_writes_json(tmp_path):
     bag = tmp_path / "demo_bag"
     t0 = time.monotonic()
     proc = subprocess.run(
-        [sys.executable, "-m", "phaser_ros.demo", "--json", str(out_json), "--out",
+        [sys.executable, "-m", "phaser_ros.apps.demo", "--json", str(out_json), "--out",
          str(tmp_path / "out"), "--record", str(bag),
          # the shipped design for the piezo preset (the node defaults are the same design):
          # exercises the path of a YAML written by identify
@@ -93,7 +93,7 @@ def test_demo_orders_the_modes_and_writes_json(tmp_path):
 
 def test_demo_refuses_a_missing_params_file(tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "phaser_ros.demo", "--params-file", str(tmp_path / "nope.yaml"),
+        [sys.executable, "-m", "phaser_ros.apps.demo", "--params-file", str(tmp_path / "nope.yaml"),
          "--out", str(tmp_path / "out")],
         env=conftest.ros_env(), cwd=str(conftest.REPO), capture_output=True, text=True,
         timeout=120)

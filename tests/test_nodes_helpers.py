@@ -444,7 +444,7 @@ def test_declare_rejects_a_wrongly_typed_override():
 
 # ------------------------------------------------------------------------ demo
 def test_child_env_keeps_bootstrap_variables_together(monkeypatch):
-    from phaser_ros.demo import child_env
+    from phaser_ros.apps.demo import child_env
 
     good = {"_ROS_WHEELS_BOOTSTRAP_COMPLETE": "1",
             "LD_LIBRARY_PATH": f"{sys.prefix}/lib/python3.11/site-packages/x.libs"}

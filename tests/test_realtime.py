@@ -52,7 +52,7 @@ STALL_MS = 250.0
 
 #: the three kinds of abrupt peers (the issue's script, a parameter read, a SIGKILLed
 #: subscriber): the same code as the soak's peer churn
-from phaser_ros.benchmarks.soak import PEER_CODE, PEER_KINDS, peer_ok  # noqa: E402
+from phaser_ros.apps.bench.soak import PEER_CODE, PEER_KINDS, peer_ok  # noqa: E402
 
 
 @pytest.fixture

@@ -255,7 +255,7 @@ def test_sigterm_stops_every_node_cleanly_actuator_left_safe(spawn_node, probe):
 def test_bench_soak_smoke(tmp_path):
     out = tmp_path / "soak.json"
     proc = subprocess.run(
-        [sys.executable, "-c", "import sys\nfrom phaser_ros.benchmarks import main\n"
+        [sys.executable, "-c", "import sys\nfrom phaser_ros.apps.bench import main\n"
          "sys.exit(main(sys.argv[1:]))", "soak", "--minutes", "0.2", "--warmup-s", "2",
          "--json", str(out)],
         env=ros_env(), cwd=str(REPO), capture_output=True, text=True, timeout=240)

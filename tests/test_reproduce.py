@@ -1,4 +1,4 @@
-"""Tests of phaser_ros.reproduce: the metrics it defines, the CLI, and the acceptance numbers.
+"""Tests of phaser_ros.apps.reproduce: the metrics it defines, the CLI, and the acceptance numbers.
 
 The acceptance numbers, the JSON schema and the figures come from one full
 reproduction through the CLI (about 10-25 s), run once per module and cached
@@ -13,8 +13,8 @@ import math
 import numpy as np
 import pytest
 
-from phaser_ros import reproduce
-from phaser_ros.reproduce import bandwidth_hz, chatter_ratio, hf_ratio
+from phaser_ros.apps import reproduce
+from phaser_ros.apps.reproduce import bandwidth_hz, chatter_ratio, hf_ratio
 
 FS = 200.0
 
@@ -125,7 +125,7 @@ def test_json_has_the_documented_keys(full_results):
 
 
 #: acceptance checks expected to fail, with the measured reason (see the module docstring of
-#: phaser_ros.reproduce): the command of any loop that removes most of the SMA's hysteresis
+#: phaser_ros.apps.reproduce): the command of any loop that removes most of the SMA's hysteresis
 #: holds the inverse's harmonics (gain_only's as well); chatter is checked apart.
 KNOWN_FAILURES = {"SMA hf_ratio <= 0.02 (all command content above 5 f)",
                   # the paper's claim needs a weak loop; the strongest robust one (issue 11)

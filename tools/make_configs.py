@@ -4,7 +4,7 @@
 For each transducer preset: identify the simulated plant by stepped sine
 (in-band amplitudes x frequencies, plus margin runs up to Nyquist, as
 ``phaser-ros reproduce`` does), run
-the one design procedure (:func:`phaser_ros.identify.design`, as ``identify`` and
+the one design procedure (:func:`phaser_ros.core.actuator_id.design`, as ``identify`` and
 ``compare``) with the ROS loop's delay in the margins, and write a ROS 2 parameter file for the four nodes
 (``ros2 run phaser_ros <node> --ros-args --params-file config/<preset>.yaml``,
 or the launch file). The controller node's built-in defaults
@@ -48,20 +48,21 @@ def design(preset: str, extra_delay_s: float | None = None, log=None):
     """Identify ``preset`` offline and run the one design procedure; return the shipped config.
 
     The identification is ``phaser-ros identify --offline <preset>``'s
-    (:func:`phaser_ros.identify.default_plan`, :func:`~phaser_ros.identify.offline_identification`,
-    :func:`~phaser_ros.identify.fit_model`) and the design is
-    :func:`phaser_ros.identify.design` -- the procedure ``identify`` and
+    (:func:`phaser_ros.core.excitation.default_plan`, :func:`~phaser_ros.core.actuator_id.offline_identification`,
+    :func:`~phaser_ros.core.actuator_id.fit_model`) and the design is
+    :func:`phaser_ros.core.actuator_id.design` -- the procedure ``identify`` and
     ``compare`` use -- with the ROS loop's delay
-    (:data:`phaser_ros.identify.ROS_EXTRA_DELAY_S`: one period plus the
+    (:data:`phaser_ros.core.actuator_id.ROS_EXTRA_DELAY_S`: one period plus the
     measured displacement -> command latency p99).  Of the designed modes the
     one with the lowest simulated objective among :data:`SHIPPABLE` is
     shipped; its margins if the mode is switched live to another phaser are
     checked and written into the notes.
     """
-    from phaser_ros import identify as ident_mod
+    from phaser_ros.core import actuator_id as ident_mod
+    from phaser_ros.core.excitation import default_plan
 
     info = PRESETS[preset]
-    plan = ident_mod.default_plan(preset)
+    plan = default_plan(preset)
     ident = ident_mod.offline_identification(preset, plan)
     checks = ident_mod.check(ident, nominal_amplitude=info.nominal_amplitude)
     if not checks["ok"]:
@@ -136,7 +137,7 @@ def config_yaml(preset: str, config) -> str:
     lo, hi = SETPOINT_LIMITS[preset]
     rate = float(config.rate_hz)
     head = (f"# phaser_ros parameters for the {preset!r} preset: written by tools/make_configs.py\n"
-            "# by the one design procedure, phaser_ros.identify.design (do not edit by hand;\n"
+            "# by the one design procedure, phaser_ros.core.actuator_id.design (do not edit by hand;\n"
             "# CI: tools/make_configs.py --check).\n"
             f"# {info.description}\n")
     controller = config.to_yaml("controller")
@@ -188,7 +189,7 @@ def main(argv=None) -> int:
     ap.add_argument("--check", action="store_true", help="compare, do not write")
     ap.add_argument("--extra-delay-ms", type=float, default=None,
                     help="loop delay beyond one period for the margins (ms; default the "
-                         "measured ROS latency, phaser_ros.identify.ROS_EXTRA_DELAY_S)")
+                         "measured ROS latency, phaser_ros.core.actuator_id.ROS_EXTRA_DELAY_S)")
     args = ap.parse_args(argv)
     outputs: dict[Path, str] = {}
     for preset in PRESETS:

@@ -51,6 +51,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from phaser_ros.jsonable import jsonable
+
 from phaser_ros.bag.io import (
     BagError,
     BagReader,
@@ -209,12 +211,12 @@ class Analysis:
             "output": str(self.output),
             "params": self.params,
             "loops": [{"index": r.index, "L": r.L, "M": r.M,
-                       "M_normalized": _num(r.M_normalized), "amplitude": r.amplitude,
+                       "M_normalized": jsonable(r.M_normalized), "amplitude": r.amplitude,
                        "output_pp": r.output_pp, "period_s": r.period_s,
                        "lag_deg": r.lag_deg, "start": r.start, "turn": r.turn, "end": r.end,
                        "t_start_s": t_of(r.start), "t_end_s": t_of(r.end)}
                       for r in self.loops],
-            "summary": {k: _num(v) for k, v in self.summary.items()},
+            "summary": {k: jsonable(v) for k, v in self.summary.items()},
             "notes": self.notes,
         }
         if self.monitor is not None:
@@ -226,13 +228,6 @@ class Analysis:
                                     "after_recording": m.after_recording,
                                     "monitor_gaps": m.monitor_gaps}
         return doc
-
-
-def _num(v):
-    """JSON-safe number: NaN/inf -> None."""
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
 
 
 # --------------------------------------------------------------------------

@@ -57,6 +57,7 @@ __all__ = [
     "make_typestore",
     "find_msg_file",
     "parse_spec",
+    "absolute_topic",
     "resolve_field",
     "numeric_fields",
     "NUMERIC_TYPES",
@@ -316,6 +317,11 @@ class FieldSpec:
         return f"{self.topic}.{self.field}" if self.field else self.topic
 
 
+def absolute_topic(name: str) -> str:
+    """``name`` with a leading ``/`` (bags and the graph name topics absolutely)."""
+    return name if name.startswith("/") else "/" + name
+
+
 def parse_spec(spec: str) -> FieldSpec:
     """Parse ``TOPIC[.field[.sub]]`` (topic names contain no dots).
 
@@ -333,8 +339,7 @@ def parse_spec(spec: str) -> FieldSpec:
     topic, _, fld = text.partition(".")
     if not topic or topic == "/" or (_ and not fld) or ".." in text or text.endswith("."):
         raise BagError(f"bad topic spec {spec!r}: expected TOPIC or TOPIC.field")
-    if not topic.startswith("/"):
-        topic = "/" + topic
+    topic = absolute_topic(topic)
     return FieldSpec(topic.rstrip("/") or topic, fld)
 
 

@@ -563,7 +563,7 @@ class PhaserController:
             If given, an already-phased feed-forward command added after the
             phaser instead of ``kff·r`` before it (used to put the non-causal
             ideal phaser, applied offline to the known reference, in the loop;
-            see :mod:`phaser_ros.reproduce`).
+            see :mod:`phaser_ros.apps.reproduce`).
         magnitude : float or None
             If given, overrides the variable phaser's magnitude signal.
         """

@@ -16,7 +16,7 @@ feed-forward/feedback arrangements:
     (:mod:`phaser_ros.core.inverse`).
 
 The loop gains come from one run of the design procedure
-(:func:`phaser_ros.identify.design`, with the variable phaser so that the
+(:func:`phaser_ros.core.actuator_id.design`, with the variable phaser so that the
 stability margins are checked for every angle the phasers use) and are the
 same for all four; nothing is tuned per controller.  The Preisach model's
 grid size and smoothing are fixed defaults chosen on the identification
@@ -219,8 +219,8 @@ def make_controller(name: str, config: Any, model: Any, initial: str = "demagnet
     ``config`` is one :class:`~phaser_ros.core.design.ControllerConfig` (every
     row runs its loop) or ``{name: config}`` (each row its own design).
     """
-    from .core import design
-    from .core.inverse import InverseFeedforwardController
+    from ..core import design
+    from ..core.inverse import InverseFeedforwardController
 
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLERS}")
@@ -236,7 +236,7 @@ def make_controllers(config: Any, model: Any, initial: str = "demagnetized") -> 
 
 
 def _measure(r: np.ndarray, y: np.ndarray, fs: float, keep) -> dict[str, float]:
-    from .core.measures import loop_measures
+    from ..core.measures import loop_measures
 
     loops = [lp for lp in loop_measures(r, y, fs) if keep(lp)]
     if not loops:
@@ -261,9 +261,9 @@ def run_comparison(plant: Any, config: Any, model: Any, plan: TestPlan,
         ``cells``: per cell and controller; ``fig18``: per controller;
         ``plan``.  With ``keep_traces`` also ``_traces``.
     """
-    from .core.control import simulate_closed_loop
-    from .core.measures import plan_summary
-    from .core.signals import fig18_plateaus, sine
+    from ..core.control import simulate_closed_loop
+    from ..core.measures import plan_summary
+    from ..core.signals import fig18_plateaus, sine
 
     unknown = set(controllers) - set(CONTROLLERS)
     if unknown:
@@ -362,7 +362,7 @@ def step_cost_us(config: Any, model: Any, controllers: Sequence[str], fs_hz: flo
 
 
 def _summary(values: Sequence[float]) -> float:
-    from .core.measures import plan_summary
+    from ..core.measures import plan_summary
 
     vals = [v for v in values if math.isfinite(v)]
     if len(vals) != len(values) or not vals:
@@ -539,7 +539,7 @@ def changed_plants(preset: str) -> list[tuple[str, Any]]:
     """
     import copy
 
-    from .core.transducer import PRESETS, _build
+    from ..core.transducer import PRESETS, _build
 
     info = PRESETS[preset]
     fs = float(info.fs_hz)
@@ -640,8 +640,8 @@ def read_config(path: str) -> tuple[Any, str | None]:
     """
     import yaml
 
-    from .core.design import ControllerConfig
-    from .core.transducer import PRESETS
+    from ..core.design import ControllerConfig
+    from ..core.transducer import PRESETS
 
     text = Path(path).read_text(encoding="utf-8")
     try:
@@ -664,10 +664,11 @@ def read_config(path: str) -> tuple[Any, str | None]:
 def prepare(preset: str | None = None, config_path: str | None = None, quick: bool = False,
             log=None) -> dict[str, Any]:
     """Plant, design, model and test plan for ``--preset`` or ``--config`` (see ``main``)."""
-    from . import identify as ident_mod
-    from .core.design import ControllerConfig
-    from .core.inverse import PreisachModel
-    from .core.transducer import PRESETS, make_transducer
+    from ..core import actuator_id as ident_mod
+    from ..core.excitation import default_plan
+    from ..core.design import ControllerConfig
+    from ..core.inverse import PreisachModel
+    from ..core.transducer import PRESETS, make_transducer
 
     log = log or (lambda s: None)
     config = user_cfg = None
@@ -694,7 +695,7 @@ def prepare(preset: str | None = None, config_path: str | None = None, quick: bo
         # identification file holds no margin runs to design another)
         config = {n: config for n in CONTROLLERS}
     else:
-        plan = ident_mod.default_plan(preset, quick=quick)
+        plan = default_plan(preset, quick=quick)
         log(f"offline identification of {preset} ({plan.duration_s:.0f} s of excitation)")
         ident = ident_mod.offline_identification(preset, plan)
         checks = ident_mod.check(ident, nominal_amplitude=info.nominal_amplitude)
@@ -807,10 +808,10 @@ def main(argv: list[str] | None = None) -> int:
         print(format_robustness(results["robustness"]))
     print(f"runtime {results['runtime_s']:.1f} s")
     if args.json:
-        from .identify import _jsonable
+        from ..jsonable import jsonable
 
         with open(args.json, "w", encoding="utf-8") as fh:
-            json.dump(_jsonable({k: v for k, v in results.items() if not k.startswith("_")}), fh,
+            json.dump(jsonable({k: v for k, v in results.items() if not k.startswith("_")}), fh,
                       indent=1)
         print(f"wrote {args.json}")
     if args.plots:

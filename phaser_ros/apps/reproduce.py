@@ -80,17 +80,16 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from ..core.excitation import FULL, QUICK, ExperimentPlan
+from ..jsonable import jsonable
+
 __all__ = [
-    "Plan",
-    "FULL",
     "identify",
     "design_for",
-    "QUICK",
     "sma_experiment",
     "piezo_experiment",
     "run",
@@ -107,64 +106,6 @@ __all__ = [
 # ---------------------------------------------------------------------------
 # plans
 # ---------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Plan:
-    """Sizes of the reproduction (the full one, or a reduced one for tests).
-
-    Attributes
-    ----------
-    sma_id_hz : tuple of float
-        SMA identification frequencies (Hz), inside the band.
-    sma_lf_points, sma_hf_points : int
-        Log-spaced frequencies of the SMA margin runs (at the nominal amplitude,
-        a third of the command limit and the command limit) inside the band
-        and above it.
-    sma_periods : int
-        Periods per SMA test run (the first loop is dropped; >= 5 so that the
-        chatter analysis has bins between the harmonics).
-    sma_bw_points : int
-        Frequencies of each SMA bandwidth sweep.
-    piezo_id_hz : tuple of float
-        PZT identification frequencies (Hz).
-    piezo_lf_points, piezo_hf_points : int
-        Log-spaced frequencies of the PZT margin runs inside the band and above
-        it (plus a dense grid around the resonance).
-    piezo_point_periods : int
-        Periods of each PZT point test (the first loop is dropped).
-    fig18_periods : int
-        Whole periods per Fig. 18 plateau (>= 3).
-    fig18_hz : (float, float)
-        First and last plateau frequency (Hz), log-spaced in between.
-    continuous_s : float
-        Duration of the continuous Fig. 18 signal (s).
-    piezo_amplitudes : tuple of int or None
-        Indices of the preset amplitudes to identify (None: all).
-    """
-
-    sma_id_hz: tuple = (0.01, 0.02, 0.05, 0.1)
-    sma_lf_points: int = 5
-    sma_hf_points: int = 24
-    sma_periods: int = 5
-    sma_bw_points: int = 16
-    piezo_id_hz: tuple = (0.1, 0.3, 1.0, 3.0, 10.0)
-    piezo_lf_points: int = 5
-    piezo_hf_points: int = 30
-    piezo_point_periods: int = 5
-    fig18_periods: int = 3
-    fig18_hz: tuple = (0.5, 2.0)
-    continuous_s: float = 20.0
-    piezo_amplitudes: tuple | None = None
-
-
-#: the reproduction ``phaser-ros reproduce`` runs
-FULL = Plan()
-#: a reduced plan for the tests (seconds): fewer frequencies and periods
-QUICK = Plan(sma_id_hz=(0.02, 0.05), sma_lf_points=3, sma_hf_points=14, sma_periods=5,
-             sma_bw_points=8, piezo_id_hz=(0.3, 1.0, 3.0), piezo_lf_points=3,
-             piezo_hf_points=16, piezo_point_periods=3,
-             fig18_periods=3, fig18_hz=(1.0, 3.0), continuous_s=6.0,
-             piezo_amplitudes=(0, 2, 4, 6))
-
 #: the paper's Fig. 22 points (amplitude in the paper's units over a 1..7
 #: input range, frequency in Hz), scaled to the preset's 1:7 range
 PAPER_POINTS = ((1.0, 1.0), (3.0, 0.5))
@@ -177,7 +118,7 @@ PAPER_RANGE_TOP = 7.0
 def _mean_loops(x: np.ndarray, y: np.ndarray, fs: float, keep: Callable[[Any], bool]
                 ) -> tuple[float, float, int]:
     """Mean M and L over the loops of (x, y) that ``keep`` accepts."""
-    from .core.measures import loop_measures
+    from ..core.measures import loop_measures
 
     loops = [lp for lp in loop_measures(x, y, fs) if keep(lp)]
     if not loops:
@@ -192,7 +133,7 @@ def _after_first_loop(period_samples: float) -> Callable[[Any], bool]:
     return lambda lp: lp.start >= first
 
 
-from .core.spectra import _spectrum, chatter_ratio, hf_ratio  # noqa: E402,F401  (moved to core)
+from ..core.spectra import chatter_ratio, hf_ratio  # noqa: E402,F401  (re-exported)
 
 
 def bandwidth_hz(freqs_hz: Sequence[float], gains: Sequence[float]) -> tuple[float, bool]:
@@ -220,7 +161,7 @@ def _loop_response(plant: Any, amplitudes: Sequence[float], low_hz: Sequence[flo
                    high_hz: Sequence[float], fs: float, high_settle: int = 4,
                    high_measure: int = 4) -> Any:
     """Stepped sine over a wide grid, few periods at low and more at high frequency."""
-    from .core.identification import FrequencyResponse, stepped_sine
+    from ..core.identification import FrequencyResponse, stepped_sine
 
     lo = stepped_sine(plant, amplitudes, low_hz, fs, settle_periods=1, measure_periods=2)
     hi = stepped_sine(plant, amplitudes, high_hz, fs, settle_periods=high_settle,
@@ -252,7 +193,7 @@ def _quasistatic_gain(response: Any, q: Sequence[float]) -> np.ndarray:
 # ---------------------------------------------------------------------------
 # identification and design (shared with tools that write the ROS configs)
 # ---------------------------------------------------------------------------
-def identify(preset: str, plan: Plan = FULL) -> tuple[Any, Any]:
+def identify(preset: str, plan: ExperimentPlan = FULL) -> tuple[Any, Any]:
     """Identify a preset transducer as the reproduction does (Sec. VIII-C step 1).
 
     Returns ``(response, loop_response)``: the stepped-sine response at the
@@ -263,8 +204,8 @@ def identify(preset: str, plan: Plan = FULL) -> tuple[Any, Any]:
     around a resonance) -- for :func:`~phaser_ros.core.design.design_controller`'s
     ``loop_responses``.
     """
-    from .core.identification import stepped_sine
-    from .core.transducer import PRESETS, make_transducer
+    from ..core.identification import stepped_sine
+    from ..core.transducer import PRESETS, make_transducer
 
     if preset not in ("sma", "piezo"):
         raise ValueError(f"preset must be 'sma' or 'piezo', got {preset!r}")
@@ -292,15 +233,15 @@ def identify(preset: str, plan: Plan = FULL) -> tuple[Any, Any]:
     return resp, loop
 
 
-def design_for(preset: str, plan: Plan = FULL) -> tuple[Any, Any]:
+def design_for(preset: str, plan: ExperimentPlan = FULL) -> tuple[Any, Any]:
     """Identify and design as the reproduction does; return ``(response, ControllerConfig)``.
 
     SMA: fixed phaser (the paper's SMA experiment), operating range the test
     frequencies.  PZT: the variable phaser (the paper's PZT experiment), operating
     range the Fig. 18 plateau frequencies and the test frequencies.
     """
-    from .core.design import design_controller
-    from .core.transducer import PRESETS
+    from ..core.design import design_controller
+    from ..core.transducer import PRESETS
 
     info = PRESETS[preset] if preset in ("sma", "piezo") else None
     resp, loop = identify(preset, plan)
@@ -320,14 +261,14 @@ def design_for(preset: str, plan: Plan = FULL) -> tuple[Any, Any]:
 # ---------------------------------------------------------------------------
 # SMA
 # ---------------------------------------------------------------------------
-def sma_experiment(plan: Plan = FULL, keep_traces: bool = False) -> dict[str, Any]:
+def sma_experiment(plan: ExperimentPlan = FULL, keep_traces: bool = False) -> dict[str, Any]:
     """Run the SMA experiment (Sec. VIII-A); return the ``sma`` result dictionary."""
-    from .core.control import simulate_closed_loop
-    from .core.design import make_controller
-    from .core.identification import lockin_gain_phase
-    from .core.measures import first_harmonic_lag_deg
-    from .core.signals import sine
-    from .core.transducer import PRESETS, make_transducer
+    from ..core.control import simulate_closed_loop
+    from ..core.design import make_controller
+    from ..core.identification import lockin_gain_phase
+    from ..core.measures import first_harmonic_lag_deg
+    from ..core.signals import sine
+    from ..core.transducer import PRESETS, make_transducer
 
     info = PRESETS["sma"]
     fs = float(info.fs_hz)
@@ -462,7 +403,7 @@ def sma_experiment(plan: Plan = FULL, keep_traces: bool = False) -> dict[str, An
     out["bandwidth_frequencies_hz"] = bw_f.tolist()
     out["bandwidth_curves"] = {k: [float(v) for v in g] for k, g in curves.items()}
     out["config"] = cfg.to_ros_params("controller")["controller"]["ros__parameters"]
-    out["design_notes"] = _jsonable(cfg.notes)
+    out["design_notes"] = jsonable(cfg.notes)
     if keep_traces:
         out["_traces"] = traces
         out["_config"] = cfg
@@ -472,15 +413,15 @@ def sma_experiment(plan: Plan = FULL, keep_traces: bool = False) -> dict[str, An
 # ---------------------------------------------------------------------------
 # PZT
 # ---------------------------------------------------------------------------
-def piezo_experiment(plan: Plan = FULL, keep_traces: bool = False) -> dict[str, Any]:
+def piezo_experiment(plan: ExperimentPlan = FULL, keep_traces: bool = False) -> dict[str, Any]:
     """Run the PZT experiment (Sec. VIII-B); return the ``piezo`` result dictionary."""
     from scipy.interpolate import PchipInterpolator
 
-    from .core.control import simulate_closed_loop
-    from .core.design import make_controller
-    from .core.phasers import IdealPhaser
-    from .core.signals import fig18_continuous, fig18_plateaus, sine
-    from .core.transducer import PRESETS, make_transducer
+    from ..core.control import simulate_closed_loop
+    from ..core.design import make_controller
+    from ..core.phasers import IdealPhaser
+    from ..core.signals import fig18_continuous, fig18_plateaus, sine
+    from ..core.transducer import PRESETS, make_transducer
 
     info = PRESETS["piezo"]
     fs = float(info.fs_hz)
@@ -570,7 +511,7 @@ def piezo_experiment(plan: Plan = FULL, keep_traces: bool = False) -> dict[str, 
         rw["M_variable"] = rw[f"M_variable_{cfg.magnitude_estimator}"]
     out["estimators"] = {"mean_M_loop": mean_loop, "mean_M_instantaneous": mean_inst,
                          "better": better, "default": cfg.magnitude_estimator}
-    out["cases"] = [{k: _jsonable(v) for k, v in rw.items()} for rw in rows]
+    out["cases"] = [{k: jsonable(v) for k, v in rw.items()} for rw in rows]
 
     # the continuously decaying Fig. 18 signal, reported apart
     a_start, a_end = float(out_amp(amps[-1])), float(out_amp(amps[0]))
@@ -600,7 +541,7 @@ def piezo_experiment(plan: Plan = FULL, keep_traces: bool = False) -> dict[str, 
     cont["M_variable"] = cont[f"M_variable_{cfg.magnitude_estimator}"]
     out["continuous"] = cont
     out["config"] = cfg.to_ros_params("controller")["controller"]["ros__parameters"]
-    out["design_notes"] = _jsonable(cfg.notes)
+    out["design_notes"] = jsonable(cfg.notes)
     if keep_traces:
         out["_traces"] = case_traces
         out["_config"] = cfg
@@ -610,23 +551,6 @@ def piezo_experiment(plan: Plan = FULL, keep_traces: bool = False) -> dict[str, 
 # ---------------------------------------------------------------------------
 # report
 # ---------------------------------------------------------------------------
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, (np.floating, float)):
-        v = float(v)
-        return v if math.isfinite(v) else (None if math.isnan(v) else str(v))
-    if isinstance(v, np.integer):
-        return int(v)
-    if isinstance(v, np.bool_):
-        return bool(v)
-    if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist())
-    return v
-
-
 def acceptance(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
     """The acceptance checks of the reproduction: ``(check, passed, figures)``."""
     checks: list[tuple[str, bool, str]] = []
@@ -772,8 +696,8 @@ def make_plots(results: dict[str, Any], directory: str) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .core.design import make_phaser
-    from .core.phasers import HilbertPhaser, PDPhaser
+    from ..core.design import make_phaser
+    from ..core.phasers import HilbertPhaser, PDPhaser
 
     os.makedirs(directory, exist_ok=True)
     paths = []
@@ -901,7 +825,7 @@ def _save(fig, directory: str, name: str) -> str:
 # ---------------------------------------------------------------------------
 # entry points
 # ---------------------------------------------------------------------------
-def run(plan: Plan = FULL, experiments: Sequence[str] = ("sma", "piezo"),
+def run(plan: ExperimentPlan = FULL, experiments: Sequence[str] = ("sma", "piezo"),
         keep_traces: bool = False) -> dict[str, Any]:
     """Run the experiments; return ``{'sma': ..., 'piezo': ..., 'runtime_s': ...}``."""
     unknown = set(experiments) - {"sma", "piezo"}
@@ -924,7 +848,7 @@ def _public(results: dict[str, Any]) -> dict[str, Any]:
             v, dict) else v
     out["acceptance"] = [{"check": n, "passed": ok, "figures": f} for n, ok, f in
                          acceptance(results)]
-    return _jsonable(out)
+    return jsonable(out)
 
 
 def main(argv: list[str] | None = None) -> int:

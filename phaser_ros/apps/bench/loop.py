@@ -78,6 +78,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+from phaser_ros.jsonable import jsonable
 import threading
 import time
 from dataclasses import dataclass, field
@@ -430,7 +431,7 @@ def baseline_main(argv: list[str] | None = None) -> int:
     from phaser_ros.ros.runtime import configure_middleware
 
     argv = list(sys.argv if argv is None else argv)
-    ap = argparse.ArgumentParser(prog="phaser_ros.benchmarks.loop baseline")
+    ap = argparse.ArgumentParser(prog="phaser_ros.apps.bench.loop baseline")
     ap.add_argument("--rate-hz", type=float, default=1000.0)
     args, ros_args = ap.parse_known_args(argv[1:])
     values = {spec.name: spec.default for spec in PARAMETERS}
@@ -709,16 +710,6 @@ def report(ours: Phase, base: Phase, info: dict, args, command: str,
     return "\n".join(lines)
 
 
-def _json_safe(x):
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    return x
-
-
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Run the loop benchmark (see the module docstring); return the exit code."""
     ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0],
@@ -828,7 +819,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                 keys = ("cycles ", "period mean", "period error", "compute mean", "input wait",
                         "latency", "scheduling", "SCHED")
             else:
-                ctl = _spawn("baseline", "import sys\nfrom phaser_ros.benchmarks.loop import "
+                ctl = _spawn("baseline", "import sys\nfrom phaser_ros.apps.bench.loop import "
                              "baseline_main\nsys.exit(baseline_main(sys.argv))\n",
                              ["--rate-hz", str(args.rate_hz)], env, log_dir)
                 keys = ("baseline:",)
@@ -889,7 +880,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             "command": command,
             "logs": str(log_dir),
         }
-        Path(args.json).write_text(json.dumps(_json_safe(doc), indent=2) + "\n")
+        Path(args.json).write_text(json.dumps(jsonable(doc), indent=2) + "\n")
         print(f"\nwrote {args.json}")
     return 0
 

@@ -4,11 +4,11 @@ Sub-commands
 ------------
 loop   the controller's fixed-rate loop against a plain ``create_timer``
        baseline, both closing the loop on the simulated actuator over ROS 2
-       (:mod:`phaser_ros.benchmarks.loop`)
+       (:mod:`phaser_ros.apps.bench.loop`)
 core   Preisach, phaser and loop-measure micro-benchmarks, no ROS
-       (:mod:`phaser_ros.benchmarks.core`)
+       (:mod:`phaser_ros.apps.bench.core`)
 soak   the whole graph at 1 kHz for N minutes: RSS growth, overruns, rejected
-       inputs per node, crashes (:mod:`phaser_ros.benchmarks.soak`)
+       inputs per node, crashes (:mod:`phaser_ros.apps.bench.soak`)
 """
 
 from __future__ import annotations
@@ -20,11 +20,11 @@ __all__ = ["main", "COMMANDS"]
 
 #: sub-command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "loop": ("phaser_ros.benchmarks.loop",
+    "loop": ("phaser_ros.apps.bench.loop",
              "fixed-rate controller loop vs create_timer baseline over ROS 2"),
-    "core": ("phaser_ros.benchmarks.core",
+    "core": ("phaser_ros.apps.bench.core",
              "Preisach steps/s, phaser cost per sample, L/M over 10^6 samples"),
-    "soak": ("phaser_ros.benchmarks.soak",
+    "soak": ("phaser_ros.apps.bench.soak",
              "whole graph at 1 kHz for --minutes N: RSS growth, overruns, rejected inputs"),
 }
 

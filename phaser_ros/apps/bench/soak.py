@@ -58,6 +58,8 @@ import threading
 import time
 from pathlib import Path
 
+from phaser_ros.jsonable import jsonable
+
 from .loop import (
     Child,
     _node_code,
@@ -239,16 +241,6 @@ def _episodes(loops: dict) -> int:
     """The actuator's safe-command episodes after its first command (latest report)."""
     v = loops["actuator"].get("command", {}).get("Safe-command episodes after the first command")
     return int(float(v)) if v is not None else 0
-
-
-def _json_safe(x):
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    return x
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
@@ -479,7 +471,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     print(f"(RSS in MiB; growth = mean of the last {window_s:.0f} s minus mean of the first "
           f"{window_s:.0f} s; cycles/overruns over the whole run incl. warm-up)")
     if args.json:
-        Path(args.json).write_text(json.dumps(_json_safe(report), indent=2) + "\n")
+        Path(args.json).write_text(json.dumps(jsonable(report), indent=2) + "\n")
         print(f"wrote {args.json}")
     return 0 if crashes == 0 else 1
 

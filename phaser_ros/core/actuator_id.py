@@ -1,0 +1,661 @@
+"""Identification of an actuator from an excitation record (no ROS).
+
+* :class:`Record` -- paired (excitation time, command applied, displacement)
+  samples of one run, from any source; :func:`pair_samples` builds one from
+  what a ROS run or a bag received (exact with the actuator's applied-command
+  echo, by transport latency otherwise); :func:`simulate_plan` from an
+  in-process plant;
+* :func:`lockin` -- least-squares harmonics of irregularly sampled data, and
+  :func:`analyse` -- gain and phase per segment of an
+  :class:`~phaser_ros.core.excitation.ExcitationPlan`;
+* :func:`check` -- the consistency checks a design needs (flat quasistatic
+  band, monotonic ``phi(A)``, noise, lost samples);
+* :func:`fit_model` (the inverse compensator's Preisach model) and
+  :func:`design` -- the one design procedure
+  (:func:`~phaser_ros.core.design.design_controller`) on an identification;
+* :func:`offline_identification` -- a preset's plan run on the simulated
+  transducer (the ROS run's reference);
+* :func:`response_to_dict` / :func:`response_from_dict` -- a
+  :class:`~phaser_ros.core.identification.FrequencyResponse` as JSON data.
+
+How the ROS run excites, times and pairs is told in :mod:`phaser_ros.apps.identify`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from .excitation import ExcitationPlan, ExcitationSegment, default_plan
+
+__all__ = [
+    "IdentificationError",
+    "Record",
+    "SegmentResult",
+    "Identification",
+    "lockin",
+    "analyse",
+    "simulate_plan",
+    "check",
+    "fit_model",
+    "design",
+    "ROS_EXTRA_DELAY_S",
+    "offline_identification",
+    "pair_samples",
+    "response_to_dict",
+    "response_from_dict",
+]
+
+
+class IdentificationError(RuntimeError):
+    """The data do not support a design (the message says why)."""
+
+
+
+# ---------------------------------------------------------------------------
+# records and analysis
+# ---------------------------------------------------------------------------
+@dataclass
+class Record:
+    """Paired samples of one run.
+
+    Attributes
+    ----------
+    t : ndarray
+        Excitation time of the command applied at each sample, from the plan
+        start (s): the stamp the identify node put on that command
+        (``k / rate`` offline).  Strictly increasing (held samples dropped).
+    u : ndarray
+        Command applied at each sample (input units).
+    y : ndarray
+        Displacement at each sample (output units).
+    fs_hz : float
+        Nominal sample rate (Hz).
+    source : str
+        'offline', 'ros' or 'bag'.
+    stats : dict
+        Transport statistics (received, paired, uncertain, latency ...).
+    held_t : ndarray
+        Excitation times of the samples dropped as holds (the actuator
+        applied the previous command again), counted against each window.
+    """
+
+    t: np.ndarray
+    u: np.ndarray
+    y: np.ndarray
+    fs_hz: float
+    source: str = "offline"
+    stats: dict = field(default_factory=dict)
+    held_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+@dataclass
+class SegmentResult:
+    """Lock-in of one measurement window.
+
+    ``gain`` and ``phase_deg`` of ``Y1/U1`` (negative = lag); ``phase_std_deg``
+    the standard deviation of the phase from the fit residual (noise beyond
+    the first 10 harmonics); ``expected``/``received`` samples in the window
+    and ``drop_fraction``.
+    """
+
+    segment: ExcitationSegment
+    gain: float
+    phase_deg: float
+    phase_std_deg: float
+    expected: int
+    received: int
+    y_min: float
+    y_max: float
+    held: int = 0
+
+    @property
+    def drop_fraction(self) -> float:
+        """Missing or held samples over expected ones (one sample of edge rounding is no loss).
+
+        A hold (the actuator applying the previous command again because the
+        next one came late) is counted with the losses: it is harmless for a
+        rate-independent hysteresis but distorts what the plant's own dynamics
+        see (a resonance rings, the phase shifts by tenths of a degree at 10 %
+        holds on the piezo at 10 Hz).
+        """
+        if not self.expected:
+            return 1.0
+        return (max(0, self.expected - self.received - 1) + self.held) / self.expected
+
+
+def lockin(t: np.ndarray, x: np.ndarray, f_hz: float, harmonics: int = 1
+           ) -> tuple[complex, float]:
+    """Least-squares first harmonic of samples ``x`` at times ``t`` (any spacing).
+
+    Fits ``c + sum_h Re(X_h exp(j 2 pi h f t))`` for ``h = 1..harmonics``.
+
+    Returns
+    -------
+    X1 : complex
+        First-harmonic phasor: ``|X1|`` peak amplitude, ``angle(X1)`` phase (rad)
+        of ``|X1| cos(2 pi f t + angle)``.
+    rms_residual : float
+        RMS of what the fit leaves (units of ``x``).
+    """
+    t = np.asarray(t, dtype=float)
+    x = np.asarray(x, dtype=float)
+    if t.size != x.size or t.size < 2 * harmonics + 2:
+        raise ValueError(f"lockin needs >= {2 * harmonics + 2} samples, got {t.size}")
+    w = 2.0 * math.pi * f_hz * (t - t[0])
+    cols = [np.ones_like(t)]
+    for h in range(1, harmonics + 1):
+        cols += [np.cos(h * w), np.sin(h * w)]
+    a = np.column_stack(cols)
+    coef, *_ = np.linalg.lstsq(a, x, rcond=None)
+    resid = x - a @ coef
+    dof = max(1, t.size - a.shape[1])
+    rms = float(math.sqrt(float(resid @ resid) / dof))
+    # referred to t = 0 of the window's first sample; the common phase cancels in Y/U
+    return complex(coef[1], -coef[2]), rms
+
+
+def _segment_result(seg: ExcitationSegment, t: np.ndarray, u: np.ndarray, y: np.ndarray,
+                    fs: float, held_t: np.ndarray | None = None) -> SegmentResult | None:
+    a, b = seg.window_s
+    i0, i1 = np.searchsorted(t, [a - 1e-9, b - 1e-9])
+    expected = int(round((b - a) * fs))
+    n = i1 - i0
+    held = 0
+    if held_t is not None and held_t.size:
+        h0, h1 = np.searchsorted(held_t, [a - 1e-9, b - 1e-9])
+        held = int(h1 - h0)
+    if n < 8:
+        return SegmentResult(seg, math.nan, math.nan, math.inf, expected, int(n), math.nan,
+                             math.nan, held)
+    ts, us, ys = t[i0:i1], u[i0:i1], y[i0:i1]
+    f = seg.frequency_hz
+    U, _ = lockin(ts, us, f)
+    n_h = max(1, min(10, int(0.5 * fs / f) - 1, (n - 2) // 2 - 1))
+    Y, ry = lockin(ts, ys, f, harmonics=n_h)
+    if abs(U) == 0.0:
+        return SegmentResult(seg, math.nan, math.nan, math.inf, expected, int(n), math.nan,
+                             math.nan, held)
+    r = Y / U
+    phase = math.degrees(math.atan2(r.imag, r.real))
+    std = math.degrees(ry / (abs(Y) * math.sqrt(n / 2.0))) if abs(Y) > 0 else math.inf
+    return SegmentResult(seg, abs(r), phase, std, expected, int(n), float(ys.min()),
+                         float(ys.max()), held)
+
+
+@dataclass
+class Identification:
+    """Everything measured: per-segment results and the responses for the design.
+
+    Attributes
+    ----------
+    plan : ExcitationPlan
+    record : Record
+    results : list of SegmentResult
+        One per analysed segment (identification and margin runs).
+    response : FrequencyResponse
+        Identification grid (amplitudes x frequencies).
+    loop_response : FrequencyResponse or None
+        Margin runs (amplitudes x frequencies), None if the plan has none.
+    phase_std_deg : ndarray
+        Phase standard deviation per identification cell (deg).
+    """
+
+    plan: ExcitationPlan
+    record: Record
+    results: list
+    response: Any
+    loop_response: Any
+    phase_std_deg: np.ndarray
+
+    def lags(self, band_hz: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+        """``(amplitudes, lag_deg)``: minus the mean phase over the frequencies in ``band_hz``."""
+        from .identification import phase_table
+
+        tab = phase_table(self.response, band_hz)
+        return np.asarray(tab.amplitudes), np.asarray(tab.lag_deg)
+
+
+def _grid_response(results: list, fs: float):
+    from .identification import FrequencyResponse
+
+    amps = sorted({r.segment.amplitude for r in results})
+    freqs = sorted({r.segment.frequency_hz for r in results})
+    gain = np.full((len(amps), len(freqs)), np.nan)
+    phase = np.full_like(gain, np.nan)
+    std = np.full_like(gain, np.nan)
+    for r in results:
+        i = amps.index(r.segment.amplitude)
+        j = freqs.index(r.segment.frequency_hz)
+        gain[i, j], phase[i, j], std[i, j] = r.gain, r.phase_deg, r.phase_std_deg
+    return FrequencyResponse(np.asarray(amps), np.asarray(freqs), gain, phase, fs), std
+
+
+def analyse(record: Record, plan: ExcitationPlan) -> Identification:
+    """Lock-in of every identification and margin segment of a record.
+
+    Raises
+    ------
+    IdentificationError
+        If a segment of the identification grid has no data at all.
+    """
+    t, u, y, fs = record.t, record.u, record.y, record.fs_hz
+    order = np.argsort(t, kind="stable")
+    t, u, y = t[order], u[order], y[order]
+    held_t = np.sort(np.asarray(record.held_t, dtype=float))
+    results = []
+    for seg in plan.segments:
+        if seg.kind in ("condition", "precondition"):
+            continue
+        results.append(_segment_result(seg, t, u, y, fs, held_t))
+    ids = [r for r in results if r.segment.kind == "id"]
+    if not ids:
+        raise IdentificationError("the plan has no identification segment")
+    missing = [r for r in ids if not math.isfinite(r.phase_deg)]
+    if missing:
+        r = missing[0]
+        raise IdentificationError(
+            f"no usable data in the identification window A={r.segment.amplitude:g}, "
+            f"f={r.segment.frequency_hz:g} Hz ({r.received} of {r.expected} samples)")
+    resp, std = _grid_response(ids, fs)
+    margins = [r for r in results if r.segment.kind == "margin" and math.isfinite(r.phase_deg)]
+    loop = None
+    if margins:
+        loop, _ = _grid_response(margins, fs)
+        if np.any(np.isnan(loop.gain)):
+            loop = None  # incomplete grid (a run was lost): the design uses the identification only
+    return Identification(plan, record, results, resp, loop, std)
+
+
+def simulate_plan(plant: Any, plan: ExcitationPlan) -> Record:
+    """Run a plan on an in-process plant (``reset``/``simulate``): the offline twin.
+
+    The plant is reset once; the whole plan is one continuous run, sampled at
+    ``k / fs_hz``, followed by one second at rest.
+    """
+    t = plan.samples()
+    u, _ = plan.commands(t)
+    plant.reset()
+    y = np.asarray(plant.simulate(u), dtype=float)
+    return Record(t, u, y, plan.fs_hz, "offline", {"received": int(t.size), "paired": int(t.size),
+                                                   "uncertain": 0, "pairing": "exact (offline)"})
+
+
+# ---------------------------------------------------------------------------
+# consistency checks
+# ---------------------------------------------------------------------------
+def _quasistatic_run(freqs: np.ndarray, phase: np.ndarray, band: tuple[float, float],
+                     tol_deg: float) -> tuple[float, float, int]:
+    """Flat run from the lowest in-band frequency (as :func:`design_controller` finds it)."""
+    sel = (freqs >= band[0] * (1 - 1e-9)) & (freqs <= band[1] * (1 + 1e-9))
+    fq, pq = freqs[sel], phase[sel]
+    if fq.size == 0:
+        return math.nan, math.nan, 0
+    k = 1
+    while k < fq.size and abs(pq[k] - pq[0]) <= tol_deg:
+        k += 1
+    return float(fq[0]), float(fq[k - 1]), k
+
+
+#: windows with fewer expected samples are judged pooled per run (kind, amplitude)
+MIN_DROP_WINDOW = 100
+
+
+def _worst_drop(results: Sequence[SegmentResult]) -> tuple[float, str]:
+    """Largest lost-or-held fraction over the judged units, and where (see the module doc)."""
+    units: list[tuple[float, str]] = []
+    short: dict[tuple[str, float], list[SegmentResult]] = {}
+    for r in results:
+        if r.expected >= MIN_DROP_WINDOW:
+            s = r.segment
+            units.append((r.drop_fraction, f"the window A={s.amplitude:g}, f={s.frequency_hz:g} "
+                                           f"Hz ({r.received} of {r.expected} applied, {r.held} "
+                                           "held"))
+        else:
+            short.setdefault((r.segment.kind, r.segment.amplitude), []).append(r)
+    for (kind, amp), rs in short.items():
+        expected = sum(r.expected for r in rs)
+        lost = sum(r.drop_fraction * r.expected for r in rs)
+        held = sum(r.held for r in rs)
+        f_lo = min(r.segment.frequency_hz for r in rs)
+        f_hi = max(r.segment.frequency_hz for r in rs)
+        units.append((lost / expected if expected else 1.0,
+                      f"the {len(rs)} windows under {MIN_DROP_WINDOW} samples of the {kind} run "
+                      f"A={amp:g} ({f_lo:g}-{f_hi:g} Hz: {expected} samples expected, "
+                      f"{round(lost)} missing or held, {held} held"))
+    if not units:
+        return 0.0, "no window"
+    return max(units, key=lambda u: u[0])
+
+
+def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent: float = 5.0,
+          max_phase_std_deg: float = 0.25, monotonic_tol_deg: float | None = None,
+          nominal_amplitude: float | None = None, max_uncertain_percent: float = 5.0,
+          min_margin_fraction: float | None = 0.3) -> dict[str, Any]:
+    """Consistency checks of an identification; ``{'ok': bool, 'problems': [...], ...}``.
+
+    * **drops**: in every analysed window at most ``max_drop_percent`` of the
+      expected samples missing (windows under :data:`MIN_DROP_WINDOW` samples
+      pooled per run);
+    * **pairing**: without the actuator's applied-command echo, at most
+      ``max_uncertain_percent`` of the pairs inferred near a cycle boundary;
+    * **margin data**: measurements up to at least ``min_margin_fraction``
+      of the Nyquist frequency, else the design's stability margins would rest
+      on an extrapolated plant (None skips the check);
+    * **noise**: the phase standard deviation of every identification cell
+      inside the quasistatic band at most ``max_phase_std_deg``;
+    * **flat band**: at the nominal amplitude, the phase stays within
+      ``flat_tol_deg`` of its lowest-frequency value over at least two
+      measured frequencies of the band (the quasistatic range of Sec. VIII-C);
+    * **monotonic**: ``phi(A)`` over the quasistatic range is monotonic in
+      the amplitude (either way) within ``monotonic_tol_deg`` (default
+      three phase standard deviations, at least 0.05 deg).
+    """
+    problems: list[str] = []
+    out: dict[str, Any] = {}
+    fraction, where = _worst_drop(ident.results)
+    out["max_drop_percent"] = 100.0 * fraction
+    if fraction * 100.0 > max_drop_percent:
+        problems.append(
+            f"too many lost samples: {100 * fraction:.1f} % missing or held in {where}; "
+            f"limit {max_drop_percent:g} %) -- commands reached the actuator late or were "
+            "lost; rerun on a quieter machine (or with --rt-priority), or lower the rate")
+    st = ident.record.stats
+    if st.get("paired"):
+        unc = 100.0 * st.get("uncertain", 0) / st["paired"]
+        out["uncertain_percent"] = unc
+        if unc > max_uncertain_percent:
+            problems.append(
+                f"pairing uncertain: {unc:.1f} % of the (command, displacement) pairs were "
+                "inferred within one latency spread of a cycle boundary (limit "
+                f"{max_uncertain_percent:g} %) "
+                "-- the actuator publishes no applied-command echo and the transport is too "
+                "irregular to pair by time; have the driver publish the command it applied, or "
+                "lower the rate")
+    f_top = max(float(np.max(ident.response.frequencies_hz)),
+                float(np.max(ident.loop_response.frequencies_hz)) if ident.loop_response is not None
+                else 0.0)
+    out["measured_up_to_hz"] = f_top
+    nyq = 0.5 * ident.plan.fs_hz
+    if min_margin_fraction is not None and f_top < min_margin_fraction * nyq:
+        problems.append(
+            f"no data above {f_top:g} Hz ({100 * f_top / nyq:.0f} % of Nyquist): the loop's "
+            "stability margins (resonance, delay) cannot be checked and the design would "
+            "extrapolate the plant -- add margin runs (--margin-amplitudes, --margin-frequencies) "
+            f"up to near {nyq:g} Hz, or pass --allow-extrapolated-margins")
+    resp = ident.response
+    freqs = np.asarray(resp.frequencies_hz)
+    amps = np.asarray(resp.amplitudes)
+    a0 = nominal_amplitude if nominal_amplitude is not None else float(amps[len(amps) // 2])
+    i0 = int(np.argmin(np.abs(amps - a0)))
+    q1, q2, n_flat = _quasistatic_run(freqs, np.asarray(resp.phase_deg)[i0], ident.plan.band_hz,
+                                      flat_tol_deg)
+    out["quasistatic_hz"] = [q1, q2]
+    out["flat_points"] = n_flat
+    if n_flat < 2:
+        problems.append(
+            f"no flat band: at A={amps[i0]:g} the phase changes by more than {flat_tol_deg:g} deg "
+            f"between the two lowest frequencies of the band {ident.plan.band_hz} "
+            f"({np.asarray(resp.phase_deg)[i0].round(2).tolist()} deg at {freqs.tolist()} Hz) -- "
+            "no quasistatic range: measure lower frequencies")
+        return {"ok": False, "problems": problems, **out}
+    sel = (freqs >= q1 * (1 - 1e-9)) & (freqs <= q2 * (1 + 1e-9))
+    std = np.asarray(ident.phase_std_deg)[:, sel]
+    out["max_phase_std_deg"] = float(np.max(std))
+    if not np.all(np.isfinite(std)) or float(np.max(std)) > max_phase_std_deg:
+        worst_ij = int(np.nanargmax(np.where(np.isfinite(std), std, np.inf)))
+        i, j = np.unravel_index(worst_ij, std.shape)
+        problems.append(
+            f"too noisy: phase standard deviation {std[i, j]:.3g} deg at A={amps[i]:g}, "
+            f"f={freqs[sel][j]:g} Hz exceeds {max_phase_std_deg:g} deg -- raise the amplitude or "
+            "measure more periods")
+    lags = -np.asarray(resp.phase_deg)[:, sel].mean(axis=1)
+    lag_std = std.mean(axis=1) / math.sqrt(max(1, std.shape[1]))
+    out["lag_deg"] = lags.tolist()
+    out["amplitudes"] = amps.tolist()
+    if lags.size > 1:
+        tol = monotonic_tol_deg if monotonic_tol_deg is not None else max(0.05, 3.0 * float(
+            np.max(lag_std)))
+        d = np.diff(lags)
+        up = bool(np.all(d >= -tol))
+        down = bool(np.all(d <= tol))
+        out["monotonic"] = "increasing" if up and not down else (
+            "decreasing" if down and not up else ("flat" if up and down else "no"))
+        if not (up or down):
+            problems.append(
+                f"phase not monotonic in the amplitude: phi(A) = "
+                f"{', '.join(f'{a:g}: {v:.2f}' for a, v in zip(amps, lags))} deg (tolerance "
+                f"{tol:.2g} deg) -- the quasistatic lag must follow the amplitude one way; check "
+                "the amplitudes, the offset and the sensor")
+    out["ok"] = not problems
+    out["problems"] = problems
+    return out
+
+
+# ---------------------------------------------------------------------------
+# model (for the inverse compensator) and design
+# ---------------------------------------------------------------------------
+def fit_model(ident: Identification, quasistatic_hz: tuple[float, float] | None = None,
+              n: int = 24, max_rows: int = 6000):
+    """Fit the inverse compensator's Preisach model to the identification record.
+
+    Uses the samples of the identification segments whose frequency lies in
+    the quasistatic range (rate-independent behaviour), after the
+    conditioning cycle; see :func:`phaser_ros.core.inverse.fit_preisach`.
+    """
+    from .inverse import fit_preisach
+
+    rec = ident.record
+    t = rec.t
+    q = quasistatic_hz
+    if q is None:
+        c = check(ident)
+        q = tuple(c["quasistatic_hz"])
+    mask = np.zeros(t.size, dtype=bool)
+    last_id = max(s.t0_s + s.duration_s for s in ident.plan.of_kind("id"))
+    for s in ident.plan.of_kind("id"):
+        if q[0] * (1 - 1e-9) <= s.frequency_hz <= q[1] * (1 + 1e-9):
+            mask |= (t >= s.t0_s) & (t < s.t0_s + s.duration_s)
+    if not mask.any():
+        raise IdentificationError(f"no identification segment inside the quasistatic range {q}")
+    keep = t < last_id  # the margin runs come later: not needed for the memory
+    return fit_preisach(rec.u[keep], rec.y[keep], n=n, rows=mask[keep], max_rows=max_rows)
+
+
+#: loop delay of the ROS graph beyond the sampled loop's one period (s): the
+#: controller's displacement -> command latency p99 measured by
+#: ``phaser-ros bench loop`` (1113 us, loop input mode, README "Loop timing"),
+#: rounded up -- a command that misses the actuator's next tick waits one more
+#: period, which the margins must survive
+ROS_EXTRA_DELAY_S = 0.0012
+
+
+def design(ident: Identification, mode: str | None = "auto", model: Any = None,
+           model_file: str = "", extra_delay_s: float = ROS_EXTRA_DELAY_S,
+           all_modes: bool = False, log: Any = None, switch_safe: bool = True,
+           **overrides: Any):
+    """The one design procedure (:func:`~phaser_ros.core.design.design_controller`) on an identification.
+
+    Used by ``phaser-ros identify``, ``phaser-ros compare`` and
+    ``tools/make_configs.py`` alike.  The plan's design options (those of
+    ``phaser-ros reproduce`` for a preset: operating range, nominal
+    amplitude) are used unless overridden; ``mode='auto'`` (or None) returns the
+    recommended mode -- the lowest objective among the searched ones; with a
+    ``model`` (:func:`fit_model`) the objective is simulated on the identified
+    model and the inverse-Preisach modes are designed too.  The margins are
+    taken behind ``extra_delay_s`` of delay beyond one period (the ROS loop's),
+    and by default (``switch_safe``) for every phaser the controller node can
+    switch to live, so the written YAML is safe in any mode; ``compare``
+    designs each mode at its own best (``switch_safe=False``).
+    """
+    from .design import design_controller
+    from .transducer import PRESETS
+
+    opts = dict(ident.plan.design)
+    opts.update({k: v for k, v in overrides.items() if v is not None})
+    opts.pop("mode", None)
+    info = PRESETS.get(ident.plan.preset) if ident.plan.preset else None
+    kwargs: dict[str, Any] = dict(rate_hz=ident.plan.fs_hz, band_hz=ident.plan.band_hz)
+    lim = opts.pop("command_limit", None)
+    if lim is not None:
+        kwargs["command_limits"] = (-float(lim), float(lim))
+    for key in ("operating_hz", "nominal_amplitude", "modes", "evaluation_hz", "output_range",
+                "n_simulated", "elements"):
+        if key in opts:
+            kwargs[key] = opts.pop(key)
+    if mode not in (None, "auto"):
+        kwargs["mode"] = mode
+    loops = [ident.loop_response] if ident.loop_response is not None else []
+    return design_controller(ident.response, info, loop_responses=loops, model=model,
+                             model_file=model_file, extra_delay_s=extra_delay_s,
+                             all_modes=all_modes, log=log, switch_safe=switch_safe, **kwargs)
+
+
+def offline_identification(preset: str, plan: ExcitationPlan | None = None, noise_std: float | None = None,
+                           seed: int | None = 0) -> Identification:
+    """The plan run offline on a simulated preset, analysed (the ROS run's reference)."""
+    from .transducer import make_transducer
+
+    plan = plan if plan is not None else default_plan(preset)
+    plant = make_transducer(preset, fs_hz=plan.fs_hz, noise_std=noise_std, seed=seed)
+    return analyse(simulate_plan(plant, plan), plan)
+
+
+
+# ---------------------------------------------------------------------------
+# pairing
+# ---------------------------------------------------------------------------
+def pair_samples(disp: Sequence[tuple[int, int, float]], applied: Sequence[tuple],
+                 sent: Sequence[tuple[int, int, float, int]], start_ns: int | None, fs_hz: float,
+                 source: str) -> Record:
+    """Pair displacement samples with the commands applied at them (see "Pairing").
+
+    Parameters
+    ----------
+    disp : sequence of (stamp_ns, receive_ns, value)
+        The actuator's displacement samples.
+    applied : sequence of (stamp_ns, value[, receive_ns])
+        The actuator's echo of the applied command (may be empty).
+    sent : sequence of (publish_ns, stamp_ns, value, segment)
+        The commands published; a plan command's stamp is ``start_ns`` plus its
+        time on the excitation's own clock, ``segment < 0`` for rest/ramp.
+    start_ns : int
+        ExcitationPlan start.
+    fs_hz : float
+        Nominal rate.
+
+    Returns
+    -------
+    Record
+        ``t`` is the excitation time of the applied command (s from the plan
+        start): a sample at which the actuator held the previous command
+        (same excitation time) is dropped and counted in ``stats['holds']``;
+        only samples under plan commands are kept.
+    """
+    stats: dict[str, Any] = {"received": len(disp), "applied_received": len(applied),
+                             "sent": len(sent)}
+    empty = Record(np.zeros(0), np.zeros(0), np.zeros(0), fs_hz, source, stats)
+    if start_ns is None or not disp or not sent:
+        return empty
+    d_st = np.array([a for a, _, _ in disp], dtype=np.int64)
+    d_rx = np.array([b for _, b, _ in disp], dtype=np.int64)
+    dv = np.array([v for _, _, v in disp], dtype=float)
+    order = np.argsort(d_st, kind="stable")
+    d_st, d_rx, dv = d_st[order], d_rx[order], dv[order]
+    keep = np.concatenate([[True], np.diff(d_st) > 0])  # duplicate stamps
+    d_st, d_rx, dv = d_st[keep], d_rx[keep], dv[keep]
+    lat = (d_rx - d_st).astype(float)
+    stats["latency_us_p5"] = float(np.percentile(lat, 5) / 1e3)
+    stats["latency_us_p50"] = float(np.median(lat) / 1e3)
+    stats["latency_us_p90"] = float(np.percentile(lat, 90) / 1e3)
+    s_pub = np.array([p for p, _, _, _ in sent], dtype=np.int64)
+    s_st = np.array([t for _, t, _, _ in sent], dtype=np.int64)
+    s_val = np.array([v for _, _, v, _ in sent], dtype=float)
+    s_seg = np.array([g for _, _, _, g in sent], dtype=np.int64)
+    so = np.argsort(s_pub, kind="stable")
+    s_pub, s_st, s_val, s_seg = s_pub[so], s_st[so], s_val[so], s_seg[so]
+    n = d_st.size
+    which = np.full(n, -1, dtype=np.int64)
+    if applied:
+        amap = {int(e[0]): float(e[1]) for e in applied}
+        groups: dict[float, list[int]] = {}
+        for i, v in enumerate(s_val.tolist()):
+            groups.setdefault(v, []).append(i)
+        pub_l = s_pub.tolist()
+        for j, st in enumerate(d_st.tolist()):
+            a = amap.get(st)
+            if a is None:
+                continue
+            idx = groups.get(a)
+            if not idx:
+                continue
+            k = _bisect_indexed(pub_l, idx, st)
+            if k >= 0:
+                which[j] = idx[k]
+        stats["pairing"] = "exact (applied-command echo, equal stamps)"
+        stats["uncertain"] = 0
+    else:
+        # transport latency: median over the samples the receiver handled without backlog
+        # (those within one nominal period of their stamp)
+        fresh = lat[lat < 1e9 / fs_hz] if np.any(lat < 1e9 / fs_hz) else lat
+        lat_est = float(np.median(fresh))
+        spread = max(float(np.percentile(fresh, 75) - np.percentile(fresh, 25)), 20e3)
+        arrive = s_pub.astype(float) + lat_est
+        j = np.searchsorted(arrive, d_st.astype(float), side="left") - 1
+        which = np.where(j >= 0, j, -1)
+        jn = np.clip(j + 1, 0, arrive.size - 1)
+        jc = np.clip(j, 0, arrive.size - 1)
+        near = (np.abs(arrive[jn] - d_st) < spread) | (np.abs(d_st - arrive[jc]) < spread)
+        stats["pairing"] = ("inferred (latest command published one transport latency before the "
+                            f"stamp; latency {lat_est / 1e3:.0f} us)")
+        stats["uncertain"] = int(np.sum((which >= 0) & near))
+    ok = (which >= 0) & np.isfinite(dv)
+    ok &= np.where(which >= 0, s_seg[np.clip(which, 0, None)] >= 0, False)
+    w = which[ok]
+    tau_ns = s_st[w] - int(start_ns)
+    y = dv[ok]
+    first = np.concatenate([[True], np.diff(tau_ns) != 0])
+    stats["holds"] = int(np.sum(~first))
+    stats["paired"] = int(np.sum(first))
+    stats["stale_replies_skipped"] = stats.get("stale_replies_skipped", 0)
+    return Record(tau_ns[first] * 1e-9, s_val[w][first], y[first], fs_hz, source, stats,
+                  tau_ns[~first] * 1e-9)
+
+
+def _bisect_indexed(values: list, idx: list[int], x: int) -> int:
+    """``bisect_left([values[i] for i in idx], x) - 1`` without building the list."""
+    lo, hi = 0, len(idx)
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if values[idx[mid]] < x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo - 1
+
+
+
+def response_to_dict(resp: Any) -> dict[str, Any] | None:
+    if resp is None:
+        return None
+    return {"amplitudes": np.asarray(resp.amplitudes).tolist(),
+            "frequencies_hz": np.asarray(resp.frequencies_hz).tolist(),
+            "gain": np.asarray(resp.gain).tolist(),
+            "phase_deg": np.asarray(resp.phase_deg).tolist(),
+            "fs_hz": resp.fs_hz}
+
+
+def response_from_dict(d: dict[str, Any] | None):
+    """:class:`~phaser_ros.core.identification.FrequencyResponse` from :func:`response_to_dict`."""
+    from .identification import FrequencyResponse
+
+    if d is None:
+        return None
+    return FrequencyResponse(np.asarray(d["amplitudes"], dtype=float),
+                             np.asarray(d["frequencies_hz"], dtype=float),
+                             np.asarray(d["gain"], dtype=float),
+                             np.asarray(d["phase_deg"], dtype=float),
+                             float(d.get("fs_hz", 0.0)))
