@@ -4,7 +4,7 @@ Properties checked (tolerances stated per test):
 
 * the piecewise-constant-density Everett equals a fine quadrature of its
   density and the cell-area basis sums to it (1e-12);
-* the stack operator on it equals :class:`phaser_ros.core.preisach.PreisachOperator`
+* :class:`phaser_ros.core.preisach.PreisachOperator` on it follows the Preisach definition
   on the same Everett (1e-12) and has the wiping-out / congruent minor loop
   properties;
 * the inverse is exact: the model driven by the inverse's commands outputs
@@ -26,13 +26,11 @@ import pytest
 from phaser_ros.core.inverse import (
     FitReport,
     GridEverett,
-    GridPreisach,
     InverseFeedforwardController,
     InversePreisach,
     PreisachModel,
     fit_preisach,
 )
-from phaser_ros.core.preisach import PreisachOperator
 
 
 def _smooth_density(n: int, lo: float = -1.0, hi: float = 1.0) -> np.ndarray:
@@ -92,20 +90,25 @@ def test_everett_validation(kwargs, match):
         GridEverett(**kwargs)
 
 
-def test_operator_equals_reference_preisach(everett):
-    """GridPreisach == PreisachOperator on the same Everett (1e-12), all initial states."""
-    rng = np.random.default_rng(5)
-    u = np.cumsum(rng.normal(0, 0.2, 3000))
-    u = 0.5 + 1.8 * np.sin(np.linspace(0, 30, 3000)) + 0.3 * np.sin(u)
-    for init in ("negative_saturation", "positive_saturation", "demagnetized"):
-        ref = PreisachOperator(everett, initial=init)
-        mine = GridPreisach(everett, initial=init)
-        np.testing.assert_allclose(mine.simulate(u), ref.simulate(u), atol=1e-12)
+def test_model_operator_follows_first_order_reversal_curves(everett):
+    """The model's operator (PreisachOperator on a GridEverett) against the Preisach
+    definition evaluated with the Everett's vectorised ``value``: rising from negative
+    saturation to ``a`` and falling to ``b`` gives ``-E0 + 2 E(a, lo) - 2 E(a, b)``."""
+    model = PreisachModel(everett)
+    lo, hi = everett.u_lo, everett.u_hi
+    e0 = float(everett.value(hi, lo))
+    for a in np.linspace(lo + 0.1, hi - 0.1, 7):
+        for b in np.linspace(lo + 0.05, a, 5):
+            op = model.operator("negative_saturation")
+            op.step(a)
+            y = op.step(b)
+            want = -e0 + 2.0 * float(everett.value(a, lo)) - 2.0 * float(everett.value(a, b))
+            assert y == pytest.approx(want, abs=1e-12)
 
 
 def test_operator_wiping_out_and_congruent_minor_loops(everett):
     """A larger extremum erases smaller stored ones; minor loops between equal extrema close."""
-    op = GridPreisach(everett, initial="negative_saturation")
+    op = PreisachModel(everett).operator("negative_saturation")
     for v in (1.5, -0.5, 1.0, 0.0):
         op.step(v)
     assert op.turning_points == (1.5, -0.5, 1.0)
@@ -125,7 +128,8 @@ def test_inverse_is_exact_and_carries_memory(everett):
     target = 0.1 + 1.5 * np.sin(t) * np.exp(-0.05 * t) + 0.3 * np.sin(3.1 * t)
     u = inv.simulate(target)
     op = model.operator()
-    op.reset(u0=0.0)
+    op.reset()
+    op.step(0.0)
     y = model.offset + model.linear_gain * u + op.simulate(u)
     np.testing.assert_allclose(y, target, atol=1e-9)
     assert inv.out_of_range == 0
@@ -224,7 +228,8 @@ class _ModelPlant:
         self.op = model.operator("demagnetized")
 
     def reset(self) -> None:
-        self.op.reset(u0=0.0)
+        self.op.reset()
+        self.op.step(0.0)
 
     def step(self, u: float) -> float:
         return self.model.offset + self.model.linear_gain * u + self.op.step(u)

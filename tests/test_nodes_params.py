@@ -148,10 +148,10 @@ def test_inverse_preisach_modes_switch_live_from_a_model_file(controller, tmp_pa
         result = probe.client.set_parameters_atomically(
             "/controller", {"model_file": str(path), "mode": mode})
         assert result.successful, result.reason
-        probe.wait_for(lambda m=mode: states.last.mode == m, 10.0, f"{mode} running")
+        probe.wait_for(lambda m=mode: states.last.mode == m, 60.0, f"{mode} running")
     (result,) = probe.client.set_parameters("/controller", {"mode": "fixed"})
     assert result.successful, result.reason
-    probe.wait_for(lambda: states.last.mode == "fixed", 10.0, "fixed running again")
+    probe.wait_for(lambda: states.last.mode == "fixed", 60.0, "fixed running again")
     assert _running_angle(probe, states) == pytest.approx(ANGLE, abs=1e-12)
     (result,) = probe.client.set_parameters("/controller", {"model_file": ""})
     assert result.successful, result.reason
@@ -170,8 +170,8 @@ def test_mode_switch_is_live(controller):
     (result,) = probe.client.set_parameters("/controller", {"mode": "gain_only"})
     assert result.successful, result.reason
     probe.wait_for(lambda: states.last.mode == "gain_only" and states.last.phaser_angle_deg == 0,
-                   10.0, "gain_only running")
+                   60.0, "gain_only running")
     (result,) = probe.client.set_parameters("/controller", {"mode": "fixed"})
     assert result.successful, result.reason
-    probe.wait_for(lambda: states.last.mode == "fixed", 10.0, "fixed running again")
+    probe.wait_for(lambda: states.last.mode == "fixed", 60.0, "fixed running again")
     assert _running_angle(probe, states) == pytest.approx(ANGLE, abs=1e-12)

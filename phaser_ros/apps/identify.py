@@ -477,6 +477,136 @@ def _read_params_file(path: str):
         raise ValueError(f"--params-file {path}: {exc}") from None
 
 
+class _Exit(Exception):
+    """Stop ``main`` with exit ``code`` after printing ``message`` (one line, stderr)."""
+
+    def __init__(self, code: int, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def _plan_from_bag(args) -> tuple[str | None, ExcitationPlan, Any]:
+    """``--from-bag``: the plan the bag's labels describe, and its record."""
+    from ..bag.io import BagError
+    from ..core.transducer import PRESETS
+
+    try:
+        seg_plan, record, frame, notes = read_bag(args.from_bag, args.command_topic,
+                                                  args.displacement_topic, args.applied_topic)
+    except BagError as exc:
+        raise _Exit(2, str(exc)) from None
+    for n in notes:
+        print(f"note: {n}", file=sys.stderr)
+    preset = args.preset or (frame if frame in PRESETS else None)
+    base = _build_plan(args, preset, seg_plan.fs_hz) if (preset or args.band_hz) else None
+    band = tuple(args.band_hz) if args.band_hz else (base.band_hz if base else None)
+    if band is None:
+        raise _Exit(2, "--band-hz is required (the bag names no preset)")
+    plan = ExcitationPlan(seg_plan.fs_hz, seg_plan.segments, band, preset,
+                          dict(base.design) if base else {})
+    return preset, plan, record
+
+
+def _check_amplitude_limit(args, preset: str | None, plan: ExcitationPlan) -> None:
+    """Refuse a plan above ``--max-amplitude`` (or the command/preset limit)."""
+    from ..core.transducer import PRESETS
+
+    limit = args.max_amplitude
+    if limit is None:
+        limit = args.command_limit or (PRESETS[preset].command_limit if preset else None)
+        if limit is None:
+            raise _Exit(2, "--max-amplitude (or --command-limit) is required for an unknown "
+                           "actuator")
+    if plan.max_amplitude > limit * (1 + 1e-12):
+        raise _Exit(2, f"the plan reaches {plan.max_amplitude:g}, above the amplitude limit "
+                       f"{limit:g}; refusing (lower the amplitudes or raise --max-amplitude)")
+
+
+def _run_on_ros(args, preset: str | None, plan: ExcitationPlan):
+    """Excite the actuator over ROS 2 (SIGTERM stops it like Ctrl-C); return the record."""
+    import signal
+
+    from ..ros.identifier import RosIdentifier, format_hms
+
+    if args.rt_priority > 0:
+        from ..ros.runtime import realtime_process
+
+        print(f"identify: {realtime_process(args.rt_priority)}", file=sys.stderr)
+    print(f"identify: {preset or 'unknown'} actuator at {plan.fs_hz:g} Hz, "
+          f"{len(plan.segments)} segments, {format_hms(plan.duration_s)} of excitation "
+          f"(max amplitude {plan.max_amplitude:g})", file=sys.stderr)
+    runner = RosIdentifier(plan, args.command_topic, args.displacement_topic,
+                           args.applied_topic, max_displacement=args.max_displacement,
+                           rest_command=args.rest_command, ramp_s=args.ramp_s,
+                           stall_timeout_s=args.stall_timeout_s,
+                           discovery_timeout_s=args.discovery_timeout_s,
+                           save_bag=args.save_bag, progress=not args.no_progress)
+
+    def _terminate(signum, frame):  # SIGTERM: the same clean stop as Ctrl-C
+        raise KeyboardInterrupt
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
+    try:
+        return runner.run()
+    except IdentificationError as exc:
+        raise _Exit(3 if runner.abort_reason else 2, str(exc)) from None
+    except KeyboardInterrupt:  # before the plan started: nothing moved yet
+        raise _Exit(3, "interrupted before the run; the actuator was sent the rest "
+                       "command") from None
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _acquire(args) -> tuple[str | None, ExcitationPlan, Any]:
+    """The plan and its record, from a bag, offline, or over ROS."""
+    from ..core.transducer import make_transducer
+
+    if args.from_bag:
+        return _plan_from_bag(args)
+    if args.offline:
+        preset = args.offline
+        plan = _build_plan(args, preset, None)
+        _check_amplitude_limit(args, preset, plan)
+        return preset, plan, simulate_plan(make_transducer(preset, fs_hz=plan.fs_hz), plan)
+    preset, fs = _detect_preset(args, args.command_topic, args.displacement_topic)
+    preset = args.preset or preset
+    plan = _build_plan(args, preset, args.rate_hz or fs)
+    _check_amplitude_limit(args, preset, plan)
+    return preset, plan, _run_on_ros(args, preset, plan)
+
+
+def _design(args, ident, checks: dict, preset: str | None, json_out: str | None):
+    """The model fit and the design for a consistent identification: ``(config, model)``.
+
+    A failed design turns ``checks`` not ok, with the reason.
+    """
+    config = model = None
+    mode = args.mode if args.mode is not None else (ident.plan.design.get("mode") or "auto")
+    try:
+        model = fit_model(ident, tuple(checks["quasistatic_hz"]))
+    except (ValueError, IdentificationError) as exc:
+        print(f"note: no Preisach model fitted ({exc}); the loop is chosen in the "
+              "frequency domain and no inverse_preisach mode is designed", file=sys.stderr)
+    try:
+        config = design(ident, mode=mode if mode else "auto", model=model,
+                        model_file=str(Path(json_out).resolve()) if json_out else "",
+                        extra_delay_s=args.extra_delay_ms * 1e-3,
+                        operating_hz=tuple(args.operating_hz) if args.operating_hz else None,
+                        nominal_amplitude=args.nominal_amplitude,
+                        command_limit=args.command_limit or (
+                            None if preset else args.max_amplitude))
+    except ValueError as exc:
+        checks["ok"] = False
+        checks["problems"] = [f"the design failed: {exc}"]
+    if config is not None:
+        config = config.replace(notes={
+            "identified_by": f"phaser-ros identify ({ident.record.source})",
+            "preset": preset or "unknown"})
+    return config, model
+
+
 def main(argv: list[str] | None = None) -> int:
     """``phaser-ros identify ...`` (see ``--help``); exit 0 on a written design.
 
@@ -484,147 +614,40 @@ def main(argv: list[str] | None = None) -> int:
     2 bad arguments, no actuator, unreadable bag; 3 aborted run (safety,
     interrupt), the actuator returned to rest.
     """
-    args = _parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     from ..core.transducer import PRESETS
 
+    args = _parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     t_start = time.monotonic()
-    if args.params_file:
-        try:
-            base_cfg = _read_params_file(args.params_file)
-        except ValueError as exc:
-            print(f"phaser-ros identify: {exc}", file=sys.stderr)
-            return 2
-        if args.command_limit is None:
-            args.command_limit = min(abs(base_cfg.command_min), abs(base_cfg.command_max))
-        if args.rate_hz is None:
-            args.rate_hz = base_cfg.rate_hz
     try:
-        if args.from_bag:
-            from ..bag.io import BagError
-
-            try:
-                seg_plan, record, frame, notes = read_bag(args.from_bag, args.command_topic,
-                                                          args.displacement_topic,
-                                                          args.applied_topic)
-            except BagError as exc:
-                print(f"phaser-ros identify: {exc}", file=sys.stderr)
-                return 2
-            for n in notes:
-                print(f"note: {n}", file=sys.stderr)
-            preset = args.preset or (frame if frame in PRESETS else None)
-            base = _build_plan(args, preset, seg_plan.fs_hz) if (preset or args.band_hz) else None
-            band = tuple(args.band_hz) if args.band_hz else (base.band_hz if base else None)
-            if band is None:
-                print("phaser-ros identify: --band-hz is required (the bag names no preset)",
-                      file=sys.stderr)
-                return 2
-            plan = ExcitationPlan(seg_plan.fs_hz, seg_plan.segments, band, preset,
-                        dict(base.design) if base else {})
-        elif args.offline:
-            preset = args.offline
-            plan = _build_plan(args, preset, None)
-            record = None
-        else:
-            preset, fs = _detect_preset(args, args.command_topic, args.displacement_topic)
-            if args.preset:
-                preset = args.preset
-            plan = _build_plan(args, preset, args.rate_hz or fs)
-            record = None
-        limit = args.max_amplitude
-        if limit is None:
-            lim = args.command_limit or (PRESETS[preset].command_limit if preset else None)
-            if lim is None and not args.from_bag:
-                print("phaser-ros identify: --max-amplitude (or --command-limit) is required for "
-                      "an unknown actuator", file=sys.stderr)
-                return 2
-            limit = lim
-        if limit is not None and plan.max_amplitude > limit * (1 + 1e-12) and not args.from_bag:
-            print(f"phaser-ros identify: the plan reaches {plan.max_amplitude:g}, above the "
-                  f"amplitude limit {limit:g}; refusing (lower the amplitudes or raise "
-                  "--max-amplitude)",
-                  file=sys.stderr)
-            return 2
-        if args.offline:
-            from ..core.transducer import make_transducer
-
-            record = simulate_plan(make_transducer(preset, fs_hz=plan.fs_hz), plan)
-        elif not args.from_bag:
-            from ..ros.identifier import RosIdentifier, format_hms
-
-            if args.rt_priority > 0:
-                from ..ros.runtime import realtime_process
-
-                print(f"identify: {realtime_process(args.rt_priority)}", file=sys.stderr)
-            print(f"identify: {preset or 'unknown'} actuator at {plan.fs_hz:g} Hz, "
-                  f"{len(plan.segments)} segments, {format_hms(plan.duration_s)} of excitation "
-                  f"(max amplitude {plan.max_amplitude:g})", file=sys.stderr)
-            runner = RosIdentifier(plan, args.command_topic, args.displacement_topic,
-                                   args.applied_topic, max_displacement=args.max_displacement,
-                                   rest_command=args.rest_command, ramp_s=args.ramp_s,
-                                   stall_timeout_s=args.stall_timeout_s,
-                                   discovery_timeout_s=args.discovery_timeout_s,
-                                   save_bag=args.save_bag, progress=not args.no_progress)
-            import signal
-
-            def _terminate(signum, frame):  # SIGTERM: the same clean stop as Ctrl-C
-                raise KeyboardInterrupt
-
-            main_thread = threading.current_thread() is threading.main_thread()
-            previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
-            try:
-                record = runner.run()
-            except IdentificationError as exc:
-                print(f"phaser-ros identify: {exc}", file=sys.stderr)
-                return 3 if runner.abort_reason else 2
-            except KeyboardInterrupt:  # before the plan started: nothing moved yet
-                print("phaser-ros identify: interrupted before the run; the actuator was sent "
-                      "the rest command", file=sys.stderr)
-                return 3
-            finally:
-                if main_thread:
-                    signal.signal(signal.SIGTERM, previous)
+        if args.params_file:
+            base_cfg = _read_params_file(args.params_file)
+            if args.command_limit is None:
+                args.command_limit = min(abs(base_cfg.command_min), abs(base_cfg.command_max))
+            if args.rate_hz is None:
+                args.rate_hz = base_cfg.rate_hz
+        preset, plan, record = _acquire(args)
+        try:
+            ident = analyse(record, plan)
+        except IdentificationError as exc:
+            raise _Exit(1, f"refused: {exc}") from None
+    except _Exit as stop:
+        print(f"phaser-ros identify: {stop}", file=sys.stderr)
+        return stop.code
     except (IdentificationError, ValueError) as exc:
         print(f"phaser-ros identify: {exc}", file=sys.stderr)
         return 2
-    try:
-        ident = analyse(record, plan)
-    except IdentificationError as exc:
-        print(f"phaser-ros identify: refused: {exc}", file=sys.stderr)
-        return 1
     nominal = args.nominal_amplitude or plan.design.get("nominal_amplitude") or (
         PRESETS[preset].nominal_amplitude if preset else None)
     checks = check(ident, flat_tol_deg=args.flat_tol_deg, max_drop_percent=args.max_drop_percent,
                    max_phase_std_deg=args.max_phase_std_deg, nominal_amplitude=nominal,
                    max_uncertain_percent=args.max_uncertain_percent,
                    min_margin_fraction=None if args.allow_extrapolated_margins else 0.3)
-    config = model = None
-    if checks["ok"]:
-        mode = args.mode if args.mode is not None else (plan.design.get("mode") or "auto")
-        try:
-            model = fit_model(ident, tuple(checks["quasistatic_hz"]))
-        except (ValueError, IdentificationError) as exc:
-            print(f"note: no Preisach model fitted ({exc}); the loop is chosen in the "
-                  "frequency domain and no inverse_preisach mode is designed", file=sys.stderr)
-        json_out = args.json or (str(Path(args.out).with_suffix(".identification.json"))
-                                 if args.out else None)
-        try:
-            config = design(ident, mode=mode if mode else "auto", model=model,
-                            model_file=str(Path(json_out).resolve()) if json_out else "",
-                            extra_delay_s=args.extra_delay_ms * 1e-3,
-                            operating_hz=tuple(args.operating_hz) if args.operating_hz else None,
-                            nominal_amplitude=args.nominal_amplitude,
-                            command_limit=args.command_limit or (
-                                None if preset else args.max_amplitude))
-        except ValueError as exc:
-            checks["ok"] = False
-            checks["problems"] = [f"the design failed: {exc}"]
-        if config is not None:
-            config = config.replace(notes={
-                "identified_by": f"phaser-ros identify ({record.source})",
-                "preset": preset or "unknown"})
-    print(format_report(ident, checks, config))
     json_path = args.json or (str(Path(args.out).with_suffix(".identification.json"))
                               if args.out else None)
+    config = model = None
+    if checks["ok"]:
+        config, model = _design(args, ident, checks, preset, json_path)
+    print(format_report(ident, checks, config))
     if json_path:
         with open(json_path, "w", encoding="utf-8") as fh:
             json.dump(summary_dict(ident, checks, config, model), fh, indent=1)

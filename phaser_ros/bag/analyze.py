@@ -62,6 +62,7 @@ from phaser_ros.bag.io import (
     resolve_field,
 )
 from phaser_ros.core.measures import LoopResult, loop_measures
+from phaser_ros.ros.stamps import stamp_to_ns
 
 __all__ = [
     "Analysis",
@@ -296,7 +297,7 @@ def _stamp_getter(store, msgtype: str) -> Optional[Callable[[object], int]]:
 
     def stamp(msg) -> int:
         st = msg.header.stamp
-        return st.sec * 1_000_000_000 + st.nanosec
+        return stamp_to_ns(st)
 
     return stamp
 

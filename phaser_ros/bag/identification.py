@@ -9,6 +9,7 @@ import numpy as np
 
 from ..core.actuator_id import Record, pair_samples
 from ..core.excitation import LABEL_PREFIX, ExcitationPlan, ExcitationSegment, parse_label, round_rate
+from ..ros.stamps import stamp_to_ns
 
 __all__ = ["read_bag"]
 
@@ -40,7 +41,7 @@ def read_bag(path: str, command_topic: str = "command", displacement_topic: str 
         frame = ""
         for topic, ts, raw in bag.messages(sorted(have)):
             msg = dec[topic](raw)
-            st = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            st = stamp_to_ns(msg.header.stamp)
             kind = names[topic]
             if kind == "disp":
                 disp.append((st, ts, float(msg.data if hasattr(msg, "data") else msg.value)))

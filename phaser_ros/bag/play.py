@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Iterable, Optional
 
 from phaser_ros.bag.io import BagError, BagReader
+from phaser_ros.ros.stamps import set_time
 
 __all__ = ["Player", "PlaySummary", "rclpy_qos", "parse_remaps", "main"]
 
@@ -340,8 +341,7 @@ class Player:
 
         def publish_clock(now_wall: int) -> None:
             bag_t = bag0 + int((now_wall - wall0) * rate)
-            clock_msg.clock.sec = bag_t // 1_000_000_000
-            clock_msg.clock.nanosec = bag_t % 1_000_000_000
+            set_time(clock_msg.clock, bag_t)
             clock_pub.publish(clock_msg)
             self.summary.clock_messages += 1
 

@@ -49,6 +49,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .checks import finite, in_band, sample_rate
+
 __all__ = [
     "MODES",
     "MAGNITUDE_SOURCES",
@@ -68,13 +70,6 @@ MODES = ("variable", "fixed", "hilbert", "pd", "gain_only")
 #: the phaser's own input ``v = kff·r + R[K·e + I]`` or ``command`` the
 #: previous command ``u[k-1]`` (both plant-input units).
 MAGNITUDE_SOURCES = ("input", "command", "reference")
-
-
-def _finite(name: str, value: float) -> float:
-    value = float(value)
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return value
 
 
 class Rolloff:
@@ -97,13 +92,8 @@ class Rolloff:
     """
 
     def __init__(self, cutoff_hz: float, fs_hz: float, order: int = 2) -> None:
-        fs_hz = _finite("fs_hz", fs_hz)
-        cutoff_hz = _finite("cutoff_hz", cutoff_hz)
-        if fs_hz <= 0:
-            raise ValueError(f"fs_hz must be > 0, got {fs_hz!r}")
-        if not 0.0 < cutoff_hz < fs_hz / 2.0:
-            raise ValueError(
-                f"rolloff cutoff_hz must lie in (0, fs/2 = {fs_hz / 2.0!r}), got {cutoff_hz!r}")
+        fs_hz = sample_rate(fs_hz)
+        cutoff_hz = in_band("rolloff cutoff_hz", cutoff_hz, fs_hz)
         if order not in (1, 2):
             raise ValueError(f"rolloff order must be 1 or 2, got {order!r}")
         self.cutoff_hz = cutoff_hz
@@ -174,14 +164,10 @@ class Notch:
 
     def __init__(self, notch_hz: float, fs_hz: float, zero_damping: float = 0.05,
                  pole_damping: float = 0.7) -> None:
-        fs_hz = _finite("fs_hz", fs_hz)
-        notch_hz = _finite("notch_hz", notch_hz)
-        zero_damping = _finite("zero_damping", zero_damping)
-        pole_damping = _finite("pole_damping", pole_damping)
-        if fs_hz <= 0:
-            raise ValueError(f"fs_hz must be > 0, got {fs_hz!r}")
-        if not 0.0 < notch_hz < fs_hz / 2.0:
-            raise ValueError(f"notch_hz must lie in (0, fs/2 = {fs_hz / 2.0!r}), got {notch_hz!r}")
+        fs_hz = sample_rate(fs_hz)
+        notch_hz = in_band("notch_hz", notch_hz, fs_hz)
+        zero_damping = finite("zero_damping", zero_damping)
+        pole_damping = finite("pole_damping", pole_damping)
         if zero_damping < 0.0:
             raise ValueError(f"notch zero_damping must be >= 0, got {zero_damping!r}")
         if not pole_damping > zero_damping:
@@ -228,13 +214,9 @@ class Lag:
     """
 
     def __init__(self, lag_hz: float, fs_hz: float, ratio: float) -> None:
-        fs_hz = _finite("fs_hz", fs_hz)
-        lag_hz = _finite("lag_hz", lag_hz)
-        ratio = _finite("lag_ratio", ratio)
-        if fs_hz <= 0:
-            raise ValueError(f"fs_hz must be > 0, got {fs_hz!r}")
-        if not 0.0 < lag_hz < fs_hz / 2.0:
-            raise ValueError(f"lag_hz must lie in (0, fs/2 = {fs_hz / 2.0!r}), got {lag_hz!r}")
+        fs_hz = sample_rate(fs_hz)
+        lag_hz = in_band("lag_hz", lag_hz, fs_hz)
+        ratio = finite("lag_ratio", ratio)
         if not ratio > 1.0:
             raise ValueError(f"lag_ratio must be > 1, got {ratio!r}")
         self.lag_hz, self.fs_hz, self.ratio = lag_hz, fs_hz, ratio
@@ -372,16 +354,16 @@ class PhaserController:
         if magnitude_source not in MAGNITUDE_SOURCES:
             raise ValueError(
                 f"magnitude_source must be one of {MAGNITUDE_SOURCES}, got {magnitude_source!r}")
-        fs_hz = _finite("fs_hz", fs_hz)
+        fs_hz = finite("fs_hz", fs_hz)
         if fs_hz <= 0:
             raise ValueError(f"fs_hz must be > 0, got {fs_hz!r}")
-        loop_gain = _finite("loop_gain", loop_gain)
+        loop_gain = finite("loop_gain", loop_gain)
         if loop_gain < 0:
             raise ValueError(f"loop_gain must be >= 0, got {loop_gain!r}")
-        integral_hz = _finite("integral_hz", integral_hz)
+        integral_hz = finite("integral_hz", integral_hz)
         if integral_hz < 0 or integral_hz >= fs_hz / 2:
             raise ValueError(f"integral_hz must lie in [0, fs/2), got {integral_hz!r}")
-        feedforward_gain = _finite("feedforward_gain", feedforward_gain)
+        feedforward_gain = finite("feedforward_gain", feedforward_gain)
         lo, hi = (float(command_limits[0]), float(command_limits[1]))
         if math.isnan(lo) or math.isnan(hi) or not lo < hi:
             raise ValueError(f"command_limits must satisfy lo < hi, got {command_limits!r}")
@@ -400,7 +382,7 @@ class PhaserController:
         self.fs_hz = fs_hz
         self.loop_gain = loop_gain
         self.integral_hz = integral_hz
-        integral_leak_hz = _finite("integral_leak_hz", integral_leak_hz)
+        integral_leak_hz = finite("integral_leak_hz", integral_leak_hz)
         if integral_leak_hz < 0 or integral_leak_hz >= fs_hz / 2:
             raise ValueError(f"integral_leak_hz must lie in [0, fs/2), got {integral_leak_hz!r}")
         self.integral_leak_hz = integral_leak_hz
@@ -466,10 +448,10 @@ class PhaserController:
             Variable mode only: magnitude signal of the next step (units of
             :attr:`magnitude_source`); default as described above.
         """
-        feedback = _finite("feedback", feedback)
-        command = _finite("command", command)
+        feedback = finite("feedback", feedback)
+        command = finite("command", command)
         if magnitude is not None:
-            magnitude = _finite("magnitude", magnitude)
+            magnitude = finite("magnitude", magnitude)
         kff_y = self.feedforward_gain * feedback
         integ = self._ki_dt > 0.0
         m0 = 0.0

@@ -21,6 +21,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from .checks import finite_signal, positive
+
 __all__ = [
     "first_harmonic",
     "lockin_gain_phase",
@@ -31,27 +33,6 @@ __all__ = [
     "PhaseTable",
     "phase_table",
 ]
-
-
-def _positive(name: str, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a real number, got {value!r}") from None
-    if not (math.isfinite(v) and v > 0.0):
-        raise ValueError(f"{name} must be finite and > 0, got {v!r}")
-    return v
-
-
-def _signal(name: str, x) -> np.ndarray:
-    a = np.asarray(x, dtype=float)
-    if a.ndim != 1:
-        raise ValueError(f"{name} must be 1-D, got shape {a.shape}")
-    bad = ~np.isfinite(a)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise ValueError(f"{name} must be finite, got {a[i]!r} at index {i}")
-    return a
 
 
 def _window(n_samples: int, fs_hz: float, f_hz: float) -> int:
@@ -97,11 +78,11 @@ def first_harmonic(x, fs_hz: float, f_hz: float) -> complex:
     >>> round(abs(X), 9), round(float(np.angle(X)), 9)
     (2.0, 0.3)
     """
-    fs = _positive("fs_hz", fs_hz)
-    f = _positive("f_hz", f_hz)
+    fs = positive("fs_hz", fs_hz)
+    f = positive("f_hz", f_hz)
     if f >= 0.5 * fs:
         raise ValueError(f"f_hz={f!r} must be below Nyquist ({0.5 * fs!r} Hz)")
-    a = _signal("x", x)
+    a = finite_signal("x", x)
     n = _window(a.size, fs, f)
     a = a[:n]
     ph = 2.0 * math.pi * f / fs * np.arange(n)
@@ -129,8 +110,8 @@ def lockin_gain_phase(u, y, fs_hz: float, f_hz: float) -> tuple[float, float]:
     phase_deg : float
         Phase of ``Y1 / U1`` in degrees, ``(-180, 180]``; negative = lag.
     """
-    ua = _signal("u", u)
-    ya = _signal("y", y)
+    ua = finite_signal("u", u)
+    ya = finite_signal("y", y)
     if ua.size != ya.size:
         raise ValueError(f"u and y must have equal lengths, got {ua.size} and {ya.size}")
     U = first_harmonic(ua, fs_hz, f_hz)
@@ -228,7 +209,7 @@ def stepped_sine(
     -------
     FrequencyResponse
     """
-    fs = _positive("fs_hz", fs_hz)
+    fs = positive("fs_hz", fs_hz)
     amps = _grid("amplitudes", amplitudes)
     freqs = _grid("frequencies_hz", frequencies_hz)
     if np.any(freqs >= 0.5 * fs):
@@ -308,9 +289,9 @@ def sine_sweep(
     -------
     FrequencyResponse
     """
-    fs = _positive("fs_hz", fs_hz)
-    f1 = _positive("f1_hz", f1_hz)
-    f2 = _positive("f2_hz", f2_hz)
+    fs = positive("fs_hz", fs_hz)
+    f1 = positive("f1_hz", f1_hz)
+    f2 = positive("f2_hz", f2_hz)
     if not f1 < f2:
         raise ValueError(f"need f1_hz < f2_hz, got f1_hz={f1!r}, f2_hz={f2!r}")
     if f2 >= 0.5 * fs:
@@ -320,7 +301,7 @@ def sine_sweep(
         raise ValueError(
             f"need cycles_per_point >= 1, points_per_decade >= 1, settle_periods >= 0; got "
             f"{cycles_per_point!r}, {points_per_decade!r}, {settle_periods!r}")
-    rate = _positive("rate_periods", rate_periods)
+    rate = positive("rate_periods", rate_periods)
     # f(t) = f1 exp(t / tau); periods per e-fold = integral f dt ~ f tau: choose
     # tau so that this count is >= rate_periods at the lowest frequency.
     tau = rate / f1
@@ -384,14 +365,14 @@ def flat_band(frequencies_hz, phase_deg, tol_deg: float = 0.3) -> tuple[float, f
         Band edges (Hz); ``f1 == f2`` when no two neighbours are within tolerance.
     """
     f = _grid("frequencies_hz", frequencies_hz)
-    p = _signal("phase_deg", np.atleast_1d(np.asarray(phase_deg, dtype=float)))
+    p = finite_signal("phase_deg", np.atleast_1d(np.asarray(phase_deg, dtype=float)))
     if p.size != f.size:
         raise ValueError(f"frequencies_hz and phase_deg differ in length: {f.size} vs {p.size}")
     if np.any(np.diff(f) <= 0):
         i = int(np.flatnonzero(np.diff(f) <= 0)[0])
         raise ValueError(f"frequencies_hz must be strictly increasing, got {f[i]!r} then "
                          f"{f[i + 1]!r}")
-    tol = _positive("tol_deg", tol_deg)
+    tol = positive("tol_deg", tol_deg)
     best = (0, 0)
     best_ratio = 1.0
     for i in range(f.size):
@@ -486,8 +467,8 @@ def phase_table(response: FrequencyResponse, band_hz: tuple[float, float]) -> Ph
         f1, f2 = band_hz
     except (TypeError, ValueError):
         raise ValueError(f"band_hz must be (f1, f2), got {band_hz!r}") from None
-    f1 = _positive("band_hz[0]", f1)
-    f2 = _positive("band_hz[1]", f2)
+    f1 = positive("band_hz[0]", f1)
+    f2 = positive("band_hz[1]", f2)
     if f1 > f2:
         raise ValueError(f"band_hz needs f1 <= f2, got {band_hz!r}")
     f = np.asarray(response.frequencies_hz, dtype=float)

@@ -80,11 +80,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .checks import finite
+
 from .control import PhaserController
+from .preisach import INITIAL_STATES, PreisachOperator, _check_initial  # noqa: F401  (re-exported)
 
 __all__ = [
     "GridEverett",
-    "GridPreisach",
     "PreisachModel",
     "FitReport",
     "fit_preisach",
@@ -93,24 +95,6 @@ __all__ = [
     "INITIAL_STATES",
 ]
 
-#: accepted ``initial`` states of :class:`GridPreisach` / :class:`InversePreisach`
-INITIAL_STATES = ("negative_saturation", "positive_saturation", "demagnetized")
-
-
-def _finite(name: str, value: Any) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a real number, got {value!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return v
-
-
-def _check_initial(initial: str) -> str:
-    if initial not in INITIAL_STATES:
-        raise ValueError(f"initial must be one of {INITIAL_STATES}, got {initial!r}")
-    return initial
 
 
 # ---------------------------------------------------------------------------
@@ -155,8 +139,8 @@ class GridEverett:
     """
 
     def __init__(self, u_lo: float, u_hi: float, density: Any) -> None:
-        lo = _finite("u_lo", u_lo)
-        hi = _finite("u_hi", u_hi)
+        lo = finite("u_lo", u_lo)
+        hi = finite("u_hi", u_hi)
         if not lo < hi:
             raise ValueError(f"u_lo must be < u_hi, got u_lo={lo!r}, u_hi={hi!r}")
         m = np.array(density, dtype=float)
@@ -282,113 +266,6 @@ def _cell_areas(edges: Sequence[float], n: int, h: float, lo: float, hi: float,
 # ---------------------------------------------------------------------------
 # operator on the grid Everett
 # ---------------------------------------------------------------------------
-class GridPreisach:
-    """Preisach operator (stack of dominant extrema) on a :class:`GridEverett`.
-
-    Same algorithm and output convention as
-    :class:`phaser_ros.core.preisach.PreisachOperator` (relays ``-1/+1``,
-    inputs beyond the grid saturate it); kept here so that
-    :class:`InversePreisach` can read the stack it inverts.
-
-    Parameters
-    ----------
-    everett : GridEverett
-    initial : {'negative_saturation', 'positive_saturation', 'demagnetized'}
-        State after :meth:`reset`: all relays down (input at ``u_lo``), all
-        up (at ``u_hi``), or AC-demagnetised (alternating extrema decaying
-        linearly to the centre of the grid over ``demag_cycles`` cycles).
-    demag_cycles : int
-        Cycles of the demagnetising sequence.
-    """
-
-    def __init__(self, everett: GridEverett, initial: str = "demagnetized",
-                 demag_cycles: int = 100) -> None:
-        if not isinstance(everett, GridEverett):
-            raise ValueError(f"everett must be a GridEverett, got {everett!r}")
-        self.everett = everett
-        self._E = everett.scalar
-        self.lo = everett.u_lo
-        self.hi = everett.u_hi
-        self._e0 = everett.total
-        self.initial = _check_initial(initial)
-        self.demag_cycles = int(demag_cycles)
-        if self.demag_cycles < 1:
-            raise ValueError(f"demag_cycles must be >= 1, got {demag_cycles!r}")
-        self.reset()
-
-    def reset(self, initial: str | None = None, u0: float | None = None) -> None:
-        """Reset to ``initial`` (default the constructor's), then move the input to ``u0``."""
-        init = self.initial if initial is None else _check_initial(initial)
-        e0 = self._e0
-        if init == "positive_saturation":
-            self.pts, self.cum, self.dir, self.u, self.y = [self.hi], [e0], -1, self.hi, e0
-        else:
-            self.pts, self.cum, self.dir, self.u, self.y = [self.lo], [-e0], 1, self.lo, -e0
-            if init == "demagnetized":
-                c = 0.5 * (self.lo + self.hi)
-                r = 0.5 * (self.hi - self.lo)
-                n = self.demag_cycles
-                for k in range(n):
-                    a = 1.0 - k / n
-                    self.step(c + r * a)
-                    self.step(c - r * a)
-                self.step(c)
-        if u0 is not None:
-            self.step(_finite("u0", u0))
-
-    @property
-    def output(self) -> float:
-        """Current hysteresis output ``H`` (output units)."""
-        return self.y
-
-    @property
-    def turning_points(self) -> tuple[float, ...]:
-        """Stored dominant extrema, oldest first (saturation corner excluded)."""
-        return tuple(self.pts[1:])
-
-    def step(self, u: float) -> float:
-        """Advance one sample (input units, finite); return ``H`` (output units)."""
-        lo, hi = self.lo, self.hi
-        x = hi if u > hi else (lo if u < lo else u)
-        cur = self.u
-        if x == cur:
-            return self.y
-        pts, cum, d = self.pts, self.cum, self.dir
-        if (x > cur) != (d > 0):
-            pts.append(cur)
-            cum.append(self.y)
-            d = -d
-            self.dir = d
-        self.u = x
-        if d > 0:
-            while len(pts) >= 2 and x >= pts[-2]:
-                del pts[-2:]
-                del cum[-2:]
-            if not pts:
-                pts.append(lo)
-                cum.append(-self._e0)
-            y = cum[-1] + 2.0 * self._E(x, pts[-1])
-        else:
-            while len(pts) >= 2 and x <= pts[-2]:
-                del pts[-2:]
-                del cum[-2:]
-            if not pts:
-                pts.append(hi)
-                cum.append(self._e0)
-            y = cum[-1] - 2.0 * self._E(pts[-1], x)
-        self.y = y
-        return y
-
-    def simulate(self, u: Any) -> np.ndarray:
-        """Run over an input array (state carries over); ``ValueError`` on NaN/inf."""
-        x = np.asarray(u, dtype=float).ravel()
-        if not np.all(np.isfinite(x)):
-            i = int(np.flatnonzero(~np.isfinite(x))[0])
-            raise ValueError(f"input sample must be finite, got {x[i]!r} at index {i}")
-        step = self.step
-        return np.fromiter((step(v) for v in x.tolist()), dtype=float, count=x.size)
-
-
 # ---------------------------------------------------------------------------
 # the identified model
 # ---------------------------------------------------------------------------
@@ -438,19 +315,19 @@ class PreisachModel:
     def __post_init__(self) -> None:
         if not isinstance(self.everett, GridEverett):
             raise ValueError(f"everett must be a GridEverett, got {self.everett!r}")
-        self.linear_gain = _finite("linear_gain", self.linear_gain)
+        self.linear_gain = finite("linear_gain", self.linear_gain)
         if self.linear_gain < 0.0:
             raise ValueError(f"linear_gain must be >= 0, got {self.linear_gain!r}")
-        self.offset = _finite("offset", self.offset)
+        self.offset = finite("offset", self.offset)
 
     @property
     def u_range(self) -> tuple[float, float]:
         """Input range of the hysteresis grid (input units)."""
         return (self.everett.u_lo, self.everett.u_hi)
 
-    def operator(self, initial: str = "demagnetized") -> GridPreisach:
+    def operator(self, initial: str = "demagnetized") -> PreisachOperator:
         """A fresh hysteresis operator ``H`` of the model."""
-        return GridPreisach(self.everett, initial)
+        return PreisachOperator(self.everett, initial)
 
     def simulate(self, u: Any, initial: str = "demagnetized") -> np.ndarray:
         """Model output for a command record, from the state ``initial``."""
@@ -680,7 +557,7 @@ class InversePreisach:
     ----------
     model : PreisachModel
     initial : str
-        Initial state of the model's memory (see :class:`GridPreisach`);
+        Initial state of the model's memory (see :class:`~phaser_ros.core.preisach.PreisachOperator`);
         ``'demagnetized'`` by default (the state of an actuator whose history
         is unknown, after AC demagnetisation).
     u0 : float
@@ -714,7 +591,7 @@ class InversePreisach:
             raise ValueError(f"model must be a PreisachModel, got {model!r}")
         self.model = model
         self.initial = _check_initial(initial)
-        self._op = GridPreisach(model.everett, initial)
+        self._op = PreisachOperator(model.everett, initial)
         self._E = model.everett.scalar
         self._k = model.linear_gain
         self._c = model.offset
@@ -724,8 +601,9 @@ class InversePreisach:
 
     def reset(self, u0: float = 0.0) -> None:
         """Memory back to ``initial``, command at ``u0`` (input units)."""
-        u0 = _finite("u0", u0)
-        self._op.reset(u0=u0)
+        u0 = finite("u0", u0)
+        self._op.reset()
+        self._op.step(u0)
         self._u = u0
         self.out_of_range = 0
 
@@ -737,7 +615,7 @@ class InversePreisach:
     @property
     def model_output(self) -> float:
         """Model output for the last command (output units)."""
-        return self._c + self._k * self._u + self._op.y
+        return self._c + self._k * self._u + self._op.output
 
     def _total(self, u: float, h_out: float) -> float:
         return self._c + self._k * u + h_out
@@ -787,27 +665,27 @@ class InversePreisach:
             raise ValueError(f"target must be finite, got {target!r}")
         op = self._op
         u_cur = self._u
-        y_cur = self._c + self._k * u_cur + op.y
+        y_op, d_op, e0 = op.output, op.direction, op.saturation_output
+        y_cur = self._c + self._k * u_cur + y_op
         if target == y_cur:
             return u_cur
-        lo, hi, E, k, c = op.lo, op.hi, self._E, self._k, self._c
-        pts = list(op.pts)
-        cum = list(op.cum)
-        x_cur = op.u  # current input, clipped to the grid
+        lo, hi, E, k, c = op.u_min, op.u_max, self._E, self._k, self._c
+        pts, cum = op.memory()
+        x_cur = op.input  # current input, clipped to the grid
         rising = target > y_cur
         if rising:
-            if op.dir < 0:
+            if d_op < 0:
                 pts.append(x_cur)
-                cum.append(op.y)
+                cum.append(y_op)
             # wipe out stored maxima the target passes (return-point memory)
             while len(pts) >= 2 and target >= c + k * pts[-2] + cum[-2]:
                 del pts[-2:]
                 del cum[-2:]
             if not pts:
-                pts, cum = [lo], [-op._e0]
+                pts, cum = [lo], [-e0]
             beta0, h0 = pts[-1], cum[-1]
             ceil = pts[-2] if len(pts) >= 2 else hi
-            start = max(x_cur, beta0) if op.dir > 0 else x_cur
+            start = max(x_cur, beta0) if d_op > 0 else x_cur
 
             def g(x, _b=beta0, _h=h0):
                 return c + k * x + _h + 2.0 * E(x, _b)
@@ -830,17 +708,17 @@ class InversePreisach:
                     a0 = lo
                 u = self._solve(g, a0, ceil, target)
         else:
-            if op.dir > 0:
+            if d_op > 0:
                 pts.append(x_cur)
-                cum.append(op.y)
+                cum.append(y_op)
             while len(pts) >= 2 and target <= c + k * pts[-2] + cum[-2]:
                 del pts[-2:]
                 del cum[-2:]
             if not pts:
-                pts, cum = [hi], [op._e0]
+                pts, cum = [hi], [e0]
             alpha0, h0 = pts[-1], cum[-1]
             floor = pts[-2] if len(pts) >= 2 else lo
-            start = min(x_cur, alpha0) if op.dir < 0 else x_cur
+            start = min(x_cur, alpha0) if d_op < 0 else x_cur
 
             def g(x, _a=alpha0, _h=h0):
                 return c + k * x + _h - 2.0 * E(_a, x)

@@ -114,6 +114,8 @@ from dataclasses import dataclass
 from typing import Any, Optional
 
 import numpy as np
+
+from .checks import finite_signal, sample_rate
 from scipy import signal as _sig
 
 __all__ = [
@@ -185,33 +187,13 @@ class LoopResult:
 # validation helpers
 
 
-def _finite_1d(name: str, v: Any) -> np.ndarray:
-    a = np.asarray(v, dtype=float)
-    if a.ndim != 1:
-        raise ValueError(f"{name} must be one-dimensional, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        bad = int(np.flatnonzero(~np.isfinite(a))[0])
-        raise ValueError(f"{name} contains a non-finite value {float(a[bad])!r} at index {bad}")
-    return a
-
-
 def _check_pair(u: Any, y: Any, names=("u", "y")) -> tuple[np.ndarray, np.ndarray]:
-    a = _finite_1d(names[0], u)
-    b = _finite_1d(names[1], y)
+    a = finite_signal(names[0], u)
+    b = finite_signal(names[1], y)
     if a.shape != b.shape:
         raise ValueError(
             f"{names[0]} and {names[1]} must have the same length, got {a.size} and {b.size}")
     return a, b
-
-
-def _check_fs(fs_hz: Any) -> float:
-    try:
-        fs = float(fs_hz)
-    except (TypeError, ValueError):
-        raise ValueError(f"fs_hz must be a positive finite number, got {fs_hz!r}") from None
-    if not (math.isfinite(fs) and fs > 0.0):
-        raise ValueError(f"fs_hz must be a positive finite number, got {fs_hz!r}")
-    return fs
 
 
 def _check_dead_band(dead_band: Any) -> float:
@@ -245,7 +227,7 @@ def _max_loop_samples(max_loop_s: Any, fs: float) -> Optional[int]:
 
 
 def _check_times(t_s: Any, n: int) -> np.ndarray:
-    t = _finite_1d("t_s", t_s)
+    t = finite_signal("t_s", t_s)
     if t.size != n:
         raise ValueError(f"t_s must have the same length as the signals ({n}), got {t.size}")
     if t.size > 1:
@@ -489,7 +471,7 @@ def find_reversals(u: Any, dead_band: float = 0.0) -> tuple[np.ndarray, np.ndarr
     The first sample is a minimum (the signal rises from it by more than
     the dead band); the last wiggle (1.0 -> 0.9) is within the dead band.
     """
-    a = _finite_1d("u", u)
+    a = finite_signal("u", u)
     idx, kind, _ = _find_reversals(a, _check_dead_band(dead_band))
     return np.asarray(idx, dtype=np.intp), np.asarray(kind, dtype=np.intp)
 
@@ -547,13 +529,13 @@ def segment_loops(u: Any, dead_band: float = 0.0, *,
     >>> segment_loops(u)
     [(50, 100, 150), (150, 200, 250), (250, 300, 350)]
     """
-    a = _finite_1d("u", u)
+    a = finite_signal("u", u)
     h = _check_dead_band(dead_band)
     max_n = None
     if max_loop_s is not None:
         if fs_hz is None:
             raise ValueError("segment_loops: max_loop_s needs fs_hz")
-        max_n = _max_loop_samples(max_loop_s, _check_fs(fs_hz))
+        max_n = _max_loop_samples(max_loop_s, sample_rate(fs_hz))
     idx, kind, conf = _find_reversals(a, h)
     loops = _loops_from_reversals(idx, kind, conf, max_n)
     return [tuple(row[:3]) for row in loops.tolist()]
@@ -955,7 +937,7 @@ def loop_measures(u: Any, y: Any, fs_hz: float, dead_band: float = 0.0,
     (4, 20.0, 1.0)
     """
     a, b = _check_pair(u, y)
-    fs = _check_fs(fs_hz)
+    fs = sample_rate(fs_hz)
     h = _check_dead_band(dead_band)
     n = _check_n_points(n_points)
     max_n = _max_loop_samples(max_loop_s, fs)
@@ -1016,7 +998,7 @@ class LoopMeasureAccumulator:
 
     def __init__(self, fs_hz: float, dead_band: float = 0.0, n_points: int = 100, *,
                  max_loop_s: Optional[float] = None) -> None:
-        self.fs_hz = _check_fs(fs_hz)
+        self.fs_hz = sample_rate(fs_hz)
         self.dead_band = _check_dead_band(dead_band)
         self.n_points = _check_n_points(n_points)
         self.max_loop_s = max_loop_s
@@ -1252,7 +1234,7 @@ def first_harmonic_lag_deg(u: Any, y: Any, fs_hz: float, f_hz: Optional[float] =
     28.6479
     """
     a, b = _check_pair(u, y)
-    fs = _check_fs(fs_hz)
+    fs = sample_rate(fs_hz)
     if f_hz is not None:
         f = float(f_hz)
         if not (math.isfinite(f) and 0.0 < f < fs / 2.0):

@@ -44,6 +44,8 @@ from operator import mul
 from typing import Tuple
 
 import numpy as np
+
+from .checks import finite, finite_signal, sample_rate
 from scipy import optimize, signal
 
 __all__ = [
@@ -98,16 +100,6 @@ def _check_angle(angle_deg) -> float:
     return a
 
 
-def _check_fs(fs_hz) -> float:
-    try:
-        fs = float(fs_hz)
-    except (TypeError, ValueError):
-        raise ValueError(f"fs_hz must be a positive number, got {fs_hz!r}") from None
-    if not math.isfinite(fs) or fs <= 0.0:
-        raise ValueError(f"fs_hz must be finite and > 0, got {fs_hz!r}")
-    return fs
-
-
 def _check_order(order) -> int:
     if isinstance(order, bool) or not isinstance(order, (int, np.integer)):
         if isinstance(order, float) and order.is_integer():
@@ -136,27 +128,6 @@ def _check_band(band_hz, fs_hz=None) -> Tuple[float, float]:
             f"fs_hz/2={0.5 * fs_hz!r} Hz"
         )
     return f1, f2
-
-
-def _check_sample(x) -> float:
-    try:
-        v = float(x)
-    except (TypeError, ValueError):
-        raise ValueError(f"sample must be a real number, got {x!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"sample must be finite, got {x!r}")
-    return v
-
-
-def _check_signal(x) -> np.ndarray:
-    arr = np.asarray(x, dtype=float)
-    if arr.ndim != 1:
-        raise ValueError(f"signal must be one-dimensional, got shape {arr.shape}")
-    bad = ~np.isfinite(arr)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise ValueError(f"signal must be finite, got {arr[i]!r} at index {i}")
-    return arr
 
 
 def _freq_array(f_hz) -> np.ndarray:
@@ -249,7 +220,7 @@ class IdealPhaser(Phaser):
 
     def __init__(self, angle_deg: float, fs_hz: float | None = None):
         self.angle_deg = _check_angle(angle_deg)
-        self.fs_hz = None if fs_hz is None else _check_fs(fs_hz)
+        self.fs_hz = None if fs_hz is None else sample_rate(fs_hz)
 
     def apply(self, x) -> np.ndarray:
         """Shift the whole record ``x`` by ``angle_deg`` (non-causal, FFT).
@@ -263,7 +234,7 @@ class IdealPhaser(Phaser):
         -------
         y : ndarray, shape (n,)
         """
-        x = _check_signal(x)
+        x = finite_signal("signal", x)
         if x.size == 0:
             return x.copy()
         th = math.radians(self.angle_deg)
@@ -282,7 +253,7 @@ class IdealPhaser(Phaser):
         angle_deg : array_like, shape (n,) or scalar
             Angle (deg) per sample, each ``|angle| < 90``.
         """
-        x = _check_signal(x)
+        x = finite_signal("signal", x)
         ang = np.broadcast_to(np.asarray(angle_deg, dtype=float), x.shape)
         bad = ~np.isfinite(ang) | (np.abs(ang) >= 90.0)
         if bad.any():
@@ -307,7 +278,7 @@ class IdealPhaser(Phaser):
 
     def reset(self, x0: float = 0.0) -> None:
         """No state; present for interface symmetry."""
-        _check_sample(x0)
+        finite("sample", x0)
 
     def frequency_response(self, f_hz) -> np.ndarray:
         """``exp(j*theta*sign(f))`` (``cos(theta)`` at ``f = 0``)."""
@@ -416,7 +387,7 @@ class HilbertPhaser(Phaser):
         tol_deg: float = 1.0,
     ):
         self.angle_deg = _check_angle(angle_deg)
-        self.fs_hz = _check_fs(fs_hz)
+        self.fs_hz = sample_rate(fs_hz)
         tol_deg = float(tol_deg)
         if not math.isfinite(tol_deg) or tol_deg <= 0.0:
             raise ValueError(f"tol_deg must be finite and > 0, got {tol_deg!r}")
@@ -566,7 +537,7 @@ class HilbertPhaser(Phaser):
 
     def filter(self, x) -> np.ndarray:
         """Process an array (continues and updates the streaming state)."""
-        x = _check_signal(x)
+        x = finite_signal("signal", x)
         n = self.numtaps
         p = self._pos
         hist = np.asarray(self._buf[p:p + n][1:], dtype=float)  # last n-1 samples
@@ -580,7 +551,7 @@ class HilbertPhaser(Phaser):
 
     def reset(self, x0: float = 0.0) -> None:
         """Fill the delay line with ``x0`` (output ``cos(theta) x0`` for a constant input)."""
-        v = _check_sample(x0)
+        v = finite("sample", x0)
         self._buf = [v] * (2 * self.numtaps)
         self._pos = 0
 
@@ -632,7 +603,7 @@ class PDPhaser(Phaser):
 
     def __init__(self, angle_deg: float, f0_hz: float, fs_hz: float):
         self.angle_deg = _check_angle(angle_deg)
-        self.fs_hz = _check_fs(fs_hz)
+        self.fs_hz = sample_rate(fs_hz)
         f0 = float(f0_hz)
         if not math.isfinite(f0) or f0 <= 0.0:
             raise ValueError(f"f0_hz must be finite and > 0, got {f0_hz!r}")
@@ -655,7 +626,7 @@ class PDPhaser(Phaser):
 
     def filter(self, x) -> np.ndarray:
         """Process an array (continues and updates the state)."""
-        x = _check_signal(x)
+        x = finite_signal("signal", x)
         if x.size == 0:
             return x.copy()
         prev = np.concatenate([[self._u1], x[:-1]])
@@ -664,7 +635,7 @@ class PDPhaser(Phaser):
 
     def reset(self, x0: float = 0.0) -> None:
         """Set the previous sample to ``x0``."""
-        self._u1 = _check_sample(x0)
+        self._u1 = finite("sample", x0)
 
     def frequency_response(self, f_hz) -> np.ndarray:
         """Discrete response ``b0 + b1 exp(-j w)`` at ``f_hz`` (Hz)."""
@@ -969,7 +940,7 @@ class LeadPhaser(Phaser):
         refine: bool = False,
     ):
         self.angle_deg = _check_angle(angle_deg)
-        self.fs_hz = _check_fs(fs_hz)
+        self.fs_hz = sample_rate(fs_hz)
         self.band_hz = _check_band(band_hz, self.fs_hz)
         self.order = _check_order(order)
         self.refine = bool(refine)
@@ -996,7 +967,7 @@ class LeadPhaser(Phaser):
 
     def filter(self, x) -> np.ndarray:
         """Process an array with :func:`scipy.signal.sosfilt` (continues the same state)."""
-        x = _check_signal(x)
+        x = finite_signal("signal", x)
         zi = np.array(self._state, dtype=float)
         y, zf = signal.sosfilt(self.sos, x, zi=zi)
         self._state = [[float(a), float(b)] for a, b in zf]
@@ -1004,7 +975,7 @@ class LeadPhaser(Phaser):
 
     def reset(self, x0: float = 0.0) -> None:
         """Steady state for the constant input ``x0`` (``sosfilt_zi`` scaled by ``x0``)."""
-        v = _check_sample(x0)
+        v = finite("sample", x0)
         zi = signal.sosfilt_zi(self.sos) * v
         self._state = [[float(a), float(b)] for a, b in zi]
 

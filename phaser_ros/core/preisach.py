@@ -40,6 +40,8 @@ from typing import Callable, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
+from .checks import finite
+
 __all__ = [
     "Everett",
     "GaussianEverett",
@@ -91,19 +93,9 @@ class Everett(Protocol):
     def density(self, alpha, beta): ...
 
 
-def _finite(name: str, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a real number, got {value!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"{name} must be finite, got {v!r}")
-    return v
-
-
 def _check_range(u_min: float, u_max: float) -> tuple[float, float]:
-    lo = _finite("u_min", u_min)
-    hi = _finite("u_max", u_max)
+    lo = finite("u_min", u_min)
+    hi = finite("u_max", u_max)
     if not lo < hi:
         raise ValueError(f"u_min must be < u_max, got u_min={lo!r}, u_max={hi!r}")
     return lo, hi
@@ -223,25 +215,25 @@ class GaussianEverett(_EverettBase):
         u_min: float = -1.0,
         u_max: float = 1.0,
     ) -> None:
-        self.weight = _finite("weight", weight)
+        self.weight = finite("weight", weight)
         if self.weight < 0.0:
             raise ValueError(f"weight must be >= 0, got {self.weight!r}")
-        self.centre = _finite("centre", centre)
+        self.centre = finite("centre", centre)
         if np.ndim(spread) == 0:
-            s_lo = s_hi = _finite("spread", spread)
+            s_lo = s_hi = finite("spread", spread)
         else:
             sp = tuple(spread)
             if len(sp) != 2:
                 raise ValueError(f"spread must be a float or (s_lo, s_hi), got {spread!r}")
-            s_lo = _finite("spread[0]", sp[0])
-            s_hi = _finite("spread[1]", sp[1])
+            s_lo = finite("spread[0]", sp[0])
+            s_hi = finite("spread[1]", sp[1])
         if not (s_lo > 0.0 and s_hi > 0.0):
             raise ValueError(f"spread must be > 0, got {spread!r}")
         self.spread = (s_lo, s_hi)
-        self.coercivity = _finite("coercivity", coercivity)
+        self.coercivity = finite("coercivity", coercivity)
         if self.coercivity < 0.0:
             raise ValueError(f"coercivity must be >= 0, got {self.coercivity!r}")
-        self.coercivity_scale = _finite("coercivity_scale", coercivity_scale)
+        self.coercivity_scale = finite("coercivity_scale", coercivity_scale)
         if not self.coercivity_scale > 0.0:
             raise ValueError(f"coercivity_scale must be > 0, got {self.coercivity_scale!r}")
         self.u_min, self.u_max = _check_range(u_min, u_max)
@@ -353,7 +345,7 @@ class UniformEverett(_EverettBase):
 
     def __init__(self, u_min: float = -1.0, u_max: float = 1.0, weight: float = 1.0) -> None:
         self.u_min, self.u_max = _check_range(u_min, u_max)
-        self.weight = _finite("weight", weight)
+        self.weight = finite("weight", weight)
         if self.weight < 0.0:
             raise ValueError(f"weight must be >= 0, got {self.weight!r}")
         self._scale = self.weight / (self.u_max - self.u_min) ** 2
@@ -413,8 +405,8 @@ class TabulatedEverett(_EverettBase):
         if np.any(b >= a):
             i = int(np.flatnonzero(b >= a)[0])
             raise ValueError(f"relay {i} needs beta < alpha, got alpha={a[i]!r}, beta={b[i]!r}")
-        lo = float(b.min()) if u_min is None else _finite("u_min", u_min)
-        hi = float(a.max()) if u_max is None else _finite("u_max", u_max)
+        lo = float(b.min()) if u_min is None else finite("u_min", u_min)
+        hi = float(a.max()) if u_max is None else finite("u_max", u_max)
         if lo > b.min() or hi < a.max():
             raise ValueError(f"relays lie outside [u_min, u_max] = [{lo!r}, {hi!r}]")
         self.u_min, self.u_max = _check_range(lo, hi)
@@ -629,6 +621,16 @@ class PreisachOperator:
     def saturation_output(self) -> float:
         """Output at positive saturation, ``E(u_max, u_min)``."""
         return self._e0
+
+    @property
+    def direction(self) -> int:
+        """``+1`` while the input last rose (or from negative saturation), ``-1`` while it fell."""
+        return self._dir
+
+    def memory(self) -> tuple[list[float], list[float]]:
+        """Copies of the stack: dominant extrema with the saturation corner first, and the
+        output reached at each (what an inverse needs to predict the next step)."""
+        return list(self._pts), list(self._cum)
 
     # -- evaluation ----------------------------------------------------------
     def _step(self, u: float) -> float:

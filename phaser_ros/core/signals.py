@@ -31,6 +31,8 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from .checks import finite
+
 __all__ = [
     "Plateau",
     "Segment",
@@ -61,18 +63,8 @@ def _pos(name: str, v: Any) -> float:
     return x
 
 
-def _finite(name: str, v: Any) -> float:
-    try:
-        x = float(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a finite number, got {v!r}") from None
-    if not math.isfinite(x):
-        raise ValueError(f"{name} must be a finite number, got {v!r}")
-    return x
-
-
 def _amp(name: str, v: Any) -> float:
-    x = _finite(name, v)
+    x = finite(name, v)
     if x < 0.0:
         raise ValueError(f"{name} must be >= 0 (a peak amplitude), got {v!r}")
     return x
@@ -141,8 +133,8 @@ def sine(amplitude: float, f_hz: float, duration_s: float, fs_hz: float,
     a = _amp("amplitude", amplitude)
     t, fs = _time_axis(duration_s, fs_hz)
     f = _freq("f_hz", f_hz, fs)
-    off = _finite("offset", offset)
-    ph = math.radians(_finite("phase_deg", phase_deg))
+    off = finite("offset", offset)
+    ph = math.radians(finite("phase_deg", phase_deg))
     return t, off - a * np.cos(_TWO_PI * f * t + ph)
 
 
@@ -174,8 +166,8 @@ def triangle(amplitude: float, f_hz: float, duration_s: float, fs_hz: float,
     a = _amp("amplitude", amplitude)
     t, fs = _time_axis(duration_s, fs_hz)
     f = _freq("f_hz", f_hz, fs)
-    off = _finite("offset", offset)
-    ph = _finite("phase_deg", phase_deg) / 360.0
+    off = finite("offset", offset)
+    ph = finite("phase_deg", phase_deg) / 360.0
     return t, off + a * _tri_unit(f * t + ph)
 
 
@@ -237,7 +229,7 @@ def log_sweep(amplitude: float, f1_hz: float, f2_hz: float, duration_s: float,
     a = _amp("amplitude", amplitude)
     t, fs = _time_axis(duration_s, fs_hz)
     f1, f2 = _check_sweep(f1_hz, f2_hz, fs)
-    off = _finite("offset", offset)
+    off = finite("offset", offset)
     T = float(duration_s)
     te = np.minimum(t, T)  # the last sample may round past T: hold, as the generator does
     return t, off - a * np.cos(_log_phase(te, f1, f2, T))
@@ -287,7 +279,7 @@ def fig18_continuous(amplitude_start: float, amplitude_end: float, f_start_hz: f
     t, fs = _time_axis(duration_s, fs_hz)
     f0 = _freq("f_start_hz", f_start_hz, fs)
     f1 = _freq("f_end_hz", f_end_hz, fs)
-    off = _finite("offset", offset)
+    off = finite("offset", offset)
     T = float(duration_s)
     te = np.minimum(t, T)
     env = a0 * np.exp((math.log(a1 / a0) / T) * te)
@@ -399,7 +391,7 @@ def _fig18_pieces(amplitudes, frequencies_hz, periods_per_plateau, fs_hz, offset
             or periods_per_plateau < 3:
         raise ValueError(f"periods_per_plateau must be an integer >= 3, got {periods_per_plateau!r}")
     k = int(periods_per_plateau)
-    off = _finite("offset", offset)
+    off = finite("offset", offset)
     pc = _Pieces()
     halves = [_snap_half(f, fs, snap, f"frequencies_hz[{i}]") for i, f in enumerate(freqs)]
     # sample-exact boundaries: accumulate in samples when snapping
@@ -571,7 +563,7 @@ def _plan_pieces(amplitudes, frequencies_hz, periods, fs_hz, settle_periods, off
         settle_periods, periods = periods
     P = _nonneg_int("periods", periods, 1)
     S = _nonneg_int("settle_periods", settle_periods, 0)
-    off = _finite("offset", offset)
+    off = finite("offset", offset)
     pc = _Pieces()
     segs = []
     n0 = 0
@@ -678,8 +670,8 @@ def steps(levels: Sequence[float], hold_s: Any, fs_hz: float,
 
 def _steps_pieces(levels, hold_s, fs_hz, offset):
     fs = _pos("fs_hz", fs_hz)
-    lv = _list("levels", levels, _finite)
-    off = _finite("offset", offset)
+    lv = _list("levels", levels, finite)
+    off = finite("offset", offset)
     holds = np.atleast_1d(np.asarray(hold_s, dtype=float))
     if holds.size == 1:
         holds = np.full(len(lv), float(holds[0]))
@@ -760,13 +752,13 @@ class SetpointGenerator:
         self.repeat = bool(params.pop("repeat", False))
         self.duration_s: Optional[float] = None
         self._pieces: Optional[_Pieces] = None
-        off = _finite("offset", offset)
+        off = finite("offset", offset)
         self._off = off
         if kind in ("sine", "triangle"):
             self._a = _amp("amplitude", amplitude)
             fs = params.pop("fs_hz", None)
             self._f = _freq("frequency_hz", frequency_hz, None if fs is None else _pos("fs_hz", fs))
-            ph = _finite("phase_deg", params.pop("phase_deg", 0.0))
+            ph = finite("phase_deg", params.pop("phase_deg", 0.0))
             self._ph = math.radians(ph) if kind == "sine" else ph / 360.0
         elif kind == "steps":
             pc, _, _ = _steps_pieces(params.pop("levels"), params.pop("hold_s"),

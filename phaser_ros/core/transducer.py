@@ -38,9 +38,11 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
+
+from .checks import finite
 from scipy import signal
 
 from .preisach import GaussianEverett, PreisachOperator, SumEverett
@@ -54,16 +56,6 @@ __all__ = [
 ]
 
 
-def _finite(name: str, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a real number, got {value!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"{name} must be finite, got {v!r}")
-    return v
-
-
 def _limits(name: str, value) -> tuple[float, float] | None:
     if value is None:
         return None
@@ -71,8 +63,8 @@ def _limits(name: str, value) -> tuple[float, float] | None:
         lo, hi = value
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be None or (lo, hi), got {value!r}") from None
-    lo = _finite(f"{name}[0]", lo)
-    hi = _finite(f"{name}[1]", hi)
+    lo = finite(f"{name}[0]", lo)
+    hi = finite(f"{name}[1]", hi)
     if not lo < hi:
         raise ValueError(f"{name} needs lo < hi, got {value!r}")
     return lo, hi
@@ -127,14 +119,14 @@ def discretize(system, fs_hz: float, prewarp_hz: float | None = None
     b, a : ndarray
         Discrete coefficients (``a[0] == 1``), same order as the analog filter.
     """
-    fs = _finite("fs_hz", fs_hz)
+    fs = finite("fs_hz", fs_hz)
     if fs <= 0.0:
         raise ValueError(f"fs_hz must be > 0, got {fs!r}")
     b, a = _analog_tf(system, "system")
     if prewarp_hz is None:
         k = 2.0 * fs
     else:
-        f0 = _finite("prewarp_hz", prewarp_hz)
+        f0 = finite("prewarp_hz", prewarp_hz)
         if not 0.0 < f0 < 0.5 * fs:
             raise ValueError(f"prewarp_hz must be in (0, fs/2) = (0, {0.5 * fs!r}), got {f0!r}")
         w0 = 2.0 * math.pi * f0
@@ -265,10 +257,10 @@ class Transducer:
                 raise ValueError(f"hysteresis must be a PreisachOperator, an Everett or None, "
                                  f"got {hysteresis!r}")
         self.hysteresis = hysteresis
-        self.fs_hz = _finite("fs_hz", fs_hz)
+        self.fs_hz = finite("fs_hz", fs_hz)
         if self.fs_hz <= 0.0:
             raise ValueError(f"fs_hz must be > 0, got {self.fs_hz!r}")
-        self.linear_gain = _finite("linear_gain", linear_gain)
+        self.linear_gain = finite("linear_gain", linear_gain)
         if linear_filter is not None and self.linear_gain == 0.0:
             raise ValueError("linear_filter given with linear_gain=0.0: the branch would be "
                              "zero; set linear_gain (the branch is linear_gain * F(s))")
@@ -281,13 +273,13 @@ class Transducer:
                      else _Stream(*discretize(dynamics, self.fs_hz, prewarp_hz)))
         self.input_saturation = _limits("input_saturation", input_saturation)
         self.output_saturation = _limits("output_saturation", output_saturation)
-        self.dead_band = _finite("dead_band", dead_band)
+        self.dead_band = finite("dead_band", dead_band)
         if self.dead_band < 0.0:
             raise ValueError(f"dead_band must be >= 0, got {self.dead_band!r}")
-        self.noise_std = _finite("noise_std", noise_std)
+        self.noise_std = finite("noise_std", noise_std)
         if self.noise_std < 0.0:
             raise ValueError(f"noise_std must be >= 0, got {self.noise_std!r}")
-        self.offset = _finite("offset", offset)
+        self.offset = finite("offset", offset)
         self.seed = seed
         self._rng = random.Random(seed)
         self.reset()
@@ -306,7 +298,7 @@ class Transducer:
         float
             The noise-free output at rest (output units).
         """
-        u0 = _finite("u0", u0)
+        u0 = finite("u0", u0)
         self._rng = random.Random(self.seed)
         v = self._front(u0)
         if self._dyn is not None and self.dynamics_at == "input":
@@ -634,8 +626,8 @@ def make_transducer(name: str, fs_hz: float | None = None, noise_std: float | No
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
     info = PRESETS[name]
-    fs = info.fs_hz if fs_hz is None else _finite("fs_hz", fs_hz)
+    fs = info.fs_hz if fs_hz is None else finite("fs_hz", fs_hz)
     if fs <= 0.0:
         raise ValueError(f"fs_hz must be > 0, got {fs!r}")
-    ns = info.noise_std if noise_std is None else _finite("noise_std", noise_std)
+    ns = info.noise_std if noise_std is None else finite("noise_std", noise_std)
     return _build(name, info.params, fs, ns, seed)

@@ -63,14 +63,12 @@ from typing import Sequence, Tuple
 import numpy as np
 from scipy import interpolate, signal
 
+from .checks import finite, finite_signal, sample_rate
 from .phasers import (
     LeadPhaser,
     _check_angle,
     _check_band,
-    _check_fs,
     _check_order,
-    _check_sample,
-    _check_signal,
     _freq_array,
 )
 
@@ -110,7 +108,7 @@ class InstantaneousMagnitude:
 
     def reset(self, m0: float = 0.0) -> None:
         """Set the estimate to ``|m0|``."""
-        self.value = abs(_check_sample(m0))
+        self.value = abs(finite("sample", m0))
 
     def __repr__(self) -> str:
         return "InstantaneousMagnitude()"
@@ -146,7 +144,7 @@ class LoopAmplitudeEstimator:
 
     def reset(self, m0: float = 0.0) -> None:
         """Forget the reversals; the estimate is ``|m0|`` until two reversals are seen."""
-        self.value = abs(_check_sample(m0))
+        self.value = abs(finite("sample", m0))
         self._start = None  # first sample after reset
         self._dir = 0  # +1 rising, -1 falling, 0 unknown
         self._ext = 0.0  # running extreme in the current direction
@@ -419,7 +417,7 @@ class VariablePhaser:
         grid_per_interval: int = 64,
     ):
         amps, angles = _parse_table(table)
-        fs = _check_fs(fs_hz)
+        fs = sample_rate(fs_hz)
         band = _check_band(band_hz, fs)
         n = _check_order(order)
         designs = [LeadPhaser(float(a), band, n, fs, refine=refine) for a in angles]
@@ -478,7 +476,7 @@ class VariablePhaser:
             ``1 - stability_margin`` at any grid magnitude (knots included).
         """
         amps = _check_amplitudes(amplitudes)
-        fs = _check_fs(fs_hz)
+        fs = sample_rate(fs_hz)
         try:
             tables = [np.atleast_2d(np.asarray(s, dtype=float)) for s in sos_list]
         except (TypeError, ValueError):
@@ -595,13 +593,13 @@ class VariablePhaser:
 
     def sos_at(self, magnitude: float) -> np.ndarray:
         """SOS array ``(n_sections, 6)`` of the frozen filter at ``magnitude`` (end values held)."""
-        a = _check_sample(magnitude)
+        a = finite("sample", magnitude)
         secs = self._sections_from_values(self._interp(a))
         return np.array([[b0, b1, b2, 1.0, a1, a2] for b0, b1, b2, a1, a2 in secs])
 
     def angle_at(self, magnitude: float) -> float:
         """Table angle (deg) interpolated at ``magnitude`` (end values held)."""
-        a = _check_sample(magnitude)
+        a = finite("sample", magnitude)
         return self._angle_interp(a)[0] if self._angle_interp is not None else float("nan")
 
     def check_stability(self) -> float:
@@ -689,8 +687,8 @@ class VariablePhaser:
 
     def filter(self, x, magnitude_signal) -> np.ndarray:
         """Step through arrays ``x`` and ``magnitude_signal`` (same length)."""
-        x = _check_signal(x)
-        m = _check_signal(np.broadcast_to(np.asarray(magnitude_signal, dtype=float), x.shape).copy())
+        x = finite_signal("signal", x)
+        m = finite_signal("signal", np.broadcast_to(np.asarray(magnitude_signal, dtype=float), x.shape).copy())
         step = self.step
         return np.array([step(xi, mi) for xi, mi in zip(x.tolist(), m.tolist())])
 
@@ -705,7 +703,7 @@ class VariablePhaser:
             Initial magnitude estimate (held by the loop estimator until two
             reversals are seen).
         """
-        v = _check_sample(x0)
+        v = finite("sample", x0)
         self._estimator.reset(m0)
         self.magnitude = float(getattr(self._estimator, "value", abs(m0)))
         self._a_key = None

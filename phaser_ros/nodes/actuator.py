@@ -45,12 +45,9 @@ exits 0 -- the actuator is left at the safe value.
 from __future__ import annotations
 
 import math
-import os
 import sys
 from collections import deque
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from std_srvs.srv import Trigger
 
 from msg_defs.msg import StampedScalar
@@ -68,7 +65,7 @@ from phaser_ros.ros.diagnostics import (
 )
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS
-from phaser_ros.ros.runtime import default_discovery, init, make_executor, now_ns, spin
+from phaser_ros.ros.runtime import now_ns, run_node
 
 __all__ = ["ActuatorNode", "PARAMETERS", "main"]
 
@@ -305,28 +302,7 @@ class ActuatorNode(PhaserNode):
 
 def main(args=None) -> int:
     """Run the actuator node (``ros2 run phaser_ros actuator``)."""
-    discovery = default_discovery()
-    stop = init(args)  # rclpy.init, with SIGINT/SIGTERM requesting a clean stop
-    node = None
-    try:
-        node = ActuatorNode()
-        node.get_logger().info(discovery)
-        if stop.rt_status:
-            node.get_logger().info(stop.rt_status)
-        executor = make_executor()
-        executor.add_node(node)
-        spin(executor, stop)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as exc:  # bad parameters: say which, exit non-zero
-        print(f"actuator: {exc}", file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.shutdown()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 1 if node is not None and node.failed else 0
+    return run_node("actuator", ActuatorNode, args)
 
 
 if __name__ == "__main__":

@@ -77,11 +77,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import sys
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
@@ -107,8 +104,7 @@ from phaser_ros.ros.diagnostics import (
 from phaser_ros.ros.loop import RingStats
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, STATE_QOS
-from phaser_ros.ros.runtime import (default_discovery, executor_name, init, make_executor,
-                                     now_ns, realtime_thread, spin)
+from phaser_ros.ros.runtime import executor_name, now_ns, realtime_thread, run_node
 
 __all__ = ["ControllerNode", "PARAMETERS", "CONTROLLER_PARAMETERS", "main"]
 
@@ -646,34 +642,16 @@ class ControllerNode(PhaserNode):
 
 
 
+def _prepare(node: ControllerNode, executor) -> None:
+    rt = node.params.values["rt_priority"]
+    if rt > 1:
+        node.get_logger().info("executor thread: " + realtime_thread(rt - 1))
+    node.executor_name = executor_name(executor)
+
+
 def main(args=None) -> int:
     """Run the controller node (``ros2 run phaser_ros controller``)."""
-    discovery = default_discovery()
-    stop = init(args)  # rclpy.init, with SIGINT/SIGTERM requesting a clean stop
-    node = None
-    try:
-        node = ControllerNode()
-        node.get_logger().info(discovery)
-        if stop.rt_status:
-            node.get_logger().info(stop.rt_status)
-        rt = node.params.values["rt_priority"]
-        if rt > 1:
-            node.get_logger().info("executor thread: " + realtime_thread(rt - 1))
-        executor = make_executor()
-        node.executor_name = executor_name(executor)
-        executor.add_node(node)
-        spin(executor, stop)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as exc:  # bad parameters: say which, exit non-zero
-        print(f"controller: {exc}", file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.shutdown()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 1 if node is not None and node.failed else 0
+    return run_node("controller", ControllerNode, args, prepare=_prepare)
 
 
 if __name__ == "__main__":

@@ -40,12 +40,9 @@ arrival on the host clock.
 from __future__ import annotations
 
 import math
-import os
 import sys
 
-import rclpy
 from geometry_msgs.msg import PointStamped
-from rclpy.executors import ExternalShutdownException
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
@@ -60,7 +57,8 @@ from phaser_ros.ros.diagnostics import (
 )
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import METRICS_QOS, PAIR_QOS, SAMPLES_QOS, STATE_QOS
-from phaser_ros.ros.runtime import default_discovery, init, make_executor, now_ns, spin
+from phaser_ros.ros.runtime import now_ns, run_node
+from phaser_ros.ros.stamps import set_stamp, stamp_to_ns
 
 __all__ = ["MonitorNode", "PARAMETERS", "main"]
 
@@ -207,7 +205,7 @@ class MonitorNode(PhaserNode):
         self._last_state = msg  # read by the diagnostics report (only the latest counts)
         st = msg.header.stamp
         self._push(getattr(msg, p["input_field"]), getattr(msg, p["output_field"]),
-                   st.sec * 1_000_000_000 + st.nanosec)
+                   stamp_to_ns(st))
 
     def publish_diagnostics(self):
         """Hand the latest controller state to its checks, then report (once per
@@ -251,7 +249,7 @@ class MonitorNode(PhaserNode):
         if self.samples_pub is not None:
             pt = self._point
             pt.point.x, pt.point.y, pt.point.z = x, y, float(k)
-            pt.header.stamp.sec, pt.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+            set_stamp(pt.header, ns)
             self.samples_pub.publish(pt)
         if result is not None:
             self._publish(result, ns)
@@ -260,7 +258,7 @@ class MonitorNode(PhaserNode):
         m = self._metrics
         # the stamp of the sample that closed the loop: the inputs' time base
         # (live: the host clock the loop nodes stamp with; replay: the bag's)
-        m.header.stamp.sec, m.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+        set_stamp(m.header, ns)
         m.loop_index = r.index
         m.arc_length = r.L
         m.average_measure = r.M
@@ -296,34 +294,13 @@ class MonitorNode(PhaserNode):
 
 def _ns(msg) -> int:
     st = msg.header.stamp
-    return st.sec * 1_000_000_000 + st.nanosec
+    return stamp_to_ns(st)
 
 
 
 def main(args=None) -> int:
     """Run the monitor node (``ros2 run phaser_ros monitor``)."""
-    discovery = default_discovery()
-    stop = init(args)  # rclpy.init, with SIGINT/SIGTERM requesting a clean stop
-    node = None
-    try:
-        node = MonitorNode()
-        node.get_logger().info(discovery)
-        if stop.rt_status:
-            node.get_logger().info(stop.rt_status)
-        executor = make_executor()
-        executor.add_node(node)
-        spin(executor, stop)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as exc:  # bad parameters: say which, exit non-zero
-        print(f"monitor: {exc}", file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.shutdown()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 1 if node is not None and node.failed else 0
+    return run_node("monitor", MonitorNode, args)
 
 
 if __name__ == "__main__":

@@ -28,8 +28,6 @@ from __future__ import annotations
 
 import sys
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
@@ -38,7 +36,7 @@ from phaser_ros.ros.base import PhaserNode, monotonic
 from phaser_ros.ros.diagnostics import OK, FunctionCheck, LoopTimingCheck, Status
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import SETPOINT_QOS
-from phaser_ros.ros.runtime import default_discovery, init, make_executor, spin
+from phaser_ros.ros.runtime import run_node
 
 __all__ = ["SetpointNode", "PARAMETERS", "SIGNAL_PARAMETERS", "build_generator", "main"]
 
@@ -247,28 +245,7 @@ class SetpointNode(PhaserNode):
 
 def main(args=None) -> int:
     """Run the setpoint node (``ros2 run phaser_ros setpoint``)."""
-    discovery = default_discovery()
-    stop = init(args)  # rclpy.init, with SIGINT/SIGTERM requesting a clean stop
-    node = None
-    try:
-        node = SetpointNode()
-        node.get_logger().info(discovery)
-        if stop.rt_status:
-            node.get_logger().info(stop.rt_status)
-        executor = make_executor()
-        executor.add_node(node)
-        spin(executor, stop)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as exc:  # bad parameters: say which, exit non-zero
-        print(f"setpoint: {exc}", file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.shutdown()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 1 if node is not None and node.failed else 0
+    return run_node("setpoint", SetpointNode, args)
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ import numpy as np
 
 from ..core.actuator_id import IdentificationError, Record, pair_samples
 from ..core.excitation import LABEL_PREFIX, ExcitationPlan, ExcitationSegment, segment_label
+from .stamps import set_stamp, stamp_to_ns
 
 __all__ = ["RosIdentifier", "format_hms"]
 
@@ -149,8 +150,7 @@ class RosIdentifier:
         with self._pub_lock:
             msg = self._msg
             msg.value = float(value)
-            msg.header.stamp.sec = target_ns // 1_000_000_000
-            msg.header.stamp.nanosec = target_ns % 1_000_000_000
+            set_stamp(msg.header, target_ns)
             msg.header.frame_id = label
             t_pub = time.time_ns()
             self.pub.publish(msg)
@@ -178,7 +178,7 @@ class RosIdentifier:
 
     def _on_applied(self, msg) -> None:
         st = msg.header.stamp
-        self.applied.append((st.sec * 1_000_000_000 + st.nanosec, msg.value, time.time_ns()))
+        self.applied.append((stamp_to_ns(st), msg.value, time.time_ns()))
 
     def abort(self, reason: str) -> None:
         """Stop the plan: ramp to rest (callable from any thread)."""
@@ -196,7 +196,7 @@ class RosIdentifier:
 
     def _on_disp(self, msg) -> None:
         st = msg.header.stamp
-        t_k = st.sec * 1_000_000_000 + st.nanosec
+        t_k = stamp_to_ns(st)
         rx = time.time_ns()
         y = msg.value
         self.disp.append((t_k, rx, y))
@@ -435,8 +435,7 @@ class RosIdentifier:
         msg = StampedScalar()
 
         def ser(stamp: int, value: float, frame: str) -> bytes:
-            msg.header.stamp.sec = stamp // 1_000_000_000
-            msg.header.stamp.nanosec = stamp % 1_000_000_000
+            set_stamp(msg.header, stamp)
             msg.header.frame_id = frame
             msg.value = float(value)
             return serialize_message(msg)

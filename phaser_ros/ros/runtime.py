@@ -12,6 +12,7 @@ from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from .loop import set_fifo
+from .stamps import set_stamp, stamp_to_ns  # noqa: F401  (re-exported for the nodes)
 
 __all__ = [
     "init",
@@ -22,7 +23,7 @@ __all__ = [
     "set_stamp",
     "stamp_to_ns",
     "now_ns",
-    "default_discovery",
+    "run_node",
     "configure_middleware",
     "fastdds_profile_path",
     "realtime_thread",
@@ -183,9 +184,58 @@ def configure_middleware(env=None) -> str:
             "a peer that exits abruptly can stall the loop ~333 ms")
 
 
-def default_discovery() -> str:
-    """Alias of :func:`configure_middleware` (the nodes' ``main()`` call it first)."""
-    return configure_middleware()
+def run_node(name: str, make_node, args=None, prepare=None) -> int:
+    """The nodes' ``main()``: middleware set-up, init, construct, spin, clean stop.
+
+    Parameters
+    ----------
+    name : str
+        Node name for the error line (``"controller"``).
+    make_node : callable
+        Builds the node (after ``rclpy.init``); a ``ValueError`` it raises is
+        a bad configuration (parameters, model file): printed as one line,
+        exit code 2.  Errors after construction are not caught here: they
+        print their traceback (after the clean-up below).
+    args : list of str, optional
+        ``sys.argv``-like arguments (``--ros-args ...``) for ``rclpy.init``.
+    prepare : callable, optional
+        ``prepare(node, executor)`` before spinning (extra logs, thread set-up).
+
+    Returns
+    -------
+    int
+        0 on a requested stop (SIGINT/SIGTERM), 1 if the node reports
+        ``failed``, 2 on a bad configuration.
+    """
+    import sys
+
+    from rclpy.executors import ExternalShutdownException
+
+    discovery = configure_middleware()  # before rclpy.init: it reads the environment
+    stop = init(args)  # rclpy.init, with SIGINT/SIGTERM requesting a clean stop
+    node = None
+    try:
+        try:
+            node = make_node()
+        except ValueError as exc:  # bad parameters: say which, exit non-zero
+            print(f"{name}: {exc}", file=sys.stderr)
+            return 2
+        node.get_logger().info(discovery)
+        if stop.rt_status:
+            node.get_logger().info(stop.rt_status)
+        executor = make_executor()
+        if prepare is not None:
+            prepare(node, executor)
+        executor.add_node(node)
+        spin(executor, stop)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.shutdown()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 1 if node is not None and node.failed else 0
 
 
 def init(args=None) -> ShutdownRequest:
@@ -231,14 +281,4 @@ def executor_name(executor: Executor) -> str:
     return "EventsExecutor" if "Events" in name else name
 
 
-def set_stamp(header, ns: int) -> None:
-    """Write ``ns`` (int nanoseconds since the epoch) into ``header.stamp`` in place."""
-    stamp = header.stamp
-    stamp.sec = ns // 1_000_000_000
-    stamp.nanosec = ns % 1_000_000_000
-
-
-def stamp_to_ns(stamp) -> int:
-    """``builtin_interfaces/Time`` -> int nanoseconds."""
-    return stamp.sec * 1_000_000_000 + stamp.nanosec
 
