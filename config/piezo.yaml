@@ -56,11 +56,11 @@ controller:
     order: 4
     refine: true
     angle_deg: 2.5334598350515223  # deg
-    table_amplitudes: [0.5341964869730706, 1.126296711630776, 1.7620706646202298, 2.4286941584328057, 3.114890609764732, 3.81099983305841, 4.509005017233363]  # input units
+    table_amplitudes: [0.5341964869730706, 1.126296711630776, 1.7620706646202298, 2.4286941584328057, 3.114890609764732, 3.81099983305841, 4.509005017233363]  # output units (magnitude_source reference), else input units
     table_angles_deg: [1.5414844393269431, 2.5334598350515223, 3.1963375665650124, 3.6265485319775066, 3.88882138852014, 4.028000139521143, 4.076044544442371]  # deg
     magnitude_estimator: "loop"
     magnitude_source: "reference"
-    estimator_dead_band: 0.005341964869730707  # input units
+    estimator_dead_band: 0.005341964869730707  # units of magnitude_source
     interpolation: "pchip"
     command_min: -5.0  # input units
     command_max: 5.0  # input units

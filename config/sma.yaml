@@ -56,11 +56,11 @@ controller:
     order: 6
     refine: true
     angle_deg: 38.171983450441815  # deg
-    table_amplitudes: [0.2971336525545545, 0.5893614573153977, 0.7574726983079207, 0.7705221508519277, 0.7747725311900204]  # input units
+    table_amplitudes: [0.2971336525545545, 0.5893614573153977, 0.7574726983079207, 0.7705221508519277, 0.7747725311900204]  # output units (magnitude_source reference), else input units
     table_angles_deg: [49.05350943245471, 42.89027317337903, 38.171983450441815, 31.576831598931065, 26.591904678289723]  # deg
     magnitude_estimator: "loop"
     magnitude_source: "reference"
-    estimator_dead_band: 0.002971336525545545  # input units
+    estimator_dead_band: 0.002971336525545545  # units of magnitude_source
     interpolation: "pchip"
     command_min: -10.0  # input units
     command_max: 10.0  # input units

@@ -33,7 +33,7 @@ from phaser_ros.bag import analyze
 from phaser_ros.bag.io import BagReader, BagWriter, convert_bag
 from phaser_ros.core.measures import LoopMeasureAccumulator
 
-from test_bag_io import SAMPLE, SHARED_BAGS, tree_state  # noqa: I001 - sibling test module
+from test_bag_io import SAMPLE, REAL_BAGS, tree_state  # noqa: I001 - sibling test module
 
 RTOL = 1e-9
 
@@ -242,18 +242,16 @@ def test_bad_input_through_the_command_line(tmp_path):
 # ------------------------------------------------------- real rosbag2 bags
 
 
-def _shared(name: str) -> Path:
-    path = SHARED_BAGS / name
-    if not path.exists():
-        pytest.skip(f"real rosbag2 bags not found at {SHARED_BAGS} (the shared/ folder beside "
-                    "the repository)")
+def _real_bag(name: str) -> Path:
+    path = REAL_BAGS / name
+    assert path.exists(), f"{path} is missing from the repository"
     return path
 
 
 @pytest.mark.parametrize("name", ["talker_mcap", "talker_sqlite3", "talker_mcap/talker.mcap",
                                   "talker_sqlite3/talker.db3"])
 def test_real_bags_without_numeric_topic_say_so(capsys, name):
-    path = _shared(name)
+    path = _real_bag(name)
     before = tree_state(path)
     code, out, err = run_cli(capsys, path)
     assert code == 2 and err.count("\n") == 1
@@ -263,7 +261,7 @@ def test_real_bags_without_numeric_topic_say_so(capsys, name):
 
 
 def test_real_bag_with_numeric_fields_lists_them(capsys):
-    path = _shared("cdr_test_mcap")
+    path = _real_bag("cdr_test_mcap")
     code, _, err = run_cli(capsys, path)
     assert code == 2 and "no topic /controller_state" in err
     assert "/test_topic.float32_value, /test_topic.float64_value" in err

@@ -12,7 +12,7 @@ Properties checked
   carry ``offered_qos_profiles`` and ``topic_type_hash``, the stored type
   hashes equal rosidl's (the ``.json`` type descriptions installed with
   msg_defs) and the message definitions are ``ros2msg`` text.
-* The real rosbag2 test bags (../shared/data/rosbag2) read, including their
+* The real rosbag2 test bags (tests/data/rosbag2) read, including their
   quirks (QoS text not matching the data file, bogus stored definitions,
   types known only from stored definitions).
 * Bad input is one BagError line naming the file: missing path, not a bag,
@@ -48,7 +48,8 @@ from phaser_ros.bag.io import (
 
 REPO = Path(__file__).resolve().parent.parent
 SAMPLE = REPO / "tests" / "data" / "sample_bag"
-SHARED_BAGS = (REPO / ".." / "shared" / "data" / "rosbag2").resolve()
+#: bags written by the real ROS 2 tools (ros2/rosbag2 test resources, Apache-2.0; see its README)
+REAL_BAGS = REPO / "tests" / "data" / "rosbag2"
 COUNTS = {"/controller_state": 1300, "/setpoint": 1300, "/displacement": 1300,
           "/hysteresis_metrics": 4}
 
@@ -391,11 +392,9 @@ def test_unknown_type_is_stored_without_definition_and_skipped_with_a_note(tmp_p
 # ----------------------------------------------------------- real rosbag2 bags
 
 
-def _shared(name: str) -> Path:
-    path = SHARED_BAGS / name
-    if not path.exists():
-        pytest.skip(f"real rosbag2 bags not found at {SHARED_BAGS} (the shared/ folder beside "
-                    "the repository); nothing to check against")
+def _real_bag(name: str) -> Path:
+    path = REAL_BAGS / name
+    assert path.exists(), f"{path} is missing from the repository"
     return path
 
 
@@ -404,7 +403,7 @@ def _shared(name: str) -> Path:
     ("talker_mcap/talker.mcap", "mcap", None), ("talker_sqlite3/talker.db3", "sqlite3", None),
 ])
 def test_real_talker_bags_read(name, storage, version):
-    path = _shared(name)
+    path = _real_bag(name)
     before = tree_state(path)
     with BagReader(path) as bag:
         assert bag.storage == storage and bag.version == version
@@ -427,7 +426,7 @@ def test_real_talker_bags_read(name, storage, version):
 
 @pytest.mark.parametrize("name", ["cdr_test_mcap", "cdr_test_mcap/cdr_test_0.mcap"])
 def test_real_bag_with_types_known_only_from_stored_definitions(name):
-    path = _shared(name)
+    path = _real_bag(name)
     with BagReader(path) as bag:
         assert {n: t.count for n, t in bag.topics.items()} == {"/array_topic": 4,
                                                                 "/test_topic": 3}

@@ -9,8 +9,7 @@ tests write them (the tool under test is not used to make them):
 * service-event topics (``*/_service_event``, ``pkg/srv/Name_Event``) decode
   from the ``.srv`` definition the bag stores, also with ``MSG:`` blocks of
   the types they use; their ``request.field`` / ``response.field`` are
-  signals; the real rosbag2 bag ``services_mcap`` decodes (skipped with a
-  reason when ``../shared/data`` is absent);
+  signals; the real rosbag2 bag ``services_mcap`` (tests/data/rosbag2) decodes;
 * an undecodable topic is reported as "skipped (unknown type)", also when it
   leaves the bag without usable signal;
 * a folder of several ``.mcap`` files without metadata is one split bag only
@@ -29,7 +28,7 @@ import pytest
 from phaser_ros.bag import analyze
 from phaser_ros.bag.io import BagError, BagReader
 
-from test_bag_io import SHARED_BAGS, tree_state  # noqa: I001 - sibling test module
+from test_bag_io import REAL_BAGS, tree_state  # noqa: I001 - sibling test module
 
 BASIC_TYPES = "\n".join(f"{t} {t}_value" for t in (
     "bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16",
@@ -220,10 +219,7 @@ def test_service_event_fields_are_signals(service_bag, capsys):
 
 
 def test_real_rosbag2_bag_with_service_events():
-    path = SHARED_BAGS / "services_mcap"
-    if not path.exists():
-        pytest.skip(f"real rosbag2 bags not found at {SHARED_BAGS} (../shared/data beside the "
-                    "repository): the services_mcap bag cannot be checked")
+    path = REAL_BAGS / "services_mcap"
     before = tree_state(path)
     with BagReader(path) as bag:
         for name in ("/test_service1/_service_event", "/test_service2/_service_event"):

@@ -8,6 +8,7 @@ must be; the presets are exercised once with a reduced identification.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -73,9 +74,12 @@ def test_ros_params_have_exactly_the_documented_keys_with_their_types():
         assert isinstance(params[name], typ), name
         if typ is list:
             assert params[name] and all(isinstance(v, float) for v in params[name])
-    import phaser_ros.core.design as d
-    for name in ROS_PARAMETERS:  # documented in the module docstring
-        assert f"``{name}``" in d.__doc__
+    from phaser_ros.core.parameters import SPEC
+
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text(encoding="utf-8")
+    for name in ROS_PARAMETERS:  # documented once (the spec), and in the README's table
+        assert SPEC[name].doc, name
+        assert f"| controller | `{name}` |" in readme, name
 
 
 def test_yaml_round_trip_keeps_doubles_doubles(tmp_path):

@@ -61,6 +61,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from ..core.design import inband_gains
+
 __all__ = [
     "CONTROLLERS",
     "TestPlan",
@@ -123,12 +125,6 @@ class TestPlan:
     extra: tuple = ()
 
 
-def _quasistatic_gain(response: Any, q: Sequence[float]) -> np.ndarray:
-    fr = np.asarray(response.frequencies_hz, dtype=float)
-    sel = (fr >= q[0] * (1 - 1e-9)) & (fr <= q[1] * (1 + 1e-9))
-    return np.asarray(response.gain, dtype=float)[:, sel].mean(axis=1)
-
-
 def test_plan(response: Any, quasistatic_hz: Sequence[float], frequencies_hz: Sequence[float],
               fs_hz: float, *, output_range: tuple[float, float], periods: int = 5,
               fig18_hz: tuple[float, float] | None = None,
@@ -164,7 +160,7 @@ def test_plan(response: Any, quasistatic_hz: Sequence[float], frequencies_hz: Se
     if int(periods) != periods or periods < 2:
         raise ValueError(f"periods must be an integer >= 2, got {periods!r}")
     amps = np.asarray(response.amplitudes, dtype=float)
-    g = _quasistatic_gain(response, quasistatic_hz)
+    g = inband_gains(response, quasistatic_hz)
     lo, hi = (float(v) for v in output_range)
     if not hi > lo:
         raise ValueError(f"output_range must satisfy lo < hi, got {output_range!r}")
@@ -666,7 +662,6 @@ def prepare(preset: str | None = None, config_path: str | None = None, quick: bo
     """Plant, design, model and test plan for ``--preset`` or ``--config`` (see ``main``)."""
     from ..core import actuator_id as ident_mod
     from ..core.excitation import default_plan
-    from ..core.design import ControllerConfig
     from ..core.inverse import PreisachModel
     from ..core.transducer import PRESETS, make_transducer
 

@@ -85,6 +85,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from ..core.excitation import FULL, QUICK, ExperimentPlan
+from ..core.design import inband_gains
 from ..jsonable import jsonable
 
 __all__ = [
@@ -182,12 +183,6 @@ def _unsaturated_bw(freqs: Sequence[float], gains: Sequence[float], u_peak: Sequ
             break
         f_ok = float(f)
     return f_ok
-
-
-def _quasistatic_gain(response: Any, q: Sequence[float]) -> np.ndarray:
-    fr = np.asarray(response.frequencies_hz, dtype=float)
-    sel = (fr >= q[0] * (1 - 1e-9)) & (fr <= q[1] * (1 + 1e-9))
-    return np.asarray(response.gain, dtype=float)[:, sel].mean(axis=1)
 
 
 # ---------------------------------------------------------------------------
@@ -436,7 +431,7 @@ def piezo_experiment(plan: ExperimentPlan = FULL, keep_traces: bool = False) -> 
     q = cfg.notes["quasistatic_hz"]
     t_amps = np.asarray(cfg.notes["identified_amplitudes"])
     t_lags = np.asarray(cfg.notes["identified_lag_deg"])
-    gains = _quasistatic_gain(resp, q)
+    gains = inband_gains(resp, q)
     out_amp = PchipInterpolator(t_amps, gains * t_amps)  # input amplitude -> output amplitude
     lag_of = PchipInterpolator(t_amps, t_lags)  # input amplitude -> lag (deg)
     # schedule of the ideal/oracle in the table's own units

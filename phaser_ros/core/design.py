@@ -17,76 +17,16 @@ that :func:`make_controller` turns into a running
 :meth:`ControllerConfig.to_ros_params` / :meth:`ControllerConfig.write_yaml`
 turn into a ROS 2 parameter file for the controller node.
 
-ROS parameters (the controller node reads exactly these keys)
--------------------------------------------------------------
-Every value is typed as listed (a ``double`` never receives an integer in
-the YAML: ``1.0``, not ``1``); no list is empty.
-
-=======================  =========  ==========================================
-name                     type       meaning (units)
-=======================  =========  ==========================================
-``rate_hz``              double     controller rate (Hz); the phaser is
-                                    discretized for it
-``mode``                 string     ``variable`` | ``fixed`` | ``hilbert`` |
-                                    ``pd`` | ``gain_only`` |
-                                    ``inverse_preisach`` (inverse-model
-                                    feed-forward, no phaser) |
-                                    ``inverse_preisach_fixed`` /
-                                    ``inverse_preisach_variable`` (the same
-                                    with the phaser on the feedback path)
-``loop_gain``            double     proportional gain K (command units per
-                                    output unit), >= 0
-``integral_hz``          double     PI corner: integral term K·2π·f·∫e (Hz);
-                                    0 = no integral action
-``feedforward_gain``     double     kff, command units per output unit
-                                    (≈ 1 / plant gain in band)
-``band_hz``              double[2]  operational band [f1, f2] of the phaser (Hz)
-``order``                int        lead order (zero/pole pairs)
-``refine``               bool       least-squares refinement of the lead roots
-``angle_deg``            double     fixed phaser angle, positive = lead (deg)
-``table_amplitudes``     double[]   variable phaser: peak magnitudes of the
-                                    scheduling signal, increasing -- output
-                                    units (``g(A_j)·A_j``) when
-                                    ``magnitude_source`` is ``reference``,
-                                    input units (A_j) otherwise
-``table_angles_deg``     double[]   variable phaser: angles θ_j at A_j (deg)
-``magnitude_estimator``  string     ``loop`` (half peak-to-peak of the last two
-                                    reversals) | ``instantaneous`` (|m|, Fig. 20)
-``magnitude_source``     string     signal whose magnitude selects the angle:
-                                    ``reference`` (the set point r) |
-                                    ``input`` (the phaser input) | ``command``
-``estimator_dead_band``  double     reversal dead band of the loop estimator
-                                    (input units)
-``interpolation``        string     ``pchip`` | ``linear`` (angle over amplitude)
-``command_min``          double     actuator driver's lower limit (input units)
-``command_max``          double     actuator driver's upper limit (input units)
-``rolloff_hz``           double     roll-off low-pass on the feedback
-                                    correction (Hz); 0 = none
-``rolloff_order``        int        1 or 2
-``anti_windup``          bool       conditional integration while saturated
-``pd_frequency_hz``      double     design frequency of the PD phaser (Hz)
-``hilbert_numtaps``      int        FIR length of the Hilbert phaser (odd;
-                                    0 = smallest meeting the band)
-``integral_leak_hz``     double     leak ``fl`` of the integrator (Hz):
-                                    ``C = K (1 + 2π fi / (s + 2π fl))``;
-                                    0 = pure integrator (PI); with integral
-                                    action ``fl < fi`` (else the "integral"
-                                    is a low-pass with a DC boost below 2)
-``notch_hz``             double     notch on the feedback correction at an
-                                    identified resonance (Hz); 0 = none
-``notch_zero_damping``   double     damping of the notch's zeros (that of
-                                    the resonance), >= 0
-``notch_pole_damping``   double     damping of the notch's poles, > the
-                                    zeros' (depth ``ζz/ζp``)
-``lag_hz``               double     lag compensator on the feedback
-                                    correction: its zero (Hz); 0 = none
-``lag_ratio``            double     its low-frequency boost ``β`` > 1 (pole
-                                    at ``lag_hz/β``, unit DC gain)
-``model_file``           string     Preisach model for the ``inverse_preisach*``
-                                    modes: the ``.identification.json`` that
-                                    ``phaser-ros identify`` writes beside the
-                                    YAML (or a model JSON); "" = none
-=======================  =========  ==========================================
+ROS parameters
+--------------
+The controller node reads exactly the keys of
+:data:`phaser_ros.core.parameters.CONTROLLER_PARAMETERS` -- names, types,
+units, ranges and meanings are written there once (the README's table is
+generated from it).  Every value is typed as listed (a ``double`` never
+receives an integer in the YAML: ``1.0``, not ``1``); no list is empty.
+The integrator is ``C = K (1 + 2 pi fi / (s + 2 pi fl))`` with
+``fi = integral_hz``, ``fl = integral_leak_hz`` (``fl < fi``: else the
+"integral" is a low-pass with a DC boost below 2).
 
 A node builds its controller with
 ``make_controller(ControllerConfig.from_ros_params(params))``; the
@@ -109,12 +49,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import field
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .control import MAGNITUDE_SOURCES, MODES, PhaserController
+from .checks import finite
+from .control import PhaserController
+from .parameters import (CONFIG_MODES, CONTROLLER_PARAMETERS, INVERSE_MODES,  # noqa: F401
+                         check_value)
 
 __all__ = [
     "ControllerConfig",
@@ -133,50 +76,10 @@ __all__ = [
     "plant_rows",
 ]
 
-#: parameter name -> (python type, units, one-line description); the ROS
-#: controller node declares exactly these.
+#: parameter name -> (python type, units, one-line description), from the one
+#: specification (:data:`~phaser_ros.core.parameters.CONTROLLER_PARAMETERS`)
 ROS_PARAMETERS: dict[str, tuple[type, str, str]] = {
-    "rate_hz": (float, "Hz", "controller rate"),
-    "mode": (str, "", "variable | fixed | hilbert | pd | gain_only | inverse_preisach | "
-                      "inverse_preisach_fixed | inverse_preisach_variable"),
-    "loop_gain": (float, "command/output", "proportional loop gain K"),
-    "integral_hz": (float, "Hz", "PI corner frequency (0: no integral action)"),
-    "feedforward_gain": (float, "command/output", "feed-forward gain kff"),
-    "band_hz": (list, "Hz", "operational band [f1, f2] of the phaser"),
-    "order": (int, "", "lead order (zero/pole pairs)"),
-    "refine": (bool, "", "least-squares refinement of the lead roots"),
-    "angle_deg": (float, "deg", "fixed phaser angle, positive = lead"),
-    "table_amplitudes": (list, "input units", "variable phaser: plant-input peak amplitudes"),
-    "table_angles_deg": (list, "deg", "variable phaser: angle at each amplitude"),
-    "magnitude_estimator": (str, "", "loop | instantaneous"),
-    "magnitude_source": (str, "", "input | command | reference"),
-    "estimator_dead_band": (float, "input units", "reversal dead band of the loop estimator"),
-    "interpolation": (str, "", "pchip | linear"),
-    "command_min": (float, "input units", "actuator driver's lower limit"),
-    "command_max": (float, "input units", "actuator driver's upper limit"),
-    "rolloff_hz": (float, "Hz", "roll-off on the feedback correction (0: none)"),
-    "rolloff_order": (int, "", "roll-off order, 1 or 2"),
-    "anti_windup": (bool, "", "conditional integration while saturated"),
-    "pd_frequency_hz": (float, "Hz", "design frequency of the PD phaser"),
-    "hilbert_numtaps": (int, "", "FIR length of the Hilbert phaser (odd; 0: from band_hz)"),
-    "integral_leak_hz": (float, "Hz", "leak of the integrator (0: pure integrator; "
-                                      "< integral_hz)"),
-    "notch_hz": (float, "Hz", "notch on the feedback correction (0: none)"),
-    "notch_zero_damping": (float, "", "damping of the notch's zeros"),
-    "notch_pole_damping": (float, "", "damping of the notch's poles (> the zeros')"),
-    "lag_hz": (float, "Hz", "lag compensator zero on the feedback correction (0: none)"),
-    "lag_ratio": (float, "", "lag compensator low-frequency boost (> 1)"),
-    "model_file": (str, "", "Preisach model (identification JSON) for the inverse_preisach "
-                            "modes; empty = none"),
-}
-
-#: modes whose feed-forward is the online inverse of a Preisach model
-#: (:class:`~phaser_ros.core.inverse.InverseFeedforwardController`); the
-#: suffix names the phaser on the feedback path
-INVERSE_MODES = ("inverse_preisach", "inverse_preisach_fixed", "inverse_preisach_variable")
-
-#: every mode a configuration (and the controller node) accepts
-CONFIG_MODES = MODES + INVERSE_MODES
+    p.name: (p.type, p.units, p.doc) for p in CONTROLLER_PARAMETERS}
 
 
 def phaser_mode(mode: str) -> str:
@@ -196,163 +99,60 @@ NODE_PARAMETER_NAMES = (
     "input_mode", "feedback_wait_us", "rt_priority", "loop_cpu", "diagnostics_period_s",
     "use_sim_time")
 
-ESTIMATORS = ("loop", "instantaneous")
-INTERPOLATIONS = ("pchip", "linear")
-
-
-def _fin(name: str, value: Any) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a real number, got {value!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return v
-
-
-@dataclass
-class ControllerConfig:
-    """A complete controller configuration (what the controller node runs).
-
-    Attributes are the ROS parameters of the module docstring, with the same
-    names and units.  ``rolloff_hz = 0`` means no roll-off.  ``notes`` holds
-    the design's bookkeeping (margins, limiting factor, identified lags); it
-    is written into the YAML as comments only, never as parameters.
-    """
-
-    rate_hz: float
-    mode: str = "variable"
-    loop_gain: float = 0.0
-    integral_hz: float = 0.0
-    feedforward_gain: float = 0.0
-    band_hz: tuple[float, float] = (0.1, 10.0)
-    order: int = 4
-    refine: bool = True
-    angle_deg: float = 0.0
-    table_amplitudes: tuple[float, ...] = (1.0,)
-    table_angles_deg: tuple[float, ...] = (0.0,)
-    magnitude_estimator: str = "loop"
-    magnitude_source: str = "reference"
-    estimator_dead_band: float = 0.0
-    interpolation: str = "pchip"
-    command_min: float = -1.0
-    command_max: float = 1.0
-    rolloff_hz: float = 0.0
-    rolloff_order: int = 2
-    anti_windup: bool = True
-    pd_frequency_hz: float = 1.0
-    hilbert_numtaps: int = 0
-    integral_leak_hz: float = 0.0
-    notch_hz: float = 0.0
-    notch_zero_damping: float = 0.05
-    notch_pole_damping: float = 0.7
-    lag_hz: float = 0.0
-    lag_ratio: float = 10.0
-    model_file: str = ""
-    notes: dict[str, Any] = field(default_factory=dict, compare=False)
+class _ConfigMethods:
+    """Validation and conversions of :class:`ControllerConfig` (its fields come from the spec)."""
 
     def __post_init__(self) -> None:
         self.validate()
 
     # ------------------------------------------------------------ validation
     def validate(self) -> None:
-        """Check every field; raise ``ValueError`` naming the offending value."""
-        self.rate_hz = _fin("rate_hz", self.rate_hz)
-        if self.rate_hz <= 0:
-            raise ValueError(f"rate_hz must be > 0, got {self.rate_hz!r}")
-        if self.mode not in CONFIG_MODES:
-            raise ValueError(f"mode must be one of {CONFIG_MODES}, got {self.mode!r}")
-        for name in ("loop_gain", "integral_hz", "feedforward_gain", "angle_deg",
-                     "estimator_dead_band", "command_min", "command_max", "rolloff_hz",
-                     "pd_frequency_hz"):
-            setattr(self, name, _fin(name, getattr(self, name)))
-        if self.loop_gain < 0:
-            raise ValueError(f"loop_gain must be >= 0, got {self.loop_gain!r}")
+        """Check every field; raise ``ValueError`` naming the offending value.
+
+        Each value against its own type, range, choices and lengths
+        (:func:`~phaser_ros.core.parameters.check_value`), then the rules that
+        involve several parameters (the spec's ``rules``).
+        """
+        for p in CONTROLLER_PARAMETERS:
+            setattr(self, p.name, check_value(p, getattr(self, p.name)))
         nyq = self.rate_hz / 2.0
-        if not 0.0 <= self.integral_hz < nyq:
-            raise ValueError(f"integral_hz must lie in [0, rate_hz/2), got {self.integral_hz!r}")
-        try:
-            f1, f2 = (float(v) for v in self.band_hz)
-        except (TypeError, ValueError):
-            raise ValueError(f"band_hz must be [f1, f2] in Hz, got {self.band_hz!r}") from None
-        if not (math.isfinite(f1) and math.isfinite(f2) and 0.0 < f1 < f2):
+        for name in ("integral_hz", "integral_leak_hz", "rolloff_hz", "notch_hz", "lag_hz"):
+            if not getattr(self, name) < nyq:
+                raise ValueError(f"{name} must lie in [0, rate_hz/2) (0 = none), "
+                                 f"got {getattr(self, name)!r}")
+        if not self.pd_frequency_hz < nyq:
+            raise ValueError(f"pd_frequency_hz must lie in (0, rate_hz/2), "
+                             f"got {self.pd_frequency_hz!r}")
+        f1, f2 = self.band_hz
+        if not 0.0 < f1 < f2:
             raise ValueError(f"band_hz must satisfy 0 < f1 < f2, got {self.band_hz!r}")
         if f2 >= nyq:
             raise ValueError(f"band_hz upper edge {f2!r} Hz must be below rate_hz/2 = {nyq!r} Hz")
-        self.band_hz = (f1, f2)
-        if isinstance(self.order, bool) or int(self.order) != self.order or self.order < 1:
-            raise ValueError(f"order must be an integer >= 1, got {self.order!r}")
-        self.order = int(self.order)
-        if abs(self.angle_deg) >= 90.0:
-            raise ValueError(f"angle_deg must satisfy |angle_deg| < 90, got {self.angle_deg!r}")
-        amps = tuple(_fin("table_amplitudes", a) for a in self.table_amplitudes)
-        angs = tuple(_fin("table_angles_deg", a) for a in self.table_angles_deg)
-        if not amps or len(amps) != len(angs):
+        amps, angs = self.table_amplitudes, self.table_angles_deg
+        if len(amps) != len(angs):
             raise ValueError(
                 f"table_amplitudes ({len(amps)}) and table_angles_deg ({len(angs)}) must be "
                 "non-empty and of equal length")
-        if any(b <= a for a, b in zip(amps, amps[1:])) or amps[0] < 0:
+        if any(b <= a for a, b in zip(amps, amps[1:])):
             raise ValueError(f"table_amplitudes must be >= 0 and strictly increasing, got {amps!r}")
-        if any(abs(a) >= 90.0 for a in angs):
-            raise ValueError(f"table_angles_deg must satisfy |angle| < 90, got {angs!r}")
         if phaser_mode(self.mode) == "variable" and len(amps) < 2:
             raise ValueError("mode 'variable' needs at least two table entries, got "
                              f"{len(amps)}")
-        self.table_amplitudes, self.table_angles_deg = amps, angs
-        if self.magnitude_estimator not in ESTIMATORS:
-            raise ValueError(f"magnitude_estimator must be one of {ESTIMATORS}, "
-                             f"got {self.magnitude_estimator!r}")
-        if self.magnitude_source not in MAGNITUDE_SOURCES:
-            raise ValueError(f"magnitude_source must be one of {MAGNITUDE_SOURCES}, "
-                             f"got {self.magnitude_source!r}")
-        if self.interpolation not in INTERPOLATIONS:
-            raise ValueError(f"interpolation must be one of {INTERPOLATIONS}, "
-                             f"got {self.interpolation!r}")
-        if self.estimator_dead_band < 0:
-            raise ValueError(f"estimator_dead_band must be >= 0, got {self.estimator_dead_band!r}")
         if not self.command_min < self.command_max:
             raise ValueError(f"command_min {self.command_min!r} must be < command_max "
                              f"{self.command_max!r}")
-        if self.rolloff_hz < 0 or self.rolloff_hz >= nyq:
-            raise ValueError(f"rolloff_hz must lie in [0, rate_hz/2) (0 = none), "
-                             f"got {self.rolloff_hz!r}")
-        if self.rolloff_order not in (1, 2):
-            raise ValueError(f"rolloff_order must be 1 or 2, got {self.rolloff_order!r}")
-        if not 0.0 < self.pd_frequency_hz < nyq:
-            raise ValueError(f"pd_frequency_hz must lie in (0, rate_hz/2), "
-                             f"got {self.pd_frequency_hz!r}")
         n = self.hilbert_numtaps
-        if isinstance(n, bool) or int(n) != n or (n != 0 and (n < 3 or int(n) % 2 == 0)):
+        if n != 0 and (n < 3 or n % 2 == 0):
             raise ValueError(f"hilbert_numtaps must be 0 (auto) or an odd integer >= 3, got {n!r}")
-        self.integral_leak_hz = _fin("integral_leak_hz", self.integral_leak_hz)
-        if not 0.0 <= self.integral_leak_hz < nyq:
-            raise ValueError(f"integral_leak_hz must lie in [0, rate_hz/2), "
-                             f"got {self.integral_leak_hz!r}")
         if self.integral_hz > 0.0 and not self.integral_leak_hz < self.integral_hz:
             raise ValueError(f"integral_leak_hz {self.integral_leak_hz!r} must be < integral_hz "
                              f"{self.integral_hz!r} (a leak at or above the corner turns the "
                              "integral into a low-pass with a DC boost below 2)")
-        for name in ("notch_hz", "notch_zero_damping", "notch_pole_damping"):
-            setattr(self, name, _fin(name, getattr(self, name)))
-        if not 0.0 <= self.notch_hz < nyq:
-            raise ValueError(f"notch_hz must lie in [0, rate_hz/2) (0 = none), got {self.notch_hz!r}")
-        if self.notch_zero_damping < 0.0:
-            raise ValueError(f"notch_zero_damping must be >= 0, got {self.notch_zero_damping!r}")
         if not self.notch_pole_damping > self.notch_zero_damping:
             raise ValueError(f"notch_pole_damping {self.notch_pole_damping!r} must exceed "
                              f"notch_zero_damping {self.notch_zero_damping!r}")
-        for name in ("lag_hz", "lag_ratio"):
-            setattr(self, name, _fin(name, getattr(self, name)))
-        if not 0.0 <= self.lag_hz < nyq:
-            raise ValueError(f"lag_hz must lie in [0, rate_hz/2) (0 = none), got {self.lag_hz!r}")
         if not self.lag_ratio > 1.0:
             raise ValueError(f"lag_ratio must be > 1, got {self.lag_ratio!r}")
-        if not isinstance(self.model_file, str):
-            raise ValueError(f"model_file must be a string (path or empty), got "
-                             f"{self.model_file!r}")
-        self.hilbert_numtaps = int(n)
-        self.refine = bool(self.refine)
-        self.anti_windup = bool(self.anti_windup)
 
     # ------------------------------------------------------------ conversions
     def replace(self, **changes: Any) -> "ControllerConfig":
@@ -453,6 +253,31 @@ class ControllerConfig:
         """Write :meth:`to_yaml` to ``path``."""
         with open(path, "w", encoding="utf-8") as fh:
             fh.write(self.to_yaml(node_name))
+
+
+def _field(p) -> tuple:
+    if p.default is None:
+        return (p.name, p.type)
+    return (p.name, p.type, field(default=p.default))
+
+
+#: A complete controller configuration (what the controller node runs): one field per
+#: :data:`~phaser_ros.core.parameters.CONTROLLER_PARAMETERS` entry (same names, units and
+#: defaults; ``rate_hz`` required), validated on construction; ``notes`` holds the
+#: design's bookkeeping (margins, limiting factor, identified lags), written into the
+#: YAML as comments only, never as parameters.
+ControllerConfig = dataclasses.make_dataclass(
+    "ControllerConfig",
+    [_field(p) for p in CONTROLLER_PARAMETERS]
+    + [("notes", dict, field(default_factory=dict, compare=False))],
+    bases=(_ConfigMethods,), namespace={"__module__": __name__})
+ControllerConfig.__doc__ = """A complete controller configuration (what the controller node runs).
+
+Fields: the parameters of :data:`phaser_ros.core.parameters.CONTROLLER_PARAMETERS`
+(same names, units, defaults; ``rate_hz`` required), checked on construction
+(``ValueError`` naming the value); ``notes``: the design's bookkeeping (margins,
+limiting factor, identified lags), written into the YAML as comments only.
+"""
 
 
 def _yaml_float(v: float) -> str:
@@ -1023,18 +848,18 @@ def design_controller(
                               float(extra_delay_s), req.chatter_ratio_max)
     fs = rate_hz if rate_hz is not None else _get(preset, "fs_hz",
                                                   getattr(response, "fs_hz", None))
-    fs = _fin("rate_hz", fs)
+    fs = finite("rate_hz", fs)
     band = band_hz if band_hz is not None else _get(preset, "band_hz")
     if band is None:
         raise ValueError("band_hz is required (no preset given)")
-    f1, f2 = (_fin("band_hz", b) for b in band)
+    f1, f2 = (finite("band_hz", b) for b in band)
     if not 0 < f1 < f2 < fs / 2:
         raise ValueError(f"band_hz must satisfy 0 < f1 < f2 < rate_hz/2, got {band!r}")
     band = (f1, f2)
     if operating_hz is None:
         tf = _get(preset, "test_frequencies_hz")
         operating_hz = (min(tf), max(tf)) if tf else band
-    f_lo, f_hi = (_fin("operating_hz", v) for v in operating_hz)
+    f_lo, f_hi = (finite("operating_hz", v) for v in operating_hz)
     if not 0 < f_lo <= f_hi < fs / 2:
         raise ValueError(
             f"operating_hz must satisfy 0 < lo <= hi < rate_hz/2, got {operating_hz!r}")
@@ -1043,11 +868,11 @@ def design_controller(
         if lim is None:
             raise ValueError("command_limits is required (no preset given)")
         command_limits = (-float(lim), float(lim))
-    c_lo, c_hi = (_fin("command_limits", v) for v in command_limits)
+    c_lo, c_hi = (finite("command_limits", v) for v in command_limits)
     amps_all = np.asarray(response.amplitudes, dtype=float)
     a0 = nominal_amplitude if nominal_amplitude is not None else _get(
         preset, "nominal_amplitude", float(np.median(amps_all)))
-    a0 = _fin("nominal_amplitude", a0)
+    a0 = finite("nominal_amplitude", a0)
 
     # step 2: the lags over the quasistatic range
     q1, q2 = quasistatic_range(response, band, a0, flat_tol_deg)
@@ -1076,7 +901,7 @@ def design_controller(
     else:
         sched = amps
     dead = (0.01 * float(sched.min()) if estimator_dead_band is None
-            else _fin("estimator_dead_band", estimator_dead_band))
+            else finite("estimator_dead_band", estimator_dead_band))
 
     # which modes
     if modes is None:  # variable only with an amplitude-dependent lag and a lead

@@ -75,7 +75,6 @@ process exits 0. ``ROS_AUTOMATIC_DISCOVERY_RANGE`` unset at start is set to
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import sys
 
@@ -84,9 +83,9 @@ from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 
 from msg_defs.msg import ControllerState, StampedScalar
-from phaser_ros.core.control import MAGNITUDE_SOURCES
-from phaser_ros.core.design import (CONFIG_MODES, INVERSE_MODES, ROS_PARAMETERS, ControllerConfig,
-                                    load_model, make_controller)
+from phaser_ros.core import parameters as spec
+from phaser_ros.core.design import (INVERSE_MODES, ROS_PARAMETERS, ControllerConfig, load_model,
+                                    make_controller)
 from phaser_ros.core.supervisor import REFERENCE_ACTIONS, LoopSupervisor
 from phaser_ros.ros import defaults
 from phaser_ros.ros.base import PhaserNode, monotonic
@@ -108,73 +107,22 @@ from phaser_ros.ros.runtime import executor_name, now_ns, realtime_thread, run_n
 
 __all__ = ["ControllerNode", "PARAMETERS", "CONTROLLER_PARAMETERS", "main"]
 
-_ANGLE = (-89.9, 89.9)
-
-
-#: constraints of the core's controller parameters that rclpy's descriptor and
-#: ParamSpec.check enforce (ranges, choices, lengths); read_only where the
-#: value cannot change live. ControllerConfig cross-checks the rest.
-_CONSTRAINTS: dict[str, dict] = {
-    "rate_hz": dict(range=(1.0, 20000.0), read_only=True),
-    "mode": dict(choices=CONFIG_MODES,
-                 constraints="inverse_preisach* modes need model_file"),
-    "loop_gain": dict(range=(0.0, 1e6)),
-    "integral_hz": dict(range=(0.0, 1e4), constraints="< rate_hz/2"),
-    "integral_leak_hz": dict(range=(0.0, 1e4), constraints="< integral_hz when integral_hz > 0"),
-    "notch_hz": dict(range=(0.0, 1e4), constraints="0 = none; < rate_hz/2"),
-    "notch_zero_damping": dict(range=(0.0, 10.0), constraints="< notch_pole_damping"),
-    "notch_pole_damping": dict(range=(1e-6, 10.0), constraints="> notch_zero_damping"),
-    "lag_hz": dict(range=(0.0, 1e4), constraints="0 = none; < rate_hz/2"),
-    "lag_ratio": dict(range=(1.0, 1e6), constraints="> 1"),
-    "model_file": dict(constraints="JSON with a Preisach model (phaser-ros identify's "
-                                   ".identification.json); read and checked whenever set"),
-    "feedforward_gain": dict(range=(-1e6, 1e6)),
-    "band_hz": dict(range=(1e-6, 1e5), min_length=2, max_length=2,
-                    constraints="0 < f1 < f2 < rate_hz/2"),
-    "order": dict(range=(1, 16)),
-    "angle_deg": dict(range=_ANGLE),
-    "table_amplitudes": dict(range=(0.0, 1e6), min_length=1, constraints="strictly increasing"),
-    "table_angles_deg": dict(range=_ANGLE, min_length=1,
-                             constraints="same length as table_amplitudes (change both with "
-                                         "set_parameters_atomically)"),
-    "magnitude_estimator": dict(choices=("loop", "instantaneous")),
-    "magnitude_source": dict(choices=MAGNITUDE_SOURCES),
-    "estimator_dead_band": dict(range=(0.0, 1e6)),
-    "interpolation": dict(choices=("pchip", "linear")),
-    "command_min": dict(range=(-1e6, 1e6), constraints="< command_max"),
-    "command_max": dict(range=(-1e6, 1e6), constraints="> command_min"),
-    "rolloff_hz": dict(range=(0.0, 1e4), constraints="0 = none; < rate_hz/2"),
-    "rolloff_order": dict(range=(1, 2)),
-    "pd_frequency_hz": dict(range=(1e-6, 1e4), constraints="< rate_hz/2"),
-    "hilbert_numtaps": dict(range=(0, 16383), constraints="odd, or 0 = smallest meeting the band"),
-}
-
 
 def _controller_specs() -> tuple[ParamSpec, ...]:
-    """One ParamSpec per :data:`phaser_ros.core.design.ROS_PARAMETERS` entry.
+    """One ParamSpec per :data:`phaser_ros.core.parameters.CONTROLLER_PARAMETERS` entry.
 
-    Description and units come from the core (the single source of the
-    parameter list); defaults from :mod:`phaser_ros.ros.defaults` (the
-    design for the default preset), else ControllerConfig's field default.
+    Type, units, description, range, choices, lengths, rules and read-only
+    come from the core's one specification; defaults from
+    :mod:`phaser_ros.ros.defaults` (the design for the default preset), else
+    the specification's.
     """
-    field_defaults = {f.name: f.default for f in dataclasses.fields(ControllerConfig)}
     specs = []
-    for name, (typ, units, text) in ROS_PARAMETERS.items():
-        if name in defaults.CONTROLLER:
-            default = defaults.CONTROLLER[name]
-        else:
-            default = field_defaults.get(name)
-        if typ is float:
-            default = float(default)
-        elif typ is int:
-            default = int(default)
-        elif typ is bool:
-            default = bool(default)
-        elif typ is list:
-            default = [float(v) for v in default]
-        else:
-            default = str(default)
-        specs.append(ParamSpec(name, default, text, units=units, **_CONSTRAINTS.get(name, {})))
+    for p in spec.CONTROLLER_PARAMETERS:
+        default = defaults.CONTROLLER.get(p.name, p.default)
+        default = [float(v) for v in default] if p.type is list else p.type(default)
+        specs.append(ParamSpec(p.name, default, p.doc, units=p.units, range=p.range,
+                               read_only=p.read_only, choices=p.choices, constraints=p.rules,
+                               min_length=p.min_length, max_length=p.max_length))
     return tuple(specs)
 
 
