@@ -252,6 +252,7 @@ def make_plots(ident: Identification, checks: dict, directory: str, config: Any 
 # command line
 # ---------------------------------------------------------------------------
 def _parser() -> argparse.ArgumentParser:
+    # one declaration list (~95 lines): every option of `phaser-ros identify --help`, in order
     p = argparse.ArgumentParser(
         prog="phaser-ros identify",
         description="Identify a hysteretic actuator by stepped sines (over ROS 2, from a bag, or "

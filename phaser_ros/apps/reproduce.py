@@ -256,58 +256,45 @@ def design_for(preset: str, plan: ExperimentPlan = FULL) -> tuple[Any, Any]:
 # ---------------------------------------------------------------------------
 # SMA
 # ---------------------------------------------------------------------------
-def sma_experiment(plan: ExperimentPlan = FULL, keep_traces: bool = False) -> dict[str, Any]:
-    """Run the SMA experiment (Sec. VIII-A); return the ``sma`` result dictionary."""
-    from ..core.control import simulate_closed_loop
-    from ..core.design import make_controller
-    from ..core.identification import lockin_gain_phase
+def _sma_open_loop(plant: Any, tests: Sequence[float], a0: float, fs: float,
+                   plan: ExperimentPlan) -> tuple[dict[str, list], dict[str, Any]]:
+    """Open loop at the nominal amplitude: M, L, lag and output range per test frequency."""
     from ..core.measures import first_harmonic_lag_deg
     from ..core.signals import sine
-    from ..core.transducer import PRESETS, make_transducer
 
-    info = PRESETS["sma"]
-    fs = float(info.fs_hz)
-    plant = make_transducer("sma")
-    a0 = float(info.nominal_amplitude)
-    cmd = float(info.command_limit)
-    tests = tuple(float(f) for f in info.test_frequencies_hz)
-    resp, cfg = design_for("sma", plan)
-    out: dict[str, Any] = {"identified_lag_deg": cfg.notes["lag_at_nominal_deg"],
-                           "test_frequencies_hz": list(tests),
-                           "nominal_amplitude": a0,
-                           "command_limit": cmd,
-                           "nominal_command_limit": float(info.nominal_command_limit)}
+    out: dict[str, list] = {k: [] for k in ("M", "L", "lag", "y_lo", "y_hi")}
     traces: dict[str, Any] = {}
-
-    # open loop at the nominal amplitude
-    ol_m, ol_l, ol_lag, y_lo, y_hi = [], [], [], [], []
     for f in tests:
         _, u = sine(a0, f, plan.sma_periods / f, fs)
         y = plant(u)
         p = fs / f
         m, l_, _ = _mean_loops(u, y, fs, _after_first_loop(p))
         s = int(round(p))
-        ol_m.append(m)
-        ol_l.append(l_)
-        ol_lag.append(first_harmonic_lag_deg(u[s:], y[s:], fs, f))
-        y_lo.append(float(y[s:].min()))
-        y_hi.append(float(y[s:].max()))
+        out["M"].append(m)
+        out["L"].append(l_)
+        out["lag"].append(first_harmonic_lag_deg(u[s:], y[s:], fs, f))
+        out["y_lo"].append(float(y[s:].min()))
+        out["y_hi"].append(float(y[s:].max()))
         traces[f"open_{f:g}"] = (u[s:], y[s:])
-    centre = 0.5 * (max(y_hi) + min(y_lo))
-    ref_amp = 0.9 * 0.5 * (min(y_hi) - max(y_lo))
+    return out, traces
 
-    # closed loop: fixed phaser and gain_only, same loop
-    def closed(mode: str, f: float, limit: float = cmd):
-        ctl = make_controller(cfg, mode=mode, command_min=-limit, command_max=limit)
-        _, r = sine(ref_amp, f, plan.sma_periods / f, fs, offset=centre)
-        res = simulate_closed_loop(ctl, plant, r)
-        return r, res
+
+def _sma_closed_loops(plant: Any, cfg: Any, tests: Sequence[float], centre: float,
+                      ref_amp: float, cmd: float, fs: float, plan: ExperimentPlan,
+                      traces: dict[str, Any]) -> dict[str, dict[str, list]]:
+    """Fixed phaser and gain_only, the same loop: M, L, lag, hf/chatter ratios, command peak."""
+    from ..core.control import simulate_closed_loop
+    from ..core.design import make_controller
+    from ..core.measures import first_harmonic_lag_deg
+    from ..core.signals import sine
 
     cl: dict[str, dict[str, list]] = {}
     for mode in ("fixed", "gain_only"):
         acc = {k: [] for k in ("M", "L", "lag", "hf", "chatter", "u_peak")}
         for f in tests:
-            r, res = closed(mode, f)
+            ctl = make_controller(cfg, mode=mode, command_min=-cmd, command_max=cmd)
+            _, r = sine(ref_amp, f, plan.sma_periods / f, fs, offset=centre)
+            res = simulate_closed_loop(ctl, plant, r)
             p = fs / f
             m, l_, _ = _mean_loops(r, res["y"], fs, _after_first_loop(p))
             s = int(round(p))
@@ -319,9 +306,19 @@ def sma_experiment(plan: ExperimentPlan = FULL, keep_traces: bool = False) -> di
             acc["u_peak"].append(float(np.max(np.abs(res["u"][s:]))))
             traces[f"{mode}_{f:g}"] = (r[s:], res["y"][s:], res["u"][s:])
         cl[mode] = acc
+    return cl
 
-    # bandwidths (first-harmonic, stepped sine)
-    bw_f = np.geomspace(0.1, 0.45 * fs, plan.sma_bw_points)
+
+def _sma_bandwidths(plant: Any, cfg: Any, bw_f: np.ndarray, a0: float, centre: float,
+                    ref_amp: float, cmd: float, nominal_cmd: float, fs: float
+                    ) -> tuple[float, dict, dict[str, list]]:
+    """First-harmonic bandwidths by stepped sine: open loop, and each closed loop at the
+    command limit and at the nominal command limit.  Returns ``(open-loop bandwidth,
+    {(mode, 'limit'|'nominal'): figures}, {curve name: gains})``."""
+    from ..core.control import simulate_closed_loop
+    from ..core.design import make_controller
+    from ..core.identification import lockin_gain_phase
+    from ..core.signals import sine
 
     def sweep(fn):
         gains, upk = [], []
@@ -353,7 +350,7 @@ def sma_experiment(plan: ExperimentPlan = FULL, keep_traces: bool = False) -> di
     curves = {"open_loop": g_ol}
     bws = {}
     for mode in ("fixed", "gain_only"):
-        for tag, lim in (("limit", cmd), ("nominal", float(info.nominal_command_limit))):
+        for tag, lim in (("limit", cmd), ("nominal", nominal_cmd)):
             g, upk = sweep(cl_point(mode, lim))
             bw, reached = bandwidth_hz(bw_f, g)
             i_bw = int(np.searchsorted(bw_f, bw)) if reached else len(bw_f) - 1
@@ -362,6 +359,33 @@ def sma_experiment(plan: ExperimentPlan = FULL, keep_traces: bool = False) -> di
                                     command_peak_at_bandwidth=float(upk[min(i_bw, len(upk) - 1)]))
             curves[f"{mode}_{tag}"] = g
             bws[(mode, tag)]["command_peak_by_frequency"] = [float(v) for v in upk]
+    return bw_ol, bws, curves
+
+
+def sma_experiment(plan: ExperimentPlan = FULL, keep_traces: bool = False) -> dict[str, Any]:
+    """Run the SMA experiment (Sec. VIII-A); return the ``sma`` result dictionary."""
+    from ..core.transducer import PRESETS, make_transducer
+
+    info = PRESETS["sma"]
+    fs = float(info.fs_hz)
+    plant = make_transducer("sma")
+    a0 = float(info.nominal_amplitude)
+    cmd = float(info.command_limit)
+    tests = tuple(float(f) for f in info.test_frequencies_hz)
+    resp, cfg = design_for("sma", plan)
+    out: dict[str, Any] = {"identified_lag_deg": cfg.notes["lag_at_nominal_deg"],
+                           "test_frequencies_hz": list(tests),
+                           "nominal_amplitude": a0,
+                           "command_limit": cmd,
+                           "nominal_command_limit": float(info.nominal_command_limit)}
+    ol, traces = _sma_open_loop(plant, tests, a0, fs, plan)
+    ol_m, ol_l, ol_lag, y_lo, y_hi = (ol[k] for k in ("M", "L", "lag", "y_lo", "y_hi"))
+    centre = 0.5 * (max(y_hi) + min(y_lo))
+    ref_amp = 0.9 * 0.5 * (min(y_hi) - max(y_lo))
+    cl = _sma_closed_loops(plant, cfg, tests, centre, ref_amp, cmd, fs, plan, traces)
+    bw_f = np.geomspace(0.1, 0.45 * fs, plan.sma_bw_points)
+    bw_ol, bws, curves = _sma_bandwidths(plant, cfg, bw_f, a0, centre, ref_amp, cmd,
+                                         float(info.nominal_command_limit), fs)
     fx, go = cl["fixed"], cl["gain_only"]
     out["open_loop"] = {"M": float(np.mean(ol_m)), "L": float(np.mean(ol_l)),
                         "lag_deg": float(np.mean(ol_lag)), "bandwidth_hz": bw_ol,
@@ -408,45 +432,16 @@ def sma_experiment(plan: ExperimentPlan = FULL, keep_traces: bool = False) -> di
 # ---------------------------------------------------------------------------
 # PZT
 # ---------------------------------------------------------------------------
-def piezo_experiment(plan: ExperimentPlan = FULL, keep_traces: bool = False) -> dict[str, Any]:
-    """Run the PZT experiment (Sec. VIII-B); return the ``piezo`` result dictionary."""
-    from scipy.interpolate import PchipInterpolator
+def _piezo_cases(amps: Sequence[float], out_amp: Any, scale: float, plan: ExperimentPlan,
+                 fs: float) -> list[dict[str, Any]]:
+    """The PZT test cases: Fig. 18 as stepped plateaus, then the paper's Fig. 22 points.
 
-    from ..core.control import simulate_closed_loop
-    from ..core.design import make_controller
-    from ..core.phasers import IdealPhaser
-    from ..core.signals import fig18_continuous, fig18_plateaus, sine
-    from ..core.transducer import PRESETS, make_transducer
+    Each: the reference ``r``, the exact input amplitude ``a`` at each sample,
+    which loops count (``keep``), and what to report (``info``).
+    """
+    from ..core.signals import fig18_plateaus, sine
 
-    info = PRESETS["piezo"]
-    fs = float(info.fs_hz)
-    plant = make_transducer("piezo")
-    amps_all = tuple(float(a) for a in info.amplitudes)
-    amps = amps_all if plan.piezo_amplitudes is None else tuple(
-        amps_all[i] for i in plan.piezo_amplitudes)
-    a0 = float(info.nominal_amplitude)
-    cmd = float(info.command_limit)
-    resp, cfg = design_for("piezo", plan)
     f_lo, f_hi = (float(v) for v in plan.fig18_hz)
-    q = cfg.notes["quasistatic_hz"]
-    t_amps = np.asarray(cfg.notes["identified_amplitudes"])
-    t_lags = np.asarray(cfg.notes["identified_lag_deg"])
-    gains = inband_gains(resp, q)
-    out_amp = PchipInterpolator(t_amps, gains * t_amps)  # input amplitude -> output amplitude
-    lag_of = PchipInterpolator(t_amps, t_lags)  # input amplitude -> lag (deg)
-    # schedule of the ideal/oracle in the table's own units
-    sched_in_output = cfg.magnitude_source == "reference"
-    angle_of_sched = PchipInterpolator(np.asarray(cfg.table_amplitudes),
-                                       np.asarray(cfg.table_angles_deg))
-    out: dict[str, Any] = {
-        "lag_by_amplitude": [{"amplitude": float(a), "lag_deg": float(v)}
-                             for a, v in zip(t_amps, t_lags)],
-        "nominal_amplitude": a0,
-        "fixed_angle_deg": cfg.angle_deg,
-        "command_limit": cmd,
-    }
-    scale = amps_all[-1] / PAPER_RANGE_TOP
-
     cases = []
     # Fig. 18 as stepped plateaus: decreasing amplitude, increasing frequency
     pa = list(amps[::-1])
@@ -470,6 +465,87 @@ def piezo_experiment(plan: ExperimentPlan = FULL, keep_traces: bool = False) -> 
         cases.append(dict(name=f"A={ap:g} ({a:g} peak), {fp:g} Hz", r=r, a=np.full_like(r, a),
                           keep=_after_first_loop(fs / fp),
                           info={"paper_amplitude": ap, "amplitude": a, "frequency_hz": fp}))
+
+    return cases
+
+
+def _piezo_continuous(plant: Any, cfg: Any, a_range: tuple[float, float], lag_of: Any,
+                      angle_of_sched: Any, plan: ExperimentPlan, fs: float) -> dict[str, Any]:
+    """The continuously decaying Fig. 18 signal (reported apart from the cases): M of each
+    mode and of the ideal variable phaser driven by the exact envelope."""
+    from ..core.control import simulate_closed_loop
+    from ..core.design import make_controller
+    from ..core.phasers import IdealPhaser
+    from ..core.signals import fig18_continuous
+
+    f_lo, f_hi = (float(v) for v in plan.fig18_hz)
+    sched_in_output = cfg.magnitude_source == "reference"
+    a_start, a_end = a_range
+    t, r = fig18_continuous(a_start, a_end, f_lo, f_hi, plan.continuous_s, fs)
+    env = a_start * np.exp(math.log(a_end / a_start) / plan.continuous_s
+                           * np.minimum(t, plan.continuous_s))
+    p0 = fs / f_lo
+    keep = lambda lp: lp.start >= 0.5 * p0  # noqa: E731 - all loops after the initial rise
+    cont: dict[str, Any] = {"amplitude_range": [a_start, a_end], "frequency_hz": [f_lo, f_hi],
+                            "duration_s": plan.continuous_s}
+    cont["M_reference_floor"], _, cont["n_loops"] = _mean_loops(r, r, fs, keep)
+    for label, kw in (("gain_only", dict(mode="gain_only")), ("fixed", dict(mode="fixed")),
+                      ("variable_loop", dict(mode="variable", magnitude_estimator="loop")),
+                      ("variable_instantaneous",
+                       dict(mode="variable", magnitude_estimator="instantaneous"))):
+        res = simulate_closed_loop(make_controller(cfg, **kw), plant, r)
+        cont[f"M_{label}"] = _mean_loops(r, res["y"], fs, keep)[0]
+    # ideal: the exact amplitude of the envelope at every sample
+    a_env = env if sched_in_output else None
+    theta = angle_of_sched(env) if sched_in_output else lag_of(env)
+    ff = cfg.feedforward_gain * IdealPhaser(0.0).apply_variable(r, theta)
+    res = simulate_closed_loop(make_controller(cfg, mode="variable",
+                                               magnitude_estimator="instantaneous"),
+                               plant, r, feedforward=ff,
+                               magnitude=a_env if a_env is not None else env)
+    cont["M_ideal"] = _mean_loops(r, res["y"], fs, keep)[0]
+    cont["M_variable"] = cont[f"M_variable_{cfg.magnitude_estimator}"]
+    return cont
+
+
+def piezo_experiment(plan: ExperimentPlan = FULL, keep_traces: bool = False) -> dict[str, Any]:
+    """Run the PZT experiment (Sec. VIII-B); return the ``piezo`` result dictionary."""
+    from scipy.interpolate import PchipInterpolator
+
+    from ..core.control import simulate_closed_loop
+    from ..core.design import make_controller
+    from ..core.phasers import IdealPhaser
+    from ..core.transducer import PRESETS, make_transducer
+
+    info = PRESETS["piezo"]
+    fs = float(info.fs_hz)
+    plant = make_transducer("piezo")
+    amps_all = tuple(float(a) for a in info.amplitudes)
+    amps = amps_all if plan.piezo_amplitudes is None else tuple(
+        amps_all[i] for i in plan.piezo_amplitudes)
+    a0 = float(info.nominal_amplitude)
+    cmd = float(info.command_limit)
+    resp, cfg = design_for("piezo", plan)
+    q = cfg.notes["quasistatic_hz"]
+    t_amps = np.asarray(cfg.notes["identified_amplitudes"])
+    t_lags = np.asarray(cfg.notes["identified_lag_deg"])
+    gains = inband_gains(resp, q)
+    out_amp = PchipInterpolator(t_amps, gains * t_amps)  # input amplitude -> output amplitude
+    lag_of = PchipInterpolator(t_amps, t_lags)  # input amplitude -> lag (deg)
+    # schedule of the ideal/oracle in the table's own units
+    sched_in_output = cfg.magnitude_source == "reference"
+    angle_of_sched = PchipInterpolator(np.asarray(cfg.table_amplitudes),
+                                       np.asarray(cfg.table_angles_deg))
+    out: dict[str, Any] = {
+        "lag_by_amplitude": [{"amplitude": float(a), "lag_deg": float(v)}
+                             for a, v in zip(t_amps, t_lags)],
+        "nominal_amplitude": a0,
+        "fixed_angle_deg": cfg.angle_deg,
+        "command_limit": cmd,
+    }
+    scale = amps_all[-1] / PAPER_RANGE_TOP
+
+    cases = _piezo_cases(amps, out_amp, scale, plan, fs)
 
     def run_case(case):
         r, a_ex, keep = case["r"], case["a"], case["keep"]
@@ -508,33 +584,9 @@ def piezo_experiment(plan: ExperimentPlan = FULL, keep_traces: bool = False) -> 
                          "better": better, "default": cfg.magnitude_estimator}
     out["cases"] = [{k: jsonable(v) for k, v in rw.items()} for rw in rows]
 
-    # the continuously decaying Fig. 18 signal, reported apart
-    a_start, a_end = float(out_amp(amps[-1])), float(out_amp(amps[0]))
-    t, r = fig18_continuous(a_start, a_end, f_lo, f_hi, plan.continuous_s, fs)
-    env = a_start * np.exp(math.log(a_end / a_start) / plan.continuous_s
-                           * np.minimum(t, plan.continuous_s))
-    p0 = fs / f_lo
-    keep = lambda lp: lp.start >= 0.5 * p0  # noqa: E731 - all loops after the initial rise
-    cont: dict[str, Any] = {"amplitude_range": [a_start, a_end], "frequency_hz": [f_lo, f_hi],
-                            "duration_s": plan.continuous_s}
-    cont["M_reference_floor"], _, cont["n_loops"] = _mean_loops(r, r, fs, keep)
-    for label, kw in (("gain_only", dict(mode="gain_only")), ("fixed", dict(mode="fixed")),
-                      ("variable_loop", dict(mode="variable", magnitude_estimator="loop")),
-                      ("variable_instantaneous",
-                       dict(mode="variable", magnitude_estimator="instantaneous"))):
-        res = simulate_closed_loop(make_controller(cfg, **kw), plant, r)
-        cont[f"M_{label}"] = _mean_loops(r, res["y"], fs, keep)[0]
-    # ideal: the exact amplitude of the envelope at every sample
-    a_env = env if sched_in_output else None
-    theta = angle_of_sched(env) if sched_in_output else lag_of(env)
-    ff = cfg.feedforward_gain * IdealPhaser(0.0).apply_variable(r, theta)
-    res = simulate_closed_loop(make_controller(cfg, mode="variable",
-                                               magnitude_estimator="instantaneous"),
-                               plant, r, feedforward=ff,
-                               magnitude=a_env if a_env is not None else env)
-    cont["M_ideal"] = _mean_loops(r, res["y"], fs, keep)[0]
-    cont["M_variable"] = cont[f"M_variable_{cfg.magnitude_estimator}"]
-    out["continuous"] = cont
+    out["continuous"] = _piezo_continuous(plant, cfg, (float(out_amp(amps[-1])),
+                                                       float(out_amp(amps[0]))),
+                                          lag_of, angle_of_sched, plan, fs)
     out["config"] = cfg.to_ros_params("controller")["controller"]["ros__parameters"]
     out["design_notes"] = jsonable(cfg.notes)
     if keep_traces:
@@ -691,66 +743,87 @@ def make_plots(results: dict[str, Any], directory: str) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..core.design import make_phaser
-    from ..core.phasers import HilbertPhaser, PDPhaser
-
     os.makedirs(directory, exist_ok=True)
     paths = []
     s, p = results.get("sma"), results.get("piezo")
     if s and "_traces" in s:
-        tr = s["_traces"]
-        fig, axes = plt.subplots(1, len(s["test_frequencies_hz"]), figsize=(11, 4.5), squeeze=False)
-        for ax, f in zip(axes[0], s["test_frequencies_hz"]):
-            u, y = tr[f"open_{f:g}"]
-            ax.plot(u, y, lw=0.8, label="open loop (u, y)")
-            for mode, st in (("gain_only", "--"), ("fixed", "-")):
-                r, yc, _ = tr[f"{mode}_{f:g}"]
-                ax.plot(r, yc, st, lw=0.8, label=f"closed, {'phaser' if mode == 'fixed' else mode}"
-                        " (r, y)")
-            ax.set_title(f"SMA, {f:g} Hz")
-            ax.set_xlabel("u (input units) / r (output units)")
-            ax.set_ylabel("y (output units)")
-            ax.grid(alpha=0.3)
-        axes[0][0].legend(fontsize=8)
-        fig.tight_layout()
-        paths.append(_save(fig, directory, "sma_loops.png"))
-        fig, ax = plt.subplots(figsize=(7, 4.5))
-        bf = s["bandwidth_frequencies_hz"]
-        for k, g in s["bandwidth_curves"].items():
-            ax.loglog(bf, np.asarray(g) / g[0], lw=1, label=k)
-        ax.axhline(1 / math.sqrt(2), color="k", lw=0.5)
-        ax.set_xlabel("frequency (Hz)")
-        ax.set_ylabel("first-harmonic gain / low-frequency gain")
-        ax.set_title("SMA bandwidth")
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3, which="both")
-        paths.append(_save(fig, directory, "sma_bandwidth.png"))
+        paths += _plot_sma(plt, s, directory)
     if p and "_traces" in p:
-        name = p["cases"][0]["name"]
-        r, runs, k0 = p["_traces"][name]
-        r = r[k0:]
-        runs = {k: v[k0:] for k, v in runs.items()}
-        fig, axes = plt.subplots(1, 5, figsize=(17, 4), sharey=True)
-        for ax, label in zip(axes, ("gain_only", "fixed", "variable_loop",
-                                    "variable_instantaneous", "ideal")):
-            ax.plot(r, runs[label], lw=0.6)
-            ax.set_title(f"PZT {name}: {label}", fontsize=9)
-            ax.set_xlabel("r (output units)")
-            ax.grid(alpha=0.3)
-        axes[0].set_ylabel("y (output units)")
-        fig.tight_layout()
-        paths.append(_save(fig, directory, "piezo_loops.png"))
-        fig, axes = plt.subplots(1, 5, figsize=(17, 4), sharey=True)
-        for ax, label in zip(axes, ("gain_only", "fixed", "variable_loop",
-                                    "variable_instantaneous", "ideal")):
-            ax.plot(r, runs[label] - r, lw=0.6)
-            ax.set_title(f"error loop y - r: {label}", fontsize=9)
-            ax.set_xlabel("r (output units)")
-            ax.grid(alpha=0.3)
-        axes[0].set_ylabel("y - r (output units)")
-        fig.tight_layout()
-        paths.append(_save(fig, directory, "piezo_error_loops.png"))
-    # Bode of each phaser
+        paths += _plot_piezo_loops(plt, p, directory)
+    paths.append(_plot_phasers_bode(plt, s, p, directory))
+    paths.append(_plot_phi_of_a(plt, p, directory))
+    return paths
+
+
+def _plot_sma(plt, s: dict[str, Any], directory: str) -> list[str]:
+    """SMA loops (open and closed) per test frequency, and the bandwidth curves."""
+    paths = []
+    tr = s["_traces"]
+    fig, axes = plt.subplots(1, len(s["test_frequencies_hz"]), figsize=(11, 4.5), squeeze=False)
+    for ax, f in zip(axes[0], s["test_frequencies_hz"]):
+        u, y = tr[f"open_{f:g}"]
+        ax.plot(u, y, lw=0.8, label="open loop (u, y)")
+        for mode, st in (("gain_only", "--"), ("fixed", "-")):
+            r, yc, _ = tr[f"{mode}_{f:g}"]
+            ax.plot(r, yc, st, lw=0.8, label=f"closed, {'phaser' if mode == 'fixed' else mode}"
+                    " (r, y)")
+        ax.set_title(f"SMA, {f:g} Hz")
+        ax.set_xlabel("u (input units) / r (output units)")
+        ax.set_ylabel("y (output units)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(_save(fig, directory, "sma_loops.png"))
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    bf = s["bandwidth_frequencies_hz"]
+    for k, g in s["bandwidth_curves"].items():
+        ax.loglog(bf, np.asarray(g) / g[0], lw=1, label=k)
+    ax.axhline(1 / math.sqrt(2), color="k", lw=0.5)
+    ax.set_xlabel("frequency (Hz)")
+    ax.set_ylabel("first-harmonic gain / low-frequency gain")
+    ax.set_title("SMA bandwidth")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+    paths.append(_save(fig, directory, "sma_bandwidth.png"))
+    return paths
+
+
+def _plot_piezo_loops(plt, p: dict[str, Any], directory: str) -> list[str]:
+    """PZT loops and error loops of the first case, per mode."""
+    paths = []
+    name = p["cases"][0]["name"]
+    r, runs, k0 = p["_traces"][name]
+    r = r[k0:]
+    runs = {k: v[k0:] for k, v in runs.items()}
+    fig, axes = plt.subplots(1, 5, figsize=(17, 4), sharey=True)
+    for ax, label in zip(axes, ("gain_only", "fixed", "variable_loop",
+                                "variable_instantaneous", "ideal")):
+        ax.plot(r, runs[label], lw=0.6)
+        ax.set_title(f"PZT {name}: {label}", fontsize=9)
+        ax.set_xlabel("r (output units)")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("y (output units)")
+    fig.tight_layout()
+    paths.append(_save(fig, directory, "piezo_loops.png"))
+    fig, axes = plt.subplots(1, 5, figsize=(17, 4), sharey=True)
+    for ax, label in zip(axes, ("gain_only", "fixed", "variable_loop",
+                                "variable_instantaneous", "ideal")):
+        ax.plot(r, runs[label] - r, lw=0.6)
+        ax.set_title(f"error loop y - r: {label}", fontsize=9)
+        ax.set_xlabel("r (output units)")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("y - r (output units)")
+    fig.tight_layout()
+    paths.append(_save(fig, directory, "piezo_error_loops.png"))
+    return paths
+
+
+def _plot_phasers_bode(plt, s: dict[str, Any] | None, p: dict[str, Any] | None,
+                       directory: str) -> str:
+    """Bode plot of each designed phaser."""
+    from ..core.design import make_phaser
+    from ..core.phasers import HilbertPhaser, PDPhaser
+
     fig, (axm, axp) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
     for part, label in ((s, "SMA"), (p, "PZT")):
         if not part or "_config" not in part:
@@ -782,8 +855,13 @@ def make_plots(results: dict[str, Any], directory: str) -> list[str]:
     for ax in (axm, axp):
         ax.grid(alpha=0.3, which="both")
     fig.tight_layout()
-    paths.append(_save(fig, directory, "phasers_bode.png"))
-    # phi(A)
+    return _save(fig, directory, "phasers_bode.png")
+
+
+def _plot_phi_of_a(plt, p: dict[str, Any] | None, directory: str) -> str:
+    """Identified lag against amplitude, with the phasers' angles (Fig. 20)."""
+    from ..core.design import make_phaser
+
     fig, ax = plt.subplots(figsize=(6, 4))
     if p:
         a = [e["amplitude"] for e in p["lag_by_amplitude"]]
@@ -802,8 +880,7 @@ def make_plots(results: dict[str, Any], directory: str) -> list[str]:
     ax.set_title("Lag versus amplitude (Fig. 20)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    paths.append(_save(fig, directory, "phi_of_A.png"))
-    return paths
+    return _save(fig, directory, "phi_of_A.png")
 
 
 def _save(fig, directory: str, name: str) -> str:

@@ -80,7 +80,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .checks import finite
+from .checks import finite, finite_signal
 
 from .control import PhaserController
 from .preisach import INITIAL_STATES, PreisachOperator, _check_initial  # noqa: F401  (re-exported)
@@ -432,14 +432,10 @@ def fit_preisach(u: Any, y: Any, n: int = 24, rows: Any = None, max_rows: int = 
     """
     from scipy.optimize import lsq_linear
 
-    ua = np.asarray(u, dtype=float).ravel()
-    ya = np.asarray(y, dtype=float).ravel()
+    ua = finite_signal("u", np.asarray(u, dtype=float).ravel())
+    ya = finite_signal("y", np.asarray(y, dtype=float).ravel())
     if ua.size != ya.size or ua.size < 3:
         raise ValueError(f"u and y must have equal lengths >= 3, got {ua.size} and {ya.size}")
-    for name, arr in (("u", ua), ("y", ya)):
-        if not np.all(np.isfinite(arr)):
-            i = int(np.flatnonzero(~np.isfinite(arr))[0])
-            raise ValueError(f"{name} must be finite, got {arr[i]!r} at index {i}")
     if isinstance(n, bool) or int(n) != n or n < 2:
         raise ValueError(f"n must be an integer >= 2, got {n!r}")
     n = int(n)
@@ -447,6 +443,45 @@ def fit_preisach(u: Any, y: Any, n: int = 24, rows: Any = None, max_rows: int = 
         raise ValueError(f"smoothing must be finite and >= 0, got {smoothing!r}")
     if isinstance(max_rows, bool) or int(max_rows) != max_rows or max_rows < 10:
         raise ValueError(f"max_rows must be an integer >= 10, got {max_rows!r}")
+    cand, lo, hi, cond = _fit_rows(ua, rows, int(max_rows))
+    ii, jj = np.tril_indices(n)
+    basis = _stack_bases(ua[:int(cand[-1]) + 1], set(cand.tolist()), lo, hi, n)
+    a_cells = np.array([b[ii, jj] for b in basis])
+    a = np.column_stack([a_cells, ua[cand], np.ones(cand.size)])
+    b = ya[cand]
+    scale = np.sqrt(np.mean(a * a, axis=0))
+    scale[scale == 0.0] = 1.0
+    a_full, b_full = a / scale, b
+    n_cells = ii.size
+    if smoothing > 0:
+        r_mat = _smoothness_rows(ii, jj, scale, a.shape[1], smoothing, cand.size,
+                                 float(np.std(b) or 1.0))
+        if r_mat.size:
+            a_full = np.vstack([a_full, r_mat])
+            b_full = np.concatenate([b, np.zeros(r_mat.shape[0])])
+    lb = np.zeros(a.shape[1])
+    ub = np.full(a.shape[1], np.inf)
+    lb[-1] = -np.inf
+    sol = lsq_linear(a_full, b_full, bounds=(lb, ub), method="bvls", lsmr_tol="auto",
+                     max_iter=2000)
+    x = sol.x / scale
+    x[:-1] = np.maximum(x[:-1], 0.0)
+    dens = np.zeros((n, n))
+    dens[ii, jj] = x[:n_cells]
+    resid = b - a @ x
+    rms = float(np.sqrt(np.mean(resid * resid)))
+    spread = float(np.sqrt(np.mean((b - b.mean()) ** 2))) or 1.0
+    report = FitReport(int(cand.size), rms, rms / spread, int(cond))
+    return PreisachModel(GridEverett(lo, hi, dens), float(x[n_cells]), float(x[n_cells + 1]),
+                         report)
+
+
+def _fit_rows(ua: np.ndarray, rows: Any, max_rows: int) -> tuple[np.ndarray, float, float, int]:
+    """The fit's rows: ``(sample indices, input min, input max, conditioning end)``.
+
+    The selected samples (mask or indices) after the input visited both its
+    extremes up to the last selected one, at most ``max_rows`` evenly spaced.
+    """
     if rows is None:
         cand = np.arange(ua.size)
     else:
@@ -475,15 +510,18 @@ def fit_preisach(u: Any, y: Any, n: int = 24, rows: Any = None, max_rows: int = 
         raise ValueError(f"no row after the input visited both extremes (sample {cond}); "
                          "start the record with a cycle at the largest amplitude")
     if cand.size > max_rows:
-        cand = cand[np.round(np.linspace(0, cand.size - 1, int(max_rows))).astype(int)]
+        cand = cand[np.round(np.linspace(0, cand.size - 1, max_rows)).astype(int)]
+    return cand, lo, hi, cond
+
+
+def _stack_bases(ua: np.ndarray, want: set, lo: float, hi: float, n: int) -> list:
+    """Cell-area basis of the relay state at each sample index in ``want``: the stack of
+    dominant extrema tracked along ``ua`` (plain floats), as :class:`PreisachOperator` does."""
     ev0 = GridEverett(lo, hi, np.zeros((n, n)))
     edges, h = ev0._edges, ev0.h
-    # track the stack along the input (plain floats) and snapshot it at each row
-    want = set(cand.tolist())
     pts, d, cur = [lo], 1, lo
     basis = []
-    ul = ua[:last + 1].tolist()
-    for k, v in enumerate(ul):
+    for k, v in enumerate(ua.tolist()):
         x = hi if v > hi else (lo if v < lo else v)
         if x != cur:
             if (x > cur) != (d > 0):
@@ -502,15 +540,13 @@ def fit_preisach(u: Any, y: Any, n: int = 24, rows: Any = None, max_rows: int = 
                     pts.append(hi)
         if k in want:
             basis.append(_leg_basis(edges, n, h, lo, hi, pts, cur, d))
-    ii, jj = np.tril_indices(n)
-    a_cells = np.array([b[ii, jj] for b in basis])
-    a = np.column_stack([a_cells, ua[cand], np.ones(cand.size)])
-    b = ya[cand]
-    scale = np.sqrt(np.mean(a * a, axis=0))
-    scale[scale == 0.0] = 1.0
-    a_s = a / scale
-    n_cells = ii.size
-    # smoothness: differences of the density between neighbouring cells
+    return basis
+
+
+def _smoothness_rows(ii: np.ndarray, jj: np.ndarray, scale: np.ndarray, n_cols: int,
+                     smoothing: float, n_rows: int, data_sd: float) -> np.ndarray:
+    """Penalty rows on density differences between neighbouring cells (scaled columns),
+    weighted ``smoothing * sqrt(n_rows / pairs) * data_sd`` against the data rows."""
     index = {(i, j): c for c, (i, j) in enumerate(zip(ii.tolist(), jj.tolist()))}
     reg = []
     for (i, j), c in index.items():
@@ -518,33 +554,15 @@ def fit_preisach(u: Any, y: Any, n: int = 24, rows: Any = None, max_rows: int = 
             c2 = index.get(nb)
             if c2 is not None:
                 reg.append((c, c2))
-    if smoothing > 0 and reg:
-        w = smoothing * math.sqrt(cand.size / len(reg)) * float(np.std(b) or 1.0)
-        # penalty on density values: x_unscaled = x_scaled / scale
-        dens_scale = 1.0 / np.mean(1.0 / scale[:n_cells])
-        r_mat = np.zeros((len(reg), a.shape[1]))
-        for row, (c1, c2) in enumerate(reg):
-            r_mat[row, c1] = w * dens_scale / scale[c1]
-            r_mat[row, c2] = -w * dens_scale / scale[c2]
-        a_full = np.vstack([a_s, r_mat])
-        b_full = np.concatenate([b, np.zeros(len(reg))])
-    else:
-        a_full, b_full = a_s, b
-    lb = np.zeros(a.shape[1])
-    ub = np.full(a.shape[1], np.inf)
-    lb[-1] = -np.inf
-    sol = lsq_linear(a_full, b_full, bounds=(lb, ub), method="bvls", lsmr_tol="auto",
-                     max_iter=2000)
-    x = sol.x / scale
-    x[:-1] = np.maximum(x[:-1], 0.0)
-    dens = np.zeros((n, n))
-    dens[ii, jj] = x[:n_cells]
-    resid = b - a @ x
-    rms = float(np.sqrt(np.mean(resid * resid)))
-    spread = float(np.sqrt(np.mean((b - b.mean()) ** 2))) or 1.0
-    report = FitReport(int(cand.size), rms, rms / spread, int(cond))
-    return PreisachModel(GridEverett(lo, hi, dens), float(x[n_cells]), float(x[n_cells + 1]),
-                         report)
+    r_mat = np.zeros((len(reg), n_cols))
+    if not reg:
+        return r_mat
+    w = smoothing * math.sqrt(n_rows / len(reg)) * data_sd
+    dens_scale = 1.0 / np.mean(1.0 / scale[:ii.size])  # penalty on x_unscaled = x_scaled / scale
+    for row, (c1, c2) in enumerate(reg):
+        r_mat[row, c1] = w * dens_scale / scale[c1]
+        r_mat[row, c2] = -w * dens_scale / scale[c2]
+    return r_mat
 
 
 # ---------------------------------------------------------------------------

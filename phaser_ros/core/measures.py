@@ -766,6 +766,10 @@ def _measure_arrays(x, y, s, tn, e, ce, first, fs_hz, n, t=None, h=0.0, offset=0
     samples ``max(first, s - _MARGIN) .. ce`` only, so the streaming
     accumulator (which holds exactly those) and the batch agree.
     """
+    # One function (~95 lines) on purpose: the vectorized kernel of the batch and the
+    # streaming measures, computing L, the extent, the reversal instants and M over all
+    # loops at once on shared slices and reduceat boundaries; split, each piece would
+    # re-slice the record (this is the 10^6-sample path of `phaser-ros bench core`).
     m = s.size
     lo = int(s[0])
     hi = int(e[-1])
