@@ -42,24 +42,52 @@ NODES: dict[str, str] = {
 }
 
 
-def _usage() -> str:
-    lines = ["usage: phaser-ros <command> [options]", "", "commands:"]
-    for name, (_, text) in COMMANDS.items():
-        lines.append(f"  {name:<11} {text}")
-    lines.append(f"  {'node NAME':<11} run one ROS 2 node: {', '.join(NODES)}")
-    lines.append("")
-    lines.append("'phaser-ros <command> --help' describes each command.")
+def split_ros_args(argv: list[str]) -> tuple[list[str], list[str]]:
+    """``(own arguments, ['--ros-args', ...])``: rclpy parses everything from ``--ros-args`` on."""
+    if "--ros-args" in argv:
+        i = argv.index("--ros-args")
+        return argv[:i], argv[i:]
+    return list(argv), []
+
+
+def usage(prog: str, what: str, commands: dict[str, tuple[str, str]],
+          extra: tuple[str, ...] = ()) -> str:
+    """The help text of a dispatcher: ``usage: PROG <what> [options]`` and one line per command."""
+    width = max(len(n) for n in commands) + 1
+    lines = [f"usage: {prog} <{what}> [options]", "", f"{what}s:"]
+    lines += [f"  {name:<{width}} {text}" for name, (_, text) in commands.items()]
+    lines += [*extra, "", f"'{prog} <{what}> --help' describes each {what}."]
     return "\n".join(lines)
+
+
+def dispatch(prog: str, what: str, commands: dict[str, tuple[str, str]],
+             argv: list[str] | None, pass_prog: bool = False,
+             extra: tuple[str, ...] = ()) -> int:
+    """Run ``commands[argv[0]]``'s ``main(argv[1:])`` (imported only then); return its exit code.
+
+    No argument: the usage on stdout, exit 2; ``-h``/``--help``/``help``: the
+    same, exit 0; an unknown command: one line and the usage on stderr, exit 2.
+    ``pass_prog`` hands ``prog='PROG NAME'`` to the command's ``main``.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    text = usage(prog, what, commands, extra)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(text)
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in commands:
+        print(f"{prog}: unknown {what} {name!r}\n\n{text}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(commands[name][0])
+    result = module.main(rest, prog=f"{prog} {name}") if pass_prog else module.main(rest)
+    return int(result or 0)
 
 
 def main(argv: list[str] | None = None) -> int:
     """Dispatch ``phaser-ros <command> ...``; return the process exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help", "help"):
-        print(_usage())
-        return 0 if argv else 2
-    command, rest = argv[0], argv[1:]
-    if command == "node":
+    if argv and argv[0] == "node":
+        rest = argv[1:]
         if not rest or rest[0] not in NODES:
             got = rest[0] if rest else "nothing"
             print(f"phaser-ros node: expected one of {', '.join(NODES)}, got {got!r}",
@@ -69,11 +97,8 @@ def main(argv: list[str] | None = None) -> int:
         # rclpy parses --ros-args itself; pass the node's own argv through.
         result = module.main([f"phaser-ros-{rest[0]}", *rest[1:]])
         return int(result or 0)
-    if command not in COMMANDS:
-        print(f"phaser-ros: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
-        return 2
-    module = importlib.import_module(COMMANDS[command][0])
-    return int(module.main(rest) or 0)
+    node_line = f"  {'node NAME':<10} run one ROS 2 node: {', '.join(NODES)}"
+    return dispatch("phaser-ros", "command", COMMANDS, argv, extra=(node_line,))
 
 
 if __name__ == "__main__":  # pragma: no cover

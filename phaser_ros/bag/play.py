@@ -401,12 +401,9 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Optional[list[str]] = None) -> int:
     """``phaser-ros play BAG [--rate R] [--loop] [--clock HZ] [--topics ...] [--remap ...]``."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if "--ros-args" in argv:
-        i = argv.index("--ros-args")
-        argv, ros_args = argv[:i], argv[i:]
-    else:
-        ros_args = []
+    from phaser_ros.cli import split_ros_args
+
+    argv, ros_args = split_ros_args(list(sys.argv[1:] if argv is None else argv))
     args = _parser().parse_args(argv)
 
     def log(line: str) -> None:

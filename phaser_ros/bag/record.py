@@ -533,12 +533,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if "--ros-args" in argv:
-        i = argv.index("--ros-args")
-        argv, ros_args = argv[:i], argv[i:]
-    else:
-        ros_args = []
+    from phaser_ros.cli import split_ros_args
+
+    argv, ros_args = split_ros_args(list(sys.argv[1:] if argv is None else argv))
     args = _parser().parse_args(argv)
     if args.polling_interval <= 0:
         print(f"phaser-ros record: error: --polling-interval must be > 0, got "

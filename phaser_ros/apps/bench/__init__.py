@@ -13,7 +13,6 @@ soak   the whole graph at 1 kHz for N minutes: RSS growth, overruns, rejected
 
 from __future__ import annotations
 
-import importlib
 import sys
 
 __all__ = ["main", "COMMANDS"]
@@ -29,26 +28,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def _usage() -> str:
-    lines = ["usage: phaser-ros bench <benchmark> [options]", "", "benchmarks:"]
-    lines += [f"  {name:<6} {text}" for name, (_, text) in COMMANDS.items()]
-    lines.append("")
-    lines.append("'phaser-ros bench <benchmark> --help' describes its options.")
-    return "\n".join(lines)
-
-
 def main(argv: list[str] | None = None) -> int:
     """Dispatch ``phaser-ros bench loop|core|soak ...``; return the exit code."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help", "help"):
-        print(_usage())
-        return 0 if argv else 2
-    name, rest = argv[0], argv[1:]
-    if name not in COMMANDS:
-        print(f"phaser-ros bench: unknown benchmark {name!r}\n\n{_usage()}", file=sys.stderr)
-        return 2
-    module = importlib.import_module(COMMANDS[name][0])
-    return int(module.main(rest, prog=f"phaser-ros bench {name}") or 0)
+    from phaser_ros.cli import dispatch
+
+    return dispatch("phaser-ros bench", "benchmark", COMMANDS, argv, pass_prog=True)
 
 
 if __name__ == "__main__":  # pragma: no cover
