@@ -83,7 +83,7 @@ import numpy as np
 from .checks import finite, finite_signal
 
 from .control import PhaserController
-from .preisach import INITIAL_STATES, PreisachOperator, _check_initial  # noqa: F401  (re-exported)
+from .preisach import INITIAL_STATES, PreisachOperator, _check_initial, _EverettBase  # noqa: F401  (re-exported)
 
 __all__ = [
     "GridEverett",
@@ -100,7 +100,7 @@ __all__ = [
 # ---------------------------------------------------------------------------
 # Everett function of a piecewise-constant density
 # ---------------------------------------------------------------------------
-class GridEverett:
+class GridEverett(_EverettBase):
     """Everett function of a density that is constant on each cell of a uniform grid.
 
     Cell ``(i, j)`` covers ``alpha in [x_i, x_{i+1}]``, ``beta in [x_j, x_{j+1}]``
@@ -210,20 +210,6 @@ class GridEverett:
         pd = self._pd
         d = 0.5 * h * h * (pd[p] - pd[q + 1]) + 0.5 * (m[p][p] * ar * ar + m[q][q] * br * br)
         return s + d
-
-    def value(self, alpha: Any, beta: Any) -> Any:
-        """Vectorised ``E(alpha, beta)`` (output units); see :meth:`scalar`."""
-        a = np.asarray(alpha, dtype=float)
-        b = np.asarray(beta, dtype=float)
-        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
-            raise ValueError("alpha and beta must be finite")
-        if a.ndim == 0 and b.ndim == 0:
-            return self.scalar(float(a), float(b))
-        a, b = np.broadcast_arrays(a, b)
-        out = np.fromiter((self.scalar(x, y) for x, y in zip(a.ravel().tolist(),
-                                                             b.ravel().tolist())),
-                          dtype=float, count=a.size)
-        return out.reshape(a.shape)
 
     def density(self, alpha: Any, beta: Any) -> Any:
         """Density at ``(alpha, beta)`` (0 outside the grid or for ``alpha < beta``)."""

@@ -342,12 +342,7 @@ class Transducer:
         u = float(u)
         if not math.isfinite(u):
             raise ValueError(f"command sample must be finite, got {u!r}")
-        sat = self.input_saturation
-        if sat is not None:
-            u = sat[0] if u < sat[0] else (sat[1] if u > sat[1] else u)
-        d = self.dead_band
-        if d:
-            u = u - d if u > d else (u + d if u < -d else 0.0)
+        u = self._front(u)
         dyn = self._dyn
         at_input = self.dynamics_at == "input"
         if dyn is not None and at_input:
@@ -358,10 +353,7 @@ class Transducer:
         z += self.linear_gain * (lin.step(u) if lin is not None else u)
         if dyn is not None and not at_input:
             z = dyn.step(z)
-        sat = self.output_saturation
-        if sat is not None:
-            z = sat[0] if z < sat[0] else (sat[1] if z > sat[1] else z)
-        y = z + self.offset
+        y = self._back(z)
         if self.noise_std:
             y += self._rng.gauss(0.0, self.noise_std)
         return y
