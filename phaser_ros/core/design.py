@@ -57,7 +57,7 @@ import numpy as np
 from .checks import finite
 from .control import PhaserController
 from .parameters import (CONFIG_MODES, CONTROLLER_PARAMETERS, INVERSE_MODES,  # noqa: F401
-                         check_value)
+                         check_value, ros_value)
 
 __all__ = [
     "ControllerConfig",
@@ -165,20 +165,7 @@ class _ConfigMethods:
         """Return ``{node_name: {'ros__parameters': {...}}}`` (plain Python types)."""
         if not node_name or not node_name.replace("_", "").replace("/", "").isalnum():
             raise ValueError(f"node_name must be a ROS node name, got {node_name!r}")
-        params: dict[str, Any] = {}
-        for name, (typ, _units, _text) in ROS_PARAMETERS.items():
-            value = getattr(self, name)
-            if typ is float:
-                value = float(value)
-            elif typ is int:
-                value = int(value)
-            elif typ is bool:
-                value = bool(value)
-            elif typ is list:
-                value = [float(v) for v in value]
-            else:
-                value = str(value)
-            params[name] = value
+        params = {p.name: ros_value(p, getattr(self, p.name)) for p in CONTROLLER_PARAMETERS}
         return {node_name: {"ros__parameters": params}}
 
     @classmethod

@@ -39,6 +39,7 @@ __all__ = [
     "ESTIMATORS",
     "INTERPOLATIONS",
     "check_value",
+    "ros_value",
 ]
 
 #: modes whose feed-forward is the online inverse of a Preisach model
@@ -233,6 +234,13 @@ def check_value(p: Parameter, value: Any) -> Any:
             raise ValueError(f"{name} must be finite, got {value!r}")
     _in_range(p, value, value)
     return value
+
+
+def ros_value(p: Parameter, value: Any) -> Any:
+    """``value`` as the plain Python value of ``p``'s ROS type (a list of floats for lists)."""
+    if p.type is list:
+        return [float(v) for v in value]
+    return p.type(value)
 
 
 def _in_range(p: Parameter, v: float, shown: Any) -> None:

@@ -118,8 +118,7 @@ def _controller_specs() -> tuple[ParamSpec, ...]:
     """
     specs = []
     for p in spec.CONTROLLER_PARAMETERS:
-        default = defaults.CONTROLLER.get(p.name, p.default)
-        default = [float(v) for v in default] if p.type is list else p.type(default)
+        default = spec.ros_value(p, defaults.CONTROLLER.get(p.name, p.default))
         specs.append(ParamSpec(p.name, default, p.doc, units=p.units, range=p.range,
                                read_only=p.read_only, choices=p.choices, constraints=p.rules,
                                min_length=p.min_length, max_length=p.max_length))
@@ -219,10 +218,7 @@ def build_controller(values: dict) -> tuple[ControllerConfig, object]:
 
 def _as_parameter(name: str, value):
     """A ControllerConfig field value as the ROS parameter value of the same name."""
-    typ = ROS_PARAMETERS[name][0]
-    if typ is list:
-        return [float(v) for v in value]
-    return typ(value)
+    return spec.ros_value(spec.SPEC[name], value)
 
 
 class ControllerNode(PhaserNode):
