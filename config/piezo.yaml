@@ -1,5 +1,5 @@
 # phaser_ros parameters for the 'piezo' preset: written by tools/make_configs.py
-# by the one design procedure, phaser_ros.identify.design (do not edit by hand;
+# by the one design procedure, phaser_ros.core.actuator_id.design (do not edit by hand;
 # CI: tools/make_configs.py --check).
 # PZT bimorph (paper Sec. VIII-B). Command: drive voltage (normalised), amplitudes 0.5..3.5 peak (1:7), amplifier limit 5.0. Chain: input saturation -> symmetric Rayleigh-like Preisach (Gaussian bias spread 3, coercivity scale 2, weight 2.2) + unit linear gain -> lightly damped resonance 200 Hz (zeta 0.05, +20 dB peak). Mostly linear: hysteresis is 6 % (A=0.5) to 22 % (A=3.5) of the output; lag 1.5 deg at A=0.5 rising to 4 deg at A=3.5, phase flat within 0.3 deg from DC to about 10 Hz.
 
@@ -56,11 +56,11 @@ controller:
     order: 4
     refine: true
     angle_deg: 2.5334598350515223  # deg
-    table_amplitudes: [0.5341964869730706, 1.126296711630776, 1.7620706646202298, 2.4286941584328057, 3.114890609764732, 3.81099983305841, 4.509005017233363]  # input units
+    table_amplitudes: [0.5341964869730706, 1.126296711630776, 1.7620706646202298, 2.4286941584328057, 3.114890609764732, 3.81099983305841, 4.509005017233363]  # output units (magnitude_source reference), else input units
     table_angles_deg: [1.5414844393269431, 2.5334598350515223, 3.1963375665650124, 3.6265485319775066, 3.88882138852014, 4.028000139521143, 4.076044544442371]  # deg
     magnitude_estimator: "loop"
     magnitude_source: "reference"
-    estimator_dead_band: 0.005341964869730707  # input units
+    estimator_dead_band: 0.005341964869730707  # units of magnitude_source
     interpolation: "pchip"
     command_min: -5.0  # input units
     command_max: 5.0  # input units

@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Iterable, Optional
 
 from phaser_ros.bag.io import BagError, BagReader
+from phaser_ros.ros.stamps import set_time
 
 __all__ = ["Player", "PlaySummary", "rclpy_qos", "parse_remaps", "main"]
 
@@ -340,8 +341,7 @@ class Player:
 
         def publish_clock(now_wall: int) -> None:
             bag_t = bag0 + int((now_wall - wall0) * rate)
-            clock_msg.clock.sec = bag_t // 1_000_000_000
-            clock_msg.clock.nanosec = bag_t % 1_000_000_000
+            set_time(clock_msg.clock, bag_t)
             clock_pub.publish(clock_msg)
             self.summary.clock_messages += 1
 
@@ -401,12 +401,9 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Optional[list[str]] = None) -> int:
     """``phaser-ros play BAG [--rate R] [--loop] [--clock HZ] [--topics ...] [--remap ...]``."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if "--ros-args" in argv:
-        i = argv.index("--ros-args")
-        argv, ros_args = argv[:i], argv[i:]
-    else:
-        ros_args = []
+    from phaser_ros.cli import split_ros_args
+
+    argv, ros_args = split_ros_args(list(sys.argv[1:] if argv is None else argv))
     args = _parser().parse_args(argv)
 
     def log(line: str) -> None:

@@ -80,11 +80,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .checks import finite, finite_signal
+
 from .control import PhaserController
+from .preisach import INITIAL_STATES, PreisachOperator, _check_initial, _EverettBase  # noqa: F401  (re-exported)
 
 __all__ = [
     "GridEverett",
-    "GridPreisach",
     "PreisachModel",
     "FitReport",
     "fit_preisach",
@@ -93,30 +95,12 @@ __all__ = [
     "INITIAL_STATES",
 ]
 
-#: accepted ``initial`` states of :class:`GridPreisach` / :class:`InversePreisach`
-INITIAL_STATES = ("negative_saturation", "positive_saturation", "demagnetized")
-
-
-def _finite(name: str, value: Any) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a real number, got {value!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return v
-
-
-def _check_initial(initial: str) -> str:
-    if initial not in INITIAL_STATES:
-        raise ValueError(f"initial must be one of {INITIAL_STATES}, got {initial!r}")
-    return initial
 
 
 # ---------------------------------------------------------------------------
 # Everett function of a piecewise-constant density
 # ---------------------------------------------------------------------------
-class GridEverett:
+class GridEverett(_EverettBase):
     """Everett function of a density that is constant on each cell of a uniform grid.
 
     Cell ``(i, j)`` covers ``alpha in [x_i, x_{i+1}]``, ``beta in [x_j, x_{j+1}]``
@@ -155,8 +139,8 @@ class GridEverett:
     """
 
     def __init__(self, u_lo: float, u_hi: float, density: Any) -> None:
-        lo = _finite("u_lo", u_lo)
-        hi = _finite("u_hi", u_hi)
+        lo = finite("u_lo", u_lo)
+        hi = finite("u_hi", u_hi)
         if not lo < hi:
             raise ValueError(f"u_lo must be < u_hi, got u_lo={lo!r}, u_hi={hi!r}")
         m = np.array(density, dtype=float)
@@ -227,20 +211,6 @@ class GridEverett:
         d = 0.5 * h * h * (pd[p] - pd[q + 1]) + 0.5 * (m[p][p] * ar * ar + m[q][q] * br * br)
         return s + d
 
-    def value(self, alpha: Any, beta: Any) -> Any:
-        """Vectorised ``E(alpha, beta)`` (output units); see :meth:`scalar`."""
-        a = np.asarray(alpha, dtype=float)
-        b = np.asarray(beta, dtype=float)
-        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
-            raise ValueError("alpha and beta must be finite")
-        if a.ndim == 0 and b.ndim == 0:
-            return self.scalar(float(a), float(b))
-        a, b = np.broadcast_arrays(a, b)
-        out = np.fromiter((self.scalar(x, y) for x, y in zip(a.ravel().tolist(),
-                                                             b.ravel().tolist())),
-                          dtype=float, count=a.size)
-        return out.reshape(a.shape)
-
     def density(self, alpha: Any, beta: Any) -> Any:
         """Density at ``(alpha, beta)`` (0 outside the grid or for ``alpha < beta``)."""
         a = np.asarray(alpha, dtype=float)
@@ -282,113 +252,6 @@ def _cell_areas(edges: Sequence[float], n: int, h: float, lo: float, hi: float,
 # ---------------------------------------------------------------------------
 # operator on the grid Everett
 # ---------------------------------------------------------------------------
-class GridPreisach:
-    """Preisach operator (stack of dominant extrema) on a :class:`GridEverett`.
-
-    Same algorithm and output convention as
-    :class:`phaser_ros.core.preisach.PreisachOperator` (relays ``-1/+1``,
-    inputs beyond the grid saturate it); kept here so that
-    :class:`InversePreisach` can read the stack it inverts.
-
-    Parameters
-    ----------
-    everett : GridEverett
-    initial : {'negative_saturation', 'positive_saturation', 'demagnetized'}
-        State after :meth:`reset`: all relays down (input at ``u_lo``), all
-        up (at ``u_hi``), or AC-demagnetised (alternating extrema decaying
-        linearly to the centre of the grid over ``demag_cycles`` cycles).
-    demag_cycles : int
-        Cycles of the demagnetising sequence.
-    """
-
-    def __init__(self, everett: GridEverett, initial: str = "demagnetized",
-                 demag_cycles: int = 100) -> None:
-        if not isinstance(everett, GridEverett):
-            raise ValueError(f"everett must be a GridEverett, got {everett!r}")
-        self.everett = everett
-        self._E = everett.scalar
-        self.lo = everett.u_lo
-        self.hi = everett.u_hi
-        self._e0 = everett.total
-        self.initial = _check_initial(initial)
-        self.demag_cycles = int(demag_cycles)
-        if self.demag_cycles < 1:
-            raise ValueError(f"demag_cycles must be >= 1, got {demag_cycles!r}")
-        self.reset()
-
-    def reset(self, initial: str | None = None, u0: float | None = None) -> None:
-        """Reset to ``initial`` (default the constructor's), then move the input to ``u0``."""
-        init = self.initial if initial is None else _check_initial(initial)
-        e0 = self._e0
-        if init == "positive_saturation":
-            self.pts, self.cum, self.dir, self.u, self.y = [self.hi], [e0], -1, self.hi, e0
-        else:
-            self.pts, self.cum, self.dir, self.u, self.y = [self.lo], [-e0], 1, self.lo, -e0
-            if init == "demagnetized":
-                c = 0.5 * (self.lo + self.hi)
-                r = 0.5 * (self.hi - self.lo)
-                n = self.demag_cycles
-                for k in range(n):
-                    a = 1.0 - k / n
-                    self.step(c + r * a)
-                    self.step(c - r * a)
-                self.step(c)
-        if u0 is not None:
-            self.step(_finite("u0", u0))
-
-    @property
-    def output(self) -> float:
-        """Current hysteresis output ``H`` (output units)."""
-        return self.y
-
-    @property
-    def turning_points(self) -> tuple[float, ...]:
-        """Stored dominant extrema, oldest first (saturation corner excluded)."""
-        return tuple(self.pts[1:])
-
-    def step(self, u: float) -> float:
-        """Advance one sample (input units, finite); return ``H`` (output units)."""
-        lo, hi = self.lo, self.hi
-        x = hi if u > hi else (lo if u < lo else u)
-        cur = self.u
-        if x == cur:
-            return self.y
-        pts, cum, d = self.pts, self.cum, self.dir
-        if (x > cur) != (d > 0):
-            pts.append(cur)
-            cum.append(self.y)
-            d = -d
-            self.dir = d
-        self.u = x
-        if d > 0:
-            while len(pts) >= 2 and x >= pts[-2]:
-                del pts[-2:]
-                del cum[-2:]
-            if not pts:
-                pts.append(lo)
-                cum.append(-self._e0)
-            y = cum[-1] + 2.0 * self._E(x, pts[-1])
-        else:
-            while len(pts) >= 2 and x <= pts[-2]:
-                del pts[-2:]
-                del cum[-2:]
-            if not pts:
-                pts.append(hi)
-                cum.append(self._e0)
-            y = cum[-1] - 2.0 * self._E(pts[-1], x)
-        self.y = y
-        return y
-
-    def simulate(self, u: Any) -> np.ndarray:
-        """Run over an input array (state carries over); ``ValueError`` on NaN/inf."""
-        x = np.asarray(u, dtype=float).ravel()
-        if not np.all(np.isfinite(x)):
-            i = int(np.flatnonzero(~np.isfinite(x))[0])
-            raise ValueError(f"input sample must be finite, got {x[i]!r} at index {i}")
-        step = self.step
-        return np.fromiter((step(v) for v in x.tolist()), dtype=float, count=x.size)
-
-
 # ---------------------------------------------------------------------------
 # the identified model
 # ---------------------------------------------------------------------------
@@ -438,19 +301,19 @@ class PreisachModel:
     def __post_init__(self) -> None:
         if not isinstance(self.everett, GridEverett):
             raise ValueError(f"everett must be a GridEverett, got {self.everett!r}")
-        self.linear_gain = _finite("linear_gain", self.linear_gain)
+        self.linear_gain = finite("linear_gain", self.linear_gain)
         if self.linear_gain < 0.0:
             raise ValueError(f"linear_gain must be >= 0, got {self.linear_gain!r}")
-        self.offset = _finite("offset", self.offset)
+        self.offset = finite("offset", self.offset)
 
     @property
     def u_range(self) -> tuple[float, float]:
         """Input range of the hysteresis grid (input units)."""
         return (self.everett.u_lo, self.everett.u_hi)
 
-    def operator(self, initial: str = "demagnetized") -> GridPreisach:
+    def operator(self, initial: str = "demagnetized") -> PreisachOperator:
         """A fresh hysteresis operator ``H`` of the model."""
-        return GridPreisach(self.everett, initial)
+        return PreisachOperator(self.everett, initial)
 
     def simulate(self, u: Any, initial: str = "demagnetized") -> np.ndarray:
         """Model output for a command record, from the state ``initial``."""
@@ -555,14 +418,10 @@ def fit_preisach(u: Any, y: Any, n: int = 24, rows: Any = None, max_rows: int = 
     """
     from scipy.optimize import lsq_linear
 
-    ua = np.asarray(u, dtype=float).ravel()
-    ya = np.asarray(y, dtype=float).ravel()
+    ua = finite_signal("u", np.asarray(u, dtype=float).ravel())
+    ya = finite_signal("y", np.asarray(y, dtype=float).ravel())
     if ua.size != ya.size or ua.size < 3:
         raise ValueError(f"u and y must have equal lengths >= 3, got {ua.size} and {ya.size}")
-    for name, arr in (("u", ua), ("y", ya)):
-        if not np.all(np.isfinite(arr)):
-            i = int(np.flatnonzero(~np.isfinite(arr))[0])
-            raise ValueError(f"{name} must be finite, got {arr[i]!r} at index {i}")
     if isinstance(n, bool) or int(n) != n or n < 2:
         raise ValueError(f"n must be an integer >= 2, got {n!r}")
     n = int(n)
@@ -570,6 +429,45 @@ def fit_preisach(u: Any, y: Any, n: int = 24, rows: Any = None, max_rows: int = 
         raise ValueError(f"smoothing must be finite and >= 0, got {smoothing!r}")
     if isinstance(max_rows, bool) or int(max_rows) != max_rows or max_rows < 10:
         raise ValueError(f"max_rows must be an integer >= 10, got {max_rows!r}")
+    cand, lo, hi, cond = _fit_rows(ua, rows, int(max_rows))
+    ii, jj = np.tril_indices(n)
+    basis = _stack_bases(ua[:int(cand[-1]) + 1], set(cand.tolist()), lo, hi, n)
+    a_cells = np.array([b[ii, jj] for b in basis])
+    a = np.column_stack([a_cells, ua[cand], np.ones(cand.size)])
+    b = ya[cand]
+    scale = np.sqrt(np.mean(a * a, axis=0))
+    scale[scale == 0.0] = 1.0
+    a_full, b_full = a / scale, b
+    n_cells = ii.size
+    if smoothing > 0:
+        r_mat = _smoothness_rows(ii, jj, scale, a.shape[1], smoothing, cand.size,
+                                 float(np.std(b) or 1.0))
+        if r_mat.size:
+            a_full = np.vstack([a_full, r_mat])
+            b_full = np.concatenate([b, np.zeros(r_mat.shape[0])])
+    lb = np.zeros(a.shape[1])
+    ub = np.full(a.shape[1], np.inf)
+    lb[-1] = -np.inf
+    sol = lsq_linear(a_full, b_full, bounds=(lb, ub), method="bvls", lsmr_tol="auto",
+                     max_iter=2000)
+    x = sol.x / scale
+    x[:-1] = np.maximum(x[:-1], 0.0)
+    dens = np.zeros((n, n))
+    dens[ii, jj] = x[:n_cells]
+    resid = b - a @ x
+    rms = float(np.sqrt(np.mean(resid * resid)))
+    spread = float(np.sqrt(np.mean((b - b.mean()) ** 2))) or 1.0
+    report = FitReport(int(cand.size), rms, rms / spread, int(cond))
+    return PreisachModel(GridEverett(lo, hi, dens), float(x[n_cells]), float(x[n_cells + 1]),
+                         report)
+
+
+def _fit_rows(ua: np.ndarray, rows: Any, max_rows: int) -> tuple[np.ndarray, float, float, int]:
+    """The fit's rows: ``(sample indices, input min, input max, conditioning end)``.
+
+    The selected samples (mask or indices) after the input visited both its
+    extremes up to the last selected one, at most ``max_rows`` evenly spaced.
+    """
     if rows is None:
         cand = np.arange(ua.size)
     else:
@@ -598,15 +496,18 @@ def fit_preisach(u: Any, y: Any, n: int = 24, rows: Any = None, max_rows: int = 
         raise ValueError(f"no row after the input visited both extremes (sample {cond}); "
                          "start the record with a cycle at the largest amplitude")
     if cand.size > max_rows:
-        cand = cand[np.round(np.linspace(0, cand.size - 1, int(max_rows))).astype(int)]
+        cand = cand[np.round(np.linspace(0, cand.size - 1, max_rows)).astype(int)]
+    return cand, lo, hi, cond
+
+
+def _stack_bases(ua: np.ndarray, want: set, lo: float, hi: float, n: int) -> list:
+    """Cell-area basis of the relay state at each sample index in ``want``: the stack of
+    dominant extrema tracked along ``ua`` (plain floats), as :class:`PreisachOperator` does."""
     ev0 = GridEverett(lo, hi, np.zeros((n, n)))
     edges, h = ev0._edges, ev0.h
-    # track the stack along the input (plain floats) and snapshot it at each row
-    want = set(cand.tolist())
     pts, d, cur = [lo], 1, lo
     basis = []
-    ul = ua[:last + 1].tolist()
-    for k, v in enumerate(ul):
+    for k, v in enumerate(ua.tolist()):
         x = hi if v > hi else (lo if v < lo else v)
         if x != cur:
             if (x > cur) != (d > 0):
@@ -625,15 +526,13 @@ def fit_preisach(u: Any, y: Any, n: int = 24, rows: Any = None, max_rows: int = 
                     pts.append(hi)
         if k in want:
             basis.append(_leg_basis(edges, n, h, lo, hi, pts, cur, d))
-    ii, jj = np.tril_indices(n)
-    a_cells = np.array([b[ii, jj] for b in basis])
-    a = np.column_stack([a_cells, ua[cand], np.ones(cand.size)])
-    b = ya[cand]
-    scale = np.sqrt(np.mean(a * a, axis=0))
-    scale[scale == 0.0] = 1.0
-    a_s = a / scale
-    n_cells = ii.size
-    # smoothness: differences of the density between neighbouring cells
+    return basis
+
+
+def _smoothness_rows(ii: np.ndarray, jj: np.ndarray, scale: np.ndarray, n_cols: int,
+                     smoothing: float, n_rows: int, data_sd: float) -> np.ndarray:
+    """Penalty rows on density differences between neighbouring cells (scaled columns),
+    weighted ``smoothing * sqrt(n_rows / pairs) * data_sd`` against the data rows."""
     index = {(i, j): c for c, (i, j) in enumerate(zip(ii.tolist(), jj.tolist()))}
     reg = []
     for (i, j), c in index.items():
@@ -641,33 +540,15 @@ def fit_preisach(u: Any, y: Any, n: int = 24, rows: Any = None, max_rows: int = 
             c2 = index.get(nb)
             if c2 is not None:
                 reg.append((c, c2))
-    if smoothing > 0 and reg:
-        w = smoothing * math.sqrt(cand.size / len(reg)) * float(np.std(b) or 1.0)
-        # penalty on density values: x_unscaled = x_scaled / scale
-        dens_scale = 1.0 / np.mean(1.0 / scale[:n_cells])
-        r_mat = np.zeros((len(reg), a.shape[1]))
-        for row, (c1, c2) in enumerate(reg):
-            r_mat[row, c1] = w * dens_scale / scale[c1]
-            r_mat[row, c2] = -w * dens_scale / scale[c2]
-        a_full = np.vstack([a_s, r_mat])
-        b_full = np.concatenate([b, np.zeros(len(reg))])
-    else:
-        a_full, b_full = a_s, b
-    lb = np.zeros(a.shape[1])
-    ub = np.full(a.shape[1], np.inf)
-    lb[-1] = -np.inf
-    sol = lsq_linear(a_full, b_full, bounds=(lb, ub), method="bvls", lsmr_tol="auto",
-                     max_iter=2000)
-    x = sol.x / scale
-    x[:-1] = np.maximum(x[:-1], 0.0)
-    dens = np.zeros((n, n))
-    dens[ii, jj] = x[:n_cells]
-    resid = b - a @ x
-    rms = float(np.sqrt(np.mean(resid * resid)))
-    spread = float(np.sqrt(np.mean((b - b.mean()) ** 2))) or 1.0
-    report = FitReport(int(cand.size), rms, rms / spread, int(cond))
-    return PreisachModel(GridEverett(lo, hi, dens), float(x[n_cells]), float(x[n_cells + 1]),
-                         report)
+    r_mat = np.zeros((len(reg), n_cols))
+    if not reg:
+        return r_mat
+    w = smoothing * math.sqrt(n_rows / len(reg)) * data_sd
+    dens_scale = 1.0 / np.mean(1.0 / scale[:ii.size])  # penalty on x_unscaled = x_scaled / scale
+    for row, (c1, c2) in enumerate(reg):
+        r_mat[row, c1] = w * dens_scale / scale[c1]
+        r_mat[row, c2] = -w * dens_scale / scale[c2]
+    return r_mat
 
 
 # ---------------------------------------------------------------------------
@@ -680,7 +561,7 @@ class InversePreisach:
     ----------
     model : PreisachModel
     initial : str
-        Initial state of the model's memory (see :class:`GridPreisach`);
+        Initial state of the model's memory (see :class:`~phaser_ros.core.preisach.PreisachOperator`);
         ``'demagnetized'`` by default (the state of an actuator whose history
         is unknown, after AC demagnetisation).
     u0 : float
@@ -714,7 +595,7 @@ class InversePreisach:
             raise ValueError(f"model must be a PreisachModel, got {model!r}")
         self.model = model
         self.initial = _check_initial(initial)
-        self._op = GridPreisach(model.everett, initial)
+        self._op = PreisachOperator(model.everett, initial)
         self._E = model.everett.scalar
         self._k = model.linear_gain
         self._c = model.offset
@@ -724,8 +605,9 @@ class InversePreisach:
 
     def reset(self, u0: float = 0.0) -> None:
         """Memory back to ``initial``, command at ``u0`` (input units)."""
-        u0 = _finite("u0", u0)
-        self._op.reset(u0=u0)
+        u0 = finite("u0", u0)
+        self._op.reset()
+        self._op.step(u0)
         self._u = u0
         self.out_of_range = 0
 
@@ -737,7 +619,7 @@ class InversePreisach:
     @property
     def model_output(self) -> float:
         """Model output for the last command (output units)."""
-        return self._c + self._k * self._u + self._op.y
+        return self._c + self._k * self._u + self._op.output
 
     def _total(self, u: float, h_out: float) -> float:
         return self._c + self._k * u + h_out
@@ -787,27 +669,27 @@ class InversePreisach:
             raise ValueError(f"target must be finite, got {target!r}")
         op = self._op
         u_cur = self._u
-        y_cur = self._c + self._k * u_cur + op.y
+        y_op, d_op, e0 = op.output, op.direction, op.saturation_output
+        y_cur = self._c + self._k * u_cur + y_op
         if target == y_cur:
             return u_cur
-        lo, hi, E, k, c = op.lo, op.hi, self._E, self._k, self._c
-        pts = list(op.pts)
-        cum = list(op.cum)
-        x_cur = op.u  # current input, clipped to the grid
+        lo, hi, E, k, c = op.u_min, op.u_max, self._E, self._k, self._c
+        pts, cum = op.memory()
+        x_cur = op.input  # current input, clipped to the grid
         rising = target > y_cur
         if rising:
-            if op.dir < 0:
+            if d_op < 0:
                 pts.append(x_cur)
-                cum.append(op.y)
+                cum.append(y_op)
             # wipe out stored maxima the target passes (return-point memory)
             while len(pts) >= 2 and target >= c + k * pts[-2] + cum[-2]:
                 del pts[-2:]
                 del cum[-2:]
             if not pts:
-                pts, cum = [lo], [-op._e0]
+                pts, cum = [lo], [-e0]
             beta0, h0 = pts[-1], cum[-1]
             ceil = pts[-2] if len(pts) >= 2 else hi
-            start = max(x_cur, beta0) if op.dir > 0 else x_cur
+            start = max(x_cur, beta0) if d_op > 0 else x_cur
 
             def g(x, _b=beta0, _h=h0):
                 return c + k * x + _h + 2.0 * E(x, _b)
@@ -830,17 +712,17 @@ class InversePreisach:
                     a0 = lo
                 u = self._solve(g, a0, ceil, target)
         else:
-            if op.dir > 0:
+            if d_op > 0:
                 pts.append(x_cur)
-                cum.append(op.y)
+                cum.append(y_op)
             while len(pts) >= 2 and target <= c + k * pts[-2] + cum[-2]:
                 del pts[-2:]
                 del cum[-2:]
             if not pts:
-                pts, cum = [hi], [op._e0]
+                pts, cum = [hi], [e0]
             alpha0, h0 = pts[-1], cum[-1]
             floor = pts[-2] if len(pts) >= 2 else lo
-            start = min(x_cur, alpha0) if op.dir < 0 else x_cur
+            start = min(x_cur, alpha0) if d_op < 0 else x_cur
 
             def g(x, _a=alpha0, _h=h0):
                 return c + k * x + _h - 2.0 * E(_a, x)
