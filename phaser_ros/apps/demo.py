@@ -24,10 +24,15 @@ plateaus of the Fig. 18 signal (max of one amplitude, min of the next) are
 transitions, not hysteresis measurements: they are counted and listed in the
 JSON but left out of the summary.
 
-Scheduling: the node processes ask for ``SCHED_FIFO`` (``--rt-priority``,
+Scheduling: the node processes ask for ``SCHED_FIFO`` (``--rt-priority`` P,
 default 10, through ``PHASER_ROS_RT_PRIORITY``) so that other work on the
-machine does not preempt the 1 kHz loops; without the privilege they log the
-refusal and run normally.
+machine does not preempt the 1 kHz loops, and the actuator's and the
+controller's loop threads run above every other thread of the graph (their
+``rt_priority`` P + 10, the controller's executor P + 9): at one FIFO priority
+for all, a monitor or middleware thread busy on one core and another loop on
+the other kept a loop waiting for a core past its deadline -- a late sample or
+command, the timing error that rings the piezo's resonance. Without the
+privilege they log the refusal and run normally.
 
 Environment of the child processes: a copy of this one, with
 ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless set, a random free
@@ -268,11 +273,13 @@ class _Graph:
         ctl_file = ["--params-file", str(params_file)] if params_file else []
         if rt_priority > 0:
             self.env = dict(self.env, PHASER_ROS_RT_PRIORITY=str(rt_priority))
+            # the two loop threads above the rest of the graph (module docstring)
+            rt = ["-p", f"rt_priority:={min(rt_priority + 10, 99)}"]
         args = {
             "actuator": ["-p", "preset:=piezo", *rt],
             "controller": [*ctl_file, *rt],  # its configured mode is the recommended one
             "monitor": [],
-            "setpoint": ["-p", "autostart:=false", *rt],
+            "setpoint": ["-p", "autostart:=false"],
         }
         for name in self.NODES:
             log = self.log_dir / f"{name}.log"
