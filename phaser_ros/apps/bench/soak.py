@@ -30,6 +30,10 @@ max_period_ms, loop_stalls (controller, actuator)
 safe_episodes (actuator)
     safe-command episodes after the first command (a controller silent for
     longer than the actuator's ``command_timeout_s``).
+stale_episodes, stale_safe_episodes (controller)
+    stale-feedback episodes after the warm-up (displacement older than
+    ``displacement_timeout_s``: command held), and those of them that
+    outlasted ``stale_hold_s`` (the controller's safe command).
 
 Peer churn (``--churn-s``, default 3 s; 0 = none): every that many seconds
 a peer process joins the graph and leaves abruptly, in turn one that
@@ -243,6 +247,13 @@ def _episodes(loops: dict) -> int:
     return int(float(v)) if v is not None else 0
 
 
+def _stale(loops: dict) -> tuple[int, int]:
+    """The controller's stale-feedback episodes and those that went safe (latest report)."""
+    fb = loops["controller"].get("feedback", {})
+    return tuple(int(float(fb.get(k) or 0)) for k in ("Stale events",
+                                                      "Stale episodes that went safe"))
+
+
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Run the soak (see the module docstring); return 0 if nothing crashed."""
     ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0],
@@ -364,6 +375,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         measuring[0] = True
         stalls0 = {n: _stalls(loops, n) for n in loops}
         episodes0 = _episodes(loops)
+        stale0 = _stale(loops)
         if args.churn_s > 0:
             churn = PeerChurn(args.churn_s, env, value=lambda: seen["last"] or 0.0)
             churn.start()
@@ -391,6 +403,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         time.sleep(2.5)  # two more diagnostics reports: stalls that just ended are in them
         stalls = {n: _stalls(loops, n) - stalls0[n] for n in loops}
         episodes = _episodes(loops) - episodes0
+        stale = [a - b for a, b in zip(_stale(loops), stale0)]
     except RuntimeError as exc:
         print(f"soak: {exc}", file=sys.stderr)
         status = 1
@@ -445,6 +458,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         "max_period_ms": {n: max_period_us[n] / 1e3 for n in max_period_us},
         "loop_stalls": stalls,
         "safe_episodes": episodes,
+        "stale_episodes": stale[0],
+        "stale_safe_episodes": stale[1],
         "nodes": nodes,
         "machine": machine_info(),
     }
@@ -455,7 +470,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
           f"period controller {report['max_period_ms']['controller']:.2f} ms, actuator "
           f"{report['max_period_ms']['actuator']:.2f} ms; loop stalls (> 50 ms) controller "
           f"{stalls['controller']}, actuator {stalls['actuator']}; actuator safe-command "
-          f"episodes {episodes}")
+          f"episodes {episodes}; controller stale-feedback episodes {stale[0]} (safe command "
+          f"in {stale[1]})")
     print(f"{'node':<11}{'RSS first':>11}{'last':>9}{'growth':>9}{'cycles':>9}{'Hz':>8}"
           f"{'overruns':>10}{'rejected':>10}{'exit':>6}")
 
