@@ -141,10 +141,11 @@ def test_peers_leaving_abruptly_do_not_stall_the_loops(spawn_node, probe):
     assert diags.level("actuator: command") == "OK"
 
 
-def _freeze(node, seconds: float) -> None:
+def _freeze(node, seconds: float, probe) -> None:
+    """SIGSTOP ``node`` for ``seconds``; the probe keeps receiving meanwhile."""
     os.killpg(node.pid, signal.SIGSTOP)
     try:
-        time.sleep(seconds)
+        probe.spin_for(seconds)
     finally:
         os.killpg(node.pid, signal.SIGCONT)
 
@@ -166,7 +167,7 @@ def test_frozen_controller_held_by_the_actuator_then_safe_when_dead(spawn_node, 
     n = len(applied)
     step_before = max(abs(b - a) for a, b in zip(applied.items[n - 100:n],
                                                   applied.items[n - 99:n]))
-    _freeze(controller, 0.25)  # < command_timeout_s 0.5 s: a stall, not a dead controller
+    _freeze(controller, 0.25, probe)  # < command_timeout_s 0.5 s: a stall, not a dead controller
     probe.wait_for(lambda: "loop stalled" in controller.output(), 10.0, "stall logged")
     line = next(x for x in controller.output().splitlines() if "loop stalled" in x)
     assert "WARN" in line, line
@@ -185,7 +186,7 @@ def test_frozen_controller_held_by_the_actuator_then_safe_when_dead(spawn_node, 
     probe.wait_for(lambda: diags.level("controller: loop timing") != "ERROR", 10.0,
                    "loop timing no longer ERROR once the stall is reported")
 
-    _freeze(controller, 1.0)  # > command_timeout_s: the actuator goes safe
+    _freeze(controller, 1.0, probe)  # > command_timeout_s: the actuator goes safe
     probe.wait_for(lambda: "safe command 0.3 was applied for" in actuator.output(), 10.0,
                    "safe-command episode logged when it ended")
     line = next(x for x in actuator.output().splitlines() if "was applied for" in x)
@@ -206,7 +207,7 @@ def test_frozen_controller_held_by_the_actuator_then_safe_when_dead(spawn_node, 
     n, m = len(applied), len(commands)
     step_before = max(abs(b - a) for a, b in zip(applied.items[n - 100:n],
                                                   applied.items[n - 99:n]))
-    _freeze(actuator, 0.25)
+    _freeze(actuator, 0.25, probe)
     probe.wait_for(lambda: "displacement was stale for" in controller.output(), 10.0,
                    "stale episode logged by the controller")
     line = next(x for x in controller.output().splitlines() if "displacement was stale" in x)
@@ -218,12 +219,18 @@ def test_frozen_controller_held_by_the_actuator_then_safe_when_dead(spawn_node, 
     assert safe not in seg, "the actuator applied the safe command after a 0.25 s stall"
     jump = max(abs(b - a) for a, b in zip(seg, seg[1:]))
     assert jump <= max(3 * step_before, 0.05), (jump, step_before)
+    probe.wait_for(lambda: diags.value("controller: feedback", "Stale events") not in (None, "0"),
+                   10.0, "stale episode in the controller's diagnostics")
+    assert _value(diags, "controller: feedback", "Stale episodes that went safe") == 0
 
     m = len(commands)
-    _freeze(actuator, 1.0)  # > displacement_timeout_s + stale_hold_s: dead, safe
+    _freeze(actuator, 1.0, probe)  # > displacement_timeout_s + stale_hold_s: dead, safe
     probe.wait_for(lambda: "then the safe command" in controller.output(), 10.0,
                    "stale episode that went safe logged")
     assert safe in commands.items[m:]
+    probe.wait_for(lambda: diags.value("controller: feedback",
+                                       "Stale episodes that went safe") == "1", 10.0,
+                   "the safe episode counted in the controller's diagnostics")
 
 
 def test_parameter_change_designed_off_the_loop_then_swapped_bumplessly(spawn_node, probe):
