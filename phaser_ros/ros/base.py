@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import time
 from typing import Callable
 
@@ -18,6 +19,30 @@ __all__ = ["PhaserNode", "monotonic"]
 
 #: local clock of the nodes (s): the loop threads' clock, CLOCK_MONOTONIC.
 monotonic = time.perf_counter
+
+
+#: environment variable: EEVDF slice of the loop threads in us (0 = the kernel's default)
+SLICE_ENV = "PHASER_ROS_LOOP_SLICE_US"
+
+
+def loop_slice_s() -> float:
+    """The loop threads' EEVDF slice (s) from ``PHASER_ROS_LOOP_SLICE_US`` (default 100 us).
+
+    Raises
+    ------
+    ValueError
+        A value that is not a number, or not 0 and outside [100, 100000] us.
+    """
+    text = os.environ.get(SLICE_ENV, "").strip()
+    if not text:
+        return 1e-4
+    try:
+        us = float(text)
+    except ValueError:
+        raise ValueError(f"{SLICE_ENV}={text!r} is not a number (us)") from None
+    if not (us == 0.0 or 100.0 <= us <= 100000.0):
+        raise ValueError(f"{SLICE_ENV}={text!r} must be 0 or in [100, 100000] us")
+    return us * 1e-6
 
 
 class PhaserNode(Node):
@@ -75,7 +100,8 @@ class PhaserNode(Node):
                              f"{period_us:g} us (or -1: not aligned)")
         self.loop = FixedRateLoop(rate_hz, cycle, name=f"{self.get_name()}-loop",
                                   spin_s=spin_s, rt_priority=rt_priority, cpu=cpu,
-                                  phase_s=None if phase_us < 0 else phase_us * 1e-6)
+                                  phase_s=None if phase_us < 0 else phase_us * 1e-6,
+                                  slice_s=loop_slice_s())
         self.set_stall_threshold(stall_threshold_s if stall_threshold_s is not None
                                  else max(0.05, 10.0 / rate_hz))
         self.loop.start()
