@@ -187,6 +187,12 @@ NODE_PARAMETERS = (
               "runs on the previous one (counted); 0 = never wait", units="us",
               range=(0.0, 1e6), read_only=True, constraints="phase_us + feedback_wait_us < "
               "the period"),
+    ParamSpec("feedback_timeout_action", "extrapolate",
+              "input_mode loop, phase_us >= 0: a cycle whose displacement did not come within "
+              "feedback_wait_us runs on 'previous' (the last sample, one period old) or "
+              "'extrapolate' (the last two samples of consecutive periods extrapolated one "
+              "period: a stale sample, multiplied by the loop gain, kicks the command)",
+              choices=("previous", "extrapolate"), read_only=True),
     ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the loop thread (the executor thread "
               "gets rt_priority - 1); 0 = normal scheduling", range=(0, 99), read_only=True),
     ParamSpec("loop_cpu", -1, "pin the loop thread to this CPU; -1 = no affinity",
@@ -277,6 +283,9 @@ class ControllerNode(PhaserNode):
         self.input_mode = p["input_mode"]
         period_us = 1e6 / self.rate_hz
         self._wait_s = p["feedback_wait_us"] * 1e-6 if self.input_mode == "loop" else 0.0
+        self._extrapolate = p["feedback_timeout_action"] == "extrapolate"
+        self._real = self._real_prev = (0.0, 0)  # last two real samples (value, stamp ns)
+        self.extrapolated_cycles = 0
         if self._wait_s > 0.0 and max(p["phase_us"], 0.0) + p["feedback_wait_us"] >= period_us:
             raise ValueError(f"phase_us {p['phase_us']:g} + feedback_wait_us "
                              f"{p['feedback_wait_us']:g} must be below the period "
@@ -284,6 +293,7 @@ class ControllerNode(PhaserNode):
         # --- loop-thread state
         self._nominal_us = 1e6 / self.rate_hz
         self._period_s = 1.0 / self.rate_hz
+        self._period_ns = int(round(1e9 / self.rate_hz))
         #: aligned loops: this cycle's sample is stamped after deadline - phase (module doc)
         self._phase_s = p["phase_us"] * 1e-6 if p["phase_us"] >= 0 else -1.0
         self.latency_us = RingStats(10000)
@@ -406,7 +416,11 @@ class ControllerNode(PhaserNode):
             self.bad_displacements += 1  # ignored: the feedback goes stale if it persists
             return
         st = msg.header.stamp
-        self._disp = (y, st.sec * 1_000_000_000 + st.nanosec, monotonic())
+        ns = st.sec * 1_000_000_000 + st.nanosec
+        if ns != self._real[1]:
+            self._real_prev = self._real  # the real sample before, for the extrapolation
+            self._real = (y, ns)
+        self._disp = (y, ns, monotonic())
 
     def _on_enable(self, request, response):
         response.message = self.sup.enable(bool(request.data))
@@ -479,6 +493,17 @@ class ControllerNode(PhaserNode):
             if remaining <= 0.0:
                 break
         self.feedback_wait_timeouts += 1
+        if self._extrapolate:
+            # this period's sample is missing: extrapolate the last two one period on, if they
+            # are consecutive periods' (stamps one period apart, the newer before the boundary)
+            y1, ns1 = self._real
+            y0, ns0 = self._real_prev
+            period_ns = self._period_ns
+            if (ns0 > 0 and ns1 == self._disp[1] and boundary_ns - period_ns <= ns1 < boundary_ns
+                    and abs(ns1 - ns0 - period_ns) < period_ns // 2):
+                # stamp and arrival stay the real sample's (latency, staleness)
+                self._disp = (y1 + (y1 - y0), ns1, self._disp[2])
+                self.extrapolated_cycles += 1
 
     def _cycle(self, t: float) -> float:
         if self._disp_sub is not None:
@@ -565,6 +590,7 @@ class ControllerNode(PhaserNode):
                    "Input mode": self.input_mode,
                    "Feedback wait mean (us)": stats.input_wait_us.mean,
                    "Feedback wait timeouts": self.feedback_wait_timeouts,
+                   "Cycles on an extrapolated displacement": self.extrapolated_cycles,
                    "Late cycles caught up": stats.caught_up,
                    "Compute mean (us)": stats.compute_us.mean,
                    "Compute p99 (us)": stats.compute_us.percentile(99),
@@ -653,7 +679,8 @@ class ControllerNode(PhaserNode):
             f"{self.rejected_nonfinite} non-finite, {self.rejected_out_of_range} out of range; "
             f"saturated cycles {self.sup.saturated_cycles}; reference timeouts "
             f"{self.sup.reference_timeouts} ({self.sup.reference_stale_cycles} cycles); "
-            f"feedback wait timeouts {self.feedback_wait_timeouts}")
+            f"feedback wait timeouts {self.feedback_wait_timeouts} (extrapolated "
+            f"{self.extrapolated_cycles})")
 
     def destroy_node(self):
         self._worker.close()
