@@ -31,7 +31,12 @@ after that multiple (the stamp, wall clock, is converted to the monotonic
 clock each cycle). A sample that arrives late is then taken as what it is,
 the previous period's, and the loop never settles one period behind; with
 ``phase_us`` -1 (not aligned) a sample counts as new if it was received
-after the last command went out;
+after the last command went out. A cycle whose sample did not come within the
+wait runs (``feedback_timeout_action`` ``extrapolate``, the default) on the
+last two samples of consecutive periods extrapolated one period -- the
+one-period-old sample (``previous``) differs from the true one by the
+signal's change over a period, which the loop gain turns into a command
+kick that rings the plant's resonance;
 ``executor`` -- subscriptions served by the executor thread hand over their
 latest values by plain attribute writes (then use ``phase_us`` ~600 so the
 sample has arrived when the loop ticks). Services and parameters are always
