@@ -14,7 +14,7 @@ import math
 
 import pytest
 
-from phaser_ros.core.supervisor import LoopSupervisor
+from phaser_ros.core.supervisor import LoopSupervisor, extrapolate_missing_sample
 
 DT = 1e-3  # cycle period (s)
 TIMEOUT = 0.05
@@ -219,3 +219,23 @@ def test_real_controller_resumes_without_a_jump():
 def test_invalid_settings_are_refused(kw, match):
     with pytest.raises(ValueError, match=match):
         _sup(**kw)
+
+
+def test_missing_sample_extrapolated_one_period_from_the_two_periods_before_only():
+    """The missing sample of the period starting at ``b`` is ``2 y1 - y0`` when the last
+    two samples are the two periods just before (stamps jittered within the period);
+    else None: never more than one period ahead, never from a gap."""
+    P = 1_000_000  # 1 kHz in ns
+    b = 10 * P
+    assert extrapolate_missing_sample(1.2, b - P + 150_000, 1.0, b - 2 * P + 90_000, b, P) \
+        == pytest.approx(1.4)
+    # the newest is two periods old (two timeouts in a row): no estimate
+    assert extrapolate_missing_sample(1.2, b - 2 * P + 150_000, 1.0, b - 3 * P, b, P) is None
+    # a gap between the two (a lost sample): no estimate
+    assert extrapolate_missing_sample(1.2, b - P + 150_000, 1.0, b - 3 * P + 150_000, b, P) \
+        is None
+    # the newest is this period's already, or there is no older one
+    assert extrapolate_missing_sample(1.2, b + 10, 1.0, b - P, b, P) is None
+    assert extrapolate_missing_sample(1.2, b - P + 150_000, 0.0, 0, b, P) is None
+    with pytest.raises(ValueError, match="period_ns"):
+        extrapolate_missing_sample(1.0, 1, 1.0, 1, 2, 0)

@@ -46,7 +46,7 @@ from __future__ import annotations
 import math
 from collections import deque
 
-__all__ = ["LoopSupervisor", "REFERENCE_ACTIONS"]
+__all__ = ["LoopSupervisor", "REFERENCE_ACTIONS", "extrapolate_missing_sample"]
 
 #: what a reference timeout does: hold the command in force, or command safe_command
 REFERENCE_ACTIONS = ("hold", "safe")
@@ -249,3 +249,29 @@ class LoopSupervisor:
                 self.saturated_cycles += 1
         self.command = u
         return u
+
+
+def extrapolate_missing_sample(y1: float, ns1: int, y0: float, ns0: int, boundary_ns: int,
+                               period_ns: int) -> float | None:
+    """Estimate of the sample of the period starting at ``boundary_ns``, which did not arrive.
+
+    The last two samples ``(y0, ns0)``, ``(y1, ns1)`` (values, stamps in ns)
+    extrapolated one period, ``y1 + (y1 - y0)``, if they are the two periods
+    just before: ``ns1`` in ``[boundary_ns - period_ns, boundary_ns)`` and
+    ``ns1 - ns0`` within half a period of ``period_ns``. Otherwise None (the
+    caller runs on ``y1``): never more than one period ahead of a real sample.
+    Running a cycle on the one-period-old ``y1`` instead errs by the signal's
+    change over a period, which a high loop gain turns into a command kick.
+
+    Raises
+    ------
+    ValueError
+        A non-positive ``period_ns``.
+    """
+    if period_ns <= 0:
+        raise ValueError(f"period_ns must be > 0, got {period_ns!r}")
+    if not (boundary_ns - period_ns <= ns1 < boundary_ns):
+        return None
+    if ns0 <= 0 or abs((ns1 - ns0) - period_ns) >= period_ns / 2:
+        return None
+    return y1 + (y1 - y0)

@@ -105,7 +105,8 @@ from msg_defs.msg import ControllerState, StampedScalar
 from phaser_ros.core import parameters as spec
 from phaser_ros.core.design import (INVERSE_MODES, ROS_PARAMETERS, ControllerConfig, load_model,
                                     make_controller)
-from phaser_ros.core.supervisor import REFERENCE_ACTIONS, LoopSupervisor
+from phaser_ros.core.supervisor import (REFERENCE_ACTIONS, LoopSupervisor,
+                                        extrapolate_missing_sample)
 from phaser_ros.ros import defaults
 from phaser_ros.ros.base import PhaserNode, monotonic
 from phaser_ros.ros.design_worker import DesignWorker
@@ -502,13 +503,12 @@ class ControllerNode(PhaserNode):
             # this period's sample is missing: extrapolate the last two one period on, if they
             # are consecutive periods' (stamps one period apart, the newer before the boundary)
             y1, ns1 = self._real
-            y0, ns0 = self._real_prev
-            period_ns = self._period_ns
-            if (ns0 > 0 and ns1 == self._disp[1] and boundary_ns - period_ns <= ns1 < boundary_ns
-                    and abs(ns1 - ns0 - period_ns) < period_ns // 2):
-                # stamp and arrival stay the real sample's (latency, staleness)
-                self._disp = (y1 + (y1 - y0), ns1, self._disp[2])
-                self.extrapolated_cycles += 1
+            if ns1 == self._disp[1]:  # the real one, not already an estimate
+                y = extrapolate_missing_sample(y1, ns1, *self._real_prev, boundary_ns,
+                                               self._period_ns)
+                if y is not None:  # stamp and arrival stay the real sample's
+                    self._disp = (y, ns1, self._disp[2])
+                    self.extrapolated_cycles += 1
 
     def _cycle(self, t: float) -> float:
         if self._disp_sub is not None:
