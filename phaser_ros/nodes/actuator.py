@@ -252,7 +252,9 @@ class ActuatorNode(PhaserNode):
                 self._timed_out = False
                 self._episodes.append((t - self._episode_t0, self.safe_cycles - self._episode_c0,
                                        self._before_first_command))
-                self._before_first_command = False
+            # also when the first command came before the first cycle (no start-up episode):
+            # the next timeout is then a real one, not "before the first command"
+            self._before_first_command = False
             u = self._u
         self._step_publish(u)
 
