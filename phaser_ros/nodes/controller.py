@@ -444,12 +444,21 @@ class ControllerNode(PhaserNode):
 
     # ------------------------------------------------------------- loop side
     def _take_inputs(self) -> None:
-        """input_mode loop: take the latest setpoint and displacement (loop thread)."""
-        self._sp_sub.drain(self._on_setpoint)  # each one checked and counted
+        """input_mode loop: take the latest displacement, then the latest setpoint (loop thread).
+
+        The setpoint is taken *after* the wait for this period's displacement:
+        a 1 kHz setpoint generator ticks on the same grid as the actuator, so
+        its sample of this period arrives at about the same time; taken
+        before the wait, it was often still in flight -- the cycle then ran on
+        the previous period's reference and the next on two periods' change at
+        once, an error step the loop gain turns into a command kick.
+        """
         d = self._disp_sub
         if self._phase_s >= 0.0:
             self._take_aligned(d)
+            self._sp_sub.drain(self._on_setpoint)  # each one checked and counted
             return
+        self._sp_sub.drain(self._on_setpoint)
         newest, rx = d.take_received()
         while newest is not None:  # depth 1: normally at most one
             m, m_rx = d.take_received()
