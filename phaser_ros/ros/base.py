@@ -42,7 +42,7 @@ def loop_slice_s() -> float:
         raise ValueError(f"{SLICE_ENV}={text!r} is not a number (us)") from None
     if not (us == 0.0 or 100.0 <= us <= 100000.0):
         raise ValueError(f"{SLICE_ENV}={text!r} must be 0 or in [100, 100000] us")
-    return us * 1e-6
+    return us / 1e6
 
 
 class PhaserNode(Node):

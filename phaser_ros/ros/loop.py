@@ -349,7 +349,7 @@ class FixedRateLoop:
             raise ValueError(f"spin_s must be in [0, period={period:g} s), got {spin_s!r}")
         if int(max_catch_up) != max_catch_up or max_catch_up < 0:
             raise ValueError(f"max_catch_up must be an integer >= 0, got {max_catch_up!r}")
-        if not (math.isfinite(slice_s) and (slice_s == 0.0 or 1e-4 <= slice_s <= 0.1)):
+        if not (math.isfinite(slice_s) and (slice_s == 0.0 or 0.99999e-4 <= slice_s <= 0.1)):
             raise ValueError(f"slice_s must be 0 or in [1e-4, 0.1] s, got {slice_s!r}")
         if phase_s is not None and not (math.isfinite(phase_s) and 0.0 <= phase_s < period):
             raise ValueError(f"phase_s must be None or in [0, period={period:g} s), "
