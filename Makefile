@@ -36,7 +36,7 @@ STAMP := $(VENV)/.stamp-phaser_ros
 
 help:
 	@echo "make test          set up .venv if needed, run pytest incl. doctests (PYTEST_ARGS=...)"
-	@echo "make test-core     the same without the ROS/DDS tests (marker ros)"
+	@echo "make test-core     the numerical core in under a minute: no ROS/DDS tests (marker ros), no slow ones"
 	@echo "make demo          set up .venv if needed, run phaser-ros demo (DEMO_ARGS=...)"
 	@echo "make reproduce     set up .venv if needed, run phaser-ros reproduce"
 	@echo "make venv          only the set-up (idempotent; fast when done)"
@@ -68,7 +68,7 @@ test: venv
 	$(VPY) -m pytest -q --doctest-modules tests phaser_ros $(PYTEST_ARGS)
 
 test-core: venv
-	$(VPY) -m pytest -q --doctest-modules -m "not ros" tests phaser_ros $(PYTEST_ARGS)
+	$(VPY) -m pytest -q --doctest-modules -m "not ros and not slow" tests phaser_ros $(PYTEST_ARGS)
 
 demo: venv
 	$(VENV)/bin/phaser-ros demo $(DEMO_ARGS)

@@ -74,6 +74,9 @@ _ROS_FIXTURES = {"spawn_node", "ros_child_env"}
 def pytest_configure(config):  # noqa: D103 - pytest hook
     config.addinivalue_line(
         "markers", "ros: runs real ROS 2 nodes / DDS (deselect with -m 'not ros')")
+    config.addinivalue_line(
+        "markers", "slow: a core test over ~2 s (whole designs, the full reproduction); "
+                   "`make test-core` deselects it with the ros tests")
     if os.environ.get("CI"):
         # In CI a missing rclpy would make every DDS test skip and the run pass green.
         try:

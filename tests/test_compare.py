@@ -44,6 +44,7 @@ def piezo_quick():
     return setup, results
 
 
+@pytest.mark.slow
 def test_plan_references_and_fig18(piezo_quick):
     setup, _ = piezo_quick
     plan = setup["plan"]
@@ -69,6 +70,7 @@ def test_plan_caps_and_merges_saturated_references():
         C.test_plan(resp, (0.1, 1.0), [0.1], 100.0, output_range=(-1, 1), periods=1)
 
 
+@pytest.mark.slow
 def test_each_row_its_own_design(piezo_quick):
     setup, _ = piezo_quick
     cfg = setup["config"]
@@ -87,6 +89,7 @@ def test_each_row_its_own_design(piezo_quick):
         assert c.integral_hz > 0 and c.integral_leak_hz == 0.0, name  # a true integrator
 
 
+@pytest.mark.slow
 def test_summary_is_eq22_and_keys(piezo_quick):
     _, res = piezo_quick
     names = [c["name"] for c in res["controllers"]]
@@ -98,6 +101,7 @@ def test_summary_is_eq22_and_keys(piezo_quick):
         assert c["max_error"] >= max(cell[c["name"]]["max_error"] for cell in res["cells"])
 
 
+@pytest.mark.slow
 def test_findings_reduced_piezo_plan(piezo_quick):
     """What the README's table shows, on the reduced plan."""
     from phaser_ros.core.measures import loop_measures
@@ -127,6 +131,7 @@ def test_findings_reduced_piezo_plan(piezo_quick):
     assert "beyond range" in text
 
 
+@pytest.mark.slow
 def test_robustness_plants_and_section(piezo_quick):
     from phaser_ros.core.signals import sine
 
@@ -154,6 +159,7 @@ def test_robustness_plants_and_section(piezo_quick):
     assert "robustness" in C.format_robustness(rob)
 
 
+@pytest.mark.slow
 def test_main_json_and_plots(tmp_path, piezo_quick, monkeypatch):
     setup, _ = piezo_quick
     monkeypatch.setattr(C, "prepare", lambda *a, **k: setup)  # the fixture's identification
@@ -167,6 +173,7 @@ def test_main_json_and_plots(tmp_path, piezo_quick, monkeypatch):
     assert (tmp_path / "compare_piezo_error_loops.png").exists()
 
 
+@pytest.mark.slow
 def test_config_from_identify(tmp_path, capsys):
     out = tmp_path / "act.yaml"
     assert I.main(["--offline", "piezo", "--amplitudes", "0.5", "1.0", "2.0", "--frequencies",

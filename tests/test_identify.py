@@ -153,6 +153,7 @@ def test_unknown_actuator_plan_and_design():
         I._build_plan(I._parser().parse_args(["--rate-hz", "1000", "--amplitudes", "1"]), None, None)
 
 
+@pytest.mark.slow
 def test_design_equals_the_reproduction_quick_plan():
     """The offline twin of the default (quick) plan designs the reproduction's controller."""
     from phaser_ros.apps import reproduce
@@ -290,6 +291,7 @@ def test_short_windows_are_judged_per_run():
     assert fraction == pytest.approx(4 / 48) and "margin run A=5" in where
 
 
+@pytest.mark.slow
 def test_main_offline_writes_yaml_json_plots_and_refuses_noise(tmp_path, capsys):
     import yaml
 

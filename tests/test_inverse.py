@@ -158,6 +158,7 @@ def test_inverse_counts_unreachable_targets(everett):
         inv.step(math.nan)
 
 
+@pytest.mark.slow
 def test_fit_recovers_a_model_from_its_own_output():
     """Data from a known grid model: the fit reproduces its output (relative RMS < 1e-3)."""
     ev = GridEverett(-1.0, 1.0, _smooth_density(12))
@@ -175,6 +176,7 @@ def test_fit_recovers_a_model_from_its_own_output():
     np.testing.assert_allclose(fit.simulate(u2), truth.simulate(u2), atol=5e-3 * ev.total)
 
 
+@pytest.mark.slow
 def test_fit_piezo_from_the_identification_record():
     """Fitted on the offline stepped-sine record of the piezo (reduced plan).
 

@@ -451,6 +451,7 @@ def test_measures_on_a_preisach_plant_if_available():
     assert out[0][1] == pytest.approx(out[1][1], abs=0.5)
 
 
+@pytest.mark.slow
 def test_bench_core_quick_smoke(tmp_path):
     """bench/core.py --quick runs and reports the batch measures equal to the streaming ones."""
     import json
