@@ -57,7 +57,7 @@ MARGINS = ["--margin-amplitudes", "2.0", "5.0", "--margin-frequencies", "20", "6
 # offline
 # ---------------------------------------------------------------------------
 def test_default_plan_mirrors_the_reproduction():
-    """Same grids and periods as reproduce.identify / design_for."""
+    """Same grids and periods as reproduce.stepped_sine_preset / design_for."""
     from phaser_ros.core.transducer import PRESETS
 
     for preset in ("piezo", "sma"):

@@ -89,7 +89,7 @@ from ..core.design import inband_gains
 from ..jsonable import jsonable
 
 __all__ = [
-    "identify",
+    "stepped_sine_preset",
     "design_for",
     "sma_experiment",
     "piezo_experiment",
@@ -188,7 +188,7 @@ def _unsaturated_bw(freqs: Sequence[float], gains: Sequence[float], u_peak: Sequ
 # ---------------------------------------------------------------------------
 # identification and design (shared with tools that write the ROS configs)
 # ---------------------------------------------------------------------------
-def identify(preset: str, plan: ExperimentPlan = FULL) -> tuple[Any, Any]:
+def stepped_sine_preset(preset: str, plan: ExperimentPlan = FULL) -> tuple[Any, Any]:
     """Identify a preset transducer as the reproduction does (Sec. VIII-C step 1).
 
     Returns ``(response, loop_response)``: the stepped-sine response at the
@@ -239,7 +239,7 @@ def design_for(preset: str, plan: ExperimentPlan = FULL) -> tuple[Any, Any]:
     from ..core.transducer import PRESETS
 
     info = PRESETS[preset] if preset in ("sma", "piezo") else None
-    resp, loop = identify(preset, plan)
+    resp, loop = stepped_sine_preset(preset, plan)
     tests = tuple(float(f) for f in info.test_frequencies_hz)
     if preset == "sma":
         return resp, design_controller(resp, info, loop_responses=[loop],

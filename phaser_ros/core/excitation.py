@@ -387,7 +387,7 @@ def default_plan(preset: str, quick: bool = False) -> ExcitationPlan:
     """The plan ``phaser-ros reproduce`` identifies a preset with, as one ROS run.
 
     Same amplitudes, frequencies and periods as
-    :func:`phaser_ros.apps.reproduce.identify` (identification grid at the
+    :func:`phaser_ros.apps.reproduce.stepped_sine_preset` (identification grid at the
     preset's amplitudes, settle 1 / measure 2 periods; margin runs at the
     nominal amplitude, the largest identified one (PZT) or a third of the
     driver limit (SMA), and the driver limit), and the same design options
