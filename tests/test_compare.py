@@ -13,7 +13,7 @@ Properties checked:
 * the summary is eq. 22 (the mean over the grid) of the per-cell means;
   ``--json`` writes ``controllers`` with ``name, M, M_normalized, L,
   max_error`` for every row;
-* the findings the README reports, on the reduced piezo plan: every
+* the findings docs/identify-and-compare.md reports, on the reduced piezo plan: every
   closed-loop row is at least 10x below the open loop; the variable phaser
   beats the same loop without it (gain_only); an inverse-Preisach row has the
   lowest eq. 22 M;
@@ -103,7 +103,7 @@ def test_summary_is_eq22_and_keys(piezo_quick):
 
 @pytest.mark.slow
 def test_findings_reduced_piezo_plan(piezo_quick):
-    """What the README's table shows, on the reduced plan."""
+    """What the table of docs/identify-and-compare.md shows, on the reduced plan."""
     from phaser_ros.core.measures import loop_measures
     from phaser_ros.core.signals import sine
 

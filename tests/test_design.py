@@ -76,10 +76,11 @@ def test_ros_params_have_exactly_the_documented_keys_with_their_types():
             assert params[name] and all(isinstance(v, float) for v in params[name])
     from phaser_ros.core.parameters import SPEC
 
-    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text(encoding="utf-8")
-    for name in ROS_PARAMETERS:  # documented once (the spec), and in the README's table
+    docs = (Path(__file__).resolve().parent.parent / "docs" / "parameters.md").read_text(
+        encoding="utf-8")
+    for name in ROS_PARAMETERS:  # documented once (the spec), and in the parameter table
         assert SPEC[name].doc, name
-        assert f"| controller | `{name}` |" in readme, name
+        assert f"| controller | `{name}` |" in docs, name
 
 
 def test_yaml_round_trip_keeps_doubles_doubles(tmp_path):

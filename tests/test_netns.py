@@ -18,7 +18,7 @@ Properties checked (real nodes, real DDS):
   (packet counters of the veth ends) and none of it was multicast;
 * (b) the actuator alone on the other side, the loop over the link:
   ``phaser-ros bench loop --actuator-netns`` closes the loop and reports its
-  figures (rate, latency p50/p99, skipped cycles; README "Across machines"
+  figures (rate, latency p50/p99, skipped cycles; docs/nodes.md "Across machines"
   has them beside the one-host figures).
 
 Skipped, saying why, where the process is not root or ``ip netns`` /

@@ -342,12 +342,12 @@ def test_setuptools_install_gives_the_colcon_layout(tmp_path):
     assert tree(venv_like / "lib" / "phaser_ros") == tree(lib)
 
 
-def test_readme_parameter_table_is_the_generated_one():
-    """The README's table is what tools/param_table.py prints from the nodes' declarations
+def test_parameter_table_is_the_generated_one():
+    """docs/parameters.md's table is what tools/param_table.py prints from the nodes' declarations
     (which come from phaser_ros.core.parameters for the controller's design)."""
     done = subprocess.run([sys.executable, str(REPO / "tools" / "param_table.py")], env=ros_env(),
                           capture_output=True, text=True, timeout=120, cwd=str(REPO))
     assert done.returncode == 0, done.stderr
-    readme = (REPO / "README.md").read_text(encoding="utf-8")
-    assert done.stdout.strip() in readme, "README parameter table is stale: paste the output " \
+    table = (REPO / "docs" / "parameters.md").read_text(encoding="utf-8")
+    assert done.stdout.strip() in table, "docs/parameters.md is stale: paste the output " \
         "of `.venv/bin/python tools/param_table.py`"

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Print the Markdown table of every node parameter (name, type, default, units,
 constraints, live or read-only, description), from the nodes' own ParamSpec
-lists -- the README's parameter table is this output.
+lists -- docs/parameters.md holds this output (a test checks it).
 
 Usage: .venv/bin/python tools/param_table.py
 """

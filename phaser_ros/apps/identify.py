@@ -102,7 +102,7 @@ Safety
   once.  The rest command is also published directly (without waiting for
   the displacement) several times before the node exits.
 
-Run ``phaser-ros identify --help``; the README describes the workflow.
+Run ``phaser-ros identify --help``; docs/identify-and-compare.md describes the workflow.
 """
 
 from __future__ import annotations

@@ -467,7 +467,7 @@ def fit_model(ident: Identification, quasistatic_hz: tuple[float, float] | None 
 
 #: loop delay of the ROS graph beyond the sampled loop's one period (s): the
 #: controller's displacement -> command latency p99 measured by
-#: ``phaser-ros bench loop`` (1113 us, loop input mode, README "Loop timing"),
+#: ``phaser-ros bench loop`` (1113 us, loop input mode, docs/benchmarks.md),
 #: rounded up -- a command that misses the actuator's next tick waits one more
 #: period, which the margins must survive
 ROS_EXTRA_DELAY_S = 0.0012

@@ -21,7 +21,7 @@ ROS parameters
 --------------
 The controller node reads exactly the keys of
 :data:`phaser_ros.core.parameters.CONTROLLER_PARAMETERS` -- names, types,
-units, ranges and meanings are written there once (the README's table is
+units, ranges and meanings are written there once (docs/parameters.md's table is
 generated from it).  Every value is typed as listed (a ``double`` never
 receives an integer in the YAML: ``1.0``, not ``1``); no list is empty.
 The integrator is ``C = K (1 + 2 pi fi / (s + 2 pi fl))`` with

@@ -9,8 +9,8 @@ documentation.  Everything else comes from :data:`CONTROLLER_PARAMETERS`:
   checked in ``ControllerConfig.validate``);
 * the controller node's parameter descriptors (range, choices, read-only,
   description), :mod:`phaser_ros.nodes.controller`;
-* the README's parameter table (``tools/param_table.py`` prints it from the
-  node's descriptors; a test checks the README holds it);
+* the parameter table of docs/parameters.md (``tools/param_table.py`` prints it from the
+  node's descriptors; a test checks the file holds it);
 * the YAML written by ``identify`` / ``tools/make_configs.py`` (units as
   comments) and ``ros/defaults.py`` (the keys, in this order).
 
@@ -124,7 +124,7 @@ def _fmt(v: float) -> str:
 
 
 P = Parameter
-#: the controller's parameters, in the order of the YAML and the README
+#: the controller's parameters, in the order of the YAML and the parameter table
 CONTROLLER_PARAMETERS: tuple[Parameter, ...] = (
     P("rate_hz", float, None, "controller rate; the phaser is discretized for it", "Hz",
       (1.0, 20000.0), read_only=True),

@@ -283,7 +283,7 @@ class LiveParameters:
 
 
 def spec_table(specs: Sequence[ParamSpec], node: str = "") -> str:
-    """A Markdown table of ``specs`` (for the README)."""
+    """A Markdown table of ``specs`` (for docs/parameters.md)."""
     rows = ["| node | parameter | type | default | units | constraints | live | description |",
             "|---|---|---|---|---|---|---|---|"]
     for s in specs:
