@@ -40,6 +40,8 @@ __all__ = [
     "INTERPOLATIONS",
     "check_value",
     "ros_value",
+    "constraint_text",
+    "format_bound",
 ]
 
 #: modes whose feed-forward is the online inverse of a Preisach model
@@ -105,22 +107,39 @@ class Parameter:
 
     def constraint_text(self) -> str:
         """Range, choices, lengths and rules in words."""
-        parts = []
-        if self.range is not None:
-            parts.append(f"in [{_fmt(self.range[0])}, {_fmt(self.range[1])}]")
-        if self.choices:
-            parts.append("one of " + ", ".join(self.choices))
-        if self.max_length is not None and self.max_length == self.min_length:
-            parts.append(f"exactly {self.min_length} elements")
-        elif self.min_length:
-            parts.append(f"at least {self.min_length} element{'s' if self.min_length > 1 else ''}")
-        if self.rules:
-            parts.append(self.rules)
-        return "; ".join(parts)
+        return constraint_text(self.range, self.choices, self.min_length, self.max_length,
+                               self.rules)
 
 
-def _fmt(v: float) -> str:
-    return f"{v:g}"
+def format_bound(x: float) -> str:
+    """A range bound as the tables print it: integers whole, floats ``%g``, ``inf``."""
+    if isinstance(x, int):
+        return str(x)
+    if math.isinf(x):
+        return "inf" if x > 0 else "-inf"
+    return f"{x:g}"
+
+
+
+def constraint_text(range_: tuple[float, float] | None = None, choices: tuple[str, ...] = (),
+                    min_length: int = 0, max_length: int | None = None, rules: str = "") -> str:
+    """A parameter's constraints in words (descriptors and tables of every node use it).
+
+    >>> constraint_text((0.0, 1e4), rules="< rate_hz/2")
+    'in [0, 10000]; < rate_hz/2'
+    """
+    parts = []
+    if range_ is not None:
+        parts.append(f"in [{format_bound(range_[0])}, {format_bound(range_[1])}]")
+    if choices:
+        parts.append("one of " + ", ".join(choices))
+    if max_length is not None and max_length == min_length:
+        parts.append(f"exactly {min_length} elements")
+    elif min_length:
+        parts.append(f"at least {min_length} element{'s' if min_length > 1 else ''}")
+    if rules:
+        parts.append(rules)
+    return "; ".join(parts)
 
 
 P = Parameter
@@ -247,5 +266,5 @@ def _in_range(p: Parameter, v: float, shown: Any) -> None:
     if not math.isfinite(v):
         raise ValueError(f"{p.name} must be finite, got {shown!r}")
     if p.range is not None and not p.range[0] <= v <= p.range[1]:
-        raise ValueError(f"{p.name} must lie in [{_fmt(p.range[0])}, {_fmt(p.range[1])}], "
+        raise ValueError(f"{p.name} must lie in [{format_bound(p.range[0])}, {format_bound(p.range[1])}], "
                          f"got {shown!r}")

@@ -34,6 +34,8 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from phaser_ros.core.parameters import constraint_text, format_bound
+
 __all__ = ["ParamSpec", "declare_parameters", "LiveParameters", "spec_table"]
 
 _TYPE_NAMES = {
@@ -97,19 +99,8 @@ class ParamSpec:
 
     def constraint_text(self) -> str:
         """All constraints in words (for the descriptor and the docs)."""
-        parts = []
-        if self.range is not None:
-            lo, hi = self.range
-            parts.append(f"in [{_fmt(lo)}, {_fmt(hi)}]")
-        if self.choices:
-            parts.append("one of " + ", ".join(self.choices))
-        if self.max_length is not None and self.max_length == self.min_length:
-            parts.append(f"exactly {self.min_length} elements")
-        elif self.min_length:
-            parts.append(f"at least {self.min_length} element{'s' if self.min_length > 1 else ''}")
-        if self.constraints:
-            parts.append(self.constraints)
-        return "; ".join(parts)
+        return constraint_text(self.range, self.choices, self.min_length, self.max_length,
+                               self.constraints)
 
     def descriptor(self) -> ParameterDescriptor:
         """A ``ParameterDescriptor`` carrying type, description, range, read-only."""
@@ -157,16 +148,10 @@ class ParamSpec:
                     return f"{self.name}[{i}]={v!r} is not finite"
                 if self.range is not None and not (self.range[0] <= v <= self.range[1]):
                     return (f"{self.name}[{i}]={v!r} is out of range "
-                            f"[{_fmt(self.range[0])}, {_fmt(self.range[1])}]")
+                            f"[{format_bound(self.range[0])}, {format_bound(self.range[1])}]")
         return None
 
 
-def _fmt(x: float) -> str:
-    if isinstance(x, int):
-        return str(x)
-    if math.isinf(x):
-        return "inf" if x > 0 else "-inf"
-    return f"{x:g}"
 
 
 def _plain(value: Any) -> Any:
