@@ -2,7 +2,7 @@
 
 One live run (actuator, controller, 4 Hz sine setpoint, monitor as child
 processes) is recorded twice at once: by ``phaser-ros record`` in a child
-process (MCAP, all topics) and by an in-process :class:`Recorder`
+process (MCAP, all topics) and by an in-process :class:`BagRecorder`
 (sqlite3, the control topics).  Properties checked:
 
 * Round trip: ``analyze`` of each bag reproduces the monitor's published
@@ -54,7 +54,7 @@ from msg_defs.msg import HysteresisMetrics  # noqa: E402
 from phaser_ros.bag.analyze import analyze_bag  # noqa: E402
 from phaser_ros.bag.io import BagReader  # noqa: E402
 from phaser_ros.bag.play import Player  # noqa: E402
-from phaser_ros.bag.record import Recorder  # noqa: E402
+from phaser_ros.bag.record import BagRecorder  # noqa: E402
 from test_bag_io import (  # noqa: E402
     SAMPLE,
     _installed_type_hashes,
@@ -158,7 +158,7 @@ def live(tmp_path_factory):
         mcap_bag, sqlite_bag = base / "live_mcap", base / "live_sqlite3"
         child_log = logs / "record.log"
         child = _cli("record", str(mcap_bag), log=child_log)  # all topics, MCAP (default)
-        rec = Recorder(sqlite_bag, CONTROL_TOPICS + ["/diagnostics"], storage="sqlite3",
+        rec = BagRecorder(sqlite_bag, CONTROL_TOPICS + ["/diagnostics"], storage="sqlite3",
                        context=probe.context)
         rec.start()
 

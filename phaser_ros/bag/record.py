@@ -1,6 +1,6 @@
 """Record the ROS graph's topics into a rosbag2 bag (``phaser-ros record``).
 
-:class:`Recorder` discovers topics by polling the graph (every
+:class:`BagRecorder` discovers topics by polling the graph (every
 ``polling_interval_s``, as ``ros2 bag record``), subscribes to each selected
 topic *serialized* (``raw=True``: the bytes are stored as received, no
 decode/encode), with a QoS adapted to the publishers' offers (reliable only
@@ -14,7 +14,7 @@ MessageInfo), or the node clock with ``use_sim_time``, as rosbag2 does.
 
 In-process use (the demo)::
 
-    rec = Recorder("run1", topics=None)        # all topics
+    rec = BagRecorder("run1", topics=None)        # all topics
     rec.start()                                # own node + executor thread
     ...
     summary = rec.stop()                       # closes the bag
@@ -46,7 +46,7 @@ from phaser_ros.bag.io import (
     BagWriter,
 )
 
-__all__ = ["Recorder", "RecordSummary", "rosbags_qos", "message_class", "main"]
+__all__ = ["BagRecorder", "RecordSummary", "rosbags_qos", "message_class", "main"]
 
 
 def message_class(msgtype: str):
@@ -233,7 +233,7 @@ class RecordSummary:
         return out
 
 
-class Recorder:
+class BagRecorder:
     """Record topics of the ROS graph into a new rosbag2 bag.
 
     Parameters
@@ -320,7 +320,7 @@ class Recorder:
         self.error: Optional[BaseException] = None
 
     # ------------------------------------------------------------ lifecycle
-    def start(self) -> "Recorder":
+    def start(self) -> "BagRecorder":
         """Create the node and start discovery and recording on a background thread."""
         from rclpy.node import Node
 
@@ -328,7 +328,7 @@ class Recorder:
         from rclpy.parameter import Parameter
 
         if self._node is not None:
-            raise RuntimeError("Recorder already started")
+            raise RuntimeError("BagRecorder already started")
         overrides = [Parameter("use_sim_time", Parameter.Type.BOOL, True)] \
             if self.use_sim_time else []
         self._node = Node(self.node_name, context=self.context,
@@ -389,7 +389,7 @@ class Recorder:
         return RecordSummary(self.path, dict(self.counts), max(0.0, self._t1 - self._t0),
                              list(self.notes))
 
-    def __enter__(self) -> "Recorder":
+    def __enter__(self) -> "BagRecorder":
         return self.start()
 
     def __exit__(self, *exc) -> None:
@@ -559,7 +559,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     rec = None
     try:
         try:
-            rec = Recorder(args.bag, args.topics, storage=args.storage, regex=args.regex,
+            rec = BagRecorder(args.bag, args.topics, storage=args.storage, regex=args.regex,
                            exclude_regex=args.exclude,
                            include_hidden=args.include_hidden_topics,
                            compression_mode=args.compression_mode,

@@ -19,10 +19,10 @@ from .client import GraphClient
 from .diagnostics import LEVEL_NAMES
 from .runtime import make_executor
 
-__all__ = ["RosProbe", "Recorder", "DiagnosticsRecorder"]
+__all__ = ["RosProbe", "TopicRecorder", "DiagnosticsRecorder"]
 
 
-class Recorder:
+class TopicRecorder:
     """Keeps the messages of one subscription (optionally transformed)."""
 
     def __init__(self, transform: Callable[[Any], Any] | None = None) -> None:
@@ -78,9 +78,9 @@ class RosProbe:
         self.executor.add_node(self.node)
         self.client = GraphClient(self.node, self.executor)
 
-    def record(self, msg_type, topic: str, qos, transform=None) -> Recorder:
+    def record(self, msg_type, topic: str, qos, transform=None) -> TopicRecorder:
         """Subscribe ``topic`` and return the recorder of its messages."""
-        rec = Recorder(transform)
+        rec = TopicRecorder(transform)
         rec.subscription = self.node.create_subscription(msg_type, topic, rec, qos)
         return rec
 
