@@ -26,13 +26,18 @@ JSON but left out of the summary.
 
 Scheduling: the node processes ask for ``SCHED_FIFO`` (``--rt-priority`` P,
 default 10, through ``PHASER_ROS_RT_PRIORITY``) so that other work on the
-machine does not preempt the 1 kHz loops, and the actuator's and the
-controller's loop threads run above every other thread of the graph (their
-``rt_priority`` P + 10, the controller's executor P + 9): at one FIFO priority
-for all, a monitor or middleware thread busy on one core and another loop on
-the other kept a loop waiting for a core past its deadline -- a late sample or
-command, the timing error that rings the piezo's resonance. Without the
-privilege they log the refusal and run normally.
+machine does not preempt the 1 kHz loops. The three loops of the real-time
+chain -- setpoint, actuator, controller -- run their loop threads above every
+other thread of the graph (``rt_priority`` P + 10; the controller's executor
+P + 9), their middleware threads at P, and the monitor, a consumer of
+reliable, buffered ``controller_state``, below them at P - 5. Measured
+(strong loop, sine, 20 s): with everything at one priority, a monitor thread
+busy on one core and a loop on the other kept the setpoint loop or the
+controller's middleware receive thread waiting past a deadline -- a
+reference sample or a displacement that missed its period (165-381 cycles
+in 20 000), each an error step the loop gain turns into a kick that rings
+the piezo's 200 Hz resonance; with the setpoint below the loops it missed
+1218. Without the privilege the nodes log the refusal and run normally.
 
 Environment of the child processes: a copy of this one, with
 ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless set, a random free
@@ -271,15 +276,18 @@ class _Graph:
     def start(self, rt_priority: int = 0, params_file: str | None = None) -> None:
         rt = []
         ctl_file = ["--params-file", str(params_file)] if params_file else []
+        envs = {name: self.env for name in self.NODES}
         if rt_priority > 0:
-            self.env = dict(self.env, PHASER_ROS_RT_PRIORITY=str(rt_priority))
-            # the two loop threads above the rest of the graph (module docstring)
+            envs = {name: dict(self.env, PHASER_ROS_RT_PRIORITY=str(rt_priority))
+                    for name in self.NODES}
+            # the monitor below the real-time chain, its loop threads above (module docstring)
+            envs["monitor"]["PHASER_ROS_RT_PRIORITY"] = str(max(rt_priority - 5, 1))
             rt = ["-p", f"rt_priority:={min(rt_priority + 10, 99)}"]
         args = {
             "actuator": ["-p", "preset:=piezo", *rt],
             "controller": [*ctl_file, *rt],  # its configured mode is the recommended one
             "monitor": [],
-            "setpoint": ["-p", "autostart:=false"],
+            "setpoint": ["-p", "autostart:=false", *rt],
         }
         for name in self.NODES:
             log = self.log_dir / f"{name}.log"
@@ -288,7 +296,7 @@ class _Graph:
                 self.procs[name] = subprocess.Popen(
                     [sys.executable, "-m", f"phaser_ros.nodes.{name}", "--ros-args",
                      *args[name]],
-                    env=self.env, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
+                    env=envs[name], stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
                     start_new_session=True)
 
     def check_alive(self) -> None:
