@@ -465,7 +465,8 @@ class ControllerNode(PhaserNode):
             if m is None:
                 break
             newest, rx = m, m_rx
-        if self._wait_s > 0.0 and (newest is None or rx < self._prev_pub_ns):
+        if self._wait_s > 0.0 and not self.sup.stale and (newest is None
+                                                          or rx < self._prev_pub_ns):
             # nothing received since the last command went out: this period's sample is
             # still to come (a sample that arrived while the last cycle ran is the previous
             # period's -- taking it would leave the loop one period behind for good)
@@ -490,8 +491,8 @@ class ControllerNode(PhaserNode):
         while newest is not None:  # depth 1: normally at most one
             self._on_displacement(newest)
             newest = d.take()
-        if self._wait_s <= 0.0:
-            return
+        if self._wait_s <= 0.0 or self.sup.stale:
+            return  # no wait while the feedback is stale (no actuator): nothing is coming
         boundary_ns = now_ns() - int((monotonic() - (self.loop.deadline - self._phase_s)) * 1e9)
         if self._disp[1] >= boundary_ns:
             return  # this period's (or a later one's, when catching up) is in
