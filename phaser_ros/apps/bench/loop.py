@@ -72,17 +72,16 @@ import json
 import math
 import os
 import platform
-import random
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
-from phaser_ros.jsonable import jsonable
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from phaser_ros.jsonable import jsonable
+from phaser_ros.ros.processes import (NodeProcess, child_env, node_command, pick_domain_id,
+                                      ros_args, spawn)
 
 __all__ = [
     "main",
@@ -91,65 +90,16 @@ __all__ = [
     "cpu_seconds",
     "machine_info",
     "period_figures",
-    "pick_domain_id",
 ]
 
 #: keys of ``ours`` and ``baseline`` in the JSON output
 RESULT_KEYS = ("rate_hz", "achieved_hz", "overruns", "period_err_p50_us", "period_err_p99_us",
                "period_err_max_us", "latency_p50_us", "latency_p99_us", "cpu_percent")
 
-_BOOTSTRAP_FLAG = "_ROS_WHEELS_BOOTSTRAP_COMPLETE"
 _CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
 # ----------------------------------------------------------------- utilities
-def pick_domain_id(rng: random.Random | None = None) -> int:
-    """Return a ROS_DOMAIN_ID in 1..101 whose RTPS discovery ports are free here.
-
-    RTPS well-known ports (PB=7400, DG=250): ``7400 + 250 d`` (multicast
-    discovery) and ``7410 + 250 d`` (participant 0 unicast); a bind fails
-    while a local participant holds them.
-    """
-    rng = rng or random.Random()
-    candidates = rng.sample(range(1, 102), 101)
-    for domain_id in candidates[:40]:
-        busy = False
-        for port in (7400 + 250 * domain_id, 7410 + 250 * domain_id):
-            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            try:
-                sock.bind(("0.0.0.0", port))
-            except OSError:
-                busy = True
-            finally:
-                sock.close()
-            if busy:
-                break
-        if not busy:
-            return domain_id
-    return candidates[0]
-
-
-def child_env(domain_id: int, extra: dict[str, str] | None = None) -> dict[str, str]:
-    """Environment for a node process on ``domain_id`` (localhost discovery).
-
-    Keeps the ROS wheels bootstrapper's ``_ROS_WHEELS_BOOTSTRAP_COMPLETE`` and
-    ``LD_LIBRARY_PATH`` coherent: both kept when the library path is this
-    venv's, else both dropped so the child's bootstrapper recomputes them.
-    """
-    env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(domain_id)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env.pop("ROS_STATIC_PEERS", None)
-    env.pop("ROS_LOCALHOST_ONLY", None)
-    env["PYTHONUNBUFFERED"] = "1"
-    env.update(extra or {})
-    venv_lib = str(Path(sys.prefix) / "lib")
-    if env.get(_BOOTSTRAP_FLAG) and venv_lib not in env.get("LD_LIBRARY_PATH", "").split(os.pathsep):
-        env.pop(_BOOTSTRAP_FLAG, None)
-        env.pop("LD_LIBRARY_PATH", None)
-    return env
-
-
 def _descendants(pid: int) -> list[int]:
     """``pid`` and all its descendant processes (via /proc/<pid>/task/*/children)."""
     out, todo = [], [pid]
@@ -250,66 +200,11 @@ def period_figures(period_error_us) -> dict:
 
 
 # ----------------------------------------------------------------- processes
-@dataclass
-class Child:
-    """A process this benchmark started (its own process group)."""
-
-    name: str
-    proc: subprocess.Popen
-    log_path: Path
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def output(self) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")
-        except FileNotFoundError:
-            return ""
-
-    def stop(self, timeout_s: float = 10.0) -> int:
-        """SIGINT (clean shutdown with the loop summary), then SIGKILL; return the exit code."""
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGINT)
-            except ProcessLookupError:
-                pass
-            try:
-                self.proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(self.proc.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                self.proc.wait(timeout=timeout_s)
-        return self.proc.returncode
-
-
-def _spawn(name: str, code: str, args: list[str], env: dict, log_dir: Path,
-           prefix: tuple[str, ...] = ()) -> Child:
-    log_path = log_dir / f"{name}.log"
-    with open(log_path, "wb") as log:
-        proc = subprocess.Popen([*prefix, sys.executable, "-c", code, *args], env=env,
-                                stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                start_new_session=True)
-    return Child(name, proc, log_path)
-
-
-def _node_code(module: str) -> str:
-    return f"import sys\nfrom phaser_ros.nodes.{module} import main\nsys.exit(main(sys.argv))\n"
-
-
-def _ros_params(params: dict) -> list[str]:
-    out = ["--ros-args"]
-    for key, value in params.items():
-        if isinstance(value, bool):
-            value = "true" if value else "false"
-        out += ["-p", f"{key}:={value}"]
-    return out
+def _spawn_node(name: str, params: dict, env: dict, log_dir: Path,
+                prefix: tuple[str, ...] = ()) -> NodeProcess:
+    """Start node ``name`` with ``params`` (behind ``prefix``, e.g. ``ip netns exec``)."""
+    return spawn(name, [*prefix, *node_command(name, ros_args(params))], env,
+                 log_dir / f"{name}.log")
 
 
 # --------------------------------------------------------------------- probe
@@ -549,7 +444,7 @@ class Phase:
     summary_lines: list = field(default_factory=list)
 
 
-def _wait(pred, timeout_s: float, children: list[Child], what: str) -> None:
+def _wait(pred, timeout_s: float, children: list[NodeProcess], what: str) -> None:
     t_end = time.monotonic() + timeout_s
     while not pred():
         for c in children:
@@ -561,7 +456,7 @@ def _wait(pred, timeout_s: float, children: list[Child], what: str) -> None:
         time.sleep(0.05)
 
 
-def _measure(phase: Phase, probe: Probe, ctl: Child, others: list[Child], args) -> None:
+def _measure(phase: Phase, probe: Probe, ctl: NodeProcess, others: list[NodeProcess], args) -> None:
     """Warm up, then record ``args.seconds`` of messages and CPU of every process."""
     everyone = [ctl, *others]
     n0 = probe.n_states
@@ -593,7 +488,7 @@ def _measure(phase: Phase, probe: Probe, ctl: Child, others: list[Child], args) 
     phase.figures["rate_hz"] = args.rate_hz
 
 
-def _stop_and_collect(phase: Phase, ctl: Child, keywords: tuple[str, ...]) -> None:
+def _stop_and_collect(phase: Phase, ctl: NodeProcess, keywords: tuple[str, ...]) -> None:
     code = ctl.stop()
     phase.figures["exit_code"] = code
     for line in ctl.output().splitlines():
@@ -773,7 +668,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     from phaser_ros.ros.runtime import make_executor
 
     loop_params = {"spin_us": args.spin_us, "rt_priority": args.rt_priority}
-    children: list[Child] = []
+    children: list[NodeProcess] = []
     rclpy.init(args=None, domain_id=args.domain_id,
                signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("bench_probe")
@@ -793,15 +688,13 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         where = f" (actuator in network namespace {args.actuator_netns})" if args.actuator_netns else ""
         print(f"starting actuator{where}, monitor, setpoint on ROS_DOMAIN_ID {args.domain_id} "
               f"(logs in {log_dir})", flush=True)
-        act = _spawn("actuator", _node_code("actuator"), _ros_params(
-            {"rate_hz": args.rate_hz, "noise_std": args.noise_std, "seed": 1,
-             "input_mode": args.input_mode, **loop_params}),
-            act_env, log_dir, act_prefix)
-        mon = _spawn("monitor", _node_code("monitor"), _ros_params(
-            {"sample_rate_hz": args.rate_hz, "expected_rate_hz": args.rate_hz}), env, log_dir)
-        spt = _spawn("setpoint", _node_code("setpoint"), _ros_params(
-            {"kind": "sine", "amplitude": 1.0, "frequency_hz": 1.0,
-             "rate_hz": args.setpoint_rate_hz}), env, log_dir)
+        act = _spawn_node("actuator", {"rate_hz": args.rate_hz, "noise_std": args.noise_std,
+                                       "seed": 1, "input_mode": args.input_mode, **loop_params},
+                          act_env, log_dir, act_prefix)
+        mon = _spawn_node("monitor", {"sample_rate_hz": args.rate_hz,
+                                      "expected_rate_hz": args.rate_hz}, env, log_dir)
+        spt = _spawn_node("setpoint", {"kind": "sine", "amplitude": 1.0, "frequency_hz": 1.0,
+                                       "rate_hz": args.setpoint_rate_hz}, env, log_dir)
         children += [act, mon, spt]
         _wait(lambda: args.no_xcheck or probe.n_disps > 100, args.startup_timeout_s, children,
               "displacement")
@@ -814,14 +707,15 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                 extra = {"input_mode": args.input_mode}
                 if args.input_mode == "executor":
                     extra["phase_us"] = 600.0
-                ctl = _spawn("controller", _node_code("controller"), _ros_params(
-                    {"rate_hz": args.rate_hz, **loop_params, **extra}), env, log_dir)
+                ctl = _spawn_node("controller", {"rate_hz": args.rate_hz, **loop_params, **extra},
+                                  env, log_dir)
                 keys = ("cycles ", "period mean", "period error", "compute mean", "input wait",
                         "latency", "scheduling", "SCHED")
             else:
-                ctl = _spawn("baseline", "import sys\nfrom phaser_ros.apps.bench.loop import "
-                             "baseline_main\nsys.exit(baseline_main(sys.argv))\n",
-                             ["--rate-hz", str(args.rate_hz)], env, log_dir)
+                code = ("import sys\nfrom phaser_ros.apps.bench.loop import baseline_main\n"
+                        "sys.exit(baseline_main(sys.argv))\n")
+                ctl = spawn("baseline", [sys.executable, "-c", code, "--rate-hz",
+                                         str(args.rate_hz)], env, log_dir / "baseline.log")
                 keys = ("baseline:",)
             children.append(ctl)
             print(f"phase {name}: {ctl.name} pid {ctl.pid}, measuring {args.seconds:g} s ...",

@@ -59,16 +59,9 @@ import time
 from pathlib import Path
 
 from phaser_ros.jsonable import jsonable
+from phaser_ros.ros.processes import NodeProcess, child_env, pick_domain_id
 
-from .loop import (
-    Child,
-    _node_code,
-    _ros_params,
-    _spawn,
-    child_env,
-    machine_info,
-    pick_domain_id,
-)
+from .loop import _spawn_node, machine_info
 
 __all__ = ["main", "rss_kib", "rss_growth", "parse_log", "PEER_CODE", "PEER_KINDS"]
 
@@ -338,7 +331,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         "setpoint": {"kind": "fig18_continuous", "repeat": True,
                      "rate_hz": args.setpoint_rate_hz},
     }
-    children: dict[str, Child] = {}
+    children: dict[str, NodeProcess] = {}
     samples: dict[str, list[tuple[float, float]]] = {n: [] for n in NODES}
     died_early: dict[str, float] = {}
     t_start = time.monotonic()
@@ -348,8 +341,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         print(f"soak: {' '.join(NODES)} on ROS_DOMAIN_ID {args.domain_id} (logs in {log_dir})",
               flush=True)
         for name in NODES:
-            children[name] = _spawn(name, _node_code(name), _ros_params(params[name]), env,
-                                    log_dir)
+            children[name] = _spawn_node(name, params[name], env, log_dir)
         deadline = time.monotonic() + args.startup_timeout_s
         while seen["n"] < 10:
             if time.monotonic() > deadline:
