@@ -82,6 +82,7 @@ from pathlib import Path
 from phaser_ros.jsonable import jsonable
 from phaser_ros.ros.processes import (NodeProcess, child_env, node_command, pick_domain_id,
                                       ros_args, spawn)
+from phaser_ros.ros.stamps import set_stamp, stamp_to_ns
 
 __all__ = [
     "main",
@@ -234,7 +235,7 @@ class Probe:
         self.n_states += 1
         if self.recording:
             st = m.header.stamp
-            self.states.append((t, m.cycle, st.sec * 1_000_000_000 + st.nanosec,
+            self.states.append((t, m.cycle, stamp_to_ns(st),
                                 m.period_error_us, m.compute_time_us, m.overruns,
                                 m.latency_us, m.feedback))
 
@@ -243,7 +244,7 @@ class Probe:
         self.n_disps += 1
         if self.recording:
             st = m.header.stamp
-            self.disps.append((ns, st.sec * 1_000_000_000 + st.nanosec, m.value))
+            self.disps.append((ns, stamp_to_ns(st), m.value))
 
     def clear(self) -> None:
         self.states = []
@@ -369,7 +370,7 @@ def baseline_main(argv: list[str] | None = None) -> int:
         y = msg.value
         if math.isfinite(y):
             s = msg.header.stamp
-            st["disp"] = (y, s.sec * 1_000_000_000 + s.nanosec, clock())
+            st["disp"] = (y, stamp_to_ns(s), clock())
 
     def on_timer():
         t = clock()
@@ -384,15 +385,12 @@ def baseline_main(argv: list[str] | None = None) -> int:
         r = st["r"]
         u = sup.cycle(t, r, st["r_t"], y, y_t)
         ns = now_ns()
-        sec, nsec = divmod(ns, 1_000_000_000)
         cmd.value = u
-        cmd.header.stamp.sec = sec
-        cmd.header.stamp.nanosec = nsec
+        set_stamp(cmd.header, ns)
         cmd_pub.publish(cmd)
         latency = (ns - y_ns) * 1e-3
         p_us = (t - st["t_prev"]) * 1e6
-        state.header.stamp.sec = sec
-        state.header.stamp.nanosec = nsec
+        set_stamp(state.header, ns)
         state.reference = r
         state.feedback = y
         state.error = r - y
