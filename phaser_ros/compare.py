@@ -84,8 +84,9 @@ __all__ = [
 #: design's loop without its phaser; ``pi`` the best loop without any phaser or
 #: model, found by the same procedure under the same margins; the others are
 #: each the procedure's design for that mode
-CONTROLLERS = ("gain_only", "pi", "fixed", "variable", "inverse_preisach",
-               "inverse_preisach_fixed", "inverse_preisach_variable")
+CONTROLLERS = ("gain_only", "pi", "fixed", "variable", "feedforward_fixed",
+               "feedforward_variable", "inverse_preisach", "inverse_preisach_fixed",
+               "inverse_preisach_variable")
 
 #: periods per grid cell (the first loop is dropped) and Fig. 18 plateau frequencies per preset
 _PRESET_TESTS = {"sma": dict(periods=3, fig18_hz=(0.01, 0.1)),
@@ -392,6 +393,8 @@ def verdict(results: dict[str, Any]) -> list[str]:
         return win, tie, lose
 
     pairs = [("variable", "gain_only"), ("variable", "pi"), ("fixed", "pi"), ("variable", "fixed"),
+             ("feedforward_fixed", "pi"), ("feedforward_variable", "pi"),
+             ("feedforward_variable", "inverse_preisach"),
              ("variable", "inverse_preisach"), ("inverse_preisach_variable", "inverse_preisach"),
              ("inverse_preisach_fixed", "inverse_preisach")]
     for a, b in pairs:

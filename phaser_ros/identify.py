@@ -1773,6 +1773,7 @@ def _parser() -> argparse.ArgumentParser:
     plan.add_argument("--quick", action="store_true", help="the reduced plan (reproduce --quick)")
     des = p.add_argument_group("design")
     des.add_argument("--mode", choices=("auto", "gain_only", "fixed", "variable",
+                                        "feedforward_fixed", "feedforward_variable",
                                         "inverse_preisach", "inverse_preisach_fixed",
                                         "inverse_preisach_variable"), default=None,
                      help="the mode whose design is written: auto = the recommended one "

@@ -232,11 +232,41 @@ def test_gain_only_is_the_same_loop_without_phaser():
     np.testing.assert_allclose(a["u"], b["u"], atol=1e-12)
 
 
+@pytest.mark.parametrize("base", ["fixed", "variable"])
+def test_feedforward_mode_is_the_gain_only_loop_with_a_phased_feedforward(base):
+    """feedforward_<phaser> == gain_only fed Φ[kff·r] as explicit feed-forward (1e-12).
+
+    The phaser is outside the loop: the feedback path's response equals
+    gain_only's, and the command is the gain_only loop's plus the phaser's
+    output for ``kff·r`` (the variable phaser scheduled on the reference).
+    """
+    g = 1.2
+    r = 0.4 + 0.5 * np.sin(2 * np.pi * 2.0 * np.arange(3000) / FS)
+    kw = dict(integral_hz=0.5, feedforward_gain=1 / g, rolloff_hz=40.0)
+    ff_ctl = PhaserController(_phaser_for(base), 0.3, FS, mode="feedforward_" + base, **kw)
+    plain = PhaserController(None, 0.3, FS, mode="gain_only", **kw)
+    f = np.array([0.5, 5.0, 50.0])
+    np.testing.assert_allclose(ff_ctl.frequency_response(f), plain.frequency_response(f),
+                               rtol=1e-12)
+    a = simulate_closed_loop(ff_ctl, FirstOrderPlant(g, 20.0, FS), r)
+    ph = _phaser_for(base)  # the same phaser, alone, from the reset's state (y[0] = 0)
+    if base == "variable":
+        ph.reset(0.0, 0.0)
+        ph.estimator.reset(r[0])  # primed on the first tick's magnitude signal
+        pre = np.array([ph.step(x / g, x) for x in r])
+    else:
+        ph.reset(0.0)
+        pre = np.array([ph.step(x / g) for x in r])
+    b = simulate_closed_loop(plain, FirstOrderPlant(g, 20.0, FS), r, feedforward=pre)
+    np.testing.assert_allclose(a["u"], b["u"], atol=1e-12)
+
+
 # ------------------------------------------------------------ bumpless reset
 def _phaser_for(mode: str, estimator: str = "loop"):
     from phaser_ros.core.phasers import HilbertPhaser, PDPhaser
     from phaser_ros.core.variable_phaser import VariablePhaser
 
+    mode = mode[len("feedforward_"):] if mode.startswith("feedforward_") else mode
     if mode == "gain_only":
         return None
     if mode == "fixed":
@@ -263,6 +293,9 @@ BUMPLESS_CASES = [
     ("variable", "loop", "command"),
     ("variable", "instantaneous", "input"),
     ("variable", "loop", "input"),
+    ("feedforward_fixed", "loop", "reference"),
+    ("feedforward_variable", "loop", "reference"),
+    ("feedforward_variable", "instantaneous", "input"),
 ]
 
 

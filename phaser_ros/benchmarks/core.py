@@ -193,8 +193,8 @@ def bench_controllers(quick):
     base = _Null().step
     t, _ = best_of(lambda: [base(a) for a in r])
     rows["null step (baseline)"] = t / n * 1e6
-    for mode in ("gain_only", "fixed", "variable", "inverse_preisach", "inverse_preisach_fixed",
-                 "inverse_preisach_variable"):
+    for mode in ("gain_only", "fixed", "variable", "feedforward_fixed", "feedforward_variable",
+                 "inverse_preisach", "inverse_preisach_fixed", "inverse_preisach_variable"):
         def run(mode=mode):
             ctl = make_controller(cfg, mode=mode, model=model)
             ctl.reset(0.0, 0.0)

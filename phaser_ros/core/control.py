@@ -30,6 +30,13 @@ connection is kept for every path that reaches the plant:
 
 ``mode='gain_only'`` is the comparator: the same loop with Φ = 1.
 
+**Phaser on the feed-forward path** (``mode='feedforward_fixed'`` /
+``'feedforward_variable'``): ``u = sat(Φ[kff·r] + R[K·e + I])``.  The
+feedback path is phaser-free (its margins are ``gain_only``'s: a lead in
+tandem raises the loop gain above its band, which equal margins pay for
+with a weaker loop); the phaser only advances the feed-forward, which
+carries the plant's lag open loop.
+
 Timing is that of a sampled controller on hardware: at tick ``k`` the
 controller reads ``r[k]`` and the measurement ``y[k]`` (the plant's response
 to the command of tick ``k − 1``) and issues ``u[k]``, which the plant sees
@@ -51,6 +58,7 @@ import numpy as np
 
 __all__ = [
     "MODES",
+    "FEEDFORWARD_MODES",
     "MAGNITUDE_SOURCES",
     "Rolloff",
     "Notch",
@@ -59,8 +67,16 @@ __all__ = [
     "simulate_closed_loop",
 ]
 
-#: controller modes; all but ``gain_only`` need a phaser object.
-MODES = ("variable", "fixed", "hilbert", "pd", "gain_only")
+#: controller modes; all but ``gain_only`` need a phaser object.  The
+#: ``feedforward_*`` modes put the phaser on the feed-forward path only
+#: (``u = sat(Φ[kff·r] + R[K·e + I])``): the feedback loop -- and so its
+#: stability margins -- is that of ``gain_only``, the phaser shapes the
+#: feed-forward alone.
+MODES = ("variable", "fixed", "hilbert", "pd", "gain_only", "feedforward_fixed",
+         "feedforward_variable")
+
+#: modes whose phaser sits on the feed-forward path only (see :data:`MODES`)
+FEEDFORWARD_MODES = ("feedforward_fixed", "feedforward_variable")
 
 #: what selects the variable phaser's angle: ``reference`` the set point
 #: ``r`` itself (output units: the table must then be indexed by the output
@@ -322,7 +338,9 @@ class PhaserController:
     rolloff_order : int, optional
         1 or 2 (default 2).
     mode : str, optional
-        One of :data:`MODES`; default ``'variable'``.
+        One of :data:`MODES`; default ``'variable'``.  ``feedforward_fixed``
+        and ``feedforward_variable`` take a fixed / variable phaser and run it
+        on the feed-forward ``kff·r`` only.
     magnitude_source : str, optional
         One of :data:`MAGNITUDE_SOURCES` (variable mode only); default
         ``'reference'``.
@@ -385,6 +403,8 @@ class PhaserController:
         lo, hi = (float(command_limits[0]), float(command_limits[1]))
         if math.isnan(lo) or math.isnan(hi) or not lo < hi:
             raise ValueError(f"command_limits must satisfy lo < hi, got {command_limits!r}")
+        self._ff_path = mode in FEEDFORWARD_MODES
+        base = mode[len("feedforward_"):] if self._ff_path else mode
         if mode != "gain_only":
             if phaser is None:
                 raise ValueError(f"mode {mode!r} needs a phaser, got None")
@@ -392,8 +412,8 @@ class PhaserController:
             if abs(float(pfs) - fs_hz) > 1e-9 * fs_hz:
                 raise ValueError(
                     f"phaser fs_hz {pfs!r} differs from the controller's fs_hz {fs_hz!r}")
-            if mode == "variable" and not hasattr(phaser, "magnitude"):
-                raise ValueError("mode 'variable' needs a VariablePhaser "
+            if base == "variable" and not hasattr(phaser, "magnitude"):
+                raise ValueError(f"mode {mode!r} needs a VariablePhaser "
                                  f"(step(x, magnitude_signal)), got {type(phaser).__name__}")
         self.phaser = phaser if mode != "gain_only" else None
         self.mode = mode
@@ -424,7 +444,7 @@ class PhaserController:
         self.lag = lag
         # integral increment per unit error per sample (Tustin-free forward Euler)
         self._ki_dt = loop_gain * 2.0 * math.pi * integral_hz / fs_hz
-        self._variable = mode == "variable"
+        self._variable = base == "variable"
         self._dc = 1.0 if self.phaser is None else _phaser_dc_gain(self.phaser)
         self.reset()
 
@@ -481,6 +501,8 @@ class PhaserController:
                 m0 = feedback
             elif src == "command":
                 m0 = command
+            elif self._ff_path:  # 'input': the phaser's input is kff·r
+                m0 = kff_y
             elif integ:  # 'input': v0 = command / dc(|v0|), a fixed point
                 m0 = command
                 for _ in range(20):
@@ -495,7 +517,11 @@ class PhaserController:
             self._dc = _streaming_dc_gain(self.phaser, abs(m0))
         # steady state: Φ (DC gain dc) and R (DC gain 1) at constant input v0;
         # only the integrator can hold an arbitrary command at zero error.
-        if integ:
+        if self._ff_path:  # Φ at the steady state of kff·y, the feedback holds the rest
+            v0 = kff_y
+            held = command - self._dc * kff_y if integ else 0.0
+            self._integral = held / self._leak if integ else 0.0
+        elif integ:
             v0 = command / self._dc
             held = v0 - kff_y  # integrator value after the first step (e = 0)
             self._integral = held / self._leak
@@ -588,8 +614,17 @@ class PhaserController:
         else:
             v = fb
             post = float(feedforward)
-        self.last_input = v
         phaser = self.phaser
+        if self._ff_path:
+            # the phaser on the feed-forward only: Φ[kff·r] + fb (an explicit
+            # feed-forward replaces the phased one)
+            if feedforward is None:
+                v = self.feedforward_gain * reference
+                post = fb
+            else:
+                phaser = None
+                v = fb
+        self.last_input = v
         if phaser is None:
             w = v
         elif self._variable:
@@ -622,7 +657,8 @@ class PhaserController:
         """Complex response ``u/e`` of the feedback path (no saturation), per Hz.
 
         ``K (1 + fi/(j f)) R(f) Φ(f)``, the integrator in its discrete
-        forward-Euler form.  For a variable phaser ``magnitude``
+        forward-Euler form (no Φ for the ``feedforward_*`` modes: their
+        phaser is outside the loop).  For a variable phaser ``magnitude``
         selects the angle (required).
         """
         f = np.asarray(f_hz, dtype=float)
@@ -630,7 +666,7 @@ class PhaserController:
         with np.errstate(divide="ignore", invalid="ignore"):
             integ = self._ki_dt / (1.0 - self._leak * zinv) if self._ki_dt > 0 else 0.0
         c = self.loop_gain + integ
-        if self.phaser is not None:
+        if self.phaser is not None and not self._ff_path:
             if self._variable:
                 if magnitude is None:
                     raise ValueError("a variable phaser's response needs a magnitude")

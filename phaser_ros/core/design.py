@@ -33,7 +33,11 @@ name                     type       meaning (units)
                                     feed-forward, no phaser) |
                                     ``inverse_preisach_fixed`` /
                                     ``inverse_preisach_variable`` (the same
-                                    with the phaser on the feedback path)
+                                    with the phaser on the feedback path) |
+                                    ``feedforward_fixed`` /
+                                    ``feedforward_variable`` (the phaser on
+                                    the feed-forward only, the feedback
+                                    loop that of ``gain_only``)
 ``loop_gain``            double     proportional gain K (command units per
                                     output unit), >= 0
 ``integral_hz``          double     PI corner: integral term K·2π·f·∫e (Hz);
@@ -114,7 +118,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .control import MAGNITUDE_SOURCES, MODES, PhaserController
+from .control import FEEDFORWARD_MODES, MAGNITUDE_SOURCES, MODES, PhaserController
 
 __all__ = [
     "ControllerConfig",
@@ -128,6 +132,7 @@ __all__ = [
     "INVERSE_MODES",
     "NODE_PARAMETER_NAMES",
     "phaser_mode",
+    "loop_phaser_mode",
     "design_controller",
     "loop_margins",
     "plant_rows",
@@ -138,7 +143,8 @@ __all__ = [
 ROS_PARAMETERS: dict[str, tuple[type, str, str]] = {
     "rate_hz": (float, "Hz", "controller rate"),
     "mode": (str, "", "variable | fixed | hilbert | pd | gain_only | inverse_preisach | "
-                      "inverse_preisach_fixed | inverse_preisach_variable"),
+                      "inverse_preisach_fixed | inverse_preisach_variable | feedforward_fixed | "
+                      "feedforward_variable"),
     "loop_gain": (float, "command/output", "proportional loop gain K"),
     "integral_hz": (float, "Hz", "PI corner frequency (0: no integral action)"),
     "feedforward_gain": (float, "command/output", "feed-forward gain kff"),
@@ -185,7 +191,18 @@ def phaser_mode(mode: str) -> str:
         return "gain_only"
     if mode in INVERSE_MODES:
         return mode[len("inverse_preisach_"):]
+    if mode in FEEDFORWARD_MODES:
+        return mode[len("feedforward_"):]
     return mode
+
+
+def loop_phaser_mode(mode: str) -> str:
+    """The phaser *inside the feedback loop* of a mode (``'gain_only'``: none).
+
+    As :func:`phaser_mode`, except for the ``feedforward_*`` modes, whose
+    phaser acts on the feed-forward only: their loop is ``gain_only``'s.
+    """
+    return "gain_only" if mode in FEEDFORWARD_MODES else phaser_mode(mode)
 
 #: the controller node's own parameters (not the controller's design): a
 #: parameter file for the node may hold them beside the design
@@ -891,10 +908,12 @@ def command_authority(kff: float, a_ref: float, phaser_peak: float,
     return k
 
 
-#: the modes the procedure designs: phaser none / fixed / variable, with the
-#: static feed-forward or (given a model) the inverse Preisach model
-SEARCHED_MODES = ("gain_only", "fixed", "variable", "inverse_preisach", "inverse_preisach_fixed",
-                  "inverse_preisach_variable")
+#: the modes the procedure designs: phaser none / fixed / variable in tandem
+#: (on the feedback and the feed-forward), fixed / variable on the
+#: feed-forward only, with the static feed-forward or (given a model) the
+#: inverse Preisach model
+SEARCHED_MODES = ("gain_only", "fixed", "variable", "feedforward_fixed", "feedforward_variable",
+                  "inverse_preisach", "inverse_preisach_fixed", "inverse_preisach_variable")
 
 
 def design_controller(
@@ -1124,15 +1143,19 @@ def design_controller(
         for pm_ in ("gain_only", "fixed") + (("variable",) if lags.size > 1 else ()):
             union += phaser_responses(implementation, pm_, lags, lag0, band, order, fs, grid)[0]
     for m_ in modes:
-        pm_ = phaser_mode(m_)
+        pm_ = loop_phaser_mode(m_)  # the phaser inside the loop: margins and score
         phs, ph_nom = phaser_responses(implementation, pm_, lags, lag0, band, order, fs, grid)
+        ff_nom = ph_nom  # the phaser the feed-forward passes: authority
+        if m_ in FEEDFORWARD_MODES:
+            ff_nom = phaser_responses(implementation, phaser_mode(m_), lags, lag0, band, order,
+                                      fs, grid)[1]
         key = "switch-safe" if switch_safe else pm_
         if key not in stable:
             stable[key] = ld.stable_gains(shapes, plant_loops, union if switch_safe else phs,
                                           grid, fs, req)
         pm_ = key
         ff = kff if m_ not in INVERSE_MODES else 0.0
-        k_auths[m_] = command_authority(ff, a_ref, float(np.max(np.abs(ph_nom[op]))),
+        k_auths[m_] = command_authority(ff, a_ref, float(np.max(np.abs(ff_nom[op]))),
                                         (c_lo, c_hi))
         ranked[m_] = ld.rank_shapes(shapes, stable[pm_], nominal * ph_nom, grid, op, fs,
                                     k_auths[m_])
@@ -1151,7 +1174,8 @@ def design_controller(
     def build(m_: str, ch: Any) -> ControllerConfig:
         sh = ch.shape
         nt = sh.notch
-        return ControllerConfig(mode=phaser_of(m_) if m_ not in INVERSE_MODES else m_,
+        keep = m_ in INVERSE_MODES or m_ in FEEDFORWARD_MODES
+        return ControllerConfig(mode=m_ if keep else phaser_of(m_),
                                 loop_gain=float(ch.loop_gain), integral_hz=float(sh.integral_hz),
                                 rolloff_hz=float(sh.rolloff_hz),
                                 notch_hz=float(nt[0]) if nt else 0.0,
