@@ -79,7 +79,9 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        ("share/" + package_name + "/config", sorted(glob("config/*.yaml"))),
+        # the parameter files and, beside them, the identification JSON (Preisach model)
+        ("share/" + package_name + "/config",
+         sorted(glob("config/*.yaml") + glob("config/*.identification.json"))),
         ("share/" + package_name + "/launch", sorted(glob("launch/*.py") + glob("launch/*.xml") + glob("launch/*.yaml"))),
     ],
     # ROS convention: Python dependencies come from package.xml (rosdep) on a

@@ -12,6 +12,8 @@ actuator:
 # phaser_ros controller parameters (phaser_ros.core.design)
 # command_authority_gain: 1.76708
 # crossover_hz: 42.6796
+# design_feedforward_fixed: M 0.0024289, max|r-y| 0.0158, chatter 5.38e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 20.23
+# design_feedforward_variable: M 0.002341, max|r-y| 0.01451, chatter 5.39e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 20.23
 # design_fixed: M 0.0023235, max|r-y| 0.01535, chatter 4.43e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 20.23
 # design_gain_only: M 0.0026617, max|r-y| 0.01785, chatter 2.24e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 20.23
 # design_inverse_preisach: M 0.00025907, max|r-y| 0.003729, chatter 2.31e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 8.94 Hz x100, K 19.48
@@ -27,10 +29,13 @@ actuator:
 # lag_at_nominal_deg: 2.53346
 # loop_gain_limited_by: stability margins
 # margin_data_up_to_hz: 490
+# margins_if_mode_feedforward_fixed: GM 8.44 dB, PM 50.2 deg, Ms 1.704
+# margins_if_mode_feedforward_variable: GM 8.44 dB, PM 50.2 deg, Ms 1.704
 # margins_if_mode_fixed: GM 7.54 dB, PM 50.0 deg, Ms 1.829
 # margins_if_mode_gain_only: GM 8.44 dB, PM 50.2 deg, Ms 1.704
 # margins_if_mode_variable: GM 6.99 dB, PM 49.5 deg, Ms 1.922
 # min_return_difference_in_operating_range: 66.7842
+# model_file_of_recommended_mode: config/piezo.identification.json
 # objective: M + 0.5 max|r-y| (eq. 22, simulated on the identified model: Preisach fit + resonance dynamics)
 # objective_M: 0.00219328
 # objective_chatter_ratio: 4.4266e-08
@@ -43,7 +48,7 @@ actuator:
 # requirements: GM >= 6 dB, PM >= 45 deg, Ms <= 2 on every one of 10 identified rows and on them with the resonance moved -10 % and +10 %, loop delay 1/rate + 1.2 ms; chatter <= 0.02; with every phaser (none, fixed, variable): safe to switch live
 # ros_extra_loop_delay_s: 0.0012
 # sensitivity_peak: 2
-# shipped_mode: variable: lowest objective of gain_only, fixed, variable (modes that need no model file)
+# shipped_mode: variable: lowest objective of gain_only, fixed, variable, feedforward_fixed, feedforward_variable (modes that need no model file)
 # structure: PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100
 controller:
   ros__parameters:

@@ -12,6 +12,8 @@ actuator:
 # phaser_ros controller parameters (phaser_ros.core.design)
 # command_authority_gain: 5.72075
 # crossover_hz: 6.46461
+# design_feedforward_fixed: M 0.031432, max|r-y| 0.1581, chatter 1.71e-06; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
+# design_feedforward_variable: M 0.03169, max|r-y| 0.1461, chatter 0.000239; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
 # design_fixed: M 0.026513, max|r-y| 0.09663, chatter 3.72e-06; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
 # design_gain_only: M 0.037841, max|r-y| 0.251, chatter 3.02e-08; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
 # design_inverse_preisach: M 0.002007, max|r-y| 0.02395, chatter 7.29e-07; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
@@ -27,10 +29,13 @@ actuator:
 # lag_at_nominal_deg: 38.172
 # loop_gain_limited_by: stability margins
 # margin_data_up_to_hz: 95
+# margins_if_mode_feedforward_fixed: GM 32.67 dB, PM 46.2 deg, Ms 1.585
+# margins_if_mode_feedforward_variable: GM 32.67 dB, PM 46.2 deg, Ms 1.585
 # margins_if_mode_fixed: GM 16.83 dB, PM 47.4 deg, Ms 1.558
 # margins_if_mode_gain_only: GM 32.67 dB, PM 46.2 deg, Ms 1.585
 # margins_if_mode_variable: GM 12.04 dB, PM 45.0 deg, Ms 1.788
 # min_return_difference_in_operating_range: 7.78266
+# model_file_of_recommended_mode: config/sma.identification.json
 # objective: M + 0.5 max|r-y| (eq. 22, simulated on the identified model: Preisach fit + lowpass dynamics)
 # objective_M: 0.0260922
 # objective_chatter_ratio: 2.27838e-05
@@ -43,7 +48,7 @@ actuator:
 # requirements: GM >= 6 dB, PM >= 45 deg, Ms <= 2 on every one of 8 identified rows, loop delay 1/rate + 1.2 ms; chatter <= 0.02; with every phaser (none, fixed, variable): safe to switch live
 # ros_extra_loop_delay_s: 0.0012
 # sensitivity_peak: 1.78812
-# shipped_mode: variable: lowest objective of gain_only, fixed, variable (modes that need no model file)
+# shipped_mode: variable: lowest objective of gain_only, fixed, variable, feedforward_fixed, feedforward_variable (modes that need no model file)
 # structure: PI fi=0.2 Hz, lag 4 Hz x10
 controller:
   ros__parameters:

@@ -423,18 +423,23 @@ def verdict(results: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _short(name: str) -> str:
+    """A column header: ``ff_`` for ``feedforward_``, ``inv`` for ``inverse_preisach``."""
+    return name.replace("feedforward_", "ff_").replace("inverse_preisach", "inv")
+
+
 def format_table(results: dict[str, Any], title: str = "") -> str:
     """The comparison as text: summary table, per-cell M, Fig. 18, verdict."""
     names = [c["name"] for c in results["controllers"]]
     lines = [title] if title else []
-    lines.append(f"  {'controller':18s}{'M (eq.22)':>12s}{'M_norm':>10s}{'L (eq.22)':>11s}"
+    lines.append(f"  {'controller':26s}{'M (eq.22)':>12s}{'M_norm':>10s}{'L (eq.22)':>11s}"
                  f"{'max |r-y|':>11s}{'M Fig.18':>11s}")
     for c in results["controllers"]:
         f18 = results["fig18"].get(c["name"], {}).get("M", math.nan)
-        lines.append(f"  {c['name']:18s}{c['M']:12.5f}{c['M_normalized']:10.5f}{c['L']:11.4f}"
+        lines.append(f"  {c['name']:26s}{c['M']:12.5f}{c['M_normalized']:10.5f}{c['L']:11.4f}"
                      f"{c['max_error']:11.5f}{f18:11.5f}")
-    lines.append("  M per cell (output units):")
-    lines.append(f"  {'A (ref) f':28s}" + "".join(f"{n[:12]:>13s}" for n in names))
+    lines.append("  M per cell (output units; ff_ = feedforward_, inv = inverse_preisach):")
+    lines.append(f"  {'A (ref) f':28s}" + "".join(f"{_short(n)[:12]:>13s}" for n in names))
     for cell in results["cells"]:
         tag = (f"{cell['amplitude']:g} ({cell['reference_amplitude']:.3g}) "
                f"{cell['frequency_hz']:g} Hz")
@@ -604,7 +609,7 @@ def format_robustness(rob: dict[str, Any]) -> str:
     labels = list(rob)
     names = list(next(iter(rob.values())))
     lines = ["robustness (designed on the nominal plant; eq. 22 M on the changed plant):",
-             f"  {'plant':26s}" + "".join(f"{n[:14]:>15s}" for n in names) + "   best"]
+             f"  {'plant':26s}" + "".join(f"{_short(n)[:14]:>15s}" for n in names) + "   best"]
     for lab in labels:
         row = rob[lab]
         best = min(names, key=lambda n: row[n]["M"] if math.isfinite(row[n]["M"]) else math.inf)

@@ -4,18 +4,33 @@ Starts the actuator (piezo preset), controller, monitor and setpoint nodes as
 four separate processes on a private ROS graph, drives the loop with the
 paper's Fig. 18 signal (decreasing amplitude, increasing frequency, held as
 stepped plateaus) and with a sine, with the controller in ``gain_only``,
-``fixed`` and ``variable`` mode in turn (switched live through the
-controller's parameter service; the plant, controller and monitor are reset
-before each run). It prints a table of the monitor's L, M and lag per run --
-read from the ``hysteresis_metrics`` topic, not computed here -- saves loop
-plots in ``out/`` and exits 0 when, for every signal, each closed-loop mode's
-M is at least 10x below the open loop's (``open_loop``: the same
-feed-forward, loop gain 0) and the recommended mode -- the controller's
-configured ``mode`` (the shipped design's, or the ``--params-file``'s) -- is
-the best or tied with the best within the spread (1 otherwise).  The spread
-of a run is the standard deviation of the monitor's per-loop M within each
-plateau, averaged over the plateaus like M itself; "tied" means the two M
-differ by less than the sum of their spreads.
+``fixed`` and ``variable`` mode and in the design's recommended mode in turn
+(switched live through the controller's parameter service; the plant,
+controller and monitor are reset before each run). It prints a table of the
+monitor's L, M and lag per (signal, mode) -- read from the
+``hysteresis_metrics`` topic, not computed here -- saves loop plots in
+``out/`` and exits 0 when, for every signal, each closed-loop mode's M is at
+least 10x below the open loop's (``open_loop``: the same feed-forward, loop
+gain 0) and the recommended mode is the best or tied with the best within
+the spread (1 otherwise).
+
+The recommended mode is the design procedure's (``recommended_mode`` of the
+identification JSON beside the controller's parameter file --
+``config/piezo.identification.json`` for the shipped design, which
+``tools/make_configs.py`` writes and checks, ``<out>.identification.json``
+for a file written by ``phaser-ros identify``); for the shipped piezo design
+that is ``inverse_preisach``, which needs the model in that JSON: the demo
+passes it to the controller as ``model_file``.  Without such a JSON the
+recommended mode is the controller's configured ``mode``.
+
+Spread: every (signal, mode) is run ``--repeats`` times (default 2), the
+repeats interleaved (all modes once, then all again), so that the ROS
+loop's timing on a shared machine -- which moves a whole run's M, not just
+one loop's -- shows in the figure.  M is the mean over the repeats; the
+spread is the larger of the per-loop standard deviation of M within a
+plateau (averaged over the plateaus like M itself) and the standard
+deviation of the repeats' M; "tied" means the two M differ by less than the
+sum of their spreads.
 
 Summary per run (eq. 22 of the paper): the mean over the signal's plateaus
 of the mean over each plateau's loops. A loop is assigned to the plateau
@@ -59,6 +74,8 @@ OPEN_LOOP = "open_loop"
 _SWAP_LINE = "controller for parameters"  # the controller's "new ... in force" log line
 #: each closed-loop mode must reduce M at least this much against the open loop
 REDUCTION = 10.0
+#: runs per (signal, mode) by default (interleaved; see the module docstring)
+REPEATS = 2
 
 #: setpoint-node parameters of each signal (output units, Hz)
 SIGNALS = {
@@ -155,6 +172,7 @@ class Run:
 
     signal: str
     mode: str
+    repeat: int = 0  # 0 .. --repeats - 1
     plateaus: tuple = ()  # reference amplitudes of the signal's plateaus
     metrics: list = field(default_factory=list)  # HysteresisMetrics messages
     r: list = field(default_factory=list)
@@ -192,7 +210,7 @@ class Run:
                 if len(vals) > 1 else math.nan
 
         sp = [spread(g) for g in groups.values() if len(g) > 1]
-        return dict(signal=self.signal, mode=self.mode, loops=used,
+        return dict(signal=self.signal, mode=self.mode, repeat=self.repeat, loops=used,
                     error_peak_below_50hz=err_low, error_peak_above_100hz=err_high,
                     M_spread=float(sum(sp) / len(sp)) if sp else math.nan,
                     transition_loops=len(self.metrics) - used, plateaus=len(groups),
@@ -204,6 +222,83 @@ class Run:
                                    M_normalized=m.average_measure_normalized,
                                    amplitude=m.amplitude, period_s=m.period_s,
                                    lag_deg=m.lag_deg) for m in self.metrics])
+
+
+def combine(rows: list[dict]) -> list[dict]:
+    """One row per (signal, mode) from the repeats' rows (see the module docstring).
+
+    ``M``, ``L``, ``M_normalized``, ``lag_deg`` and the error peaks are the
+    means over the repeats, ``loops`` the sum; ``M_runs`` lists each
+    repeat's M, ``M_spread_loops`` is the mean per-loop spread,
+    ``M_spread_runs`` the standard deviation of ``M_runs`` (NaN for one
+    repeat) and ``M_spread`` the larger of the two; ``per_loop`` holds every
+    repeat's loops with their ``repeat``.
+    """
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["signal"], r["mode"]), []).append(r)
+    out = []
+    for (sig, mode), rs in groups.items():
+        def mean(key, rs=rs):
+            vals = [r[key] for r in rs if math.isfinite(r[key])]
+            return float(sum(vals) / len(vals)) if vals else math.nan
+
+        ms = [r["M"] for r in rs]
+        runs_sd = math.nan
+        if len(ms) > 1 and all(math.isfinite(v) for v in ms):
+            mu = sum(ms) / len(ms)
+            runs_sd = math.sqrt(sum((v - mu) ** 2 for v in ms) / (len(ms) - 1))
+        loops_sd = mean("M_spread")
+        both = [v for v in (loops_sd, runs_sd) if math.isfinite(v)]
+        out.append(dict(
+            signal=sig, mode=mode, repeats=len(rs), loops=sum(r["loops"] for r in rs),
+            transition_loops=sum(r["transition_loops"] for r in rs),
+            plateaus=max(r["plateaus"] for r in rs),
+            L=mean("L"), M=mean("M"), M_normalized=mean("M_normalized"), lag_deg=mean("lag_deg"),
+            error_peak_below_50hz=mean("error_peak_below_50hz"),
+            error_peak_above_100hz=mean("error_peak_above_100hz"),
+            M_runs=ms, M_spread_loops=loops_sd, M_spread_runs=runs_sd,
+            M_spread=max(both) if both else math.nan,
+            duration_s=sum(r["duration_s"] for r in rs),
+            per_loop=[dict(lp, repeat=r["repeat"]) for r in rs for lp in r["per_loop"]]))
+    return out
+
+
+def model_side_file(params_file: str | None) -> Path | None:
+    """The identification JSON that goes with the controller's parameter file, if any.
+
+    ``<params_file stem>.identification.json`` beside a given file (what
+    ``phaser-ros identify --out X.yaml`` writes); without one the shipped
+    ``config/piezo.identification.json`` (``phaser_ros.ros.defaults.MODEL_FILE``,
+    written and checked by ``tools/make_configs.py``), looked up in the source
+    tree, then in the install's ``share/phaser_ros``.
+    """
+    if params_file:
+        side = Path(params_file).with_suffix(".identification.json")
+        return side if side.is_file() else None
+    import phaser_ros
+    from phaser_ros.ros import defaults
+
+    rel = getattr(defaults, "MODEL_FILE", "")
+    if not rel:
+        return None
+    for base in (Path(phaser_ros.__file__).resolve().parent.parent,
+                 Path(sys.prefix) / "share" / "phaser_ros"):
+        if (base / rel).is_file():
+            return base / rel
+    return None
+
+
+def recommended_from(side: Path | None) -> str | None:
+    """The design's ``recommended_mode`` from an identification JSON (None: not given)."""
+    if side is None:
+        return None
+    try:
+        data = json.loads(side.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    mode = (data.get("design_notes") or {}).get("recommended_mode")
+    return mode if isinstance(mode, str) and mode else None
 
 
 def verdict(rows: list[dict], recommended: str) -> tuple[bool, list[str]]:
@@ -246,6 +341,9 @@ def _parse(argv):
                          "the piezo preset); the demo still switches the mode itself")
     ap.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
                     help="seconds to wait for the four nodes")
+    ap.add_argument("--repeats", type=int, default=REPEATS, metavar="N",
+                    help="runs per (signal, mode), interleaved (default %(default)s); the "
+                         "spread includes the variation between them")
     ap.add_argument("--record", metavar="BAG",
                     help="record the run to the rosbag2 directory BAG (MCAP) with "
                          "'phaser-ros record' in a child process: " + " ".join(RECORD_TOPICS))
@@ -263,9 +361,11 @@ class _Graph:
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, Path] = {}
 
-    def start(self, rt_priority: int = 0, params_file: str | None = None) -> None:
+    def start(self, rt_priority: int = 0, params_file: str | None = None,
+              controller_args: tuple = ()) -> None:
         rt = []
         ctl_file = ["--params-file", str(params_file)] if params_file else []
+        ctl_file += list(controller_args)
         if rt_priority > 0:
             self.env = dict(self.env, PHASER_ROS_RT_PRIORITY=str(rt_priority))
         args = {
@@ -359,6 +459,19 @@ class _Recorder:
             return -9
 
 
+def _params_model_file(params_file: str | None) -> str:
+    """The controller's ``model_file`` in a parameter file ('' if none or unreadable)."""
+    if not params_file:
+        return ""
+    import yaml
+
+    try:
+        doc = yaml.safe_load(Path(params_file).read_text(encoding="utf-8")) or {}
+        return str(doc.get("controller", {}).get("ros__parameters", {}).get("model_file") or "")
+    except (OSError, yaml.YAMLError, AttributeError):
+        return ""
+
+
 def _plateau_amplitudes(params: dict) -> tuple:
     if params["kind"] == "fig18":
         return tuple(float(a) for a in params["amplitudes"])
@@ -383,7 +496,7 @@ def _plot(runs: list[Run], out_dir: Path) -> list[Path]:
 
     paths = []
     colors = {"open_loop": "tab:gray", "gain_only": "tab:red", "fixed": "tab:orange",
-              "variable": "tab:blue"}
+              "variable": "tab:blue", "inverse_preisach": "tab:green"}
     for sig in dict.fromkeys(r.signal for r in runs):
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
         for run in (r for r in runs if r.signal == sig):
@@ -417,7 +530,16 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     if args.params_file and not Path(args.params_file).is_file():
         print(f"phaser-ros demo: --params-file {args.params_file}: no such file", file=sys.stderr)
         return 2
-    graph.start(args.rt_priority, args.params_file)
+    if args.repeats < 1:
+        print(f"phaser-ros demo: --repeats must be >= 1, got {args.repeats}", file=sys.stderr)
+        return 2
+    # the design's recommended mode and its model (the JSON beside the parameter file)
+    side = model_side_file(args.params_file)
+    designed = recommended_from(side)
+    ctl_args: tuple = ()
+    if side is not None and not _params_model_file(args.params_file):
+        ctl_args = ("-p", f"model_file:={side.resolve()}")
+    graph.start(args.rt_priority, args.params_file, ctl_args)
 
     import rclpy
 
@@ -488,66 +610,74 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
         print(f"nodes up after {time.monotonic() - t_begin:.1f} s "
               f"(ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']})", flush=True)
         fs = 1000.0
-        start = gc.get_parameters("/controller", ["mode", "loop_gain"])
-        recommended, k0 = start["mode"], start["loop_gain"]
+        start = gc.get_parameters("/controller", ["mode", "loop_gain", "model_file"])
+        configured, k0 = start["mode"], start["loop_gain"]
+        recommended = designed or configured
+        print(f"recommended mode {recommended} ("
+              + (f"design's recommendation in {side}" if designed else "the configured mode")
+              + (f"; model_file {start['model_file']}" if start["model_file"] else "") + ")",
+              flush=True)
         modes = (OPEN_LOOP, *MODES, *((recommended,) if recommended not in MODES else ()))
-        for sig, params in SIGNALS.items():
-            gc.require(gc.set_parameters_atomically("/setpoint", params))
-            duration = _signal_duration(sig, params, fs)
-            for mode in modes:
-                graph.check_alive()
-                # the new controller is designed in a worker process: wait until it is in
-                # force (its "in force" log line, and controller_state reports its mode)
-                swaps = len(graph.log_lines("controller", _SWAP_LINE))
-                gc.require(gc.set_parameters_atomically("/controller", (
-                    {"mode": "gain_only", "loop_gain": 0.0} if mode == OPEN_LOOP
-                    else {"mode": mode, "loop_gain": k0})))
-                want = "gain_only" if mode == OPEN_LOOP else mode
-                gc.wait_for(lambda: running_mode[0] == want and len(
-                    graph.log_lines("controller", _SWAP_LINE)) > swaps, 60.0,
-                    f"controller in {mode!r} mode")
-                gc.trigger("/setpoint/stop")
-                gc.trigger("/actuator/reset")
-                gc.trigger("/controller/reset")
-                gc.spin_for(0.6)  # the loop settles at the signal's t=0 value
-                gc.trigger("/monitor/reset")
-                run = Run(sig, mode, plateaus=_plateau_amplitudes(params),
-                          duration_s=duration)
-                current[0] = run
-                t0_ns = time.time_ns()
-                gc.trigger("/setpoint/start")
-                t0 = time.monotonic()
-                if params["kind"] == "sine":
-                    gc.wait_for(lambda: len(run.metrics) >= SINE_LOOPS, duration + 10.0,
-                                f"{SINE_LOOPS} loops from the monitor")
-                    current[0] = None  # stopping (a step to the start value) is no loop
-                    del run.metrics[SINE_LOOPS:]
-                else:
-                    # the last plateau loop closes when ~/stop steps the reference
-                    # down to the signal's start value: keep listening until then
-                    gc.wait_for(lambda: time.monotonic() - t0 >= duration + 0.3,
-                                duration + 10.0, "the end of the signal")
-                t1_ns = time.time_ns()  # the plots end here, before the step of ~/stop
-                gc.trigger("/setpoint/stop")
-                if params["kind"] == "fig18":
-                    want = len(params["amplitudes"]) * params["periods_per_plateau"]
-                    try:
-                        gc.wait_for(lambda: sum(run.plateau_of(m) is not None
-                                                for m in run.metrics) >= want, 3.0,
-                                    f"{want} plateau loops")
-                    except TimeoutError:
-                        pass  # reported as fewer loops in the table
-                gc.spin_for(0.1)  # late deliveries of the controller_state samples
-                current[0] = None
-                take_states(run, t0_ns, t1_ns)
-                runs.append(run)
-                row = run.row()
-                print(f"  {sig:6s} {mode:9s} loops {row['loops']:3d} (+{row['transition_loops']} "
-                      f"transition)  L {row['L']:.4f}  M {row['M']:.5f} "
-                      f"(spread {row['M_spread']:.5f})  lag {row['lag_deg']:+.3f} deg",
-                      flush=True)
+        plan = [(sig, params, rep_, mode) for sig, params in SIGNALS.items()
+                for rep_ in range(args.repeats) for mode in modes]
+        for sig, params, rep_, mode in plan:
+            if rep_ == 0 and mode == modes[0]:
+                gc.require(gc.set_parameters_atomically("/setpoint", params))
+                duration = _signal_duration(sig, params, fs)
+            graph.check_alive()
+            # the new controller is designed in a worker process: wait until it is in
+            # force (its "in force" log line, and controller_state reports its mode)
+            swaps = len(graph.log_lines("controller", _SWAP_LINE))
+            gc.require(gc.set_parameters_atomically("/controller", (
+                {"mode": "gain_only", "loop_gain": 0.0} if mode == OPEN_LOOP
+                else {"mode": mode, "loop_gain": k0})))
+            want = "gain_only" if mode == OPEN_LOOP else mode
+            gc.wait_for(lambda: running_mode[0] == want and len(
+                graph.log_lines("controller", _SWAP_LINE)) > swaps, 60.0,
+                f"controller in {mode!r} mode")
+            gc.trigger("/setpoint/stop")
+            gc.trigger("/actuator/reset")
+            gc.trigger("/controller/reset")
+            gc.spin_for(0.6)  # the loop settles at the signal's t=0 value
+            gc.trigger("/monitor/reset")
+            run = Run(sig, mode, repeat=rep_, plateaus=_plateau_amplitudes(params),
+                      duration_s=duration)
+            current[0] = run
+            t0_ns = time.time_ns()
+            gc.trigger("/setpoint/start")
+            t0 = time.monotonic()
+            if params["kind"] == "sine":
+                gc.wait_for(lambda: len(run.metrics) >= SINE_LOOPS, duration + 10.0,
+                            f"{SINE_LOOPS} loops from the monitor")
+                current[0] = None  # stopping (a step to the start value) is no loop
+                del run.metrics[SINE_LOOPS:]
+            else:
+                # the last plateau loop closes when ~/stop steps the reference
+                # down to the signal's start value: keep listening until then
+                gc.wait_for(lambda: time.monotonic() - t0 >= duration + 0.3,
+                            duration + 10.0, "the end of the signal")
+            t1_ns = time.time_ns()  # the plots end here, before the step of ~/stop
+            gc.trigger("/setpoint/stop")
+            if params["kind"] == "fig18":
+                want = len(params["amplitudes"]) * params["periods_per_plateau"]
+                try:
+                    gc.wait_for(lambda: sum(run.plateau_of(m) is not None
+                                            for m in run.metrics) >= want, 3.0,
+                                f"{want} plateau loops")
+                except TimeoutError:
+                    pass  # reported as fewer loops in the table
+            gc.spin_for(0.1)  # late deliveries of the controller_state samples
+            current[0] = None
+            take_states(run, t0_ns, t1_ns)
+            runs.append(run)
+            row = run.row()
+            print(f"  {sig:6s} {mode:17s} run {rep_ + 1}/{args.repeats} loops "
+                  f"{row['loops']:3d} (+{row['transition_loops']} "
+                  f"transition)  L {row['L']:.4f}  M {row['M']:.5f} "
+                  f"(spread {row['M_spread']:.5f})  lag {row['lag_deg']:+.3f} deg",
+                  flush=True)
         gc.require(gc.set_parameters_atomically("/controller",
-                                                {"mode": recommended, "loop_gain": k0}))
+                                                {"mode": configured, "loop_gain": k0}))
     finally:
         current[0] = None
         if recorder is not None:
@@ -560,16 +690,19 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     if len(cycles) == 2 and cycles[1][1] > cycles[0][1]:
         rate = (cycles[1][0] - cycles[0][0]) / (cycles[1][1] - cycles[0][1])
 
-    rows = [r.row() for r in runs]
+    rows = combine([r.row() for r in runs])
     print()
     print(f"{'signal':8s} {'mode':26s} {'loops':>5s} {'L':>10s} {'M':>10s} {'spread':>9s} "
-          f"{'M/pp':>9s} {'lag (deg)':>10s} {'|e|<50Hz':>9s} {'|e|>100Hz':>10s}")
+          f"{'M/pp':>9s} {'lag (deg)':>10s} {'|e|<50Hz':>9s} {'|e|>100Hz':>10s}  M per run")
     for row in rows:
         print(f"{row['signal']:8s} {row['mode']:26s} {row['loops']:5d} {row['L']:10.4f} "
               f"{row['M']:10.5f} {row['M_spread']:9.5f} {row['M_normalized']:9.5f} "
               f"{row['lag_deg']:10.3f} {row['error_peak_below_50hz']:9.4f} "
-              f"{row['error_peak_above_100hz']:10.4f}")
-    print("(spread: per-loop standard deviation of M within a plateau; |e|<50Hz, |e|>100Hz: "
+              f"{row['error_peak_above_100hz']:10.4f}  "
+              + " ".join(f"{v:.5f}" for v in row["M_runs"]))
+    print(f"(M: mean over {args.repeats} interleaved run(s); spread: the larger of the per-loop "
+          "standard deviation of M within a plateau and the standard deviation between the "
+          "runs; |e|<50Hz, |e|>100Hz: "
           "peak tracking error r - y below 50 Hz and above 100 Hz, zero-phase Butterworth; "
           "the timing error budget asks >100 Hz <= <50 Hz)")
     ok, verdicts = verdict(rows, recommended)
@@ -582,23 +715,28 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     import numpy as np
 
     np.savez_compressed(out_dir / "demo_runs.npz", **{
-        f"{r.signal}_{r.mode}_{k}": np.asarray(getattr(r, k)) for r in runs for k in ("r", "y")})
+        f"{r.signal}_{r.mode}_run{r.repeat}_{k}": np.asarray(getattr(r, k))
+        for r in runs for k in ("r", "y")})
     if args.no_plots:
         paths = []
     else:
-        paths = _plot(runs, out_dir)
+        paths = _plot([r for r in runs if r.repeat == 0], out_dir)
     for p in paths:
         print(f"plot: {p}")
     elapsed = time.monotonic() - t_begin
     print(f"demo took {elapsed:.1f} s; node exit codes {codes}")
     if args.json:
-        doc = dict(runs=[{k: row[k] for k in ("signal", "mode", "loops", "L", "M", "M_spread",
+        doc = dict(runs=[{k: row[k] for k in ("signal", "mode", "repeats", "loops", "L", "M",
+                                              "M_spread", "M_runs", "M_spread_loops",
+                                              "M_spread_runs",
                                               "M_normalized", "lag_deg", "plateaus",
                                               "error_peak_below_50hz",
                                               "error_peak_above_100hz",
                                               "transition_loops", "per_loop")}
                          for row in rows],
                    controller_rate_hz=rate, passed=bool(ok), recommended_mode=recommended,
+                   configured_mode=configured, repeats=args.repeats,
+                   model_file=None if side is None else str(side),
                    verdict=verdicts, elapsed_s=elapsed,
                    params_file=args.params_file,
                    ros_domain_id=int(env["ROS_DOMAIN_ID"]))

@@ -2,8 +2,11 @@
 
 * ``tools/make_configs.py --check`` -- the one design procedure run again
   (offline identification of both presets, the loop search) -- finds
-  ``config/*.yaml`` and ``phaser_ros/ros/defaults.py`` equal to what it
-  writes (CI fails on a hand edit or a stale file);
+  ``config/*.yaml``, ``config/*.identification.json`` and
+  ``phaser_ros/ros/defaults.py`` equal to what it writes (CI fails on a hand
+  edit or a stale file); when the generation's stamp shows every input
+  module and output byte-identical to the last generation's, the rerun is
+  skipped (and a stamp with one output's digest changed is not current);
 * each shipped controller section loads as a ``ControllerConfig``, equals
   ``defaults.CONTROLLER`` for the default preset, has a true integrator
   (``integral_leak_hz`` 0 < ``integral_hz``) and the margins written in its
@@ -33,7 +36,9 @@ def test_shipped_design_is_a_true_integrator_with_its_margins(preset):
     text = path.read_text()
     cfg = ControllerConfig.from_ros_params(yaml.safe_load(text))
     assert cfg.integral_hz > 0 and cfg.integral_leak_hz == 0.0
-    assert cfg.mode in ("gain_only", "fixed", "variable")  # runs without a model file
+    # runs without a model file
+    assert cfg.mode in ("gain_only", "fixed", "variable", "feedforward_fixed",
+                        "feedforward_variable")
 
     def note(key):
         m = re.search(rf"^# {key}: (.+)$", text, re.M)
@@ -57,4 +62,26 @@ def test_shipped_files_equal_the_generator_output():
                           cwd=str(REPO), capture_output=True, text=True, timeout=900)
     print(proc.stdout[-3000:], proc.stderr[-3000:])
     assert proc.returncode == 0, proc.stdout[-2000:]
-    assert proc.stdout.count("same: ") == 3 and "differs" not in proc.stdout
+    assert proc.stdout.count("same: ") == 5 and "differs" not in proc.stdout
+
+
+def test_make_configs_stamp_names_the_design_code_and_refuses_a_changed_output(tmp_path,
+                                                                              monkeypatch):
+    import importlib.util
+    import json
+
+    spec = importlib.util.spec_from_file_location("make_configs",
+                                                  REPO / "tools" / "make_configs.py")
+    mc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mc)
+    stamp = json.loads(mc.STAMP.read_text())
+    for module in ("phaser_ros/core/design.py", "phaser_ros/core/loop_design.py",
+                   "phaser_ros/core/control.py", "tools/make_configs.py"):
+        assert module in stamp["inputs"], module
+    assert set(stamp["outputs"]) == {str(p.relative_to(REPO)) for p in mc._output_paths()}
+    key = sorted(stamp["outputs"])[0]
+    stamp["outputs"][key] = "0" * 64
+    bad = tmp_path / "stamp.json"
+    bad.write_text(json.dumps(stamp))
+    monkeypatch.setattr(mc, "STAMP", bad)
+    assert mc.stamp_is_current() is False

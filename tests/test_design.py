@@ -273,3 +273,24 @@ def test_design_rejects_missing_limits():
         design_controller(resp, None, rate_hz=FS, band_hz=(0.1, 10.0), nominal_amplitude=1.0)
     with pytest.raises(ValueError, match="band_hz"):
         design_controller(resp, None, rate_hz=FS, command_limits=(-1, 1))
+
+
+def test_feedforward_phaser_modes_get_the_loop_and_margins_of_gain_only():
+    """The phaser on the feed-forward only is outside the loop: the procedure gives
+    feedforward_fixed / _variable exactly gain_only's structure, gain and margins and keeps
+    the mode names (and the phaser's angle: the lag at the nominal amplitude)."""
+    amps, lags, gains = [0.5, 1.0, 2.0], [15.0, 20.0, 25.0], [1.8, 2.0, 2.2]
+    resp = synthetic(amps, lags, gains, BAND_F)
+    hf = synthetic(amps, lags, gains, BAND_F + HF_F, fc_hz=30.0)
+    out = design_controller(resp, None, loop_responses=[hf], rate_hz=FS, band_hz=(0.1, 10.0),
+                            operating_hz=(0.5, 2.0), nominal_amplitude=1.0,
+                            command_limits=(-10.0, 10.0), all_modes=True)
+    assert {"feedforward_fixed", "feedforward_variable"} <= set(out)
+    base = out["gain_only"]
+    for mode in ("feedforward_fixed", "feedforward_variable"):
+        cfg = out[mode]
+        assert cfg.mode == mode
+        assert cfg.loop_gain == base.loop_gain and cfg.integral_hz == base.integral_hz
+        for key in ("structure", "gain_margin_db", "phase_margin_deg", "sensitivity_peak"):
+            assert cfg.notes[key] == base.notes[key], key
+        assert cfg.angle_deg == pytest.approx(20.0)

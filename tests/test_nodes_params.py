@@ -171,6 +171,12 @@ def test_mode_switch_is_live(controller):
     assert result.successful, result.reason
     probe.wait_for(lambda: states.last.mode == "gain_only" and states.last.phaser_angle_deg == 0,
                    10.0, "gain_only running")
+    # the phaser on the feed-forward path only: the same live switch
+    for mode in ("feedforward_variable", "feedforward_fixed"):
+        (result,) = probe.client.set_parameters("/controller", {"mode": mode})
+        assert result.successful, result.reason
+        probe.wait_for(lambda m=mode: states.last.mode == m, 10.0, f"{mode} running")
+    assert _running_angle(probe, states) == pytest.approx(ANGLE, abs=1e-12)
     (result,) = probe.client.set_parameters("/controller", {"mode": "fixed"})
     assert result.successful, result.reason
     probe.wait_for(lambda: states.last.mode == "fixed", 10.0, "fixed running again")

@@ -108,7 +108,7 @@ def write_if_changed(path: Path, text: str, mode: int | None = None) -> None:
 
 # share/phaser_ros/<folder>: the files setup.py's data_files install there
 SHARE_FILES = {
-    "config": ("*.yaml",),
+    "config": ("*.yaml", "*.identification.json"),
     "launch": ("*.py", "*.xml", "*.yaml"),
 }
 

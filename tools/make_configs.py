@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Write config/<preset>.yaml and phaser_ros/ros/defaults.py from the core's design procedure.
+"""Write config/<preset>.yaml, config/<preset>.identification.json and phaser_ros/ros/defaults.py.
 
 For each transducer preset: identify the simulated plant by stepped sine
 (in-band amplitudes x frequencies, plus margin runs up to Nyquist, as
@@ -7,16 +7,35 @@ For each transducer preset: identify the simulated plant by stepped sine
 the one design procedure (:func:`phaser_ros.identify.design`, as ``identify`` and
 ``compare``) with the ROS loop's delay in the margins, and write a ROS 2 parameter file for the four nodes
 (``ros2 run phaser_ros <node> --ros-args --params-file config/<preset>.yaml``,
-or the launch file). The controller node's built-in defaults
-(:mod:`phaser_ros.ros.defaults`) are the design for ``DEFAULT_PRESET``.
+or the launch file) and, beside it, the identification JSON ``phaser-ros
+identify`` would write (``config/<preset>.identification.json``: response,
+checks, the fitted Preisach model, the recommended design and its notes) --
+the model file of the recommended ``inverse_preisach*`` mode (``-p
+model_file:=config/<preset>.identification.json``; ``phaser-ros demo`` passes
+it). The controller node's built-in defaults (:mod:`phaser_ros.ros.defaults`)
+are the design for ``DEFAULT_PRESET``.
 
-Usage: ``python tools/make_configs.py [--check]`` (``--check``: exit 1 if the
-files on disk differ from what the design gives now, write nothing).
+Usage: ``python tools/make_configs.py [--check [--full]]`` (``--check``: exit 1
+if the files on disk differ from what the design gives now, write nothing).
+
+Stamp (:data:`STAMP`): writing the files also records the SHA-256 of every
+source file the generation ran (each ``phaser_ros`` module it imported, and
+this script), the Python / numpy / scipy versions and the SHA-256 of every
+file written.  ``--check`` first compares that stamp: when every input and
+every output is byte-identical to the stamp's, the generation would rerun the
+same code on the same inputs, so the files are reported ``same`` without
+rerunning the two identifications and searches (about 80 s); any difference
+-- an edited module, a hand-edited or missing output, other library
+versions -- runs the whole generation and compares its output.  ``--full``
+always reruns.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
+import platform
 import sys
 from pathlib import Path
 
@@ -41,11 +60,13 @@ SETPOINT_LIMITS = {"piezo": (-6.0, 6.0), "sma": (-0.68, 0.55)}
 #: the modes a shipped file may run without a model file (the node's defaults
 #: must start on any machine); the recommended mode overall -- possibly an
 #: inverse_preisach one -- is named in the YAML's comments with its figures
-SHIPPABLE = ("gain_only", "fixed", "variable")
+SHIPPABLE = ("gain_only", "fixed", "variable", "feedforward_fixed", "feedforward_variable")
 
 
 def design(preset: str, extra_delay_s: float | None = None, log=None):
-    """Identify ``preset`` offline and run the one design procedure; return the shipped config.
+    """Identify ``preset`` offline and run the one design procedure.
+
+    Returns ``(shipped config, identification JSON text)``.
 
     The identification is ``phaser-ros identify --offline <preset>``'s
     (:func:`phaser_ros.identify.default_plan`, :func:`~phaser_ros.identify.offline_identification`,
@@ -75,8 +96,17 @@ def design(preset: str, extra_delay_s: float | None = None, log=None):
     config.notes["shipped_mode"] = (f"{ship}: lowest objective of {', '.join(SHIPPABLE)} "
                                     "(modes that need no model file)")
     config.notes["ros_extra_loop_delay_s"] = delay
+    config.notes["model_file_of_recommended_mode"] = model_file(preset)
     config.notes.update(_switch_margins(config, ident, delay))
-    return config
+    rec = designs[config.notes["recommended_mode"]]
+    rec.notes["ros_extra_loop_delay_s"] = delay
+    text = json.dumps(ident_mod.summary_dict(ident, checks, rec, model), indent=1) + "\n"
+    return config, text
+
+
+def model_file(preset: str) -> str:
+    """The identification JSON beside ``config/<preset>.yaml`` (repository-relative)."""
+    return f"config/{preset}.identification.json"
 
 
 def _switch_margins(config, ident, delay_s: float) -> dict:
@@ -179,22 +209,93 @@ def defaults_py(preset: str, config) -> str:
         "#: the design's bookkeeping (margins, identified lags) is in the YAML's comments",
         f"CONFIG_FILE = 'config/{preset}.yaml'",
         "",
+        "#: the design procedure's recommended mode (lowest simulated objective of all",
+        "#: searched) and the identification JSON holding its Preisach model (model_file)",
+        f"RECOMMENDED_MODE = {config.notes['recommended_mode']!r}",
+        f"MODEL_FILE = {model_file(preset)!r}",
+        "",
     ]
     return "\n".join(lines)
+
+
+#: the generation's stamp (see the module docstring)
+STAMP = REPO / "config" / "make_configs.stamp.json"
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _versions() -> dict:
+    import scipy
+
+    return {"python": platform.python_version(), "numpy": np.__version__,
+            "scipy": scipy.__version__}
+
+
+def _output_paths() -> list[Path]:
+    out = []
+    for preset in PRESETS:
+        out += [REPO / "config" / f"{preset}.yaml", REPO / model_file(preset)]
+        if preset == DEFAULT_PRESET:
+            out.append(REPO / "phaser_ros" / "ros" / "defaults.py")
+    return out
+
+
+def _inputs() -> dict:
+    """SHA-256 of this script and of every phaser_ros module loaded (repository-relative)."""
+    files = {Path(__file__).resolve()}
+    for name, mod in list(sys.modules.items()):
+        f = getattr(mod, "__file__", None)
+        if name.split(".")[0] == "phaser_ros" and f:
+            files.add(Path(f).resolve())
+    return {str(f.relative_to(REPO)): _sha(f) for f in sorted(files)
+            if f.is_relative_to(REPO) and f.is_file()}
+
+
+def stamp_is_current() -> bool:
+    """True when inputs, library versions and outputs all equal the stamp's."""
+    try:
+        st = json.loads(STAMP.read_text())
+        outputs = {str(p.relative_to(REPO)) for p in _output_paths()}
+        if set(st["outputs"]) != outputs or st["versions"] != _versions():
+            return False
+        for rel, digest in {**st["inputs"], **st["outputs"]}.items():
+            if not (REPO / rel).is_file() or _sha(REPO / rel) != digest:
+                return False
+        return True
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
+def write_stamp() -> None:
+    STAMP.write_text(json.dumps({
+        "about": "tools/make_configs.py: inputs and outputs of the last generation (sha256)",
+        "versions": _versions(), "inputs": _inputs(),
+        "outputs": {str(p.relative_to(REPO)): _sha(p) for p in _output_paths()}},
+        indent=1, sort_keys=True) + "\n")
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--check", action="store_true", help="compare, do not write")
+    ap.add_argument("--full", action="store_true",
+                    help="with --check: rerun the generation even when the stamp is current")
     ap.add_argument("--extra-delay-ms", type=float, default=None,
                     help="loop delay beyond one period for the margins (ms; default the "
                          "measured ROS latency, phaser_ros.identify.ROS_EXTRA_DELAY_S)")
     args = ap.parse_args(argv)
+    if args.check and not args.full and args.extra_delay_ms is None and stamp_is_current():
+        for path in _output_paths():
+            print(f"same: {path.relative_to(REPO)} (stamp {STAMP.relative_to(REPO)}: every "
+                  "input and output unchanged since the generation)")
+        return 0
     outputs: dict[Path, str] = {}
     for preset in PRESETS:
-        config = design(preset, None if args.extra_delay_ms is None
-                        else args.extra_delay_ms * 1e-3)
+        config, ident_json = design(preset, None if args.extra_delay_ms is None
+                                    else args.extra_delay_ms * 1e-3)
         outputs[REPO / "config" / f"{preset}.yaml"] = config_yaml(preset, config)
+        outputs[REPO / model_file(preset)] = ident_json
         if preset == DEFAULT_PRESET:
             outputs[REPO / "phaser_ros" / "ros" / "defaults.py"] = defaults_py(preset, config)
         print(f"{preset}: mode {config.mode}, {config.notes['structure']}, K "
@@ -210,6 +311,8 @@ def main(argv=None) -> int:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 path.write_text(text)
         print(f"{'differs' if old != text else 'same'}: {path.relative_to(REPO)}")
+    if not args.check and args.extra_delay_ms is None:
+        write_stamp()
     return 1 if (args.check and stale) else 0
 
 

@@ -44,3 +44,8 @@ SETPOINT_LIMITS = (-6.0, 6.0)
 
 #: the design's bookkeeping (margins, identified lags) is in the YAML's comments
 CONFIG_FILE = 'config/piezo.yaml'
+
+#: the design procedure's recommended mode (lowest simulated objective of all
+#: searched) and the identification JSON holding its Preisach model (model_file)
+RECOMMENDED_MODE = 'inverse_preisach'
+MODEL_FILE = 'config/piezo.identification.json'
