@@ -1,6 +1,6 @@
 """``phaser-ros compare``: phase control against the compensator a user would otherwise pick.
 
-One plant, one identification, one loop design, one test plan -- four
+One plant, one identification, one design procedure, one test plan -- the
 feed-forward/feedback arrangements:
 
 ``gain_only``
@@ -9,6 +9,9 @@ feed-forward/feedback arrangements:
     The loop with the fixed lead phaser at the nominal lag.
 ``variable``
     The loop with the variable phaser (angle scheduled by the amplitude).
+``feedforward_fixed``, ``feedforward_variable``
+    ``u = sat(Φ[kff r] + R[K (e + I)])``: the phaser on the feed-forward
+    only; the loop (and its margins) is ``pi``'s.
 ``inverse_preisach``
     ``u = sat(Inv[r] + R[K (e + I)])``: the same feedback (gain, integral
     action, roll-off, limits), the feed-forward replaced by the online inverse

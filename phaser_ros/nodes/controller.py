@@ -12,7 +12,9 @@ the rejected-setpoint counters).
 
 The loop (:class:`phaser_ros.core.control.PhaserController`, the shipped
 design's mode by default; ``variable``, ``fixed``, ``hilbert``, ``pd``,
-``gain_only``, or -- with ``model_file`` naming the identification JSON that
+``gain_only``, ``feedforward_fixed`` / ``_variable`` (the phaser on the
+feed-forward only, the loop ``gain_only``'s), or -- with ``model_file`` naming
+the identification JSON that
 ``phaser-ros identify`` writes beside its YAML -- ``inverse_preisach`` and
 ``inverse_preisach_fixed`` / ``_variable`` (the online inverse of the
 identified Preisach model as feed-forward, the phaser on the feedback path),
