@@ -1,6 +1,6 @@
 """``phaser-ros demo`` end to end: four node processes over DDS, three controller modes.
 
-Properties checked: the demo exits 0 or 1 within 3 minutes; its JSON lists one
+Properties checked: the demo exits 0 or 1 within 5 minutes; its JSON lists one
 row per (signal, mode) -- the open loop, the three phaser modes and the
 design's recommended mode (``inverse_preisach`` for the shipped piezo design,
 its model read from ``config/piezo.identification.json``) -- with ``mode``,
@@ -29,7 +29,9 @@ pytest.importorskip("msg_defs.msg")
 
 import conftest  # noqa: E402
 
-LIMIT_S = 180.0
+#: five modes (the recommended inverse_preisach since issue 11) x two signals, one run each;
+#: each live mode switch designs the controller in the node's worker (2-5 s on 2 loaded cores)
+LIMIT_S = 300.0
 
 
 def test_demo_orders_the_modes_and_writes_json(tmp_path):
