@@ -1,5 +1,5 @@
 # phaser_ros parameters for the 'sma' preset: written by tools/make_configs.py
-# by the one design procedure, phaser_ros.identify.design (do not edit by hand;
+# by the one design procedure, phaser_ros.core.actuator_id.design (do not edit by hand;
 # CI: tools/make_configs.py --check).
 # Antagonist shape-memory-alloy pair (paper Sec. VIII-A). Command: normalised heating current, nominal amplitude 1.0 peak; the driver accepts up to 10.0 briefly (input saturation), i.e. headroom for a closed loop to push the slow thermal response. Chain: input saturation -> dead band 0.1 -> thermal first-order low-pass 2 Hz -> asymmetric Preisach (split-normal bias, coercivity 0.378) + 0.05 linear -> output saturation (-0.68, 0.55). Quasistatic first-harmonic lag 38 deg at the nominal amplitude; the lag falls with amplitude as the loops saturate. Hysteresis dominated; minor reversals below 0.76 (drive units) see only the 0.05 linear slope.
 
@@ -61,11 +61,11 @@ controller:
     order: 6
     refine: true
     angle_deg: 38.171983450441815  # deg
-    table_amplitudes: [0.2971336525545545, 0.5893614573153977, 0.7574726983079207, 0.7705221508519277, 0.7747725311900204]  # input units
+    table_amplitudes: [0.2971336525545545, 0.5893614573153977, 0.7574726983079207, 0.7705221508519277, 0.7747725311900204]  # output units (magnitude_source reference), else input units
     table_angles_deg: [49.05350943245471, 42.89027317337903, 38.171983450441815, 31.576831598931065, 26.591904678289723]  # deg
     magnitude_estimator: "loop"
     magnitude_source: "reference"
-    estimator_dead_band: 0.002971336525545545  # input units
+    estimator_dead_band: 0.002971336525545545  # units of magnitude_source
     interpolation: "pchip"
     command_min: -10.0  # input units
     command_max: 10.0  # input units

@@ -1,0 +1,39 @@
+"""``phaser-ros bench``: benchmarks of the control loop over ROS 2 and of the numerical core.
+
+Sub-commands
+------------
+loop   the controller's fixed-rate loop against a plain ``create_timer``
+       baseline, both closing the loop on the simulated actuator over ROS 2
+       (:mod:`phaser_ros.apps.bench.loop`)
+core   Preisach, phaser and loop-measure micro-benchmarks, no ROS
+       (:mod:`phaser_ros.apps.bench.core`)
+soak   the whole graph at 1 kHz for N minutes: RSS growth, overruns, rejected
+       inputs per node, crashes (:mod:`phaser_ros.apps.bench.soak`)
+"""
+
+from __future__ import annotations
+
+import sys
+
+__all__ = ["main", "COMMANDS"]
+
+#: sub-command -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "loop": ("phaser_ros.apps.bench.loop",
+             "fixed-rate controller loop vs create_timer baseline over ROS 2"),
+    "core": ("phaser_ros.apps.bench.core",
+             "Preisach steps/s, phaser cost per sample, L/M over 10^6 samples"),
+    "soak": ("phaser_ros.apps.bench.soak",
+             "whole graph at 1 kHz for --minutes N: RSS growth, overruns, rejected inputs"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Dispatch ``phaser-ros bench loop|core|soak ...``; return the exit code."""
+    from phaser_ros.cli import dispatch
+
+    return dispatch("phaser-ros bench", "benchmark", COMMANDS, argv, pass_prog=True)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
