@@ -57,16 +57,17 @@ import argparse
 import json
 import math
 import os
-import random
-import signal
-import socket
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["main", "child_env", "pick_domain_id", "SIGNALS", "MODES"]
+from phaser_ros.jsonable import jsonable
+from phaser_ros.ros import processes
+from phaser_ros.ros.processes import NodeProcess, node_command, spawn
+from phaser_ros.ros.stamps import stamp_to_ns
+
+__all__ = ["main", "child_env", "SIGNALS", "MODES"]
 
 MODES = ("gain_only", "fixed", "variable")
 #: the open-loop reference run: the same feed-forward, loop gain 0
@@ -92,44 +93,12 @@ SINE_LOOPS = 5
 #: on two loaded cores would fall behind four topics at 1 kHz)
 RECORD_TOPICS = ("/controller_state", "/hysteresis_metrics", "/diagnostics",
                  "/parameter_events")
-_BOOTSTRAP_FLAG = "_ROS_WHEELS_BOOTSTRAP_COMPLETE"
-
-
-def _port_free(port: int) -> bool:
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        sock.bind(("0.0.0.0", port))
-        return True
-    except OSError:
-        return False
-    finally:
-        sock.close()
-
-
-def pick_domain_id(rng: random.Random | None = None) -> int:
-    """A random ROS_DOMAIN_ID in 1..101 whose RTPS discovery ports are free."""
-    rng = rng or random.Random()
-    candidates = rng.sample(range(1, 102), 101)
-    for d in candidates[:40]:
-        if _port_free(7400 + 250 * d) and _port_free(7410 + 250 * d):
-            return d
-    return candidates[0]
 
 
 def child_env(base: dict[str, str] | None = None) -> dict[str, str]:
-    """Environment for the node processes (see the module docstring)."""
-    env = dict(os.environ if base is None else base)
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    if not env.get("ROS_DOMAIN_ID"):
-        env["ROS_DOMAIN_ID"] = str(pick_domain_id())
-    env.pop("ROS_LOCALHOST_ONLY", None)  # deprecated in Jazzy: warns
-    env["PYTHONUNBUFFERED"] = "1"
-    # both or neither: a child with the flag but without this interpreter's library
-    # path cannot import rclpy; without the flag its bootstrapper recomputes both.
-    if env.get(_BOOTSTRAP_FLAG) and sys.prefix not in env.get("LD_LIBRARY_PATH", ""):
-        env.pop(_BOOTSTRAP_FLAG, None)
-        env.pop("LD_LIBRARY_PATH", None)
-    return env
+    """Environment for the node processes (see the module docstring): the user's domain and
+    discovery range if set, else a random free domain and localhost discovery."""
+    return processes.child_env(None, base=base)
 
 
 #: a loop belongs to a plateau when its amplitude is within this fraction of
@@ -344,6 +313,9 @@ def _parse(argv):
     ap.add_argument("--repeats", type=int, default=REPEATS, metavar="N",
                     help="runs per (signal, mode), interleaved (default %(default)s); the "
                          "spread includes the variation between them")
+    ap.add_argument("--modes", nargs="+", default=list(MODES), metavar="MODE",
+                    help="closed-loop modes to run besides the open loop and the recommended "
+                         "mode (default: %(default)s)")
     ap.add_argument("--record", metavar="BAG",
                     help="record the run to the rosbag2 directory BAG (MCAP) with "
                          "'phaser-ros record' in a child process: " + " ".join(RECORD_TOPICS))
@@ -358,7 +330,7 @@ class _Graph:
     def __init__(self, env: dict, log_dir: Path) -> None:
         self.env = env
         self.log_dir = log_dir
-        self.procs: dict[str, subprocess.Popen] = {}
+        self.procs: dict[str, NodeProcess] = {}
         self.logs: dict[str, Path] = {}
 
     def start(self, rt_priority: int = 0, params_file: str | None = None,
@@ -375,40 +347,20 @@ class _Graph:
             "setpoint": ["-p", "autostart:=false", *rt],
         }
         for name in self.NODES:
-            log = self.log_dir / f"{name}.log"
-            self.logs[name] = log
-            with open(log, "wb") as fh:
-                self.procs[name] = subprocess.Popen(
-                    [sys.executable, "-m", f"phaser_ros.nodes.{name}", "--ros-args",
-                     *args[name]],
-                    env=self.env, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
-                    start_new_session=True)
+            self.logs[name] = self.log_dir / f"{name}.log"
+            self.procs[name] = spawn(name, node_command(name, ["--ros-args", *args[name]]),
+                                     self.env, self.logs[name])
 
     def check_alive(self) -> None:
         for name, p in self.procs.items():
-            if p.poll() is not None:
-                tail = self.logs[name].read_text(errors="replace")[-2000:]
-                raise RuntimeError(f"node {name} exited with {p.returncode}:\n{tail}")
+            if not p.alive():
+                raise RuntimeError(f"node {name} exited with {p.proc.returncode}:\n"
+                                   f"{p.output()[-2000:]}")
 
     def stop(self, timeout_s: float = 10.0) -> dict[str, int]:
-        for p in self.procs.values():
-            if p.poll() is None:
-                try:
-                    os.killpg(p.pid, signal.SIGINT)
-                except ProcessLookupError:
-                    pass
-        codes = {}
-        for name, p in self.procs.items():
-            try:
-                p.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                p.wait(timeout_s)
-            codes[name] = p.returncode
-        return codes
+        for p in self.procs.values():  # all at once, then wait for each
+            p.interrupt()
+        return {name: p.stop(timeout_s) for name, p in self.procs.items()}
 
     def log_lines(self, name: str, needle: str) -> list[str]:
         try:
@@ -423,12 +375,8 @@ class _Recorder:
 
     def __init__(self, bag: Path, env: dict, log: Path) -> None:
         self.bag, self.log = bag, log
-        with open(log, "wb") as fh:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "phaser_ros.cli", "record", str(bag), "--topics",
-                 *RECORD_TOPICS],
-                env=env, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
-                start_new_session=True)
+        self.proc = spawn("record", [sys.executable, "-m", "phaser_ros.cli", "record", str(bag),
+                                     "--topics", *RECORD_TOPICS], env, log)
 
     def wait_subscribed(self, topics, timeout_s: float, spin) -> None:
         """Wait until the recorder logs a subscription to each of ``topics``."""
@@ -438,25 +386,16 @@ class _Recorder:
             missing = [t for t in topics if f"subscribed to {t} " not in text]
             if not missing:
                 return
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"recorder exited with {self.proc.returncode}:\n{text[-2000:]}")
+            if not self.proc.alive():
+                raise RuntimeError(f"recorder exited with {self.proc.proc.returncode}:\n"
+                                   f"{text[-2000:]}")
             if time.monotonic() > deadline:
                 raise TimeoutError(f"recorder not subscribed to {missing} after {timeout_s:g} s "
                                    f"(log {self.log})")
             spin(0.1)
 
     def stop(self, timeout_s: float = 20.0) -> int:
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGINT)
-            except ProcessLookupError:
-                pass
-        try:
-            return self.proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            self.proc.wait(timeout_s)
-            return -9
+        return self.proc.stop(timeout_s)
 
 
 def _params_model_file(params_file: str | None) -> str:
@@ -530,6 +469,13 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     if args.params_file and not Path(args.params_file).is_file():
         print(f"phaser-ros demo: --params-file {args.params_file}: no such file", file=sys.stderr)
         return 2
+    from phaser_ros.core.parameters import CONFIG_MODES
+
+    bad = [m for m in args.modes if m not in CONFIG_MODES]
+    if bad:
+        print(f"phaser-ros demo: unknown mode(s) {bad}; choose from {', '.join(CONFIG_MODES)}",
+              file=sys.stderr)
+        return 2
     if args.repeats < 1:
         print(f"phaser-ros demo: --repeats must be >= 1, got {args.repeats}", file=sys.stderr)
         return 2
@@ -567,7 +513,7 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
 
     def on_state(s):
         running_mode[0] = s.mode
-        ns = s.header.stamp.sec * 1_000_000_000 + s.header.stamp.nanosec
+        ns = stamp_to_ns(s.header.stamp)
         if not cycles:
             cycles.append((s.cycle, ns * 1e-9))
             cycles.append((s.cycle, ns * 1e-9))
@@ -617,7 +563,8 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
               + (f"design's recommendation in {side}" if designed else "the configured mode")
               + (f"; model_file {start['model_file']}" if start["model_file"] else "") + ")",
               flush=True)
-        modes = (OPEN_LOOP, *MODES, *((recommended,) if recommended not in MODES else ()))
+        chosen = tuple(dict.fromkeys(args.modes))
+        modes = (OPEN_LOOP, *chosen, *((recommended,) if recommended not in chosen else ()))
         plan = [(sig, params, rep_, mode) for sig, params in SIGNALS.items()
                 for rep_ in range(args.repeats) for mode in modes]
         for sig, params, rep_, mode in plan:
@@ -740,7 +687,7 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
                    verdict=verdicts, elapsed_s=elapsed,
                    params_file=args.params_file,
                    ros_domain_id=int(env["ROS_DOMAIN_ID"]))
-        Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
+        Path(args.json).write_text(json.dumps(jsonable(doc), indent=2) + "\n")
         print(f"json: {args.json}")
     if recorder is not None:
         print(f"bag: {args.record} (recorder exit code {record_code}; "

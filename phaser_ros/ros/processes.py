@@ -95,7 +95,7 @@ def child_env(domain_id: int | None = None, extra: dict[str, str | None] | None 
     dict
         The environment, with ``PYTHONUNBUFFERED=1``, without the deprecated
         ``ROS_LOCALHOST_ONLY``, and with the bootstrapper's flag and
-        ``LD_LIBRARY_PATH`` both kept (the path holds this venv's lib) or both
+        ``LD_LIBRARY_PATH`` both kept (the path holds this venv's libraries) or both
         dropped (the child's bootstrapper then recomputes them: a child with
         the flag but another library path cannot import rclpy).
     """
@@ -115,8 +115,10 @@ def child_env(domain_id: int | None = None, extra: dict[str, str | None] | None 
             env.pop(key, None)
         else:
             env[key] = str(value)
-    venv_lib = str(Path(sys.prefix) / "lib")
-    if env.get(BOOTSTRAP_FLAG) and venv_lib not in env.get("LD_LIBRARY_PATH", "").split(os.pathsep):
+    prefix = str(Path(sys.prefix))
+    parts = env.get("LD_LIBRARY_PATH", "").split(os.pathsep)
+    ours = any(p == prefix or p.startswith(prefix + os.sep) for p in parts)
+    if env.get(BOOTSTRAP_FLAG) and not ours:
         env.pop(BOOTSTRAP_FLAG, None)
         env.pop("LD_LIBRARY_PATH", None)
     return env
@@ -179,6 +181,14 @@ class NodeProcess:
             return self.log_path.read_text(errors="replace")
         except FileNotFoundError:
             return ""
+
+    def interrupt(self) -> None:
+        """SIGINT to its process group without waiting (stop several children at once)."""
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
 
     def stop(self, timeout_s: float = 10.0) -> int:
         """SIGINT to its process group (clean shutdown), then SIGKILL; return the exit code.
