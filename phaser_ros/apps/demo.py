@@ -4,18 +4,33 @@ Starts the actuator (piezo preset), controller, monitor and setpoint nodes as
 four separate processes on a private ROS graph, drives the loop with the
 paper's Fig. 18 signal (decreasing amplitude, increasing frequency, held as
 stepped plateaus) and with a sine, with the controller in ``gain_only``,
-``fixed`` and ``variable`` mode in turn (switched live through the
-controller's parameter service; the plant, controller and monitor are reset
-before each run). It prints a table of the monitor's L, M and lag per run --
-read from the ``hysteresis_metrics`` topic, not computed here -- saves loop
-plots in ``out/`` and exits 0 when, for every signal, each closed-loop mode's
-M is at least 10x below the open loop's (``open_loop``: the same
-feed-forward, loop gain 0) and the recommended mode -- the controller's
-configured ``mode`` (the shipped design's, or the ``--params-file``'s) -- is
-the best or tied with the best within the spread (1 otherwise).  The spread
-of a run is the standard deviation of the monitor's per-loop M within each
-plateau, averaged over the plateaus like M itself; "tied" means the two M
-differ by less than the sum of their spreads.
+``fixed`` and ``variable`` mode and in the design's recommended mode in turn
+(switched live through the controller's parameter service; the plant,
+controller and monitor are reset before each run). It prints a table of the
+monitor's L, M and lag per (signal, mode) -- read from the
+``hysteresis_metrics`` topic, not computed here -- saves loop plots in
+``out/`` and exits 0 when, for every signal, each closed-loop mode's M is at
+least 10x below the open loop's (``open_loop``: the same feed-forward, loop
+gain 0) and the recommended mode is the best or tied with the best within
+the spread (1 otherwise).
+
+The recommended mode is the design procedure's (``recommended_mode`` of the
+identification JSON beside the controller's parameter file --
+``config/piezo.identification.json`` for the shipped design, which
+``tools/make_configs.py`` writes and checks, ``<out>.identification.json``
+for a file written by ``phaser-ros identify``); for the shipped piezo design
+that is ``inverse_preisach``, which needs the model in that JSON: the demo
+passes it to the controller as ``model_file``.  Without such a JSON the
+recommended mode is the controller's configured ``mode``.
+
+Spread: every (signal, mode) is run ``--repeats`` times (default 2), the
+repeats interleaved (all modes once, then all again), so that the ROS
+loop's timing on a shared machine -- which moves a whole run's M, not just
+one loop's -- shows in the figure.  M is the mean over the repeats; the
+spread is the larger of the per-loop standard deviation of M within a
+plateau (averaged over the plateaus like M itself) and the standard
+deviation of the repeats' M; "tied" means the two M differ by less than the
+sum of their spreads.
 
 Summary per run (eq. 22 of the paper): the mean over the signal's plateaus
 of the mean over each plateau's loops. A loop is assigned to the plateau
@@ -52,16 +67,17 @@ import argparse
 import json
 import math
 import os
-import random
-import signal
-import socket
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["main", "child_env", "pick_domain_id", "SIGNALS", "MODES"]
+from phaser_ros.jsonable import jsonable
+from phaser_ros.ros import processes
+from phaser_ros.ros.processes import NodeProcess, node_command, spawn
+from phaser_ros.ros.stamps import stamp_to_ns
+
+__all__ = ["main", "child_env", "SIGNALS", "MODES"]
 
 MODES = ("gain_only", "fixed", "variable")
 #: the open-loop reference run: the same feed-forward, loop gain 0
@@ -69,6 +85,8 @@ OPEN_LOOP = "open_loop"
 _SWAP_LINE = "controller for parameters"  # the controller's "new ... in force" log line
 #: each closed-loop mode must reduce M at least this much against the open loop
 REDUCTION = 10.0
+#: runs per (signal, mode) by default (interleaved; see the module docstring)
+REPEATS = 2
 
 #: setpoint-node parameters of each signal (output units, Hz)
 SIGNALS = {
@@ -85,44 +103,12 @@ SINE_LOOPS = 5
 #: on two loaded cores would fall behind four topics at 1 kHz)
 RECORD_TOPICS = ("/controller_state", "/hysteresis_metrics", "/diagnostics",
                  "/parameter_events")
-_BOOTSTRAP_FLAG = "_ROS_WHEELS_BOOTSTRAP_COMPLETE"
-
-
-def _port_free(port: int) -> bool:
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        sock.bind(("0.0.0.0", port))
-        return True
-    except OSError:
-        return False
-    finally:
-        sock.close()
-
-
-def pick_domain_id(rng: random.Random | None = None) -> int:
-    """A random ROS_DOMAIN_ID in 1..101 whose RTPS discovery ports are free."""
-    rng = rng or random.Random()
-    candidates = rng.sample(range(1, 102), 101)
-    for d in candidates[:40]:
-        if _port_free(7400 + 250 * d) and _port_free(7410 + 250 * d):
-            return d
-    return candidates[0]
 
 
 def child_env(base: dict[str, str] | None = None) -> dict[str, str]:
-    """Environment for the node processes (see the module docstring)."""
-    env = dict(os.environ if base is None else base)
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    if not env.get("ROS_DOMAIN_ID"):
-        env["ROS_DOMAIN_ID"] = str(pick_domain_id())
-    env.pop("ROS_LOCALHOST_ONLY", None)  # deprecated in Jazzy: warns
-    env["PYTHONUNBUFFERED"] = "1"
-    # both or neither: a child with the flag but without this interpreter's library
-    # path cannot import rclpy; without the flag its bootstrapper recomputes both.
-    if env.get(_BOOTSTRAP_FLAG) and sys.prefix not in env.get("LD_LIBRARY_PATH", ""):
-        env.pop(_BOOTSTRAP_FLAG, None)
-        env.pop("LD_LIBRARY_PATH", None)
-    return env
+    """Environment for the node processes (see the module docstring): the user's domain and
+    discovery range if set, else a random free domain and localhost discovery."""
+    return processes.child_env(None, base=base)
 
 
 #: a loop belongs to a plateau when its amplitude is within this fraction of
@@ -165,6 +151,7 @@ class Run:
 
     signal: str
     mode: str
+    repeat: int = 0  # 0 .. --repeats - 1
     plateaus: tuple = ()  # reference amplitudes of the signal's plateaus
     metrics: list = field(default_factory=list)  # HysteresisMetrics messages
     r: list = field(default_factory=list)
@@ -202,7 +189,7 @@ class Run:
                 if len(vals) > 1 else math.nan
 
         sp = [spread(g) for g in groups.values() if len(g) > 1]
-        return dict(signal=self.signal, mode=self.mode, loops=used,
+        return dict(signal=self.signal, mode=self.mode, repeat=self.repeat, loops=used,
                     error_peak_below_50hz=err_low, error_peak_above_100hz=err_high,
                     M_spread=float(sum(sp) / len(sp)) if sp else math.nan,
                     transition_loops=len(self.metrics) - used, plateaus=len(groups),
@@ -214,6 +201,83 @@ class Run:
                                    M_normalized=m.average_measure_normalized,
                                    amplitude=m.amplitude, period_s=m.period_s,
                                    lag_deg=m.lag_deg) for m in self.metrics])
+
+
+def combine(rows: list[dict]) -> list[dict]:
+    """One row per (signal, mode) from the repeats' rows (see the module docstring).
+
+    ``M``, ``L``, ``M_normalized``, ``lag_deg`` and the error peaks are the
+    means over the repeats, ``loops`` the sum; ``M_runs`` lists each
+    repeat's M, ``M_spread_loops`` is the mean per-loop spread,
+    ``M_spread_runs`` the standard deviation of ``M_runs`` (NaN for one
+    repeat) and ``M_spread`` the larger of the two; ``per_loop`` holds every
+    repeat's loops with their ``repeat``.
+    """
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["signal"], r["mode"]), []).append(r)
+    out = []
+    for (sig, mode), rs in groups.items():
+        def mean(key, rs=rs):
+            vals = [r[key] for r in rs if math.isfinite(r[key])]
+            return float(sum(vals) / len(vals)) if vals else math.nan
+
+        ms = [r["M"] for r in rs]
+        runs_sd = math.nan
+        if len(ms) > 1 and all(math.isfinite(v) for v in ms):
+            mu = sum(ms) / len(ms)
+            runs_sd = math.sqrt(sum((v - mu) ** 2 for v in ms) / (len(ms) - 1))
+        loops_sd = mean("M_spread")
+        both = [v for v in (loops_sd, runs_sd) if math.isfinite(v)]
+        out.append(dict(
+            signal=sig, mode=mode, repeats=len(rs), loops=sum(r["loops"] for r in rs),
+            transition_loops=sum(r["transition_loops"] for r in rs),
+            plateaus=max(r["plateaus"] for r in rs),
+            L=mean("L"), M=mean("M"), M_normalized=mean("M_normalized"), lag_deg=mean("lag_deg"),
+            error_peak_below_50hz=mean("error_peak_below_50hz"),
+            error_peak_above_100hz=mean("error_peak_above_100hz"),
+            M_runs=ms, M_spread_loops=loops_sd, M_spread_runs=runs_sd,
+            M_spread=max(both) if both else math.nan,
+            duration_s=sum(r["duration_s"] for r in rs),
+            per_loop=[dict(lp, repeat=r["repeat"]) for r in rs for lp in r["per_loop"]]))
+    return out
+
+
+def model_side_file(params_file: str | None) -> Path | None:
+    """The identification JSON that goes with the controller's parameter file, if any.
+
+    ``<params_file stem>.identification.json`` beside a given file (what
+    ``phaser-ros identify --out X.yaml`` writes); without one the shipped
+    ``config/piezo.identification.json`` (``phaser_ros.ros.defaults.MODEL_FILE``,
+    written and checked by ``tools/make_configs.py``), looked up in the source
+    tree, then in the install's ``share/phaser_ros``.
+    """
+    if params_file:
+        side = Path(params_file).with_suffix(".identification.json")
+        return side if side.is_file() else None
+    import phaser_ros
+    from phaser_ros.ros import defaults
+
+    rel = getattr(defaults, "MODEL_FILE", "")
+    if not rel:
+        return None
+    for base in (Path(phaser_ros.__file__).resolve().parent.parent,
+                 Path(sys.prefix) / "share" / "phaser_ros"):
+        if (base / rel).is_file():
+            return base / rel
+    return None
+
+
+def recommended_from(side: Path | None) -> str | None:
+    """The design's ``recommended_mode`` from an identification JSON (None: not given)."""
+    if side is None:
+        return None
+    try:
+        data = json.loads(side.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    mode = (data.get("design_notes") or {}).get("recommended_mode")
+    return mode if isinstance(mode, str) and mode else None
 
 
 def verdict(rows: list[dict], recommended: str) -> tuple[bool, list[str]]:
@@ -256,6 +320,12 @@ def _parse(argv):
                          "the piezo preset); the demo still switches the mode itself")
     ap.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
                     help="seconds to wait for the four nodes")
+    ap.add_argument("--repeats", type=int, default=REPEATS, metavar="N",
+                    help="runs per (signal, mode), interleaved (default %(default)s); the "
+                         "spread includes the variation between them")
+    ap.add_argument("--modes", nargs="+", default=list(MODES), metavar="MODE",
+                    help="closed-loop modes to run besides the open loop and the recommended "
+                         "mode (default: %(default)s)")
     ap.add_argument("--record", metavar="BAG",
                     help="record the run to the rosbag2 directory BAG (MCAP) with "
                          "'phaser-ros record' in a child process: " + " ".join(RECORD_TOPICS))
@@ -270,12 +340,14 @@ class _Graph:
     def __init__(self, env: dict, log_dir: Path) -> None:
         self.env = env
         self.log_dir = log_dir
-        self.procs: dict[str, subprocess.Popen] = {}
+        self.procs: dict[str, NodeProcess] = {}
         self.logs: dict[str, Path] = {}
 
-    def start(self, rt_priority: int = 0, params_file: str | None = None) -> None:
+    def start(self, rt_priority: int = 0, params_file: str | None = None,
+              controller_args: tuple = ()) -> None:
         rt = []
         ctl_file = ["--params-file", str(params_file)] if params_file else []
+        ctl_file += list(controller_args)
         envs = {name: self.env for name in self.NODES}
         if rt_priority > 0:
             envs = {name: dict(self.env, PHASER_ROS_RT_PRIORITY=str(rt_priority))
@@ -290,40 +362,20 @@ class _Graph:
             "setpoint": ["-p", "autostart:=false", *rt],
         }
         for name in self.NODES:
-            log = self.log_dir / f"{name}.log"
-            self.logs[name] = log
-            with open(log, "wb") as fh:
-                self.procs[name] = subprocess.Popen(
-                    [sys.executable, "-m", f"phaser_ros.nodes.{name}", "--ros-args",
-                     *args[name]],
-                    env=envs[name], stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
-                    start_new_session=True)
+            self.logs[name] = self.log_dir / f"{name}.log"
+            self.procs[name] = spawn(name, node_command(name, ["--ros-args", *args[name]]),
+                                     envs[name], self.logs[name])
 
     def check_alive(self) -> None:
         for name, p in self.procs.items():
-            if p.poll() is not None:
-                tail = self.logs[name].read_text(errors="replace")[-2000:]
-                raise RuntimeError(f"node {name} exited with {p.returncode}:\n{tail}")
+            if not p.alive():
+                raise RuntimeError(f"node {name} exited with {p.proc.returncode}:\n"
+                                   f"{p.output()[-2000:]}")
 
     def stop(self, timeout_s: float = 10.0) -> dict[str, int]:
-        for p in self.procs.values():
-            if p.poll() is None:
-                try:
-                    os.killpg(p.pid, signal.SIGINT)
-                except ProcessLookupError:
-                    pass
-        codes = {}
-        for name, p in self.procs.items():
-            try:
-                p.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                p.wait(timeout_s)
-            codes[name] = p.returncode
-        return codes
+        for p in self.procs.values():  # all at once, then wait for each
+            p.interrupt()
+        return {name: p.stop(timeout_s) for name, p in self.procs.items()}
 
     def log_lines(self, name: str, needle: str) -> list[str]:
         try:
@@ -338,12 +390,8 @@ class _Recorder:
 
     def __init__(self, bag: Path, env: dict, log: Path) -> None:
         self.bag, self.log = bag, log
-        with open(log, "wb") as fh:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "phaser_ros.cli", "record", str(bag), "--topics",
-                 *RECORD_TOPICS],
-                env=env, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
-                start_new_session=True)
+        self.proc = spawn("record", [sys.executable, "-m", "phaser_ros.cli", "record", str(bag),
+                                     "--topics", *RECORD_TOPICS], env, log)
 
     def wait_subscribed(self, topics, timeout_s: float, spin) -> None:
         """Wait until the recorder logs a subscription to each of ``topics``."""
@@ -353,25 +401,29 @@ class _Recorder:
             missing = [t for t in topics if f"subscribed to {t} " not in text]
             if not missing:
                 return
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"recorder exited with {self.proc.returncode}:\n{text[-2000:]}")
+            if not self.proc.alive():
+                raise RuntimeError(f"recorder exited with {self.proc.proc.returncode}:\n"
+                                   f"{text[-2000:]}")
             if time.monotonic() > deadline:
                 raise TimeoutError(f"recorder not subscribed to {missing} after {timeout_s:g} s "
                                    f"(log {self.log})")
             spin(0.1)
 
     def stop(self, timeout_s: float = 20.0) -> int:
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGINT)
-            except ProcessLookupError:
-                pass
-        try:
-            return self.proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            self.proc.wait(timeout_s)
-            return -9
+        return self.proc.stop(timeout_s)
+
+
+def _params_model_file(params_file: str | None) -> str:
+    """The controller's ``model_file`` in a parameter file ('' if none or unreadable)."""
+    if not params_file:
+        return ""
+    import yaml
+
+    try:
+        doc = yaml.safe_load(Path(params_file).read_text(encoding="utf-8")) or {}
+        return str(doc.get("controller", {}).get("ros__parameters", {}).get("model_file") or "")
+    except (OSError, yaml.YAMLError, AttributeError):
+        return ""
 
 
 def _plateau_amplitudes(params: dict) -> tuple:
@@ -398,7 +450,7 @@ def _plot(runs: list[Run], out_dir: Path) -> list[Path]:
 
     paths = []
     colors = {"open_loop": "tab:gray", "gain_only": "tab:red", "fixed": "tab:orange",
-              "variable": "tab:blue"}
+              "variable": "tab:blue", "inverse_preisach": "tab:green"}
     for sig in dict.fromkeys(r.signal for r in runs):
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
         for run in (r for r in runs if r.signal == sig):
@@ -432,7 +484,23 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     if args.params_file and not Path(args.params_file).is_file():
         print(f"phaser-ros demo: --params-file {args.params_file}: no such file", file=sys.stderr)
         return 2
-    graph.start(args.rt_priority, args.params_file)
+    from phaser_ros.core.parameters import CONFIG_MODES
+
+    bad = [m for m in args.modes if m not in CONFIG_MODES]
+    if bad:
+        print(f"phaser-ros demo: unknown mode(s) {bad}; choose from {', '.join(CONFIG_MODES)}",
+              file=sys.stderr)
+        return 2
+    if args.repeats < 1:
+        print(f"phaser-ros demo: --repeats must be >= 1, got {args.repeats}", file=sys.stderr)
+        return 2
+    # the design's recommended mode and its model (the JSON beside the parameter file)
+    side = model_side_file(args.params_file)
+    designed = recommended_from(side)
+    ctl_args: tuple = ()
+    if side is not None and not _params_model_file(args.params_file):
+        ctl_args = ("-p", f"model_file:={side.resolve()}")
+    graph.start(args.rt_priority, args.params_file, ctl_args)
 
     import rclpy
 
@@ -460,7 +528,7 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
 
     def on_state(s):
         running_mode[0] = s.mode
-        ns = s.header.stamp.sec * 1_000_000_000 + s.header.stamp.nanosec
+        ns = stamp_to_ns(s.header.stamp)
         if not cycles:
             cycles.append((s.cycle, ns * 1e-9))
             cycles.append((s.cycle, ns * 1e-9))
@@ -503,66 +571,75 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
         print(f"nodes up after {time.monotonic() - t_begin:.1f} s "
               f"(ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']})", flush=True)
         fs = 1000.0
-        start = gc.get_parameters("/controller", ["mode", "loop_gain"])
-        recommended, k0 = start["mode"], start["loop_gain"]
-        modes = (OPEN_LOOP, *MODES, *((recommended,) if recommended not in MODES else ()))
-        for sig, params in SIGNALS.items():
-            gc.require(gc.set_parameters_atomically("/setpoint", params))
-            duration = _signal_duration(sig, params, fs)
-            for mode in modes:
-                graph.check_alive()
-                # the new controller is designed in a worker process: wait until it is in
-                # force (its "in force" log line, and controller_state reports its mode)
-                swaps = len(graph.log_lines("controller", _SWAP_LINE))
-                gc.require(gc.set_parameters_atomically("/controller", (
-                    {"mode": "gain_only", "loop_gain": 0.0} if mode == OPEN_LOOP
-                    else {"mode": mode, "loop_gain": k0})))
-                want = "gain_only" if mode == OPEN_LOOP else mode
-                gc.wait_for(lambda: running_mode[0] == want and len(
-                    graph.log_lines("controller", _SWAP_LINE)) > swaps, 60.0,
-                    f"controller in {mode!r} mode")
-                gc.trigger("/setpoint/stop")
-                gc.trigger("/actuator/reset")
-                gc.trigger("/controller/reset")
-                gc.spin_for(0.6)  # the loop settles at the signal's t=0 value
-                gc.trigger("/monitor/reset")
-                run = Run(sig, mode, plateaus=_plateau_amplitudes(params),
-                          duration_s=duration)
-                current[0] = run
-                t0_ns = time.time_ns()
-                gc.trigger("/setpoint/start")
-                t0 = time.monotonic()
-                if params["kind"] == "sine":
-                    gc.wait_for(lambda: len(run.metrics) >= SINE_LOOPS, duration + 10.0,
-                                f"{SINE_LOOPS} loops from the monitor")
-                    current[0] = None  # stopping (a step to the start value) is no loop
-                    del run.metrics[SINE_LOOPS:]
-                else:
-                    # the last plateau loop closes when ~/stop steps the reference
-                    # down to the signal's start value: keep listening until then
-                    gc.wait_for(lambda: time.monotonic() - t0 >= duration + 0.3,
-                                duration + 10.0, "the end of the signal")
-                t1_ns = time.time_ns()  # the plots end here, before the step of ~/stop
-                gc.trigger("/setpoint/stop")
-                if params["kind"] == "fig18":
-                    want = len(params["amplitudes"]) * params["periods_per_plateau"]
-                    try:
-                        gc.wait_for(lambda: sum(run.plateau_of(m) is not None
-                                                for m in run.metrics) >= want, 3.0,
-                                    f"{want} plateau loops")
-                    except TimeoutError:
-                        pass  # reported as fewer loops in the table
-                gc.spin_for(0.1)  # late deliveries of the controller_state samples
-                current[0] = None
-                take_states(run, t0_ns, t1_ns)
-                runs.append(run)
-                row = run.row()
-                print(f"  {sig:6s} {mode:9s} loops {row['loops']:3d} (+{row['transition_loops']} "
-                      f"transition)  L {row['L']:.4f}  M {row['M']:.5f} "
-                      f"(spread {row['M_spread']:.5f})  lag {row['lag_deg']:+.3f} deg",
-                      flush=True)
+        start = gc.get_parameters("/controller", ["mode", "loop_gain", "model_file"])
+        configured, k0 = start["mode"], start["loop_gain"]
+        recommended = designed or configured
+        print(f"recommended mode {recommended} ("
+              + (f"design's recommendation in {side}" if designed else "the configured mode")
+              + (f"; model_file {start['model_file']}" if start["model_file"] else "") + ")",
+              flush=True)
+        chosen = tuple(dict.fromkeys(args.modes))
+        modes = (OPEN_LOOP, *chosen, *((recommended,) if recommended not in chosen else ()))
+        plan = [(sig, params, rep_, mode) for sig, params in SIGNALS.items()
+                for rep_ in range(args.repeats) for mode in modes]
+        for sig, params, rep_, mode in plan:
+            if rep_ == 0 and mode == modes[0]:
+                gc.require(gc.set_parameters_atomically("/setpoint", params))
+                duration = _signal_duration(sig, params, fs)
+            graph.check_alive()
+            # the new controller is designed in a worker process: wait until it is in
+            # force (its "in force" log line, and controller_state reports its mode)
+            swaps = len(graph.log_lines("controller", _SWAP_LINE))
+            gc.require(gc.set_parameters_atomically("/controller", (
+                {"mode": "gain_only", "loop_gain": 0.0} if mode == OPEN_LOOP
+                else {"mode": mode, "loop_gain": k0})))
+            want = "gain_only" if mode == OPEN_LOOP else mode
+            gc.wait_for(lambda: running_mode[0] == want and len(
+                graph.log_lines("controller", _SWAP_LINE)) > swaps, 60.0,
+                f"controller in {mode!r} mode")
+            gc.trigger("/setpoint/stop")
+            gc.trigger("/actuator/reset")
+            gc.trigger("/controller/reset")
+            gc.spin_for(0.6)  # the loop settles at the signal's t=0 value
+            gc.trigger("/monitor/reset")
+            run = Run(sig, mode, repeat=rep_, plateaus=_plateau_amplitudes(params),
+                      duration_s=duration)
+            current[0] = run
+            t0_ns = time.time_ns()
+            gc.trigger("/setpoint/start")
+            t0 = time.monotonic()
+            if params["kind"] == "sine":
+                gc.wait_for(lambda: len(run.metrics) >= SINE_LOOPS, duration + 10.0,
+                            f"{SINE_LOOPS} loops from the monitor")
+                current[0] = None  # stopping (a step to the start value) is no loop
+                del run.metrics[SINE_LOOPS:]
+            else:
+                # the last plateau loop closes when ~/stop steps the reference
+                # down to the signal's start value: keep listening until then
+                gc.wait_for(lambda: time.monotonic() - t0 >= duration + 0.3,
+                            duration + 10.0, "the end of the signal")
+            t1_ns = time.time_ns()  # the plots end here, before the step of ~/stop
+            gc.trigger("/setpoint/stop")
+            if params["kind"] == "fig18":
+                want = len(params["amplitudes"]) * params["periods_per_plateau"]
+                try:
+                    gc.wait_for(lambda: sum(run.plateau_of(m) is not None
+                                            for m in run.metrics) >= want, 3.0,
+                                f"{want} plateau loops")
+                except TimeoutError:
+                    pass  # reported as fewer loops in the table
+            gc.spin_for(0.1)  # late deliveries of the controller_state samples
+            current[0] = None
+            take_states(run, t0_ns, t1_ns)
+            runs.append(run)
+            row = run.row()
+            print(f"  {sig:6s} {mode:17s} run {rep_ + 1}/{args.repeats} loops "
+                  f"{row['loops']:3d} (+{row['transition_loops']} "
+                  f"transition)  L {row['L']:.4f}  M {row['M']:.5f} "
+                  f"(spread {row['M_spread']:.5f})  lag {row['lag_deg']:+.3f} deg",
+                  flush=True)
         gc.require(gc.set_parameters_atomically("/controller",
-                                                {"mode": recommended, "loop_gain": k0}))
+                                                {"mode": configured, "loop_gain": k0}))
     finally:
         current[0] = None
         if recorder is not None:
@@ -575,16 +652,19 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     if len(cycles) == 2 and cycles[1][1] > cycles[0][1]:
         rate = (cycles[1][0] - cycles[0][0]) / (cycles[1][1] - cycles[0][1])
 
-    rows = [r.row() for r in runs]
+    rows = combine([r.row() for r in runs])
     print()
     print(f"{'signal':8s} {'mode':26s} {'loops':>5s} {'L':>10s} {'M':>10s} {'spread':>9s} "
-          f"{'M/pp':>9s} {'lag (deg)':>10s} {'|e|<50Hz':>9s} {'|e|>100Hz':>10s}")
+          f"{'M/pp':>9s} {'lag (deg)':>10s} {'|e|<50Hz':>9s} {'|e|>100Hz':>10s}  M per run")
     for row in rows:
         print(f"{row['signal']:8s} {row['mode']:26s} {row['loops']:5d} {row['L']:10.4f} "
               f"{row['M']:10.5f} {row['M_spread']:9.5f} {row['M_normalized']:9.5f} "
               f"{row['lag_deg']:10.3f} {row['error_peak_below_50hz']:9.4f} "
-              f"{row['error_peak_above_100hz']:10.4f}")
-    print("(spread: per-loop standard deviation of M within a plateau; |e|<50Hz, |e|>100Hz: "
+              f"{row['error_peak_above_100hz']:10.4f}  "
+              + " ".join(f"{v:.5f}" for v in row["M_runs"]))
+    print(f"(M: mean over {args.repeats} interleaved run(s); spread: the larger of the per-loop "
+          "standard deviation of M within a plateau and the standard deviation between the "
+          "runs; |e|<50Hz, |e|>100Hz: "
           "peak tracking error r - y below 50 Hz and above 100 Hz, zero-phase Butterworth; "
           "the timing error budget asks >100 Hz <= <50 Hz)")
     ok, verdicts = verdict(rows, recommended)
@@ -597,27 +677,32 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     import numpy as np
 
     np.savez_compressed(out_dir / "demo_runs.npz", **{
-        f"{r.signal}_{r.mode}_{k}": np.asarray(getattr(r, k)) for r in runs for k in ("r", "y")})
+        f"{r.signal}_{r.mode}_run{r.repeat}_{k}": np.asarray(getattr(r, k))
+        for r in runs for k in ("r", "y")})
     if args.no_plots:
         paths = []
     else:
-        paths = _plot(runs, out_dir)
+        paths = _plot([r for r in runs if r.repeat == 0], out_dir)
     for p in paths:
         print(f"plot: {p}")
     elapsed = time.monotonic() - t_begin
     print(f"demo took {elapsed:.1f} s; node exit codes {codes}")
     if args.json:
-        doc = dict(runs=[{k: row[k] for k in ("signal", "mode", "loops", "L", "M", "M_spread",
+        doc = dict(runs=[{k: row[k] for k in ("signal", "mode", "repeats", "loops", "L", "M",
+                                              "M_spread", "M_runs", "M_spread_loops",
+                                              "M_spread_runs",
                                               "M_normalized", "lag_deg", "plateaus",
                                               "error_peak_below_50hz",
                                               "error_peak_above_100hz",
                                               "transition_loops", "per_loop")}
                          for row in rows],
                    controller_rate_hz=rate, passed=bool(ok), recommended_mode=recommended,
+                   configured_mode=configured, repeats=args.repeats,
+                   model_file=None if side is None else str(side),
                    verdict=verdicts, elapsed_s=elapsed,
                    params_file=args.params_file,
                    ros_domain_id=int(env["ROS_DOMAIN_ID"]))
-        Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
+        Path(args.json).write_text(json.dumps(jsonable(doc), indent=2) + "\n")
         print(f"json: {args.json}")
     if recorder is not None:
         print(f"bag: {args.record} (recorder exit code {record_code}; "

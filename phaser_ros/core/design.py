@@ -17,6 +17,75 @@ that :func:`make_controller` turns into a running
 :meth:`ControllerConfig.to_ros_params` / :meth:`ControllerConfig.write_yaml`
 turn into a ROS 2 parameter file for the controller node.
 
+name                     type       meaning (units)
+=======================  =========  ==========================================
+``rate_hz``              double     controller rate (Hz); the phaser is
+                                    discretized for it
+``mode``                 string     ``variable`` | ``fixed`` | ``hilbert`` |
+                                    ``pd`` | ``gain_only`` |
+                                    ``inverse_preisach`` (inverse-model
+                                    feed-forward, no phaser) |
+                                    ``inverse_preisach_fixed`` /
+                                    ``inverse_preisach_variable`` (the same
+                                    with the phaser on the feedback path) |
+                                    ``feedforward_fixed`` /
+                                    ``feedforward_variable`` (the phaser on
+                                    the feed-forward only, the feedback
+                                    loop that of ``gain_only``)
+``loop_gain``            double     proportional gain K (command units per
+                                    output unit), >= 0
+``integral_hz``          double     PI corner: integral term K·2π·f·∫e (Hz);
+                                    0 = no integral action
+``feedforward_gain``     double     kff, command units per output unit
+                                    (≈ 1 / plant gain in band)
+``band_hz``              double[2]  operational band [f1, f2] of the phaser (Hz)
+``order``                int        lead order (zero/pole pairs)
+``refine``               bool       least-squares refinement of the lead roots
+``angle_deg``            double     fixed phaser angle, positive = lead (deg)
+``table_amplitudes``     double[]   variable phaser: peak magnitudes of the
+                                    scheduling signal, increasing -- output
+                                    units (``g(A_j)·A_j``) when
+                                    ``magnitude_source`` is ``reference``,
+                                    input units (A_j) otherwise
+``table_angles_deg``     double[]   variable phaser: angles θ_j at A_j (deg)
+``magnitude_estimator``  string     ``loop`` (half peak-to-peak of the last two
+                                    reversals) | ``instantaneous`` (|m|, Fig. 20)
+``magnitude_source``     string     signal whose magnitude selects the angle:
+                                    ``reference`` (the set point r) |
+                                    ``input`` (the phaser input) | ``command``
+``estimator_dead_band``  double     reversal dead band of the loop estimator
+                                    (input units)
+``interpolation``        string     ``pchip`` | ``linear`` (angle over amplitude)
+``command_min``          double     actuator driver's lower limit (input units)
+``command_max``          double     actuator driver's upper limit (input units)
+``rolloff_hz``           double     roll-off low-pass on the feedback
+                                    correction (Hz); 0 = none
+``rolloff_order``        int        1 or 2
+``anti_windup``          bool       conditional integration while saturated
+``pd_frequency_hz``      double     design frequency of the PD phaser (Hz)
+``hilbert_numtaps``      int        FIR length of the Hilbert phaser (odd;
+                                    0 = smallest meeting the band)
+``integral_leak_hz``     double     leak ``fl`` of the integrator (Hz):
+                                    ``C = K (1 + 2π fi / (s + 2π fl))``;
+                                    0 = pure integrator (PI); with integral
+                                    action ``fl < fi`` (else the "integral"
+                                    is a low-pass with a DC boost below 2)
+``notch_hz``             double     notch on the feedback correction at an
+                                    identified resonance (Hz); 0 = none
+``notch_zero_damping``   double     damping of the notch's zeros (that of
+                                    the resonance), >= 0
+``notch_pole_damping``   double     damping of the notch's poles, > the
+                                    zeros' (depth ``ζz/ζp``)
+``lag_hz``               double     lag compensator on the feedback
+                                    correction: its zero (Hz); 0 = none
+``lag_ratio``            double     its low-frequency boost ``β`` > 1 (pole
+                                    at ``lag_hz/β``, unit DC gain)
+``model_file``           string     Preisach model for the ``inverse_preisach*``
+                                    modes: the ``.identification.json`` that
+                                    ``phaser-ros identify`` writes beside the
+                                    YAML (or a model JSON); "" = none
+=======================  =========  ==========================================
+=======
 ROS parameters
 --------------
 The controller node reads exactly the keys of
@@ -55,7 +124,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from .checks import finite
-from .control import PhaserController
+from .control import FEEDFORWARD_MODES, PhaserController
 from .parameters import (CONFIG_MODES, CONTROLLER_PARAMETERS, INVERSE_MODES,  # noqa: F401
                          check_value, ros_value)
 
@@ -71,6 +140,7 @@ __all__ = [
     "INVERSE_MODES",
     "NODE_PARAMETER_NAMES",
     "phaser_mode",
+    "loop_phaser_mode",
     "design_controller",
     "loop_margins",
     "plant_rows",
@@ -88,7 +158,18 @@ def phaser_mode(mode: str) -> str:
         return "gain_only"
     if mode in INVERSE_MODES:
         return mode[len("inverse_preisach_"):]
+    if mode in FEEDFORWARD_MODES:
+        return mode[len("feedforward_"):]
     return mode
+
+
+def loop_phaser_mode(mode: str) -> str:
+    """The phaser *inside the feedback loop* of a mode (``'gain_only'``: none).
+
+    As :func:`phaser_mode`, except for the ``feedforward_*`` modes, whose
+    phaser acts on the feed-forward only: their loop is ``gain_only``'s.
+    """
+    return "gain_only" if mode in FEEDFORWARD_MODES else phaser_mode(mode)
 
 #: the controller node's own parameters (not the controller's design): a
 #: parameter file for the node may hold them beside the design
@@ -703,10 +784,12 @@ def command_authority(kff: float, a_ref: float, phaser_peak: float,
     return k
 
 
-#: the modes the procedure designs: phaser none / fixed / variable, with the
-#: static feed-forward or (given a model) the inverse Preisach model
-SEARCHED_MODES = ("gain_only", "fixed", "variable", "inverse_preisach", "inverse_preisach_fixed",
-                  "inverse_preisach_variable")
+#: the modes the procedure designs: phaser none / fixed / variable in tandem
+#: (on the feedback and the feed-forward), fixed / variable on the
+#: feed-forward only, with the static feed-forward or (given a model) the
+#: inverse Preisach model
+SEARCHED_MODES = ("gain_only", "fixed", "variable", "feedforward_fixed", "feedforward_variable",
+                  "inverse_preisach", "inverse_preisach_fixed", "inverse_preisach_variable")
 
 
 def design_controller(
@@ -936,15 +1019,19 @@ def design_controller(
         for pm_ in ("gain_only", "fixed") + (("variable",) if lags.size > 1 else ()):
             union += phaser_responses(implementation, pm_, lags, lag0, band, order, fs, grid)[0]
     for m_ in modes:
-        pm_ = phaser_mode(m_)
+        pm_ = loop_phaser_mode(m_)  # the phaser inside the loop: margins and score
         phs, ph_nom = phaser_responses(implementation, pm_, lags, lag0, band, order, fs, grid)
+        ff_nom = ph_nom  # the phaser the feed-forward passes: authority
+        if m_ in FEEDFORWARD_MODES:
+            ff_nom = phaser_responses(implementation, phaser_mode(m_), lags, lag0, band, order,
+                                      fs, grid)[1]
         key = "switch-safe" if switch_safe else pm_
         if key not in stable:
             stable[key] = ld.stable_gains(shapes, plant_loops, union if switch_safe else phs,
                                           grid, fs, req)
         pm_ = key
         ff = kff if m_ not in INVERSE_MODES else 0.0
-        k_auths[m_] = command_authority(ff, a_ref, float(np.max(np.abs(ph_nom[op]))),
+        k_auths[m_] = command_authority(ff, a_ref, float(np.max(np.abs(ff_nom[op]))),
                                         (c_lo, c_hi))
         ranked[m_] = ld.rank_shapes(shapes, stable[pm_], nominal * ph_nom, grid, op, fs,
                                     k_auths[m_])
@@ -963,7 +1050,8 @@ def design_controller(
     def build(m_: str, ch: Any) -> ControllerConfig:
         sh = ch.shape
         nt = sh.notch
-        return ControllerConfig(mode=phaser_of(m_) if m_ not in INVERSE_MODES else m_,
+        keep = m_ in INVERSE_MODES or m_ in FEEDFORWARD_MODES
+        return ControllerConfig(mode=m_ if keep else phaser_of(m_),
                                 loop_gain=float(ch.loop_gain), integral_hz=float(sh.integral_hz),
                                 rolloff_hz=float(sh.rolloff_hz),
                                 notch_hz=float(nt[0]) if nt else 0.0,

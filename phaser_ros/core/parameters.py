@@ -147,9 +147,10 @@ P = Parameter
 CONTROLLER_PARAMETERS: tuple[Parameter, ...] = (
     P("rate_hz", float, None, "controller rate; the phaser is discretized for it", "Hz",
       (1.0, 20000.0), read_only=True),
-    P("mode", str, "variable", "compensator: the phaser (variable, fixed, hilbert, pd), none "
-      "(gain_only), or the inverse-Preisach feed-forward with no / a fixed / a variable "
-      "phaser on the feedback path", choices=CONFIG_MODES,
+    P("mode", str, "variable", "compensator: the phaser in tandem (variable, fixed, hilbert, "
+      "pd), none (gain_only), the phaser on the feed-forward only (feedforward_fixed, "
+      "feedforward_variable), or the inverse-Preisach feed-forward with no / a fixed / a "
+      "variable phaser on the feedback path", choices=CONFIG_MODES,
       rules="inverse_preisach* modes need model_file"),
     P("loop_gain", float, 0.0, "proportional loop gain K", "command/output", (0.0, 1e6)),
     P("integral_hz", float, 0.0, "PI corner: integral term K 2 pi f integral(e); 0 = no "
