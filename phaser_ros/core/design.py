@@ -792,6 +792,79 @@ SEARCHED_MODES = ("gain_only", "fixed", "variable", "feedforward_fixed", "feedfo
                   "inverse_preisach", "inverse_preisach_fixed", "inverse_preisach_variable")
 
 
+def _identified(response: Any, band: tuple[float, float], a0: float, flat_tol_deg: float,
+                angle_tolerance_deg: float | None, variable_threshold_deg: float,
+                magnitude_source: str, estimator_dead_band: float | None) -> dict[str, Any]:
+    """Steps 2-3 of the design: the quasistatic range and the lags there, the phaser's
+    implementation and order, the in-band gains and feed-forward, the variable phaser's
+    schedule (in the units of ``magnitude_source``) and the estimator's dead band."""
+    from .identification import phase_table
+
+    # step 2: the lags over the quasistatic range
+    q1, q2 = quasistatic_range(response, band, a0, flat_tol_deg)
+    table = phase_table(response, (q1, q2))
+    amps = np.asarray(table.amplitudes, dtype=float)
+    lags = np.asarray(table.lag_deg, dtype=float)
+    lag0 = float(np.interp(a0, amps, lags))
+    spread = float(lags.max() - lags.min()) if lags.size > 1 else 0.0
+    recommended_phaser = "variable" if (lags.size > 1 and spread > variable_threshold_deg) \
+        else "fixed"
+    # step 3: implementation
+    if angle_tolerance_deg is None:
+        angle_tolerance_deg = max(0.05, 0.01 * float(np.max(np.abs(lags))))
+    implementation, order = choose_implementation(band, lags, angle_tolerance_deg)
+    g_band = inband_gains(response, (q1, q2))
+    g0 = float(np.interp(a0, amps, g_band)) if amps.size > 1 else float(g_band[0])
+    if not g0 > 0:
+        raise ValueError(f"in-band plant gain at the nominal amplitude must be > 0, got {g0!r}")
+    kff = 1.0 / g0
+    if magnitude_source == "reference":
+        sched = g_band * amps
+        if np.any(np.diff(sched) <= 0):
+            raise ValueError(
+                "the output amplitude g(A)·A is not increasing over the identified amplitudes "
+                f"({sched.tolist()!r}); schedule on magnitude_source='input' instead")
+    else:
+        sched = amps
+    dead = (0.01 * float(sched.min()) if estimator_dead_band is None
+            else finite("estimator_dead_band", estimator_dead_band))
+    return dict(q1=q1, q2=q2, amps=amps, lags=lags, lag0=lag0,
+                recommended_phaser=recommended_phaser, implementation=implementation,
+                order=order, g_band=g_band, g0=g0, kff=kff, sched=sched, dead=dead)
+
+
+def _common_notes(idf: dict[str, Any], recommended: str, operating: tuple[float, float],
+                  req: Any, n_rows: int, res: Any, switch_safe: bool, margin_hz: float,
+                  dyn: Any) -> dict[str, Any]:
+    """The design notes every mode's configuration shares (identification, requirements,
+    objective)."""
+    return {
+        "implementation": idf["implementation"],
+        "recommended_phaser": idf["recommended_phaser"],
+        "recommended_mode": recommended,
+        "identified_amplitudes": [float(a) for a in idf["amps"]],
+        "identified_lag_deg": [float(v) for v in idf["lags"]],
+        "quasistatic_hz": [float(idf["q1"]), float(idf["q2"])],
+        "lag_at_nominal_deg": idf["lag0"],
+        "inband_gain": idf["g0"],
+        "operating_hz": [float(operating[0]), float(operating[1])],
+        "requirements": (f"GM >= {req.gain_margin_db:g} dB, PM >= {req.phase_margin_deg:g} deg, "
+                         f"Ms <= {req.sensitivity_peak_max:g} on every one of {n_rows} "
+                         "identified rows" + (" and on them with the resonance moved -10 % and "
+                                              "+10 %" if res is not None else "")
+                         + f", loop delay 1/rate + {req.extra_delay_s * 1e3:g} ms; "
+                         f"chatter <= {req.chatter_ratio_max:g}"
+                         + ("; with every phaser (none, fixed, variable): safe to switch live"
+                            if switch_safe else "; with the mode's own phaser")),
+        "identified_resonance": ("none" if res is None else
+                                 f"{res[0]:.4g} Hz, damping {res[1]:.3g}"),
+        "margin_data_up_to_hz": margin_hz,
+        "objective": ("M + 0.5 max|r-y| (eq. 22, simulated on the identified model: Preisach "
+                      f"fit + {dyn[0]} dynamics)" if dyn else
+                      "min |1 + L| over the operating range (no model: frequency domain)"),
+    }
+
+
 def design_controller(
     response: Any,
     preset: Any = None,
@@ -909,7 +982,9 @@ def design_controller(
     The feed-forward is ``kff = 1/g(A0)``, the quasistatic gain at the
     nominal amplitude.  Step 4 is :mod:`phaser_ros.core.loop_design`.
     """
-    from .identification import phase_table
+    # One function (~150 lines) from here on: the loop search of step 4 shares the margin
+    # rows, the delay, the phaser responses and the stable gains between the modes, and the
+    # notes record what each of those steps found; the pieces it calls are tested alone.
     from . import loop_design as ld
 
     req = requirements if requirements is not None else ld.Requirements()
@@ -944,34 +1019,13 @@ def design_controller(
         preset, "nominal_amplitude", float(np.median(amps_all)))
     a0 = finite("nominal_amplitude", a0)
 
-    # step 2: the lags over the quasistatic range
-    q1, q2 = quasistatic_range(response, band, a0, flat_tol_deg)
-    table = phase_table(response, (q1, q2))
-    amps = np.asarray(table.amplitudes, dtype=float)
-    lags = np.asarray(table.lag_deg, dtype=float)
-    lag0 = float(np.interp(a0, amps, lags))
-    spread = float(lags.max() - lags.min()) if lags.size > 1 else 0.0
-    recommended_phaser = "variable" if (lags.size > 1 and spread > variable_threshold_deg) \
-        else "fixed"
-    # step 3: implementation
-    if angle_tolerance_deg is None:
-        angle_tolerance_deg = max(0.05, 0.01 * float(np.max(np.abs(lags))))
-    implementation, order = choose_implementation(band, lags, angle_tolerance_deg)
-    g_band = inband_gains(response, (q1, q2))
-    g0 = float(np.interp(a0, amps, g_band)) if amps.size > 1 else float(g_band[0])
-    if not g0 > 0:
-        raise ValueError(f"in-band plant gain at the nominal amplitude must be > 0, got {g0!r}")
-    kff = 1.0 / g0
-    if magnitude_source == "reference":
-        sched = g_band * amps
-        if np.any(np.diff(sched) <= 0):
-            raise ValueError(
-                "the output amplitude g(A)·A is not increasing over the identified amplitudes "
-                f"({sched.tolist()!r}); schedule on magnitude_source='input' instead")
-    else:
-        sched = amps
-    dead = (0.01 * float(sched.min()) if estimator_dead_band is None
-            else finite("estimator_dead_band", estimator_dead_band))
+    # steps 2-3: lags, implementation, feed-forward, schedule
+    idf = _identified(response, band, a0, flat_tol_deg, angle_tolerance_deg,
+                      variable_threshold_deg, magnitude_source, estimator_dead_band)
+    q1, amps, lags, lag0 = idf["q1"], idf["amps"], idf["lags"], idf["lag0"]
+    implementation, order = idf["implementation"], idf["order"]
+    g_band, g0, kff, sched, dead = (idf["g_band"], idf["g0"], idf["kff"], idf["sched"],
+                                    idf["dead"])
 
     # which modes
     if modes is None:  # variable only with an amplitude-dependent lag and a lead
@@ -1093,32 +1147,9 @@ def design_controller(
         return best[m_].objective.get("objective", -best[m_].score)
 
     recommended = min(modes, key=objective_of)
-    common = {
-        "implementation": implementation,
-        "recommended_phaser": recommended_phaser,
-        "recommended_mode": recommended,
-        "identified_amplitudes": [float(a) for a in amps],
-        "identified_lag_deg": [float(v) for v in lags],
-        "quasistatic_hz": [float(q1), float(q2)],
-        "lag_at_nominal_deg": lag0,
-        "inband_gain": g0,
-        "operating_hz": [f_lo, f_hi],
-        "requirements": (f"GM >= {req.gain_margin_db:g} dB, PM >= {req.phase_margin_deg:g} deg, "
-                         f"Ms <= {req.sensitivity_peak_max:g} on every one of {len(rows)} "
-                         "identified rows" + (" and on them with the resonance moved -10 % and "
-                                              "+10 %" if res is not None else "")
-                         + f", loop delay 1/rate + {req.extra_delay_s * 1e3:g} ms; "
-                         f"chatter <= {req.chatter_ratio_max:g}"
-                         + ("; with every phaser (none, fixed, variable): safe to switch live"
-                            if switch_safe else "; with the mode's own phaser")),
-        "identified_resonance": ("none" if res is None else
-                                 f"{res[0]:.4g} Hz, damping {res[1]:.3g}"),
-        "margin_data_up_to_hz": max(float(np.max(r.frequencies_hz))
-                                    for r in [response, *loop_responses]),
-        "objective": ("M + 0.5 max|r-y| (eq. 22, simulated on the identified model: Preisach "
-                      f"fit + {dyn[0]} dynamics)" if dyn else
-                      "min |1 + L| over the operating range (no model: frequency domain)"),
-    }
+    common = _common_notes(idf, recommended, (f_lo, f_hi), req, len(rows), res, switch_safe,
+                           max(float(np.max(r.frequencies_hz)) for r in [response, *loop_responses]),
+                           dyn)
     for m_ in modes:
         ob = best[m_].objective
         if ob:
