@@ -165,6 +165,7 @@ class NodeProcess:
         self.name = name
         self.proc = proc
         self.log_path = Path(log_path)
+        self._interrupted = False
 
     @property
     def pid(self) -> int:
@@ -183,8 +184,10 @@ class NodeProcess:
             return ""
 
     def interrupt(self) -> None:
-        """SIGINT to its process group without waiting (stop several children at once)."""
-        if self.proc.poll() is None:
+        """SIGINT to its process group without waiting (stop several children at once);
+        a later :meth:`stop` waits for that clean shutdown instead of signalling again."""
+        if self.proc.poll() is None and not self._interrupted:
+            self._interrupted = True
             try:
                 os.killpg(self.proc.pid, signal.SIGINT)
             except ProcessLookupError:
@@ -198,17 +201,15 @@ class NodeProcess:
         int
             The child's exit code (negative: killed by that signal).
         """
-        for sig in (signal.SIGINT, signal.SIGKILL):
-            if self.proc.poll() is not None:
-                break
-            try:
-                os.killpg(self.proc.pid, sig)
-            except ProcessLookupError:
-                pass
-            try:
-                self.proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                continue
+        self.interrupt()  # one SIGINT only: a second one during the clean shutdown kills it
+        try:
+            return self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            pass
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
         return self.proc.wait(timeout=timeout_s)
 
     def __repr__(self) -> str:
