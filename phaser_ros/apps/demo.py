@@ -375,13 +375,6 @@ class _Graph:
     def stop(self, timeout_s: float = 10.0) -> dict[str, int]:
         for p in self.procs.values():  # all at once, then wait for each
             p.interrupt()
-        # let each finish its clean shutdown before stop() signals again: a second SIGINT
-        # that lands after a node's summary was logged killed it (exit -2; seen with the
-        # monitor, the slowest at its lower FIFO priority)
-        deadline = time.monotonic() + timeout_s
-        for p in self.procs.values():
-            while p.alive() and time.monotonic() < deadline:
-                time.sleep(0.05)
         return {name: p.stop(timeout_s) for name, p in self.procs.items()}
 
     def log_lines(self, name: str, needle: str) -> list[str]:
