@@ -70,7 +70,7 @@ __all__ = [
     "CONTROLLERS",
     "TestPlan",
     "test_plan",
-    "make_controller",
+    "make_row_controller",
     "make_controllers",
     "run_comparison",
     "format_table",
@@ -213,7 +213,7 @@ def _config_for(name: str, config: Any) -> Any:
     return config
 
 
-def make_controller(name: str, config: Any, model: Any, initial: str = "demagnetized") -> Any:
+def make_row_controller(name: str, config: Any, model: Any, initial: str = "demagnetized") -> Any:
     """A fresh controller ``name`` (one of :data:`CONTROLLERS`).
 
     ``config`` is one :class:`~phaser_ros.core.design.ControllerConfig` (every
@@ -232,7 +232,7 @@ def make_controller(name: str, config: Any, model: Any, initial: str = "demagnet
 
 def make_controllers(config: Any, model: Any, initial: str = "demagnetized") -> dict[str, Any]:
     """The controllers of one design (fresh instances)."""
-    return {n: make_controller(n, config, model, initial) for n in CONTROLLERS}
+    return {n: make_row_controller(n, config, model, initial) for n in CONTROLLERS}
 
 
 def _measure(r: np.ndarray, y: np.ndarray, fs: float, keep) -> dict[str, float]:
@@ -282,7 +282,7 @@ def run_comparison(plant: Any, config: Any, model: Any, plan: TestPlan,
         first = 0.5 * p + p - 2  # loops starting after the first whole period
         row = dict(cell)
         for name in controllers:
-            ctl = make_controller(name, config, model)
+            ctl = make_row_controller(name, config, model)
             res = simulate_closed_loop(ctl, plant, r)
             row[name] = _measure(r, res["y"], fs, lambda lp, _f=first: lp.start >= _f)
             if keep_traces:
@@ -313,7 +313,7 @@ def run_comparison(plant: Any, config: Any, model: Any, plan: TestPlan,
             return any(lp.start >= s0 and lp.end <= s1 - 1 for s0, s1 in segs)
 
         for name in controllers:
-            ctl = make_controller(name, config, model)
+            ctl = make_row_controller(name, config, model)
             res = simulate_closed_loop(ctl, plant, r)
             fig_out[name] = _measure(r, res["y"], fs, on_plateau)
             if keep_traces:
@@ -350,7 +350,7 @@ def step_cost_us(config: Any, model: Any, controllers: Sequence[str], fs_hz: flo
     for name in controllers:
         runs = []
         for _ in range(5):
-            ctl = make_controller(name, config, model)
+            ctl = make_row_controller(name, config, model)
             ctl.reset(0.0, 0.0)
             step = ctl.step
             t0 = time.perf_counter()

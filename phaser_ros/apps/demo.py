@@ -476,6 +476,9 @@ def _plot(runs: list[Run], out_dir: Path) -> list[Path]:
 
 
 def _run_demo(args, env: dict, out_dir: Path) -> int:
+    # One function (~220 lines): the demo is one experiment on a live graph -- start the
+    # nodes, then for each repeat, signal and mode switch, run, collect, and stop every child
+    # in one try/finally; the numbers it reports come from Run/combine/verdict (tested alone).
     t_begin = time.monotonic()
     log_dir = out_dir / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)

@@ -66,6 +66,7 @@ from phaser_ros.ros.diagnostics import (
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS
 from phaser_ros.ros.runtime import now_ns, run_node
+from phaser_ros.ros.stamps import set_stamp
 
 __all__ = ["ActuatorNode", "PARAMETERS", "main"]
 
@@ -267,14 +268,11 @@ class ActuatorNode(PhaserNode):
         msg = self._msg
         msg.value = y
         ns = now_ns()
-        stamp = msg.header.stamp
-        stamp.sec = ns // 1_000_000_000
-        stamp.nanosec = ns % 1_000_000_000
+        set_stamp(msg.header, ns)
         self.pub.publish(msg)
         applied = self._applied
         applied.value = u
-        applied.header.stamp.sec = stamp.sec
-        applied.header.stamp.nanosec = stamp.nanosec
+        set_stamp(applied.header, ns)  # the displacement's stamp: the pairing key
         self.pub_applied.publish(applied)
 
     def log_extra_summary(self) -> None:

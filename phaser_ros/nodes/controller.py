@@ -126,6 +126,7 @@ from phaser_ros.ros.loop import RingStats
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, STATE_QOS
 from phaser_ros.ros.runtime import executor_name, now_ns, realtime_thread, run_node
+from phaser_ros.ros.stamps import set_stamp, stamp_to_ns
 
 __all__ = ["ControllerNode", "PARAMETERS", "CONTROLLER_PARAMETERS", "main"]
 
@@ -424,7 +425,7 @@ class ControllerNode(PhaserNode):
             self.bad_displacements += 1  # ignored: the feedback goes stale if it persists
             return
         st = msg.header.stamp
-        ns = st.sec * 1_000_000_000 + st.nanosec
+        ns = stamp_to_ns(st)
         if ns != self._real[1]:
             self._real_prev = self._real  # the real sample before, for the extrapolation
             self._real = (y, ns)
@@ -535,12 +536,9 @@ class ControllerNode(PhaserNode):
         r = self._r
         ns = now_ns()
         self._prev_pub_ns = ns
-        sec = ns // 1_000_000_000
-        nsec = ns % 1_000_000_000
         cmd = self._cmd
         cmd.value = u
-        cmd.header.stamp.sec = sec
-        cmd.header.stamp.nanosec = nsec
+        set_stamp(cmd.header, ns)
         self.cmd_pub.publish(cmd)
         if sup.stale:
             latency = math.nan
@@ -550,8 +548,7 @@ class ControllerNode(PhaserNode):
 
         stats = self.loop.stats
         s = self._state
-        s.header.stamp.sec = sec
-        s.header.stamp.nanosec = nsec
+        set_stamp(s.header, ns)
         s.reference = r
         s.feedback = y
         s.error = r - y

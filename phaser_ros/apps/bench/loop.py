@@ -314,6 +314,8 @@ def baseline_main(argv: list[str] | None = None) -> int:
     against its own absolute deadline grid, like :class:`FixedRateLoop`, and
     prints a summary at shutdown (SIGINT).
     """
+    # One function (~110 lines) on purpose: the baseline is the plain create_timer node a
+    # user would write, in one piece, so that its cost is what the benchmark compares against.
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.node import Node
@@ -606,6 +608,9 @@ def report(ours: Phase, base: Phase, info: dict, args, command: str,
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Run the loop benchmark (see the module docstring); return the exit code."""
+    # One function (~165 lines): argument parsing, then the two phases (ours, baseline)
+    # against the same actuator inside one try/finally that stops every child; the figures
+    # come from Probe, period_figures and cpu_seconds (tested alone).
     ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--rate-hz", type=float, default=1000.0, help="controller and actuator rate")

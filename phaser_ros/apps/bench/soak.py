@@ -249,6 +249,9 @@ def _stale(loops: dict) -> tuple[int, int]:
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Run the soak (see the module docstring); return 0 if nothing crashed."""
+    # One function (~220 lines): argument parsing, then one soak on a live graph (start,
+    # warm up, churn peers, sample RSS and diagnostics, stop every child in one try/finally)
+    # and its report; the figures come from rss_growth/parse_log/_stalls (tested alone).
     ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--minutes", type=float, default=10.0, help="measured duration")
