@@ -389,7 +389,7 @@ def test_ros_identification_piezo(spawn_node, tmp_path):
     # the bag gives the same response (same samples, same pairing)
     js = tmp_path / "bag.json"
     assert I.main(["--from-bag", str(bag), "--json", str(js), "--rate-hz", "250",
-                   "--band-hz", "0.1", "10", *LOADED]) == 0
+                   "--band-hz", "0.1", "10", *LOADED, "--no-design"]) == 0  # the response only
     bag_data = json.loads(js.read_text())
     np.testing.assert_allclose(bag_data["response"]["phase_deg"], ros_data["response"]["phase_deg"],
                                atol=1e-9)
@@ -427,15 +427,23 @@ def test_ros_identification_sma_time_compressed(spawn_node, tmp_path):
     """
     proc = spawn_node("actuator", "-p", "preset:=sma")
     _wait_actuator(proc)
+    # --no-design: the lags are what this test compares; the design search (~90 s per run
+    # on this machine) is checked offline and by the piezo run over ROS
     plan = ["--amplitudes", "0.85", "1.0", "1.2", "--frequencies", "0.5", "1.0", "--band-hz",
-            "0.1", "5", "--flat-tol-deg", "20", "--allow-extrapolated-margins"]
+            "0.1", "5", "--flat-tol-deg", "20", "--allow-extrapolated-margins", "--no-design"]
     js = tmp_path / "sma_ros.json"
     assert I.main(plan + LOADED + ["--json", str(js), "--no-progress"]) == 0
     js2 = tmp_path / "sma_off.json"
     assert I.main(["--offline", "sma", *plan, "--json", str(js2)]) == 0
     a = json.loads(js.read_text())
     b = json.loads(js2.read_text())
+    assert "config" not in a and "config" not in b and a["checks"]["ok"] and b["checks"]["ok"]
     np.testing.assert_allclose(a["response"]["phase_deg"], b["response"]["phase_deg"], atol=1.0)
+
+
+def test_no_design_refuses_out(tmp_path, capsys):
+    assert I.main(["--offline", "piezo", "--no-design", "--out", str(tmp_path / "x.yaml")]) == 2
+    assert "--no-design" in capsys.readouterr().err and not (tmp_path / "x.yaml").exists()
 
 
 def _wait_until(predicate, timeout_s: float, what: str) -> None:

@@ -320,6 +320,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="refuse when a window lost or held more samples than this (%%)")
     des.add_argument("--max-uncertain-percent", type=float, default=5.0,
                      help="refuse when more inferred pairs than this are uncertain (no echo)")
+    des.add_argument("--no-design", action="store_true",
+                     help="identify and check only: report and --json without a design "
+                          "(the design search takes about a minute per preset)")
     des.add_argument("--allow-extrapolated-margins", action="store_true",
                      help="design without data near Nyquist (stability margins extrapolated)")
     out = p.add_argument_group("outputs")
@@ -619,6 +622,10 @@ def main(argv: list[str] | None = None) -> int:
     from ..core.transducer import PRESETS
 
     args = _parser().parse_args(list(sys.argv[1:] if argv is None else argv))
+    if args.no_design and args.out:
+        print("phaser-ros identify: --out writes a design; leave it out with --no-design",
+              file=sys.stderr)
+        return 2
     t_start = time.monotonic()
     try:
         if args.params_file:
@@ -647,7 +654,7 @@ def main(argv: list[str] | None = None) -> int:
     json_path = args.json or (str(Path(args.out).with_suffix(".identification.json"))
                               if args.out else None)
     config = model = None
-    if checks["ok"]:
+    if checks["ok"] and not args.no_design:
         config, model = _design(args, ident, checks, preset, json_path)
     print(format_report(ident, checks, config))
     if json_path:
