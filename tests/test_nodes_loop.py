@@ -10,6 +10,10 @@ Properties checked
   its last value; re-enabling with the reference at the output changes the
   command by less than 0.02 input units on the first closed-loop cycle, and
   the output stays within 0.06 of the setpoint;
+* ``setpoint_stamped``: a sample stamped ahead is taken by the first cycle
+  due at its instant (never by a cycle stamped more than half a period
+  before it), samples in stamp order; one no newer than the last taken, or
+  more than 1 s ahead, is refused and counted in ``rejected_setpoints``;
 * the controller publishes its cycle statistics (cycle counter increasing,
   period, compute time) and its /diagnostics statuses are named
   ``"controller: <check>"``.
@@ -18,6 +22,7 @@ Properties checked
 from __future__ import annotations
 
 import math
+import time
 
 import pytest
 
@@ -28,7 +33,9 @@ from std_msgs.msg import Float64  # noqa: E402
 from std_srvs.srv import SetBool  # noqa: E402
 
 from msg_defs.msg import ControllerState, StampedScalar  # noqa: E402
-from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, STATE_QOS  # noqa: E402
+from phaser_ros.ros.qos import (CONTROL_QOS, SETPOINT_QOS, SETPOINT_STREAM_QOS,  # noqa: E402
+                                STATE_QOS)
+from phaser_ros.ros.stamps import set_stamp, stamp_to_ns  # noqa: E402
 from phaser_ros.ros.testing import RosProbe  # noqa: E402
 
 START_S = 60.0  # node start-up under load (python + rclpy imports, discovery)
@@ -85,6 +92,7 @@ def test_closed_loop_tracks_setpoint_and_steps(spawn_node, probe, inputs):
     assert all(b > a for a, b in zip(cycles, cycles[1:])), "cycle counter must increase"
     assert last.cycle_period_us > 0 and last.compute_time_us > 0
     assert last.rejected_setpoints == 0
+    _check_stamped_setpoints(probe, states)
 
     probe.wait_for(lambda: diags.value("controller: loop timing", "Actual frequency (Hz)")
                    is not None, 10.0, "a controller rate report")
@@ -102,6 +110,34 @@ def test_closed_loop_tracks_setpoint_and_steps(spawn_node, probe, inputs):
     out = ctl.output()
     assert "loop thread scheduling: normal scheduling (rt_priority 0)" in out, out[-2000:]
     assert "period error |T - T0| p50" in out
+
+
+def _check_stamped_setpoints(probe, states) -> None:
+    """setpoint_stamped samples taken at their instants, in order; bad ones refused."""
+    pub = probe.publisher(StampedScalar, "setpoint_stamped", SETPOINT_STREAM_QOS)
+    half_period_ns = 500_000  # the controller's 1 kHz
+    t0 = time.time_ns()
+    plan = [(0.5, t0 + 300_000_000), (1.5, t0 + 600_000_000)]
+    for value, at in plan:
+        msg = StampedScalar(value=value)
+        set_stamp(msg.header, at)
+        pub.publish(msg)
+    probe.wait_for(lambda: states.last.reference == 1.5, 20.0, "the second stamped setpoint")
+    seen = [(s.reference, stamp_to_ns(s.header.stamp)) for s in states.items
+            if stamp_to_ns(s.header.stamp) >= t0]
+    for value, at in plan:
+        first = next(ns for r, ns in seen if r == value)
+        assert first >= at - half_period_ns, f"{value} taken {(at - first) / 1e6:.3f} ms early"
+    refs = [r for r, _ in seen]
+    assert refs.index(0.5) < refs.index(1.5) and 0.5 not in refs[refs.index(1.5):]
+    n0 = states.last.rejected_setpoints
+    for value, at in ((3.0, plan[1][1]), (3.0, time.time_ns() + 5_000_000_000)):
+        msg = StampedScalar(value=value)  # no newer than the last taken; 5 s ahead
+        set_stamp(msg.header, at)
+        pub.publish(msg)
+    probe.wait_for(lambda: states.last.rejected_setpoints == n0 + 2, 10.0,
+                   "two stamped setpoints refused")
+    assert states.last.reference == 1.5
 
 
 @pytest.mark.parametrize("mode", [

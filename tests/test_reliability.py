@@ -4,18 +4,25 @@ Properties checked (each test fails if its behaviour regresses)
 ----------------------------------------------------------------
 * actuator SIGKILLed: the controller commands ``safe_command`` and reports
   ``controller: feedback`` ERROR; actuator restarted: the loop closes again
-  from the safe command without a jump (filters and integrator re-initialized
-  from the feedback). With ``feedforward_gain`` 0 and the setpoint at 0 the
-  command settles far from the safe value, so a loop resuming from its old
-  integrator state would jump by that much at recovery;
+  from the safe command without a jump. The controller logs each resume
+  point (command in force, feedback, reference, first command): the command
+  in force must be the safe one and the first command, to 1e-12, that of the
+  same design re-initialized offline there (``reset(y, safe)``, ``step``);
+  the recorded controller_state cycles that follow are replayed the same way
+  (to 1e-9). With ``feedforward_gain`` 0 and the setpoint at 0 the command
+  settles far from the safe value, so a loop resuming from its old
+  integrator state would differ by that much. (A bound on the command's step
+  per sample is no test here: the resumed loop's own first steps are ~0.07
+  for the shipped design, and a sample the probe or the actuator misses
+  under load shows two of them as one.);
 * no setpoint for longer than ``reference_timeout_s``: ``'safe'`` commands
   ``safe_command`` (ERROR), ``'hold'`` holds the command (WARN), both with
   ``controller_state.enabled`` false; a new setpoint closes the loop again;
 * monitor SIGKILLed mid-run: the controller keeps cycling and publishing,
   its overruns do not jump;
 * controller SIGKILLed: the actuator applies its ``safe_command`` after
-  ``command_timeout_s`` (reported); a new controller resumes from it without
-  a jump;
+  ``command_timeout_s`` (reported); a new controller closes the loop from it
+  without a jump (its start-up resume point checked and replayed as above);
 * SIGTERM: every node exits 0 with its final statistics in the log; the
   actuator's last applied command is its safe value; a node started without
   ``ROS_AUTOMATIC_DISCOVERY_RANGE`` sets LOCALHOST (logged), an explicit value
@@ -30,6 +37,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -45,13 +53,16 @@ from std_srvs.srv import SetBool, Trigger  # noqa: E402
 
 from conftest import REPO, ros_env  # noqa: E402
 from msg_defs.msg import ControllerState, StampedScalar  # noqa: E402
+from phaser_ros.core.design import ControllerConfig, make_controller  # noqa: E402
+from phaser_ros.core.parameters import CONTROLLER_PARAMETERS  # noqa: E402
 from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, STATE_QOS  # noqa: E402
+from phaser_ros.ros.stamps import stamp_to_ns  # noqa: E402
 from phaser_ros.ros.testing import RosProbe  # noqa: E402
 
 START_S = 60.0
 SAFE = 0.3
 #: largest command change between consecutive cycles accepted as "no jump";
-#: a loop resuming from its stale integrator would jump by |settled - SAFE| > 2 JUMP
+#: (the settled command is more than 2 JUMP from SAFE, so a stale integrator would show)
 JUMP = 0.1
 #: controller parameters making a bump visible: no feed-forward step, setpoint 0
 BUMP_VISIBLE = {"safe_command": SAFE, "feedforward_gain": 0.0,
@@ -76,17 +87,80 @@ def _settled_away_from_safe(states) -> bool:
     return len(last) == 100 and all(abs(s.output - SAFE) > 2 * JUMP for s in last)
 
 
+#: resumed cycles replayed offline (consecutive controller_state messages)
+REPLAYED = 20
+
+
 def _first_jump(values, start: int, n: int = 50):
     """Largest |change| over ``values[start-1 : start+n]`` (start-1: the last safe one)."""
     seg = values[max(start - 1, 0):start + n]
     return max(abs(b - a) for a, b in zip(seg, seg[1:]))
 
 
+def _running_config(probe) -> ControllerConfig:
+    """The controller node's running design, from its parameters."""
+    names = [p.name for p in CONTROLLER_PARAMETERS]
+    return ControllerConfig.from_ros_params(probe.client.get_parameters("/controller", names))
+
+
+#: the controller's log line at the end of a stale-feedback episode (repr floats)
+RESUMED = re.compile(r"resumed from command (\S+) at feedback (\S+), reference (\S+): "
+                     r"first command (\S+)")
+
+
+def _resumed(probe, controller, states, n_before: int, t0_ns: int, what: str) -> None:
+    """Wait for the controller's resumption after ``t0_ns``; check it was bumpless.
+
+    The controller logs the resume point of every stale-feedback episode
+    (command in force, feedback, reference, first command; the
+    ``n_before + 1``-th such line is this one): the command in force must be
+    SAFE and the first command the one the running design gives after
+    ``reset(feedback, SAFE)``, to 1e-12. Then the recorded controller_state
+    from that cycle on (states stamped before ``t0_ns`` are a killed
+    controller's, which can arrive seconds late) is replayed over the
+    consecutive cycles received, up to :data:`REPLAYED` (a probe starved by
+    the machine's load may miss some; the log line never is).
+    """
+    def lines():
+        return RESUMED.findall(controller.output())
+
+    probe.wait_for(lambda: len(lines()) > n_before, START_S, what)
+    held, y, r, first = (float(v) for v in lines()[n_before])
+    ctl = make_controller(_running_config(probe))
+    ctl.reset(y, SAFE)
+    expected = ctl.step(r, y)
+    print(f"{what}: resumed from {held!r} at feedback {y!r}, reference {r!r}: first command "
+          f"{first!r} (replayed {expected!r})")
+    assert held == SAFE, f"resumed from {held!r}, not from the safe command {SAFE}"
+    assert abs(expected - first) < 1e-12, \
+        f"first command {first!r} is not the controller's reset from the feedback: {expected!r}"
+    probe.wait_for(lambda: len(states) and stamp_to_ns(states.last.header.stamp)
+                   > time.time_ns() - 100_000_000, 10.0, "the probe up to date")
+    items = [s for s in states.items if stamp_to_ns(s.header.stamp) >= t0_ns]
+    k = next((i for i, s in enumerate(items) if s.output == first), None)
+    if k is None:
+        print("the resumed cycle's state was missed by the probe: no replay")
+        return
+    seg = [items[k]]
+    for s in items[k + 1:k + REPLAYED]:
+        if s.cycle != seg[-1].cycle + 1:
+            break
+        seg.append(s)
+    ctl.reset(y, SAFE)
+    replay = [ctl.step(s.reference, s.feedback) for s in seg]
+    err = max(abs(a - s.output) for a, s in zip(replay, seg))
+    outputs = [s.output for s in seg]
+    print(f"replayed {len(seg)} consecutive cycles: error {err:.3g}, largest step "
+          f"{max(abs(b - a) for a, b in zip([SAFE] + outputs, outputs))!r}")
+    assert all(s.enabled for s in seg)
+    assert err < 1e-9, f"resumed commands {outputs[:5]} are not the replay's {replay[:5]}"
+
+
 def test_actuator_sigkill_commands_safe_and_restart_resumes_without_jump(spawn_node, probe):
     states = probe.record(ControllerState, "controller_state", STATE_QOS)
     diags = probe.diagnostics()
     actuator = spawn_node("actuator", params={"safe_command": SAFE})
-    spawn_node("controller", params=BUMP_VISIBLE)
+    controller = spawn_node("controller", params=BUMP_VISIBLE)
     probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
     probe.wait_for(lambda: diags.level("controller: feedback") == "OK", START_S, "feedback OK")
     probe.wait_for(lambda: _settled_away_from_safe(states), 30.0,
@@ -102,17 +176,12 @@ def test_actuator_sigkill_commands_safe_and_restart_resumes_without_jump(spawn_n
     k_safe = next(i for i in range(n_kill, len(states)) if states.items[i].output == SAFE)
     assert all(s.output == SAFE for s in states.items[k_safe:])
 
-    n_restart = len(states)
+    t_restart, n_resumes = time.time_ns(), len(RESUMED.findall(controller.output()))
     spawn_node("actuator", params={"safe_command": SAFE})
-    probe.wait_for(lambda: any(s.output != SAFE for s in states.items[n_restart:])
-                   and len(states) > n_restart + 300, START_S, "loop closed after restart")
+    _resumed(probe, controller, states, n_resumes, t_restart,
+             "loop closed after the actuator's restart")
     probe.wait_for(lambda: diags.level("controller: feedback") == "OK", 10.0, "feedback OK")
-    outputs = [s.output for s in states.items]
-    k = next(i for i in range(n_restart, len(outputs)) if outputs[i] != SAFE)
-    jump = _first_jump(outputs, k)
-    assert abs(outputs[k] - SAFE) < JUMP and jump < JUMP, \
-        f"command jump at recovery: first {outputs[k]!r} after {SAFE}, max step {jump!r}"
-    assert all(math.isfinite(u) for u in outputs)
+    assert all(math.isfinite(s.output) for s in states.items)
 
 
 def test_reference_timeout_safe_then_hold(spawn_node, probe):
@@ -208,14 +277,10 @@ def test_controller_sigkill_actuator_safe_and_new_controller_resumes_without_jum
                    "actuator reports the safe command (ERROR: commands were received before)")
     assert float(diags.value("actuator: command", "Applied command")) == SAFE
 
-    n = len(applied)
-    spawn_node("controller", params=BUMP_VISIBLE)
-    probe.wait_for(lambda: len(applied) > n + 300 and any(u != SAFE for u in applied.items[n:]),
-                   START_S, "the new controller's commands applied")
-    k = next(i for i in range(n, len(applied)) if applied.items[i] != SAFE)
-    jump = _first_jump(applied.items, k)
-    assert abs(applied.items[k] - SAFE) < JUMP and jump < JUMP, \
-        f"command jump at controller restart: first {applied.items[k]!r}, max step {jump!r}"
+    t_restart = time.time_ns()
+    second = spawn_node("controller", params=BUMP_VISIBLE)
+    # its start-up episode: the actuator at SAFE, the loop closed from SAFE
+    _resumed(probe, second, states, 0, t_restart, "the new controller's loop closed")
 
 
 def test_sigterm_stops_every_node_cleanly_actuator_left_safe(spawn_node, probe):

@@ -14,7 +14,8 @@ import math
 
 import pytest
 
-from phaser_ros.core.supervisor import LoopSupervisor, extrapolate_missing_sample
+from phaser_ros.core.supervisor import (LoopSupervisor, ScheduledReference,
+                                        extrapolate_missing_sample)
 
 DT = 1e-3  # cycle period (s)
 TIMEOUT = 0.05
@@ -93,7 +94,8 @@ def test_stale_feedback_held_for_the_grace_then_safe_and_episodes_reported():
     ctrl = Integrator()
     sup = _sup(ctrl, stale_hold_s=hold)
     _run(sup, 0.0, 10, r=1.0, y=0.5)
-    assert list(sup.stale_ended) == [(0.0, True, True)]  # start-up: safe, initial
+    ((length, went_safe, initial, *_),) = sup.stale_ended  # start-up: safe, initial
+    assert (length, went_safe, initial) == (0.0, True, True)
     sup.stale_ended.clear()
     held = sup.command
     assert held != SAFE
@@ -107,7 +109,8 @@ def test_stale_feedback_held_for_the_grace_then_safe_and_episodes_reported():
     n_resets = len(ctrl.resets)
     (u,) = _run(sup, 160 * DT, 1, r=1.0, y=0.6)
     assert ctrl.resets[n_resets:] == [(0.6, held)] and u == pytest.approx(held + K * 0.4)
-    ((length, went_safe, initial),) = sup.stale_ended
+    ((length, went_safe, initial, *resume),) = sup.stale_ended
+    assert resume == [0.6, held, 1.0, u]  # feedback, command in force, reference, first command
     assert not went_safe and not initial and TIMEOUT < length < TIMEOUT + hold
     sup.stale_ended.clear()
     # feedback gone for 0.5 s: held until timeout + hold, then safe; counted once
@@ -121,7 +124,7 @@ def test_stale_feedback_held_for_the_grace_then_safe_and_episodes_reported():
     assert all(x == SAFE for x in us[k:])
     assert sup.stale_safe_events == 1 and sup.stale_events == 2
     _run(sup, 661 * DT, 1, r=1.0, y=0.6)
-    ((length, went_safe, initial),) = sup.stale_ended
+    ((length, went_safe, initial, *_),) = sup.stale_ended
     assert went_safe and not initial and length > TIMEOUT + hold
 
 
@@ -239,3 +242,57 @@ def test_missing_sample_extrapolated_one_period_from_the_two_periods_before_only
     assert extrapolate_missing_sample(1.2, b - P + 150_000, 0.0, 0, b, P) is None
     with pytest.raises(ValueError, match="period_ns"):
         extrapolate_missing_sample(1.0, 1, 1.0, 1, 2, 0)
+
+
+# ------------------------------------------------------------ ScheduledReference
+P = 1_000_000  # 1 ms in ns
+
+
+def test_scheduled_reference_takes_each_sample_at_its_period():
+    """A stream stamped two periods ahead: cycle k takes exactly sample k, none early."""
+    q = ScheduledReference(P)
+    taken = []
+    for k in range(10):
+        q.add(float(k + 2), (k + 2) * P, arrival_ns=k * P + 300_000)  # sent 2 periods ahead
+        taken.append(q.take(k * P + 200_000))  # the cycle's deadline, phase 200 us
+    assert taken == [None, None] + [float(k) for k in range(2, 10)]
+    assert q.pending == 2 and q.taken == 8 and q.refused == 0 and q.passed_over == 0
+
+
+def test_scheduled_reference_late_samples_apply_at_once_newest_wins():
+    q = ScheduledReference(P)
+    assert q.add(1.0, 5 * P, 9 * P) and q.add(2.0, 6 * P, 9 * P)  # both stamped in the past
+    assert q.take(9 * P) == 2.0 and q.passed_over == 1
+    assert q.take(10 * P) is None  # nothing new: the caller keeps the reference in force
+
+
+def test_scheduled_reference_refusals_are_counted():
+    q = ScheduledReference(P, max_ahead_ns=100 * P, max_pending=3)
+    q.add(1.0, 2 * P, 0)
+    assert q.take(2 * P) == 1.0
+    assert not q.add(9.0, 2 * P, 3 * P) and q.superseded == 1  # no newer than one taken
+    assert not q.add(9.0, 1 * P, 3 * P) and q.superseded == 2  # out of order
+    assert not q.add(9.0, 200 * P, 3 * P) and q.too_far_ahead == 1
+    assert all(q.add(float(i), (10 + i) * P, 3 * P) for i in range(3))
+    assert q.add(5.0, 11 * P, 3 * P)  # a repeat of a pending instant replaces it
+    assert not q.add(9.0, 20 * P, 3 * P) and q.overflow == 1
+    assert q.refused == 4 and q.pending == 3
+    assert q.take(11 * P) == 5.0 and q.take(12 * P) == 2.0
+    q.add(7.0, 30 * P, 12 * P)
+    q.clear()
+    assert q.pending == 0 and q.take(40 * P) is None and q.refused == 4
+
+
+def test_scheduled_reference_tolerance_is_half_a_period():
+    q = ScheduledReference(P)
+    q.add(1.0, 10 * P, 0)
+    assert q.take(10 * P - P // 2 - 1) is None
+    assert q.take(10 * P - P // 2) == 1.0
+
+
+@pytest.mark.parametrize("kw", [dict(period_ns=0), dict(period_ns=1.5e6),
+                                dict(period_ns=P, max_ahead_ns=0),
+                                dict(period_ns=P, max_pending=0)])
+def test_scheduled_reference_invalid_settings_refused(kw):
+    with pytest.raises(ValueError):
+        ScheduledReference(**kw)

@@ -23,7 +23,8 @@ Rules, in order of precedence (all times in seconds)
    ``safe_command`` (:attr:`stale_safe_events`). When fresh feedback returns,
    the controller is re-initialized from it and the command in force
    (``reset(y, u)``) and the loop resumes bumplessly (if enabled; else it
-   holds); the episode's ``(length s, went safe, initial)`` is appended to
+   holds); the episode (a :class:`StaleEpisode`: its length, whether it went
+   safe, the resume point and the first command) is appended to
    :attr:`stale_ended` for the caller to report.
 3. **Stale reference**: with ``reference_timeout_s`` > 0, no accepted
    reference for longer than that (counted from ``t_start`` until the first
@@ -45,11 +46,37 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from typing import NamedTuple
 
-__all__ = ["LoopSupervisor", "REFERENCE_ACTIONS", "extrapolate_missing_sample"]
+import bisect
+
+__all__ = ["LoopSupervisor", "REFERENCE_ACTIONS", "ScheduledReference", "StaleEpisode",
+           "extrapolate_missing_sample"]
 
 #: what a reference timeout does: hold the command in force, or command safe_command
 REFERENCE_ACTIONS = ("hold", "safe")
+
+
+class StaleEpisode(NamedTuple):
+    """A stale-feedback episode that ended: fresh feedback came back.
+
+    ``length_s`` its length (s); ``went_safe`` whether it outlasted the hold
+    (the safe command was commanded); ``initial`` the start-up one (before
+    any feedback). The resume point: ``feedback``, ``command`` (the command in
+    force, input units), ``reference``, from which the controller was
+    re-initialized (``reset(feedback, command)``), and ``resumed_command``,
+    the first command after it (``step(reference, feedback)``; the held
+    command if the loop is disabled) -- enough to check offline that the
+    resumption was bumpless.
+    """
+
+    length_s: float
+    went_safe: bool
+    initial: bool
+    feedback: float
+    command: float
+    reference: float
+    resumed_command: float
 
 
 class LoopSupervisor:
@@ -112,9 +139,9 @@ class LoopSupervisor:
         self._stale_t0 = self.t_start
         self._stale_safe = True  # at start: the safe command is in force
         self._stale_initial = True
-        #: ended stale-feedback episodes ``(length s, went safe, initial)``, oldest first;
+        #: ended stale-feedback episodes (:class:`StaleEpisode`), oldest first;
         #: appended by :meth:`cycle`, popped by the caller (deque: thread-safe ends)
-        self.stale_ended: deque[tuple[float, bool, bool]] = deque(maxlen=256)
+        self.stale_ended: deque[StaleEpisode] = deque(maxlen=256)
         self.reference_timeouts = 0
         self.reference_stale_cycles = 0
         self.saturated_cycles = 0
@@ -220,11 +247,13 @@ class LoopSupervisor:
             # else: hold the command in force (a stalled actuator resumes without a kick)
         elif self.stale:
             self.stale = False
-            self.stale_ended.append((t - self._stale_t0, self._stale_safe, self._stale_initial))
+            held = u
             ctrl.reset(y, u)  # resume bumplessly from the command in force
             self._resync = False
             if self.enabled:
                 u = ctrl.step(r, y)
+            self.stale_ended.append(StaleEpisode(t - self._stale_t0, self._stale_safe,
+                                                 self._stale_initial, y, held, r, u))
         elif 0.0 < self.reference_timeout_s < t - max(r_t, self.t_start):
             if not self.reference_stale:
                 self.reference_stale = True
@@ -275,3 +304,111 @@ def extrapolate_missing_sample(y1: float, ns1: int, y0: float, ns0: int, boundar
     if ns0 <= 0 or abs((ns1 - ns0) - period_ns) >= period_ns / 2:
         return None
     return y1 + (y1 - y0)
+
+
+class ScheduledReference:
+    """Reference samples stamped with the time they apply at, taken when due.
+
+    A setpoint stream published ahead of time (each sample stamped with the
+    instant it is meant for, e.g. two periods ahead) reaches the loop before
+    its period whatever the middleware's jitter, so no cycle runs on the
+    previous period's reference -- a miss a high-gain loop turns into an
+    error step that rings the plant's resonance. Unstamped setpoints cannot
+    do this: the loop cannot tell this period's from the last.
+
+    Each cycle takes every pending sample due by its time (stamp at or before
+    the cycle's time plus half a period, the tolerance for the two processes'
+    clock readings); the newest of them is the reference. A sample stamped
+    in the past is due at once (a late stream, or one stamped at publication,
+    behaves as an unstamped one). Refused, each counted: a sample no newer
+    than one already taken (:attr:`superseded`: out of order), one stamped
+    more than ``max_ahead_ns`` ahead (:attr:`too_far_ahead`), one arriving
+    with ``max_pending`` samples already waiting (:attr:`overflow`). Values
+    are not checked here (the caller checks and counts them first).
+    All times in ns on one clock (the caller's; the controller node's is the
+    wall clock of the stamps).
+
+    Parameters
+    ----------
+    period_ns : int
+        The loop's period (ns), > 0.
+    max_ahead_ns : int
+        Latest accepted stamp, relative to the arrival time (ns), > 0.
+    max_pending : int
+        Samples waiting at most, >= 1.
+
+    Raises
+    ------
+    ValueError
+        A non-positive period or horizon, ``max_pending`` < 1.
+    """
+
+    def __init__(self, period_ns: int, max_ahead_ns: int = 1_000_000_000,
+                 max_pending: int = 1024) -> None:
+        if not (isinstance(period_ns, int) and period_ns > 0):
+            raise ValueError(f"period_ns must be an int > 0, got {period_ns!r}")
+        if not (isinstance(max_ahead_ns, int) and max_ahead_ns > 0):
+            raise ValueError(f"max_ahead_ns must be an int > 0, got {max_ahead_ns!r}")
+        if not (isinstance(max_pending, int) and max_pending >= 1):
+            raise ValueError(f"max_pending must be an int >= 1, got {max_pending!r}")
+        self.period_ns = period_ns
+        self.max_ahead_ns = max_ahead_ns
+        self.max_pending = max_pending
+        self._stamps: list[int] = []  # pending, ascending
+        self._values: list[float] = []
+        self.last_stamp_ns = -1  # stamp of the last sample taken; -1: none yet
+        self.accepted = 0
+        self.taken = 0  # samples that became the reference
+        self.passed_over = 0  # due samples a newer due one replaced in the same cycle
+        self.superseded = 0
+        self.too_far_ahead = 0
+        self.overflow = 0
+
+    @property
+    def pending(self) -> int:
+        """Samples waiting for their time."""
+        return len(self._stamps)
+
+    @property
+    def refused(self) -> int:
+        """Samples refused so far (superseded, too far ahead, overflow)."""
+        return self.superseded + self.too_far_ahead + self.overflow
+
+    def add(self, value: float, stamp_ns: int, arrival_ns: int) -> bool:
+        """Queue ``value`` for ``stamp_ns``; return False (counted) if refused."""
+        if stamp_ns <= self.last_stamp_ns:
+            self.superseded += 1
+            return False
+        if stamp_ns > arrival_ns + self.max_ahead_ns:
+            self.too_far_ahead += 1
+            return False
+        i = bisect.bisect_right(self._stamps, stamp_ns)
+        if i > 0 and self._stamps[i - 1] == stamp_ns:  # a repeat of that instant: newest wins
+            self._values[i - 1] = value
+            self.accepted += 1
+            return True
+        if len(self._stamps) >= self.max_pending:
+            self.overflow += 1
+            return False
+        self._stamps.insert(i, stamp_ns)
+        self._values.insert(i, value)
+        self.accepted += 1
+        return True
+
+    def take(self, now_ns: int) -> float | None:
+        """The newest sample due at ``now_ns`` (those before it are dropped), or None."""
+        stamps = self._stamps
+        if not stamps or stamps[0] > now_ns + self.period_ns // 2:
+            return None
+        n = bisect.bisect_right(stamps, now_ns + self.period_ns // 2)
+        value = self._values[n - 1]
+        self.last_stamp_ns = stamps[n - 1]
+        self.taken += 1
+        self.passed_over += n - 1
+        del stamps[:n], self._values[:n]
+        return value
+
+    def clear(self) -> None:
+        """Drop the pending samples (the counters stay)."""
+        self._stamps.clear()
+        self._values.clear()

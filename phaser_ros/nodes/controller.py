@@ -1,7 +1,14 @@
 """Phase-control closed loop at a fixed rate (Cruz-Hernández & Hayward 2001).
 
 Subscribes ``setpoint`` (``std_msgs/Float64``, reliable depth 1, so
-``ros2 topic pub /setpoint std_msgs/msg/Float64 "{data: 0.5}"`` works) and
+``ros2 topic pub /setpoint std_msgs/msg/Float64 "{data: 0.5}"`` works; in
+force from its arrival), ``setpoint_stamped`` (``msg_defs/StampedScalar``,
+best effort depth 20: each sample stamped with the instant it applies at,
+taken by the first cycle due at that instant -- a stream published a few
+periods ahead, as the setpoint node's ``stamped`` mode does, never misses its
+period; :class:`phaser_ros.core.supervisor.ScheduledReference`; a sample
+stamped in the past applies at once, one out of order or over 1 s ahead is
+refused and counted; the newest event of the two topics is the reference) and
 ``displacement`` (``msg_defs/StampedScalar``, best effort depth 1); publishes
 ``command`` (``msg_defs/StampedScalar``, best effort depth 1) and
 ``controller_state`` (``msg_defs/ControllerState``, reliable, every cycle).
@@ -98,6 +105,7 @@ from __future__ import annotations
 
 import math
 import sys
+from collections import deque
 
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64
@@ -108,7 +116,7 @@ from phaser_ros.core import parameters as spec
 from phaser_ros.core.design import (INVERSE_MODES, ROS_PARAMETERS, ControllerConfig, load_model,
                                     make_controller)
 from phaser_ros.core.supervisor import (REFERENCE_ACTIONS, LoopSupervisor,
-                                        extrapolate_missing_sample)
+                                        ScheduledReference, extrapolate_missing_sample)
 from phaser_ros.ros import defaults
 from phaser_ros.ros.base import PhaserNode, monotonic
 from phaser_ros.ros.design_worker import DesignWorker
@@ -124,7 +132,7 @@ from phaser_ros.ros.diagnostics import (
 )
 from phaser_ros.ros.loop import RingStats
 from phaser_ros.ros.params import LiveParameters, ParamSpec
-from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, STATE_QOS
+from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, SETPOINT_STREAM_QOS, STATE_QOS
 from phaser_ros.ros.runtime import executor_name, now_ns, realtime_thread, run_node
 from phaser_ros.ros.stamps import set_stamp, stamp_to_ns
 
@@ -303,6 +311,10 @@ class ControllerNode(PhaserNode):
         self._nominal_us = 1e6 / self.rate_hz
         self._period_s = 1.0 / self.rate_hz
         self._period_ns = int(round(1e9 / self.rate_hz))
+        #: setpoint_stamped samples waiting for their instant (loop thread only)
+        self.scheduled = ScheduledReference(self._period_ns)
+        self._stamped_rx: deque = deque(maxlen=1024)  # executor input mode: handed to the loop
+        self._scheduled_refused_base = 0
         #: aligned loops: this cycle's sample is stamped after deadline - phase (module doc)
         self._phase_s = p["phase_us"] * 1e-6 if p["phase_us"] >= 0 else -1.0
         self.latency_us = RingStats(10000)
@@ -311,13 +323,17 @@ class ControllerNode(PhaserNode):
         self._state = ControllerState()
         self.cmd_pub = self.create_publisher(StampedScalar, "command", CONTROL_QOS)
         self.state_pub = self.create_publisher(ControllerState, "controller_state", STATE_QOS)
-        self._sp_sub = self._disp_sub = None
+        self._sp_sub = self._disp_sub = self._sps_sub = None
         if self.input_mode == "loop":  # taken by the loop thread (module docstring)
             self._sp_sub = DirectSubscription(self, Float64, "setpoint", SETPOINT_QOS)
+            self._sps_sub = DirectSubscription(self, StampedScalar, "setpoint_stamped",
+                                               SETPOINT_STREAM_QOS)
             self._disp_sub = DirectSubscription(self, StampedScalar, "displacement",
                                                 CONTROL_QOS)
         else:
             self.create_subscription(Float64, "setpoint", self._on_setpoint, SETPOINT_QOS)
+            self.create_subscription(StampedScalar, "setpoint_stamped", self._on_stamped_rx,
+                                     SETPOINT_STREAM_QOS)
             self.create_subscription(StampedScalar, "displacement", self._on_displacement,
                                      CONTROL_QOS)
         self.create_service(SetBool, "~/enable", self._on_enable)
@@ -405,19 +421,52 @@ class ControllerNode(PhaserNode):
             f"{r.seconds:.2f} s in a worker process, swapped in bumplessly")
 
     # --------------------------------------------------------- executor side
-    def _on_setpoint(self, msg: Float64) -> None:
-        r = msg.data
+    def _setpoint_ok(self, r: float) -> bool:
+        """Finite and inside [setpoint_min, setpoint_max]; else counted as rejected."""
         if not math.isfinite(r):
             self.rejected_nonfinite += 1
             self._rejected += 1
-            return
+            return False
         if r < self._sp_lo or r > self._sp_hi:
             self.rejected_out_of_range += 1
             self._rejected += 1
+            return False
+        return True
+
+    def _on_setpoint(self, msg: Float64) -> None:
+        r = msg.data
+        if not self._setpoint_ok(r):
             return
         self.setpoints_received += 1
         self._r = r
         self._r_t = monotonic()
+
+    def _on_setpoint_stamped(self, msg: StampedScalar) -> None:
+        """Queue a stamped setpoint for its instant (loop thread)."""
+        if self._setpoint_ok(msg.value):
+            self.scheduled.add(msg.value, stamp_to_ns(msg.header.stamp), now_ns())
+
+    def _on_stamped_rx(self, msg: StampedScalar) -> None:
+        """Executor input mode: hand a stamped setpoint to the loop thread."""
+        self._stamped_rx.append(msg)
+
+    def _take_scheduled(self) -> None:
+        """Apply the newest stamped setpoint due at this cycle's deadline (loop thread)."""
+        if self._sps_sub is not None:
+            self._sps_sub.drain(self._on_setpoint_stamped)
+        else:
+            rx = self._stamped_rx
+            while rx:
+                self._on_setpoint_stamped(rx.popleft())
+        if not self.scheduled.pending:
+            return
+        t = monotonic()
+        deadline_ns = now_ns() - int((t - self.loop.deadline) * 1e9)
+        r = self.scheduled.take(deadline_ns)
+        if r is not None:
+            self.setpoints_received += 1
+            self._r = r
+            self._r_t = t
 
     def _on_displacement(self, msg: StampedScalar) -> None:
         y = msg.value
@@ -440,6 +489,7 @@ class ControllerNode(PhaserNode):
     def _on_reset(self, request, response):
         self.sup.request_reset()
         self.rejected_nonfinite = self.rejected_out_of_range = self._rejected = 0
+        self._scheduled_refused_base = self.scheduled.refused
         self.setpoint_counts.reset()
         response.success = True
         response.message = "controller reset (bumpless) and rejected-setpoint counters cleared"
@@ -529,6 +579,7 @@ class ControllerNode(PhaserNode):
             t_ready = monotonic()
         else:
             t_ready = t
+        self._take_scheduled()
         y, y_ns, y_t = self._disp
         sup = self.sup
         u = sup.cycle(t, self._r, self._r_t, y, y_t)
@@ -565,7 +616,8 @@ class ControllerNode(PhaserNode):
         s.compute_time_us = stats.compute_us.last  # the previous cycle's (this one runs)
         s.overruns = stats.overruns
         s.latency_us = latency
-        s.rejected_setpoints = self._rejected
+        s.rejected_setpoints = (self._rejected + self.scheduled.refused
+                                - self._scheduled_refused_base)
         self.state_pub.publish(s)
         return t_ready
 
@@ -574,19 +626,22 @@ class ControllerNode(PhaserNode):
         """Log the stale-feedback episodes that ended (executor thread, not the loop)."""
         ended = self.sup.stale_ended
         while ended:
-            length, went_safe, initial = ended.popleft()
-            if initial:
-                self.get_logger().info(f"first displacement after {length:.3f} s at the safe "
-                                       f"command {self.sup.safe_command:g}")
-            elif went_safe:
+            ep = ended.popleft()
+            # repr: the resume point to the last digit, for an offline replay of the reset
+            resume = (f"resumed from command {ep.command!r} at feedback {ep.feedback!r}, "
+                      f"reference {ep.reference!r}: first command {ep.resumed_command!r}")
+            if ep.initial:
+                self.get_logger().info(f"first displacement after {ep.length_s:.3f} s at the "
+                                       f"safe command {self.sup.safe_command:g}; {resume}")
+            elif ep.went_safe:
                 self.get_logger().warning(
-                    f"displacement was stale for {length:.3f} s: command held "
+                    f"displacement was stale for {ep.length_s:.3f} s: command held "
                     f"{self.sup.stale_hold_s:g} s, then the safe command "
-                    f"{self.sup.safe_command:g}; feedback back, loop resumed bumplessly")
+                    f"{self.sup.safe_command:g}; feedback back, loop {resume}")
             else:
                 self.get_logger().warning(
-                    f"displacement was stale for {length:.3f} s (actuator or sensor stalled?): "
-                    "command held, no safe command; feedback back, loop resumed bumplessly")
+                    f"displacement was stale for {ep.length_s:.3f} s (actuator or sensor "
+                    f"stalled?): command held, no safe command; feedback back, loop {resume}")
 
     def publish_diagnostics(self):
         self._take_stale_episodes()
@@ -611,8 +666,11 @@ class ControllerNode(PhaserNode):
                    "Latency displacement->command p50 (us)": lat.percentile(50),
                    "Latency displacement->command p99 (us)": lat.percentile(99),
                    "Executor": self.executor_name})
+        sched = self.scheduled
         self.setpoint_counts.update(**{"non-finite": self.rejected_nonfinite,
-                                       "out of range": self.rejected_out_of_range})
+                                       "out of range": self.rejected_out_of_range,
+                                       "stamped refused": sched.refused
+                                       - self._scheduled_refused_base})
         self.saturation.update(**{"saturated cycles": self.sup.saturated_cycles})
         return super().publish_diagnostics()
 
@@ -690,8 +748,9 @@ class ControllerNode(PhaserNode):
             f"p99 {lat.percentile(99):.0f} us; stale-feedback events {self.sup.stale_events} "
             f"({self.sup.stale_cycles} cycles); loop stalls > timeout {self.sup.self_stalls}; "
             "rejected setpoints: "
-            f"{self.rejected_nonfinite} non-finite, {self.rejected_out_of_range} out of range; "
-            f"saturated cycles {self.sup.saturated_cycles}; reference timeouts "
+            f"{self.rejected_nonfinite} non-finite, {self.rejected_out_of_range} out of range, "
+            f"{self.scheduled.refused} stamped refused ({self.scheduled.taken} stamped taken, "
+            f"{self.scheduled.passed_over} passed over); saturated cycles {self.sup.saturated_cycles}; reference timeouts "
             f"{self.sup.reference_timeouts} ({self.sup.reference_stale_cycles} cycles); "
             f"feedback wait timeouts {self.feedback_wait_timeouts} (extrapolated "
             f"{self.extrapolated_cycles})")

@@ -3,7 +3,14 @@
 Publishes ``setpoint`` (``std_msgs/Float64``, reliable depth 1, plant output
 units) at ``rate_hz`` from a fixed-rate thread, evaluating
 :class:`phaser_ros.core.signals.SetpointGenerator` at the elapsed real time
-since the signal started. Kinds: ``sine``, ``triangle`` (``amplitude``,
+since the signal started. With ``stamped`` true it publishes
+``setpoint_stamped`` (``msg_defs/StampedScalar``, best effort depth 20)
+instead: at each cycle the signal's value ``preview_periods`` periods ahead,
+stamped with that instant (wall clock; values on the loop's deadline grid),
+so the controller has every period's sample before its period comes, even
+when a sample is a period or two late in transit (an unstamped 1 kHz stream
+that misses a period makes the loop run on the previous reference: an error
+step that rings the plant's resonance). Kinds: ``sine``, ``triangle`` (``amplitude``,
 ``frequency_hz``, ``offset``, ``phase_deg``); ``steps`` (``levels``,
 ``hold_s``); ``fig18`` (the paper's Fig. 18 signal of decreasing amplitude
 and increasing frequency as plateaus: ``amplitudes``, ``frequencies_hz``,
@@ -31,12 +38,15 @@ import sys
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
+from msg_defs.msg import StampedScalar
+
 from phaser_ros.core.signals import SetpointGenerator
 from phaser_ros.ros.base import PhaserNode, monotonic
 from phaser_ros.ros.diagnostics import OK, FunctionCheck, LoopTimingCheck, Status
 from phaser_ros.ros.params import LiveParameters, ParamSpec
-from phaser_ros.ros.qos import SETPOINT_QOS
-from phaser_ros.ros.runtime import run_node
+from phaser_ros.ros.qos import SETPOINT_QOS, SETPOINT_STREAM_QOS
+from phaser_ros.ros.runtime import now_ns, run_node
+from phaser_ros.ros.stamps import set_stamp
 
 __all__ = ["SetpointNode", "PARAMETERS", "SIGNAL_PARAMETERS", "build_generator", "main"]
 
@@ -73,6 +83,11 @@ SIGNAL_PARAMETERS = (
 )
 
 PARAMETERS = SIGNAL_PARAMETERS + (
+    ParamSpec("stamped", False, "publish setpoint_stamped (msg_defs/StampedScalar, each "
+              "sample stamped with its instant, preview_periods ahead) instead of setpoint "
+              "(std_msgs/Float64)", read_only=True),
+    ParamSpec("preview_periods", 2, "stamped: how many periods ahead each sample is sent",
+              range=(0, 1000), read_only=True),
     ParamSpec("autostart", True, "start the signal at once (else hold its t=0 value until "
               "~/start)"),
     ParamSpec("rate_hz", 1000.0, "publishing rate", units="Hz", range=(1.0, 20000.0),
@@ -149,8 +164,15 @@ class SetpointNode(PhaserNode):
         self._hold = gen.value(0.0)
         self._value = self._hold
         self.starts = 0
-        self._msg = Float64()
-        self.pub = self.create_publisher(Float64, "setpoint", SETPOINT_QOS)
+        self.stamped = bool(p["stamped"])
+        self._ahead_s = p["preview_periods"] / self.rate_hz
+        if self.stamped:
+            self._msg = StampedScalar()
+            self.pub = self.create_publisher(StampedScalar, "setpoint_stamped",
+                                             SETPOINT_STREAM_QOS)
+        else:
+            self._msg = Float64()
+            self.pub = self.create_publisher(Float64, "setpoint", SETPOINT_QOS)
         self.create_service(Trigger, "~/start", self._on_start)
         self.create_service(Trigger, "~/stop", self._on_stop)
         self.timing = self.updater.add(LoopTimingCheck("loop timing", self.rate_hz))
@@ -159,7 +181,10 @@ class SetpointNode(PhaserNode):
         self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
                         rt_priority=p["rt_priority"], cpu=p["loop_cpu"],
                         phase_us=p["phase_us"])
-        self.get_logger().info(f"{self._describe()} at {self.rate_hz:g} Hz")
+        self.get_logger().info(
+            f"{self._describe()} at {self.rate_hz:g} Hz on "
+            + (f"setpoint_stamped, {p['preview_periods']} periods ahead" if self.stamped
+               else "setpoint"))
 
     def _describe(self) -> str:
         g = self._gen
@@ -209,13 +234,20 @@ class SetpointNode(PhaserNode):
             self._hold = self._gen.value(0.0)
         if self._start_requested:
             self._start_requested = False
-            self._t0 = t
+            self._t0 = self.loop.deadline if self.stamped else t
             self.starts += 1
         t0 = self._t0
-        r = self._hold if t0 is None else self._gen.value(t - t0)
+        msg = self._msg
+        if self.stamped:  # the value at, stamped with, the instant preview_periods ahead
+            at = self.loop.deadline + self._ahead_s
+            r = self._hold if t0 is None else self._gen.value(at - t0)
+            msg.value = r
+            set_stamp(msg.header, now_ns() + int((at - monotonic()) * 1e9))
+        else:
+            r = self._hold if t0 is None else self._gen.value(t - t0)
+            msg.data = r
         self._value = r
-        self._msg.data = r
-        self.pub.publish(self._msg)
+        self.pub.publish(msg)
 
     # ------------------------------------------------------------ diagnostics
     def publish_diagnostics(self):

@@ -14,7 +14,10 @@ reliable publisher, so third-party tools can still inject commands.)
 
 ``setpoint`` is **reliable, keep last, depth 1**: a setpoint may be a single
 message (``ros2 topic pub --once /setpoint ...``) that must not be lost, yet
-only the latest one matters. ``controller_state`` is **reliable, depth 100**
+only the latest one matters. ``setpoint_stamped`` is **best effort, keep
+last, depth 20**: a stream stamped ahead of time has a few samples in flight
+at once, all needed, and a lost one is superseded a period later.
+``controller_state`` is **reliable, depth 100**
 so the monitor and ``ros2 bag record`` see every cycle under normal load
 (the monitor's loop measures need the samples, not just the latest). The
 metrics (``hysteresis_metrics``) and ``/diagnostics`` are **reliable** (depth
@@ -33,6 +36,7 @@ from rclpy.qos import (
 __all__ = [
     "CONTROL_QOS",
     "SETPOINT_QOS",
+    "SETPOINT_STREAM_QOS",
     "STATE_QOS",
     "METRICS_QOS",
     "DIAGNOSTICS_QOS",
@@ -53,6 +57,15 @@ SETPOINT_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=1,
     reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+#: setpoint_stamped: a stream of samples stamped ahead of their instant; a
+#: few may be in flight at once (depth 20), a lost one is not resent.
+SETPOINT_STREAM_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=20,
+    reliability=ReliabilityPolicy.BEST_EFFORT,
     durability=DurabilityPolicy.VOLATILE,
 )
 
