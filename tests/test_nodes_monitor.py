@@ -9,7 +9,9 @@ Properties checked
   is checked gapless; samples timed by their stamps, as the monitor does), for
   every field, to 1e-12 relative -- for a synthetic
   ``controller_state`` stream published by the test (the piezo preset driven
-  by a sine) and for the real closed loop (actuator, controller, setpoint);
+  by a sine) and for the real closed loop (actuator, controller, setpoint;
+  the setpoint node in its ``stamped`` mode, so the sine reaches the
+  controller only on ``setpoint_stamped`` -- it publishes no ``setpoint``);
 * each ``hysteresis_metrics`` message is stamped with the stamp of the sample
   that closed its loop (the inputs' time base, not the monitor's clock);
 * the monitor publishes ``/diagnostics`` statuses ``"monitor: <check>"``;
@@ -136,9 +138,12 @@ def test_online_measures_equal_batch_in_closed_loop(spawn_node, probe):
     spawn_node("actuator")
     spawn_node("controller", params={"mode": "fixed"})
     spawn_node("setpoint", params={"kind": "sine", "amplitude": 2.0, "frequency_hz": 4.0,
-                                   "autostart": False})
+                                   "autostart": False, "stamped": True})
     _wait_matched(probe, samples, metrics)
     probe.client.wait_for_service(Trigger, "/setpoint/start", START_S)
+    probe.wait_for(lambda: probe.node.count_publishers("/setpoint_stamped") == 1, START_S,
+                   "the setpoint node's setpoint_stamped publisher")
+    assert probe.node.count_publishers("/setpoint") == 0
     ok, msg = probe.client.trigger("/monitor/reset")
     assert ok, msg
     ok, msg = probe.client.trigger("/setpoint/start")

@@ -53,6 +53,11 @@ reference sample or a displacement that missed its period (165-381 cycles
 in 20 000), each an error step the loop gain turns into a kick that rings
 the piezo's 200 Hz resonance; with the setpoint below the loops it missed
 1218. Without the privilege the nodes log the refusal and run normally.
+The setpoint node publishes ``setpoint_stamped``, each sample stamped with
+its instant two periods ahead, so a sample late in transit still reaches
+the controller before its period (the unstamped ``setpoint`` cannot be
+told from the previous period's; a miss was the largest remaining source
+of error above 100 Hz).
 
 Environment of the child processes: a copy of this one, with
 ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless set, a random free
@@ -326,6 +331,10 @@ def _parse(argv):
     ap.add_argument("--modes", nargs="+", default=list(MODES), metavar="MODE",
                     help="closed-loop modes to run besides the open loop and the recommended "
                          "mode (default: %(default)s)")
+    ap.add_argument("--setpoint-topic", choices=("setpoint_stamped", "setpoint"),
+                    default="setpoint_stamped",
+                    help="how the setpoint node feeds the controller: samples stamped two "
+                         "periods ahead (default) or the unstamped std_msgs/Float64 setpoint")
     ap.add_argument("--record", metavar="BAG",
                     help="record the run to the rosbag2 directory BAG (MCAP) with "
                          "'phaser-ros record' in a child process: " + " ".join(RECORD_TOPICS))
@@ -344,7 +353,7 @@ class _Graph:
         self.logs: dict[str, Path] = {}
 
     def start(self, rt_priority: int = 0, params_file: str | None = None,
-              controller_args: tuple = ()) -> None:
+              controller_args: tuple = (), stamped: bool = True) -> None:
         rt = []
         ctl_file = ["--params-file", str(params_file)] if params_file else []
         ctl_file += list(controller_args)
@@ -359,7 +368,9 @@ class _Graph:
             "actuator": ["-p", "preset:=piezo", *rt],
             "controller": [*ctl_file, *rt],  # its configured mode is the recommended one
             "monitor": [],
-            "setpoint": ["-p", "autostart:=false", *rt],
+            # stamped two periods ahead: no cycle runs on the previous period's reference
+            "setpoint": ["-p", "autostart:=false", "-p",
+                         f"stamped:={'true' if stamped else 'false'}", *rt],
         }
         for name in self.NODES:
             self.logs[name] = self.log_dir / f"{name}.log"
@@ -503,7 +514,8 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     ctl_args: tuple = ()
     if side is not None and not _params_model_file(args.params_file):
         ctl_args = ("-p", f"model_file:={side.resolve()}")
-    graph.start(args.rt_priority, args.params_file, ctl_args)
+    graph.start(args.rt_priority, args.params_file, ctl_args,
+                stamped=args.setpoint_topic == "setpoint_stamped")
 
     import rclpy
 
