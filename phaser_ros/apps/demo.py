@@ -127,27 +127,42 @@ ERROR_BAND_LOW_HZ = 50.0
 ERROR_BAND_HIGH_HZ = 100.0
 
 
-def error_band_peaks(r, y, fs_hz: float) -> tuple[float, float]:
+def error_band_peaks(r, y, fs_hz: float, cycles=None) -> tuple[float, float]:
     """Peak |r - y| below ``ERROR_BAND_LOW_HZ`` and above ``ERROR_BAND_HIGH_HZ`` (output units).
 
     Zero-phase 4th-order Butterworth low-pass / high-pass (``sosfiltfilt``)
     of the tracking error sampled at ``fs_hz`` (the controller's
-    ``controller_state`` samples, one per cycle); the first and last 0.1 s
-    are left out (filter transients). NaN, NaN if fewer than 0.5 s of samples.
+    ``controller_state`` samples, one per cycle). With ``cycles`` (each
+    sample's cycle counter) the error is filtered per stretch of consecutive
+    cycles: samples the recorder missed would otherwise join two instants
+    apart as one step, a high-frequency error the loop never had. The first
+    and last 0.1 s of each stretch are left out (filter transients), and
+    stretches shorter than 0.5 s. NaN, NaN if no stretch is left.
     """
     import numpy as np
     from scipy.signal import butter, sosfiltfilt
 
-    e = np.asarray(r, dtype=float) - np.asarray(y, dtype=float)
-    e = e[np.isfinite(e)]
     if not fs_hz > 2 * ERROR_BAND_HIGH_HZ:
         raise ValueError(f"fs_hz {fs_hz!r} must exceed {2 * ERROR_BAND_HIGH_HZ:g} Hz")
+    e = np.asarray(r, dtype=float) - np.asarray(y, dtype=float)
+    ok = np.isfinite(e)
+    if cycles is None:
+        c = np.cumsum(ok)  # the finite samples taken as consecutive
+    else:
+        c = np.asarray(cycles, dtype=np.int64)
+        if c.shape != e.shape:
+            raise ValueError(f"cycles has shape {c.shape}, the error {e.shape}")
+    e, c = e[ok], c[ok]
+    breaks = np.flatnonzero(np.diff(c) != 1) + 1
     edge = int(0.1 * fs_hz)
-    if e.size < int(0.5 * fs_hz):
+    lo_sos = butter(4, ERROR_BAND_LOW_HZ, "lowpass", fs=fs_hz, output="sos")
+    hi_sos = butter(4, ERROR_BAND_HIGH_HZ, "highpass", fs=fs_hz, output="sos")
+    peaks = [(float(np.max(np.abs(sosfiltfilt(lo_sos, seg)[edge:-edge]))),
+              float(np.max(np.abs(sosfiltfilt(hi_sos, seg)[edge:-edge]))))
+             for seg in np.split(e, breaks) if seg.size >= int(0.5 * fs_hz)]
+    if not peaks:
         return math.nan, math.nan
-    low = sosfiltfilt(butter(4, ERROR_BAND_LOW_HZ, "lowpass", fs=fs_hz, output="sos"), e)
-    high = sosfiltfilt(butter(4, ERROR_BAND_HIGH_HZ, "highpass", fs=fs_hz, output="sos"), e)
-    return float(np.max(np.abs(low[edge:-edge]))), float(np.max(np.abs(high[edge:-edge])))
+    return max(p[0] for p in peaks), max(p[1] for p in peaks)
 
 
 @dataclass
@@ -161,6 +176,7 @@ class Run:
     metrics: list = field(default_factory=list)  # HysteresisMetrics messages
     r: list = field(default_factory=list)
     y: list = field(default_factory=list)
+    cycles: list = field(default_factory=list)  # controller cycle of each (r, y) sample
     duration_s: float = 0.0
 
     def plateau_of(self, m) -> int | None:
@@ -185,7 +201,10 @@ class Run:
                              for g in groups.values()) / len(groups))
 
         used = sum(len(g) for g in groups.values())
-        err_low, err_high = error_band_peaks(self.r, self.y, 1000.0)
+        err_low, err_high = error_band_peaks(self.r, self.y, 1000.0,
+                                             self.cycles if self.cycles else None)
+        missed = (int(self.cycles[-1] - self.cycles[0] + 1 - len(self.cycles))
+                  if self.cycles else 0)
 
         def spread(g):
             vals = [m.average_measure for m in g]
@@ -196,6 +215,7 @@ class Run:
         sp = [spread(g) for g in groups.values() if len(g) > 1]
         return dict(signal=self.signal, mode=self.mode, repeat=self.repeat, loops=used,
                     error_peak_below_50hz=err_low, error_peak_above_100hz=err_high,
+                    states_missed=missed,
                     M_spread=float(sum(sp) / len(sp)) if sp else math.nan,
                     transition_loops=len(self.metrics) - used, plateaus=len(groups),
                     L=summary("arc_length"), M=summary("average_measure"),
@@ -241,6 +261,7 @@ def combine(rows: list[dict]) -> list[dict]:
             L=mean("L"), M=mean("M"), M_normalized=mean("M_normalized"), lag_deg=mean("lag_deg"),
             error_peak_below_50hz=mean("error_peak_below_50hz"),
             error_peak_above_100hz=mean("error_peak_above_100hz"),
+            states_missed=sum(r.get("states_missed", 0) for r in rs),
             M_runs=ms, M_spread_loops=loops_sd, M_spread_runs=runs_sd,
             M_spread=max(both) if both else math.nan,
             duration_s=sum(r["duration_s"] for r in rs),
@@ -549,13 +570,14 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
             cycles.append((s.cycle, ns * 1e-9))
         else:
             cycles[1] = (s.cycle, ns * 1e-9)
-        states.append((ns, s.reference, s.feedback))
+        states.append((ns, s.reference, s.feedback, s.cycle))
 
     def take_states(run: Run, t0_ns: int, t1_ns: int) -> None:
         """The run's samples by controller stamp (immune to delivery lag)."""
         keep = [st for st in states if t0_ns <= st[0] <= t1_ns]
         run.r = [st[1] for st in keep]
         run.y = [st[2] for st in keep]
+        run.cycles = [st[3] for st in keep]
         states.clear()
 
     node.create_subscription(HysteresisMetrics, "hysteresis_metrics", on_metrics, METRICS_QOS)
@@ -680,7 +702,9 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     print(f"(M: mean over {args.repeats} interleaved run(s); spread: the larger of the per-loop "
           "standard deviation of M within a plateau and the standard deviation between the "
           "runs; |e|<50Hz, |e|>100Hz: "
-          "peak tracking error r - y below 50 Hz and above 100 Hz, zero-phase Butterworth; "
+          "peak tracking error r - y below 50 Hz and above 100 Hz, zero-phase Butterworth "
+          "per stretch of consecutive controller cycles (controller_state samples the demo "
+          f"missed: {sum(r['states_missed'] for r in rows)}); "
           "the timing error budget asks >100 Hz <= <50 Hz)")
     ok, verdicts = verdict(rows, recommended)
     for line in verdicts:
