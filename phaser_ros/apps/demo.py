@@ -356,6 +356,9 @@ def _parse(argv):
                     default="setpoint_stamped",
                     help="how the setpoint node feeds the controller: samples stamped two "
                          "periods ahead (default) or the unstamped std_msgs/Float64 setpoint")
+    ap.add_argument("--actuator-param", action="append", default=[], metavar="NAME:=VALUE",
+                    help="an actuator node parameter (repeatable), e.g. noise_std:=0.001 or "
+                         "missing_command_action:=hold")
     ap.add_argument("--record", metavar="BAG",
                     help="record the run to the rosbag2 directory BAG (MCAP) with "
                          "'phaser-ros record' in a child process: " + " ".join(RECORD_TOPICS))
@@ -374,7 +377,8 @@ class _Graph:
         self.logs: dict[str, Path] = {}
 
     def start(self, rt_priority: int = 0, params_file: str | None = None,
-              controller_args: tuple = (), stamped: bool = True) -> None:
+              controller_args: tuple = (), stamped: bool = True,
+              actuator_args: tuple = ()) -> None:
         rt = []
         ctl_file = ["--params-file", str(params_file)] if params_file else []
         ctl_file += list(controller_args)
@@ -386,7 +390,7 @@ class _Graph:
             envs["monitor"]["PHASER_ROS_RT_PRIORITY"] = str(max(rt_priority - 5, 1))
             rt = ["-p", f"rt_priority:={min(rt_priority + 10, 99)}"]
         args = {
-            "actuator": ["-p", "preset:=piezo", *rt],
+            "actuator": ["-p", "preset:=piezo", *actuator_args, *rt],
             "controller": [*ctl_file, *rt],  # its configured mode is the recommended one
             "monitor": [],
             # stamped two periods ahead: no cycle runs on the previous period's reference
@@ -536,7 +540,8 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     if side is not None and not _params_model_file(args.params_file):
         ctl_args = ("-p", f"model_file:={side.resolve()}")
     graph.start(args.rt_priority, args.params_file, ctl_args,
-                stamped=args.setpoint_topic == "setpoint_stamped")
+                stamped=args.setpoint_topic == "setpoint_stamped",
+                actuator_args=tuple(a for kv in args.actuator_param for a in ("-p", kv)))
 
     import rclpy
 
