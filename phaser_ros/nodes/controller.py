@@ -758,7 +758,7 @@ class ControllerNode(PhaserNode):
     def destroy_node(self):
         self._worker.close()
         self.shutdown()  # the loop thread must not take from a destroyed reader
-        for sub in (self._sp_sub, self._disp_sub):
+        for sub in (self._sp_sub, self._sps_sub, self._disp_sub):
             if sub is not None:
                 sub.destroy()
         return super().destroy_node()
