@@ -296,30 +296,3 @@ def test_scheduled_reference_tolerance_is_half_a_period():
 def test_scheduled_reference_invalid_settings_refused(kw):
     with pytest.raises(ValueError):
         ScheduledReference(**kw)
-
-
-def test_command_extrapolator_one_period_past_a_command_only_after_an_on_time_tick():
-    """Ticks at k P; the command for tick k is stamped in [(k-1) P, k P)."""
-    from phaser_ros.core.supervisor import CommandExtrapolator
-    x = CommandExtrapolator(P)
-    cmds = {k: (0.1 * k, k * P + 400_000) for k in range(20)}  # ramp, sent 0.4 ms into k
-
-    def tick(k, newest):
-        (u1, ns1), (u0, ns0) = cmds[newest], cmds[newest - 1]
-        return x.command(u1, ns1, u0, ns0, boundary_ns=(k - 1) * P)
-
-    assert tick(5, 4) == pytest.approx(0.4)  # on time
-    assert tick(6, 4) == pytest.approx(0.5) and x.extrapolated == 1  # missing: extrapolated
-    assert tick(7, 4) == pytest.approx(0.4)  # still missing: held, never two periods ahead
-    assert tick(8, 7) == pytest.approx(0.7)  # back on time
-    # a stream always a period late: held, not extrapolated tick after tick
-    y = CommandExtrapolator(P)
-    late = [y.command(0.1 * (k - 2), (k - 2) * P + 400_000, 0.1 * (k - 3),
-                      (k - 3) * P + 400_000, (k - 1) * P) for k in range(5, 10)]
-    assert late == pytest.approx([0.3, 0.4, 0.5, 0.6, 0.7]) and y.extrapolated == 0
-    # the two before not consecutive periods' (a 500 Hz controller): held
-    z = CommandExtrapolator(P)
-    z.command(0.0, 4 * P, -0.1, 2 * P, 4 * P)
-    assert z.command(0.0, 4 * P + 1, -0.1, 2 * P, 6 * P) == 0.0 and z.extrapolated == 0
-    with pytest.raises(ValueError):
-        CommandExtrapolator(0)

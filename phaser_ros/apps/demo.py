@@ -358,7 +358,7 @@ def _parse(argv):
                          "periods ahead (default) or the unstamped std_msgs/Float64 setpoint")
     ap.add_argument("--actuator-param", action="append", default=[], metavar="NAME:=VALUE",
                     help="an actuator node parameter (repeatable), e.g. noise_std:=0.001 or "
-                         "missing_command_action:=hold")
+                         "command_timeout_s:=0.2")
     ap.add_argument("--record", metavar="BAG",
                     help="record the run to the rosbag2 directory BAG (MCAP) with "
                          "'phaser-ros record' in a child process: " + " ".join(RECORD_TOPICS))

@@ -50,8 +50,8 @@ from typing import NamedTuple
 
 import bisect
 
-__all__ = ["CommandExtrapolator", "LoopSupervisor", "REFERENCE_ACTIONS",
-           "ScheduledReference", "StaleEpisode", "extrapolate_missing_sample"]
+__all__ = ["LoopSupervisor", "REFERENCE_ACTIONS", "ScheduledReference", "StaleEpisode",
+           "extrapolate_missing_sample"]
 
 #: what a reference timeout does: hold the command in force, or command safe_command
 REFERENCE_ACTIONS = ("hold", "safe")
@@ -412,44 +412,3 @@ class ScheduledReference:
         """Drop the pending samples (the counters stay)."""
         self._stamps.clear()
         self._values.clear()
-
-
-class CommandExtrapolator:
-    """An actuator's command for this tick when the controller's may be missing.
-
-    The command for a tick is the one sent during the period before it
-    (stamped at or after that period's start, ``boundary_ns``). If the newest
-    is older -- the controller skipped a cycle, or its command is late in
-    transit -- holding it errs by the command's change over a period;
-    instead the last two commands, if consecutive periods', are extrapolated
-    one period (:func:`extrapolate_missing_sample`). Only after a tick whose
-    command was on time: a stream whose commands always arrive a period late
-    (or one at a lower rate) is held as it is, never extrapolated tick after
-    tick.
-
-    Parameters
-    ----------
-    period_ns : int
-        The actuator's period (ns), > 0.
-    """
-
-    def __init__(self, period_ns: int) -> None:
-        if not (isinstance(period_ns, int) and period_ns > 0):
-            raise ValueError(f"period_ns must be an int > 0, got {period_ns!r}")
-        self.period_ns = period_ns
-        self._on_time = False
-        self.extrapolated = 0
-
-    def command(self, u1: float, ns1: int, u0: float, ns0: int, boundary_ns: int) -> float:
-        """This tick's command from the newest ``(u1, ns1)`` and the one before ``(u0, ns0)``."""
-        if ns1 >= boundary_ns:
-            self._on_time = True
-            return u1
-        was_on_time, self._on_time = self._on_time, False
-        if not was_on_time:
-            return u1
-        est = extrapolate_missing_sample(u1, ns1, u0, ns0, boundary_ns, self.period_ns)
-        if est is None:
-            return u1
-        self.extrapolated += 1
-        return est

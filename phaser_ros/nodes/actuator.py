@@ -21,17 +21,6 @@ counted; a command beyond the preset's driver limit is passed on (the plant
 saturates physically, as the amplifier would) and counted, visible in
 ``/diagnostics``. Neither is clamped silently.
 
-Missing command (``missing_command_action``): the command for this tick is
-the one the controller sent during the previous period (stamped after that
-period's start). If the newest one is a period older -- the controller
-skipped a cycle or its command is late in transit -- holding it is an error
-of the command's change over a period, a step that rings the piezo's
-resonance; with ``extrapolate`` (the default) the last two commands, if they
-are consecutive periods', are extrapolated one period instead (counted),
-never more than one period past a real command and only after a tick whose
-command was on time (a controller whose commands always arrive a period
-late, or one at a lower rate, is held as it is). ``hold`` keeps the newest.
-
 Late command, command timeout: while the latest valid command is younger
 than ``command_timeout_s`` (default 0.5 s) the plant keeps being stepped
 with it -- a controller that stalls for less than that (scheduler, a
@@ -62,7 +51,6 @@ from collections import deque
 from std_srvs.srv import Trigger
 
 from msg_defs.msg import StampedScalar
-from phaser_ros.core.supervisor import CommandExtrapolator
 from phaser_ros.core.transducer import PRESETS, make_transducer
 from phaser_ros.ros.base import PhaserNode, monotonic
 from phaser_ros.ros.direct import DirectSubscription
@@ -78,7 +66,7 @@ from phaser_ros.ros.diagnostics import (
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS
 from phaser_ros.ros.runtime import now_ns, run_node
-from phaser_ros.ros.stamps import set_stamp, stamp_to_ns
+from phaser_ros.ros.stamps import set_stamp
 
 __all__ = ["ActuatorNode", "PARAMETERS", "main"]
 
@@ -110,10 +98,6 @@ PARAMETERS = (
               "'loop': the loop thread takes the latest command at each tick; 'executor': "
               "the subscription callback hands it over", choices=("loop", "executor"),
               read_only=True),
-    ParamSpec("missing_command_action", "extrapolate",
-              "this tick's command missing (the newest one period old): 'extrapolate' the "
-              "last two one period (consecutive periods' only), or 'hold' the newest",
-              choices=("extrapolate", "hold"), read_only=True),
     ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics reports", units="s",
               range=(0.05, 60.0), read_only=True),
 )
@@ -135,10 +119,6 @@ class ActuatorNode(PhaserNode):
         # latest-value handoff (written by the executor thread, read by the loop)
         self._u = 0.0
         self._u_t = -math.inf  # arrival of the last valid command (monotonic s)
-        self._cmd = self._cmd_prev = (0.0, 0)  # last two valid commands (value, stamp ns)
-        self._extrapolate = p["missing_command_action"] == "extrapolate"
-        self._period_ns = int(round(1e9 / self.rate_hz))
-        self._extrapolator = CommandExtrapolator(self._period_ns)
         self._safe = float(p["safe_command"])
         self._cmd_timeout_s = float(p["command_timeout_s"])
         self._timed_out = False
@@ -195,10 +175,6 @@ class ActuatorNode(PhaserNode):
             return
         if abs(u) > self.info.command_limit:
             self.commands_beyond_limit += 1
-        ns = stamp_to_ns(msg.header.stamp)
-        if ns != self._cmd[1]:
-            self._cmd_prev = self._cmd
-            self._cmd = (u, ns)
         self._u = u
         self._u_t = monotonic()
 
@@ -249,7 +225,6 @@ class ActuatorNode(PhaserNode):
         stat.add("Command timeouts", self.command_timeouts)
         stat.add("Safe cycles", self.safe_cycles)
         stat.add("Safe-command episodes after the first command", self.safe_episodes)
-        stat.add("Missing commands extrapolated", self._extrapolator.extrapolated)
         episode, self._episode_error = self._episode_error, ""
         if math.isinf(age):
             stat.summary(WARN, f"no command received: applying safe command {self._safe:g}")
@@ -282,18 +257,7 @@ class ActuatorNode(PhaserNode):
             # the next timeout is then a real one, not "before the first command"
             self._before_first_command = False
             u = self._u
-            if self._extrapolate:
-                u = self._this_periods_command(u)
         self._step_publish(u)
-
-    def _this_periods_command(self, u: float) -> float:
-        """``u``, or its one-period extrapolation if this tick's command is missing (module doc)."""
-        (u1, ns1), (u0, ns0) = self._cmd, self._cmd_prev
-        if u1 != u:  # the executor handed over a newer one meanwhile: take it as it is
-            return u
-        # the previous period's start, wall clock: this tick's command is stamped after it
-        boundary_ns = now_ns() - int((monotonic() - self.loop.deadline) * 1e9) - self._period_ns
-        return self._extrapolator.command(u1, ns1, u0, ns0, boundary_ns)
 
     def _step_publish(self, u: float) -> None:
         self.applied = u
@@ -316,8 +280,7 @@ class ActuatorNode(PhaserNode):
             f"commands: {self.rejected_commands} non-finite refused, "
             f"{self.commands_beyond_limit} beyond the driver limit; resets {self.resets}; "
             f"command timeouts {self.command_timeouts} ({self.safe_cycles} cycles at the safe "
-            f"command; {self.safe_episodes} episodes after the first command); missing "
-            f"commands extrapolated {self._extrapolator.extrapolated}")
+            f"command; {self.safe_episodes} episodes after the first command)")
 
     def shutdown(self) -> None:
         """Stop the loop, leave the plant at ``safe_command`` (published) and log it."""
