@@ -401,6 +401,36 @@ def test_fixed_rate_loop_reports_its_scheduling():
     assert "CPU 0" in loop.rt_status and "timer slack" in loop.rt_status
 
 
+def test_nice_value_for_one_thread_and_its_parsing():
+    """set_nice changes the calling thread only (raising needs no privilege); the loop nodes'
+    PHASER_ROS_NICE is an integer in -20..19, -10 when unset, anything else is refused."""
+    import os
+    import threading
+
+    from phaser_ros.ros.loop import set_nice
+
+    out = {}
+
+    def worker():
+        out["said"] = set_nice(5)
+        out["nice"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    before = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    assert out == {"said": "nice 5", "nice": 5}
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == before
+
+    runtime = pytest.importorskip("phaser_ros.ros.runtime")
+    assert runtime.process_nice({})[0] == -10
+    assert runtime.process_nice({"PHASER_ROS_NICE": " -5 "})[0] == -5
+    assert runtime.process_nice({"PHASER_ROS_NICE": "0"})[0] == 0
+    for bad in ("-21", "20", "high", "1.5"):
+        with pytest.raises(ValueError, match="PHASER_ROS_NICE"):
+            runtime.process_nice({"PHASER_ROS_NICE": bad})
+
+
 def test_fixed_rate_loop_reports_cycle_exception():
     def cycle(t):
         raise ZeroDivisionError("in cycle")

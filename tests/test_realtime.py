@@ -81,17 +81,69 @@ def _peer(kind: str) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, text=True)
 
 
+def _can_lower_nice() -> bool:
+    """Whether a process started here may lower its nice value (root, CAP_SYS_NICE, RLIMIT_NICE)."""
+    code = "import os; os.setpriority(os.PRIO_PROCESS, 0, -10)"
+    return subprocess.run([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
+                          capture_output=True).returncode == 0
+
+
+def _scheduling(pid: int) -> dict[str, object]:
+    """Nice value of the main thread, the loop thread (the one with the 100 us EEVDF slice)
+    and the middleware's threads (``dds.*``) of process ``pid``; its autogroup line."""
+    main = loop = None
+    dds = []
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                nice = int(f.read().rsplit(")", 1)[1].split()[16])  # field 19
+            with open(f"/proc/{pid}/task/{tid}/comm") as f:
+                comm = f.read().strip()
+            with open(f"/proc/{pid}/task/{tid}/sched") as f:
+                sliced = any(line.startswith("se.slice") and line.split()[-1] == "100000"
+                             for line in f)
+        except (OSError, IndexError, ValueError):
+            continue  # a thread that just ended
+        if int(tid) == pid:
+            main = nice
+        elif sliced:
+            loop = nice
+        elif comm.startswith("dds."):
+            dds.append(nice)
+    try:
+        with open(f"/proc/{pid}/autogroup") as f:
+            group = f.read().strip()
+    except OSError:
+        group = ""
+    return {"main": main, "loop": loop, "dds": sorted(set(dds)), "autogroup": group}
+
+
 def test_peers_leaving_abruptly_do_not_stall_the_loops(spawn_node, probe):
     diags = probe.diagnostics()
     states = probe.record(ControllerState, "controller_state", STATE_QOS,
                           transform=lambda m: m.cycle_period_us)
-    spawn_node("actuator")
-    spawn_node("controller")
+    actuator = spawn_node("actuator")
+    controller = spawn_node("controller")
     probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
     probe.wait_for(lambda: len(states) > 1000
                    and diags.value("actuator: loop timing", "Stalls total") is not None
                    and diags.value("controller: loop timing", "Stalls total") is not None
                    and diags.level("controller: feedback") == "OK", START_S, "loop running")
+    # the loop nodes' weight (PHASER_ROS_NICE, default -10): without it a neighbour starting
+    # up keeps the normally scheduled loops runnable but off the CPU for tens of ms (the
+    # scheduler trace in docs/benchmarks.md); spawn() gives each node a session of its own,
+    # so with scheduler autogroups the node's autogroup carries the weight
+    want = -10 if _can_lower_nice() else 0
+    with open("/proc/sys/kernel/sched_autogroup_enabled") as f:
+        autogroups = f.read().strip() == "1"
+    for node in (actuator, controller):
+        got = _scheduling(node.pid)
+        assert got["main"] == want and got["loop"] == want and got["dds"] == [want], \
+            (node.name, got, node.output()[-2000:])
+        if autogroups:
+            assert got["autogroup"].endswith(f"nice {want}"), (node.name, got)
+        said = "nice -10 refused" if want == 0 else "process scheduling: SCHED_OTHER nice -10;"
+        assert said in node.output(), node.output()[-2000:]
     before = {
         "ctl_stalls": _value(diags, "controller: loop timing", "Stalls total"),
         "act_stalls": _value(diags, "actuator: loop timing", "Stalls total"),

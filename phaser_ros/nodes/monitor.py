@@ -300,7 +300,7 @@ def _ns(msg) -> int:
 
 def main(args=None) -> int:
     """Run the monitor node (``ros2 run phaser_ros monitor``)."""
-    return run_node("monitor", MonitorNode, args)
+    return run_node("monitor", MonitorNode, args, weight=False)  # no loop: nice 0
 
 
 if __name__ == "__main__":

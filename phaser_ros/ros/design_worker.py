@@ -45,7 +45,7 @@ class DesignWorker:
     Parameters
     ----------
     nice : int
-        Niceness increment of the child (0..19).
+        Nice value of the child (0..19; absolute, never below the parent's own).
     """
 
     def __init__(self, nice: int = 10) -> None:
@@ -133,8 +133,9 @@ def main(argv=None) -> int:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (AttributeError, OSError):
         pass
-    if argv:
-        os.nice(int(argv[0]))
+    if argv:  # absolute: a node that raised its weight (nice < 0) must not pass it on
+        os.setpriority(os.PRIO_PROCESS, 0, max(os.getpriority(os.PRIO_PROCESS, 0),
+                                               int(argv[0])))
     from phaser_ros.core.design import make_controller
 
     config = pickle.loads(sys.stdin.buffer.read())

@@ -401,6 +401,11 @@ class FixedRateLoop:
         else:
             parts.append("normal scheduling (rt_priority 0)")
         if "SCHED_FIFO priority" not in parts[0] or "refused" in parts[0]:
+            try:
+                parts.append(f"nice {os.getpriority(os.PRIO_PROCESS, threading.get_native_id())}")
+            except (AttributeError, OSError):
+                pass
+        if "SCHED_FIFO priority" not in parts[0] or "refused" in parts[0]:
             if self.slice_s > 0.0:
                 parts.append(set_fair_slice_ns(int(round(self.slice_s * 1e9))))
         if self._cpu >= 0:
@@ -577,6 +582,64 @@ def set_fifo(priority: int) -> str:
         return f"SCHED_FIFO priority {int(priority)}"
     except (AttributeError, OSError, ValueError) as exc:
         return f"SCHED_FIFO priority {priority} refused ({exc}); normal scheduling"
+
+
+def set_nice(nice: int) -> str:
+    """Nice value ``nice`` (-20..19) for the calling thread and the threads it starts later.
+
+    A lower nice value is a larger ``SCHED_OTHER`` weight (nice -10: 9548
+    against 1024 at nice 0): the thread keeps normal scheduling but gets
+    ~9x the CPU share of a nice-0 task when both want the CPU, so a busy
+    neighbour (another process starting up, a test suite) cannot keep it
+    runnable-but-waiting for tens of ms. Lowering the value needs the
+    privilege (root, ``CAP_SYS_NICE`` or an ``RLIMIT_NICE`` limit, as audio
+    servers are given); raising it never does. Returns what happened, for the log.
+    """
+    tid = threading.get_native_id()
+    nice = int(nice)
+    try:
+        before = os.getpriority(os.PRIO_PROCESS, tid)
+        if before != nice:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+        return f"nice {os.getpriority(os.PRIO_PROCESS, tid)}"
+    except (AttributeError, OSError) as exc:
+        try:
+            now = os.getpriority(os.PRIO_PROCESS, tid)
+        except (AttributeError, OSError):
+            now = "unknown"
+        why = getattr(exc, "strerror", None) or str(exc)
+        return f"nice {nice} refused ({why}); nice {now}"
+
+
+def set_autogroup_nice(nice: int) -> str:
+    """Nice value of the process's scheduler autogroup, if it is the process's own.
+
+    With ``kernel.sched_autogroup_enabled`` (Linux distributions' default
+    when no systemd CPU controller is in use), the CPU is first shared
+    between *sessions*, each an autogroup of weight 1024 whatever its
+    threads' nice values: a thread's nice only matters against the other
+    threads of its session. A node started in a session of its own
+    (``setsid``, as :func:`phaser_ros.ros.processes.spawn` does) therefore
+    gets its weight from ``/proc/self/autogroup``. A node that shares its
+    session (run from an interactive shell) leaves the autogroup alone: the
+    value would apply to every process of that session. Needs the same
+    privilege as :func:`set_nice`.
+    """
+    try:
+        with open("/proc/sys/kernel/sched_autogroup_enabled") as f:
+            if f.read().strip() != "1":
+                return "no scheduler autogroups"
+    except OSError:
+        return "no scheduler autogroups"
+    if os.getsid(0) != os.getpid():
+        return "autogroup shared with the session: left alone"
+    try:
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(int(nice)))
+        with open("/proc/self/autogroup") as f:
+            return "autogroup " + f.read().split(None, 1)[1].strip()  # "autogroup nice -10"
+    except OSError as exc:
+        return f"autogroup nice {int(nice)} refused ({exc.strerror or exc})"
 
 
 _PR_SET_TIMERSLACK = 29  # <linux/prctl.h>

@@ -11,7 +11,7 @@ import rclpy
 from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
-from .loop import set_fifo
+from .loop import set_autogroup_nice, set_fifo, set_nice
 from .stamps import set_stamp, stamp_to_ns  # noqa: F401  (re-exported for the nodes)
 
 __all__ = [
@@ -90,6 +90,54 @@ def realtime_process(priority: int) -> str:
     """
     status = set_fifo(priority)
     return status if "refused" in status else f"process scheduling {status}"
+
+
+#: environment variable: nice value of a loop node's process (default -10; 0 = leave it)
+NICE_ENV = "PHASER_ROS_NICE"
+#: the loop nodes' nice value when ``PHASER_ROS_NICE`` is unset
+DEFAULT_NICE = -10
+
+
+def process_nice(env=None) -> tuple[int, str]:
+    """The nice value asked for by ``PHASER_ROS_NICE`` (default -10) and a note for the log.
+
+    Raises
+    ------
+    ValueError
+        A value that is not an integer in -20..19.
+    """
+    env = os.environ if env is None else env
+    text = env.get(NICE_ENV, "").strip()
+    if not text:
+        return DEFAULT_NICE, f"{NICE_ENV} unset: nice {DEFAULT_NICE}"
+    try:
+        nice = int(text)
+    except ValueError:
+        raise ValueError(f"{NICE_ENV}={text!r} is not an integer (-20..19)") from None
+    if not -20 <= nice <= 19:
+        raise ValueError(f"{NICE_ENV}={text!r} must be in -20..19")
+    return nice, f"{NICE_ENV}={nice}"
+
+
+def weight_process(nice: int) -> str:
+    """Nice value ``nice`` for the calling thread, the threads it starts and, if the process
+    leads its own session, its scheduler autogroup (call before ``rclpy.init``).
+
+    Why: on two cores, a Python process starting up (a peer importing
+    rclpy: about one second of one core) or any other busy neighbour kept the
+    normally scheduled loop threads *runnable but not running* for 10-140 ms
+    (kernel scheduler trace, ``docs/benchmarks.md``) -- the EEVDF slice gets
+    a woken thread an early deadline, but not more than its weight's share
+    of the CPU. The middleware's receive threads, which deliver the feedback
+    the loop waits for, inherit the value too. Needs the privilege to lower a
+    nice value; without it the node runs at nice 0 and says so.
+    """
+    if nice == 0:
+        return f"{NICE_ENV}=0: process nice value left alone"
+    parts = [set_nice(nice)]
+    if "refused" not in parts[0]:
+        parts.append(set_autogroup_nice(nice))
+    return "process scheduling: SCHED_OTHER " + "; ".join(parts)
 
 
 def realtime_thread(priority: int) -> str:
@@ -184,7 +232,7 @@ def configure_middleware(env=None) -> str:
             "a peer that exits abruptly can stall the loop ~333 ms")
 
 
-def run_node(name: str, make_node, args=None, prepare=None) -> int:
+def run_node(name: str, make_node, args=None, prepare=None, weight: bool = True) -> int:
     """The nodes' ``main()``: middleware set-up, init, construct, spin, clean stop.
 
     Parameters
@@ -200,6 +248,9 @@ def run_node(name: str, make_node, args=None, prepare=None) -> int:
         ``sys.argv``-like arguments (``--ros-args ...``) for ``rclpy.init``.
     prepare : callable, optional
         ``prepare(node, executor)`` before spinning (extra logs, thread set-up).
+    weight : bool
+        Ask for the loop nodes' nice value (``PHASER_ROS_NICE``, default -10;
+        see :func:`init`); False for a node without a fixed-rate loop.
 
     Returns
     -------
@@ -212,7 +263,7 @@ def run_node(name: str, make_node, args=None, prepare=None) -> int:
     from rclpy.executors import ExternalShutdownException
 
     discovery = configure_middleware()  # before rclpy.init: it reads the environment
-    stop = init(args)  # rclpy.init, with SIGINT/SIGTERM requesting a clean stop
+    stop = init(args, weight=weight)  # rclpy.init; SIGINT/SIGTERM request a clean stop
     node = None
     try:
         try:
@@ -238,12 +289,15 @@ def run_node(name: str, make_node, args=None, prepare=None) -> int:
     return 1 if node is not None and node.failed else 0
 
 
-def init(args=None) -> ShutdownRequest:
+def init(args=None, weight: bool = False) -> ShutdownRequest:
     """``rclpy.init(args)`` without rclpy's signal handlers; install ours instead.
 
     If ``PHASER_ROS_RT_PRIORITY`` is set to a positive integer the whole
     process asks for ``SCHED_FIFO`` at that priority first (see
-    :func:`realtime_process`); the outcome is in :attr:`ShutdownRequest.rt_status`.
+    :func:`realtime_process`). Otherwise, with ``weight`` (the nodes that run
+    a fixed-rate loop), it asks for the nice value of ``PHASER_ROS_NICE``
+    (default -10, :func:`weight_process`). The outcome is in
+    :attr:`ShutdownRequest.rt_status`.
     """
     rt_status = ""
     value = os.environ.get(RT_ENV, "").strip()
@@ -255,6 +309,14 @@ def init(args=None) -> ShutdownRequest:
         else:
             if prio > 0:
                 rt_status = realtime_process(prio)
+    if weight and ("SCHED_FIFO priority" not in rt_status or "refused" in rt_status):
+        try:
+            nice, why = process_nice()
+        except ValueError as exc:
+            rt_status = "; ".join(filter(None, [rt_status, f"{exc}; nice value left alone"]))
+        else:
+            rt_status = "; ".join(filter(None, [rt_status,
+                                                f"{weight_process(nice)} ({why})"]))
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     stop = ShutdownRequest()
     stop.rt_status = rt_status

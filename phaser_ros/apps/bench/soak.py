@@ -21,6 +21,10 @@ rejected_inputs
     refused non-finite commands; monitor: non-finite samples ignored.
 exit_code
     the node's exit status after SIGINT (0 = clean shutdown).
+scheduling
+    what the node's process and loop thread got (its log's "process
+    scheduling" and "loop thread scheduling" lines: nice value, autogroup,
+    EEVDF slice, SCHED_FIFO), None if not logged.
 
 max_period_ms, loop_stalls (controller, actuator)
     the longest loop period after the warm-up (from each node's
@@ -67,7 +71,8 @@ from phaser_ros.ros.processes import NodeProcess, child_env, pick_domain_id
 
 from .loop import _spawn_node, machine_info
 
-__all__ = ["main", "rss_kib", "rss_growth", "parse_log", "PEER_CODE", "PEER_KINDS"]
+__all__ = ["main", "rss_kib", "rss_growth", "parse_log", "scheduling", "PEER_CODE",
+           "PEER_KINDS"]
 
 #: peers that join and leave abruptly (run as ``python -c CODE [arg]``); each prints what
 #: it did before it goes
@@ -226,6 +231,15 @@ def parse_log(name: str, text: str) -> dict:
     elif name == "setpoint":
         out["rejected_inputs"] = 0  # no inputs
     return out
+
+
+_SCHED = re.compile(r"\]: ((?:process|loop thread) scheduling: [^\n]*)")
+
+
+def scheduling(text: str) -> str | None:
+    """The node log's scheduling lines joined with " | " (None if there are none)."""
+    found = _SCHED.findall(text)
+    return " | ".join(found) if found else None
 
 
 def _stalls(loops: dict, name: str) -> int:
@@ -435,6 +449,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             "log": str(children[name].log_path),
         }
         figures.update(parse_log(name, children[name].output()))
+        figures["scheduling"] = scheduling(children[name].output())
         nodes[name] = figures
     crashes = sum(1 for name in NODES
                   if name in died_early or nodes[name]["exit_code"] != 0)
@@ -481,6 +496,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
               f"{f(n['rejected_inputs'], 'd'):>10}{f(n['exit_code'], 'd'):>6}")
     print(f"(RSS in MiB; growth = mean of the last {window_s:.0f} s minus mean of the first "
           f"{window_s:.0f} s; cycles/overruns over the whole run incl. warm-up)")
+    for name in ("actuator", "controller"):
+        print(f"{name} scheduling: {nodes[name]['scheduling']}")
     if args.json:
         Path(args.json).write_text(json.dumps(jsonable(report), indent=2) + "\n")
         print(f"wrote {args.json}")
