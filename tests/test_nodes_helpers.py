@@ -403,7 +403,7 @@ def test_fixed_rate_loop_reports_its_scheduling():
 
 def test_nice_value_for_one_thread_and_its_parsing():
     """set_nice changes the calling thread only (raising needs no privilege); the loop nodes'
-    PHASER_ROS_NICE is an integer in -20..19, -10 when unset, anything else is refused."""
+    PHASER_ROS_NICE is an integer in -20..19, -20 when unset, anything else is refused."""
     import os
     import threading
 
@@ -423,7 +423,7 @@ def test_nice_value_for_one_thread_and_its_parsing():
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == before
 
     runtime = pytest.importorskip("phaser_ros.ros.runtime")
-    assert runtime.process_nice({})[0] == -10
+    assert runtime.process_nice({})[0] == -20
     assert runtime.process_nice({"PHASER_ROS_NICE": " -5 "})[0] == -5
     assert runtime.process_nice({"PHASER_ROS_NICE": "0"})[0] == 0
     for bad in ("-21", "20", "high", "1.5"):

@@ -81,11 +81,22 @@ def _peer(kind: str) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, text=True)
 
 
-def _can_lower_nice() -> bool:
-    """Whether a process started here may lower its nice value (root, CAP_SYS_NICE, RLIMIT_NICE)."""
-    code = "import os; os.setpriority(os.PRIO_PROCESS, 0, -10)"
-    return subprocess.run([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
-                          capture_output=True).returncode == 0
+#: the loop nodes' nice value when PHASER_ROS_NICE is unset
+DEFAULT_NICE = -20
+
+
+def _expected_nice() -> int:
+    """The nice value a process started here can take on the way to DEFAULT_NICE (all of it as
+    root / with CAP_SYS_NICE, an RLIMIT_NICE limit's floor, else 0)."""
+    code = ("import os, resource\n"
+            f"try: os.setpriority(os.PRIO_PROCESS, 0, {DEFAULT_NICE})\n"
+            "except PermissionError:\n"
+            "    f = 20 - resource.getrlimit(resource.RLIMIT_NICE)[0]\n"
+            f"    if f < os.getpriority(os.PRIO_PROCESS, 0): os.setpriority(os.PRIO_PROCESS, 0, "
+            f"max(f, {DEFAULT_NICE}))\n"
+            "print(os.getpriority(os.PRIO_PROCESS, 0))")
+    return int(subprocess.run([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
+                              capture_output=True, text=True, check=True).stdout)
 
 
 def _scheduling(pid: int) -> dict[str, object]:
@@ -129,11 +140,11 @@ def test_peers_leaving_abruptly_do_not_stall_the_loops(spawn_node, probe):
                    and diags.value("actuator: loop timing", "Stalls total") is not None
                    and diags.value("controller: loop timing", "Stalls total") is not None
                    and diags.level("controller: feedback") == "OK", START_S, "loop running")
-    # the loop nodes' weight (PHASER_ROS_NICE, default -10): without it a neighbour starting
+    # the loop nodes' weight (PHASER_ROS_NICE, default -20): without it a neighbour starting
     # up keeps the normally scheduled loops runnable but off the CPU for tens of ms (the
     # scheduler trace in docs/benchmarks.md); spawn() gives each node a session of its own,
     # so with scheduler autogroups the node's autogroup carries the weight
-    want = -10 if _can_lower_nice() else 0
+    want = _expected_nice()
     with open("/proc/sys/kernel/sched_autogroup_enabled") as f:
         autogroups = f.read().strip() == "1"
     for node in (actuator, controller):
@@ -142,7 +153,9 @@ def test_peers_leaving_abruptly_do_not_stall_the_loops(spawn_node, probe):
             (node.name, got, node.output()[-2000:])
         if autogroups:
             assert got["autogroup"].endswith(f"nice {want}"), (node.name, got)
-        said = "nice -10 refused" if want == 0 else "process scheduling: SCHED_OTHER nice -10;"
+        said = ("process scheduling: SCHED_OTHER nice -20;" if want == DEFAULT_NICE
+                else f"nice -20 refused, RLIMIT_NICE allows nice {want}" if want < 0
+                else "nice -20 refused")
         assert said in node.output(), node.output()[-2000:]
     before = {
         "ctl_stalls": _value(diags, "controller: loop timing", "Stalls total"),

@@ -587,20 +587,32 @@ def set_fifo(priority: int) -> str:
 def set_nice(nice: int) -> str:
     """Nice value ``nice`` (-20..19) for the calling thread and the threads it starts later.
 
-    A lower nice value is a larger ``SCHED_OTHER`` weight (nice -10: 9548
-    against 1024 at nice 0): the thread keeps normal scheduling but gets
-    ~9x the CPU share of a nice-0 task when both want the CPU, so a busy
+    A lower nice value is a larger ``SCHED_OTHER`` weight (nice -10: 9548,
+    nice -20: 88761, against 1024 at nice 0): the thread keeps normal
+    scheduling but gets that many times the CPU share of a nice-0 task when
+    both want the CPU, so a busy
     neighbour (another process starting up, a test suite) cannot keep it
     runnable-but-waiting for tens of ms. Lowering the value needs the
     privilege (root, ``CAP_SYS_NICE`` or an ``RLIMIT_NICE`` limit, as audio
-    servers are given); raising it never does. Returns what happened, for the log.
+    servers are given; with a limit short of ``nice``, the limit's floor is
+    taken); raising it never does. Returns what happened, for the log.
     """
     tid = threading.get_native_id()
     nice = int(nice)
     try:
         before = os.getpriority(os.PRIO_PROCESS, tid)
         if before != nice:
-            os.setpriority(os.PRIO_PROCESS, tid, nice)
+            try:
+                os.setpriority(os.PRIO_PROCESS, tid, nice)
+            except PermissionError:
+                # an RLIMIT_NICE limit may allow part of the way (floor 20 - limit)
+                import resource
+
+                floor = 20 - resource.getrlimit(resource.RLIMIT_NICE)[0]
+                if not nice < floor < before:
+                    raise
+                os.setpriority(os.PRIO_PROCESS, tid, floor)
+                return f"nice {nice} refused, RLIMIT_NICE allows nice {floor}: nice {floor}"
         return f"nice {os.getpriority(os.PRIO_PROCESS, tid)}"
     except (AttributeError, OSError) as exc:
         try:

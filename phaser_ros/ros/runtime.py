@@ -92,14 +92,14 @@ def realtime_process(priority: int) -> str:
     return status if "refused" in status else f"process scheduling {status}"
 
 
-#: environment variable: nice value of a loop node's process (default -10; 0 = leave it)
+#: environment variable: nice value of a loop node's process (default -20; 0 = leave it)
 NICE_ENV = "PHASER_ROS_NICE"
 #: the loop nodes' nice value when ``PHASER_ROS_NICE`` is unset
-DEFAULT_NICE = -10
+DEFAULT_NICE = -20
 
 
 def process_nice(env=None) -> tuple[int, str]:
-    """The nice value asked for by ``PHASER_ROS_NICE`` (default -10) and a note for the log.
+    """The nice value asked for by ``PHASER_ROS_NICE`` (default -20) and a note for the log.
 
     Raises
     ------
@@ -249,7 +249,7 @@ def run_node(name: str, make_node, args=None, prepare=None, weight: bool = True)
     prepare : callable, optional
         ``prepare(node, executor)`` before spinning (extra logs, thread set-up).
     weight : bool
-        Ask for the loop nodes' nice value (``PHASER_ROS_NICE``, default -10;
+        Ask for the loop nodes' nice value (``PHASER_ROS_NICE``, default -20;
         see :func:`init`); False for a node without a fixed-rate loop.
 
     Returns
@@ -296,7 +296,7 @@ def init(args=None, weight: bool = False) -> ShutdownRequest:
     process asks for ``SCHED_FIFO`` at that priority first (see
     :func:`realtime_process`). Otherwise, with ``weight`` (the nodes that run
     a fixed-rate loop), it asks for the nice value of ``PHASER_ROS_NICE``
-    (default -10, :func:`weight_process`). The outcome is in
+    (default -20, :func:`weight_process`). The outcome is in
     :attr:`ShutdownRequest.rt_status`.
     """
     rt_status = ""
