@@ -134,9 +134,14 @@ def weight_process(nice: int) -> str:
     """
     if nice == 0:
         return f"{NICE_ENV}=0: process nice value left alone"
+    import threading
+
+    tid = threading.get_native_id()
+    before = os.getpriority(os.PRIO_PROCESS, tid)
     parts = [set_nice(nice)]
-    if "refused" not in parts[0]:
-        parts.append(set_autogroup_nice(nice))
+    got = os.getpriority(os.PRIO_PROCESS, tid)
+    if got != before:  # all or (an RLIMIT_NICE floor) part of it: the autogroup gets the same
+        parts.append(set_autogroup_nice(got))
     return "process scheduling: SCHED_OTHER " + "; ".join(parts)
 
 
