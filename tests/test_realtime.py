@@ -149,7 +149,10 @@ def test_peers_leaving_abruptly_do_not_stall_the_loops(spawn_node, probe):
         autogroups = f.read().strip() == "1"
     for node in (actuator, controller):
         got = _scheduling(node.pid)
-        assert got["main"] == want and got["loop"] == want and got["dds"] == [want], \
+        # (the loop thread is found by its EEVDF slice: kernels before 6.12 show none)
+        loop_ok = got["loop"] == want or (got["loop"] is None and "EEVDF slice 100 us"
+                                          not in node.output())
+        assert got["main"] == want and loop_ok and got["dds"] == [want], \
             (node.name, got, node.output()[-2000:])
         if autogroups:
             assert got["autogroup"].endswith(f"nice {want}"), (node.name, got)
