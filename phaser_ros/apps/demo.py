@@ -551,7 +551,7 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     from phaser_ros.ros.runtime import make_executor
     from std_srvs.srv import Trigger
 
-    rclpy.init()
+    rclpy.init(args=sys.argv[:1])  # the demo's own arguments are no ROS arguments
     node = rclpy.create_node("phaser_demo")
     executor = make_executor()
     executor.add_node(node)
