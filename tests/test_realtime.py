@@ -117,10 +117,10 @@ def _scheduling(pid: int) -> dict[str, object]:
             continue  # a thread that just ended
         if int(tid) == pid:
             main = nice
+        elif comm.startswith("dds."):  # (one started from the loop thread inherits its slice)
+            dds.append(nice)
         elif sliced:
             loop = nice
-        elif comm.startswith("dds."):
-            dds.append(nice)
     try:
         with open(f"/proc/{pid}/autogroup") as f:
             group = f.read().strip()
@@ -313,6 +313,9 @@ def test_parameter_change_designed_off_the_loop_then_swapped_bumplessly(spawn_no
     probe.wait_for(lambda: len(applied) > 500
                    and diags.value("controller: loop timing", "Stalls total") is not None
                    and diags.level("controller: feedback") == "OK", START_S, "loop running")
+    # 500 closed-loop commands before the change: step_before is the settled loop's
+    n0 = len(applied)
+    probe.wait_for(lambda: len(applied) > n0 + 500, 20.0, "500 closed-loop commands")
     stalls = _value(diags, "controller: loop timing", "Stalls total")
     n = len(applied)
     step_before = max(abs(b - a) for a, b in zip(applied.items[n - 300:n],

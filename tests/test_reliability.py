@@ -54,7 +54,7 @@ from std_srvs.srv import SetBool, Trigger  # noqa: E402
 from conftest import REPO, ros_env  # noqa: E402
 from msg_defs.msg import ControllerState, StampedScalar  # noqa: E402
 from phaser_ros.core.design import ControllerConfig, make_controller  # noqa: E402
-from phaser_ros.core.parameters import CONTROLLER_PARAMETERS  # noqa: E402
+from phaser_ros.ros import defaults  # noqa: E402
 from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, STATE_QOS  # noqa: E402
 from phaser_ros.ros.stamps import stamp_to_ns  # noqa: E402
 from phaser_ros.ros.testing import RosProbe  # noqa: E402
@@ -97,10 +97,16 @@ def _first_jump(values, start: int, n: int = 50):
     return max(abs(b - a) for a, b in zip(seg, seg[1:]))
 
 
-def _running_config(probe) -> ControllerConfig:
-    """The controller node's running design, from its parameters."""
-    names = [p.name for p in CONTROLLER_PARAMETERS]
-    return ControllerConfig.from_ros_params(probe.client.get_parameters("/controller", names))
+def _running_config() -> ControllerConfig:
+    """The controllers' design here: the node's defaults with BUMP_VISIBLE's changes.
+
+    (Not read back with ``get_parameters``: after a controller is killed, the
+    service client can wait past its timeout while the dead server is still in
+    the graph.)
+    """
+    params = dict(defaults.CONTROLLER)
+    params.update({k: v for k, v in BUMP_VISIBLE.items() if k in params})
+    return ControllerConfig.from_ros_params(params)
 
 
 #: the controller's log line at the end of a stale-feedback episode (repr floats)
@@ -126,7 +132,7 @@ def _resumed(probe, controller, states, n_before: int, t0_ns: int, what: str) ->
 
     probe.wait_for(lambda: len(lines()) > n_before, START_S, what)
     held, y, r, first = (float(v) for v in lines()[n_before])
-    ctl = make_controller(_running_config(probe))
+    ctl = make_controller(_running_config())
     ctl.reset(y, SAFE)
     expected = ctl.step(r, y)
     print(f"{what}: resumed from {held!r} at feedback {y!r}, reference {r!r}: first command "
