@@ -71,9 +71,13 @@ class DesignWorker:
             gen = self.generation
             self._kill_locked()
             self._result = None
+            # its own session, so its own scheduler autogroup: a node that leads its session
+            # weights its autogroup at the loop's nice value, and a design sharing that weight
+            # (a second of imports, then the design) held the actuator's loop off for 61 ms
             proc = subprocess.Popen(
                 [sys.executable, "-m", "phaser_ros.ros.design_worker", str(self.nice)],
-                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                start_new_session=True)
             self._proc = proc
         thread = threading.Thread(target=self._wait, args=(proc, gen, config),
                                   name="design-worker", daemon=True)
