@@ -66,7 +66,7 @@ from phaser_ros.ros.diagnostics import (
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS
 from phaser_ros.ros.runtime import now_ns, run_node
-from phaser_ros.ros.stamps import set_stamp
+from phaser_ros.ros.wire import CdrWriter
 
 __all__ = ["ActuatorNode", "PARAMETERS", "main"]
 
@@ -138,11 +138,10 @@ class ActuatorNode(PhaserNode):
         self.commands_beyond_limit = 0
         self.resets = 0
 
-        self._msg = StampedScalar()
-        self._msg.header.frame_id = p["preset"]
+        # both 1 kHz publishes send CDR bytes written by phaser_ros.ros.wire (the same
+        # messages on the wire, ~1/4 of the typed publish's cost); frame_id: the preset
+        self._pack = CdrWriter(StampedScalar).bind(**{"header.frame_id": p["preset"]}).pack
         self.pub = self.create_publisher(StampedScalar, "displacement", CONTROL_QOS)
-        self._applied = StampedScalar()
-        self._applied.header.frame_id = p["preset"]
         self.pub_applied = self.create_publisher(StampedScalar, "command_applied", CONTROL_QOS)
         self.input_mode = p["input_mode"]
         self._cmd_sub = None
@@ -265,15 +264,9 @@ class ActuatorNode(PhaserNode):
             self._reset_requested = False
             self.plant.reset(u)
         y = self.plant.step(u)
-        msg = self._msg
-        msg.value = y
-        ns = now_ns()
-        set_stamp(msg.header, ns)
-        self.pub.publish(msg)
-        applied = self._applied
-        applied.value = u
-        set_stamp(applied.header, ns)  # the displacement's stamp: the pairing key
-        self.pub_applied.publish(applied)
+        sec, nsec = divmod(now_ns(), 1_000_000_000)
+        self.pub.publish(self._pack(sec, nsec, y))
+        self.pub_applied.publish(self._pack(sec, nsec, u))  # the displacement's stamp: the key
 
     def log_extra_summary(self) -> None:
         self.get_logger().info(

@@ -126,7 +126,8 @@ from phaser_ros.ros.loop import RingStats
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, STATE_QOS
 from phaser_ros.ros.runtime import executor_name, now_ns, realtime_thread, run_node
-from phaser_ros.ros.stamps import set_stamp, stamp_to_ns
+from phaser_ros.ros.stamps import stamp_to_ns
+from phaser_ros.ros.wire import CdrWriter
 
 __all__ = ["ControllerNode", "PARAMETERS", "CONTROLLER_PARAMETERS", "main"]
 
@@ -211,6 +212,12 @@ NODE_PARAMETERS = (
 )
 
 PARAMETERS = CONTROLLER_PARAMETERS + NODE_PARAMETERS
+
+#: the non-string fields of controller_state in the order ``_cycle`` writes them
+STATE_FIELDS = ("header.stamp.sec", "header.stamp.nanosec", "reference", "feedback", "error",
+                "output", "phaser_angle_deg", "magnitude", "saturated", "enabled", "cycle",
+                "cycle_period_us", "compute_time_us", "period_error_us", "overruns",
+                "latency_us", "rejected_setpoints")
 
 
 def validate_config(values: dict) -> ControllerConfig:
@@ -307,8 +314,12 @@ class ControllerNode(PhaserNode):
         self._phase_s = p["phase_us"] * 1e-6 if p["phase_us"] >= 0 else -1.0
         self.latency_us = RingStats(10000)
 
-        self._cmd = StampedScalar()
-        self._state = ControllerState()
+        # the 1 kHz publishes send CDR bytes written by phaser_ros.ros.wire (the same messages
+        # on the wire, ~1/10 of the typed publish's conversion cost)
+        self._cmd_pack = CdrWriter(StampedScalar).bind(**{"header.frame_id": ""}).pack
+        self._state_writer = CdrWriter(ControllerState)
+        self._state_packs: dict[str, object] = {}  # mode -> pack, STATE_FIELDS order
+        self._state_pack = self._state_pack_for("")
         self.cmd_pub = self.create_publisher(StampedScalar, "command", CONTROL_QOS)
         self.state_pub = self.create_publisher(ControllerState, "controller_state", STATE_QOS)
         self._sp_sub = self._disp_sub = None
@@ -523,6 +534,18 @@ class ControllerNode(PhaserNode):
                     self._disp = (y, ns1, self._disp[2])
                     self.extrapolated_cycles += 1
 
+    def _state_pack_for(self, mode: str):
+        """The controller_state writer for ``mode`` (one per mode, built on first use)."""
+        pack = self._state_packs.get(mode)
+        if pack is None:
+            bound = self._state_writer.bind(**{"header.frame_id": "", "mode": mode})
+            if bound.fields != STATE_FIELDS:
+                raise RuntimeError(f"ControllerState fields {bound.fields} changed: update "
+                                   "STATE_FIELDS and _cycle")
+            pack = self._state_packs[mode] = bound.pack
+        self._state_mode = mode
+        return pack
+
     def _cycle(self, t: float) -> float:
         if self._disp_sub is not None:
             self._take_inputs()
@@ -536,10 +559,8 @@ class ControllerNode(PhaserNode):
         r = self._r
         ns = now_ns()
         self._prev_pub_ns = ns
-        cmd = self._cmd
-        cmd.value = u
-        set_stamp(cmd.header, ns)
-        self.cmd_pub.publish(cmd)
+        sec, nsec = divmod(ns, 1_000_000_000)
+        self.cmd_pub.publish(self._cmd_pack(sec, nsec, u))
         if sup.stale:
             latency = math.nan
         else:
@@ -547,26 +568,16 @@ class ControllerNode(PhaserNode):
             self.latency_us.add(latency)
 
         stats = self.loop.stats
-        s = self._state
-        set_stamp(s.header, ns)
-        s.reference = r
-        s.feedback = y
-        s.error = r - y
-        s.output = u
-        s.phaser_angle_deg = ctrl.angle_deg
-        s.magnitude = ctrl.magnitude
-        s.saturated = ctrl.saturated
-        s.enabled = sup.closed
-        s.mode = ctrl.mode
-        s.cycle = stats.cycles
+        mode = ctrl.mode
+        pack = self._state_pack
+        if mode != self._state_mode:
+            pack = self._state_pack = self._state_pack_for(mode)
         period = sup.gap_s * 1e6  # this cycle's period (start to start), the supervisor's
-        s.cycle_period_us = period
-        s.period_error_us = period - self._nominal_us
-        s.compute_time_us = stats.compute_us.last  # the previous cycle's (this one runs)
-        s.overruns = stats.overruns
-        s.latency_us = latency
-        s.rejected_setpoints = self._rejected
-        self.state_pub.publish(s)
+        # STATE_FIELDS order; compute time: the previous cycle's (this one runs)
+        self.state_pub.publish(pack(
+            sec, nsec, r, y, r - y, u, ctrl.angle_deg, ctrl.magnitude, ctrl.saturated,
+            sup.closed, stats.cycles, period, stats.compute_us.last, period - self._nominal_us,
+            stats.overruns, latency, self._rejected))
         return t_ready
 
     # ------------------------------------------------------------ diagnostics

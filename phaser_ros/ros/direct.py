@@ -9,6 +9,15 @@ released) up to a bounded time. The subscription is an ordinary DDS reader
 (same QoS, visible in the graph, remapped like any other), but it is not in
 the node's entity lists, so no executor serves it.
 
+Samples of a flat message type (``msg_defs/StampedScalar``,
+``std_msgs/Float64``, ...) are taken as their CDR bytes and decoded by
+:class:`phaser_ros.ros.wire.CdrReader` into read-only records with the
+message's attributes (``sample.value``, ``sample.header.stamp.sec``): the
+typed take builds the message through the Python classes' ``__init__`` and
+setters, ~4x the cost (``phaser-ros bench core``, "middleware"). A sample
+that does not decode is counted (``undecodable``), logged and skipped. Other
+types are taken as messages.
+
 This uses rclpy's C extension (``rclpy.impl.implementation_singleton``),
 which ``rclpy.Node.create_subscription`` and ``rclpy.wait_for_message`` are
 built on; it is not a public API, so the node keeps the executor path as an
@@ -20,6 +29,8 @@ from __future__ import annotations
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.qos import QoSProfile
 from rclpy.type_support import check_for_type_support
+
+from phaser_ros.ros.wire import CdrReader
 
 __all__ = ["DirectSubscription"]
 
@@ -37,11 +48,29 @@ class DirectSubscription:
         Topic name (relative names resolve in the node's namespace).
     qos : rclpy.qos.QoSProfile
         Reader QoS.
+    decode : bool
+        Take flat message types as bytes and decode them into records (the
+        module docstring); False, or a type :class:`CdrReader` refuses:
+        take messages.
+
+    Attributes
+    ----------
+    undecodable : int
+        Samples skipped because their bytes did not decode.
     """
 
-    def __init__(self, node, msg_type, topic: str, qos: QoSProfile) -> None:
+    def __init__(self, node, msg_type, topic: str, qos: QoSProfile, decode: bool = True) -> None:
         check_for_type_support(msg_type)
         self.msg_type = msg_type
+        self._record = None
+        if decode:
+            try:
+                self._record = CdrReader(msg_type).record
+            except ValueError:
+                pass  # not flat: typed take
+        self._raw = self._record is not None
+        self.undecodable = 0
+        self._logger = node.get_logger()
         with node.handle:
             self._handle = _rclpy.Subscription(node.handle, msg_type, topic,
                                                qos.get_c_qos_profile())
@@ -49,16 +78,30 @@ class DirectSubscription:
         self._wait_set = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, node.context.handle)
         self._closed = False
 
+    def _take(self):
+        """rclpy's ``(sample, info)`` with the sample decoded, or None (skips undecodable ones)."""
+        while True:
+            taken = self._handle.take_message(self.msg_type, self._raw)
+            if taken is None or not self._raw:
+                return taken
+            try:
+                return self._record(taken[0]), taken[1]
+            except ValueError as exc:
+                self.undecodable += 1
+                if self.undecodable == 1 or self.undecodable % 1000 == 0:
+                    self._logger.warning(f"{self.topic_name}: sample skipped, it does not "
+                                         f"decode ({exc}); {self.undecodable} so far")
+
     def take(self):
         """The next sample, or None if the reader holds none (never blocks)."""
-        taken = self._handle.take_message(self.msg_type, False)
+        taken = self._take()
         return None if taken is None else taken[0]
 
     def drain(self, handle, limit: int = 64) -> int:
         """Pass every sample the reader holds to ``handle`` (at most ``limit``); return how many."""
         n = 0
         while n < limit:
-            taken = self._handle.take_message(self.msg_type, False)
+            taken = self._take()
             if taken is None:
                 break
             handle(taken[0])
@@ -68,7 +111,7 @@ class DirectSubscription:
     def take_received(self):
         """``(sample, received_ns)``: the next sample and when this host's middleware received
         it (wall clock, ns); ``(None, 0)`` if the reader holds none (never blocks)."""
-        taken = self._handle.take_message(self.msg_type, False)
+        taken = self._take()
         if taken is None:
             return None, 0
         return taken[0], taken[1].get("received_timestamp") or 0
