@@ -6,7 +6,8 @@ sample is there (also when it was published from another thread while
 waiting, the GIL released meanwhile); ``take`` gives the sample, once; the
 topic resolves in the node's namespace like an ordinary subscription and
 the reader is matched (publisher count, and the publisher sees it); no
-executor serves it; destroy is idempotent.
+executor serves it; destroy is idempotent; flat types are decoded from their
+bytes (typed and raw publishes alike), undecodable bytes counted and skipped.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from msg_defs.msg import StampedScalar  # noqa: E402
 from phaser_ros.ros.direct import DirectSubscription  # noqa: E402
 from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS  # noqa: E402
 from phaser_ros.ros.testing import RosProbe  # noqa: E402
+from phaser_ros.ros.wire import CdrWriter  # noqa: E402
 
 
 def _matched(pub, sub, timeout_s=20.0) -> None:
@@ -127,6 +129,29 @@ def test_drain_hands_every_waiting_sample_over_in_order():
             sub.wait(0.1)
             sub.drain(lambda m: taken.append(m.value), limit=1)
         assert taken == [4.0]  # at most `limit` per call
+        sub.drain(taken.append)
+
+        # flat types are taken as bytes and decoded (phaser_ros.ros.wire): a typed and a raw
+        # publish of the same message give the same record; bytes that are not the message
+        # are counted and skipped, the next sample still comes
+        typed = StampedScalar(value=-0.5)
+        typed.header.stamp.sec, typed.header.stamp.nanosec = 1_765_000_000, 123_456_789
+        typed.header.frame_id = "piezo é"
+        pub.publish(typed)
+        pub.publish(CdrWriter(StampedScalar).serialize(1_765_000_000, 123_456_789, "piezo é",
+                                                       -0.5))
+        pub.publish(b"\x00\x01\x00\x00\x01")  # too short
+        pub.publish(StampedScalar(value=7.0))
+        got = []
+        end = time.monotonic() + 5.0
+        while len(got) < 3 and time.monotonic() < end:
+            sub.wait(0.1)
+            sub.drain(got.append)
+        assert [m.value for m in got] == [-0.5, -0.5, 7.0]
+        assert got[0] == got[1] and got[0].header.frame_id == "piezo é"
+        assert (got[0].header.stamp.sec, got[0].header.stamp.nanosec) == (1_765_000_000,
+                                                                           123_456_789)
+        assert sub.undecodable == 1
         sub.destroy()
 
 
