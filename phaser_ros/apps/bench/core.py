@@ -22,6 +22,12 @@ runs.  Every figure is the best of a few repetitions.
    in every mode the node runs, the ``inverse_preisach*`` ones with a 24 x 24
    Preisach model (the size ``identify`` fits), against the null step and the
    1000 us budget of a 1 kHz loop.
+5. Middleware per 1 kHz message (rclpy on Fast DDS with the nodes' transport
+   profile, one matched reader in this process): the nodes' publishes of CDR
+   bytes written by :mod:`phaser_ros.ros.wire` against the typed publish of
+   the same message (fields set as a node sets them), and the loop thread's
+   decoded take (:class:`phaser_ros.ros.direct.DirectSubscription`) against
+   the typed take.
 
 The modules are imported lazily: a missing one is reported, not fatal.
 """
@@ -39,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["main", "bench_preisach", "bench_phasers", "bench_measures", "bench_controllers",
-           "best_of"]
+           "bench_middleware", "best_of"]
 
 
 def best_of(fn, repeat=3):
@@ -249,6 +255,117 @@ def bench_measures(quick):
     return out
 
 
+def bench_middleware(quick):
+    """us per publish / take: typed rclpy message (baseline) vs the nodes' CDR bytes, same run."""
+    try:
+        from phaser_ros.ros.runtime import configure_middleware
+
+        configure_middleware()  # the nodes' Fast DDS profile (before rclpy.init)
+        import rclpy
+        from rclpy.context import Context
+
+        from msg_defs.msg import ControllerState, StampedScalar
+        from phaser_ros.ros.direct import DirectSubscription
+        from phaser_ros.ros.qos import CONTROL_QOS, STATE_QOS
+        from phaser_ros.ros.stamps import set_stamp
+        from phaser_ros.ros.wire import CdrWriter
+    except Exception as exc:  # noqa: BLE001 - reported, not fatal
+        return {"error": f"middleware bench skipped: {exc!r}"}
+    n = 300 if quick else 3000
+    ctx = Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node(f"bench_core_{os.getpid()}", context=ctx)
+    rows = {}
+    try:
+        topic = f"/phaser_ros_bench_core_{os.getpid()}"
+        pubs, subs = {}, {}
+        for name, typ, qos in (("cmd", StampedScalar, CONTROL_QOS),
+                               ("state", ControllerState, STATE_QOS)):
+            pubs[name] = node.create_publisher(typ, f"{topic}/{name}", qos)
+            subs[name] = {d: DirectSubscription(node, typ, f"{topic}/{name}", qos, decode=d)
+                          for d in (False, True)}
+        end = time.monotonic() + 20.0
+        while any(p.get_subscription_count() < 2 for p in pubs.values()):
+            if time.monotonic() > end:
+                raise RuntimeError("the bench's own readers never matched")
+            time.sleep(0.01)
+
+        cmd, state = StampedScalar(), ControllerState()
+        cmd_pack = CdrWriter(StampedScalar).bind(**{"header.frame_id": ""}).pack
+        state_pack = CdrWriter(ControllerState).bind(
+            **{"header.frame_id": "", "mode": "variable"}).pack
+        ns0 = time.time_ns()
+
+        def typed_cmd(k):  # the nodes' code before phaser_ros.ros.wire
+            cmd.value = 0.001 * k
+            set_stamp(cmd.header, ns0 + k)
+            pubs["cmd"].publish(cmd)
+
+        def ours_cmd(k):
+            sec, nsec = divmod(ns0 + k, 1_000_000_000)
+            pubs["cmd"].publish(cmd_pack(sec, nsec, 0.001 * k))
+
+        def typed_state(k):
+            s = state
+            set_stamp(s.header, ns0 + k)
+            x = 0.001 * k
+            s.reference, s.feedback, s.error, s.output = x, x, 0.0, x
+            s.phaser_angle_deg, s.magnitude, s.saturated, s.enabled = 30.0, x, False, True
+            s.mode, s.cycle, s.cycle_period_us, s.compute_time_us = "variable", k, 1000.0, 40.0
+            s.period_error_us, s.overruns, s.latency_us, s.rejected_setpoints = 0.0, 0, 200.0, 0
+            pubs["state"].publish(s)
+
+        def ours_state(k):
+            sec, nsec = divmod(ns0 + k, 1_000_000_000)
+            x = 0.001 * k
+            pubs["state"].publish(state_pack(sec, nsec, x, x, 0.0, x, 30.0, x, False, True, k,
+                                             1000.0, 40.0, 0.0, 0, 200.0, 0))
+
+        def per_call_us(fn):
+            best = float("inf")
+            for _ in range(3):  # best of 3 blocks, the two variants interleaved by block
+                t0 = time.perf_counter()
+                for k in range(n):
+                    fn(k)
+                best = min(best, (time.perf_counter() - t0) / n * 1e6)
+                for pair in subs.values():
+                    for sub in pair.values():
+                        sub.drain(lambda m: None, limit=10**6)
+            return best
+
+        for label, typed, ours in (("publish StampedScalar (command, displacement)", typed_cmd,
+                                    ours_cmd),
+                                   ("publish ControllerState (controller_state)", typed_state,
+                                    ours_state)):
+            t_us, o_us = per_call_us(typed), per_call_us(ours)
+            rows[label] = {"typed_us": t_us, "ours_us": o_us, "ratio": o_us / t_us}
+
+        def take_us(sub):
+            times = []
+            for k in range(max(100, n // 6)):
+                ours_cmd(k)
+                sub.wait(0.05)
+                t0 = time.perf_counter()
+                m = sub.take()
+                m.value, m.header.stamp.sec  # noqa: B018 - the fields the loop reads
+                times.append(time.perf_counter() - t0)
+                for other in subs["cmd"].values():
+                    other.drain(lambda m: None)
+            return float(np.median(times)) * 1e6
+
+        t_us, o_us = take_us(subs["cmd"][False]), take_us(subs["cmd"][True])
+        rows["take StampedScalar (displacement, command)"] = {"typed_us": t_us, "ours_us": o_us,
+                                                             "ratio": o_us / t_us}
+    finally:
+        for pair in locals().get("subs", {}).values():
+            for sub in pair.values():
+                sub.destroy()
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+    return {"rows": rows, "samples": n,
+            "transport": os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE", "Fast DDS defaults")}
+
+
 def main(argv=None, prog=None):
     """Run the core benchmarks, print them (and write ``--json FILE``); return 0."""
     ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
@@ -310,9 +427,22 @@ def main(argv=None, prog=None):
         print(f"   {name:38s} {us:9.2f} {us / b0:7.1f} x null, {us / ct['budget_us_at_1kHz']:.2%}"
               " of the budget")
 
+    print("\n5. Middleware per 1 kHz message (us): typed rclpy message (baseline) vs the nodes' "
+          "CDR bytes (phaser_ros.ros.wire)")
+    mw = bench_middleware(args.quick)
+    if "error" in mw:
+        print("   ", mw["error"])
+    else:
+        print(f"   (one reader in this process; transport {Path(mw['transport']).name})")
+        print(f"   {'':46s} {'typed':>8s} {'ours':>8s} {'ratio':>6s}")
+        for name, row in mw["rows"].items():
+            print(f"   {name:46s} {row['typed_us']:8.1f} {row['ours_us']:8.1f} "
+                  f"{row['ratio']:6.2f}")
+
     if args.json:
         Path(args.json).write_text(json.dumps({"info": info, "preisach": pr, "phasers": phs,
-                                               "measures": me, "controllers": ct}, indent=2,
+                                               "measures": me, "controllers": ct,
+                                               "middleware": mw}, indent=2,
                                               default=float) + "\n")
         print(f"\nwrote {args.json}")
     return 0
