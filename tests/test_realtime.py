@@ -81,17 +81,85 @@ def _peer(kind: str) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, text=True)
 
 
+#: the loop nodes' nice value when PHASER_ROS_NICE is unset
+DEFAULT_NICE = -20
+
+
+def _expected_nice() -> int:
+    """The nice value a process started here can take on the way to DEFAULT_NICE (all of it as
+    root / with CAP_SYS_NICE, an RLIMIT_NICE limit's floor, else 0)."""
+    code = ("import os, resource\n"
+            f"try: os.setpriority(os.PRIO_PROCESS, 0, {DEFAULT_NICE})\n"
+            "except PermissionError:\n"
+            "    f = 20 - resource.getrlimit(resource.RLIMIT_NICE)[0]\n"
+            f"    if f < os.getpriority(os.PRIO_PROCESS, 0): os.setpriority(os.PRIO_PROCESS, 0, "
+            f"max(f, {DEFAULT_NICE}))\n"
+            "print(os.getpriority(os.PRIO_PROCESS, 0))")
+    return int(subprocess.run([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
+                              capture_output=True, text=True, check=True).stdout)
+
+
+def _scheduling(pid: int) -> dict[str, object]:
+    """Nice value of the main thread, the loop thread (the one with the 100 us EEVDF slice)
+    and the middleware's threads (``dds.*``) of process ``pid``; its autogroup line."""
+    main = loop = None
+    dds = []
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                nice = int(f.read().rsplit(")", 1)[1].split()[16])  # field 19
+            with open(f"/proc/{pid}/task/{tid}/comm") as f:
+                comm = f.read().strip()
+            with open(f"/proc/{pid}/task/{tid}/sched") as f:
+                sliced = any(line.startswith("se.slice") and line.split()[-1] == "100000"
+                             for line in f)
+        except (OSError, IndexError, ValueError):
+            continue  # a thread that just ended
+        if int(tid) == pid:
+            main = nice
+        elif sliced:
+            loop = nice
+        elif comm.startswith("dds."):
+            dds.append(nice)
+    try:
+        with open(f"/proc/{pid}/autogroup") as f:
+            group = f.read().strip()
+    except OSError:
+        group = ""
+    return {"main": main, "loop": loop, "dds": sorted(set(dds)), "autogroup": group}
+
+
 def test_peers_leaving_abruptly_do_not_stall_the_loops(spawn_node, probe):
     diags = probe.diagnostics()
     states = probe.record(ControllerState, "controller_state", STATE_QOS,
                           transform=lambda m: m.cycle_period_us)
-    spawn_node("actuator")
-    spawn_node("controller")
+    actuator = spawn_node("actuator")
+    controller = spawn_node("controller")
     probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
     probe.wait_for(lambda: len(states) > 1000
                    and diags.value("actuator: loop timing", "Stalls total") is not None
                    and diags.value("controller: loop timing", "Stalls total") is not None
                    and diags.level("controller: feedback") == "OK", START_S, "loop running")
+    # the loop nodes' weight (PHASER_ROS_NICE, default -20): without it a neighbour starting
+    # up keeps the normally scheduled loops runnable but off the CPU for tens of ms (the
+    # scheduler trace in docs/benchmarks.md); spawn() gives each node a session of its own,
+    # so with scheduler autogroups the node's autogroup carries the weight
+    want = _expected_nice()
+    with open("/proc/sys/kernel/sched_autogroup_enabled") as f:
+        autogroups = f.read().strip() == "1"
+    for node in (actuator, controller):
+        got = _scheduling(node.pid)
+        # (the loop thread is found by its EEVDF slice: kernels before 6.12 show none)
+        loop_ok = got["loop"] == want or (got["loop"] is None and "EEVDF slice 100 us"
+                                          not in node.output())
+        assert got["main"] == want and loop_ok and got["dds"] == [want], \
+            (node.name, got, node.output()[-2000:])
+        if autogroups:
+            assert got["autogroup"].endswith(f"nice {want}"), (node.name, got)
+        said = ("process scheduling: SCHED_OTHER nice -20;" if want == DEFAULT_NICE
+                else f"nice -20 refused, RLIMIT_NICE allows nice {want}" if want < 0
+                else "nice -20 refused")
+        assert said in node.output(), node.output()[-2000:]
     before = {
         "ctl_stalls": _value(diags, "controller: loop timing", "Stalls total"),
         "act_stalls": _value(diags, "actuator: loop timing", "Stalls total"),

@@ -358,7 +358,7 @@ def _parse(argv):
                          "periods ahead (default) or the unstamped std_msgs/Float64 setpoint")
     ap.add_argument("--actuator-param", action="append", default=[], metavar="NAME:=VALUE",
                     help="an actuator node parameter (repeatable), e.g. noise_std:=0.001 or "
-                         "missing_command_action:=hold")
+                         "command_timeout_s:=0.2")
     ap.add_argument("--record", metavar="BAG",
                     help="record the run to the rosbag2 directory BAG (MCAP) with "
                          "'phaser-ros record' in a child process: " + " ".join(RECORD_TOPICS))
@@ -551,7 +551,7 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     from phaser_ros.ros.runtime import make_executor
     from std_srvs.srv import Trigger
 
-    rclpy.init()
+    rclpy.init(args=sys.argv[:1])  # the demo's own arguments are no ROS arguments
     node = rclpy.create_node("phaser_demo")
     executor = make_executor()
     executor.add_node(node)
