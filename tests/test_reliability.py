@@ -91,12 +91,6 @@ def _settled_away_from_safe(states) -> bool:
 REPLAYED = 20
 
 
-def _first_jump(values, start: int, n: int = 50):
-    """Largest |change| over ``values[start-1 : start+n]`` (start-1: the last safe one)."""
-    seg = values[max(start - 1, 0):start + n]
-    return max(abs(b - a) for a, b in zip(seg, seg[1:]))
-
-
 def _running_config() -> ControllerConfig:
     """The controllers' design here: the node's defaults with BUMP_VISIBLE's changes.
 

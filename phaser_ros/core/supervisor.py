@@ -357,7 +357,6 @@ class ScheduledReference:
         self._stamps: list[int] = []  # pending, ascending
         self._values: list[float] = []
         self.last_stamp_ns = -1  # stamp of the last sample taken; -1: none yet
-        self.accepted = 0
         self.taken = 0  # samples that became the reference
         self.passed_over = 0  # due samples a newer due one replaced in the same cycle
         self.superseded = 0
@@ -385,14 +384,12 @@ class ScheduledReference:
         i = bisect.bisect_right(self._stamps, stamp_ns)
         if i > 0 and self._stamps[i - 1] == stamp_ns:  # a repeat of that instant: newest wins
             self._values[i - 1] = value
-            self.accepted += 1
             return True
         if len(self._stamps) >= self.max_pending:
             self.overflow += 1
             return False
         self._stamps.insert(i, stamp_ns)
         self._values.insert(i, value)
-        self.accepted += 1
         return True
 
     def take(self, now_ns: int) -> float | None:

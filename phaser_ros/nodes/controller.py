@@ -471,13 +471,21 @@ class ControllerNode(PhaserNode):
                 self._on_setpoint_stamped(rx.popleft())
         if not self.scheduled.pending:
             return
-        t = monotonic()
-        deadline_ns = now_ns() - int((t - self.loop.deadline) * 1e9)
-        r = self.scheduled.take(deadline_ns)
+        r = self.scheduled.take(self._wall_ns(self.loop.deadline))
         if r is not None:
             self.setpoints_received += 1
             self._r = r
-            self._r_t = t
+            self._r_t = monotonic()
+
+    @staticmethod
+    def _wall_ns(t_mono: float) -> int:
+        """The wall-clock time (ns, the stamps' clock) of ``t_mono`` (s, the loop's clock)."""
+        return now_ns() - int((monotonic() - t_mono) * 1e9)
+
+    @property
+    def stamped_refused(self) -> int:
+        """Stamped setpoints refused since the start or the last ``~/reset``."""
+        return self.scheduled.refused - self._scheduled_refused_base
 
     def _on_displacement(self, msg: StampedScalar) -> None:
         y = msg.value
@@ -557,7 +565,7 @@ class ControllerNode(PhaserNode):
             newest = d.take()
         if self._wait_s <= 0.0 or self.sup.stale:
             return  # no wait while the feedback is stale (no actuator): nothing is coming
-        boundary_ns = now_ns() - int((monotonic() - (self.loop.deadline - self._phase_s)) * 1e9)
+        boundary_ns = self._wall_ns(self.loop.deadline - self._phase_s)
         if self._disp[1] >= boundary_ns:
             return  # this period's (or a later one's, when catching up) is in
         end = monotonic() + self._wait_s
@@ -628,8 +636,7 @@ class ControllerNode(PhaserNode):
         self.state_pub.publish(pack(
             sec, nsec, r, y, r - y, u, ctrl.angle_deg, ctrl.magnitude, ctrl.saturated,
             sup.closed, stats.cycles, period, stats.compute_us.last, period - self._nominal_us,
-            stats.overruns, latency,
-            self._rejected + self.scheduled.refused - self._scheduled_refused_base))
+            stats.overruns, latency, self._rejected + self.stamped_refused))
         return t_ready
 
     # ------------------------------------------------------------ diagnostics
@@ -677,11 +684,9 @@ class ControllerNode(PhaserNode):
                    "Latency displacement->command p50 (us)": lat.percentile(50),
                    "Latency displacement->command p99 (us)": lat.percentile(99),
                    "Executor": self.executor_name})
-        sched = self.scheduled
         self.setpoint_counts.update(**{"non-finite": self.rejected_nonfinite,
                                        "out of range": self.rejected_out_of_range,
-                                       "stamped refused": sched.refused
-                                       - self._scheduled_refused_base})
+                                       "stamped refused": self.stamped_refused})
         self.saturation.update(**{"saturated cycles": self.sup.saturated_cycles})
         return super().publish_diagnostics()
 
@@ -699,7 +704,8 @@ class ControllerNode(PhaserNode):
         stat.add("Non-finite displacements", self.bad_displacements)
         stat.add("Safe command", self.sup.safe_command)
         if math.isinf(age):
-            stat.summary(ERROR, f"no displacement received: commanding safe value {self.sup.safe_command:g}")
+            stat.summary(ERROR, "no displacement received: commanding safe value "
+                                f"{self.sup.safe_command:g}")
         elif age > self.sup.displacement_timeout_s + self.sup.stale_hold_s:
             stat.summary(ERROR, f"displacement stale for {age:.3f} s: commanding safe value "
                                 f"{self.sup.safe_command:g}")
@@ -760,8 +766,9 @@ class ControllerNode(PhaserNode):
             f"({self.sup.stale_cycles} cycles); loop stalls > timeout {self.sup.self_stalls}; "
             "rejected setpoints: "
             f"{self.rejected_nonfinite} non-finite, {self.rejected_out_of_range} out of range, "
-            f"{self.scheduled.refused} stamped refused ({self.scheduled.taken} stamped taken, "
-            f"{self.scheduled.passed_over} passed over); saturated cycles {self.sup.saturated_cycles}; reference timeouts "
+            f"{self.stamped_refused} stamped refused ({self.scheduled.taken} stamped taken, "
+            f"{self.scheduled.passed_over} passed over); saturated cycles "
+            f"{self.sup.saturated_cycles}; reference timeouts "
             f"{self.sup.reference_timeouts} ({self.sup.reference_stale_cycles} cycles); "
             f"feedback wait timeouts {self.feedback_wait_timeouts} (extrapolated "
             f"{self.extrapolated_cycles})")
