@@ -45,7 +45,7 @@ machine does not preempt the 1 kHz loops. The three loops of the real-time
 chain -- setpoint, actuator, controller -- run their loop threads above every
 other thread of the graph (``rt_priority`` P + 10; the controller's executor
 P + 9), their middleware threads at P, and the monitor, a consumer of
-reliable, buffered ``controller_state``, below them at P - 5. Measured
+buffered ``controller_state``, below them at P - 5. Measured
 (strong loop, sine, 20 s): with everything at one priority, a monitor thread
 busy on one core and a loop on the other kept the setpoint loop or the
 controller's middleware receive thread waiting past a deadline -- a
@@ -547,7 +547,7 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
 
     from msg_defs.msg import ControllerState, HysteresisMetrics
     from phaser_ros.ros.client import GraphClient
-    from phaser_ros.ros.qos import METRICS_QOS, STATE_QOS
+    from phaser_ros.ros.qos import METRICS_QOS, STATE_READER_QOS
     from phaser_ros.ros.runtime import make_executor
     from std_srvs.srv import Trigger
 
@@ -586,7 +586,7 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
         states.clear()
 
     node.create_subscription(HysteresisMetrics, "hysteresis_metrics", on_metrics, METRICS_QOS)
-    node.create_subscription(ControllerState, "controller_state", on_state, STATE_QOS)
+    node.create_subscription(ControllerState, "controller_state", on_state, STATE_READER_QOS)
     runs: list[Run] = []
     codes: dict[str, int] = {}
     recorder: _Recorder | None = None

@@ -6,7 +6,9 @@ computes the paper's arc-length measure L and average measure M online with
 ``msg_defs/HysteresisMetrics`` per closed loop on ``hysteresis_metrics``
 (reliable). Default pair: ``reference`` vs ``feedback`` of
 ``controller_state`` (one ``msg_defs/ControllerState`` per control cycle,
-subscribed reliably). Samples are timed by their header stamps
+subscribed best effort: a reliable 1 kHz reader costs the controller ~6 % of
+a core in acknowledgements; a lost sample is a gap in ``cycle``, counted as
+"Cycles not received (gaps)"). Samples are timed by their header stamps
 (``use_stamps``; seconds since the first sample after a reset), so a dropped
 message or a skipped controller cycle does not distort the loop's time
 fractions. Any other pair: ``input_topic``/``output_topic`` with
@@ -56,7 +58,7 @@ from phaser_ros.ros.diagnostics import (
     ThresholdCheck,
 )
 from phaser_ros.ros.params import LiveParameters, ParamSpec
-from phaser_ros.ros.qos import METRICS_QOS, PAIR_QOS, SAMPLES_QOS, STATE_QOS
+from phaser_ros.ros.qos import METRICS_QOS, PAIR_QOS, SAMPLES_QOS, STATE_READER_QOS
 from phaser_ros.ros.runtime import now_ns, run_node
 from phaser_ros.ros.stamps import set_stamp, stamp_to_ns
 
@@ -156,7 +158,7 @@ class MonitorNode(PhaserNode):
         self.setpoints = None
         same = in_topic == out_topic and p["input_type"] == p["output_type"]
         if same and p["input_type"] == "ControllerState":
-            self.create_subscription(ControllerState, in_topic, self._on_state, STATE_QOS)
+            self.create_subscription(ControllerState, in_topic, self._on_state, STATE_READER_QOS)
             self.rate = self.updater.add(LoopTimingCheck(
                 "controller loop rate", p["expected_rate_hz"], p["rate_warn_fraction"],
                 p["rate_error_fraction"]))
@@ -178,7 +180,8 @@ class MonitorNode(PhaserNode):
     def _sub_pair(self, topic: str, typ: str, field: str, handler) -> None:
         if typ == "ControllerState":
             self.create_subscription(ControllerState, topic,
-                                     lambda m: handler(getattr(m, field), _ns(m)), STATE_QOS)
+                                     lambda m: handler(getattr(m, field), _ns(m)),
+                                     STATE_READER_QOS)
         elif typ == "StampedScalar":
             # best effort: matches the best-effort command/displacement publishers too
             self.create_subscription(StampedScalar, topic, lambda m: handler(m.value, _ns(m)),

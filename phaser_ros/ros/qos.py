@@ -38,6 +38,7 @@ __all__ = [
     "SETPOINT_QOS",
     "SETPOINT_STREAM_QOS",
     "STATE_QOS",
+    "STATE_READER_QOS",
     "METRICS_QOS",
     "DIAGNOSTICS_QOS",
     "SAMPLES_QOS",
@@ -74,6 +75,20 @@ STATE_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=100,
     reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+#: controller_state for the project's own readers (monitor, bench probes): best
+#: effort, deep. It matches the reliable writer above; a *reliable* reader of a
+#: 1 kHz topic costs the writer an acknowledgement exchange per sample: the
+#: controller's CPU rose from 21.1 to 26.8 % of a core with one reliable reader
+#: instead of a best-effort one (three interleaved 15 s runs each, docs/benchmarks.md).
+#: A lost sample shows as a gap in ``cycle`` (the monitor counts them); on
+#: loopback a sample is only lost when the reader's socket buffer overflows.
+STATE_READER_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=100,
+    reliability=ReliabilityPolicy.BEST_EFFORT,
     durability=DurabilityPolicy.VOLATILE,
 )
 

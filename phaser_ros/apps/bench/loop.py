@@ -219,14 +219,17 @@ class Probe:
 
     def __init__(self, node, displacements: bool = True) -> None:
         from msg_defs.msg import ControllerState, StampedScalar
-        from phaser_ros.ros.qos import CONTROL_QOS, STATE_QOS
+        from phaser_ros.ros.qos import CONTROL_QOS, STATE_READER_QOS
 
         self.recording = False
         self.states: list[tuple] = []
         self.disps: list[tuple] = []
         self.n_states = 0
         self.n_disps = 0
-        node.create_subscription(ControllerState, "controller_state", self._on_state, STATE_QOS)
+        # best effort, as the monitor: a reliable reader would add its acknowledgements to the
+        # controller CPU measured here
+        node.create_subscription(ControllerState, "controller_state", self._on_state,
+                                 STATE_READER_QOS)
         if displacements:
             node.create_subscription(StampedScalar, "displacement", self._on_disp, CONTROL_QOS)
 
