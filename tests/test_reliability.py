@@ -338,6 +338,29 @@ def test_bench_soak_smoke(tmp_path):
     assert ctl["cycles"] > 0 and ctl["overruns"] >= 0 and ctl["rejected_inputs"] == 0
     assert report["nodes"]["actuator"]["overruns"] >= 0
     assert report["setpoints_changed"] > 1
+    lp = report["long_periods"]
+    assert lp["reports"]["controller"] > 0 and lp["reports"]["actuator"] > 0
+    assert len(lp["periods_ms"]) == lp["windows"]["controller"] + lp["windows"]["actuator"]
+
+
+def test_soak_long_periods_are_attributed_to_peers_steal_and_each_other():
+    from phaser_ros.apps.bench.soak import long_periods
+
+    reports = [(10.0, "controller", 900.0), (10.2, "actuator", 12000.0),
+               (11.0, "controller", 6000.0), (11.3, "actuator", 5500.0),
+               (20.0, "controller", 7000.0), (21.0, "actuator", 1000.0)]
+    peers = [9.0, 19.0 - 3.0]  # one 2 s before the 11.0/11.3 windows, none within 2.5 s of 20
+    steal = [(t, 100 + (5 if t >= 19.5 else 0)) for t in (8.0, 9.0, 10.0, 11.0, 12.0, 19.0,
+                                                          20.0, 21.0)]
+    lp = long_periods(reports, peers, steal, threshold_ms=5.0, lookback_s=2.5)
+    assert lp["windows"] == {"controller": 2, "actuator": 2}
+    assert lp["reports"] == {"controller": 3, "actuator": 3}
+    assert lp["both"] == 1  # 11.0 with 11.3 (10.2 pairs with no long controller window)
+    assert lp["after_peer"] == 3  # 10.2, 11.0, 11.3 follow the peer of 9.0; 20.0 none
+    assert lp["with_steal"] == 1  # steal rose between 19 and 20: the window of 20.0
+    assert [n for _, n, _ in lp["periods_ms"]] == ["actuator", "controller", "actuator",
+                                                    "controller"]
+    assert lp["periods_ms"][0] == (0.2, "actuator", 12.0)
 
 
 def _publish_until_taken(probe, pub, states, value: float, timeout_s: float = 20.0) -> None:

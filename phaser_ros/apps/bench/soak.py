@@ -137,6 +137,7 @@ class PeerChurn:
         self.env = env
         self.value = value
         self.peers = 0
+        self.started: list[float] = []  # time.monotonic() of each peer's start
         self.failures: list[str] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="peer-churn", daemon=True)
@@ -156,6 +157,7 @@ class PeerChurn:
         while not self._stop.is_set():
             kind = PEER_KINDS[i % len(PEER_KINDS)]
             extra = [repr(float(self.value()))] if kind == "setpoint" else []
+            self.started.append(time.monotonic())
             proc = subprocess.Popen([sys.executable, "-c", PEER_CODE[kind], *extra],
                                     env=self.env, stdin=subprocess.DEVNULL,
                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -179,6 +181,86 @@ _CTL_REJECTED = re.compile(r"rejected setpoints: (\d+) non-finite, (\d+) out of 
 _ACT_REJECTED = re.compile(r"commands: (\d+) non-finite refused")
 _MON = re.compile(r"(\d+) samples, (\d+) loops since the last reset, (\d+) controller cycles "
                   r"not received, (\d+) non-finite samples ignored")
+
+
+def steal_ticks() -> int:
+    """Host steal time of this VM so far (``/proc/stat``, clock ticks; -1 if unreadable)."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8])
+    except (OSError, IndexError, ValueError):
+        return -1
+
+
+#: a loop-timing window whose longest period exceeds this counts as long (ms): half the
+#: soak target (10 ms), so that there are enough of them to tell where they come from
+LONG_PERIOD_MS = 5.0
+#: a long window counts as "after a peer" if a peer started this long before its report (s):
+#: the report covers the second before it, and a peer's start-up (importing rclpy) takes ~1 s
+PEER_LOOKBACK_S = 2.5
+
+
+def long_periods(reports, peer_starts, steal, threshold_ms: float = LONG_PERIOD_MS,
+                 lookback_s: float = PEER_LOOKBACK_S) -> dict:
+    """Where the long loop periods of a soak were: per node, together, after a peer, with steal.
+
+    Parameters
+    ----------
+    reports : sequence of (float, str, float)
+        (receive time s, node, longest period in the report's window us), one
+        per loop-timing report (about 1 s windows).
+    peer_starts : sequence of float
+        Start time (s, same clock) of each churn peer.
+    steal : sequence of (float, int)
+        (time s, the host's steal ticks so far), about one per second.
+    threshold_ms, lookback_s : float
+        What counts as long; how far before a report a peer start counts.
+
+    Returns
+    -------
+    dict
+        ``windows`` / ``reports`` per node (long / all), ``both`` (long windows of
+        the controller with a long actuator window reported within 1 s),
+        ``after_peer``, ``with_steal`` (long windows of either node with a peer
+        start in the lookback / steal ticks in the second before the report), and
+        ``periods_ms`` (the long ones, with their times relative to the first report).
+    """
+    import bisect
+
+    nodes = ("controller", "actuator")
+    long = [(t, n, v / 1e3) for t, n, v in reports if v / 1e3 > threshold_ms]
+    starts = sorted(peer_starts)
+    st_t = [t for t, _ in steal]
+
+    def steal_in(t0: float, t1: float) -> int:
+        i, j = bisect.bisect_left(st_t, t0), bisect.bisect_right(st_t, t1)
+        if j - i < 1 or i == 0:
+            i = max(i - 1, 0)
+        vals = [v for _, v in steal[i:j + 1] if v >= 0]
+        return (vals[-1] - vals[0]) if len(vals) >= 2 else 0
+
+    after_peer = with_steal = 0
+    for t, _, _ in long:
+        k = bisect.bisect_right(starts, t)
+        if k and t - starts[k - 1] <= lookback_s:
+            after_peer += 1
+        if steal_in(t - 1.5, t + 0.5) > 0:
+            with_steal += 1
+    ctl = [t for t, n, _ in long if n == "controller"]
+    act = [t for t, n, _ in long if n == "actuator"]
+    both = sum(1 for t in ctl if any(abs(t - a) <= 1.0 for a in act))
+    t_first = reports[0][0] if reports else 0.0
+    return {
+        "threshold_ms": threshold_ms,
+        "peer_lookback_s": lookback_s,
+        "reports": {n: sum(1 for _, m, _ in reports if m == n) for n in nodes},
+        "windows": {n: sum(1 for _, m, _ in long if m == n) for n in nodes},
+        "both": both,
+        "after_peer": after_peer,
+        "with_steal": with_steal,
+        "periods_ms": [(round(t - t_first, 3), n, v) for t, n, v in long],
+    }
 
 
 def rss_kib(pid: int) -> float:
@@ -324,6 +406,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     loops = {"controller": {}, "actuator": {}}  # latest loop-timing / command values
     measuring = [False]
     max_period_us = {"controller": 0.0, "actuator": 0.0}
+    # (receive time, node, "Period max in window (us)") of every loop-timing report measured
+    period_reports: list[tuple[float, str, float]] = []
 
     def on_diagnostics(arr) -> None:
         for st in arr.status:
@@ -339,6 +423,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                     v = math.nan
                 if math.isfinite(v):
                     max_period_us[name] = max(max_period_us[name], v)
+                    period_reports.append((time.monotonic(), name, v))
 
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, DIAGNOSTICS_QOS)
     executor = make_executor()
@@ -361,6 +446,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     }
     children: dict[str, NodeProcess] = {}
     samples: dict[str, list[tuple[float, float]]] = {n: [] for n in NODES}
+    steal: list[tuple[float, int]] = []  # (time.monotonic(), host steal ticks so far)
     died_early: dict[str, float] = {}
     t_start = time.monotonic()
     status = 0
@@ -402,6 +488,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                           f"({c.proc.returncode})", file=sys.stderr, flush=True)
                     continue
                 samples[name].append((now - t0, rss_kib(c.pid)))
+            steal.append((now, steal_ticks()))
             if now - t0 >= duration_s:
                 break
             next_t += args.sample_s
@@ -466,6 +553,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         "peers": churn.peers if churn is not None else 0,
         "peer_failures": churn.failures if churn is not None else [],
         "max_period_ms": {n: max_period_us[n] / 1e3 for n in max_period_us},
+        "long_periods": long_periods(period_reports, churn.started if churn is not None else [],
+                                     steal),
         "loop_stalls": stalls,
         "safe_episodes": episodes,
         "stale_episodes": stale[0],
@@ -482,6 +571,12 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
           f"{stalls['controller']}, actuator {stalls['actuator']}; actuator safe-command "
           f"episodes {episodes}; controller stale-feedback episodes {stale[0]} (safe command "
           f"in {stale[1]})")
+    lp = report["long_periods"]
+    print(f"soak: 1 s windows with a period over {lp['threshold_ms']:g} ms: controller "
+          f"{lp['windows']['controller']}, actuator {lp['windows']['actuator']} (of "
+          f"{lp['reports']['controller']} / {lp['reports']['actuator']}); in the same window "
+          f"as the other loop's: {lp['both']}; a peer started in the {lp['peer_lookback_s']:g} s "
+          f"before: {lp['after_peer']}; host steal time in that second: {lp['with_steal']}")
     print(f"{'node':<11}{'RSS first':>11}{'last':>9}{'growth':>9}{'cycles':>9}{'Hz':>8}"
           f"{'overruns':>10}{'rejected':>10}{'exit':>6}")
 
