@@ -722,7 +722,7 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
 
     np.savez_compressed(out_dir / "demo_runs.npz", **{
         f"{r.signal}_{r.mode}_run{r.repeat}_{k}": np.asarray(getattr(r, k))
-        for r in runs for k in ("r", "y")})
+        for r in runs for k in ("r", "y", "cycles")})
     if args.no_plots:
         paths = []
     else:
