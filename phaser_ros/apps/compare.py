@@ -670,7 +670,8 @@ def read_config(path: str) -> tuple[Any, str | None]:
 
 def prepare(preset: str | None = None, config_path: str | None = None, quick: bool = False,
             log=None) -> dict[str, Any]:
-    """Plant, design, model and test plan for ``--preset`` or ``--config`` (see ``main``)."""
+    """Plant, design, model, test plan (and the offline identification, None with an
+    identification file) for ``--preset`` or ``--config`` (see ``main``)."""
     from ..core import actuator_id as ident_mod
     from ..core.excitation import default_plan
     from ..core.inverse import PreisachModel
@@ -678,7 +679,7 @@ def prepare(preset: str | None = None, config_path: str | None = None, quick: bo
 
     log = log or (lambda s: None)
     config = user_cfg = None
-    data = None
+    data = ident = None
     if config_path is not None:
         config, found = read_config(config_path)
         user_cfg = config
@@ -739,7 +740,7 @@ def prepare(preset: str | None = None, config_path: str | None = None, quick: bo
                        band_edge_hz=float(info.band_hz[1]),
                        nominal_amplitude=float(info.nominal_amplitude))
     return dict(preset=preset, plant=plant, config=config, model=model, plan=plan_t,
-                source=source, quasistatic_hz=q, notes=notes)
+                source=source, quasistatic_hz=q, notes=notes, identification=ident)
 
 
 def _parser() -> argparse.ArgumentParser:
