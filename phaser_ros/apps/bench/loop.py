@@ -153,6 +153,38 @@ def thread_cpu_seconds(pid: int) -> dict[str, float]:
     return out
 
 
+def kernel_preemption() -> str:
+    """The kernel's preemption model, e.g. ``"none (dynamic: none voluntary full)"``.
+
+    Under ``none`` a task in a long kernel stretch (another process starting
+    or exiting, say) is not preempted by a waking loop thread until it
+    reaches a rescheduling point, whatever the priorities. Read from
+    ``/sys/kernel/debug/sched/preempt`` (PREEMPT_DYNAMIC kernels, root) or
+    ``/proc/config.gz``; ``"unknown"`` if neither is readable.
+    """
+    try:
+        with open("/sys/kernel/debug/sched/preempt") as f:
+            modes = f.read().split()
+        current = next(m.strip("()") for m in modes if m.startswith("("))
+        return f"{current} (dynamic: {' '.join(m.strip('()') for m in modes)})"
+    except (OSError, StopIteration):
+        pass
+    try:
+        import gzip
+
+        with gzip.open("/proc/config.gz", "rt") as f:
+            config = f.read()
+        for model in ("PREEMPT_RT", "PREEMPT", "PREEMPT_VOLUNTARY", "PREEMPT_NONE"):
+            if f"\nCONFIG_{model}=y" in config:
+                dynamic = " (the build default of a PREEMPT_DYNAMIC kernel; preempt= may differ)" \
+                    if "\nCONFIG_PREEMPT_DYNAMIC=y" in config else ""
+                return {"PREEMPT_RT": "rt", "PREEMPT": "full", "PREEMPT_VOLUNTARY": "voluntary",
+                        "PREEMPT_NONE": "none"}[model] + dynamic
+    except (OSError, EOFError, ValueError):
+        pass
+    return "unknown"
+
+
 def machine_info() -> dict:
     """nproc, CPU model, kernel, load averages, Python: what the figures ran on."""
     model = "unknown"
@@ -173,7 +205,8 @@ def machine_info() -> dict:
     except (AttributeError, OSError):
         affinity = os.cpu_count()
     return {"nproc": affinity, "cpu_count": os.cpu_count(), "cpu_model": model,
-            "kernel": platform.release(), "machine": platform.machine(),
+            "kernel": platform.release(), "kernel_preemption": kernel_preemption(),
+            "machine": platform.machine(),
             "python": platform.python_version(), "loadavg_1_5_15": list(load),
             "rmw": os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp (default)")}
 

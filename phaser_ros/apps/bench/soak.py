@@ -593,6 +593,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
           f"{window_s:.0f} s; cycles/overruns over the whole run incl. warm-up)")
     for name in ("actuator", "controller"):
         print(f"{name} scheduling: {nodes[name]['scheduling']}")
+    print(f"kernel preemption: {report['machine']['kernel_preemption']}")
     if args.json:
         Path(args.json).write_text(json.dumps(jsonable(report), indent=2) + "\n")
         print(f"wrote {args.json}")
