@@ -338,9 +338,24 @@ def test_bench_soak_smoke(tmp_path):
     assert ctl["cycles"] > 0 and ctl["overruns"] >= 0 and ctl["rejected_inputs"] == 0
     assert report["nodes"]["actuator"]["overruns"] >= 0
     assert report["setpoints_changed"] > 1
+    bl = report["bare_loop"]  # the baseline beside the graph
+    assert bl["windows"] >= 5 and bl["max_period_ms"] > 0.9
+    assert "nice" in bl["scheduling"] or "SCHED_FIFO" in bl["scheduling"]
     lp = report["long_periods"]
     assert lp["reports"]["controller"] > 0 and lp["reports"]["actuator"] > 0
     assert len(lp["periods_ms"]) == lp["windows"]["controller"] + lp["windows"]["actuator"]
+
+
+def test_soak_bare_loop_summary_keeps_the_measured_span():
+    from phaser_ros.apps.bench.soak import bare_loop_summary
+
+    result = {"scheduling": "nice -20", "cycles": 9000,
+              "windows": [[1.0, 30.0], [2.0, 1.2], [3.0, 6.0], [4.0, 11.0], [5.0, 1.1],
+                          [9.5, 40.0]]}
+    s = bare_loop_summary(result, 1.5, 5.0)  # the start-up window and the late one are out
+    assert s["windows"] == 4 and s["max_period_ms"] == 11.0
+    assert s["windows_over_ms"] == {"5.0": 2, "10.0": 1}
+    assert math.isnan(bare_loop_summary({}, 0.0, 1.0)["max_period_ms"])
 
 
 def test_soak_long_periods_are_attributed_to_peers_steal_and_each_other():

@@ -263,6 +263,82 @@ def long_periods(reports, peer_starts, steal, threshold_ms: float = LONG_PERIOD_
     }
 
 
+def bare_loop(seconds: float, rate_hz: float = 1000.0, stop: threading.Event | None = None
+              ) -> dict:
+    """The soak's baseline: the nodes' fixed-rate loop with an empty cycle, no ROS, no DDS.
+
+    Same process scheduling as the loop nodes (``PHASER_ROS_NICE``, default
+    nice -20 with its own autogroup; ``PHASER_ROS_RT_PRIORITY`` if set) and
+    the same :class:`~phaser_ros.ros.loop.FixedRateLoop` (absolute
+    ``clock_nanosleep``, EEVDF slice, catch-up); whatever long periods it has
+    come from the machine (scheduler, host), not from the middleware or the GIL.
+
+    Returns
+    -------
+    dict
+        ``scheduling`` (what the process and the loop thread got), ``cycles``,
+        and ``windows``: ``[t_s, longest period in the window ms]`` per 1 s
+        window, ``t_s`` on ``time.monotonic`` (shared by every process of the
+        host) at the window's end.
+    """
+    from phaser_ros.ros.loop import FixedRateLoop
+    from phaser_ros.ros.runtime import RT_ENV, process_nice, realtime_process, weight_process
+
+    prio = os.environ.get(RT_ENV, "").strip()
+    if prio.isdigit() and int(prio) > 0:
+        sched = realtime_process(int(prio))
+    else:
+        sched = weight_process(process_nice()[0])
+    windows: list[list[float]] = []
+    state = {"prev": math.nan, "max": 0.0, "end": time.monotonic() + 1.0}
+
+    def cycle(t: float) -> None:
+        gap = t - state["prev"]
+        state["prev"] = t
+        if gap > state["max"]:
+            state["max"] = gap
+        now = time.monotonic()
+        if now >= state["end"]:
+            windows.append([now, state["max"] * 1e3])
+            state["max"] = 0.0
+            state["end"] = now + 1.0
+
+    loop = FixedRateLoop(rate_hz, cycle, name="bare-loop",
+                         rt_priority=int(prio) if prio.isdigit() else 0)
+    loop.start()
+    (stop or threading.Event()).wait(seconds)
+    loop.stop()
+    return {"scheduling": f"{sched} | loop thread: {loop.rt_status}",
+            "cycles": loop.stats.cycles, "windows": windows}
+
+
+def _bare_loop_main() -> None:
+    """``python -c`` entry of the baseline child: :func:`bare_loop` for at most ``argv[1]`` s
+    or until SIGTERM, then its result as one JSON line."""
+    import signal
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    print(json.dumps(bare_loop(float(sys.argv[1]), stop=stop)), flush=True)
+
+
+def bare_loop_summary(result: dict, t_from: float, t_to: float) -> dict:
+    """The baseline's longest period and long windows between ``t_from`` and ``t_to``.
+
+    Parameters
+    ----------
+    result : dict
+        What :func:`bare_loop` returned.
+    t_from, t_to : float
+        The soak's measured span (``time.monotonic``, s).
+    """
+    w = [v for t, v in result.get("windows", []) if t_from <= t <= t_to + 1.0]
+    return {"scheduling": result.get("scheduling"), "windows": len(w),
+            "max_period_ms": max(w) if w else math.nan,
+            "windows_over_ms": {str(LONG_PERIOD_MS): sum(1 for v in w if v > LONG_PERIOD_MS),
+                                "10.0": sum(1 for v in w if v > 10.0)}}
+
+
 def rss_kib(pid: int) -> float:
     """``VmRSS`` of process ``pid`` in KiB (NaN if it is gone)."""
     try:
@@ -362,6 +438,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     ap.add_argument("--startup-timeout-s", type=float, default=60.0)
     ap.add_argument("--domain-id", type=int, default=None)
     ap.add_argument("--log-dir", default=None, help="node logs (default: a temp dir)")
+    ap.add_argument("--no-baseline", dest="baseline", action="store_false",
+                    help="do not run the bare-loop baseline beside the graph (the nodes' "
+                         "fixed-rate loop with an empty cycle, same scheduling, no ROS)")
     args = ap.parse_args(argv)
     for name in ("minutes", "sample_s", "rate_hz", "setpoint_rate_hz"):
         v = getattr(args, name)
@@ -451,11 +530,22 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     t_start = time.monotonic()
     status = 0
     churn = None
+    bare = None
+    t_measured = (math.nan, math.nan)
     try:
         print(f"soak: {' '.join(NODES)} on ROS_DOMAIN_ID {args.domain_id} (logs in {log_dir})",
               flush=True)
         for name in NODES:
             children[name] = _spawn_node(name, params[name], env, log_dir)
+        if args.baseline:
+            import subprocess
+
+            bare = subprocess.Popen(
+                [sys.executable, "-c", "from phaser_ros.apps.bench.soak import _bare_loop_main\n"
+                 "_bare_loop_main()", repr(args.startup_timeout_s + args.warmup_s
+                                          + args.minutes * 60.0 + 20.0)],
+                env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT, text=True, start_new_session=True)
         deadline = time.monotonic() + args.startup_timeout_s
         while seen["n"] < 10:
             if time.monotonic() > deadline:
@@ -494,6 +584,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             next_t += args.sample_s
             time.sleep(max(0.0, min(next_t, t0 + duration_s) - time.monotonic()))
         measured_s = time.monotonic() - t0
+        t_measured = (t0, t0 + measured_s)
         if churn is not None:
             churn.stop()
         time.sleep(2.5)  # two more diagnostics reports: stalls that just ended are in them
@@ -512,6 +603,19 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         for name in ("setpoint", "monitor", "controller", "actuator"):
             if name in children:
                 codes[name] = children[name].stop()
+        bare_result = {}
+        if bare is not None:
+            import signal
+            import subprocess
+
+            bare.send_signal(signal.SIGTERM)
+            try:
+                out = bare.communicate(timeout=10.0)[0]
+                bare_result = json.loads(out.strip().splitlines()[-1])
+            except (subprocess.TimeoutExpired, ValueError, IndexError) as exc:
+                bare.kill()
+                bare.communicate()
+                print(f"soak: the bare-loop baseline gave no result ({exc!r})", file=sys.stderr)
         spinning[0] = False
         spin_thread.join(timeout=5.0)
         node.destroy_node()
@@ -553,6 +657,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         "peers": churn.peers if churn is not None else 0,
         "peer_failures": churn.failures if churn is not None else [],
         "max_period_ms": {n: max_period_us[n] / 1e3 for n in max_period_us},
+        "bare_loop": (bare_loop_summary(bare_result, *t_measured) if bare_result
+                      else None),
         "long_periods": long_periods(period_reports, churn.started if churn is not None else [],
                                      steal),
         "loop_stalls": stalls,
@@ -577,6 +683,12 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
           f"{lp['reports']['controller']} / {lp['reports']['actuator']}); in the same window "
           f"as the other loop's: {lp['both']}; a peer started in the {lp['peer_lookback_s']:g} s "
           f"before: {lp['after_peer']}; host steal time in that second: {lp['with_steal']}")
+    bl = report["bare_loop"]
+    if bl is not None:
+        print(f"soak: baseline, the same fixed-rate loop with an empty cycle and no ROS "
+              f"(same scheduling, beside the graph): max period {bl['max_period_ms']:.2f} ms; "
+              f"1 s windows over {LONG_PERIOD_MS:g} ms: {bl['windows_over_ms'][str(LONG_PERIOD_MS)]}"
+              f", over 10 ms: {bl['windows_over_ms']['10.0']} (of {bl['windows']})")
     print(f"{'node':<11}{'RSS first':>11}{'last':>9}{'growth':>9}{'cycles':>9}{'Hz':>8}"
           f"{'overruns':>10}{'rejected':>10}{'exit':>6}")
 
