@@ -66,6 +66,8 @@ from phaser_ros.ros.diagnostics import (
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS
 from phaser_ros.ros.runtime import now_ns, run_node
+from phaser_ros.ros.stamps import stamp_to_ns
+from phaser_ros.ros.trace import from_env as trace_from_env
 from phaser_ros.ros.wire import CdrWriter
 
 __all__ = ["ActuatorNode", "PARAMETERS", "main"]
@@ -137,6 +139,14 @@ class ActuatorNode(PhaserNode):
         self.rejected_commands = 0
         self.commands_beyond_limit = 0
         self.resets = 0
+        # per-tick trace for offline timing analysis (PHASER_ROS_TRACE_DIR; phaser_ros.ros.trace)
+        self._trace, self._trace_dir = trace_from_env(
+            ("deadline_ns", "t_ns", "cmd_stamp_ns", "cmd_rx", "pub_ns", "timed_out"),
+            ("u", "y"))
+        self._cmd_ns = 0  # stamp of the newest valid command (traced only)
+        self._cmd_rx = 0  # valid commands received (traced only)
+        self._pub_ns = 0
+        self._y = math.nan
 
         # both 1 kHz publishes send CDR bytes written by phaser_ros.ros.wire (the same
         # messages on the wire, ~1/4 of the typed publish's cost); frame_id: the preset
@@ -176,6 +186,9 @@ class ActuatorNode(PhaserNode):
             self.commands_beyond_limit += 1
         self._u = u
         self._u_t = monotonic()
+        if self._trace is not None:
+            self._cmd_ns = stamp_to_ns(msg.header.stamp)
+            self._cmd_rx += 1
 
     def _on_reset(self, request, response):
         self._reset_requested = True
@@ -257,6 +270,9 @@ class ActuatorNode(PhaserNode):
             self._before_first_command = False
             u = self._u
         self._step_publish(u)
+        if self._trace is not None:
+            self._trace.add((int(self.loop.deadline * 1e9), int(t * 1e9), self._cmd_ns,
+                             self._cmd_rx, self._pub_ns, int(self._timed_out)), (u, self._y))
 
     def _step_publish(self, u: float) -> None:
         self.applied = u
@@ -264,7 +280,9 @@ class ActuatorNode(PhaserNode):
             self._reset_requested = False
             self.plant.reset(u)
         y = self.plant.step(u)
-        sec, nsec = divmod(now_ns(), 1_000_000_000)
+        ns = now_ns()
+        self._pub_ns, self._y = ns, y
+        sec, nsec = divmod(ns, 1_000_000_000)
         self.pub.publish(self._pack(sec, nsec, y))
         self.pub_applied.publish(self._pack(sec, nsec, u))  # the displacement's stamp: the key
 
@@ -285,6 +303,9 @@ class ActuatorNode(PhaserNode):
             self.get_logger().info(f"shutdown: actuator left at the safe command {self._safe:g}")
         except Exception as exc:  # noqa: BLE001 - shutdown must complete
             self.get_logger().warning(f"cannot apply the safe command at shutdown: {exc!r}")
+        if self._trace is not None:
+            path = self._trace.save(self._trace_dir / "actuator_trace.npz")
+            self.get_logger().info(f"trace: {self._trace.count} ticks to {path}")
 
     def destroy_node(self):
         self.shutdown()  # the loop thread must not take from a destroyed reader

@@ -135,6 +135,7 @@ from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, SETPOINT_STREAM_QOS, STATE_QOS
 from phaser_ros.ros.runtime import executor_name, now_ns, realtime_thread, run_node
 from phaser_ros.ros.stamps import stamp_to_ns
+from phaser_ros.ros.trace import from_env as trace_from_env
 from phaser_ros.ros.wire import CdrWriter
 
 __all__ = ["ControllerNode", "PARAMETERS", "CONTROLLER_PARAMETERS", "main"]
@@ -325,6 +326,13 @@ class ControllerNode(PhaserNode):
         #: aligned loops: this cycle's sample is stamped after deadline - phase (module doc)
         self._phase_s = p["phase_us"] * 1e-6 if p["phase_us"] >= 0 else -1.0
         self.latency_us = RingStats(10000)
+        # per-cycle trace for offline timing analysis (PHASER_ROS_TRACE_DIR; phaser_ros.ros.trace)
+        # fb: 0 this period's sample already in, 1 waited for it, 2 wait timed out (previous
+        # sample), 3 timed out and extrapolated, 4 no wait (stale feedback or wait 0)
+        self._trace, self._trace_dir = trace_from_env(
+            ("deadline_ns", "t_ns", "deadline_wall_ns", "cycle", "disp_stamp_ns", "fb",
+             "ref_stamp_ns", "passed_over", "cmd_ns"), ("r", "y", "u"))
+        self._fb = 4
 
         # the 1 kHz publishes send CDR bytes written by phaser_ros.ros.wire (the same messages
         # on the wire, ~1/10 of the typed publish's conversion cost)
@@ -563,11 +571,14 @@ class ControllerNode(PhaserNode):
         while newest is not None:  # depth 1: normally at most one
             self._on_displacement(newest)
             newest = d.take()
+        self._fb = 4
         if self._wait_s <= 0.0 or self.sup.stale:
             return  # no wait while the feedback is stale (no actuator): nothing is coming
         boundary_ns = self._wall_ns(self.loop.deadline - self._phase_s)
+        self._fb = 0
         if self._disp[1] >= boundary_ns:
             return  # this period's (or a later one's, when catching up) is in
+        self._fb = 1
         end = monotonic() + self._wait_s
         remaining = self._wait_s
         while d.wait(remaining):
@@ -581,6 +592,7 @@ class ControllerNode(PhaserNode):
             if remaining <= 0.0:
                 break
         self.feedback_wait_timeouts += 1
+        self._fb = 2
         if self._extrapolate:
             # this period's sample is missing: extrapolate the last two one period on, if they
             # are consecutive periods' (stamps one period apart, the newer before the boundary)
@@ -591,6 +603,7 @@ class ControllerNode(PhaserNode):
                 if y is not None:  # stamp and arrival stay the real sample's
                     self._disp = (y, ns1, self._disp[2])
                     self.extrapolated_cycles += 1
+                    self._fb = 3
 
     def _state_pack_for(self, mode: str):
         """The controller_state writer for ``mode`` (one per mode, built on first use)."""
@@ -637,6 +650,11 @@ class ControllerNode(PhaserNode):
             sec, nsec, r, y, r - y, u, ctrl.angle_deg, ctrl.magnitude, ctrl.saturated,
             sup.closed, stats.cycles, period, stats.compute_us.last, period - self._nominal_us,
             stats.overruns, latency, self._rejected + self.stamped_refused))
+        if self._trace is not None:
+            dl = self.loop.deadline
+            self._trace.add((int(dl * 1e9), int(t * 1e9), self._wall_ns(dl), stats.cycles, y_ns,
+                             self._fb, self.scheduled.last_stamp_ns, self.scheduled.passed_over,
+                             ns), (r, y, u))
         return t_ready
 
     # ------------------------------------------------------------ diagnostics
@@ -772,6 +790,14 @@ class ControllerNode(PhaserNode):
             f"{self.sup.reference_timeouts} ({self.sup.reference_stale_cycles} cycles); "
             f"feedback wait timeouts {self.feedback_wait_timeouts} (extrapolated "
             f"{self.extrapolated_cycles})")
+
+    def shutdown(self) -> None:
+        if self._shut:
+            return
+        super().shutdown()
+        if self._trace is not None:
+            path = self._trace.save(self._trace_dir / "controller_trace.npz")
+            self.get_logger().info(f"trace: {self._trace.count} cycles to {path}")
 
     def destroy_node(self):
         self._worker.close()
