@@ -6,7 +6,7 @@ controller computed for that tick (the ringing the command path alone caused).
 Usage: tools/kick_replay.py TRACE_DIR (see tools/kick_attribution.py)
 """
 import sys, numpy as np
-sys.path.insert(0, str(ka_dir)) if False else sys.path.insert(0, __import__('os').path.dirname(__file__))
+sys.path.insert(0, __import__('os').path.dirname(__file__))
 import kick_attribution as ka
 from phaser_ros.core.transducer import make_transducer
 from scipy.signal import butter,sosfiltfilt
