@@ -15,7 +15,7 @@ import math
 import pytest
 
 from phaser_ros.core.supervisor import (LoopSupervisor, ScheduledReference,
-                                        extrapolate_missing_sample)
+                                        MissingCommandEstimator, extrapolate_missing_sample)
 
 DT = 1e-3  # cycle period (s)
 TIMEOUT = 0.05
@@ -296,3 +296,92 @@ def test_scheduled_reference_tolerance_is_half_a_period():
 def test_scheduled_reference_invalid_settings_refused(kw):
     with pytest.raises(ValueError):
         ScheduledReference(**kw)
+
+
+# ------------------------------------------------------- MissingCommandEstimator
+def _feed(est, values, b0=10 * P, jitter=(150_000, 420_000, 260_000)):
+    """Real commands of consecutive periods, each on time for its tick; the boundary of the
+    tick after the last one."""
+    for i, v in enumerate(values):
+        b = b0 + i * P
+        assert est.command(v, b + jitter[i % len(jitter)], b) == v  # on time: as it is
+    return b0 + len(values) * P, b0 + (len(values) - 1) * P + jitter[(len(values) - 1)
+                                                                      % len(jitter)]
+
+
+def test_missing_command_moves_on_by_the_smaller_of_last_and_mean_step_bounded():
+    est = MissingCommandEstimator(P, trend_periods=5, max_periods=3)
+    ramp = [0.10 + 0.02 * i for i in range(6)]  # a steady trend of 0.02 per period
+    b, ns = _feed(est, ramp)
+    u1 = ramp[-1]
+    assert est.command(u1, ns, b) == pytest.approx(u1 + 0.02)  # one period missing
+    assert est.command(u1, ns, b + P) == pytest.approx(u1 + 0.04)  # two
+    assert est.command(u1, ns, b + 3 * P) == pytest.approx(u1 + 0.06)  # capped at 3
+    assert (est.missing, est.estimated) == (3, 3)
+    # the late command arrives (stamped in its period): it is the newest real one
+    late = u1 + 0.02
+    assert est.command(late, ns + P, b + 4 * P) == pytest.approx(late + 3 * 0.02)
+    # a command that accelerates: the mean step (smaller) bounds the estimate
+    est2 = MissingCommandEstimator(P)
+    acc = [0.0, 0.0, 0.0, 0.0, 0.01, 0.06]  # last step 0.05, mean 0.012
+    b, ns = _feed(est2, acc)
+    assert est2.command(0.06, ns, b) == pytest.approx(0.06 + 0.012)
+    # decelerating: the last step (smaller) bounds it
+    est3 = MissingCommandEstimator(P)
+    dec = [0.0, -0.05, -0.09, -0.12, -0.14, -0.145]  # last -0.005, mean -0.029
+    b, ns = _feed(est3, dec)
+    assert est3.command(-0.145, ns, b) == pytest.approx(-0.15)
+
+
+def test_missing_command_held_when_ringing_reversing_gapped_or_short_history():
+    est = MissingCommandEstimator(P)
+    b, ns = _feed(est, [0.0, 0.02, 0.04, 0.06, 0.08, 0.07])  # a reversal: signs differ
+    assert est.command(0.07, ns, b) == 0.07
+    est = MissingCommandEstimator(P)
+    b, ns = _feed(est, [0.0, 0.03, -0.01, 0.02, -0.02, -0.005])  # ringing: +0.015, -0.001
+    assert est.command(-0.005, ns, b) == -0.005
+    est = MissingCommandEstimator(P)
+    b, ns = _feed(est, [0.0, 0.03, -0.01, 0.02, -0.02, 0.01])  # ringing on a slow trend
+    assert est.command(0.01, ns, b) == pytest.approx(0.01 + 0.002)  # the mean: 0.002
+    est = MissingCommandEstimator(P)
+    b, ns = _feed(est, [0.1, 0.2, 0.3])  # too short a history
+    assert est.command(0.3, ns, b) == 0.3
+    # a gap in the history (a period without a command): held
+    est = MissingCommandEstimator(P)
+    for i, v in enumerate([0.1, 0.2, 0.3, 0.4, 0.5, 0.6]):
+        bi = 10 * P + i * P + (P if i >= 3 else 0)
+        est.command(v, bi + 200_000, bi)
+    assert est.command(0.6, bi + 200_000, bi + P) == 0.6
+    assert est.estimated == 0
+    # this tick's own command: always as it is, also beyond the bounds
+    est = MissingCommandEstimator(P, lo=-1.0, hi=1.0)
+    b, ns = _feed(est, [0.5, 0.6, 0.7, 0.8, 0.9, 1.0])
+    assert est.command(1.0, ns, b) == 1.0  # the estimate stays within [lo, hi]
+    assert est.command(7.0, b + 100, b) == 7.0  # this tick's, beyond hi: as it is
+    assert est.command(7.0, b + 100, b + P) == 7.0  # missing: no further beyond hi
+    est.reset()
+    assert est.command(7.0, b + 100, b + 2 * P) == 7.0
+
+
+def test_missing_command_late_stream_held_after_max_periods():
+    """Every command a period late: estimated for max_periods ticks, then held as it is
+    until a tick gets its own command again."""
+    est = MissingCommandEstimator(P, max_periods=2)
+    b, ns = _feed(est, [0.01 * i for i in range(6)])
+    got = []
+    for i in range(5):  # each tick, the previous tick's command arrives, late
+        v = 0.05 + 0.01 * (i + 1)
+        got.append(est.command(v, ns + (i + 1) * P, b + (i + 1) * P))
+    assert got[:2] == [pytest.approx(0.07), pytest.approx(0.08)]
+    assert got[2:] == [pytest.approx(0.08), pytest.approx(0.09), pytest.approx(0.10)]
+    assert est.command(0.2, b + 6 * P + 10, b + 6 * P) == 0.2  # on time again
+    assert est._late == 0
+
+
+def test_missing_command_estimator_rejects_bad_settings():
+    for kw, match in ((dict(period_ns=0), "period_ns"), (dict(period_ns=P, trend_periods=0),
+                                                          "trend_periods"),
+                      (dict(period_ns=P, max_periods=0), "max_periods"),
+                      (dict(period_ns=P, lo=1.0, hi=0.0), "lo")):
+        with pytest.raises(ValueError, match=match):
+            MissingCommandEstimator(**kw)

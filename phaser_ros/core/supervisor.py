@@ -50,8 +50,8 @@ from typing import NamedTuple
 
 import bisect
 
-__all__ = ["LoopSupervisor", "REFERENCE_ACTIONS", "ScheduledReference", "StaleEpisode",
-           "extrapolate_missing_sample"]
+__all__ = ["LoopSupervisor", "MissingCommandEstimator", "REFERENCE_ACTIONS",
+           "ScheduledReference", "StaleEpisode", "extrapolate_missing_sample"]
 
 #: what a reference timeout does: hold the command in force, or command safe_command
 REFERENCE_ACTIONS = ("hold", "safe")
@@ -409,3 +409,121 @@ class ScheduledReference:
         """Drop the pending samples (the counters stay)."""
         self._stamps.clear()
         self._values.clear()
+
+
+class MissingCommandEstimator:
+    """An actuator's command for a tick whose own command has not arrived.
+
+    The command for a tick is the one sent during the period before it
+    (stamped at or after that period's start, ``boundary_ns``). When the
+    newest command is older -- late in transit, the controller late or
+    skipped, the actuator's own process starved at its tick -- holding it
+    errs by the command's change over the missing periods, a step that rings
+    a lightly damped plant. Instead the newest real command ``u1`` is moved
+    on by the command's own trend, bounded:
+
+    * ``n`` = periods missing (1 for the previous tick's command), at most
+      ``max_periods`` (then the estimate stays there);
+    * per period the *smaller* of the last step ``u1 - u0`` and the mean step
+      over the last ``trend_periods`` periods, and only when the two have the
+      same sign -- an oscillating command (ringing) or one at a reversal is
+      held as it is; so the estimate lies between the held command and both
+      linear extrapolations, never beyond the command's trend;
+    * only from ``trend_periods + 1`` real commands of consecutive periods
+      (stamps one period apart within half a period): after a gap, a
+      restart or at a lower rate it holds;
+    * within ``[lo, hi]`` (the driver's range), or no further beyond it than ``u1``;
+    * a late *stream* is held: once ``max_periods`` ticks in a row found a
+      new command that was still not this tick's (every command a period
+      late: a controller out of phase, a slower one), the newest is held as it
+      is until a tick gets its own command again -- no prediction in the loop
+      for good, only across a transient.
+
+    Non-finite commands must be refused by the caller before :meth:`command`.
+
+    Parameters
+    ----------
+    period_ns : int
+        The actuator's period (ns), > 0.
+    trend_periods : int
+        Periods of the mean-step baseline, >= 1 (5 at 1 kHz: one period of a
+        200 Hz ringing, which then cancels out of the mean).
+    max_periods : int
+        Longest extrapolation (periods), >= 1.
+    lo, hi : float
+        Bounds of the estimate (not of a real command).
+
+    Raises
+    ------
+    ValueError
+        A non-positive period, ``trend_periods`` or ``max_periods`` < 1, ``lo`` > ``hi``.
+    """
+
+    def __init__(self, period_ns: int, trend_periods: int = 5, max_periods: int = 3,
+                 lo: float = -math.inf, hi: float = math.inf) -> None:
+        if not (isinstance(period_ns, int) and period_ns > 0):
+            raise ValueError(f"period_ns must be an int > 0, got {period_ns!r}")
+        if not (isinstance(trend_periods, int) and trend_periods >= 1):
+            raise ValueError(f"trend_periods must be an int >= 1, got {trend_periods!r}")
+        if not (isinstance(max_periods, int) and max_periods >= 1):
+            raise ValueError(f"max_periods must be an int >= 1, got {max_periods!r}")
+        if not lo <= hi:
+            raise ValueError(f"lo {lo!r} must be <= hi {hi!r}")
+        self.period_ns = period_ns
+        self.trend_periods = trend_periods
+        self.max_periods = max_periods
+        self.lo, self.hi = float(lo), float(hi)
+        self._hist: deque[tuple[int, float]] = deque(maxlen=trend_periods + 1)
+        self._tick_ns = -1  # the newest stamp at the previous tick
+        self._late = 0  # ticks in a row whose newest command was new but not theirs
+        self.missing = 0  # ticks whose command was missing
+        self.estimated = 0  # of them, run on an estimate (not held)
+
+    def reset(self) -> None:
+        """Forget the command history (the next estimate needs a full one again)."""
+        self._hist.clear()
+        self._late = 0
+
+    def _step(self) -> float:
+        h = self._hist
+        if len(h) <= self.trend_periods:
+            return 0.0
+        half = self.period_ns // 2
+        prev = None
+        for ns, _u in h:
+            if prev is not None and abs((ns - prev) - self.period_ns) >= half:
+                return 0.0  # not consecutive periods' commands
+            prev = ns
+        last = h[-1][1] - h[-2][1]
+        mean = (h[-1][1] - h[0][1]) / self.trend_periods
+        if last > 0.0 and mean > 0.0:
+            return min(last, mean)
+        if last < 0.0 and mean < 0.0:
+            return max(last, mean)
+        return 0.0
+
+    def command(self, u1: float, ns1: int, boundary_ns: int) -> float:
+        """This tick's command from the newest valid one ``(u1, ns1)`` (value, stamp ns)."""
+        h = self._hist
+        if not h or ns1 > h[-1][0]:
+            h.append((ns1, u1))
+        elif ns1 < h[-1][0]:  # older than one seen (clock step, restart): start over
+            h.clear()
+            h.append((ns1, u1))
+        new, self._tick_ns = ns1 != self._tick_ns, ns1
+        if ns1 >= boundary_ns:
+            self._late = 0
+            return u1
+        self.missing += 1
+        if new:
+            self._late += 1
+        if self._late > self.max_periods:
+            return u1  # a late stream: held as it is
+        step = self._step()
+        if step == 0.0:
+            return u1
+        n = min(-(-(boundary_ns - ns1) // self.period_ns), self.max_periods)
+        est = u1 + n * step
+        est = min(max(est, min(self.lo, u1)), max(self.hi, u1))
+        self.estimated += 1
+        return est

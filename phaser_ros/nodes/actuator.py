@@ -21,6 +21,21 @@ counted; a command beyond the preset's driver limit is passed on (the plant
 saturates physically, as the amplifier would) and counted, visible in
 ``/diagnostics``. Neither is clamped silently.
 
+Missing command (``missing_command_action``): the command for a tick is the
+one the controller sent during the period before it (stamped after that
+period's start). When the newest is older -- late in transit, the controller
+late, or this process starved at its tick -- holding it errs by the command's
+change over the missing periods, a step that rings the piezo's 200 Hz
+resonance (the dominant start of the demo's ringing events, traced with
+``tools/kick_attribution.py``). With ``trend`` (the default) the newest
+command is moved on by its own trend, bounded
+(:class:`phaser_ros.core.supervisor.MissingCommandEstimator`): per missing
+period the smaller of the last step and the mean step over the last 5
+periods, only if they agree in sign (a ringing or reversing command is
+held), at most 3 periods, only from commands of consecutive periods, within
+the driver limit, and a stream whose every command is late is held after 3
+ticks; counted. ``hold`` keeps the newest as it is.
+
 Late command, command timeout: while the latest valid command is younger
 than ``command_timeout_s`` (default 0.5 s) the plant keeps being stepped
 with it -- a controller that stalls for less than that (scheduler, a
@@ -51,6 +66,7 @@ from collections import deque
 from std_srvs.srv import Trigger
 
 from msg_defs.msg import StampedScalar
+from phaser_ros.core.supervisor import MissingCommandEstimator
 from phaser_ros.core.transducer import PRESETS, make_transducer
 from phaser_ros.ros.base import PhaserNode, monotonic
 from phaser_ros.ros.direct import DirectSubscription
@@ -100,6 +116,11 @@ PARAMETERS = (
               "'loop': the loop thread takes the latest command at each tick; 'executor': "
               "the subscription callback hands it over", choices=("loop", "executor"),
               read_only=True),
+    ParamSpec("missing_command_action", "trend",
+              "this tick's command missing (the newest one a period or more old): 'trend' "
+              "moves the newest on by its own bounded trend (smaller of the last and the "
+              "mean step, same sign only, at most 3 periods), 'hold' keeps it",
+              choices=("trend", "hold"), read_only=True),
     ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics reports", units="s",
               range=(0.05, 60.0), read_only=True),
 )
@@ -121,6 +142,11 @@ class ActuatorNode(PhaserNode):
         # latest-value handoff (written by the executor thread, read by the loop)
         self._u = 0.0
         self._u_t = -math.inf  # arrival of the last valid command (monotonic s)
+        self._u_ns = 0  # its stamp (ns, the controller's wall clock)
+        self._period_ns = int(round(1e9 / self.rate_hz))
+        self._estimator = (MissingCommandEstimator(self._period_ns, lo=-info.command_limit,
+                                                   hi=info.command_limit)
+                           if p["missing_command_action"] == "trend" else None)
         self._safe = float(p["safe_command"])
         self._cmd_timeout_s = float(p["command_timeout_s"])
         self._timed_out = False
@@ -185,9 +211,10 @@ class ActuatorNode(PhaserNode):
         if abs(u) > self.info.command_limit:
             self.commands_beyond_limit += 1
         self._u = u
+        self._u_ns = stamp_to_ns(msg.header.stamp)
         self._u_t = monotonic()
         if self._trace is not None:
-            self._cmd_ns = stamp_to_ns(msg.header.stamp)
+            self._cmd_ns = self._u_ns
             self._cmd_rx += 1
 
     def _on_reset(self, request, response):
@@ -237,6 +264,9 @@ class ActuatorNode(PhaserNode):
         stat.add("Command timeouts", self.command_timeouts)
         stat.add("Safe cycles", self.safe_cycles)
         stat.add("Safe-command episodes after the first command", self.safe_episodes)
+        if self._estimator is not None:
+            stat.add("Ticks without their command", self._estimator.missing)
+            stat.add("Of them on the trend estimate", self._estimator.estimated)
         episode, self._episode_error = self._episode_error, ""
         if math.isinf(age):
             stat.summary(WARN, f"no command received: applying safe command {self._safe:g}")
@@ -269,6 +299,11 @@ class ActuatorNode(PhaserNode):
             # the next timeout is then a real one, not "before the first command"
             self._before_first_command = False
             u = self._u
+            est = self._estimator
+            if est is not None:  # this tick's command is stamped after the previous tick
+                boundary_ns = now_ns() - int((monotonic() - self.loop.deadline) * 1e9) \
+                    - self._period_ns
+                u = est.command(u, self._u_ns, boundary_ns)
         self._step_publish(u)
         if self._trace is not None:
             self._trace.add((int(self.loop.deadline * 1e9), int(t * 1e9), self._cmd_ns,
@@ -291,7 +326,10 @@ class ActuatorNode(PhaserNode):
             f"commands: {self.rejected_commands} non-finite refused, "
             f"{self.commands_beyond_limit} beyond the driver limit; resets {self.resets}; "
             f"command timeouts {self.command_timeouts} ({self.safe_cycles} cycles at the safe "
-            f"command; {self.safe_episodes} episodes after the first command)")
+            f"command; {self.safe_episodes} episodes after the first command)"
+            + ("" if self._estimator is None else
+               f"; ticks without their command {self._estimator.missing} "
+               f"({self._estimator.estimated} on the trend estimate)"))
 
     def shutdown(self) -> None:
         """Stop the loop, leave the plant at ``safe_command`` (published) and log it."""
