@@ -15,7 +15,8 @@ import math
 import pytest
 
 from phaser_ros.core.supervisor import (LoopSupervisor, ScheduledReference,
-                                        MissingCommandEstimator, extrapolate_missing_sample)
+                                        MissingCommandEstimator, command_for_tick,
+                                        extrapolate_missing_sample)
 
 DT = 1e-3  # cycle period (s)
 TIMEOUT = 0.05
@@ -398,6 +399,16 @@ def test_missing_command_late_stream_held_after_max_periods():
     assert got[2:] == [pytest.approx(0.08), pytest.approx(0.09), pytest.approx(0.10)]
     assert est.command(0.2, b + 6 * P + 10, b + 6 * P) == 0.2  # on time again
     assert est._late == 0
+
+
+def test_a_late_tick_does_not_apply_a_later_ticks_command():
+    d = 20 * P  # the tick's deadline (wall)
+    assert command_for_tick((0.5, d - 300_000), (0.4, d - P - 300_000), d) == (0.5, d - 300_000)
+    # the newest was sent after the deadline (the tick runs late): the one before it
+    assert command_for_tick((0.6, d + 800_000), (0.5, d - 300_000), d) == (0.5, d - 300_000)
+    # nothing older (none, or also later): the newest, as before
+    assert command_for_tick((0.6, d + 800_000), (0.0, 0), d) == (0.6, d + 800_000)
+    assert command_for_tick((0.7, d + 1_800_000), (0.6, d + 800_000), d) == (0.7, d + 1_800_000)
 
 
 def test_missing_command_estimator_rejects_bad_settings():

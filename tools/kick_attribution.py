@@ -17,6 +17,10 @@ joined stamps:
   never ran: an overrun), ``cmd_ctrl_late`` (it ran, but started late, after
   tick k) or ``cmd_transport_late`` (it ran in time, its command reached the
   actuator after tick k);
+* ``cmd_ahead``: it applied a later tick's command (a late-running tick took
+  a command sent after its own deadline);
+* ``act_late``, ``act_skipped``: the actuator's tick started 300 us or more
+  late, or never ran (its loop skipped it);
 * ``fb_old``: the controller cycle of grid k ran on a displacement older than
   tick k's (fb 2: wait timed out, held; fb 3: extrapolated, ``fb_extrapolated``);
 * ``fb_ahead``: it ran on a later tick's (a late or caught-up controller cycle);
@@ -50,7 +54,7 @@ ACT_LATE_NS = 300_000
 #: primary cause among the anomalies of the earliest tick: the root ones first
 PRECEDENCE = ("act_skipped", "act_late", "ctrl_skipped", "ctrl_late", "cmd_ctrl_skipped",
               "cmd_ctrl_late", "cmd_transport_late", "fb_extrapolated", "fb_old", "fb_ahead",
-              "ref_missed", "cmd_missing")
+              "ref_missed", "cmd_ahead", "cmd_missing")
 FS = 1000.0
 
 
@@ -68,7 +72,7 @@ def anomalies(act: dict, ctl: dict, sp: dict) -> dict[str, set]:
     out: dict[str, set] = {k: set() for k in (
         "cmd_missing", "cmd_ctrl_skipped", "cmd_ctrl_late", "cmd_transport_late", "fb_old",
         "fb_extrapolated", "fb_ahead", "ref_missed", "ctrl_late", "act_skipped", "act_late",
-        "ctrl_skipped")}
+        "ctrl_skipped", "cmd_ahead")}
     ka = grid(act["deadline_ns"])
     kc = grid(ctl["deadline_ns"])
     ks = grid(sp["deadline_ns"])
@@ -92,6 +96,8 @@ def anomalies(act: dict, ctl: dict, sp: dict) -> dict[str, set]:
         j = ctl_by_cmd.get(int(act["cmd_stamp_ns"][i]))
         if j is None:
             continue
+        if int(kc[j]) > k - 1:
+            out["cmd_ahead"].add(k)
         if int(kc[j]) < k - 1:
             out["cmd_missing"].add(k)
             want = ctl_by_k.get(k - 1)

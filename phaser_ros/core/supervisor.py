@@ -51,7 +51,8 @@ from typing import NamedTuple
 import bisect
 
 __all__ = ["LoopSupervisor", "MissingCommandEstimator", "REFERENCE_ACTIONS",
-           "ScheduledReference", "StaleEpisode", "extrapolate_missing_sample"]
+           "ScheduledReference", "StaleEpisode", "extrapolate_missing_sample",
+           "command_for_tick"]
 
 #: what a reference timeout does: hold the command in force, or command safe_command
 REFERENCE_ACTIONS = ("hold", "safe")
@@ -414,6 +415,25 @@ class ScheduledReference:
         """Drop the pending samples (the counters stay)."""
         self._stamps.clear()
         self._values.clear()
+
+
+def command_for_tick(newest: tuple[float, int], previous: tuple[float, int],
+                     deadline_ns: int) -> tuple[float, int]:
+    """The command (value, stamp ns) a tick due at ``deadline_ns`` can have had.
+
+    A tick that runs late (its process starved, a caught-up tick) may find a
+    command stamped after its deadline: one meant for a later tick, which at
+    the tick's own time did not exist yet -- applying it puts the command a
+    period early, a one-sample pulse that rings the plant like a late one.
+    So: ``newest`` if stamped at or before the deadline, else ``previous``
+    (the one received before it) if that is, else ``newest`` (nothing older
+    is known: as before). A stamp of 0 means none.
+    """
+    if newest[1] <= deadline_ns:
+        return newest
+    if 0 < previous[1] <= deadline_ns:
+        return previous
+    return newest
 
 
 class MissingCommandEstimator:

@@ -34,7 +34,11 @@ period the smaller of the last step and the mean step over the last 5
 periods, only if they agree in sign (a ringing or reversing command is
 held), at most 3 periods, only from commands of consecutive periods, within
 the driver limit, and a stream whose every command is late is held after 3
-ticks; counted. ``hold`` keeps the newest as it is.
+ticks; counted. A tick that runs late (this process starved, a caught-up
+tick) does not apply a command stamped after its own deadline -- a later
+tick's, which did not exist at the tick's time -- but the one before it
+(:func:`phaser_ros.core.supervisor.command_for_tick`). ``hold`` keeps the
+newest as it is.
 
 Late command, command timeout: while the latest valid command is younger
 than ``command_timeout_s`` (default 0.5 s) the plant keeps being stepped
@@ -66,7 +70,7 @@ from collections import deque
 from std_srvs.srv import Trigger
 
 from msg_defs.msg import StampedScalar
-from phaser_ros.core.supervisor import MissingCommandEstimator
+from phaser_ros.core.supervisor import MissingCommandEstimator, command_for_tick
 from phaser_ros.core.transducer import PRESETS, make_transducer
 from phaser_ros.ros.base import PhaserNode, monotonic
 from phaser_ros.ros.direct import DirectSubscription
@@ -142,7 +146,7 @@ class ActuatorNode(PhaserNode):
         # latest-value handoff (written by the executor thread, read by the loop)
         self._u = 0.0
         self._u_t = -math.inf  # arrival of the last valid command (monotonic s)
-        self._u_ns = 0  # its stamp (ns, the controller's wall clock)
+        self._cmd = self._cmd_prev = (0.0, 0)  # newest valid command, the one before (value, ns)
         self._period_ns = int(round(1e9 / self.rate_hz))
         self._estimator = (MissingCommandEstimator(self._period_ns, lo=-info.command_limit,
                                                    hi=info.command_limit)
@@ -210,11 +214,14 @@ class ActuatorNode(PhaserNode):
             return
         if abs(u) > self.info.command_limit:
             self.commands_beyond_limit += 1
+        ns = stamp_to_ns(msg.header.stamp)
+        if ns != self._cmd[1]:
+            self._cmd_prev = self._cmd
+        self._cmd = (u, ns)  # one tuple: the loop reads value and stamp together
         self._u = u
-        self._u_ns = stamp_to_ns(msg.header.stamp)
         self._u_t = monotonic()
         if self._trace is not None:
-            self._cmd_ns = self._u_ns
+            self._cmd_ns = ns
             self._cmd_rx += 1
 
     def _on_reset(self, request, response):
@@ -300,10 +307,13 @@ class ActuatorNode(PhaserNode):
             self._before_first_command = False
             u = self._u
             est = self._estimator
-            if est is not None:  # this tick's command is stamped after the previous tick
-                boundary_ns = now_ns() - int((monotonic() - self.loop.deadline) * 1e9) \
-                    - self._period_ns
-                u = est.command(u, self._u_ns, boundary_ns)
+            if est is not None:
+                # the tick's own time (wall): a command stamped later is a later tick's (a
+                # late-running tick); this tick's is stamped after the previous tick
+                deadline_ns = now_ns() - int((monotonic() - self.loop.deadline) * 1e9)
+                u1, ns1 = command_for_tick(self._cmd, self._cmd_prev, deadline_ns)
+                u = est.command(u1, ns1, deadline_ns - self._period_ns)
+                self._cmd_ns = ns1  # traced: the command this tick was based on
         self._step_publish(u)
         if self._trace is not None:
             self._trace.add((int(self.loop.deadline * 1e9), int(t * 1e9), self._cmd_ns,
