@@ -8,7 +8,7 @@ TRACE_DIR holds ``actuator_trace.npz``, ``controller_trace.npz`` and
 set (:mod:`phaser_ros.ros.trace`; ``phaser-ros demo`` passes its environment
 on). All three loops tick on the host's CLOCK_MONOTONIC grid (actuator and
 setpoint at phase 0, the controller ``phase_us`` later), so each row gets a
-grid index ``k = floor(deadline / period)``. Per actuator tick k, from the
+grid index ``k = floor(deadline / period + 1/4)``. Per actuator tick k, from the
 joined stamps:
 
 * ``cmd_missing``: the command applied at tick k is not the one of the
@@ -64,7 +64,9 @@ def _load(d: Path, name: str) -> dict:
 
 
 def grid(deadline_ns: np.ndarray) -> np.ndarray:
-    return deadline_ns // PERIOD_NS
+    """Grid index of each deadline: phase 0 (actuator, setpoint; a deadline on the multiple
+    may read a few ns below it) and phase < 0.75 period (the controller) alike."""
+    return (deadline_ns + PERIOD_NS // 4) // PERIOD_NS
 
 
 def anomalies(act: dict, ctl: dict, sp: dict) -> dict[str, set]:
