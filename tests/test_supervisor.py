@@ -369,10 +369,16 @@ def test_missing_command_held_when_ringing_reversing_gapped_or_short_history():
     est = MissingCommandEstimator(P)
     b, ns = _feed(est, [0.1, 0.2, 0.3])  # too short a history
     assert est.command(0.3, ns, b) == 0.3
-    # a gap in the history (a period without a command): held
+    # a gap in the history (a period without a command): steps per period
+    est = MissingCommandEstimator(P)
+    for i, v in enumerate([0.1, 0.2, 0.3, 0.4, 0.5, 0.7]):
+        bi = 10 * P + i * P + (P if i == 5 else 0)  # the last a period later
+        est.command(v, bi + 200_000, bi)
+    assert est.command(0.7, bi + 200_000, bi + P) == pytest.approx(0.7 + 0.1)  # min(0.1, 0.1)
+    # commands spanning more than twice trend_periods: held
     est = MissingCommandEstimator(P)
     for i, v in enumerate([0.1, 0.2, 0.3, 0.4, 0.5, 0.6]):
-        bi = 10 * P + i * P + (P if i >= 3 else 0)
+        bi = 10 * P + i * P + (6 * P if i == 5 else 0)
         est.command(v, bi + 200_000, bi)
     assert est.command(0.6, bi + 200_000, bi + P) == 0.6
     assert est.estimated == 0

@@ -454,9 +454,11 @@ class MissingCommandEstimator:
       same sign -- an oscillating command (ringing) or one at a reversal is
       held as it is; so the estimate lies between the held command and both
       linear extrapolations, never beyond the command's trend;
-    * only from ``trend_periods + 1`` real commands of consecutive periods
-      (stamps one period apart within half a period): after a gap, a
-      restart or at a lower rate it holds;
+    * only from ``trend_periods + 1`` real commands spanning at most twice
+      ``trend_periods`` periods (each command's period from its stamp on the
+      tick grid; steps per period, so commands lost in between -- a burst
+      of late ones of which the middleware kept the newest -- still give the
+      trend): after a longer gap, a restart or at a lower rate it holds;
     * within ``[lo, hi]`` (the driver's range), or no further beyond it than ``u1``;
     * a late *stream* is held: once ``max_periods`` ticks in a row found a
       new command that was still not this tick's (every command a period
@@ -498,7 +500,7 @@ class MissingCommandEstimator:
         self.trend_periods = trend_periods
         self.max_periods = max_periods
         self.lo, self.hi = float(lo), float(hi)
-        self._hist: deque[tuple[int, float]] = deque(maxlen=trend_periods + 1)
+        self._hist: deque[tuple[int, float]] = deque(maxlen=trend_periods + 1)  # (period, u)
         self._tick_ns = -1  # the newest stamp at the previous tick
         self._late = 0  # ticks in a row whose newest command was new but not theirs
         self.missing = 0  # ticks whose command was missing
@@ -513,14 +515,11 @@ class MissingCommandEstimator:
         h = self._hist
         if len(h) <= self.trend_periods:
             return 0.0
-        half = self.period_ns // 2
-        prev = None
-        for ns, _u in h:
-            if prev is not None and abs((ns - prev) - self.period_ns) >= half:
-                return 0.0  # not consecutive periods' commands
-            prev = ns
-        last = h[-1][1] - h[-2][1]
-        mean = (h[-1][1] - h[0][1]) / self.trend_periods
+        span = h[-1][0] - h[0][0]
+        if span > 2 * self.trend_periods:
+            return 0.0  # commands too far apart: no trend to speak of
+        last = (h[-1][1] - h[-2][1]) / (h[-1][0] - h[-2][0])
+        mean = (h[-1][1] - h[0][1]) / span
         if last > 0.0 and mean > 0.0:
             return min(last, mean)
         if last < 0.0 and mean < 0.0:
@@ -530,11 +529,16 @@ class MissingCommandEstimator:
     def command(self, u1: float, ns1: int, boundary_ns: int) -> float:
         """This tick's command from the newest valid one ``(u1, ns1)`` (value, stamp ns)."""
         h = self._hist
-        if not h or ns1 > h[-1][0]:
-            h.append((ns1, u1))
-        elif ns1 < h[-1][0]:  # older than one seen (clock step, restart): start over
+        T = self.period_ns
+        off = boundary_ns % T  # the tick grid on the stamps' clock
+        p1 = (ns1 - off) // T  # the period the command was sent in
+        if not h or p1 > h[-1][0]:
+            h.append((p1, u1))
+        elif p1 < h[-1][0]:  # older than one seen (clock step, restart): start over
             h.clear()
-            h.append((ns1, u1))
+            h.append((p1, u1))
+        else:  # a repeat of that period (a second command in it): the newest counts
+            h[-1] = (p1, u1)
         new, self._tick_ns = ns1 != self._tick_ns, ns1
         if ns1 >= boundary_ns:
             self._late = 0
@@ -547,7 +551,7 @@ class MissingCommandEstimator:
         step = self._step()
         if step == 0.0:
             return u1
-        n = min(-(-(boundary_ns - ns1) // self.period_ns), self.max_periods)
+        n = min((boundary_ns - off) // T - p1, self.max_periods)
         est = u1 + n * step
         est = min(max(est, min(self.lo, u1)), max(self.hi, u1))
         self.estimated += 1
