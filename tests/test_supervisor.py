@@ -245,28 +245,6 @@ def test_missing_sample_extrapolated_one_period_from_the_two_periods_before_only
         extrapolate_missing_sample(1.0, 1, 1.0, 1, 2, 0)
 
 
-def test_missing_sample_extrapolated_up_to_max_periods_from_the_last_two():
-    """With ``max_periods`` n, a newest sample up to n periods behind is extrapolated by as
-    many periods from the last two (consecutive) samples; further behind: None."""
-    P = 1_000_000
-    b = 10 * P
-    y1, ns1, y0, ns0 = 1.2, b - 2 * P + 150_000, 1.0, b - 3 * P + 90_000  # two behind
-    assert extrapolate_missing_sample(y1, ns1, y0, ns0, b, P, max_periods=3) \
-        == pytest.approx(1.6)
-    assert extrapolate_missing_sample(y1, ns1 - P, y0, ns0 - P, b, P, max_periods=3) \
-        == pytest.approx(1.8)  # three behind
-    assert extrapolate_missing_sample(y1, ns1 - 2 * P, y0, ns0 - 2 * P, b, P,
-                                      max_periods=3) is None  # four behind
-    assert extrapolate_missing_sample(y1, ns1, y0, ns0, b, P) is None  # default: one only
-    # one behind: as before
-    assert extrapolate_missing_sample(y1, ns1 + P, y0, ns0 + P, b, P, max_periods=3) \
-        == pytest.approx(1.4)
-    # not consecutive: None however many are allowed
-    assert extrapolate_missing_sample(y1, ns1, y0, ns0 - P, b, P, max_periods=3) is None
-    with pytest.raises(ValueError, match="max_periods"):
-        extrapolate_missing_sample(y1, ns1, y0, ns0, b, P, max_periods=0)
-
-
 # ------------------------------------------------------------ ScheduledReference
 P = 1_000_000  # 1 ms in ns
 

@@ -282,34 +282,29 @@ class LoopSupervisor:
 
 
 def extrapolate_missing_sample(y1: float, ns1: int, y0: float, ns0: int, boundary_ns: int,
-                               period_ns: int, max_periods: int = 1) -> float | None:
+                               period_ns: int) -> float | None:
     """Estimate of the sample of the period starting at ``boundary_ns``, which did not arrive.
 
-    The last two samples ``(y0, ns0)``, ``(y1, ns1)`` (values, stamps in ns),
-    if they are of consecutive periods (``ns1 - ns0`` within half a period of
-    ``period_ns``), extrapolated ``n`` periods, ``y1 + n (y1 - y0)``, where
-    ``n`` (1 .. ``max_periods``) is how many periods ``y1`` is behind: ``ns1``
-    in ``[boundary_ns - n period_ns, boundary_ns - (n - 1) period_ns)``.
-    Otherwise None (the caller runs on ``y1``): never more than
-    ``max_periods`` ahead of a real sample. Running a cycle on the
-    ``n``-periods-old ``y1`` instead errs by the signal's change over those
-    periods, which a high loop gain turns into a command kick.
+    The last two samples ``(y0, ns0)``, ``(y1, ns1)`` (values, stamps in ns)
+    extrapolated one period, ``y1 + (y1 - y0)``, if they are the two periods
+    just before: ``ns1`` in ``[boundary_ns - period_ns, boundary_ns)`` and
+    ``ns1 - ns0`` within half a period of ``period_ns``. Otherwise None (the
+    caller runs on ``y1``): never more than one period ahead of a real sample.
+    Running a cycle on the one-period-old ``y1`` instead errs by the signal's
+    change over a period, which a high loop gain turns into a command kick.
 
     Raises
     ------
     ValueError
-        A non-positive ``period_ns`` or ``max_periods``.
+        A non-positive ``period_ns``.
     """
     if period_ns <= 0:
         raise ValueError(f"period_ns must be > 0, got {period_ns!r}")
-    if max_periods < 1:
-        raise ValueError(f"max_periods must be >= 1, got {max_periods!r}")
-    if not (boundary_ns - max_periods * period_ns <= ns1 < boundary_ns):
+    if not (boundary_ns - period_ns <= ns1 < boundary_ns):
         return None
     if ns0 <= 0 or abs((ns1 - ns0) - period_ns) >= period_ns / 2:
         return None
-    n = -(-(boundary_ns - ns1) // period_ns)
-    return y1 + n * (y1 - y0)
+    return y1 + (y1 - y0)
 
 
 class ScheduledReference:

@@ -42,9 +42,8 @@ the previous period's, and the loop never settles one period behind; with
 ``phase_us`` -1 (not aligned) a sample counts as new if it was received
 after the last command went out. A cycle whose sample did not come within the
 wait runs (``feedback_timeout_action`` ``extrapolate``, the default) on the
-last two samples of consecutive periods extrapolated to this period, when
-the newest is at most ``feedback_extrapolate_periods`` (default 3) behind --
-the one-period-old sample (``previous``) differs from the true one by the
+last two samples of consecutive periods extrapolated one period -- the
+one-period-old sample (``previous``) differs from the true one by the
 signal's change over a period, which the loop gain turns into a command
 kick that rings the plant's resonance;
 ``executor`` -- subscriptions served by the executor thread hand over their
@@ -210,15 +209,9 @@ NODE_PARAMETERS = (
     ParamSpec("feedback_timeout_action", "extrapolate",
               "input_mode loop, phase_us >= 0: a cycle whose displacement did not come within "
               "feedback_wait_us runs on 'previous' (the last sample, one period old) or "
-              "'extrapolate' (the last two samples of consecutive periods extrapolated to this "
-              "period, up to feedback_extrapolate_periods: a stale sample, multiplied by the "
-              "loop gain, kicks the command)",
+              "'extrapolate' (the last two samples of consecutive periods extrapolated one "
+              "period: a stale sample, multiplied by the loop gain, kicks the command)",
               choices=("previous", "extrapolate"), read_only=True),
-    ParamSpec("feedback_extrapolate_periods", 3,
-              "feedback_timeout_action extrapolate: longest extrapolation (periods) of the last "
-              "two consecutive samples when the newest is that many periods behind (the "
-              "actuator late or starved for several ticks); further behind, 'previous'",
-              range=(1, 10), read_only=True),
     ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the loop thread (the executor thread "
               "gets rt_priority - 1); 0 = normal scheduling", range=(0, 99), read_only=True),
     ParamSpec("loop_cpu", -1, "pin the loop thread to this CPU; -1 = no affinity",
@@ -316,7 +309,6 @@ class ControllerNode(PhaserNode):
         period_us = 1e6 / self.rate_hz
         self._wait_s = p["feedback_wait_us"] * 1e-6 if self.input_mode == "loop" else 0.0
         self._extrapolate = p["feedback_timeout_action"] == "extrapolate"
-        self._extrapolate_periods = int(p["feedback_extrapolate_periods"])
         self._real = self._real_prev = (0.0, 0)  # last two real samples (value, stamp ns)
         self.extrapolated_cycles = 0
         if self._wait_s > 0.0 and max(p["phase_us"], 0.0) + p["feedback_wait_us"] >= period_us:
@@ -602,13 +594,12 @@ class ControllerNode(PhaserNode):
         self.feedback_wait_timeouts += 1
         self._fb = 2
         if self._extrapolate:
-            # this period's sample is missing: extrapolate the last two to this period, if they
-            # are consecutive periods' (stamps one period apart) and the newer is at most
-            # feedback_extrapolate_periods behind
+            # this period's sample is missing: extrapolate the last two one period on, if they
+            # are consecutive periods' (stamps one period apart, the newer before the boundary)
             y1, ns1 = self._real
             if ns1 == self._disp[1]:  # the real one, not already an estimate
                 y = extrapolate_missing_sample(y1, ns1, *self._real_prev, boundary_ns,
-                                               self._period_ns, self._extrapolate_periods)
+                                               self._period_ns)
                 if y is not None:  # stamp and arrival stay the real sample's
                     self._disp = (y, ns1, self._disp[2])
                     self.extrapolated_cycles += 1
