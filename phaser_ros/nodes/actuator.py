@@ -32,7 +32,7 @@ command is moved on by its own trend, bounded
 (:class:`phaser_ros.core.supervisor.MissingCommandEstimator`): per missing
 period the smaller of the last step and the mean step over the last 5
 periods, only if they agree in sign (a ringing or reversing command is
-held), at most 3 periods, only from commands of consecutive periods, within
+held), at most 3 periods, only from commands spanning at most 10 periods, within
 the driver limit, and a stream whose every command is late is held after 3
 ticks; counted. A tick that runs late (this process starved, a caught-up
 tick) does not apply a command stamped after its own deadline -- a later
