@@ -21,6 +21,25 @@ counted; a command beyond the preset's driver limit is passed on (the plant
 saturates physically, as the amplifier would) and counted, visible in
 ``/diagnostics``. Neither is clamped silently.
 
+Missing command (``missing_command_action``): the command for a tick is the
+one the controller sent during the period before it (stamped after that
+period's start). When the newest is older -- late in transit, the controller
+late, or this process starved at its tick -- holding it errs by the command's
+change over the missing periods, a step that rings the piezo's 200 Hz
+resonance (the dominant start of the demo's ringing events, traced with
+``tools/kick_attribution.py``). With ``trend`` (the default) the newest
+command is moved on by its own trend, bounded
+(:class:`phaser_ros.core.supervisor.MissingCommandEstimator`): per missing
+period the smaller of the last step and the mean step over the last 5
+periods, only if they agree in sign (a ringing or reversing command is
+held), at most 3 periods, only from commands spanning at most 10 periods, within
+the driver limit, and a stream whose every command is late is held after 3
+ticks; counted. A tick that runs late (this process starved, a caught-up
+tick) does not apply a command stamped after its own deadline -- a later
+tick's, which did not exist at the tick's time -- but the one before it
+(:func:`phaser_ros.core.supervisor.command_for_tick`). ``hold`` keeps the
+newest as it is.
+
 Late command, command timeout: while the latest valid command is younger
 than ``command_timeout_s`` (default 0.5 s) the plant keeps being stepped
 with it -- a controller that stalls for less than that (scheduler, a
@@ -51,6 +70,7 @@ from collections import deque
 from std_srvs.srv import Trigger
 
 from msg_defs.msg import StampedScalar
+from phaser_ros.core.supervisor import MissingCommandEstimator, command_for_tick
 from phaser_ros.core.transducer import PRESETS, make_transducer
 from phaser_ros.ros.base import PhaserNode, monotonic
 from phaser_ros.ros.direct import DirectSubscription
@@ -66,6 +86,8 @@ from phaser_ros.ros.diagnostics import (
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS
 from phaser_ros.ros.runtime import now_ns, run_node
+from phaser_ros.ros.stamps import stamp_to_ns
+from phaser_ros.ros.trace import from_env as trace_from_env
 from phaser_ros.ros.wire import CdrWriter
 
 __all__ = ["ActuatorNode", "PARAMETERS", "main"]
@@ -98,6 +120,11 @@ PARAMETERS = (
               "'loop': the loop thread takes the latest command at each tick; 'executor': "
               "the subscription callback hands it over", choices=("loop", "executor"),
               read_only=True),
+    ParamSpec("missing_command_action", "trend",
+              "this tick's command missing (the newest one a period or more old): 'trend' "
+              "moves the newest on by its own bounded trend (smaller of the last and the "
+              "mean step, same sign only, at most 3 periods), 'hold' keeps it",
+              choices=("trend", "hold"), read_only=True),
     ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics reports", units="s",
               range=(0.05, 60.0), read_only=True),
 )
@@ -119,6 +146,11 @@ class ActuatorNode(PhaserNode):
         # latest-value handoff (written by the executor thread, read by the loop)
         self._u = 0.0
         self._u_t = -math.inf  # arrival of the last valid command (monotonic s)
+        self._cmd = self._cmd_prev = (0.0, 0)  # newest valid command, the one before (value, ns)
+        self._period_ns = int(round(1e9 / self.rate_hz))
+        self._estimator = (MissingCommandEstimator(self._period_ns, lo=-info.command_limit,
+                                                   hi=info.command_limit)
+                           if p["missing_command_action"] == "trend" else None)
         self._safe = float(p["safe_command"])
         self._cmd_timeout_s = float(p["command_timeout_s"])
         self._timed_out = False
@@ -137,6 +169,14 @@ class ActuatorNode(PhaserNode):
         self.rejected_commands = 0
         self.commands_beyond_limit = 0
         self.resets = 0
+        # per-tick trace for offline timing analysis (PHASER_ROS_TRACE_DIR; phaser_ros.ros.trace)
+        self._trace, self._trace_dir = trace_from_env(
+            ("deadline_ns", "t_ns", "cmd_stamp_ns", "cmd_rx", "pub_ns", "timed_out"),
+            ("u", "y"))
+        self._cmd_ns = 0  # stamp of the newest valid command (traced only)
+        self._cmd_rx = 0  # valid commands received (traced only)
+        self._pub_ns = 0
+        self._y = math.nan
 
         # both 1 kHz publishes send CDR bytes written by phaser_ros.ros.wire (the same
         # messages on the wire, ~1/4 of the typed publish's cost); frame_id: the preset
@@ -174,8 +214,15 @@ class ActuatorNode(PhaserNode):
             return
         if abs(u) > self.info.command_limit:
             self.commands_beyond_limit += 1
+        ns = stamp_to_ns(msg.header.stamp)
+        if ns != self._cmd[1]:
+            self._cmd_prev = self._cmd
+        self._cmd = (u, ns)  # one tuple: the loop reads value and stamp together
         self._u = u
         self._u_t = monotonic()
+        if self._trace is not None:
+            self._cmd_ns = ns
+            self._cmd_rx += 1
 
     def _on_reset(self, request, response):
         self._reset_requested = True
@@ -224,6 +271,9 @@ class ActuatorNode(PhaserNode):
         stat.add("Command timeouts", self.command_timeouts)
         stat.add("Safe cycles", self.safe_cycles)
         stat.add("Safe-command episodes after the first command", self.safe_episodes)
+        if self._estimator is not None:
+            stat.add("Ticks without their command", self._estimator.missing)
+            stat.add("Of them on the trend estimate", self._estimator.estimated)
         episode, self._episode_error = self._episode_error, ""
         if math.isinf(age):
             stat.summary(WARN, f"no command received: applying safe command {self._safe:g}")
@@ -256,7 +306,18 @@ class ActuatorNode(PhaserNode):
             # the next timeout is then a real one, not "before the first command"
             self._before_first_command = False
             u = self._u
+            est = self._estimator
+            if est is not None:
+                # the tick's own time (wall): a command stamped later is a later tick's (a
+                # late-running tick); this tick's is stamped after the previous tick
+                deadline_ns = now_ns() - int((monotonic() - self.loop.deadline) * 1e9)
+                u1, ns1 = command_for_tick(self._cmd, self._cmd_prev, deadline_ns)
+                u = est.command(u1, ns1, deadline_ns - self._period_ns)
+                self._cmd_ns = ns1  # traced: the command this tick was based on
         self._step_publish(u)
+        if self._trace is not None:
+            self._trace.add((int(self.loop.deadline * 1e9), int(t * 1e9), self._cmd_ns,
+                             self._cmd_rx, self._pub_ns, int(self._timed_out)), (u, self._y))
 
     def _step_publish(self, u: float) -> None:
         self.applied = u
@@ -264,7 +325,9 @@ class ActuatorNode(PhaserNode):
             self._reset_requested = False
             self.plant.reset(u)
         y = self.plant.step(u)
-        sec, nsec = divmod(now_ns(), 1_000_000_000)
+        ns = now_ns()
+        self._pub_ns, self._y = ns, y
+        sec, nsec = divmod(ns, 1_000_000_000)
         self.pub.publish(self._pack(sec, nsec, y))
         self.pub_applied.publish(self._pack(sec, nsec, u))  # the displacement's stamp: the key
 
@@ -273,7 +336,10 @@ class ActuatorNode(PhaserNode):
             f"commands: {self.rejected_commands} non-finite refused, "
             f"{self.commands_beyond_limit} beyond the driver limit; resets {self.resets}; "
             f"command timeouts {self.command_timeouts} ({self.safe_cycles} cycles at the safe "
-            f"command; {self.safe_episodes} episodes after the first command)")
+            f"command; {self.safe_episodes} episodes after the first command)"
+            + ("" if self._estimator is None else
+               f"; ticks without their command {self._estimator.missing} "
+               f"({self._estimator.estimated} on the trend estimate)"))
 
     def shutdown(self) -> None:
         """Stop the loop, leave the plant at ``safe_command`` (published) and log it."""
@@ -285,6 +351,9 @@ class ActuatorNode(PhaserNode):
             self.get_logger().info(f"shutdown: actuator left at the safe command {self._safe:g}")
         except Exception as exc:  # noqa: BLE001 - shutdown must complete
             self.get_logger().warning(f"cannot apply the safe command at shutdown: {exc!r}")
+        if self._trace is not None:
+            path = self._trace.save(self._trace_dir / "actuator_trace.npz")
+            self.get_logger().info(f"trace: {self._trace.count} ticks to {path}")
 
     def destroy_node(self):
         self.shutdown()  # the loop thread must not take from a destroyed reader
