@@ -72,7 +72,7 @@ from std_srvs.srv import Trigger
 from msg_defs.msg import StampedScalar
 from phaser_ros.core.supervisor import MissingCommandEstimator, command_for_tick
 from phaser_ros.core.transducer import PRESETS, make_transducer
-from phaser_ros.ros.base import PhaserNode, monotonic
+from phaser_ros.ros.base import PhaserNode, monotonic, wall_ns
 from phaser_ros.ros.direct import DirectSubscription
 from phaser_ros.ros.diagnostics import (
     ERROR,
@@ -87,7 +87,6 @@ from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS
 from phaser_ros.ros.runtime import now_ns, run_node
 from phaser_ros.ros.stamps import stamp_to_ns
-from phaser_ros.ros.trace import from_env as trace_from_env
 from phaser_ros.ros.wire import CdrWriter
 
 __all__ = ["ActuatorNode", "PARAMETERS", "main"]
@@ -170,7 +169,7 @@ class ActuatorNode(PhaserNode):
         self.commands_beyond_limit = 0
         self.resets = 0
         # per-tick trace for offline timing analysis (PHASER_ROS_TRACE_DIR; phaser_ros.ros.trace)
-        self._trace, self._trace_dir = trace_from_env(
+        self.start_trace(
             ("deadline_ns", "t_ns", "cmd_stamp_ns", "cmd_rx", "pub_ns", "timed_out"),
             ("u", "y"))
         self._cmd_ns = 0  # stamp of the newest valid command (traced only)
@@ -310,7 +309,7 @@ class ActuatorNode(PhaserNode):
             if est is not None:
                 # the tick's own time (wall): a command stamped later is a later tick's (a
                 # late-running tick); this tick's is stamped after the previous tick
-                deadline_ns = now_ns() - int((monotonic() - self.loop.deadline) * 1e9)
+                deadline_ns = wall_ns(self.loop.deadline)
                 u1, ns1 = command_for_tick(self._cmd, self._cmd_prev, deadline_ns)
                 u = est.command(u1, ns1, deadline_ns - self._period_ns)
                 self._cmd_ns = ns1  # traced: the command this tick was based on
@@ -351,9 +350,6 @@ class ActuatorNode(PhaserNode):
             self.get_logger().info(f"shutdown: actuator left at the safe command {self._safe:g}")
         except Exception as exc:  # noqa: BLE001 - shutdown must complete
             self.get_logger().warning(f"cannot apply the safe command at shutdown: {exc!r}")
-        if self._trace is not None:
-            path = self._trace.save(self._trace_dir / "actuator_trace.npz")
-            self.get_logger().info(f"trace: {self._trace.count} ticks to {path}")
 
     def destroy_node(self):
         self.shutdown()  # the loop thread must not take from a destroyed reader

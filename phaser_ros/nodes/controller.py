@@ -118,7 +118,7 @@ from phaser_ros.core.design import (INVERSE_MODES, ROS_PARAMETERS, ControllerCon
 from phaser_ros.core.supervisor import (REFERENCE_ACTIONS, LoopSupervisor,
                                         ScheduledReference, extrapolate_missing_sample)
 from phaser_ros.ros import defaults
-from phaser_ros.ros.base import PhaserNode, monotonic
+from phaser_ros.ros.base import PhaserNode, monotonic, wall_ns
 from phaser_ros.ros.design_worker import DesignWorker
 from phaser_ros.ros.direct import DirectSubscription
 from phaser_ros.ros.diagnostics import (
@@ -135,7 +135,6 @@ from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, SETPOINT_STREAM_QOS, STATE_QOS
 from phaser_ros.ros.runtime import executor_name, now_ns, realtime_thread, run_node
 from phaser_ros.ros.stamps import stamp_to_ns
-from phaser_ros.ros.trace import from_env as trace_from_env
 from phaser_ros.ros.wire import CdrWriter
 
 __all__ = ["ControllerNode", "PARAMETERS", "CONTROLLER_PARAMETERS", "main"]
@@ -329,7 +328,7 @@ class ControllerNode(PhaserNode):
         # per-cycle trace for offline timing analysis (PHASER_ROS_TRACE_DIR; phaser_ros.ros.trace)
         # fb: 0 this period's sample already in, 1 waited for it, 2 wait timed out (previous
         # sample), 3 timed out and extrapolated, 4 no wait (stale feedback or wait 0)
-        self._trace, self._trace_dir = trace_from_env(
+        self.start_trace(
             ("deadline_ns", "t_ns", "deadline_wall_ns", "cycle", "disp_stamp_ns", "fb",
              "ref_stamp_ns", "passed_over", "cmd_ns"), ("r", "y", "u"))
         self._fb = 4
@@ -485,10 +484,7 @@ class ControllerNode(PhaserNode):
             self._r = r
             self._r_t = monotonic()
 
-    @staticmethod
-    def _wall_ns(t_mono: float) -> int:
-        """The wall-clock time (ns, the stamps' clock) of ``t_mono`` (s, the loop's clock)."""
-        return now_ns() - int((monotonic() - t_mono) * 1e9)
+    _wall_ns = staticmethod(wall_ns)
 
     @property
     def stamped_refused(self) -> int:
@@ -790,14 +786,6 @@ class ControllerNode(PhaserNode):
             f"{self.sup.reference_timeouts} ({self.sup.reference_stale_cycles} cycles); "
             f"feedback wait timeouts {self.feedback_wait_timeouts} (extrapolated "
             f"{self.extrapolated_cycles})")
-
-    def shutdown(self) -> None:
-        if self._shut:
-            return
-        super().shutdown()
-        if self._trace is not None:
-            path = self._trace.save(self._trace_dir / "controller_trace.npz")
-            self.get_logger().info(f"trace: {self._trace.count} cycles to {path}")
 
     def destroy_node(self):
         self._worker.close()

@@ -47,7 +47,6 @@ from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import SETPOINT_QOS, SETPOINT_STREAM_QOS
 from phaser_ros.ros.runtime import now_ns, run_node
 from phaser_ros.ros.stamps import set_stamp, stamp_to_ns
-from phaser_ros.ros.trace import from_env as trace_from_env
 
 __all__ = ["SetpointNode", "PARAMETERS", "SIGNAL_PARAMETERS", "build_generator", "main"]
 
@@ -166,8 +165,7 @@ class SetpointNode(PhaserNode):
         self._value = self._hold
         self.starts = 0
         # per-cycle trace for offline timing analysis (PHASER_ROS_TRACE_DIR; phaser_ros.ros.trace)
-        self._trace, self._trace_dir = trace_from_env(
-            ("deadline_ns", "t_ns", "stamp_ns", "pub_ns"), ("r",))
+        self.start_trace(("deadline_ns", "t_ns", "stamp_ns", "pub_ns"), ("r",))
         self.stamped = bool(p["stamped"])
         self._ahead_s = p["preview_periods"] / self.rate_hz
         if self.stamped:
@@ -281,15 +279,6 @@ class SetpointNode(PhaserNode):
             stat.summary(OK, "finished, holding the final value")
         else:
             stat.summary(OK, "running")
-
-
-    def shutdown(self) -> None:
-        if self._shut:
-            return
-        super().shutdown()
-        if self._trace is not None:
-            path = self._trace.save(self._trace_dir / "setpoint_trace.npz")
-            self.get_logger().info(f"trace: {self._trace.count} cycles to {path}")
 
 
 def main(args=None) -> int:

@@ -14,11 +14,18 @@ from rclpy.node import Node
 from .diagnostics import ERROR, Status, Updater, to_diagnostic_array
 from .loop import FixedRateLoop
 from .qos import DIAGNOSTICS_QOS
+from .runtime import now_ns
+from .trace import from_env as trace_from_env
 
 __all__ = ["PhaserNode", "monotonic"]
 
 #: local clock of the nodes (s): the loop threads' clock, CLOCK_MONOTONIC.
 monotonic = time.perf_counter
+
+
+def wall_ns(t_mono: float) -> int:
+    """The wall-clock time (ns, the stamps' clock) of ``t_mono`` (s, the loops' clock)."""
+    return now_ns() - int((monotonic() - t_mono) * 1e9)
 
 
 #: environment variable: EEVDF slice of the loop threads in us (0 = the kernel's default)
@@ -62,6 +69,8 @@ class PhaserNode(Node):
         self._diag_pub = None
         self._diag_timer = None
         self._shut = False
+        self._trace = None  # per-cycle trace (start_trace), saved at shutdown
+        self._trace_dir = None
         self._window_cycles = 0  # loop cycle count at the last window_period_max_us call
 
     # -------------------------------------------------------------- diagnostics
@@ -171,8 +180,14 @@ class PhaserNode(Node):
         if self.failed:
             stat.summary(ERROR, self.failed)
 
+    def start_trace(self, int_fields, float_fields) -> None:
+        """Keep a per-cycle trace if ``PHASER_ROS_TRACE_DIR`` is set (:mod:`phaser_ros.ros.trace`);
+        :meth:`shutdown` writes it to ``<dir>/<node>_trace.npz``. The loop adds its rows to
+        ``self._trace`` when that is not None."""
+        self._trace, self._trace_dir = trace_from_env(int_fields, float_fields)
+
     def shutdown(self) -> None:
-        """Stop the loop and log its cycle statistics (idempotent)."""
+        """Stop the loop, log its cycle statistics, write the trace if any (idempotent)."""
         if self._shut:
             return
         self._shut = True
@@ -184,6 +199,9 @@ class PhaserNode(Node):
                 self.log_extra_summary()
             except Exception as exc:  # noqa: BLE001 - logging must not mask shutdown
                 self.get_logger().warning(f"cannot summarize the loop: {exc!r}")
+        if self._trace is not None:
+            path = self._trace.save(self._trace_dir / f"{self.get_name()}_trace.npz")
+            self.get_logger().info(f"trace: {self._trace.count} cycles to {path}")
 
     def log_extra_summary(self) -> None:
         """Hook: subclasses log more shutdown statistics here."""
