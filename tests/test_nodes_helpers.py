@@ -431,6 +431,46 @@ def test_nice_value_for_one_thread_and_its_parsing():
             runtime.process_nice({"PHASER_ROS_NICE": bad})
 
 
+def test_schedule_process_choice(monkeypatch):
+    """One choice for the nodes' init() and the soak's bare loop: SCHED_FIFO if
+    PHASER_ROS_RT_PRIORITY > 0, else (or if refused) the PHASER_ROS_NICE weight."""
+    runtime = pytest.importorskip("phaser_ros.ros.runtime")
+    calls = []
+    fifo = {"ok": True}
+
+    def realtime(prio):
+        calls.append(("fifo", prio))
+        return (f"process scheduling SCHED_FIFO priority {prio}" if fifo["ok"]
+                else f"SCHED_FIFO priority {prio} refused (x); normal scheduling")
+
+    def weight(nice):
+        calls.append(("nice", nice))
+        return f"process scheduling: SCHED_OTHER nice {nice}"
+
+    monkeypatch.setattr(runtime, "realtime_process", realtime)
+    monkeypatch.setattr(runtime, "weight_process", weight)
+
+    def choose(env, weight=True):
+        calls.clear()
+        return runtime.schedule_process(weight, env), list(calls)
+
+    assert choose({}) == (("process scheduling: SCHED_OTHER nice -20 (PHASER_ROS_NICE unset: "
+                           "nice -20)", 0), [("nice", -20)])
+    assert choose({}, weight=False) == (("", 0), [])
+    assert choose({"PHASER_ROS_RT_PRIORITY": " 40 ", "PHASER_ROS_NICE": "-5"}) == \
+        (("process scheduling SCHED_FIFO priority 40", 40), [("fifo", 40)])
+    for off in ("0", "-3"):
+        assert choose({"PHASER_ROS_RT_PRIORITY": off})[1] == [("nice", -20)]
+    status, got = choose({"PHASER_ROS_RT_PRIORITY": "high"})
+    assert status[0].startswith("PHASER_ROS_RT_PRIORITY='high' is not an integer") \
+        and status[1] == 0 and got == [("nice", -20)]
+    fifo["ok"] = False  # refused: the weight is still asked for
+    status, got = choose({"PHASER_ROS_RT_PRIORITY": "40"})
+    assert "refused" in status[0] and status[1] == 40 and got == [("fifo", 40), ("nice", -20)]
+    status, got = choose({"PHASER_ROS_NICE": "high"})
+    assert status[0].endswith("nice value left alone") and got == []
+
+
 def test_fixed_rate_loop_reports_cycle_exception():
     def cycle(t):
         raise ZeroDivisionError("in cycle")

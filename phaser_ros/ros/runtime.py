@@ -16,6 +16,7 @@ from .stamps import set_stamp, stamp_to_ns  # noqa: F401  (re-exported for the n
 
 __all__ = [
     "init",
+    "schedule_process",
     "ShutdownRequest",
     "make_executor",
     "executor_name",
@@ -294,34 +295,60 @@ def run_node(name: str, make_node, args=None, prepare=None, weight: bool = True)
     return 1 if node is not None and node.failed else 0
 
 
+def schedule_process(weight: bool = True, env=None) -> tuple[str, int]:
+    """The process scheduling the environment asks for (call before ``rclpy.init``).
+
+    ``PHASER_ROS_RT_PRIORITY`` set to a positive integer: ``SCHED_FIFO`` at
+    that priority (:func:`realtime_process`). Otherwise, or if that is
+    refused, and with ``weight`` (the nodes that run a fixed-rate loop): the
+    nice value of ``PHASER_ROS_NICE`` (default -20, :func:`weight_process`).
+    The scheduling is set for the calling thread and the threads it starts.
+
+    Parameters
+    ----------
+    weight : bool
+        Fall back to the nice value; False leaves normal scheduling alone.
+    env : Mapping, optional
+        The environment to read; default ``os.environ``.
+
+    Returns
+    -------
+    status : str
+        What was asked for and got, for the log ("" if nothing was asked).
+    priority : int
+        The ``SCHED_FIFO`` priority asked for by ``PHASER_ROS_RT_PRIORITY``
+        (whether or not it was granted); 0 if none.
+    """
+    env = os.environ if env is None else env
+    status, prio = "", 0
+    value = env.get(RT_ENV, "").strip()
+    if value:
+        try:
+            prio = max(int(value), 0)
+        except ValueError:
+            status = f"{RT_ENV}={value!r} is not an integer; normal scheduling"
+        else:
+            if prio > 0:
+                status = realtime_process(prio)
+    if weight and ("SCHED_FIFO priority" not in status or "refused" in status):
+        try:
+            nice, why = process_nice(env)
+        except ValueError as exc:
+            status = "; ".join(filter(None, [status, f"{exc}; nice value left alone"]))
+        else:
+            status = "; ".join(filter(None, [status, f"{weight_process(nice)} ({why})"]))
+    return status, prio
+
+
 def init(args=None, weight: bool = False) -> ShutdownRequest:
     """``rclpy.init(args)`` without rclpy's signal handlers; install ours instead.
 
-    If ``PHASER_ROS_RT_PRIORITY`` is set to a positive integer the whole
-    process asks for ``SCHED_FIFO`` at that priority first (see
-    :func:`realtime_process`). Otherwise, with ``weight`` (the nodes that run
-    a fixed-rate loop), it asks for the nice value of ``PHASER_ROS_NICE``
-    (default -20, :func:`weight_process`). The outcome is in
+    First the process scheduling of :func:`schedule_process` (``SCHED_FIFO``
+    if ``PHASER_ROS_RT_PRIORITY`` asks for it, else with ``weight`` the nice
+    value of ``PHASER_ROS_NICE``); the outcome is in
     :attr:`ShutdownRequest.rt_status`.
     """
-    rt_status = ""
-    value = os.environ.get(RT_ENV, "").strip()
-    if value:
-        try:
-            prio = int(value)
-        except ValueError:
-            rt_status = f"{RT_ENV}={value!r} is not an integer; normal scheduling"
-        else:
-            if prio > 0:
-                rt_status = realtime_process(prio)
-    if weight and ("SCHED_FIFO priority" not in rt_status or "refused" in rt_status):
-        try:
-            nice, why = process_nice()
-        except ValueError as exc:
-            rt_status = "; ".join(filter(None, [rt_status, f"{exc}; nice value left alone"]))
-        else:
-            rt_status = "; ".join(filter(None, [rt_status,
-                                                f"{weight_process(nice)} ({why})"]))
+    rt_status = schedule_process(weight)[0]
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     stop = ShutdownRequest()
     stop.rt_status = rt_status

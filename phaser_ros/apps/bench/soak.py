@@ -267,8 +267,9 @@ def bare_loop(seconds: float, rate_hz: float = 1000.0, stop: threading.Event | N
               ) -> dict:
     """The soak's baseline: the nodes' fixed-rate loop with an empty cycle, no ROS, no DDS.
 
-    Same process scheduling as the loop nodes (``PHASER_ROS_NICE``, default
-    nice -20 with its own autogroup; ``PHASER_ROS_RT_PRIORITY`` if set) and
+    Same process scheduling as the loop nodes
+    (:func:`~phaser_ros.ros.runtime.schedule_process`: ``PHASER_ROS_NICE``,
+    default nice -20 with its own autogroup; ``PHASER_ROS_RT_PRIORITY`` if set) and
     the same :class:`~phaser_ros.ros.loop.FixedRateLoop` (absolute
     ``clock_nanosleep``, EEVDF slice, catch-up); whatever long periods it has
     come from the machine (scheduler, host), not from the middleware or the GIL.
@@ -282,13 +283,9 @@ def bare_loop(seconds: float, rate_hz: float = 1000.0, stop: threading.Event | N
         host) at the window's end.
     """
     from phaser_ros.ros.loop import FixedRateLoop
-    from phaser_ros.ros.runtime import RT_ENV, process_nice, realtime_process, weight_process
+    from phaser_ros.ros.runtime import schedule_process
 
-    prio = os.environ.get(RT_ENV, "").strip()
-    if prio.isdigit() and int(prio) > 0:
-        sched = realtime_process(int(prio))
-    else:
-        sched = weight_process(process_nice()[0])
+    sched, prio = schedule_process()  # what init() gives the loop nodes
     windows: list[list[float]] = []
     state = {"prev": math.nan, "max": 0.0, "end": time.monotonic() + 1.0}
 
@@ -304,7 +301,7 @@ def bare_loop(seconds: float, rate_hz: float = 1000.0, stop: threading.Event | N
             state["end"] = now + 1.0
 
     loop = FixedRateLoop(rate_hz, cycle, name="bare-loop",
-                         rt_priority=int(prio) if prio.isdigit() else 0)
+                         rt_priority=prio)
     loop.start()
     (stop or threading.Event()).wait(seconds)
     loop.stop()
