@@ -20,6 +20,7 @@ Properties checked
 * the demo's child environment keeps ``_ROS_WHEELS_BOOTSTRAP_COMPLETE`` and
   ``LD_LIBRARY_PATH`` together or drops both, and respects a user's
   ``ROS_DOMAIN_ID``;
+* the actuator applies its newest command (held, or on the trend path);
 * ``build_controller`` / ``build_generator`` refuse invalid combinations
   with ``ValueError``.
 """
@@ -577,6 +578,42 @@ def test_child_env_keeps_bootstrap_variables_together(monkeypatch):
 
 
 # ---------------------------------------------------------------- node builders
+@pytest.mark.parametrize("action", ["hold", "trend"])
+def test_actuator_applies_the_newest_command(action):
+    """The actuator's newest command is kept once ((value, stamp) in ``_cmd``): the tick
+    applies it, held or (its own command) on the trend path."""
+    rclpy = pytest.importorskip("rclpy")
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+    from rclpy.signals import SignalHandlerOptions
+
+    from msg_defs.msg import StampedScalar
+    from phaser_ros.nodes.actuator import ActuatorNode
+    from phaser_ros.ros.base import monotonic, wall_ns
+    from phaser_ros.ros.stamps import set_stamp
+
+    ctx = Context()
+    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    node = None
+    try:
+        node = ActuatorNode(context=ctx, parameter_overrides=[
+            Parameter("missing_command_action", value=action),
+            Parameter("input_mode", value="executor")])
+        node.loop.stop()  # the test runs the cycles
+        stamp = wall_ns(node.loop.deadline) - 100_000  # sent during the tick's period
+        for i, u in enumerate((0.25, 0.5)):
+            msg = StampedScalar(value=u)
+            set_stamp(msg.header, stamp - 100_000 * (1 - i))
+            node._on_command(msg)
+        node._cycle(monotonic())
+        assert node.applied == 0.5
+    finally:
+        if node is not None:
+            node.shutdown()
+            node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
 def test_build_controller_refuses_invalid_combinations():
     pytest.importorskip("rclpy")
     pytest.importorskip("msg_defs.msg")

@@ -142,10 +142,10 @@ class ActuatorNode(PhaserNode):
         self.info = info
         self.plant = make_transducer(p["preset"], fs_hz=self.rate_hz, noise_std=p["noise_std"],
                                      seed=None if p["seed"] < 0 else p["seed"])
-        # latest-value handoff (written by the executor thread, read by the loop)
-        self._u = 0.0
+        # latest-value handoff (written by _on_command, read by the loop): the newest valid
+        # command and the one before, (value, stamp ns); one tuple, read whole by the loop
+        self._cmd = self._cmd_prev = (0.0, 0)
         self._u_t = -math.inf  # arrival of the last valid command (monotonic s)
-        self._cmd = self._cmd_prev = (0.0, 0)  # newest valid command, the one before (value, ns)
         self._period_ns = int(round(1e9 / self.rate_hz))
         self._estimator = (MissingCommandEstimator(self._period_ns, lo=-info.command_limit,
                                                    hi=info.command_limit)
@@ -216,8 +216,7 @@ class ActuatorNode(PhaserNode):
         ns = stamp_to_ns(msg.header.stamp)
         if ns != self._cmd[1]:
             self._cmd_prev = self._cmd
-        self._cmd = (u, ns)  # one tuple: the loop reads value and stamp together
-        self._u = u
+        self._cmd = (u, ns)
         self._u_t = monotonic()
         if self._trace is not None:
             self._cmd_ns = ns
@@ -304,7 +303,7 @@ class ActuatorNode(PhaserNode):
             # also when the first command came before the first cycle (no start-up episode):
             # the next timeout is then a real one, not "before the first command"
             self._before_first_command = False
-            u = self._u
+            u = self._cmd[0]
             est = self._estimator
             if est is not None:
                 # the tick's own time (wall): a command stamped later is a later tick's (a
