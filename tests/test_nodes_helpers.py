@@ -20,7 +20,8 @@ Properties checked
 * the demo's child environment keeps ``_ROS_WHEELS_BOOTSTRAP_COMPLETE`` and
   ``LD_LIBRARY_PATH`` together or drops both, and respects a user's
   ``ROS_DOMAIN_ID``;
-* the actuator applies its newest command (held, or on the trend path);
+* the actuator applies its newest command (held, or on the trend path); the
+  controller's aligned input returns the trace's feedback codes;
 * ``build_controller`` / ``build_generator`` refuse invalid combinations
   with ``ValueError``.
 """
@@ -575,6 +576,60 @@ def test_child_env_keeps_bootstrap_variables_together(monkeypatch):
     assert "_ROS_WHEELS_BOOTSTRAP_COMPLETE" not in env and "LD_LIBRARY_PATH" not in env
     env = child_env({"ROS_DOMAIN_ID": "42", "ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"})
     assert env["ROS_DOMAIN_ID"] == "42" and env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"
+
+
+def test_controller_aligned_feedback_codes():
+    """_take_aligned returns the trace's feedback code: 4 no wait, 0 this period's sample
+    already in, 1 waited for it, 2 wait timed out, 3 timed out and extrapolated."""
+    pytest.importorskip("rclpy")
+    import types
+
+    from msg_defs.msg import StampedScalar
+    from phaser_ros.nodes.controller import ControllerNode
+    from phaser_ros.ros.stamps import set_stamp
+
+    period = 1_000_000
+    boundary = 999_800_000  # deadline 1 s, phase 200 us; the fake's wall clock = loop clock
+
+    def sample(y, ns):
+        msg = StampedScalar(value=y)
+        set_stamp(msg.header, ns)
+        return msg
+
+    class Sub:  # the displacement reader: samples there now, samples arriving during a wait
+        def __init__(self, now=(), later=()):
+            self.now, self.later = list(now), list(later)
+
+        def take(self):
+            return self.now.pop(0) if self.now else None
+
+        def wait(self, timeout):
+            if self.later:
+                self.now.append(self.later.pop(0))
+            return bool(self.now)
+
+    def take(sub, wait_s=1e-4, stale=False, extrapolate=False):
+        c = types.SimpleNamespace(
+            _wait_s=wait_s, sup=types.SimpleNamespace(stale=stale),
+            _wall_ns=lambda t: round(t * 1e9), loop=types.SimpleNamespace(deadline=1.0),
+            _phase_s=2e-4, _period_ns=period,
+            _disp=(0.0, 0, -math.inf), _real=(0.0, 0), _real_prev=(0.0, 0),
+            _extrapolate=extrapolate, bad_displacements=0, feedback_wait_timeouts=0,
+            extrapolated_cycles=0)
+        c._on_displacement = types.MethodType(ControllerNode._on_displacement, c)
+        return ControllerNode._take_aligned(c, sub), c
+
+    this, last, before = sample(3.0, boundary + 5), sample(2.0, boundary - period + 5), \
+        sample(1.0, boundary - 2 * period + 5)
+    assert take(Sub([this]), wait_s=0.0)[0] == 4
+    assert take(Sub([last]), stale=True)[0] == 4
+    assert take(Sub([this]))[0] == 0
+    fb, c = take(Sub([last], [this]))
+    assert fb == 1 and c._disp[0] == 3.0 and c.feedback_wait_timeouts == 0
+    fb, c = take(Sub([before], [last]))  # only the previous period's came, late
+    assert fb == 2 and c._disp[0] == 2.0 and c.feedback_wait_timeouts == 1
+    fb, c = take(Sub([before, last]), extrapolate=True)
+    assert fb == 3 and c._disp[0] == 3.0 and c.extrapolated_cycles == 1
 
 
 # ---------------------------------------------------------------- node builders

@@ -326,12 +326,10 @@ class ControllerNode(PhaserNode):
         self._phase_s = p["phase_us"] * 1e-6 if p["phase_us"] >= 0 else -1.0
         self.latency_us = RingStats(10000)
         # per-cycle trace for offline timing analysis (PHASER_ROS_TRACE_DIR; phaser_ros.ros.trace)
-        # fb: 0 this period's sample already in, 1 waited for it, 2 wait timed out (previous
-        # sample), 3 timed out and extrapolated, 4 no wait (stale feedback or wait 0)
+        # fb: the feedback code of _take_aligned (4 when the loop does not align)
         self.start_trace(
             ("deadline_ns", "t_ns", "deadline_wall_ns", "cycle", "disp_stamp_ns", "fb",
              "ref_stamp_ns", "passed_over", "cmd_ns"), ("r", "y", "u"))
-        self._fb = 4
 
         # the 1 kHz publishes send CDR bytes written by phaser_ros.ros.wire (the same messages
         # on the wire, ~1/10 of the typed publish's conversion cost)
@@ -519,7 +517,7 @@ class ControllerNode(PhaserNode):
         return response
 
     # ------------------------------------------------------------- loop side
-    def _take_inputs(self) -> None:
+    def _take_inputs(self) -> int:
         """input_mode loop: take the latest displacement, then the latest setpoint (loop thread).
 
         The setpoint is taken *after* the wait for this period's displacement:
@@ -528,12 +526,14 @@ class ControllerNode(PhaserNode):
         before the wait, it was often still in flight -- the cycle then ran on
         the previous period's reference and the next on two periods' change at
         once, an error step the loop gain turns into a command kick.
+
+        Returns the feedback code of :meth:`_take_aligned` (for the trace), 4 if not aligned.
         """
         d = self._disp_sub
         if self._phase_s >= 0.0:
-            self._take_aligned(d)
+            fb = self._take_aligned(d)
             self._sp_sub.drain(self._on_setpoint)  # each one checked and counted
-            return
+            return fb
         self._sp_sub.drain(self._on_setpoint)
         newest, rx = d.take_received()
         while newest is not None:  # depth 1: normally at most one
@@ -555,26 +555,31 @@ class ControllerNode(PhaserNode):
                 self.feedback_wait_timeouts += 1
         if newest is not None:
             self._on_displacement(newest)
+        return 4
 
-    def _take_aligned(self, d) -> None:
+    def _take_aligned(self, d) -> int:
         """Take the newest displacement; wait for this period's if the newest is older.
 
         This period's sample is stamped (actuator, wall clock) at or after the
         period boundary ``deadline - phase`` of this cycle (monotonic clock),
         converted here to the wall clock with both clocks read now.
+
+        Returns
+        -------
+        int
+            The feedback code traced as ``fb``: 0 this period's sample already
+            in, 1 waited for it, 2 wait timed out (previous sample), 3 timed
+            out and extrapolated, 4 no wait (stale feedback or wait 0).
         """
         newest = d.take()
         while newest is not None:  # depth 1: normally at most one
             self._on_displacement(newest)
             newest = d.take()
-        self._fb = 4
         if self._wait_s <= 0.0 or self.sup.stale:
-            return  # no wait while the feedback is stale (no actuator): nothing is coming
+            return 4  # no wait while the feedback is stale (no actuator): nothing is coming
         boundary_ns = self._wall_ns(self.loop.deadline - self._phase_s)
-        self._fb = 0
         if self._disp[1] >= boundary_ns:
-            return  # this period's (or a later one's, when catching up) is in
-        self._fb = 1
+            return 0  # this period's (or a later one's, when catching up) is in
         end = monotonic() + self._wait_s
         remaining = self._wait_s
         while d.wait(remaining):
@@ -583,12 +588,11 @@ class ControllerNode(PhaserNode):
                 self._on_displacement(newest)
                 newest = d.take()
             if self._disp[1] >= boundary_ns:
-                return
+                return 1
             remaining = end - monotonic()  # that was the previous period's, late: wait on
             if remaining <= 0.0:
                 break
         self.feedback_wait_timeouts += 1
-        self._fb = 2
         if self._extrapolate:
             # this period's sample is missing: extrapolate the last two one period on, if they
             # are consecutive periods' (stamps one period apart, the newer before the boundary)
@@ -599,7 +603,8 @@ class ControllerNode(PhaserNode):
                 if y is not None:  # stamp and arrival stay the real sample's
                     self._disp = (y, ns1, self._disp[2])
                     self.extrapolated_cycles += 1
-                    self._fb = 3
+                    return 3
+        return 2
 
     def _state_pack_for(self, mode: str):
         """The controller_state writer for ``mode`` (one per mode, built on first use)."""
@@ -615,10 +620,10 @@ class ControllerNode(PhaserNode):
 
     def _cycle(self, t: float) -> float:
         if self._disp_sub is not None:
-            self._take_inputs()
+            fb = self._take_inputs()
             t_ready = monotonic()
         else:
-            t_ready = t
+            fb, t_ready = 4, t
         self._take_scheduled()
         y, y_ns, y_t = self._disp
         sup = self.sup
@@ -649,7 +654,7 @@ class ControllerNode(PhaserNode):
         if self._trace is not None:
             dl = self.loop.deadline
             self._trace.add((int(dl * 1e9), int(t * 1e9), self._wall_ns(dl), stats.cycles, y_ns,
-                             self._fb, self.scheduled.last_stamp_ns, self.scheduled.passed_over,
+                             fb, self.scheduled.last_stamp_ns, self.scheduled.passed_over,
                              ns), (r, y, u))
         return t_ready
 
