@@ -17,7 +17,8 @@ import pytest
 
 from conftest import REPO, ros_env
 
-from phaser_ros.apps.bench.loop import RESULT_KEYS, cpu_seconds, period_figures, thread_cpu_seconds
+from phaser_ros.apps.bench.loop import (RESULT_KEYS, analyse, cpu_seconds, period_figures,
+                                        thread_cpu_seconds)
 
 
 def test_period_figures_are_absolute_error_percentiles():
@@ -28,6 +29,25 @@ def test_period_figures_are_absolute_error_percentiles():
     assert fig["p50"] == pytest.approx(2.5)
     assert fig["p50"] <= fig["p99"] <= fig["max"]
     assert math.isnan(period_figures([math.nan])["p50"])
+
+
+def test_analyse_counts_cycles_without_latency_apart():
+    """A cycle on stale feedback (NaN latency: no displacement sample yet) is counted, and
+    neither in the latency percentiles nor in their cross-check."""
+    t0 = 1_000_000_000_000
+    states, disps = [], [(t0, t0, 0.0)]  # the plant at rest: a sample of value 0.0
+    for i in range(100):
+        stamp = t0 + i * 1_000_000
+        fresh = i >= 20  # the first 20 cycles ran before their first sample
+        y = 0.001 * i if fresh else 0.0
+        if fresh:
+            disps.append((stamp - 250_000, stamp - 300_000, y))
+        states.append((i * 1e-3, i, stamp, 1.0, 10.0, 0, 300.0 if fresh else math.nan, y))
+    fig = analyse(states, disps, 1000.0)
+    assert fig["latency_missing"] == 20
+    assert fig["latency_p50_us"] == fig["latency_p99_us"] == fig["latency_max_us"] == 300.0
+    assert fig["latency_xcheck_matched"] == 80
+    assert fig["latency_xcheck_p99_us"] == pytest.approx(300.0)
 
 
 def test_cpu_seconds_counts_this_process():

@@ -55,7 +55,10 @@ latency_p50_us, latency_p99_us
     computation. Values are the loop's own ``controller_state.latency_us``;
     cross-checked (``details``) by matching each cycle's ``feedback`` value
     to the displacement sample with that value seen by this process and
-    subtracting that sample's stamp from the cycle's stamp.
+    subtracting that sample's stamp from the cycle's stamp. A cycle on stale
+    feedback (no displacement sample yet, or one older than
+    ``displacement_timeout_s``) has no latency (NaN, in both phases): it is
+    counted (``latency_missing``), not in the percentiles.
 cpu_percent
     CPU of the controller process (``ours``: the controller node;
     ``baseline``: the baseline process) over the window, from
@@ -320,15 +323,18 @@ def analyse(states: list[tuple], disps: list[tuple], rate_hz: float) -> dict:
     out["compute_mean_us"] = float(np.nanmean(comp))
     out["compute_p99_us"], = _percentiles(comp, (99,))
     out["compute_max_us"] = float(np.nanmax(comp))
-    lat = s[:, 6]
+    lat = s[:, 6]  # NaN: a cycle on stale feedback (none yet, or too old), no latency
+    has_lat = np.isfinite(lat)
+    out["latency_missing"] = int(lat.size - has_lat.sum())
     out["latency_p50_us"], out["latency_p99_us"] = _percentiles(lat)
-    out["latency_max_us"] = float(np.nanmax(lat[np.isfinite(lat)])) if np.isfinite(lat).any() else math.nan
+    out["latency_max_us"] = float(lat[has_lat].max()) if has_lat.any() else math.nan
     # latency cross-check: feedback value -> stamp of the displacement carrying it
     if disps:
         by_value = {}
         for _, st, v in disps:
             by_value[v] = st  # latest sample with this value
-        xs = [(cs - by_value[fb]) * 1e-3 for _, _, cs, _, _, _, _, fb in states if fb in by_value]
+        xs = [(cs - by_value[fb]) * 1e-3 for _, _, cs, _, _, _, lat_us, fb in states
+              if fb in by_value and math.isfinite(lat_us)]
         out["latency_xcheck_matched"] = len(xs)
         out["latency_xcheck_p50_us"], out["latency_xcheck_p99_us"] = _percentiles(xs)
         d = np.array(disps, dtype=float)
@@ -430,7 +436,8 @@ def baseline_main(argv: list[str] | None = None) -> int:
         cmd.value = u
         set_stamp(cmd.header, ns)
         cmd_pub.publish(cmd)
-        latency = (ns - y_ns) * 1e-3
+        # as the node: none on stale feedback (before the first sample its stamp is 0)
+        latency = math.nan if sup.stale else (ns - y_ns) * 1e-3
         p_us = (t - st["t_prev"]) * 1e6
         set_stamp(state.header, ns)
         state.reference = r
@@ -559,6 +566,7 @@ ROWS = (
     ("|period error| max (us)", "period_err_max_us", ".1f"),
     ("latency disp->cmd p50 (us)", "latency_p50_us", ".0f"),
     ("latency disp->cmd p99 (us)", "latency_p99_us", ".0f"),
+    ("stale-feedback cycles (no latency)", "latency_missing", "d"),
     ("controller CPU (% of 1 core)", "cpu_percent", ".1f"),
     ("compute per cycle mean (us)", "compute_mean_us", ".1f"),
     ("compute per cycle p99 (us)", "compute_p99_us", ".1f"),
