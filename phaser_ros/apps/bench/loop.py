@@ -368,7 +368,7 @@ def baseline_main(argv: list[str] | None = None) -> int:
     from phaser_ros.core.supervisor import LoopSupervisor
     from phaser_ros.nodes.controller import PARAMETERS
     from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, STATE_QOS
-    from phaser_ros.ros.runtime import configure_middleware, process_nice, weight_process
+    from phaser_ros.ros.runtime import configure_middleware, schedule_process
 
     argv = list(sys.argv if argv is None else argv)
     ap = argparse.ArgumentParser(prog="phaser_ros.apps.bench.loop baseline")
@@ -386,9 +386,9 @@ def baseline_main(argv: list[str] | None = None) -> int:
     nominal_us = 1e6 / rate
 
     print("baseline: " + configure_middleware(), flush=True)  # the nodes' transports
-    # the loop nodes' weight too (PHASER_ROS_NICE, default -20): the comparison is of the
-    # loop mechanism, under the same scheduling (as the FIFO runs give both the same priority)
-    print(f"baseline: {weight_process(process_nice()[0])}", flush=True)
+    # the loop nodes' process scheduling too (PHASER_ROS_NICE, default -20; SCHED_FIFO if
+    # PHASER_ROS_RT_PRIORITY): the comparison is of the loop mechanism, under the same scheduling
+    print(f"baseline: {schedule_process()[0]}", flush=True)
     rclpy.init(args=[argv[0], *ros_args])
     node = Node("controller_baseline")
     cmd_pub = node.create_publisher(StampedScalar, "command", CONTROL_QOS)
