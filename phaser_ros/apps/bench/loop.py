@@ -27,7 +27,9 @@ process:
     subscriptions, in its own process (:func:`baseline_main`).
 
 Figures (each phase; the window starts ``--warmup-s`` after the controller's
-first ``controller_state`` and lasts ``--seconds``)
+first ``controller_state`` on fresh feedback -- a finite ``latency_us``: its
+displacement subscription has matched the actuator, which discovery can take
+seconds to do -- and lasts ``--seconds``)
 --------------------------------------------------------------------------
 achieved_hz
     controller cycles per second from the loop's own cycle counter and
@@ -250,7 +252,8 @@ class Probe:
 
     Records, while :attr:`recording`, every ``controller_state`` (receive
     time and the loop's own figures) and every ``displacement`` (receive time,
-    stamp, value). Callbacks only append a tuple.
+    stamp, value). Callbacks only append a tuple. :attr:`n_fed` counts the
+    ``controller_state`` messages on fresh feedback (finite latency), recorded or not.
     """
 
     def __init__(self, node, displacements: bool = True) -> None:
@@ -261,6 +264,7 @@ class Probe:
         self.states: list[tuple] = []
         self.disps: list[tuple] = []
         self.n_states = 0
+        self.n_fed = 0
         self.n_disps = 0
         # best effort, as the monitor: a reliable reader would add its acknowledgements to the
         # controller CPU measured here
@@ -272,6 +276,8 @@ class Probe:
     def _on_state(self, m) -> None:
         t = time.perf_counter()
         self.n_states += 1
+        if math.isfinite(m.latency_us):
+            self.n_fed += 1
         if self.recording:
             st = m.header.stamp
             self.states.append((t, m.cycle, stamp_to_ns(st),
@@ -504,11 +510,15 @@ def _wait(pred, timeout_s: float, children: list[NodeProcess], what: str) -> Non
 
 
 def _measure(phase: Phase, probe: Probe, ctl: NodeProcess, others: list[NodeProcess], args) -> None:
-    """Warm up, then record ``args.seconds`` of messages and CPU of every process."""
+    """Warm up, then record ``args.seconds`` of messages and CPU of every process.
+
+    The warm-up starts once the controller runs on fresh feedback (not from its first
+    message: until its subscription matches the actuator it has no displacement).
+    """
     everyone = [ctl, *others]
-    n0 = probe.n_states
-    _wait(lambda: probe.n_states > n0 + 10, args.startup_timeout_s, everyone,
-          f"controller_state from {ctl.name}")
+    n0 = probe.n_fed
+    _wait(lambda: probe.n_fed > n0 + 10, args.startup_timeout_s, everyone,
+          f"controller_state on fresh feedback from {ctl.name}")
     time.sleep(args.warmup_s)
     probe.clear()
     pids = {c.name: c.pid for c in everyone}
@@ -664,7 +674,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="measurement window per phase")
     ap.add_argument("--json", metavar="FILE", help="write the figures as JSON")
     ap.add_argument("--warmup-s", type=float, default=2.0,
-                    help="settling time after the controller's first message")
+                    help="settling time after the controller's first message on fresh feedback")
     ap.add_argument("--startup-timeout-s", type=float, default=60.0)
     ap.add_argument("--order", choices=("ours-first", "baseline-first"), default="ours-first")
     ap.add_argument("--spin-us", type=float, default=0.0,
