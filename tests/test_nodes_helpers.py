@@ -20,6 +20,8 @@ Properties checked
 * the demo's child environment keeps ``_ROS_WHEELS_BOOTSTRAP_COMPLETE`` and
   ``LD_LIBRARY_PATH`` together or drops both, and respects a user's
   ``ROS_DOMAIN_ID``;
+* the actuator applies its newest command (held, or on the trend path); the
+  controller's aligned input returns the trace's feedback codes;
 * ``build_controller`` / ``build_generator`` refuse invalid combinations
   with ``ValueError``.
 """
@@ -431,6 +433,46 @@ def test_nice_value_for_one_thread_and_its_parsing():
             runtime.process_nice({"PHASER_ROS_NICE": bad})
 
 
+def test_schedule_process_choice(monkeypatch):
+    """One choice for the nodes' init() and the soak's bare loop: SCHED_FIFO if
+    PHASER_ROS_RT_PRIORITY > 0, else (or if refused) the PHASER_ROS_NICE weight."""
+    runtime = pytest.importorskip("phaser_ros.ros.runtime")
+    calls = []
+    fifo = {"ok": True}
+
+    def realtime(prio):
+        calls.append(("fifo", prio))
+        return (f"process scheduling SCHED_FIFO priority {prio}" if fifo["ok"]
+                else f"SCHED_FIFO priority {prio} refused (x); normal scheduling")
+
+    def weight(nice):
+        calls.append(("nice", nice))
+        return f"process scheduling: SCHED_OTHER nice {nice}"
+
+    monkeypatch.setattr(runtime, "realtime_process", realtime)
+    monkeypatch.setattr(runtime, "weight_process", weight)
+
+    def choose(env, weight=True):
+        calls.clear()
+        return runtime.schedule_process(weight, env), list(calls)
+
+    assert choose({}) == (("process scheduling: SCHED_OTHER nice -20 (PHASER_ROS_NICE unset: "
+                           "nice -20)", 0), [("nice", -20)])
+    assert choose({}, weight=False) == (("", 0), [])
+    assert choose({"PHASER_ROS_RT_PRIORITY": " 40 ", "PHASER_ROS_NICE": "-5"}) == \
+        (("process scheduling SCHED_FIFO priority 40", 40), [("fifo", 40)])
+    for off in ("0", "-3"):
+        assert choose({"PHASER_ROS_RT_PRIORITY": off})[1] == [("nice", -20)]
+    status, got = choose({"PHASER_ROS_RT_PRIORITY": "high"})
+    assert status[0].startswith("PHASER_ROS_RT_PRIORITY='high' is not an integer") \
+        and status[1] == 0 and got == [("nice", -20)]
+    fifo["ok"] = False  # refused: the weight is still asked for
+    status, got = choose({"PHASER_ROS_RT_PRIORITY": "40"})
+    assert "refused" in status[0] and status[1] == 40 and got == [("fifo", 40), ("nice", -20)]
+    status, got = choose({"PHASER_ROS_NICE": "high"})
+    assert status[0].endswith("nice value left alone") and got == []
+
+
 def test_fixed_rate_loop_reports_cycle_exception():
     def cycle(t):
         raise ZeroDivisionError("in cycle")
@@ -536,7 +578,97 @@ def test_child_env_keeps_bootstrap_variables_together(monkeypatch):
     assert env["ROS_DOMAIN_ID"] == "42" and env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"
 
 
+def test_controller_aligned_feedback_codes():
+    """_take_aligned returns the trace's feedback code: 4 no wait, 0 this period's sample
+    already in, 1 waited for it, 2 wait timed out, 3 timed out and extrapolated."""
+    pytest.importorskip("rclpy")
+    import types
+
+    from msg_defs.msg import StampedScalar
+    from phaser_ros.nodes.controller import ControllerNode
+    from phaser_ros.ros.stamps import set_stamp
+
+    period = 1_000_000
+    boundary = 999_800_000  # deadline 1 s, phase 200 us; the fake's wall clock = loop clock
+
+    def sample(y, ns):
+        msg = StampedScalar(value=y)
+        set_stamp(msg.header, ns)
+        return msg
+
+    class Sub:  # the displacement reader: samples there now, samples arriving during a wait
+        def __init__(self, now=(), later=()):
+            self.now, self.later = list(now), list(later)
+
+        def take(self):
+            return self.now.pop(0) if self.now else None
+
+        def wait(self, timeout):
+            if self.later:
+                self.now.append(self.later.pop(0))
+            return bool(self.now)
+
+    def take(sub, wait_s=1e-4, stale=False, extrapolate=False):
+        c = types.SimpleNamespace(
+            _wait_s=wait_s, sup=types.SimpleNamespace(stale=stale),
+            _wall_ns=lambda t: round(t * 1e9), loop=types.SimpleNamespace(deadline=1.0),
+            _phase_s=2e-4, _period_ns=period,
+            _disp=(0.0, 0, -math.inf), _real=(0.0, 0), _real_prev=(0.0, 0),
+            _extrapolate=extrapolate, bad_displacements=0, feedback_wait_timeouts=0,
+            extrapolated_cycles=0)
+        c._on_displacement = types.MethodType(ControllerNode._on_displacement, c)
+        return ControllerNode._take_aligned(c, sub), c
+
+    this, last, before = sample(3.0, boundary + 5), sample(2.0, boundary - period + 5), \
+        sample(1.0, boundary - 2 * period + 5)
+    assert take(Sub([this]), wait_s=0.0)[0] == 4
+    assert take(Sub([last]), stale=True)[0] == 4
+    assert take(Sub([this]))[0] == 0
+    fb, c = take(Sub([last], [this]))
+    assert fb == 1 and c._disp[0] == 3.0 and c.feedback_wait_timeouts == 0
+    fb, c = take(Sub([before], [last]))  # only the previous period's came, late
+    assert fb == 2 and c._disp[0] == 2.0 and c.feedback_wait_timeouts == 1
+    fb, c = take(Sub([before, last]), extrapolate=True)
+    assert fb == 3 and c._disp[0] == 3.0 and c.extrapolated_cycles == 1
+
+
 # ---------------------------------------------------------------- node builders
+@pytest.mark.parametrize("action", ["hold", "trend"])
+def test_actuator_applies_the_newest_command(action):
+    """The actuator's newest command is kept once ((value, stamp) in ``_cmd``): the tick
+    applies it, held or (its own command) on the trend path."""
+    rclpy = pytest.importorskip("rclpy")
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+    from rclpy.signals import SignalHandlerOptions
+
+    from msg_defs.msg import StampedScalar
+    from phaser_ros.nodes.actuator import ActuatorNode
+    from phaser_ros.ros.base import monotonic, wall_ns
+    from phaser_ros.ros.stamps import set_stamp
+
+    ctx = Context()
+    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    node = None
+    try:
+        node = ActuatorNode(context=ctx, parameter_overrides=[
+            Parameter("missing_command_action", value=action),
+            Parameter("input_mode", value="executor")])
+        node.loop.stop()  # the test runs the cycles
+        stamp = wall_ns(node.loop.deadline) - 100_000  # sent during the tick's period
+        for i, u in enumerate((0.25, 0.5)):
+            msg = StampedScalar(value=u)
+            set_stamp(msg.header, stamp - 100_000 * (1 - i))
+            node._on_command(msg)
+        node._cycle(monotonic())
+        assert node.applied == 0.5
+    finally:
+        if node is not None:
+            node.shutdown()
+            node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
 def test_build_controller_refuses_invalid_combinations():
     pytest.importorskip("rclpy")
     pytest.importorskip("msg_defs.msg")

@@ -27,7 +27,9 @@ process:
     subscriptions, in its own process (:func:`baseline_main`).
 
 Figures (each phase; the window starts ``--warmup-s`` after the controller's
-first ``controller_state`` and lasts ``--seconds``)
+first ``controller_state`` on fresh feedback -- a finite ``latency_us``: its
+displacement subscription has matched the actuator, which discovery can take
+seconds to do -- and lasts ``--seconds``)
 --------------------------------------------------------------------------
 achieved_hz
     controller cycles per second from the loop's own cycle counter and
@@ -55,7 +57,10 @@ latency_p50_us, latency_p99_us
     computation. Values are the loop's own ``controller_state.latency_us``;
     cross-checked (``details``) by matching each cycle's ``feedback`` value
     to the displacement sample with that value seen by this process and
-    subtracting that sample's stamp from the cycle's stamp.
+    subtracting that sample's stamp from the cycle's stamp. A cycle on stale
+    feedback (no displacement sample yet, or one older than
+    ``displacement_timeout_s``) has no latency (NaN, in both phases): it is
+    counted (``latency_missing``), not in the percentiles.
 cpu_percent
     CPU of the controller process (``ours``: the controller node;
     ``baseline``: the baseline process) over the window, from
@@ -247,7 +252,8 @@ class Probe:
 
     Records, while :attr:`recording`, every ``controller_state`` (receive
     time and the loop's own figures) and every ``displacement`` (receive time,
-    stamp, value). Callbacks only append a tuple.
+    stamp, value). Callbacks only append a tuple. :attr:`n_fed` counts the
+    ``controller_state`` messages on fresh feedback (finite latency), recorded or not.
     """
 
     def __init__(self, node, displacements: bool = True) -> None:
@@ -258,6 +264,7 @@ class Probe:
         self.states: list[tuple] = []
         self.disps: list[tuple] = []
         self.n_states = 0
+        self.n_fed = 0
         self.n_disps = 0
         # best effort, as the monitor: a reliable reader would add its acknowledgements to the
         # controller CPU measured here
@@ -269,6 +276,8 @@ class Probe:
     def _on_state(self, m) -> None:
         t = time.perf_counter()
         self.n_states += 1
+        if math.isfinite(m.latency_us):
+            self.n_fed += 1
         if self.recording:
             st = m.header.stamp
             self.states.append((t, m.cycle, stamp_to_ns(st),
@@ -320,15 +329,18 @@ def analyse(states: list[tuple], disps: list[tuple], rate_hz: float) -> dict:
     out["compute_mean_us"] = float(np.nanmean(comp))
     out["compute_p99_us"], = _percentiles(comp, (99,))
     out["compute_max_us"] = float(np.nanmax(comp))
-    lat = s[:, 6]
+    lat = s[:, 6]  # NaN: a cycle on stale feedback (none yet, or too old), no latency
+    has_lat = np.isfinite(lat)
+    out["latency_missing"] = int(lat.size - has_lat.sum())
     out["latency_p50_us"], out["latency_p99_us"] = _percentiles(lat)
-    out["latency_max_us"] = float(np.nanmax(lat[np.isfinite(lat)])) if np.isfinite(lat).any() else math.nan
+    out["latency_max_us"] = float(lat[has_lat].max()) if has_lat.any() else math.nan
     # latency cross-check: feedback value -> stamp of the displacement carrying it
     if disps:
         by_value = {}
         for _, st, v in disps:
             by_value[v] = st  # latest sample with this value
-        xs = [(cs - by_value[fb]) * 1e-3 for _, _, cs, _, _, _, _, fb in states if fb in by_value]
+        xs = [(cs - by_value[fb]) * 1e-3 for _, _, cs, _, _, _, lat_us, fb in states
+              if fb in by_value and math.isfinite(lat_us)]
         out["latency_xcheck_matched"] = len(xs)
         out["latency_xcheck_p50_us"], out["latency_xcheck_p99_us"] = _percentiles(xs)
         d = np.array(disps, dtype=float)
@@ -362,7 +374,7 @@ def baseline_main(argv: list[str] | None = None) -> int:
     from phaser_ros.core.supervisor import LoopSupervisor
     from phaser_ros.nodes.controller import PARAMETERS
     from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, STATE_QOS
-    from phaser_ros.ros.runtime import configure_middleware, process_nice, weight_process
+    from phaser_ros.ros.runtime import configure_middleware, schedule_process
 
     argv = list(sys.argv if argv is None else argv)
     ap = argparse.ArgumentParser(prog="phaser_ros.apps.bench.loop baseline")
@@ -380,9 +392,9 @@ def baseline_main(argv: list[str] | None = None) -> int:
     nominal_us = 1e6 / rate
 
     print("baseline: " + configure_middleware(), flush=True)  # the nodes' transports
-    # the loop nodes' weight too (PHASER_ROS_NICE, default -20): the comparison is of the
-    # loop mechanism, under the same scheduling (as the FIFO runs give both the same priority)
-    print(f"baseline: {weight_process(process_nice()[0])}", flush=True)
+    # the loop nodes' process scheduling too (PHASER_ROS_NICE, default -20; SCHED_FIFO if
+    # PHASER_ROS_RT_PRIORITY): the comparison is of the loop mechanism, under the same scheduling
+    print(f"baseline: {schedule_process()[0]}", flush=True)
     rclpy.init(args=[argv[0], *ros_args])
     node = Node("controller_baseline")
     cmd_pub = node.create_publisher(StampedScalar, "command", CONTROL_QOS)
@@ -430,7 +442,8 @@ def baseline_main(argv: list[str] | None = None) -> int:
         cmd.value = u
         set_stamp(cmd.header, ns)
         cmd_pub.publish(cmd)
-        latency = (ns - y_ns) * 1e-3
+        # as the node: none on stale feedback (before the first sample its stamp is 0)
+        latency = math.nan if sup.stale else (ns - y_ns) * 1e-3
         p_us = (t - st["t_prev"]) * 1e6
         set_stamp(state.header, ns)
         state.reference = r
@@ -497,11 +510,15 @@ def _wait(pred, timeout_s: float, children: list[NodeProcess], what: str) -> Non
 
 
 def _measure(phase: Phase, probe: Probe, ctl: NodeProcess, others: list[NodeProcess], args) -> None:
-    """Warm up, then record ``args.seconds`` of messages and CPU of every process."""
+    """Warm up, then record ``args.seconds`` of messages and CPU of every process.
+
+    The warm-up starts once the controller runs on fresh feedback (not from its first
+    message: until its subscription matches the actuator it has no displacement).
+    """
     everyone = [ctl, *others]
-    n0 = probe.n_states
-    _wait(lambda: probe.n_states > n0 + 10, args.startup_timeout_s, everyone,
-          f"controller_state from {ctl.name}")
+    n0 = probe.n_fed
+    _wait(lambda: probe.n_fed > n0 + 10, args.startup_timeout_s, everyone,
+          f"controller_state on fresh feedback from {ctl.name}")
     time.sleep(args.warmup_s)
     probe.clear()
     pids = {c.name: c.pid for c in everyone}
@@ -559,6 +576,7 @@ ROWS = (
     ("|period error| max (us)", "period_err_max_us", ".1f"),
     ("latency disp->cmd p50 (us)", "latency_p50_us", ".0f"),
     ("latency disp->cmd p99 (us)", "latency_p99_us", ".0f"),
+    ("stale-feedback cycles (no latency)", "latency_missing", "d"),
     ("controller CPU (% of 1 core)", "cpu_percent", ".1f"),
     ("compute per cycle mean (us)", "compute_mean_us", ".1f"),
     ("compute per cycle p99 (us)", "compute_p99_us", ".1f"),
@@ -656,7 +674,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="measurement window per phase")
     ap.add_argument("--json", metavar="FILE", help="write the figures as JSON")
     ap.add_argument("--warmup-s", type=float, default=2.0,
-                    help="settling time after the controller's first message")
+                    help="settling time after the controller's first message on fresh feedback")
     ap.add_argument("--startup-timeout-s", type=float, default=60.0)
     ap.add_argument("--order", choices=("ours-first", "baseline-first"), default="ours-first")
     ap.add_argument("--spin-us", type=float, default=0.0,
