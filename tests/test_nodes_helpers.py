@@ -635,7 +635,7 @@ def test_controller_aligned_feedback_codes():
 # ---------------------------------------------------------------- node builders
 @pytest.mark.parametrize("action", ["hold", "trend"])
 def test_actuator_applies_the_newest_command(action):
-    """The actuator's newest command is kept once ((value, stamp) in ``_cmd``): the tick
+    """The actuator's newest command is kept once (in ``_cmds``, with the one before): the tick
     applies it, held or (its own command) on the trend path."""
     rclpy = pytest.importorskip("rclpy")
     from rclpy.context import Context

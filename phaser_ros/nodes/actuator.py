@@ -143,8 +143,9 @@ class ActuatorNode(PhaserNode):
         self.plant = make_transducer(p["preset"], fs_hz=self.rate_hz, noise_std=p["noise_std"],
                                      seed=None if p["seed"] < 0 else p["seed"])
         # latest-value handoff (written by _on_command, read by the loop): the newest valid
-        # command and the one before, (value, stamp ns); one tuple, read whole by the loop
-        self._cmd = self._cmd_prev = (0.0, 0)
+        # command and the one before, ((value, stamp ns), (value, stamp ns)); one tuple,
+        # replaced whole, so the loop never reads a newest and a previous of different updates
+        self._cmds = ((0.0, 0), (0.0, 0))
         self._u_t = -math.inf  # arrival of the last valid command (monotonic s)
         self._period_ns = int(round(1e9 / self.rate_hz))
         self._estimator = (MissingCommandEstimator(self._period_ns, lo=-info.command_limit,
@@ -214,9 +215,8 @@ class ActuatorNode(PhaserNode):
         if abs(u) > self.info.command_limit:
             self.commands_beyond_limit += 1
         ns = stamp_to_ns(msg.header.stamp)
-        if ns != self._cmd[1]:
-            self._cmd_prev = self._cmd
-        self._cmd = (u, ns)
+        newest, prev = self._cmds
+        self._cmds = ((u, ns), newest if ns != newest[1] else prev)
         self._u_t = monotonic()
         if self._trace is not None:
             self._cmd_ns = ns
@@ -303,13 +303,14 @@ class ActuatorNode(PhaserNode):
             # also when the first command came before the first cycle (no start-up episode):
             # the next timeout is then a real one, not "before the first command"
             self._before_first_command = False
-            u = self._cmd[0]
+            cmd, cmd_prev = self._cmds
+            u = cmd[0]
             est = self._estimator
             if est is not None:
                 # the tick's own time (wall): a command stamped later is a later tick's (a
                 # late-running tick); this tick's is stamped after the previous tick
                 deadline_ns = wall_ns(self.loop.deadline)
-                u1, ns1 = command_for_tick(self._cmd, self._cmd_prev, deadline_ns)
+                u1, ns1 = command_for_tick(cmd, cmd_prev, deadline_ns)
                 u = est.command(u1, ns1, deadline_ns - self._period_ns)
                 self._cmd_ns = ns1  # traced: the command this tick was based on
         self._step_publish(u)
