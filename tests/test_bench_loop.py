@@ -87,3 +87,15 @@ def test_bench_loop_smoke(tmp_path, ros_domain_id):
         assert details["states_received"] > 0
     assert {"nproc", "cpu_model", "kernel"} <= set(data["machine"])
     assert len(data["targets"]) == 5
+    bare = data["bare_loop"]  # the CPU floor, measured after both phases
+    assert bare["cycles"] > 0 and 0.0 < bare["cpu_percent"] < 100.0, bare
+    assert "floor     bare FixedRateLoop" in proc.stdout
+
+
+def test_bare_loop_line_reports_the_floor_or_the_error():
+    from phaser_ros.apps.bench.loop import bare_loop_line
+
+    line = bare_loop_line({"cpu_percent": 5.06, "cycles": 10000, "seconds": 10.0,
+                           "scheduling": "x"})
+    assert "5.1 %" in line and "10 s" in line
+    assert bare_loop_line({"error": "the bare loop gave no result (x)"}).endswith("(x)")

@@ -115,6 +115,10 @@ def test_closed_loop_tracks_setpoint_and_steps(spawn_node, probe, inputs):
 def _check_stamped_setpoints(probe, states) -> None:
     """setpoint_stamped samples taken at their instants, in order; bad ones refused."""
     pub = probe.publisher(StampedScalar, "setpoint_stamped", SETPOINT_STREAM_QOS)
+    # best effort: a sample written before this writer has matched the controller's reader is
+    # lost (a run saw the first of the two never taken: "1 stamped taken, 0 passed over")
+    probe.wait_for(lambda: pub.get_subscription_count() > 0, 20.0,
+                   "setpoint_stamped matched by the controller")
     half_period_ns = 500_000  # the controller's 1 kHz
     t0 = time.time_ns()
     plan = [(0.5, t0 + 300_000_000), (1.5, t0 + 600_000_000)]

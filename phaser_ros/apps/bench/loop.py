@@ -65,7 +65,10 @@ cpu_percent
     CPU of the controller process (``ours``: the controller node;
     ``baseline``: the baseline process) over the window, from
     ``/proc/<pid>/stat`` utime + stime, in percent of one core. The other
-    processes' CPU is in ``details.cpu_percent``.
+    processes' CPU is in ``details.cpu_percent``. After both phases, with the
+    rest of the graph still up, :func:`bare_loop_cpu` measures the floor
+    under it (``bare_loop.cpu_percent``): the same ``FixedRateLoop`` and
+    scheduling with an empty cycle and no ROS, for ``min(--seconds, 10)`` s.
 
 Machines are shared and noisy: compare the two phases of one run, not runs.
 """
@@ -77,6 +80,7 @@ import json
 import math
 import os
 import platform
+import subprocess
 import sys
 import tempfile
 import threading
@@ -244,6 +248,39 @@ def _spawn_node(name: str, params: dict, env: dict, log_dir: Path,
     """Start node ``name`` with ``params`` (behind ``prefix``, e.g. ``ip netns exec``)."""
     return spawn(name, [*prefix, *node_command(name, ros_args(params))], env,
                  log_dir / f"{name}.log")
+
+
+def bare_loop_cpu(seconds: float, rate_hz: float, env: dict) -> dict:
+    """The machine's floor for the loop's CPU: a bare loop's CPU, in a process of its own.
+
+    :func:`phaser_ros.apps.bench.soak.bare_loop` (the nodes' ``FixedRateLoop``
+    and scheduling, an empty cycle, no ROS) for ``seconds`` at ``rate_hz``,
+    run while the rest of the graph is still up. What the controller uses
+    above it is its cycle's cost (inputs, control, publishing, the middleware
+    threads). Returns the loop's result (``cpu_percent``, ``cycles``,
+    ``scheduling``) with ``seconds``, or ``{"error": ...}``.
+    """
+    code = ("import json, sys\nfrom phaser_ros.apps.bench.soak import bare_loop\n"
+            "r = bare_loop(float(sys.argv[1]), rate_hz=float(sys.argv[2]))\n"
+            "r.pop('windows', None)\nprint(json.dumps(r), flush=True)\n")
+    try:
+        done = subprocess.run([sys.executable, "-c", code, repr(seconds), repr(rate_hz)],
+                              env=env, capture_output=True, text=True,
+                              timeout=seconds + 60.0)
+        out = json.loads(done.stdout.strip().splitlines()[-1])
+    except (subprocess.TimeoutExpired, ValueError, IndexError) as exc:
+        return {"error": f"the bare loop gave no result ({exc!r})"}
+    out["seconds"] = seconds
+    return out
+
+
+def bare_loop_line(bare: dict) -> str:
+    """One report line for :func:`bare_loop_cpu`'s result."""
+    if "error" in bare:
+        return f"bare loop: {bare['error']}"
+    return (f"bare FixedRateLoop, empty cycle, no ROS, the nodes' scheduling "
+            f"({bare['seconds']:g} s beside the rest of the graph, after both phases): "
+            f"{bare['cpu_percent']:.1f} % -- the machine's cost of a 1 kHz Python loop thread")
 
 
 # --------------------------------------------------------------------- probe
@@ -612,8 +649,9 @@ def targets(ours: dict, base: dict, rate_hz: float,
 
 
 def report(ours: Phase, base: Phase, info: dict, args, command: str,
-           extra: tuple[Phase, ...] = ()) -> str:
-    """The side-by-side text report (``extra``: more shutdown summaries to show)."""
+           extra: tuple[Phase, ...] = (), bare: dict | None = None) -> str:
+    """The side-by-side text report (``extra``: more shutdown summaries to show; ``bare``:
+    what :func:`bare_loop_cpu` measured)."""
     o, b = ours.figures, base.figures
     lines = [
         f"phaser-ros bench loop: {args.rate_hz:g} Hz, {args.seconds:g} s per phase, "
@@ -645,6 +683,8 @@ def report(ours: Phase, base: Phase, info: dict, args, command: str,
         th = phase.figures.get("controller_threads_cpu_percent", {})
         cells = ", ".join(f"{k} {v:.1f}" for k, v in list(th.items())[:6])
         lines.append(f"  {phase.name:9s} threads of the controller process: {cells}")
+    if bare is not None:
+        lines.append(f"  floor     {bare_loop_line(bare)}")
     lines.append("")
     lines.append("targets (benchmark figures on this machine, this run):")
     for name, met, value in targets(o, b, args.rate_hz, args.seconds):
@@ -785,6 +825,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             _stop_and_collect(phase, ctl, keys)
             phases[name] = phase
             time.sleep(0.5)  # let the last messages of this phase drain
+        bare_s = min(args.seconds, 10.0)
+        print(f"bare loop (the CPU floor): {bare_s:g} s ...", flush=True)
+        bare = bare_loop_cpu(bare_s, args.rate_hz, env)
     finally:
         for c in reversed(children):
             c.stop()
@@ -798,7 +841,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     for line in children[0].output().splitlines() if children else ():
         if any(k in line for k in ("cycles ", "period mean", "compute mean", "SCHED")):
             actuator.summary_lines.append(line.strip())
-    text = report(ours, base, info, args, command, extra=(actuator,))
+    text = report(ours, base, info, args, command, extra=(actuator,), bare=bare)
     print()
     print(text)
     if args.json:
@@ -817,6 +860,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                         "summary_lines": {"ours": ours.summary_lines,
                                           "baseline": base.summary_lines,
                                           "actuator": actuator.summary_lines}},
+            "bare_loop": bare,
             "targets": [{"target": n, "met": bool(m), "value": v}
                         for n, m, v in targets(ours.figures, base.figures, args.rate_hz, args.seconds)],
             "settings": {"rate_hz": args.rate_hz, "seconds": args.seconds,

@@ -278,6 +278,8 @@ def bare_loop(seconds: float, rate_hz: float = 1000.0, stop: threading.Event | N
     -------
     dict
         ``scheduling`` (what the process and the loop thread got), ``cycles``,
+        ``cpu_percent`` (the process's CPU while the loop ran, % of one core:
+        the machine's cost of a 1 kHz Python loop thread that does nothing),
         and ``windows``: ``[t_s, longest period in the window ms]`` per 1 s
         window, ``t_s`` on ``time.monotonic`` (shared by every process of the
         host) at the window's end.
@@ -302,11 +304,13 @@ def bare_loop(seconds: float, rate_hz: float = 1000.0, stop: threading.Event | N
 
     loop = FixedRateLoop(rate_hz, cycle, name="bare-loop",
                          rt_priority=prio)
+    t0, c0 = time.monotonic(), time.process_time()
     loop.start()
     (stop or threading.Event()).wait(seconds)
     loop.stop()
+    cpu = 100.0 * (time.process_time() - c0) / max(time.monotonic() - t0, 1e-9)
     return {"scheduling": f"{sched} | loop thread: {loop.rt_status}",
-            "cycles": loop.stats.cycles, "windows": windows}
+            "cycles": loop.stats.cycles, "cpu_percent": cpu, "windows": windows}
 
 
 def _bare_loop_main() -> None:
@@ -331,6 +335,7 @@ def bare_loop_summary(result: dict, t_from: float, t_to: float) -> dict:
     """
     w = [v for t, v in result.get("windows", []) if t_from <= t <= t_to + 1.0]
     return {"scheduling": result.get("scheduling"), "windows": len(w),
+            "cpu_percent": result.get("cpu_percent", math.nan),
             "max_period_ms": max(w) if w else math.nan,
             "windows_over_ms": {str(LONG_PERIOD_MS): sum(1 for v in w if v > LONG_PERIOD_MS),
                                 "10.0": sum(1 for v in w if v > 10.0)}}
@@ -685,7 +690,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         print(f"soak: baseline, the same fixed-rate loop with an empty cycle and no ROS "
               f"(same scheduling, beside the graph): max period {bl['max_period_ms']:.2f} ms; "
               f"1 s windows over {LONG_PERIOD_MS:g} ms: {bl['windows_over_ms'][str(LONG_PERIOD_MS)]}"
-              f", over 10 ms: {bl['windows_over_ms']['10.0']} (of {bl['windows']})")
+              f", over 10 ms: {bl['windows_over_ms']['10.0']} (of {bl['windows']}); CPU "
+              f"{bl.get('cpu_percent', math.nan):.1f} % of one core")
     print(f"{'node':<11}{'RSS first':>11}{'last':>9}{'growth':>9}{'cycles':>9}{'Hz':>8}"
           f"{'overruns':>10}{'rejected':>10}{'exit':>6}")
 
