@@ -99,3 +99,36 @@ def test_bare_loop_line_reports_the_floor_or_the_error():
                            "scheduling": "x"})
     assert "5.1 %" in line and "10 s" in line
     assert bare_loop_line({"error": "the bare loop gave no result (x)"}).endswith("(x)")
+
+
+def test_combine_phases_takes_medians_and_keeps_each_repeat():
+    from phaser_ros.apps.bench.loop import RESULT_KEYS, Phase, combine_phases
+
+    def phase(cpu, overruns, p99):
+        ph = Phase("ours", cpu_percent={"controller": cpu, "actuator": 15.0})
+        ph.figures = {"cpu_percent": cpu, "overruns": overruns, "period_err_p99_us": p99,
+                      "latency_p50_us": math.nan, "controller_threads_cpu_percent": {"t": cpu},
+                      "exit_code": 0}
+        ph.summary_lines = [f"cpu {cpu}"]
+        return ph
+
+    one = phase(20.0, 1, 100.0)
+    assert combine_phases([one]) is one
+    c = combine_phases([phase(24.8, 28, 147.6), phase(18.7, 0, 59.6), phase(22.6, 3, 129.8)])
+    assert c.figures["cpu_percent"] == 22.6 and c.figures["period_err_p99_us"] == 129.8
+    assert c.figures["overruns"] == 3 and isinstance(c.figures["overruns"], int)
+    assert math.isnan(c.figures["latency_p50_us"])
+    assert c.figures["controller_threads_cpu_percent"] == {"t": 22.6}  # the median repeat's
+    assert c.summary_lines == ["cpu 22.6"] and c.cpu_percent["controller"] == 22.6
+    assert [r["cpu_percent"] for r in c.figures["per_repeat"]] == [24.8, 18.7, 22.6]
+    assert set(c.figures["per_repeat"][0]) == set(RESULT_KEYS)
+    # an even count: the mean of the middle two for measures, the lower one for counts
+    c2 = combine_phases([phase(20.0, 2, 100.0), phase(22.0, 5, 120.0)])
+    assert c2.figures["cpu_percent"] == 21.0 and c2.figures["overruns"] == 2
+
+
+def test_host_steal_seconds_is_a_count_or_nan():
+    from phaser_ros.apps.bench.loop import host_steal_seconds
+
+    v = host_steal_seconds()
+    assert math.isnan(v) or v >= 0.0

@@ -104,7 +104,8 @@ __all__ = [
 
 #: keys of ``ours`` and ``baseline`` in the JSON output
 RESULT_KEYS = ("rate_hz", "achieved_hz", "overruns", "period_err_p50_us", "period_err_p99_us",
-               "period_err_max_us", "latency_p50_us", "latency_p99_us", "cpu_percent")
+               "period_err_max_us", "latency_p50_us", "latency_p99_us", "cpu_percent",
+               "host_steal_percent")
 
 _CLK_TCK = os.sysconf("SC_CLK_TCK")
 
@@ -141,6 +142,17 @@ def cpu_seconds(pid: int, children: bool = True) -> float:
         fields = stat[stat.rindex(")") + 2:].split()
         total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14, 15)
     return total / _CLK_TCK
+
+
+def host_steal_seconds() -> float:
+    """CPU time (s, all CPUs) the hypervisor gave to others while this VM wanted it
+    (``steal`` of /proc/stat's ``cpu`` line); NaN where the kernel does not count it."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8]) / _CLK_TCK
+    except (OSError, IndexError, ValueError):
+        return math.nan
 
 
 def thread_cpu_seconds(pid: int) -> dict[str, float]:
@@ -562,11 +574,13 @@ def _measure(phase: Phase, probe: Probe, ctl: NodeProcess, others: list[NodeProc
     pids["bench (probe)"] = os.getpid()
     c0 = {k: cpu_seconds(p, children=(p != os.getpid())) for k, p in pids.items()}
     th0 = thread_cpu_seconds(ctl.pid)
+    steal0 = host_steal_seconds()
     t0 = time.monotonic()
     probe.recording = True
     time.sleep(args.seconds)
     probe.recording = False
     t1 = time.monotonic()
+    steal1 = host_steal_seconds()
     c1 = {k: cpu_seconds(p, children=(p != os.getpid())) for k, p in pids.items()}
     th1 = thread_cpu_seconds(ctl.pid)
     for c in everyone:
@@ -580,6 +594,47 @@ def _measure(phase: Phase, probe: Probe, ctl: NodeProcess, others: list[NodeProc
     phase.figures["controller_threads_cpu_percent"] = {
         k: round(v, 2) for k, v in sorted(threads.items(), key=lambda kv: -kv[1]) if v > 0.0}
     phase.figures["rate_hz"] = args.rate_hz
+    ncpu = os.cpu_count() or 1
+    phase.figures["host_steal_percent"] = 100.0 * (steal1 - steal0) / ((t1 - t0) * ncpu)
+
+
+def combine_phases(phases: list[Phase]) -> Phase:
+    """One phase from repeats of it: each figure's median over the repeats.
+
+    Counts (integers) take the lower median, so they stay counts; the
+    controller's per-thread CPU and the summary lines come from the repeat
+    whose controller CPU is the median. ``figures["per_repeat"]`` keeps each
+    repeat's :data:`RESULT_KEYS`.
+    """
+    import statistics
+
+    if len(phases) == 1:
+        return phases[0]
+    out = Phase(phases[0].name)
+    keys = [k for k in phases[0].figures if all(k in ph.figures for ph in phases)]
+    for k in keys:
+        vals = [ph.figures[k] for ph in phases]
+        if all(isinstance(v, bool) for v in vals) or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
+            continue  # dicts, flags: below
+        finite = [v for v in vals if math.isfinite(v)]
+        if not finite:
+            out.figures[k] = math.nan
+        elif all(isinstance(v, int) for v in finite):
+            out.figures[k] = statistics.median_low(finite)
+        else:
+            out.figures[k] = statistics.median(finite)
+    cpus = [ph.figures.get("cpu_percent", math.nan) for ph in phases]
+    mid = phases[sorted(range(len(phases)), key=lambda i: (not math.isfinite(cpus[i]), cpus[i]))
+                 [(len(phases) - 1) // 2]]
+    out.figures["controller_threads_cpu_percent"] = mid.figures.get(
+        "controller_threads_cpu_percent", {})
+    out.cpu_percent = {k: statistics.median(ph.cpu_percent[k] for ph in phases)
+                       for k in phases[0].cpu_percent
+                       if all(k in ph.cpu_percent for ph in phases)}
+    out.summary_lines = list(mid.summary_lines)
+    out.figures["per_repeat"] = [{k: ph.figures.get(k) for k in RESULT_KEYS} for ph in phases]
+    return out
 
 
 def _stop_and_collect(phase: Phase, ctl: NodeProcess, keywords: tuple[str, ...]) -> None:
@@ -623,6 +678,7 @@ ROWS = (
     ("x-check latency p99 (us)", "latency_xcheck_p99_us", ".0f"),
     ("transport actuator->probe p50 (us)", "transport_p50_us", ".0f"),
     ("controller_state msgs not received", "states_missing", "d"),
+    ("host steal (% of all cpus)", "host_steal_percent", ".2f"),
 )
 
 
@@ -649,9 +705,10 @@ def targets(ours: dict, base: dict, rate_hz: float,
 
 
 def report(ours: Phase, base: Phase, info: dict, args, command: str,
-           extra: tuple[Phase, ...] = (), bare: dict | None = None) -> str:
+           extra: tuple[Phase, ...] = (), bare: dict | None = None,
+           per_repeat: list | None = None) -> str:
     """The side-by-side text report (``extra``: more shutdown summaries to show; ``bare``:
-    what :func:`bare_loop_cpu` measured)."""
+    what :func:`bare_loop_cpu` measured; ``per_repeat``: :func:`targets` of each repeat)."""
     o, b = ours.figures, base.figures
     lines = [
         f"phaser-ros bench loop: {args.rate_hz:g} Hz, {args.seconds:g} s per phase, "
@@ -660,6 +717,10 @@ def report(ours: Phase, base: Phase, info: dict, args, command: str,
         f"load average {' '.join(f'{x:.2f}' for x in info['loadavg_1_5_15'])} (at start)",
         f"command: {command}",
     ]
+    n_rep = len(per_repeat or ()) or 1
+    if n_rep > 1:
+        lines.append(f"figures: the median of {n_rep} repeats of each phase (order alternating); "
+                     "each repeat's targets below")
     load = info["loadavg_1_5_15"][0]
     if load > 0.25 * info["nproc"]:
         lines.append(f"NOTE: the machine is not idle (1-min load {load:.2f} on {info['nproc']} "
@@ -686,9 +747,16 @@ def report(ours: Phase, base: Phase, info: dict, args, command: str,
     if bare is not None:
         lines.append(f"  floor     {bare_loop_line(bare)}")
     lines.append("")
-    lines.append("targets (benchmark figures on this machine, this run):")
+    lines.append("targets (benchmark figures on this machine, this run"
+                 + (f", on the medians of {n_rep} repeats" if n_rep > 1 else "") + "):")
     for name, met, value in targets(o, b, args.rate_hz, args.seconds):
         lines.append(f"  [{'met' if met else 'MISSED':6s}] {name}: {value}")
+    if n_rep > 1:
+        lines.append("per repeat:")
+        for i, (name, _, _) in enumerate(per_repeat[0]):
+            cells = "; ".join(t[i][2] for t in per_repeat)
+            lines.append(f"  {name}: met in {sum(bool(t[i][1]) for t in per_repeat)} of "
+                         f"{n_rep} ({cells})")
     lines.append("")
     lines.append("definitions: period error = |start-to-start period - nominal| from the loop's "
                  "own timestamps;")
@@ -717,6 +785,10 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                     help="settling time after the controller's first message on fresh feedback")
     ap.add_argument("--startup-timeout-s", type=float, default=60.0)
     ap.add_argument("--order", choices=("ours-first", "baseline-first"), default="ours-first")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="pairs of phases, the order alternating (ours, baseline, baseline, "
+                         "ours, ...); the figures are each one's median over the repeats, and "
+                         "every target is also judged per repeat")
     ap.add_argument("--spin-us", type=float, default=0.0,
                     help="busy-wait before each deadline (controller and actuator loops)")
     ap.add_argument("--rt-priority", type=int, default=0,
@@ -748,6 +820,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         ap.error(f"--rate-hz must be > 0, got {args.rate_hz!r}")
     if not (math.isfinite(args.seconds) and args.seconds > 0):
         ap.error(f"--seconds must be > 0, got {args.seconds!r}")
+    if args.repeats < 1:
+        ap.error(f"--repeats must be >= 1, got {args.repeats!r}")
     if args.domain_id is None:
         args.domain_id = pick_domain_id()
     command = " ".join(["phaser-ros bench loop", *(argv if argv is not None else sys.argv[1:])])
@@ -784,7 +858,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
 
     spin_thread = threading.Thread(target=spin, name="probe-executor", daemon=True)
     spin_thread.start()
-    phases: dict[str, Phase] = {}
+    phases: dict[str, list[Phase]] = {}
     try:
         where = f" (actuator in network namespace {args.actuator_netns})" if args.actuator_netns else ""
         print(f"starting actuator{where}, monitor, setpoint on ROS_DOMAIN_ID {args.domain_id} "
@@ -802,7 +876,10 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         if args.no_xcheck:
             time.sleep(1.0)
         order = ["ours", "baseline"] if args.order == "ours-first" else ["baseline", "ours"]
-        for name in order:
+        # repeats alternate the order (ABBA...): a drift of the machine falls on both alike
+        sequence = [(rep, name) for rep in range(args.repeats)
+                    for name in (order if rep % 2 == 0 else order[::-1])]
+        for rep, name in sequence:
             phase = Phase(name)
             if name == "ours":
                 extra = {"input_mode": args.input_mode}
@@ -819,11 +896,12 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                                          str(args.rate_hz)], env, log_dir / "baseline.log")
                 keys = ("baseline:",)
             children.append(ctl)
-            print(f"phase {name}: {ctl.name} pid {ctl.pid}, measuring {args.seconds:g} s ...",
-                  flush=True)
+            rep_text = f" (repeat {rep + 1}/{args.repeats})" if args.repeats > 1 else ""
+            print(f"phase {name}{rep_text}: {ctl.name} pid {ctl.pid}, measuring "
+                  f"{args.seconds:g} s ...", flush=True)
             _measure(phase, probe, ctl, [act, mon, spt], args)
             _stop_and_collect(phase, ctl, keys)
-            phases[name] = phase
+            phases.setdefault(name, []).append(phase)
             time.sleep(0.5)  # let the last messages of this phase drain
         bare_s = min(args.seconds, 10.0)
         print(f"bare loop (the CPU floor): {bare_s:g} s ...", flush=True)
@@ -836,12 +914,15 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         node.destroy_node()
         rclpy.try_shutdown()
 
-    ours, base = phases["ours"], phases["baseline"]
+    ours, base = combine_phases(phases["ours"]), combine_phases(phases["baseline"])
+    per_repeat = [targets(o.figures, b.figures, args.rate_hz, args.seconds)
+                  for o, b in zip(phases["ours"], phases["baseline"])]
     actuator = Phase("actuator (whole run, both phases)")
     for line in children[0].output().splitlines() if children else ():
         if any(k in line for k in ("cycles ", "period mean", "compute mean", "SCHED")):
             actuator.summary_lines.append(line.strip())
-    text = report(ours, base, info, args, command, extra=(actuator,), bare=bare)
+    text = report(ours, base, info, args, command, extra=(actuator,), bare=bare,
+                  per_repeat=per_repeat)
     print()
     print(text)
     if args.json:
@@ -861,10 +942,14 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                                           "baseline": base.summary_lines,
                                           "actuator": actuator.summary_lines}},
             "bare_loop": bare,
+            "repeats": args.repeats,
+            "targets_per_repeat": [[{"target": n, "met": bool(m), "value": v} for n, m, v in t]
+                                   for t in per_repeat],
             "targets": [{"target": n, "met": bool(m), "value": v}
                         for n, m, v in targets(ours.figures, base.figures, args.rate_hz, args.seconds)],
             "settings": {"rate_hz": args.rate_hz, "seconds": args.seconds,
                          "warmup_s": args.warmup_s, "order": args.order,
+                         "repeats": args.repeats,
                          "spin_us": args.spin_us, "rt_priority": args.rt_priority,
                          "input_mode": args.input_mode,
                          "setpoint_rate_hz": args.setpoint_rate_hz,
