@@ -632,6 +632,40 @@ def test_controller_aligned_feedback_codes():
     assert fb == 3 and c._disp[0] == 3.0 and c.extrapolated_cycles == 1
 
 
+def test_controller_late_cycle_pairs_the_later_feedback_with_its_reference():
+    """A cycle run a period late on the next period's displacement takes the next instant's
+    reference (stamped setpoints), not its own instant's: no one-sample error step."""
+    pytest.importorskip("rclpy")
+    import types
+
+    from phaser_ros.core.supervisor import ScheduledReference
+    from phaser_ros.nodes.controller import ControllerNode
+
+    period = 1_000_000
+    deadline_s, phase_ns = 1.0, 200_000
+    boundary = 1_000_000_000 - phase_ns
+
+    def cycle_reference(disp_stamp_ns, phase_s=2e-4):
+        sched = ScheduledReference(period)
+        for k in range(-1, 4):  # the stream, stamped at each period's boundary
+            sched.add(0.1 * k, boundary + k * period + 5_000, arrival_ns=boundary - 2 * period)
+        c = types.SimpleNamespace(
+            _sps_sub=types.SimpleNamespace(drain=lambda handle: 0), _on_setpoint_stamped=None,
+            scheduled=sched,
+            _wall_ns=lambda t: round(t * 1e9), loop=types.SimpleNamespace(deadline=deadline_s),
+            _phase_s=phase_s, _phase_ns=phase_ns, _period_ns=period,
+            _disp=(0.5, disp_stamp_ns, 0.0), setpoints_received=0, _r=math.nan, _r_t=0.0)
+        ControllerNode._take_scheduled(c)
+        return c._r
+
+    assert cycle_reference(boundary + 40_000) == pytest.approx(0.0)  # on time: its own
+    assert cycle_reference(boundary - period + 40_000) == pytest.approx(0.0)  # old sample
+    assert cycle_reference(boundary + period + 40_000) == pytest.approx(0.1)  # one late
+    assert cycle_reference(boundary + 2 * period + 40_000) == pytest.approx(0.2)
+    # not aligned (phase_us -1): the cycle's own instant whatever the feedback
+    assert cycle_reference(boundary + period + 40_000, phase_s=-1.0) == pytest.approx(0.0)
+
+
 # ---------------------------------------------------------------- node builders
 @pytest.mark.parametrize("action", ["hold", "trend"])
 def test_actuator_applies_the_newest_command(action):

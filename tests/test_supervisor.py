@@ -402,3 +402,23 @@ def test_missing_command_estimator_rejects_bad_settings():
                       (dict(period_ns=P, lo=1.0, hi=0.0), "lo")):
         with pytest.raises(ValueError, match=match):
             MissingCommandEstimator(**kw)
+
+
+def test_reference_instant_follows_a_later_periods_feedback():
+    from phaser_ros.core.supervisor import reference_instant_ns
+
+    period, boundary = 1_000_000, 10_000_000_000
+    deadline = boundary + 200_000  # phase 200 us
+    # this period's sample (stamped after the boundary), an older one: the cycle's own instant
+    assert reference_instant_ns(deadline, boundary, boundary + 40_000, period) == deadline
+    assert reference_instant_ns(deadline, boundary, boundary - 960_000, period) == deadline
+    assert reference_instant_ns(deadline, boundary, 0, period) == deadline  # none yet
+    # a cycle a period late ran on the next period's sample: the next instant's reference
+    assert reference_instant_ns(deadline, boundary, boundary + period + 40_000, period) \
+        == deadline + period
+    assert reference_instant_ns(deadline, boundary, boundary + 3 * period, period) \
+        == deadline + 3 * period
+    # further ahead is a clock, not a late cycle: no shift
+    assert reference_instant_ns(deadline, boundary, boundary + 4 * period, period) == deadline
+    with pytest.raises(ValueError, match="period_ns"):
+        reference_instant_ns(deadline, boundary, boundary, 0)

@@ -52,7 +52,7 @@ import bisect
 
 __all__ = ["LoopSupervisor", "MissingCommandEstimator", "REFERENCE_ACTIONS",
            "ScheduledReference", "StaleEpisode", "extrapolate_missing_sample",
-           "command_for_tick"]
+           "command_for_tick", "reference_instant_ns"]
 
 #: what a reference timeout does: hold the command in force, or command safe_command
 REFERENCE_ACTIONS = ("hold", "safe")
@@ -305,6 +305,36 @@ def extrapolate_missing_sample(y1: float, ns1: int, y0: float, ns0: int, boundar
     if ns0 <= 0 or abs((ns1 - ns0) - period_ns) >= period_ns / 2:
         return None
     return y1 + (y1 - y0)
+
+
+def reference_instant_ns(deadline_ns: int, boundary_ns: int, feedback_ns: int, period_ns: int,
+                         max_periods: int = 3) -> int:
+    """The instant (ns) whose reference sample a cycle pairs with its feedback.
+
+    A cycle due at ``deadline_ns`` (its period starting at ``boundary_ns``)
+    normally runs on this period's feedback sample and this instant's
+    reference. A cycle that runs a period or more late (its thread woke late,
+    a caught-up cycle) finds a later period's sample, stamped ``feedback_ns``
+    at or after ``boundary_ns + period_ns``: its error must then be that
+    later instant's, so its reference is taken that many periods on too.
+    Paired with its own instant's reference instead, the error is off by the
+    reference's change over those periods -- one sample's error step that a
+    high loop gain turns into a command kick, and a spike in the recorded
+    error (r - y) that the timing budget counts as ringing. At most
+    ``max_periods`` on (a sample stamped further ahead is a clock between hosts,
+    not a late cycle: no shift). All times on one clock (ns).
+
+    Raises
+    ------
+    ValueError
+        A non-positive ``period_ns``.
+    """
+    if period_ns <= 0:
+        raise ValueError(f"period_ns must be > 0, got {period_ns!r}")
+    periods = (feedback_ns - boundary_ns) // period_ns
+    if 1 <= periods <= max_periods:
+        return deadline_ns + periods * period_ns
+    return deadline_ns
 
 
 class ScheduledReference:

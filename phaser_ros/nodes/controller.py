@@ -45,7 +45,11 @@ wait runs (``feedback_timeout_action`` ``extrapolate``, the default) on the
 last two samples of consecutive periods extrapolated one period -- the
 one-period-old sample (``previous``) differs from the true one by the
 signal's change over a period, which the loop gain turns into a command
-kick that rings the plant's resonance;
+kick that rings the plant's resonance. A cycle that runs a period or more
+late (its thread woke late, a caught-up cycle) finds a later period's
+sample; it then takes the stamped reference of that later instant too
+(:func:`~phaser_ros.core.supervisor.reference_instant_ns`), so that its error
+pairs values of one instant;
 ``executor`` -- subscriptions served by the executor thread hand over their
 latest values by plain attribute writes (then use ``phase_us`` ~600 so the
 sample has arrived when the loop ticks). Services and parameters are always
@@ -115,8 +119,8 @@ from msg_defs.msg import ControllerState, StampedScalar
 from phaser_ros.core import parameters as spec
 from phaser_ros.core.design import (INVERSE_MODES, ROS_PARAMETERS, ControllerConfig, load_model,
                                     make_controller)
-from phaser_ros.core.supervisor import (REFERENCE_ACTIONS, LoopSupervisor,
-                                        ScheduledReference, extrapolate_missing_sample)
+from phaser_ros.core.supervisor import (REFERENCE_ACTIONS, LoopSupervisor, ScheduledReference,
+                                        extrapolate_missing_sample, reference_instant_ns)
 from phaser_ros.ros import defaults
 from phaser_ros.ros.base import PhaserNode, monotonic, wall_ns
 from phaser_ros.ros.design_worker import DesignWorker
@@ -324,6 +328,7 @@ class ControllerNode(PhaserNode):
         self._scheduled_refused_base = 0
         #: aligned loops: this cycle's sample is stamped after deadline - phase (module doc)
         self._phase_s = p["phase_us"] * 1e-6 if p["phase_us"] >= 0 else -1.0
+        self._phase_ns = int(round(p["phase_us"] * 1e3))
         self.latency_us = RingStats(10000)
         # per-cycle trace for offline timing analysis (PHASER_ROS_TRACE_DIR; phaser_ros.ros.trace)
         # fb: the feedback code of _take_aligned (4 when the loop does not align)
@@ -476,7 +481,12 @@ class ControllerNode(PhaserNode):
                 self._on_setpoint_stamped(rx.popleft())
         if not self.scheduled.pending:
             return
-        r = self.scheduled.take(self._wall_ns(self.loop.deadline))
+        when = self._wall_ns(self.loop.deadline)
+        if self._phase_s >= 0.0:  # aligned: a late cycle on a later period's sample takes
+            # that period's reference (reference_instant_ns), not its own instant's
+            when = reference_instant_ns(when, when - self._phase_ns, self._disp[1],
+                                        self._period_ns)
+        r = self.scheduled.take(when)
         if r is not None:
             self.setpoints_received += 1
             self._r = r
