@@ -24,7 +24,8 @@ joined stamps:
 * ``fb_old``: the controller cycle of grid k ran on a displacement older than
   tick k's (fb 2: wait timed out, held; fb 3: extrapolated, ``fb_extrapolated``);
 * ``fb_ahead``: it ran on a later tick's (a late or caught-up controller cycle);
-* ``ref_missed``: its reference sample is not the one for its instant;
+* ``ref_missed``: its reference sample is not the one for its instant (its own
+  tick's, or for a cycle on a later tick's displacement, up to 3 on, that tick's);
 * ``ctrl_late``: the controller cycle started a whole period or more late.
 
 Ringing events: the 100 Hz high-pass (4th-order Butterworth, zero phase, as
@@ -56,6 +57,8 @@ PRECEDENCE = ("act_skipped", "act_late", "ctrl_skipped", "ctrl_late", "cmd_ctrl_
               "cmd_ctrl_late", "cmd_transport_late", "fb_extrapolated", "fb_old", "fb_ahead",
               "ref_missed", "cmd_ahead", "cmd_missing")
 FS = 1000.0
+#: periods a late cycle's reference moves on with its feedback (reference_instant_ns)
+REF_SHIFT_MAX = 3
 
 
 def _load(d: Path, name: str) -> dict:
@@ -120,8 +123,11 @@ def anomalies(act: dict, ctl: dict, sp: dict) -> dict[str, set]:
                 out["fb_extrapolated"].add(k)
         elif used is not None and used > k:
             out["fb_ahead"].add(k)
+        # a cycle on a later tick's displacement takes that tick's reference (the
+        # controller's reference_instant_ns, 1..3 periods on): that is its instant
+        want = used if used is not None and k < used <= k + REF_SHIFT_MAX else k
         at = sp_at.get(int(ctl["ref_stamp_ns"][i]))
-        if at is not None and at != k:
+        if at is not None and at != want:
             out["ref_missed"].add(k)
         if ctl["t_ns"][i] - ctl["deadline_ns"][i] >= PERIOD_NS:
             out["ctrl_late"].add(k)
