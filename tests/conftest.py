@@ -21,6 +21,7 @@ Helpers for tests:
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import sys
 import time
@@ -115,6 +116,17 @@ def pytest_collection_modifyitems(config, items):  # noqa: D103 - pytest hook
             uses_ros = _imports_ros(module)
         if uses_ros:
             item.add_marker(pytest.mark.ros)
+
+
+# --- tools/ scripts ---------------------------------------------------------
+
+
+def load_tool(name: str):
+    """Import ``tools/<name>.py`` (scripts, not a package) as a module for its tests."""
+    spec = importlib.util.spec_from_file_location(name, REPO / "tools" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 # --- child processes ---------------------------------------------------------

@@ -2,23 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from conftest import load_tool
+
 MS = 1_000_000
 
 
 @pytest.fixture(scope="module")
 def tool():
-    spec = importlib.util.spec_from_file_location("kick_attribution",
-                                                  REPO / "tools" / "kick_attribution.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool("kick_attribution")
 
 
 def _traces(late_tick=None, ref_shift=1, wrong_ref_tick=None):

@@ -14,22 +14,16 @@ Properties checked (fast, synthetic):
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from conftest import load_tool
+
 
 
 @pytest.fixture(scope="module")
 def bound():
-    spec = importlib.util.spec_from_file_location("sma_phaser_bound",
-                                                  REPO / "tools" / "sma_phaser_bound.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool("sma_phaser_bound")
 
 
 def test_projection_keeps_the_reference_harmonics_with_any_gain_and_phase(bound):

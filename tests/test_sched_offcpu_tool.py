@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from conftest import load_tool
+
 
 # loop thread 500 on CPU 0: asleep at 1.000 s, timer wake-up at 1.001 s, but a peer (700)
 # keeps CPU 0 until 1.013 s; CPU 1 runs 600 throughout. Then 500 is preempted (R) at
@@ -26,11 +24,7 @@ garbage line that perf would not write
 
 @pytest.fixture(scope="module")
 def tool():
-    spec = importlib.util.spec_from_file_location("sched_offcpu",
-                                                  REPO / "tools" / "sched_offcpu.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool("sched_offcpu")
 
 
 def test_woken_loop_kept_off_the_cpu_is_split_into_slept_and_waited(tool):
