@@ -331,6 +331,10 @@ PIEZO_PLAN = ["--amplitudes", "0.5", "2.0", "3.5", "--frequencies", "1", "2", "4
 #: held, and holds make the piezo's resonance ring (phase noise); the drop and noise checks
 #: themselves are tested offline (test_refuses_lost_samples, test_refuses_noisy_data)
 LOADED = ["--max-drop-percent", "30", "--max-phase-std-deg", "1.0"]
+#: no sample lost or held (identify's own limit for an exact run), LOADED's noise limit
+CLEAN = ["--max-drop-percent", "0", "--max-phase-std-deg", "1.0"]
+#: identification runs before a design test gives up on a machine too busy for clean data
+IDENTIFY_ATTEMPTS = 4
 
 
 def _wait_actuator(proc, timeout_s: float = 60.0) -> None:
@@ -360,6 +364,16 @@ RATE_250 = ["--rate-hz", "250", "--amplitudes", "0.5", "2.0", "3.5", "--frequenc
             "20", "40", "60", "80", "100", "120"]
 
 
+def _differs(x, y) -> bool:
+    """Two parameter values differ (numbers beyond a relative 1e-6)."""
+    if x == y:
+        return False
+    try:
+        return not np.allclose(np.asarray(x, float), np.asarray(y, float), rtol=1e-6, atol=0)
+    except (TypeError, ValueError):
+        return True
+
+
 @pytest.mark.timeout(400)
 def test_ros_identification_piezo(spawn_node, tmp_path):
     """Reduced plan over ROS vs the same plan offline; YAML into the controller; bag replay."""
@@ -374,11 +388,28 @@ def test_ros_identification_piezo(spawn_node, tmp_path):
 
     act = spawn_node("actuator", "-p", "preset:=piezo", "-p", "rate_hz:=250.0")
     _wait_actuator(act)
-    out = tmp_path / "ros.yaml"
-    bag = tmp_path / "run_bag"
-    code = I.main(RATE_250 + LOADED + ["--out", str(out), "--save-bag", str(bag), "--no-progress"])
-    ros_data = json.loads(out.with_suffix(".identification.json").read_text())
-    assert code == 0, ros_data["checks"]["problems"]
+    # the design is compared on a run with no sample lost or held: holds in the margin runs
+    # move the loop-shaping design (a known defect, docs/identify-and-compare.md) -- a run
+    # with 0.80 % of one window held (bench loop beside it) gave M +54 %, runs with
+    # 13-26 % (LOADED's 30 % limit, 3 CPU hogs beside it) 3.6x and 71x. A refused run is
+    # rerun, as identify's refusal tells its user to; any other refusal fails the test.
+    refusals = []
+    for attempt in range(IDENTIFY_ATTEMPTS):
+        out = tmp_path / f"ros{attempt}.yaml"
+        bag = tmp_path / f"run_bag{attempt}"
+        code = I.main(RATE_250 + CLEAN + ["--out", str(out), "--save-bag", str(bag),
+                                          "--no-progress"])
+        ros_data = json.loads(out.with_suffix(".identification.json").read_text())
+        if code == 0:
+            break
+        problems = ros_data["checks"]["problems"]
+        # lost samples, and margin windows left without data by them: nothing else
+        assert code == 1 and all(p.startswith(("too many lost samples", "no data above"))
+                                 for p in problems), (code, problems)
+        refusals.append(problems)
+    assert code == 0, refusals
+    print(f"\nidentification accepted on attempt {attempt + 1} (refused before: {refusals}); "
+          f"worst window {ros_data['checks']['max_drop_percent']:.2f} % lost or held")
     off_yaml = tmp_path / "off.yaml"
     assert I.main(["--offline", "piezo", *RATE_250, "--out", str(off_yaml)]) == 0
     off_data = json.loads(off_yaml.with_suffix(".identification.json").read_text())
@@ -416,7 +447,12 @@ def test_ros_identification_piezo(spawn_node, tmp_path):
     for c in (cfg, off_cfg):
         res = simulate_closed_loop(make_controller(c), plant, r)
         ms.append(np.mean([lp.M for lp in loop_measures(r, res["y"], 250.0)[1:]]))
-    assert ms[0] <= 1.10 * ms[1], f"ROS design M {ms[0]:.6g} vs offline {ms[1]:.6g}"
+    a = cfg.to_ros_params()["controller"]["ros__parameters"]
+    b = off_cfg.to_ros_params()["controller"]["ros__parameters"]
+    differ = {k: (a[k], b.get(k)) for k in sorted(a)
+              if k != "model_file" and _differs(a[k], b.get(k))}
+    print(f"\nROS design M {ms[0]:.6g}, offline {ms[1]:.6g}; scalars that differ: {differ}")
+    assert ms[0] <= 1.10 * ms[1], f"ROS design M {ms[0]:.6g} vs offline {ms[1]:.6g}: {differ}"
 
 
 @pytest.mark.timeout(300)
