@@ -87,13 +87,8 @@ def run_once(readers: int, monitor: bool, params: dict, warmup_s: float, seconds
         t1, c1 = time.monotonic(), cpu_seconds(ctl.proc.pid)
         return 100.0 * (c1 - c0) / (t1 - t0)
     finally:
-        for p in procs:
-            p.proc.terminate()
-        for p in procs:
-            try:
-                p.proc.wait(10.0)
-            except Exception:  # noqa: BLE001 - a stuck child is killed
-                p.proc.kill()
+        for p in reversed(procs):
+            p.stop()  # SIGINT to its process group, SIGKILL if it does not exit
 
 
 def main(argv=None) -> int:

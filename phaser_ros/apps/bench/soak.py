@@ -69,7 +69,7 @@ from pathlib import Path
 from phaser_ros.jsonable import jsonable
 from phaser_ros.ros.processes import NodeProcess, child_env, pick_domain_id
 
-from .loop import _spawn_node, machine_info
+from .loop import _spawn_node, host_steal_seconds, machine_info
 
 __all__ = ["main", "rss_kib", "rss_growth", "parse_log", "scheduling", "PEER_CODE",
            "PEER_KINDS"]
@@ -183,16 +183,6 @@ _MON = re.compile(r"(\d+) samples, (\d+) loops since the last reset, (\d+) contr
                   r"not received, (\d+) non-finite samples ignored")
 
 
-def steal_ticks() -> int:
-    """Host steal time of this VM so far (``/proc/stat``, clock ticks; -1 if unreadable)."""
-    try:
-        with open("/proc/stat") as f:
-            fields = f.readline().split()
-        return int(fields[8])
-    except (OSError, IndexError, ValueError):
-        return -1
-
-
 #: a loop-timing window whose longest period exceeds this counts as long (ms): half the
 #: soak target (10 ms), so that there are enough of them to tell where they come from
 LONG_PERIOD_MS = 5.0
@@ -212,8 +202,9 @@ def long_periods(reports, peer_starts, steal, threshold_ms: float = LONG_PERIOD_
         per loop-timing report (about 1 s windows).
     peer_starts : sequence of float
         Start time (s, same clock) of each churn peer.
-    steal : sequence of (float, int)
-        (time s, the host's steal ticks so far), about one per second.
+    steal : sequence of (float, float)
+        (time s, the host's steal time so far, s; NaN if unreadable), about one per second
+        (:func:`~phaser_ros.apps.bench.loop.host_steal_seconds`).
     threshold_ms, lookback_s : float
         What counts as long; how far before a report a peer start counts.
 
@@ -223,7 +214,7 @@ def long_periods(reports, peer_starts, steal, threshold_ms: float = LONG_PERIOD_
         ``windows`` / ``reports`` per node (long / all), ``both`` (long windows of
         the controller with a long actuator window reported within 1 s),
         ``after_peer``, ``with_steal`` (long windows of either node with a peer
-        start in the lookback / steal ticks in the second before the report), and
+        start in the lookback / steal time in the second before the report), and
         ``periods_ms`` (the long ones, with their times relative to the first report).
     """
     import bisect
@@ -233,11 +224,11 @@ def long_periods(reports, peer_starts, steal, threshold_ms: float = LONG_PERIOD_
     starts = sorted(peer_starts)
     st_t = [t for t, _ in steal]
 
-    def steal_in(t0: float, t1: float) -> int:
+    def steal_in(t0: float, t1: float) -> float:
         i, j = bisect.bisect_left(st_t, t0), bisect.bisect_right(st_t, t1)
         if j - i < 1 or i == 0:
             i = max(i - 1, 0)
-        vals = [v for _, v in steal[i:j + 1] if v >= 0]
+        vals = [v for _, v in steal[i:j + 1] if math.isfinite(v)]
         return (vals[-1] - vals[0]) if len(vals) >= 2 else 0
 
     after_peer = with_steal = 0
@@ -527,7 +518,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     }
     children: dict[str, NodeProcess] = {}
     samples: dict[str, list[tuple[float, float]]] = {n: [] for n in NODES}
-    steal: list[tuple[float, int]] = []  # (time.monotonic(), host steal ticks so far)
+    steal: list[tuple[float, float]] = []  # (time.monotonic(), host steal time so far, s)
     died_early: dict[str, float] = {}
     t_start = time.monotonic()
     status = 0
@@ -580,7 +571,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                           f"({c.proc.returncode})", file=sys.stderr, flush=True)
                     continue
                 samples[name].append((now - t0, rss_kib(c.pid)))
-            steal.append((now, steal_ticks()))
+            steal.append((now, host_steal_seconds()))
             if now - t0 >= duration_s:
                 break
             next_t += args.sample_s
