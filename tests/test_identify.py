@@ -217,6 +217,143 @@ def test_pairing_exact_with_echo_and_inferred_without():
     assert rec4.y[rec4.u.tolist().index(21.5)] == 22.0
 
 
+def test_departures_from_the_plan_are_found_and_lost_messages_are_not():
+    """A hold, a skipped command and a command never sent are departures; lost messages and
+    a pause at rest between plan runs are not."""
+    disp, applied, sent, t0 = _sent_and_disp(50, 1000.0, 300_000, late={20})
+    rec = A.pair_samples(disp, applied, sent, t0, 1000.0, "ros")
+    # cycle 21 held excitation sample 19, cycle 22 applied 21 (20 was overwritten)
+    np.testing.assert_allclose(rec.disturbed_t, [0.019, 0.021], atol=1e-12)
+    disp, applied, sent, t0 = _sent_and_disp(200, 1000.0, 300_000)
+    clean = A.pair_samples(disp, applied, sent, t0, 1000.0, "ros")
+    assert clean.disturbed_t.size == 0 and clean.stats["departures"] == 0
+    # lost displacement or echo messages: the excitation and the cycles advance together
+    lossy_disp = [d for i, d in enumerate(disp) if i % 10 != 3]
+    lossy_echo = [a for i, a in enumerate(applied) if i % 7 != 2]
+    assert A.pair_samples(lossy_disp, lossy_echo, sent, t0, 1000.0, "ros").disturbed_t.size == 0
+    # the actuator applied a value nobody sent (its own estimate of a late command)
+    estimated = list(applied)
+    estimated[30] = (applied[30][0], 29.625)
+    rec = A.pair_samples(disp, estimated, sent, t0, 1000.0, "ros")
+    assert rec.stats["not_sent"] == clean.stats["not_sent"] + 1 and 29.5 not in rec.u.tolist()
+    np.testing.assert_allclose(rec.disturbed_t, [0.029], atol=1e-12)
+    # without the echo the same run is judged on the inferred pairs: nothing departs
+    assert A.pair_samples(disp, [], sent, t0, 1000.0, "ros").disturbed_t.size == 0
+    # a pause at rest (segment -1) while the excitation clock stands still, then the plan
+    # again: the excitation lags the cycles by the pause -- no departure; the same pause
+    # inside the plan (no rest command) is one
+    paused = [(p, t - (5 * 10**6 if k >= 15 else 0), v, -1 if 10 <= k < 15 else g)
+              for k, (p, t, v, g) in enumerate(sent)]
+    assert A.pair_samples(disp, applied, paused, t0, 1000.0, "ros").disturbed_t.size == 0
+    inside = [(p, t, v, 0) for (p, t, v, _) in paused]
+    assert A.pair_samples(disp, applied, inside, t0, 1000.0, "ros").disturbed_t.size >= 1
+
+
+def test_cycle_indices_follow_late_stamps_and_a_drifting_clock():
+    rng = np.random.default_rng(3)
+    period = 4_000_000
+    k = np.arange(20_000)
+    late = rng.uniform(0.0, 0.7, k.size) * period  # up to 0.7 period late: its own cycle
+    np.testing.assert_array_equal(A.cycle_indices(10**15 + k * period + late, period), k)
+    # the actuator's clock 200 ppm slow (4 periods over the run), lateness up to 0.3 period
+    drift = (10**15 + k * period * (1 + 2e-4) + late * 0.4).astype(np.int64)
+    np.testing.assert_array_equal(A.cycle_indices(drift, period), k)
+    # lost samples leave gaps; the cycles stay distinct and increasing
+    kept = np.delete(k, [5, 6, 100])
+    np.testing.assert_array_equal(A.cycle_indices(10**15 + kept * period, period), kept)
+    # departures from a grid with lateness: none on a clean run
+    st = 10**15 + k[:500] * period + late[:500]
+    tau = k[:500] * period
+    assert A.command_departures(st, tau, np.zeros(500, int), period).size == 0
+
+
+def _plan_250():
+    args = I._parser().parse_args(["--offline", "piezo", *RATE_250])
+    return I._build_plan(args, "piezo", None)
+
+
+def _simulate_with(plan, events: dict):
+    """The plan on the simulated piezo, one sample per cycle, with ``events`` {cycle: 'hold' |
+    'skip'}; the record with its departures found by :func:`command_departures`."""
+    from phaser_ros.core.transducer import make_transducer
+
+    fs, n_plan = plan.fs_hz, plan.samples().size
+    seq, n, cycle = [], 0, 0
+    while n < n_plan:
+        ev = events.get(cycle)
+        if ev == "hold" and seq:
+            seq.append(seq[-1])
+        else:
+            n += ev == "skip"
+            if n >= n_plan:
+                break
+            seq.append(n)
+            n += 1
+        cycle += 1
+    seq = np.asarray(seq)
+    u, _ = plan.commands(seq / fs)
+    plant = make_transducer("piezo", fs_hz=fs, noise_std=0.0)  # no noise sequence to shift
+    plant.reset()
+    y = np.asarray(plant.simulate(u), dtype=float)
+    period = 1e9 / fs
+    dep = A.command_departures((np.arange(seq.size) * period).astype(np.int64),
+                               (seq * period).astype(np.int64), np.zeros(seq.size, int), period)
+    first = np.concatenate([[True], np.diff(seq) != 0])
+    return A.Record(seq[first] / fs, u[first], y[first], fs, "sim", {"paired": int(first.sum())},
+                    seq[~first] / fs, dep * 1e-9)
+
+
+def test_a_margin_run_off_the_plan_is_refused_and_its_remeasurement_replaces_it():
+    """One skipped command in the 120 Hz margin window (0.0 % lost: nothing is missing from
+    the window but the skipped sample) is refused -- offline it turned the design unstable
+    (M 24.8 against 0.0022) -- and the run played again after the plan gives the clean loop
+    response."""
+    plan = _plan_250()
+    clean = A.analyse(_simulate_with(plan, {}), plan)
+    seg = next(s for s in plan.of_kind("margin") if (s.amplitude, s.frequency_hz) == (2.0, 120.0))
+    a, b = seg.window_s
+    events = {int(round(0.5 * (a + b) * plan.fs_hz)): "skip"}
+    rec = _simulate_with(plan, events)
+    assert rec.disturbed_t.size == 1 and rec.held_t.size == 0
+    ident = A.analyse(rec, plan)
+    c = A.check(ident, max_phase_std_deg=1.0)
+    assert not c["ok"] and any(p.startswith("margin runs off the plan: ") and "A=2 f=120 Hz"
+                               in p for p in c["problems"]), c["problems"]
+    assert c["max_drop_percent"] <= 1.0  # the loss check alone would have let it through
+    again = A.margin_runs_to_remeasure(rec, plan)
+    # the run A=2 again from its first frequency: the lead-in of the 120 Hz window
+    assert again == [s for s in plan.of_kind("margin") if s.amplitude == 2.0]
+    # the run goes on: a pause, then the margin run once more
+    start = (plan.samples().size + 5) / plan.fs_hz
+    played = X.with_repeats(plan, again, start)
+    copies = played.segments[len(plan.segments):]
+    assert [c.index for c in copies] == list(range(len(plan.segments), len(played.segments)))
+    assert start <= copies[0].t0_s < start + 1 / plan.fs_hz
+    for c, o in zip(copies, again):  # back to back, sampled at the original's phases
+        k = (c.t0_s - o.t0_s) * plan.fs_hz
+        assert k == pytest.approx(round(k), abs=1e-6) and round(k) == round(
+            (copies[0].t0_s - again[0].t0_s) * plan.fs_hz)
+    rec2 = _simulate_with(played, events)
+    assert A.margin_runs_to_remeasure(rec2, played) == []
+    ident2 = A.analyse(rec2, played)
+    used = [r for r in ident2.results if r.segment.kind == "margin" and
+            (r.segment.amplitude, r.segment.frequency_hz) == (2.0, 120.0)]
+    assert [r.used for r in used] == [False, True] and used[0].disturbed == 1
+    assert all(r.used for r in ident2.results if r.segment.index < seg.index)  # clean before
+    c2 = A.check(ident2, max_phase_std_deg=1.0)
+    assert c2["ok"], c2["problems"]
+    assert c2["margin_remeasured"] == [(2.0, 120.0)] and c2["margin_departures"] == 0
+    # the re-measured run as in the clean run; the next run (A=5, the original) keeps a trace
+    # of the departure in the hysteresis memory (0.14 deg at 20 Hz, 3e-4 in gain)
+    np.testing.assert_allclose(ident2.loop_response.gain, clean.loop_response.gain, rtol=5e-4)
+    np.testing.assert_allclose(ident2.loop_response.phase_deg, clean.loop_response.phase_deg,
+                               atol=0.2)
+    np.testing.assert_allclose(ident2.loop_response.phase_deg[0], clean.loop_response.phase_deg[0],
+                               atol=0.01)
+    np.testing.assert_allclose(ident2.loop_response.gain[0, -1], clean.loop_response.gain[0, -1],
+                               rtol=1e-4)
+
+
 def _noisy_ident(noise: float):
     plan = X.custom_plan(1000.0, [0.5, 1.0, 2.0], [0.5, 1.0, 2.0], (0.1, 10.0), preset="piezo")
     return A.offline_identification("piezo", plan, noise_std=noise, seed=1)

@@ -143,7 +143,8 @@ def summary_dict(ident: Identification, checks: dict, config: Any = None, model:
                              amplitude=r.segment.amplitude, frequency_hz=r.segment.frequency_hz,
                              gain=r.gain, phase_deg=r.phase_deg, phase_std_deg=r.phase_std_deg,
                              expected=r.expected, received=r.received, held=r.held,
-                             drop_percent=100 * r.drop_fraction, y_min=r.y_min, y_max=r.y_max)
+                             drop_percent=100 * r.drop_fraction, departures=r.disturbed,
+                             used=r.used, t0_s=r.segment.t0_s, y_min=r.y_min, y_max=r.y_max)
                         for r in ident.results]}
     if config is not None:
         out["config"] = config.to_ros_params("controller")["controller"]["ros__parameters"]
@@ -164,6 +165,12 @@ def format_report(ident: Identification, checks: dict, config: Any = None) -> st
                      f"{st.get('received', 0)} displacement samples, uncertain "
                      f"{st.get('uncertain', 0)}; worst window "
                      f"{checks.get('max_drop_percent', 0):.2f} % lost or held")
+    if ident.plan.of_kind("margin"):
+        again = checks.get("margin_remeasured") or []
+        lines.append(f"  margin runs: {checks.get('margin_departures', 0)} departures from the "
+                     "plan in the runs used"
+                     + ("; re-measured " + ", ".join(f"A={a:g} f={f:g} Hz" for a, f in again)
+                        if again else ""))
     freqs = np.asarray(resp.frequencies_hz)
     lines.append("  phase (deg) per amplitude (rows) and frequency (columns, Hz):")
     lines.append("  " + f"{'A':>8s}" + "".join(f"{f:>10g}" for f in freqs))
@@ -318,6 +325,10 @@ def _parser() -> argparse.ArgumentParser:
                      help="refuse when a quasistatic phase is noisier than this (deg)")
     des.add_argument("--max-drop-percent", type=float, default=5.0,
                      help="refuse when a window lost or held more samples than this (%%)")
+    des.add_argument("--max-margin-departures", type=int, default=0, metavar="N",
+                     help="refuse when a margin run the design uses departed from the plan "
+                          "(a held, skipped or actuator-estimated command) more than N times "
+                          "(default 0)")
     des.add_argument("--max-uncertain-percent", type=float, default=5.0,
                      help="refuse when more inferred pairs than this are uncertain (no echo)")
     des.add_argument("--no-design", action="store_true",
@@ -348,6 +359,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--rt-priority", type=int, default=0, metavar="P",
                    help="ROS run: ask for SCHED_FIFO priority P for this process (0 = normal); "
                         "cuts late commands on a loaded machine, needs the privilege")
+    p.add_argument("--margin-retries", type=int, default=3, metavar="N",
+                   help="ROS run: play margin runs that departed from the plan again, after a "
+                        "pause at rest, up to N rounds (default 3; 0 = never)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     return p
 
@@ -528,7 +542,11 @@ def _check_amplitude_limit(args, preset: str | None, plan: ExcitationPlan) -> No
 
 
 def _run_on_ros(args, preset: str | None, plan: ExcitationPlan):
-    """Excite the actuator over ROS 2 (SIGTERM stops it like Ctrl-C); return the record."""
+    """Excite the actuator over ROS 2 (SIGTERM stops it like Ctrl-C).
+
+    Returns ``(plan as played, record)``: margin runs re-measured after a
+    departure from the plan are appended to it.
+    """
     import signal
 
     from ..ros.identifier import RosIdentifier, format_hms
@@ -545,7 +563,8 @@ def _run_on_ros(args, preset: str | None, plan: ExcitationPlan):
                            rest_command=args.rest_command, ramp_s=args.ramp_s,
                            stall_timeout_s=args.stall_timeout_s,
                            discovery_timeout_s=args.discovery_timeout_s,
-                           save_bag=args.save_bag, progress=not args.no_progress)
+                           save_bag=args.save_bag, progress=not args.no_progress,
+                           margin_retries=args.margin_retries)
 
     def _terminate(signum, frame):  # SIGTERM: the same clean stop as Ctrl-C
         raise KeyboardInterrupt
@@ -553,7 +572,8 @@ def _run_on_ros(args, preset: str | None, plan: ExcitationPlan):
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
-        return runner.run()
+        record = runner.run()
+        return runner.plan, record  # the plan as played: with its re-measured margin runs
     except IdentificationError as exc:
         raise _Exit(3 if runner.abort_reason else 2, str(exc)) from None
     except KeyboardInterrupt:  # before the plan started: nothing moved yet
@@ -579,7 +599,8 @@ def _acquire(args) -> tuple[str | None, ExcitationPlan, Any]:
     preset = args.preset or preset
     plan = _build_plan(args, preset, args.rate_hz or fs)
     _check_amplitude_limit(args, preset, plan)
-    return preset, plan, _run_on_ros(args, preset, plan)
+    played, record = _run_on_ros(args, preset, plan)
+    return preset, played, record
 
 
 def _design(args, ident, checks: dict, preset: str | None, json_out: str | None):
@@ -622,6 +643,10 @@ def main(argv: list[str] | None = None) -> int:
     from ..core.transducer import PRESETS
 
     args = _parser().parse_args(list(sys.argv[1:] if argv is None else argv))
+    if args.max_margin_departures < 0 or args.margin_retries < 0:
+        print("phaser-ros identify: --max-margin-departures and --margin-retries must be >= 0",
+              file=sys.stderr)
+        return 2
     if args.no_design and args.out:
         print("phaser-ros identify: --out writes a design; leave it out with --no-design",
               file=sys.stderr)
@@ -650,7 +675,8 @@ def main(argv: list[str] | None = None) -> int:
     checks = check(ident, flat_tol_deg=args.flat_tol_deg, max_drop_percent=args.max_drop_percent,
                    max_phase_std_deg=args.max_phase_std_deg, nominal_amplitude=nominal,
                    max_uncertain_percent=args.max_uncertain_percent,
-                   min_margin_fraction=None if args.allow_extrapolated_margins else 0.3)
+                   min_margin_fraction=None if args.allow_extrapolated_margins else 0.3,
+                   max_margin_departures=args.max_margin_departures)
     json_path = args.json or (str(Path(args.out).with_suffix(".identification.json"))
                               if args.out else None)
     config = model = None

@@ -45,6 +45,9 @@ __all__ = [
     "ROS_EXTRA_DELAY_S",
     "offline_identification",
     "pair_samples",
+    "cycle_indices",
+    "command_departures",
+    "margin_runs_to_remeasure",
     "response_to_dict",
     "response_from_dict",
 ]
@@ -81,6 +84,11 @@ class Record:
     held_t : ndarray
         Excitation times of the samples dropped as holds (the actuator
         applied the previous command again), counted against each window.
+    disturbed_t : ndarray
+        Excitation times (s) at which the command sequence the plant saw
+        departed from the plan (see :func:`command_departures`): a hold, a
+        skipped command, or a command the identify node never sent (the
+        actuator's own estimate of a missing one).  Judged per margin run.
     """
 
     t: np.ndarray
@@ -90,6 +98,7 @@ class Record:
     source: str = "offline"
     stats: dict = field(default_factory=dict)
     held_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    disturbed_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass
@@ -99,7 +108,12 @@ class SegmentResult:
     ``gain`` and ``phase_deg`` of ``Y1/U1`` (negative = lag); ``phase_std_deg``
     the standard deviation of the phase from the fit residual (noise beyond
     the first 10 harmonics); ``expected``/``received`` samples in the window
-    and ``drop_fraction``.
+    (``expected``: the plan's sample instants inside it) and ``drop_fraction``;
+    ``disturbed``: departures of the applied command sequence from the plan
+    over the whole segment, settling included (``Record.disturbed_t``), and
+    for a margin run over its run's segments before it (:func:`analyse`);
+    ``used``: False for a margin run superseded by a cleaner measurement of
+    the same amplitude and frequency (a re-measurement, see :func:`analyse`).
     """
 
     segment: ExcitationSegment
@@ -111,10 +125,12 @@ class SegmentResult:
     y_min: float
     y_max: float
     held: int = 0
+    disturbed: int = 0
+    used: bool = True
 
     @property
     def drop_fraction(self) -> float:
-        """Missing or held samples over expected ones (one sample of edge rounding is no loss).
+        """Missing or held samples over the expected ones (may exceed 1: a window held long).
 
         A hold (the actuator applying the previous command again because the
         next one came late) is counted with the losses: it is harmless for a
@@ -124,7 +140,7 @@ class SegmentResult:
         """
         if not self.expected:
             return 1.0
-        return (max(0, self.expected - self.received - 1) + self.held) / self.expected
+        return (max(0, self.expected - self.received) + self.held) / self.expected
 
 
 def lockin(t: np.ndarray, x: np.ndarray, f_hz: float, harmonics: int = 1
@@ -158,19 +174,27 @@ def lockin(t: np.ndarray, x: np.ndarray, f_hz: float, harmonics: int = 1
     return complex(coef[1], -coef[2]), rms
 
 
+def _count_in(times: np.ndarray | None, a: float, b: float) -> int:
+    """Number of sorted ``times`` in ``[a, b)`` (s, with the plan's 1 ns tolerance)."""
+    if times is None or not times.size:
+        return 0
+    h0, h1 = np.searchsorted(times, [a - 1e-9, b - 1e-9])
+    return int(h1 - h0)
+
+
 def _segment_result(seg: ExcitationSegment, t: np.ndarray, u: np.ndarray, y: np.ndarray,
-                    fs: float, held_t: np.ndarray | None = None) -> SegmentResult | None:
+                    fs: float, held_t: np.ndarray | None = None,
+                    disturbed_t: np.ndarray | None = None) -> SegmentResult:
     a, b = seg.window_s
     i0, i1 = np.searchsorted(t, [a - 1e-9, b - 1e-9])
-    expected = int(round((b - a) * fs))
+    # the plan's sample instants k / fs inside the window (same tolerance as above)
+    expected = max(0, math.ceil((b - 1e-9) * fs) - math.ceil((a - 1e-9) * fs))
     n = i1 - i0
-    held = 0
-    if held_t is not None and held_t.size:
-        h0, h1 = np.searchsorted(held_t, [a - 1e-9, b - 1e-9])
-        held = int(h1 - h0)
+    held = _count_in(held_t, a, b)
+    disturbed = _count_in(disturbed_t, seg.t0_s, seg.t0_s + seg.duration_s)
     if n < 8:
         return SegmentResult(seg, math.nan, math.nan, math.inf, expected, int(n), math.nan,
-                             math.nan, held)
+                             math.nan, held, disturbed)
     ts, us, ys = t[i0:i1], u[i0:i1], y[i0:i1]
     f = seg.frequency_hz
     U, _ = lockin(ts, us, f)
@@ -178,12 +202,110 @@ def _segment_result(seg: ExcitationSegment, t: np.ndarray, u: np.ndarray, y: np.
     Y, ry = lockin(ts, ys, f, harmonics=n_h)
     if abs(U) == 0.0:
         return SegmentResult(seg, math.nan, math.nan, math.inf, expected, int(n), math.nan,
-                             math.nan, held)
+                             math.nan, held, disturbed)
     r = Y / U
     phase = math.degrees(math.atan2(r.imag, r.real))
     std = math.degrees(ry / (abs(Y) * math.sqrt(n / 2.0))) if abs(Y) > 0 else math.inf
     return SegmentResult(seg, abs(r), phase, std, expected, int(n), float(ys.min()),
-                         float(ys.max()), held)
+                         float(ys.max()), held, disturbed)
+
+
+def _margin_key(seg: ExcitationSegment) -> tuple[float, float]:
+    return (float(seg.amplitude), float(seg.frequency_hz))
+
+
+def _carry_departures(results: list[SegmentResult]) -> None:
+    """Count a margin segment's departures on into the later segments of its run, in place.
+
+    A run here is back-to-back margin segments of one amplitude (a copy
+    played later is a run of its own).  Near Nyquist the sampled sine does
+    not wipe the hysteresis memory a departure left: offline on the piezo at
+    250 Hz one skipped command in the 60 Hz segment moved the 100 Hz phase
+    by 8 deg and the 120 Hz gain by 23 %, segments that themselves followed
+    the plan; the next run, at a higher amplitude, starts clean (0.1 deg).
+    """
+    carried, prev = 0, None
+    for r in results:
+        seg = r.segment
+        if seg.kind != "margin":
+            carried, prev = 0, None
+            continue
+        if prev is None or prev.amplitude != seg.amplitude or abs(
+                prev.t0_s + prev.duration_s - seg.t0_s) > 1e-9:
+            carried = 0
+        carried += r.disturbed
+        r.disturbed = carried
+        prev = seg
+
+
+def _choose_margin_runs(results: list[SegmentResult]) -> None:
+    """Mark one measurement per margin (amplitude, frequency) as used, in place.
+
+    The first with data and no departure from the plan; failing that, the one
+    with data and the fewest departures (the earliest of equals).
+    """
+    groups: dict[tuple[float, float], list[SegmentResult]] = {}
+    for r in results:
+        if r.segment.kind == "margin":
+            groups.setdefault(_margin_key(r.segment), []).append(r)
+    for rs in groups.values():
+        with_data = [r for r in rs if math.isfinite(r.phase_deg)]
+        best = min(with_data or rs, key=lambda r: r.disturbed)
+        for r in rs:
+            r.used = r is best
+
+
+def margin_runs_to_remeasure(record: Record, plan: ExcitationPlan) -> list[ExcitationSegment]:
+    """The margin segments to play again: none when every margin run has a clean measurement.
+
+    A margin (amplitude, frequency) is clean when one of its measurements
+    followed the plan over the whole segment (settling included: the
+    resonance rings on) and over its run's segments before it (the
+    hysteresis memory, :func:`_carry_departures`), and its window holds
+    enough samples for the lock-in.
+    Near the resonance one held or skipped command in a 4-period window
+    moves the loop response the design's stability margins rest on: offline
+    on the piezo at 250 Hz, one skipped command in the 120 Hz window turned
+    a design with M 0.0022 into an unstable one (docs/identify-and-compare.md).
+
+    Returned, in plan order: for each margin run (the plan's consecutive
+    margin segments of one amplitude) with an unclean frequency, its
+    segments from the run's first up to its last unclean one.  The lead-in
+    matters: near Nyquist the sampled sine does not reach its amplitude, so
+    what a hysteretic plant is driven to depends on the segments before (a
+    copy of the piezo's 120 Hz run played alone after the 5.0 runs read a
+    gain 3 % off; after its run's lower frequencies, as in the plan, the
+    same as the clean run).
+    """
+    t, order = record.t, np.argsort(record.t, kind="stable")
+    t, u, y = t[order], record.u[order], record.y[order]
+    held_t = np.sort(np.asarray(record.held_t, dtype=float))
+    dist_t = np.sort(np.asarray(record.disturbed_t, dtype=float))
+    results = [_segment_result(seg, t, u, y, record.fs_hz, held_t, dist_t)
+               for seg in plan.segments if seg.kind == "margin"]
+    _carry_departures(results)
+    clean: set[tuple[float, float]] = set()
+    originals: list[ExcitationSegment] = []
+    seen: set[tuple[float, float]] = set()
+    for r in results:
+        key = _margin_key(r.segment)
+        if key not in seen:
+            seen.add(key)
+            originals.append(r.segment)
+        if r.disturbed == 0 and math.isfinite(r.phase_deg):
+            clean.add(key)
+    runs: list[list[ExcitationSegment]] = []
+    for seg in originals:
+        if runs and runs[-1][-1].amplitude == seg.amplitude and runs[-1][-1].index + 1 == seg.index:
+            runs[-1].append(seg)
+        else:
+            runs.append([seg])
+    again: list[ExcitationSegment] = []
+    for run in runs:
+        bad = [i for i, seg in enumerate(run) if _margin_key(seg) not in clean]
+        if bad:
+            again.extend(run[:bad[-1] + 1])
+    return again
 
 
 @dataclass
@@ -237,6 +359,10 @@ def _grid_response(results: list, fs: float):
 def analyse(record: Record, plan: ExcitationPlan) -> Identification:
     """Lock-in of every identification and margin segment of a record.
 
+    A margin run measured more than once (re-measured by the ROS run after a
+    departure from the plan, :func:`margin_runs_to_remeasure`) enters the
+    loop response once: its first clean measurement (``SegmentResult.used``).
+
     Raises
     ------
     IdentificationError
@@ -246,11 +372,14 @@ def analyse(record: Record, plan: ExcitationPlan) -> Identification:
     order = np.argsort(t, kind="stable")
     t, u, y = t[order], u[order], y[order]
     held_t = np.sort(np.asarray(record.held_t, dtype=float))
+    dist_t = np.sort(np.asarray(record.disturbed_t, dtype=float))
     results = []
     for seg in plan.segments:
         if seg.kind in ("condition", "precondition"):
             continue
-        results.append(_segment_result(seg, t, u, y, fs, held_t))
+        results.append(_segment_result(seg, t, u, y, fs, held_t, dist_t))
+    _carry_departures(results)
+    _choose_margin_runs(results)
     ids = [r for r in results if r.segment.kind == "id"]
     if not ids:
         raise IdentificationError("the plan has no identification segment")
@@ -261,7 +390,8 @@ def analyse(record: Record, plan: ExcitationPlan) -> Identification:
             f"no usable data in the identification window A={r.segment.amplitude:g}, "
             f"f={r.segment.frequency_hz:g} Hz ({r.received} of {r.expected} samples)")
     resp, std = _grid_response(ids, fs)
-    margins = [r for r in results if r.segment.kind == "margin" and math.isfinite(r.phase_deg)]
+    margins = [r for r in results
+               if r.segment.kind == "margin" and r.used and math.isfinite(r.phase_deg)]
     loop = None
     if margins:
         loop, _ = _grid_response(margins, fs)
@@ -309,6 +439,8 @@ def _worst_drop(results: Sequence[SegmentResult]) -> tuple[float, str]:
     units: list[tuple[float, str]] = []
     short: dict[tuple[str, float], list[SegmentResult]] = {}
     for r in results:
+        if not r.used:  # a margin run superseded by its re-measurement
+            continue
         if r.expected >= MIN_DROP_WINDOW:
             s = r.segment
             units.append((r.drop_fraction, f"the window A={s.amplitude:g}, f={s.frequency_hz:g} "
@@ -334,12 +466,17 @@ def _worst_drop(results: Sequence[SegmentResult]) -> tuple[float, str]:
 def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent: float = 5.0,
           max_phase_std_deg: float = 0.25, monotonic_tol_deg: float | None = None,
           nominal_amplitude: float | None = None, max_uncertain_percent: float = 5.0,
-          min_margin_fraction: float | None = 0.3) -> dict[str, Any]:
+          min_margin_fraction: float | None = 0.3, max_margin_departures: int = 0
+          ) -> dict[str, Any]:
     """Consistency checks of an identification; ``{'ok': bool, 'problems': [...], ...}``.
 
     * **drops**: in every analysed window at most ``max_drop_percent`` of the
       expected samples missing (windows under :data:`MIN_DROP_WINDOW` samples
       pooled per run);
+    * **margin runs followed the plan**: in each margin run the design uses, at
+      most ``max_margin_departures`` departures of the applied command
+      sequence from the plan (held, skipped or actuator-estimated commands,
+      settling included; see :func:`margin_runs_to_remeasure` for why);
     * **pairing**: without the actuator's applied-command echo, at most
       ``max_uncertain_percent`` of the pairs inferred near a cycle boundary;
     * **margin data**: measurements up to at least ``min_margin_fraction``
@@ -363,6 +500,30 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
             f"too many lost samples: {100 * fraction:.1f} % missing or held in {where}; "
             f"limit {max_drop_percent:g} %) -- commands reached the actuator late or were "
             "lost; rerun on a quieter machine (or with --rt-priority), or lower the rate")
+    used_margins = [r for r in ident.results if r.segment.kind == "margin" and r.used]
+    departed = [r for r in used_margins if r.disturbed > max_margin_departures]
+    out["margin_departures"] = int(sum(r.disturbed for r in used_margins))
+    first_of: dict[tuple[float, float], SegmentResult] = {}
+    for r in ident.results:
+        if r.segment.kind == "margin":
+            first_of.setdefault(_margin_key(r.segment), r)
+    # the (amplitude, frequency) whose used measurement is a re-measurement
+    out["margin_remeasured"] = sorted(_margin_key(r.segment) for r in used_margins
+                                      if first_of[_margin_key(r.segment)] is not r)
+    if departed:
+        runs = {_margin_key(r.segment): 0 for r in departed}
+        for r in ident.results:
+            if r.segment.kind == "margin" and _margin_key(r.segment) in runs:
+                runs[_margin_key(r.segment)] += 1
+        problems.append(
+            "margin runs off the plan: the applied commands departed from the plan (held, "
+            "skipped or estimated by the actuator) in "
+            + ", ".join(f"A={r.segment.amplitude:g} f={r.segment.frequency_hz:g} Hz ({r.disturbed}"
+                        f" in the best of {runs[_margin_key(r.segment)]} measurements)"
+                        for r in departed)
+            + f" (limit {max_margin_departures}) -- near the resonance one such command moves the "
+            "stability margins the design rests on; rerun on a quieter machine (or with "
+            "--rt-priority), allow more --margin-retries, or lower the rate")
     st = ident.record.stats
     if st.get("paired"):
         unc = 100.0 * st.get("uncertain", 0) / st["paired"]
@@ -579,6 +740,7 @@ def pair_samples(disp: Sequence[tuple[int, int, float]], applied: Sequence[tuple
     s_pub, s_st, s_val, s_seg = s_pub[so], s_st[so], s_val[so], s_seg[so]
     n = d_st.size
     which = np.full(n, -1, dtype=np.int64)
+    foreign = np.zeros(n, dtype=bool)  # an echoed command that was never sent
     if applied:
         amap = {int(e[0]): float(e[1]) for e in applied}
         groups: dict[float, list[int]] = {}
@@ -590,11 +752,11 @@ def pair_samples(disp: Sequence[tuple[int, int, float]], applied: Sequence[tuple
             if a is None:
                 continue
             idx = groups.get(a)
-            if not idx:
-                continue
-            k = _bisect_indexed(pub_l, idx, st)
+            k = _bisect_indexed(pub_l, idx, st) if idx else -1
             if k >= 0:
                 which[j] = idx[k]
+            elif math.isfinite(a):
+                foreign[j] = True
         stats["pairing"] = "exact (applied-command echo, equal stamps)"
         stats["uncertain"] = 0
     else:
@@ -612,17 +774,92 @@ def pair_samples(disp: Sequence[tuple[int, int, float]], applied: Sequence[tuple
         stats["pairing"] = ("inferred (latest command published one transport latency before the "
                             f"stamp; latency {lat_est / 1e3:.0f} us)")
         stats["uncertain"] = int(np.sum((which >= 0) & near))
-    ok = (which >= 0) & np.isfinite(dv)
-    ok &= np.where(which >= 0, s_seg[np.clip(which, 0, None)] >= 0, False)
+    wc = np.clip(which, 0, None)
+    in_plan = (which >= 0) & (s_seg[wc] >= 0)
+    kinds = np.where(in_plan, 0, np.where(which >= 0, 1, np.where(foreign, 2, 3)))
+    departures_ns = command_departures(d_st, s_st[wc] - int(start_ns), kinds, 1e9 / fs_hz)
+    ok = in_plan & np.isfinite(dv)
     w = which[ok]
     tau_ns = s_st[w] - int(start_ns)
     y = dv[ok]
     first = np.concatenate([[True], np.diff(tau_ns) != 0])
     stats["holds"] = int(np.sum(~first))
     stats["paired"] = int(np.sum(first))
+    stats["not_sent"] = int(np.sum(foreign))
+    stats["departures"] = int(departures_ns.size)
     stats["stale_replies_skipped"] = stats.get("stale_replies_skipped", 0)
     return Record(tau_ns[first] * 1e-9, s_val[w][first], y[first], fs_hz, source, stats,
-                  tau_ns[~first] * 1e-9)
+                  tau_ns[~first] * 1e-9, departures_ns * 1e-9)
+
+
+def cycle_indices(stamps_ns: np.ndarray, period_ns: float, window: int = 64) -> np.ndarray:
+    """The actuator cycle of each sorted sample stamp, on a grid fitted to the stamps.
+
+    A stamp is its cycle's start plus a lateness (the time the cycle took to
+    publish, a late wake-up): the grid's origin is the earliest
+    ``stamp - k * period`` over the last ``window`` samples, which follows a
+    clock that drifts against the nominal period, and a stamp up to 0.75
+    period late is still its own cycle's.  Consecutive samples get distinct,
+    increasing cycles (a late cycle caught up right after its successor's
+    start is the next cycle, not the same one).
+    """
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    out = np.zeros(stamps.size, dtype=np.int64)
+    if not stamps.size:
+        return out
+    from collections import deque
+
+    origins: deque = deque()  # (sample number, origin), increasing origins: a sliding minimum
+    origin = float(stamps[0])
+    k_prev = -1
+    for i, st in enumerate(stamps.tolist()):
+        k = max(math.floor((st - origin) / period_ns + 0.25), k_prev + 1)
+        out[i] = k_prev = k
+        o = st - k * period_ns
+        while origins and origins[-1][1] >= o:
+            origins.pop()
+        origins.append((i, o))
+        while origins[0][0] <= i - window:
+            origins.popleft()
+        origin = origins[0][1]
+    return out
+
+
+def command_departures(stamps_ns: np.ndarray, tau_ns: np.ndarray, kinds: np.ndarray,
+                       sample_period_ns: float) -> np.ndarray:
+    """Excitation times (ns) at which the commands applied departed from the plan.
+
+    Over the actuator's samples in stamp order, with ``kinds`` 0 (the plan
+    command of excitation time ``tau_ns`` applied), 1 (a command outside the
+    plan: rest, ramp), 2 (a command never sent: the actuator's estimate of a
+    missing one) or 3 (unknown: no echo of the sample).  Between two plan
+    samples the excitation must advance by as many samples as the actuator's
+    cycles (:func:`cycle_indices`) -- a lost message leaves both gaps equal and
+    is no departure; a hold (no advance), a skipped command (a larger advance)
+    or a command never sent inside the plan is one, at the excitation time the
+    plan had reached.  Rest commands between plan runs (an identify run's
+    pause before re-measuring) start afresh.
+    """
+    kinds = np.asarray(kinds)
+    if not kinds.size:
+        return np.zeros(0, dtype=np.int64)
+    cyc = cycle_indices(stamps_ns, sample_period_ns).tolist()
+    tau = np.asarray(tau_ns, dtype=np.int64).tolist()
+    out: list[int] = []
+    prev: tuple[int, int] | None = None  # (cycle, tau) of the last plan sample
+    for c, t, kind in zip(cyc, tau, kinds.tolist()):
+        if kind == 1:
+            prev = None
+        elif prev is None or kind == 3:
+            if kind == 0:
+                prev = (c, t)
+        elif kind == 2:
+            out.append(prev[1] + int(round((c - prev[0]) * sample_period_ns)))
+        else:
+            if int(round((t - prev[1]) / sample_period_ns)) != c - prev[0]:
+                out.append(t)
+            prev = (c, t)
+    return np.asarray(out, dtype=np.int64)
 
 
 def _bisect_indexed(values: list, idx: list[int], x: int) -> int:

@@ -35,6 +35,7 @@ __all__ = [
     "custom_plan",
     "default_plan",
     "round_rate",
+    "with_repeats",
     "LABEL_PREFIX",
 ]
 
@@ -227,7 +228,9 @@ class ExcitationPlan:
         if t_s < 0.0 or t_s >= self.duration_s:
             return None
         i = bisect.bisect_right(self._starts, t_s) - 1
-        return self.segments[max(i, 0)]
+        seg = self.segments[max(i, 0)]
+        # between a plan's end and its repeats (with_repeats) nothing runs
+        return seg if t_s < seg.t0_s + seg.duration_s + 1e-12 else None
 
     def command(self, t_s: float) -> tuple[float, int]:
         """``(command, segment index)`` at ``t_s``; ``(0.0, -1)`` outside the plan."""
@@ -254,7 +257,8 @@ class ExcitationPlan:
         x = f * (t - t0)
         pre = np.array([s.kind == "precondition" for s in self.segments])[idx]
         u = np.where(pre, -amp * _bump_array(x), amp * np.sin(2.0 * np.pi * x))
-        inside = (t >= 0.0) & (t < self.duration_s)
+        ends = np.array([s.t0_s + s.duration_s for s in self.segments])[idx]
+        inside = (t >= 0.0) & (t < self.duration_s) & (t < ends + 1e-12)
         return np.where(inside, u, 0.0), np.where(inside, idx, -1)
 
     def to_dict(self) -> dict[str, Any]:
@@ -264,6 +268,36 @@ class ExcitationPlan:
                                   frequency_hz=s.frequency_hz, settle_periods=s.settle_periods,
                                   measure_periods=s.measure_periods, t0_s=s.t0_s)
                              for s in self.segments]}
+
+
+def with_repeats(plan: ExcitationPlan, segments: Sequence[ExcitationSegment],
+                 start_s: float) -> ExcitationPlan:
+    """``plan`` with copies of ``segments`` appended from ``start_s``.
+
+    Each copy keeps its kind, amplitude, frequency and periods and gets the
+    next index.  It starts at the first instant from ``start_s`` (s from the
+    plan start, at least the plan's end: where the excitation clock resumes)
+    that lies a whole number of samples after its original's start, so that
+    it is sampled at the same phases: near Nyquist the sampled sine, and
+    with it what a hysteretic plant is driven to, depends on them (the
+    piezo's 120 Hz margin run at 250 Hz read gain 0.93 instead of 1.56 one
+    third of a sample off).  Between the copies nothing runs (command 0).
+    The identify run re-measures a margin run this way
+    (:func:`phaser_ros.core.actuator_id.margin_runs_to_remeasure`).
+    """
+    if start_s < plan.duration_s - 1e-9:
+        raise ValueError(f"repeats start at {start_s!r} s, inside the plan (ends at "
+                         f"{plan.duration_s!r} s)")
+    segs = list(plan.segments)
+    cursor = float(start_s)
+    for s in segments:
+        shift = math.ceil((cursor - s.t0_s) * plan.fs_hz - 1e-6)
+        t0 = s.t0_s + shift / plan.fs_hz
+        copy = ExcitationSegment(len(segs), s.kind, s.amplitude, s.frequency_hz, s.settle_periods,
+                                 s.measure_periods, t0)
+        segs.append(copy)
+        cursor = t0 + copy.duration_s
+    return ExcitationPlan(plan.fs_hz, tuple(segs), plan.band_hz, plan.preset, dict(plan.design))
 
 
 def _bump(x: float) -> float:

@@ -18,8 +18,9 @@ import time
 
 import numpy as np
 
-from ..core.actuator_id import IdentificationError, Record, pair_samples
-from ..core.excitation import LABEL_PREFIX, ExcitationPlan, ExcitationSegment, segment_label
+from ..core.actuator_id import IdentificationError, Record, margin_runs_to_remeasure, pair_samples
+from ..core.excitation import (LABEL_PREFIX, ExcitationPlan, ExcitationSegment, segment_label,
+                               with_repeats)
 from .stamps import set_stamp, stamp_to_ns
 
 __all__ = ["RosIdentifier", "format_hms"]
@@ -97,6 +98,10 @@ class RosIdentifier:
         Write what was published and received to this rosbag2 directory.
     progress : bool
         Show the progress bar.
+    margin_retries : int
+        At the plan's end, margin runs in which the applied commands departed
+        from the plan (:func:`~phaser_ros.core.actuator_id.margin_runs_to_remeasure`)
+        are played again, after a pause at rest, up to this many rounds.
     """
 
     def __init__(self, plan: ExcitationPlan, command_topic: str = "command",
@@ -105,8 +110,12 @@ class RosIdentifier:
                  ramp_s: float = 0.5, stall_timeout_s: float = 1.0,
                  discovery_timeout_s: float = 20.0, save_bag: str | None = None,
                  progress: bool = True, rest_probe_s: float = 0.5, node_name: str = "identify",
-                 log=None) -> None:
+                 log=None, margin_retries: int = 3) -> None:
+        if not (isinstance(margin_retries, int) and margin_retries >= 0):
+            raise ValueError(f"margin_retries must be an integer >= 0, got {margin_retries!r}")
         self.plan = plan
+        self.margin_retries = margin_retries
+        self.remeasured: list[list[tuple[float, float]]] = []  # per round: (amplitude, f)
         self.topics = (command_topic, displacement_topic, applied_topic)
         if max_displacement is not None and not (math.isfinite(max_displacement)
                                                  and max_displacement > 0):
@@ -145,6 +154,12 @@ class RosIdentifier:
         self._fs_int = int(fs) if fs == int(fs) and 1_000_000_000 % int(fs) == 0 else 0
         self._stop = threading.Event()
 
+    def _tau_ns(self, n: int) -> int:
+        """Excitation time of plan sample ``n`` (ns from the plan start)."""
+        if self._fs_int:
+            return (n * 1_000_000_000) // self._fs_int
+        return int(round(n * 1e9 / self.plan.fs_hz))
+
     # -------------------------------------------------------------- callbacks
     def _publish(self, value: float, target_ns: int, seg: int, label: str) -> None:
         with self._pub_lock:
@@ -170,7 +185,7 @@ class RosIdentifier:
         period = max(0.02, 4.0 / self.plan.fs_hz)
         while not self._stop.wait(period):
             last = self._last_pub
-            if last is None or self.state not in ("probing", "running", "ramping"):
+            if last is None or self.state not in ("probing", "running", "ramping", "checking"):
                 continue
             if time.monotonic() - last[4] >= period:
                 self._publish(last[0], last[1], last[2], last[3])
@@ -225,6 +240,9 @@ class RosIdentifier:
             self.stale += 1
             return
         target = t_k + self.period_ns
+        if state == "checking":  # the plan has ended at zero: hold the rest command
+            self._publish(self.rest_command, target, -1, f"{LABEL_PREFIX}:rest")
+            return
         if state == "probing":
             self._publish(self.rest_command, target, -1, f"{LABEL_PREFIX}:rest")
             if t_k - self._probe_t0 >= self.rest_probe_s * 1e9 and len(self.disp) > 10:
@@ -238,15 +256,21 @@ class RosIdentifier:
         if state == "running":
             # the excitation's own clock: sample n of the plan, one per reply, so that a
             # late reply or an actuator stall holds the excitation instead of skipping it
-            tau_ns = (self._n * 1_000_000_000) // self._fs_int if self._fs_int else int(
-                round(self._n * 1e9 / self.plan.fs_hz))
+            tau_ns = self._tau_ns(self._n)
             tau = tau_ns * 1e-9
             if tau >= self.plan.duration_s:
+                if len(self.remeasured) < self.margin_retries and self.plan.of_kind("margin"):
+                    # at rest while the main thread looks for margin runs to play again
+                    self._check_from = time.monotonic()
+                    self.state = "checking"
+                    self._publish(self.rest_command, target, -1, f"{LABEL_PREFIX}:rest")
+                    return
                 self._begin_ramp()
                 state = "ramping"
             else:
-                u, si = self.plan.command(tau)
-                self._publish(self.rest_command + u, self.start_ns + tau_ns, si, self._labels[si])
+                u, si = self.plan.command(tau)  # (0, -1) outside every segment
+                self._publish(self.rest_command + u, self.start_ns + tau_ns, si,
+                              self._labels.get(si, f"{LABEL_PREFIX}:rest"))
                 self._n += 1
                 return
         if state == "ramping":
@@ -392,9 +416,41 @@ class RosIdentifier:
                 f"the actuator samples every {per * 1e3:.3g} ms ({1 / per:.4g} Hz), the plan "
                 f"expects {self.plan.fs_hz:g} Hz: pass --rate-hz")
 
+    def _remeasure_or_finish(self) -> None:
+        """At the plan's end (state ``checking``): append the margin runs to play again, or ramp.
+
+        Runs on the main thread while the receive thread holds the actuator
+        at rest; waits a few cycles first, for the echoes of the last samples.
+        """
+        if time.monotonic() - self._check_from < max(0.1, 20.0 / self.plan.fs_hz):
+            return
+        rec = pair_samples(list(self.disp), list(self.applied), list(self.sent), self.start_ns,
+                           self.plan.fs_hz, "ros")
+        again = margin_runs_to_remeasure(rec, self.plan)
+        if not again or self.state != "checking":
+            if self.state == "checking":
+                self._begin_ramp()
+            return
+        self.remeasured.append([(s.amplitude, s.frequency_hz) for s in again])
+        start_s = self._tau_ns(self._n) * 1e-9  # the excitation clock resumes at its next sample
+        plan = with_repeats(self.plan, again, start_s)
+        labels = dict(self._labels)
+        for seg in plan.segments[len(self.plan.segments):]:
+            labels[seg.index] = segment_label(seg, self.start_ns)
+        self.log(f"identify: re-measuring {len(again)} margin run(s) whose commands departed "
+                 "from the plan: " + ", ".join(f"A={s.amplitude:g} f={s.frequency_hz:g} Hz"
+                                                for s in again)
+                 + f" (round {len(self.remeasured)} of at most {self.margin_retries})")
+        self._labels = labels
+        self.plan = plan
+        if self.state == "checking":
+            self.state = "running"
+
     def _watch(self, progress) -> None:
         time.sleep(0.1)
-        if self.state in ("running", "ramping", "probing") and (
+        if self.state == "checking":
+            self._remeasure_or_finish()
+        if self.state in ("running", "ramping", "probing", "checking") and (
                 time.monotonic() - self._last_rx > self.stall_timeout_s):
             self.abort(f"no displacement for {self.stall_timeout_s:g} s (stalled stream)")
             self.state = "done"
