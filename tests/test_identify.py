@@ -222,8 +222,9 @@ def test_departures_from_the_plan_are_found_and_lost_messages_are_not():
     a pause at rest between plan runs are not."""
     disp, applied, sent, t0 = _sent_and_disp(50, 1000.0, 300_000, late={20})
     rec = A.pair_samples(disp, applied, sent, t0, 1000.0, "ros")
-    # cycle 21 held excitation sample 19, cycle 22 applied 21 (20 was overwritten)
-    np.testing.assert_allclose(rec.disturbed_t, [0.019, 0.021], atol=1e-12)
+    # cycle 21 held excitation sample 19, cycle 22 applied 21 (20 was overwritten): both
+    # dated where sample 20 was due
+    np.testing.assert_allclose(rec.disturbed_t, [0.020, 0.020], atol=1e-12)
     disp, applied, sent, t0 = _sent_and_disp(200, 1000.0, 300_000)
     clean = A.pair_samples(disp, applied, sent, t0, 1000.0, "ros")
     assert clean.disturbed_t.size == 0 and clean.stats["departures"] == 0
@@ -247,6 +248,13 @@ def test_departures_from_the_plan_are_found_and_lost_messages_are_not():
     assert A.pair_samples(disp, applied, paused, t0, 1000.0, "ros").disturbed_t.size == 0
     inside = [(p, t, v, 0) for (p, t, v, _) in paused]
     assert A.pair_samples(disp, applied, inside, t0, 1000.0, "ros").disturbed_t.size >= 1
+    # the last plan command held into a rest (rest commands from sample 30 on, the first one
+    # applied a cycle late): no plan sample follows it -- no departure
+    into_rest = [(p, t, v, -1 if k >= 30 else g) for k, (p, t, v, g) in enumerate(sent)]
+    late_rest = list(applied)
+    late_rest[31] = (applied[31][0], applied[30][1])
+    rec = A.pair_samples(disp, late_rest, into_rest, t0, 1000.0, "ros")
+    assert rec.stats["holds"] == 1 and rec.disturbed_t.size == 0
 
 
 def test_cycle_indices_follow_late_stamps_and_a_drifting_clock():
@@ -468,8 +476,6 @@ PIEZO_PLAN = ["--amplitudes", "0.5", "2.0", "3.5", "--frequencies", "1", "2", "4
 #: held, and holds make the piezo's resonance ring (phase noise); the drop and noise checks
 #: themselves are tested offline (test_refuses_lost_samples, test_refuses_noisy_data)
 LOADED = ["--max-drop-percent", "30", "--max-phase-std-deg", "1.0"]
-#: no sample lost or held (identify's own limit for an exact run), LOADED's noise limit
-CLEAN = ["--max-drop-percent", "0", "--max-phase-std-deg", "1.0"]
 #: identification runs before a design test gives up on a machine too busy for clean data
 IDENTIFY_ATTEMPTS = 4
 
@@ -516,33 +522,29 @@ def test_ros_identification_piezo(spawn_node, tmp_path):
     """Reduced plan over ROS vs the same plan offline; YAML into the controller; bag replay."""
     import yaml
 
-    from phaser_ros.core.control import simulate_closed_loop
-    from phaser_ros.core.design import ControllerConfig, make_controller
-    from phaser_ros.core.measures import loop_measures
-    from phaser_ros.core.signals import sine
-    from phaser_ros.core.transducer import make_transducer
+    from phaser_ros.core.design import ControllerConfig
     from phaser_ros.ros.testing import RosProbe
 
     act = spawn_node("actuator", "-p", "preset:=piezo", "-p", "rate_hz:=250.0")
     _wait_actuator(act)
-    # the design is compared on a run with no sample lost or held: holds in the margin runs
-    # move the loop-shaping design (a known defect, docs/identify-and-compare.md) -- a run
-    # with 0.80 % of one window held (bench loop beside it) gave M +54 %, runs with
-    # 13-26 % (LOADED's 30 % limit, 3 CPU hogs beside it) 3.6x and 71x. A refused run is
-    # rerun, as identify's refusal tells its user to; any other refusal fails the test.
+    # the shipped limits (5 % lost or held per window, no margin run off the plan); margin runs
+    # whose commands departed from the plan are played again by identify itself. Before that,
+    # holds in the margin runs moved the loop-shaping design: M +17 % in CI at "0.00 %" lost
+    # (a skipped command hidden by the window's one-sample allowance), +54 % at 0.80 % held,
+    # 3.6x and 71x with 3 CPU hogs beside it. A refused run is rerun, as identify's refusal
+    # tells its user to; any other refusal fails the test.
     refusals = []
     for attempt in range(IDENTIFY_ATTEMPTS):
         out = tmp_path / f"ros{attempt}.yaml"
         bag = tmp_path / f"run_bag{attempt}"
-        code = I.main(RATE_250 + CLEAN + ["--out", str(out), "--save-bag", str(bag),
-                                          "--no-progress"])
+        code = I.main(RATE_250 + ["--max-phase-std-deg", "1.0", "--out", str(out),
+                                  "--save-bag", str(bag), "--no-progress"])
         ros_data = json.loads(out.with_suffix(".identification.json").read_text())
         if code == 0:
             break
         problems = ros_data["checks"]["problems"]
-        # lost samples, and margin windows left without data by them: nothing else
-        assert code == 1 and all(p.startswith(("too many lost samples", "no data above"))
-                                 for p in problems), (code, problems)
+        assert code == 1 and all(p.startswith(REFUSALS_OF_A_LOADED_RUN) for p in problems), (
+            code, problems)
         refusals.append(problems)
     assert code == 0, refusals
     print(f"\nidentification accepted on attempt {attempt + 1} (refused before: {refusals}); "
@@ -577,19 +579,95 @@ def test_ros_identification_piezo(spawn_node, tmp_path):
     # closed loop of the ROS design vs the offline design: no worse than 10 % (the two
     # identifications differ by the transport's timing: designs from them differ a little, and
     # a ROS design better than the offline one is no defect -- it once came out 13 % lower)
-    off_cfg = ControllerConfig.from_ros_params(yaml.safe_load(off_yaml.read_text()))
+    _assert_design_as_good(out, off_yaml)
+
+
+#: what a run on a loaded machine may be refused for (and rerun)
+REFUSALS_OF_A_LOADED_RUN = ("too many lost samples", "no data above", "margin runs off the plan")
+
+
+def _assert_design_as_good(ros_yaml: Path, off_yaml: Path) -> None:
+    """The closed loop (2 Hz sine on the piezo) of the ROS design: M at most 10 % above the
+    offline design's."""
+    import yaml
+
+    from phaser_ros.core.control import simulate_closed_loop
+    from phaser_ros.core.design import ControllerConfig, make_controller
+    from phaser_ros.core.measures import loop_measures
+    from phaser_ros.core.signals import sine
+    from phaser_ros.core.transducer import make_transducer
+
+    cfgs = [ControllerConfig.from_ros_params(yaml.safe_load(p.read_text()))
+            for p in (ros_yaml, off_yaml)]
     plant = make_transducer("piezo", fs_hz=250.0)
     _, r = sine(2.0, 1.0, 4.0, 250.0)
     ms = []
-    for c in (cfg, off_cfg):
+    for c in cfgs:
         res = simulate_closed_loop(make_controller(c), plant, r)
         ms.append(np.mean([lp.M for lp in loop_measures(r, res["y"], 250.0)[1:]]))
-    a = cfg.to_ros_params()["controller"]["ros__parameters"]
-    b = off_cfg.to_ros_params()["controller"]["ros__parameters"]
+    a, b = (c.to_ros_params()["controller"]["ros__parameters"] for c in cfgs)
     differ = {k: (a[k], b.get(k)) for k in sorted(a)
               if k != "model_file" and _differs(a[k], b.get(k))}
     print(f"\nROS design M {ms[0]:.6g}, offline {ms[1]:.6g}; scalars that differ: {differ}")
     assert ms[0] <= 1.10 * ms[1], f"ROS design M {ms[0]:.6g} vs offline {ms[1]:.6g}: {differ}"
+
+
+@pytest.mark.timeout(300)
+def test_ros_stalled_identify_remeasures_the_margin_run(spawn_node, ros_child_env, tmp_path):
+    """identify stopped (SIGSTOP) for 40 ms during the A=2 margin run: the actuator holds its
+    command for ~10 cycles; identify plays that run again after the plan and its design is
+    as good as the offline one; the bag replays the same (played) plan."""
+    act = spawn_node("actuator", "-p", "preset:=piezo", "-p", "rate_hz:=250.0")
+    _wait_actuator(act)
+    out = tmp_path / "ros.yaml"
+    bag = tmp_path / "bag"
+    cmd = [sys.executable, "-m", "phaser_ros.apps.identify", *RATE_250, *LOADED,
+           "--out", str(out), "--save-bag", str(bag)]  # progress lines: one per segment
+    proc = subprocess.Popen(cmd, env=ros_child_env(), cwd=str(REPO), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, start_new_session=True, text=True)
+    lines: list[str] = []
+    stopped = threading.Event()
+
+    def read():
+        for line in proc.stdout:
+            lines.append(line)
+            if not stopped.is_set() and "margin A=2 f=20 Hz" in line:
+                stopped.set()
+                proc.send_signal(signal.SIGSTOP)
+                time.sleep(0.04)
+                proc.send_signal(signal.SIGCONT)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        proc.wait(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    reader.join(5.0)
+    output = "".join(lines)
+    assert stopped.is_set(), output
+    assert proc.returncode == 0, output
+    assert "re-measuring" in output, output
+    data = json.loads(out.with_suffix(".identification.json").read_text())
+    # the whole A=2 run, carried on from the stop (A=5 too if it held a command of its own)
+    again = {tuple(k) for k in data["checks"]["margin_remeasured"]}
+    assert {(2.0, f) for f in (20.0, 40.0, 60.0, 80.0, 100.0, 120.0)} <= again, again
+    assert data["checks"]["margin_departures"] == 0
+    assert len(data["plan"]["segments"]) > 22  # the plan as played: with its copies
+    used = [s for s in data["segments"] if s["kind"] == "margin" and s["used"]]
+    assert len(used) == 12 and all(s["departures"] == 0 for s in used)
+    js = tmp_path / "bag.json"
+    assert I.main(["--from-bag", str(bag), "--json", str(js), "--rate-hz", "250",
+                   "--band-hz", "0.1", "10", *LOADED, "--no-design"]) == 0
+    bag_data = json.loads(js.read_text())
+    assert len(bag_data["plan"]["segments"]) == len(data["plan"]["segments"])
+    np.testing.assert_allclose(bag_data["loop_response"]["phase_deg"],
+                               data["loop_response"]["phase_deg"], atol=1e-9)
+    off_yaml = tmp_path / "off.yaml"
+    assert I.main(["--offline", "piezo", *RATE_250, "--out", str(off_yaml)]) == 0
+    _assert_design_as_good(out, off_yaml)
 
 
 @pytest.mark.timeout(300)

@@ -88,6 +88,27 @@ spread over the run; with every window judged alone a 24-sample window at
 205 Hz with 2 holds refused a design that equals the offline one to
 1e-4 in gain and 0.004 deg in the phaser table.)
 
+Margin runs off the plan
+------------------------
+For the identification grid (quasistatic: rate-independent hysteresis) a
+hold changes nothing; near the resonance it does.  Every *departure* of the
+applied command sequence from the plan is found on the actuator's cycle
+grid (:func:`phaser_ros.core.actuator_id.command_departures`): a hold, a
+skipped command (one overwritten by the next), or a value nobody sent (the
+actuator's estimate of a late command); a lost message is none.  A margin
+run the design uses must have none, over its segment and the segments of
+its run before it (the hysteresis memory carries it on: offline, one
+skipped command in the piezo's 120 Hz window at 250 Hz -- 0.0 % lost by the
+window count -- turned the written design unstable; one in the 60 Hz segment
+moved the 100 Hz phase by 8 deg).  The ROS run therefore checks its record
+at the plan's end, holding the actuator at rest, and plays every margin run
+(an amplitude's frequencies, from the first) that has no clean measurement
+again, sampled at the original's phases, up to ``--margin-retries`` rounds
+(default 3); the analysis uses each frequency's first clean measurement.
+A margin run still off the plan after that refuses the design
+(``--max-margin-departures``, default 0).  The plan as played, copies
+included, is in the JSON and in the bag's labels.
+
 Safety
 ------
 * Every amplitude of the plan must lie within ``--max-amplitude`` (default

@@ -836,9 +836,14 @@ def command_departures(stamps_ns: np.ndarray, tau_ns: np.ndarray, kinds: np.ndar
     samples the excitation must advance by as many samples as the actuator's
     cycles (:func:`cycle_indices`) -- a lost message leaves both gaps equal and
     is no departure; a hold (no advance), a skipped command (a larger advance)
-    or a command never sent inside the plan is one, at the excitation time the
-    plan had reached.  Rest commands between plan runs (an identify run's
-    pause before re-measuring) start afresh.
+    or a command never sent inside the plan is one, dated at the excitation
+    time that was due (the sample after the last one in step; for a command
+    never sent, its own cycle's): the samples it acts on start there, so a
+    hold of a segment's last sample belongs to what follows it.  Rest
+    commands between plan runs (an identify run's pause before re-measuring)
+    start afresh, and a departure right before them (the last plan command
+    held into the pause: the actuator takes the first rest command a cycle
+    later) acts on no plan sample and is none.
     """
     kinds = np.asarray(kinds)
     if not kinds.size:
@@ -846,19 +851,25 @@ def command_departures(stamps_ns: np.ndarray, tau_ns: np.ndarray, kinds: np.ndar
     cyc = cycle_indices(stamps_ns, sample_period_ns).tolist()
     tau = np.asarray(tau_ns, dtype=np.int64).tolist()
     out: list[int] = []
+    pending: list[int] = []  # kept once a plan sample follows (before rest they act on nothing)
     prev: tuple[int, int] | None = None  # (cycle, tau) of the last plan sample
     for c, t, kind in zip(cyc, tau, kinds.tolist()):
         if kind == 1:
             prev = None
+            pending.clear()
         elif prev is None or kind == 3:
             if kind == 0:
                 prev = (c, t)
         elif kind == 2:
-            out.append(prev[1] + int(round((c - prev[0]) * sample_period_ns)))
+            pending.append(prev[1] + int(round((c - prev[0]) * sample_period_ns)))
         else:
+            out.extend(pending)
+            pending.clear()
             if int(round((t - prev[1]) / sample_period_ns)) != c - prev[0]:
-                out.append(t)
+                # from the sample after the last one in step on (what the departure acts on)
+                pending.append(prev[1] + int(round(sample_period_ns)))
             prev = (c, t)
+    out.extend(pending)
     return np.asarray(out, dtype=np.int64)
 
 
