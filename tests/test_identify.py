@@ -362,6 +362,29 @@ def test_a_margin_run_off_the_plan_is_refused_and_its_remeasurement_replaces_it(
                                rtol=1e-4)
 
 
+def test_remeasure_options_and_states():
+    """Bad retry options are refused; an abort while checking for re-measurements ramps to rest
+    (no copy is played after it)."""
+    from phaser_ros.ros.identifier import RosIdentifier
+
+    plan = _plan_250()
+    with pytest.raises(ValueError, match="margin_retries"):
+        RosIdentifier(plan, margin_retries=-1)
+    with pytest.raises(ValueError, match="inside the plan"):
+        X.with_repeats(plan, plan.of_kind("margin")[:1], plan.duration_s - 0.01)
+    assert I.main(["--offline", "piezo", "--margin-retries", "-1"]) == 2
+    assert I.main(["--offline", "piezo", "--max-margin-departures", "-1"]) == 2
+    runner = RosIdentifier(plan, margin_retries=2)
+    runner.state = "checking"
+    runner.abort("interrupted (SIGINT)")
+    assert runner.state == "ramping" and runner.abort_reason == "interrupted (SIGINT)"
+    # between a plan's end and its copies nothing runs
+    played = X.with_repeats(plan, plan.of_kind("margin")[-1:], plan.duration_s + 0.0123)
+    gap = plan.duration_s + 0.006
+    assert played.segment_at(gap) is None and played.command(gap) == (0.0, -1)
+    assert played.commands(np.array([gap]))[0][0] == 0.0
+
+
 def _noisy_ident(noise: float):
     plan = X.custom_plan(1000.0, [0.5, 1.0, 2.0], [0.5, 1.0, 2.0], (0.1, 10.0), preset="piezo")
     return A.offline_identification("piezo", plan, noise_std=noise, seed=1)

@@ -201,7 +201,7 @@ class RosIdentifier:
             self.abort_reason = reason
         if self.state in ("waiting", "probing"):
             self.state = "done"
-        elif self.state == "running":
+        elif self.state in ("running", "checking"):
             self._begin_ramp()
 
     def _begin_ramp(self) -> None:
