@@ -54,18 +54,18 @@ controller:
   ros__parameters:
     rate_hz: 1000.0  # Hz
     mode: "variable"
-    loop_gain: 20.227023197987187  # command/output
+    loop_gain: 20.227023197933235  # command/output
     integral_hz: 125.0  # Hz
-    feedforward_gain: 0.8878655061969329  # command/output
+    feedforward_gain: 0.8878655061969328  # command/output
     band_hz: [0.1, 10.0]  # Hz
     order: 4
     refine: true
-    angle_deg: 2.5334598350515223  # deg
-    table_amplitudes: [0.5341964869730706, 1.126296711630776, 1.7620706646202298, 2.4286941584328057, 3.114890609764732, 3.81099983305841, 4.509005017233363]  # output units (magnitude_source reference), else input units
-    table_angles_deg: [1.5414844393269431, 2.5334598350515223, 3.1963375665650124, 3.6265485319775066, 3.88882138852014, 4.028000139521143, 4.076044544442371]  # deg
+    angle_deg: 2.533459835051525  # deg
+    table_amplitudes: [0.5341964869730704, 1.1262967116307763, 1.7620706646202298, 2.428694158432805, 3.11489060976473, 3.810999833058408, 4.509005017233366]  # output units (magnitude_source reference), else input units
+    table_angles_deg: [1.541484439326945, 2.533459835051525, 3.196337566565, 3.6265485319775115, 3.888821388520138, 4.028000139521141, 4.076044544442366]  # deg
     magnitude_estimator: "loop"
     magnitude_source: "reference"
-    estimator_dead_band: 0.005341964869730707  # units of magnitude_source
+    estimator_dead_band: 0.005341964869730704  # units of magnitude_source
     interpolation: "pchip"
     command_min: -5.0  # input units
     command_max: 5.0  # input units
@@ -75,8 +75,8 @@ controller:
     pd_frequency_hz: 1.0  # Hz
     hilbert_numtaps: 0
     integral_leak_hz: 0.0  # Hz
-    notch_hz: 200.01133844807325  # Hz
-    notch_zero_damping: 0.1593537652850726
+    notch_hz: 200.01133844807342  # Hz
+    notch_zero_damping: 0.15935376528507575
     notch_pole_damping: 1.0
     lag_hz: 8.944271909999161  # Hz
     lag_ratio: 100.0

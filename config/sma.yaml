@@ -16,9 +16,9 @@ actuator:
 # design_feedforward_variable: M 0.03169, max|r-y| 0.1461, chatter 0.000239; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
 # design_fixed: M 0.026513, max|r-y| 0.09663, chatter 3.72e-06; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
 # design_gain_only: M 0.037841, max|r-y| 0.251, chatter 3.02e-08; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
-# design_inverse_preisach: M 0.002007, max|r-y| 0.02395, chatter 7.29e-07; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
-# design_inverse_preisach_fixed: M 0.0013712, max|r-y| 0.01912, chatter 3.16e-07; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
-# design_inverse_preisach_variable: M 0.0013554, max|r-y| 0.01826, chatter 2.01e-07; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
+# design_inverse_preisach: M 0.0020423, max|r-y| 0.02416, chatter 6.06e-07; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
+# design_inverse_preisach_fixed: M 0.0013913, max|r-y| 0.01912, chatter 1.12e-07; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
+# design_inverse_preisach_variable: M 0.0013733, max|r-y| 0.01827, chatter 8.46e-08; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
 # design_variable: M 0.026092, max|r-y| 0.08004, chatter 2.28e-05; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
 # gain_margin_db: 12.0443
 # identified_amplitudes: [0.7, 0.85, 1, 1.2, 1.4]
@@ -54,18 +54,18 @@ controller:
   ros__parameters:
     rate_hz: 200.0  # Hz
     mode: "variable"
-    loop_gain: 3.385320570867661  # command/output
+    loop_gain: 3.385320570867643  # command/output
     integral_hz: 0.2  # Hz
     feedforward_gain: 1.3201795949000519  # command/output
     band_hz: [0.005, 0.5]  # Hz
     order: 6
     refine: true
-    angle_deg: 38.171983450441815  # deg
-    table_amplitudes: [0.2971336525545545, 0.5893614573153977, 0.7574726983079207, 0.7705221508519277, 0.7747725311900204]  # output units (magnitude_source reference), else input units
-    table_angles_deg: [49.05350943245471, 42.89027317337903, 38.171983450441815, 31.576831598931065, 26.591904678289723]  # deg
+    angle_deg: 38.1719834504418  # deg
+    table_amplitudes: [0.29713365255455454, 0.5893614573153977, 0.7574726983079207, 0.7705221508519277, 0.7747725311900204]  # output units (magnitude_source reference), else input units
+    table_angles_deg: [49.0535094324547, 42.890273173379036, 38.1719834504418, 31.576831598931065, 26.591904678289723]  # deg
     magnitude_estimator: "loop"
     magnitude_source: "reference"
-    estimator_dead_band: 0.002971336525545545  # units of magnitude_source
+    estimator_dead_band: 0.0029713365255455457  # units of magnitude_source
     interpolation: "pchip"
     command_min: -10.0  # input units
     command_max: 10.0  # input units

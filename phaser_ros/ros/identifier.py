@@ -437,9 +437,11 @@ class RosIdentifier:
         labels = dict(self._labels)
         for seg in plan.segments[len(self.plan.segments):]:
             labels[seg.index] = segment_label(seg, self.start_ns)
-        self.log(f"identify: re-measuring {len(again)} margin run(s) whose commands departed "
-                 "from the plan: " + ", ".join(f"A={s.amplitude:g} f={s.frequency_hz:g} Hz"
-                                                for s in again)
+        runs: dict[float, list[str]] = {}
+        for s in again:
+            runs.setdefault(s.amplitude, []).append(f"{s.frequency_hz:g}")
+        self.log("identify: re-measuring the margin runs whose commands departed from the plan: "
+                 + "; ".join(f"A={a:g} at {', '.join(fs)} Hz" for a, fs in runs.items())
                  + f" (round {len(self.remeasured)} of at most {self.margin_retries})")
         self._labels = labels
         self.plan = plan
