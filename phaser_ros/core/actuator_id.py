@@ -214,7 +214,16 @@ def _margin_key(seg: ExcitationSegment) -> tuple[float, float]:
     return (float(seg.amplitude), float(seg.frequency_hz))
 
 
-def _carry_departures(results: list[SegmentResult]) -> None:
+#: a margin segment with at least this many samples per period reaches its amplitude (within
+#: cos(pi / 8)) and wipes the hysteresis memory a departure left before it
+WIPE_SAMPLES_PER_PERIOD = 8
+
+
+def _wipes(seg: ExcitationSegment, fs: float) -> bool:
+    return seg.frequency_hz * WIPE_SAMPLES_PER_PERIOD <= fs
+
+
+def _carry_departures(results: list[SegmentResult], fs: float) -> None:
     """Count a margin segment's departures on into the later segments of its run, in place.
 
     A run here is back-to-back margin segments of one amplitude (a copy
@@ -222,7 +231,9 @@ def _carry_departures(results: list[SegmentResult]) -> None:
     not wipe the hysteresis memory a departure left: offline on the piezo at
     250 Hz one skipped command in the 60 Hz segment moved the 100 Hz phase
     by 8 deg and the 120 Hz gain by 23 %, segments that themselves followed
-    the plan; the next run, at a higher amplitude, starts clean (0.1 deg).
+    the plan.  A segment of :data:`WIPE_SAMPLES_PER_PERIOD` samples per period
+    or more starts clean (one skip at 20 Hz left 0.11 deg), as does the next
+    run, at another amplitude (0.14 deg).
     """
     carried, prev = 0, None
     for r in results:
@@ -231,7 +242,7 @@ def _carry_departures(results: list[SegmentResult]) -> None:
             carried, prev = 0, None
             continue
         if prev is None or prev.amplitude != seg.amplitude or abs(
-                prev.t0_s + prev.duration_s - seg.t0_s) > 1e-9:
+                prev.t0_s + prev.duration_s - seg.t0_s) > 1e-9 or _wipes(seg, fs):
             carried = 0
         carried += r.disturbed
         r.disturbed = carried
@@ -270,8 +281,9 @@ def margin_runs_to_remeasure(record: Record, plan: ExcitationPlan) -> list[Excit
 
     Returned, in plan order: for each margin run (the plan's consecutive
     margin segments of one amplitude) with an unclean frequency, its
-    segments from the run's first up to its last unclean one.  The lead-in
-    matters: near Nyquist the sampled sine does not reach its amplitude, so
+    segments up to its last unclean one, from the last segment before the
+    first unclean one that wipes the memory (:data:`WIPE_SAMPLES_PER_PERIOD`;
+    the run's first if none does).  The lead-in matters: near Nyquist the sampled sine does not reach its amplitude, so
     what a hysteretic plant is driven to depends on the segments before (a
     copy of the piezo's 120 Hz run played alone after the 5.0 runs read a
     gain 3 % off; after its run's lower frequencies, as in the plan, the
@@ -283,7 +295,7 @@ def margin_runs_to_remeasure(record: Record, plan: ExcitationPlan) -> list[Excit
     dist_t = np.sort(np.asarray(record.disturbed_t, dtype=float))
     results = [_segment_result(seg, t, u, y, record.fs_hz, held_t, dist_t)
                for seg in plan.segments if seg.kind == "margin"]
-    _carry_departures(results)
+    _carry_departures(results, record.fs_hz)
     clean: set[tuple[float, float]] = set()
     originals: list[ExcitationSegment] = []
     seen: set[tuple[float, float]] = set()
@@ -304,7 +316,10 @@ def margin_runs_to_remeasure(record: Record, plan: ExcitationPlan) -> list[Excit
     for run in runs:
         bad = [i for i, seg in enumerate(run) if _margin_key(seg) not in clean]
         if bad:
-            again.extend(run[:bad[-1] + 1])
+            # from the last segment that wipes the memory (at or before the first unclean one)
+            first = max((i for i in range(bad[0] + 1) if _wipes(run[i], record.fs_hz)),
+                        default=0)
+            again.extend(run[first:bad[-1] + 1])
     return again
 
 
@@ -378,7 +393,7 @@ def analyse(record: Record, plan: ExcitationPlan) -> Identification:
         if seg.kind in ("condition", "precondition"):
             continue
         results.append(_segment_result(seg, t, u, y, fs, held_t, dist_t))
-    _carry_departures(results)
+    _carry_departures(results, fs)
     _choose_margin_runs(results)
     ids = [r for r in results if r.segment.kind == "id"]
     if not ids:
@@ -521,9 +536,11 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
             + ", ".join(f"A={r.segment.amplitude:g} f={r.segment.frequency_hz:g} Hz ({r.disturbed}"
                         f" in the best of {runs[_margin_key(r.segment)]} measurements)"
                         for r in departed)
-            + f" (limit {max_margin_departures}) -- near the resonance one such command moves the "
-            "stability margins the design rests on; rerun on a quieter machine (or with "
-            "--rt-priority), allow more --margin-retries, or lower the rate")
+            + f" (limit {max_margin_departures}) -- near the resonance one such command can move "
+            "the stability margins the design rests on (one skipped command wrote an unstable "
+            "design for the piezo at 250 Hz); rerun on a quieter machine (or with --rt-priority), "
+            "allow more --margin-retries, lower the rate, or accept the least disturbed "
+            "measurements with --max-margin-departures N at that risk")
     st = ident.record.stats
     if st.get("paired"):
         unc = 100.0 * st.get("uncertain", 0) / st["paired"]
