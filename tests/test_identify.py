@@ -362,6 +362,28 @@ def test_a_margin_run_off_the_plan_is_refused_and_its_remeasurement_replaces_it(
                                rtol=1e-4)
 
 
+def test_remeasured_segments_come_with_their_lead_in_only():
+    """A departure in a segment of 8+ samples per period (20 Hz at 250 Hz) re-measures that
+    segment alone; one at 100 Hz carries to 120 Hz and both are played again from the run's
+    20 Hz segment (the last one that wipes the memory); the runs in between stay as they are."""
+    plan = _plan_250()
+    margins = plan.of_kind("margin")
+    by_key = {(s.amplitude, s.frequency_hz): s for s in margins}
+
+    def mid(seg):
+        a, b = seg.window_s
+        return int(round(0.5 * (a + b) * plan.fs_hz))
+
+    rec = _simulate_with(plan, {mid(by_key[2.0, 20.0]): "skip", mid(by_key[5.0, 100.0]): "hold"})
+    again = A.margin_runs_to_remeasure(rec, plan)
+    assert again == [by_key[2.0, 20.0]] + [s for s in margins if s.amplitude == 5.0]
+    ident = A.analyse(rec, plan)
+    dep = {(r.segment.amplitude, r.segment.frequency_hz): r.disturbed for r in ident.results
+           if r.segment.kind == "margin"}
+    assert dep[2.0, 20.0] == 1 and dep[2.0, 40.0] == 0 and dep[5.0, 80.0] == 0
+    assert dep[5.0, 100.0] == 1 and dep[5.0, 120.0] == 1  # carried by the memory
+
+
 def test_remeasure_options_and_states():
     """Bad retry options are refused; an abort while checking for re-measurements ramps to rest
     (no copy is played after it)."""

@@ -101,9 +101,10 @@ its run before it (the hysteresis memory carries it on: offline, one
 skipped command in the piezo's 120 Hz window at 250 Hz -- 0.0 % lost by the
 window count -- turned the written design unstable; one in the 60 Hz segment
 moved the 100 Hz phase by 8 deg).  The ROS run therefore checks its record
-at the plan's end, holding the actuator at rest, and plays every margin run
-(an amplitude's frequencies, from the first) that has no clean measurement
-again, sampled at the original's phases, up to ``--margin-retries`` rounds
+at the plan's end, holding the actuator at rest, and plays every margin
+segment that has no clean measurement again, with its lead-in (from the last
+segment of its run with 8 or more samples per period, which wipes the
+memory), sampled at the original's phases, up to ``--margin-retries`` rounds
 (default 3); the analysis uses each frequency's first clean measurement.
 A margin run still off the plan after that refuses the design
 (``--max-margin-departures``, default 0).  The plan as played, copies

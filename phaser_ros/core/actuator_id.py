@@ -232,8 +232,9 @@ def _carry_departures(results: list[SegmentResult], fs: float) -> None:
     250 Hz one skipped command in the 60 Hz segment moved the 100 Hz phase
     by 8 deg and the 120 Hz gain by 23 %, segments that themselves followed
     the plan.  A segment of :data:`WIPE_SAMPLES_PER_PERIOD` samples per period
-    or more starts clean (one skip at 20 Hz left 0.11 deg), as does the next
-    run, at another amplitude (0.14 deg).
+    or more starts clean and passes nothing on (one skip in the 20 Hz window
+    left the later cells as they were), as does the next run, at another
+    amplitude (0.14 deg).
     """
     carried, prev = 0, None
     for r in results:
@@ -246,6 +247,8 @@ def _carry_departures(results: list[SegmentResult], fs: float) -> None:
             carried = 0
         carried += r.disturbed
         r.disturbed = carried
+        if _wipes(seg, fs):  # its own later periods wipe what a departure in it left
+            carried = 0
         prev = seg
 
 
@@ -280,10 +283,10 @@ def margin_runs_to_remeasure(record: Record, plan: ExcitationPlan) -> list[Excit
     a design with M 0.0022 into an unstable one (docs/identify-and-compare.md).
 
     Returned, in plan order: for each margin run (the plan's consecutive
-    margin segments of one amplitude) with an unclean frequency, its
-    segments up to its last unclean one, from the last segment before the
-    first unclean one that wipes the memory (:data:`WIPE_SAMPLES_PER_PERIOD`;
-    the run's first if none does).  The lead-in matters: near Nyquist the sampled sine does not reach its amplitude, so
+    margin segments of one amplitude), each unclean segment with its lead-in:
+    the segments from the last one at or before it that wipes the memory
+    (:data:`WIPE_SAMPLES_PER_PERIOD`; the run's first if none does).  The
+    lead-in matters: near Nyquist the sampled sine does not reach its amplitude, so
     what a hysteretic plant is driven to depends on the segments before (a
     copy of the piezo's 120 Hz run played alone after the 5.0 runs read a
     gain 3 % off; after its run's lower frequencies, as in the plan, the
@@ -314,12 +317,15 @@ def margin_runs_to_remeasure(record: Record, plan: ExcitationPlan) -> list[Excit
             runs.append([seg])
     again: list[ExcitationSegment] = []
     for run in runs:
-        bad = [i for i, seg in enumerate(run) if _margin_key(seg) not in clean]
-        if bad:
-            # from the last segment that wipes the memory (at or before the first unclean one)
-            first = max((i for i in range(bad[0] + 1) if _wipes(run[i], record.fs_hz)),
-                        default=0)
-            again.extend(run[first:bad[-1] + 1])
+        take = [False] * len(run)
+        for i, seg in enumerate(run):
+            if _margin_key(seg) in clean:
+                continue
+            # this one, from the last segment at or before it that wipes the memory
+            first = max((j for j in range(i + 1) if _wipes(run[j], record.fs_hz)), default=0)
+            for j in range(first, i + 1):
+                take[j] = True
+        again.extend(seg for seg, t in zip(run, take) if t)
     return again
 
 
