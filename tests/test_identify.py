@@ -363,9 +363,10 @@ def test_a_margin_run_off_the_plan_is_refused_and_its_remeasurement_replaces_it(
 
 
 def test_remeasured_segments_come_with_their_lead_in_only():
-    """A departure in a segment of 8+ samples per period (20 Hz at 250 Hz) re-measures that
-    segment alone; one at 100 Hz carries to 120 Hz and both are played again from the run's
-    20 Hz segment (the last one that wipes the memory); the runs in between stay as they are."""
+    """A departure in a segment of 8+ samples per period (20 Hz at 250 Hz) is judged by the
+    lost-or-held check only (not re-measured); one at 100 Hz carries to 120 Hz and both are
+    played again from the run's 20 Hz segment (the last one that wipes the memory); the
+    runs in between stay as they are."""
     plan = _plan_250()
     margins = plan.of_kind("margin")
     by_key = {(s.amplitude, s.frequency_hz): s for s in margins}
@@ -376,11 +377,12 @@ def test_remeasured_segments_come_with_their_lead_in_only():
 
     rec = _simulate_with(plan, {mid(by_key[2.0, 20.0]): "skip", mid(by_key[5.0, 100.0]): "hold"})
     again = A.margin_runs_to_remeasure(rec, plan)
-    assert again == [by_key[2.0, 20.0]] + [s for s in margins if s.amplitude == 5.0]
+    assert again == [s for s in margins if s.amplitude == 5.0]
     ident = A.analyse(rec, plan)
     dep = {(r.segment.amplitude, r.segment.frequency_hz): r.disturbed for r in ident.results
            if r.segment.kind == "margin"}
-    assert dep[2.0, 20.0] == 1 and dep[2.0, 40.0] == 0 and dep[5.0, 80.0] == 0
+    assert dep[2.0, 20.0] == 0 and dep[2.0, 40.0] == 0 and dep[5.0, 80.0] == 0
+    assert rec.disturbed_t.size == 2
     assert dep[5.0, 100.0] == 1 and dep[5.0, 120.0] == 1  # carried by the memory
 
 
@@ -659,7 +661,7 @@ def _assert_design_as_good(ros_yaml: Path, off_yaml: Path) -> None:
 
 @pytest.mark.timeout(300)
 def test_ros_stalled_identify_remeasures_the_margin_run(spawn_node, ros_child_env, tmp_path):
-    """identify stopped (SIGSTOP) for 40 ms during the A=2 margin run: the actuator holds its
+    """identify stopped (SIGSTOP) for 40 ms in the A=2 margin run (from 60 Hz): the actuator holds its
     command for ~10 cycles; identify plays that run again after the plan and its design is
     as good as the offline one; the bag replays the same (played) plan."""
     act = spawn_node("actuator", "-p", "preset:=piezo", "-p", "rate_hz:=250.0")
@@ -676,7 +678,8 @@ def test_ros_stalled_identify_remeasures_the_margin_run(spawn_node, ros_child_en
     def read():
         for line in proc.stdout:
             lines.append(line)
-            if not stopped.is_set() and "margin A=2 f=20 Hz" in line:
+            # a segment of fewer than 8 samples per period: judged by its departures
+            if not stopped.is_set() and "margin A=2 f=60 Hz" in line:
                 stopped.set()
                 proc.send_signal(signal.SIGSTOP)
                 time.sleep(0.04)
@@ -696,9 +699,10 @@ def test_ros_stalled_identify_remeasures_the_margin_run(spawn_node, ros_child_en
     assert proc.returncode == 0, output
     assert "re-measuring" in output, output
     data = json.loads(out.with_suffix(".identification.json").read_text())
-    # the whole A=2 run, carried on from the stop (A=5 too if it held a command of its own)
+    # the A=2 run from the stop on, carried to its end by the memory (A=5 too if it held a
+    # command of its own)
     again = {tuple(k) for k in data["checks"]["margin_remeasured"]}
-    assert {(2.0, f) for f in (20.0, 40.0, 60.0, 80.0, 100.0, 120.0)} <= again, again
+    assert {(2.0, 100.0), (2.0, 120.0)} <= again, again
     assert data["checks"]["margin_departures"] == 0
     assert len(data["plan"]["segments"]) > 22  # the plan as played: with its copies
     used = [s for s in data["segments"] if s["kind"] == "margin" and s["used"]]

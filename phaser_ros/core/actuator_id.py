@@ -232,9 +232,11 @@ def _carry_departures(results: list[SegmentResult], fs: float) -> None:
     250 Hz one skipped command in the 60 Hz segment moved the 100 Hz phase
     by 8 deg and the 120 Hz gain by 23 %, segments that themselves followed
     the plan.  A segment of :data:`WIPE_SAMPLES_PER_PERIOD` samples per period
-    or more starts clean and passes nothing on (one skip in the 20 Hz window
-    left the later cells as they were), as does the next run, at another
-    amplitude (0.14 deg).
+    or more is not judged by its departures (a hold there errs by at most
+    ``2 pi A / 8`` in one sample; offline one skipped command in the 20 Hz
+    window left the design and the later cells as they were) and passes
+    nothing on -- it is judged like the identification grid, by its lost or
+    held samples; so is the next run, at another amplitude (0.14 deg).
     """
     carried, prev = 0, None
     for r in results:
@@ -245,10 +247,13 @@ def _carry_departures(results: list[SegmentResult], fs: float) -> None:
         if prev is None or prev.amplitude != seg.amplitude or abs(
                 prev.t0_s + prev.duration_s - seg.t0_s) > 1e-9 or _wipes(seg, fs):
             carried = 0
-        carried += r.disturbed
-        r.disturbed = carried
-        if _wipes(seg, fs):  # its own later periods wipe what a departure in it left
-            carried = 0
+        if _wipes(seg, fs):
+            # slow enough to be judged like the identification grid (lost or held samples):
+            # its own later periods wipe what a departure in it left
+            r.disturbed = carried = 0
+        else:
+            carried += r.disturbed
+            r.disturbed = carried
         prev = seg
 
 
