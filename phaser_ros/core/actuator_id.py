@@ -245,7 +245,7 @@ def _carry_departures(results: list[SegmentResult], fs: float) -> None:
             carried, prev = 0, None
             continue
         if prev is None or prev.amplitude != seg.amplitude or abs(
-                prev.t0_s + prev.duration_s - seg.t0_s) > 1e-9 or _wipes(seg, fs):
+                prev.t0_s + prev.duration_s - seg.t0_s) > 1e-9:
             carried = 0
         if _wipes(seg, fs):
             # slow enough to be judged like the identification grid (lost or held samples):
