@@ -54,8 +54,9 @@ def _samples(path):
 
 
 def test_defaults_are_the_monitor_nodes():
-    pytest.importorskip("rclpy")
-    monitor = pytest.importorskip("phaser_ros.nodes.monitor")
+    pytest.importorskip("rclpy", reason="the monitor node needs ROS 2 (rclpy not installed)")
+    from phaser_ros.nodes import monitor  # the project's own: a broken import fails the test
+
     spec = {p.name: p.default for p in monitor.PARAMETERS}
     for name, value in analyze.MONITOR_DEFAULTS.items():
         assert spec[name] == value, name

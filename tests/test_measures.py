@@ -10,6 +10,7 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy import integrate, signal
 
+from phaser_ros.core import preisach
 from phaser_ros.core.measures import (
     LoopMeasureAccumulator,
     LoopResult,
@@ -432,13 +433,9 @@ def test_push_rejects_bad_samples_and_inconsistent_time_stamps():
         acc.push(1.0, 0.0, 1.0)
 
 
-def test_measures_on_a_preisach_plant_if_available():
+def test_measures_on_a_preisach_plant():
     """On a rate-independent Preisach plant, M and lag of a loop do not depend on frequency (1e-3)."""
-    preisach = pytest.importorskip("phaser_ros.core.preisach")
-    try:
-        ev = preisach.GaussianEverett()
-    except TypeError:
-        pytest.skip("GaussianEverett needs arguments")
+    ev = preisach.GaussianEverett()
     out = []
     for f, fs in ((0.5, 1000.0), (2.0, 1000.0)):
         u = -np.cos(2 * np.pi * f * np.arange(int(4 * fs / f) + 1) / fs)

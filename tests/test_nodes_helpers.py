@@ -424,7 +424,8 @@ def test_nice_value_for_one_thread_and_its_parsing():
     assert out == {"said": "nice 5", "nice": 5}
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == before
 
-    runtime = pytest.importorskip("phaser_ros.ros.runtime")
+    pytest.importorskip("rclpy", reason="phaser_ros.ros.runtime needs ROS 2 (rclpy not installed)")
+    from phaser_ros.ros import runtime  # the project's own: a broken import fails the test
     assert runtime.process_nice({})[0] == -20
     assert runtime.process_nice({"PHASER_ROS_NICE": " -5 "})[0] == -5
     assert runtime.process_nice({"PHASER_ROS_NICE": "0"})[0] == 0
@@ -436,7 +437,8 @@ def test_nice_value_for_one_thread_and_its_parsing():
 def test_schedule_process_choice(monkeypatch):
     """One choice for the nodes' init() and the soak's bare loop: SCHED_FIFO if
     PHASER_ROS_RT_PRIORITY > 0, else (or if refused) the PHASER_ROS_NICE weight."""
-    runtime = pytest.importorskip("phaser_ros.ros.runtime")
+    pytest.importorskip("rclpy", reason="phaser_ros.ros.runtime needs ROS 2 (rclpy not installed)")
+    from phaser_ros.ros import runtime  # the project's own: a broken import fails the test
     calls = []
     fifo = {"ok": True}
 
