@@ -50,16 +50,56 @@ def test_analyse_counts_cycles_without_latency_apart():
     assert fig["latency_xcheck_p99_us"] == pytest.approx(300.0)
 
 
-def test_cpu_seconds_counts_this_process():
-    """utime + stime from /proc grows with work done (resolution: one clock tick)."""
-    c0 = cpu_seconds(os.getpid(), children=False)
+def _burn_cpu(seconds: float) -> None:
+    """Spin until this process has used ``seconds`` more user CPU time (CPU time, not wall:
+    the same work whatever the load)."""
+    t_end = os.times().user + seconds
     x = 0
-    t_end = os.times().user + 0.05
     while os.times().user < t_end:
         x += 1
-    assert cpu_seconds(os.getpid(), children=False) >= c0
+
+
+def test_cpu_seconds_counts_this_process():
+    """utime + stime from /proc equal the kernel's own count for this process (``os.times``,
+    the times(2) call) within 2 clock ticks, and grow by the CPU time burnt between two reads;
+    the per-thread times sum to the process's within one tick per thread."""
+    tick = 1.0 / os.sysconf("SC_CLK_TCK")
+    c0 = cpu_seconds(os.getpid(), children=False)
+    t0 = os.times()
+    assert c0 == pytest.approx(t0.user + t0.system, abs=2 * tick)
+    _burn_cpu(0.2)
+    c1 = cpu_seconds(os.getpid(), children=False)
+    t1 = os.times()
+    assert c1 == pytest.approx(t1.user + t1.system, abs=2 * tick)
+    assert c1 - c0 >= 0.2 - 2 * tick, (c0, c1)
     threads = thread_cpu_seconds(os.getpid())
     assert threads and all(v >= 0.0 for v in threads.values())
+    # threads that ended are counted in the process's total, not in any thread: the sum is <=
+    assert sum(threads.values()) <= cpu_seconds(os.getpid(), children=False) + len(threads) * tick
+    main = [v for k, v in threads.items() if k.endswith(f"/{os.getpid()}")]
+    assert main and main[0] >= c1 - c0 - 2 * tick  # the main thread burnt it
+
+
+def test_cpu_seconds_adds_the_live_children():
+    """With ``children``, a child process's CPU time is added to its parent's."""
+    child = subprocess.Popen(
+        [sys.executable, "-c",
+         "import os, sys, time\n"
+         "t_end = os.times().user + 0.3\n"
+         "while os.times().user < t_end: pass\n"
+         "print('burnt', flush=True); time.sleep(60)"],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "burnt"
+        tick = 1.0 / os.sysconf("SC_CLK_TCK")
+        own = cpu_seconds(os.getpid(), children=False)
+        child_only = cpu_seconds(child.pid, children=False)
+        assert child_only >= 0.3 - 2 * tick
+        both = cpu_seconds(os.getpid(), children=True)
+        assert both - own >= child_only - 2 * tick, (own, child_only, both)
+    finally:
+        child.kill()
+        child.wait()
 
 
 @pytest.mark.timeout(240)
