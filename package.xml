@@ -30,6 +30,9 @@
   <exec_depend>python3-rosbags-pip</exec_depend>
   <exec_depend>python3-zstandard</exec_depend>
   <exec_depend>python3-ruamel.yaml</exec_depend>
+  <!-- the visa actuator driver: PyVISA on its pure-Python backend (serial through pyserial) -->
+  <exec_depend>python3-pyvisa</exec_depend>
+  <exec_depend>python3-pyvisa-py</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

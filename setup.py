@@ -100,5 +100,10 @@ setup(
             "monitor = phaser_ros.nodes.monitor:main",
             "setpoint = phaser_ros.nodes.setpoint:main",
         ],
+        # actuator drivers by name (phaser_ros.drivers); a lab's package adds its own here
+        "phaser_ros.drivers": [
+            "sim = phaser_ros.drivers.sim:SimDriver",
+            "visa = phaser_ros.drivers.visa:VisaDriver",
+        ],
     },
 )

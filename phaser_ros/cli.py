@@ -31,6 +31,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                  "identify an actuator (over ROS, from a bag, or offline) and write a controller YAML"),
     "compare": ("phaser_ros.apps.compare",
                 "gain_only vs fixed vs variable phaser vs inverse-Preisach feed-forward"),
+    "emulator": ("phaser_ros.emulator.cli",
+                 "serve the simulated transducer as an instrument (TCP, pty) with fault injection"),
 }
 
 #: node name -> module with a ``main(args)`` entry point

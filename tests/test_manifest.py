@@ -45,6 +45,8 @@ PYTHON_KEYS = {
     "rosbags": "python3-rosbags-pip",
     "zstandard": "python3-zstandard",
     "ruamel": "python3-ruamel.yaml",
+    "pyvisa": "python3-pyvisa",
+    "pyvisa_py": "python3-pyvisa-py",
 }
 
 
