@@ -18,15 +18,25 @@ are the design for ``DEFAULT_PRESET``.
 Usage: ``python tools/make_configs.py [--check [--full]]`` (``--check``: exit 1
 if the files on disk differ from what the design gives now, write nothing).
 
+Comparison by meaning (``--check``): a regenerated file is ``same`` when it
+has the shipped file's text with every number equal within
+:data:`RTOL` (relative) -- or within one unit of the last digit a number is
+printed with (a comment's ``M 0.0024289``), or :data:`ATOL` near zero.  Any
+other difference (a word, a mode, a key, a list length, a number beyond the
+tolerance) is reported ``differs`` with its line and both values.  Floating
+point differs in the last digits between CPUs and BLAS builds (about 1e-15
+relative on a regenerated design); a byte comparison would fail on every
+machine but the one that wrote the files.
+
 Stamp (:data:`STAMP`): writing the files also records the SHA-256 of every
 source file the generation ran (each ``phaser_ros`` module it imported, and
 this script), the Python / numpy / scipy versions and the SHA-256 of every
 file written.  ``--check`` first compares that stamp: when every input and
 every output is byte-identical to the stamp's, the generation would rerun the
 same code on the same inputs, so the files are reported ``same`` without
-rerunning the two identifications and searches (about 80 s); any difference
--- an edited module, a hand-edited or missing output, other library
-versions -- runs the whole generation and compares its output.  ``--full``
+rerunning the two identifications and searches (about 80 s); otherwise it
+says which inputs or outputs made the stamp stale (``stamp stale: ...``),
+runs the whole generation and compares its output by meaning.  ``--full``
 always reruns.
 """
 
@@ -35,7 +45,9 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import platform
+import re
 import sys
 from pathlib import Path
 
@@ -255,19 +267,102 @@ def _inputs() -> dict:
             if f.is_relative_to(REPO) and f.is_file()}
 
 
-def stamp_is_current() -> bool:
-    """True when inputs, library versions and outputs all equal the stamp's."""
+def stamp_staleness() -> list[str]:
+    """Why the stamp is not current: the changed inputs, outputs or versions (empty: current)."""
     try:
         st = json.loads(STAMP.read_text())
         outputs = {str(p.relative_to(REPO)) for p in _output_paths()}
-        if set(st["outputs"]) != outputs or st["versions"] != _versions():
-            return False
+        why = []
+        if set(st["outputs"]) != outputs:
+            why.append("the set of outputs changed")
+        if st["versions"] != _versions():
+            why.append(f"library versions {st['versions']} -> {_versions()}")
         for rel, digest in {**st["inputs"], **st["outputs"]}.items():
-            if not (REPO / rel).is_file() or _sha(REPO / rel) != digest:
-                return False
+            if not (REPO / rel).is_file():
+                why.append(f"{rel} missing")
+            elif _sha(REPO / rel) != digest:
+                why.append(f"{rel} changed")
+        return why
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        return [f"{STAMP.name} unreadable ({type(exc).__name__}: {exc})"]
+
+
+def stamp_is_current() -> bool:
+    """True when inputs, library versions and outputs all equal the stamp's."""
+    return not stamp_staleness()
+
+
+#: relative tolerance of a number in a regenerated file (floating point of another CPU/BLAS
+#: moves a design by about 1e-15 relative; 1e-9 leaves room for the design chain's gain)
+RTOL = 1e-9
+#: absolute tolerance for numbers that are zero up to rounding (coefficients, residuals)
+ATOL = 1e-12
+
+_NUMBER = re.compile(r"(?<![\w.])[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?(?![\w.])")
+
+
+def _last_digit_unit(token: str) -> float:
+    """One unit of the last digit ``token`` is printed with (``"0.0024289"`` -> 1e-7)."""
+    mantissa, _, exp = token.lower().partition("e")
+    decimals = len(mantissa.split(".")[1]) if "." in mantissa else 0
+    return 10.0 ** (int(exp or 0) - decimals)
+
+
+def numbers_close(a: str, b: str, rtol: float = RTOL, atol: float = ATOL,
+                  rounded: bool = False) -> bool:
+    """Whether two printed numbers are equal within the tolerance (see the module docstring).
+
+    ``rounded``: the numbers were printed rounded (a comment's ``%.5g``), so
+    they may also differ by one unit of the last digit printed; otherwise
+    they are ``repr`` of floats, exact to the last digit.
+
+    >>> numbers_close("20.227023197933235", "20.2270231979332")
+    True
+    >>> numbers_close("0.0024289", "0.002429", rounded=True)
+    True
+    >>> numbers_close("0.5", "0.6", rounded=False), numbers_close("1.0", "1.000001")
+    (False, False)
+    """
+    x, y = float(a), float(b)
+    if x == y:
         return True
-    except (OSError, ValueError, KeyError, TypeError):
+    if not (math.isfinite(x) and math.isfinite(y)):
         return False
+    last = max(_last_digit_unit(a), _last_digit_unit(b)) if rounded else 0.0
+    return abs(x - y) <= max(rtol * max(abs(x), abs(y)), atol, 1.0000001 * last)
+
+
+def compare_texts(old: str, new: str, rtol: float = RTOL, atol: float = ATOL) -> list[str]:
+    """The differences of meaning between two generated files (empty: the same).
+
+    Both texts are split into words and numbers: the words (keys, modes,
+    units, structure) must be identical, the numbers equal within
+    :func:`numbers_close` (on ``#`` comment lines, which print rounded
+    figures, also within one unit of the last digit).  Each difference names
+    its line.
+
+    >>> compare_texts("K: 20.227023197933235", "K: 20.2270231979332")
+    []
+    >>> compare_texts("# M 0.0024289", "# M 0.002429")
+    []
+    >>> compare_texts("mode: fixed", "mode: variable")
+    ['line 1: "mode: fixed" -> "mode: variable"']
+    """
+    out = []
+    old_lines, new_lines = old.splitlines(), new.splitlines()
+    if len(old_lines) != len(new_lines):
+        out.append(f"{len(old_lines)} lines -> {len(new_lines)} lines")
+    for i, (lo, ln) in enumerate(zip(old_lines, new_lines), start=1):
+        if lo == ln:
+            continue
+        if _NUMBER.split(lo) != _NUMBER.split(ln):
+            out.append(f"line {i}: {lo.strip()[:120]!r} -> {ln.strip()[:120]!r}".replace("'", '"'))
+            continue
+        rounded = lo.lstrip().startswith("#")  # comments print rounded figures
+        for a, b in zip(_NUMBER.findall(lo), _NUMBER.findall(ln)):
+            if not numbers_close(a, b, rtol, atol, rounded):
+                out.append(f"line {i}: {a} -> {b} (beyond rtol {rtol:g}, atol {atol:g})")
+    return out
 
 
 def write_stamp() -> None:
@@ -287,11 +382,14 @@ def main(argv=None) -> int:
                     help="loop delay beyond one period for the margins (ms; default the "
                          "measured ROS latency, phaser_ros.core.actuator_id.ROS_EXTRA_DELAY_S)")
     args = ap.parse_args(argv)
-    if args.check and not args.full and args.extra_delay_ms is None and stamp_is_current():
-        for path in _output_paths():
-            print(f"same: {path.relative_to(REPO)} (stamp {STAMP.relative_to(REPO)}: every "
-                  "input and output unchanged since the generation)")
-        return 0
+    if args.check and not args.full and args.extra_delay_ms is None:
+        why = stamp_staleness()
+        if not why:
+            for path in _output_paths():
+                print(f"same: {path.relative_to(REPO)} (stamp {STAMP.relative_to(REPO)}: every "
+                      "input and output unchanged since the generation)")
+            return 0
+        print(f"stamp stale: {'; '.join(why)} -- rerunning the generation")
     outputs: dict[Path, str] = {}
     for preset in PRESETS:
         config, ident_json = design(preset, None if args.extra_delay_ms is None
@@ -306,13 +404,24 @@ def main(argv=None) -> int:
               f"{config.notes['recommended_mode']}")
     stale = []
     for path, text in outputs.items():
+        rel = path.relative_to(REPO)
         old = path.read_text() if path.exists() else None
-        if old != text:
+        if old is None:
+            diffs = ["missing"]
+        else:
+            diffs = compare_texts(old, text)
+        if diffs:
             stale.append(path)
-            if not args.check:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                path.write_text(text)
-        print(f"{'differs' if old != text else 'same'}: {path.relative_to(REPO)}")
+            print(f"differs: {rel} ({len(diffs)} difference(s) of meaning)")
+            for line in diffs[:20]:
+                print(f"  {line}")
+        elif old != text:
+            print(f"same: {rel} (numbers within rtol {RTOL:g}; the last digits differ)")
+        else:
+            print(f"same: {rel}")
+        if not args.check and diffs:  # a file the same by meaning keeps its bytes
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(text)
     if not args.check and args.extra_delay_ms is None:
         write_stamp()
     return 1 if (args.check and stale) else 0
