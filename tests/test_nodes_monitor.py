@@ -138,7 +138,7 @@ def test_online_measures_equal_batch_in_closed_loop(spawn_node, probe):
     spawn_node("actuator")
     spawn_node("controller", params={"mode": "fixed"})
     spawn_node("setpoint", params={"kind": "sine", "amplitude": 2.0, "frequency_hz": 4.0,
-                                   "autostart": False, "stamped": True})
+                                   "start_signal": False, "stamped": True})
     _wait_matched(probe, samples, metrics)
     probe.client.wait_for_service(Trigger, "/setpoint/start", START_S)
     probe.wait_for(lambda: probe.node.count_publishers("/setpoint_stamped") == 1, START_S,

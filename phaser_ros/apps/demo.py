@@ -394,7 +394,7 @@ class _Graph:
             "controller": [*ctl_file, *rt],  # its configured mode is the recommended one
             "monitor": [],
             # stamped two periods ahead: no cycle runs on the previous period's reference
-            "setpoint": ["-p", "autostart:=false", "-p",
+            "setpoint": ["-p", "start_signal:=false", "-p",
                          f"stamped:={'true' if stamped else 'false'}", *rt],
         }
         for name in self.NODES:

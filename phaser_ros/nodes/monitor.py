@@ -37,6 +37,12 @@ sample at which its loop was found closed, i.e. the time base of the inputs
 bag, whatever ``use_sim_time`` says), so metrics and the samples they measure
 never mix two clocks. ``Float64`` inputs (no header) are timed by their
 arrival on the host clock.
+
+Managed node (docs/lifecycle.md): ``configure`` checks the thresholds and
+subscribes; only while *active* are samples measured and
+``hysteresis_metrics`` / ``~/samples`` (lifecycle publishers) published;
+``/diagnostics`` runs in every state. ``autostart`` (default true) walks it
+to active at start.
 """
 
 from __future__ import annotations
@@ -50,7 +56,7 @@ from std_srvs.srv import Trigger
 
 from msg_defs.msg import ControllerState, HysteresisMetrics, StampedScalar
 from phaser_ros.core.measures import LoopMeasureAccumulator
-from phaser_ros.ros.base import PhaserNode, monotonic
+from phaser_ros.ros.base import AUTOSTART, PhaserNode, monotonic
 from phaser_ros.ros.diagnostics import (
     CounterCheck,
     LoopTimingCheck,
@@ -109,6 +115,7 @@ PARAMETERS = (
               "(geometry_msgs/PointStamped; for tests and debugging)", read_only=True),
     ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics reports", units="s",
               range=(0.05, 60.0), read_only=True),
+    AUTOSTART,
 )
 
 
@@ -126,7 +133,26 @@ class MonitorNode(PhaserNode):
 
     def __init__(self, **kwargs) -> None:
         super().__init__("monitor", **kwargs)
-        self.params = LiveParameters(self, PARAMETERS, build=_check, apply=self._apply)
+        self.params = LiveParameters(self, PARAMETERS, build=_check, apply=self._apply,
+                                     build_initial=False)
+        p = self.params.values
+        self.acc = None
+        self._active = False  # lifecycle active: samples fed to the accumulator
+        self._subs = []
+        self.metrics_pub = self.samples_pub = None
+        self.rate = self.setpoints = None
+        self.samples = 0
+        self.loops = 0
+        self.dropped_cycles = 0
+        self.bad_samples = 0
+        self._last_state = None
+        self.create_service(Trigger, "~/reset", self._on_reset)
+        self.start_diagnostics(p["diagnostics_period_s"])
+        self.autostart()
+
+    # ---------------------------------------------------------------- lifecycle
+    def configure_node(self) -> None:
+        self.params.build_all()  # the cross-checks (m_warn <= m_error, ...)
         p = self.params.values
         self.acc = LoopMeasureAccumulator(
             p["sample_rate_hz"], dead_band=p["dead_band"], n_points=p["n_points"],
@@ -136,20 +162,17 @@ class MonitorNode(PhaserNode):
         self.output_name = self._resolve(out_topic, p["output_type"], p["output_field"])
         self.use_stamps = bool(p["use_stamps"])
         self._t0_ns = 0
-        self.samples = 0
-        self.loops = 0
-        self.dropped_cycles = 0
-        self.bad_samples = 0
         self._last_cycle = None
         self._last_state = None
         self._x = math.nan
         self._metrics = HysteresisMetrics(input_topic=self.input_name,
                                           output_topic=self.output_name)
-        self.metrics_pub = self.create_publisher(HysteresisMetrics, "hysteresis_metrics",
-                                                 METRICS_QOS)
+        self.metrics_pub = self.create_lifecycle_publisher(HysteresisMetrics,
+                                                           "hysteresis_metrics", METRICS_QOS)
         self.samples_pub = None
         if p["publish_samples"]:
-            self.samples_pub = self.create_publisher(PointStamped, "~/samples", SAMPLES_QOS)
+            self.samples_pub = self.create_lifecycle_publisher(PointStamped, "~/samples",
+                                                               SAMPLES_QOS)
             self._point = PointStamped()
 
         self.hysteresis = self.updater.add(
@@ -158,7 +181,8 @@ class MonitorNode(PhaserNode):
         self.setpoints = None
         same = in_topic == out_topic and p["input_type"] == p["output_type"]
         if same and p["input_type"] == "ControllerState":
-            self.create_subscription(ControllerState, in_topic, self._on_state, STATE_READER_QOS)
+            self._subs.append(self.create_subscription(ControllerState, in_topic, self._on_state,
+                                                       STATE_READER_QOS))
             self.rate = self.updater.add(LoopTimingCheck(
                 "controller loop rate", p["expected_rate_hz"], p["rate_warn_fraction"],
                 p["rate_error_fraction"]))
@@ -168,9 +192,33 @@ class MonitorNode(PhaserNode):
             self._sub_pair(out_topic, p["output_type"], p["output_field"], self._on_output)
         self.freshness = self.updater.add(
             StalenessCheck("input", p["stale_timeout_s"], what="input samples"))
-        self.create_service(Trigger, "~/reset", self._on_reset)
-        self.start_diagnostics(p["diagnostics_period_s"])
+        self.params.live = True
         self.get_logger().info(f"loops of {self.input_name} -> {self.output_name}")
+
+    def activate_node(self) -> None:
+        self._active = True
+
+    def deactivate_node(self) -> None:
+        self._active = False
+
+    def release_node(self) -> None:
+        self._active = False
+        self.params.live = False
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        self._subs = []
+        for pub in (self.metrics_pub, self.samples_pub):
+            if pub is not None:
+                self.destroy_lifecycle_publisher(pub)
+        self.metrics_pub = self.samples_pub = None
+        self.rate = self.setpoints = None
+        self.acc = None
+        self.drop_node_checks()
+
+    def lifecycle_summary(self) -> str:
+        return {"active": "measuring loops, publishing hysteresis_metrics",
+                "inactive": "configured, samples ignored",
+                "unconfigured": "not configured"}.get(self.lifecycle_state, "")
 
     # ----------------------------------------------------------------- set-up
     def _resolve(self, topic: str, typ: str, field: str) -> str:
@@ -179,16 +227,17 @@ class MonitorNode(PhaserNode):
 
     def _sub_pair(self, topic: str, typ: str, field: str, handler) -> None:
         if typ == "ControllerState":
-            self.create_subscription(ControllerState, topic,
-                                     lambda m: handler(getattr(m, field), _ns(m)),
-                                     STATE_READER_QOS)
+            sub = self.create_subscription(ControllerState, topic,
+                                           lambda m: handler(getattr(m, field), _ns(m)),
+                                           STATE_READER_QOS)
         elif typ == "StampedScalar":
             # best effort: matches the best-effort command/displacement publishers too
-            self.create_subscription(StampedScalar, topic, lambda m: handler(m.value, _ns(m)),
-                                     PAIR_QOS)
+            sub = self.create_subscription(StampedScalar, topic,
+                                           lambda m: handler(m.value, _ns(m)), PAIR_QOS)
         else:  # no header: time of arrival
-            self.create_subscription(Float64, topic, lambda m: handler(m.data, now_ns()),
-                                     PAIR_QOS)
+            sub = self.create_subscription(Float64, topic, lambda m: handler(m.data, now_ns()),
+                                           PAIR_QOS)
+        self._subs.append(sub)
 
     def _apply(self, _built, values: dict, changed: set) -> None:
         self.hysteresis.set_thresholds(values["m_warn"], values["m_error"])
@@ -200,6 +249,8 @@ class MonitorNode(PhaserNode):
 
     # ------------------------------------------------------------ samples in
     def _on_state(self, msg: ControllerState) -> None:
+        if not self._active:
+            return
         p = self.params.values
         cycle = msg.cycle
         if self._last_cycle is not None and cycle > self._last_cycle + 1:
@@ -225,10 +276,11 @@ class MonitorNode(PhaserNode):
         return super().publish_diagnostics()
 
     def _on_input(self, x: float, ns: int) -> None:
-        self._x = x
+        if self._active:
+            self._x = x
 
     def _on_output(self, y: float, ns: int) -> None:
-        if math.isnan(self._x):
+        if not self._active or math.isnan(self._x):
             return  # no input yet
         self._push(self._x, y, ns)
 
@@ -277,15 +329,16 @@ class MonitorNode(PhaserNode):
                                ("Last amplitude", r.amplitude))
 
     def _on_reset(self, request, response):
+        if self.acc is None:
+            response.success = False
+            response.message = f"{self.lifecycle_state}: no accumulator (configure first)"
+            return response
         self.acc.reset()
         self.hysteresis.reset()
         self.loops = 0
         response.success = True
         response.message = "loop accumulator reset: next sample is index 0, next loop 0"
         return response
-
-    def log_extra_summary(self) -> None:  # no loop thread: called from shutdown()
-        pass
 
     def shutdown(self) -> None:
         super().shutdown()

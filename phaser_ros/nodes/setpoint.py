@@ -22,13 +22,21 @@ and increasing frequency as plateaus: ``amplitudes``, ``frequencies_hz``,
 Finite kinds hold their final value at the end (or restart if ``repeat``).
 
 Periodic signals start at their minimum ``offset - amplitude`` (a reversal,
-so every later max -> min -> max cycle is a clean loop). With ``autostart``
-false, or after ``~/stop`` (``std_srvs/Trigger``: stop and rewind), the node
-publishes the signal's value at t = 0 -- a step to it, so the plant can
-settle there -- until ``~/start`` (``std_srvs/Trigger``), which (re)starts
-the signal from t = 0. Changing any signal parameter builds a new
+so every later max -> min -> max cycle is a clean loop). With
+``start_signal`` false, or after ``~/stop`` (``std_srvs/Trigger``: stop and
+rewind), the node publishes the signal's value at t = 0 -- a step to it, so
+the plant can settle there -- until ``~/start`` (``std_srvs/Trigger``), which
+(re)starts the signal from t = 0. Changing any signal parameter builds a new
 generator in the on-set callback (refused with the reason if invalid) and
-restarts it (immediately if ``autostart``, else at ``~/start``).
+restarts it (immediately if ``start_signal``, else at ``~/start``).
+
+Managed node (docs/lifecycle.md): ``configure`` builds the generator and
+starts the loop; the setpoint publisher is a lifecycle publisher, so only an
+*active* node publishes; ``activate`` (re)starts the signal from t = 0 if
+``start_signal`` (else holds its t = 0 value until ``~/start``),
+``deactivate`` stops and rewinds it. ``autostart`` (default true) walks the
+node to active at start. (``start_signal`` was called ``autostart`` before
+the nodes were managed; ``autostart`` is now the lifecycle parameter.)
 """
 
 from __future__ import annotations
@@ -41,7 +49,7 @@ from std_srvs.srv import Trigger
 from msg_defs.msg import StampedScalar
 
 from phaser_ros.core.signals import SetpointGenerator
-from phaser_ros.ros.base import PhaserNode, monotonic
+from phaser_ros.ros.base import AUTOSTART, PhaserNode, check_phase, monotonic
 from phaser_ros.ros.diagnostics import OK, FunctionCheck, LoopTimingCheck, Status
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import SETPOINT_QOS, SETPOINT_STREAM_QOS
@@ -88,8 +96,8 @@ PARAMETERS = SIGNAL_PARAMETERS + (
               "(std_msgs/Float64)", read_only=True),
     ParamSpec("preview_periods", 2, "stamped: how many periods ahead each sample is sent",
               range=(0, 1000), read_only=True),
-    ParamSpec("autostart", True, "start the signal at once (else hold its t=0 value until "
-              "~/start)"),
+    ParamSpec("start_signal", True, "start the signal at activation and after a signal "
+              "change (else hold its t=0 value until ~/start)"),
     ParamSpec("rate_hz", 1000.0, "publishing rate", units="Hz", range=(1.0, 20000.0),
               read_only=True),
     ParamSpec("spin_us", 0.0, "busy-wait before each deadline", units="us",
@@ -104,6 +112,7 @@ PARAMETERS = SIGNAL_PARAMETERS + (
               range=(-1, 1023), read_only=True),
     ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics reports", units="s",
               range=(0.05, 60.0), read_only=True),
+    AUTOSTART,
 )
 
 
@@ -150,36 +159,49 @@ class SetpointNode(PhaserNode):
 
     def __init__(self, **kwargs) -> None:
         super().__init__("setpoint", **kwargs)
-        self.params = LiveParameters(self, PARAMETERS, build=self._build, apply=self._apply)
+        self.params = LiveParameters(self, PARAMETERS, build=self._build, apply=self._apply,
+                                     build_initial=False)
         p = self.params.values
         self.rate_hz = p["rate_hz"]
-        gen = self.params.initial
+        check_phase(p["phase_us"], self.rate_hz)  # read-only: a refusal here is final (exit 2)
+        self.stamped = bool(p["stamped"])
+        self._ahead_s = p["preview_periods"] / self.rate_hz
+        self._gen = None
+        self.pub = None
+        self.starts = 0
         # handoff executor thread -> loop thread
         self._pending = None
-        self._start_requested = bool(p["autostart"])
+        self._start_requested = False
         self._stop_requested = False
+        self.create_service(Trigger, "~/start", self._on_start)
+        self.create_service(Trigger, "~/stop", self._on_stop)
+        self.start_diagnostics(p["diagnostics_period_s"])
+        self.autostart()
+
+    # ---------------------------------------------------------------- lifecycle
+    def configure_node(self) -> None:
+        p = self.params.values
+        gen = build_generator(p, self.rate_hz)  # refused with the reason if invalid
+        self._pending = None
+        self._start_requested = self._stop_requested = False
         # loop-thread state
         self._gen = gen
         self._t0 = None  # start time of the running signal (monotonic s); None = holding
         self._hold = gen.value(0.0)
         self._value = self._hold
-        self.starts = 0
         # per-cycle trace for offline timing analysis (PHASER_ROS_TRACE_DIR; phaser_ros.ros.trace)
         self.start_trace(("deadline_ns", "t_ns", "stamp_ns", "pub_ns"), ("r",))
-        self.stamped = bool(p["stamped"])
-        self._ahead_s = p["preview_periods"] / self.rate_hz
+        # the reference the loop follows: a lifecycle publisher, silent unless active
         if self.stamped:
             self._msg = StampedScalar()
-            self.pub = self.create_publisher(StampedScalar, "setpoint_stamped",
-                                             SETPOINT_STREAM_QOS)
+            self.pub = self.create_lifecycle_publisher(StampedScalar, "setpoint_stamped",
+                                                       SETPOINT_STREAM_QOS)
         else:
             self._msg = Float64()
-            self.pub = self.create_publisher(Float64, "setpoint", SETPOINT_QOS)
-        self.create_service(Trigger, "~/start", self._on_start)
-        self.create_service(Trigger, "~/stop", self._on_stop)
+            self.pub = self.create_lifecycle_publisher(Float64, "setpoint", SETPOINT_QOS)
         self.timing = self.updater.add(LoopTimingCheck("loop timing", self.rate_hz))
         self.updater.add(FunctionCheck("signal", self._signal_status))
-        self.start_diagnostics(p["diagnostics_period_s"])
+        self.params.live = True
         self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
                         rt_priority=p["rt_priority"], cpu=p["loop_cpu"],
                         phase_us=p["phase_us"])
@@ -187,6 +209,29 @@ class SetpointNode(PhaserNode):
             f"{self._describe()} at {self.rate_hz:g} Hz on "
             + (f"setpoint_stamped, {p['preview_periods']} periods ahead" if self.stamped
                else "setpoint"))
+
+    def activate_node(self) -> None:
+        if self.params.values["start_signal"]:
+            self._start_requested = True
+
+    def deactivate_node(self) -> None:
+        self._stop_requested = True
+
+    def release_node(self) -> None:
+        self.params.live = False
+        self.stop_loop()
+        if self.pub is not None:
+            self.destroy_lifecycle_publisher(self.pub)
+            self.pub = None
+        self._gen = None
+        self.drop_node_checks()
+
+    def lifecycle_summary(self) -> str:
+        state = self.lifecycle_state
+        if state == "active":
+            return "publishing " + ("setpoint_stamped" if self.stamped else "setpoint")
+        return {"inactive": "configured, not publishing",
+                "unconfigured": "not configured"}.get(state, "")
 
     def _describe(self) -> str:
         g = self._gen
@@ -203,12 +248,16 @@ class SetpointNode(PhaserNode):
     def _apply(self, built, values: dict, changed: set) -> None:
         if built is not None:
             self._pending = built
-            if values["autostart"]:
+            if values["start_signal"]:
                 self._start_requested = True
             self.get_logger().info(f"new {built.kind!r} signal from {sorted(changed)}")
 
     # --------------------------------------------------------- executor side
     def _on_start(self, request, response):
+        if self._gen is None:
+            response.success = False
+            response.message = f"{self.lifecycle_state}: no signal (configure first)"
+            return response
         self._start_requested = True
         response.success = True
         g = self._pending or self._gen

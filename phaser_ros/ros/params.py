@@ -10,12 +10,29 @@ enforces the type (no dynamic typing), the numeric range
 finite array elements, and the node's cross-checks (band edges crossed, an
 unstable variable-phaser table ...). The node gives it a ``build`` function
 that turns a complete, candidate parameter dictionary into whatever object the
-node runs (a new controller, a new signal generator). ``build`` runs inside
-the on-set callback; if it raises ``ValueError`` the change is refused with
-that message as the reason. Only if every check passed does rclpy store the
-values, and only then (post-set callback) is the built object handed to the
-node's ``apply`` function. So the parameter server never disagrees with the
-running filter.
+node runs (a new signal generator) or a validated description of it (the
+controller's configuration). ``build`` runs inside the on-set callback; if it
+raises ``ValueError`` the change is refused with that message as the reason.
+Only if every check passed does rclpy store the values, and only then
+(post-set callback) is the built object handed to the node's ``apply``
+function.
+
+What a successful reply promises depends on the node, and the reply's
+``reason`` says which (``describe``): for most parameters the change is in
+force when the reply is sent. The controller's design parameters are the
+exception: the reply means *accepted, building* -- the checks passed, the new
+controller is being designed in a worker process (seconds), the running one
+stays in force meanwhile, and a design that then fails sets the parameters
+back (a second parameter event). The outcome of every design is in
+``/diagnostics`` (``controller: design``: generation, parameters, in force or
+failed with the reason); the server and the running filter disagree only
+while a design is in progress, and ``controller: design`` says so.
+
+While the node is unconfigured (lifecycle, :mod:`phaser_ros.ros.base`)
+changes are checked value by value only (:attr:`LiveParameters.live` is
+false): the cross-checks and the build run at ``configure``, which refuses
+an inconsistent set with the reason, so a bad value can be fixed by setting
+another.
 """
 
 from __future__ import annotations
@@ -206,13 +223,23 @@ class LiveParameters:
     apply : callable(built: object, values: dict, changed: set[str]), optional
         Called after rclpy stored the new values (post-set callback) with the
         object ``build`` returned for exactly those values.
+    build_initial : bool
+        Build the initial values in the constructor (a ``ValueError`` then
+        propagates); False for a managed node, which builds at ``configure``
+        (:meth:`build_all`) and starts with :attr:`live` false.
+    describe : callable(built: object, changed: set[str]) -> str, optional
+        The ``reason`` of a successful reply (what the acceptance means).
 
     Attributes
     ----------
     values : dict
         The parameter values currently in force (always equal to the server's).
     initial : object
-        What ``build`` returned for the initial values.
+        What ``build`` returned for the initial values (None without ``build_initial``).
+    live : bool
+        True: changes are cross-checked and built (``build``) and applied
+        (``apply``); False (an unconfigured node): checked value by value and
+        stored only.
     """
 
     def __init__(
@@ -221,19 +248,30 @@ class LiveParameters:
         specs: Sequence[ParamSpec],
         build: Callable[[dict, set], Any] | None = None,
         apply: Callable[[Any, dict, set], None] | None = None,
+        build_initial: bool = True,
+        describe: Callable[[Any, set], str] | None = None,
     ) -> None:
         self._node = node
         self.specs = {s.name: s for s in specs}
         self._build = build
         self._apply = apply
+        self._describe = describe
         self.values = declare_parameters(node, specs)
-        self.initial = build(dict(self.values), set(self.values)) if build else None
+        self.live = bool(build_initial)
+        self.initial = (build(dict(self.values), set(self.values))
+                        if build and build_initial else None)
         self._pending: tuple[dict, set, Any] | None = None
         node.add_on_set_parameters_callback(self._on_set)
         node.add_post_set_parameters_callback(self._on_post_set)
 
     def __getitem__(self, name: str) -> Any:
         return self.values[name]
+
+    def build_all(self) -> Any:
+        """Cross-check and build the values in force (``configure``); ``ValueError`` refuses."""
+        if self._build is None:
+            return None
+        return self._build(dict(self.values), set(self.values))
 
     def _on_set(self, params: Iterable[Parameter]) -> SetParametersResult:
         candidate = dict(self.values)
@@ -249,21 +287,26 @@ class LiveParameters:
             candidate[p.name] = value
             changed.add(p.name)
         built = None
-        if changed and self._build is not None:
+        reason = ""
+        if changed and self._build is not None and self.live:
             try:
                 built = self._build(candidate, changed)
             except ValueError as exc:
                 return SetParametersResult(successful=False, reason=str(exc))
-        self._pending = (candidate, changed, built)
-        return SetParametersResult(successful=True)
+            if self._describe is not None:
+                reason = self._describe(built, changed)
+        elif changed and not self.live:
+            reason = "stored; checked with the others and used at the next configure"
+        self._pending = (candidate, changed, built, self.live)
+        return SetParametersResult(successful=True, reason=reason)
 
     def _on_post_set(self, params: Iterable[Parameter]) -> None:
         pending, self._pending = self._pending, None
         if pending is None:
             return
-        candidate, changed, built = pending
+        candidate, changed, built, live = pending
         self.values = candidate
-        if changed and self._apply is not None:
+        if changed and live and self._apply is not None:
             self._apply(built, candidate, changed)
 
 
