@@ -1162,10 +1162,6 @@ class BagWriter:
         self.counts[name] = 0
         return note
 
-    def has_topic(self, name: str) -> bool:
-        """True once ``name`` was added."""
-        return name in self._conns
-
     def write(self, name: str, timestamp_ns: int, data: bytes | memoryview) -> None:
         """Append one serialized message of topic ``name`` stamped ``timestamp_ns``."""
         self._writer.write(self._conns[name], int(timestamp_ns), data)

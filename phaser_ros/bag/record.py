@@ -473,26 +473,6 @@ class BagRecorder:
         """Topics being recorded."""
         return sorted(self._subs)
 
-    def wait_for_topics(self, names: Iterable[str], timeout_s: float) -> bool:
-        """Block until all ``names`` are subscribed (True) or ``timeout_s`` passes (False)."""
-        want = {n if n.startswith("/") else "/" + n for n in names}
-        deadline = time.monotonic() + timeout_s
-        while not want <= set(self._subs):
-            if time.monotonic() > deadline or self._stop.is_set():
-                return False
-            time.sleep(0.01)
-        return True
-
-    def wait_for_messages(self, name: str, count: int, timeout_s: float) -> bool:
-        """Block until ``count`` messages of ``name`` are recorded (True) or timeout."""
-        name = name if name.startswith("/") else "/" + name
-        deadline = time.monotonic() + timeout_s
-        while self.counts.get(name, 0) < count:
-            if time.monotonic() > deadline or self._closed:
-                return False
-            time.sleep(0.01)
-        return True
-
 
 # ------------------------------------------------------------------ command
 

@@ -637,19 +637,6 @@ def plant_rows(response: Any, loop_responses: Sequence[Any], amplitude: float,
     return [rows[i] for i in order]
 
 
-def _worst(margins: Sequence[dict[str, float]]) -> dict[str, float]:
-    """Element-wise worst of several margin dictionaries."""
-    out = dict(margins[0])
-    for m in margins[1:]:
-        out["gain_margin"] = min(out["gain_margin"], m["gain_margin"])
-        out["phase_margin_deg"] = min(out["phase_margin_deg"], m["phase_margin_deg"])
-        out["sensitivity_peak"] = max(out["sensitivity_peak"], m["sensitivity_peak"])
-        if math.isnan(out["crossover_hz"]) or (not math.isnan(m["crossover_hz"])
-                                               and m["crossover_hz"] > out["crossover_hz"]):
-            out["crossover_hz"] = m["crossover_hz"]
-    return out
-
-
 def _nominal_row(response: Any, amplitude: float, grid: np.ndarray) -> np.ndarray:
     """Measured response interpolated at one input amplitude, on ``grid``."""
     amps = np.asarray(response.amplitudes, dtype=float)

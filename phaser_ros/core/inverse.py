@@ -621,9 +621,6 @@ class InversePreisach:
         """Model output for the last command (output units)."""
         return self._c + self._k * self._u + self._op.output
 
-    def _total(self, u: float, h_out: float) -> float:
-        return self._c + self._k * u + h_out
-
     def _solve(self, g, a: float, b: float, target: float) -> float:
         """Root of the increasing piecewise-quadratic ``g`` on ``[a, b]`` (breaks at grid nodes).
 

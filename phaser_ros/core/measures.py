@@ -1042,11 +1042,6 @@ class LoopMeasureAccumulator:
         """Samples currently held (current loop + pending)."""
         return len(self._xs)
 
-    @property
-    def loop_open(self) -> bool:
-        """True while a loop has started (a maximum is confirmed) and not closed."""
-        return self._start >= 0
-
     def _trim(self, keep_from: int) -> None:
         """Drop samples before ``keep_from - _MARGIN`` (the margin: neighbours a
         loop starting at ``keep_from`` needs for its reversal instant and the

@@ -99,12 +99,6 @@ class Parameter:
     rules: str = ""
     read_only: bool = False
 
-    @property
-    def ros_type(self) -> str:
-        """The ROS parameter type name (``double``, ``double[]``, ``int`` ...)."""
-        return {float: "double", int: "int", bool: "bool", str: "string",
-                list: "double[]"}[self.type]
-
     def constraint_text(self) -> str:
         """Range, choices, lengths and rules in words."""
         return constraint_text(self.range, self.choices, self.min_length, self.max_length,

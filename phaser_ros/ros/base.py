@@ -406,11 +406,6 @@ class PhaserNode(LifecycleNode):
             self.get_logger().fatal(self.failed)
             rclpy.try_shutdown(context=self.context)  # main() then exits with status 1
 
-    def loop_status(self, stat: Status, now_s: float) -> None:
-        """Fill a status with the loop's failure, if any (used by timing checks)."""
-        if self.failed:
-            stat.summary(ERROR, self.failed)
-
     def start_trace(self, int_fields, float_fields) -> None:
         """Keep a per-cycle trace if ``PHASER_ROS_TRACE_DIR`` is set (:mod:`phaser_ros.ros.trace`);
         :meth:`stop_loop` writes it to ``<dir>/<node>_trace.npz``. The loop adds its rows to

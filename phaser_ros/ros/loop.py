@@ -141,16 +141,6 @@ class RingStats:
         return max(max(self._buf[:end], default=-math.inf), max(self._buf[self._size - (n - end):]))
 
 
-def sorted_percentile(data: list[float], q: float) -> float:
-    """``q``-th percentile (0..100) of ascending ``data``, linear interpolation; NaN if empty."""
-    if not data:
-        return math.nan
-    k = (len(data) - 1) * q / 100.0
-    lo = int(math.floor(k))
-    hi = min(lo + 1, len(data) - 1)
-    return data[lo] + (data[hi] - data[lo]) * (k - lo)
-
-
 @dataclass(frozen=True)
 class CycleSummary:
     """Statistics of a fixed-rate loop (microseconds where named ``_us``)."""
@@ -234,11 +224,6 @@ class CycleStats:
     def period_error_us(self, q: float) -> float:
         """``q``-th percentile (0..100) of ``|period - nominal|`` (us) over the ring."""
         return self.period_errors_us((q,))[0]
-
-    @property
-    def last_period_error_us(self) -> float:
-        """Last measured period minus the nominal period (us)."""
-        return self.period_us.last - 1e6 / self.nominal_hz
 
     def achieved_hz(self) -> float:
         """Cycles per second since the first cycle."""
