@@ -2,7 +2,8 @@
 
 Checked on the .msg sources with rosidl's own parser: every float field
 states its unit, identifiers named in ControllerState's comments exist
-(fields or controller parameters), ``rejected_setpoints`` names both causes
+(fields, controller parameters or modes), ``mode`` lists every mode the
+controller accepts, ``rejected_setpoints`` names both causes
 it counts, ``compute_time_us`` says it is the previous cycle's, and
 StampedScalar does not promise SI units the values do not have.
 """
@@ -16,7 +17,7 @@ import pytest
 from conftest import REPO
 
 UNITS = ("units", "degrees", "seconds", "microseconds", "dimensionless")
-EXTRA_WORDS = {"control_msgs", "gain_only"}  # a package name, a mode value
+EXTRA_WORDS = {"control_msgs"}  # a package name
 
 
 def _spec(name):
@@ -44,10 +45,12 @@ def test_every_float_field_states_its_unit(name):
 
 
 def test_controller_state_names_only_real_fields_and_parameters():
+    from phaser_ros.core.parameters import CONFIG_MODES
     from phaser_ros.nodes.controller import PARAMETERS
 
     spec = _spec("ControllerState")
-    known = {f.name for f in spec.fields} | {p.name for p in PARAMETERS} | EXTRA_WORDS
+    known = ({f.name for f in spec.fields} | {p.name for p in PARAMETERS} | set(CONFIG_MODES)
+             | EXTRA_WORDS)
     text = " ".join([_comment(spec)] + [_comment(f) for f in spec.fields])
     words = set(re.findall(r"\b[a-z][a-z0-9]*(?:_[a-z0-9]+)+\b", text))
     assert words - known == set(), f"comments name what is neither a field nor a parameter: {words - known}"
@@ -56,6 +59,8 @@ def test_controller_state_names_only_real_fields_and_parameters():
     rejected = fields["rejected_setpoints"]
     assert "NaN" in rejected and "setpoint_min" in rejected and "setpoint_max" in rejected
     assert "previous" in fields["compute_time_us"].lower()
+    listed = re.findall(r"'([a-z_]+)'", fields["mode"])
+    assert listed == list(CONFIG_MODES), f"the mode comment lists {listed}, the modes are {CONFIG_MODES}"
 
 
 def test_stamped_scalar_does_not_promise_si_units():

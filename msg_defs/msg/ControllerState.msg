@@ -14,7 +14,10 @@ float64 phaser_angle_deg   # current phaser lead angle, degrees (positive = lead
 float64 magnitude          # magnitude estimate selecting the angle (units of magnitude_source's signal)
 bool saturated             # true if the command was limited to [command_min, command_max] this cycle
 bool enabled               # false while the loop is open (disabled, or reference timed out): command held
-string mode                # 'variable', 'fixed', 'hilbert', 'pd' or 'gain_only'
+string mode                # the mode parameter in force, one of 'variable', 'fixed', 'hilbert',
+                           # 'pd', 'gain_only', 'feedforward_fixed', 'feedforward_variable',
+                           # 'inverse_preisach', 'inverse_preisach_fixed' or
+                           # 'inverse_preisach_variable'
 
 uint64 cycle               # control cycle counter since start
 float64 cycle_period_us    # measured period of this cycle (start to start), microseconds
