@@ -85,8 +85,9 @@ name                     type       meaning (units)
                                     ``phaser-ros identify`` writes beside the
                                     YAML (or a model JSON); "" = none
 =======================  =========  ==========================================
-=======
+
 ROS parameters
+
 --------------
 The controller node reads exactly the keys of
 :data:`phaser_ros.core.parameters.CONTROLLER_PARAMETERS` -- names, types,
