@@ -87,7 +87,6 @@ name                     type       meaning (units)
 =======================  =========  ==========================================
 
 ROS parameters
-
 --------------
 The controller node reads exactly the keys of
 :data:`phaser_ros.core.parameters.CONTROLLER_PARAMETERS` -- names, types,
