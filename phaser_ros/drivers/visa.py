@@ -38,6 +38,7 @@ import re
 import socket
 import threading
 import time
+from collections import deque
 from typing import Any, Mapping
 
 from .base import ERROR, INFO, WARN, Driver, DriverError, DriverParam, Sample
@@ -67,6 +68,14 @@ def decode_termination(text: str) -> str:
 def _short(text: str | bytes, n: int = 60) -> str:
     s = repr(text)
     return s if len(s) <= n else s[: n - 3] + "..."
+
+
+def _percentile(values, q: float) -> float:
+    """The ``q``-th percentile (nearest rank) of ``values``; NaN if empty."""
+    v = sorted(values)
+    if not v:
+        return math.nan
+    return float(v[min(len(v) - 1, int(round(q / 100.0 * (len(v) - 1))))])
 
 
 class VisaDriver(Driver):
@@ -121,6 +130,9 @@ class VisaDriver(Driver):
         DriverParam("fault_timeout_s", 0.05,
                     "no valid reading for this long = instrument fault: the node applies its "
                     "safe command until readings return", units="s", range=(0.001, 60.0)),
+        DriverParam("failures_to_fault", 10,
+                    "this many failed exchanges in a row (reply timeouts, unparsable replies) "
+                    "= instrument fault, even within fault_timeout_s", range=(1, 1_000_000)),
         DriverParam("timeouts_to_reconnect", 5,
                     "consecutive reply timeouts taken as a lost connection (reopened)",
                     range=(1, 1_000_000)),
@@ -175,6 +187,8 @@ class VisaDriver(Driver):
         self.wait_s = float(p["wait_us"]) * 1e-6
         self.fault_timeout_s = float(p["fault_timeout_s"])
         self.timeouts_to_reconnect = int(p["timeouts_to_reconnect"])
+        self.failures_to_fault = int(p["failures_to_fault"])
+        self._failed_in_row = 0
         self.reconnect_s = float(p["reconnect_s"])
         self.baud_rate = int(p["baud_rate"])
 
@@ -210,6 +224,8 @@ class VisaDriver(Driver):
         self.late_replies = 0
         self.ticks_without_sample = 0
         self.last_reply = ""
+        #: durations of the last completed exchanges, write to parsed reply (us; I/O thread)
+        self.exchange_us: deque[float] = deque(maxlen=2000)
 
     # --------------------------------------------------------------- interface
     @property
@@ -283,8 +299,8 @@ class VisaDriver(Driver):
         if self._awaiting_reading:
             return "instrument reconnected; waiting for its first valid reading"
         quiet = time.monotonic() - self._last_ok
-        if quiet > self.fault_timeout_s:
-            return (f"no valid reading for {quiet:.3f} s"
+        if quiet > self.fault_timeout_s or self._failed_in_row >= self.failures_to_fault:
+            return (f"no valid reading for {quiet:.3f} s ({self._failed_in_row} failed exchanges)"
                     + (f" (last: {self._last_failure})" if self._last_failure else ""))
         return ""
 
@@ -304,6 +320,8 @@ class VisaDriver(Driver):
             "Replies later than the wait": self.late_replies,
             "Ticks without a new sample": self.ticks_without_sample,
             "Last reply": _short(self.last_reply),
+            "Exchange p50 (us)": _percentile(self.exchange_us, 50),
+            "Exchange p99 (us)": _percentile(self.exchange_us, 99),
         }
 
     def close(self) -> None:
@@ -368,6 +386,7 @@ class VisaDriver(Driver):
         self._connected = True
         self._conn_reason = ""
         self._consecutive_timeouts = 0
+        self._failed_in_row = 0
 
     def _close_resource(self) -> None:
         inst, self._inst = self._inst, None
@@ -469,6 +488,7 @@ class VisaDriver(Driver):
                 continue
             inst = self._inst
             written = seq
+            t_start = time.perf_counter()
             try:
                 if self.write_template:
                     inst.write(self.write_template.format(value=self.cscale * u + self.coffset))
@@ -517,6 +537,7 @@ class VisaDriver(Driver):
                 self._finish(seq, None)
                 continue
             self.exchanges += 1
+            self.exchange_us.append((time.perf_counter() - t_start) * 1e6)
             self._last_ok = time.monotonic()
             self._awaiting_reading = False
             if self._in_failure:
@@ -530,6 +551,7 @@ class VisaDriver(Driver):
             self._finish(seq, (seq, u, y))
 
     def _finish(self, seq: int, result) -> None:
+        self._failed_in_row = 0 if result is not None else self._failed_in_row + 1
         with self._cond:
             self._done = seq
             if result is not None:

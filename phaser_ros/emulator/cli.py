@@ -54,6 +54,10 @@ def main(argv: list[str] | None = None, prog: str = "phaser-ros emulator") -> in
                     metavar="SECONDS:COMMAND",
                     help="inject a control command SECONDS after start (repeatable)")
     ap.add_argument("--seconds", type=float, default=0.0, help="stop after this long (0: never)")
+    ap.add_argument("--nice", type=int, default=-20,
+                    help="nice value of the emulator's threads (default -20, the loop nodes' "
+                         "default: the instrument stands for hardware, not for one more process "
+                         "competing with the loop for the CPU); refused without the privilege")
     ap.add_argument("--stats", action="store_true", help="print the counters as JSON at exit")
     args = ap.parse_args(argv)
     try:
@@ -70,6 +74,9 @@ def main(argv: list[str] | None = None, prog: str = "phaser-ros emulator") -> in
             print(f"{prog}: --fault {what!r}: unknown fault", file=sys.stderr)
             server.close()
             return 2
+    from phaser_ros.ros.loop import set_autogroup_nice, set_nice  # numpy only, no rclpy
+
+    sched = f"{set_nice(args.nice)}, {set_autogroup_nice(args.nice)}"  # before the threads start
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
@@ -77,7 +84,8 @@ def main(argv: list[str] | None = None, prog: str = "phaser-ros emulator") -> in
     if args.fault:
         server.run_schedule(args.fault)
     print(f"emulator: instrument {server.resource} control {server.control_port} "
-          f"pty {server.pty_path or '-'} preset {emu.preset} rate {emu.rate_hz:g} Hz", flush=True)
+          f"pty {server.pty_path or '-'} preset {emu.preset} rate {emu.rate_hz:g} Hz ({sched})",
+          flush=True)
     done.wait(args.seconds if args.seconds > 0 else None)
     server.close()
     if args.stats:

@@ -9,6 +9,8 @@ core   Preisach, phaser and loop-measure micro-benchmarks, no ROS
        (:mod:`phaser_ros.apps.bench.core`)
 soak   the whole graph at 1 kHz for N minutes: RSS growth, overruns, rejected
        inputs per node, crashes (:mod:`phaser_ros.apps.bench.soak`)
+instrument  the loop through the instrument emulator (``driver:=visa``) against
+       the ``sim`` driver: rates, latency, M (:mod:`phaser_ros.apps.bench.instrument`)
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
              "Preisach steps/s, phaser cost per sample, L/M over 10^6 samples"),
     "soak": ("phaser_ros.apps.bench.soak",
              "whole graph at 1 kHz for --minutes N: RSS growth, overruns, rejected inputs"),
+    "instrument": ("phaser_ros.apps.bench.instrument",
+                   "the loop through the instrument emulator (driver visa) vs the sim driver"),
 }
 
 

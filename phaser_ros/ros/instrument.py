@@ -1,0 +1,216 @@
+"""The actuator node's side of the drivers: parameters, the instrument plant, its diagnostics.
+
+The actuator node (:mod:`phaser_ros.nodes.actuator`) declares
+:data:`DRIVER_PARAMETERS` (``driver`` and the built-in ``visa.*``; a plug-in
+driver's parameters with :func:`plugin_parameters`) and makes its plant at
+configure time with :func:`make_plant`:
+
+* ``driver:=sim`` (the default): the transducer the
+  :class:`~phaser_ros.drivers.sim.SimDriver` builds, stepped by the loop
+  directly -- the node's behaviour before drivers existed, bit for bit;
+* any other driver: an :class:`InstrumentPlant` around it, which the loop
+  steps the same way (``step(u)`` per tick) and which adds the instrument's
+  rules: while the driver reports a fault (no valid reading for
+  ``<driver>.fault_timeout_s``, the connection down) the tick applies the
+  node's safe command instead of the controller's, and a tick without a new
+  sample publishes nothing (``step`` returns NaN). Its check
+  ``actuator: instrument`` in ``/diagnostics`` is ERROR while a fault lasts
+  and at the first report after one ended, saying what happened; the
+  driver's events are logged from the executor at each report.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import Any, Callable
+
+from phaser_ros.drivers import Driver, DriverError, load_driver
+from phaser_ros.drivers.sim import SimDriver
+from phaser_ros.drivers.visa import VisaDriver
+
+from .diagnostics import ERROR, OK, WARN, FunctionCheck, Status
+from .params import ParamSpec
+
+__all__ = ["DRIVER_PARAMETERS", "plugin_parameters", "driver_values", "make_plant",
+           "InstrumentPlant"]
+
+
+def _spec(prefix: str, p) -> ParamSpec:
+    return ParamSpec(f"{prefix}.{p.name}", p.default, p.description, units=p.units,
+                     range=p.range, choices=p.choices, read_only=True)
+
+
+#: ``driver`` and the built-in drivers' parameters (the sim driver has none)
+DRIVER_PARAMETERS = (
+    ParamSpec("driver", "sim",
+              "what the loop drives: 'sim' (the simulated transducer), 'visa' (an instrument "
+              "through PyVISA, the visa.* parameters) or a plug-in of the entry-point group "
+              "phaser_ros.drivers (its parameters <driver>.*)", read_only=True),
+    *(_spec("visa", p) for p in VisaDriver.PARAMETERS),
+)
+
+
+def plugin_parameters(node_or_name) -> tuple[ParamSpec, ...]:
+    """The ParamSpecs of a plug-in driver (``<driver>.<name>``); () for the built-ins.
+
+    ``node_or_name``: the driver's name, or a node whose ``driver`` parameter
+    override (``-p driver:=NAME``, a parameter file) names it -- read before
+    the parameters are declared, since a plug-in's parameters depend on it.
+    An unknown driver gives () here; configure then fails naming it.
+    """
+    name = node_or_name
+    if not isinstance(name, str):
+        override = getattr(node_or_name, "_parameter_overrides", {}).get("driver")
+        name = override.value if override is not None else "sim"
+    if not isinstance(name, str) or name in ("sim", "visa"):
+        return ()
+    try:
+        return tuple(_spec(name, p) for p in load_driver(name).PARAMETERS)
+    except ValueError:
+        return ()
+
+
+def driver_values(driver: str, values: dict[str, Any]) -> dict[str, Any]:
+    """The ``<driver>.*`` entries of the node's parameter values, by short name."""
+    head = driver + "."
+    return {k[len(head):]: v for k, v in values.items() if k.startswith(head)}
+
+
+def make_plant(node, values: dict[str, Any], rate_hz: float):
+    """The plant of the actuator node's loop for ``values['driver']`` (configure time).
+
+    Returns a :class:`phaser_ros.core.transducer.Transducer` for ``sim``, an
+    :class:`InstrumentPlant` (opened, its check added to ``node.updater``)
+    otherwise. Raises ``ValueError``/:class:`DriverError` naming what is
+    wrong (unknown driver, bad parameter, instrument unreachable).
+    """
+    name = values.get("driver", "sim")
+    seed = None if values["seed"] < 0 else values["seed"]
+    common = dict(preset=values["preset"], rate_hz=rate_hz, noise_std=values["noise_std"],
+                  seed=seed)
+    if name == "sim":
+        return SimDriver({}, **common).plant
+    cls = load_driver(name)
+    driver = cls(driver_values(name, values), **common)
+    try:
+        driver.open()
+    except DriverError as exc:  # a configure failure (the node stays unconfigured), with why
+        raise ValueError(f"driver {name!r}: {exc}") from None
+    plant = InstrumentPlant(driver, safe=lambda: node._safe, logger=node.get_logger())
+    node.updater.add(FunctionCheck("instrument", plant.check))
+    return plant
+
+
+class InstrumentPlant:
+    """A driver stepped like the simulated plant, with the instrument's fault rule.
+
+    Parameters
+    ----------
+    driver : Driver
+        Opened driver.
+    safe : callable() -> float
+        The node's current safe command (input units).
+    logger : rclpy logger or None
+        Where :meth:`check` logs the driver's events.
+    """
+
+    def __init__(self, driver: Driver, safe: Callable[[], float], logger=None) -> None:
+        self.driver = driver
+        self.safe = safe
+        self.logger = logger
+        self.command = math.nan  # the command of the sample step() returned last
+        self.applied = math.nan  # the command this tick handed to the driver
+        self.faults = 0  # fault episodes begun
+        self.fault_cycles = 0  # ticks at the safe command because of a fault
+        self.ticks_without_sample = 0
+        self.resets_refused = 0
+        self._fault = ""
+        self._fault_t0 = 0.0
+        self._fault_c0 = 0
+        self._ticks = 0
+        #: ended fault episodes (ticks, cycles at the safe command, what), loop -> executor
+        self._ended: deque[tuple[int, int, str]] = deque(maxlen=256)
+        self._report_error = ""
+        self._closed = False
+
+    # ------------------------------------------------------------- loop side
+    def step(self, u: float) -> float:
+        """Apply ``u`` (the safe command during a fault); the new sample's displacement or NaN."""
+        self._ticks += 1
+        fault = self.driver.fault
+        if fault:
+            if not self._fault:
+                self.faults += 1
+                self._fault_t0 = self._ticks
+                self._fault_c0 = self.fault_cycles
+            self._fault = fault
+            self.fault_cycles += 1
+            u = self.safe()
+        elif self._fault:
+            self._ended.append((self._ticks - self._fault_t0, self.fault_cycles - self._fault_c0,
+                                self._fault))
+            self._fault = ""
+        self.applied = u
+        sample = self.driver.exchange(u)
+        if sample is None:
+            self.ticks_without_sample += 1
+            return math.nan
+        self.command = sample.command
+        return sample.displacement
+
+    def reset(self, u: float) -> None:
+        if not self.driver.reset(u):
+            self.resets_refused += 1
+
+    # --------------------------------------------------------- executor side
+    def log_events(self) -> None:
+        for ev in self.driver.take_events():
+            if self.logger is None:
+                continue
+            log = {"error": self.logger.error, "warn": self.logger.warning}.get(
+                ev.level, self.logger.info)
+            log(f"instrument: {ev.message}")
+
+    def check(self, stat: Status, now_s: float) -> None:
+        """``actuator: instrument``: ERROR during a fault and at the report after one."""
+        self.log_events()
+        for key, value in self.driver.status().items():
+            stat.add(key, value)
+        stat.add("Fault episodes", self.faults)
+        stat.add("Ticks at the safe command (fault)", self.fault_cycles)
+        stat.add("Ticks without a new sample", self.ticks_without_sample)
+        if self.resets_refused:
+            stat.add("Resets the instrument cannot do", self.resets_refused)
+        while self._ended:
+            ticks, cycles, what = self._ended.popleft()
+            self._report_error = (f"instrument fault for {ticks} ticks ({cycles} at the safe "
+                                  f"command {self.safe():g}): {what}; readings back")
+            if self.logger is not None:
+                self.logger.warning(self._report_error)
+        fault = self._fault
+        ended, self._report_error = self._report_error, ""
+        if fault:
+            stat.summary(ERROR, f"{fault}: applying the safe command {self.safe():g}")
+        elif ended:
+            stat.summary(ERROR, ended)
+        elif self.ticks_without_sample and self._ticks and \
+                self.ticks_without_sample > 0.01 * self._ticks:
+            stat.summary(WARN, f"{self.ticks_without_sample} of {self._ticks} ticks without a "
+                               "new sample (replies later than the wait)")
+        else:
+            stat.summary(OK, "instrument answering")
+
+    def close(self) -> None:
+        """Write the safe command and wait for it (bounded), then disconnect."""
+        if self._closed:
+            return
+        self._closed = True
+        write_now = getattr(self.driver, "write_now", None)
+        try:
+            if write_now is not None and not self.driver.fault:
+                write_now(self.safe())
+        finally:
+            self.driver.close()
+            self.log_events()
+
