@@ -1,36 +1,46 @@
-"""``phaser-ros demo``: the closed loop over DDS, open loop vs gain_only vs fixed vs variable phaser.
+"""``phaser-ros demo``: the closed loop over DDS -- how much hysteresis each mode leaves.
 
 Starts the actuator (piezo preset), controller, monitor and setpoint nodes as
-four separate processes on a private ROS graph, drives the loop with the
+four separate processes on a private ROS graph and drives the loop with the
 paper's Fig. 18 signal (decreasing amplitude, increasing frequency, held as
-stepped plateaus) and with a sine, with the controller in ``gain_only``,
-``fixed`` and ``variable`` mode and in the design's recommended mode in turn
-(switched live through the controller's parameter service; the plant,
-controller and monitor are reset before each run). It prints a table of the
-monitor's L, M and lag per (signal, mode) -- read from the
-``hysteresis_metrics`` topic, not computed here -- saves loop plots in
-``out/`` and exits 0 when, for every signal, each closed-loop mode's M is at
-least 10x below the open loop's (``open_loop``: the same feed-forward, loop
-gain 0) and the recommended mode is the best or tied with the best within
-the spread (1 otherwise).
+stepped plateaus) and with a sine.  By default it runs, on both signals, the
+three modes that tell the story, once each:
+
+* ``open_loop`` -- the same feed-forward, loop gain 0: the hysteresis to remove;
+* ``variable`` -- the paper's variable phaser in closed loop;
+* the design's **recommended** mode (``inverse_preisach`` for the shipped
+  piezo design).
+
+``--full`` runs every phaser mode (``gain_only``, ``fixed``, ``variable``)
+beside those, two runs each (``--repeats`` changes either).  Modes are
+switched live through the controller's parameter service (the plant,
+controller and monitor are reset before each run).  The demo prints a table
+of the monitor's L, M and lag per (signal, mode) -- read from the
+``hysteresis_metrics`` topic, not computed here -- saves one figure per
+signal in ``out/`` (the open loop's error loop apart, one panel per
+closed-loop mode with its M, and for Fig. 18 the error over time) and exits
+0 when, for every signal, each closed-loop mode's M is at least 10x below
+the open loop's and the recommended mode is the best or tied with the best
+within the spread (1 otherwise).
 
 The recommended mode is the design procedure's (``recommended_mode`` of the
 identification JSON beside the controller's parameter file --
 ``config/piezo.identification.json`` for the shipped design, which
 ``tools/make_configs.py`` writes and checks, ``<out>.identification.json``
-for a file written by ``phaser-ros identify``); for the shipped piezo design
-that is ``inverse_preisach``, which needs the model in that JSON: the demo
-passes it to the controller as ``model_file``.  Without such a JSON the
-recommended mode is the controller's configured ``mode``.
+for a file written by ``phaser-ros identify``); the inverse modes need the
+model in that JSON: the demo passes it to the controller as ``model_file``.
+Without such a JSON the recommended mode is the controller's configured
+``mode``.
 
-Spread: every (signal, mode) is run ``--repeats`` times (default 2), the
-repeats interleaved (all modes once, then all again), so that the ROS
-loop's timing on a shared machine -- which moves a whole run's M, not just
-one loop's -- shows in the figure.  M is the mean over the repeats; the
+Order and spread: the runs go repeat by repeat, and within a repeat mode by
+mode (both signals after one switch: a live switch designs the controller in
+a worker process, 2-15 s on a loaded machine), so repeats of a mode are
+interleaved with the other modes.  M is the mean over the repeats; the
 spread is the larger of the per-loop standard deviation of M within a
-plateau (averaged over the plateaus like M itself) and the standard
-deviation of the repeats' M; "tied" means the two M differ by less than the
-sum of their spreads.
+plateau (averaged over the plateaus like M itself) and, with two or more
+repeats, the standard deviation of the repeats' M (a shared machine moves a
+whole run's M, not just one loop's); "tied" means the two M differ by less
+than the sum of their spreads.
 
 Summary per run (eq. 22 of the paper): the mean over the signal's plateaus
 of the mean over each plateau's loops. A loop is assigned to the plateau
@@ -90,8 +100,14 @@ OPEN_LOOP = "open_loop"
 _SWAP_LINE = "controller for parameters"  # the controller's "new ... in force" log line
 #: each closed-loop mode must reduce M at least this much against the open loop
 REDUCTION = 10.0
-#: runs per (signal, mode) by default (interleaved; see the module docstring)
-REPEATS = 2
+#: runs per (signal, mode): by default, and with ``--full`` (see the module docstring)
+REPEATS = 1
+FULL_REPEATS = 2
+#: the closed-loop modes besides the recommended one: by default, and with ``--full``
+DEFAULT_MODES = ("variable",)
+#: the error of the closed loops in the figures is drawn low-passed here (Hz, zero-phase;
+#: the raw error faint behind): late samples ring the piezo's 200 Hz resonance
+PLOT_LOWPASS_HZ = 20.0
 
 #: setpoint-node parameters of each signal (output units, Hz)
 SIGNALS = {
@@ -346,12 +362,17 @@ def _parse(argv):
                          "the piezo preset); the demo still switches the mode itself")
     ap.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
                     help="seconds to wait for the four nodes")
-    ap.add_argument("--repeats", type=int, default=REPEATS, metavar="N",
-                    help="runs per (signal, mode), interleaved (default %(default)s); the "
-                         "spread includes the variation between them")
-    ap.add_argument("--modes", nargs="+", default=list(MODES), metavar="MODE",
+    ap.add_argument("--full", action="store_true",
+                    help=f"every phaser mode ({', '.join(MODES)}) besides the open loop and the "
+                         f"recommended mode, {FULL_REPEATS} runs each (default: "
+                         f"{', '.join(DEFAULT_MODES)} and the recommended mode, {REPEATS} run)")
+    ap.add_argument("--repeats", type=int, default=None, metavar="N",
+                    help=f"runs per (signal, mode), interleaved (default {REPEATS}, "
+                         f"{FULL_REPEATS} with --full); the spread includes the variation "
+                         "between them")
+    ap.add_argument("--modes", nargs="+", default=None, metavar="MODE",
                     help="closed-loop modes to run besides the open loop and the recommended "
-                         "mode (default: %(default)s)")
+                         f"mode (default: {' '.join(DEFAULT_MODES)}; --full: {' '.join(MODES)})")
     ap.add_argument("--setpoint-topic", choices=("setpoint_stamped", "setpoint"),
                     default="setpoint_stamped",
                     help="how the setpoint node feeds the controller: samples stamped two "
@@ -362,7 +383,12 @@ def _parse(argv):
     ap.add_argument("--record", metavar="BAG",
                     help="record the run to the rosbag2 directory BAG (MCAP) with "
                          "'phaser-ros record' in a child process: " + " ".join(RECORD_TOPICS))
-    return ap.parse_args(argv)
+    args = ap.parse_args(argv)
+    if args.modes is None:
+        args.modes = list(MODES if args.full else DEFAULT_MODES)
+    if args.repeats is None:
+        args.repeats = FULL_REPEATS if args.full else REPEATS
+    return args
 
 
 class _Graph:
@@ -478,61 +504,225 @@ def _signal_duration(name: str, params: dict, fs_hz: float) -> float:
     return float(SetpointGenerator(kind, fs_hz=fs_hz, **p).duration_s)
 
 
-def _plot(runs: list[Run], out_dir: Path) -> list[Path]:
+def _plot(runs: list[Run], rows: list[dict], out_dir: Path, repeats: int) -> list[Path]:
+    """One figure per signal: the open loop's error loop apart, a panel per closed-loop mode
+    (first repeat's trace, M and spread of the table), and for Fig. 18 the error over time."""
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from phaser_ros.apps.plots import Trace, error_figure, save
 
     paths = []
-    colors = {"open_loop": "tab:gray", "gain_only": "tab:red", "fixed": "tab:orange",
-              "variable": "tab:blue", "inverse_preisach": "tab:green"}
     for sig in dict.fromkeys(r.signal for r in runs):
-        fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
-        for run in (r for r in runs if r.signal == sig):
-            c = colors.get(run.mode, None)
-            axes[0].plot(run.r, run.y, lw=0.7, color=c, label=run.mode)
-            axes[1].plot(run.r, [b - a for a, b in zip(run.r, run.y)], lw=0.7, color=c,
-                         label=run.mode)
-        axes[0].set_xlabel("reference r")
-        axes[0].set_ylabel("displacement y")
-        axes[0].set_title(f"{sig}: y vs r")
-        axes[1].set_xlabel("reference r")
-        axes[1].set_ylabel("tracking error y - r")
-        axes[1].set_title(f"{sig}: error loops (hysteresis left in the loop)")
-        for ax in axes:
-            ax.grid(True, alpha=0.3)
-            ax.legend()
-        fig.tight_layout()
-        path = out_dir / f"demo_loops_{sig}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+        table = {row["mode"]: row for row in rows if row["signal"] == sig}
+        traces = {}
+        for run in (r for r in runs if r.signal == sig and r.repeat == 0):
+            row = table[run.mode]
+            c = np.asarray(run.cycles, dtype=float)
+            t = (c - c[0]) / 1000.0 if c.size else None
+            traces[run.mode] = Trace(run.mode, np.asarray(run.r), np.asarray(run.y), row["M"],
+                                     row["M_spread"], t,
+                                     smooth_hz=0.0 if run.mode == OPEN_LOOP else PLOT_LOWPASS_HZ)
+        closed = [tr for m, tr in traces.items() if m != OPEN_LOOP]
+        what = ("Fig. 18 signal (stepped plateaus: amplitude 4.2 to 0.6, 0.5 to 2 Hz)"
+                if sig == "fig18" else "sine, amplitude 3, 1 Hz")
+        fig = error_figure(
+            f"demo over ROS 2, piezo: tracking error y - r, {what}", closed,
+            traces.get(OPEN_LOOP), over_time=sig == "fig18",
+            note=("M: the monitor's average measure, "
+                  + ("eq. 22 over the 5 plateaus' loops" if sig == "fig18"
+                     else f"mean over {SINE_LOOPS} loops")
+                  + f", mean of {repeats} run(s) ± spread; traces: the first run, with gaps "
+                    "where the demo missed controller_state samples"))
+        paths.append(Path(save(fig, out_dir / f"demo_loops_{sig}.png")))
     return paths
 
 
+class _Listener:
+    """The demo's subscriptions: the monitor's loops into the current run, and the
+    controller's state (reference, feedback, cycle) by stamp."""
+
+    def __init__(self, node) -> None:
+        from msg_defs.msg import ControllerState, HysteresisMetrics
+        from phaser_ros.ros.qos import METRICS_QOS, STATE_READER_QOS
+
+        self.current: Run | None = None
+        self.cycles: list[tuple[int, float]] = []  # (cycle, stamp s) first and last
+        self.states: list[tuple[int, float, float, int]] = []  # (ns, reference, feedback, cycle)
+        self.running_mode = ""  # the mode of the controller in force (controller_state.mode)
+        node.create_subscription(HysteresisMetrics, "hysteresis_metrics", self._on_metrics,
+                                 METRICS_QOS)
+        node.create_subscription(ControllerState, "controller_state", self._on_state,
+                                 STATE_READER_QOS)
+
+    def _on_metrics(self, m) -> None:
+        if self.current is not None:
+            self.current.metrics.append(m)
+
+    def _on_state(self, s) -> None:
+        self.running_mode = s.mode
+        ns = stamp_to_ns(s.header.stamp)
+        if not self.cycles:
+            self.cycles[:] = [(s.cycle, ns * 1e-9), (s.cycle, ns * 1e-9)]
+        else:
+            self.cycles[1] = (s.cycle, ns * 1e-9)
+        self.states.append((ns, s.reference, s.feedback, s.cycle))
+
+    def take_states(self, run: Run, t0_ns: int, t1_ns: int) -> None:
+        """The run's samples by controller stamp (immune to delivery lag)."""
+        keep = [st for st in self.states if t0_ns <= st[0] <= t1_ns]
+        run.r = [st[1] for st in keep]
+        run.y = [st[2] for st in keep]
+        run.cycles = [st[3] for st in keep]
+        self.states.clear()
+
+    def rate_hz(self) -> float:
+        """The controller rate from the first and last controller_state seen (Hz)."""
+        c = self.cycles
+        if len(c) == 2 and c[1][1] > c[0][1]:
+            return (c[1][0] - c[0][0]) / (c[1][1] - c[0][1])
+        return math.nan
+
+
+def _check_args(args) -> str | None:
+    """What is wrong with the arguments (None: nothing)."""
+    from phaser_ros.core.parameters import CONFIG_MODES
+
+    if args.params_file and not Path(args.params_file).is_file():
+        return f"--params-file {args.params_file}: no such file"
+    bad = [m for m in args.modes if m not in CONFIG_MODES]
+    if bad:
+        return f"unknown mode(s) {bad}; choose from {', '.join(CONFIG_MODES)}"
+    if args.repeats < 1:
+        return f"--repeats must be >= 1, got {args.repeats}"
+    return None
+
+
+def _wait_for_graph(gc, graph: _Graph, listener: _Listener, timeout_s: float) -> None:
+    """Until every node service the demo calls is up and the controller publishes."""
+    from std_srvs.srv import Trigger
+
+    for srv in ("/actuator/reset", "/controller/reset", "/monitor/reset", "/setpoint/start",
+                "/setpoint/stop"):
+        deadline = time.monotonic() + timeout_s
+        while True:
+            graph.check_alive()
+            try:
+                gc.wait_for_service(Trigger, srv, timeout_s=1.0)
+                break
+            except TimeoutError:
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"node service {srv} did not appear in "
+                                       f"{timeout_s:g} s") from None
+    gc.wait_for(lambda: len(listener.cycles) > 0, 20.0, "controller_state")
+
+
+def _switch(gc, graph: _Graph, listener: _Listener, mode: str, k0: float) -> None:
+    """Put the controller in ``mode`` (the open loop: gain_only at loop gain 0) and wait until
+    the new controller, designed in the node's worker process, is in force."""
+    swaps = len(graph.log_lines("controller", _SWAP_LINE))
+    gc.require(gc.set_parameters_atomically("/controller", (
+        {"mode": "gain_only", "loop_gain": 0.0} if mode == OPEN_LOOP
+        else {"mode": mode, "loop_gain": k0})))
+    want = "gain_only" if mode == OPEN_LOOP else mode
+    gc.wait_for(lambda: listener.running_mode == want and len(
+        graph.log_lines("controller", _SWAP_LINE)) > swaps, 60.0,
+        f"controller in {mode!r} mode")
+
+
+def _run_signal(gc, listener: _Listener, sig: str, params: dict, mode: str, rep: int) -> Run:
+    """One run: reset the loop at the signal's start value, play the signal, collect the
+    monitor's loops and the controller's samples."""
+    gc.require(gc.set_parameters_atomically("/setpoint", params))
+    duration = _signal_duration(sig, params, 1000.0)
+    gc.trigger("/setpoint/stop")
+    gc.trigger("/actuator/reset")
+    gc.trigger("/controller/reset")
+    gc.spin_for(0.6)  # the loop settles at the signal's t=0 value
+    gc.trigger("/monitor/reset")
+    run = Run(sig, mode, repeat=rep, plateaus=_plateau_amplitudes(params), duration_s=duration)
+    listener.current = run
+    t0_ns = time.time_ns()
+    gc.trigger("/setpoint/start")
+    t0 = time.monotonic()
+    if params["kind"] == "sine":
+        gc.wait_for(lambda: len(run.metrics) >= SINE_LOOPS, duration + 10.0,
+                    f"{SINE_LOOPS} loops from the monitor")
+        listener.current = None  # stopping (a step to the start value) is no loop
+        del run.metrics[SINE_LOOPS:]
+    else:
+        # the last plateau loop closes when ~/stop steps the reference
+        # down to the signal's start value: keep listening until then
+        gc.wait_for(lambda: time.monotonic() - t0 >= duration + 0.3,
+                    duration + 10.0, "the end of the signal")
+    t1_ns = time.time_ns()  # the plots end here, before the step of ~/stop
+    gc.trigger("/setpoint/stop")
+    if params["kind"] == "fig18":
+        want = len(params["amplitudes"]) * params["periods_per_plateau"]
+        try:
+            gc.wait_for(lambda: sum(run.plateau_of(m) is not None
+                                    for m in run.metrics) >= want, 3.0,
+                        f"{want} plateau loops")
+        except TimeoutError:
+            pass  # reported as fewer loops in the table
+    gc.spin_for(0.1)  # late deliveries of the controller_state samples
+    listener.current = None
+    listener.take_states(run, t0_ns, t1_ns)
+    return run
+
+
+def _plan(modes: tuple, repeats: int, first: str | None = None
+          ) -> list[tuple[str, dict, int, str]]:
+    """``(signal, params, repeat, mode)`` in run order: repeat by repeat, mode by mode, both
+    signals after one switch (the module docstring); ``first`` (the mode the controller
+    starts in), if among ``modes``, first in each repeat."""
+    order = ([first] if first in modes else []) + [m for m in modes if m != first]
+    return [(sig, params, rep, mode) for rep in range(repeats) for mode in order
+            for sig, params in SIGNALS.items()]
+
+
+def _print_table(rows: list[dict], repeats: int, missed: int) -> None:
+    print()
+    print(f"{'signal':8s} {'mode':26s} {'loops':>5s} {'L':>10s} {'M':>10s} {'spread':>9s} "
+          f"{'M/pp':>9s} {'lag (deg)':>10s} {'|e|<50Hz':>9s} {'|e|>100Hz':>10s}  M per run")
+    for row in rows:
+        print(f"{row['signal']:8s} {row['mode']:26s} {row['loops']:5d} {row['L']:10.4f} "
+              f"{row['M']:10.5f} {row['M_spread']:9.5f} {row['M_normalized']:9.5f} "
+              f"{row['lag_deg']:10.3f} {row['error_peak_below_50hz']:9.4f} "
+              f"{row['error_peak_above_100hz']:10.4f}  "
+              + " ".join(f"{v:.5f}" for v in row["M_runs"]))
+    spread = ("the per-loop standard deviation of M within a plateau (one run: --repeats 2 or "
+              "--full add the run-to-run spread)" if repeats == 1 else
+              "the larger of the per-loop standard deviation of M within a plateau and the "
+              "standard deviation between the runs")
+    print(f"(M: mean over {repeats} interleaved run(s); spread: {spread}; |e|<50Hz, |e|>100Hz: "
+          "peak tracking error r - y below 50 Hz and above 100 Hz, zero-phase Butterworth "
+          "per stretch of consecutive controller cycles (controller_state samples the demo "
+          f"missed: {missed}); the timing error budget asks >100 Hz <= <50 Hz)")
+
+
+def _write_json(path: str, rows: list[dict], **doc) -> None:
+    keys = ("signal", "mode", "repeats", "loops", "L", "M", "M_spread", "M_runs",
+            "M_spread_loops", "M_spread_runs", "M_normalized", "lag_deg", "plateaus",
+            "error_peak_below_50hz", "error_peak_above_100hz", "transition_loops", "per_loop")
+    doc = dict(runs=[{k: row[k] for k in keys} for row in rows], **doc)
+    Path(path).write_text(json.dumps(jsonable(doc), indent=2) + "\n")
+    print(f"json: {path}")
+
+
 def _run_demo(args, env: dict, out_dir: Path) -> int:
-    # One function (~220 lines): the demo is one experiment on a live graph -- start the
-    # nodes, then for each repeat, signal and mode switch, run, collect, and stop every child
-    # in one try/finally; the numbers it reports come from Run/combine/verdict (tested alone).
+    """Start the graph, run the plan, stop every child; then report (see the module docstring)."""
     t_begin = time.monotonic()
+    problem = _check_args(args)
+    if problem:
+        print(f"phaser-ros demo: {problem}", file=sys.stderr)
+        return 2
     log_dir = out_dir / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     graph = _Graph(env, log_dir)
-    if args.params_file and not Path(args.params_file).is_file():
-        print(f"phaser-ros demo: --params-file {args.params_file}: no such file", file=sys.stderr)
-        return 2
-    from phaser_ros.core.parameters import CONFIG_MODES
-
-    bad = [m for m in args.modes if m not in CONFIG_MODES]
-    if bad:
-        print(f"phaser-ros demo: unknown mode(s) {bad}; choose from {', '.join(CONFIG_MODES)}",
-              file=sys.stderr)
-        return 2
-    if args.repeats < 1:
-        print(f"phaser-ros demo: --repeats must be >= 1, got {args.repeats}", file=sys.stderr)
-        return 2
     # the design's recommended mode and its model (the JSON beside the parameter file)
     side = model_side_file(args.params_file)
     designed = recommended_from(side)
@@ -545,66 +735,20 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
 
     import rclpy
 
-    from msg_defs.msg import ControllerState, HysteresisMetrics
     from phaser_ros.ros.client import GraphClient
-    from phaser_ros.ros.qos import METRICS_QOS, STATE_READER_QOS
     from phaser_ros.ros.runtime import make_executor
-    from std_srvs.srv import Trigger
 
     rclpy.init(args=sys.argv[:1])  # the demo's own arguments are no ROS arguments
     node = rclpy.create_node("phaser_demo")
     executor = make_executor()
     executor.add_node(node)
     gc = GraphClient(node, executor)
-    current: list[Run | None] = [None]
-    cycles: list[tuple[int, float]] = []  # (cycle, stamp s) first and last
-
-    def on_metrics(m):
-        run = current[0]
-        if run is not None:
-            run.metrics.append(m)
-
-    states: list[tuple[int, float, float]] = []  # (stamp ns, reference, feedback)
-    running_mode = [""]  # the mode of the controller in force (controller_state.mode)
-
-    def on_state(s):
-        running_mode[0] = s.mode
-        ns = stamp_to_ns(s.header.stamp)
-        if not cycles:
-            cycles.append((s.cycle, ns * 1e-9))
-            cycles.append((s.cycle, ns * 1e-9))
-        else:
-            cycles[1] = (s.cycle, ns * 1e-9)
-        states.append((ns, s.reference, s.feedback, s.cycle))
-
-    def take_states(run: Run, t0_ns: int, t1_ns: int) -> None:
-        """The run's samples by controller stamp (immune to delivery lag)."""
-        keep = [st for st in states if t0_ns <= st[0] <= t1_ns]
-        run.r = [st[1] for st in keep]
-        run.y = [st[2] for st in keep]
-        run.cycles = [st[3] for st in keep]
-        states.clear()
-
-    node.create_subscription(HysteresisMetrics, "hysteresis_metrics", on_metrics, METRICS_QOS)
-    node.create_subscription(ControllerState, "controller_state", on_state, STATE_READER_QOS)
+    listener = _Listener(node)
     runs: list[Run] = []
-    codes: dict[str, int] = {}
     recorder: _Recorder | None = None
     record_code: int | None = None
     try:
-        for srv in ("/actuator/reset", "/controller/reset", "/monitor/reset", "/setpoint/start",
-                    "/setpoint/stop"):
-            deadline = time.monotonic() + args.startup_timeout
-            while True:
-                graph.check_alive()
-                try:
-                    gc.wait_for_service(Trigger, srv, timeout_s=1.0)
-                    break
-                except TimeoutError:
-                    if time.monotonic() > deadline:
-                        raise TimeoutError(f"node service {srv} did not appear in "
-                                           f"{args.startup_timeout:g} s") from None
-        gc.wait_for(lambda: len(cycles) > 0, 20.0, "controller_state")
+        _wait_for_graph(gc, graph, listener, args.startup_timeout)
         if args.record:
             recorder = _Recorder(Path(args.record), env, log_dir / "record.log")
             recorder.wait_subscribed(("/controller_state", "/hysteresis_metrics"),
@@ -612,7 +756,6 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
             print(f"recording {' '.join(RECORD_TOPICS)} to {args.record}", flush=True)
         print(f"nodes up after {time.monotonic() - t_begin:.1f} s "
               f"(ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']})", flush=True)
-        fs = 1000.0
         start = gc.get_parameters("/controller", ["mode", "loop_gain", "model_file"])
         configured, k0 = start["mode"], start["loop_gain"]
         recommended = designed or configured
@@ -622,95 +765,40 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
               flush=True)
         chosen = tuple(dict.fromkeys(args.modes))
         modes = (OPEN_LOOP, *chosen, *((recommended,) if recommended not in chosen else ()))
-        plan = [(sig, params, rep_, mode) for sig, params in SIGNALS.items()
-                for rep_ in range(args.repeats) for mode in modes]
-        for sig, params, rep_, mode in plan:
-            if rep_ == 0 and mode == modes[0]:
-                gc.require(gc.set_parameters_atomically("/setpoint", params))
-                duration = _signal_duration(sig, params, fs)
+        in_force = configured  # the controller starts in it: run it first, without a switch
+        for sig, params, rep, mode in _plan(modes, args.repeats, first=configured):
             graph.check_alive()
-            # the new controller is designed in a worker process: wait until it is in
-            # force (its "in force" log line, and controller_state reports its mode)
-            swaps = len(graph.log_lines("controller", _SWAP_LINE))
-            gc.require(gc.set_parameters_atomically("/controller", (
-                {"mode": "gain_only", "loop_gain": 0.0} if mode == OPEN_LOOP
-                else {"mode": mode, "loop_gain": k0})))
-            want = "gain_only" if mode == OPEN_LOOP else mode
-            gc.wait_for(lambda: running_mode[0] == want and len(
-                graph.log_lines("controller", _SWAP_LINE)) > swaps, 60.0,
-                f"controller in {mode!r} mode")
-            gc.trigger("/setpoint/stop")
-            gc.trigger("/actuator/reset")
-            gc.trigger("/controller/reset")
-            gc.spin_for(0.6)  # the loop settles at the signal's t=0 value
-            gc.trigger("/monitor/reset")
-            run = Run(sig, mode, repeat=rep_, plateaus=_plateau_amplitudes(params),
-                      duration_s=duration)
-            current[0] = run
-            t0_ns = time.time_ns()
-            gc.trigger("/setpoint/start")
-            t0 = time.monotonic()
-            if params["kind"] == "sine":
-                gc.wait_for(lambda: len(run.metrics) >= SINE_LOOPS, duration + 10.0,
-                            f"{SINE_LOOPS} loops from the monitor")
-                current[0] = None  # stopping (a step to the start value) is no loop
-                del run.metrics[SINE_LOOPS:]
-            else:
-                # the last plateau loop closes when ~/stop steps the reference
-                # down to the signal's start value: keep listening until then
-                gc.wait_for(lambda: time.monotonic() - t0 >= duration + 0.3,
-                            duration + 10.0, "the end of the signal")
-            t1_ns = time.time_ns()  # the plots end here, before the step of ~/stop
-            gc.trigger("/setpoint/stop")
-            if params["kind"] == "fig18":
-                want = len(params["amplitudes"]) * params["periods_per_plateau"]
-                try:
-                    gc.wait_for(lambda: sum(run.plateau_of(m) is not None
-                                            for m in run.metrics) >= want, 3.0,
-                                f"{want} plateau loops")
-                except TimeoutError:
-                    pass  # reported as fewer loops in the table
-            gc.spin_for(0.1)  # late deliveries of the controller_state samples
-            current[0] = None
-            take_states(run, t0_ns, t1_ns)
+            t_run = time.monotonic()
+            if mode != in_force:
+                _switch(gc, graph, listener, mode, k0)
+                in_force = mode
+            run = _run_signal(gc, listener, sig, params, mode, rep)
             runs.append(run)
             row = run.row()
-            print(f"  {sig:6s} {mode:17s} run {rep_ + 1}/{args.repeats} loops "
+            print(f"  {sig:6s} {mode:17s} run {rep + 1}/{args.repeats} loops "
                   f"{row['loops']:3d} (+{row['transition_loops']} "
                   f"transition)  L {row['L']:.4f}  M {row['M']:.5f} "
-                  f"(spread {row['M_spread']:.5f})  lag {row['lag_deg']:+.3f} deg",
-                  flush=True)
-        gc.require(gc.set_parameters_atomically("/controller",
-                                                {"mode": configured, "loop_gain": k0}))
+                  f"(spread {row['M_spread']:.5f})  lag {row['lag_deg']:+.3f} deg  "
+                  f"[{time.monotonic() - t_run:.1f} s]", flush=True)
     finally:
-        current[0] = None
+        listener.current = None
         if recorder is not None:
             record_code = recorder.stop()
         codes = graph.stop()
         node.destroy_node()
         rclpy.try_shutdown()
+    return _report(args, out_dir, runs, modes, graph, listener.rate_hz(), codes, recorder,
+                   record_code, recommended, configured, side, env, t_begin)
 
-    rate = math.nan
-    if len(cycles) == 2 and cycles[1][1] > cycles[0][1]:
-        rate = (cycles[1][0] - cycles[0][0]) / (cycles[1][1] - cycles[0][1])
 
-    rows = combine([r.row() for r in runs])
-    print()
-    print(f"{'signal':8s} {'mode':26s} {'loops':>5s} {'L':>10s} {'M':>10s} {'spread':>9s} "
-          f"{'M/pp':>9s} {'lag (deg)':>10s} {'|e|<50Hz':>9s} {'|e|>100Hz':>10s}  M per run")
-    for row in rows:
-        print(f"{row['signal']:8s} {row['mode']:26s} {row['loops']:5d} {row['L']:10.4f} "
-              f"{row['M']:10.5f} {row['M_spread']:9.5f} {row['M_normalized']:9.5f} "
-              f"{row['lag_deg']:10.3f} {row['error_peak_below_50hz']:9.4f} "
-              f"{row['error_peak_above_100hz']:10.4f}  "
-              + " ".join(f"{v:.5f}" for v in row["M_runs"]))
-    print(f"(M: mean over {args.repeats} interleaved run(s); spread: the larger of the per-loop "
-          "standard deviation of M within a plateau and the standard deviation between the "
-          "runs; |e|<50Hz, |e|>100Hz: "
-          "peak tracking error r - y below 50 Hz and above 100 Hz, zero-phase Butterworth "
-          "per stretch of consecutive controller cycles (controller_state samples the demo "
-          f"missed: {sum(r['states_missed'] for r in rows)}); "
-          "the timing error budget asks >100 Hz <= <50 Hz)")
+def _report(args, out_dir: Path, runs: list[Run], modes: tuple, graph: _Graph, rate: float,
+            codes: dict, recorder, record_code, recommended: str, configured: str,
+            side: Path | None, env: dict, t_begin: float) -> int:
+    """Table, verdict, controller figures, traces, plots, JSON; the exit code."""
+    sigs = list(SIGNALS)
+    rows = sorted(combine([r.row() for r in runs]),
+                  key=lambda row: (sigs.index(row["signal"]), modes.index(row["mode"])))
+    _print_table(rows, args.repeats, sum(r["states_missed"] for r in rows))
     ok, verdicts = verdict(rows, recommended)
     for line in verdicts:
         print(line)
@@ -723,31 +811,18 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
     np.savez_compressed(out_dir / "demo_runs.npz", **{
         f"{r.signal}_{r.mode}_run{r.repeat}_{k}": np.asarray(getattr(r, k))
         for r in runs for k in ("r", "y", "cycles")})
-    if args.no_plots:
-        paths = []
-    else:
-        paths = _plot([r for r in runs if r.repeat == 0], out_dir)
+    paths = [] if args.no_plots else _plot(runs, rows, out_dir, args.repeats)
     for p in paths:
         print(f"plot: {p}")
     elapsed = time.monotonic() - t_begin
     print(f"demo took {elapsed:.1f} s; node exit codes {codes}")
     if args.json:
-        doc = dict(runs=[{k: row[k] for k in ("signal", "mode", "repeats", "loops", "L", "M",
-                                              "M_spread", "M_runs", "M_spread_loops",
-                                              "M_spread_runs",
-                                              "M_normalized", "lag_deg", "plateaus",
-                                              "error_peak_below_50hz",
-                                              "error_peak_above_100hz",
-                                              "transition_loops", "per_loop")}
-                         for row in rows],
-                   controller_rate_hz=rate, passed=bool(ok), recommended_mode=recommended,
-                   configured_mode=configured, repeats=args.repeats,
-                   model_file=None if side is None else str(side),
-                   verdict=verdicts, elapsed_s=elapsed,
-                   params_file=args.params_file,
-                   ros_domain_id=int(env["ROS_DOMAIN_ID"]))
-        Path(args.json).write_text(json.dumps(jsonable(doc), indent=2) + "\n")
-        print(f"json: {args.json}")
+        _write_json(args.json, rows, controller_rate_hz=rate, passed=bool(ok),
+                    recommended_mode=recommended, configured_mode=configured,
+                    repeats=args.repeats, full=bool(args.full),
+                    model_file=None if side is None else str(side), verdict=verdicts,
+                    elapsed_s=elapsed, params_file=args.params_file,
+                    ros_domain_id=int(env["ROS_DOMAIN_ID"]))
     if recorder is not None:
         print(f"bag: {args.record} (recorder exit code {record_code}; "
               f"'phaser-ros analyze {args.record}' reproduces the monitor's loops)")
