@@ -6,7 +6,9 @@
   variables kept coherent;
 * :func:`spawn` / :class:`NodeProcess` -- a child in its own process group,
   its output in a file, stopped with SIGINT (rclpy's clean shutdown, the
-  loop summary) and SIGKILL after a timeout;
+  loop summary) and SIGKILL after a timeout; on Linux it gets SIGTERM when
+  its parent dies (``PR_SET_PDEATHSIG``), so a test run or a benchmark
+  killed with SIGTERM or SIGKILL leaves no node running;
 * :func:`node_command` -- what runs a phaser_ros node (``python -c`` or the
   installed ``lib/phaser_ros/<name>`` that ``ros2 run`` starts).
 
@@ -16,12 +18,15 @@ rclpy is imported.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
 import random
 import signal
 import socket
 import subprocess
 import sys
+import threading
 from pathlib import Path
 from typing import Sequence
 
@@ -216,12 +221,56 @@ class NodeProcess:
         return f"NodeProcess({self.name!r}, pid={self.proc.pid}, returncode={self.proc.returncode})"
 
 
+#: prctl(2) option: the signal a process gets when its parent thread ends
+_PR_SET_PDEATHSIG = 1
+
+
+def _libc_prctl():
+    """libc's ``prctl``, looked up once here (not in the forked child), or None off Linux."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+
+_PRCTL = _libc_prctl()
+
+
+def _die_with(parent_pid: int):
+    """A ``preexec_fn``: SIGTERM to this child when its parent dies (and now if it already has).
+
+    Runs in the forked child before ``exec``: only a C call and system calls,
+    no import and no lock. The setting survives the ``exec`` of the node's
+    interpreter (not of a set-user-ID binary). The SIGTERM lets a node shut
+    down as on ``kill``: the actuator applies its safe command.
+    """
+    def preexec() -> None:
+        if _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:
+            return  # the child runs on as before; nothing can be reported from here
+        if os.getppid() != parent_pid:  # the parent died before prctl: no signal will come
+            os.kill(os.getpid(), signal.SIGTERM)
+    return preexec
+
+
 def spawn(name: str, cmd: Sequence[str], env: dict[str, str], log_path: Path,
           cwd: str | None = None) -> NodeProcess:
-    """Start ``cmd`` as a :class:`NodeProcess` (own session; stdin closed; output to ``log_path``)."""
+    """Start ``cmd`` as a :class:`NodeProcess` (own session; stdin closed; output to ``log_path``).
+
+    Called from the main thread on Linux, the child gets SIGTERM when this
+    process dies, however it dies (``PR_SET_PDEATHSIG``): a test run stopped
+    with SIGTERM leaves no node behind. The kernel sends that signal when the
+    *thread* that started the child ends, so a child started from another
+    thread does not get it (it would be stopped when that thread returns).
+    """
     log_path = Path(log_path)
     log_path.parent.mkdir(parents=True, exist_ok=True)
+    preexec = None
+    if _PRCTL is not None and threading.current_thread() is threading.main_thread():
+        preexec = _die_with(os.getpid())
     with open(log_path, "wb") as log:
         proc = subprocess.Popen(list(cmd), env=env, stdin=subprocess.DEVNULL, stdout=log,
-                                stderr=subprocess.STDOUT, cwd=cwd, start_new_session=True)
+                                stderr=subprocess.STDOUT, cwd=cwd, start_new_session=True,
+                                preexec_fn=preexec)
     return NodeProcess(name, proc, log_path)
