@@ -9,7 +9,9 @@ Properties checked (each test fails if its behaviour regresses)
   in force must be the safe one and the first command, to 1e-12, that of the
   same design re-initialized offline there (``reset(y, safe)``, ``step``);
   the recorded controller_state cycles that follow are replayed the same way
-  (to 1e-9). With ``feedforward_gain`` 0 and the setpoint at 0 the command
+  (to 1e-9); if the probe missed the resumed cycle or the next one, the node
+  is killed and restarted again, up to 3 times, and the test fails if no
+  episode could be replayed. With ``feedforward_gain`` 0 and the setpoint at 0 the command
   settles far from the safe value, so a loop resuming from its old
   integrator state would differ by that much. (A bound on the command's step
   per sample is no test here: the resumed loop's own first steps are ~0.07
@@ -24,9 +26,9 @@ Properties checked (each test fails if its behaviour regresses)
   ``command_timeout_s`` (reported); a new controller closes the loop from it
   without a jump (its start-up resume point checked and replayed as above);
 * SIGTERM: every node exits 0 with its final statistics in the log; the
-  actuator's last applied command is its safe value; a node started without
-  ``ROS_AUTOMATIC_DISCOVERY_RANGE`` sets LOCALHOST (logged), an explicit value
-  is respected;
+  actuator's last applied command is its safe value; the discovery range the
+  test set (LOCALHOST) is respected and logged (an unset range, SUBNET, is
+  tested inside network namespaces: tests/test_netns.py);
 * ``phaser-ros bench soak --minutes 0.2 --json``: report keys and sanity.
 
 Event-driven: every wait is a condition with a timeout; no timing assertions.
@@ -89,6 +91,8 @@ def _settled_away_from_safe(states) -> bool:
 
 #: resumed cycles replayed offline (consecutive controller_state messages)
 REPLAYED = 20
+#: restarts of the killed node tried until the probe has the resumed cycle and the next one
+RESUME_ATTEMPTS = 3
 
 
 def _running_config() -> ControllerConfig:
@@ -108,7 +112,26 @@ RESUMED = re.compile(r"resumed from command (\S+) at feedback (\S+), reference (
                      r"first command (\S+)")
 
 
-def _resumed(probe, controller, states, n_before: int, t0_ns: int, what: str) -> None:
+def _throttled(predicate, period_s: float = 0.05):
+    """``predicate`` evaluated at most every ``period_s`` (false in between).
+
+    ``wait_for`` calls its predicate after every callback; one that reads a
+    node's whole log each time slows the probe below 1 kHz, and the
+    ``controller_state`` writer's history (depth 100) then overwrites the
+    cycles the probe has not taken yet -- the resumed one among them.
+    """
+    last = [-math.inf]
+
+    def check() -> bool:
+        now = time.monotonic()
+        if now - last[0] < period_s:
+            return False
+        last[0] = now
+        return predicate()
+    return check
+
+
+def _resumed(probe, controller, states, n_before: int, t0_ns: int, what: str) -> bool:
     """Wait for the controller's resumption after ``t0_ns``; check it was bumpless.
 
     The controller logs the resume point of every stale-feedback episode
@@ -120,11 +143,15 @@ def _resumed(probe, controller, states, n_before: int, t0_ns: int, what: str) ->
     controller's, which can arrive seconds late) is replayed over the
     consecutive cycles received, up to :data:`REPLAYED` (a probe starved by
     the machine's load may miss some; the log line never is).
+
+    Returns False, having checked the log line, if the probe missed the
+    resumed cycle or the one after it (nothing to replay): the caller kills
+    and restarts the node again for another episode.
     """
     def lines():
         return RESUMED.findall(controller.output())
 
-    probe.wait_for(lambda: len(lines()) > n_before, START_S, what)
+    probe.wait_for(_throttled(lambda: len(lines()) > n_before), START_S, what)
     held, y, r, first = (float(v) for v in lines()[n_before])
     ctl = make_controller(_running_config())
     ctl.reset(y, SAFE)
@@ -139,13 +166,16 @@ def _resumed(probe, controller, states, n_before: int, t0_ns: int, what: str) ->
     items = [s for s in states.items if stamp_to_ns(s.header.stamp) >= t0_ns]
     k = next((i for i, s in enumerate(items) if s.output == first), None)
     if k is None:
-        print("the resumed cycle's state was missed by the probe: no replay")
-        return
+        print(f"{what}: the probe missed the resumed cycle's state: no replay this time")
+        return False
     seg = [items[k]]
     for s in items[k + 1:k + REPLAYED]:
         if s.cycle != seg[-1].cycle + 1:
             break
         seg.append(s)
+    if len(seg) < 2:
+        print(f"{what}: the probe missed the cycle after the resumed one: no replay this time")
+        return False
     ctl.reset(y, SAFE)
     replay = [ctl.step(s.reference, s.feedback) for s in seg]
     err = max(abs(a - s.output) for a, s in zip(replay, seg))
@@ -154,6 +184,13 @@ def _resumed(probe, controller, states, n_before: int, t0_ns: int, what: str) ->
           f"{max(abs(b - a) for a, b in zip([SAFE] + outputs, outputs))!r}")
     assert all(s.enabled for s in seg)
     assert err < 1e-9, f"resumed commands {outputs[:5]} are not the replay's {replay[:5]}"
+    return True
+
+
+def _no_replay(what: str) -> None:
+    pytest.fail(f"{what}: in {RESUME_ATTEMPTS} restarts the probe never received the resumed "
+                "cycle and the one after it, so the resumed loop was never replayed "
+                "(the probe starved by the machine's load?)")
 
 
 def test_actuator_sigkill_commands_safe_and_restart_resumes_without_jump(spawn_node, probe):
@@ -176,10 +213,21 @@ def test_actuator_sigkill_commands_safe_and_restart_resumes_without_jump(spawn_n
     k_safe = next(i for i in range(n_kill, len(states)) if states.items[i].output == SAFE)
     assert all(s.output == SAFE for s in states.items[k_safe:])
 
-    t_restart, n_resumes = time.time_ns(), len(RESUMED.findall(controller.output()))
-    spawn_node("actuator", params={"safe_command": SAFE})
-    _resumed(probe, controller, states, n_resumes, t_restart,
-             "loop closed after the actuator's restart")
+    for attempt in range(1, RESUME_ATTEMPTS + 1):
+        if attempt > 1:  # the probe missed the last resumption: settle, kill, restart again
+            probe.wait_for(lambda: _settled_away_from_safe(states), 30.0,
+                           "closed loop settled away from the safe command again")
+            _kill(actuator)
+            n_kill = len(states)
+            probe.wait_for(lambda: len(states) > n_kill + 100 and states.last.output == SAFE,
+                           10.0, "safe command after the actuator was killed again")
+        t_restart, n_resumes = time.time_ns(), len(RESUMED.findall(controller.output()))
+        actuator = spawn_node("actuator", params={"safe_command": SAFE})
+        if _resumed(probe, controller, states, n_resumes, t_restart,
+                    f"loop closed after the actuator's restart (attempt {attempt})"):
+            break
+    else:
+        _no_replay("actuator restarts")
     probe.wait_for(lambda: diags.level("controller: feedback") == "OK", 10.0, "feedback OK")
     assert all(math.isfinite(s.output) for s in states.items)
 
@@ -277,10 +325,21 @@ def test_controller_sigkill_actuator_safe_and_new_controller_resumes_without_jum
                    "actuator reports the safe command (ERROR: commands were received before)")
     assert float(diags.value("actuator: command", "Applied command")) == SAFE
 
-    t_restart = time.time_ns()
-    second = spawn_node("controller", params=BUMP_VISIBLE)
-    # its start-up episode: the actuator at SAFE, the loop closed from SAFE
-    _resumed(probe, second, states, 0, t_restart, "the new controller's loop closed")
+    for attempt in range(1, RESUME_ATTEMPTS + 1):
+        if attempt > 1:  # the probe missed the last start-up: kill this one, start another
+            _kill(second)
+            n = len(applied)
+            probe.wait_for(lambda: len(applied) > n + 100
+                           and applied.items[-100:] == [SAFE] * 100,
+                           10.0, "actuator at its safe command after the controller was killed")
+        t_restart = time.time_ns()
+        second = spawn_node("controller", params=BUMP_VISIBLE)
+        # its start-up episode: the actuator at SAFE, the loop closed from SAFE
+        if _resumed(probe, second, states, 0, t_restart,
+                    f"the new controller's loop closed (attempt {attempt})"):
+            break
+    else:
+        _no_replay("controller restarts")
 
 
 def test_sigterm_stops_every_node_cleanly_actuator_left_safe(spawn_node, probe):
@@ -288,8 +347,7 @@ def test_sigterm_stops_every_node_cleanly_actuator_left_safe(spawn_node, probe):
                            transform=lambda m: m.value)
     states = probe.record(ControllerState, "controller_state", STATE_QOS)
     safe = 0.2
-    no_range = ros_env(ROS_AUTOMATIC_DISCOVERY_RANGE=None)
-    actuator = spawn_node("actuator", params={"safe_command": safe}, env=no_range)
+    actuator = spawn_node("actuator", params={"safe_command": safe})
     controller = spawn_node("controller")
     monitor = spawn_node("monitor")
     probe.client.wait_for_service(Trigger, "/monitor/reset", START_S)
@@ -311,8 +369,8 @@ def test_sigterm_stops_every_node_cleanly_actuator_left_safe(spawn_node, probe):
     assert f"left at the safe command {safe:g}" in out and "cycles " in out, out[-2000:]
     assert "command timeouts" in out
     assert applied.last == safe
-    # discovery: unset -> LOCALHOST (logged); explicit value respected
-    assert "discovery restricted to LOCALHOST" in out
+    # discovery: the range set by the environment respected and logged
+    assert "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (set by the environment)" in out
     assert "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (set by the environment)" in \
         controller.output()
 
