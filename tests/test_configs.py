@@ -11,49 +11,97 @@
   a stamp with one output's digest changed is not current, and says why);
 * each shipped controller section loads as a ``ControllerConfig``, equals
   ``defaults.CONTROLLER`` for the default preset, has a true integrator
-  (``integral_leak_hz`` 0 < ``integral_hz``) and the margins written in its
-  comments meet GM >= 6 dB, PM >= 45 deg, Ms <= 2, also for a live switch to
-  the other phaser modes.
+  (``integral_leak_hz`` 0 < ``integral_hz``) and the margins computed here
+  from it and its identification (not read from the comments the generator
+  wrote) meet GM >= 6 dB, PM >= 45 deg, Ms <= 2, also for a live switch to
+  the other phaser modes (and twice its loop gain fails that check).
+
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import math
 import re
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
-from phaser_ros.core.design import ControllerConfig
+from phaser_ros.core import loop_design as ld
+from phaser_ros.core.actuator_id import ROS_EXTRA_DELAY_S, response_from_dict
+from phaser_ros.core.design import ControllerConfig, loop_margins, make_controller
+
 from phaser_ros.ros import defaults
 
 REPO = Path(__file__).resolve().parent.parent
 
 
+#: the live-switchable phasers: the shipped loop must keep its margins with each
+SWITCH_MODES = ("gain_only", "fixed", "variable")
+
+
+def _worst_margins(cfg: ControllerConfig, ident: dict, mode: str) -> tuple[float, float, float]:
+    """Worst GM (dB), PM (deg), Ms of ``cfg``'s loop run in ``mode``, computed here.
+
+    The plant: every row of the shipped identification (``response`` and the
+    margin runs' ``loop_response``, completed by :func:`loop_design.margin_rows`)
+    and the same rows with the resonance moved -10 % and +10 %
+    (:func:`loop_design.drifted_rows`, if it has a resonance); the loop delay one period plus the ROS
+    allowance; the controller's own frequency response (every table amplitude of
+    a variable phaser); the margins of each loop by :func:`design.loop_margins`.
+    """
+    fs = cfg.rate_hz
+    grid = np.geomspace(cfg.band_hz[0] / 3.0, 0.499 * fs, 500)
+    responses = [response_from_dict(ident["response"]), response_from_dict(ident["loop_response"])]
+    rows, _ = ld.margin_rows(responses, grid)
+    peak = max(rows, key=lambda r: float(np.max(np.abs(r))))
+    res = ld.resonance([peak], grid)
+    if res is not None:  # (the SMA's identified plant has none)
+        rows = rows + ld.drifted_rows(rows, grid, 0.3 * res[0])
+    delay = ld.loop_delay(grid, fs, ROS_EXTRA_DELAY_S)
+    ctl = make_controller(cfg, mode=mode)
+    phasers = ([ctl.frequency_response(grid, a) for a in cfg.table_amplitudes]
+               if mode == "variable" else [ctl.frequency_response(grid)])
+    gm = pm = math.inf
+    ms = 0.0
+    for c in phasers:
+        for row in rows:
+            m = loop_margins(c * row * delay, grid)
+            gm = min(gm, 20 * math.log10(m["gain_margin"]) if math.isfinite(m["gain_margin"])
+                     else math.inf)
+            pm, ms = min(pm, m["phase_margin_deg"]), max(ms, m["sensitivity_peak"])
+    return gm, pm, ms
+
+
+def _meets(gm: float, pm: float, ms: float) -> bool:
+    """GM >= 6 dB, PM >= 45 deg, Ms <= 2 (within the last digits the design search leaves)."""
+    return gm >= 6.0 - 0.01 and pm >= 45.0 - 0.1 and ms <= 2.0 + 1e-3
+
+
 @pytest.mark.parametrize("preset", ["piezo", "sma"])
 def test_shipped_design_is_a_true_integrator_with_its_margins(preset):
+    """The margins computed here from the shipped YAML and identification (not read from the
+    comments the generator wrote) meet the requirements in the shipped mode and in each
+    live-switchable phaser mode; the same check refuses the loop at twice its gain."""
     path = REPO / "config" / f"{preset}.yaml"
-    text = path.read_text()
-    cfg = ControllerConfig.from_ros_params(yaml.safe_load(text))
+    cfg = ControllerConfig.from_ros_params(yaml.safe_load(path.read_text()))
+    ident = json.loads((REPO / "config" / f"{preset}.identification.json").read_text())
     assert cfg.integral_hz > 0 and cfg.integral_leak_hz == 0.0
     # runs without a model file
     assert cfg.mode in ("gain_only", "fixed", "variable", "feedforward_fixed",
                         "feedforward_variable")
-
-    def note(key):
-        m = re.search(rf"^# {key}: (.+)$", text, re.M)
-        assert m, key
-        return m.group(1)
-
-    assert float(note("gain_margin_db")) >= 6.0 - 1e-6
-    assert float(note("phase_margin_deg")) >= 45.0 - 1e-6
-    assert float(note("sensitivity_peak")) <= 2.0 + 1e-6
-    for mode in ("gain_only", "fixed", "variable"):
-        gm, pm, ms = (float(v) for v in re.findall(r"[-\d.]+(?= dB| deg|$)",
-                                                   note(f"margins_if_mode_{mode}")))
-        assert gm >= 6.0 - 0.01 and pm >= 45.0 - 0.1 and ms <= 2.0 + 1e-3, (mode, gm, pm, ms)
+    for mode in dict.fromkeys((cfg.mode, *SWITCH_MODES)):
+        gm, pm, ms = _worst_margins(cfg, ident, mode)
+        print(f"{preset} {mode}: GM {gm:.2f} dB, PM {pm:.1f} deg, Ms {ms:.3f}")
+        assert _meets(gm, pm, ms), (mode, gm, pm, ms)
+    # the check has teeth: the loop at twice its gain (-6 dB of gain margin) fails it
+    doubled = dataclasses.replace(cfg, loop_gain=2.0 * cfg.loop_gain)
+    assert not _meets(*_worst_margins(doubled, ident, cfg.mode))
     if preset == defaults.PRESET:
         assert cfg == ControllerConfig.from_ros_params(dict(defaults.CONTROLLER))
 
