@@ -17,6 +17,8 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>msg_defs</exec_depend>
+  <!-- managed nodes (rclpy.lifecycle) and the launch file's transitions -->
+  <exec_depend>lifecycle_msgs</exec_depend>
   <!-- launch/phaser_demo.launch.py, run by `ros2 launch` (ros2launch) -->
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>launch</exec_depend>

@@ -149,26 +149,51 @@ def test_ros2launch_finds_the_launch_file_in_the_venv():
     assert Path(ros2launch_share_file("phaser_ros", "piezo.yaml")).parent == share / "config"
 
 
-def _launch_arguments() -> dict[str, str]:
-    """DeclareLaunchArgument(name, default_value=...) calls of the launch file, by ast."""
+def _launch_file_names() -> set[str]:
+    """Every name the launch file uses (imports, calls, attributes), by ast."""
     tree = ast.parse((REPO / "launch" / "phaser_demo.launch.py").read_text())
-    found = {}
+    names = set()
     for node in ast.walk(tree):
-        if isinstance(node, ast.Call) and getattr(node.func, "id", "") == "DeclareLaunchArgument":
-            name = ast.literal_eval(node.args[0])
-            kw = {k.arg: k.value for k in node.keywords}
-            found[name] = ast.literal_eval(kw["default_value"])
-    return found
+        if isinstance(node, ast.Name):
+            names.add(node.id)
+        elif isinstance(node, ast.Attribute):
+            names.add(node.attr)
+        elif isinstance(node, ast.alias):
+            names.add(node.name)
+        elif isinstance(node, ast.ImportFrom):
+            names.add(node.module)
+    return names
+
+
+def test_launch_file_declares_the_arguments_and_walks_the_lifecycle():
+    """The launch file declares launch_args.ARGUMENTS and, for lifecycle:=activate, configures
+    each node and activates it on its configuring -> inactive transition (launch_ros'
+    LifecycleNode, ChangeState, OnStateTransition); its docstring does not say it cannot run."""
+    source = (REPO / "launch" / "phaser_demo.launch.py").read_text()
+    compile(source, "phaser_demo.launch.py", "exec")
+    names = _launch_file_names()
+    assert {"phaser_ros.launch_args", "ARGUMENTS", "node_parameters", "DeclareLaunchArgument",
+            "LifecycleNode", "ChangeState", "OnStateTransition", "RegisterEventHandler",
+            "TRANSITION_CONFIGURE", "TRANSITION_ACTIVATE"} <= names, names
+    assert "cannot run" not in ast.get_docstring(ast.parse(source))
 
 
 def test_launch_arguments_override_the_yaml_only_when_given(laid_out):
     from ament_index_python.packages import get_package_share_directory
 
-    from phaser_ros.launch_args import NODES as LAUNCHED, OVERRIDES, node_parameters
+    from phaser_ros.core.parameters import CONFIG_MODES
+    from phaser_ros.core.signals import SetpointGenerator
+    from phaser_ros.launch_args import ARGUMENTS, FIXED, LIFECYCLE, NODES as LAUNCHED, \
+        OVERRIDES, node_parameters
 
-    args = _launch_arguments()
-    assert set(OVERRIDES) | {"preset"} == set(args)
+    args = {name: default for name, (default, _) in ARGUMENTS.items()}
+    assert set(OVERRIDES) | {"preset", "lifecycle"} == set(args)
     assert all(args[name] == "" for name in OVERRIDES), args  # "" = not given
+    assert args["lifecycle"] == "autostart" and set(LIFECYCLE) == {"autostart", "unconfigured",
+                                                                   "activate"}
+    # the descriptions name the code's own lists, every mode and kind
+    assert all(m in ARGUMENTS["mode"][1] for m in CONFIG_MODES), ARGUMENTS["mode"][1]
+    assert all(k in ARGUMENTS["kind"][1] for k in SetpointGenerator.KINDS)
     share = get_package_share_directory("phaser_ros")
     sma = os.path.join(share, "config", "sma.yaml")
     with open(sma) as fh:
@@ -177,16 +202,24 @@ def test_launch_arguments_override_the_yaml_only_when_given(laid_out):
 
     defaults = node_parameters(share, "sma", {name: args[name] for name in OVERRIDES})
     assert set(defaults) == set(LAUNCHED) == set(NODES)
-    assert all(params == [sma] for params in defaults.values()), defaults  # the file's mode stands
+    assert FIXED == {"setpoint": {"stamped": True}}  # the demo's path: setpoint_stamped
+    assert defaults["setpoint"] == [sma, {"stamped": True}]
+    assert all(defaults[n] == [sma] for n in NODES if n != "setpoint"), defaults  # the file's mode
 
     given = node_parameters(share, "sma", {"mode": other, "kind": ""})
     assert given["controller"] == [sma, {"mode": other}]  # later entries win in launch_ros
-    assert given["setpoint"] == [sma]
+    assert given["setpoint"] == [sma, {"stamped": True}]
+
+    for lifecycle in ("unconfigured", "activate"):  # the nodes wait for their transitions
+        managed = node_parameters(share, "sma", {}, lifecycle=lifecycle)
+        assert all(managed[n][-1] == {"autostart": False} for n in NODES), managed
 
     with pytest.raises(ValueError, match="presets: piezo, sma"):
         node_parameters(share, "nosuch", {})
     with pytest.raises(ValueError, match="unknown launch override"):
         node_parameters(share, "piezo", {"rate_hz": "5"})
+    with pytest.raises(ValueError, match="lifecycle 'later'"):
+        node_parameters(share, "piezo", {}, lifecycle="later")
 
 
 # --- 2: package.xml run dependencies, LICENSE -----------------------------------

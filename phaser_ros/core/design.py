@@ -178,7 +178,8 @@ NODE_PARAMETER_NAMES = (
     "setpoint_min", "setpoint_max", "displacement_timeout_s", "safe_command",
     "reference_timeout_s", "reference_timeout_action", "start_enabled", "spin_us", "phase_us",
     "input_mode", "feedback_wait_us", "rt_priority", "loop_cpu", "diagnostics_period_s",
-    "use_sim_time", "stale_hold_s", "feedback_timeout_action")
+    "use_sim_time", "stale_hold_s", "feedback_timeout_action", "autostart",
+    "process_nice")
 
 class _ConfigMethods:
     """Validation and conversions of :class:`ControllerConfig` (its fields come from the spec)."""

@@ -55,16 +55,30 @@ the next ``actuator: command`` report ERROR; while it lasts the report is
 ERROR too (WARN before any command was received). Loop stalls -- periods
 longer than 50 ms -- are logged at WARN with their length and make the next
 ``actuator: loop timing`` report ERROR.
-Shutdown (SIGINT/SIGTERM): the loop stops, the plant is stepped once more
-with ``safe_command`` (published on ``displacement`` and
-``command_applied``), the final statistics are logged and the process
-exits 0 -- the actuator is left at the safe value.
+Managed node (``rclpy.lifecycle``, docs/lifecycle.md): *unconfigured* --
+no plant, no loop; ``configure`` makes the plant (:meth:`ActuatorNode._make_plant`)
+and starts the loop; *inactive* -- the loop runs, reads and publishes
+``displacement`` and ``command_applied``, and applies ``safe_command``
+(commands received are discarded: like a ros2_control hardware component,
+state readable, commands not accepted); ``activate`` -- commands are applied
+(with the command timeout above, counted from the activation);
+``deactivate`` -- the safe command at the next tick (the transition returns
+once a tick has applied it); ``cleanup``, ``shutdown`` and error processing
+stop the loop, step the plant once more with ``safe_command`` (published)
+and release it. ``autostart`` (default true) walks the node to active at
+start.
+
+Shutdown (SIGINT/SIGTERM): the lifecycle shutdown transition -- the loop
+stops, the plant is stepped once more with ``safe_command`` (published on
+``displacement`` and ``command_applied``), the final statistics are logged
+and the process exits 0 -- the actuator is left at the safe value.
 """
 
 from __future__ import annotations
 
 import math
 import sys
+import time
 from collections import deque
 
 from std_srvs.srv import Trigger
@@ -72,7 +86,7 @@ from std_srvs.srv import Trigger
 from msg_defs.msg import StampedScalar
 from phaser_ros.core.supervisor import MissingCommandEstimator, command_for_tick
 from phaser_ros.core.transducer import PRESETS, make_transducer
-from phaser_ros.ros.base import PhaserNode, monotonic, wall_ns
+from phaser_ros.ros.base import AUTOSTART, PhaserNode, check_phase, monotonic, wall_ns
 from phaser_ros.ros.direct import DirectSubscription
 from phaser_ros.ros.diagnostics import (
     ERROR,
@@ -126,6 +140,7 @@ PARAMETERS = (
               choices=("trend", "hold"), read_only=True),
     ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics reports", units="s",
               range=(0.05, 60.0), read_only=True),
+    AUTOSTART,
 )
 
 
@@ -134,14 +149,46 @@ class ActuatorNode(PhaserNode):
 
     def __init__(self, **kwargs) -> None:
         super().__init__("actuator", **kwargs)
-        self.params = LiveParameters(self, PARAMETERS, apply=self._apply)
+        self.params = LiveParameters(self, PARAMETERS, apply=self._apply, build_initial=False)
         p = self.params.values
         info = PRESETS[p["preset"]]
         rate = p["rate_hz"] or info.fs_hz
         self.rate_hz = float(rate)
         self.info = info
-        self.plant = make_transducer(p["preset"], fs_hz=self.rate_hz, noise_std=p["noise_std"],
-                                     seed=None if p["seed"] < 0 else p["seed"])
+        check_phase(p["phase_us"], self.rate_hz)  # read-only: a refusal here is final (exit 2)
+        self.plant = None
+        self.pub = self.pub_applied = None
+        self._cmd_sub = self._cmd_exec_sub = None
+        self._driving = False  # active: commands applied (written by the executor thread)
+        self._inactive_ticks = 0  # ticks at the safe command while not active (loop thread)
+        self.applied = self._safe = float(p["safe_command"])
+        self.command_timeouts = 0
+        self.safe_cycles = 0
+        self.safe_episodes = 0  # ended after the first command
+        self.rejected_commands = 0
+        self.commands_beyond_limit = 0
+        self.resets = 0
+        self._reset_requested = False
+        self._episodes: deque[tuple[float, int, bool]] = deque(maxlen=256)
+        self.create_service(Trigger, "~/reset", self._on_reset)
+        self.start_diagnostics(p["diagnostics_period_s"])
+        self.autostart()
+
+    # ---------------------------------------------------------------- lifecycle
+    def _make_plant(self):
+        """The plant the loop steps (configure): the simulated transducer of ``preset``."""
+        p = self.params.values
+        return make_transducer(p["preset"], fs_hz=self.rate_hz, noise_std=p["noise_std"],
+                               seed=None if p["seed"] < 0 else p["seed"])
+
+    def _release_plant(self) -> None:
+        """Let the plant go (cleanup, shutdown, error), after its last safe-command step."""
+        self.plant = None
+
+    def configure_node(self) -> None:
+        p = self.params.values
+        info = self.info
+        self.plant = self._make_plant()
         # latest-value handoff (written by _on_command, read by the loop): the newest valid
         # command and the one before, ((value, stamp ns), (value, stamp ns)); one tuple,
         # replaced whole, so the loop never reads a newest and a previous of different updates
@@ -154,8 +201,6 @@ class ActuatorNode(PhaserNode):
         self._safe = float(p["safe_command"])
         self._cmd_timeout_s = float(p["command_timeout_s"])
         self._timed_out = False
-        self.command_timeouts = 0
-        self.safe_cycles = 0
         self._episode_t0 = 0.0  # loop clock (s) at the start of the safe-command episode
         self._episode_c0 = 0  # safe_cycles then
         self._before_first_command = True
@@ -163,12 +208,6 @@ class ActuatorNode(PhaserNode):
         #: the loop appends, the diagnostics timer pops
         self._episodes: deque[tuple[float, int, bool]] = deque(maxlen=256)
         self._episode_error = ""  # the next command report is ERROR with this message
-        self.safe_episodes = 0  # ended after the first command
-        self.applied = 0.0
-        self._reset_requested = False
-        self.rejected_commands = 0
-        self.commands_beyond_limit = 0
-        self.resets = 0
         # per-tick trace for offline timing analysis (PHASER_ROS_TRACE_DIR; phaser_ros.ros.trace)
         self.start_trace(
             ("deadline_ns", "t_ns", "cmd_stamp_ns", "cmd_rx", "pub_ns", "timed_out"),
@@ -184,17 +223,17 @@ class ActuatorNode(PhaserNode):
         self.pub = self.create_publisher(StampedScalar, "displacement", CONTROL_QOS)
         self.pub_applied = self.create_publisher(StampedScalar, "command_applied", CONTROL_QOS)
         self.input_mode = p["input_mode"]
-        self._cmd_sub = None
+        self._cmd_sub = self._cmd_exec_sub = None
         if self.input_mode == "loop":
             self._cmd_sub = DirectSubscription(self, StampedScalar, "command", CONTROL_QOS)
         else:
-            self.create_subscription(StampedScalar, "command", self._on_command, CONTROL_QOS)
-        self.create_service(Trigger, "~/reset", self._on_reset)
+            self._cmd_exec_sub = self.create_subscription(StampedScalar, "command",
+                                                          self._on_command, CONTROL_QOS)
 
         self.timing = self.updater.add(LoopTimingCheck("loop timing", self.rate_hz))
         self.updater.add(FunctionCheck("command", self._command_status))
         self.command_counts = self.updater.add(CounterCheck("command checks", "bad commands"))
-        self.start_diagnostics(p["diagnostics_period_s"])
+        self.params.live = True
         self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
                         rt_priority=p["rt_priority"], cpu=p["loop_cpu"],
                         phase_us=p["phase_us"])
@@ -202,12 +241,72 @@ class ActuatorNode(PhaserNode):
             f"preset {info.name!r} at {self.rate_hz:g} Hz, driver limit "
             f"+/-{info.command_limit:g}, noise {p['noise_std']:g}")
 
+    def activate_node(self) -> None:
+        # commands count from now: one received while inactive is not applied, and until the
+        # first one comes (or after command_timeout_s without) the safe command stays
+        self._u_t = -math.inf
+        self._timed_out = False
+        self._before_first_command = True
+        if self._estimator is not None:
+            self._estimator.reset()
+        self._driving = True
+
+    def deactivate_node(self) -> None:
+        """The safe command at the next tick; return once a tick has applied it."""
+        n = self._inactive_ticks
+        self._driving = False
+        loop = self.loop
+        end = monotonic() + max(0.5, 20.0 / self.rate_hz)
+        while (loop is not None and loop.error is None and self._inactive_ticks == n
+               and monotonic() < end):
+            time.sleep(0.2 / self.rate_hz)
+        if self._inactive_ticks == n:
+            self.get_logger().warning("deactivate: no loop tick applied the safe command yet")
+        else:
+            self.get_logger().info(f"deactivated: safe command {self._safe:g} applied")
+
+    def release_node(self) -> None:
+        self._driving = False
+        self.params.live = False
+        self.stop_loop()  # the loop thread must not take from a destroyed reader
+        if self.plant is not None:
+            try:
+                self._step_publish(self._safe)
+                self.get_logger().info(f"actuator left at the safe command {self._safe:g}")
+            except Exception as exc:  # noqa: BLE001 - the release must complete
+                self.get_logger().warning(f"cannot apply the safe command: {exc!r}")
+            self._release_plant()
+        if self._cmd_sub is not None:
+            self._cmd_sub.destroy()
+            self._cmd_sub = None
+        if self._cmd_exec_sub is not None:
+            self.destroy_subscription(self._cmd_exec_sub)
+            self._cmd_exec_sub = None
+        for pub in (self.pub, self.pub_applied):
+            if pub is not None:
+                self.destroy_publisher(pub)
+        self.pub = self.pub_applied = None
+        self.drop_node_checks()
+
+    def lifecycle_summary(self) -> str:
+        state = self.lifecycle_state
+        if state == "active":
+            return "applying commands"
+        if state == "inactive":
+            return f"reading, applying the safe command {self._safe:g}"
+        return "no plant" if state == "unconfigured" else ""
+
     # ----------------------------------------------------------- executor side
     def _apply(self, _built, values: dict, changed: set) -> None:
         self._cmd_timeout_s = float(values["command_timeout_s"])
         self._safe = float(values["safe_command"])
 
+    def _discard(self, _msg) -> None:
+        """Not active: a command received is not applied."""
+
     def _on_command(self, msg: StampedScalar) -> None:
+        if not self._driving:
+            return  # not active: not applied (input_mode executor; the loop drains otherwise)
         u = msg.value
         if not math.isfinite(u):
             self.rejected_commands += 1
@@ -255,9 +354,9 @@ class ActuatorNode(PhaserNode):
                                   "Period p99 (us)": stats.period_us.percentile(99),
                                   "Compute mean (us)": stats.compute_us.mean,
                                   "Late cycles caught up": stats.caught_up})
-        self.command_counts.update(**{"non-finite commands": self.rejected_commands,
-                                      "commands beyond driver limit":
-                                          self.commands_beyond_limit})
+            self.command_counts.update(**{"non-finite commands": self.rejected_commands,
+                                          "commands beyond driver limit":
+                                              self.commands_beyond_limit})
         return super().publish_diagnostics()
 
     def _command_status(self, stat: Status, now_s: float) -> None:
@@ -273,7 +372,10 @@ class ActuatorNode(PhaserNode):
             stat.add("Ticks without their command", self._estimator.missing)
             stat.add("Of them on the trend estimate", self._estimator.estimated)
         episode, self._episode_error = self._episode_error, ""
-        if math.isinf(age):
+        if not self._driving:
+            stat.summary(OK, f"{self.lifecycle_state}: safe command {self._safe:g} applied, "
+                             "commands not accepted")
+        elif math.isinf(age):
             stat.summary(WARN, f"no command received: applying safe command {self._safe:g}")
         elif age > self._cmd_timeout_s:
             stat.summary(ERROR, f"command stale for {age:.3f} s: applying safe command "
@@ -285,6 +387,15 @@ class ActuatorNode(PhaserNode):
 
     # --------------------------------------------------------------- loop side
     def _cycle(self, t: float) -> None:
+        if not self._driving:  # unconfigured or inactive: the safe command, reading goes on
+            if self._cmd_sub is not None:
+                self._cmd_sub.drain(self._discard)
+            self._step_publish(self._safe)
+            self._inactive_ticks += 1
+            if self._trace is not None:
+                self._trace.add((int(self.loop.deadline * 1e9), int(t * 1e9), 0, self._cmd_rx,
+                                 self._pub_ns, 1), (self._safe, self._y))
+            return
         if self._cmd_sub is not None:
             self._cmd_sub.drain(self._on_command)  # depth 1: normally one
         if t - self._u_t > self._cmd_timeout_s:
@@ -340,21 +451,8 @@ class ActuatorNode(PhaserNode):
                f"; ticks without their command {self._estimator.missing} "
                f"({self._estimator.estimated} on the trend estimate)"))
 
-    def shutdown(self) -> None:
-        """Stop the loop, leave the plant at ``safe_command`` (published) and log it."""
-        if self._shut:
-            return
-        super().shutdown()
-        try:
-            self._step_publish(self._safe)
-            self.get_logger().info(f"shutdown: actuator left at the safe command {self._safe:g}")
-        except Exception as exc:  # noqa: BLE001 - shutdown must complete
-            self.get_logger().warning(f"cannot apply the safe command at shutdown: {exc!r}")
-
     def destroy_node(self):
-        self.shutdown()  # the loop thread must not take from a destroyed reader
-        if self._cmd_sub is not None:
-            self._cmd_sub.destroy()
+        self.shutdown()  # releases: the loop thread must not take from a destroyed reader
         return super().destroy_node()
 
 

@@ -13,7 +13,7 @@ refused and counted; the newest event of the two topics is the reference) and
 ``command`` (``msg_defs/StampedScalar``, best effort depth 1) and
 ``controller_state`` (``msg_defs/ControllerState``, reliable, every cycle).
 Services ``~/enable`` (``std_srvs/SetBool``, bumpless both ways: disabling
-holds the last command, enabling resumes from it) and ``~/reset``
+holds the last command, enabling resumes from it; while active, see below) and ``~/reset``
 (``std_srvs/Trigger``: bumpless reset of the filters and integrator, and of
 the rejected-setpoint counters).
 
@@ -62,11 +62,35 @@ once); the new controller -- a lead-phaser design that takes seconds for a
 high order -- is then designed in a worker process
 (:mod:`phaser_ros.ros.design_worker`), so neither the parameter service nor
 the loop waits for it, and the loop swaps it in bumplessly at its next cycle
-once it is ready (logged with the design time; ``controller: mode`` shows a
-design in progress). The running controller stays in force meanwhile. A
-design that fails in the worker is logged and reported (ERROR) and the
-parameters are set back to the running controller's, so the parameter server
-and the running filter never disagree for longer than the design takes.
+once it is ready (logged with the design time). The running controller
+stays in force meanwhile. A successful ``set_parameters`` reply to such a
+change means *accepted, building* (rclpy carries no reason on success):
+the outcome is ``/diagnostics`` ``controller: design`` -- the design in
+progress, then the last design's parameters, outcome (``in force`` or
+``failed: <reason>``, WARN until a later design succeeds) and time. A design
+that fails in the worker is logged and the parameters are set back to the
+running controller's (a second parameter event), so the parameter server
+and the running filter disagree only while a design is in progress, which
+``controller: design`` shows.
+
+Managed node (docs/lifecycle.md): ``configure`` checks every parameter,
+reads the model file and designs the controller (in the worker process; the
+transition's reply waits for it), a refusal leaves the node unconfigured
+with the reason in the log and in ``controller: lifecycle``; *inactive* --
+the loop thread runs and publishes ``controller_state`` (``enabled`` false)
+but ``command`` is a lifecycle publisher and stays silent, and the command
+in force follows the actuator's ``command_applied``; ``activate`` closes the
+loop bumplessly from that command (filters and integrator re-initialized
+from the feedback and it); ``deactivate`` opens the loop (the actuator holds
+the last command for its ``command_timeout_s``, then applies its own safe
+command); ``cleanup`` / ``shutdown`` stop the loop and release the design.
+``~/enable`` acts inside *active* only: false opens the loop (held), true
+closes it; called while not active it records what the next ``activate``
+does (``start_enabled`` is its initial value). ``autostart`` (default true)
+walks the node to active at start. Read-only parameters that contradict
+each other (``phase_us`` + ``feedback_wait_us`` beyond the period) can never
+be configured in this process: they end it at start with exit code 2, as an
+invalid parameter override does.
 
 Bad input: a non-finite setpoint, or one outside
 ``[setpoint_min, setpoint_max]``, is refused (the previous setpoint stays in
@@ -109,6 +133,7 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 from collections import deque
 
 from rclpy.parameter import Parameter
@@ -122,7 +147,7 @@ from phaser_ros.core.design import (INVERSE_MODES, ROS_PARAMETERS, ControllerCon
 from phaser_ros.core.supervisor import (REFERENCE_ACTIONS, LoopSupervisor, ScheduledReference,
                                         extrapolate_missing_sample, reference_instant_ns)
 from phaser_ros.ros import defaults
-from phaser_ros.ros.base import PhaserNode, monotonic, wall_ns
+from phaser_ros.ros.base import AUTOSTART, PhaserNode, check_phase, monotonic, wall_ns
 from phaser_ros.ros.design_worker import DesignWorker
 from phaser_ros.ros.direct import DirectSubscription
 from phaser_ros.ros.diagnostics import (
@@ -221,6 +246,7 @@ NODE_PARAMETERS = (
               range=(-1, 1023), read_only=True),
     ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics reports", units="s",
               range=(0.05, 60.0), read_only=True),
+    AUTOSTART,
 )
 
 PARAMETERS = CONTROLLER_PARAMETERS + NODE_PARAMETERS
@@ -282,13 +308,70 @@ class ControllerNode(PhaserNode):
         self._worker = DesignWorker()
         self._building: tuple[int, list[str], float] | None = None  # (generation, names, t0)
         self._build_error = ""  # the next mode report is ERROR with this
-        self.params = LiveParameters(self, PARAMETERS, build=self._build, apply=self._apply)
+        self.designs = 0  # designs requested (configure and live changes): the generation
+        self.designs_failed = 0
+        #: the last design's outcome (generation, parameters, "in force" / "failed: ...", s)
+        self.last_design: tuple[int, list[str], str, float] | None = None
+        self.params = LiveParameters(self, PARAMETERS, build=self._build, apply=self._apply,
+                                     build_initial=False)
         p = self.params.values
-        self.config = self.params.initial
-        ctrl = make_controller(self.config)  # at start-up, before the loop runs
-        self.rate_hz = self.config.rate_hz
+        self.config = None
+        self.sup = None
+        self.loop = None
+        self.rate_hz = float(p["rate_hz"])
         self.executor_name = "?"
+        self._poll_timer = None
+        self._sp_sub = self._disp_sub = self._sps_sub = self._applied_sub = None
+        self._exec_subs = []
+        self.cmd_pub = self.state_pub = None
+        self._enabled_wanted = bool(p["start_enabled"])  # ~/enable's last word
+        self._active = False  # lifecycle active (written by the executor, read by the loop)
+        # read-only (fixed for this process): refused here, once (exit 2), not at configure
+        period_us = 1e6 / self.rate_hz
+        check_phase(p["phase_us"], self.rate_hz)
+        if (p["input_mode"] == "loop" and p["feedback_wait_us"] > 0.0
+                and max(p["phase_us"], 0.0) + p["feedback_wait_us"] >= period_us):
+            raise ValueError(f"phase_us {p['phase_us']:g} + feedback_wait_us "
+                             f"{p['feedback_wait_us']:g} must be below the period "
+                             f"{period_us:g} us")
+        self.create_service(SetBool, "~/enable", self._on_enable)
+        self.create_service(Trigger, "~/reset", self._on_reset)
+        self.updater.add(FunctionCheck("design", self._design_status))
+        self.start_diagnostics(p["diagnostics_period_s"])
+        self.autostart()
 
+    # ---------------------------------------------------------------- lifecycle
+    def _design_now(self, config: ControllerConfig, names: list[str]):
+        """Design ``config`` in the worker process and wait for it (configure); ``ValueError``."""
+        gen = self._worker.submit(config, nice=0)
+        self.designs += 1
+        t0 = monotonic()
+        self._building = (gen, names, t0)
+        try:
+            while True:
+                r = self._worker.result()
+                if r is not None and r.generation == gen:
+                    break
+                if not self._worker.busy and r is None and self._worker.generation != gen:
+                    raise ValueError("design superseded")
+                time.sleep(0.02)
+        finally:
+            self._building = None
+        if r.error:
+            self.designs_failed += 1
+            self.last_design = (self.designs, names, f"failed: {r.error}", r.seconds)
+            raise ValueError(f"design failed: {r.error}")
+        self.last_design = (self.designs, names, "in force", r.seconds)
+        self.get_logger().info(f"{config.mode!r} controller designed in {r.seconds:.2f} s in a "
+                               "worker process")
+        return r.controller
+
+    def configure_node(self) -> None:
+        p = self.params.values
+        config = validate_config(p)  # parameters and the model file (refused with the reason)
+        ctrl = self._design_now(config, ["configure"])
+        self.config = config
+        self.rate_hz = self.config.rate_hz
         # --- latest-value handoff, executor thread -> loop thread (plain writes)
         self._r = 0.0
         self._disp = (0.0, 0, -math.inf)  # (value, stamp ns, arrival monotonic s)
@@ -299,8 +382,8 @@ class ControllerNode(PhaserNode):
             ctrl, safe_command=p["safe_command"],
             displacement_timeout_s=p["displacement_timeout_s"], t_start=monotonic(),
             reference_timeout_s=p["reference_timeout_s"],
-            reference_action=p["reference_timeout_action"], enabled=bool(p["start_enabled"]),
-            stale_hold_s=p["stale_hold_s"])
+            reference_action=p["reference_timeout_action"], enabled=False,
+            stale_hold_s=p["stale_hold_s"])  # open until activate (_enabled_wanted then)
         self.rejected_nonfinite = 0
         self.rejected_out_of_range = 0
         self._rejected = 0
@@ -309,15 +392,10 @@ class ControllerNode(PhaserNode):
         self.feedback_wait_timeouts = 0
         self._prev_pub_ns = 0  # wall time of the last command (ns): fresher samples are new
         self.input_mode = p["input_mode"]
-        period_us = 1e6 / self.rate_hz
         self._wait_s = p["feedback_wait_us"] * 1e-6 if self.input_mode == "loop" else 0.0
         self._extrapolate = p["feedback_timeout_action"] == "extrapolate"
         self._real = self._real_prev = (0.0, 0)  # last two real samples (value, stamp ns)
         self.extrapolated_cycles = 0
-        if self._wait_s > 0.0 and max(p["phase_us"], 0.0) + p["feedback_wait_us"] >= period_us:
-            raise ValueError(f"phase_us {p['phase_us']:g} + feedback_wait_us "
-                             f"{p['feedback_wait_us']:g} must be below the period "
-                             f"{period_us:g} us")
         # --- loop-thread state
         self._nominal_us = 1e6 / self.rate_hz
         self._period_s = 1.0 / self.rate_hz
@@ -342,9 +420,14 @@ class ControllerNode(PhaserNode):
         self._state_writer = CdrWriter(ControllerState)
         self._state_packs: dict[str, object] = {}  # mode -> pack, STATE_FIELDS order
         self._state_pack = self._state_pack_for("")
-        self.cmd_pub = self.create_publisher(StampedScalar, "command", CONTROL_QOS)
+        # drives the hardware: a lifecycle publisher, silent unless active
+        self.cmd_pub = self.create_lifecycle_publisher(StampedScalar, "command", CONTROL_QOS)
         self.state_pub = self.create_publisher(ControllerState, "controller_state", STATE_QOS)
         self._sp_sub = self._disp_sub = self._sps_sub = None
+        self._exec_subs = []
+        # inactive: the command held follows what the actuator applies (bumpless activate)
+        self._applied_sub = DirectSubscription(self, StampedScalar, "command_applied",
+                                               CONTROL_QOS)
         if self.input_mode == "loop":  # taken by the loop thread (module docstring)
             self._sp_sub = DirectSubscription(self, Float64, "setpoint", SETPOINT_QOS)
             self._sps_sub = DirectSubscription(self, StampedScalar, "setpoint_stamped",
@@ -352,13 +435,12 @@ class ControllerNode(PhaserNode):
             self._disp_sub = DirectSubscription(self, StampedScalar, "displacement",
                                                 CONTROL_QOS)
         else:
-            self.create_subscription(Float64, "setpoint", self._on_setpoint, SETPOINT_QOS)
-            self.create_subscription(StampedScalar, "setpoint_stamped", self._on_stamped_rx,
-                                     SETPOINT_STREAM_QOS)
-            self.create_subscription(StampedScalar, "displacement", self._on_displacement,
-                                     CONTROL_QOS)
-        self.create_service(SetBool, "~/enable", self._on_enable)
-        self.create_service(Trigger, "~/reset", self._on_reset)
+            self._exec_subs = [
+                self.create_subscription(Float64, "setpoint", self._on_setpoint, SETPOINT_QOS),
+                self.create_subscription(StampedScalar, "setpoint_stamped", self._on_stamped_rx,
+                                         SETPOINT_STREAM_QOS),
+                self.create_subscription(StampedScalar, "displacement", self._on_displacement,
+                                         CONTROL_QOS)]
 
         self.timing = self.updater.add(LoopTimingCheck("loop timing", self.rate_hz))
         self.updater.add(FunctionCheck("feedback", self._feedback_status))
@@ -368,8 +450,8 @@ class ControllerNode(PhaserNode):
             CounterCheck("output", "saturated cycles", level=WARN))
         self.updater.add(FunctionCheck("mode", self._mode_status))
         self._reported_stale_events = 0
-        self.start_diagnostics(p["diagnostics_period_s"])
-        self.create_timer(0.05, self._poll_build)
+        self._poll_timer = self.create_timer(0.05, self._poll_build)
+        self.params.live = True
         self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
                         rt_priority=p["rt_priority"], cpu=p["loop_cpu"],
                         phase_us=p["phase_us"],
@@ -380,6 +462,53 @@ class ControllerNode(PhaserNode):
             f"setpoints accepted in [{self._sp_lo:g}, {self._sp_hi:g}]; inputs taken by the "
             + ("loop thread (feedback wait "
                f"{p['feedback_wait_us']:g} us)" if self.input_mode == "loop" else "executor"))
+
+    def activate_node(self) -> None:
+        self._active = True
+        if self._enabled_wanted:
+            self.get_logger().info(self.sup.enable(True))
+
+    def deactivate_node(self) -> None:
+        self._active = False
+        self._enabled_wanted = self.sup.enabled
+        self.sup.enable(False)  # hold; the lifecycle publisher falls silent after this
+
+    def release_node(self) -> None:
+        self._active = False
+        self.params.live = False
+        self.stop_loop()  # the loop thread must not take from a destroyed reader
+        self._worker.close()
+        self._building = None
+        if self._poll_timer is not None:
+            self.destroy_timer(self._poll_timer)
+            self._poll_timer = None
+        for sub in (self._sp_sub, self._sps_sub, self._disp_sub, self._applied_sub):
+            if sub is not None:
+                sub.destroy()
+        self._sp_sub = self._disp_sub = self._sps_sub = self._applied_sub = None
+        for sub in self._exec_subs:
+            self.destroy_subscription(sub)
+        self._exec_subs = []
+        if self.cmd_pub is not None:
+            self.destroy_lifecycle_publisher(self.cmd_pub)
+        if self.state_pub is not None:
+            self.destroy_publisher(self.state_pub)
+        self.cmd_pub = self.state_pub = None
+        if self.sup is not None:
+            self._enabled_wanted = self._enabled_wanted or self.sup.enabled
+        self.sup = None
+        self.config = None
+        self.drop_node_checks()
+        self.updater.add(FunctionCheck("design", self._design_status))
+
+    def lifecycle_summary(self) -> str:
+        state = self.lifecycle_state
+        if state == "active":
+            return "commanding" if self.sup is not None and self.sup.enabled else \
+                "active, loop opened by ~/enable (command held)"
+        if state == "inactive":
+            return "not commanding (command silent), following the applied command"
+        return "no controller" if state == "unconfigured" else ""
 
     # ------------------------------------------------------------- parameters
     def _build(self, values: dict, changed: set):
@@ -393,6 +522,34 @@ class ControllerNode(PhaserNode):
         if not self.config.command_min <= safe <= self.config.command_max:
             raise ValueError(f"safe_command {safe!r} outside [command_min, command_max]")
         return None
+
+    def _design_status(self, stat: Status, now_s: float) -> None:
+        """The outcome of the newest design (the parameter contract's observable half)."""
+        building = self._building
+        stat.add("Designs", self.designs)
+        stat.add("Designs failed", self.designs_failed)
+        stat.add("In progress", "no" if building is None else
+                 f"design {self.designs}, parameters {building[1]}, for "
+                 f"{monotonic() - building[2]:.1f} s")
+        last = self.last_design
+        if last is None:
+            stat.add("Last design", "none")
+            stat.summary(OK if building is None else WARN,
+                         "no design yet" if building is None else "designing")
+            return
+        gen, names, outcome, seconds = last
+        stat.add("Last design", gen)
+        stat.add("Last design parameters", ", ".join(names))
+        stat.add("Last design outcome", outcome)
+        stat.add("Last design time (s)", seconds)
+        if building is not None:
+            stat.summary(WARN, f"design {self.designs} in progress for parameters {building[1]} "
+                               "(the running controller stays in force)")
+        elif outcome != "in force":
+            stat.summary(WARN, f"design {gen} for parameters {names} {outcome}; the parameters "
+                               "were set back to the running controller's")
+        else:
+            stat.summary(OK, f"design {gen} for parameters {names} in force")
 
     def _apply(self, built, values: dict, changed: set) -> None:
         self._sp_lo, self._sp_hi = values["setpoint_min"], values["setpoint_max"]
@@ -410,6 +567,7 @@ class ControllerNode(PhaserNode):
                 self._building = None
             return
         gen = self._worker.submit(built)
+        self.designs += 1
         self._building = (gen, sorted(changed), monotonic())
         self.get_logger().info(
             f"parameters {sorted(changed)} changed: designing the new {built.mode!r} controller "
@@ -427,14 +585,20 @@ class ControllerNode(PhaserNode):
             return
         self._building = None
         if r.error:
+            self.designs_failed += 1
+            self.last_design = (self.designs, names, f"failed: {r.error}", r.seconds)
             self._build_error = (f"design for parameters {names} failed ({r.error}); "
                                  "parameters reverted to the running controller's")
             self.get_logger().error(self._build_error)
             running = self.config
-            self.set_parameters([Parameter(n, value=_as_parameter(n, getattr(running, n)))
-                                 for n in ROS_PARAMETERS
-                                 if getattr(running, n) != getattr(r.config, n)])
+            back = [Parameter(n, value=_as_parameter(n, getattr(running, n)))
+                    for n in ROS_PARAMETERS if getattr(running, n) != getattr(r.config, n)]
+            result = self.set_parameters_atomically(back)
+            if not result.successful:
+                self.get_logger().error(f"parameters {[b.name for b in back]} not set back: "
+                                        f"{result.reason}")
             return
+        self.last_design = (self.designs, names, "in force", r.seconds)
         self.config = r.config
         self.sup.swap(r.controller)  # the loop swaps it in, bumplessly, next cycle
         self.get_logger().info(
@@ -511,13 +675,29 @@ class ControllerNode(PhaserNode):
             self._real = (y, ns)
         self._disp = (y, ns, monotonic())
 
+    def _follow_applied(self, msg) -> None:
+        """Inactive (loop thread): the command in force is the one the actuator applies."""
+        u = msg.value
+        if math.isfinite(u):
+            self.sup.command = u
+
     def _on_enable(self, request, response):
-        response.message = self.sup.enable(bool(request.data))
+        on = bool(request.data)
+        self._enabled_wanted = on
         response.success = True
+        if self.sup is None or not self._active:
+            response.message = (f"{self.lifecycle_state}: the loop stays open until activate, "
+                                f"which will {'close' if on else 'not close'} it")
+        else:
+            response.message = self.sup.enable(on)
         self.get_logger().info(response.message)
         return response
 
     def _on_reset(self, request, response):
+        if self.sup is None:
+            response.success = False
+            response.message = f"{self.lifecycle_state}: no controller to reset (configure first)"
+            return response
         self.sup.request_reset()
         self.rejected_nonfinite = self.rejected_out_of_range = self._rejected = 0
         self._scheduled_refused_base = self.scheduled.refused
@@ -637,6 +817,8 @@ class ControllerNode(PhaserNode):
         self._take_scheduled()
         y, y_ns, y_t = self._disp
         sup = self.sup
+        if not self._active:  # inactive: hold what the actuator applies (bumpless activate)
+            self._applied_sub.drain(self._follow_applied)
         u = sup.cycle(t, self._r, self._r_t, y, y_t)
         ctrl = sup.controller
         r = self._r
@@ -691,6 +873,8 @@ class ControllerNode(PhaserNode):
                     f"stalled?): command held, no safe command; feedback back, loop {resume}")
 
     def publish_diagnostics(self):
+        if self.sup is None:  # unconfigured: the lifecycle and design reports only
+            return super().publish_diagnostics()
         self._take_stale_episodes()
         stats = self.loop.stats if self.loop is not None else None
         if stats is not None:
@@ -803,11 +987,8 @@ class ControllerNode(PhaserNode):
             f"{self.extrapolated_cycles})")
 
     def destroy_node(self):
+        self.shutdown()  # releases: the loop thread must not take from a destroyed reader
         self._worker.close()
-        self.shutdown()  # the loop thread must not take from a destroyed reader
-        for sub in (self._sp_sub, self._sps_sub, self._disp_sub):
-            if sub is not None:
-                sub.destroy()
         return super().destroy_node()
 
 

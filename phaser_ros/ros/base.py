@@ -394,8 +394,7 @@ class PhaserNode(LifecycleNode):
             status = self.loop.rt_status  # a refused SCHED_FIFO: WARN, the loop runs on
             (self.get_logger().warning if "refused" in status else self.get_logger().info)(
                 f"loop thread scheduling: {status}")
-            self.destroy_timer(self._rt_timer)
-            self._rt_timer = None
+            self._rt_timer.cancel()  # destroyed by stop_loop (not from its own callback)
 
     def _check_loop_alive(self) -> None:
         loop = self.loop

@@ -17,16 +17,17 @@ Only if every check passed does rclpy store the values, and only then
 (post-set callback) is the built object handed to the node's ``apply``
 function.
 
-What a successful reply promises depends on the node, and the reply's
-``reason`` says which (``describe``): for most parameters the change is in
-force when the reply is sent. The controller's design parameters are the
-exception: the reply means *accepted, building* -- the checks passed, the new
+What a successful reply promises depends on the parameter. For most, the
+change is in force when the reply is sent. For the controller's design
+parameters the reply means *accepted, building*: the checks passed, the new
 controller is being designed in a worker process (seconds), the running one
 stays in force meanwhile, and a design that then fails sets the parameters
-back (a second parameter event). The outcome of every design is in
-``/diagnostics`` (``controller: design``: generation, parameters, in force or
-failed with the reason); the server and the running filter disagree only
-while a design is in progress, and ``controller: design`` says so.
+back (a second parameter event on ``/parameter_events``). The reply itself
+cannot say which (rclpy keeps no ``reason`` on a successful result); the
+outcome of every design is in ``/diagnostics`` (``controller: design``: the
+design in progress, then its parameters and ``in force`` or ``failed:
+<reason>``). So the server and the running filter disagree only while a
+design is in progress, and ``controller: design`` says so.
 
 While the node is unconfigured (lifecycle, :mod:`phaser_ros.ros.base`)
 changes are checked value by value only (:attr:`LiveParameters.live` is
@@ -227,8 +228,6 @@ class LiveParameters:
         Build the initial values in the constructor (a ``ValueError`` then
         propagates); False for a managed node, which builds at ``configure``
         (:meth:`build_all`) and starts with :attr:`live` false.
-    describe : callable(built: object, changed: set[str]) -> str, optional
-        The ``reason`` of a successful reply (what the acceptance means).
 
     Attributes
     ----------
@@ -249,13 +248,11 @@ class LiveParameters:
         build: Callable[[dict, set], Any] | None = None,
         apply: Callable[[Any, dict, set], None] | None = None,
         build_initial: bool = True,
-        describe: Callable[[Any, set], str] | None = None,
     ) -> None:
         self._node = node
         self.specs = {s.name: s for s in specs}
         self._build = build
         self._apply = apply
-        self._describe = describe
         self.values = declare_parameters(node, specs)
         self.live = bool(build_initial)
         self.initial = (build(dict(self.values), set(self.values))
@@ -287,18 +284,13 @@ class LiveParameters:
             candidate[p.name] = value
             changed.add(p.name)
         built = None
-        reason = ""
         if changed and self._build is not None and self.live:
             try:
                 built = self._build(candidate, changed)
             except ValueError as exc:
                 return SetParametersResult(successful=False, reason=str(exc))
-            if self._describe is not None:
-                reason = self._describe(built, changed)
-        elif changed and not self.live:
-            reason = "stored; checked with the others and used at the next configure"
         self._pending = (candidate, changed, built, self.live)
-        return SetParametersResult(successful=True, reason=reason)
+        return SetParametersResult(successful=True)
 
     def _on_post_set(self, params: Iterable[Parameter]) -> None:
         pending, self._pending = self._pending, None
