@@ -240,20 +240,20 @@ class _ModelPlant:
 def test_inverse_feedforward_loop_tracks_its_own_model():
     """Plant == model: the inverse feed-forward alone tracks; the loop keeps the config's gains."""
     from phaser_ros.core.control import simulate_closed_loop
-    from phaser_ros.core.design import ControllerConfig
+    from phaser_ros.core.design import ControllerConfig, make_inverse_controller
 
     ev = GridEverett(-2.0, 2.0, _smooth_density(16, -2.0, 2.0))
     model = PreisachModel(ev, linear_gain=0.5)
     cfg = ControllerConfig(rate_hz=1000.0, mode="gain_only", loop_gain=0.2, integral_hz=5.0,
                            feedforward_gain=0.7, command_min=-5.0, command_max=5.0)
-    ctl = InverseFeedforwardController.from_config(cfg, model)
+    ctl = make_inverse_controller(cfg, model)
     assert (ctl.loop_gain, ctl.integral_hz, ctl.feedforward_gain, ctl.mode) == (0.2, 5.0, 0.0,
                                                                                  "inverse_preisach")
     assert ctl.phaser is None  # a phaser mode's config: no phaser on the feedback path
     assert ctl.command_limits == (-5.0, 5.0)
     r = 1.0 * np.sin(2 * np.pi * 1.0 * np.arange(3000) / 1000.0)
     # feed-forward only (K = 0): y[k+1] = model(Inv(r[k])) = r[k] exactly
-    ff = InverseFeedforwardController.from_config(cfg.replace(loop_gain=0.0, integral_hz=0.0), model)
+    ff = make_inverse_controller(cfg.replace(loop_gain=0.0, integral_hz=0.0), model)
     res = simulate_closed_loop(ff, _ModelPlant(model, 1000.0), r)
     np.testing.assert_allclose(res["y"][1:], r[:-1], atol=1e-9)
     # with feedback the same loop still tracks (the correction only covers the sample delay)

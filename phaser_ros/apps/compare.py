@@ -220,13 +220,12 @@ def make_row_controller(name: str, config: Any, model: Any, initial: str = "dema
     row runs its loop) or ``{name: config}`` (each row its own design).
     """
     from ..core import design
-    from ..core.inverse import InverseFeedforwardController
 
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLERS}")
     cfg = _config_for(name, config)
     if name in design.INVERSE_MODES:
-        return InverseFeedforwardController.from_config(cfg.replace(mode=name), model, initial)
+        return design.make_inverse_controller(cfg.replace(mode=name), model, initial)
     return design.make_controller(cfg, mode="gain_only" if name == "pi" else name)
 
 

@@ -437,6 +437,50 @@ def make_lag(config: ControllerConfig) -> Any:
     return Lag(config.lag_hz, config.rate_hz, config.lag_ratio)
 
 
+def make_inverse_controller(config: ControllerConfig, model: Any,
+                            initial: str = "demagnetized") -> Any:
+    """The loop of a configuration with inverse-model feed-forward.
+
+    Parameters
+    ----------
+    config : ControllerConfig
+        Its loop (gain, integral action, limits, roll-off, notch, lag). The
+        feedback path's phaser is that of ``config.mode``
+        (``inverse_preisach_fixed`` -> fixed, ``..._variable`` -> variable;
+        any other mode: none).
+    model : PreisachModel
+        The model the feed-forward inverts.
+    initial : str
+        The inverse's starting memory (:data:`~phaser_ros.core.inverse.INITIAL_STATES`).
+
+    Returns
+    -------
+    InverseFeedforwardController
+        Reporting ``config.mode`` (``inverse_preisach`` for a non-inverse mode).
+
+    Raises
+    ------
+    ValueError
+        An inverse mode whose phaser is not none, fixed or variable.
+    """
+    from .inverse import InverseFeedforwardController, InversePreisach
+
+    pm = phaser_mode(config.mode) if config.mode in INVERSE_MODES else "gain_only"
+    if pm not in ("gain_only", "fixed", "variable"):
+        raise ValueError(f"no inverse mode with the {pm!r} phaser")
+    ctl = InverseFeedforwardController(
+        InversePreisach(model, initial), config.loop_gain, config.rate_hz,
+        phaser=make_phaser(config, pm), mode=pm, integral_hz=config.integral_hz,
+        command_limits=(config.command_min, config.command_max),
+        rolloff_hz=config.rolloff_hz if config.rolloff_hz > 0 else None,
+        rolloff_order=config.rolloff_order, anti_windup=config.anti_windup,
+        integral_leak_hz=config.integral_leak_hz, notch=make_notch(config),
+        lag=make_lag(config))
+    # the mode it reports (controller_state.mode): the configuration's
+    ctl.mode = config.mode if config.mode in INVERSE_MODES else "inverse_preisach"
+    return ctl
+
+
 def load_model(path: Any) -> Any:
     """Read a :class:`~phaser_ros.core.inverse.PreisachModel` from a JSON file.
 
@@ -497,11 +541,9 @@ def make_controller(config: ControllerConfig, mode: str | None = None, model: An
     if overrides:
         config = config.replace(**overrides)
     if config.mode in INVERSE_MODES:
-        from .inverse import InverseFeedforwardController
-
         if model is None:
             model = load_model(config.model_file)
-        return InverseFeedforwardController.from_config(config, model)
+        return make_inverse_controller(config, model)
     return PhaserController(
         make_phaser(config),
         config.loop_gain,

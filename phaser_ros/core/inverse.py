@@ -764,7 +764,8 @@ class InverseFeedforwardController(PhaserController):
     ``kff r`` is replaced by :class:`InversePreisach` applied to the
     reference, added after the phaser; same loop gain, integral action,
     roll-off, notch, limits and anti-windup (pass them as for the phaser
-    controller, or use :meth:`from_config`).  Without a phaser
+    controller, or build it from a configuration with
+    :func:`phaser_ros.core.design.make_inverse_controller`).  Without a phaser
     (``mode='gain_only'``, the default) the feedback is phaser-free; with one
     (``'fixed'``, ``'variable'``) the phaser sits on the feedback path only,
     in tandem with the plant for the correction the inverse leaves.
@@ -795,32 +796,6 @@ class InverseFeedforwardController(PhaserController):
                 raise ValueError(f"{bad!r} is fixed by InverseFeedforwardController")
         self.inverse = inverse
         super().__init__(phaser, loop_gain, fs_hz, feedforward_gain=0.0, mode=mode, **kwargs)
-
-    @classmethod
-    def from_config(cls, config: Any, model: PreisachModel, initial: str = "demagnetized"
-                    ) -> "InverseFeedforwardController":
-        """The loop of a :class:`~phaser_ros.core.design.ControllerConfig`, inverse feed-forward.
-
-        The feedback path's phaser is that of ``config.mode``
-        (``inverse_preisach_fixed`` -> fixed, ``..._variable`` -> variable; any
-        other mode: none).
-        """
-        from .design import INVERSE_MODES, make_lag, make_notch, make_phaser, phaser_mode
-
-        pm = phaser_mode(config.mode) if config.mode in INVERSE_MODES else "gain_only"
-        if pm not in ("gain_only", "fixed", "variable"):
-            raise ValueError(f"no inverse mode with the {pm!r} phaser")
-        ctl = cls(InversePreisach(model, initial), config.loop_gain, config.rate_hz,
-                  phaser=make_phaser(config, pm), mode=pm,
-                   integral_hz=config.integral_hz,
-                   command_limits=(config.command_min, config.command_max),
-                   rolloff_hz=config.rolloff_hz if config.rolloff_hz > 0 else None,
-                   rolloff_order=config.rolloff_order, anti_windup=config.anti_windup,
-                  integral_leak_hz=config.integral_leak_hz, notch=make_notch(config),
-                  lag=make_lag(config))
-        # the mode it reports (controller_state.mode): the configuration's
-        ctl.mode = config.mode if config.mode in INVERSE_MODES else "inverse_preisach"
-        return ctl
 
     def reset(self, feedback: float = 0.0, command: float = 0.0,
               magnitude: float | None = None) -> None:
