@@ -4,7 +4,7 @@
   (offline identification of both presets, the loop search) -- finds
   ``config/*.yaml``, ``config/*.identification.json`` and
   ``phaser_ros/ros/defaults.py`` equal *by meaning* to what it writes: the
-  same words, keys and structure, every number within a relative 1e-9
+  same words, keys and structure, every number within a relative 1e-6
   (another CPU or BLAS moves the last digits; CI fails on a hand edit or a
   stale file); when the generation's stamp shows every input module and
   output byte-identical to the last generation's, the rerun is skipped (and
@@ -128,6 +128,13 @@ def make_configs():
     return mod
 
 
+def test_make_configs_doctests(make_configs):
+    import doctest
+
+    result = doctest.testmod(make_configs)
+    assert result.attempted >= 8 and result.failed == 0, result
+
+
 def _perturb_number(text: str, key: str, factor: float) -> str:
     m = re.search(rf"^(\s*{key}: )([-\d.e]+)\b", text, re.M)
     assert m, key
@@ -142,7 +149,8 @@ def test_comparison_by_meaning_tolerates_last_digits_and_catches_real_changes(ma
     assert make_configs.compare_texts(text, _perturb_number(text, "loop_gain", 1 + 3e-15)) == []
     assert make_configs.compare_texts(text, _perturb_number(text, "notch_hz", 1 - 2e-15)) == []
     # a design that moved: beyond the tolerance, named by its line
-    moved = make_configs.compare_texts(text, _perturb_number(text, "loop_gain", 1 + 1e-6))
+    assert make_configs.compare_texts(text, _perturb_number(text, "loop_gain", 1 + 1e-8)) == []
+    moved = make_configs.compare_texts(text, _perturb_number(text, "loop_gain", 1 + 1e-4))
     assert len(moved) == 1 and "beyond rtol" in moved[0], moved
     # a changed word (the mode), a lost line, an exact repr'd value off by its last digit's unit
     other = re.sub(r'^(\s*mode: )"(\w+)"', r'\1"gain_only"', text, count=1, flags=re.M)
@@ -152,8 +160,26 @@ def test_comparison_by_meaning_tolerates_last_digits_and_catches_real_changes(ma
     # rounded figures in comments may flip their last printed digit, not more
     assert make_configs.compare_texts("# M 0.0024289", "# M 0.002429") == []
     assert make_configs.compare_texts("# M 0.0024289", "# M 0.0024299")
-    json_text = (REPO / "config" / "sma.identification.json").read_text()
-    assert make_configs.compare_texts(json_text, json_text) == []
+
+
+def test_json_comparison_ignores_the_phase_of_a_zero_response_only(make_configs):
+    import json
+
+    text = (REPO / "config" / "sma.identification.json").read_text()
+    assert make_configs.compare_json(text, text) == []
+    tree = json.loads(text)
+    seg = next(s for s in tree["segments"] if s["gain"] < 1e-12)  # output held at saturation
+    live = next(s for s in tree["segments"] if s["gain"] > 0.1)
+    seg["phase_deg"] += 180.0
+    seg["phase_std_deg"] *= 0.5
+    assert make_configs.compare_json(text, json.dumps(tree, indent=1)) == []
+    live["phase_deg"] += 0.01
+    diffs = make_configs.compare_json(text, json.dumps(tree, indent=1))
+    assert len(diffs) == 1 and diffs[0].startswith("$.segments[") and "phase_deg" in diffs[0]
+    live["phase_deg"] -= 0.01
+    tree["config"]["mode"] = "fixed" if tree["config"]["mode"] != "fixed" else "variable"
+    assert make_configs.compare_json(text, json.dumps(tree, indent=1))
+    assert make_configs.compare_json(text, "{not json")[0].startswith("not JSON")
 
 
 def test_stale_stamp_says_why(make_configs, tmp_path, monkeypatch):

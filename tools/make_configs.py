@@ -21,9 +21,11 @@ if the files on disk differ from what the design gives now, write nothing).
 Comparison by meaning (``--check``): a regenerated file is ``same`` when it
 has the shipped file's text with every number equal within
 :data:`RTOL` (relative) -- or within one unit of the last digit a number is
-printed with (a comment's ``M 0.0024289``), or :data:`ATOL` near zero.  Any
-other difference (a word, a mode, a key, a list length, a number beyond the
-tolerance) is reported ``differs`` with its line and both values.  Floating
+printed with (a comment's ``M 0.0024289``), or :data:`ATOL` near zero; the
+JSON files are compared as trees, and the phase of a response that is zero
+up to rounding (an output held at saturation) is not compared.  Any other
+difference (a word, a mode, a key, a list length, a number beyond the
+tolerance) is reported ``differs`` with its place and both values.  Floating
 point differs in the last digits between CPUs and BLAS builds (about 1e-15
 relative on a regenerated design); a byte comparison would fail on every
 machine but the one that wrote the files.
@@ -292,9 +294,14 @@ def stamp_is_current() -> bool:
     return not stamp_staleness()
 
 
-#: relative tolerance of a number in a regenerated file (floating point of another CPU/BLAS
-#: moves a design by about 1e-15 relative; 1e-9 leaves room for the design chain's gain)
-RTOL = 1e-9
+#: relative tolerance of a number in a regenerated file.  Floating point of another CPU or
+#: BLAS moves most design numbers by about 1e-15 relative, and a gain found by bisection on
+#: a margin by up to about 1e-8 (seen: the SMA loop gain 3.385320570867643 -> 3.3853205991674957);
+#: a real change of design moves it by percents (K 2.163 vs 2.093, a notch at 0 vs 99.5 Hz)
+RTOL = 1e-6
+#: a measured gain below this fraction of the largest gain in the file is zero up to rounding
+#: (an output held at saturation): its phase and phase spread have no meaning
+GAIN_FLOOR = 1e-9
 #: absolute tolerance for numbers that are zero up to rounding (coefficients, residuals)
 ATOL = 1e-12
 
@@ -320,7 +327,7 @@ def numbers_close(a: str, b: str, rtol: float = RTOL, atol: float = ATOL,
     True
     >>> numbers_close("0.0024289", "0.002429", rounded=True)
     True
-    >>> numbers_close("0.5", "0.6", rounded=False), numbers_close("1.0", "1.000001")
+    >>> numbers_close("0.5", "0.6", rounded=False), numbers_close("1.0", "1.00001")
     (False, False)
     """
     x, y = float(a), float(b)
@@ -330,6 +337,84 @@ def numbers_close(a: str, b: str, rtol: float = RTOL, atol: float = ATOL,
         return False
     last = max(_last_digit_unit(a), _last_digit_unit(b)) if rounded else 0.0
     return abs(x - y) <= max(rtol * max(abs(x), abs(y)), atol, 1.0000001 * last)
+
+
+def _max_gain(tree) -> float:
+    """The largest ``gain`` value anywhere in a JSON tree (0 when none)."""
+    if isinstance(tree, dict):
+        own = tree.get("gain")
+        vals = [_max_gain(v) for v in tree.values()]
+        vals.append(float(np.max(np.abs(own))) if isinstance(own, (int, float, list)) and
+                    np.size(own) else 0.0)
+        return max(vals)
+    if isinstance(tree, list):
+        return max((_max_gain(v) for v in tree), default=0.0)
+    return 0.0
+
+
+def _compare_trees(old, new, where: str, floor: float, rtol: float, atol: float,
+                   out: list[str]) -> None:
+    """Append the differences of meaning between two JSON trees (see :func:`compare_json`)."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        if list(old) != list(new):
+            out.append(f"{where}: keys {list(old)} -> {list(new)}")
+            return
+        if "gain" in old and "phase_deg" in old:
+            # the phase (and its spread) of a gain that is zero up to rounding is undefined
+            g_old = np.abs(np.asarray(old["gain"], dtype=float))
+            g_new = np.abs(np.asarray(new["gain"], dtype=float)) if np.shape(new["gain"]) == \
+                np.shape(old["gain"]) else None
+            if g_new is not None:
+                zero = (g_old < floor) & (g_new < floor)
+                for key in ("phase_deg", "phase_std_deg"):
+                    if key in old and np.shape(old[key]) == g_old.shape == np.shape(new[key]):
+                        a, b = np.array(old[key], dtype=float), np.array(new[key], dtype=float)
+                        a[zero] = b[zero] = 0.0
+                        old, new = {**old, key: a.tolist()}, {**new, key: b.tolist()}
+        for k in old:
+            _compare_trees(old[k], new[k], f"{where}.{k}", floor, rtol, atol, out)
+    elif isinstance(old, list) and isinstance(new, list):
+        if len(old) != len(new):
+            out.append(f"{where}: {len(old)} items -> {len(new)}")
+            return
+        for i, (a, b) in enumerate(zip(old, new)):
+            _compare_trees(a, b, f"{where}[{i}]", floor, rtol, atol, out)
+    elif isinstance(old, bool) or isinstance(new, bool) or not (
+            isinstance(old, (int, float)) and isinstance(new, (int, float))):
+        if old != new:
+            out.append(f"{where}: {old!r} -> {new!r}")
+    elif not numbers_close(repr(float(old)), repr(float(new)), rtol, atol):
+        out.append(f"{where}: {old!r} -> {new!r} (beyond rtol {rtol:g}, atol {atol:g})")
+
+
+def compare_json(old: str, new: str, rtol: float = RTOL, atol: float = ATOL) -> list[str]:
+    """The differences of meaning between two JSON files (empty: the same).
+
+    Keys (in order), list lengths, strings and booleans must be identical,
+    numbers equal within :func:`numbers_close`; a ``phase_deg`` (and
+    ``phase_std_deg``) beside a ``gain`` below :data:`GAIN_FLOOR` of the
+    file's largest gain, in both files, is not compared: the phase of a zero
+    response is whatever rounding makes it.
+
+    >>> a = '[{"gain": 0.5, "phase_deg": -3.0}, {"gain": 1e-17, "phase_deg": -114.0}]'
+    >>> compare_json(a, a.replace("-114.0", "63.0"))
+    []
+    >>> compare_json(a, a.replace("-3.0", "-3.1"))
+    ['$[0].phase_deg: -3.0 -> -3.1 (beyond rtol 1e-06, atol 1e-12)']
+    """
+    try:
+        a, b = json.loads(old), json.loads(new)
+    except ValueError as exc:
+        return [f"not JSON: {exc}"]
+    floor = GAIN_FLOOR * max(_max_gain(a), _max_gain(b))
+    out: list[str] = []
+    _compare_trees(a, b, "$", floor, rtol, atol, out)
+    return out
+
+
+def compare_files(path: Path, old: str, new: str) -> list[str]:
+    """:func:`compare_json` for ``.json`` files, :func:`compare_texts` for the others."""
+    return compare_json(old, new) if path.suffix == ".json" else compare_texts(old, new)
 
 
 def compare_texts(old: str, new: str, rtol: float = RTOL, atol: float = ATOL) -> list[str]:
@@ -409,7 +494,7 @@ def main(argv=None) -> int:
         if old is None:
             diffs = ["missing"]
         else:
-            diffs = compare_texts(old, text)
+            diffs = compare_files(path, old, text)
         if diffs:
             stale.append(path)
             print(f"differs: {rel} ({len(diffs)} difference(s) of meaning)")
