@@ -44,14 +44,6 @@ NODES: dict[str, str] = {
 }
 
 
-def split_ros_args(argv: list[str]) -> tuple[list[str], list[str]]:
-    """``(own arguments, ['--ros-args', ...])``: rclpy parses everything from ``--ros-args`` on."""
-    if "--ros-args" in argv:
-        i = argv.index("--ros-args")
-        return argv[:i], argv[i:]
-    return list(argv), []
-
-
 def usage(prog: str, what: str, commands: dict[str, tuple[str, str]],
           extra: tuple[str, ...] = ()) -> str:
     """The help text of a dispatcher: ``usage: PROG <what> [options]`` and one line per command."""

@@ -102,3 +102,11 @@ def test_a_node_shuts_down_cleanly_when_its_parent_is_killed(tmp_path):
     _check_child_dies_with(parent, child, signal.SIGKILL)
     text = log.read_text(errors="replace")
     assert "cycles" in text and "Hz" in text, f"no final statistics in the node's log:\n{text[-2000:]}"
+
+
+def test_split_ros_args_keeps_everything_from_ros_args_on():
+    from phaser_ros.ros.processes import ros_args, split_ros_args
+
+    tail = ros_args({"rate_hz": 1000.0, "start_enabled": False}, "-r", "__node:=ctl")
+    assert split_ros_args(["bag", "--rate", "2", *tail]) == (["bag", "--rate", "2"], tail)
+    assert split_ros_args(("bag",)) == (["bag"], [])

@@ -513,7 +513,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    from phaser_ros.cli import split_ros_args
+    from phaser_ros.ros.processes import split_ros_args
 
     argv, ros_args = split_ros_args(list(sys.argv[1:] if argv is None else argv))
     args = _parser().parse_args(argv)

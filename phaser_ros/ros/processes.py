@@ -9,6 +9,8 @@
   loop summary) and SIGKILL after a timeout; on Linux it gets SIGTERM when
   its parent dies (``PR_SET_PDEATHSIG``), so a test run or a benchmark
   killed with SIGTERM or SIGKILL leaves no node running;
+* :func:`ros_args` / :func:`split_ros_args` -- a ``--ros-args`` tail built
+  from parameters, and split off a command line (the bag commands);
 * :func:`node_command` -- what runs a phaser_ros node (``python -c`` or the
   installed ``lib/phaser_ros/<name>`` that ``ros2 run`` starts).
 
@@ -36,6 +38,7 @@ __all__ = [
     "pick_domain_id",
     "child_env",
     "ros_args",
+    "split_ros_args",
     "node_command",
     "NodeProcess",
     "spawn",
@@ -137,6 +140,15 @@ def ros_args(params: dict | None = None, *extra: str) -> list[str]:
             value = "true" if value else "false"
         out += ["-p", f"{key}:={value}"]
     return ["--ros-args", *out] if out else []
+
+
+def split_ros_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """``(own arguments, ['--ros-args', ...])``: rclpy parses everything from ``--ros-args`` on."""
+    argv = list(argv)
+    if "--ros-args" in argv:
+        i = argv.index("--ros-args")
+        return argv[:i], argv[i:]
+    return argv, []
 
 
 def node_command(name: str, args: Sequence[str] = (), executable: bool = False) -> list[str]:
