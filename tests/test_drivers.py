@@ -287,13 +287,16 @@ def test_unparsable_replies_are_counted_and_become_a_fault(sim_backend):
 # --- visa against the emulator: TCP and pty -------------------------------------------
 
 
-@pytest.mark.parametrize("path", ["tcp", "pty"])
+@pytest.mark.parametrize("path, single_write", [("tcp", "auto"), ("tcp", "no"), ("pty", "auto")])
 def test_samples_through_the_emulator_are_the_plant_stepped_with_the_written_commands(
-        emulator, path):
+        emulator, path, single_write):
     emu, server = emulator
     resource = server.resource if path == "tcp" else f"ASRL{server.pty_path}::INSTR"
     # a long reply timeout: this test is about what the samples are, not when they come
-    d = _visa(resource, write_template="VOLT {value:.6f}", timeout_ms=5000.0)
+    # and each exchange waits for its reply (a newer command would replace one not sent yet)
+    d = _visa(resource, write_template="VOLT {value:.6f}", timeout_ms=5000.0, wait_us=1e6,
+              single_write=single_write)
+    assert d.single_write is (single_write == "auto")
     ref = make_transducer("piezo", fs_hz=1000.0)
     try:
         us = [round(2.0 * math.sin(2 * math.pi * k / 50), 6) for k in range(300)]

@@ -96,6 +96,10 @@ class VisaDriver(Driver):
                     "read and discard one reply after each write (instruments that echo or "
                     "acknowledge a set command)"),
         DriverParam("query", "MEAS:POS?", "position query sent after the write each tick"),
+        DriverParam("single_write", "auto",
+                    "send the set command and the query in one write (one system call, one "
+                    "wake-up of the instrument): 'auto' = on stream resources (::SOCKET, ASRL) "
+                    "of a real backend, never with write_reply", choices=("auto", "yes", "no")),
         DriverParam("reply_regex", NUMBER_REGEX,
                     "regular expression searched in the reply; its first group (or the whole "
                     "match) is the reading"),
@@ -151,6 +155,14 @@ class VisaDriver(Driver):
         self.write_template = str(p["write_template"])
         self.write_reply = bool(p["write_reply"])
         self.query_text = str(p["query"])
+        mode = str(p["single_write"])
+        if mode not in ("auto", "yes", "no"):
+            raise ValueError(f"visa.single_write must be auto, yes or no, got {mode!r}")
+        stream = (self.resource.upper().endswith("::SOCKET")
+                  or self.resource.upper().startswith("ASRL"))
+        self.single_write = (not self.write_reply and bool(self.write_template)
+                             and (mode == "yes" or (mode == "auto" and stream
+                                                    and "@sim" not in self.backend)))
         if not self.query_text:
             raise ValueError("visa.query is empty: the driver needs a position query")
         if self.write_template:
@@ -205,6 +217,7 @@ class VisaDriver(Driver):
         self._connected = False
         self._conn_reason = "not opened"
         self._last_ok = 0.0
+        self._pending_since: float | None = None  # oldest request not answered yet (monotonic)
         self._last_failure = ""
         self._in_failure = False
         self._awaiting_reading = False
@@ -273,6 +286,8 @@ class VisaDriver(Driver):
         cond = self._cond
         with cond:
             if command is not None:
+                if self._pending_since is None:
+                    self._pending_since = time.monotonic()
                 self._seq += 1
                 seq = self._seq
                 self._slot = (seq, command)
@@ -298,7 +313,10 @@ class VisaDriver(Driver):
             return f"instrument connection lost ({self._conn_reason}); reconnecting"
         if self._awaiting_reading:
             return "instrument reconnected; waiting for its first valid reading"
-        quiet = time.monotonic() - self._last_ok
+        # quiet: how long the oldest request not answered yet has waited (a loop that asks
+        # nothing -- a stall, a pause -- does not make the instrument faulty)
+        since = self._pending_since
+        quiet = 0.0 if since is None else time.monotonic() - since
         if quiet > self.fault_timeout_s or self._failed_in_row >= self.failures_to_fault:
             return (f"no valid reading for {quiet:.3f} s ({self._failed_in_row} failed exchanges)"
                     + (f" (last: {self._last_failure})" if self._last_failure else ""))
@@ -490,14 +508,24 @@ class VisaDriver(Driver):
             written = seq
             t_start = time.perf_counter()
             try:
-                if self.write_template:
+                if not self.write_template:
+                    self._last_written = u
+                    reply = inst.query(self.query_text)
+                elif not self.single_write:
                     inst.write(self.write_template.format(value=self.cscale * u + self.coffset))
                     self._last_written = u
                     if self.write_reply:
                         inst.read()
+                    reply = inst.query(self.query_text)
                 else:
+                    # the set command and the query in one write: one system call, and one
+                    # wake-up of the instrument's reader instead of two
+                    inst.write_raw((self.write_template.format(value=self.cscale * u
+                                                               + self.coffset)
+                                    + self.write_termination + self.query_text
+                                    + self.write_termination).encode(inst.encoding))
                     self._last_written = u
-                reply = inst.query(self.query_text)
+                    reply = inst.read()
             except errors as exc:
                 if exc.error_code == timeout_code:
                     self.reply_timeouts += 1
@@ -539,6 +567,7 @@ class VisaDriver(Driver):
             self.exchanges += 1
             self.exchange_us.append((time.perf_counter() - t_start) * 1e6)
             self._last_ok = time.monotonic()
+            self._pending_since = None
             self._awaiting_reading = False
             if self._in_failure:
                 self._in_failure = False

@@ -126,6 +126,7 @@ class InstrumentPlant:
         self.ticks_without_sample = 0
         self.resets_refused = 0
         self._fault = ""
+        self._fault_first = ""
         self._fault_t0 = 0.0
         self._fault_c0 = 0
         self._ticks = 0
@@ -144,12 +145,16 @@ class InstrumentPlant:
                 self.faults += 1
                 self._fault_t0 = self._ticks
                 self._fault_c0 = self.fault_cycles
+                self._fault_first = fault
             self._fault = fault
             self.fault_cycles += 1
             u = self.safe()
         elif self._fault:
+            what = self._fault_first
+            if self._fault.split(" for ")[0] != what.split(" for ")[0]:
+                what += f"; then {self._fault}"
             self._ended.append((self._ticks - self._fault_t0, self.fault_cycles - self._fault_c0,
-                                self._fault))
+                                what))
             self._fault = ""
         self.applied = u
         sample = self.driver.exchange(u)
