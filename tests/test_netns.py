@@ -1,28 +1,44 @@
 """The graph split over a network: two network namespaces joined by a veth pair.
 
 Each namespace is a "machine" with its own loopback and one interface on a
-private /24 (IPv6 off, so nothing but ROS talks on the link). All nodes run
-with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` plus ``ROS_STATIC_PEERS`` =
-the other side's address (discovery is unicast: the ROS 2 "Improved Dynamic
-Discovery" table, different hosts, LOCALHOST with static peers) and
-``FASTDDS_BUILTIN_TRANSPORTS=UDPv4`` (no shared memory, which would bypass
-the link between processes of one host).
+private /24 (IPv6 off, so nothing but ROS talks on the link); nothing the
+nodes send leaves loopback and those two namespaces.
 
 Properties checked (real nodes, real DDS):
 
-* (a) actuator + controller on one side, monitor + setpoint (+ the probe)
-  on the other: the monitor's ``hysteresis_metrics`` arrive, and their
-  steady-state L, M and lag equal those of the same run with every node on
-  one side (medians over the steady loops) within the run spread (the larger
-  loop-to-loop range of the two runs); the traffic crossed the link
-  (packet counters of the veth ends) and none of it was multicast;
+* (s) two hosts discover each other with ``ROS_AUTOMATIC_DISCOVERY_RANGE``
+  unset -- SUBNET, the ROS 2 default, which the nodes now respect: the
+  actuator on one side, the controller and a probe on the other; the loop
+  closes over the link (the actuator reports commands, the probe receives
+  its displacements), discovery was multicast on the link (SUBNET: the
+  participants joined 239.255.0.1 on the veth ends), the nodes logged the range and ``/diagnostics`` ("<node>:
+  runtime") says SUBNET, the UDP-only profile and no shared memory; in a
+  user namespace (unprivileged) the loop nodes' nice -20 is refused, logged
+  at WARN, and they run on;
+* (a) with ``LOCALHOST`` plus ``ROS_STATIC_PEERS`` = the other side's address
+  (unicast discovery: the ROS 2 "Improved Dynamic Discovery" table,
+  different hosts, LOCALHOST with static peers) and
+  ``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``: actuator + controller on one side,
+  monitor + setpoint (+ the probe) on the other; the monitor's
+  ``hysteresis_metrics`` arrive, and their steady-state L, M and lag equal
+  those of the same run with every node on one side (medians over the
+  steady loops) within the run spread (the larger loop-to-loop range of the
+  two runs); the traffic crossed the link (packet counters of the veth
+  ends) and discovery was unicast (no multicast group joined on the link);
 * (b) the actuator alone on the other side, the loop over the link:
   ``phaser-ros bench loop --actuator-netns`` closes the loop and reports its
   figures (rate, latency p50/p99, skipped cycles; docs/nodes.md "Across machines"
   has them beside the one-host figures).
 
-Skipped, saying why, where the process is not root or ``ip netns`` /
-veth pairs are not available. The namespaces are removed at teardown.
+Two ways to make the namespaces: as root, named ones (``ip netns add``), which
+(b) needs (``bench loop --actuator-netns NAME`` runs ``ip netns exec``);
+otherwise, unprivileged, a user namespace (``unshare --user --map-root-user
+--net``) holding the first network namespace and a second one made inside it,
+each held by a sleeping process and entered with ``nsenter`` -- (a) and (s) run
+that way, (b) skips saying why. ``PHASER_TEST_NETNS=userns`` forces the user
+namespaces also as root. Where neither works (no ``ip``/``unshare``, user
+namespaces disabled), every test here skips with the reason. The namespaces
+are removed at teardown.
 """
 
 from __future__ import annotations
@@ -49,85 +65,167 @@ SKIP_LOOPS = 2
 #: lag 1.22..1.33 deg: the loop's timing (feedback waits, overruns) depends on the machine's load
 RUN_TO_RUN = 0.3
 TIMEOUT_S = 60.0
-SINE = {"kind": "sine", "amplitude": 2.0, "frequency_hz": 4.0, "start_signal": False,
+SINE = {"kind": "sine", "amplitude": 2.0, "frequency_hz": 4.0, "autostart": False,
         # tick 500 us after each ms: the sample crosses the link (~200-250 us) and reaches the
         # controller (ticks at 200 us) a whole tick early, never just after its tick
         "phase_us": 500.0}
+#: the RTPS discovery multicast group (spec 9.6.1.4.1) SUBNET participants join
+DDS_GROUP = "239.255.0.1"
+#: environment variable forcing the namespaces' kind: "ipnetns" (root) or "userns"
+BACKEND_ENV = "PHASER_TEST_NETNS"
 
 
-def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30, check=check)
+def _run(cmd: list[str], check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=30, check=check,
+                          stdin=subprocess.DEVNULL)
 
 
 class Link:
-    """Two network namespaces ``a`` and ``b`` joined by a veth pair (addresses ``addr``)."""
+    """Two network namespaces ``a`` and ``b`` joined by a veth pair (addresses ``addr``).
 
-    def __init__(self) -> None:
+    Parameters
+    ----------
+    backend : {"ipnetns", "userns"}
+        Named namespaces (``ip netns``, root) or a user namespace holding two
+        network namespaces (no privilege), see the module docstring.
+    """
+
+    def __init__(self, backend: str) -> None:
+        if backend not in ("ipnetns", "userns"):
+            raise ValueError(f"unknown netns backend {backend!r}")
+        self.backend = backend
         tag = f"{os.getpid() % 10000}{random.randrange(100):02d}"
         self.ns = {"a": f"phr{tag}a", "b": f"phr{tag}b"}
         self.dev = {"a": f"phv{tag}a", "b": f"phv{tag}b"}
         net = random.randrange(1, 250)
         self.addr = {"a": f"10.213.{net}.1", "b": f"10.213.{net}.2"}
+        self._holders: dict[str, subprocess.Popen] = {}
+
+    @property
+    def named(self) -> bool:
+        """True if ``ns`` names the namespaces for ``ip netns exec`` (root backend)."""
+        return self.backend == "ipnetns"
+
+    def prefix(self, side: str) -> list[str]:
+        """The command prefix that runs a program on ``side``."""
+        if self.named:
+            return ["ip", "netns", "exec", self.ns[side]]
+        return ["nsenter", "-t", str(self._holders[side].pid), "-U", "-n", "--"]
+
+    def _in(self, side: str, *cmd: str, check: bool = True) -> subprocess.CompletedProcess:
+        return _run([*self.prefix(side), *cmd], check=check)
+
+    def _hold(self, cmd: list[str]) -> subprocess.Popen:
+        # unshare and nsenter exec the sleep: the holder's pid is in the namespaces
+        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE, text=True, start_new_session=True)
+        ns_net = os.readlink("/proc/self/ns/net")
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                raise OSError(f"{' '.join(cmd)} exited {proc.returncode}: "
+                              f"{proc.stderr.read().strip()}")
+            try:
+                if os.readlink(f"/proc/{proc.pid}/ns/net") != ns_net:
+                    return proc
+            except OSError:
+                pass
+            time.sleep(0.02)
+        proc.kill()
+        raise OSError(f"{' '.join(cmd)} did not enter a new network namespace in 10 s")
 
     def up(self) -> None:
+        if self.named:
+            for side in "ab":
+                _run(["ip", "netns", "add", self.ns[side]])
+            _run(["ip", "link", "add", self.dev["a"], "netns", self.ns["a"], "type", "veth",
+                  "peer", "name", self.dev["b"], "netns", self.ns["b"]])
+        else:
+            self._holders["a"] = self._hold(["unshare", "--user", "--map-root-user", "--net",
+                                             "--", "sleep", "86400"])
+            self._holders["b"] = self._hold([*self.prefix("a"), "unshare", "--net", "--",
+                                             "sleep", "86400"])
+            self._in("a", "ip", "link", "add", self.dev["a"], "type", "veth", "peer", "name",
+                     self.dev["b"], "netns", str(self._holders["b"].pid))
         for side in "ab":
-            _ip("netns", "add", self.ns[side])
-        _ip("link", "add", self.dev["a"], "netns", self.ns["a"], "type", "veth",
-            "peer", "name", self.dev["b"], "netns", self.ns["b"])
-        for side in "ab":
-            ns = self.ns[side]
-            subprocess.run(["ip", "netns", "exec", ns, "sysctl", "-qw",
-                            "net.ipv6.conf.all.disable_ipv6=1",
-                            "net.ipv6.conf.default.disable_ipv6=1"],
-                           capture_output=True, text=True, timeout=30, check=True)
-            _ip("-n", ns, "addr", "add", f"{self.addr[side]}/24", "dev", self.dev[side])
-            _ip("-n", ns, "link", "set", "lo", "up")
-            _ip("-n", ns, "link", "set", self.dev[side], "up")
+            self._in(side, "sysctl", "-qw", "net.ipv6.conf.all.disable_ipv6=1",
+                     "net.ipv6.conf.default.disable_ipv6=1")
+            self._in(side, "ip", "addr", "add", f"{self.addr[side]}/24", "dev", self.dev[side])
+            self._in(side, "ip", "link", "set", "lo", "up")
+            self._in(side, "ip", "link", "set", self.dev[side], "up")
 
     def down(self) -> None:
-        for side in "ab":
-            _ip("netns", "del", self.ns[side], check=False)  # removes the veth end too
+        if self.named:
+            for side in "ab":
+                _run(["ip", "netns", "del", self.ns[side]], check=False)  # the veth end too
+        for proc in self._holders.values():  # the last process in a namespace removes it
+            proc.kill()
+            proc.wait(timeout=10)
+        self._holders.clear()
 
     def peer(self, side: str) -> str:
         return self.addr["b" if side == "a" else "a"]
 
     def counters(self, side: str) -> dict:
         """RX/TX packets and RX multicast of the side's veth end (``ip -s -j link``)."""
-        done = _ip("-n", self.ns[side], "-s", "-j", "link", "show", self.dev[side])
+        done = self._in(side, "ip", "-s", "-j", "link", "show", self.dev[side])
         stats = json.loads(done.stdout)[0]["stats64"]
         return {"rx": stats["rx"]["packets"], "tx": stats["tx"]["packets"],
                 "rx_multicast": stats["rx"]["multicast"]}
 
+    def groups(self, side: str) -> set[str]:
+        """IPv4 multicast groups joined on the side's veth end (``ip maddr``): a participant
+        with multicast discovery (SUBNET) joins 239.255.0.1; unicast discovery joins none.
+        (The veth driver does not count received multicast packets: its rx multicast
+        counter stays 0 whatever arrives.)"""
+        done = self._in(side, "ip", "-4", "maddr", "show", "dev", self.dev[side])
+        return {w.split()[1] for w in done.stdout.splitlines() if w.strip().startswith("inet ")}
+
     def env(self, side: str, domain_id: int | None = None) -> dict:
+        """LOCALHOST with the other side as static peer, UDPv4 builtin transports (test a)."""
         extra = {"ROS_STATIC_PEERS": self.peer(side), "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
         if domain_id is not None:
             extra["ROS_DOMAIN_ID"] = str(domain_id)
         return ros_env(extra)
 
 
-def _why_no_netns() -> str | None:
-    if os.geteuid() != 0:
-        return "network namespaces need root (ip netns add); not root here"
+def _backend() -> tuple[str | None, str]:
+    """The namespaces' kind to use here and why (None: neither works, with the reason)."""
+    forced = os.environ.get(BACKEND_ENV, "").strip()
+    if forced and forced not in ("ipnetns", "userns"):
+        return None, f"{BACKEND_ENV}={forced!r}: use ipnetns or userns"
     if shutil.which("ip") is None:
-        return "iproute2 ('ip') is not installed"
-    probe = Link()
-    try:
-        probe.up()
-    except (subprocess.CalledProcessError, OSError) as exc:
-        detail = getattr(exc, "stderr", "") or str(exc)
-        return f"cannot create network namespaces / a veth pair here: {detail.strip()}"
-    finally:
-        probe.down()
-    return None
+        return None, "iproute2 ('ip') is not installed"
+    tried = []
+    for kind in ([forced] if forced else ["ipnetns", "userns"]):
+        if kind == "ipnetns" and os.geteuid() != 0:
+            tried.append("ip netns: needs root (not root here)")
+            continue
+        if kind == "userns" and (shutil.which("unshare") is None or shutil.which("nsenter")
+                                 is None):
+            tried.append("user namespaces: unshare/nsenter (util-linux) not installed")
+            continue
+        probe = Link(kind)
+        try:
+            probe.up()
+        except (subprocess.CalledProcessError, OSError, subprocess.TimeoutExpired) as exc:
+            detail = getattr(exc, "stderr", "") or str(exc)
+            tried.append(f"{kind}: cannot create the namespaces / a veth pair: {detail.strip()}")
+            continue
+        finally:
+            probe.down()
+        return kind, ""
+    return None, "; ".join(tried)
 
 
 @pytest.fixture(scope="module")
 def link():
-    reason = _why_no_netns()
-    if reason:
-        pytest.skip(reason)
-    net = Link()
+    kind, reason = _backend()
+    if kind is None:
+        pytest.skip(f"no network namespaces here: {reason}")
+    net = Link(kind)
     net.up()
+    sys.stdout.write(f"\nnetwork namespaces: {kind}\n")
     yield net
     net.down()
 
@@ -142,25 +240,27 @@ def started(tmp_path):
 
 
 def _run_in(link: Link, side: str, name: str, argv: list[str], log_dir: Path,
-            registry: list, domain_id: int | None = None) -> NodeProcess:
+            registry: list, domain_id: int | None = None, env: dict | None = None
+            ) -> NodeProcess:
     log_dir.mkdir(parents=True, exist_ok=True)
     log_path = log_dir / f"{name}-{side}-{time.monotonic_ns()}.log"
     with open(log_path, "wb") as log:
-        proc = subprocess.Popen(["ip", "netns", "exec", link.ns[side], sys.executable, *argv],
-                                env=link.env(side, domain_id), stdin=subprocess.DEVNULL, stdout=log,
+        proc = subprocess.Popen([*link.prefix(side), sys.executable, *argv],
+                                env=env if env is not None else link.env(side, domain_id),
+                                stdin=subprocess.DEVNULL, stdout=log,
                                 stderr=subprocess.STDOUT, cwd=str(REPO), start_new_session=True)
     node = NodeProcess(f"{name}@{side}", proc, log_path)
     registry.append(node)
     return node
 
 
-def _node(link, side, name, params, log_dir, registry, domain_id) -> NodeProcess:
+def _node(link, side, name, params, log_dir, registry, domain_id, env=None) -> NodeProcess:
     code = f"import sys\nfrom phaser_ros.nodes.{name} import main\nsys.exit(main())\n"
     args = ["--ros-args"]
     for key, value in params.items():
         value = ("true" if value else "false") if isinstance(value, bool) else value
         args += ["-p", f"{key}:={value}"]
-    return _run_in(link, side, name, ["-c", code, *args], log_dir, registry, domain_id)
+    return _run_in(link, side, name, ["-c", code, *args], log_dir, registry, domain_id, env)
 
 
 PROBE = r"""
@@ -185,6 +285,71 @@ with RosProbe("netns_probe") as probe:
     print("RESULT " + json.dumps([[m.loop_index, m.arc_length, m.average_measure, m.lag_deg]
                                   for m in metrics.items[:loops]]), flush=True)
 """
+
+
+SUBNET_PROBE = r"""
+import json, sys
+from phaser_ros.ros.runtime import configure_middleware
+print(configure_middleware(), flush=True)  # the nodes' transports for the probe too
+from msg_defs.msg import StampedScalar
+from phaser_ros.ros.qos import CONTROL_QOS
+from phaser_ros.ros.testing import RosProbe
+
+timeout = float(sys.argv[1])
+with RosProbe("netns_subnet_probe") as probe:
+    disp = probe.record(StampedScalar, "displacement", CONTROL_QOS)
+    diags = probe.diagnostics()
+    def closed():
+        act, ctl = diags.latest.get("actuator: command"), diags.latest.get("controller: feedback")
+        return (len(disp) > 500 and act is not None and act[0] == "OK" and "fresh" in act[1]
+                and ctl is not None and ctl[0] == "OK"
+                and "actuator: runtime" in diags.latest and "controller: runtime" in diags.latest)
+    probe.wait_for(closed, timeout, "the loop closed over the link")
+    names = ("actuator: command", "controller: feedback", "actuator: runtime", "controller: runtime")
+    print("RESULT " + json.dumps({"displacements": len(disp),
+                                  **{n: list(diags.latest[n]) for n in names}}), flush=True)
+"""
+
+
+def test_two_hosts_discover_each_other_with_the_range_unset(link, tmp_path, started):
+    """SUBNET, the ROS 2 default, with nothing set: multicast discovery over the link."""
+    env = ros_env({"ROS_AUTOMATIC_DISCOVERY_RANGE": None, "ROS_STATIC_PEERS": None,
+                   "FASTDDS_BUILTIN_TRANSPORTS": None, "ROS_DOMAIN_ID": "13"})
+    assert "ROS_AUTOMATIC_DISCOVERY_RANGE" not in env
+    before = {side: link.counters(side) for side in "ab"}
+    assert not any(DDS_GROUP in link.groups(side) for side in "ab")  # no participant yet
+    actuator = _node(link, "a", "actuator", {}, tmp_path, started, None, env)
+    controller = _node(link, "b", "controller", {"mode": "fixed"}, tmp_path, started, None, env)
+    probe = _run_in(link, "b", "probe", ["-c", SUBNET_PROBE, str(TIMEOUT_S)], tmp_path, started,
+                    env=env)
+    try:
+        probe.proc.wait(timeout=TIMEOUT_S + 30)
+    except subprocess.TimeoutExpired:
+        pass
+    out = probe.output()
+    lines = [x for x in out.splitlines() if x.startswith("RESULT ")]
+    assert lines, f"no result from the probe:\n{out[-3000:]}\n{actuator.output()[-2000:]}"
+    result = json.loads(lines[-1][len("RESULT "):])
+    after = {side: link.counters(side) for side in "ab"}
+    groups = {side: link.groups(side) for side in "ab"}
+    for node in (actuator, controller):
+        assert node.alive(), f"{node.name} exited:\n{node.output()[-3000:]}"
+        text = node.output()
+        assert "ROS_AUTOMATIC_DISCOVERY_RANGE unset: SUBNET, the ROS 2 default" in text, text[-2000:]
+        assert "fastdds_udp.xml" in text, text[-2000:]
+        if not link.named:  # a user namespace: no CAP_SYS_NICE; the fallback is told, not fatal
+            assert "nice -20 refused" in text and "WARN" in text, text[-2000:]
+    for name in ("actuator: runtime", "controller: runtime"):
+        level, message, values = result[name]
+        assert level == "OK" and values["Discovery range"] == "SUBNET", result[name]
+        assert values["Fast DDS profile"] == "fastdds_udp.xml", result[name]
+        assert values["Shared-memory segments mapped"] == "0", result[name]
+    # the loop's traffic crossed the link both ways; discovery multicast on it (SUBNET)
+    for side in "ab":
+        assert after[side]["rx"] - before[side]["rx"] > 500, (before, after)
+        assert DDS_GROUP in groups[side], groups
+    sys.stdout.write(f"\nrange unset across the link ({link.backend}): {result['displacements']} "
+                     f"displacements at the probe; veth counters {before} -> {after}\n")
 
 
 def _start_graph(link: Link, placement: dict[str, str], domain_id: int, log_dir: Path,
@@ -228,7 +393,8 @@ def test_metrics_across_the_link_equal_the_one_host_run(link, tmp_path, started)
     # packets into b), all of it unicast
     assert after["b"]["rx"] - before["b"]["rx"] > 1000, (before, after)
     assert after["a"]["rx"] - before["a"]["rx"] > 10, (before, after)
-    assert after["a"]["rx_multicast"] == 0 and after["b"]["rx_multicast"] == 0, after
+    # unicast discovery (LOCALHOST + static peers): no participant joined the multicast group
+    assert not any(DDS_GROUP in link.groups(side) for side in "ab")
 
     net, host = _steady(split), _steady(one_host)
     assert len(net["M"]) >= LOOPS - SKIP_LOOPS and len(host["M"]) >= LOOPS - SKIP_LOOPS
@@ -248,6 +414,9 @@ def test_metrics_across_the_link_equal_the_one_host_run(link, tmp_path, started)
 
 
 def test_bench_loop_with_the_actuator_across_the_link(link, tmp_path, started):
+    if not link.named:
+        pytest.skip("bench loop --actuator-netns runs `ip netns exec NAME`: it needs named "
+                    "namespaces (ip netns add, root); these are user namespaces")
     out = tmp_path / "bench.json"
     before = link.counters("a")
     bench = _run_in(link, "a", "bench", [
@@ -266,5 +435,6 @@ def test_bench_loop_with_the_actuator_across_the_link(link, tmp_path, started):
     assert doc["baseline"]["latency_p50_us"] > 0
     after = link.counters("a")
     # displacements (1 kHz) came over the link into a; nothing multicast
-    assert after["rx"] - before["rx"] > 1000 and after["rx_multicast"] == 0, (before, after)
+    assert after["rx"] - before["rx"] > 1000, (before, after)
+    assert not any(DDS_GROUP in link.groups(side) for side in "ab")  # unicast discovery
     sys.stdout.write(f"\nbench loop, actuator across the link: {json.dumps(ours)}\n")

@@ -15,10 +15,11 @@
 
   Localhost discovery as rmw_fastrtps does it for
   ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (unicast metatraffic on 127.0.0.1,
-  no multicast, 127.0.0.1 as initial peer) -- done here because rmw_fastrtps
-  8.4 replaces the profile's transports with UDP + shared memory for
-  LOCALHOST; phaser_ros.ros.runtime.configure_middleware therefore hands rmw
-  SUBNET together with this profile. Peers with the default transports
+  no multicast, 127.0.0.1 as initial peer), done here because rmw_fastrtps
+  8.4 puts shared memory back for LOCALHOST (also when the user set
+  FASTDDS_BUILTIN_TRANSPORTS=UDPv4: measured, the segments are mapped);
+  phaser_ros.ros.runtime.configure_middleware therefore hands rmw SUBNET
+  together with this profile. Peers with the default transports
   (shared memory + UDP) reach the nodes over UDP.
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">

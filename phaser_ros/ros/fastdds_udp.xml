@@ -1,8 +1,9 @@
 <?xml version="1.0" encoding="UTF-8" ?>
 <!--
-  Fast DDS profile of the phaser_ros nodes for ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET
-  (Fast DDS 2.14, ROS 2 Jazzy): the default discovery, UDPv4 only, no shared
-  memory -- see fastdds_localhost.xml beside this file for why.
+  Fast DDS profile of the phaser_ros nodes for ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET,
+  which is also what an unset range means in ROS 2 Jazzy (and for SYSTEM_DEFAULT):
+  Fast DDS's default discovery (multicast on the subnet), UDPv4 only, no shared
+  memory; see fastdds_localhost.xml beside this file for why.
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
     <transport_descriptors>

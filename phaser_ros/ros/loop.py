@@ -349,7 +349,8 @@ class FixedRateLoop:
         self.deadline = math.nan
         self.stats = CycleStats(rate_hz, history)
         self.error: BaseException | None = None
-        self.rt_status = "not started"
+        self._rt_parts: list[str] | None = None  # what _try_realtime got (None: not started)
+        self._tid = 0  # the loop thread's native id, once it runs
         self._cpu = int(cpu)
         self._cycle = cycle
         self._clock = globals()["clock"] if clock is None else clock
@@ -360,6 +361,24 @@ class FixedRateLoop:
         self._switch_interval_s = switch_interval_s
         self._rt_priority = int(rt_priority)
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    @property
+    def rt_status(self) -> str:
+        """What the loop thread's scheduling request got ("not started" before it runs).
+
+        Under normal scheduling its nice value is read now, not when the thread
+        started: the process may have been reniced since (the loop nodes'
+        ``process_nice``, applied after the node is built)."""
+        parts = self._rt_parts
+        if parts is None:
+            return "not started"
+        out = list(parts)
+        if "SCHED_FIFO priority" not in out[0] or "refused" in out[0]:
+            try:
+                out.insert(1, f"nice {os.getpriority(os.PRIO_PROCESS, self._tid)}")
+            except (AttributeError, OSError):
+                pass
+        return "; ".join(out)
 
     @property
     def running(self) -> bool:
@@ -381,15 +400,11 @@ class FixedRateLoop:
     def _try_realtime(self) -> None:
         """Scheduling of the loop thread (runs on it); the outcome goes to :attr:`rt_status`."""
         parts = []
+        self._tid = threading.get_native_id()
         if self._rt_priority > 0:
             parts.append(set_fifo(self._rt_priority))
         else:
             parts.append("normal scheduling (rt_priority 0)")
-        if "SCHED_FIFO priority" not in parts[0] or "refused" in parts[0]:
-            try:
-                parts.append(f"nice {os.getpriority(os.PRIO_PROCESS, threading.get_native_id())}")
-            except (AttributeError, OSError):
-                pass
         if "SCHED_FIFO priority" not in parts[0] or "refused" in parts[0]:
             if self.slice_s > 0.0:
                 parts.append(set_fair_slice_ns(int(round(self.slice_s * 1e9))))
@@ -400,7 +415,7 @@ class FixedRateLoop:
             except (AttributeError, OSError, ValueError) as exc:
                 parts.append(f"CPU {self._cpu} affinity refused ({exc})")
         parts.append(set_timer_slack_ns(1))
-        self.rt_status = "; ".join(parts)
+        self._rt_parts = parts
 
     def _run(self) -> None:
         self._try_realtime()

@@ -5,12 +5,15 @@ from __future__ import annotations
 import os
 import signal
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import rclpy
 from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
+from .diagnostics import OK, WARN, Check, Status
 from .loop import set_autogroup_nice, set_fifo, set_nice
 from .stamps import set_stamp, stamp_to_ns  # noqa: F401  (re-exported for the nodes)
 
@@ -28,6 +31,13 @@ __all__ = [
     "configure_middleware",
     "fastdds_profile_path",
     "realtime_thread",
+    "Middleware",
+    "MIDDLEWARE",
+    "RuntimeCheck",
+    "shared_memory_segments",
+    "process_nice_spec",
+    "apply_process_scheduling",
+    "weight_threads",
 ]
 
 #: wall clock in ns, the same clock as ROS time when use_sim_time is false.
@@ -146,6 +156,87 @@ def weight_process(nice: int) -> str:
     return "process scheduling: SCHED_OTHER " + "; ".join(parts)
 
 
+#: parameter of the loop nodes (actuator, controller): their process's nice value
+PROCESS_NICE_PARAM = "process_nice"
+#: what :func:`run_node` set for this process's scheduling ("" before; read by RuntimeCheck)
+PROCESS_SCHEDULING = ""
+
+
+def nice_default(env=None) -> int:
+    """Default of the loop nodes' ``process_nice``: ``PHASER_ROS_NICE`` if it is a valid
+    value, else :data:`DEFAULT_NICE` (an invalid value is reported by :func:`run_node`)."""
+    try:
+        return process_nice(env)[0]
+    except ValueError:
+        return DEFAULT_NICE
+
+
+def process_nice_spec():
+    """The ``process_nice`` parameter of the loop nodes (a ``ParamSpec``; read-only).
+
+    Its default is ``PHASER_ROS_NICE`` if set, else -20: on two cores a
+    normally scheduled loop at nice 0 was kept runnable but off the CPU for
+    10-140 ms by a neighbour starting up (docs/benchmarks.md). The setpoint
+    generator and the monitor do not declare it and keep nice 0.
+    """
+    from .params import ParamSpec
+
+    return ParamSpec(PROCESS_NICE_PARAM, nice_default(),
+                     "nice value of the node's process (loop, executor and middleware threads; "
+                     "lowering it needs CAP_SYS_NICE or an RLIMIT_NICE limit, refused: the "
+                     "node runs on at what it got and says so); 0 = leave it. Default: "
+                     f"{NICE_ENV} if set, else {DEFAULT_NICE}", range=(-20, 19), read_only=True)
+
+
+def weight_threads(nice: int) -> str:
+    """Nice value ``nice`` for every thread of this process and, if the process leads its
+    own session, its scheduler autogroup (after ``rclpy.init`` and the node's construction:
+    the middleware's threads exist; threads started later inherit it from their creator).
+
+    Same reasons and privilege as :func:`weight_process`; returns what happened, for the log.
+    """
+    if nice == 0:
+        return f"{PROCESS_NICE_PARAM} 0: process nice value left alone"
+    import threading
+
+    me = threading.get_native_id()
+    before = os.getpriority(os.PRIO_PROCESS, me)
+    parts = [set_nice(nice)]
+    got = os.getpriority(os.PRIO_PROCESS, me)
+    others = failed = 0
+    if got != before:
+        for name in os.listdir("/proc/self/task"):
+            tid = int(name)
+            if tid == me:
+                continue
+            try:
+                os.setpriority(os.PRIO_PROCESS, tid, got)
+                others += 1
+            except ProcessLookupError:
+                pass  # a thread that just ended
+            except OSError:
+                failed += 1
+        parts.append(f"{others} other threads too" + (f" ({failed} refused)" if failed else ""))
+        parts.append(set_autogroup_nice(got))
+    return "process scheduling: SCHED_OTHER " + "; ".join(parts)
+
+
+def apply_process_scheduling(node, prio_granted: bool = False) -> str:
+    """Give the process of ``node`` the nice value of its ``process_nice`` parameter.
+
+    Only nodes that declare the parameter (the loop nodes) are reniced;
+    ``prio_granted`` (the process already runs ``SCHED_FIFO`` through
+    ``PHASER_ROS_RT_PRIORITY``) leaves it alone. Returns the log line ("" if
+    nothing was asked for); kept in :data:`PROCESS_SCHEDULING`.
+    """
+    global PROCESS_SCHEDULING
+    if prio_granted or not node.has_parameter(PROCESS_NICE_PARAM):
+        return ""
+    nice = int(node.get_parameter(PROCESS_NICE_PARAM).value)
+    PROCESS_SCHEDULING = f"{weight_threads(nice)} ({PROCESS_NICE_PARAM} {nice})"
+    return PROCESS_SCHEDULING
+
+
 def realtime_thread(priority: int) -> str:
     """``SCHED_FIFO`` at ``priority`` for the calling thread only (after ``rclpy.init``).
 
@@ -158,14 +249,57 @@ def realtime_thread(priority: int) -> str:
 
 #: environment variable: ``off`` keeps Fast DDS's default transports (shared memory + UDP)
 PROFILE_ENV = "PHASER_ROS_FASTDDS_PROFILE"
-#: the user's own Fast DDS configuration: when any is set, the nodes' profile stays out
-USER_FASTDDS_ENV = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE",
-                    "FASTDDS_BUILTIN_TRANSPORTS", "ROS_STATIC_PEERS")
-_PROFILES = {"LOCALHOST": "fastdds_localhost.xml", "SUBNET": "fastdds_udp.xml"}
+#: the user's own Fast DDS profile files: when one is set, it wins (the nodes' profile stays out)
+USER_PROFILE_ENV = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+#: the Fast DDS variable choosing the builtin transports (``UDPv4`` turns shared memory off)
+BUILTIN_TRANSPORTS_ENV = "FASTDDS_BUILTIN_TRANSPORTS"
+#: ``FASTDDS_BUILTIN_TRANSPORTS`` values that include the shared-memory transport
+SHM_BUILTIN_TRANSPORTS = ("DEFAULT", "DEFAULTV6", "SHM", "LARGE_DATA", "LARGE_DATAV6")
+RANGE_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
+#: the range ROS 2 Jazzy uses when ``ROS_AUTOMATIC_DISCOVERY_RANGE`` is unset
+ROS_DEFAULT_RANGE = "SUBNET"
+_RANGES = ("OFF", "LOCALHOST", "SUBNET", "SYSTEM_DEFAULT")
+_PROFILES = {"LOCALHOST": "fastdds_localhost.xml",
+             "LOCALHOST+peers": "fastdds_localhost_peers.xml", "SUBNET": "fastdds_udp.xml", "SYSTEM_DEFAULT": "fastdds_udp.xml"}
+#: what an abrupt peer costs a publisher over Fast DDS shared memory (for the messages)
+STALL_TEXT = ("a peer that exits abruptly can stall this node's publishers (its loop) ~333 ms "
+              "(Fast DDS shared-memory port health check, eProsima/Fast-DDS issue 6535)")
+
+
+@dataclass
+class Middleware:
+    """What :func:`configure_middleware` decided for this process (read by :class:`RuntimeCheck`).
+
+    Attributes
+    ----------
+    line : str
+        The log line: discovery range and transports, and why.
+    discovery_range : str
+        The range the user asked for (``SUBNET`` when unset, as ROS 2 says).
+    profile : str
+        File name of the phaser_ros Fast DDS profile applied, "" if none.
+    risk : str
+        Why the configuration may keep Fast DDS's shared memory (a ~333 ms
+        stall possible), "" if it does not (the mapped segments are checked
+        too, by :func:`shared_memory_segments`).
+    """
+
+    line: str
+    discovery_range: str
+    profile: str = ""
+    risk: str = ""
+
+
+#: this process's middleware decision (None before :func:`configure_middleware` ran)
+MIDDLEWARE: Middleware | None = None
 
 
 def fastdds_profile_path(discovery_range: str) -> Path:
-    """The Fast DDS XML profile shipped for ``discovery_range`` (``LOCALHOST`` or ``SUBNET``)."""
+    """The Fast DDS XML profile shipped for ``discovery_range``.
+
+    ``LOCALHOST``, ``LOCALHOST+peers`` (localhost discovery plus
+    ``ROS_STATIC_PEERS``), ``SUBNET`` or ``SYSTEM_DEFAULT``.
+    """
     try:
         name = _PROFILES[discovery_range]
     except KeyError:
@@ -177,23 +311,31 @@ def fastdds_profile_path(discovery_range: str) -> Path:
 def configure_middleware(env=None) -> str:
     """Discovery range and Fast DDS transports of a node (call before ``rclpy.init``).
 
-    * ``ROS_AUTOMATIC_DISCOVERY_RANGE`` unset: discovery restricted to the
-      local host; an explicit value is respected.
+    * Discovery: ``ROS_AUTOMATIC_DISCOVERY_RANGE`` as the user set it; unset
+      means ``SUBNET``, the ROS 2 Jazzy default (other hosts on the subnet
+      discover the nodes). Nothing is restricted behind the user's back.
     * Transports: UDPv4 only, no shared memory, through the XML profile
-      shipped beside this module (``fastdds_localhost.xml`` /
-      ``fastdds_udp.xml``, pointed to by ``FASTRTPS_DEFAULT_PROFILES_FILE``).
-      Fast DDS's shared-memory transport lets a writer wait ~333 ms for the
-      port health check of a peer that exited abruptly (eProsima/Fast-DDS
-      issue 6535) -- a loop stall in the node that publishes. rmw_fastrtps
-      8.4 replaces a profile's transports by UDP + shared memory for
-      ``LOCALHOST``, so localhost discovery is done by the profile itself and
-      rmw is handed ``SUBNET`` (the profile keeps discovery and traffic on
-      127.0.0.1).
-    * Left alone (Fast DDS defaults, shared memory included) when the user
-      configured Fast DDS (``FASTRTPS_DEFAULT_PROFILES_FILE``,
-      ``FASTDDS_DEFAULT_PROFILES_FILE``, ``FASTDDS_BUILTIN_TRANSPORTS``),
-      set ``ROS_STATIC_PEERS``, uses another RMW, another range (``OFF``,
-      ``SYSTEM_DEFAULT``), or ``PHASER_ROS_FASTDDS_PROFILE=off``.
+      shipped beside this module, for every range: ``fastdds_udp.xml`` for
+      ``SUBNET`` (and ``SYSTEM_DEFAULT``), ``fastdds_localhost.xml`` for
+      ``LOCALHOST`` (``fastdds_localhost_peers.xml`` with ``ROS_STATIC_PEERS``),
+      pointed to by ``FASTRTPS_DEFAULT_PROFILES_FILE``. Fast DDS's
+      shared-memory transport lets a writer wait ~333 ms for the port health
+      check of a peer that exited abruptly (eProsima/Fast-DDS issue 6535) --
+      a loop stall in the node that publishes. rmw_fastrtps 8.4 adds shared
+      memory back for ``LOCALHOST`` (also when ``FASTDDS_BUILTIN_TRANSPORTS=
+      UDPv4`` is set: measured, the segments are mapped), so for
+      ``LOCALHOST`` the profile does localhost discovery itself and rmw is
+      handed ``SUBNET`` (the profile keeps discovery and traffic on
+      127.0.0.1 and the static peers).
+    * The user's settings win: their own profile file
+      (``FASTRTPS_DEFAULT_PROFILES_FILE``, ``FASTDDS_DEFAULT_PROFILES_FILE``),
+      ``FASTDDS_BUILTIN_TRANSPORTS`` with shared memory (``DEFAULT``, ``SHM``,
+      ``LARGE_DATA``), another RMW, or ``PHASER_ROS_FASTDDS_PROFILE=off``
+      leave the middleware alone; ``FASTDDS_BUILTIN_TRANSPORTS=UDPv4`` with a
+      range other than ``LOCALHOST`` does what the user asked by itself. Where
+      that keeps shared memory, the returned line says a stall is possible
+      (:attr:`Middleware.risk`; the node logs it at WARN and ``/diagnostics``
+      reports it, :class:`RuntimeCheck`).
 
     Parameters
     ----------
@@ -203,39 +345,124 @@ def configure_middleware(env=None) -> str:
     Returns
     -------
     str
-        The line to log (what was set and why).
+        The line to log (what was set and why); the decision is also kept in
+        :data:`MIDDLEWARE`.
     """
+    global MIDDLEWARE
     env = os.environ if env is None else env
-    value = env.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "")
-    if value:
-        line = f"ROS_AUTOMATIC_DISCOVERY_RANGE={value} (set by the environment)"
-        wanted = value.upper()
+    raw = env.get(RANGE_ENV, "").strip()
+    wanted = raw.upper()
+    if raw:
+        line = f"{RANGE_ENV}={raw} (set by the environment)"
     else:
-        line = ("ROS_AUTOMATIC_DISCOVERY_RANGE was unset: discovery restricted to LOCALHOST "
-                "(set it to SUBNET to reach other hosts)")
-        wanted = "LOCALHOST"
+        wanted = ROS_DEFAULT_RANGE
+        line = (f"{RANGE_ENV} unset: {ROS_DEFAULT_RANGE}, the ROS 2 default (other hosts of the "
+                "subnet discover this node; set it to LOCALHOST to stay on this host)")
     rmw = env.get("RMW_IMPLEMENTATION", "") or "rmw_fastrtps_cpp"
-    user = [k for k in USER_FASTDDS_ENV if env.get(k)]
+    files = [k for k in USER_PROFILE_ENV if env.get(k)]
+    builtin = env.get(BUILTIN_TRANSPORTS_ENV, "").strip()
+    peers = env.get("ROS_STATIC_PEERS", "").strip()
+    risk = ""
     if env.get(PROFILE_ENV, "").lower() == "off":
         why = f"{PROFILE_ENV}=off"
+        if rmw == "rmw_fastrtps_cpp" and wanted != "OFF" and not (builtin and not files):
+            risk = f"{PROFILE_ENV}=off: Fast DDS's default transports, shared memory included"
     elif rmw != "rmw_fastrtps_cpp":
-        why = f"RMW_IMPLEMENTATION={rmw}"
-    elif user:
-        why = ", ".join(user) + " set by the environment"
-    elif wanted not in _PROFILES:
-        why = f"no phaser_ros profile for range {wanted}"
+        why = f"RMW_IMPLEMENTATION={rmw}, not Fast DDS"
+    elif files:
+        why = ", ".join(f"{k}={env[k]}" for k in files) + " set by the environment (it wins)"
+    elif wanted == "OFF":
+        why = "no automatic discovery"
+    elif wanted not in _RANGES:
+        why = f"unknown range {raw!r}"
+    elif builtin.upper() in SHM_BUILTIN_TRANSPORTS:
+        why = f"{BUILTIN_TRANSPORTS_ENV}={builtin} set by the environment"
+        risk = f"{BUILTIN_TRANSPORTS_ENV}={builtin} keeps Fast DDS's shared-memory transport"
+    elif builtin and (wanted != "LOCALHOST" or builtin.upper() != "UDPV4"):
+        why = f"{BUILTIN_TRANSPORTS_ENV}={builtin} set by the environment"
+        if wanted == "LOCALHOST":
+            risk = (f"rmw_fastrtps adds shared memory back for LOCALHOST whatever "
+                    f"{BUILTIN_TRANSPORTS_ENV} says")
     else:
-        path = fastdds_profile_path(wanted)
+        key = "LOCALHOST+peers" if wanted == "LOCALHOST" and peers else wanted
+        path = fastdds_profile_path(key)
         env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(path)
-        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"  # the profile does LOCALHOST itself
-        return (f"{line}; Fast DDS transports: UDPv4 only"
-                f"{' on 127.0.0.1' if wanted == 'LOCALHOST' else ''} ({path.name}: no shared "
-                "memory, whose port health check stalls a publisher ~333 ms when a peer "
-                f"exits abruptly; {PROFILE_ENV}=off restores the defaults)")
-    if wanted == "LOCALHOST" and not value:
-        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    return (f"{line}; Fast DDS transports left to the middleware ({why}): with shared memory "
-            "a peer that exits abruptly can stall the loop ~333 ms")
+        where = {"LOCALHOST": " on 127.0.0.1",
+                 "LOCALHOST+peers": " (localhost discovery plus ROS_STATIC_PEERS)"}.get(key, "")
+        note = ""
+        if wanted == "LOCALHOST":
+            env[RANGE_ENV] = "SUBNET"  # the profile does LOCALHOST itself (see above)
+            if builtin:
+                note = (f"; {BUILTIN_TRANSPORTS_ENV}={builtin} alone would not do it with "
+                        "LOCALHOST: rmw_fastrtps adds shared memory back")
+        MIDDLEWARE = Middleware(
+            f"{line}; Fast DDS transports: UDPv4 only{where} ({path.name}: no shared memory, "
+            f"whose port health check stalls a publisher ~333 ms when a peer exits abruptly; "
+            f"your own FASTRTPS_DEFAULT_PROFILES_FILE wins, {PROFILE_ENV}=off restores the "
+            f"defaults){note}", wanted, path.name)
+        return MIDDLEWARE.line
+    text = f"{line}; Fast DDS transports left to the middleware ({why})"
+    if risk:
+        text += f": {risk}, so {STALL_TEXT}"
+    MIDDLEWARE = Middleware(text, wanted, "", risk)
+    return text
+
+
+def shared_memory_segments(pid: int | str = "self") -> list[str]:
+    """Fast DDS shared-memory files mapped by process ``pid`` (``/dev/shm/fastrtps_*`` or
+    ``fastdds_*``, sorted; [] if none or unreadable): the transport whose port health check
+    can stall a publisher, in use or not."""
+    try:
+        with open(f"/proc/{pid}/maps") as f:
+            found = {line.split()[-1] for line in f
+                     if "/dev/shm/fastrtps_" in line or "/dev/shm/fastdds_" in line}
+    except OSError:
+        return []
+    return sorted(found)
+
+
+class RuntimeCheck(Check):
+    """``<node>: runtime``: Fast DDS transports (shared memory or not) and scheduling.
+
+    WARN while the process maps Fast DDS shared memory (the user's settings
+    kept it, :data:`MIDDLEWARE`), saying plainly that an abrupt peer can
+    stall the node ~333 ms; OK otherwise. The values say the discovery
+    range, the profile, the process scheduling and what the loop thread got
+    (a refused ``SCHED_FIFO`` is reported here, the node runs on).
+
+    Parameters
+    ----------
+    loop_status : callable() -> str, optional
+        The loop thread's scheduling (``FixedRateLoop.rt_status``), or None.
+    """
+
+    name = "runtime"
+
+    def __init__(self, loop_status: Callable[[], str | None] | None = None) -> None:
+        self._loop_status = loop_status
+        self._segments: list[str] | None = None
+
+    def run(self, stat: Status, now_s: float) -> None:
+        mw = MIDDLEWARE
+        if self._segments is None or not self._segments:  # mapped once, at participant creation
+            self._segments = shared_memory_segments()
+        shm = self._segments
+        stat.add("Discovery range", mw.discovery_range if mw else os.environ.get(RANGE_ENV, ""))
+        stat.add("Fast DDS profile", (mw.profile or "none (left to the middleware)")
+                 if mw else "not configured by phaser_ros")
+        stat.add("Shared-memory segments mapped", len(shm))
+        stat.add("Process scheduling", PROCESS_SCHEDULING or "left alone")
+        loop = self._loop_status() if self._loop_status is not None else None
+        if loop:
+            stat.add("Loop thread scheduling", loop)
+        if shm:
+            why = (mw.risk or "kept by the middleware's configuration") if mw else "not checked"
+            stat.summary(WARN, f"Fast DDS shared memory in use ({why}): {STALL_TEXT}")
+        else:
+            stat.summary(OK, "Fast DDS without shared memory"
+                         + (f" ({mw.profile})" if mw and mw.profile else ""))
+        if loop and "refused" in loop:
+            stat.merge(OK, "SCHED_FIFO refused: loop at normal scheduling")
 
 
 def run_node(name: str, make_node, args=None, prepare=None, weight: bool = True) -> int:
@@ -255,8 +482,10 @@ def run_node(name: str, make_node, args=None, prepare=None, weight: bool = True)
     prepare : callable, optional
         ``prepare(node, executor)`` before spinning (extra logs, thread set-up).
     weight : bool
-        Ask for the loop nodes' nice value (``PHASER_ROS_NICE``, default -20;
-        see :func:`init`); False for a node without a fixed-rate loop.
+        Give the process the nice value of the node's ``process_nice``
+        parameter if it declares one (the loop nodes: actuator, controller;
+        :func:`apply_process_scheduling`); False leaves it alone whatever the
+        node declares.
 
     Returns
     -------
@@ -268,8 +497,11 @@ def run_node(name: str, make_node, args=None, prepare=None, weight: bool = True)
 
     from rclpy.executors import ExternalShutdownException
 
+    global PROCESS_SCHEDULING
     discovery = configure_middleware()  # before rclpy.init: it reads the environment
-    stop = init(args, weight=weight)  # rclpy.init; SIGINT/SIGTERM request a clean stop
+    # rclpy.init; SIGINT/SIGTERM request a clean stop; SCHED_FIFO if PHASER_ROS_RT_PRIORITY
+    stop = init(args, weight=False)
+    PROCESS_SCHEDULING = stop.rt_status
     node = None
     try:
         try:
@@ -277,9 +509,26 @@ def run_node(name: str, make_node, args=None, prepare=None, weight: bool = True)
         except ValueError as exc:  # bad parameters: say which, exit non-zero
             print(f"{name}: {exc}", file=sys.stderr)
             return 2
-        node.get_logger().info(discovery)
+        log = node.get_logger()
+        shm = shared_memory_segments()  # the participant exists: its transports are set up
+        if shm and MIDDLEWARE is not None and MIDDLEWARE.risk:
+            log.warning(f"{discovery} ({len(shm)} shared-memory segments mapped)")
+        elif shm:
+            log.warning(f"{discovery}; but Fast DDS shared memory is in use ({len(shm)} "
+                        f"segments mapped): {STALL_TEXT}")
+        else:
+            log.info(discovery)
         if stop.rt_status:
-            node.get_logger().info(stop.rt_status)
+            log.info(stop.rt_status)
+        if weight:
+            try:
+                process_nice(os.environ)
+            except ValueError as exc:
+                log.warning(f"{exc}: ignored, {PROCESS_NICE_PARAM} default {DEFAULT_NICE}")
+            granted = "SCHED_FIFO priority" in stop.rt_status and "refused" not in stop.rt_status
+            sched = apply_process_scheduling(node, granted)
+            if sched:
+                (log.warning if "refused" in sched else log.info)(sched)
         executor = make_executor()
         if prepare is not None:
             prepare(node, executor)

@@ -47,6 +47,17 @@ one that subscribes ``command`` and ``controller_state`` and is killed by
 SIGKILL -- ordinary ROS use (command-line tools, scripts that just end).
 ``peers`` counts them, ``peer_failures`` those that did not do their job.
 
+skipped_cycles (controller, actuator)
+    cycles the loop skipped after the warm-up (its ``/diagnostics``
+    "Overruns (skipped cycles)", last report minus the one at the warm-up's end).
+
+``--rt-priority P`` gives the loop nodes (actuator, controller) ``rt_priority``
+P (their loop thread at ``SCHED_FIFO`` P; the bare loop too); unset, their
+default. ``--ab P`` is the scheduling A/B: the soak run in blocks that
+alternate ``rt_priority`` 0 (normal scheduling) and P (ABBA order,
+``--ab-blocks`` blocks per arm, ``--minutes`` per arm in all), each block a
+fresh graph, and the max period and skipped cycles of each arm side by side.
+
 ``crashes`` counts nodes that exited before the end, or did not exit 0.
 ``setpoints_changed`` counts changes of value seen on ``setpoint`` by this
 process (it subscribes to ``setpoint`` at the generator's rate, 100 Hz by
@@ -72,7 +83,7 @@ from phaser_ros.ros.processes import NodeProcess, child_env, pick_domain_id
 from .loop import _spawn_node, host_steal_seconds, machine_info
 
 __all__ = ["main", "rss_kib", "rss_growth", "parse_log", "scheduling", "PEER_CODE",
-           "PEER_KINDS"]
+           "PEER_KINDS", "ab_order", "ab_summary"]
 
 #: peers that join and leave abruptly (run as ``python -c CODE [arg]``); each prints what
 #: it did before it goes
@@ -412,6 +423,113 @@ def _stale(loops: dict) -> tuple[int, int]:
                                                       "Stale episodes that went safe"))
 
 
+def _overruns(loops: dict, name: str) -> int:
+    """'Overruns (skipped cycles)' of ``name``'s latest loop-timing report (0 if none yet)."""
+    v = loops[name].get("loop timing", {}).get("Overruns (skipped cycles)")
+    return int(float(v)) if v is not None else 0
+
+
+def ab_order(blocks: int) -> list[int]:
+    """Arm (0 or 1) of each of ``2 * blocks`` blocks, in ABBA order (a drift in the
+    machine's load falls on both arms alike): 0 1 1 0 0 1 ..."""
+    return [(i + i // 2) % 2 for i in range(2 * blocks)]
+
+
+def ab_summary(reports: list[dict]) -> dict:
+    """One arm's figures over its blocks (soak reports): the longest period and the sums.
+
+    Returns
+    -------
+    dict
+        ``minutes``; per loop node ``max_period_ms`` (over the blocks),
+        ``skipped_cycles`` (sum) and ``skipped_per_minute``; ``loop_stalls``,
+        ``peers``, ``crashes`` (sums); ``bare_loop_max_ms`` (over the blocks).
+    """
+    minutes = sum(r["duration_s"] for r in reports) / 60.0
+    out: dict = {"blocks": len(reports), "minutes": minutes,
+                 "crashes": sum(r["crashes"] for r in reports),
+                 "peers": sum(r["peers"] for r in reports)}
+    for n in ("controller", "actuator"):
+        skipped = sum(r["skipped_cycles"][n] for r in reports)
+        out[n] = {"max_period_ms": max(r["max_period_ms"][n] for r in reports),
+                  "max_period_ms_per_block": [r["max_period_ms"][n] for r in reports],
+                  "skipped_cycles": skipped,
+                  "skipped_per_minute": skipped / minutes if minutes > 0 else math.nan,
+                  "loop_stalls": sum(r["loop_stalls"][n] for r in reports)}
+    bare = [r["bare_loop"]["max_period_ms"] for r in reports if r.get("bare_loop")]
+    out["bare_loop_max_ms"] = max(bare) if bare else math.nan
+    return out
+
+
+def _ab_main(args, argv: list[str]) -> int:
+    """``--ab P``: the soak in alternating blocks, rt_priority 0 and P; print both arms."""
+    import subprocess
+
+    from phaser_ros.nodes.controller import NODE_PARAMETERS
+
+    shipped = next(s.default for s in NODE_PARAMETERS if s.name == "rt_priority")
+    arms = (0, args.ab)
+    block_min = args.minutes / args.ab_blocks
+    # the same options for every block, without the A/B's own
+    keep, skip = [], {"--ab", "--ab-blocks", "--minutes", "--json", "--rt-priority", "--log-dir"}
+    it = iter(argv)
+    for a in it:
+        key = a.split("=", 1)[0]
+        if key in skip:
+            if "=" not in a:
+                next(it, None)
+            continue
+        keep.append(a)
+    log_dir = Path(args.log_dir or tempfile.mkdtemp(prefix="phaser-bench-soak-ab-"))
+    reports: dict[int, list[dict]] = {0: [], 1: []}
+    status = 0
+    for i, arm in enumerate(ab_order(args.ab_blocks)):
+        prio = arms[arm]
+        out = log_dir / f"block{i}-rt{prio}.json"
+        cmd = [sys.executable, "-c", "import sys\nfrom phaser_ros.apps.bench.soak import main\n"
+               "sys.exit(main(sys.argv[1:]))", *keep, "--minutes", repr(block_min),
+               "--rt-priority", str(prio), "--json", str(out),
+               "--log-dir", str(log_dir / f"block{i}")]
+        print(f"soak A/B: block {i + 1}/{2 * args.ab_blocks}, rt_priority {prio}, "
+              f"{block_min:g} min", flush=True)
+        code = subprocess.run(cmd, stdin=subprocess.DEVNULL).returncode
+        if code != 0 or not out.exists():
+            print(f"soak A/B: block {i + 1} failed (exit {code})", file=sys.stderr)
+            status = 1
+            if not out.exists():
+                continue
+        reports[arm].append(json.loads(out.read_text()))
+    if not (reports[0] and reports[1]):
+        return 1
+    summary = {str(arms[a]): ab_summary(reports[a]) for a in (0, 1)}
+    print(f"\nsoak A/B (same run, ABBA blocks of {block_min:g} min; shipped default "
+          f"rt_priority {shipped}):")
+    print(f"{'rt_priority':<13}{'minutes':>8}{'ctl max ms':>12}{'act max ms':>12}"
+          f"{'ctl skipped':>13}{'act skipped':>13}{'/min ctl':>10}{'/min act':>10}"
+          f"{'stalls':>8}{'bare max':>10}{'crashes':>9}")
+    for a in (0, 1):
+        v = summary[str(arms[a])]
+        c, t = v["controller"], v["actuator"]
+        print(f"{arms[a]:<13}{v['minutes']:>8.2f}{c['max_period_ms']:>12.2f}"
+              f"{t['max_period_ms']:>12.2f}{c['skipped_cycles']:>13d}{t['skipped_cycles']:>13d}"
+              f"{c['skipped_per_minute']:>10.1f}{t['skipped_per_minute']:>10.1f}"
+              f"{c['loop_stalls'] + t['loop_stalls']:>8d}{v['bare_loop_max_ms']:>10.2f}"
+              f"{v['crashes']:>9d}")
+    for a in (0, 1):
+        v = summary[str(arms[a])]
+        print(f"rt_priority {arms[a]} per block, max period ms: controller "
+              f"{v['controller']['max_period_ms_per_block']}, actuator "
+              f"{v['actuator']['max_period_ms_per_block']}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(jsonable(
+            {"command": " ".join(["phaser-ros bench soak", *argv]), "shipped_rt_priority": shipped,
+             "block_minutes": block_min, "order": [arms[a] for a in ab_order(args.ab_blocks)],
+             "arms": summary, "blocks": {str(arms[a]): reports[a] for a in (0, 1)}}),
+            indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return status
+
+
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Run the soak (see the module docstring); return 0 if nothing crashed."""
     # One function (~220 lines): argument parsing, then one soak on a live graph (start,
@@ -434,7 +552,21 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     ap.add_argument("--no-baseline", dest="baseline", action="store_false",
                     help="do not run the bare-loop baseline beside the graph (the nodes' "
                          "fixed-rate loop with an empty cycle, same scheduling, no ROS)")
+    ap.add_argument("--rt-priority", type=int, default=None, metavar="P",
+                    help="rt_priority of the loop nodes (SCHED_FIFO P for their loop thread; "
+                         "0 = normal scheduling); default: the nodes' own default")
+    ap.add_argument("--ab", type=int, default=None, metavar="P",
+                    help="scheduling A/B: alternate blocks at rt_priority 0 and P (ros2_control "
+                         "asks SCHED_FIFO 50), --minutes per arm")
+    ap.add_argument("--ab-blocks", type=int, default=2, help="blocks per arm with --ab")
     args = ap.parse_args(argv)
+    for name, v in (("rt-priority", args.rt_priority), ("ab", args.ab)):
+        if v is not None and not 0 <= v <= 99:
+            ap.error(f"--{name} must be in 0..99, got {v!r}")
+    if args.ab is not None:
+        if args.ab < 1 or args.ab_blocks < 1:
+            ap.error("--ab needs a priority >= 1 and --ab-blocks >= 1")
+        return _ab_main(args, list(argv if argv is not None else sys.argv[1:]))
     for name in ("minutes", "sample_s", "rate_hz", "setpoint_rate_hz"):
         v = getattr(args, name)
         if not (math.isfinite(v) and v > 0):
@@ -516,6 +648,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         "setpoint": {"kind": "fig18_continuous", "repeat": True,
                      "rate_hz": args.setpoint_rate_hz},
     }
+    if args.rt_priority is not None:
+        for name in ("actuator", "controller"):
+            params[name]["rt_priority"] = args.rt_priority
     children: dict[str, NodeProcess] = {}
     samples: dict[str, list[tuple[float, float]]] = {n: [] for n in NODES}
     steal: list[tuple[float, float]] = []  # (time.monotonic(), host steal time so far, s)
@@ -533,11 +668,13 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         if args.baseline:
             import subprocess
 
+            bare_env = env if not args.rt_priority else dict(
+                env, PHASER_ROS_RT_PRIORITY=str(args.rt_priority))  # the loop at FIFO P too
             bare = subprocess.Popen(
                 [sys.executable, "-c", "from phaser_ros.apps.bench.soak import _bare_loop_main\n"
                  "_bare_loop_main()", repr(args.startup_timeout_s + args.warmup_s
                                           + args.minutes * 60.0 + 20.0)],
-                env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                env=bare_env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                 stderr=subprocess.STDOUT, text=True, start_new_session=True)
         deadline = time.monotonic() + args.startup_timeout_s
         while seen["n"] < 10:
@@ -552,6 +689,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         time.sleep(args.warmup_s)
         measuring[0] = True
         stalls0 = {n: _stalls(loops, n) for n in loops}
+        overruns0 = {n: _overruns(loops, n) for n in loops}
         episodes0 = _episodes(loops)
         stale0 = _stale(loops)
         if args.churn_s > 0:
@@ -582,6 +720,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             churn.stop()
         time.sleep(2.5)  # two more diagnostics reports: stalls that just ended are in them
         stalls = {n: _stalls(loops, n) - stalls0[n] for n in loops}
+        skipped = {n: _overruns(loops, n) - overruns0[n] for n in loops}
         episodes = _episodes(loops) - episodes0
         stale = [a - b for a, b in zip(_stale(loops), stale0)]
     except RuntimeError as exc:
@@ -655,6 +794,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         "long_periods": long_periods(period_reports, churn.started if churn is not None else [],
                                      steal),
         "loop_stalls": stalls,
+        "skipped_cycles": skipped,
+        "rt_priority": args.rt_priority,
         "safe_episodes": episodes,
         "stale_episodes": stale[0],
         "stale_safe_episodes": stale[1],
@@ -666,7 +807,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     print(f"soak: peers joined and left abruptly: {report['peers']} (every {args.churn_s:g} s; "
           f"{len(report['peer_failures'])} did not do their job); after the warm-up: max loop "
           f"period controller {report['max_period_ms']['controller']:.2f} ms, actuator "
-          f"{report['max_period_ms']['actuator']:.2f} ms; loop stalls (> 50 ms) controller "
+          f"{report['max_period_ms']['actuator']:.2f} ms; skipped cycles controller "
+          f"{skipped['controller']}, actuator {skipped['actuator']}; loop stalls (> 50 ms) "
+          f"controller "
           f"{stalls['controller']}, actuator {stalls['actuator']}; actuator safe-command "
           f"episodes {episodes}; controller stale-feedback episodes {stale[0]} (safe command "
           f"in {stale[1]})")
