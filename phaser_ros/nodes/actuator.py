@@ -16,6 +16,15 @@ write. Service
 ``~/reset`` (``std_srvs/Trigger``) puts the plant back to its initial
 hysteresis state (at rest under the current command) at the next cycle.
 
+Driver (``driver``, read-only): ``sim`` (the default) steps the simulated
+transducer in the loop, as above; ``visa`` drives an instrument through
+PyVISA (``visa.*`` parameters), another name a plug-in of the entry-point
+group ``phaser_ros.drivers`` (:mod:`phaser_ros.ros.instrument`,
+docs/instruments.md). With an instrument, a tick without a new sample
+publishes nothing, and while the driver reports a fault (no valid reading,
+connection lost) the tick applies ``safe_command``, ``actuator: instrument``
+ERROR; the rules below hold for every driver.
+
 A non-finite command is refused (the previous one stays applied) and
 counted; a command beyond the preset's driver limit is passed on (the plant
 saturates physically, as the amplifier would) and counted, visible in
@@ -85,9 +94,10 @@ from std_srvs.srv import Trigger
 
 from msg_defs.msg import StampedScalar
 from phaser_ros.core.supervisor import MissingCommandEstimator, command_for_tick
-from phaser_ros.core.transducer import PRESETS, make_transducer
+from phaser_ros.core.transducer import PRESETS
 from phaser_ros.ros.base import AUTOSTART, PhaserNode, check_phase, monotonic, wall_ns
 from phaser_ros.ros.direct import DirectSubscription
+from phaser_ros.ros.instrument import DRIVER_PARAMETERS, make_plant, plugin_parameters
 from phaser_ros.ros.diagnostics import (
     ERROR,
     OK,
@@ -141,6 +151,7 @@ PARAMETERS = (
     ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics reports", units="s",
               range=(0.05, 60.0), read_only=True),
     AUTOSTART,
+    *DRIVER_PARAMETERS,  # driver (default sim) and visa.* (phaser_ros.ros.instrument)
 )
 
 
@@ -149,7 +160,8 @@ class ActuatorNode(PhaserNode):
 
     def __init__(self, **kwargs) -> None:
         super().__init__("actuator", **kwargs)
-        self.params = LiveParameters(self, PARAMETERS, apply=self._apply, build_initial=False)
+        self.params = LiveParameters(self, PARAMETERS + plugin_parameters(self),
+                                     apply=self._apply, build_initial=False)
         p = self.params.values
         info = PRESETS[p["preset"]]
         rate = p["rate_hz"] or info.fs_hz
@@ -176,14 +188,16 @@ class ActuatorNode(PhaserNode):
 
     # ---------------------------------------------------------------- lifecycle
     def _make_plant(self):
-        """The plant the loop steps (configure): the simulated transducer of ``preset``."""
-        p = self.params.values
-        return make_transducer(p["preset"], fs_hz=self.rate_hz, noise_std=p["noise_std"],
-                               seed=None if p["seed"] < 0 else p["seed"])
+        """The plant the loop steps (configure): ``driver`` -- the simulated transducer of
+        ``preset`` (``sim``) or an instrument (:mod:`phaser_ros.ros.instrument`)."""
+        return make_plant(self, self.params.values, self.rate_hz)
 
     def _release_plant(self) -> None:
         """Let the plant go (cleanup, shutdown, error), after its last safe-command step."""
+        close = getattr(self.plant, "close", None)  # an instrument: safe command, disconnect
         self.plant = None
+        if close is not None:
+            close()
 
     def configure_node(self) -> None:
         p = self.params.values
@@ -435,6 +449,9 @@ class ActuatorNode(PhaserNode):
             self._reset_requested = False
             self.plant.reset(u)
         y = self.plant.step(u)
+        if y != y:  # an instrument without a new sample this tick: nothing published
+            return
+        u = getattr(self.plant, "command", u)  # an instrument: the command the sample followed
         ns = now_ns()
         self._pub_ns, self._y = ns, y
         sec, nsec = divmod(ns, 1_000_000_000)

@@ -134,6 +134,7 @@ class InstrumentPlant:
         self._ended: deque[tuple[int, int, str]] = deque(maxlen=256)
         self._report_error = ""
         self._closed = False
+        self._seen = (0, 0)  # (ticks, ticks without a sample) at the last report
 
     # ------------------------------------------------------------- loop side
     def step(self, u: float) -> float:
@@ -173,9 +174,14 @@ class InstrumentPlant:
         for ev in self.driver.take_events():
             if self.logger is None:
                 continue
-            log = {"error": self.logger.error, "warn": self.logger.warning}.get(
-                ev.level, self.logger.info)
-            log(f"instrument: {ev.message}")
+            # one call site per severity: rclpy refuses a call site whose severity changes
+            text = f"instrument: {ev.message}"
+            if ev.level == "error":
+                self.logger.error(text)
+            elif ev.level == "warn":
+                self.logger.warning(text)
+            else:
+                self.logger.info(text)
 
     def check(self, stat: Status, now_s: float) -> None:
         """``actuator: instrument``: ERROR during a fault and at the report after one."""
@@ -195,14 +201,15 @@ class InstrumentPlant:
                 self.logger.warning(self._report_error)
         fault = self._fault
         ended, self._report_error = self._report_error, ""
+        ticks, without = self._ticks - self._seen[0], self.ticks_without_sample - self._seen[1]
+        self._seen = (self._ticks, self.ticks_without_sample)
         if fault:
             stat.summary(ERROR, f"{fault}: applying the safe command {self.safe():g}")
         elif ended:
             stat.summary(ERROR, ended)
-        elif self.ticks_without_sample and self._ticks and \
-                self.ticks_without_sample > 0.01 * self._ticks:
-            stat.summary(WARN, f"{self.ticks_without_sample} of {self._ticks} ticks without a "
-                               "new sample (replies later than the wait)")
+        elif without > 0.01 * ticks:
+            stat.summary(WARN, f"{without} of {ticks} ticks since the last report without a "
+                               "new sample (replies later than the wait, lost ones)")
         else:
             stat.summary(OK, "instrument answering")
 
