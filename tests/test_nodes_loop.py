@@ -105,10 +105,11 @@ def test_closed_loop_tracks_setpoint_and_steps(spawn_node, probe, inputs):
     assert diags.value("controller: loop timing", "Input mode") == inputs["input_mode"]
     for key in ("Period error p50 (us)", "Period error p99 (us)", "Period error max (us)"):
         assert float(diags.value("controller: loop timing", key)) >= 0.0
-    # the loop thread's scheduling is logged even when nothing was asked for
+    # the loop thread's scheduling is logged: SCHED_FIFO 50 by default, granted or (without
+    # the privilege) refused with normal scheduling
     ctl.stop()
     out = ctl.output()
-    assert "loop thread scheduling: normal scheduling (rt_priority 0)" in out, out[-2000:]
+    assert "loop thread scheduling: SCHED_FIFO priority 50" in out, out[-2000:]
     assert "period error |T - T0| p50" in out
 
 

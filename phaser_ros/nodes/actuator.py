@@ -109,7 +109,7 @@ from phaser_ros.ros.diagnostics import (
 )
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS
-from phaser_ros.ros.runtime import now_ns, run_node
+from phaser_ros.ros.runtime import now_ns, process_nice_spec, rt_priority_spec, run_node
 from phaser_ros.ros.stamps import stamp_to_ns
 from phaser_ros.ros.wire import CdrWriter
 
@@ -135,8 +135,8 @@ PARAMETERS = (
               "loop phase: deadlines phase_us after each multiple of the period on the "
               "host's CLOCK_MONOTONIC (a fixed timing relative to the controller); -1 = not "
               "aligned", units="us", range=(-1.0, 1e6), read_only=True),
-    ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the loop thread; 0 = normal scheduling",
-              range=(0, 99), read_only=True),
+    rt_priority_spec(),  # SCHED_FIFO 50 by default, normal scheduling if refused
+    process_nice_spec(),  # the loop nodes' nice value (runtime.run_node applies it)
     ParamSpec("loop_cpu", -1, "pin the loop thread to this CPU; -1 = no affinity",
               range=(-1, 1023), read_only=True),
     ParamSpec("input_mode", "loop",

@@ -162,7 +162,8 @@ from phaser_ros.ros.diagnostics import (
 from phaser_ros.ros.loop import RingStats
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, SETPOINT_STREAM_QOS, STATE_QOS
-from phaser_ros.ros.runtime import executor_name, now_ns, realtime_thread, run_node
+from phaser_ros.ros.runtime import (executor_name, now_ns, process_nice_spec, realtime_thread,
+                                    rt_priority_spec, run_node)
 from phaser_ros.ros.stamps import stamp_to_ns
 from phaser_ros.ros.wire import CdrWriter
 
@@ -240,8 +241,8 @@ NODE_PARAMETERS = (
               "'extrapolate' (the last two samples of consecutive periods extrapolated one "
               "period: a stale sample, multiplied by the loop gain, kicks the command)",
               choices=("previous", "extrapolate"), read_only=True),
-    ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the loop thread (the executor thread "
-              "gets rt_priority - 1); 0 = normal scheduling", range=(0, 99), read_only=True),
+    rt_priority_spec(executor=True),  # SCHED_FIFO 50 by default, normal scheduling if refused
+    process_nice_spec(),  # the loop nodes' nice value (runtime.run_node applies it)
     ParamSpec("loop_cpu", -1, "pin the loop thread to this CPU; -1 = no affinity",
               range=(-1, 1023), read_only=True),
     ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics reports", units="s",
