@@ -36,6 +36,8 @@ __all__ = [
     "RuntimeCheck",
     "shared_memory_segments",
     "process_nice_spec",
+    "rt_priority_spec",
+    "LOOP_RT_PRIORITY",
     "apply_process_scheduling",
     "weight_threads",
 ]
@@ -160,6 +162,34 @@ def weight_process(nice: int) -> str:
 PROCESS_NICE_PARAM = "process_nice"
 #: what :func:`run_node` set for this process's scheduling ("" before; read by RuntimeCheck)
 PROCESS_SCHEDULING = ""
+
+
+#: the loop nodes' default ``rt_priority``: SCHED_FIFO 50 for the loop thread, as ros2_control's
+#: controller manager asks for its update loop (chosen by ``bench soak --ab 50``: shorter
+#: longest periods and fewer skipped cycles than normal scheduling, docs/deployment.md)
+LOOP_RT_PRIORITY = 50
+
+
+def rt_priority_spec(executor: bool = False):
+    """The loop nodes' ``rt_priority`` parameter (a ``ParamSpec``; read-only, 0..99).
+
+    Default :data:`LOOP_RT_PRIORITY` (50): the loop thread asks for ``SCHED_FIFO``
+    50; without the privilege (no root, no ``CAP_SYS_NICE``, no rtprio limit)
+    the request is refused, the loop runs at normal scheduling (nice
+    ``process_nice``, the 100 us EEVDF slice) and the node says so at WARN
+    and in ``/diagnostics`` (``<node>: runtime``), as ros2_control does.
+    ``executor``: the node's executor thread gets ``rt_priority - 1`` (the
+    controller: a normally scheduled thread preempted while holding the GIL
+    would keep the loop waiting).
+    """
+    from .params import ParamSpec
+
+    extra = " (the executor thread gets rt_priority - 1)" if executor else ""
+    return ParamSpec("rt_priority", LOOP_RT_PRIORITY,
+                     f"SCHED_FIFO priority of the loop thread{extra}; default {LOOP_RT_PRIORITY} "
+                     "as ros2_control's controller manager; refused without the privilege "
+                     "(CAP_SYS_NICE or an rtprio limit): normal scheduling, logged at WARN; "
+                     "0 = normal scheduling", range=(0, 99), read_only=True)
 
 
 def nice_default(env=None) -> int:
