@@ -21,7 +21,8 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["Trace", "mode_color", "error_figure", "error_scale", "lowpass_stretches", "save"]
+__all__ = ["Trace", "mode_color", "error_figure", "error_grid", "error_scale", "lowpass_stretches",
+           "save"]
 
 #: one colour per mode, the same in every figure
 _COLORS = {
@@ -30,7 +31,7 @@ _COLORS = {
     "variable_instantaneous": "tab:cyan", "ideal": "black",
     "feedforward_fixed": "tab:brown", "feedforward_variable": "tab:purple",
     "inverse_preisach": "tab:green", "inverse_preisach_fixed": "tab:olive",
-    "inverse_preisach_variable": "tab:pink", "pi": "tab:red",
+    "inverse_preisach_variable": "tab:pink", "pi": "darkred",
 }
 _SPARE = ("tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
 
@@ -54,6 +55,9 @@ class Trace:
     M_spread: float = math.nan
     t: np.ndarray | None = None
     smooth_hz: float = 0.0
+    #: draw ``y`` against ``r`` (an open loop's input/output loop, ``r`` the input) on its
+    #: own scale instead of the error
+    io: bool = False
 
     @property
     def e(self) -> np.ndarray:
@@ -108,8 +112,11 @@ def lowpass_stretches(x: np.ndarray, t_s: np.ndarray, cutoff_hz: float) -> np.nd
 
 
 def mode_color(label: str, i: int = 0) -> str:
-    """The colour of a mode (a spare one, by index, for unknown labels)."""
-    return _COLORS.get(label, _SPARE[i % len(_SPARE)])
+    """The colour of a mode, or of the mode after the last ", " of a label ("paper loop,
+    fixed"); open loops gray; a spare one, by index, for unknown labels."""
+    if label.startswith("open"):
+        return _COLORS["open_loop"]
+    return _COLORS.get(label) or _COLORS.get(label.rsplit(", ", 1)[-1]) or _SPARE[i % len(_SPARE)]
 
 
 def error_scale(errors: Sequence[np.ndarray], clip_factor: float = 4.0) -> tuple[float, float]:
@@ -147,7 +154,8 @@ def _label_box(ax, text: str, color: str) -> None:
 
 
 def error_figure(title: str, closed: Sequence[Trace], open_loop: Trace | None = None,
-                 over_time: bool = False, units: str = "output units", note: str = ""):
+                 over_time: bool = False, units: str = "output units", note: str = "",
+                 ncols: int = 5):
     """Error loops ``y - r`` against ``r``: the open loop apart, one axes per closed mode.
 
     Parameters
@@ -165,6 +173,8 @@ def error_figure(title: str, closed: Sequence[Trace], open_loop: Trace | None = 
         Units of ``r``, ``y`` and ``M``.
     note : str
         A line printed under the title (what M is averaged over, ...).
+    ncols : int
+        Panels per row (more wrap onto further rows).
 
     Returns
     -------
@@ -173,16 +183,20 @@ def error_figure(title: str, closed: Sequence[Trace], open_loop: Trace | None = 
     import matplotlib.pyplot as plt
 
     panels = ([open_loop] if open_loop is not None else []) + list(closed)
-    n = max(1, len(panels))
-    fig = plt.figure(figsize=(max(9.0, 3.5 * n), 4.6 + (4.4 if over_time else 0.0)))
+    n = min(max(1, len(panels)), ncols)
+    nrows = -(-max(1, len(panels)) // n)
+    h_top = 3.9 * nrows + 0.7
+    fig = plt.figure(figsize=(max(9.0, 3.5 * n), h_top + (4.4 if over_time else 0.0)))
     if over_time:
-        outer = fig.add_gridspec(2, 1, height_ratios=[1.0, 1.05], hspace=0.32,
-                                 top=0.87, bottom=0.07, left=0.085, right=0.98)
-        top_gs = outer[0].subgridspec(1, n, wspace=0.35)
+        outer = fig.add_gridspec(2, 1, height_ratios=[h_top, 4.6], hspace=0.32 / nrows,
+                                 top=1.0 - 1.1 / fig.get_figheight(), bottom=0.07, left=0.085,
+                                 right=0.98)
+        top_gs = outer[0].subgridspec(nrows, n, wspace=0.35, hspace=0.55)
         low_gs = outer[1].subgridspec(2, 1, height_ratios=[1.0, 2.6], hspace=0.06)
     else:
-        top_gs = fig.add_gridspec(1, n, wspace=0.35, top=0.78, bottom=0.13, left=0.07,
-                                  right=0.98)
+        top_gs = fig.add_gridspec(nrows, n, wspace=0.35, hspace=0.55,
+                                  top=1.0 - 1.0 / fig.get_figheight(),
+                                  bottom=0.55 / fig.get_figheight(), left=0.085, right=0.98)
     shown = {id(tr): tr.e_shown for tr in panels}
     lim, top = error_scale([shown[id(tr)] for tr in closed])
     raw_top = max((float(np.nanmax(np.abs(tr.e))) for tr in closed if tr.e.size), default=0.0)
@@ -190,7 +204,7 @@ def error_figure(title: str, closed: Sequence[Trace], open_loop: Trace | None = 
     for j, tr in enumerate(panels):
         is_open = open_loop is not None and tr is open_loop
         color = mode_color(tr.label, j)
-        ax = fig.add_subplot(top_gs[0, j], sharey=None if is_open else first_closed)
+        ax = fig.add_subplot(top_gs[j // n, j % n], sharey=None if is_open else first_closed)
         if not is_open and first_closed is None:
             first_closed = ax
         r_b, e_b, s_b = _broken(tr.t, tr.r, tr.e, shown[id(tr)])
@@ -202,7 +216,7 @@ def error_figure(title: str, closed: Sequence[Trace], open_loop: Trace | None = 
                      else ("open loop: " if is_open else "closed loop: ") + tr.label,
                      fontsize=10, color=color)
         ax.set_xlabel(f"reference r ({units})")
-        if is_open or ax is first_closed:
+        if is_open or ax is first_closed or j % n == 0:
             ax.set_ylabel(f"error y - r ({units})")
         if not is_open:
             ax.set_ylim(-lim, lim)
@@ -221,7 +235,9 @@ def error_figure(title: str, closed: Sequence[Trace], open_loop: Trace | None = 
     if over_time:
         ax_r = fig.add_subplot(low_gs[0])
         ax_e = fig.add_subplot(low_gs[1], sharex=ax_r)
-        ref = next((tr for tr in panels if tr.t is not None), None)
+        # the reference of the run with the most samples received (the fewest gaps)
+        ref = max((tr for tr in panels if tr.t is not None), key=lambda tr: len(tr.t),
+                  default=None)
         if ref is not None:
             ax_r.plot(*_broken(ref.t, ref.t, ref.r), lw=0.7, color="k")
         ax_r.set_ylabel(f"r ({units})")
@@ -244,10 +260,67 @@ def error_figure(title: str, closed: Sequence[Trace], open_loop: Trace | None = 
         ax_e.grid(True, alpha=0.3)
         if drawn:
             ax_e.legend(fontsize=8, loc="upper right", ncol=min(4, len(drawn)))
-    fig.suptitle(title, fontsize=12, y=0.985)
+    fig.suptitle(title, fontsize=12, y=1.0 - 0.12 / fig.get_figheight())
     if note:
-        fig.text(0.5, 0.955 if over_time else 0.915, note, ha="center", va="top", fontsize=8.5,
-                 style="italic")
+        fig.text(0.5, 1.0 - 0.45 / fig.get_figheight(), note, ha="center", va="top",
+                 fontsize=8.5, style="italic")
+    return fig
+
+
+def error_grid(title: str, rows: Sequence[tuple[str, Sequence[Trace]]],
+               units: str = "output units", input_units: str = "input units", note: str = ""):
+    """Error loops on a grid: one row per test (its title first), one axes per trace.
+
+    In each row the error axes share one scale; a trace with ``io`` (an open
+    loop) is drawn as ``y`` against its input ``r`` on its own axes.  ``M``
+    is printed in every axes.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    import matplotlib.pyplot as plt
+
+    n = max(len(trs) for _, trs in rows)
+    fig, axes = plt.subplots(len(rows), n, figsize=(max(9.0, 3.3 * n), 3.3 * len(rows) + 1.2),
+                             squeeze=False)
+    for i, (row_title, trs) in enumerate(rows):
+        err = [tr for tr in trs if not tr.io]
+        lim, top = error_scale([tr.e for tr in err])
+        first = None
+        for j in range(n):
+            ax = axes[i][j]
+            if j >= len(trs):
+                ax.set_visible(False)
+                continue
+            tr = trs[j]
+            color = mode_color(tr.label, j)
+            if tr.io:
+                ax.plot(tr.r, tr.y, lw=0.8, color=color)
+                ax.set_xlabel(f"input u ({input_units})")
+                ax.set_ylabel(f"output y ({units})")
+            else:
+                if first is not None:
+                    ax.sharey(first)
+                else:
+                    first = ax
+                    ax.set_ylabel(f"error y - r ({units})")
+                ax.plot(tr.r, tr.e, lw=0.8, color=color)
+                ax.axhline(0.0, color="k", lw=0.5, alpha=0.5)
+                ax.set_ylim(-lim, lim)
+                ax.set_xlabel(f"reference r ({units})")
+                ax.ticklabel_format(axis="y", style="plain", useOffset=False)
+                if top > lim:
+                    ax.text(0.97, 0.03, f"clipped: |e| up to {top:.2g}", transform=ax.transAxes,
+                            ha="right", va="bottom", fontsize=7)
+            ax.set_title(f"{row_title}: {tr.label}", fontsize=9, color=color)
+            ax.grid(True, alpha=0.3)
+            _label_box(ax, _m_text(tr), color)
+    fig.suptitle(title, fontsize=12, y=0.995)
+    if note:
+        fig.text(0.5, 1.0 - 0.55 / fig.get_figheight(), note, ha="center", va="top",
+                 fontsize=8.5, style="italic")
+    fig.tight_layout(rect=(0, 0, 1, 1.0 - 0.75 / fig.get_figheight()))
     return fig
 
 

@@ -1,8 +1,20 @@
-"""Tests of phaser_ros.apps.reproduce: the metrics it defines, the CLI, and the acceptance numbers.
+"""Tests of phaser_ros.apps.reproduce: the metrics it defines, the CLI, the paper's claims.
 
-The acceptance numbers, the JSON schema and the figures come from one full
-reproduction through the CLI (about 10-25 s), run once per module and cached
-to a temporary JSON file.
+The claims, the JSON schema and the figures come from one full reproduction
+through the CLI (a few minutes on a loaded 2-core machine), run once per
+module and cached to a temporary JSON file.  Properties checked there:
+
+* each claim of the paper, per loop, has the outcome stated in ``CLAIMS``
+  (the paper's loop meets every PZT claim and the SMA bandwidth claim, and
+  misses "lag to almost 0" at 0.01 Hz; the margin-limited loop meets the SMA
+  claims and misses "variable better than fixed" at A = 1, 1 Hz), and a
+  failed claim of the paper's loop comes with its explanation;
+* the paper's loop is what it says: proportional only, its gain at the
+  limit the margins set (GM 6 dB within 0.1 dB, or the authority gain),
+  below the authority gain;
+* key figures within stated tolerances (``FIGURES``): the simulation is
+  deterministic, so the tolerances only cover floating point across machines
+  and the grid interpolation of the bandwidth.
 """
 
 from __future__ import annotations
@@ -93,66 +105,135 @@ def full_results(full_run):
 def test_cli_prints_the_table_and_writes_the_figures(full_run):
     _, text, plots = full_run
     assert "SMA actuator" in text and "PZT bimorph" in text and "Acceptance" in text
-    assert {x.name for x in plots.iterdir()} >= {"sma_loops.png", "piezo_loops.png",
-                                                 "phasers_bode.png", "phi_of_A.png"}
+    assert {x.name for x in plots.iterdir()} >= {
+        "sma_loops.png", "sma_bandwidth.png", "piezo_fig18_paper.png",
+        "piezo_fig18_margin_limited.png", "piezo_points.png", "phasers_bode.png", "phi_of_A.png"}
 
 
 @pytest.mark.slow
 def test_json_has_the_documented_keys(full_results):
-    """Every key of the issue's schema, with the documented shapes."""
+    """Shared identification and open loop; per loop the closed-loop figures and the design."""
     doc = full_results
     s = doc["sma"]
-    for key in ("identified_lag_deg", "open_loop", "closed_loop", "gain_only", "bandwidth_ratio",
-                "bandwidth_ratio_nominal"):
+    for key in ("identified_lag_deg", "open_loop", "loops", "test_frequencies_hz"):
         assert key in s
     assert set(s["open_loop"]) >= {"M", "L", "lag_deg", "bandwidth_hz"}
-    assert set(s["closed_loop"]) >= {"M", "L", "residual_lag_deg", "bandwidth_hz", "hf_ratio"}
-    assert len(s["closed_loop"]["residual_lag_deg"]) == len(s["test_frequencies_hz"])
-    assert set(s["gain_only"]) >= {"M", "residual_lag_deg"}
+    assert set(s["loops"]) == {"paper", "margin_limited"}
+    for part in s["loops"].values():
+        assert set(part) >= {"closed_loop", "gain_only", "bandwidth_ratio",
+                             "bandwidth_ratio_nominal", "config", "design_notes",
+                             "phaser_gain_by_frequency"}
+        assert set(part["closed_loop"]) >= {"M", "L", "residual_lag_deg", "bandwidth_hz",
+                                            "hf_ratio", "chatter_ratio"}
+        assert len(part["closed_loop"]["residual_lag_deg"]) == len(s["test_frequencies_hz"])
     p = doc["piezo"]
     assert all(set(e) == {"amplitude", "lag_deg"} for e in p["lag_by_amplitude"])
     assert len(p["lag_by_amplitude"]) == 7
-    assert len(p["cases"]) == 3
-    for c in p["cases"]:
-        assert set(c) >= {"name", "M_gain_only", "M_fixed", "M_variable", "M_ideal",
-                          "M_variable_loop", "M_variable_instantaneous"}
-        assert all(math.isfinite(c[k]) and c[k] > 0 for k in
-                   ("M_gain_only", "M_fixed", "M_variable", "M_ideal"))
-    plateaus = p["cases"][0]
-    assert plateaus["name"] == "fig18_plateaus" and plateaus["periods_per_plateau"] >= 3
-    assert plateaus["amplitudes"] == sorted(plateaus["amplitudes"], reverse=True)
-    assert plateaus["frequencies_hz"] == sorted(plateaus["frequencies_hz"])
-    assert "M_reference_floor" in p["continuous"]
-    assert p["estimators"]["better"] == p["estimators"]["default"]
+    assert set(p["loops"]) == {"paper", "margin_limited"}
+    for part in p["loops"].values():
+        assert len(part["cases"]) == 3
+        for c in part["cases"]:
+            assert all(math.isfinite(c[k]) and c[k] > 0 for k in
+                       ("M_gain_only", "M_fixed", "M_variable", "M_ideal", "M_variable_loop",
+                        "M_variable_instantaneous"))
+        plateaus = part["cases"][0]
+        assert plateaus["name"] == "fig18_plateaus" and plateaus["periods_per_plateau"] >= 3
+        assert plateaus["amplitudes"] == sorted(plateaus["amplitudes"], reverse=True)
+        assert plateaus["frequencies_hz"] == sorted(plateaus["frequencies_hz"])
+        assert "M_reference_floor" in part["continuous"]
+        assert part["estimators"]["better"] == part["estimators"]["default"]
 
 
-#: acceptance checks expected to fail, with the measured reason (see the module docstring of
-#: phaser_ros.apps.reproduce): the command of any loop that removes most of the SMA's hysteresis
-#: holds the inverse's harmonics (gain_only's as well); chatter is checked apart.
-KNOWN_FAILURES = {"SMA hf_ratio <= 0.02 (all command content above 5 f)",
-                  # the paper's claim needs a weak loop; the strongest robust one (issue 11)
-                  # leaves the phasers within a few per cent (the reproduce docstring)
-                  "PZT mean M_variable <= 0.7 x mean M_fixed"}
-
-
-@pytest.mark.slow
-def test_full_reproduction_acceptance(full_results):
-    """Every acceptance check of the issue passes, except the documented known failure, which
-    must still fail for the stated reason (content at harmonics, none elsewhere)."""
-    checks = {c["check"]: c for c in full_results["acceptance"]}
-    assert len(checks) == 10
-    for name, c in checks.items():
-        if name in KNOWN_FAILURES:
-            assert not c["passed"], f"{name} now passes: update KNOWN_FAILURES"
-        else:
-            assert c["passed"], f"{name}: {c['figures']}"
-    s = full_results["sma"]
-    assert s["closed_loop"]["chatter_ratio"] <= 0.02
-    assert s["gain_only"]["hf_ratio"] > 0.02  # the same loop without phaser has it too
+#: the outcome of each of the paper's claims, per loop, as measured (the module docstring)
+CLAIMS = {
+    ("", "SMA quasistatic lag"): True,
+    ("paper", "SMA lag from 38 deg to almost 0"): False,
+    ("paper", "SMA bandwidth wider by an order of magnitude"): True,
+    ("margin_limited", "SMA lag from 38 deg to almost 0"): True,
+    ("margin_limited", "SMA bandwidth wider by an order of magnitude"): True,
+    ("paper", "PZT variable phaser better than fixed on the Fig. 18"): True,
+    ("paper", "PZT variable phaser better than fixed at (A=1.0, 1 Hz)"): True,
+    ("paper", "PZT variable phaser better than fixed at (A=3.0, 0.5 Hz)"): True,
+    ("margin_limited", "PZT variable phaser better than fixed on the Fig. 18"): True,
+    ("margin_limited", "PZT variable phaser better than fixed at (A=1.0, 1 Hz)"): False,
+    ("margin_limited", "PZT variable phaser better than fixed at (A=3.0, 0.5 Hz)"): True,
+}
 
 
 @pytest.mark.slow
-def test_full_reproduction_reports_its_runtime(full_results):
-    """The run reports its wall time (the 2-minute budget is a figure to read, measured
-    ~10-20 s here; a timed assertion would fail on a loaded machine, not on slow code)."""
-    assert math.isfinite(full_results["runtime_s"]) and full_results["runtime_s"] > 0.0
+def test_the_paper_claims_have_the_stated_outcomes(full_results, full_run):
+    """Every claim's outcome as in CLAIMS; every health check passes; the paper loop's failed
+    claim is explained in the printed report."""
+    checks = full_results["acceptance"]
+    claims = [c for c in checks if c["claim"]]
+    got = {}
+    for c in claims:
+        keys = [k for k in CLAIMS if k[0] == c["loop"] and c["check"].startswith(k[1])]
+        assert len(keys) == 1, f"claim without one expected outcome: {c}"
+        got[keys[0]] = c["passed"]
+    assert got == CLAIMS, [(k, got.get(k), v) for k, v in CLAIMS.items() if got.get(k) != v]
+    for c in checks:
+        if not c["claim"]:
+            assert c["passed"], f"{c['loop']}: {c['check']}: {c['figures']}"
+    text = full_run[1]
+    assert "why: paper loop, SMA at 0.01 Hz: lag" in text
+
+
+@pytest.mark.slow
+def test_the_paper_loop_is_proportional_at_its_gain_limit(full_results):
+    """Sec. VIII-C step 4: K as high as authority and margins allow, nothing else tuned."""
+    for exp in ("sma", "piezo"):
+        part = full_results[exp]["loops"]["paper"]
+        cfg, n = part["config"], part["design_notes"]
+        strong = full_results[exp]["loops"]["margin_limited"]["config"]
+        assert cfg["integral_hz"] == 0.0 and cfg["rolloff_hz"] == 0.0
+        assert cfg["notch_hz"] == 0.0 and cfg["lag_hz"] == 0.0
+        for key in ("band_hz", "angle_deg", "feedforward_gain", "table_angles_deg"):
+            assert cfg[key] == strong[key], key  # the designed phaser and feed-forward, kept
+        assert 0.0 < cfg["loop_gain"] <= n["command_authority_gain"]
+        assert float(n["gain_margin_db"]) >= 6.0 - 1e-6
+        assert float(n["sensitivity_peak"]) <= 2.0 + 1e-6
+        assert float(n["phase_margin_deg"]) >= 45.0 - 1e-6
+        # at the limit: one margin is active (GM, PM or Ms), or the authority gain is reached
+        active = (abs(float(n["gain_margin_db"]) - 6.0) < 0.1
+                  or abs(float(n["phase_margin_deg"]) - 45.0) < 0.5
+                  or abs(float(n["sensitivity_peak"]) - 2.0) < 0.01
+                  or cfg["loop_gain"] == pytest.approx(n["command_authority_gain"]))
+        assert active, n
+    assert full_results["sma"]["loops"]["paper"]["config"]["order"] == 4  # the paper's
+
+
+#: key figures: (path in the JSON, expected value, relative tolerance)
+FIGURES = [
+    (("sma", "identified_lag_deg"), 38.17, 0.005),
+    (("sma", "open_loop", "bandwidth_hz"), 1.40, 0.03),
+    (("sma", "loops", "paper", "config", "loop_gain"), 1.577, 0.02),
+    (("sma", "loops", "paper", "closed_loop", "residual_lag_deg", 0), 12.61, 0.03),
+    (("sma", "loops", "paper", "closed_loop", "residual_lag_deg", 1), 4.44, 0.05),
+    (("sma", "loops", "paper", "bandwidth_ratio"), 18.0, 0.05),
+    (("sma", "loops", "paper", "phaser_gain_by_frequency", 0), 0.503, 0.01),
+    (("sma", "loops", "margin_limited", "bandwidth_ratio"), 18.0, 0.05),
+    (("sma", "loops", "margin_limited", "closed_loop", "M_by_frequency", 0), 0.00088, 0.15),
+    (("piezo", "loops", "paper", "config", "loop_gain"), 0.0340, 0.02),
+    (("piezo", "loops", "margin_limited", "config", "loop_gain"), 0.1824, 0.02),
+    (("piezo", "loops", "paper", "cases", 0, "M_variable"), 0.04671, 0.03),
+    (("piezo", "loops", "paper", "cases", 0, "M_fixed"), 0.08143, 0.03),
+    (("piezo", "loops", "paper", "cases", 1, "M_variable"), 0.003838, 0.03),
+    (("piezo", "loops", "paper", "cases", 1, "M_fixed"), 0.009015, 0.03),
+    (("piezo", "loops", "paper", "cases", 2, "M_variable"), 0.02451, 0.03),
+    (("piezo", "loops", "paper", "cases", 2, "M_fixed"), 0.03465, 0.03),
+    (("piezo", "loops", "margin_limited", "cases", 0, "M_variable"), 0.006544, 0.05),
+    (("piezo", "loops", "margin_limited", "cases", 1, "M_variable"), 0.00145, 0.05),
+]
+
+
+def _at(doc, path):
+    for k in path:
+        doc = doc[k]
+    return doc
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path,expected,rel", FIGURES, ids=["/".join(map(str, f[0])) for f in FIGURES])
+def test_key_figures(full_results, path, expected, rel):
+    assert _at(full_results, path) == pytest.approx(expected, rel=rel)

@@ -234,19 +234,6 @@ def make_controllers(config: Any, model: Any, initial: str = "demagnetized") -> 
     return {n: make_row_controller(n, config, model, initial) for n in CONTROLLERS}
 
 
-def _measure(r: np.ndarray, y: np.ndarray, fs: float, keep) -> dict[str, float]:
-    from ..core.measures import loop_measures
-
-    loops = [lp for lp in loop_measures(r, y, fs) if keep(lp)]
-    if not loops:
-        return dict(M=math.nan, M_normalized=math.nan, L=math.nan, max_error=math.nan, loops=0)
-    err = max(float(np.max(np.abs(r[lp.start:lp.end + 1] - y[lp.start:lp.end + 1])))
-              for lp in loops)
-    return dict(M=float(np.mean([lp.M for lp in loops])),
-                M_normalized=float(np.mean([lp.M_normalized for lp in loops])),
-                L=float(np.mean([lp.L for lp in loops])), max_error=err, loops=len(loops))
-
-
 def run_comparison(plant: Any, config: Any, model: Any, plan: TestPlan,
                    controllers: Sequence[str] = CONTROLLERS, keep_traces: bool = False,
                    progress=None, with_cost: bool = True) -> dict[str, Any]:
@@ -261,7 +248,7 @@ def run_comparison(plant: Any, config: Any, model: Any, plan: TestPlan,
         ``plan``.  With ``keep_traces`` also ``_traces``.
     """
     from ..core.control import simulate_closed_loop
-    from ..core.measures import plan_summary
+    from ..core.measures import loops_summary, plan_summary
     from ..core.signals import fig18_plateaus, sine
 
     unknown = set(controllers) - set(CONTROLLERS)
@@ -283,7 +270,7 @@ def run_comparison(plant: Any, config: Any, model: Any, plan: TestPlan,
         for name in controllers:
             ctl = make_row_controller(name, config, model)
             res = simulate_closed_loop(ctl, plant, r)
-            row[name] = _measure(r, res["y"], fs, lambda lp, _f=first: lp.start >= _f)
+            row[name] = loops_summary(r, res["y"], fs, lambda lp, _f=first: lp.start >= _f)
             if keep_traces:
                 key = (cell.get("label", ""), cell["amplitude"], f, name)
                 traces[key] = (r, res["y"], res["u"])
@@ -314,7 +301,7 @@ def run_comparison(plant: Any, config: Any, model: Any, plan: TestPlan,
         for name in controllers:
             ctl = make_row_controller(name, config, model)
             res = simulate_closed_loop(ctl, plant, r)
-            fig_out[name] = _measure(r, res["y"], fs, on_plateau)
+            fig_out[name] = loops_summary(r, res["y"], fs, on_plateau)
             if keep_traces:
                 traces[("fig18", name)] = (r, res["y"], res["u"])
             if progress:
@@ -474,18 +461,20 @@ def make_plots(results: dict[str, Any], directory: str, prefix: str = "compare")
         labels.append("Fig.18")
     x = np.arange(len(labels))
     w = 0.8 / len(names)
-    fig, ax = plt.subplots(figsize=(max(7, 0.9 * len(labels) + 3), 4.5))
+    from ..plots import mode_color
+
+    fig, ax = plt.subplots(figsize=(max(9, 0.9 * len(labels) + 5), 4.5))
     for k, n in enumerate(names):
         vals = [c[n]["M"] for c in results["cells"]]
         if have18:
             vals.append(results["fig18"][n]["M"])
-        ax.bar(x + (k - (len(names) - 1) / 2) * w, vals, w, label=n)
+        ax.bar(x + (k - (len(names) - 1) / 2) * w, vals, w, label=n, color=mode_color(n, k))
     ax.set_xticks(x)
     ax.set_xticklabels(labels, rotation=45, ha="right", fontsize=8)
     ax.set_yscale("log")
     ax.set_ylabel("M (output units, log)")
     ax.set_title("Average measure M per test (lower is better)")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
     paths.append(os.path.join(directory, f"{prefix}_M.png"))
@@ -493,42 +482,47 @@ def make_plots(results: dict[str, Any], directory: str, prefix: str = "compare")
     plt.close(fig)
     tr = results.get("_traces")
     if tr:
-        cell = results["cells"][len(results["cells"]) // 2]
-        fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 4), sharey=True)
-        for ax, n in zip(np.atleast_1d(axes), names):
-            r, y, _ = tr[("", cell["amplitude"], cell["frequency_hz"], n)]
-            k0 = int(1.5 * results["plan"]["fs_hz"] / cell["frequency_hz"])
-            ax.plot(r[k0:], y[k0:] - r[k0:], lw=0.7)
-            ax.set_title(f"{n}: y - r vs r", fontsize=9)
-            ax.set_xlabel("r (output units)")
-            ax.grid(alpha=0.3)
-        np.atleast_1d(axes)[0].set_ylabel("tracking error y - r")
-        fig.suptitle(f"A={cell['amplitude']:g}, {cell['frequency_hz']:g} Hz", fontsize=10)
-        fig.tight_layout()
-        paths.append(os.path.join(directory, f"{prefix}_error_loops.png"))
-        fig.savefig(paths[-1], dpi=110)
-        plt.close(fig)
-        if ("fig18", names[0]) in tr:
-            fig, ax = plt.subplots(figsize=(9, 4))
-            fs = results["plan"]["fs_hz"]
-            top = 0.0
-            for n in names:
-                r, y, _ = tr[("fig18", n)]
-                e = y - r
-                ax.plot(np.arange(r.size) / fs, e, lw=0.6, label=n)
-                k0 = int(2.0 * fs / results["fig18"]["frequencies_hz"][0])  # after the start-up
-                top = max(top, float(np.max(np.abs(e[k0:]))) if e.size > k0 else 0.0)
-            if top > 0:
-                ax.set_ylim(-1.2 * top, 1.2 * top)  # the start-up jump is off scale
-            ax.set_xlabel("time (s)")
-            ax.set_ylabel("y - r (output units)")
-            ax.set_title("Fig. 18 signal: tracking error")
-            ax.legend(fontsize=8)
-            ax.grid(alpha=0.3)
-            fig.tight_layout()
-            paths.append(os.path.join(directory, f"{prefix}_fig18_error.png"))
-            fig.savefig(paths[-1], dpi=110)
-            plt.close(fig)
+        paths += _plot_errors(results, tr, names, directory, prefix)
+    return paths
+
+
+def _plot_errors(results: dict[str, Any], tr: dict, names: Sequence[str], directory: str,
+                 prefix: str) -> list[str]:
+    """The error loops of every controller at the middle grid cell, and on the Fig. 18
+    plateaus with the error over time (:func:`phaser_ros.apps.plots.error_figure`)."""
+    import os
+
+    from ..plots import Trace, error_figure, save
+
+    fs = results["plan"]["fs_hz"]
+    paths = []
+    cell = results["cells"][len(results["cells"]) // 2]
+    k0 = int(1.5 * fs / cell["frequency_hz"])  # after the first period, as M
+    trs = []
+    for n in names:
+        r, y, _ = tr[("", cell["amplitude"], cell["frequency_hz"], n)]
+        trs.append(Trace(n, r[k0:], y[k0:], cell[n]["M"]))
+    fig = error_figure(
+        f"compare: error loops at A = {cell['amplitude']:g} (reference amplitude "
+        f"{cell['reference_amplitude']:.3g}), {cell['frequency_hz']:g} Hz", trs, ncols=5,
+        note="error y - r against the reference after the first period; M: mean over those "
+             "loops (output units)")
+    paths.append(save(fig, os.path.join(directory, f"{prefix}_error_loops.png")))
+    if ("fig18", names[0]) in tr:
+        f18 = results["fig18"]
+        # from the first plateau's first maximum on (the start-up step is no loop)
+        k0 = int(0.5 * fs / f18["frequencies_hz"][0])
+        trs = []
+        for n in names:
+            r, y, _ = tr[("fig18", n)]
+            trs.append(Trace(n, r[k0:], y[k0:], f18[n]["M"], t=np.arange(r.size - k0) / fs))
+        fig = error_figure(
+            "compare: the Fig. 18 signal (stepped plateaus, amplitude "
+            f"{f18['amplitudes'][0]:.3g} to {f18['amplitudes'][-1]:.3g}, "
+            f"{f18['frequencies_hz'][0]:g} to {f18['frequencies_hz'][-1]:g} Hz)", trs,
+            over_time=True, ncols=5,
+            note="M: mean over the plateaus' loops (output units)")
+        paths.append(save(fig, os.path.join(directory, f"{prefix}_fig18_error.png")))
     return paths
 
 

@@ -512,7 +512,7 @@ def _plot(runs: list[Run], rows: list[dict], out_dir: Path, repeats: int) -> lis
     matplotlib.use("Agg")
     import numpy as np
 
-    from phaser_ros.apps.plots import Trace, error_figure, save
+    from phaser_ros.plots import Trace, error_figure, save
 
     paths = []
     for sig in dict.fromkeys(r.signal for r in runs):

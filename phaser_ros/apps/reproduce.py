@@ -78,8 +78,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
+from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -231,26 +233,141 @@ def stepped_sine_preset(preset: str, plan: ExperimentPlan = FULL) -> tuple[Any, 
 def design_for(preset: str, plan: ExperimentPlan = FULL) -> tuple[Any, Any]:
     """Identify and design as the reproduction does; return ``(response, ControllerConfig)``.
 
-    SMA: fixed phaser (the paper's SMA experiment), operating range the test
-    frequencies.  PZT: the variable phaser (the paper's PZT experiment), operating
-    range the Fig. 18 plateau frequencies and the test frequencies.
+    The margin-limited loop: the design procedure's strongest loop under GM
+    6 dB / PM 45 deg / Ms 2.  SMA: fixed phaser (the paper's SMA experiment),
+    operating range the test frequencies.  PZT: the variable phaser (the
+    paper's PZT experiment), operating range the Fig. 18 plateau frequencies
+    and the test frequencies, the paper's loop structure (PI + roll-off, no
+    notch or lag compensator).
     """
+    resp, loop = stepped_sine_preset(preset, plan)
+    return resp, _margin_limited(preset, resp, loop, plan)
+
+
+def _margin_limited(preset: str, resp: Any, loop: Any, plan: ExperimentPlan) -> Any:
     from ..core.design import design_controller
     from ..core.transducer import PRESETS
 
-    info = PRESETS[preset] if preset in ("sma", "piezo") else None
-    resp, loop = stepped_sine_preset(preset, plan)
+    info = PRESETS[preset]
     tests = tuple(float(f) for f in info.test_frequencies_hz)
     if preset == "sma":
-        return resp, design_controller(resp, info, loop_responses=[loop],
-                                       operating_hz=(min(tests), max(tests)), mode="fixed")
+        return design_controller(resp, info, loop_responses=[loop],
+                                 operating_hz=(min(tests), max(tests)), mode="fixed")
     f_lo, f_hi = (float(v) for v in plan.fig18_hz)
     op = (min(f_lo, min(tests)), max(f_hi, max(tests)))
-    # the paper's loop (Fig. 9: phaser in tandem, loop gain, here with integral action and
-    # a roll-off) -- no notch or lag compensator: with those the loop alone removes the
-    # piezo's 1.5-4 deg lag and the phasers tie (phaser-ros compare shows that)
-    return resp, design_controller(resp, info, loop_responses=[loop], operating_hz=op,
-                                   mode="variable", elements=("rolloff",))
+    return design_controller(resp, info, loop_responses=[loop], operating_hz=op,
+                             mode="variable", elements=("rolloff",))
+
+
+#: the loops each experiment runs, in the order they are reported
+LOOPS = ("paper", "margin_limited")
+LOOP_TITLES = {
+    "paper": "the paper's loop (Sec. VIII-C): phaser in tandem, proportional gain only",
+    "margin_limited": "the margin-limited loop: the design procedure's strongest loop",
+}
+#: the order of the SMA phaser in the paper's loop ("a fourth-order linear approximation")
+PAPER_SMA_ORDER = 4
+
+
+def paper_loop(preset: str, response: Any, loop_response: Any, designed: Any) -> Any:
+    """The paper's loop: ``u = sat(K Φ[kff r + (r - y)])`` with the designed phaser.
+
+    Sec. VIII-C: the results "were obtained without any tuning other than the
+    selection of a loop gain": steps 1-3 as the design procedure does them
+    (the lags, the operational band, the lead phaser and the feed-forward of
+    ``designed``), then step 4, the loop gain "as high as the control
+    authority and the phase margin allow" -- a proportional gain, no
+    integral action, no roll-off, notch or lag compensator.  ``K`` is the
+    smaller of the command-authority gain
+    (:func:`~phaser_ros.core.design.command_authority`) and the largest gain
+    meeting the same requirements as the margin-limited loop (GM 6 dB, PM
+    45 deg, Ms 2) on every identified row (and the resonance moved +-10 %)
+    with every phaser the experiment runs in that loop.  The SMA's phaser is
+    of order 4, the paper's.
+
+    Parameters
+    ----------
+    preset : {'sma', 'piezo'}
+    response, loop_response : FrequencyResponse
+        :func:`stepped_sine_preset`'s identification and margin run.
+    designed : ControllerConfig
+        The margin-limited design (:func:`design_for`); its phaser, band,
+        feed-forward and limits are kept.
+
+    Returns
+    -------
+    ControllerConfig
+        ``notes`` updated: ``structure``, ``loop_gain_limited_by``,
+        ``command_authority_gain``, the worst margins and
+        ``min_return_difference_in_operating_range``.
+    """
+    from ..core import loop_design as ld
+    from ..core.design import command_authority, phaser_responses
+
+    cfg = designed.replace(integral_hz=0.0, rolloff_hz=0.0, notch_hz=0.0, lag_hz=0.0,
+                           integral_leak_hz=0.0)
+    if preset == "sma":
+        cfg = cfg.replace(order=PAPER_SMA_ORDER)
+    fs = float(cfg.rate_hz)
+    req = ld.Requirements()
+    band = (float(cfg.band_hz[0]), float(cfg.band_hz[1]))
+    f_lo, f_hi = (float(v) for v in cfg.notes["operating_hz"])
+    grid = np.geomspace(min(band[0], f_lo) / 3.0, 0.499 * fs, 500)
+    rows, _ = ld.margin_rows([response, loop_response], grid)
+    delay = ld.loop_delay(grid, fs, req.extra_delay_s)
+    plant_loops = [row * delay for row in rows]
+    res = ld.resonance([max(rows, key=lambda r: float(np.max(np.abs(r))))], grid)
+    if res is not None:
+        plant_loops += [r * delay for r in ld.drifted_rows(rows, grid, 0.3 * res[0])]
+    lags = np.asarray(cfg.table_angles_deg, dtype=float)
+    used = ("gain_only", "fixed", "variable") if preset == "piezo" else ("gain_only", "fixed")
+    op = (grid >= f_lo * (1 - 1e-9)) & (grid <= f_hi * (1 + 1e-9))
+    phs, peak, nominal = [], 0.0, None
+    for pm in used:
+        p_rows, nom = phaser_responses("lead", pm, lags, cfg.angle_deg, band, cfg.order, fs,
+                                       grid)
+        phs += p_rows
+        peak = max(peak, float(np.max(np.abs(nom[op]))))
+        if pm == ("variable" if preset == "piezo" else "fixed"):
+            nominal = nom
+    a_ref = float(cfg.notes["inband_gain"]) * float(cfg.notes.get(
+        "nominal_amplitude", _preset_nominal(preset)))
+    k_auth = command_authority(cfg.feedforward_gain, a_ref, peak,
+                               (cfg.command_min, cfg.command_max))
+    check = ld.MarginCheck([ph * row for ph in phs for row in plant_loops], grid, req)
+    k, limit = ld.largest_gain(check, k_auth)
+    if not k > 0:
+        raise ValueError(f"no proportional gain meets the margins for the {preset} paper loop")
+    mg = check.margins(k)
+    i_nom = int(np.argmin([abs(math.log(a / _preset_nominal(preset))) if a > 0 else math.inf
+                           for a in ld.margin_rows([response, loop_response], grid)[1]]))
+    score = float(np.min(np.abs(1.0 + k * nominal[op] * plant_loops[i_nom][op])))
+    notes = dict(cfg.notes)
+    notes.update({
+        "structure": "P (no integral, no roll-off)",
+        "loop_gain_limited_by": limit,
+        "command_authority_gain": k_auth,
+        "gain_margin_db": 20 * math.log10(mg["gain_margin"]) if math.isfinite(
+            mg["gain_margin"]) else math.inf,
+        "phase_margin_deg": mg["phase_margin_deg"],
+        "crossover_hz": mg["crossover_hz"],
+        "sensitivity_peak": mg["sensitivity_peak"],
+        "min_return_difference_in_operating_range": score,
+    })
+    return cfg.replace(loop_gain=float(k), notes=notes)
+
+
+def _preset_nominal(preset: str) -> float:
+    from ..core.transducer import PRESETS
+
+    return float(PRESETS[preset].nominal_amplitude)
+
+
+def designs_for(preset: str, plan: ExperimentPlan = FULL) -> tuple[Any, dict[str, Any]]:
+    """One identification, both loops: ``(response, {'paper': cfg, 'margin_limited': cfg})``."""
+    resp, loop = stepped_sine_preset(preset, plan)
+    strong = _margin_limited(preset, resp, loop, plan)
+    return resp, {"paper": paper_loop(preset, resp, loop, strong), "margin_limited": strong}
 
 
 # ---------------------------------------------------------------------------
@@ -363,7 +480,14 @@ def _sma_bandwidths(plant: Any, cfg: Any, bw_f: np.ndarray, a0: float, centre: f
 
 
 def sma_experiment(plan: ExperimentPlan = FULL, keep_traces: bool = False) -> dict[str, Any]:
-    """Run the SMA experiment (Sec. VIII-A); return the ``sma`` result dictionary."""
+    """Run the SMA experiment (Sec. VIII-A) with both loops; return the ``sma`` dictionary.
+
+    Shared: the identified lag, the open loop (M, L, lag, bandwidth).  Per
+    loop (``loops[name]`` for each of :data:`LOOPS`): ``closed_loop`` (the
+    fixed phaser), ``gain_only`` (the same loop without it), the bandwidth
+    ratios, the curves, the configuration and its design notes.
+    """
+    from ..core.design import make_phaser
     from ..core.transducer import PRESETS, make_transducer
 
     info = PRESETS["sma"]
@@ -372,61 +496,79 @@ def sma_experiment(plan: ExperimentPlan = FULL, keep_traces: bool = False) -> di
     a0 = float(info.nominal_amplitude)
     cmd = float(info.command_limit)
     tests = tuple(float(f) for f in info.test_frequencies_hz)
-    resp, cfg = design_for("sma", plan)
-    out: dict[str, Any] = {"identified_lag_deg": cfg.notes["lag_at_nominal_deg"],
+    resp, cfgs = designs_for("sma", plan)
+    out: dict[str, Any] = {"identified_lag_deg": cfgs["paper"].notes["lag_at_nominal_deg"],
                            "test_frequencies_hz": list(tests),
                            "nominal_amplitude": a0,
                            "command_limit": cmd,
+                           "command_headroom": cmd / a0,
                            "nominal_command_limit": float(info.nominal_command_limit)}
     ol, traces = _sma_open_loop(plant, tests, a0, fs, plan)
     ol_m, ol_l, ol_lag, y_lo, y_hi = (ol[k] for k in ("M", "L", "lag", "y_lo", "y_hi"))
     centre = 0.5 * (max(y_hi) + min(y_lo))
     ref_amp = 0.9 * 0.5 * (min(y_hi) - max(y_lo))
-    cl = _sma_closed_loops(plant, cfg, tests, centre, ref_amp, cmd, fs, plan, traces)
     bw_f = np.geomspace(0.1, 0.45 * fs, plan.sma_bw_points)
-    bw_ol, bws, curves = _sma_bandwidths(plant, cfg, bw_f, a0, centre, ref_amp, cmd,
-                                         float(info.nominal_command_limit), fs)
-    fx, go = cl["fixed"], cl["gain_only"]
     out["open_loop"] = {"M": float(np.mean(ol_m)), "L": float(np.mean(ol_l)),
-                        "lag_deg": float(np.mean(ol_lag)), "bandwidth_hz": bw_ol,
-                        "M_by_frequency": ol_m, "L_by_frequency": ol_l,
-                        "lag_deg_by_frequency": ol_lag, "input_amplitude": a0,
-                        "output_range": [min(y_lo), max(y_hi)]}
-    b = bws[("fixed", "limit")]
-    out["closed_loop"] = {"M": float(np.mean(fx["M"])), "L": float(np.mean(fx["L"])),
-                          "residual_lag_deg": fx["lag"], "bandwidth_hz": b["bandwidth_hz"],
-                          "bandwidth_reached": b["reached"], "peak_gain": b["peak_gain"],
-                          "command_peak_at_bandwidth": b["command_peak_at_bandwidth"],
-                          "command_peak_by_frequency": b["command_peak_by_frequency"],
-                          "unsaturated_bandwidth_hz": _unsaturated_bw(
-                              bw_f, curves["fixed_limit"], b["command_peak_by_frequency"], cmd),
-                          "command_peak_at_10x_open_loop_bandwidth": float(np.interp(
-                              math.log(10.0 * bw_ol), np.log(bw_f),
-                              b["command_peak_by_frequency"])),
-                          "hf_ratio": float(max(fx["hf"])), "hf_ratio_by_frequency": fx["hf"],
-                          "chatter_ratio": float(max(fx["chatter"])),
-                          "chatter_ratio_by_frequency": fx["chatter"],
-                          "M_by_frequency": fx["M"], "command_peak": fx["u_peak"],
-                          "reference_offset": centre, "reference_amplitude": ref_amp,
-                          "bandwidth_hz_nominal_command": bws[("fixed", "nominal")]["bandwidth_hz"]}
-    out["gain_only"] = {"M": float(np.mean(go["M"])), "L": float(np.mean(go["L"])),
-                        "residual_lag_deg": go["lag"], "M_by_frequency": go["M"],
-                        "hf_ratio": float(max(go["hf"])),
-                        "chatter_ratio": float(max(go["chatter"])),
-                        "bandwidth_hz": bws[("gain_only", "limit")]["bandwidth_hz"],
-                        "bandwidth_hz_nominal_command":
-                            bws[("gain_only", "nominal")]["bandwidth_hz"]}
-    out["bandwidth_ratio"] = b["bandwidth_hz"] / bw_ol
-    out["bandwidth_ratio_nominal"] = bws[("fixed", "nominal")]["bandwidth_hz"] / bw_ol
-    out["command_headroom"] = cmd / a0
+                        "lag_deg": float(np.mean(ol_lag)), "M_by_frequency": ol_m,
+                        "L_by_frequency": ol_l, "lag_deg_by_frequency": ol_lag,
+                        "input_amplitude": a0, "output_range": [min(y_lo), max(y_hi)]}
     out["bandwidth_frequencies_hz"] = bw_f.tolist()
-    out["bandwidth_curves"] = {k: [float(v) for v in g] for k, g in curves.items()}
-    out["config"] = cfg.to_ros_params("controller")["controller"]["ros__parameters"]
-    out["design_notes"] = jsonable(cfg.notes)
+    out["loops"] = {}
+    for name in LOOPS:
+        cfg = cfgs[name]
+        loop_traces: dict[str, Any] = {}
+        cl = _sma_closed_loops(plant, cfg, tests, centre, ref_amp, cmd, fs, plan, loop_traces)
+        bw_ol, bws, curves = _sma_bandwidths(plant, cfg, bw_f, a0, centre, ref_amp, cmd,
+                                             float(info.nominal_command_limit), fs)
+        out["open_loop"]["bandwidth_hz"] = bw_ol
+        part = _sma_loop_result(cl, bws, curves, bw_f, bw_ol, cmd, centre, ref_amp)
+        part["phaser_gain_by_frequency"] = [float(v) for v in np.abs(
+            make_phaser(cfg, "fixed").frequency_response(np.asarray(tests)))]
+        part["config"] = cfg.to_ros_params("controller")["controller"]["ros__parameters"]
+        part["design_notes"] = jsonable(cfg.notes)
+        if keep_traces:
+            part["_traces"] = loop_traces
+            part["_config"] = cfg
+        out["loops"][name] = part
     if keep_traces:
         out["_traces"] = traces
-        out["_config"] = cfg
     return out
+
+
+def _sma_loop_result(cl: dict, bws: dict, curves: dict, bw_f: np.ndarray, bw_ol: float,
+                     cmd: float, centre: float, ref_amp: float) -> dict[str, Any]:
+    """One loop's SMA figures from its closed-loop runs and bandwidth sweeps."""
+    fx, go = cl["fixed"], cl["gain_only"]
+    b = bws[("fixed", "limit")]
+    part: dict[str, Any] = {}
+    part["closed_loop"] = {"M": float(np.mean(fx["M"])), "L": float(np.mean(fx["L"])),
+                           "residual_lag_deg": fx["lag"], "bandwidth_hz": b["bandwidth_hz"],
+                           "bandwidth_reached": b["reached"], "peak_gain": b["peak_gain"],
+                           "command_peak_at_bandwidth": b["command_peak_at_bandwidth"],
+                           "command_peak_by_frequency": b["command_peak_by_frequency"],
+                           "unsaturated_bandwidth_hz": _unsaturated_bw(
+                               bw_f, curves["fixed_limit"], b["command_peak_by_frequency"], cmd),
+                           "command_peak_at_10x_open_loop_bandwidth": float(np.interp(
+                               math.log(10.0 * bw_ol), np.log(bw_f),
+                               b["command_peak_by_frequency"])),
+                           "hf_ratio": float(max(fx["hf"])), "hf_ratio_by_frequency": fx["hf"],
+                           "chatter_ratio": float(max(fx["chatter"])),
+                           "chatter_ratio_by_frequency": fx["chatter"],
+                           "M_by_frequency": fx["M"], "command_peak": fx["u_peak"],
+                           "reference_offset": centre, "reference_amplitude": ref_amp,
+                           "bandwidth_hz_nominal_command":
+                               bws[("fixed", "nominal")]["bandwidth_hz"]}
+    part["gain_only"] = {"M": float(np.mean(go["M"])), "L": float(np.mean(go["L"])),
+                         "residual_lag_deg": go["lag"], "M_by_frequency": go["M"],
+                         "hf_ratio": float(max(go["hf"])),
+                         "chatter_ratio": float(max(go["chatter"])),
+                         "bandwidth_hz": bws[("gain_only", "limit")]["bandwidth_hz"],
+                         "bandwidth_hz_nominal_command":
+                             bws[("gain_only", "nominal")]["bandwidth_hz"]}
+    part["bandwidth_ratio"] = b["bandwidth_hz"] / bw_ol
+    part["bandwidth_ratio_nominal"] = bws[("fixed", "nominal")]["bandwidth_hz"] / bw_ol
+    part["bandwidth_curves"] = {k: [float(v) for v in g] for k, g in curves.items()}
+    return part
 
 
 # ---------------------------------------------------------------------------
@@ -509,12 +651,15 @@ def _piezo_continuous(plant: Any, cfg: Any, a_range: tuple[float, float], lag_of
 
 
 def piezo_experiment(plan: ExperimentPlan = FULL, keep_traces: bool = False) -> dict[str, Any]:
-    """Run the PZT experiment (Sec. VIII-B); return the ``piezo`` result dictionary."""
+    """Run the PZT experiment (Sec. VIII-B) with both loops; return the ``piezo`` dictionary.
+
+    Shared: the identified phi(A), the fixed angle.  Per loop
+    (``loops[name]``): the cases (gain_only, fixed, variable with both
+    magnitude estimators, ideal), the continuous decay, the estimator
+    comparison, the configuration and its design notes.
+    """
     from scipy.interpolate import PchipInterpolator
 
-    from ..core.control import simulate_closed_loop
-    from ..core.design import make_controller
-    from ..core.phasers import IdealPhaser
     from ..core.transducer import PRESETS, make_transducer
 
     info = PRESETS["piezo"]
@@ -523,130 +668,205 @@ def piezo_experiment(plan: ExperimentPlan = FULL, keep_traces: bool = False) -> 
     amps_all = tuple(float(a) for a in info.amplitudes)
     amps = amps_all if plan.piezo_amplitudes is None else tuple(
         amps_all[i] for i in plan.piezo_amplitudes)
-    a0 = float(info.nominal_amplitude)
-    cmd = float(info.command_limit)
-    resp, cfg = design_for("piezo", plan)
-    q = cfg.notes["quasistatic_hz"]
-    t_amps = np.asarray(cfg.notes["identified_amplitudes"])
-    t_lags = np.asarray(cfg.notes["identified_lag_deg"])
+    resp, cfgs = designs_for("piezo", plan)
+    cfg0 = cfgs["margin_limited"]
+    q = cfg0.notes["quasistatic_hz"]
+    t_amps = np.asarray(cfg0.notes["identified_amplitudes"])
+    t_lags = np.asarray(cfg0.notes["identified_lag_deg"])
     gains = inband_gains(resp, q)
     out_amp = PchipInterpolator(t_amps, gains * t_amps)  # input amplitude -> output amplitude
     lag_of = PchipInterpolator(t_amps, t_lags)  # input amplitude -> lag (deg)
     # schedule of the ideal/oracle in the table's own units
-    sched_in_output = cfg.magnitude_source == "reference"
-    angle_of_sched = PchipInterpolator(np.asarray(cfg.table_amplitudes),
-                                       np.asarray(cfg.table_angles_deg))
+    angle_of_sched = PchipInterpolator(np.asarray(cfg0.table_amplitudes),
+                                       np.asarray(cfg0.table_angles_deg))
     out: dict[str, Any] = {
         "lag_by_amplitude": [{"amplitude": float(a), "lag_deg": float(v)}
                              for a, v in zip(t_amps, t_lags)],
-        "nominal_amplitude": a0,
-        "fixed_angle_deg": cfg.angle_deg,
-        "command_limit": cmd,
+        "nominal_amplitude": float(info.nominal_amplitude),
+        "fixed_angle_deg": cfg0.angle_deg,
+        "command_limit": float(info.command_limit),
+        "loops": {},
     }
-    scale = amps_all[-1] / PAPER_RANGE_TOP
-
-    cases = _piezo_cases(amps, out_amp, scale, plan, fs)
-
-    def run_case(case):
-        r, a_ex, keep = case["r"], case["a"], case["keep"]
-        row: dict[str, Any] = {"name": case["name"], **case["info"]}
-        runs = {}
-        for label, kw in (("gain_only", dict(mode="gain_only")), ("fixed", dict(mode="fixed")),
-                          ("variable_loop", dict(mode="variable", magnitude_estimator="loop")),
-                          ("variable_instantaneous",
-                           dict(mode="variable", magnitude_estimator="instantaneous"))):
-            res = simulate_closed_loop(make_controller(cfg, **kw), plant, r)
-            m, l_, row["n_loops"] = _mean_loops(r, res["y"], fs, keep)
-            row[f"M_{label}"], row[f"L_{label}"] = m, l_
-            runs[label] = res["y"]
-        theta = lag_of(a_ex)
-        ff = cfg.feedforward_gain * IdealPhaser(0.0).apply_variable(r, theta)
-        sched = out_amp(a_ex) if sched_in_output else a_ex
-        res = simulate_closed_loop(make_controller(cfg, mode="variable",
-                                                   magnitude_estimator="instantaneous"),
-                                   plant, r, feedforward=ff, magnitude=sched)
-        row["M_ideal"], row["L_ideal"], _ = _mean_loops(r, res["y"], fs, keep)
-        runs["ideal"] = res["y"]
-        return row, runs
-
-    rows, case_traces = [], {}
-    for case in cases:
-        row, runs = run_case(case)
-        rows.append(row)
-        case_traces[case["name"]] = (case["r"], runs, case.get("first", 0))
-    # estimator comparison -> M_variable is the better one (the design default)
-    mean_loop = float(np.mean([rw["M_variable_loop"] for rw in rows]))
-    mean_inst = float(np.mean([rw["M_variable_instantaneous"] for rw in rows]))
-    better = "loop" if mean_loop <= mean_inst else "instantaneous"
-    for rw in rows:
-        rw["M_variable"] = rw[f"M_variable_{cfg.magnitude_estimator}"]
-    out["estimators"] = {"mean_M_loop": mean_loop, "mean_M_instantaneous": mean_inst,
-                         "better": better, "default": cfg.magnitude_estimator}
-    out["cases"] = [{k: jsonable(v) for k, v in rw.items()} for rw in rows]
-
-    out["continuous"] = _piezo_continuous(plant, cfg, (float(out_amp(amps[-1])),
-                                                       float(out_amp(amps[0]))),
-                                          lag_of, angle_of_sched, plan, fs)
-    out["config"] = cfg.to_ros_params("controller")["controller"]["ros__parameters"]
-    out["design_notes"] = jsonable(cfg.notes)
-    if keep_traces:
-        out["_traces"] = case_traces
-        out["_config"] = cfg
+    cases = _piezo_cases(amps, out_amp, amps_all[-1] / PAPER_RANGE_TOP, plan, fs)
+    for name in LOOPS:
+        cfg = cfgs[name]
+        rows, case_traces = [], {}
+        for case in cases:
+            row, runs = _piezo_case(plant, cfg, case, lag_of, out_amp, fs)
+            rows.append(row)
+            case_traces[case["name"]] = (case["r"], runs, case.get("first", 0))
+        # estimator comparison -> M_variable is the design default's
+        mean_loop = float(np.mean([rw["M_variable_loop"] for rw in rows]))
+        mean_inst = float(np.mean([rw["M_variable_instantaneous"] for rw in rows]))
+        for rw in rows:
+            rw["M_variable"] = rw[f"M_variable_{cfg.magnitude_estimator}"]
+        part: dict[str, Any] = {
+            "estimators": {"mean_M_loop": mean_loop, "mean_M_instantaneous": mean_inst,
+                           "better": "loop" if mean_loop <= mean_inst else "instantaneous",
+                           "default": cfg.magnitude_estimator},
+            "cases": [{k: jsonable(v) for k, v in rw.items()} for rw in rows],
+            "continuous": _piezo_continuous(plant, cfg, (float(out_amp(amps[-1])),
+                                                         float(out_amp(amps[0]))),
+                                            lag_of, angle_of_sched, plan, fs),
+            "config": cfg.to_ros_params("controller")["controller"]["ros__parameters"],
+            "design_notes": jsonable(cfg.notes),
+        }
+        if keep_traces:
+            part["_traces"] = case_traces
+            part["_config"] = cfg
+        out["loops"][name] = part
     return out
+
+
+def _piezo_case(plant: Any, cfg: Any, case: dict[str, Any], lag_of: Any, out_amp: Any,
+                fs: float) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """One PZT case in one loop: M and L of each phaser, and the outputs."""
+    from ..core.control import simulate_closed_loop
+    from ..core.design import make_controller
+    from ..core.phasers import IdealPhaser
+
+    r, a_ex, keep = case["r"], case["a"], case["keep"]
+    row: dict[str, Any] = {"name": case["name"], **case["info"]}
+    runs = {}
+    for label, kw in (("gain_only", dict(mode="gain_only")), ("fixed", dict(mode="fixed")),
+                      ("variable_loop", dict(mode="variable", magnitude_estimator="loop")),
+                      ("variable_instantaneous",
+                       dict(mode="variable", magnitude_estimator="instantaneous"))):
+        res = simulate_closed_loop(make_controller(cfg, **kw), plant, r)
+        m, l_, row["n_loops"] = _mean_loops(r, res["y"], fs, keep)
+        row[f"M_{label}"], row[f"L_{label}"] = m, l_
+        runs[label] = res["y"]
+    theta = lag_of(a_ex)
+    ff = cfg.feedforward_gain * IdealPhaser(0.0).apply_variable(r, theta)
+    sched = out_amp(a_ex) if cfg.magnitude_source == "reference" else a_ex
+    res = simulate_closed_loop(make_controller(cfg, mode="variable",
+                                               magnitude_estimator="instantaneous"),
+                               plant, r, feedforward=ff, magnitude=sched)
+    row["M_ideal"], row["L_ideal"], _ = _mean_loops(r, res["y"], fs, keep)
+    runs["ideal"] = res["y"]
+    return row, runs
 
 
 # ---------------------------------------------------------------------------
 # report
 # ---------------------------------------------------------------------------
-def acceptance(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
-    """The acceptance checks of the reproduction: ``(check, passed, figures)``."""
-    checks: list[tuple[str, bool, str]] = []
+#: |closed-loop lag| (deg) that counts as the paper's "almost nothing": a tenth of the 38 deg
+ALMOST_ZERO_LAG_DEG = 3.8
+#: the paper's test points of the PZT experiment, by case name prefix, as the paper names them
+_PZT_CASE_TITLES = (("fig18", "on the Fig. 18 signal (stepped plateaus)"),
+                    ("A=1 ", "at (A=1.0, 1 Hz)"), ("A=3 ", "at (A=3.0, 0.5 Hz)"))
+
+
+@dataclass(frozen=True)
+class Check:
+    """One acceptance check: ``loop`` (one of :data:`LOOPS`, '' for the identification),
+    ``claim`` (True: a claim of the paper, as it states it), the check, the outcome and the
+    figures it was decided on."""
+
+    loop: str
+    claim: bool
+    check: str
+    passed: bool
+    figures: str
+
+
+def _case_title(name: str) -> str:
+    return next((t for p, t in _PZT_CASE_TITLES if name.startswith(p)), name)
+
+
+def acceptance(results: dict[str, Any]) -> list[Check]:
+    """The checks of the reproduction: the paper's claims per loop, and the loop's health."""
+    checks: list[Check] = []
     s = results.get("sma")
     if s:
         lag = s["identified_lag_deg"]
-        checks.append(("SMA identified lag 38 +/- 1 deg", abs(lag - 38.0) <= 1.0, f"{lag:.2f} deg"))
-        mo, mc = s["open_loop"]["M_by_frequency"], s["closed_loop"]["M_by_frequency"]
-        ratios = [c / o for c, o in zip(mc, mo)]
-        checks.append(("SMA closed-loop M <= 0.05 x open-loop M (each test frequency)",
-                       all(x <= 0.05 for x in ratios), ", ".join(f"{x:.3f}" for x in ratios)))
-        rl = s["closed_loop"]["residual_lag_deg"]
-        checks.append(("SMA residual lag <= 1.5 deg at each test frequency",
-                       all(abs(x) <= 1.5 for x in rl), ", ".join(f"{x:.2f}" for x in rl)))
-        hf = s["closed_loop"]["hf_ratio"]
-        checks.append(("SMA hf_ratio <= 0.02 (all command content above 5 f)", hf <= 0.02,
-                       f"{hf:.3f} (gain_only {s['gain_only']['hf_ratio']:.3f}: harmonics of the "
-                       "hysteresis inverse)"))
-        ch = s["closed_loop"]["chatter_ratio"]
-        checks.append(("SMA no limit cycle: chatter_ratio (non-harmonic, above 5 f) <= 0.02",
-                       ch <= 0.02, f"{ch:.2e}"))
-        mg = s["gain_only"]["M_by_frequency"]
-        rr = [g / c for g, c in zip(mg, mc)]
-        checks.append(("SMA phaser M <= gain_only M / 1.5 (same loop gain, each frequency)",
-                       all(x >= 1.5 for x in rr), "gain_only/phaser = " + ", ".join(
-                           f"{x:.2f}" for x in rr)))
-        br = s["bandwidth_ratio"]
-        checks.append((f"SMA bandwidth ratio >= 10 (command limit {s['command_limit']:g} = "
-                       f"{s['command_headroom']:g}x nominal)", br >= 10.0,
-                       f"{br:.1f} (nominal-limited {s['bandwidth_ratio_nominal']:.1f})"))
+        checks.append(Check("", True, "SMA quasistatic lag 38 deg (+/- 1 deg)",
+                            abs(lag - 38.0) <= 1.0, f"{lag:.2f} deg"))
+        for name in LOOPS:
+            part = s["loops"][name]
+            cl, go = part["closed_loop"], part["gain_only"]
+            rl = cl["residual_lag_deg"]
+            checks.append(Check(name, True, "SMA lag from 38 deg to almost 0 over the operating "
+                                f"range (|lag| <= {ALMOST_ZERO_LAG_DEG:g} deg at each test "
+                                "frequency)", all(abs(x) <= ALMOST_ZERO_LAG_DEG for x in rl),
+                                ", ".join(f"{x:.2f}" for x in rl) + " deg"))
+            br = part["bandwidth_ratio"]
+            checks.append(Check(name, True, "SMA bandwidth wider by an order of magnitude "
+                                f"(ratio >= 10; command limit {s['command_limit']:g} = "
+                                f"{s['command_headroom']:g}x nominal)", br >= 10.0,
+                                f"{br:.1f} (command limited to the nominal "
+                                f"{s['nominal_command_limit']:g}: "
+                                f"{part['bandwidth_ratio_nominal']:.1f})"))
+            rr = [g / c for g, c in zip(go["M_by_frequency"], cl["M_by_frequency"])]
+            checks.append(Check(name, False, "SMA phaser M <= gain_only M / 1.5 (same loop, "
+                                "each test frequency)", all(x >= 1.5 for x in rr),
+                                "gain_only/phaser " + ", ".join(f"{x:.2f}" for x in rr)))
+            ch = cl["chatter_ratio"]
+            checks.append(Check(name, False, "SMA no limit cycle (chatter_ratio <= 0.02)",
+                                ch <= 0.02, f"{ch:.2e}"))
     p = results.get("piezo")
     if p:
-        cs = p["cases"]
-        # variable <= fixed within 2 %: at the nominal amplitude (the paper's A=1, 1 Hz
-        # point) both phasers have the same angle, and a strong loop leaves their
-        # difference to the variable phaser's scheduling noise
-        order = [c["M_variable"] <= 1.02 * c["M_fixed"] and c["M_fixed"] < c["M_gain_only"]
-                 for c in cs]
-        checks.append(("PZT M_variable <= M_fixed (2 %) < M_gain_only in every case", all(order),
-                       "; ".join(f"{c['M_variable']:.4g} <= {c['M_fixed']:.4g} < "
-                                 f"{c['M_gain_only']:.4g}" for c in cs)))
-        mv = float(np.mean([c["M_variable"] for c in cs]))
-        mf = float(np.mean([c["M_fixed"] for c in cs]))
-        checks.append(("PZT mean M_variable <= 0.7 x mean M_fixed", mv <= 0.7 * mf,
-                       f"ratio {mv / mf:.3f}"))
-        ri = [c["M_variable"] / c["M_ideal"] for c in cs]
-        checks.append(("PZT every M_variable <= 1.15 x M_ideal", all(x <= 1.15 for x in ri),
-                       ", ".join(f"{x:.3f}" for x in ri)))
+        for name in LOOPS:
+            cs = p["loops"][name]["cases"]
+            for c in cs:
+                mv, mf = c["M_variable"], c["M_fixed"]
+                checks.append(Check(name, True, "PZT variable phaser better than fixed "
+                                    + _case_title(c["name"]), mv < mf,
+                                    f"M {mv:.4g} vs {mf:.4g} (ratio {mv / mf:.3f})"))
+            checks.append(Check(name, False, "PZT both phasers better than gain_only in every "
+                                "case", all(max(c["M_variable"], c["M_fixed"]) < c["M_gain_only"]
+                                            for c in cs),
+                                "; ".join(f"{c['M_gain_only']:.4g}" for c in cs)))
+            ri = [c["M_variable"] / c["M_ideal"] for c in cs]
+            checks.append(Check(name, False, "PZT variable within 15 % of the ideal phaser "
+                                "(M_variable <= 1.15 x M_ideal)", all(x <= 1.15 for x in ri),
+                                ", ".join(f"{x:.3f}" for x in ri)))
     return checks
+
+
+def why_failed(results: dict[str, Any]) -> list[str]:
+    """For each failed claim of the paper's loop, the figures that bear on it."""
+    lines = []
+    s = results.get("sma")
+    for c in acceptance(results):
+        if c.passed or not c.claim or c.loop != "paper":
+            continue
+        if not (c.check.startswith("SMA lag") and s):
+            lines.append(f"paper loop: {c.check} fails: {c.figures}")
+            continue
+        part = s["loops"]["paper"]
+        n, cfg = part["design_notes"], part["config"]
+        amps, lags = n["identified_amplitudes"], n["identified_lag_deg"]
+        order = np.argsort(amps)
+        centre = math.sqrt(cfg["band_hz"][0] * cfg["band_hz"][1])
+        ol_lag = s["open_loop"]["lag_deg_by_frequency"]
+        for f, lag, g, u, lo in zip(s["test_frequencies_hz"],
+                                    part["closed_loop"]["residual_lag_deg"],
+                                    part["phaser_gain_by_frequency"],
+                                    part["closed_loop"]["command_peak"], ol_lag):
+            if abs(lag) <= ALMOST_ZERO_LAG_DEG:
+                continue
+            lag_u = float(np.interp(u, np.asarray(amps)[order], np.asarray(lags)[order]))
+            lines.append(
+                f"paper loop, SMA at {f:g} Hz: lag {lag:.1f} deg left. There the order-"
+                f"{cfg['order']} lead's gain is {g:.2f} (a constant-phase lead's gain grows as "
+                f"f^(theta/90 deg), 1 at the band's centre {centre:.3g} Hz) and the command peaks "
+                f"at {u:.2f} (nominal amplitude {s['nominal_amplitude']:g}; the identified "
+                f"quasistatic lag at that amplitude: {lag_u:.1f} deg, the fixed phaser "
+                f"{cfg['angle_deg']:.1f} deg; open-loop lag at {f:g} Hz: {lo:.1f} deg); the "
+                f"proportional gain {cfg['loop_gain']:.3g} ({n['loop_gain_limited_by']}; "
+                f"authority {n['command_authority_gain']:.3g}) leaves |1+L| >= "
+                f"{n['min_return_difference_in_operating_range']:.2f} to correct the rest.")
+        if any(abs(x) > ALMOST_ZERO_LAG_DEG for x in part["closed_loop"]["residual_lag_deg"]):
+            lines.append(
+                "paper loop, SMA: a proportional loop of that gain leaves the lag the phaser does "
+                f"not cancel (the SMA's lag changes with amplitude, {min(lags):.0f}-"
+                f"{max(lags):.0f} deg over the identified amplitudes {min(amps):g}-"
+                f"{max(amps):g}, and the lead's gain changes the amplitude); the margin-limited "
+                "loop's integral action removes it (lag " + ", ".join(
+                    f"{x:.2f}" for x in
+                    s["loops"]["margin_limited"]["closed_loop"]["residual_lag_deg"]) + " deg).")
+    return lines
 
 
 def format_table(results: dict[str, Any]) -> str:
@@ -654,65 +874,97 @@ def format_table(results: dict[str, Any]) -> str:
     lines: list[str] = []
     s = results.get("sma")
     if s:
-        ol, cl, go = s["open_loop"], s["closed_loop"], s["gain_only"]
-        lines.append("SMA actuator (Sec. VIII-A): fixed lead phaser in closed loop")
-        lines.append(f"  identified quasistatic lag {s['identified_lag_deg']:.2f} deg; design: "
-                     + _design_line(s))
-        lines.append(f"  {'':22s}" + "".join(f"{f:>12g} Hz" for f in s["test_frequencies_hz"]))
-        lines.append(f"  {'M open loop (u,y)':22s}" + _row(ol["M_by_frequency"], 15, ".4f"))
-        lines.append(f"  {'M closed, phaser':22s}" + _row(cl["M_by_frequency"], 15, ".4f"))
-        lines.append(f"  {'M closed, gain_only':22s}" + _row(go["M_by_frequency"], 15, ".4f"))
-        lines.append(f"  {'lag open (deg)':22s}" + _row(ol["lag_deg_by_frequency"], 15, ".2f"))
-        lines.append(f"  {'lag closed, phaser':22s}" + _row(cl["residual_lag_deg"], 15, ".2f"))
-        lines.append(f"  {'lag closed, gain_only':22s}" + _row(go["residual_lag_deg"], 15, ".2f"))
-        lines.append(f"  {'hf_ratio (phaser)':22s}" + _row(cl["hf_ratio_by_frequency"], 15, ".3f"))
-        lines.append(f"  {'chatter_ratio (phaser)':22s}"
-                     + _row(cl["chatter_ratio_by_frequency"], 15, ".1e"))
-        lines.append(f"  {'command peak (phaser)':22s}" + _row(cl["command_peak"], 15, ".2f"))
-        lines.append(f"  bandwidth (-3 dB): open loop {ol['bandwidth_hz']:.2f} Hz; closed, phaser "
-                     f"{cl['bandwidth_hz']:.2f} Hz (peak gain {cl['peak_gain']:.2f}, command "
-                     f"{cl['command_peak_at_bandwidth']:.1f} of {s['command_limit']:g} there; "
-                     f"unsaturated command up to {cl['unsaturated_bandwidth_hz']:.2f} Hz), "
-                     f"gain_only {go['bandwidth_hz']:.2f} Hz")
-        lines.append(f"  bandwidth ratio {s['bandwidth_ratio']:.1f} with the command limit "
-                     f"{s['command_limit']:g} ({s['command_headroom']:g}x the nominal amplitude; "
-                     f"at 10x the open-loop bandwidth the command peaks at "
-                     f"{cl['command_peak_at_10x_open_loop_bandwidth']:.1f}); "
-                     f"{s['bandwidth_ratio_nominal']:.1f} with the command limited to "
-                     f"{s['nominal_command_limit']:g}")
-        lines.append("")
+        lines += _sma_table(s)
     p = results.get("piezo")
     if p:
-        lines.append("PZT bimorph (Sec. VIII-B): one loop, four phasers")
-        lines.append("  phi(A): " + ", ".join(f"{e['amplitude']:g}: {e['lag_deg']:.2f}"
-                                              for e in p["lag_by_amplitude"])
-                     + f" deg; fixed angle {p['fixed_angle_deg']:.2f} deg; design: "
-                     + _design_line(p))
-        hdr = ["gain_only", "fixed", "var loop", "var inst", "ideal", "var/ideal"]
-        lines.append(f"  {'case (M, output units)':34s}" + "".join(f"{h:>11s}" for h in hdr))
-        for c in p["cases"]:
-            vals = [c["M_gain_only"], c["M_fixed"], c["M_variable_loop"],
-                    c["M_variable_instantaneous"], c["M_ideal"]]
-            lines.append(f"  {c['name'][:34]:34s}" + "".join(f"{v:11.4f}" for v in vals)
-                         + f"{c['M_variable'] / c['M_ideal']:11.3f}")
-        c = p["continuous"]
-        vals = [c["M_gain_only"], c["M_fixed"], c["M_variable_loop"], c["M_variable_instantaneous"],
-                c["M_ideal"]]
-        lines.append(f"  {'continuous decay (apart)':34s}" + "".join(f"{v:11.4f}" for v in vals)
-                     + f"   floor (M of r vs r) {c['M_reference_floor']:.4f}")
-        e = p["estimators"]
-        lines.append(f"  magnitude estimators: mean M loop {e['mean_M_loop']:.4f}, instantaneous "
-                     f"{e['mean_M_instantaneous']:.4f} -> better: {e['better']} "
-                     f"(default {e['default']})")
-        lines.append("")
+        lines += _piezo_table(p)
     checks = acceptance(results)
     if checks:
-        lines.append("Acceptance")
-        for name, ok, figures in checks:
-            lines.append(f"  [{'PASS' if ok else 'FAIL'}] {name}: {figures}")
+        lines.append("Acceptance (claim: the paper's, as it states it; check: the loop's health)")
+        for c in checks:
+            where = f"{c.loop.replace('_', '-')} loop | " if c.loop else "identification | "
+            lines.append(f"  [{'PASS' if c.passed else 'FAIL'}] {'claim' if c.claim else 'check'}"
+                         f" | {where}{c.check}: {c.figures}")
+        for line in why_failed(results):
+            lines.append(f"  why: {line}")
     if "runtime_s" in results:
         lines.append(f"runtime {results['runtime_s']:.1f} s")
     return "\n".join(lines)
+
+
+def _sma_table(s: dict[str, Any]) -> list[str]:
+    ol = s["open_loop"]
+    fr = s["test_frequencies_hz"]
+    lines = ["SMA actuator (Sec. VIII-A): fixed lead phaser in closed loop",
+             f"  identified quasistatic lag {s['identified_lag_deg']:.2f} deg; open loop (u, y) "
+             f"at the nominal amplitude: M " + ", ".join(f"{v:.4f}" for v in ol["M_by_frequency"])
+             + ", lag " + ", ".join(f"{v:.2f}" for v in ol["lag_deg_by_frequency"])
+             + f" deg at {', '.join(f'{f:g}' for f in fr)} Hz; bandwidth {ol['bandwidth_hz']:.2f}"
+             " Hz"]
+    for name in LOOPS:
+        lines.append(f"  {name}: {_design_line(s['loops'][name])}")
+    short = {"paper": "paper", "margin_limited": "margin-lim."}
+    head = "".join(f"{short[name] + ' ' + format(f, 'g') + ' Hz':>22s}" for name in LOOPS
+                   for f in fr)
+    lines.append(f"  {'(r, y) closed loop':24s}{head}")
+
+    def row(label, get, fmt):
+        vals = [v for name in LOOPS for v in get(s["loops"][name])]
+        lines.append(f"  {label:24s}" + "".join(f"{v:22{fmt}}" for v in vals))
+
+    row("M, phaser", lambda q: q["closed_loop"]["M_by_frequency"], ".4f")
+    row("M, gain_only (same K)", lambda q: q["gain_only"]["M_by_frequency"], ".4f")
+    row("M phaser / M open loop", lambda q: [c / o for c, o in zip(
+        q["closed_loop"]["M_by_frequency"], ol["M_by_frequency"])], ".3f")
+    row("lag, phaser (deg)", lambda q: q["closed_loop"]["residual_lag_deg"], ".2f")
+    row("lag, gain_only (deg)", lambda q: q["gain_only"]["residual_lag_deg"], ".2f")
+    row("|phaser| at f", lambda q: q["phaser_gain_by_frequency"], ".3f")
+    row("hf_ratio, phaser", lambda q: q["closed_loop"]["hf_ratio_by_frequency"], ".3f")
+    row("chatter_ratio, phaser", lambda q: q["closed_loop"]["chatter_ratio_by_frequency"], ".1e")
+    row("command peak, phaser", lambda q: q["closed_loop"]["command_peak"], ".2f")
+    for name in LOOPS:
+        q = s["loops"][name]
+        cl = q["closed_loop"]
+        lines.append(f"  {name}: bandwidth (-3 dB) with the phaser {cl['bandwidth_hz']:.2f} Hz, "
+                     f"ratio {q['bandwidth_ratio']:.1f} (command limit {s['command_limit']:g}; "
+                     f"peak gain {cl['peak_gain']:.2f}, command {cl['command_peak_at_bandwidth']:.1f}"
+                     f" there, unsaturated up to {cl['unsaturated_bandwidth_hz']:.2f} Hz); "
+                     f"{q['bandwidth_ratio_nominal']:.1f} with the command limited to "
+                     f"{s['nominal_command_limit']:g}; gain_only {q['gain_only']['bandwidth_hz']:.2f}"
+                     " Hz")
+    lines.append("")
+    return lines
+
+
+def _piezo_table(p: dict[str, Any]) -> list[str]:
+    lines = ["PZT bimorph (Sec. VIII-B): one loop, four phasers, twice (the paper's loop and "
+             "the margin-limited one)",
+             "  phi(A): " + ", ".join(f"{e['amplitude']:g}: {e['lag_deg']:.2f}"
+                                      for e in p["lag_by_amplitude"])
+             + f" deg; fixed angle {p['fixed_angle_deg']:.2f} deg"]
+    hdr = ["gain_only", "fixed", "var loop", "var inst", "ideal", "var/fixed", "var/ideal"]
+    for name in LOOPS:
+        q = p["loops"][name]
+        lines.append(f"  {name}: {_design_line(q)}")
+        lines.append(f"  {'case (M, output units)':34s}" + "".join(f"{h:>10s}" for h in hdr))
+        for c in q["cases"]:
+            vals = [c["M_gain_only"], c["M_fixed"], c["M_variable_loop"],
+                    c["M_variable_instantaneous"], c["M_ideal"]]
+            lines.append(f"  {c['name'][:34]:34s}" + "".join(f"{v:10.4f}" for v in vals)
+                         + f"{c['M_variable'] / c['M_fixed']:10.3f}"
+                         + f"{c['M_variable'] / c['M_ideal']:10.3f}")
+        c = q["continuous"]
+        vals = [c["M_gain_only"], c["M_fixed"], c["M_variable_loop"],
+                c["M_variable_instantaneous"], c["M_ideal"]]
+        lines.append(f"  {'continuous decay (apart)':34s}" + "".join(f"{v:10.4f}" for v in vals)
+                     + f"{c['M_variable'] / c['M_fixed']:10.3f}"
+                     + f"   floor (M of r vs r) {c['M_reference_floor']:.4f}")
+        e = q["estimators"]
+        lines.append(f"  magnitude estimators: mean M loop {e['mean_M_loop']:.4f}, instantaneous "
+                     f"{e['mean_M_instantaneous']:.4f} -> better: {e['better']} "
+                     f"(default {e['default']})")
+    lines.append("")
+    return lines
 
 
 def _row(values: Sequence[float], width: int, fmt: str) -> str:
@@ -722,10 +974,13 @@ def _row(values: Sequence[float], width: int, fmt: str) -> str:
 def _design_line(part: dict[str, Any]) -> str:
     c, n = part["config"], part["design_notes"]
     return (f"{c['mode']} {n['implementation']} order {c['order']} over {c['band_hz'][0]:g}-"
-            f"{c['band_hz'][1]:g} Hz, K {c['loop_gain']:.3g}, {n['structure']}, kff "
-            f"{c['feedforward_gain']:.3g}; margins GM {n['gain_margin_db']:.1f} dB PM "
-            f"{n['phase_margin_deg']:.0f} deg (worst case), |1+L| >= "
-            f"{n['min_return_difference_in_operating_range']:.1f} in the operating range")
+            f"{c['band_hz'][1]:g} Hz, K {c['loop_gain']:.3g} ({n['loop_gain_limited_by']}; "
+            f"authority {n['command_authority_gain']:.3g}), {n['structure']}, kff "
+            f"{c['feedforward_gain']:.3g}; GM {float(n['gain_margin_db']):.1f} dB, PM "
+            + (f"{float(n['phase_margin_deg']):.0f} deg" if math.isfinite(
+                float(n["phase_margin_deg"])) else "none (|L| < 1 everywhere)")
+            + f" (worst case), |1+L| >= {n['min_return_difference_in_operating_range']:.2f} in "
+            "the operating range")
 
 
 # ---------------------------------------------------------------------------
@@ -734,7 +989,12 @@ def _design_line(part: dict[str, Any]) -> str:
 def make_plots(results: dict[str, Any], directory: str) -> list[str]:
     """Write the figures (PNG, matplotlib Agg) into ``directory``; return their paths.
 
-    Needs results produced with ``keep_traces=True`` for the loop figures.
+    Needs results produced with ``keep_traces=True`` for the loop figures:
+    ``sma_loops.png`` (open loop, then each loop's error loops with and
+    without the phaser, per test frequency), ``sma_bandwidth.png``,
+    ``piezo_fig18_<loop>.png`` (each phaser's error loops on the Fig. 18
+    plateaus and the error over time), ``piezo_points.png`` (the two test
+    points, both loops), ``phasers_bode.png`` and ``phi_of_A.png``.
     """
     import os
 
@@ -748,112 +1008,154 @@ def make_plots(results: dict[str, Any], directory: str) -> list[str]:
     s, p = results.get("sma"), results.get("piezo")
     if s and "_traces" in s:
         paths += _plot_sma(plt, s, directory)
-    if p and "_traces" in p:
-        paths += _plot_piezo_loops(plt, p, directory)
-    paths.append(_plot_phasers_bode(plt, s, p, directory))
+    if p and all("_traces" in p["loops"][n] for n in LOOPS):
+        paths += _plot_piezo_loops(p, directory)
+    cfgs = {}
+    for part, label in ((s, "SMA"), (p, "PZT")):
+        if part and "_config" in part["loops"]["margin_limited"]:
+            cfgs[label] = {n: part["loops"][n]["_config"] for n in LOOPS}
+    paths.append(_plot_phasers_bode(plt, cfgs, directory))
     paths.append(_plot_phi_of_a(plt, p, directory))
     return paths
 
 
+_PHASER_LABELS = {"fixed": "fixed phaser", "gain_only": "gain_only (no phaser)"}
+
+
 def _plot_sma(plt, s: dict[str, Any], directory: str) -> list[str]:
-    """SMA loops (open and closed) per test frequency, and the bandwidth curves."""
-    paths = []
-    tr = s["_traces"]
-    fig, axes = plt.subplots(1, len(s["test_frequencies_hz"]), figsize=(11, 4.5), squeeze=False)
-    for ax, f in zip(axes[0], s["test_frequencies_hz"]):
-        u, y = tr[f"open_{f:g}"]
-        ax.plot(u, y, lw=0.8, label="open loop (u, y)")
-        for mode, st in (("gain_only", "--"), ("fixed", "-")):
-            r, yc, _ = tr[f"{mode}_{f:g}"]
-            ax.plot(r, yc, st, lw=0.8, label=f"closed, {'phaser' if mode == 'fixed' else mode}"
-                    " (r, y)")
-        ax.set_title(f"SMA, {f:g} Hz")
-        ax.set_xlabel("u (input units) / r (output units)")
-        ax.set_ylabel("y (output units)")
-        ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
-    fig.tight_layout()
-    paths.append(_save(fig, directory, "sma_loops.png"))
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    bf = s["bandwidth_frequencies_hz"]
-    for k, g in s["bandwidth_curves"].items():
-        ax.loglog(bf, np.asarray(g) / g[0], lw=1, label=k)
-    ax.axhline(1 / math.sqrt(2), color="k", lw=0.5)
+    """SMA loops (open loop, each loop's error loops) per test frequency, and the bandwidth."""
+    from ..plots import Trace, error_grid, save
+
+    rows = []
+    for f, m_open in zip(s["test_frequencies_hz"], s["open_loop"]["M_by_frequency"]):
+        u, y = s["_traces"][f"open_{f:g}"]
+        trs = [Trace("open loop (u, y)", u, y, m_open, io=True)]
+        for name in LOOPS:
+            part = s["loops"][name]
+            i = s["test_frequencies_hz"].index(f)
+            for mode, key in (("fixed", "closed_loop"), ("gain_only", "gain_only")):
+                r, yc, _ = part["_traces"][f"{mode}_{f:g}"]
+                label = f"{'paper' if name == 'paper' else 'margin-lim.'} loop, {mode}"
+                trs.append(Trace(label, r, yc, part[key]["M_by_frequency"][i]))
+        rows.append((f"{f:g} Hz", trs))
+    fig = error_grid("SMA antagonist pair (Sec. VIII-A): hysteresis left by each loop", rows,
+                     note="open loop: output against the input current at the nominal amplitude; "
+                          "closed loops: error y - r against the reference, M of the (r, y) loop")
+    paths = [save(fig, os.path.join(directory, "sma_loops.png"))]
+
+    fig, ax = plt.subplots(figsize=(8, 5))
+    bf = np.asarray(s["bandwidth_frequencies_hz"])
+    g = np.asarray(s["loops"]["paper"]["bandwidth_curves"]["open_loop"])
+    ax.loglog(bf, g / g[0], color="tab:gray", lw=1.5,
+              label=f"open loop (u -> y), bandwidth {s['open_loop']['bandwidth_hz']:.2f} Hz")
+    styles = {"paper": "-", "margin_limited": "--"}
+    for name in LOOPS:
+        part = s["loops"][name]
+        cur = part["bandwidth_curves"]
+        for key, color, what in (("fixed_limit", "tab:orange", f"phaser, command limit "
+                                                                f"{s['command_limit']:g}"),
+                                 ("fixed_nominal", "tab:purple", f"phaser, command limit "
+                                                                f"{s['nominal_command_limit']:g}"),
+                                 ("gain_only_limit", "tab:red", "gain_only")):
+            gg = np.asarray(cur[key])
+            bw = (part["closed_loop"]["bandwidth_hz"] if key == "fixed_limit" else
+                  part["closed_loop"]["bandwidth_hz_nominal_command"] if key == "fixed_nominal"
+                  else part["gain_only"]["bandwidth_hz"])
+            ax.loglog(bf, gg / gg[0], styles[name], color=color, lw=1,
+                      label=f"{name.replace('_', '-')} loop, {what}: {bw:.2f} Hz")
+    ax.axhline(1 / math.sqrt(2), color="k", lw=0.6, ls=":")
+    ax.text(bf[0], 1 / math.sqrt(2) * 0.93, "-3 dB", fontsize=8, va="top")
+    ax.set_ylim(1e-3, 3.0)  # the open loop's output vanishes above ~10 Hz (off scale)
     ax.set_xlabel("frequency (Hz)")
-    ax.set_ylabel("first-harmonic gain / low-frequency gain")
-    ax.set_title("SMA bandwidth")
-    ax.legend(fontsize=8)
+    ax.set_ylabel("first-harmonic gain / its low-frequency value")
+    ax.set_title("SMA: first-harmonic bandwidth, open and closed loop (the paper's Fig. 14 / 16)",
+                 fontsize=10)
+    ax.legend(fontsize=7.5, loc="lower left")
     ax.grid(alpha=0.3, which="both")
-    paths.append(_save(fig, directory, "sma_bandwidth.png"))
+    fig.tight_layout()
+    paths.append(save(fig, os.path.join(directory, "sma_bandwidth.png")))
     return paths
 
 
-def _plot_piezo_loops(plt, p: dict[str, Any], directory: str) -> list[str]:
-    """PZT loops and error loops of the first case, per mode."""
+def _plot_piezo_loops(p: dict[str, Any], directory: str) -> list[str]:
+    """Per loop: the Fig. 18 plateaus' error loops of each phaser and the error over time;
+    both loops: the two test points."""
+    from ..plots import Trace, error_figure, error_grid, save
+
+    labels = ("gain_only", "fixed", "variable_loop", "ideal")
     paths = []
-    name = p["cases"][0]["name"]
-    r, runs, k0 = p["_traces"][name]
-    r = r[k0:]
-    runs = {k: v[k0:] for k, v in runs.items()}
-    fig, axes = plt.subplots(1, 5, figsize=(17, 4), sharey=True)
-    for ax, label in zip(axes, ("gain_only", "fixed", "variable_loop",
-                                "variable_instantaneous", "ideal")):
-        ax.plot(r, runs[label], lw=0.6)
-        ax.set_title(f"PZT {name}: {label}", fontsize=9)
-        ax.set_xlabel("r (output units)")
-        ax.grid(alpha=0.3)
-    axes[0].set_ylabel("y (output units)")
-    fig.tight_layout()
-    paths.append(_save(fig, directory, "piezo_loops.png"))
-    fig, axes = plt.subplots(1, 5, figsize=(17, 4), sharey=True)
-    for ax, label in zip(axes, ("gain_only", "fixed", "variable_loop",
-                                "variable_instantaneous", "ideal")):
-        ax.plot(r, runs[label] - r, lw=0.6)
-        ax.set_title(f"error loop y - r: {label}", fontsize=9)
-        ax.set_xlabel("r (output units)")
-        ax.grid(alpha=0.3)
-    axes[0].set_ylabel("y - r (output units)")
-    fig.tight_layout()
-    paths.append(_save(fig, directory, "piezo_error_loops.png"))
+    fs = float(p["loops"]["paper"]["_config"].rate_hz)
+    for name in LOOPS:
+        part = p["loops"][name]
+        case = part["cases"][0]
+        r, runs, k0 = part["_traces"][case["name"]]
+        t = np.arange(r.size - k0) / fs
+        trs = [Trace(lb, r[k0:], runs[lb][k0:], case[f"M_{lb}"], t=t) for lb in labels]
+        fig = error_figure(
+            f"PZT, {LOOP_TITLES[name]}: the Fig. 18 signal (stepped plateaus)", trs,
+            over_time=True,
+            note=f"M: mean over the plateaus' loops; variable/fixed = "
+                 f"{case['M_variable'] / case['M_fixed']:.3f}; "
+                 f"K {part['config']['loop_gain']:.3g}, {part['design_notes']['structure']}")
+        paths.append(save(fig, os.path.join(directory, f"piezo_fig18_{name}.png")))
+    rows = []
+    for name in LOOPS:
+        part = p["loops"][name]
+        for case in part["cases"][1:]:
+            r, runs, k0 = part["_traces"][case["name"]]
+            k1 = int(round(fs / case["frequency_hz"]))  # after the first period, as M
+            rows.append((f"{'paper' if name == 'paper' else 'margin-lim.'}, "
+                         f"{_case_title(case['name'])[3:]}",
+                         [Trace(lb, r[k1:], runs[lb][k1:], case[f"M_{lb}"]) for lb in labels]))
+    fig = error_grid("PZT: the paper's test points (Fig. 22), the paper's loop (top) and the "
+                     "margin-limited loop", rows,
+                     note="error y - r against the reference after the first period; M: mean over "
+                          "the loops after the first")
+    paths.append(save(fig, os.path.join(directory, "piezo_points.png")))
     return paths
 
 
-def _plot_phasers_bode(plt, s: dict[str, Any] | None, p: dict[str, Any] | None,
-                       directory: str) -> str:
-    """Bode plot of each designed phaser."""
+def _plot_phasers_bode(plt, cfgs: dict[str, dict[str, Any]], directory: str) -> str:
+    """Bode plot of each designed phaser, one column per experiment (the paper's Fig. 15)."""
     from ..core.design import make_phaser
-    from ..core.phasers import HilbertPhaser, PDPhaser
 
-    fig, (axm, axp) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
-    for part, label in ((s, "SMA"), (p, "PZT")):
-        if not part or "_config" not in part:
-            continue
-        cfg = part["_config"]
-        fs = cfg.rate_hz
-        f = np.geomspace(cfg.band_hz[0] / 30, 0.45 * fs, 600)
-        curves = [(f"{label} fixed lead {cfg.angle_deg:.1f} deg",
-                   make_phaser(cfg, "fixed").frequency_response(f))]
-        if len(cfg.table_amplitudes) > 1 and label == "PZT":
-            vp = make_phaser(cfg, "variable")
-            for a in (cfg.table_amplitudes[0], cfg.table_amplitudes[-1]):
-                curves.append((f"{label} variable at |m|={a:.2f}", vp.frequency_response(f, a)))
-            fc = math.sqrt(cfg.band_hz[0] * cfg.band_hz[1])
-            curves.append((f"{label} PD {cfg.angle_deg:.1f} deg at {fc:g} Hz",
-                           PDPhaser(cfg.angle_deg, fc, fs).frequency_response(f)))
-            hp = HilbertPhaser(cfg.angle_deg, fs, band_hz=(max(cfg.band_hz[0], 1.0),
-                                                           cfg.band_hz[1]))
-            curves.append((f"{label} FIR Hilbert {cfg.angle_deg:.1f} deg (delay removed)",
-                           hp.frequency_response(f, remove_delay=True)))
-        for text, h in curves:
+    cols = list(cfgs) or ["SMA"]
+    fig, axes = plt.subplots(2, len(cols), figsize=(6.0 * len(cols), 7), sharex="col",
+                             squeeze=False)
+    for j, label in enumerate(cols):
+        axm, axp = axes[0][j], axes[1][j]
+        by_loop = cfgs.get(label, {})
+        curves, seen = [], set()
+        for name in LOOPS:
+            cfg = by_loop.get(name)
+            if cfg is None:
+                continue
+            f = np.geomspace(cfg.band_hz[0] / 30, 0.45 * cfg.rate_hz, 600)
+            key = (cfg.order, tuple(cfg.band_hz), cfg.angle_deg)
+            if key not in seen:
+                seen.add(key)
+                which = "both loops" if label == "PZT" else f"{name.replace('_', '-')} loop"
+                curves.append((f, f"fixed lead {cfg.angle_deg:.1f} deg, order {cfg.order} "
+                                  f"({which})", make_phaser(cfg, "fixed").frequency_response(f)))
+            if label == "PZT" and name == "paper" and len(cfg.table_amplitudes) > 1:
+                vp = make_phaser(cfg, "variable")
+                for a in (cfg.table_amplitudes[0], cfg.table_amplitudes[-1]):
+                    curves.append((f, f"variable at |r| = {a:.2f} ({vp.angle_at(a):.2f} deg)",
+                                   vp.frequency_response(f, a)))
+            for ax in (axm, axp):
+                ax.axvspan(cfg.band_hz[0], cfg.band_hz[1], color="0.92", zorder=0)
+        for f, text, h in curves:
             axm.semilogx(f, 20 * np.log10(np.abs(h)), lw=1, label=text)
             axp.semilogx(f, np.degrees(np.angle(h)), lw=1, label=text)
-    axm.set_ylabel("gain (dB)")
-    axp.set_ylabel("phase (deg)")
-    axp.set_xlabel("frequency (Hz)")
-    axp.set_ylim(-30, 70)
-    axm.legend(fontsize=7)
-    for ax in (axm, axp):
-        ax.grid(alpha=0.3, which="both")
+        axm.set_title(f"{label} phasers (shaded: the band "
+                      + (f"{by_loop['paper'].band_hz[0]:g}-{by_loop['paper'].band_hz[1]:g} Hz"
+                         if by_loop else "") + ")", fontsize=10)
+        axm.set_ylabel("gain (dB)")
+        axp.set_ylabel("phase (deg)")
+        axp.set_xlabel("frequency (Hz)")
+        axm.legend(fontsize=7.5)
+        for ax in (axm, axp):
+            ax.grid(alpha=0.3, which="both")
     fig.tight_layout()
     return _save(fig, directory, "phasers_bode.png")
 
@@ -862,24 +1164,26 @@ def _plot_phi_of_a(plt, p: dict[str, Any] | None, directory: str) -> str:
     """Identified lag against amplitude, with the phasers' angles (Fig. 20)."""
     from ..core.design import make_phaser
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = plt.subplots(figsize=(6.5, 4.3))
     if p:
         a = [e["amplitude"] for e in p["lag_by_amplitude"]]
         v = [e["lag_deg"] for e in p["lag_by_amplitude"]]
-        ax.plot(a, v, "o", label="PZT identified lag")
-        if "_config" in p:
-            cfg = p["_config"]
+        ax.plot(a, v, "o", label="PZT identified lag (first harmonic, quasistatic range)")
+        cfg = p["loops"]["paper"].get("_config")
+        if cfg is not None:
             vp = make_phaser(cfg, "variable")
             m = np.linspace(cfg.table_amplitudes[0], cfg.table_amplitudes[-1], 200)
             # table abscissa is in the scheduling signal's units; map back to input amplitude
             ain = np.interp(m, cfg.table_amplitudes, a)
             ax.plot(ain, [vp.angle_at(x) for x in m], "-", lw=1, label="variable phaser angle")
-            ax.axhline(cfg.angle_deg, ls="--", lw=1, label="fixed phaser angle")
+            ax.axhline(cfg.angle_deg, ls="--", lw=1, color="tab:orange",
+                       label=f"fixed phaser angle {cfg.angle_deg:.2f} deg")
     ax.set_xlabel("input amplitude A (peak, input units)")
-    ax.set_ylabel("phi(A) (deg)")
-    ax.set_title("Lag versus amplitude (Fig. 20)")
+    ax.set_ylabel("lag phi(A) (deg)")
+    ax.set_title("PZT: lag versus amplitude (the paper's Fig. 20)", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
+    fig.tight_layout()
     return _save(fig, directory, "phi_of_A.png")
 
 
@@ -914,12 +1218,15 @@ def run(plan: ExperimentPlan = FULL, experiments: Sequence[str] = ("sma", "piezo
 
 
 def _public(results: dict[str, Any]) -> dict[str, Any]:
-    out = {}
-    for k, v in results.items():
-        out[k] = {kk: vv for kk, vv in v.items() if not kk.startswith("_")} if isinstance(
-            v, dict) else v
-    out["acceptance"] = [{"check": n, "passed": ok, "figures": f} for n, ok, f in
-                         acceptance(results)]
+    """The results without their private (``_``) entries, with the acceptance, for JSON."""
+    def strip(v):
+        if isinstance(v, dict):
+            return {k: strip(x) for k, x in v.items() if not str(k).startswith("_")}
+        return v
+
+    out = strip(results)
+    out["acceptance"] = [{"loop": c.loop, "claim": c.claim, "check": c.check,
+                          "passed": c.passed, "figures": c.figures} for c in acceptance(results)]
     return jsonable(out)
 
 

@@ -621,55 +621,96 @@ def _inside(path: Path, bag: Path) -> bool:
     return p == b
 
 
+def _tracking_slope(u: np.ndarray, y: np.ndarray) -> float | None:
+    """The slope of ``y ~ a u + b`` when the pair tracks (``|a - 1| < 0.2``: a reference and
+    the output following it, same units), else None: then ``y - u`` means nothing."""
+    ok = np.isfinite(u) & np.isfinite(y)
+    if ok.sum() < 10 or np.ptp(u[ok]) == 0:
+        return None
+    a = float(np.polyfit(u[ok], y[ok], 1)[0])
+    return a if abs(a - 1.0) < 0.2 else None
+
+
 def write_plots(result: Analysis, out_dir: Path, max_loops: int = 60) -> list[Path]:
-    """Save ``loops.png`` (the loops in the input/output plane), ``measures.png``
-    (L, M and lag per loop) and ``signals.png`` (input and output against
-    time); return the paths.  At most ``max_loops`` loops are drawn, evenly
-    picked."""
+    """Save ``loops.png``, ``measures.png`` and ``signals.png``; return the paths.
+
+    ``loops.png``: the loops in the input/output plane, coloured by loop
+    index (at most ``max_loops``, evenly picked), and -- when the pair
+    tracks (output ~ input: a reference and the output following it) -- the
+    error loops ``output - input`` on their own axes, where a closed loop's
+    residual hysteresis is visible; mean M in the title.  ``measures.png``:
+    L, M and the first-harmonic lag per loop with their means.
+    ``signals.png``: input and output against time (and the error when the
+    pair tracks).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+    from matplotlib.ticker import MaxNLocator
+
+    from phaser_ros.plots import error_scale
 
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     loops = result.loops
+    s = result.summary
+    slope = _tracking_slope(result.u, result.y)
     pick = loops if len(loops) <= max_loops else [
         loops[int(i)] for i in np.linspace(0, len(loops) - 1, max_loops)]
-    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    n_ax = 2 if slope is not None else 1
+    fig, axes = plt.subplots(1, n_ax, figsize=(6.0 * n_ax + 1.0, 5.0), squeeze=False)
     cmap = plt.get_cmap("viridis")
-    for i, r in enumerate(pick):
+    idx = [r.index for r in loops] or [0]
+    norm = Normalize(vmin=min(idx), vmax=max(max(idx), min(idx) + 1))
+    for r in pick:
         sl = slice(r.start, r.end + 1)
-        ax.plot(result.u[sl], result.y[sl], lw=0.8, color=cmap(i / max(1, len(pick) - 1)),
-                label=f"loop {r.index}" if i in (0, len(pick) - 1) else None)
-    ax.set_xlabel(f"input {result.input}")
-    ax.set_ylabel(f"output {result.output}")
-    s = result.summary
-    ax.set_title(f"{len(loops)} loops: mean L {s['L']:.4g}, M {s['M']:.4g}, "
-                 f"lag {s['lag_deg']:.2f} deg", fontsize=9)
-    ax.legend(fontsize=8)
-    ax.grid(True, alpha=0.3)
-    fig.tight_layout()
+        axes[0][0].plot(result.u[sl], result.y[sl], lw=0.8, color=cmap(norm(r.index)))
+        if slope is not None:
+            axes[0][1].plot(result.u[sl], result.y[sl] - result.u[sl], lw=0.8,
+                            color=cmap(norm(r.index)))
+    axes[0][0].set_xlabel(f"input {result.input}")
+    axes[0][0].set_ylabel(f"output {result.output}")
+    axes[0][0].set_title("loops (input, output)", fontsize=10)
+    if slope is not None:
+        axes[0][1].axhline(0.0, color="k", lw=0.5, alpha=0.5)
+        axes[0][1].set_xlabel(f"input {result.input}")
+        axes[0][1].set_ylabel("error output - input (units of both)")
+        axes[0][1].set_title(f"error loops (the pair tracks: slope {slope:.3f})", fontsize=10)
+    for ax in axes[0]:
+        ax.grid(True, alpha=0.3)
+    fig.colorbar(ScalarMappable(norm=norm, cmap=cmap), ax=list(axes[0]), label="loop index",
+                 fraction=0.04)
+    fig.suptitle(f"{result.bag.name}: {len(loops)} loops, mean L {s['L']:.4g}, M {s['M']:.4g} "
+                 f"(output units), lag {s['lag_deg']:.3f} deg", fontsize=10)
     p = out_dir / "loops.png"
     fig.savefig(p, dpi=110)
     plt.close(fig)
     paths.append(p)
 
-    fig, axes = plt.subplots(3, 1, figsize=(6.4, 6.4), sharex=True)
-    idx = [r.index for r in loops]
-    for ax, key, label in zip(axes, ("L", "M", "lag_deg"), ("L", "M", "lag (deg)")):
-        ax.plot(idx, [getattr(r, key) for r in loops], "o-", ms=3, lw=0.8)
+    fig, axes = plt.subplots(3, 1, figsize=(7.5, 6.6), sharex=True)
+    for ax, key, label in zip(axes, ("L", "M", "lag_deg"),
+                              ("L (input/output units)", "M (output units)", "lag (deg)")):
+        vals = [getattr(r, key) for r in loops]
+        ax.plot([r.index for r in loops], vals, "o-", ms=3, lw=0.8)
+        if vals:
+            mean = float(np.nanmean(vals))
+            ax.axhline(mean, color="tab:red", lw=0.8, ls="--", label=f"mean {mean:.4g}")
+            ax.legend(fontsize=8, loc="upper right")
         ax.set_ylabel(label)
+        ax.ticklabel_format(axis="y", style="plain", useOffset=False)
         ax.grid(True, alpha=0.3)
     axes[-1].set_xlabel("loop index")
-    axes[0].set_title(f"{result.input} -> {result.output}", fontsize=9)
+    axes[-1].xaxis.set_major_locator(MaxNLocator(integer=True))
+    axes[0].set_title(f"per loop: {result.input} -> {result.output}", fontsize=10)
     fig.tight_layout()
     p = out_dir / "measures.png"
     fig.savefig(p, dpi=110)
     plt.close(fig)
     paths.append(p)
 
-    fig, ax = plt.subplots(figsize=(8.0, 3.6))
     if result.params.get("use_stamps", True) and result.t_ns.size == result.u.size:
         t = (result.t_ns - result.t_ns[0]) * 1e-9
         xlabel = "time since the first sample (s, stamps)"
@@ -677,11 +718,28 @@ def write_plots(result: Analysis, out_dir: Path, max_loops: int = 60) -> list[Pa
         t = np.arange(result.u.size) / result.params["sample_rate_hz"]
         xlabel = "sample index / sample_rate_hz (s)"
     step = max(1, result.u.size // 20000)
-    ax.plot(t[::step], result.u[::step], lw=0.7, label=str(result.input))
-    ax.plot(t[::step], result.y[::step], lw=0.7, label=str(result.output))
-    ax.set_xlabel(xlabel)
-    ax.legend(fontsize=8)
+    rows = 2 if slope is not None else 1
+    fig, axes = plt.subplots(rows, 1, figsize=(9.0, 3.4 * rows), sharex=True, squeeze=False)
+    ax = axes[0][0]
+    ax.plot(t[::step], result.u[::step], lw=0.7, label=f"input {result.input}")
+    ax.plot(t[::step], result.y[::step], lw=0.7, label=f"output {result.output}")
+    ax.legend(fontsize=8, loc="upper right")
+    ax.set_ylabel("value (field units)")
     ax.grid(True, alpha=0.3)
+    if slope is not None:
+        ax = axes[1][0]
+        e = result.y - result.u
+        ax.plot(t[::step], e[::step], lw=0.7, color="tab:red")
+        ax.axhline(0.0, color="k", lw=0.5, alpha=0.5)
+        lim, top = error_scale([e])
+        ax.set_ylim(-lim, lim)
+        if top > lim:
+            ax.text(0.99, 0.03, f"clipped at ±{lim:.3g} (a start-up or a kick reaches {top:.3g})",
+                    transform=ax.transAxes, ha="right", va="bottom", fontsize=8)
+        ax.set_ylabel("error output - input")
+        ax.grid(True, alpha=0.3)
+    axes[-1][0].set_xlabel(xlabel)
+    axes[0][0].set_title(f"{result.bag.name}: signals", fontsize=10)
     fig.tight_layout()
     p = out_dir / "signals.png"
     fig.savefig(p, dpi=110)
