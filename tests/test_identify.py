@@ -280,9 +280,10 @@ def _plan_250():
     return I._build_plan(args, "piezo", None)
 
 
-def _simulate_with(plan, events: dict):
+def _simulate_with(plan, events: dict, noise_std: float = 0.0):
     """The plan on the simulated piezo, one sample per cycle, with ``events`` {cycle: 'hold' |
-    'skip'}; the record with its departures found by :func:`command_departures`."""
+    'skip'}; the record paired by :func:`pair_samples` from what a ROS run would receive (the
+    displacement, the actuator's echo, the commands sent with their publication times)."""
     from phaser_ros.core.transducer import make_transducer
 
     fs, n_plan = plan.fs_hz, plan.samples().size
@@ -299,16 +300,29 @@ def _simulate_with(plan, events: dict):
             n += 1
         cycle += 1
     seq = np.asarray(seq)
-    u, _ = plan.commands(seq / fs)
-    plant = make_transducer("piezo", fs_hz=fs, noise_std=0.0)  # no noise sequence to shift
+    tau = np.arange(n_plan) / fs
+    u_plan, seg = plan.commands(tau)
+    u = u_plan[seq]
+    plant = make_transducer("piezo", fs_hz=fs, noise_std=noise_std, seed=0)
     plant.reset()
     y = np.asarray(plant.simulate(u), dtype=float)
-    period = 1e9 / fs
-    dep = A.command_departures((np.arange(seq.size) * period).astype(np.int64),
-                               (seq * period).astype(np.int64), np.zeros(seq.size, int), period)
-    first = np.concatenate([[True], np.diff(seq) != 0])
-    return A.Record(seq[first] / fs, u[first], y[first], fs, "sim", {"paired": int(first.sum())},
-                    seq[~first] / fs, dep * 1e-9)
+    period = int(round(1e9 / fs))
+    start = 10**15
+    stamps = start + np.arange(seq.size, dtype=np.int64) * period
+    disp = list(zip(stamps.tolist(), (stamps + period // 10).tolist(), y.tolist()))
+    echo = list(zip(stamps.tolist(), u.tolist()))
+    first = {}
+    for c, k in enumerate(seq.tolist()):
+        first.setdefault(k, c)
+    sent, last = [], 0
+    for k in range(n_plan):  # published before the cycle that applies it; a skipped one too
+        c = first.get(k)
+        if c is None:
+            pub = start + first.get(k + 1, last) * period - period // 2
+        else:
+            pub, last = start + c * period - period // 4, c
+        sent.append((pub, start + int(round(tau[k] * 1e9)), float(u_plan[k]), int(seg[k])))
+    return A.pair_samples(disp, echo, sent, start, fs, "sim")
 
 
 def test_a_margin_run_off_the_plan_is_refused_and_its_remeasurement_replaces_it():
@@ -325,8 +339,9 @@ def test_a_margin_run_off_the_plan_is_refused_and_its_remeasurement_replaces_it(
     assert rec.disturbed_t.size == 1 and rec.held_t.size == 0
     ident = A.analyse(rec, plan)
     c = A.check(ident, max_phase_std_deg=1.0)
-    assert not c["ok"] and any(p.startswith("margin runs off the plan: ") and "A=2 f=120 Hz"
-                               in p for p in c["problems"]), c["problems"]
+    assert not c["ok"] and any(p.startswith("margin cells not estimable: 1 of 12 ") and
+                               "A=2 f=120 Hz" in p for p in c["problems"]), c["problems"]
+    assert [(d["amplitude"], d["frequency_hz"]) for d in c["margin_unusable"]] == [(2.0, 120.0)]
     assert c["max_drop_percent"] <= 1.0  # the loss check alone would have let it through
     again = A.margin_runs_to_remeasure(rec, plan)
     # the run A=2 again from its first frequency: the lead-in of the 120 Hz window
@@ -362,11 +377,13 @@ def test_a_margin_run_off_the_plan_is_refused_and_its_remeasurement_replaces_it(
                                rtol=1e-4)
 
 
-def test_remeasured_segments_come_with_their_lead_in_only():
-    """A departure in a segment of 8+ samples per period (20 Hz at 250 Hz) is judged by the
-    lost-or-held check only (not re-measured); one at 100 Hz carries to 120 Hz and both are
-    played again from the run's 20 Hz segment (the last one that wipes the memory); the
-    runs in between stay as they are."""
+def test_departures_are_fitted_and_only_what_cannot_be_estimated_is_remeasured():
+    """A skip in a segment of 8+ samples per period (20 Hz at 250 Hz) is judged by the
+    lost-or-held check only; a hold at 60 Hz is part of the input -- its ring-down is fitted
+    and the cell comes out as in the clean run (plain: 3.6 % off), nothing is played again; a
+    skipped command whose value the 100 Hz sampled sine does not reach again leaves the
+    hysteresis memory changed, and that run is played again from its 20 Hz segment (the last
+    one that wipes the memory); so is a hold before a window under 3.5 samples per period."""
     plan = _plan_250()
     margins = plan.of_kind("margin")
     by_key = {(s.amplitude, s.frequency_hz): s for s in margins}
@@ -375,15 +392,37 @@ def test_remeasured_segments_come_with_their_lead_in_only():
         a, b = seg.window_s
         return int(round(0.5 * (a + b) * plan.fs_hz))
 
-    rec = _simulate_with(plan, {mid(by_key[2.0, 20.0]): "skip", mid(by_key[5.0, 100.0]): "hold"})
-    again = A.margin_runs_to_remeasure(rec, plan)
-    assert again == [s for s in margins if s.amplitude == 5.0]
+    clean = {(r.segment.amplitude, r.segment.frequency_hz): r for r in
+             A.analyse(_simulate_with(plan, {}), plan).results if r.segment.kind == "margin"}
+    rec = _simulate_with(plan, {mid(by_key[2.0, 20.0]): "skip", mid(by_key[2.0, 60.0]): "hold"})
+    assert rec.disturbed_t.size == 2 and rec.memory_t.size == 1  # a hold changes no memory
     ident = A.analyse(rec, plan)
-    dep = {(r.segment.amplitude, r.segment.frequency_hz): r.disturbed for r in ident.results
+    got = {(r.segment.amplitude, r.segment.frequency_hz): r for r in ident.results
            if r.segment.kind == "margin"}
-    assert dep[2.0, 20.0] == 0 and dep[2.0, 40.0] == 0 and dep[5.0, 80.0] == 0
-    assert rec.disturbed_t.size == 2
-    assert dep[5.0, 100.0] == 1 and dep[5.0, 120.0] == 1  # carried by the memory
+    hold = got[2.0, 60.0]
+    assert hold.fitted == 2 and hold.disturbed == 1 and not A.margin_problem(hold, plan.fs_hz)
+    assert hold.gain == pytest.approx(clean[2.0, 60.0].gain, rel=0.01)
+    assert hold.phase_deg == pytest.approx(clean[2.0, 60.0].phase_deg, abs=0.3)
+    assert not A.margin_problem(got[2.0, 20.0], plan.fs_hz)
+    # the 80-120 Hz windows (under 3.5 samples per period) lie within the hold's ring-down (the
+    # resonance aliased to 50 Hz rings on for 0.8 s): those are played again, with their lead-in
+    c = A.check(ident, max_phase_std_deg=1.0)
+    assert sorted((d["frequency_hz"], d["reason"].split(" departures")[1][:7])
+                  for d in c["margin_unusable"]) == [(80.0, " within"), (100.0, " within"),
+                                                     (120.0, " within")], c["margin_unusable"]
+    assert A.margin_runs_to_remeasure(rec, plan) == [s for s in margins if s.amplitude == 2.0]
+    rec = _simulate_with(plan, {mid(by_key[5.0, 100.0]): "hold"})
+    assert A.margin_runs_to_remeasure(rec, plan) == [s for s in margins if s.amplitude == 5.0]
+    # a skipped command at the window's sampled peak: the memory keeps it
+    seg = by_key[5.0, 100.0]
+    k = np.arange(math.ceil(seg.window_s[0] * plan.fs_hz), math.floor(seg.window_s[1] * plan.fs_hz))
+    u, _ = plan.commands(k / plan.fs_hz)
+    peak = int(k[np.argmax(u)])
+    rec = _simulate_with(plan, {peak: "skip"})
+    bad = {(r.segment.amplitude, r.segment.frequency_hz): A.margin_problem(r, plan.fs_hz)
+           for r in A.analyse(rec, plan).results if r.segment.kind == "margin"}
+    assert bad[5.0, 100.0].startswith("hysteresis memory"), bad
+    assert A.margin_runs_to_remeasure(rec, plan) == [s for s in margins if s.amplitude == 5.0]
 
 
 def test_remeasure_options_and_states():
@@ -630,7 +669,7 @@ def test_ros_identification_piezo(spawn_node, tmp_path):
 
 
 #: what a run on a loaded machine may be refused for (and rerun)
-REFUSALS_OF_A_LOADED_RUN = ("too many lost samples", "no data above", "margin runs off the plan")
+REFUSALS_OF_A_LOADED_RUN = ("too many lost samples", "no data above", "margin cells not estimable")
 
 
 def _assert_design_as_good(ros_yaml: Path, off_yaml: Path) -> None:

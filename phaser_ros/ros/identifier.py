@@ -99,9 +99,11 @@ class RosIdentifier:
     progress : bool
         Show the progress bar.
     margin_retries : int
-        At the plan's end, margin runs in which the applied commands departed
-        from the plan (:func:`~phaser_ros.core.actuator_id.margin_runs_to_remeasure`)
-        are played again, after a pause at rest, up to this many rounds.
+        At the plan's end, margin segments that cannot be estimated (a
+        hysteresis memory a skipped command left, a window too short to fit a
+        departure's ring-down in:
+        :func:`~phaser_ros.core.actuator_id.margin_runs_to_remeasure`) are
+        played again, after a pause at rest, up to this many rounds.
     """
 
     def __init__(self, plan: ExcitationPlan, command_topic: str = "command",
@@ -110,7 +112,7 @@ class RosIdentifier:
                  ramp_s: float = 0.5, stall_timeout_s: float = 1.0,
                  discovery_timeout_s: float = 20.0, save_bag: str | None = None,
                  progress: bool = True, rest_probe_s: float = 0.5, node_name: str = "identify",
-                 log=None, margin_retries: int = 3) -> None:
+                 log=None, margin_retries: int = 5) -> None:
         if not (isinstance(margin_retries, int) and margin_retries >= 0):
             raise ValueError(f"margin_retries must be an integer >= 0, got {margin_retries!r}")
         self.plan = plan
@@ -440,7 +442,7 @@ class RosIdentifier:
         runs: dict[float, list[str]] = {}
         for s in again:
             runs.setdefault(s.amplitude, []).append(f"{s.frequency_hz:g}")
-        self.log("identify: re-measuring the margin runs whose commands departed from the plan: "
+        self.log("identify: re-measuring the margin segments that cannot be estimated: "
                  + "; ".join(f"A={a:g} at {', '.join(fs)} Hz" for a, fs in runs.items())
                  + f" (round {len(self.remeasured)} of at most {self.margin_retries})")
         self._labels = labels
