@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import codecs
 import math
+import os
 import re
 import socket
 import threading
@@ -474,7 +475,22 @@ class VisaDriver(Driver):
             self._failure_t0 = time.monotonic()
             self.event(WARN, kind, message)
 
+    #: SCHED_FIFO priority of the I/O thread (0: normal scheduling); the actuator node sets
+    #: its loop's rt_priority here before open(), so the exchange runs at the loop's priority
+    io_rt_priority = 0
+
+    def _schedule(self) -> None:
+        prio = int(self.io_rt_priority)
+        if prio <= 0:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))  # this thread
+        except (AttributeError, OSError) as exc:
+            self.event(WARN, "scheduling", f"I/O thread: SCHED_FIFO {prio} refused ({exc}); "
+                                           "normal scheduling")
+
     def _run(self) -> None:
+        self._schedule()
         cond = self._cond
         errors = self._pyvisa.errors.VisaIOError
         timeout_code = self._pyvisa.constants.StatusCode.error_timeout

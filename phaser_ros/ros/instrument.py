@@ -93,6 +93,8 @@ def make_plant(node, values: dict[str, Any], rate_hz: float):
         return SimDriver({}, **common).plant
     cls = load_driver(name)
     driver = cls(driver_values(name, values), **common)
+    if hasattr(driver, "io_rt_priority"):  # its I/O thread at the loop thread's priority
+        driver.io_rt_priority = int(values.get("rt_priority", 0))
     try:
         driver.open()
     except DriverError as exc:  # a configure failure (the node stays unconfigured), with why
