@@ -29,6 +29,17 @@ Properties checked (each test fails if its behaviour regresses)
   the stale episode at WARN with its length; frozen for 1 s (a dead
   actuator): the controller commands its safe command and logs that.
 
+* the transports the user's settings give, with LOCALHOST (the test session's
+  range): nothing else set, or ``FASTDDS_BUILTIN_TRANSPORTS=UDPv4`` (with which
+  rmw_fastrtps used to map shared memory again: the 333 ms stalls came back),
+  the node maps no Fast DDS shared-memory segment and ``<node>: runtime`` is
+  OK; with ``FASTDDS_BUILTIN_TRANSPORTS=SHM`` (the user asks for shared
+  memory) the segments are mapped, and the node's log (WARN) and
+  ``/diagnostics`` (WARN) say plainly that an abrupt peer can stall it
+  ~333 ms. (The timed figure, max loop periods beside CLI use per
+  combination, is ``phaser-ros bench stall``.) And the setpoint generator,
+  not a loop node, keeps nice 0 and normal scheduling;
+
 Event-driven: every wait is a condition with a timeout; the only durations
 the test sets are the freezes, with >= 0.25 s of margin to the thresholds.
 """
@@ -349,3 +360,46 @@ def test_parameter_change_designed_off_the_loop_then_swapped_bumplessly(spawn_no
     probe.wait_for(lambda: diags.level("controller: mode") == "ERROR"
                    and "failed" in diags.latest["controller: mode"][1], 10.0,
                    "mode ERROR after the failed design")
+
+
+@pytest.mark.parametrize("transports, shm", [(None, False), ("UDPv4", False), ("SHM", True)],
+                         ids=["nothing-else-set", "UDPv4", "SHM"])
+def test_shared_memory_off_or_the_stall_risk_said_plainly(spawn_node, probe, transports, shm):
+    from phaser_ros.ros.runtime import shared_memory_segments
+
+    diags = probe.diagnostics()
+    actuator = spawn_node("actuator", env=ros_env(FASTDDS_BUILTIN_TRANSPORTS=transports))
+    probe.wait_for(lambda: diags.level("actuator: runtime") is not None, START_S,
+                   "the actuator's runtime diagnostics")
+    level, message, values = diags.latest["actuator: runtime"]
+    segments = shared_memory_segments(actuator.pid)
+    out = actuator.output()
+    assert values["Discovery range"] == "LOCALHOST", values
+    if shm:
+        assert segments and level == "WARN", (segments, level, message)
+        assert "FASTDDS_BUILTIN_TRANSPORTS=SHM keeps Fast DDS's shared-memory transport" \
+            in message and "~333 ms" in message, message
+        line = next(x for x in out.splitlines() if "ROS_AUTOMATIC_DISCOVERY_RANGE" in x)
+        assert line.startswith("[WARN]") and "~333 ms" in line, line
+    else:
+        assert segments == [] and level == "OK", (segments, level, message)
+        assert values["Fast DDS profile"] == "fastdds_localhost.xml", values
+        assert values["Shared-memory segments mapped"] == "0", values
+        line = next(x for x in out.splitlines() if "ROS_AUTOMATIC_DISCOVERY_RANGE" in x)
+        assert line.startswith("[INFO]") and "no shared memory" in line, line
+
+
+def test_the_setpoint_generator_is_not_reniced(spawn_node, probe):
+    diags = probe.diagnostics()
+    setpoint = spawn_node("setpoint")
+    probe.wait_for(lambda: diags.value("setpoint: loop timing", "Stalls total") is not None,
+                   START_S, "the setpoint loop running")
+    probe.wait_for(lambda: "loop thread scheduling" in setpoint.output(), 10.0,
+                   "the loop's scheduling logged")
+    got = _scheduling(setpoint.pid)
+    mine = os.getpriority(os.PRIO_PROCESS, 0)  # what a child inherits (0 unless run niced)
+    assert got["main"] == mine and got["dds"] == [mine], got
+    assert got["loop"] in (mine, None), got  # None: a kernel without EEVDF slices
+    out = setpoint.output()
+    assert "process scheduling" not in out, out[-2000:]
+    assert "loop thread scheduling: normal scheduling (rt_priority 0)" in out, out[-2000:]

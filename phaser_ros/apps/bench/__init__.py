@@ -9,6 +9,9 @@ core   Preisach, phaser and loop-measure micro-benchmarks, no ROS
        (:mod:`phaser_ros.apps.bench.core`)
 soak   the whole graph at 1 kHz for N minutes: RSS growth, overruns, rejected
        inputs per node, crashes (:mod:`phaser_ros.apps.bench.soak`)
+stall  CLI use beside the loops, per discovery range and transport setting:
+       the longest loop period, shared memory in use or not
+       (:mod:`phaser_ros.apps.bench.stall`)
 instrument  the loop through the instrument emulator (``driver:=visa``) against
        the ``sim`` driver: rates, latency, M (:mod:`phaser_ros.apps.bench.instrument`)
 """
@@ -27,13 +30,15 @@ COMMANDS: dict[str, tuple[str, str]] = {
              "Preisach steps/s, phaser cost per sample, L/M over 10^6 samples"),
     "soak": ("phaser_ros.apps.bench.soak",
              "whole graph at 1 kHz for --minutes N: RSS growth, overruns, rejected inputs"),
+    "stall": ("phaser_ros.apps.bench.stall",
+              "CLI use beside the loops per discovery range / transports: max loop period"),
     "instrument": ("phaser_ros.apps.bench.instrument",
                    "the loop through the instrument emulator (driver visa) vs the sim driver"),
 }
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Dispatch ``phaser-ros bench loop|core|soak ...``; return the exit code."""
+    """Dispatch ``phaser-ros bench loop|core|soak|stall ...``; return the exit code."""
     from phaser_ros.cli import dispatch
 
     return dispatch("phaser-ros bench", "benchmark", COMMANDS, argv, pass_prog=True)
