@@ -236,14 +236,13 @@ def share_after_reversals(r: np.ndarray, y: np.ndarray, fs: float, lp: Any, wind
 def run_with_feedforward(controller: Any, plant: Any, r: np.ndarray, ff: np.ndarray | None,
                          fs: float, f_hz: float, window_s: float = 1.5) -> dict[str, Any]:
     """One compare cell with ``ff`` as the explicit feed-forward (None: the row's own ``kff r``)."""
-    from phaser_ros.apps.compare import _measure
     from phaser_ros.core.control import simulate_closed_loop
-    from phaser_ros.core.measures import loop_measures
+    from phaser_ros.core.measures import loop_measures, loops_summary
 
     res = simulate_closed_loop(controller, plant, r, feedforward=ff)
     p = fs / f_hz
     first = 0.5 * p + p - 2  # compare.run_cell: loops starting after the first whole period
-    out = _measure(r, res["y"], fs, lambda lp: lp.start >= first)
+    out = loops_summary(r, res["y"], fs, lambda lp: lp.start >= first)
     loops = [lp for lp in loop_measures(r, res["y"], fs) if lp.start >= first]
     if loops and np.all(np.isfinite(res["y"])):
         sh = [share_after_reversals(r, res["y"], fs, lp, window_s) for lp in loops]

@@ -111,7 +111,7 @@ import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
 import numpy as np
 
@@ -126,6 +126,7 @@ __all__ = [
     "find_reversals",
     "segment_loops",
     "loop_measures",
+    "loops_summary",
     "first_harmonic_lag_deg",
     "filter_pair",
     "plan_summary",
@@ -1314,6 +1315,50 @@ def _flatten(values: Any, out: list) -> None:
     else:
         arr = np.asarray(values, dtype=float)
         out.extend(arr.ravel().tolist())
+
+
+def loops_summary(r: Any, y: Any, fs_hz: float,
+                  keep: Optional[Callable[[LoopResult], bool]] = None) -> dict[str, float]:
+    """Mean loop measures of one record and its largest tracking error (one test-plan cell).
+
+    Parameters
+    ----------
+    r, y : array_like, shape (N,)
+        Reference (whose reversals define the loops) and output, same units.
+    fs_hz : float
+        Sampling rate, Hz.
+    keep : callable, optional
+        ``keep(loop) -> bool`` selects the loops counted (e.g. those starting
+        after the first whole period); default every loop.
+
+    Returns
+    -------
+    dict
+        ``M``, ``M_normalized``, ``L``: the means over the kept loops of
+        :func:`loop_measures`' ``M``, ``M_normalized`` and ``L``;
+        ``max_error``: the largest ``|r - y|`` over their samples (output
+        units); ``loops``: how many were kept (0: every measure NaN).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> fs = 1000.0
+    >>> t = np.arange(5000) / fs
+    >>> r = np.cos(2 * np.pi * t)
+    >>> s = loops_summary(r, 0.9 * r, fs)
+    >>> s["loops"], round(s["M"], 6), round(s["max_error"], 3)
+    (4, 0.0, 0.1)
+    """
+    r = np.asarray(r, dtype=float)
+    y = np.asarray(y, dtype=float)
+    loops = [lp for lp in loop_measures(r, y, fs_hz) if keep is None or keep(lp)]
+    if not loops:
+        return dict(M=math.nan, M_normalized=math.nan, L=math.nan, max_error=math.nan, loops=0)
+    err = max(float(np.max(np.abs(r[lp.start:lp.end + 1] - y[lp.start:lp.end + 1])))
+              for lp in loops)
+    return dict(M=float(np.mean([lp.M for lp in loops])),
+                M_normalized=float(np.mean([lp.M_normalized for lp in loops])),
+                L=float(np.mean([lp.L for lp in loops])), max_error=err, loops=len(loops))
 
 
 def plan_summary(values: Any) -> float:
