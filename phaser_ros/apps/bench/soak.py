@@ -532,9 +532,34 @@ def _ab_main(args, argv: list[str]) -> int:
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Run the soak (see the module docstring); return 0 if nothing crashed."""
-    # One function (~220 lines): argument parsing, then one soak on a live graph (start,
-    # warm up, churn peers, sample RSS and diagnostics, stop every child in one try/finally)
-    # and its report; the figures come from rss_growth/parse_log/_stalls (tested alone).
+    ap = _parser(prog)
+    args = ap.parse_args(argv)
+    for name, v in (("rt-priority", args.rt_priority), ("ab", args.ab)):
+        if v is not None and not 0 <= v <= 99:
+            ap.error(f"--{name} must be in 0..99, got {v!r}")
+    if args.ab is not None:
+        if args.ab < 1 or args.ab_blocks < 1:
+            ap.error("--ab needs a priority >= 1 and --ab-blocks >= 1")
+        return _ab_main(args, list(argv if argv is not None else sys.argv[1:]))
+    _check_args(ap, args)
+    if args.domain_id is None:
+        args.domain_id = pick_domain_id()
+    command = " ".join(["phaser-ros bench soak", *(argv if argv is not None else sys.argv[1:])])
+    log_dir = Path(args.log_dir or tempfile.mkdtemp(prefix="phaser-bench-soak-"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env = child_env(args.domain_id)
+    probe = _SoakProbe(args.domain_id)
+    run = _run_soak(args, env, log_dir, probe)
+    if run["status"]:
+        return run["status"]
+    report = _soak_report(args, command, probe, run)
+    _print_report(args, report)
+    return 0 if report["crashes"] == 0 else 1
+
+
+def _parser(prog: str | None) -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--minutes", type=float, default=10.0, help="measured duration")
@@ -559,14 +584,11 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                     help="scheduling A/B: alternate blocks at rt_priority 0 and P (ros2_control "
                          "asks SCHED_FIFO 50), --minutes per arm")
     ap.add_argument("--ab-blocks", type=int, default=2, help="blocks per arm with --ab")
-    args = ap.parse_args(argv)
-    for name, v in (("rt-priority", args.rt_priority), ("ab", args.ab)):
-        if v is not None and not 0 <= v <= 99:
-            ap.error(f"--{name} must be in 0..99, got {v!r}")
-    if args.ab is not None:
-        if args.ab < 1 or args.ab_blocks < 1:
-            ap.error("--ab needs a priority >= 1 and --ab-blocks >= 1")
-        return _ab_main(args, list(argv if argv is not None else sys.argv[1:]))
+    return ap
+
+
+def _check_args(ap: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse (``ap.error``, exit 2) a non-finite or non-positive duration, period or rate."""
     for name in ("minutes", "sample_s", "rate_hz", "setpoint_rate_hz"):
         v = getattr(args, name)
         if not (math.isfinite(v) and v > 0):
@@ -575,71 +597,80 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         ap.error(f"--churn-s must be >= 0, got {args.churn_s!r}")
     if not (math.isfinite(args.warmup_s) and args.warmup_s >= 0):
         ap.error(f"--warmup-s must be >= 0, got {args.warmup_s!r}")
-    if args.domain_id is None:
-        args.domain_id = pick_domain_id()
-    command = " ".join(["phaser-ros bench soak", *(argv if argv is not None else sys.argv[1:])])
-    log_dir = Path(args.log_dir or tempfile.mkdtemp(prefix="phaser-bench-soak-"))
-    log_dir.mkdir(parents=True, exist_ok=True)
-    os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env = child_env(args.domain_id)
 
-    import rclpy
-    from rclpy.signals import SignalHandlerOptions
-    from std_msgs.msg import Float64
 
-    from phaser_ros.ros.qos import SETPOINT_QOS
-    from phaser_ros.ros.runtime import make_executor
+class _SoakProbe:
+    """The soak's own node, spun on a thread: counts the setpoints it sees and keeps the
+    nodes' latest diagnostics values; while :attr:`measuring`, the longest loop period
+    (us) of each loop-timing report, and every report with its receive time."""
 
-    rclpy.init(args=None, domain_id=args.domain_id,
-               signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node("soak_probe")
-    seen = {"n": 0, "changes": 0, "last": None}
+    def __init__(self, domain_id: int) -> None:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.signals import SignalHandlerOptions
+        from std_msgs.msg import Float64
 
-    def on_setpoint(msg) -> None:
+        from phaser_ros.ros.qos import DIAGNOSTICS_QOS, SETPOINT_QOS
+        from phaser_ros.ros.runtime import make_executor
+
+        rclpy.init(args=None, domain_id=domain_id,
+                   signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node("soak_probe")
+        self.seen = {"n": 0, "changes": 0, "last": None}
+        self.loops = {"controller": {}, "actuator": {}}  # latest loop-timing / command values
+        self.measuring = False
+        self.max_period_us = {"controller": 0.0, "actuator": 0.0}
+        # (receive time, node, "Period max in window (us)") of every loop-timing report measured
+        self.period_reports: list[tuple[float, str, float]] = []
+        self.node.create_subscription(Float64, "setpoint", self._on_setpoint, SETPOINT_QOS)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics,
+                                      DIAGNOSTICS_QOS)
+        self.executor = make_executor()
+        self.executor.add_node(self.node)
+        self._spinning = True
+        self._thread = threading.Thread(target=self._spin, name="soak-probe", daemon=True)
+        self._thread.start()
+
+    def _on_setpoint(self, msg) -> None:
+        seen = self.seen
         seen["n"] += 1
         if seen["last"] is not None and msg.data != seen["last"]:
             seen["changes"] += 1
         seen["last"] = msg.data
 
-    node.create_subscription(Float64, "setpoint", on_setpoint, SETPOINT_QOS)
-    from diagnostic_msgs.msg import DiagnosticArray
-
-    from phaser_ros.ros.qos import DIAGNOSTICS_QOS
-
-    loops = {"controller": {}, "actuator": {}}  # latest loop-timing / command values
-    measuring = [False]
-    max_period_us = {"controller": 0.0, "actuator": 0.0}
-    # (receive time, node, "Period max in window (us)") of every loop-timing report measured
-    period_reports: list[tuple[float, str, float]] = []
-
-    def on_diagnostics(arr) -> None:
+    def _on_diagnostics(self, arr) -> None:
         for st in arr.status:
             name, _, check = st.name.partition(": ")
-            if name not in loops:
+            if name not in self.loops:
                 continue
             values = {kv.key: kv.value for kv in st.values}
-            loops[name][check] = values
-            if check == "loop timing" and measuring[0]:
+            self.loops[name][check] = values
+            if check == "loop timing" and self.measuring:
                 try:
                     v = float(values.get("Period max in window (us)", "nan"))
                 except ValueError:
                     v = math.nan
                 if math.isfinite(v):
-                    max_period_us[name] = max(max_period_us[name], v)
-                    period_reports.append((time.monotonic(), name, v))
+                    self.max_period_us[name] = max(self.max_period_us[name], v)
+                    self.period_reports.append((time.monotonic(), name, v))
 
-    node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, DIAGNOSTICS_QOS)
-    executor = make_executor()
-    executor.add_node(node)
-    spinning = [True]
+    def _spin(self) -> None:
+        import rclpy
 
-    def spin() -> None:
-        while spinning[0] and rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
+        while self._spinning and rclpy.ok():
+            self.executor.spin_once(timeout_sec=0.1)
 
-    spin_thread = threading.Thread(target=spin, name="soak-probe", daemon=True)
-    spin_thread.start()
+    def close(self) -> None:
+        import rclpy
+
+        self._spinning = False
+        self._thread.join(timeout=5.0)
+        self.node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def _node_params(args: argparse.Namespace) -> dict[str, dict]:
+    """The four nodes' parameters for the soak's options."""
     rate = args.rate_hz
     params = {
         "actuator": {"rate_hz": rate},
@@ -651,110 +682,143 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     if args.rt_priority is not None:
         for name in ("actuator", "controller"):
             params[name]["rt_priority"] = args.rt_priority
+    return params
+
+
+def _start_bare_loop(args: argparse.Namespace, env: dict):
+    """The bare-loop baseline process (the nodes' FixedRateLoop, an empty cycle, no ROS)."""
+    import subprocess
+
+    bare_env = env if not args.rt_priority else dict(
+        env, PHASER_ROS_RT_PRIORITY=str(args.rt_priority))  # the loop at FIFO P too
+    return subprocess.Popen(
+        [sys.executable, "-c", "from phaser_ros.apps.bench.soak import _bare_loop_main\n"
+         "_bare_loop_main()", repr(args.startup_timeout_s + args.warmup_s
+                                  + args.minutes * 60.0 + 20.0)],
+        env=bare_env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True, start_new_session=True)
+
+
+def _stop_bare_loop(bare) -> dict:
+    """SIGTERM the baseline and return its JSON result ({} if it gave none)."""
+    import signal
+    import subprocess
+
+    bare.send_signal(signal.SIGTERM)
+    try:
+        out = bare.communicate(timeout=10.0)[0]
+        return json.loads(out.strip().splitlines()[-1])
+    except (subprocess.TimeoutExpired, ValueError, IndexError) as exc:
+        bare.kill()
+        bare.communicate()
+        print(f"soak: the bare-loop baseline gave no result ({exc!r})", file=sys.stderr)
+        return {}
+
+
+def _wait_for_graph(args: argparse.Namespace, probe: _SoakProbe,
+                    children: dict[str, NodeProcess]) -> None:
+    """Until the probe has 10 setpoints; ``RuntimeError`` on a timeout or a node's exit."""
+    deadline = time.monotonic() + args.startup_timeout_s
+    while probe.seen["n"] < 10:
+        if time.monotonic() > deadline:
+            raise RuntimeError("no setpoint received from the graph within "
+                               f"{args.startup_timeout_s:g} s")
+        for name, c in children.items():
+            if not c.alive():
+                raise RuntimeError(f"{name} exited during start-up ({c.proc.returncode}):\n"
+                                   f"{c.output()[-2000:]}")
+        time.sleep(0.1)
+
+
+def _sample(args: argparse.Namespace, children: dict[str, NodeProcess], out: dict) -> None:
+    """The measured span: every ``--sample-s`` each live node's RSS and the host's steal
+    time, for ``--minutes``; a node that exits is noted with its time."""
+    samples, steal, died_early = out["samples"], out["steal"], out["died_early"]
+    duration_s = args.minutes * 60.0
+    t0 = time.monotonic()
+    next_t = t0
+    while True:
+        now = time.monotonic()
+        for name, c in children.items():
+            if name in died_early:
+                continue
+            if not c.alive():
+                died_early[name] = now - t0
+                print(f"soak: {name} exited after {now - t0:.1f} s "
+                      f"({c.proc.returncode})", file=sys.stderr, flush=True)
+                continue
+            samples[name].append((now - t0, rss_kib(c.pid)))
+        steal.append((now, host_steal_seconds()))
+        if now - t0 >= duration_s:
+            break
+        next_t += args.sample_s
+        time.sleep(max(0.0, min(next_t, t0 + duration_s) - time.monotonic()))
+    out["measured_s"] = time.monotonic() - t0
+    out["t_measured"] = (t0, t0 + out["measured_s"])
+
+
+def _run_soak(args: argparse.Namespace, env: dict, log_dir: Path, probe: _SoakProbe) -> dict:
+    """Start the graph (and the baseline), warm up, measure with peers churning, stop every
+    child and the probe (whatever happened); the raw figures, ``status`` 1 on a failure."""
+    params = _node_params(args)
     children: dict[str, NodeProcess] = {}
-    samples: dict[str, list[tuple[float, float]]] = {n: [] for n in NODES}
-    steal: list[tuple[float, float]] = []  # (time.monotonic(), host steal time so far, s)
-    died_early: dict[str, float] = {}
+    out = {"status": 0, "children": children, "samples": {n: [] for n in NODES},
+           "steal": [],  # (time.monotonic(), host steal time so far, s)
+           "died_early": {}, "t_measured": (math.nan, math.nan), "churn": None,
+           "bare_result": {}}
+    loops = probe.loops
     t_start = time.monotonic()
-    status = 0
     churn = None
     bare = None
-    t_measured = (math.nan, math.nan)
     try:
         print(f"soak: {' '.join(NODES)} on ROS_DOMAIN_ID {args.domain_id} (logs in {log_dir})",
               flush=True)
         for name in NODES:
             children[name] = _spawn_node(name, params[name], env, log_dir)
         if args.baseline:
-            import subprocess
-
-            bare_env = env if not args.rt_priority else dict(
-                env, PHASER_ROS_RT_PRIORITY=str(args.rt_priority))  # the loop at FIFO P too
-            bare = subprocess.Popen(
-                [sys.executable, "-c", "from phaser_ros.apps.bench.soak import _bare_loop_main\n"
-                 "_bare_loop_main()", repr(args.startup_timeout_s + args.warmup_s
-                                          + args.minutes * 60.0 + 20.0)],
-                env=bare_env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT, text=True, start_new_session=True)
-        deadline = time.monotonic() + args.startup_timeout_s
-        while seen["n"] < 10:
-            if time.monotonic() > deadline:
-                raise RuntimeError("no setpoint received from the graph within "
-                                   f"{args.startup_timeout_s:g} s")
-            for name, c in children.items():
-                if not c.alive():
-                    raise RuntimeError(f"{name} exited during start-up ({c.proc.returncode}):\n"
-                                       f"{c.output()[-2000:]}")
-            time.sleep(0.1)
+            bare = _start_bare_loop(args, env)
+        _wait_for_graph(args, probe, children)
         time.sleep(args.warmup_s)
-        measuring[0] = True
+        probe.measuring = True
         stalls0 = {n: _stalls(loops, n) for n in loops}
         overruns0 = {n: _overruns(loops, n) for n in loops}
         episodes0 = _episodes(loops)
         stale0 = _stale(loops)
         if args.churn_s > 0:
-            churn = PeerChurn(args.churn_s, env, value=lambda: seen["last"] or 0.0)
+            churn = out["churn"] = PeerChurn(args.churn_s, env,
+                                             value=lambda: probe.seen["last"] or 0.0)
             churn.start()
-        duration_s = args.minutes * 60.0
-        t0 = time.monotonic()
-        next_t = t0
-        while True:
-            now = time.monotonic()
-            for name, c in children.items():
-                if name in died_early:
-                    continue
-                if not c.alive():
-                    died_early[name] = now - t0
-                    print(f"soak: {name} exited after {now - t0:.1f} s "
-                          f"({c.proc.returncode})", file=sys.stderr, flush=True)
-                    continue
-                samples[name].append((now - t0, rss_kib(c.pid)))
-            steal.append((now, host_steal_seconds()))
-            if now - t0 >= duration_s:
-                break
-            next_t += args.sample_s
-            time.sleep(max(0.0, min(next_t, t0 + duration_s) - time.monotonic()))
-        measured_s = time.monotonic() - t0
-        t_measured = (t0, t0 + measured_s)
+        _sample(args, children, out)
         if churn is not None:
             churn.stop()
         time.sleep(2.5)  # two more diagnostics reports: stalls that just ended are in them
-        stalls = {n: _stalls(loops, n) - stalls0[n] for n in loops}
-        skipped = {n: _overruns(loops, n) - overruns0[n] for n in loops}
-        episodes = _episodes(loops) - episodes0
-        stale = [a - b for a, b in zip(_stale(loops), stale0)]
+        out["stalls"] = {n: _stalls(loops, n) - stalls0[n] for n in loops}
+        out["skipped"] = {n: _overruns(loops, n) - overruns0[n] for n in loops}
+        out["episodes"] = _episodes(loops) - episodes0
+        out["stale"] = [a - b for a, b in zip(_stale(loops), stale0)]
     except RuntimeError as exc:
         print(f"soak: {exc}", file=sys.stderr)
-        status = 1
-        measured_s = time.monotonic() - t_start
+        out["status"] = 1
+        out["measured_s"] = time.monotonic() - t_start
     finally:
         if churn is not None:
             churn.stop()
         # stop in dependency order: inputs first, then the loop, the plant last
-        codes = {}
+        codes = out["codes"] = {}
         for name in ("setpoint", "monitor", "controller", "actuator"):
             if name in children:
                 codes[name] = children[name].stop()
-        bare_result = {}
         if bare is not None:
-            import signal
-            import subprocess
+            out["bare_result"] = _stop_bare_loop(bare)
+        probe.close()
+    return out
 
-            bare.send_signal(signal.SIGTERM)
-            try:
-                out = bare.communicate(timeout=10.0)[0]
-                bare_result = json.loads(out.strip().splitlines()[-1])
-            except (subprocess.TimeoutExpired, ValueError, IndexError) as exc:
-                bare.kill()
-                bare.communicate()
-                print(f"soak: the bare-loop baseline gave no result ({exc!r})", file=sys.stderr)
-        spinning[0] = False
-        spin_thread.join(timeout=5.0)
-        node.destroy_node()
-        rclpy.try_shutdown()
-    if status:
-        return status
 
+def _soak_report(args: argparse.Namespace, command: str, probe: _SoakProbe, run: dict) -> dict:
+    """The report (``--json``): per node RSS, loop and log figures; the graph's episodes,
+    stalls and long periods; the baseline; the machine."""
+    measured_s, children, samples = run["measured_s"], run["children"], run["samples"]
+    died_early, codes, churn = run["died_early"], run["codes"], run["churn"]
     window_s = min(60.0, measured_s / 3.0)
     nodes = {}
     for name in NODES:
@@ -776,34 +840,44 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         nodes[name] = figures
     crashes = sum(1 for name in NODES
                   if name in died_early or nodes[name]["exit_code"] != 0)
-    report = {
+    max_period_us, stale = probe.max_period_us, run["stale"]
+    return {
         "command": command,
         "duration_s": measured_s,
         "warmup_s": args.warmup_s,
         "rss_window_s": window_s,
-        "rate_hz": rate,
+        "rate_hz": args.rate_hz,
         "crashes": crashes,
-        "setpoints_received": seen["n"],
-        "setpoints_changed": seen["changes"],
+        "setpoints_received": probe.seen["n"],
+        "setpoints_changed": probe.seen["changes"],
         "churn_s": args.churn_s,
         "peers": churn.peers if churn is not None else 0,
         "peer_failures": churn.failures if churn is not None else [],
         "max_period_ms": {n: max_period_us[n] / 1e3 for n in max_period_us},
-        "bare_loop": (bare_loop_summary(bare_result, *t_measured) if bare_result
-                      else None),
-        "long_periods": long_periods(period_reports, churn.started if churn is not None else [],
-                                     steal),
-        "loop_stalls": stalls,
-        "skipped_cycles": skipped,
+        "bare_loop": (bare_loop_summary(run["bare_result"], *run["t_measured"])
+                      if run["bare_result"] else None),
+        "long_periods": long_periods(probe.period_reports,
+                                     churn.started if churn is not None else [], run["steal"]),
+        "loop_stalls": run["stalls"],
+        "skipped_cycles": run["skipped"],
         "rt_priority": args.rt_priority,
-        "safe_episodes": episodes,
+        "safe_episodes": run["episodes"],
         "stale_episodes": stale[0],
         "stale_safe_episodes": stale[1],
         "nodes": nodes,
         "machine": machine_info(),
     }
+
+
+def _print_report(args: argparse.Namespace, report: dict) -> None:
+    """The report's summary lines and node table on stdout; the JSON file with ``--json``."""
+    measured_s, rate, crashes = report["duration_s"], report["rate_hz"], report["crashes"]
+    window_s, nodes = report["rss_window_s"], report["nodes"]
+    skipped, stalls = report["skipped_cycles"], report["loop_stalls"]
+    episodes = report["safe_episodes"]
+    stale = (report["stale_episodes"], report["stale_safe_episodes"])
     print(f"soak: {measured_s:.1f} s measured after {args.warmup_s:g} s warm-up at "
-          f"{rate:g} Hz; crashes {crashes}; setpoint changes seen {seen['changes']}")
+          f"{rate:g} Hz; crashes {crashes}; setpoint changes seen {report['setpoints_changed']}")
     print(f"soak: peers joined and left abruptly: {report['peers']} (every {args.churn_s:g} s; "
           f"{len(report['peer_failures'])} did not do their job); after the warm-up: max loop "
           f"period controller {report['max_period_ms']['controller']:.2f} ms, actuator "
@@ -846,7 +920,6 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(jsonable(report), indent=2) + "\n")
         print(f"wrote {args.json}")
-    return 0 if crashes == 0 else 1
 
 
 if __name__ == "__main__":  # pragma: no cover
