@@ -432,9 +432,26 @@ def _detect_preset(args, command_topic: str, displacement_topic: str
             f"no actuator: {len(seen)} samples on {displacement_topic!r} in "
             f"{args.discovery_timeout_s:g} s (is it running on this ROS_DOMAIN_ID?)")
     frame = seen[-1][1]
-    st = np.array([s for s, _ in seen], dtype=float)
-    fs = round_rate(1e9 / float(np.median(np.diff(st))))
-    return (frame if frame in PRESETS else None), fs
+    preset = frame if frame in PRESETS else None
+    return preset, _rate_from_stamps([s for s, _ in seen],
+                                     PRESETS[preset].fs_hz if preset else None)
+
+
+def _rate_from_stamps(stamps_ns, nominal_hz: float | None = None) -> float:
+    """The actuator's rate (Hz) from the stamps of the first samples a probe received.
+
+    The median stamp difference, unless ``nominal_hz`` is given and at least
+    a third of the differences lie within 30 % of its period: an actuator
+    at that rate that skipped cycles or published a few late (a loaded
+    machine; at start-up the loop of a 1 kHz actuator stalled for 105 ms
+    and the median read 658 Hz), not one at another rate.
+    """
+    d = np.diff(np.sort(np.asarray(stamps_ns, dtype=float)))
+    if nominal_hz:
+        period = 1e9 / nominal_hz
+        if np.mean(np.abs(d - period) < 0.3 * period) >= 1.0 / 3.0:
+            return float(nominal_hz)
+    return round_rate(1e9 / float(np.median(d)))
 
 
 def _build_plan(args, preset: str | None, fs: float | None) -> ExcitationPlan:

@@ -874,7 +874,7 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
         problems.append(
             f"too many lost samples: {100 * fraction:.1f} % missing or held in {where}; "
             f"limit {max_drop_percent:g} %) -- commands reached the actuator late or were "
-            "lost; rerun on a quieter machine (or with --rt-priority), or lower the rate")
+            "lost: rerun with --rt-priority 50")
     used_margins = [r for r in ident.results if r.segment.kind == "margin" and r.used]
     fs = ident.plan.fs_hz
     out["margin_departures"] = int(sum(r.disturbed for r in used_margins))
