@@ -258,8 +258,6 @@ def bench_measures(quick):
 def bench_middleware(quick):
     """us per publish / take: typed rclpy message (baseline) vs the nodes' CDR bytes, same run."""
     try:
-        import os
-
         from phaser_ros.ros.runtime import configure_middleware
 
         # a publish/take micro-benchmark: it needs no network (an unset range is SUBNET)
