@@ -65,7 +65,7 @@ SKIP_LOOPS = 2
 #: lag 1.22..1.33 deg: the loop's timing (feedback waits, overruns) depends on the machine's load
 RUN_TO_RUN = 0.3
 TIMEOUT_S = 60.0
-SINE = {"kind": "sine", "amplitude": 2.0, "frequency_hz": 4.0, "autostart": False,
+SINE = {"kind": "sine", "amplitude": 2.0, "frequency_hz": 4.0, "start_signal": False,
         # tick 500 us after each ms: the sample crosses the link (~200-250 us) and reaches the
         # controller (ticks at 200 us) a whole tick early, never just after its tick
         "phase_us": 500.0}

@@ -1,4 +1,8 @@
-"""Small runtime helpers shared by the nodes: executor choice, stamps, logging."""
+"""Runtime helpers shared by the nodes: middleware, process scheduling, executor, main().
+
+Middleware (discovery range, Fast DDS transports, the shared-memory check) and
+the loop nodes' scheduling parameters are described in docs/deployment.md.
+"""
 
 from __future__ import annotations
 
