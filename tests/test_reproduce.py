@@ -29,6 +29,9 @@ from phaser_ros.apps import reproduce
 from phaser_ros.apps.reproduce import bandwidth_hz, chatter_ratio, hf_ratio
 
 FS = 200.0
+#: the full reproduction runs both loops of both experiments (4-6 minutes on two loaded
+#: cores); the first slow test of the module sets the fixture up inside its own timeout
+FULL_RUN_TIMEOUT_S = 1500
 
 
 def _sine_plus(f0, extra, n_periods=4, fs=FS):
@@ -102,6 +105,7 @@ def full_results(full_run):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(FULL_RUN_TIMEOUT_S)
 def test_cli_prints_the_table_and_writes_the_figures(full_run):
     _, text, plots = full_run
     assert "SMA actuator" in text and "PZT bimorph" in text and "Acceptance" in text
@@ -111,6 +115,7 @@ def test_cli_prints_the_table_and_writes_the_figures(full_run):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(FULL_RUN_TIMEOUT_S)
 def test_json_has_the_documented_keys(full_results):
     """Shared identification and open loop; per loop the closed-loop figures and the design."""
     doc = full_results
@@ -161,6 +166,7 @@ CLAIMS = {
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(FULL_RUN_TIMEOUT_S)
 def test_the_paper_claims_have_the_stated_outcomes(full_results, full_run):
     """Every claim's outcome as in CLAIMS; every health check passes; the paper loop's failed
     claim is explained in the printed report."""
@@ -180,6 +186,7 @@ def test_the_paper_claims_have_the_stated_outcomes(full_results, full_run):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(FULL_RUN_TIMEOUT_S)
 def test_the_paper_loop_is_proportional_at_its_gain_limit(full_results):
     """Sec. VIII-C step 4: K as high as authority and margins allow, nothing else tuned."""
     for exp in ("sma", "piezo"):
@@ -234,6 +241,7 @@ def _at(doc, path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(FULL_RUN_TIMEOUT_S)
 @pytest.mark.parametrize("path,expected,rel", FIGURES, ids=["/".join(map(str, f[0])) for f in FIGURES])
 def test_key_figures(full_results, path, expected, rel):
     assert _at(full_results, path) == pytest.approx(expected, rel=rel)

@@ -108,6 +108,9 @@ DEFAULT_MODES = ("variable",)
 #: the error of the closed loops in the figures is drawn low-passed here (Hz, zero-phase;
 #: the raw error faint behind): late samples ring the piezo's 200 Hz resonance
 PLOT_LOWPASS_HZ = 20.0
+#: timeout of each service call to the nodes (s): on two cores shared by many jobs a call
+#: to a node took over 10 s to be answered
+SERVICE_TIMEOUT_S = 30.0
 
 #: setpoint-node parameters of each signal (output units, Hz)
 SIGNALS = {
@@ -625,27 +628,31 @@ def _switch(gc, graph: _Graph, listener: _Listener, mode: str, k0: float) -> Non
     swaps = len(graph.log_lines("controller", _SWAP_LINE))
     gc.require(gc.set_parameters_atomically("/controller", (
         {"mode": "gain_only", "loop_gain": 0.0} if mode == OPEN_LOOP
-        else {"mode": mode, "loop_gain": k0})))
+        else {"mode": mode, "loop_gain": k0}), timeout_s=SERVICE_TIMEOUT_S))
     want = "gain_only" if mode == OPEN_LOOP else mode
     gc.wait_for(lambda: listener.running_mode == want and len(
         graph.log_lines("controller", _SWAP_LINE)) > swaps, 60.0,
         f"controller in {mode!r} mode")
 
 
-def _run_signal(gc, listener: _Listener, sig: str, params: dict, mode: str, rep: int) -> Run:
+def _run_signal(gc, listener: _Listener, sig: str, params: dict, mode: str, rep: int,
+                new_signal: bool = True) -> Run:
     """One run: reset the loop at the signal's start value, play the signal, collect the
-    monitor's loops and the controller's samples."""
-    gc.require(gc.set_parameters_atomically("/setpoint", params))
+    monitor's loops and the controller's samples (``new_signal``: set the setpoint node's
+    signal parameters first)."""
+    t_out = SERVICE_TIMEOUT_S
+    if new_signal:
+        gc.require(gc.set_parameters_atomically("/setpoint", params, timeout_s=t_out))
     duration = _signal_duration(sig, params, 1000.0)
-    gc.trigger("/setpoint/stop")
-    gc.trigger("/actuator/reset")
-    gc.trigger("/controller/reset")
+    gc.trigger("/setpoint/stop", timeout_s=t_out)
+    gc.trigger("/actuator/reset", timeout_s=t_out)
+    gc.trigger("/controller/reset", timeout_s=t_out)
     gc.spin_for(0.6)  # the loop settles at the signal's t=0 value
-    gc.trigger("/monitor/reset")
+    gc.trigger("/monitor/reset", timeout_s=t_out)
     run = Run(sig, mode, repeat=rep, plateaus=_plateau_amplitudes(params), duration_s=duration)
     listener.current = run
     t0_ns = time.time_ns()
-    gc.trigger("/setpoint/start")
+    gc.trigger("/setpoint/start", timeout_s=t_out)
     t0 = time.monotonic()
     if params["kind"] == "sine":
         gc.wait_for(lambda: len(run.metrics) >= SINE_LOOPS, duration + 10.0,
@@ -658,7 +665,7 @@ def _run_signal(gc, listener: _Listener, sig: str, params: dict, mode: str, rep:
         gc.wait_for(lambda: time.monotonic() - t0 >= duration + 0.3,
                     duration + 10.0, "the end of the signal")
     t1_ns = time.time_ns()  # the plots end here, before the step of ~/stop
-    gc.trigger("/setpoint/stop")
+    gc.trigger("/setpoint/stop", timeout_s=t_out)
     if params["kind"] == "fig18":
         want = len(params["amplitudes"]) * params["periods_per_plateau"]
         try:
@@ -756,7 +763,8 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
             print(f"recording {' '.join(RECORD_TOPICS)} to {args.record}", flush=True)
         print(f"nodes up after {time.monotonic() - t_begin:.1f} s "
               f"(ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']})", flush=True)
-        start = gc.get_parameters("/controller", ["mode", "loop_gain", "model_file"])
+        start = gc.get_parameters("/controller", ["mode", "loop_gain", "model_file"],
+                                  timeout_s=SERVICE_TIMEOUT_S)
         configured, k0 = start["mode"], start["loop_gain"]
         recommended = designed or configured
         print(f"recommended mode {recommended} ("
@@ -766,13 +774,15 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
         chosen = tuple(dict.fromkeys(args.modes))
         modes = (OPEN_LOOP, *chosen, *((recommended,) if recommended not in chosen else ()))
         in_force = configured  # the controller starts in it: run it first, without a switch
+        playing = None  # the setpoint node's signal
         for sig, params, rep, mode in _plan(modes, args.repeats, first=configured):
             graph.check_alive()
             t_run = time.monotonic()
             if mode != in_force:
                 _switch(gc, graph, listener, mode, k0)
                 in_force = mode
-            run = _run_signal(gc, listener, sig, params, mode, rep)
+            run = _run_signal(gc, listener, sig, params, mode, rep, new_signal=sig != playing)
+            playing = sig
             runs.append(run)
             row = run.row()
             print(f"  {sig:6s} {mode:17s} run {rep + 1}/{args.repeats} loops "

@@ -427,8 +427,8 @@ def _sma_closed_loops(plant: Any, cfg: Any, tests: Sequence[float], centre: floa
 
 
 def _sma_bandwidths(plant: Any, cfg: Any, bw_f: np.ndarray, a0: float, centre: float,
-                    ref_amp: float, cmd: float, nominal_cmd: float, fs: float
-                    ) -> tuple[float, dict, dict[str, list]]:
+                    ref_amp: float, cmd: float, nominal_cmd: float, fs: float,
+                    g_ol: list | None = None) -> tuple[float, dict, dict[str, list]]:
     """First-harmonic bandwidths by stepped sine: open loop, and each closed loop at the
     command limit and at the nominal command limit.  Returns ``(open-loop bandwidth,
     {(mode, 'limit'|'nominal'): figures}, {curve name: gains})``."""
@@ -462,7 +462,8 @@ def _sma_bandwidths(plant: Any, cfg: Any, bw_f: np.ndarray, a0: float, centre: f
                     float(np.max(np.abs(res["u"][s:]))))
         return fn
 
-    g_ol, _ = sweep(ol_point)
+    if g_ol is None:  # the open loop's sweep (the same for every loop: pass it on)
+        g_ol, _ = sweep(ol_point)
     bw_ol, _ = bandwidth_hz(bw_f, g_ol)
     curves = {"open_loop": g_ol}
     bws = {}
@@ -514,12 +515,14 @@ def sma_experiment(plan: ExperimentPlan = FULL, keep_traces: bool = False) -> di
                         "input_amplitude": a0, "output_range": [min(y_lo), max(y_hi)]}
     out["bandwidth_frequencies_hz"] = bw_f.tolist()
     out["loops"] = {}
+    g_open = None
     for name in LOOPS:
         cfg = cfgs[name]
         loop_traces: dict[str, Any] = {}
         cl = _sma_closed_loops(plant, cfg, tests, centre, ref_amp, cmd, fs, plan, loop_traces)
         bw_ol, bws, curves = _sma_bandwidths(plant, cfg, bw_f, a0, centre, ref_amp, cmd,
-                                             float(info.nominal_command_limit), fs)
+                                             float(info.nominal_command_limit), fs, g_open)
+        g_open = curves["open_loop"]
         out["open_loop"]["bandwidth_hz"] = bw_ol
         part = _sma_loop_result(cl, bws, curves, bw_f, bw_ol, cmd, centre, ref_amp)
         part["phaser_gain_by_frequency"] = [float(v) for v in np.abs(
