@@ -171,6 +171,7 @@ def test_main_json_and_plots(tmp_path, piezo_quick, monkeypatch):
         assert all(isinstance(c[k], float) for k in ("M", "M_normalized", "L", "max_error"))
     assert (tmp_path / "compare_piezo_M.png").exists()
     assert (tmp_path / "compare_piezo_error_loops.png").exists()
+    assert (tmp_path / "compare_piezo_fig18_error.png").exists()
 
 
 @pytest.mark.slow

@@ -8,9 +8,9 @@ its model read from ``config/piezo.identification.json``) -- with ``mode``,
 ``loops``, ``L``, ``M``, its spread, ``lag_deg`` read from the monitor, and
 the measured ``controller_rate_hz``; for both signals (Fig. 18 plateaus and a
 sine) every closed-loop mode's M is at least 10x below the open loop's; the
-loop plots are written.  (One run per mode, ``--repeats 1``: the suite does
-not assert the ranking, which the demo reports with the between-run spread
-of its default two repeats.)  With ``--record`` the run is
+loop plots are written.  (The demo's default plan, one run per mode, spelled
+out: the suite does not assert the ranking of the closed-loop modes, which
+the demo reports with its spread.)  With ``--record`` the run is
 recorded to a bag, and ``phaser-ros analyze`` of that bag reproduces the
 monitor's published loops (L and M to 1e-9 relative).
 """
