@@ -147,7 +147,8 @@ import numpy as np
 
 from ..bag.identification import read_bag
 from ..core.actuator_id import (ROS_EXTRA_DELAY_S, Identification, IdentificationError, analyse,
-                                check, design, fit_model, response_to_dict, simulate_plan)
+                                check, design, fit_model, response_to_dict, simulate_plan,
+                                stamp_rate)
 from ..core.excitation import ExcitationPlan, custom_plan, default_plan, round_rate
 from ..jsonable import jsonable
 
@@ -433,25 +434,10 @@ def _detect_preset(args, command_topic: str, displacement_topic: str
             f"{args.discovery_timeout_s:g} s (is it running on this ROS_DOMAIN_ID?)")
     frame = seen[-1][1]
     preset = frame if frame in PRESETS else None
-    return preset, _rate_from_stamps([s for s, _ in seen],
-                                     PRESETS[preset].fs_hz if preset else None)
-
-
-def _rate_from_stamps(stamps_ns, nominal_hz: float | None = None) -> float:
-    """The actuator's rate (Hz) from the stamps of the first samples a probe received.
-
-    The median stamp difference, unless ``nominal_hz`` is given and at least
-    a third of the differences lie within 30 % of its period: an actuator
-    at that rate that skipped cycles or published a few late (a loaded
-    machine; at start-up the loop of a 1 kHz actuator stalled for 105 ms
-    and the median read 658 Hz), not one at another rate.
-    """
-    d = np.diff(np.sort(np.asarray(stamps_ns, dtype=float)))
-    if nominal_hz:
-        period = 1e9 / nominal_hz
-        if np.mean(np.abs(d - period) < 0.3 * period) >= 1.0 / 3.0:
-            return float(nominal_hz)
-    return round_rate(1e9 / float(np.median(d)))
+    rate = stamp_rate([s for s, _ in seen], PRESETS[preset].fs_hz if preset else None)
+    if not math.isfinite(rate):
+        raise IdentificationError(f"the stamps on {displacement_topic!r} do not advance")
+    return preset, round_rate(rate)
 
 
 def _build_plan(args, preset: str | None, fs: float | None) -> ExcitationPlan:

@@ -47,6 +47,7 @@ __all__ = [
     "offline_identification",
     "pair_samples",
     "cycle_indices",
+    "stamp_rate",
     "command_departures",
     "margin_runs_to_remeasure",
     "response_to_dict",
@@ -1231,6 +1232,24 @@ def _applied_input(stamps_ns: np.ndarray, y: np.ndarray, kinds: np.ndarray, tau_
     order = np.argsort(tau[keep], kind="stable")
     return AppliedInput(cyc[keep][order] / fs_hz, value[keep][order], y[keep][order],
                         tau[keep][order] * 1e-9)
+
+
+def stamp_rate(stamps_ns: Sequence[float], nominal_hz: float | None = None) -> float:
+    """The actuator's sample rate (Hz) from the stamps of a few consecutive samples.
+
+    The median stamp difference, unless ``nominal_hz`` is given and at least
+    a third of the differences lie within 30 % of its period: an actuator
+    at that rate that skipped cycles or published a few late (a loaded
+    machine: at start-up the loop of a 1 kHz actuator stalled for 105 ms
+    and the median read 658 Hz), not one at another rate.
+    """
+    d = np.diff(np.sort(np.asarray(stamps_ns, dtype=float)))
+    if nominal_hz:
+        period = 1e9 / nominal_hz
+        if np.mean(np.abs(d - period) < 0.3 * period) >= 1.0 / 3.0:
+            return float(nominal_hz)
+    med = float(np.median(d)) if d.size else 0.0
+    return 1e9 / med if med > 0 else math.nan
 
 
 def cycle_indices(stamps_ns: np.ndarray, period_ns: float, window: int = 64) -> np.ndarray:

@@ -18,7 +18,8 @@ import time
 
 import numpy as np
 
-from ..core.actuator_id import IdentificationError, Record, margin_runs_to_remeasure, pair_samples
+from ..core.actuator_id import (IdentificationError, Record, margin_runs_to_remeasure, pair_samples,
+                                stamp_rate)
 from ..core.excitation import (LABEL_PREFIX, ExcitationPlan, ExcitationSegment, segment_label,
                                with_repeats)
 from .stamps import set_stamp, stamp_to_ns
@@ -410,9 +411,10 @@ class RosIdentifier:
             f"{self.topics[0]!r} (is the actuator running on this ROS_DOMAIN_ID?)")
 
     def _check_rate(self) -> None:
-        """The actuator's sample period (median of recent stamps) must match the plan's rate."""
-        st = np.array([d[0] for d in self.disp[-20:]], dtype=float)
-        per = float(np.median(np.diff(st))) * 1e-9
+        """The actuator's sample rate (:func:`~phaser_ros.core.actuator_id.stamp_rate` of recent
+        stamps) must match the plan's."""
+        rate = stamp_rate([d[0] for d in self.disp[-20:]], self.plan.fs_hz)
+        per = 1.0 / rate if rate > 0 else 0.0
         if per > 0 and abs(per * self.plan.fs_hz - 1.0) > 0.2:
             raise IdentificationError(
                 f"the actuator samples every {per * 1e3:.3g} ms ({1 / per:.4g} Hz), the plan "
