@@ -613,12 +613,10 @@ def test_ros_identification_piezo(spawn_node, tmp_path):
 
     act = spawn_node("actuator", "-p", "preset:=piezo", "-p", "rate_hz:=250.0")
     _wait_actuator(act)
-    # the shipped limits (5 % lost or held per window, no margin run off the plan); margin runs
-    # whose commands departed from the plan are played again by identify itself. Before that,
-    # holds in the margin runs moved the loop-shaping design: M +17 % in CI at "0.00 %" lost
-    # (a skipped command hidden by the window's one-sample allowance), +54 % at 0.80 % held,
-    # 3.6x and 71x with 3 CPU hogs beside it. A refused run is rerun, as identify's refusal
-    # tells its user to; any other refusal fails the test.
+    # the shipped limits (5 % lost or held per window, every margin cell estimable); margin
+    # cells that cannot be estimated through their departures are played again by identify
+    # itself. A refused run is rerun, as identify's refusal tells its user to; any other
+    # refusal fails the test.
     refusals = []
     for attempt in range(IDENTIFY_ATTEMPTS):
         out = tmp_path / f"ros{attempt}.yaml"
@@ -701,11 +699,10 @@ def _assert_design_as_good(ros_yaml: Path, off_yaml: Path) -> None:
 @pytest.mark.timeout(300)
 def test_ros_stalled_identify_remeasures_the_margin_run(spawn_node, ros_child_env, tmp_path):
     """identify stopped (SIGSTOP) for 40 ms in the A=2 margin run (from 60 Hz): the actuator holds its
-    command for ~10 cycles; identify plays that run again after the plan, uses only clean
-    margin measurements, and the bag replays the same (played) plan. (The design is compared
-    with the offline one by test_ros_identification_piezo: here, beside `bench loop`, one run
-    with every margin measurement clean still designed M 3.7x the offline one -- a defect
-    not found yet, in docs/identify-and-compare.md.)"""
+    command for ~10 cycles; the 100 and 120 Hz windows (under 3.5 samples per period at 250 Hz)
+    lie within that hold's ring-down, so identify plays them again after the plan (with their
+    lead-in), uses only usable margin measurements, and the bag replays the same (played)
+    plan. (The design is compared with the offline one by test_ros_identification_piezo.)"""
     act = spawn_node("actuator", "-p", "preset:=piezo", "-p", "rate_hz:=250.0")
     _wait_actuator(act)
     out = tmp_path / "ros.yaml"
@@ -742,14 +739,16 @@ def test_ros_stalled_identify_remeasures_the_margin_run(spawn_node, ros_child_en
     assert proc.returncode == 0, output
     assert "re-measuring" in output, output
     data = json.loads(out.with_suffix(".identification.json").read_text())
-    # the A=2 run from the stop on, carried to its end by the memory (A=5 too if it held a
-    # command of its own)
+    # the A=2 cells the hold's ring-down reaches near Nyquist (A=5 too if it held a command of
+    # its own)
     again = {tuple(k) for k in data["checks"]["margin_remeasured"]}
     assert {(2.0, 100.0), (2.0, 120.0)} <= again, again
-    assert data["checks"]["margin_departures"] == 0
+    assert data["checks"]["margin_unusable"] == []
     assert len(data["plan"]["segments"]) > 22  # the plan as played: with its copies
     used = [s for s in data["segments"] if s["kind"] == "margin" and s["used"]]
-    assert len(used) == 12 and all(s["departures"] == 0 for s in used)
+    assert len(used) == 12 and all(s["memory"] == 0 for s in used)
+    # a departure in a used window under 3.5 samples per period is never estimated through
+    assert all(s["departures_fitted"] == 0 for s in used if s["frequency_hz"] * 3.5 > 250.0)
     js = tmp_path / "bag.json"
     assert I.main(["--from-bag", str(bag), "--json", str(js), "--rate-hz", "250",
                    "--band-hz", "0.1", "10", *LOADED, "--no-design"]) == 0
