@@ -138,17 +138,15 @@ def test_a_fault_puts_the_safe_command_reports_error_and_the_loop_resumes(
                        "the instrument at the controller's command")
         probe.wait_for(lambda: diags.level("actuator: instrument") in ("OK", "WARN"), START_S,
                        "the instrument check without error")
+        n0 = len(diags.history)  # the reports from here on are the fault's
         reply = emu.control(fault)
         assert reply.startswith("ok "), reply
         t0 = float(reply.split()[1])
-        errors: list[str] = []
+        def errors():
+            return [m for n, lvl, m in diags.history[n0:]
+                    if n == "actuator: instrument" and lvl == "ERROR"]
 
-        def error_seen():
-            errors.extend(m for n, lvl, m in diags.history
-                          if n == "actuator: instrument" and lvl == "ERROR")
-            return bool(errors)
-
-        probe.wait_for(error_seen, 30.0, "actuator: instrument ERROR")
+        probe.wait_for(lambda: bool(errors()), 30.0, "actuator: instrument ERROR")
 
         def resumed():
             rows = emu.applied_since(t0)
@@ -160,11 +158,14 @@ def test_a_fault_puts_the_safe_command_reports_error_and_the_loop_resumes(
                        "the instrument check without error again")
         rows = emu.applied_since(t0)
         t_safe = next(t for t, u in rows if u == SAFE)
+        # every ERROR of the episode: while it lasted (what the report caught at its instant)
+        # and the one after it ended (what it began with)
+        seen = errors()
         print(f"{fault}: safe command at the instrument {1e3 * (t_safe - t0):.1f} ms after the "
-              f"fault began; ERROR: {errors[0]!r}")
+              f"fault began; ERROR: {seen[0]!r}")
         assert t_safe - t0 <= COMMAND_TIMEOUT_S, (t_safe - t0, rows[:5])
-        text = " ".join(errors)
-        assert all(w in text for w in words), errors
+        text = " ".join(seen)
+        assert all(w in text for w in words), seen
         assert act.alive()
     finally:
         stream.stop()
