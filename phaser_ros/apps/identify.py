@@ -382,8 +382,10 @@ def _parser() -> argparse.ArgumentParser:
                      help="command at rest (input units, default 0)")
     saf.add_argument("--ramp-s", type=float, default=0.5,
                      help="ramp to rest on exit, abort or Ctrl-C (s, default 0.5)")
-    saf.add_argument("--stall-timeout-s", type=float, default=1.0,
-                     help="abort when no displacement arrives for this long (s)")
+    saf.add_argument("--stall-timeout-s", type=float, default=3.0,
+                     help="abort when no displacement arrives for this long (s, default 3: a "
+                          "loaded machine stalls the stream for over 1 s; the actuator's own "
+                          "command timeout holds the plant at its safe command meanwhile)")
     saf.add_argument("--discovery-timeout-s", type=float, default=20.0,
                      help="wait this long for the actuator (s)")
     p.add_argument("--rt-priority", type=int, default=0, metavar="P",

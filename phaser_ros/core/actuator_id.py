@@ -9,7 +9,9 @@
   :func:`analyse` -- gain and phase per segment of an
   :class:`~phaser_ros.core.excitation.ExcitationPlan`;
 * :func:`check` -- the consistency checks a design needs (flat quasistatic
-  band, monotonic ``phi(A)``, noise, lost samples);
+  band, monotonic ``phi(A)``, noise, lost samples, every margin cell
+  estimable: holds and skipped commands are part of the input, see
+  :func:`_segment_result`, :func:`margin_problem`);
 * :func:`fit_model` (the inverse compensator's Preisach model) and
   :func:`design` -- the one design procedure
   (:func:`~phaser_ros.core.design.design_controller`) on an identification;
@@ -546,29 +548,20 @@ def _wipe_times(plan: ExcitationPlan, memory_t: np.ndarray, memory_u: np.ndarray
 
 
 def _judge_margins(results: list[SegmentResult], record: Record, plan: ExcitationPlan) -> None:
-    """Departures that make a margin measurement differ from the plan's, in place.
+    """The hysteresis memory departures leave at each margin window (``memory``), in place.
 
-    Measured offline (piezo, the quick plan at 1 kHz, one skipped command in
-    a 4-to-5-period window, ``/work/notes/inject.py``): the window's own
-    estimate moves by up to 50 % in gain and 40 deg in phase near the
-    resonance -- the ring-down of the departure does not fit a stationary
-    first harmonic, whether the input is taken as planned or as applied --
-    while the later segments of the run that the departure did not reach
-    stay within 0.5 deg and 1 % up to 260 Hz.  So a margin segment of fewer
-    than :data:`WIPE_SAMPLES_PER_PERIOD` samples per period is judged by
-
-    * ``disturbed``: the departures inside the segment, settling included
-      (its ring-down), and
-    * ``memory``: the skipped or estimated commands before it whose change
-      of the hysteresis memory was not wiped out before its window
-      (:func:`_wipe_times`; a hold changes no memory) -- near Nyquist the
-      sampled sine may not reach a skipped peak for a long time (offline at
-      250 Hz one skipped command at 60 Hz moved the 100 Hz phase by 8 deg).
-
-    A segment of :data:`WIPE_SAMPLES_PER_PERIOD` samples per period or more
-    is judged like the identification grid, by its lost or held samples
-    (a hold there errs by at most ``2 pi A / 8`` in one sample; offline one
-    skipped command in the 20 Hz window moved the cell by 0.02 %).
+    A margin segment of fewer than :data:`WIPE_SAMPLES_PER_PERIOD` samples
+    per period counts the skipped or estimated commands whose change of the
+    Preisach memory is still active over one of its window's samples
+    (:func:`_wipe_times`; a hold changes no memory): near Nyquist the
+    sampled sine may not reach a skipped peak for a long time (offline at
+    250 Hz one skipped command at 60 Hz moved the 100 Hz phase by 8 deg).
+    A slower segment reaches its amplitude within ``cos(pi / 8)`` every
+    period and is judged like the identification grid, by its lost or held
+    samples (offline one skipped command in the 20 Hz window at 1 kHz moved
+    the cell by 0.02 %).  The departures' ring-down is handled by the
+    estimate itself (:func:`_ring_fit`); what remains unusable is
+    :func:`margin_problem`'s.
     """
     wipe = _wipe_times(plan, record.memory_t, record.memory_u)
     mem_t = np.asarray(record.memory_t, dtype=float)
@@ -637,17 +630,13 @@ def _choose_margin_runs(results: list[SegmentResult], fs: float) -> None:
 
 
 def margin_runs_to_remeasure(record: Record, plan: ExcitationPlan) -> list[ExcitationSegment]:
-    """The margin segments to play again: none when every margin run has a clean measurement.
+    """The margin segments to play again: none when every margin cell has a usable measurement.
 
-    A margin (amplitude, frequency) is clean when one of its measurements
-    followed the plan over the whole segment (settling included: the
-    resonance rings on) and over its run's segments before it (the
-    hysteresis memory, :func:`_judge_margins`), and its window holds
-    enough samples for the lock-in.
-    Near the resonance one held or skipped command in a 4-period window
-    moves the loop response the design's stability margins rest on: offline
-    on the piezo at 250 Hz, one skipped command in the 120 Hz window turned
-    a design with M 0.0022 into an unstable one (docs/identify-and-compare.md).
+    A margin (amplitude, frequency) is usable when one of its measurements
+    has nothing :func:`margin_problem` refuses: the departures in and
+    before it are part of the input (their ring-down fitted, :func:`_ring_fit`),
+    but a hysteresis memory they left, a departure within a ring-down of a
+    window near Nyquist, or a window too short cannot be estimated.
 
     Returned, in plan order: for each margin run (the plan's consecutive
     margin segments of one amplitude), each unclean segment with its lead-in:
