@@ -28,7 +28,7 @@ Properties checked (real nodes, real DDS):
 * (b) the actuator alone on the other side, the loop over the link:
   ``phaser-ros bench loop --actuator-netns`` closes the loop and reports its
   figures (rate, latency p50/p99, skipped cycles; docs/nodes.md "Across machines"
-  has them beside the one-host figures).
+  gives the commands to run it by hand).
 
 Two ways to make the namespaces: as root, named ones (``ip netns add``), which
 (b) needs (``bench loop --actuator-netns NAME`` runs ``ip netns exec``);
