@@ -82,7 +82,8 @@ STATE_QOS = QoSProfile(
 #: effort, deep. It matches the reliable writer above; a *reliable* reader of a
 #: 1 kHz topic costs the writer an acknowledgement exchange per sample: the
 #: controller's CPU rose from 21.1 to 26.8 % of a core with one reliable reader
-#: instead of a best-effort one (three interleaved 15 s runs each, docs/benchmarks.md).
+#: instead of a best-effort one (three interleaved 15 s runs each; the commit that made
+#: this reader best effort has the figures).
 #: A lost sample shows as a gap in ``cycle`` (the monitor counts them); on
 #: loopback a sample is only lost when the reader's socket buffer overflows.
 STATE_READER_QOS = QoSProfile(

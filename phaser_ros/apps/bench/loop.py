@@ -809,7 +809,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     ap.add_argument("--log-dir", default=None, help="node logs (default: a temp dir)")
     ap.add_argument("--actuator-netns", metavar="NS", default=None,
                     help="run the actuator in network namespace NS (`ip netns exec NS`, root): "
-                         "the loop over a network link; see the README, 'Across machines'")
+                         "the loop over a network link; see docs/nodes.md, 'Across machines'")
     ap.add_argument("--static-peers", metavar="ADDRS", default=None,
                     help="ROS_STATIC_PEERS of this side (probe, controller, monitor, setpoint): "
                          "the actuator's address, for unicast discovery across the link")
