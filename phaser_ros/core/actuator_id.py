@@ -1165,7 +1165,7 @@ def pair_samples(disp: Sequence[tuple[int, int, float]], applied: Sequence[tuple
     w = which[ok]
     tau_ns = s_st[w] - int(start_ns)
     y = dv[ok]
-    first = np.concatenate([[True], np.diff(tau_ns) != 0])
+    first = np.concatenate([[True], np.diff(tau_ns) != 0])[:tau_ns.size]
     stats["holds"] = int(np.sum(~first))
     stats["paired"] = int(np.sum(first))
     stats["not_sent"] = int(np.sum(foreign))
