@@ -175,7 +175,7 @@ def test_a_fault_puts_the_safe_command_reports_error_and_the_loop_resumes(
     assert "instrument:" in log  # the driver's events are logged
 
 
-def test_the_default_driver_is_sim_and_an_unreachable_instrument_fails_configure(
+def test_an_unreachable_instrument_fails_configure_with_the_reason(
         spawn_node, probe):
     diags = probe.diagnostics()
     act = spawn_node("actuator", params={"driver": "visa",
@@ -185,9 +185,10 @@ def test_the_default_driver_is_sim_and_an_unreachable_instrument_fails_configure
     probe.wait_for(lambda: diags.level("actuator: lifecycle") is not None, START_S,
                    "the actuator's lifecycle report")
     probe.wait_for(lambda: "cannot open 'TCPIP::127.0.0.1::1::SOCKET'" in
-                   " ".join(m for n, _, m in diags.history if n == "actuator: lifecycle")
-                   or not act.alive(), 30.0, "the configure failure naming the resource")
-    act.stop()
+                   " ".join(m for n, _, m in diags.history if n == "actuator: lifecycle"),
+                   30.0, "the configure failure naming the resource in /diagnostics")
+    assert act.alive()  # a failed configure leaves the node up, unconfigured
+    assert act.stop() == 0
     assert "cannot open 'TCPIP::127.0.0.1::1::SOCKET'" in act.output()
     assert "Traceback" not in act.output()
 
