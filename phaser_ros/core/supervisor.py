@@ -191,6 +191,11 @@ class LoopSupervisor:
         """Use ``controller`` from the next cycle on, bumplessly."""
         self._pending = controller
 
+    def resume_cycles(self) -> None:
+        """The caller resumes calling :meth:`cycle` after a pause of its own choosing (a
+        managed node back to active): the gap since the last cycle is not a stall."""
+        self._t_prev = math.nan
+
     @property
     def closed(self) -> bool:
         """The loop is closed: enabled and the reference not stale."""

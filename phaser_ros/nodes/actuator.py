@@ -182,9 +182,10 @@ class ActuatorNode(PhaserNode):
         self.resets = 0
         self._reset_requested = False
         self._episodes: deque[tuple[float, int, bool]] = deque(maxlen=256)
-        self.create_service(Trigger, "~/reset", self._on_reset)
         self.start_diagnostics(p["diagnostics_period_s"])
         self.autostart()
+        # after autostart: a client that waits for this service finds the node active
+        self.create_service(Trigger, "~/reset", self._on_reset)
 
     # ---------------------------------------------------------------- lifecycle
     def _make_plant(self):
@@ -234,13 +235,16 @@ class ActuatorNode(PhaserNode):
         # both 1 kHz publishes send CDR bytes written by phaser_ros.ros.wire (the same
         # messages on the wire, ~1/4 of the typed publish's cost); frame_id: the preset
         self._pack = CdrWriter(StampedScalar).bind(**{"header.frame_id": p["preset"]}).pack
-        self.pub = self.create_publisher(StampedScalar, "displacement", CONTROL_QOS)
-        self.pub_applied = self.create_publisher(StampedScalar, "command_applied", CONTROL_QOS)
+        # created at the first configure and kept: the events executor must not see entities
+        # destroyed under it (rclpy 7.1 EventsExecutor); silent or gated while not active
+        if self.pub is None:
+            self.pub = self.create_publisher(StampedScalar, "displacement", CONTROL_QOS)
+            self.pub_applied = self.create_publisher(StampedScalar, "command_applied",
+                                                     CONTROL_QOS)
         self.input_mode = p["input_mode"]
-        self._cmd_sub = self._cmd_exec_sub = None
         if self.input_mode == "loop":
             self._cmd_sub = DirectSubscription(self, StampedScalar, "command", CONTROL_QOS)
-        else:
+        elif self._cmd_exec_sub is None:
             self._cmd_exec_sub = self.create_subscription(StampedScalar, "command",
                                                           self._on_command, CONTROL_QOS)
 
@@ -282,7 +286,7 @@ class ActuatorNode(PhaserNode):
     def release_node(self) -> None:
         self._driving = False
         self.params.live = False
-        self.stop_loop()  # the loop thread must not take from a destroyed reader
+        ended = self.stop_loop()  # the loop thread must not take from a destroyed reader
         if self.plant is not None:
             try:
                 self._step_publish(self._safe)
@@ -290,16 +294,9 @@ class ActuatorNode(PhaserNode):
             except Exception as exc:  # noqa: BLE001 - the release must complete
                 self.get_logger().warning(f"cannot apply the safe command: {exc!r}")
             self._release_plant()
-        if self._cmd_sub is not None:
+        if self._cmd_sub is not None and ended:  # not in the executor: destroyed, made anew
             self._cmd_sub.destroy()
             self._cmd_sub = None
-        if self._cmd_exec_sub is not None:
-            self.destroy_subscription(self._cmd_exec_sub)
-            self._cmd_exec_sub = None
-        for pub in (self.pub, self.pub_applied):
-            if pub is not None:
-                self.destroy_publisher(pub)
-        self.pub = self.pub_applied = None
         self.drop_node_checks()
 
     def lifecycle_summary(self) -> str:

@@ -74,8 +74,9 @@ and the running filter disagree only while a design is in progress, which
 ``controller: design`` shows.
 
 Managed node (docs/lifecycle.md): ``configure`` checks every parameter,
-reads the model file and designs the controller (in the worker process; the
-transition's reply waits for it), a refusal leaves the node unconfigured
+reads the model file and designs the controller before its loop starts
+(the transition's reply waits for it; at start in this process, later in
+the worker: :meth:`ControllerNode._design_now`), a refusal leaves the node unconfigured
 with the reason in the log and in ``controller: lifecycle``; *inactive* --
 the loop thread runs and publishes ``controller_state`` (``enabled`` false)
 but ``command`` is a lifecycle publisher and stays silent, and the command
@@ -335,37 +336,57 @@ class ControllerNode(PhaserNode):
             raise ValueError(f"phase_us {p['phase_us']:g} + feedback_wait_us "
                              f"{p['feedback_wait_us']:g} must be below the period "
                              f"{period_us:g} us")
-        self.create_service(SetBool, "~/enable", self._on_enable)
-        self.create_service(Trigger, "~/reset", self._on_reset)
         self.updater.add(FunctionCheck("design", self._design_status))
         self.start_diagnostics(p["diagnostics_period_s"])
+        self._constructing = True  # _design_now: in this process
         self.autostart()
+        self._constructing = False
+        # after autostart: a client that waits for this service finds the node active
+        self.create_service(SetBool, "~/enable", self._on_enable)
+        self.create_service(Trigger, "~/reset", self._on_reset)
 
     # ---------------------------------------------------------------- lifecycle
     def _design_now(self, config: ControllerConfig, names: list[str]):
-        """Design ``config`` in the worker process and wait for it (configure); ``ValueError``."""
-        gen = self._worker.submit(config, nice=0)
+        """Design ``config`` for ``configure`` and wait for it; ``ValueError`` refuses.
+
+        The transition's reply waits for the design whichever process makes
+        it, and no loop of this node runs yet. At start (autostart, in the
+        constructor, before the executor exists) it is designed in this
+        process, at the node's weight, as the constructor did before the
+        nodes were managed: in the worker process (its own scheduler group,
+        nice 0) the shipped design took 24.6 s on the loaded 2-core machine
+        and the tests' graphs timed out. A later configure comes from the
+        executor thread, which runs at SCHED_FIFO ``rt_priority - 1`` when
+        asked to: a design there would hold a CPU at real-time priority for
+        seconds, so it goes to the worker, as live changes do.
+        """
         self.designs += 1
         t0 = monotonic()
-        self._building = (gen, names, t0)
+        self._building = (self.designs, names, t0)
         try:
-            while True:
-                r = self._worker.result()
-                if r is not None and r.generation == gen:
-                    break
-                if not self._worker.busy and r is None and self._worker.generation != gen:
-                    raise ValueError("design superseded")
-                time.sleep(0.02)
+            if self._constructing:
+                try:
+                    ctrl, error, seconds = make_controller(config), "", monotonic() - t0
+                except ValueError as exc:
+                    ctrl, error, seconds = None, str(exc), monotonic() - t0
+            else:
+                gen = self._worker.submit(config)
+                while True:
+                    r = self._worker.result()
+                    if r is not None and r.generation == gen:
+                        break
+                    time.sleep(0.02)
+                ctrl, error, seconds = r.controller, r.error, r.seconds
         finally:
             self._building = None
-        if r.error:
+        where = "" if self._constructing else " in a worker process"
+        if error:
             self.designs_failed += 1
-            self.last_design = (self.designs, names, f"failed: {r.error}", r.seconds)
-            raise ValueError(f"design failed: {r.error}")
-        self.last_design = (self.designs, names, "in force", r.seconds)
-        self.get_logger().info(f"{config.mode!r} controller designed in {r.seconds:.2f} s in a "
-                               "worker process")
-        return r.controller
+            self.last_design = (self.designs, names, f"failed: {error}", seconds)
+            raise ValueError(f"design failed: {error}")
+        self.last_design = (self.designs, names, "in force", seconds)
+        self.get_logger().info(f"{config.mode!r} controller designed in {seconds:.2f} s{where}")
+        return ctrl
 
     def configure_node(self) -> None:
         p = self.params.values
@@ -421,11 +442,13 @@ class ControllerNode(PhaserNode):
         self._state_writer = CdrWriter(ControllerState)
         self._state_packs: dict[str, object] = {}  # mode -> pack, STATE_FIELDS order
         self._state_pack = self._state_pack_for("")
-        # drives the hardware: a lifecycle publisher, silent unless active
-        self.cmd_pub = self.create_lifecycle_publisher(StampedScalar, "command", CONTROL_QOS)
-        self.state_pub = self.create_publisher(ControllerState, "controller_state", STATE_QOS)
-        self._sp_sub = self._disp_sub = self._sps_sub = None
-        self._exec_subs = []
+        # publishers, executor subscriptions and timers: created at the first configure and
+        # kept (the events executor must not see entities destroyed under it, rclpy 7.1)
+        if self.cmd_pub is None:
+            # drives the hardware: a lifecycle publisher, silent unless active
+            self.cmd_pub = self.create_lifecycle_publisher(StampedScalar, "command", CONTROL_QOS)
+            self.state_pub = self.create_publisher(ControllerState, "controller_state",
+                                                   STATE_QOS)
         # inactive: the command held follows what the actuator applies (bumpless activate)
         self._applied_sub = DirectSubscription(self, StampedScalar, "command_applied",
                                                CONTROL_QOS)
@@ -435,7 +458,7 @@ class ControllerNode(PhaserNode):
                                                SETPOINT_STREAM_QOS)
             self._disp_sub = DirectSubscription(self, StampedScalar, "displacement",
                                                 CONTROL_QOS)
-        else:
+        elif not self._exec_subs:
             self._exec_subs = [
                 self.create_subscription(Float64, "setpoint", self._on_setpoint, SETPOINT_QOS),
                 self.create_subscription(StampedScalar, "setpoint_stamped", self._on_stamped_rx,
@@ -451,7 +474,9 @@ class ControllerNode(PhaserNode):
             CounterCheck("output", "saturated cycles", level=WARN))
         self.updater.add(FunctionCheck("mode", self._mode_status))
         self._reported_stale_events = 0
-        self._poll_timer = self.create_timer(0.05, self._poll_build)
+        self._t_inactive = math.nan  # the last inactive cycle's start (loop thread)
+        if self._poll_timer is None:
+            self._poll_timer = self.create_timer(0.05, self._poll_build)
         self.params.live = True
         self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
                         rt_priority=p["rt_priority"], cpu=p["loop_cpu"],
@@ -465,9 +490,10 @@ class ControllerNode(PhaserNode):
                f"{p['feedback_wait_us']:g} us)" if self.input_mode == "loop" else "executor"))
 
     def activate_node(self) -> None:
-        self._active = True
+        self.sup.resume_cycles()  # the inactive time is no stall
         if self._enabled_wanted:
             self.get_logger().info(self.sup.enable(True))
+        self._active = True
 
     def deactivate_node(self) -> None:
         self._active = False
@@ -477,24 +503,14 @@ class ControllerNode(PhaserNode):
     def release_node(self) -> None:
         self._active = False
         self.params.live = False
-        self.stop_loop()  # the loop thread must not take from a destroyed reader
+        ended = self.stop_loop()  # the loop thread must not take from a destroyed reader
         self._worker.close()
         self._building = None
-        if self._poll_timer is not None:
-            self.destroy_timer(self._poll_timer)
-            self._poll_timer = None
-        for sub in (self._sp_sub, self._sps_sub, self._disp_sub, self._applied_sub):
-            if sub is not None:
-                sub.destroy()
-        self._sp_sub = self._disp_sub = self._sps_sub = self._applied_sub = None
-        for sub in self._exec_subs:
-            self.destroy_subscription(sub)
-        self._exec_subs = []
-        if self.cmd_pub is not None:
-            self.destroy_lifecycle_publisher(self.cmd_pub)
-        if self.state_pub is not None:
-            self.destroy_publisher(self.state_pub)
-        self.cmd_pub = self.state_pub = None
+        if ended:  # the direct readers are not in the executor: destroyed, made anew
+            for sub in (self._sp_sub, self._sps_sub, self._disp_sub, self._applied_sub):
+                if sub is not None:
+                    sub.destroy()
+            self._sp_sub = self._disp_sub = self._sps_sub = self._applied_sub = None
         if self.sup is not None:
             self._enabled_wanted = self._enabled_wanted or self.sup.enabled
         self.sup = None
@@ -818,16 +834,23 @@ class ControllerNode(PhaserNode):
         self._take_scheduled()
         y, y_ns, y_t = self._disp
         sup = self.sup
-        if not self._active:  # inactive: hold what the actuator applies (bumpless activate)
+        if self._active:
+            u = sup.cycle(t, self._r, self._r_t, y, y_t)
+            period = sup.gap_s * 1e6  # this cycle's period (start to start), the supervisor's
+        else:  # inactive: no cycle of the supervisor; the command in force is the one the
+            # actuator applies, from which activate resumes (bumplessly, a fresh feedback's
+            # stale episode then ends in an active cycle, as at a plain start)
             self._applied_sub.drain(self._follow_applied)
-        u = sup.cycle(t, self._r, self._r_t, y, y_t)
+            u = sup.command
+            period = (t - self._t_inactive) * 1e6
+            self._t_inactive = t
         ctrl = sup.controller
         r = self._r
         ns = now_ns()
         self._prev_pub_ns = ns
         sec, nsec = divmod(ns, 1_000_000_000)
-        self.cmd_pub.publish(self._cmd_pack(sec, nsec, u))
-        if sup.stale:
+        self.cmd_pub.publish(self._cmd_pack(sec, nsec, u))  # lifecycle: silent unless active
+        if sup.stale or not self._active:
             latency = math.nan
         else:
             latency = (ns - y_ns) * 1e-3
@@ -838,7 +861,6 @@ class ControllerNode(PhaserNode):
         pack = self._state_pack
         if mode != self._state_mode:
             pack = self._state_pack = self._state_pack_for(mode)
-        period = sup.gap_s * 1e6  # this cycle's period (start to start), the supervisor's
         # STATE_FIELDS order; compute time: the previous cycle's (this one runs)
         self.state_pub.publish(pack(
             sec, nsec, r, y, r - y, u, ctrl.angle_deg, ctrl.magnitude, ctrl.saturated,

@@ -146,9 +146,10 @@ class MonitorNode(PhaserNode):
         self.dropped_cycles = 0
         self.bad_samples = 0
         self._last_state = None
-        self.create_service(Trigger, "~/reset", self._on_reset)
         self.start_diagnostics(p["diagnostics_period_s"])
         self.autostart()
+        # after autostart: a client that waits for this service finds the node active
+        self.create_service(Trigger, "~/reset", self._on_reset)
 
     # ---------------------------------------------------------------- lifecycle
     def configure_node(self) -> None:
@@ -167,10 +168,14 @@ class MonitorNode(PhaserNode):
         self._x = math.nan
         self._metrics = HysteresisMetrics(input_topic=self.input_name,
                                           output_topic=self.output_name)
-        self.metrics_pub = self.create_lifecycle_publisher(HysteresisMetrics,
-                                                           "hysteresis_metrics", METRICS_QOS)
-        self.samples_pub = None
-        if p["publish_samples"]:
+        # publishers and subscriptions: created at the first configure and kept (the events
+        # executor must not see entities destroyed under it, rclpy 7.1); silent or ignored
+        # unless active
+        first = self.metrics_pub is None
+        if first:
+            self.metrics_pub = self.create_lifecycle_publisher(HysteresisMetrics,
+                                                               "hysteresis_metrics", METRICS_QOS)
+        if p["publish_samples"] and self.samples_pub is None:
             self.samples_pub = self.create_lifecycle_publisher(PointStamped, "~/samples",
                                                                SAMPLES_QOS)
             self._point = PointStamped()
@@ -181,13 +186,14 @@ class MonitorNode(PhaserNode):
         self.setpoints = None
         same = in_topic == out_topic and p["input_type"] == p["output_type"]
         if same and p["input_type"] == "ControllerState":
-            self._subs.append(self.create_subscription(ControllerState, in_topic, self._on_state,
-                                                       STATE_READER_QOS))
+            if first:
+                self._subs.append(self.create_subscription(ControllerState, in_topic,
+                                                           self._on_state, STATE_READER_QOS))
             self.rate = self.updater.add(LoopTimingCheck(
                 "controller loop rate", p["expected_rate_hz"], p["rate_warn_fraction"],
                 p["rate_error_fraction"]))
             self.setpoints = self.updater.add(CounterCheck("setpoints", "rejected setpoints"))
-        else:
+        elif first:
             self._sub_pair(in_topic, p["input_type"], p["input_field"], self._on_input)
             self._sub_pair(out_topic, p["output_type"], p["output_field"], self._on_output)
         self.freshness = self.updater.add(
@@ -204,13 +210,6 @@ class MonitorNode(PhaserNode):
     def release_node(self) -> None:
         self._active = False
         self.params.live = False
-        for sub in self._subs:
-            self.destroy_subscription(sub)
-        self._subs = []
-        for pub in (self.metrics_pub, self.samples_pub):
-            if pub is not None:
-                self.destroy_lifecycle_publisher(pub)
-        self.metrics_pub = self.samples_pub = None
         self.rate = self.setpoints = None
         self.acc = None
         self.drop_node_checks()

@@ -173,10 +173,11 @@ class SetpointNode(PhaserNode):
         self._pending = None
         self._start_requested = False
         self._stop_requested = False
-        self.create_service(Trigger, "~/start", self._on_start)
-        self.create_service(Trigger, "~/stop", self._on_stop)
         self.start_diagnostics(p["diagnostics_period_s"])
         self.autostart()
+        # after autostart: a client that waits for this service finds the node active
+        self.create_service(Trigger, "~/start", self._on_start)
+        self.create_service(Trigger, "~/stop", self._on_stop)
 
     # ---------------------------------------------------------------- lifecycle
     def configure_node(self) -> None:
@@ -191,13 +192,13 @@ class SetpointNode(PhaserNode):
         self._value = self._hold
         # per-cycle trace for offline timing analysis (PHASER_ROS_TRACE_DIR; phaser_ros.ros.trace)
         self.start_trace(("deadline_ns", "t_ns", "stamp_ns", "pub_ns"), ("r",))
-        # the reference the loop follows: a lifecycle publisher, silent unless active
-        if self.stamped:
-            self._msg = StampedScalar()
+        # the reference the loop follows: a lifecycle publisher, silent unless active; made at
+        # the first configure and kept (the events executor must not see it destroyed)
+        self._msg = StampedScalar() if self.stamped else Float64()
+        if self.pub is None and self.stamped:
             self.pub = self.create_lifecycle_publisher(StampedScalar, "setpoint_stamped",
                                                        SETPOINT_STREAM_QOS)
-        else:
-            self._msg = Float64()
+        elif self.pub is None:
             self.pub = self.create_lifecycle_publisher(Float64, "setpoint", SETPOINT_QOS)
         self.timing = self.updater.add(LoopTimingCheck("loop timing", self.rate_hz))
         self.updater.add(FunctionCheck("signal", self._signal_status))
@@ -220,9 +221,6 @@ class SetpointNode(PhaserNode):
     def release_node(self) -> None:
         self.params.live = False
         self.stop_loop()
-        if self.pub is not None:
-            self.destroy_lifecycle_publisher(self.pub)
-            self.pub = None
         self._gen = None
         self.drop_node_checks()
 

@@ -103,7 +103,9 @@ class PhaserNode(LifecycleNode):
     """A managed node with a diagnostics updater and, optionally, a fixed-rate loop.
 
     Subclasses declare their parameters and call :meth:`start_diagnostics` in
-    their constructor, then :meth:`autostart` as its last statement; they
+    their constructor, then :meth:`autostart`, then create the services a
+    client waits for (so that with autostart a node whose ``~/reset`` is in
+    the graph has finished configuring); they
     implement :meth:`configure_node` (raise ``ValueError`` to refuse),
     :meth:`activate_node`, :meth:`deactivate_node` and :meth:`release_node`
     (idempotent: also called after a refused or failed configure). A loop
@@ -153,7 +155,7 @@ class PhaserNode(LifecycleNode):
         """Release what :meth:`configure_node` built (idempotent; also after a refusal)."""
 
     def autostart(self) -> None:
-        """Last statement of a node's constructor: with ``autostart``, configure and activate.
+        """End of a node's constructor: with ``autostart``, configure and activate now.
 
         A refused configure leaves the node unconfigured (the reason logged at
         ERROR and in ``/diagnostics``): it can be configured again once its
@@ -324,19 +326,33 @@ class PhaserNode(LifecycleNode):
                 "clock and stamps its samples with the host system clock, not /clock (a "
                 "real-time loop cannot follow a simulated clock); only /diagnostics uses the "
                 "ROS clock")
-        # rt_status is written by the loop thread right after it starts
-        self._rt_timer = self.create_timer(0.2, self._report_rt_once)
+        # rt_status is written by the loop thread right after it starts (one timer per node,
+        # reset per loop: entities are not destroyed while the executor may hold them)
+        if self._rt_timer is None:
+            self._rt_timer = self.create_timer(0.2, self._report_rt_once)
+        else:
+            self._rt_timer.reset()
         return self.loop
 
-    def stop_loop(self) -> None:
-        """Stop the loop (if any), log its cycle statistics, write the trace (if any)."""
+    def stop_loop(self) -> bool:
+        """Stop the loop (if any), log its cycle statistics, write the trace (if any).
+
+        Returns
+        -------
+        bool
+            True once the loop thread has ended (or there was none): what it
+            read from (a direct subscription) may then be destroyed.
+        """
         loop = self.loop
         if self._rt_timer is not None:
-            self.destroy_timer(self._rt_timer)
-            self._rt_timer = None
+            self._rt_timer.cancel()
         if loop is None:
-            return
-        loop.stop()
+            return True
+        loop.stop(timeout_s=10.0)
+        ended = not loop._thread.is_alive()
+        if not ended:
+            self.get_logger().error("the loop thread did not end within 10 s; its readers are "
+                                    "kept")
         if loop.error is not None and not self.failed:
             self.failed = f"fixed-rate loop stopped: {loop.error!r}"
             self.get_logger().fatal(self.failed)
@@ -351,6 +367,7 @@ class PhaserNode(LifecycleNode):
             trace, self._trace = self._trace, None
             path = trace.save(self._trace_dir / f"{self.get_name()}_trace.npz")
             self.get_logger().info(f"trace: {trace.count} cycles to {path}")
+        return ended
 
     def set_stall_threshold(self, seconds: float) -> None:
         """A loop period longer than ``seconds`` is a stall (logged, ERROR in diagnostics)."""
@@ -394,7 +411,7 @@ class PhaserNode(LifecycleNode):
             status = self.loop.rt_status  # a refused SCHED_FIFO: WARN, the loop runs on
             (self.get_logger().warning if "refused" in status else self.get_logger().info)(
                 f"loop thread scheduling: {status}")
-            self._rt_timer.cancel()  # destroyed by stop_loop (not from its own callback)
+            self._rt_timer.cancel()  # reset by the next start_loop
 
     def _check_loop_alive(self) -> None:
         loop = self.loop

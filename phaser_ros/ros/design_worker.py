@@ -64,16 +64,8 @@ class DesignWorker:
         t = self._thread
         return t is not None and t.is_alive()
 
-    def submit(self, config, nice: int | None = None) -> int:
-        """Start building ``config`` (superseding any running build); return its generation.
-
-        ``nice`` overrides :attr:`nice` for this build (0..19): the managed
-        controller's ``configure`` designs at 0 -- no loop of its own runs
-        yet, and the loop nodes (nice -20) keep their weight over it.
-        """
-        nice = self.nice if nice is None else int(nice)
-        if not 0 <= nice <= 19:
-            raise ValueError(f"nice must be in 0..19, got {nice!r}")
+    def submit(self, config) -> int:
+        """Start building ``config`` (superseding any running build); return its generation."""
         with self._lock:
             self.generation += 1
             gen = self.generation
@@ -83,7 +75,7 @@ class DesignWorker:
             # weights its autogroup at the loop's nice value, and a design sharing that weight
             # (a second of imports, then the design) held the actuator's loop off for 61 ms
             proc = subprocess.Popen(
-                [sys.executable, "-m", "phaser_ros.ros.design_worker", str(nice)],
+                [sys.executable, "-m", "phaser_ros.ros.design_worker", str(self.nice)],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                 start_new_session=True)
             self._proc = proc
