@@ -213,3 +213,51 @@ def test_the_whole_path_emulator_actuator_visa_controller_monitor(spawn_node, pr
     assert all(m.amplitude > 0.5 for m in metrics.items[1:])  # the loop follows the setpoint
     stats = emulator.stats()
     assert stats["commands"] > 2000 and stats["connections"] == 1, stats
+
+
+PLUGIN = '''
+from phaser_ros.drivers import Driver, DriverParam, Sample
+
+
+class LabStage(Driver):
+    """A lab's own driver: a linear stage, displacement = gain * command."""
+
+    name = "labstage"
+    PARAMETERS = (DriverParam("gain", 1.0, "displacement per command unit"),)
+
+    def exchange(self, command):
+        return Sample(command, self.params["gain"] * command)
+
+    def status(self):
+        return {"Driver": "labstage", "Gain": self.params["gain"]}
+'''
+
+
+def test_a_plug_in_driver_from_the_entry_point_group_runs_in_the_node(
+        spawn_node, probe, ros_child_env, tmp_path):
+    """A package on the path registering phaser_ros.drivers is driven by name, with its parameters."""
+    (tmp_path / "labstage.py").write_text(PLUGIN)
+    dist = tmp_path / "labstage-1.0.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: labstage\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text("[phaser_ros.drivers]\nlabstage = labstage:LabStage\n")
+    diags = probe.diagnostics()
+    disp = probe.record(StampedScalar, "displacement", CONTROL_QOS, transform=lambda m: m.value)
+    applied = probe.record(StampedScalar, "command_applied", CONTROL_QOS,
+                           transform=lambda m: m.value)
+    pub = probe.publisher(StampedScalar, "command", CONTROL_QOS)
+    act = spawn_node("actuator", env=ros_child_env(PYTHONPATH=str(tmp_path)),
+                     params={"driver": "labstage", "labstage.gain": 2.5,
+                             "diagnostics_period_s": 0.2})
+    stream = CommandStream(pub)
+    try:
+        probe.wait_for(lambda: DRIVE in applied.items[-50:], START_S,
+                       "the command applied through the plug-in")
+        probe.wait_for(lambda: diags.value("actuator: instrument", "Gain") is not None, 30.0,
+                       "the plug-in's status in /diagnostics")
+        assert 2.5 * DRIVE in disp.items[-50:]
+        assert set(disp.items) <= {0.0, 2.5 * DRIVE}  # the safe command before the first one
+        assert diags.value("actuator: instrument", "Gain") == "2.5"
+    finally:
+        stream.stop()
+    assert act.stop() == 0
