@@ -56,7 +56,8 @@ from rclpy.qos import QoSProfile  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 
 from msg_defs.msg import ControllerState, StampedScalar  # noqa: E402
-from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, SETPOINT_STREAM_QOS, STATE_QOS  # noqa: E402
+from phaser_ros.ros.qos import (CONTROL_QOS, SETPOINT_QOS, SETPOINT_STREAM_QOS,  # noqa: E402
+                                STATE_READER_QOS)
 from phaser_ros.ros.stamps import stamp_to_ns  # noqa: E402
 from phaser_ros.ros.testing import RosProbe  # noqa: E402
 
@@ -213,7 +214,7 @@ def test_refused_configure_stays_up_and_a_retry_succeeds(graph, tmp_path):
     assert not set_state(probe, node, "configure")  # the same file: refused again
     assert get_state(probe, node) == "unconfigured"
 
-    (result,) = probe.client.set_parameters(node, {"model_file": ""})
+    (result,) = probe.client.set_parameters(node, {"model_file": ""}, timeout_s=30.0)
     assert result.successful, result.reason
     assert set_state(probe, node, "configure", timeout_s=START_S)
     assert get_state(probe, node) == "inactive"
@@ -241,7 +242,9 @@ def _unsubscribe(probe, *recorders) -> None:
 
 def test_deactivate_and_reactivate_the_loop(graph):
     probe, _ = graph
-    states = probe.record(ControllerState, "controller_state", STATE_QOS)
+    # best effort, as the monitor reads it: a probe starved by the machine's load drops
+    # states (gaps in cycle) instead of queueing them in front of its service replies
+    states = probe.record(ControllerState, "controller_state", STATE_READER_QOS)
     diags = probe.diagnostics()
     pub = probe.publisher(Float64, "setpoint", SETPOINT_QOS)
     _publish_until_settled(probe, pub, states, 1.5)
@@ -270,8 +273,9 @@ def test_deactivate_and_reactivate_the_loop(graph):
     after = states.items[n1:]
     k = next(i for i, s in enumerate(after) if s.enabled)
     assert abs(after[k].output - held) < BUMP, (after[k].output, held)
-    steps = [abs(b.output - a.output) for a, b in zip(after[k:], after[k + 1:])]
-    assert max(steps) < BUMP, max(steps)
+    steps = [abs(b.output - a.output) for a, b in zip(after[k:], after[k + 1:])
+             if b.cycle == a.cycle + 1]  # consecutive cycles only (best effort: gaps)
+    assert len(steps) > 100 and max(steps) < BUMP, (len(steps), max(steps))
     assert all(abs(s.feedback - 1.5) < TOL for s in after[k:])
 
     # actuator inactive: the safe command at once, the displacement still published
@@ -312,12 +316,12 @@ def test_a_design_that_fails_after_acceptance_is_reported(graph, tmp_path):
 
     probe, _ = graph
     diags = probe.diagnostics()
-    before = probe.client.get_parameters("/controller", ["mode", "model_file"])
+    before = probe.client.get_parameters("/controller", ["mode", "model_file"], timeout_s=30.0)
     model = PreisachModel(GridEverett(-5.0, 5.0, np.tril(np.full((8, 8), 0.02))), 1.0)
     path = tmp_path / "gone.identification.json"
     path.write_text(json.dumps({"preisach_model": model.to_dict()}))
     result = probe.client.set_parameters_atomically(
-        "/controller", {"model_file": str(path), "mode": "inverse_preisach"})
+        "/controller", {"model_file": str(path), "mode": "inverse_preisach"}, timeout_s=30.0)
     path.unlink()
     assert result.successful, result.reason  # accepted, building (the reply carries no reason)
 
@@ -328,11 +332,12 @@ def test_a_design_that_fails_after_acceptance_is_reported(graph, tmp_path):
     outcome = diags.value("controller: design", "Last design outcome")
     assert "model_file" in outcome and str(path) in outcome, outcome
     assert diags.value("controller: design", "Last design parameters") == "mode, model_file"
-    probe.wait_for(lambda: probe.client.get_parameters("/controller", ["mode", "model_file"])
-                   == before, 30.0, "the parameters set back")
+    probe.wait_for(lambda: probe.client.get_parameters("/controller", ["mode", "model_file"],
+                                                       timeout_s=30.0)
+                   == before, 60.0, "the parameters set back")
 
     # and one that builds: in force, reported as such
-    (result,) = probe.client.set_parameters("/controller", {"angle_deg": 3.0})
+    (result,) = probe.client.set_parameters("/controller", {"angle_deg": 3.0}, timeout_s=30.0)
     assert result.successful, result.reason
     probe.wait_for(lambda: diags.value("controller: design", "Last design outcome") == "in force"
                    and diags.value("controller: design", "Last design parameters")
