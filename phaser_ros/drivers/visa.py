@@ -132,13 +132,13 @@ class VisaDriver(Driver):
                     "how long the loop waits for this tick's exchange before publishing the "
                     "previous one (bounded: the loop never waits longer)", units="us",
                     range=(0.0, 1e6)),
-        DriverParam("fault_timeout_s", 0.05,
+        DriverParam("fault_timeout_s", 0.06,
                     "no valid reading for this long = instrument fault: the node applies its "
                     "safe command until readings return", units="s", range=(0.001, 60.0)),
         DriverParam("failures_to_fault", 10,
                     "this many failed exchanges in a row (reply timeouts, unparsable replies) "
                     "= instrument fault, even within fault_timeout_s", range=(1, 1_000_000)),
-        DriverParam("timeouts_to_reconnect", 5,
+        DriverParam("timeouts_to_reconnect", 10,
                     "consecutive reply timeouts taken as a lost connection (reopened)",
                     range=(1, 1_000_000)),
         DriverParam("reconnect_s", 0.2, "pause between reconnection attempts", units="s",
@@ -453,10 +453,10 @@ class VisaDriver(Driver):
                    f"{self.reconnect_s:g} s, safe command meanwhile")
 
     def _drain(self, inst) -> None:
-        """Discard replies already on their way (after a timeout), at most 20 ms of them."""
+        """Discard replies already on their way (after a timeout), for at most 5 ms."""
         try:
             inst.timeout = 1
-            t_end = time.monotonic() + 0.02
+            t_end = time.monotonic() + 0.005
             while time.monotonic() < t_end:
                 inst.read_raw()
         except self._pyvisa.errors.VisaIOError:
