@@ -188,9 +188,11 @@ def error_figure(title: str, closed: Sequence[Trace], open_loop: Trace | None = 
     h_top = 3.9 * nrows + 0.7
     fig = plt.figure(figsize=(max(9.0, 3.5 * n), h_top + (4.4 if over_time else 0.0)))
     if over_time:
+        many = len(closed) > 4  # the legend goes under the time axis
         outer = fig.add_gridspec(2, 1, height_ratios=[h_top, 4.6], hspace=0.32 / nrows,
-                                 top=1.0 - 1.1 / fig.get_figheight(), bottom=0.07, left=0.085,
-                                 right=0.98)
+                                 top=1.0 - 1.1 / fig.get_figheight(),
+                                 bottom=(1.35 if many else 0.6) / fig.get_figheight(),
+                                 left=0.085, right=0.98)
         top_gs = outer[0].subgridspec(nrows, n, wspace=0.35, hspace=0.55)
         low_gs = outer[1].subgridspec(2, 1, height_ratios=[1.0, 2.6], hspace=0.06)
     else:
@@ -258,7 +260,10 @@ def error_figure(title: str, closed: Sequence[Trace], open_loop: Trace | None = 
         ax_e.set_ylabel(f"error y - r ({units})")
         ax_e.ticklabel_format(axis="y", style="plain", useOffset=False)
         ax_e.grid(True, alpha=0.3)
-        if drawn:
+        if drawn and many:
+            ax_e.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16),
+                        ncol=min(5, len(drawn)))
+        elif drawn:
             ax_e.legend(fontsize=8, loc="upper right", ncol=min(4, len(drawn)))
     fig.suptitle(title, fontsize=12, y=1.0 - 0.12 / fig.get_figheight())
     if note:
