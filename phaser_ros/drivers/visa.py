@@ -133,8 +133,9 @@ class VisaDriver(Driver):
                     "previous one (bounded: the loop never waits longer)", units="us",
                     range=(0.0, 1e6)),
         DriverParam("fault_timeout_s", 0.06,
-                    "no valid reading for this long = instrument fault: the node applies its "
-                    "safe command until readings return", units="s", range=(0.001, 60.0)),
+                    "a request without a valid reading for this long = instrument fault: the "
+                    "node applies its safe command until readings return", units="s",
+                    range=(0.001, 60.0)),
         DriverParam("failures_to_fault", 10,
                     "this many failed exchanges in a row (reply timeouts, unparsable replies) "
                     "= instrument fault, even within fault_timeout_s", range=(1, 1_000_000)),
