@@ -158,7 +158,28 @@ def test_runtime_check_warns_exactly_when_shared_memory_is_mapped(monkeypatch):
     assert "FASTDDS_BUILTIN_TRANSPORTS=SHM keeps" in stat.message and "333 ms" in stat.message
 
 
-def test_shared_memory_segments_of_this_process_are_read():
-    # this test process runs no Fast DDS participant: nothing mapped, and the reader works
-    assert runtime.shared_memory_segments() == []
-    assert runtime.shared_memory_segments(2 ** 22 + 1) == []  # no such process: []
+def test_shared_memory_segments_are_read_from_the_process_maps(tmp_path):
+    """A process mapping a file named like a Fast DDS segment is seen, also once the file
+    is unlinked (still mapped: "(deleted)" in its maps line); an unknown pid gives []."""
+    import os
+    import subprocess
+    import sys
+
+    name = f"/dev/shm/fastrtps_phaser_test_{os.getpid()}"
+    code = ("import mmap, os, sys, time\n"
+            "fd = os.open(sys.argv[1], os.O_CREAT | os.O_RDWR, 0o600); os.ftruncate(fd, 4096)\n"
+            "m = mmap.mmap(fd, 4096)\n"
+            "if sys.argv[2] == 'unlink': os.unlink(sys.argv[1])\n"
+            "print('mapped', flush=True); time.sleep(60)\n")
+    for how in ("keep", "unlink"):
+        proc = subprocess.Popen([sys.executable, "-c", code, name, how], stdout=subprocess.PIPE,
+                                text=True)
+        try:
+            assert proc.stdout.readline().strip() == "mapped"
+            assert runtime.shared_memory_segments(proc.pid) == [name], how
+        finally:
+            proc.kill()
+            proc.wait()
+            if os.path.exists(name):
+                os.unlink(name)
+    assert runtime.shared_memory_segments(2 ** 22 + 1) == []  # no such process

@@ -369,8 +369,9 @@ def test_shared_memory_off_or_the_stall_risk_said_plainly(spawn_node, probe, tra
 
     diags = probe.diagnostics()
     actuator = spawn_node("actuator", env=ros_env(FASTDDS_BUILTIN_TRANSPORTS=transports))
-    probe.wait_for(lambda: diags.level("actuator: runtime") is not None, START_S,
-                   "the actuator's runtime diagnostics")
+    # this actuator's (another graph's node of the same name on the domain would not match)
+    probe.wait_for(lambda: diags.value("actuator: runtime", "Process id") == str(actuator.pid),
+                   START_S, "the actuator's runtime diagnostics")
     level, message, values = diags.latest["actuator: runtime"]
     segments = shared_memory_segments(actuator.pid)
     out = actuator.output()

@@ -446,10 +446,15 @@ def shared_memory_segments(pid: int | str = "self") -> list[str]:
     """Fast DDS shared-memory files mapped by process ``pid`` (``/dev/shm/fastrtps_*`` or
     ``fastdds_*``, sorted; [] if none or unreadable): the transport whose port health check
     can stall a publisher, in use or not."""
+    found = set()
     try:
         with open(f"/proc/{pid}/maps") as f:
-            found = {line.split()[-1] for line in f
-                     if "/dev/shm/fastrtps_" in line or "/dev/shm/fastdds_" in line}
+            for line in f:
+                i = line.find("/dev/shm/fast")
+                if i >= 0:  # a segment unlinked since keeps its mapping: " (deleted)"
+                    path = line[i:].rstrip("\n").removesuffix(" (deleted)")
+                    if path.startswith(("/dev/shm/fastrtps_", "/dev/shm/fastdds_")):
+                        found.add(path)
     except OSError:
         return []
     return sorted(found)
@@ -481,6 +486,7 @@ class RuntimeCheck(Check):
         if self._segments is None or not self._segments:  # mapped once, at participant creation
             self._segments = shared_memory_segments()
         shm = self._segments
+        stat.add("Process id", os.getpid())
         stat.add("Discovery range", mw.discovery_range if mw else os.environ.get(RANGE_ENV, ""))
         stat.add("Fast DDS profile", (mw.profile or "none (left to the middleware)")
                  if mw else "not configured by phaser_ros")
