@@ -26,6 +26,10 @@ from .stamps import set_stamp, stamp_to_ns
 
 __all__ = ["RosIdentifier", "format_hms"]
 
+#: samples whose stamps the run's rate check reads before the plan starts: over 20, a late
+#: actuator's catch-up burst after a stall read "0.718 ms (1394 Hz)" from a 1 kHz actuator
+RATE_CHECK_SAMPLES = 200
+
 
 # ---------------------------------------------------------------------------
 # ROS run
@@ -401,7 +405,7 @@ class RosIdentifier:
     def _wait_for_actuator(self, node) -> None:
         end = time.monotonic() + self.discovery_timeout_s
         while time.monotonic() < end:
-            if self.pub.get_subscription_count() > 0 and len(self.disp) >= 20:
+            if self.pub.get_subscription_count() > 0 and len(self.disp) >= RATE_CHECK_SAMPLES:
                 self._check_rate()
                 return
             time.sleep(0.05)
@@ -413,7 +417,7 @@ class RosIdentifier:
     def _check_rate(self) -> None:
         """The actuator's sample rate (:func:`~phaser_ros.core.actuator_id.stamp_rate` of recent
         stamps) must match the plan's."""
-        rate = stamp_rate([d[0] for d in self.disp[-20:]], self.plan.fs_hz)
+        rate = stamp_rate([d[0] for d in self.disp[-RATE_CHECK_SAMPLES:]], self.plan.fs_hz)
         per = 1.0 / rate if rate > 0 else 0.0
         if per > 0 and abs(per * self.plan.fs_hz - 1.0) > 0.2:
             raise IdentificationError(
