@@ -1012,15 +1012,73 @@ def design_controller(
     The feed-forward is ``kff = 1/g(A0)``, the quasistatic gain at the
     nominal amplitude.  Step 4 is :mod:`phaser_ros.core.loop_design`.
     """
-    # One function (~150 lines) from here on: the loop search of step 4 shares the margin
-    # rows, the delay, the phaser responses and the stable gains between the modes, and the
-    # notes record what each of those steps found; the pieces it calls are tested alone.
+    from . import loop_design as ld
+
+    req = _requirements(requirements, extra_delay_s)
+    fs, band, (f_lo, f_hi), (c_lo, c_hi), a0 = _design_inputs(
+        response, preset, rate_hz, band_hz, operating_hz, command_limits, nominal_amplitude)
+    f1, f2 = band
+
+    # steps 2-3: lags, implementation, feed-forward, schedule
+    idf = _identified(response, band, a0, flat_tol_deg, angle_tolerance_deg,
+                      variable_threshold_deg, magnitude_source, estimator_dead_band)
+    modes = _modes_to_design(modes, mode, model, idf["lags"], idf["implementation"])
+
+    # step 4: the loop -- rows, delay, structures, gains
+    grid = np.geomspace(min(f1, f_lo) / 3.0, 0.499 * fs, int(n_grid))
+    pl = _plant_loops(response, loop_responses, grid, fs, req, a0)
+    op = (grid >= f_lo * (1 - 1e-9)) & (grid <= f_hi * (1 + 1e-9))
+    if not np.any(op):
+        op = np.arange(grid.size) == int(np.argmin(np.abs(grid - math.sqrt(f_lo * f_hi))))
+    shapes = ld.shapes_for(f_hi, f2, fs, pl["res"], elements=elements)
+    ranked, k_auths = _rank_loops(modes, idf, shapes, pl, band, fs, grid, op, req, a0,
+                                  (c_lo, c_hi), switch_safe)
+    build = _config_builder(idf, band, fs, (c_lo, c_hi), magnitude_estimator,
+                            magnitude_source, model_file)
+    f_top = max(float(np.max(r.frequencies_hz)) for r in [response, *loop_responses])
+    evaluate, dyn = None, None
+    if model is not None:
+        evaluate, dyn = _objective_evaluator(model, idf, pl["rows"][pl["i_nom"]], grid, f_top,
+                                             fs, (c_lo, c_hi), output_range, evaluation_hz,
+                                             (f_lo, f_hi), a0)
+    best = ld.search_loops({m_: (lambda ch, m_=m_: build(m_, ch)) for m_ in modes}, ranked,
+                           evaluate, req, n_simulated=n_simulated, log=log)
+
+    def objective_of(m_):
+        return best[m_].objective.get("objective", -best[m_].score)
+
+    recommended = min(modes, key=objective_of)
+    common = _common_notes(idf, recommended, (f_lo, f_hi), req, len(pl["rows"]), pl["res"],
+                           switch_safe, f_top, dyn)
+    out = _designs_with_notes(modes, best, build, k_auths, common)
+    if all_modes:
+        return out
+    return out[mode if mode else recommended]
+
+
+def _requirements(requirements: Any, extra_delay_s: float | None) -> Any:
+    """The design requirements (default :class:`~.loop_design.Requirements`), with
+    ``extra_delay_s`` (s) in place of theirs when given."""
     from . import loop_design as ld
 
     req = requirements if requirements is not None else ld.Requirements()
     if extra_delay_s is not None:
         req = ld.Requirements(req.gain_margin_db, req.phase_margin_deg, req.sensitivity_peak_max,
                               float(extra_delay_s), req.chatter_ratio_max)
+    return req
+
+
+def _design_inputs(response: Any, preset: Any, rate_hz: float | None,
+                   band_hz: tuple[float, float] | None, operating_hz: tuple[float, float] | None,
+                   command_limits: tuple[float, float] | None,
+                   nominal_amplitude: float | None) -> tuple:
+    """The design's validated inputs, the preset filling what is not given.
+
+    Returns ``(fs, (f1, f2), (f_lo, f_hi), (c_lo, c_hi), a0)``: rate (Hz), the
+    phaser band (Hz), the operating range (Hz), the driver limits and the
+    nominal amplitude (input units). Raises ``ValueError`` naming a missing or
+    bad value.
+    """
     fs = rate_hz if rate_hz is not None else _get(preset, "fs_hz",
                                                   getattr(response, "fs_hz", None))
     fs = finite("rate_hz", fs)
@@ -1030,10 +1088,9 @@ def design_controller(
     f1, f2 = (finite("band_hz", b) for b in band)
     if not 0 < f1 < f2 < fs / 2:
         raise ValueError(f"band_hz must satisfy 0 < f1 < f2 < rate_hz/2, got {band!r}")
-    band = (f1, f2)
     if operating_hz is None:
         tf = _get(preset, "test_frequencies_hz")
-        operating_hz = (min(tf), max(tf)) if tf else band
+        operating_hz = (min(tf), max(tf)) if tf else (f1, f2)
     f_lo, f_hi = (finite("operating_hz", v) for v in operating_hz)
     if not 0 < f_lo <= f_hi < fs / 2:
         raise ValueError(
@@ -1048,16 +1105,14 @@ def design_controller(
     a0 = nominal_amplitude if nominal_amplitude is not None else _get(
         preset, "nominal_amplitude", float(np.median(amps_all)))
     a0 = finite("nominal_amplitude", a0)
+    return fs, (f1, f2), (f_lo, f_hi), (c_lo, c_hi), a0
 
-    # steps 2-3: lags, implementation, feed-forward, schedule
-    idf = _identified(response, band, a0, flat_tol_deg, angle_tolerance_deg,
-                      variable_threshold_deg, magnitude_source, estimator_dead_band)
-    q1, amps, lags, lag0 = idf["q1"], idf["amps"], idf["lags"], idf["lag0"]
-    implementation, order = idf["implementation"], idf["order"]
-    g_band, g0, kff, sched, dead = (idf["g_band"], idf["g0"], idf["kff"], idf["sched"],
-                                    idf["dead"])
 
-    # which modes
+def _modes_to_design(modes: Sequence[str] | None, mode: str | None, model: Any,
+                     lags: np.ndarray, implementation: str) -> list[str]:
+    """The modes to design: ``modes`` (default :data:`SEARCHED_MODES` that the data allow:
+    the variable phaser only with an amplitude-dependent lag and a lead, the inverse modes
+    only with a model) plus ``mode``; ``ValueError`` for a mode the data cannot serve."""
     if modes is None:  # variable only with an amplitude-dependent lag and a lead
         modes = [m for m in SEARCHED_MODES if (model is not None or m not in INVERSE_MODES)
                  and (phaser_mode(m) != "variable" or (lags.size > 1 and
@@ -1070,15 +1125,20 @@ def design_controller(
             raise ValueError(f"mode {m_!r} needs the identified Preisach model (model=...)")
         if phaser_mode(m_) == "variable" and lags.size < 2:
             raise ValueError("mode 'variable' needs a response with at least two amplitudes")
+    return modes
 
-    def phaser_of(m_: str) -> str:
-        pm = phaser_mode(m_)
-        if pm == "fixed" and implementation != "lead":
-            return implementation
-        return pm
 
-    # step 4: the loop -- rows, delay, structures, gains
-    grid = np.geomspace(min(f1, f_lo) / 3.0, 0.499 * fs, int(n_grid))
+def _plant_loops(response: Any, loop_responses: Sequence[Any], grid: np.ndarray, fs: float,
+                 req: Any, a0: float) -> dict[str, Any]:
+    """The plant rows every requirement must hold on, with the loop delay.
+
+    Returns a dict: ``rows`` and ``row_amps`` (:func:`~.loop_design.margin_rows`),
+    ``plant_loops`` (each row times the delay, then the rows with the resonance
+    moved -10 % and +10 % if the margin runs show one), ``i_nom`` (the row
+    nearest ``a0``), ``nominal`` (its loop) and ``res`` (the resonance, or None).
+    """
+    from . import loop_design as ld
+
     rows, row_amps = ld.margin_rows([response, *loop_responses], grid)
     delay = ld.loop_delay(grid, fs, req.extra_delay_s)
     plant_loops = [row * delay for row in rows]
@@ -1090,10 +1150,25 @@ def design_controller(
     if res is not None:  # the margins must survive a +-10 % drift of the resonance
         plant_loops = plant_loops + [r * delay for r in ld.drifted_rows(rows, grid,
                                                                          0.3 * res[0])]
-    op = (grid >= f_lo * (1 - 1e-9)) & (grid <= f_hi * (1 + 1e-9))
-    if not np.any(op):
-        op = np.arange(grid.size) == int(np.argmin(np.abs(grid - math.sqrt(f_lo * f_hi))))
-    shapes = ld.shapes_for(f_hi, f2, fs, res, elements=elements)
+    return dict(rows=rows, row_amps=row_amps, plant_loops=plant_loops, i_nom=i_nom,
+                nominal=nominal, res=res)
+
+
+def _rank_loops(modes: Sequence[str], idf: dict[str, Any], shapes: Sequence[Any],
+                pl: dict[str, Any], band: tuple[float, float], fs: float, grid: np.ndarray,
+                op: np.ndarray, req: Any, a0: float, limits: tuple[float, float],
+                switch_safe: bool) -> tuple[dict[str, list], dict[str, float]]:
+    """Per mode, the loop shapes with their stable gains, ranked on the nominal row.
+
+    One margin search per phaser inside the loop, shared by its modes (with
+    ``switch_safe`` one for every phaser the node can switch to live). Returns
+    ``(ranked, k_auths)``: the ranked candidates and the command-authority gain
+    per mode; ``ValueError`` if a mode has no loop meeting the margins.
+    """
+    from . import loop_design as ld
+
+    implementation, order = idf["implementation"], idf["order"]
+    lags, lag0, kff, g0 = idf["lags"], idf["lag0"], idf["kff"], idf["g0"]
     a_ref = g0 * a0
     ranked: dict[str, list] = {}
     k_auths: dict[str, float] = {}
@@ -1111,25 +1186,41 @@ def design_controller(
                                       fs, grid)[1]
         key = "switch-safe" if switch_safe else pm_
         if key not in stable:
-            stable[key] = ld.stable_gains(shapes, plant_loops, union if switch_safe else phs,
-                                          grid, fs, req)
+            stable[key] = ld.stable_gains(shapes, pl["plant_loops"],
+                                          union if switch_safe else phs, grid, fs, req)
         pm_ = key
         ff = kff if m_ not in INVERSE_MODES else 0.0
-        k_auths[m_] = command_authority(ff, a_ref, float(np.max(np.abs(ff_nom[op]))),
-                                        (c_lo, c_hi))
-        ranked[m_] = ld.rank_shapes(shapes, stable[pm_], nominal * ph_nom, grid, op, fs,
+        k_auths[m_] = command_authority(ff, a_ref, float(np.max(np.abs(ff_nom[op]))), limits)
+        ranked[m_] = ld.rank_shapes(shapes, stable[pm_], pl["nominal"] * ph_nom, grid, op, fs,
                                     k_auths[m_])
         if not ranked[m_]:
             raise ValueError(f"no loop meets the stability margins on the measured plant for "
                              f"mode {m_!r}")
+    return ranked, k_auths
 
-    base = dict(rate_hz=fs, feedforward_gain=kff, band_hz=band, order=order, refine=True,
-                angle_deg=float(lag0), table_amplitudes=tuple(float(a) for a in sched),
-                table_angles_deg=tuple(float(a) for a in lags),
+
+def _config_builder(idf: dict[str, Any], band: tuple[float, float], fs: float,
+                    limits: tuple[float, float], magnitude_estimator: str,
+                    magnitude_source: str, model_file: str):
+    """``build(mode, choice) -> ControllerConfig``: a searched loop choice as a configuration
+    (the identified phaser and schedule, the choice's gain and structure)."""
+    f1, f2 = band
+    c_lo, c_hi = limits
+    implementation = idf["implementation"]
+    base = dict(rate_hz=fs, feedforward_gain=idf["kff"], band_hz=band, order=idf["order"],
+                refine=True, angle_deg=float(idf["lag0"]),
+                table_amplitudes=tuple(float(a) for a in idf["sched"]),
+                table_angles_deg=tuple(float(a) for a in idf["lags"]),
                 magnitude_estimator=magnitude_estimator, magnitude_source=magnitude_source,
-                estimator_dead_band=dead, interpolation="pchip", command_min=c_lo,
+                estimator_dead_band=idf["dead"], interpolation="pchip", command_min=c_lo,
                 command_max=c_hi, rolloff_order=2, anti_windup=True,
                 pd_frequency_hz=math.sqrt(f1 * f2), hilbert_numtaps=0, integral_leak_hz=0.0)
+
+    def phaser_of(m_: str) -> str:
+        pm = phaser_mode(m_)
+        if pm == "fixed" and implementation != "lead":
+            return implementation
+        return pm
 
     def build(m_: str, ch: Any) -> ControllerConfig:
         sh = ch.shape
@@ -1145,41 +1236,47 @@ def design_controller(
                                 lag_ratio=float(sh.lag[1]) if sh.lag else 10.0,
                                 model_file=model_file if m_ in INVERSE_MODES else "",
                                 **base)
+    return build
 
-    evaluate = None
-    dyn = None
-    if model is not None:
-        f_top = max(float(np.max(r.frequencies_hz)) for r in [response, *loop_responses])
-        dyn = ld.fit_dynamics(rows[i_nom], grid, f_top)
-        plant = ld.identified_plant(model, dyn, fs, (c_lo, c_hi))
-        if output_range is None:
-            from .signals import sine
 
-            _, u = sine(float(amps[-1]), q1, 2.0 / q1, fs)
-            plant.reset()
-            y = plant.simulate(u)[int(fs / q1):]
-            output_range = (float(y.min()), float(y.max()))
-        ev_hz = list(evaluation_hz) if evaluation_hz else sorted({f_lo, f_hi})
-        pick = sorted({0, int(np.argmin(np.abs(amps - a0))), amps.size - 1})
-        cells, centre = ld.operating_cells(amps[pick], g_band[pick], ev_hz, output_range, 3)
-        nom_cell = min(cells, key=lambda c: (abs(c["reference_amplitude"] - a_ref),
-                                             -c["frequency_hz"]))
-        chatter_cell = dict(nom_cell, periods=6)
+def _objective_evaluator(model: Any, idf: dict[str, Any], nominal_row: np.ndarray,
+                         grid: np.ndarray, f_top: float, fs: float,
+                         limits: tuple[float, float], output_range: Any, evaluation_hz: Any,
+                         operating: tuple[float, float], a0: float):
+    """``(evaluate, dyn)``: the closed-loop objective of a configuration, simulated on the
+    identified plant (the model with the dynamics fitted to ``nominal_row`` up to
+    ``f_top`` Hz), over the operating cells; ``dyn`` the fitted dynamics."""
+    from . import loop_design as ld
 
-        def evaluate(cfg: ControllerConfig) -> dict:
-            return ld.closed_loop_objective(lambda: make_controller(cfg, model=model), plant,
-                                            cells, centre, fs, chatter_cell)
+    amps, q1, g_band = idf["amps"], idf["q1"], idf["g_band"]
+    f_lo, f_hi = operating
+    a_ref = idf["g0"] * a0
+    dyn = ld.fit_dynamics(nominal_row, grid, f_top)
+    plant = ld.identified_plant(model, dyn, fs, limits)
+    if output_range is None:
+        from .signals import sine
 
-    best = ld.search_loops({m_: (lambda ch, m_=m_: build(m_, ch)) for m_ in modes}, ranked,
-                           evaluate, req, n_simulated=n_simulated, log=log)
+        _, u = sine(float(amps[-1]), q1, 2.0 / q1, fs)
+        plant.reset()
+        y = plant.simulate(u)[int(fs / q1):]
+        output_range = (float(y.min()), float(y.max()))
+    ev_hz = list(evaluation_hz) if evaluation_hz else sorted({f_lo, f_hi})
+    pick = sorted({0, int(np.argmin(np.abs(amps - a0))), amps.size - 1})
+    cells, centre = ld.operating_cells(amps[pick], g_band[pick], ev_hz, output_range, 3)
+    nom_cell = min(cells, key=lambda c: (abs(c["reference_amplitude"] - a_ref),
+                                         -c["frequency_hz"]))
+    chatter_cell = dict(nom_cell, periods=6)
 
-    def objective_of(m_):
-        return best[m_].objective.get("objective", -best[m_].score)
+    def evaluate(cfg: ControllerConfig) -> dict:
+        return ld.closed_loop_objective(lambda: make_controller(cfg, model=model), plant,
+                                        cells, centre, fs, chatter_cell)
+    return evaluate, dyn
 
-    recommended = min(modes, key=objective_of)
-    common = _common_notes(idf, recommended, (f_lo, f_hi), req, len(rows), res, switch_safe,
-                           max(float(np.max(r.frequencies_hz)) for r in [response, *loop_responses]),
-                           dyn)
+
+def _designs_with_notes(modes: Sequence[str], best: dict[str, Any], build, k_auths: dict,
+                        common: dict[str, Any]) -> dict[str, ControllerConfig]:
+    """Each mode's configuration with its notes: the common ones, every mode's objective
+    figures, and its own structure, margins (GM dB, PM deg, crossover Hz, Ms) and objective."""
     for m_ in modes:
         ob = best[m_].objective
         if ob:
@@ -1208,6 +1305,4 @@ def design_controller(
                           "objective_max_error": ch.objective["max_error"],
                           "objective_chatter_ratio": ch.objective["chatter_ratio"]})
         out[m_] = cfg.replace(notes=notes)
-    if all_modes:
-        return out
-    return out[mode if mode else recommended]
+    return out
