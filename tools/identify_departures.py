@@ -15,7 +15,14 @@ against the excitation time, and why a cell is not used
     .venv/bin/python tools/identify_departures.py --quick --kind skip --where window \
         --amplitude 1 --frequencies 150 200 230 260 320 396 490
 
-(about 25 s per departure on the project's machine).
+(about 25 s per departure on the project's machine).  With ``--random-rate R``
+departures are put at random in a fraction R of the plan's samples (a fifth of
+them skips), the record is analysed and designed as identify does (cells it
+would play again kept as the least disturbed) and written to ``--out PREFIX``
+(``.yaml`` and ``.identification.json``) for ``phaser-ros compare --config``:
+
+    .venv/bin/python tools/identify_departures.py --quick --random-rate 0.003 --seed 1 \
+        --out /tmp/dep && phaser-ros compare --config /tmp/dep.yaml
 """
 
 from __future__ import annotations
@@ -77,6 +84,34 @@ def margin_cells(record: A.Record, plan) -> dict:
             if r.segment.kind == "margin" and r.used}
 
 
+def random_departures(plan, plant, args) -> int:
+    """``--random-rate``: the design from a record with random holds and skips."""
+    import json
+
+    from phaser_ros.apps.identify import summary_dict
+    from phaser_ros.core.transducer import PRESETS
+
+    rng = np.random.default_rng(args.seed)
+    ks = np.nonzero(rng.random(plan.samples().size) < args.random_rate)[0]
+    events = {int(k): ("skip" if rng.random() < 0.2 else "hold") for k in ks}
+    rec = simulate(plan, events, plant)
+    ident = A.analyse(rec, plan)
+    checks = A.check(ident, nominal_amplitude=PRESETS[args.preset].nominal_amplitude)
+    print(f"{len(events)} departures: ring-downs fitted in the used margin cells "
+          f"{checks['margin_departures_fitted']}, cells identify would play again "
+          f"{len(checks['margin_unusable'])} of {len(plan.of_kind('margin'))}")
+    if args.out:
+        model = A.fit_model(ident, tuple(checks["quasistatic_hz"]))
+        js = args.out + ".identification.json"
+        config = A.design(ident, model=model, model_file=str(Path(js).resolve()))
+        config = config.replace(notes={"identified_by": "tools/identify_departures.py",
+                                       "preset": args.preset})
+        Path(js).write_text(json.dumps(summary_dict(ident, checks, config, model), indent=1))
+        config.write_yaml(args.out + ".yaml")
+        print(f"design {config.mode}, K {config.loop_gain:.6g}; wrote {args.out}.yaml")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="piezo", choices=("piezo", "sma"))
@@ -85,10 +120,17 @@ def main(argv=None) -> int:
     p.add_argument("--where", default="window",
                    help="'window' (37 %% into the window) or a fraction of the settling")
     p.add_argument("--amplitude", type=float, default=1.0)
-    p.add_argument("--frequencies", type=float, nargs="+", required=True)
+    p.add_argument("--frequencies", type=float, nargs="+")
+    p.add_argument("--random-rate", type=float, help="departures in this fraction of samples")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--out", help="with --random-rate: YAML and JSON prefix")
     args = p.parse_args(argv)
     plan = default_plan(args.preset, quick=args.quick)
     plant = make_transducer(args.preset, fs_hz=plan.fs_hz)
+    if args.random_rate is not None:
+        return random_departures(plan, plant, args)
+    if not args.frequencies:
+        p.error("--frequencies (or --random-rate) is required")
     clean = {(r.segment.amplitude, r.segment.frequency_hz): r
              for r in A.offline_identification(args.preset, plan).results
              if r.segment.kind == "margin"}
