@@ -280,10 +280,9 @@ def _plan_250():
     return I._build_plan(args, "piezo", None)
 
 
-def _simulate_with(plan, events: dict, noise_std: float = 0.0):
+def _simulate_with(plan, events: dict):
     """The plan on the simulated piezo, one sample per cycle, with ``events`` {cycle: 'hold' |
-    'skip'}; the record paired by :func:`pair_samples` from what a ROS run would receive (the
-    displacement, the actuator's echo, the commands sent with their publication times)."""
+    'skip'}; the record with its departures found by :func:`command_departures`."""
     from phaser_ros.core.transducer import make_transducer
 
     fs, n_plan = plan.fs_hz, plan.samples().size
@@ -300,29 +299,16 @@ def _simulate_with(plan, events: dict, noise_std: float = 0.0):
             n += 1
         cycle += 1
     seq = np.asarray(seq)
-    tau = np.arange(n_plan) / fs
-    u_plan, seg = plan.commands(tau)
-    u = u_plan[seq]
-    plant = make_transducer("piezo", fs_hz=fs, noise_std=noise_std, seed=0)
+    u, _ = plan.commands(seq / fs)
+    plant = make_transducer("piezo", fs_hz=fs, noise_std=0.0)  # no noise sequence to shift
     plant.reset()
     y = np.asarray(plant.simulate(u), dtype=float)
-    period = int(round(1e9 / fs))
-    start = 10**15
-    stamps = start + np.arange(seq.size, dtype=np.int64) * period
-    disp = list(zip(stamps.tolist(), (stamps + period // 10).tolist(), y.tolist()))
-    echo = list(zip(stamps.tolist(), u.tolist()))
-    first = {}
-    for c, k in enumerate(seq.tolist()):
-        first.setdefault(k, c)
-    sent, last = [], 0
-    for k in range(n_plan):  # published before the cycle that applies it; a skipped one too
-        c = first.get(k)
-        if c is None:
-            pub = start + first.get(k + 1, last) * period - period // 2
-        else:
-            pub, last = start + c * period - period // 4, c
-        sent.append((pub, start + int(round(tau[k] * 1e9)), float(u_plan[k]), int(seg[k])))
-    return A.pair_samples(disp, echo, sent, start, fs, "sim")
+    period = 1e9 / fs
+    dep = A.command_departures((np.arange(seq.size) * period).astype(np.int64),
+                               (seq * period).astype(np.int64), np.zeros(seq.size, int), period)
+    first = np.concatenate([[True], np.diff(seq) != 0])
+    return A.Record(seq[first] / fs, u[first], y[first], fs, "sim", {"paired": int(first.sum())},
+                    seq[~first] / fs, dep * 1e-9)
 
 
 def test_a_margin_run_off_the_plan_is_refused_and_its_remeasurement_replaces_it():
@@ -339,9 +325,8 @@ def test_a_margin_run_off_the_plan_is_refused_and_its_remeasurement_replaces_it(
     assert rec.disturbed_t.size == 1 and rec.held_t.size == 0
     ident = A.analyse(rec, plan)
     c = A.check(ident, max_phase_std_deg=1.0)
-    assert not c["ok"] and any(p.startswith("margin cells not estimable: 1 of 12 ") and
-                               "A=2 f=120 Hz" in p for p in c["problems"]), c["problems"]
-    assert [(d["amplitude"], d["frequency_hz"]) for d in c["margin_unusable"]] == [(2.0, 120.0)]
+    assert not c["ok"] and any(p.startswith("margin runs off the plan: ") and "A=2 f=120 Hz"
+                               in p for p in c["problems"]), c["problems"]
     assert c["max_drop_percent"] <= 1.0  # the loss check alone would have let it through
     again = A.margin_runs_to_remeasure(rec, plan)
     # the run A=2 again from its first frequency: the lead-in of the 120 Hz window
@@ -377,13 +362,11 @@ def test_a_margin_run_off_the_plan_is_refused_and_its_remeasurement_replaces_it(
                                rtol=1e-4)
 
 
-def test_departures_are_fitted_and_only_what_cannot_be_estimated_is_remeasured():
-    """A skip in a segment of 8+ samples per period (20 Hz at 250 Hz) is judged by the
-    lost-or-held check only; a hold at 60 Hz is part of the input -- its ring-down is fitted
-    and the cell comes out as in the clean run (plain: 3.6 % off), nothing is played again; a
-    skipped command whose value the 100 Hz sampled sine does not reach again leaves the
-    hysteresis memory changed, and that run is played again from its 20 Hz segment (the last
-    one that wipes the memory); so is a hold before a window under 3.5 samples per period."""
+def test_remeasured_segments_come_with_their_lead_in_only():
+    """A departure in a segment of 8+ samples per period (20 Hz at 250 Hz) is judged by the
+    lost-or-held check only (not re-measured); one at 100 Hz carries to 120 Hz and both are
+    played again from the run's 20 Hz segment (the last one that wipes the memory); the
+    runs in between stay as they are."""
     plan = _plan_250()
     margins = plan.of_kind("margin")
     by_key = {(s.amplitude, s.frequency_hz): s for s in margins}
@@ -392,37 +375,15 @@ def test_departures_are_fitted_and_only_what_cannot_be_estimated_is_remeasured()
         a, b = seg.window_s
         return int(round(0.5 * (a + b) * plan.fs_hz))
 
-    clean = {(r.segment.amplitude, r.segment.frequency_hz): r for r in
-             A.analyse(_simulate_with(plan, {}), plan).results if r.segment.kind == "margin"}
-    rec = _simulate_with(plan, {mid(by_key[2.0, 20.0]): "skip", mid(by_key[2.0, 60.0]): "hold"})
-    assert rec.disturbed_t.size == 2 and rec.memory_t.size == 1  # a hold changes no memory
+    rec = _simulate_with(plan, {mid(by_key[2.0, 20.0]): "skip", mid(by_key[5.0, 100.0]): "hold"})
+    again = A.margin_runs_to_remeasure(rec, plan)
+    assert again == [s for s in margins if s.amplitude == 5.0]
     ident = A.analyse(rec, plan)
-    got = {(r.segment.amplitude, r.segment.frequency_hz): r for r in ident.results
+    dep = {(r.segment.amplitude, r.segment.frequency_hz): r.disturbed for r in ident.results
            if r.segment.kind == "margin"}
-    hold = got[2.0, 60.0]
-    assert hold.fitted == 2 and hold.disturbed == 1 and not A.margin_problem(hold, plan.fs_hz)
-    assert hold.gain == pytest.approx(clean[2.0, 60.0].gain, rel=0.01)
-    assert hold.phase_deg == pytest.approx(clean[2.0, 60.0].phase_deg, abs=0.3)
-    assert not A.margin_problem(got[2.0, 20.0], plan.fs_hz)
-    # the 80-120 Hz windows (under 3.5 samples per period) lie within the hold's ring-down (the
-    # resonance aliased to 50 Hz rings on for 0.8 s): those are played again, with their lead-in
-    c = A.check(ident, max_phase_std_deg=1.0)
-    assert sorted((d["frequency_hz"], d["reason"].split(" departures")[1][:7])
-                  for d in c["margin_unusable"]) == [(80.0, " within"), (100.0, " within"),
-                                                     (120.0, " within")], c["margin_unusable"]
-    assert A.margin_runs_to_remeasure(rec, plan) == [s for s in margins if s.amplitude == 2.0]
-    rec = _simulate_with(plan, {mid(by_key[5.0, 100.0]): "hold"})
-    assert A.margin_runs_to_remeasure(rec, plan) == [s for s in margins if s.amplitude == 5.0]
-    # a skipped command at the window's sampled peak: the memory keeps it
-    seg = by_key[5.0, 100.0]
-    k = np.arange(math.ceil(seg.window_s[0] * plan.fs_hz), math.floor(seg.window_s[1] * plan.fs_hz))
-    u, _ = plan.commands(k / plan.fs_hz)
-    peak = int(k[np.argmax(u)])
-    rec = _simulate_with(plan, {peak: "skip"})
-    bad = {(r.segment.amplitude, r.segment.frequency_hz): A.margin_problem(r, plan.fs_hz)
-           for r in A.analyse(rec, plan).results if r.segment.kind == "margin"}
-    assert bad[5.0, 100.0].startswith("hysteresis memory"), bad
-    assert A.margin_runs_to_remeasure(rec, plan) == [s for s in margins if s.amplitude == 5.0]
+    assert dep[2.0, 20.0] == 0 and dep[2.0, 40.0] == 0 and dep[5.0, 80.0] == 0
+    assert rec.disturbed_t.size == 2
+    assert dep[5.0, 100.0] == 1 and dep[5.0, 120.0] == 1  # carried by the memory
 
 
 def test_remeasure_options_and_states():
@@ -613,10 +574,12 @@ def test_ros_identification_piezo(spawn_node, tmp_path):
 
     act = spawn_node("actuator", "-p", "preset:=piezo", "-p", "rate_hz:=250.0")
     _wait_actuator(act)
-    # the shipped limits (5 % lost or held per window, every margin cell estimable); margin
-    # cells that cannot be estimated through their departures are played again by identify
-    # itself. A refused run is rerun, as identify's refusal tells its user to; any other
-    # refusal fails the test.
+    # the shipped limits (5 % lost or held per window, no margin run off the plan); margin runs
+    # whose commands departed from the plan are played again by identify itself. Before that,
+    # holds in the margin runs moved the loop-shaping design: M +17 % in CI at "0.00 %" lost
+    # (a skipped command hidden by the window's one-sample allowance), +54 % at 0.80 % held,
+    # 3.6x and 71x with 3 CPU hogs beside it. A refused run is rerun, as identify's refusal
+    # tells its user to; any other refusal fails the test.
     refusals = []
     for attempt in range(IDENTIFY_ATTEMPTS):
         out = tmp_path / f"ros{attempt}.yaml"
@@ -667,7 +630,7 @@ def test_ros_identification_piezo(spawn_node, tmp_path):
 
 
 #: what a run on a loaded machine may be refused for (and rerun)
-REFUSALS_OF_A_LOADED_RUN = ("too many lost samples", "no data above", "margin cells not estimable")
+REFUSALS_OF_A_LOADED_RUN = ("too many lost samples", "no data above", "margin runs off the plan")
 
 
 def _assert_design_as_good(ros_yaml: Path, off_yaml: Path) -> None:
@@ -699,10 +662,11 @@ def _assert_design_as_good(ros_yaml: Path, off_yaml: Path) -> None:
 @pytest.mark.timeout(300)
 def test_ros_stalled_identify_remeasures_the_margin_run(spawn_node, ros_child_env, tmp_path):
     """identify stopped (SIGSTOP) for 40 ms in the A=2 margin run (from 60 Hz): the actuator holds its
-    command for ~10 cycles; the 100 and 120 Hz windows (under 3.5 samples per period at 250 Hz)
-    lie within that hold's ring-down, so identify plays them again after the plan (with their
-    lead-in), uses only usable margin measurements, and the bag replays the same (played)
-    plan. (The design is compared with the offline one by test_ros_identification_piezo.)"""
+    command for ~10 cycles; identify plays that run again after the plan, uses only clean
+    margin measurements, and the bag replays the same (played) plan. (The design is compared
+    with the offline one by test_ros_identification_piezo: here, beside `bench loop`, one run
+    with every margin measurement clean still designed M 3.7x the offline one -- a defect
+    not found yet, in docs/identify-and-compare.md.)"""
     act = spawn_node("actuator", "-p", "preset:=piezo", "-p", "rate_hz:=250.0")
     _wait_actuator(act)
     out = tmp_path / "ros.yaml"
@@ -739,16 +703,14 @@ def test_ros_stalled_identify_remeasures_the_margin_run(spawn_node, ros_child_en
     assert proc.returncode == 0, output
     assert "re-measuring" in output, output
     data = json.loads(out.with_suffix(".identification.json").read_text())
-    # the A=2 cells the hold's ring-down reaches near Nyquist (A=5 too if it held a command of
-    # its own)
+    # the A=2 run from the stop on, carried to its end by the memory (A=5 too if it held a
+    # command of its own)
     again = {tuple(k) for k in data["checks"]["margin_remeasured"]}
     assert {(2.0, 100.0), (2.0, 120.0)} <= again, again
-    assert data["checks"]["margin_unusable"] == []
+    assert data["checks"]["margin_departures"] == 0
     assert len(data["plan"]["segments"]) > 22  # the plan as played: with its copies
     used = [s for s in data["segments"] if s["kind"] == "margin" and s["used"]]
-    assert len(used) == 12 and all(s["memory"] == 0 for s in used)
-    # a departure in a used window under 3.5 samples per period is never estimated through
-    assert all(s["departures_fitted"] == 0 for s in used if s["frequency_hz"] * 3.5 > 250.0)
+    assert len(used) == 12 and all(s["departures"] == 0 for s in used)
     js = tmp_path / "bag.json"
     assert I.main(["--from-bag", str(bag), "--json", str(js), "--rate-hz", "250",
                    "--band-hz", "0.1", "10", *LOADED, "--no-design"]) == 0

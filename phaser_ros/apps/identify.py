@@ -88,31 +88,27 @@ spread over the run; with every window judged alone a 24-sample window at
 205 Hz with 2 holds refused a design that equals the offline one to
 1e-4 in gain and 0.004 deg in the phaser table.)
 
-Departures from the plan in the margin runs
--------------------------------------------
+Margin runs off the plan
+------------------------
 For the identification grid (quasistatic: rate-independent hysteresis) a
 hold changes nothing; near the resonance it does.  Every *departure* of the
 applied command sequence from the plan is found on the actuator's cycle
 grid (:func:`phaser_ros.core.actuator_id.command_departures`): a hold, a
 skipped command (one overwritten by the next), or a value nobody sent (the
-actuator's estimate of a late command); a lost message is none.  A
-departure is part of the input: in a margin window above the operational
-band within a ring-down of one, the output is fitted on the actuator's
-grid with the plan's sine as applied plus the plant's free response from
-each departure, its poles from an ARX fit of the run
-(:func:`phaser_ros.core.actuator_id._ring_fit`).  What cannot be estimated
-(:func:`phaser_ros.core.actuator_id.margin_problem`) is a skipped or
-estimated command whose change of the hysteresis memory the input has not
-wiped out yet at a window (near Nyquist the sampled sine may not reach the
-skipped value for a long time), and a window too short for the sine and the
-ring-downs together.  The ROS run checks its record at the plan's end,
-holding the actuator at rest, and plays every margin segment without a
-usable measurement again, with its lead-in (from the last segment of its run
-with 8 or more samples per period, which wipes the memory), sampled at the
-original's phases, up to ``--margin-retries`` rounds (default 5); the
-analysis uses each frequency's first usable measurement, and a cell with
-none refuses the design.  The plan as played, copies included, is in the
-JSON and in the bag's labels.
+actuator's estimate of a late command); a lost message is none.  A margin
+run the design uses must have none, over its segment and the segments of
+its run before it (the hysteresis memory carries it on: offline, one
+skipped command in the piezo's 120 Hz window at 250 Hz -- 0.0 % lost by the
+window count -- turned the written design unstable; one in the 60 Hz segment
+moved the 100 Hz phase by 8 deg).  The ROS run therefore checks its record
+at the plan's end, holding the actuator at rest, and plays every margin
+segment that has no clean measurement again, with its lead-in (from the last
+segment of its run with 8 or more samples per period, which wipes the
+memory), sampled at the original's phases, up to ``--margin-retries`` rounds
+(default 3); the analysis uses each frequency's first clean measurement.
+A margin run still off the plan after that refuses the design
+(``--max-margin-departures``, default 0).  The plan as played, copies
+included, is in the JSON and in the bag's labels.
 
 Safety
 ------
@@ -147,8 +143,7 @@ import numpy as np
 
 from ..bag.identification import read_bag
 from ..core.actuator_id import (ROS_EXTRA_DELAY_S, Identification, IdentificationError, analyse,
-                                check, design, fit_model, response_to_dict, simulate_plan,
-                                stamp_rate)
+                                check, design, fit_model, response_to_dict, simulate_plan)
 from ..core.excitation import ExcitationPlan, custom_plan, default_plan, round_rate
 from ..jsonable import jsonable
 
@@ -171,8 +166,7 @@ def summary_dict(ident: Identification, checks: dict, config: Any = None, model:
                              gain=r.gain, phase_deg=r.phase_deg, phase_std_deg=r.phase_std_deg,
                              expected=r.expected, received=r.received, held=r.held,
                              drop_percent=100 * r.drop_fraction, departures=r.disturbed,
-                             departures_fitted=r.fitted, fit_inflation=r.inflation,
-                             memory=r.memory, used=r.used, t0_s=r.segment.t0_s, y_min=r.y_min, y_max=r.y_max)
+                             used=r.used, t0_s=r.segment.t0_s, y_min=r.y_min, y_max=r.y_max)
                         for r in ident.results]}
     if config is not None:
         out["config"] = config.to_ros_params("controller")["controller"]["ros__parameters"]
@@ -196,8 +190,7 @@ def format_report(ident: Identification, checks: dict, config: Any = None) -> st
     if ident.plan.of_kind("margin"):
         again = checks.get("margin_remeasured") or []
         lines.append(f"  margin runs: {checks.get('margin_departures', 0)} departures from the "
-                     "plan in the segments used, "
-                     f"{checks.get('margin_departures_fitted', 0)} ring-downs fitted"
+                     "plan in the runs used"
                      + ("; re-measured " + ", ".join(f"A={a:g} f={f:g} Hz" for a, f in again)
                         if again else ""))
     freqs = np.asarray(resp.frequencies_hz)
@@ -354,11 +347,10 @@ def _parser() -> argparse.ArgumentParser:
                      help="refuse when a quasistatic phase is noisier than this (deg)")
     des.add_argument("--max-drop-percent", type=float, default=5.0,
                      help="refuse when a window lost or held more samples than this (%%)")
-    des.add_argument("--max-margin-departures", type=int, default=None, metavar="N",
-                     help="also refuse when a margin segment the design uses departed from the "
-                          "plan (a held, skipped or actuator-estimated command) more than N "
-                          "times (default: no limit -- departures are part of the input and "
-                          "their ring-down is fitted)")
+    des.add_argument("--max-margin-departures", type=int, default=0, metavar="N",
+                     help="refuse when a margin run the design uses departed from the plan "
+                          "(a held, skipped or actuator-estimated command) more than N times "
+                          "(default 0)")
     des.add_argument("--max-uncertain-percent", type=float, default=5.0,
                      help="refuse when more inferred pairs than this are uncertain (no echo)")
     des.add_argument("--no-design", action="store_true",
@@ -382,18 +374,16 @@ def _parser() -> argparse.ArgumentParser:
                      help="command at rest (input units, default 0)")
     saf.add_argument("--ramp-s", type=float, default=0.5,
                      help="ramp to rest on exit, abort or Ctrl-C (s, default 0.5)")
-    saf.add_argument("--stall-timeout-s", type=float, default=3.0,
-                     help="abort when no displacement arrives for this long (s, default 3: a "
-                          "loaded machine stalls the stream for over 1 s; the actuator's own "
-                          "command timeout holds the plant at its safe command meanwhile)")
+    saf.add_argument("--stall-timeout-s", type=float, default=1.0,
+                     help="abort when no displacement arrives for this long (s)")
     saf.add_argument("--discovery-timeout-s", type=float, default=20.0,
                      help="wait this long for the actuator (s)")
     p.add_argument("--rt-priority", type=int, default=0, metavar="P",
                    help="ROS run: ask for SCHED_FIFO priority P for this process (0 = normal); "
                         "cuts late commands on a loaded machine, needs the privilege")
-    p.add_argument("--margin-retries", type=int, default=5, metavar="N",
-                   help="ROS run: play margin segments that cannot be estimated again, after "
-                        "a pause at rest, up to N rounds (default 5; 0 = never)")
+    p.add_argument("--margin-retries", type=int, default=3, metavar="N",
+                   help="ROS run: play margin runs that departed from the plan again, after a "
+                        "pause at rest, up to N rounds (default 3; 0 = never)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     return p
 
@@ -435,11 +425,9 @@ def _detect_preset(args, command_topic: str, displacement_topic: str
             f"no actuator: {len(seen)} samples on {displacement_topic!r} in "
             f"{args.discovery_timeout_s:g} s (is it running on this ROS_DOMAIN_ID?)")
     frame = seen[-1][1]
-    preset = frame if frame in PRESETS else None
-    rate = stamp_rate([s for s, _ in seen], PRESETS[preset].fs_hz if preset else None)
-    if not math.isfinite(rate):
-        raise IdentificationError(f"the stamps on {displacement_topic!r} do not advance")
-    return preset, round_rate(rate)
+    st = np.array([s for s, _ in seen], dtype=float)
+    fs = round_rate(1e9 / float(np.median(np.diff(st))))
+    return (frame if frame in PRESETS else None), fs
 
 
 def _build_plan(args, preset: str | None, fs: float | None) -> ExcitationPlan:
@@ -677,8 +665,7 @@ def main(argv: list[str] | None = None) -> int:
     from ..core.transducer import PRESETS
 
     args = _parser().parse_args(list(sys.argv[1:] if argv is None else argv))
-    if (args.max_margin_departures is not None and args.max_margin_departures < 0) or \
-            args.margin_retries < 0:
+    if args.max_margin_departures < 0 or args.margin_retries < 0:
         print("phaser-ros identify: --max-margin-departures and --margin-retries must be >= 0",
               file=sys.stderr)
         return 2

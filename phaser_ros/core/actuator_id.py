@@ -9,9 +9,7 @@
   :func:`analyse` -- gain and phase per segment of an
   :class:`~phaser_ros.core.excitation.ExcitationPlan`;
 * :func:`check` -- the consistency checks a design needs (flat quasistatic
-  band, monotonic ``phi(A)``, noise, lost samples, every margin cell
-  estimable: holds and skipped commands are part of the input, see
-  :func:`_segment_result`, :func:`margin_problem`);
+  band, monotonic ``phi(A)``, noise, lost samples);
 * :func:`fit_model` (the inverse compensator's Preisach model) and
   :func:`design` -- the one design procedure
   (:func:`~phaser_ros.core.design.design_controller`) on an identification;
@@ -36,7 +34,6 @@ from .excitation import ExcitationPlan, ExcitationSegment, default_plan
 __all__ = [
     "IdentificationError",
     "Record",
-    "AppliedInput",
     "SegmentResult",
     "Identification",
     "lockin",
@@ -49,7 +46,6 @@ __all__ = [
     "offline_identification",
     "pair_samples",
     "cycle_indices",
-    "stamp_rate",
     "command_departures",
     "margin_runs_to_remeasure",
     "response_to_dict",
@@ -93,14 +89,6 @@ class Record:
         departed from the plan (see :func:`command_departures`): a hold, a
         skipped command, or a command the identify node never sent (the
         actuator's own estimate of a missing one).  Judged per margin run.
-    applied : AppliedInput or None
-        The actuator's input cycle by cycle (from its echo), None offline.
-    memory_t, memory_u : ndarray
-        The departures that can change the hysteresis memory: each skipped
-        plan command (its excitation time and value) and each command the
-        actuator estimated (the
-        excitation time due and the value applied).  A hold repeats a value
-        the plant already had and changes no memory (see :func:`_judge_margins`).
     """
 
     t: np.ndarray
@@ -111,40 +99,6 @@ class Record:
     stats: dict = field(default_factory=dict)
     held_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
     disturbed_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    applied: "AppliedInput | None" = None
-    memory_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    memory_u: np.ndarray = field(default_factory=lambda: np.zeros(0))
-
-
-@dataclass
-class AppliedInput:
-    """What the actuator applied at each of its cycles (holds and departures included).
-
-    The lock-in of a record with one estimates ``Y1 / U1`` on the actuator's
-    own time grid, with ``U1`` the first harmonic of the input the plant saw:
-    a held, skipped or estimated command is part of the input, not an error
-    in it (:func:`_segment_result`).
-
-    Attributes
-    ----------
-    t : ndarray
-        Actuator time of each sample (s, its cycle number over the nominal
-        rate, any origin), increasing.
-    u : ndarray
-        Command the actuator applied at that sample (input units): the echo.
-    y : ndarray
-        Displacement at that sample (output units).
-    tau : ndarray
-        Excitation time (s from the plan start) of the plan command the
-        sample counts to: the applied one (a held one again at a hold), or
-        for a command the actuator estimated, the last plan command before
-        it.  Windows select their samples by it.
-    """
-
-    t: np.ndarray
-    u: np.ndarray
-    y: np.ndarray
-    tau: np.ndarray
 
 
 @dataclass
@@ -159,12 +113,7 @@ class SegmentResult:
     over the whole segment, settling included (``Record.disturbed_t``), and
     for a margin run over its run's segments before it (:func:`analyse`);
     ``used``: False for a margin run superseded by a cleaner measurement of
-    the same amplitude and frequency (a re-measurement, see :func:`analyse`);
-    ``memory``: departures before the segment whose change of the
-    hysteresis memory was not yet wiped out at its window (:func:`_judge_margins`);
-    ``fitted``: departures whose ring-down was fitted with the first
-    harmonic (:func:`_ring_fit`), ``inflation`` the factor by which that fit
-    widens the first harmonic's standard error (1 without).
+    the same amplitude and frequency (a re-measurement, see :func:`analyse`).
     """
 
     segment: ExcitationSegment
@@ -178,9 +127,6 @@ class SegmentResult:
     held: int = 0
     disturbed: int = 0
     used: bool = True
-    memory: int = 0
-    fitted: int = 0
-    inflation: float = 1.0
 
     @property
     def drop_fraction(self) -> float:
@@ -236,181 +182,9 @@ def _count_in(times: np.ndarray | None, a: float, b: float) -> int:
     return int(h1 - h0)
 
 
-#: a departure's ring-down is fitted while the slowest fitted pole keeps this fraction of it
-RING_DECAY = 1e-4
-#: samples right after a departure fitted freely (the plant's feed-through of it)
-RING_TAPS = 1
-#: windows with fewer samples per period are not estimated through a departure: offline on the
-#: piezo at 1 kHz one skipped command before the 396 Hz or 490 Hz window (2-2.5 samples per
-#: period) left the fitted cell 13-130 % off, at 260 Hz (3.8) within 1.6 %; at 250 Hz a hold in
-#: the 80 Hz window (3.1) 8 %, in the 60 Hz window (4.2) 0.5 %
-FIT_MIN_SAMPLES_PER_PERIOD = 3.5
-#: a window whose fitted ring-downs widen the first harmonic's standard error by more than
-#: this factor cannot be estimated (too few samples left for the sine: near Nyquist)
-MAX_INFLATION = 3.0
-
-
-@dataclass
-class _Ring:
-    """The plant's ring-down (z-plane ``poles``) and the departures of one margin run."""
-
-    poles: np.ndarray
-    cycles: np.ndarray  # the actuator cycle of each AppliedInput sample
-    onsets: np.ndarray  # cycles at which the applied sequence left the plan, sorted
-    n_ring: int  # cycles after which a ring-down has decayed to RING_DECAY
-    segments: list  # the run's margin segments above the band, in plan order (copies too)
-    plan: ExcitationPlan
-
-
-def _departure_onsets(applied: AppliedInput, plan: ExcitationPlan, fs: float
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """``(cycles, onsets)``: each applied sample's cycle, and where the sequence left the plan.
-
-    An onset is a sample whose excitation time did not advance by as many
-    samples as the actuator's cycles since the previous one (a hold, a
-    skipped command; a lost message advances both alike), or whose value is
-    not the plan's command at its excitation time (an estimated command).
-    """
-    cyc = np.round(applied.t * fs).astype(np.int64)
-    if cyc.size < 2:
-        return cyc, np.zeros(0, dtype=np.int64)
-    step = np.round(np.diff(applied.tau) * fs).astype(np.int64) != np.diff(cyc)
-    u_plan, _ = plan.commands(applied.tau)
-    off = np.abs(applied.u - u_plan) > 1e-9 * np.maximum(1.0, np.abs(u_plan))
-    mark = np.concatenate([[off[0]], step | off[1:]])
-    return cyc, np.unique(cyc[mark])
-
-
-def _ring_poles(applied: AppliedInput, cycles: np.ndarray, segments: Sequence[ExcitationSegment],
-                order: int = 2) -> np.ndarray | None:
-    """Poles of the plant's ring-down from an ARX fit of the run's applied input and output.
-
-    ``y[c] = sum_k a_k y[c-k] + sum_k b_k u[c-k] + d`` over the samples of
-    ``segments`` with ``order`` consecutive cycles before them (several
-    frequencies: the fit is well posed); the roots of ``1 - sum a_k z^-k``.
-    Offline on the piezo at 1 kHz: 0.29487 +- 0.90612j against the
-    discretised resonance's 0.29499 +- 0.90675j.  None if the fit fails or a
-    pole is not inside the unit circle.
-    """
-    mask = np.zeros(applied.tau.size, dtype=bool)
-    for seg in segments:
-        j0, j1 = np.searchsorted(applied.tau, [seg.t0_s - 1e-9, seg.t0_s + seg.duration_s - 1e-9])
-        mask[j0:j1] = True
-    idx = np.nonzero(mask)[0]
-    idx = idx[idx >= order]
-    ok = cycles[idx] - cycles[idx - order] == order
-    idx = idx[ok]
-    if idx.size < 10 * (2 * order + 2):
-        return None
-    cols = [applied.y[idx - k] for k in range(1, order + 1)]
-    cols += [applied.u[idx - k] for k in range(order + 1)]
-    cols.append(np.ones(idx.size))
-    try:
-        coef, *_ = np.linalg.lstsq(np.column_stack(cols), applied.y[idx], rcond=None)
-        poles = np.roots(np.r_[1.0, -coef[:order]])
-    except (np.linalg.LinAlgError, ValueError):
-        return None
-    if not np.all(np.isfinite(poles)) or np.any(np.abs(poles) >= 1.0):
-        return None
-    return poles
-
-
-def _ring_fit(seg: ExcitationSegment, applied: AppliedInput, j0: int, j1: int, ring: _Ring,
-              onsets: np.ndarray, fs: float):
-    """The window's in-step samples with the departures' ring-downs taken out of the output.
-
-    Fitted over a span from the start of the segment the earliest departure
-    falls in (at most three segments of the run back) to the window's end,
-    on the actuator's grid: per segment its sine and harmonics against the
-    excitation phase (after a hold or a skip the steady response follows the
-    applied command), the free response of the plant (``Re, Im p^n``, ``p``
-    the ring poles, ``n`` cycles since) from each segment's start -- its own
-    transient, which the plan has in every run, is kept -- and from each
-    departure, which is subtracted.  Returns ``(tau, u, y, inflation)``:
-    excitation times, plan commands and corrected outputs of the window's
-    samples at which the plan's command was applied for the first time, and
-    the factor by which the departure columns widen the standard error of
-    the window's first harmonic.
-    """
-    segs = ring.segments
-    i = next((k for k, x in enumerate(segs) if x is seg), None)
-    if i is None:
-        return None
-    first_tau = applied.tau[np.searchsorted(ring.cycles, onsets[0])] if onsets.size else seg.t0_s
-    span = [seg]
-    while (len(span) < 4 and first_tau < span[0].t0_s - 1e-9 and i - len(span) >= 0
-           and abs(segs[i - len(span)].t0_s + segs[i - len(span)].duration_s - span[0].t0_s)
-           < 1e-9):
-        span.insert(0, segs[i - len(span)])
-    js0 = int(np.searchsorted(applied.tau, span[0].t0_s - 1e-9))
-    c = ring.cycles[js0:j1]
-    tau = applied.tau[js0:j1]
-    n = c.size
-    cols: list[np.ndarray] = [np.ones(n)]
-    h1 = None
-    for x in span:
-        inside = ((tau >= x.t0_s - 1e-9) & (tau < x.t0_s + x.duration_s - 1e-9)).astype(float)
-        w = 2.0 * math.pi * x.frequency_hz * (tau - x.t0_s)
-        n_h = max(1, min(10, int(0.5 * fs / x.frequency_hz) - 1))
-        if x is seg:
-            h1 = len(cols)
-        for h in range(1, n_h + 1):
-            cols += [inside * np.cos(h * w), inside * np.sin(h * w)]
-
-    def free(cd: int) -> list[np.ndarray]:
-        k = c - cd
-        out = []
-        for p in ring.poles:
-            if p.imag < -1e-12:
-                continue
-            z = np.where(k >= 0, p ** np.maximum(k, 0), 0.0)
-            out.append(z.real)
-            if abs(p.imag) > 1e-12:
-                out.append(z.imag)
-        return out
-
-    for x in span:
-        cols += free(int(c[np.searchsorted(tau, x.t0_s - 1e-9)]))
-    n_keep = len(cols)
-    for cd in onsets[onsets >= c[0]]:
-        cols += free(int(cd))
-        for tap in range(RING_TAPS):  # the direct feed-through of the departure's samples
-            cols.append((c == cd + tap).astype(float))
-    m = np.column_stack(cols)
-    if m.shape[1] > n - 2 or h1 is None:
-        return None
-    coef, *_ = np.linalg.lstsq(m, applied.y[js0:j1], rcond=None)
-    try:
-        v1 = np.diag(np.linalg.pinv(m.T @ m))[h1:h1 + 2]
-        v0 = np.diag(np.linalg.pinv(m[:, :n_keep].T @ m[:, :n_keep]))[h1:h1 + 2]
-        inflation = float(math.sqrt(max(v1 / v0)))
-    except (np.linalg.LinAlgError, ValueError, ZeroDivisionError):
-        return None
-    y = applied.y[js0:j1] - m[:, n_keep:] @ coef[n_keep:]
-    w0 = j0 - js0
-    tw, uw, yw = tau[w0:], applied.u[j0:j1], y[w0:]
-    u_plan, _ = ring.plan.commands(tw)
-    first = np.concatenate([[True], np.diff(tw) > 1e-12])
-    keep = first & (np.abs(uw - u_plan) <= 1e-9 * np.maximum(1.0, np.abs(u_plan)))
-    return tw[keep], uw[keep], yw[keep], inflation
-
-
 def _segment_result(seg: ExcitationSegment, t: np.ndarray, u: np.ndarray, y: np.ndarray,
                     fs: float, held_t: np.ndarray | None = None,
-                    disturbed_t: np.ndarray | None = None,
-                    applied: AppliedInput | None = None,
-                    ring: _Ring | None = None) -> SegmentResult:
-    """Lock-in of one window (see :class:`SegmentResult`).
-
-    The pairs ``(t, u, y)`` are fitted against the excitation time: for a
-    rate-independent plant a hold changes nothing and a skipped command is
-    one sample fewer.  Where the plant's dynamics matter (a margin segment
-    given a ``ring``) and the applied input left the plan within a ring-down
-    of the window, the window is fitted on the actuator's grid with the
-    departures' ring-downs (:func:`_ring_fit`): offline one skipped command
-    in the piezo's 200 Hz window at 1 kHz moved the plain estimate by 21 %
-    and 31 deg, the fitted one by 0.04 % and 0.04 deg.
-    """
+                    disturbed_t: np.ndarray | None = None) -> SegmentResult:
     a, b = seg.window_s
     i0, i1 = np.searchsorted(t, [a - 1e-9, b - 1e-9])
     # the plan's sample instants k / fs inside the window (same tolerance as above)
@@ -418,93 +192,22 @@ def _segment_result(seg: ExcitationSegment, t: np.ndarray, u: np.ndarray, y: np.
     n = i1 - i0
     held = _count_in(held_t, a, b)
     disturbed = _count_in(disturbed_t, seg.t0_s, seg.t0_s + seg.duration_s)
-    nothing = SegmentResult(seg, math.nan, math.nan, math.inf, expected, int(n), math.nan,
-                            math.nan, held, disturbed)
     if n < 8:
-        return nothing
-    f = seg.frequency_hz
-    if ring is not None and applied is not None:
-        j0, j1 = np.searchsorted(applied.tau, [a - 1e-9, b - 1e-9])
-        if j1 - j0 >= 8:
-            c0, c1 = ring.cycles[j0], ring.cycles[j1 - 1]
-            k0, k1 = np.searchsorted(ring.onsets, [c0 - ring.n_ring, c1 + 1])
-            onsets = ring.onsets[k0:k1]
-            if onsets.size:
-                fit = _ring_fit(seg, applied, j0, j1, ring, onsets, fs)
-                if fit is None or fit[0].size < 8:
-                    return SegmentResult(seg, math.nan, math.nan, math.inf, expected, int(n),
-                                         math.nan, math.nan, held, disturbed,
-                                         fitted=int(onsets.size), inflation=math.inf)
-                ts, us, ys, inflation = fit
-                n = ts.size
-                U, _ = lockin(ts, us, f)
-                n_h = max(1, min(10, int(0.5 * fs / f) - 1, (n - 2) // 2 - 1))
-                Y, ry = lockin(ts, ys, f, harmonics=n_h)
-                r = Y / U
-                std = (math.degrees(inflation * ry / (abs(Y) * math.sqrt(n / 2.0)))
-                       if abs(Y) > 0 else math.inf)
-                return SegmentResult(seg, abs(r), math.degrees(math.atan2(r.imag, r.real)), std,
-                                     expected, int(i1 - i0), float(ys.min()), float(ys.max()),
-                                     held, disturbed, fitted=int(onsets.size),
-                                     inflation=inflation)
+        return SegmentResult(seg, math.nan, math.nan, math.inf, expected, int(n), math.nan,
+                             math.nan, held, disturbed)
     ts, us, ys = t[i0:i1], u[i0:i1], y[i0:i1]
+    f = seg.frequency_hz
     U, _ = lockin(ts, us, f)
     n_h = max(1, min(10, int(0.5 * fs / f) - 1, (n - 2) // 2 - 1))
     Y, ry = lockin(ts, ys, f, harmonics=n_h)
     if abs(U) == 0.0:
-        return nothing
+        return SegmentResult(seg, math.nan, math.nan, math.inf, expected, int(n), math.nan,
+                             math.nan, held, disturbed)
     r = Y / U
     phase = math.degrees(math.atan2(r.imag, r.real))
     std = math.degrees(ry / (abs(Y) * math.sqrt(n / 2.0))) if abs(Y) > 0 else math.inf
     return SegmentResult(seg, abs(r), phase, std, expected, int(n), float(ys.min()),
                          float(ys.max()), held, disturbed)
-
-
-def _rings(record: Record, plan: ExcitationPlan) -> dict[float, _Ring]:
-    """The :class:`_Ring` of each margin amplitude (none offline or without an echo).
-
-    The poles come from the run's margin segments above the operational band
-    (where the dynamics show), re-measured copies included.
-    """
-    ap = record.applied
-    if ap is None or ap.tau.size < 3:
-        return {}
-    cycles, onsets = _departure_onsets(ap, plan, record.fs_hz)
-    out: dict[float, _Ring] = {}
-    top = plan.band_hz[1] * (1 + 1e-9)
-    by_amp: dict[float, list[ExcitationSegment]] = {}
-    for seg in plan.segments:
-        if seg.kind == "margin" and seg.frequency_hz > top:
-            by_amp.setdefault(float(seg.amplitude), []).append(seg)
-    for amp, segs in by_amp.items():
-        poles = _ring_poles(ap, cycles, segs)
-        if poles is None:
-            continue
-        slow = float(np.max(np.abs(poles)))
-        n_ring = int(math.ceil(math.log(RING_DECAY) / math.log(slow))) if slow > 0 else 1
-        out[amp] = _Ring(poles, cycles, onsets, n_ring, segs, plan)
-    return out
-
-
-def _results(record: Record, plan: ExcitationPlan, kinds: tuple[str, ...] = ("id", "margin")
-             ) -> list[SegmentResult]:
-    """:func:`_segment_result` of every segment of ``kinds``, margins judged (:func:`_judge_margins`)."""
-    t, u, y, fs = record.t, record.u, record.y, record.fs_hz
-    order = np.argsort(t, kind="stable")
-    t, u, y = t[order], u[order], y[order]
-    held_t = np.sort(np.asarray(record.held_t, dtype=float))
-    dist_t = np.sort(np.asarray(record.disturbed_t, dtype=float))
-    rings = _rings(record, plan)
-    top = plan.band_hz[1] * (1 + 1e-9)
-    results = []
-    for seg in plan.segments:
-        if seg.kind not in kinds:
-            continue
-        ring = rings.get(float(seg.amplitude)) if (
-            seg.kind == "margin" and seg.frequency_hz > top) else None
-        results.append(_segment_result(seg, t, u, y, fs, held_t, dist_t, record.applied, ring))
-    _judge_margins(results, record, plan)
-    return results
 
 
 def _margin_key(seg: ExcitationSegment) -> tuple[float, float]:
@@ -520,123 +223,69 @@ def _wipes(seg: ExcitationSegment, fs: float) -> bool:
     return seg.frequency_hz * WIPE_SAMPLES_PER_PERIOD <= fs
 
 
-def _wipe_times(plan: ExcitationPlan, memory_t: np.ndarray, memory_u: np.ndarray) -> np.ndarray:
-    """Excitation time (s) at which each memory departure is wiped out (inf: never).
+def _carry_departures(results: list[SegmentResult], fs: float) -> None:
+    """Count a margin segment's departures on into the later segments of its run, in place.
 
-    A skipped or estimated value ``v`` changes the sequence of input extrema
-    the Preisach memory holds only until the input again reaches ``v`` on
-    the same side (wiping-out property): from the first later plan sample
-    with ``u >= v`` (``v > 0``; ``u <= v`` for ``v < 0``) on, the plant's
-    memory equals the plan's.
+    A run here is back-to-back margin segments of one amplitude (a copy
+    played later is a run of its own).  Near Nyquist the sampled sine does
+    not wipe the hysteresis memory a departure left: offline on the piezo at
+    250 Hz one skipped command in the 60 Hz segment moved the 100 Hz phase
+    by 8 deg and the 120 Hz gain by 23 %, segments that themselves followed
+    the plan.  A segment of :data:`WIPE_SAMPLES_PER_PERIOD` samples per period
+    or more is not judged by its departures (a hold there errs by at most
+    ``2 pi A / 8`` in one sample; offline one skipped command in the 20 Hz
+    window left the design and the later cells as they were) and passes
+    nothing on -- it is judged like the identification grid, by its lost or
+    held samples; so is the next run, at another amplitude (0.14 deg).
     """
-    out = np.full(np.asarray(memory_t).size, math.inf)
-    if not out.size:
-        return out
-    t = plan.samples()
-    u, _ = plan.commands(t)
-    for i, (td, v) in enumerate(zip(np.asarray(memory_t, float), np.asarray(memory_u, float))):
-        k = int(np.searchsorted(t, td + 1e-9, side="right"))
-        step = 4096
-        while k < t.size:
-            chunk = u[k:k + step]
-            hit = np.nonzero(chunk >= v - 1e-12 if v > 0 else chunk <= v + 1e-12)[0]
-            if hit.size:
-                out[i] = t[k + hit[0]]
-                break
-            k += step
-    return out
-
-
-def _judge_margins(results: list[SegmentResult], record: Record, plan: ExcitationPlan) -> None:
-    """The hysteresis memory departures leave at each margin window (``memory``), in place.
-
-    A margin segment of fewer than :data:`WIPE_SAMPLES_PER_PERIOD` samples
-    per period counts the skipped or estimated commands whose change of the
-    Preisach memory is still active over one of its window's samples
-    (:func:`_wipe_times`; a hold changes no memory): near Nyquist the
-    sampled sine may not reach a skipped peak for a long time (offline at
-    250 Hz one skipped command at 60 Hz moved the 100 Hz phase by 8 deg).
-    A slower segment reaches its amplitude within ``cos(pi / 8)`` every
-    period and is judged like the identification grid, by its lost or held
-    samples (offline one skipped command in the 20 Hz window at 1 kHz moved
-    the cell by 0.02 %).  The departures' ring-down is handled by the
-    estimate itself (:func:`_ring_fit`); what remains unusable is
-    :func:`margin_problem`'s.
-    """
-    wipe = _wipe_times(plan, record.memory_t, record.memory_u)
-    mem_t = np.asarray(record.memory_t, dtype=float)
+    carried, prev = 0, None
     for r in results:
         seg = r.segment
         if seg.kind != "margin":
+            carried, prev = 0, None
             continue
-        if _wipes(seg, record.fs_hz):
-            r.memory = 0
-            continue
-        a, b = seg.window_s
-        # active over an applied sample of the window: [td, wipe) holds more than the sample
-        # right after a skip (which follows it at once on a monotonic stretch)
-        r.memory = int(np.sum((mem_t < b - 1e-9) & (wipe > a + 1e-9)
-                              & (wipe > mem_t + 1.5 / record.fs_hz)))
+        if prev is None or prev.amplitude != seg.amplitude or abs(
+                prev.t0_s + prev.duration_s - seg.t0_s) > 1e-9:
+            carried = 0
+        if _wipes(seg, fs):
+            # slow enough to be judged like the identification grid (lost or held samples):
+            # its own later periods wipe what a departure in it left
+            r.disturbed = carried = 0
+        else:
+            carried += r.disturbed
+            r.disturbed = carried
+        prev = seg
 
 
-def margin_problem(r: SegmentResult, fs: float) -> str:
-    """Why a margin measurement cannot be used ('' if it can).
-
-    * no data (a window too short for the lock-in, or for the ring-down fit);
-    * the hysteresis memory a departure before it left (``memory``);
-    * departures in a segment under :data:`WIPE_SAMPLES_PER_PERIOD` samples
-      per period whose ring-down was not fitted (no ring poles for the run);
-    * a departure within a ring-down of a window under
-      :data:`FIT_MIN_SAMPLES_PER_PERIOD` samples per period (near Nyquist the
-      fit does not separate the ring-down from the sampled sine);
-    * a ring-down fit that widens the first harmonic's error more than
-      :data:`MAX_INFLATION` times (too few samples left for the sine).
-    """
-    if not math.isfinite(r.phase_deg):
-        if r.fitted:
-            return f"too few samples to fit {r.fitted} departures' ring-down"
-        return f"no data ({r.received} of {r.expected} samples)"
-    if r.memory:
-        return f"hysteresis memory of {r.memory} skipped commands not yet wiped out"
-    if r.fitted and r.segment.frequency_hz * FIT_MIN_SAMPLES_PER_PERIOD > fs:
-        return (f"{r.fitted} departures within a ring-down of a window under "
-                f"{FIT_MIN_SAMPLES_PER_PERIOD:g} samples per period")
-    if r.fitted and r.inflation > MAX_INFLATION:
-        return (f"ring-down of {r.fitted} departures fitted at {r.inflation:.1f}x the error "
-                f"(limit {MAX_INFLATION:g}x)")
-    if r.disturbed and not r.fitted and not _wipes(r.segment, fs):
-        return f"{r.disturbed} departures and no ring-down model"
-    return ""
-
-
-def _choose_margin_runs(results: list[SegmentResult], fs: float) -> None:
+def _choose_margin_runs(results: list[SegmentResult]) -> None:
     """Mark one measurement per margin (amplitude, frequency) as used, in place.
 
-    The first usable one (:func:`margin_problem`); failing that, the one with
-    data and the least ring-down inflation, memory and departures (the
-    earliest of equals).
+    The first with data and no departure from the plan; failing that, the one
+    with data and the fewest departures (the earliest of equals).
     """
     groups: dict[tuple[float, float], list[SegmentResult]] = {}
     for r in results:
         if r.segment.kind == "margin":
             groups.setdefault(_margin_key(r.segment), []).append(r)
     for rs in groups.values():
-        good = [r for r in rs if not margin_problem(r, fs)]
         with_data = [r for r in rs if math.isfinite(r.phase_deg)]
-        best = good[0] if good else min(with_data or rs, key=lambda r: (
-            r.memory, r.inflation if r.fitted else 1.0, r.disturbed))
+        best = min(with_data or rs, key=lambda r: r.disturbed)
         for r in rs:
             r.used = r is best
 
 
 def margin_runs_to_remeasure(record: Record, plan: ExcitationPlan) -> list[ExcitationSegment]:
-    """The margin segments to play again: none when every margin cell has a usable measurement.
+    """The margin segments to play again: none when every margin run has a clean measurement.
 
-    A margin (amplitude, frequency) is usable when one of its measurements
-    has nothing :func:`margin_problem` refuses: the departures in and
-    before it are part of the input (their ring-down fitted, :func:`_ring_fit`),
-    but a hysteresis memory they left, a departure within a ring-down of a
-    window near Nyquist, or a window too short cannot be estimated.
+    A margin (amplitude, frequency) is clean when one of its measurements
+    followed the plan over the whole segment (settling included: the
+    resonance rings on) and over its run's segments before it (the
+    hysteresis memory, :func:`_carry_departures`), and its window holds
+    enough samples for the lock-in.
+    Near the resonance one held or skipped command in a 4-period window
+    moves the loop response the design's stability margins rest on: offline
+    on the piezo at 250 Hz, one skipped command in the 120 Hz window turned
+    a design with M 0.0022 into an unstable one (docs/identify-and-compare.md).
 
     Returned, in plan order: for each margin run (the plan's consecutive
     margin segments of one amplitude), each unclean segment with its lead-in:
@@ -648,7 +297,13 @@ def margin_runs_to_remeasure(record: Record, plan: ExcitationPlan) -> list[Excit
     gain 3 % off; after its run's lower frequencies, as in the plan, the
     same as the clean run).
     """
-    results = _results(record, plan, ("margin",))
+    t, order = record.t, np.argsort(record.t, kind="stable")
+    t, u, y = t[order], record.u[order], record.y[order]
+    held_t = np.sort(np.asarray(record.held_t, dtype=float))
+    dist_t = np.sort(np.asarray(record.disturbed_t, dtype=float))
+    results = [_segment_result(seg, t, u, y, record.fs_hz, held_t, dist_t)
+               for seg in plan.segments if seg.kind == "margin"]
+    _carry_departures(results, record.fs_hz)
     clean: set[tuple[float, float]] = set()
     originals: list[ExcitationSegment] = []
     seen: set[tuple[float, float]] = set()
@@ -657,7 +312,7 @@ def margin_runs_to_remeasure(record: Record, plan: ExcitationPlan) -> list[Excit
         if key not in seen:
             seen.add(key)
             originals.append(r.segment)
-        if not margin_problem(r, record.fs_hz):
+        if r.disturbed == 0 and math.isfinite(r.phase_deg):
             clean.add(key)
     runs: list[list[ExcitationSegment]] = []
     for seg in originals:
@@ -739,9 +394,18 @@ def analyse(record: Record, plan: ExcitationPlan) -> Identification:
     IdentificationError
         If a segment of the identification grid has no data at all.
     """
-    fs = record.fs_hz
-    results = _results(record, plan)
-    _choose_margin_runs(results, fs)
+    t, u, y, fs = record.t, record.u, record.y, record.fs_hz
+    order = np.argsort(t, kind="stable")
+    t, u, y = t[order], u[order], y[order]
+    held_t = np.sort(np.asarray(record.held_t, dtype=float))
+    dist_t = np.sort(np.asarray(record.disturbed_t, dtype=float))
+    results = []
+    for seg in plan.segments:
+        if seg.kind in ("condition", "precondition"):
+            continue
+        results.append(_segment_result(seg, t, u, y, fs, held_t, dist_t))
+    _carry_departures(results, fs)
+    _choose_margin_runs(results)
     ids = [r for r in results if r.segment.kind == "id"]
     if not ids:
         raise IdentificationError("the plan has no identification segment")
@@ -828,20 +492,17 @@ def _worst_drop(results: Sequence[SegmentResult]) -> tuple[float, str]:
 def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent: float = 5.0,
           max_phase_std_deg: float = 0.25, monotonic_tol_deg: float | None = None,
           nominal_amplitude: float | None = None, max_uncertain_percent: float = 5.0,
-          min_margin_fraction: float | None = 0.3, max_margin_departures: int | None = None
+          min_margin_fraction: float | None = 0.3, max_margin_departures: int = 0
           ) -> dict[str, Any]:
     """Consistency checks of an identification; ``{'ok': bool, 'problems': [...], ...}``.
 
     * **drops**: in every analysed window at most ``max_drop_percent`` of the
       expected samples missing (windows under :data:`MIN_DROP_WINDOW` samples
       pooled per run);
-    * **margin cells estimable**: every margin (amplitude, frequency) the
-      design uses has a measurement :func:`margin_problem` finds nothing
-      wrong with -- held, skipped or estimated commands are part of the input
-      (their ring-down is fitted, :func:`_ring_fit`); what is refused is a
-      hysteresis memory they left, or a window too short to fit them in
-      (``max_margin_departures``: also refuse more than N departures in a
-      used margin segment, the strict rule);
+    * **margin runs followed the plan**: in each margin run the design uses, at
+      most ``max_margin_departures`` departures of the applied command
+      sequence from the plan (held, skipped or actuator-estimated commands,
+      settling included; see :func:`margin_runs_to_remeasure` for why);
     * **pairing**: without the actuator's applied-command echo, at most
       ``max_uncertain_percent`` of the pairs inferred near a cycle boundary;
     * **margin data**: measurements up to at least ``min_margin_fraction``
@@ -864,40 +525,33 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
         problems.append(
             f"too many lost samples: {100 * fraction:.1f} % missing or held in {where}; "
             f"limit {max_drop_percent:g} %) -- commands reached the actuator late or were "
-            "lost: rerun with --rt-priority 50")
+            "lost; rerun on a quieter machine (or with --rt-priority), or lower the rate")
     used_margins = [r for r in ident.results if r.segment.kind == "margin" and r.used]
-    fs = ident.plan.fs_hz
+    departed = [r for r in used_margins if r.disturbed > max_margin_departures]
     out["margin_departures"] = int(sum(r.disturbed for r in used_margins))
-    out["margin_departures_fitted"] = int(sum(r.fitted for r in used_margins))
     first_of: dict[tuple[float, float], SegmentResult] = {}
-    count: dict[tuple[float, float], int] = {}
     for r in ident.results:
         if r.segment.kind == "margin":
-            key = _margin_key(r.segment)
-            first_of.setdefault(key, r)
-            count[key] = count.get(key, 0) + 1
+            first_of.setdefault(_margin_key(r.segment), r)
     # the (amplitude, frequency) whose used measurement is a re-measurement
     out["margin_remeasured"] = sorted(_margin_key(r.segment) for r in used_margins
                                       if first_of[_margin_key(r.segment)] is not r)
-    bad = []
-    for r in used_margins:
-        why = margin_problem(r, fs)
-        over = max_margin_departures is not None and r.disturbed > max_margin_departures
-        if why or over:
-            bad.append((r, why or f"{r.disturbed} departures (limit {max_margin_departures})"))
-    out["margin_unusable"] = [dict(amplitude=r.segment.amplitude,
-                                   frequency_hz=r.segment.frequency_hz,
-                                   measurements=count[_margin_key(r.segment)], reason=why)
-                              for r, why in bad]
-    if bad:
-        worst = sorted(bad, key=lambda b: (-b[0].memory, -(b[0].inflation if b[0].fitted
-                                                           else 0.0), -b[0].disturbed))[:3]
-        n_cells = len(used_margins)
+    if departed:
+        runs = {_margin_key(r.segment): 0 for r in departed}
+        for r in ident.results:
+            if r.segment.kind == "margin" and _margin_key(r.segment) in runs:
+                runs[_margin_key(r.segment)] += 1
         problems.append(
-            f"margin cells not estimable: {len(bad)} of {n_cells} after their re-measurements "
-            "(worst: " + "; ".join(f"A={r.segment.amplitude:g} f={r.segment.frequency_hz:g} Hz "
-                                   f"{why}" for r, why in worst)
-            + ") -- allow more --margin-retries (details: checks.margin_unusable in the JSON)")
+            "margin runs off the plan: the applied commands departed from the plan (held, "
+            "skipped or estimated by the actuator) in "
+            + ", ".join(f"A={r.segment.amplitude:g} f={r.segment.frequency_hz:g} Hz ({r.disturbed}"
+                        f" in the best of {runs[_margin_key(r.segment)]} measurements)"
+                        for r in departed)
+            + f" (limit {max_margin_departures}) -- near the resonance one such command can move "
+            "the stability margins the design rests on (one skipped command wrote an unstable "
+            "design for the piezo at 250 Hz); rerun on a quieter machine (or with --rt-priority), "
+            "allow more --margin-retries, lower the rate, or accept the least disturbed "
+            "measurements with --max-margin-departures N at that risk")
     st = ident.record.stats
     if st.get("paired"):
         unc = 100.0 * st.get("uncertain", 0) / st["paired"]
@@ -1115,7 +769,6 @@ def pair_samples(disp: Sequence[tuple[int, int, float]], applied: Sequence[tuple
     n = d_st.size
     which = np.full(n, -1, dtype=np.int64)
     foreign = np.zeros(n, dtype=bool)  # an echoed command that was never sent
-    echo = np.full(n, math.nan)  # the echoed value of such a command
     if applied:
         amap = {int(e[0]): float(e[1]) for e in applied}
         groups: dict[float, list[int]] = {}
@@ -1132,7 +785,6 @@ def pair_samples(disp: Sequence[tuple[int, int, float]], applied: Sequence[tuple
                 which[j] = idx[k]
             elif math.isfinite(a):
                 foreign[j] = True
-                echo[j] = a
         stats["pairing"] = "exact (applied-command echo, equal stamps)"
         stats["uncertain"] = 0
     else:
@@ -1153,92 +805,19 @@ def pair_samples(disp: Sequence[tuple[int, int, float]], applied: Sequence[tuple
     wc = np.clip(which, 0, None)
     in_plan = (which >= 0) & (s_seg[wc] >= 0)
     kinds = np.where(in_plan, 0, np.where(which >= 0, 1, np.where(foreign, 2, 3)))
-    mem: list = []
-    departures_ns = command_departures(d_st, s_st[wc] - int(start_ns), kinds, 1e9 / fs_hz,
-                                       memory=mem, values=echo)
-    memory_t, memory_u = _memory_values(mem, s_st - int(start_ns), s_val, s_seg)
-    applied_input = None
-    if applied:
-        applied_input = _applied_input(d_st, dv, kinds, s_st[wc] - int(start_ns),
-                                       np.where(kinds == 2, echo, s_val[wc]), fs_hz)
+    departures_ns = command_departures(d_st, s_st[wc] - int(start_ns), kinds, 1e9 / fs_hz)
     ok = in_plan & np.isfinite(dv)
     w = which[ok]
     tau_ns = s_st[w] - int(start_ns)
     y = dv[ok]
-    first = np.concatenate([[True], np.diff(tau_ns) != 0])[:tau_ns.size]
+    first = np.concatenate([[True], np.diff(tau_ns) != 0])
     stats["holds"] = int(np.sum(~first))
     stats["paired"] = int(np.sum(first))
     stats["not_sent"] = int(np.sum(foreign))
     stats["departures"] = int(departures_ns.size)
     stats["stale_replies_skipped"] = stats.get("stale_replies_skipped", 0)
     return Record(tau_ns[first] * 1e-9, s_val[w][first], y[first], fs_hz, source, stats,
-                  tau_ns[~first] * 1e-9, departures_ns * 1e-9, applied_input, memory_t,
-                  memory_u)
-
-
-def _memory_values(memory: list, tau_ns: np.ndarray, value: np.ndarray, seg: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """``(memory_t, memory_u)`` of a :class:`Record` from :func:`command_departures`' list.
-
-    A skip gives each plan command it passed over (``tau_ns``, ``value``,
-    ``seg`` of every command sent), at its own excitation time.
-    """
-    plan = seg >= 0
-    order = np.argsort(tau_ns[plan], kind="stable")
-    pt, pv = tau_ns[plan][order], value[plan][order]
-    ts: list[float] = []
-    us: list[float] = []
-    for kind, a, b in memory:
-        if kind == "estimate":
-            ts.append(a * 1e-9)
-            us.append(float(b))
-            continue
-        i0, i1 = np.searchsorted(pt, [a, b], side="left")
-        i1 = max(i1 + (i1 < pt.size and pt[i1] == b), i0)
-        ts.extend((pt[i0:i1] * 1e-9).tolist())
-        us.extend(pv[i0:i1].tolist())
-    return np.asarray(ts, dtype=float), np.asarray(us, dtype=float)
-
-
-def _applied_input(stamps_ns: np.ndarray, y: np.ndarray, kinds: np.ndarray, tau_ns: np.ndarray,
-                   value: np.ndarray, fs_hz: float) -> AppliedInput:
-    """The :class:`AppliedInput` of the echoed samples (``kinds`` as :func:`command_departures`).
-
-    Plan commands (kind 0, holds included) count to their own excitation
-    time; a command the actuator estimated (kind 2) to the last plan
-    command's before it (none after rest or ramp commands: such samples are
-    left out, as are those without an echo, kind 3).
-    """
-    cyc = cycle_indices(stamps_ns, 1e9 / fs_hz)
-    tau = np.where(kinds == 0, tau_ns.astype(float), math.nan)
-    # forward-fill the last plan sample's tau onto estimated commands, not across rest
-    src = np.where((kinds == 0) | (kinds == 1), np.arange(kinds.size), -1)
-    last = np.maximum.accumulate(src) if src.size else src
-    est = (kinds == 2) & (last >= 0)
-    est[est] &= kinds[last[est]] == 0
-    tau[est] = tau_ns[last[est]].astype(float)
-    keep = np.isfinite(tau) & np.isfinite(y) & np.isfinite(value)
-    order = np.argsort(tau[keep], kind="stable")
-    return AppliedInput(cyc[keep][order] / fs_hz, value[keep][order], y[keep][order],
-                        tau[keep][order] * 1e-9)
-
-
-def stamp_rate(stamps_ns: Sequence[float], nominal_hz: float | None = None) -> float:
-    """The actuator's sample rate (Hz) from the stamps of a few consecutive samples.
-
-    The median stamp difference, unless ``nominal_hz`` is given and at least
-    a third of the differences lie within 30 % of its period: an actuator
-    at that rate that skipped cycles or published a few late (a loaded
-    machine: at start-up the loop of a 1 kHz actuator stalled for 105 ms
-    and the median read 658 Hz), not one at another rate.
-    """
-    d = np.diff(np.sort(np.asarray(stamps_ns, dtype=float)))
-    if nominal_hz:
-        period = 1e9 / nominal_hz
-        if np.mean(np.abs(d - period) < 0.3 * period) >= 1.0 / 3.0:
-            return float(nominal_hz)
-    med = float(np.median(d)) if d.size else 0.0
-    return 1e9 / med if med > 0 else math.nan
+                  tau_ns[~first] * 1e-9, departures_ns * 1e-9)
 
 
 def cycle_indices(stamps_ns: np.ndarray, period_ns: float, window: int = 64) -> np.ndarray:
@@ -1275,8 +854,7 @@ def cycle_indices(stamps_ns: np.ndarray, period_ns: float, window: int = 64) -> 
 
 
 def command_departures(stamps_ns: np.ndarray, tau_ns: np.ndarray, kinds: np.ndarray,
-                       sample_period_ns: float, memory: list | None = None,
-                       values: np.ndarray | None = None) -> np.ndarray:
+                       sample_period_ns: float) -> np.ndarray:
     """Excitation times (ns) at which the commands applied departed from the plan.
 
     Over the actuator's samples in stamp order, with ``kinds`` 0 (the plan
@@ -1294,13 +872,6 @@ def command_departures(stamps_ns: np.ndarray, tau_ns: np.ndarray, kinds: np.ndar
     start afresh, and a departure right before them (the last plan command
     held into the pause: the actuator takes the first rest command a cycle
     later) acts on no plan sample and is none.
-
-    With a ``memory`` list, the departures that can change the hysteresis
-    memory are appended to it: ``('skip', first_ns, last_ns)``, the
-    excitation times of the plan samples the advance passed over (some may
-    have been applied at cycles without an echo), and ``('estimate', tau_ns,
-    value)`` for a command never sent (``values``: the echoed value of each
-    sample).  A hold is none.
     """
     kinds = np.asarray(kinds)
     if not kinds.size:
@@ -1310,7 +881,7 @@ def command_departures(stamps_ns: np.ndarray, tau_ns: np.ndarray, kinds: np.ndar
     out: list[int] = []
     pending: list[int] = []  # kept once a plan sample follows (before rest they act on nothing)
     prev: tuple[int, int] | None = None  # (cycle, tau) of the last plan sample
-    for i, (c, t, kind) in enumerate(zip(cyc, tau, kinds.tolist())):
+    for c, t, kind in zip(cyc, tau, kinds.tolist()):
         if kind == 1:
             prev = None
             pending.clear()
@@ -1318,20 +889,13 @@ def command_departures(stamps_ns: np.ndarray, tau_ns: np.ndarray, kinds: np.ndar
             if kind == 0:
                 prev = (c, t)
         elif kind == 2:
-            due = prev[1] + int(round((c - prev[0]) * sample_period_ns))
-            pending.append(due)
-            if memory is not None and values is not None:
-                memory.append(("estimate", due, float(values[i])))
+            pending.append(prev[1] + int(round((c - prev[0]) * sample_period_ns)))
         else:
             out.extend(pending)
             pending.clear()
-            advance = int(round((t - prev[1]) / sample_period_ns))
-            if advance != c - prev[0]:
+            if int(round((t - prev[1]) / sample_period_ns)) != c - prev[0]:
                 # from the sample after the last one in step on (what the departure acts on)
                 pending.append(prev[1] + int(round(sample_period_ns)))
-                if memory is not None and advance > c - prev[0]:
-                    memory.append(("skip", prev[1] + int(round(sample_period_ns)),
-                                   t - int(round(sample_period_ns))))
             prev = (c, t)
     out.extend(pending)
     return np.asarray(out, dtype=np.int64)

@@ -18,17 +18,12 @@ import time
 
 import numpy as np
 
-from ..core.actuator_id import (IdentificationError, Record, margin_runs_to_remeasure, pair_samples,
-                                stamp_rate)
+from ..core.actuator_id import IdentificationError, Record, margin_runs_to_remeasure, pair_samples
 from ..core.excitation import (LABEL_PREFIX, ExcitationPlan, ExcitationSegment, segment_label,
                                with_repeats)
 from .stamps import set_stamp, stamp_to_ns
 
 __all__ = ["RosIdentifier", "format_hms"]
-
-#: samples whose stamps the run's rate check reads before the plan starts: over 20, a late
-#: actuator's catch-up burst after a stall read "0.718 ms (1394 Hz)" from a 1 kHz actuator
-RATE_CHECK_SAMPLES = 200
 
 
 # ---------------------------------------------------------------------------
@@ -104,11 +99,9 @@ class RosIdentifier:
     progress : bool
         Show the progress bar.
     margin_retries : int
-        At the plan's end, margin segments that cannot be estimated (a
-        hysteresis memory a skipped command left, a window too short to fit a
-        departure's ring-down in:
-        :func:`~phaser_ros.core.actuator_id.margin_runs_to_remeasure`) are
-        played again, after a pause at rest, up to this many rounds.
+        At the plan's end, margin runs in which the applied commands departed
+        from the plan (:func:`~phaser_ros.core.actuator_id.margin_runs_to_remeasure`)
+        are played again, after a pause at rest, up to this many rounds.
     """
 
     def __init__(self, plan: ExcitationPlan, command_topic: str = "command",
@@ -117,7 +110,7 @@ class RosIdentifier:
                  ramp_s: float = 0.5, stall_timeout_s: float = 1.0,
                  discovery_timeout_s: float = 20.0, save_bag: str | None = None,
                  progress: bool = True, rest_probe_s: float = 0.5, node_name: str = "identify",
-                 log=None, margin_retries: int = 5) -> None:
+                 log=None, margin_retries: int = 3) -> None:
         if not (isinstance(margin_retries, int) and margin_retries >= 0):
             raise ValueError(f"margin_retries must be an integer >= 0, got {margin_retries!r}")
         self.plan = plan
@@ -405,7 +398,7 @@ class RosIdentifier:
     def _wait_for_actuator(self, node) -> None:
         end = time.monotonic() + self.discovery_timeout_s
         while time.monotonic() < end:
-            if self.pub.get_subscription_count() > 0 and len(self.disp) >= RATE_CHECK_SAMPLES:
+            if self.pub.get_subscription_count() > 0 and len(self.disp) >= 20:
                 self._check_rate()
                 return
             time.sleep(0.05)
@@ -415,10 +408,9 @@ class RosIdentifier:
             f"{self.topics[0]!r} (is the actuator running on this ROS_DOMAIN_ID?)")
 
     def _check_rate(self) -> None:
-        """The actuator's sample rate (:func:`~phaser_ros.core.actuator_id.stamp_rate` of recent
-        stamps) must match the plan's."""
-        rate = stamp_rate([d[0] for d in self.disp[-RATE_CHECK_SAMPLES:]], self.plan.fs_hz)
-        per = 1.0 / rate if rate > 0 else 0.0
+        """The actuator's sample period (median of recent stamps) must match the plan's rate."""
+        st = np.array([d[0] for d in self.disp[-20:]], dtype=float)
+        per = float(np.median(np.diff(st))) * 1e-9
         if per > 0 and abs(per * self.plan.fs_hz - 1.0) > 0.2:
             raise IdentificationError(
                 f"the actuator samples every {per * 1e3:.3g} ms ({1 / per:.4g} Hz), the plan "
@@ -448,7 +440,7 @@ class RosIdentifier:
         runs: dict[float, list[str]] = {}
         for s in again:
             runs.setdefault(s.amplitude, []).append(f"{s.frequency_hz:g}")
-        self.log("identify: re-measuring the margin segments that cannot be estimated: "
+        self.log("identify: re-measuring the margin runs whose commands departed from the plan: "
                  + "; ".join(f"A={a:g} at {', '.join(fs)} Hz" for a, fs in runs.items())
                  + f" (round {len(self.remeasured)} of at most {self.margin_retries})")
         self._labels = labels
