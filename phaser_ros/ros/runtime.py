@@ -513,10 +513,14 @@ def run_node(name: str, make_node, args=None, prepare=None, weight: bool = True)
     name : str
         Node name for the error line (``"controller"``).
     make_node : callable
-        Builds the node (after ``rclpy.init``); a ``ValueError`` it raises is
-        a bad configuration (parameters, model file): printed as one line,
-        exit code 2.  Errors after construction are not caught here: they
-        print their traceback (after the clean-up below).
+        Builds the node (after ``rclpy.init``).  A configuration the managed
+        node can refuse (a bad model file, a parameter its ``configure``
+        checks) does not reach here: the node stays up unconfigured and says
+        why (:mod:`phaser_ros.ros.base`).  A ``ValueError`` the constructor
+        itself raises (read-only parameters that contradict each other, which
+        no retry in the process can fix) is printed as one line, exit code 2.
+        Errors after construction are not caught here: they print their
+        traceback (after the clean-up below).
     args : list of str, optional
         ``sys.argv``-like arguments (``--ros-args ...``) for ``rclpy.init``.
     prepare : callable, optional
