@@ -12,6 +12,11 @@
   such a wait is a loop stall. UDP on loopback has no such state.
   non_blocking_send: a full socket buffer drops a datagram (the control topics
   are best effort) instead of blocking the loop thread.
+  maxInitialPeersRange 32: the initial peer 127.0.0.1 without a port stands
+  for the discovery ports of participant ids 0 .. range-1, and Fast DDS's
+  default range is 4: two participants of ids >= 4 on one host never announce
+  themselves to each other (8 processes: ids 4-7 saw 5 of the 8 nodes; with
+  32 every one saw all 8).
 
   Localhost discovery as rmw_fastrtps does it for
   ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (unicast metatraffic on 127.0.0.1,
@@ -27,6 +32,7 @@
         <transport_descriptor>
             <transport_id>phaser_ros_udpv4_loopback</transport_id>
             <type>UDPv4</type>
+            <maxInitialPeersRange>32</maxInitialPeersRange>
             <non_blocking_send>true</non_blocking_send>
             <interfaceWhiteList>
                 <address>127.0.0.1</address>

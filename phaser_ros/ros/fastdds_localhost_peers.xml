@@ -17,6 +17,7 @@
         <transport_descriptor>
             <transport_id>phaser_ros_udpv4</transport_id>
             <type>UDPv4</type>
+            <maxInitialPeersRange>32</maxInitialPeersRange>
             <non_blocking_send>true</non_blocking_send>
         </transport_descriptor>
     </transport_descriptors>
