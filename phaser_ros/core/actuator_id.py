@@ -89,6 +89,14 @@ class Record:
         departed from the plan (see :func:`command_departures`): a hold, a
         skipped command, or a command the identify node never sent (the
         actuator's own estimate of a missing one).  Judged per margin run.
+    plant_u, plant_y, plant_tau : ndarray
+        The command sequence the plant saw, from the actuator's applied-command
+        echo, one entry per echoed actuator tick in stamp order (holds, late
+        commands and the actuator's own estimates included); the displacement
+        at that tick (NaN where its sample was lost) and the excitation time
+        ``t`` of the record row the tick is (NaN where it is none).  Empty
+        without an echo (offline: ``u`` is then the whole sequence).  The
+        Preisach fit follows the plant's memory on it (:func:`fit_model`).
     """
 
     t: np.ndarray
@@ -99,6 +107,9 @@ class Record:
     stats: dict = field(default_factory=dict)
     held_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
     disturbed_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    plant_u: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    plant_y: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    plant_tau: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass
@@ -627,13 +638,27 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
 # ---------------------------------------------------------------------------
 # model (for the inverse compensator) and design
 # ---------------------------------------------------------------------------
+#: rows left out of the Preisach fit after each departure of the applied
+#: commands from the plan (s): the plant's transient is not rate-independent.
+#: Measured on a ROS run of the simulated piezo at 250 Hz (its 200 Hz
+#: resonance rings for about 0.1 s after an estimated command): with 0.2 s
+#: the model's closed-loop M came within 2 % of the offline fit's; with none,
+#: 58 % above it.
+DEPARTURE_SETTLE_S = 0.2
+
+
 def fit_model(ident: Identification, quasistatic_hz: tuple[float, float] | None = None,
-              n: int = 24, max_rows: int = 6000):
+              n: int = 24, max_rows: int = 6000, settle_s: float = DEPARTURE_SETTLE_S):
     """Fit the inverse compensator's Preisach model to the identification record.
 
     Uses the samples of the identification segments whose frequency lies in
     the quasistatic range (rate-independent behaviour), after the
-    conditioning cycle; see :func:`phaser_ros.core.inverse.fit_preisach`.
+    conditioning cycle, except those within ``settle_s`` (s) after a
+    departure of the applied commands from the plan (a hold, a skipped or an
+    estimated command: ``Record.held_t``, ``Record.disturbed_t``).  The
+    hysteresis memory follows the commands the plant saw
+    (``Record.plant_u``) where the actuator echoed them.  See
+    :func:`phaser_ros.core.inverse.fit_preisach`.
     """
     from .inverse import fit_preisach
 
@@ -650,6 +675,25 @@ def fit_model(ident: Identification, quasistatic_hz: tuple[float, float] | None 
             mask |= (t >= s.t0_s) & (t < s.t0_s + s.duration_s)
     if not mask.any():
         raise IdentificationError(f"no identification segment inside the quasistatic range {q}")
+    for e in np.concatenate([rec.held_t, rec.disturbed_t]):
+        mask &= ~((t > e - 0.5 / rec.fs_hz) & (t < e + settle_s))
+    if not mask.any():
+        raise IdentificationError(
+            f"no quasistatic sample is left more than {settle_s:g} s after a departure from "
+            "the plan (a hold, a skipped or an estimated command)")
+    if rec.plant_u.size:
+        # the memory of the sequence the plant saw: a command the actuator
+        # estimated or held moves the hysteresis state the rows are fitted to
+        tau = rec.plant_tau
+        rows = np.zeros(tau.size, dtype=bool)
+        r = np.flatnonzero(np.isfinite(tau))
+        pos = np.clip(np.searchsorted(t, tau[r]), 0, max(t.size - 1, 0))
+        rows[r] = (t[pos] == tau[r]) & mask[pos]  # the record's rows are the plant's ticks
+        late = np.isfinite(tau) & (tau >= last_id)
+        end = int(np.argmax(late)) if late.any() else tau.size
+        y = np.where(np.isfinite(rec.plant_y), rec.plant_y, 0.0)  # only rows are fitted
+        return fit_preisach(rec.plant_u[:end], y[:end], n=n, rows=rows[:end],
+                            max_rows=max_rows)
     keep = t < last_id  # the margin runs come later: not needed for the memory
     return fit_preisach(rec.u[keep], rec.y[keep], n=n, rows=mask[keep], max_rows=max_rows)
 
@@ -816,8 +860,31 @@ def pair_samples(disp: Sequence[tuple[int, int, float]], applied: Sequence[tuple
     stats["not_sent"] = int(np.sum(foreign))
     stats["departures"] = int(departures_ns.size)
     stats["stale_replies_skipped"] = stats.get("stale_replies_skipped", 0)
+    plant = _plant_sequence(amap, d_st, dv, d_st[ok][first], tau_ns[first]) if applied else ()
     return Record(tau_ns[first] * 1e-9, s_val[w][first], y[first], fs_hz, source, stats,
-                  tau_ns[~first] * 1e-9, departures_ns * 1e-9)
+                  tau_ns[~first] * 1e-9, departures_ns * 1e-9, *plant)
+
+
+def _plant_sequence(amap: dict[int, float], d_st: np.ndarray, dv: np.ndarray,
+                    row_st: np.ndarray, row_tau_ns: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(plant_u, plant_y, plant_tau)`` of :class:`Record` from the echo ``stamp -> applied``.
+
+    ``d_st``/``dv``: the sorted displacement stamps and values; ``row_st``/
+    ``row_tau_ns``: the stamps and excitation times (ns) of the record rows.
+    """
+    a_st = np.array(sorted(s for s, v in amap.items() if math.isfinite(v)), dtype=np.int64)
+    u = np.array([amap[s] for s in a_st.tolist()], dtype=float)
+    y = np.full(a_st.size, math.nan)
+    tau = np.full(a_st.size, math.nan)
+    if a_st.size and d_st.size:
+        pos = np.clip(np.searchsorted(d_st, a_st), 0, d_st.size - 1)
+        hit = d_st[pos] == a_st
+        y[hit] = dv[pos[hit]]
+        rpos = np.clip(np.searchsorted(a_st, row_st), 0, a_st.size - 1)
+        rhit = a_st[rpos] == row_st  # every row was paired through the echo
+        tau[rpos[rhit]] = row_tau_ns[rhit] * 1e-9
+    return u, y, tau
 
 
 def cycle_indices(stamps_ns: np.ndarray, period_ns: float, window: int = 64) -> np.ndarray:
