@@ -43,7 +43,6 @@ __all__ = [
     "rt_priority_spec",
     "LOOP_RT_PRIORITY",
     "apply_process_scheduling",
-    "weight_threads",
 ]
 
 #: wall clock in ns, the same clock as ROS time when use_sim_time is false.
@@ -136,9 +135,12 @@ def process_nice(env=None) -> tuple[int, str]:
     return nice, f"{NICE_ENV}={nice}"
 
 
-def weight_process(nice: int) -> str:
-    """Nice value ``nice`` for the calling thread, the threads it starts and, if the process
-    leads its own session, its scheduler autogroup (call before ``rclpy.init``).
+def weight_process(nice: int, source: str = NICE_ENV) -> str:
+    """Nice value ``nice`` for every thread of this process and, if the process leads its
+    own session, its scheduler autogroup; threads started later inherit it from their
+    creator. Before ``rclpy.init`` (:func:`schedule_process`) the calling thread is the only
+    one; after the node's construction (:func:`apply_process_scheduling`) the middleware's
+    threads exist and get it too. ``source`` names where ``nice`` came from, for the log.
 
     Why: on two cores, a Python process starting up (a peer importing
     rclpy: about one second of one core) or any other busy neighbour kept the
@@ -146,18 +148,34 @@ def weight_process(nice: int) -> str:
     (kernel scheduler trace, ``docs/benchmarks.md``) -- the EEVDF slice gets
     a woken thread an early deadline, but not more than its weight's share
     of the CPU. The middleware's receive threads, which deliver the feedback
-    the loop waits for, inherit the value too. Needs the privilege to lower a
-    nice value; without it the node runs at nice 0 and says so.
+    the loop waits for, need the value too. Needs the privilege to lower a
+    nice value; without it the node runs at nice 0 and says so. Returns what
+    happened, for the log.
     """
     if nice == 0:
-        return f"{NICE_ENV}=0: process nice value left alone"
+        return f"{source} 0: process nice value left alone"
     import threading
 
-    tid = threading.get_native_id()
-    before = os.getpriority(os.PRIO_PROCESS, tid)
+    me = threading.get_native_id()
+    before = os.getpriority(os.PRIO_PROCESS, me)
     parts = [set_nice(nice)]
-    got = os.getpriority(os.PRIO_PROCESS, tid)
-    if got != before:  # all or (an RLIMIT_NICE floor) part of it: the autogroup gets the same
+    got = os.getpriority(os.PRIO_PROCESS, me)
+    if got != before:  # all or (an RLIMIT_NICE floor) part of it: the others get the same
+        others = failed = 0
+        for name in os.listdir("/proc/self/task"):
+            tid = int(name)
+            if tid == me:
+                continue
+            try:
+                os.setpriority(os.PRIO_PROCESS, tid, got)
+                others += 1
+            except ProcessLookupError:
+                pass  # a thread that just ended
+            except OSError:
+                failed += 1
+        if others or failed:
+            parts.append(f"{others} other threads too" + (f" ({failed} refused)" if failed
+                                                          else ""))
         parts.append(set_autogroup_nice(got))
     return "process scheduling: SCHED_OTHER " + "; ".join(parts)
 
@@ -222,39 +240,6 @@ def process_nice_spec():
                      f"{NICE_ENV} if set, else {DEFAULT_NICE}", range=(-20, 19), read_only=True)
 
 
-def weight_threads(nice: int) -> str:
-    """Nice value ``nice`` for every thread of this process and, if the process leads its
-    own session, its scheduler autogroup (after ``rclpy.init`` and the node's construction:
-    the middleware's threads exist; threads started later inherit it from their creator).
-
-    Same reasons and privilege as :func:`weight_process`; returns what happened, for the log.
-    """
-    if nice == 0:
-        return f"{PROCESS_NICE_PARAM} 0: process nice value left alone"
-    import threading
-
-    me = threading.get_native_id()
-    before = os.getpriority(os.PRIO_PROCESS, me)
-    parts = [set_nice(nice)]
-    got = os.getpriority(os.PRIO_PROCESS, me)
-    others = failed = 0
-    if got != before:
-        for name in os.listdir("/proc/self/task"):
-            tid = int(name)
-            if tid == me:
-                continue
-            try:
-                os.setpriority(os.PRIO_PROCESS, tid, got)
-                others += 1
-            except ProcessLookupError:
-                pass  # a thread that just ended
-            except OSError:
-                failed += 1
-        parts.append(f"{others} other threads too" + (f" ({failed} refused)" if failed else ""))
-        parts.append(set_autogroup_nice(got))
-    return "process scheduling: SCHED_OTHER " + "; ".join(parts)
-
-
 def apply_process_scheduling(node, prio_granted: bool = False) -> str:
     """Give the process of ``node`` the nice value of its ``process_nice`` parameter.
 
@@ -267,7 +252,8 @@ def apply_process_scheduling(node, prio_granted: bool = False) -> str:
     if prio_granted or not node.has_parameter(PROCESS_NICE_PARAM):
         return ""
     nice = int(node.get_parameter(PROCESS_NICE_PARAM).value)
-    PROCESS_SCHEDULING = f"{weight_threads(nice)} ({PROCESS_NICE_PARAM} {nice})"
+    PROCESS_SCHEDULING = (f"{weight_process(nice, PROCESS_NICE_PARAM)} "
+                          f"({PROCESS_NICE_PARAM} {nice})")
     return PROCESS_SCHEDULING
 
 
