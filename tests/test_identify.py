@@ -385,8 +385,12 @@ def test_a_margin_run_off_the_plan_is_refused_and_its_remeasurement_replaces_it(
     assert rec.disturbed_t.size == 1 and rec.held_t.size == 0
     ident = A.analyse(rec, plan)
     c = A.check(ident, max_phase_std_deg=1.0)
-    assert not c["ok"] and any(p.startswith("margin runs off the plan: ") and "A=2 f=120 Hz"
-                               in p for p in c["problems"]), c["problems"]
+    assert not c["ok"] and any(p.startswith("margin runs off the plan: 1 of 12 margin cells")
+                               and "A=2 f=120 Hz: 1 (best of 1 measurements)" in p
+                               and p.endswith(A.MARGIN_REMEDY) for p in c["problems"]), c[
+        "problems"]
+    assert c["margin_departed"] == [{"amplitude": 2.0, "frequency_hz": 120.0, "departures": 1,
+                                     "measurements": 1}]
     assert c["max_drop_percent"] <= 1.0  # the loss check alone would have let it through
     again = A.margin_runs_to_remeasure(rec, plan)
     # the run A=2 again from its first frequency: the lead-in of the 120 Hz window

@@ -142,8 +142,9 @@ from typing import Any
 import numpy as np
 
 from ..bag.identification import read_bag
-from ..core.actuator_id import (ROS_EXTRA_DELAY_S, Identification, IdentificationError, analyse,
-                                check, design, fit_model, response_to_dict, simulate_plan)
+from ..core.actuator_id import (MARGIN_REMEDY, ROS_EXTRA_DELAY_S, Identification,
+                                IdentificationError, analyse, check, design, fit_model,
+                                response_to_dict, simulate_plan)
 from ..core.excitation import ExcitationPlan, custom_plan, default_plan, round_rate
 from ..jsonable import jsonable
 
@@ -655,6 +656,17 @@ def _design(args, ident, checks: dict, preset: str | None, json_out: str | None)
     return config, model
 
 
+def _margin_remedy(args) -> str:
+    """The one remedy a margin refusal names, for how this run was made."""
+    if args.from_bag:
+        return "record the run again with identify --rt-priority 50 (the actuator at " \
+               "rt_priority:=50)"
+    if args.rt_priority > 0:
+        return (f"rerun with more --margin-retries (this run: {args.margin_retries}) or at a "
+                "lower --rate-hz")
+    return MARGIN_REMEDY
+
+
 def main(argv: list[str] | None = None) -> int:
     """``phaser-ros identify ...`` (see ``--help``); exit 0 on a written design.
 
@@ -698,7 +710,8 @@ def main(argv: list[str] | None = None) -> int:
                    max_phase_std_deg=args.max_phase_std_deg, nominal_amplitude=nominal,
                    max_uncertain_percent=args.max_uncertain_percent,
                    min_margin_fraction=None if args.allow_extrapolated_margins else 0.3,
-                   max_margin_departures=args.max_margin_departures)
+                   max_margin_departures=args.max_margin_departures,
+                   margin_remedy=_margin_remedy(args))
     json_path = args.json or (str(Path(args.out).with_suffix(".identification.json"))
                               if args.out else None)
     config = model = None

@@ -500,11 +500,16 @@ def _worst_drop(results: Sequence[SegmentResult]) -> tuple[float, str]:
     return max(units, key=lambda u: u[0])
 
 
+#: the remedy a margin refusal names when its caller knows no better one
+MARGIN_REMEDY = ("rerun with real-time priority (identify --rt-priority 50, the actuator at "
+                 "rt_priority:=50)")
+
+
 def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent: float = 5.0,
           max_phase_std_deg: float = 0.25, monotonic_tol_deg: float | None = None,
           nominal_amplitude: float | None = None, max_uncertain_percent: float = 5.0,
-          min_margin_fraction: float | None = 0.3, max_margin_departures: int = 0
-          ) -> dict[str, Any]:
+          min_margin_fraction: float | None = 0.3, max_margin_departures: int = 0,
+          margin_remedy: str = MARGIN_REMEDY) -> dict[str, Any]:
     """Consistency checks of an identification; ``{'ok': bool, 'problems': [...], ...}``.
 
     * **drops**: in every analysed window at most ``max_drop_percent`` of the
@@ -513,7 +518,9 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
     * **margin runs followed the plan**: in each margin run the design uses, at
       most ``max_margin_departures`` departures of the applied command
       sequence from the plan (held, skipped or actuator-estimated commands,
-      settling included; see :func:`margin_runs_to_remeasure` for why);
+      settling included; see :func:`margin_runs_to_remeasure` for why); the
+      refusal summarises (how many cells, the worst three, ``margin_remedy``)
+      and ``out['margin_departed']`` lists every departed cell;
     * **pairing**: without the actuator's applied-command echo, at most
       ``max_uncertain_percent`` of the pairs inferred near a cycle boundary;
     * **margin data**: measurements up to at least ``min_margin_fraction``
@@ -547,22 +554,28 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
     # the (amplitude, frequency) whose used measurement is a re-measurement
     out["margin_remeasured"] = sorted(_margin_key(r.segment) for r in used_margins
                                       if first_of[_margin_key(r.segment)] is not r)
+    out["margin_departed"] = []
     if departed:
         runs = {_margin_key(r.segment): 0 for r in departed}
         for r in ident.results:
             if r.segment.kind == "margin" and _margin_key(r.segment) in runs:
                 runs[_margin_key(r.segment)] += 1
+        # details in the JSON (checks.margin_departed), a summary in the refusal
+        out["margin_departed"] = [
+            {"amplitude": r.segment.amplitude, "frequency_hz": r.segment.frequency_hz,
+             "departures": r.disturbed, "measurements": runs[_margin_key(r.segment)]}
+            for r in sorted(departed, key=lambda r: (-r.disturbed, -r.segment.frequency_hz))]
+        worst = out["margin_departed"][:3]
+        f_all = [d["frequency_hz"] for d in out["margin_departed"]]
+        n_cells = len(used_margins)
         problems.append(
-            "margin runs off the plan: the applied commands departed from the plan (held, "
-            "skipped or estimated by the actuator) in "
-            + ", ".join(f"A={r.segment.amplitude:g} f={r.segment.frequency_hz:g} Hz ({r.disturbed}"
-                        f" in the best of {runs[_margin_key(r.segment)]} measurements)"
-                        for r in departed)
-            + f" (limit {max_margin_departures}) -- near the resonance one such command can move "
-            "the stability margins the design rests on (one skipped command wrote an unstable "
-            "design for the piezo at 250 Hz); rerun on a quieter machine (or with --rt-priority), "
-            "allow more --margin-retries, lower the rate, or accept the least disturbed "
-            "measurements with --max-margin-departures N at that risk")
+            f"margin runs off the plan: {len(departed)} of {n_cells} margin cells "
+            f"({min(f_all):g}-{max(f_all):g} Hz) departed from the plan in every measurement "
+            f"(limit {max_margin_departures} departures; worst "
+            + ", ".join(f"A={d['amplitude']:g} f={d['frequency_hz']:g} Hz: {d['departures']} "
+                        f"(best of {d['measurements']} measurements)" for d in worst)
+            + "; all in the JSON, checks.margin_departed) -- held, skipped or estimated "
+            f"commands near the resonance move the stability margins; {margin_remedy}")
     st = ident.record.stats
     if st.get("paired"):
         unc = 100.0 * st.get("uncertain", 0) / st["paired"]
