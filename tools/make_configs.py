@@ -93,7 +93,6 @@ def design(preset: str, extra_delay_s: float | None = None, log=None):
     shipped; its margins if the mode is switched live to another phaser are
     checked and written into the notes.
     """
-    from phaser_ros.apps.identify import summary_dict
     from phaser_ros.core import actuator_id as ident_mod
     from phaser_ros.core.excitation import default_plan
 
@@ -116,7 +115,7 @@ def design(preset: str, extra_delay_s: float | None = None, log=None):
     config.notes.update(_switch_margins(config, ident, delay))
     rec = designs[config.notes["recommended_mode"]]
     rec.notes["ros_extra_loop_delay_s"] = delay
-    text = json.dumps(summary_dict(ident, checks, rec, model), indent=1) + "\n"
+    text = json.dumps(ident_mod.summary_dict(ident, checks, rec, model), indent=1) + "\n"
     return config, text
 
 

@@ -144,39 +144,15 @@ import numpy as np
 from ..bag.identification import read_bag
 from ..core.actuator_id import (MARGIN_REMEDY, ROS_EXTRA_DELAY_S, Identification,
                                 IdentificationError, analyse, check, design, fit_model,
-                                response_to_dict, simulate_plan)
+                                simulate_plan, summary_dict)
 from ..core.excitation import ExcitationPlan, custom_plan, default_plan, round_rate
-from ..jsonable import jsonable
 
-__all__ = ["summary_dict", "format_report", "make_plots", "main"]
+__all__ = ["format_report", "make_plots", "main"]
 
 
 # ---------------------------------------------------------------------------
 # outputs
 # ---------------------------------------------------------------------------
-def summary_dict(ident: Identification, checks: dict, config: Any = None, model: Any = None
-                 ) -> dict[str, Any]:
-    """What ``--json`` writes (and ``compare --config`` reads back)."""
-    out = {"source": ident.record.source, "plan": ident.plan.to_dict(),
-           "transport": ident.record.stats, "checks": checks,
-           "response": response_to_dict(ident.response),
-           "loop_response": response_to_dict(ident.loop_response),
-           "phase_std_deg": np.asarray(ident.phase_std_deg).tolist(),
-           "segments": [dict(index=r.segment.index, kind=r.segment.kind,
-                             amplitude=r.segment.amplitude, frequency_hz=r.segment.frequency_hz,
-                             gain=r.gain, phase_deg=r.phase_deg, phase_std_deg=r.phase_std_deg,
-                             expected=r.expected, received=r.received, held=r.held,
-                             drop_percent=100 * r.drop_fraction, departures=r.disturbed,
-                             used=r.used, t0_s=r.segment.t0_s, y_min=r.y_min, y_max=r.y_max)
-                        for r in ident.results]}
-    if config is not None:
-        out["config"] = config.to_ros_params("controller")["controller"]["ros__parameters"]
-        out["design_notes"] = config.notes
-    if model is not None:
-        out["preisach_model"] = model.to_dict()
-    return jsonable(out)
-
-
 def format_report(ident: Identification, checks: dict, config: Any = None) -> str:
     """Readable summary: the lag table, the flat band, the checks and the design."""
     resp = ident.response

@@ -16,7 +16,8 @@
 * :func:`offline_identification` -- a preset's plan run on the simulated
   transducer (the ROS run's reference);
 * :func:`response_to_dict` / :func:`response_from_dict` -- a
-  :class:`~phaser_ros.core.identification.FrequencyResponse` as JSON data.
+  :class:`~phaser_ros.core.identification.FrequencyResponse` as JSON data;
+  :func:`summary_dict` -- the whole identification (and its design) as JSON data.
 
 How the ROS run excites, times and pairs is told in :mod:`phaser_ros.apps.identify`.
 """
@@ -29,6 +30,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from ..jsonable import jsonable
 from .excitation import ExcitationPlan, ExcitationSegment, default_plan
 
 __all__ = [
@@ -50,6 +52,7 @@ __all__ = [
     "margin_runs_to_remeasure",
     "response_to_dict",
     "response_from_dict",
+    "summary_dict",
 ]
 
 
@@ -1015,3 +1018,27 @@ def response_from_dict(d: dict[str, Any] | None):
                              np.asarray(d["gain"], dtype=float),
                              np.asarray(d["phase_deg"], dtype=float),
                              float(d.get("fs_hz", 0.0)))
+
+
+def summary_dict(ident: Identification, checks: dict, config: Any = None, model: Any = None
+                 ) -> dict[str, Any]:
+    """The identification as JSON data: what ``phaser-ros identify --json`` writes (and
+    ``compare --config`` reads back), ``tools/make_configs.py`` too."""
+    out = {"source": ident.record.source, "plan": ident.plan.to_dict(),
+           "transport": ident.record.stats, "checks": checks,
+           "response": response_to_dict(ident.response),
+           "loop_response": response_to_dict(ident.loop_response),
+           "phase_std_deg": np.asarray(ident.phase_std_deg).tolist(),
+           "segments": [dict(index=r.segment.index, kind=r.segment.kind,
+                             amplitude=r.segment.amplitude, frequency_hz=r.segment.frequency_hz,
+                             gain=r.gain, phase_deg=r.phase_deg, phase_std_deg=r.phase_std_deg,
+                             expected=r.expected, received=r.received, held=r.held,
+                             drop_percent=100 * r.drop_fraction, departures=r.disturbed,
+                             used=r.used, t0_s=r.segment.t0_s, y_min=r.y_min, y_max=r.y_max)
+                        for r in ident.results]}
+    if config is not None:
+        out["config"] = config.to_ros_params("controller")["controller"]["ros__parameters"]
+        out["design_notes"] = config.notes
+    if model is not None:
+        out["preisach_model"] = model.to_dict()
+    return jsonable(out)
