@@ -322,14 +322,7 @@ def test_two_hosts_discover_each_other_with_the_range_unset(link, tmp_path, star
     controller = _node(link, "b", "controller", {"mode": "fixed"}, tmp_path, started, None, env)
     probe = _run_in(link, "b", "probe", ["-c", SUBNET_PROBE, str(TIMEOUT_S)], tmp_path, started,
                     env=env)
-    try:
-        probe.proc.wait(timeout=TIMEOUT_S + 30)
-    except subprocess.TimeoutExpired:
-        pass
-    out = probe.output()
-    lines = [x for x in out.splitlines() if x.startswith("RESULT ")]
-    assert lines, f"no result from the probe:\n{out[-3000:]}\n{actuator.output()[-2000:]}"
-    result = json.loads(lines[-1][len("RESULT "):])
+    result = _probe_result(probe, context=actuator.output()[-2000:])
     after = {side: link.counters(side) for side in "ab"}
     groups = {side: link.groups(side) for side in "ab"}
     for node in (actuator, controller):
@@ -362,17 +355,22 @@ def _start_graph(link: Link, placement: dict[str, str], domain_id: int, log_dir:
     return nodes, probe
 
 
-def _loops(nodes: list, probe: NodeProcess) -> list:
+def _probe_result(probe: NodeProcess, nodes: tuple = (), context: str = ""):
+    """The probe's last ``RESULT`` line (JSON), once it ended or timed out; ``nodes`` alive."""
     try:
         probe.proc.wait(timeout=TIMEOUT_S + 30)
     except subprocess.TimeoutExpired:
         pass
     out = probe.output()
     lines = [line for line in out.splitlines() if line.startswith("RESULT ")]
-    assert lines, f"no result from the probe:\n{out[-3000:]}"
+    assert lines, f"no result from the probe:\n{out[-3000:]}\n{context}"
     for n in nodes:
         assert n.alive(), f"{n.name} exited:\n{n.output()[-3000:]}"
     return json.loads(lines[-1][len("RESULT "):])
+
+
+def _loops(nodes: list, probe: NodeProcess) -> list:
+    return _probe_result(probe, tuple(nodes))
 
 
 def _steady(loops: list) -> dict[str, list[float]]:
