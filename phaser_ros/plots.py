@@ -198,7 +198,7 @@ def error_figure(title: str, closed: Sequence[Trace], open_loop: Trace | None = 
     else:
         top_gs = fig.add_gridspec(nrows, n, wspace=0.35, hspace=0.55,
                                   top=1.0 - 1.0 / fig.get_figheight(),
-                                  bottom=0.55 / fig.get_figheight(), left=0.085, right=0.98)
+                                  bottom=0.8 / fig.get_figheight(), left=0.085, right=0.98)
     shown = {id(tr): tr.e_shown for tr in panels}
     lim, top = error_scale([shown[id(tr)] for tr in closed])
     raw_top = max((float(np.nanmax(np.abs(tr.e))) for tr in closed if tr.e.size), default=0.0)
