@@ -141,7 +141,7 @@ from typing import Any
 
 import numpy as np
 
-from ..bag.identification import read_bag
+from ..bag.identification import read_bag, write_bag
 from ..core.actuator_id import (MARGIN_REMEDY, ROS_EXTRA_DELAY_S, Identification,
                                 IdentificationError, analyse, check, design, fit_model,
                                 simulate_plan, summary_dict)
@@ -562,7 +562,7 @@ def _run_on_ros(args, preset: str | None, plan: ExcitationPlan):
                            rest_command=args.rest_command, ramp_s=args.ramp_s,
                            stall_timeout_s=args.stall_timeout_s,
                            discovery_timeout_s=args.discovery_timeout_s,
-                           save_bag=args.save_bag, progress=not args.no_progress,
+                           progress=not args.no_progress,
                            margin_retries=args.margin_retries)
 
     def _terminate(signum, frame):  # SIGTERM: the same clean stop as Ctrl-C
@@ -571,7 +571,13 @@ def _run_on_ros(args, preset: str | None, plan: ExcitationPlan):
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
-        record = runner.run()
+        try:
+            record = runner.run()
+        finally:  # also after an abort: the bag shows what happened
+            if args.save_bag:
+                write_bag(args.save_bag, runner.sent, runner.disp, runner.applied,
+                          runner.labels, runner.topics, runner.frame_id)
+                print(f"wrote {args.save_bag}", file=sys.stderr)
         return runner.plan, record  # the plan as played: with its re-measured margin runs
     except IdentificationError as exc:
         raise _Exit(3 if runner.abort_reason else 2, str(exc)) from None

@@ -94,8 +94,6 @@ class RosIdentifier:
         Abort when no displacement arrives for this long (s).
     discovery_timeout_s : float
         Wait this long for the actuator (s).
-    save_bag : str or None
-        Write what was published and received to this rosbag2 directory.
     progress : bool
         Show the progress bar.
     margin_retries : int
@@ -108,7 +106,7 @@ class RosIdentifier:
                  displacement_topic: str = "displacement", applied_topic: str = "command_applied",
                  max_displacement: float | None = None, rest_command: float = 0.0,
                  ramp_s: float = 0.5, stall_timeout_s: float = 1.0,
-                 discovery_timeout_s: float = 20.0, save_bag: str | None = None,
+                 discovery_timeout_s: float = 20.0,
                  progress: bool = True, rest_probe_s: float = 0.5, node_name: str = "identify",
                  log=None, margin_retries: int = 3) -> None:
         if not (isinstance(margin_retries, int) and margin_retries >= 0):
@@ -125,7 +123,6 @@ class RosIdentifier:
         self.ramp_s = float(ramp_s)
         self.stall_timeout_s = float(stall_timeout_s)
         self.discovery_timeout_s = float(discovery_timeout_s)
-        self.save_bag = save_bag
         self.show_progress = progress
         self.rest_probe_s = float(rest_probe_s)
         self.node_name = node_name
@@ -140,6 +137,8 @@ class RosIdentifier:
         self.start_ns: int | None = None
         self.y_rest = math.nan
         self.frame_id = ""
+        #: the segment label of each plan segment (the command's frame_id), from the start
+        self.labels: dict[int, str] = {}
         self._last_rx = time.monotonic()
         self._ramp_from = 0.0
         self._ramp_t0: int | None = None
@@ -248,7 +247,7 @@ class RosIdentifier:
             if t_k - self._probe_t0 >= self.rest_probe_s * 1e9 and len(self.disp) > 10:
                 ys = [v for (_, _, v) in self.disp[self._probe_i0:]]
                 self.y_rest = float(np.median(ys)) if ys else math.nan
-                self._labels = {sg.index: segment_label(sg, target) for sg in self.plan.segments}
+                self.labels = {sg.index: segment_label(sg, target) for sg in self.plan.segments}
                 self._n = 0
                 self.start_ns = target
                 self.state = "running"
@@ -270,7 +269,7 @@ class RosIdentifier:
             else:
                 u, si = self.plan.command(tau)  # (0, -1) outside every segment
                 self._publish(self.rest_command + u, self.start_ns + tau_ns, si,
-                              self._labels.get(si, f"{LABEL_PREFIX}:rest"))
+                              self.labels.get(si, f"{LABEL_PREFIX}:rest"))
                 self._n += 1
                 return
         if state == "ramping":
@@ -368,8 +367,6 @@ class RosIdentifier:
                 self._applied_sub.destroy()
             node.destroy_node()
             rclpy.try_shutdown(context=ctx)
-            if self.save_bag:
-                self._write_bag()
         if interrupted and self.abort_reason is None:
             self.abort_reason = "interrupted (SIGINT)"
         record = self.record()
@@ -434,7 +431,7 @@ class RosIdentifier:
         self.remeasured.append([(s.amplitude, s.frequency_hz) for s in again])
         start_s = self._tau_ns(self._n) * 1e-9  # the excitation clock resumes at its next sample
         plan = with_repeats(self.plan, again, start_s)
-        labels = dict(self._labels)
+        labels = dict(self.labels)
         for seg in plan.segments[len(self.plan.segments):]:
             labels[seg.index] = segment_label(seg, self.start_ns)
         runs: dict[float, list[str]] = {}
@@ -443,7 +440,7 @@ class RosIdentifier:
         self.log("identify: re-measuring the margin runs whose commands departed from the plan: "
                  + "; ".join(f"A={a:g} at {', '.join(fs)} Hz" for a, fs in runs.items())
                  + f" (round {len(self.remeasured)} of at most {self.margin_retries})")
-        self._labels = labels
+        self.labels = labels
         self.plan = plan
         if self.state == "checking":
             self.state = "running"
@@ -468,51 +465,6 @@ class RosIdentifier:
                 time.sleep(0.01)
         except Exception as exc:  # noqa: BLE001 - shutting down anyway
             self.log(f"could not publish the rest command: {exc!r}")
-
-    def _write_bag(self) -> None:
-        """Write the run as a rosbag2 bag: what was published and received, as StampedScalar.
-
-        Rebuilt from the logs after the run (serialising 1000 messages a
-        second inside the callbacks would slow them down): the commands with
-        their target stamps and segment labels, timed by their publication;
-        displacement and applied-command echo with their stamps, timed by
-        their reception; the displacement's frame_id as received.
-        """
-        from rclpy.serialization import serialize_message
-        from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
-                                        QosReliability, QosTime)
-
-        from msg_defs.msg import StampedScalar
-        from ..bag.io import BagWriter, absolute_topic
-
-        inf = QosTime(9223372036, 854775807)
-        qos = Qos(QosHistory.KEEP_LAST, 1, QosReliability.BEST_EFFORT, QosDurability.VOLATILE,
-                  inf, inf, QosLiveliness.AUTOMATIC, inf, False)
-        labels = getattr(self, "_labels", {})
-        rows: list[tuple[int, int, bytes]] = []
-        msg = StampedScalar()
-
-        def ser(stamp: int, value: float, frame: str) -> bytes:
-            set_stamp(msg.header, stamp)
-            msg.header.frame_id = frame
-            msg.value = float(value)
-            return serialize_message(msg)
-
-        for t_pub, target, value, seg in self.sent:
-            rows.append((t_pub, 0, ser(target, value, labels.get(seg, f"{LABEL_PREFIX}:rest"))))
-        for stamp, rx, value in self.disp:
-            rows.append((rx, 1, ser(stamp, value, self.frame_id)))
-        for stamp, value, rx in self.applied:
-            rows.append((rx, 2, ser(stamp, value, self.frame_id)))
-        rows.sort(key=lambda r: r[0])
-        with BagWriter(self.save_bag) as bag:
-            used = {k for _, k, _ in rows}
-            for k, name in enumerate(self.topics):
-                if k in used:
-                    bag.add_topic(absolute_topic(name), "msg_defs/msg/StampedScalar", [qos])
-            for ts, k, data in rows:
-                bag.write(absolute_topic(self.topics[k]), ts, data)
-        self.log(f"wrote {self.save_bag}")
 
     # ------------------------------------------------------------- pairing
     def record(self) -> Record:
