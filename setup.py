@@ -99,6 +99,8 @@ setup(
             "controller = phaser_ros.nodes.controller:main",
             "monitor = phaser_ros.nodes.monitor:main",
             "setpoint = phaser_ros.nodes.setpoint:main",
+            "multi_actuator = phaser_ros.nodes.multi_actuator:main",
+            "multi_controller = phaser_ros.nodes.multi_controller:main",
         ],
         # actuator drivers by name (phaser_ros.drivers); a lab's package adds its own here
         "phaser_ros.drivers": [

@@ -13,6 +13,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/StampedScalar.msg"
   "msg/ControllerState.msg"
   "msg/HysteresisMetrics.msg"
+  "msg/ChannelValues.msg"
   DEPENDENCIES std_msgs
 )
 

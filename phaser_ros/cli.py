@@ -8,7 +8,8 @@ Sub-commands
 reproduce   the paper's two experiments offline (no ROS)
 demo        the closed-loop demo over ROS 2 (actuator, controller, monitor,
             setpoint as separate processes)
-node NAME   run one node (actuator, controller, monitor, setpoint) with
+node NAME   run one node (actuator, controller, monitor, setpoint, multi_actuator,
+            multi_controller) with
             ``--ros-args ...`` passed through
 """
 
@@ -41,6 +42,8 @@ NODES: dict[str, str] = {
     "controller": "phaser_ros.nodes.controller",
     "monitor": "phaser_ros.nodes.monitor",
     "setpoint": "phaser_ros.nodes.setpoint",
+    "multi_actuator": "phaser_ros.nodes.multi_actuator",
+    "multi_controller": "phaser_ros.nodes.multi_controller",
 }
 
 

@@ -52,6 +52,7 @@ __all__ = [
     "Transducer",
     "PresetInfo",
     "PRESETS",
+    "vary_params",
     "make_transducer",
 ]
 
@@ -596,8 +597,78 @@ PRESETS: dict[str, PresetInfo] = {
 """Transducer presets; see :class:`PresetInfo` and :func:`make_transducer`."""
 
 
+#: relative spread of the Preisach parameters drawn by ``make_transducer(weights_seed=...)``
+WEIGHTS_SPREAD = 0.25
+
+
+def _scaled(value, factor: float):
+    """``value`` (a number or a tuple of numbers) times ``factor``."""
+    if isinstance(value, (tuple, list)):
+        return tuple(factor * v for v in value)
+    return factor * value
+
+
+def vary_params(params: dict[str, Any], gain: float = 1.0,
+                weights_seed: int | None = None) -> dict[str, Any]:
+    """A preset's plant parameters with the output scaled and the Preisach weights varied.
+
+    Parameters
+    ----------
+    params : dict
+        A preset's ``PresetInfo.params`` (not modified).
+    gain : float
+        Output gain (output units per preset output unit), > 0: the
+        hysteresis weight, the linear gain, the output saturation and the
+        offset are multiplied by it, so the plant's output is ``gain`` times
+        the preset's for every input.
+    weights_seed : int, optional
+        Seed (``numpy.random.default_rng``) of a draw that multiplies each
+        Gaussian Everett part's ``weight``, ``spread`` and
+        ``coercivity_scale`` by independent factors uniform in
+        ``[1 - WEIGHTS_SPREAD, 1 + WEIGHTS_SPREAD]``: a plant of the same
+        kind whose hysteresis differs (another channel, another unit);
+        ``None`` = the preset's weights.
+
+    Returns
+    -------
+    dict
+        The new parameters.
+
+    Raises
+    ------
+    ValueError
+        ``gain`` not finite and > 0, ``weights_seed`` negative.
+    """
+    gain = finite("gain", gain)
+    if not gain > 0.0:
+        raise ValueError(f"gain must be > 0, got {gain!r}")
+    if weights_seed is not None and (int(weights_seed) != weights_seed or weights_seed < 0):
+        raise ValueError(f"weights_seed must be an integer >= 0 or None, got {weights_seed!r}")
+    out = dict(params)
+    parts = [params["everett"]] if isinstance(params["everett"], dict) else list(params["everett"])
+    rng = None if weights_seed is None else np.random.default_rng(int(weights_seed))
+    new_parts = []
+    for part in parts:
+        part = dict(part)
+        if rng is not None:
+            for key in ("weight", "spread", "coercivity_scale"):
+                if key in part:
+                    part[key] = _scaled(part[key], float(rng.uniform(1.0 - WEIGHTS_SPREAD,
+                                                                     1.0 + WEIGHTS_SPREAD)))
+        part["weight"] = gain * part["weight"]
+        new_parts.append(part)
+    out["everett"] = new_parts[0] if isinstance(params["everett"], dict) else new_parts
+    out["linear_gain"] = gain * params["linear_gain"]
+    if params.get("output_saturation") is not None:
+        out["output_saturation"] = _scaled(params["output_saturation"], gain)
+    if "offset" in params:
+        out["offset"] = gain * params["offset"]
+    return out
+
+
 def make_transducer(name: str, fs_hz: float | None = None, noise_std: float | None = None,
-                    seed: int | None = None) -> Transducer:
+                    seed: int | None = None, gain: float = 1.0,
+                    weights_seed: int | None = None) -> Transducer:
     """Build a preset transducer.
 
     Parameters
@@ -610,6 +681,10 @@ def make_transducer(name: str, fs_hz: float | None = None, noise_std: float | No
         Sensor noise (output units); default the preset's ``noise_std``.
     seed : int, optional
         Noise seed.
+    gain : float
+        Output gain, > 0 (:func:`vary_params`); 1 = the preset.
+    weights_seed : int, optional
+        Seed of varied Preisach weights (:func:`vary_params`); None = the preset's.
 
     Returns
     -------
@@ -622,4 +697,7 @@ def make_transducer(name: str, fs_hz: float | None = None, noise_std: float | No
     if fs <= 0.0:
         raise ValueError(f"fs_hz must be > 0, got {fs!r}")
     ns = info.noise_std if noise_std is None else finite("noise_std", noise_std)
-    return _build(name, info.params, fs, ns, seed)
+    params = info.params
+    if gain != 1.0 or weights_seed is not None:
+        params = vary_params(params, gain, weights_seed)
+    return _build(name, params, fs, ns, seed)

@@ -52,6 +52,11 @@ class DirectSubscription:
         Take flat message types as bytes and decode them into records (the
         module docstring); False, or a type :class:`CdrReader` refuses:
         take messages.
+    decoder : callable(bytes) -> object, optional
+        Take the samples as CDR bytes and decode them with this function
+        instead (a ``ValueError`` from it: counted in ``undecodable``,
+        skipped); for a type :class:`CdrReader` does not cover
+        (:func:`phaser_ros.ros.channels.read_channel_values`).
 
     Attributes
     ----------
@@ -59,11 +64,12 @@ class DirectSubscription:
         Samples skipped because their bytes did not decode.
     """
 
-    def __init__(self, node, msg_type, topic: str, qos: QoSProfile, decode: bool = True) -> None:
+    def __init__(self, node, msg_type, topic: str, qos: QoSProfile, decode: bool = True,
+                 decoder=None) -> None:
         check_for_type_support(msg_type)
         self.msg_type = msg_type
-        self._record = None
-        if decode:
+        self._record = decoder
+        if decode and decoder is None:
             try:
                 self._record = CdrReader(msg_type).record
             except ValueError:
