@@ -30,7 +30,8 @@ def _comment(entity) -> str:
     return " ".join(entity.annotations.get("comment", []))
 
 
-@pytest.mark.parametrize("name", ["StampedScalar", "ControllerState", "HysteresisMetrics"])
+@pytest.mark.parametrize("name", ["StampedScalar", "ControllerState", "HysteresisMetrics",
+                                  "ChannelValues"])
 def test_every_float_field_states_its_unit(name):
     spec = _spec(name)
     header = _comment(spec)

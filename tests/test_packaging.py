@@ -33,13 +33,14 @@ import pytest
 
 from conftest import REPO, ros_env
 
-NODES = ("actuator", "controller", "monitor", "setpoint")
+NODES = ("actuator", "controller", "monitor", "setpoint", "multi_actuator", "multi_controller")
 READY_MARK = "ROS_AUTOMATIC_DISCOVERY_RANGE="  # logged by every node once constructed
 EXECUTABLES = NODES  # in lib/phaser_ros; the phaser-ros tool is in bin/
 
 HEADER = "std_msgs/Header"
 EXPECTED_FIELDS = {
     "StampedScalar": {"header": HEADER, "value": "double"},
+    "ChannelValues": {"header": HEADER, "values": "sequence<double>"},
     "ControllerState": {
         "header": HEADER,
         "reference": "double",
@@ -114,6 +115,8 @@ def test_msg_defs_round_trip_through_cdr(name):
             setattr(msg, field, True)
         elif kind == "string":
             setattr(msg, field, "variable")
+        elif kind == "sequence<double>":
+            setattr(msg, field, [0.125, -2.5, 3.0])
     back = deserialize_message(serialize_message(msg), cls)
     assert back == msg
 
