@@ -1,6 +1,8 @@
 """Controller loop benchmark: the fixed-rate loop thread against a ``create_timer`` baseline.
 
 ``phaser-ros bench loop [--rate-hz 1000] [--seconds 20] [--json FILE]``
+(``--channels N ...``: the channel scaling benchmark instead,
+:mod:`phaser_ros.apps.bench.channels`)
 starts the actuator, the monitor and a setpoint generator as separate
 processes on a private ROS domain, then closes the loop twice over ROS 2, one
 phase after the other (never both at once), against the same actuator
@@ -815,6 +817,12 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                          "the actuator's address, for unicast discovery across the link")
     ap.add_argument("--actuator-static-peers", metavar="ADDRS", default=None,
                     help="ROS_STATIC_PEERS of the actuator: this side's address")
+    ap.add_argument("--channels", type=int, nargs="+", metavar="N", default=None,
+                    help="channel scaling instead (phaser_ros.apps.bench.channels): for each N, "
+                         "one multi_actuator + multi_controller pair with N channels, and N "
+                         "single-channel pairs for N <= --separate-max")
+    ap.add_argument("--separate-max", type=int, default=3,
+                    help="--channels: the largest N also run as N separate process pairs")
     args = ap.parse_args(argv)
     if not (math.isfinite(args.rate_hz) and args.rate_hz > 0):
         ap.error(f"--rate-hz must be > 0, got {args.rate_hz!r}")
@@ -836,6 +844,10 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     act_env = child_env(args.domain_id, {"ROS_STATIC_PEERS": args.actuator_static_peers}
                         if args.actuator_static_peers else None)
     act_prefix = ("ip", "netns", "exec", args.actuator_netns) if args.actuator_netns else ()
+    if args.channels:
+        from .channels import main_channels
+
+        return main_channels(args, env, log_dir, command, info)
 
     import rclpy
     from rclpy.signals import SignalHandlerOptions
