@@ -33,6 +33,8 @@ import yaml
 from conftest import REPO, ros_env
 
 NODES = ("actuator", "controller", "monitor", "setpoint")
+#: every executable of the package: the launched nodes and the multi-channel ones
+EXECUTABLES = NODES + ("multi_actuator", "multi_controller")
 INSTALLER = REPO / "tools" / "install_ament_layout.py"
 
 # rosdep keys of the non-ROS Python modules the code imports; every other
@@ -276,11 +278,11 @@ def test_license_file_is_the_apache_2_text_package_xml_names():
 
 
 def test_ros2_pkg_executables_lists_the_nodes_in_an_installed_prefix(laid_out):
-    assert ros2pkg_executables("phaser_ros") == sorted(NODES)
+    assert ros2pkg_executables("phaser_ros") == sorted(EXECUTABLES)
 
 
 def test_ros2_pkg_executables_lists_the_nodes_in_the_venv():
-    assert ros2pkg_executables("phaser_ros") == sorted(NODES)
+    assert ros2pkg_executables("phaser_ros") == sorted(EXECUTABLES)
 
 
 def _env_module_text() -> str:

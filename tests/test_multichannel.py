@@ -413,3 +413,33 @@ def test_lifecycle_leaves_every_channel_at_its_safe_command_when_inactive(
         assert _state(probe, act) == "unconfigured"
         assert _set_state(probe, act, "configure") and _set_state(probe, act, "activate")
         probe.wait_for(commanded, 60.0, "the loops closed again after cleanup, configure")
+
+
+# ------------------------------------------------------------------ the benchmark
+@pytest.mark.timeout(300)
+def test_bench_loop_channels_smoke(tmp_path, ros_domain_id):
+    """bench loop --channels 2 --separate-max 2 --seconds 2: both layouts, every key, sane values."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from phaser_ros.apps.bench.channels import LAYOUT_KEYS
+
+    out = tmp_path / "channels.json"
+    cmd = [sys.executable, str(conftest.REPO / "bench" / "loop.py"), "--channels", "2",
+           "--separate-max", "2", "--seconds", "2", "--warmup-s", "0.5", "--json", str(out),
+           "--domain-id", str(ros_domain_id), "--log-dir", str(tmp_path / "logs")]
+    proc = subprocess.run(cmd, env=conftest.ros_env(), capture_output=True, text=True,
+                          timeout=280)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    rows = json.loads(out.read_text())["results"]
+    assert [(r["channels"], r["layout"], r["processes"]) for r in rows] == [
+        (2, "multi", 2), (2, "separate", 4)]
+    for r in rows:
+        assert set(LAYOUT_KEYS) <= set(r), r
+        assert r["rate_hz"] > 0 and isinstance(r["skipped"], int) and r["skipped"] >= 0
+        assert 0.0 < r["latency_p50_us"] and r["period_p99_us"] > 0
+        for key in ("cpu_controller_percent", "cpu_actuator_percent"):
+            assert 0.0 < r[key] < 100.0 * (os.cpu_count() or 1), (key, r)
+    assert "| 2 | multi | 2 |" in proc.stdout and "| 2 | separate | 4 |" in proc.stdout

@@ -15,7 +15,7 @@ import sys
 
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
 
-NODES = ["actuator", "controller", "monitor", "setpoint"]
+NODES = ["actuator", "controller", "monitor", "multi_actuator", "multi_controller", "setpoint"]
 
 
 def main() -> int:

@@ -1,8 +1,9 @@
-"""The phaser_ros ROS 2 nodes: actuator, controller, monitor, setpoint.
+"""The phaser_ros ROS 2 nodes: actuator, controller, monitor, setpoint, and the
+multi-channel multi_actuator and multi_controller.
 
 Each module has ``main(args=None)`` (``ros2 run phaser_ros <name>``, or
 ``python -m phaser_ros.nodes.<name>``); the nodes are thin adapters over
 :mod:`phaser_ros.core`.
 """
 
-__all__ = ["actuator", "controller", "monitor", "setpoint"]
+__all__ = ["actuator", "controller", "monitor", "setpoint", "multi_actuator", "multi_controller"]
