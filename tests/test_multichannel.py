@@ -73,7 +73,9 @@ PLANTS = {"x": dict(gain=1.0, weights_seed=-1), "y": dict(gain=1.3, weights_seed
           "z": dict(gain=0.8, weights_seed=2)}
 MODES = {"x": {}, "y": {"mode": "fixed", "angle_deg": 3.0},
          "z": {"mode": "gain_only", "loop_gain": 10.0}}
-SAFE = {"x": 0.1, "y": 0.2, "z": -0.15}  # the lifecycle test's actuator safe commands
+#: the actuator's safe commands: far from every command the loops settle at for the test's
+#: setpoints (|u| < 1.5), so "applying the controller's commands" is told from "safe"
+SAFE = {"x": -2.0, "y": 2.5, "z": -3.0}
 
 
 def _config(**changes) -> ControllerConfig:
@@ -392,7 +394,11 @@ def test_lifecycle_leaves_every_channel_at_its_safe_command_when_inactive(
             last = applied.items[-50:]
             return len(last) == 50 and all(abs(v[i] - safe[i]) > 0.05 for _, v in last
                                            for i in range(3))
-        probe.wait_for(commanded, 60.0, "the controller's commands applied on every channel")
+        try:
+            probe.wait_for(commanded, 60.0, "the controller's commands applied on every channel")
+        except TimeoutError as exc:
+            raise AssertionError(f"{exc}: {len(applied)} applied, last {applied.items[-3:]}; "
+                                 f"{len(commands)} commands, last {commands.items[-3:]}") from None
 
         assert _set_state(probe, act, "deactivate")
         t_reply = probe.node.get_clock().now().nanoseconds
@@ -443,3 +449,72 @@ def test_bench_loop_channels_smoke(tmp_path, ros_domain_id):
         for key in ("cpu_controller_percent", "cpu_actuator_percent"):
             assert 0.0 < r[key] < 100.0 * (os.cpu_count() or 1), (key, r)
     assert "| 2 | multi | 2 |" in proc.stdout and "| 2 | separate | 4 |" in proc.stdout
+
+
+# ------------------------------------------------- per-channel stale sensor, parameters
+def test_a_stale_sensor_on_one_channel_is_that_channels_alone(spawn_node, tmp_path):
+    """This probe stands in for the actuator (a real publisher of ``displacement``): y's
+    value NaN in every sample -> y's feedback goes stale, y holds, then commands its own
+    safe command (ERROR in its diagnostics); x and z keep closing their loops."""
+    ns = "/mcstale"
+    # x and z: a feedback timeout of 1 s, so that this Python publisher's own pauses (a
+    # loaded machine) are not what is tested; y: the default 0.05 s (its values are NaN)
+    path = _params_file(tmp_path, controller_extra='    feedback_wait_us: 0.0\n'
+                        '    "y": {safe_command: 0.3, stale_hold_s: 0.2}\n'
+                        '    "x": {displacement_timeout_s: 1.0}\n'
+                        '    "z": {displacement_timeout_s: 1.0}')
+    spawn_node("multi_controller", "--params-file", path, "-r", f"__ns:={ns}")
+    with RosProbe("test_multichannel_stale") as probe:
+        diags = probe.diagnostics()
+        cmds = probe.record(ChannelValues, f"{ns}/command", CONTROL_QOS, _values)
+        disp = probe.publisher(ChannelValues, f"{ns}/displacement", CONTROL_QOS)
+        sp = {ch: probe.publisher(Float64, f"{ns}/{ch}/setpoint", SETPOINT_QOS)
+              for ch in CHANNELS}
+        name = "multi_controller: channel {}"
+        probe.wait_for(lambda: diags.level(name.format("z")) is not None, START_S,
+                       "the controller's channel diagnostics")
+
+        def feed(values, done):
+            def step():
+                for ch in CHANNELS:
+                    sp[ch].publish(Float64(data=0.5))
+                for _ in range(20):  # ~200 Hz
+                    disp.publish(_stamped_msg(probe, values))
+                    probe.spin_for(0.005)
+                return done()
+            return step
+
+        def levels():
+            return tuple(diags.level(name.format(ch)) for ch in CHANNELS)
+        # every channel fresh first, then y's sensor NaN
+        probe.wait_for(feed((0.0, 0.0, 0.0), lambda: levels() == ("OK",) * 3), 60.0,
+                       "every channel on fresh feedback")
+
+        def y_safe():
+            last = cmds.items[-20:]
+            return (levels() == ("OK", "ERROR", "OK") and len(last) == 20
+                    and all(v[1] == 0.3 and v[0] > 0.3 and v[2] > 0.3 for _, v in last))
+        probe.wait_for(feed((0.0, math.nan, 0.0), y_safe), 60.0,
+                       "y at its safe command 0.3 on a NaN sensor, x and z closing their loops")
+        assert _count(diags, name.format("y"), "Stale events") >= 1
+        assert _count(diags, name.format("y"), "Non-finite displacements") > 0
+        assert _count(diags, name.format("x"), "Non-finite displacements") == 0
+        assert _count(diags, name.format("x"), "Stale events") == 0
+
+
+def test_channel_parameters_live_and_refused(graph):
+    probe, diags, disp, sp, stamped, _ = graph
+    node = "/multi_controller"
+    ok = probe.client.set_parameters(node, {"y.safe_command": 0.125})
+    assert ok[0].successful, ok[0].reason
+    probe.wait_for(lambda: diags.value("multi_controller: channel y", "Safe command") == "0.125",
+                   10.0, "y's new safe command in force")
+    assert diags.value("multi_controller: channel x", "Safe command") == "0"
+    refused = probe.client.set_parameters(node, {"x.loop_gain": 5.0})
+    assert not refused[0].successful and "unconfigured" in refused[0].reason
+    out_of_limits = probe.client.set_parameters(node, {"z.safe_command": 99.0})
+    assert not out_of_limits[0].successful and "command_max" in out_of_limits[0].reason
+    read_only = probe.client.set_parameters(node, {"channels": ["x"]})
+    assert not read_only[0].successful
+    assert probe.client.get_parameters(node, ["x.loop_gain", "z.loop_gain"]) == {
+        "x.loop_gain": defaults.CONTROLLER["loop_gain"], "z.loop_gain": 10.0}
