@@ -518,3 +518,19 @@ def test_channel_parameters_live_and_refused(graph):
     assert not read_only[0].successful
     assert probe.client.get_parameters(node, ["x.loop_gain", "z.loop_gain"]) == {
         "x.loop_gain": defaults.CONTROLLER["loop_gain"], "z.loop_gain": 10.0}
+
+
+@pytest.mark.parametrize("node, args, words", [
+    ("multi_controller", ("-p", 'channels:=["x", "x"]'), ("listed more than once",)),
+    ("multi_actuator", ("-p", 'channels:=["x", "1a"]'), ("not a ROS name token",)),
+    ("multi_actuator", ("-p", 'channels:=["a", "b"]', "-p", "b.preset:=sma"),
+     ("different rates", "set rate_hz")),
+])
+def test_contradicting_read_only_channel_parameters_end_the_node_at_start(spawn_node, node,
+                                                                          args, words):
+    """Read-only parameters no configure can fix: exit code 2 with the reason, as the
+    single-channel nodes' contradicting read-only parameters."""
+    proc = spawn_node(node, *args)
+    proc.proc.wait(timeout=START_S)
+    assert proc.proc.returncode == 2, proc.output()[-2000:]
+    assert all(w in proc.output() for w in words), proc.output()[-2000:]
