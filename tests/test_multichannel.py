@@ -30,6 +30,14 @@ every wait is "until, at most"):
   channels take their new setpoints and track them;
 * messages of the wrong length (``command``, ``setpoint_stamped``) are
   refused and counted, and the nodes go on closing the loops;
+* per channel, live: a supervisory parameter (``y.safe_command``) is in force
+  at once; a design change (``x.mode``, ``x.loop_gain``) is designed in the
+  worker and swapped in for x alone, the loops still tracking; crossed band
+  edges and a safe command beyond ``command_max`` are refused with the
+  reason, ``channels`` is read-only;
+* a stale sensor on one channel (NaN values): that channel holds, then
+  commands its own safe command; the others close their loops;
+* contradicting read-only channel parameters end the node at start (exit 2);
 * lifecycle: an unconfigured actuator publishes nothing; configured
   (inactive) every channel is at its own safe command; active it applies
   the controller's commands; deactivated every ``command_applied`` after the
@@ -510,14 +518,27 @@ def test_channel_parameters_live_and_refused(graph):
     probe.wait_for(lambda: diags.value("multi_controller: channel y", "Safe command") == "0.125",
                    10.0, "y's new safe command in force")
     assert diags.value("multi_controller: channel x", "Safe command") == "0"
-    refused = probe.client.set_parameters(node, {"x.loop_gain": 5.0})
-    assert not refused[0].successful and "unconfigured" in refused[0].reason
+    # a design change: accepted, designed in the worker, swapped in; the others untouched
+    live = probe.client.set_parameters(node, {"x.mode": "fixed", "x.loop_gain": 12.0})
+    assert all(r.successful for r in live), [r.reason for r in live]
+    xname = "multi_controller: channel x"
+    probe.wait_for(lambda: diags.value(xname, "Mode") == "fixed"
+                   and diags.value(xname, "Loop gain") == "12"
+                   and "in force" in (diags.value(xname, "Last live design") or ""), 120.0,
+                   "x's new design in force")
+    assert diags.value("multi_controller: channel y", "Mode") == "fixed"
+    assert diags.value("multi_controller: channel z", "Mode") == "gain_only"
+    targets = (0.6, -0.2, 0.4)
+    _drive(probe, disp, lambda: stamped.publish(_stamped_msg(probe, targets)), targets,
+           "every channel tracking after x's live redesign")
+    crossed = probe.client.set_parameters(node, {"x.band_hz": [10.0, 1.0]})
+    assert not crossed[0].successful and "channel x" in crossed[0].reason, crossed[0].reason
     out_of_limits = probe.client.set_parameters(node, {"z.safe_command": 99.0})
     assert not out_of_limits[0].successful and "command_max" in out_of_limits[0].reason
     read_only = probe.client.set_parameters(node, {"channels": ["x"]})
     assert not read_only[0].successful
     assert probe.client.get_parameters(node, ["x.loop_gain", "z.loop_gain"]) == {
-        "x.loop_gain": defaults.CONTROLLER["loop_gain"], "z.loop_gain": 10.0}
+        "x.loop_gain": 12.0, "z.loop_gain": 10.0}
 
 
 @pytest.mark.parametrize("node, args, words", [

@@ -54,11 +54,15 @@ channel's command in force follows the actuator's ``command_applied``;
 ``activate`` closes every loop bumplessly from that command;
 ``deactivate`` opens them (the actuator applies its safe commands after its
 ``command_timeout_s``); ``cleanup`` / ``shutdown`` stop the loop.
-Live changes: the supervisory per-channel parameters (limits, safe command,
-timeouts) apply at once; a channel's design parameters can be changed while
-the node is unconfigured (``cleanup``, set, ``configure``) and are refused
-with that reason while it is configured -- the single-channel node's live
-redesign in a worker process is not here yet.
+Live changes, as the single-channel node: the supervisory per-channel
+parameters (limits, safe command, timeouts) apply at once; a change of a
+channel's design parameters is validated in the on-set callback (refused
+with the reason), then that channel's new controller is designed in a worker
+process (:mod:`phaser_ros.ros.design_worker`; one design at a time, the
+channels' requests queued, a newer request for a channel replacing its
+queued one) and swapped in bumplessly at the next cycle; the running
+controller stays in force meanwhile. A design that fails is logged, shown in
+the channel's diagnostics (WARN) and its parameters are set back.
 """
 
 from __future__ import annotations
@@ -67,6 +71,7 @@ import math
 import sys
 import time
 
+from rclpy.parameter import Parameter
 from std_msgs.msg import Float64
 from std_srvs.srv import SetBool
 
@@ -88,6 +93,7 @@ from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, SETPOINT_STREAM_QOS
 from phaser_ros.ros.runtime import executor_name, now_ns, realtime_thread, run_node
 
 from .controller import CONTROLLER_PARAMETERS, NODE_PARAMETERS as _SINGLE_NODE, validate_config
+from .controller import _as_parameter
 
 __all__ = ["MultiControllerNode", "NODE_PARAMETERS", "CHANNEL_PARAMETERS", "main"]
 
@@ -171,6 +177,12 @@ class MultiControllerNode(PhaserNode):
         self._active = False
         self.malformed: dict[str, int] = {"displacement": 0, "command_applied": 0,
                                           "setpoint_stamped": 0}
+        #: live redesigns: queued (channel, config, names), the one building
+        #: (generation, channel, config, names, t0), the last outcome per channel
+        self._queue: list[tuple[str, object, list[str]]] = []
+        self._building = None
+        self.design_outcome: dict[str, str] = {}
+        self._poll_timer = None
         self.start_diagnostics(p["diagnostics_period_s"])
         self._constructing = True
         self.autostart()
@@ -257,6 +269,11 @@ class MultiControllerNode(PhaserNode):
         for i, c in enumerate(self.ch):
             self.updater.add(FunctionCheck(
                 f"channel {c.name}", lambda stat, now, i=i: self._channel_status(i, stat, now)))
+        self._queue = []
+        self._building = None
+        self.design_outcome = {}
+        if self._poll_timer is None:  # created once and kept (events executor, rclpy 7.1)
+            self._poll_timer = self.create_timer(0.05, self._poll_build)
         self.params.live = True
         self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
                         rt_priority=p["rt_priority"], cpu=p["loop_cpu"], phase_us=p["phase_us"],
@@ -285,6 +302,8 @@ class MultiControllerNode(PhaserNode):
         self.params.live = False
         ended = self.stop_loop()
         self._worker.close()
+        self._queue = []
+        self._building = None
         if ended:
             for sub in (self._disp_sub, self._applied_sub, self._sps_sub, *self._sp_subs):
                 if sub is not None:
@@ -307,31 +326,34 @@ class MultiControllerNode(PhaserNode):
 
     # ------------------------------------------------------------- parameters
     def _build(self, values: dict, changed: set):
-        touched = set()
+        """Cross-check the changed channels; a design change: validate its new config (fast;
+        the design itself is made in the worker, :meth:`_apply`)."""
+        touched: dict[str, tuple[object | None, list[str]]] = {}
         for name in changed:
             split = split_channel_name(name)
             if split is None:
                 continue
             ch, pname = split
-            if pname in DESIGN_NAMES:
-                raise ValueError(f"{name}: a channel's design parameters change while the node "
-                                 "is unconfigured (cleanup, set, configure); live redesign is "
-                                 "not implemented in multi_controller")
-            touched.add(ch)
-        for ch in touched:
+            design, names = touched.get(ch, (None, []))
+            names.append(name)
+            touched[ch] = (design or (pname in DESIGN_NAMES), names)
+        out = {}
+        for ch, (design, names) in touched.items():
             v = channel_values(values, ch, _CHANNEL_NAMES)
+            cfg = self._channel_config(values, ch) if design else \
+                self.configs[self.channels.index(ch)]
             if not v["setpoint_min"] < v["setpoint_max"]:
                 raise ValueError(f"{ch}.setpoint_min {v['setpoint_min']!r} must be < "
                                  f"{ch}.setpoint_max {v['setpoint_max']!r}")
-            cfg = self.configs[self.channels.index(ch)]
             if not cfg.command_min <= v["safe_command"] <= cfg.command_max:
                 raise ValueError(f"{ch}.safe_command {v['safe_command']!r} outside "
                                  f"[command_min, command_max] = [{cfg.command_min!r}, "
                                  f"{cfg.command_max!r}]")
-        return touched
+            out[ch] = (cfg if design else None, sorted(names))
+        return out
 
     def _apply(self, touched, values: dict, changed: set) -> None:
-        for ch in touched or ():
+        for ch, (cfg, names) in (touched or {}).items():
             i = self.channels.index(ch)
             c = self.ch[i]
             c.values = v = channel_values(values, ch, _CHANNEL_NAMES)
@@ -340,6 +362,54 @@ class MultiControllerNode(PhaserNode):
                 safe_command=v["safe_command"], displacement_timeout_s=v["displacement_timeout_s"],
                 reference_timeout_s=v["reference_timeout_s"],
                 reference_action=v["reference_timeout_action"], stale_hold_s=v["stale_hold_s"])
+            if cfg is None:
+                continue
+            self._queue = [q for q in self._queue if q[0] != ch]  # the newest request wins
+            if cfg == self.configs[i] and (self._building is None or self._building[1] != ch):
+                continue  # back to the running design: nothing to build
+            self._queue.append((ch, cfg, names))
+            self.get_logger().info(f"channel {ch}: parameters {names} changed: designing its "
+                                   "new controller in a worker process (the running one stays "
+                                   "in force until it is ready)")
+        self._next_build()
+
+    def _next_build(self) -> None:
+        if self._building is not None or not self._queue:
+            return
+        ch, cfg, names = self._queue.pop(0)
+        self._building = (self._worker.submit(cfg), ch, cfg, names, monotonic())
+
+    def _poll_build(self) -> None:
+        """Executor timer: swap in a finished channel design (bumplessly), or revert a failed one."""
+        building = self._building
+        if building is None or self.loops is None:
+            return
+        r = self._worker.result()
+        if r is None or r.generation != building[0]:
+            return
+        _gen, ch, cfg, names, _t0 = building
+        self._building = None
+        i = self.channels.index(ch)
+        if r.error:
+            self.design_outcome[ch] = (f"design for parameters {names} failed ({r.error}); "
+                                       "parameters set back to the running controller's")
+            self.get_logger().error(f"channel {ch}: " + self.design_outcome[ch])
+            running = self.configs[i]
+            back = [Parameter(f"{ch}.{n}", value=_as_parameter(n, getattr(running, n)))
+                    for n in DESIGN_NAMES if getattr(running, n) != getattr(cfg, n)]
+            if back:
+                result = self.set_parameters_atomically(back)
+                if not result.successful:
+                    self.get_logger().error(f"channel {ch}: parameters not set back: "
+                                            f"{result.reason}")
+        else:
+            self.configs[i] = cfg
+            self.loops.supervisors[i].swap(r.controller)  # bumpless, at the next cycle
+            self.design_outcome[ch] = f"design for parameters {names} in force"
+            self.get_logger().info(f"channel {ch}: new {cfg.mode!r} controller for parameters "
+                                   f"{names} designed in {r.seconds:.2f} s, swapped in "
+                                   "bumplessly")
+        self._next_build()
 
     def _on_enable(self, request, response):
         on = bool(request.data)
@@ -530,6 +600,11 @@ class MultiControllerNode(PhaserNode):
         stat.add("Stale events", s.stale_events)
         stat.add("Stale cycles", s.stale_cycles)
         stat.add("Saturated cycles", s.saturated_cycles)
+        building = self._building
+        stat.add("Design in progress", "yes" if building is not None and building[1] == c.name
+                 else ("queued" if any(q[0] == c.name for q in self._queue) else "no"))
+        outcome = self.design_outcome.get(c.name, "")
+        stat.add("Last live design", outcome or "none")
         rejected = c.rejected_nonfinite + c.rejected_out_of_range + c.scheduled.refused
         if math.isinf(age):
             stat.summary(ERROR, f"no displacement: commanding safe value {s.safe_command:g}")
@@ -537,6 +612,8 @@ class MultiControllerNode(PhaserNode):
             stat.summary(ERROR, f"displacement stale for {age:.3f} s")
         elif rejected:
             stat.summary(WARN, f"{rejected} setpoint(s) refused so far")
+        elif "failed" in outcome:
+            stat.summary(WARN, outcome)
         else:
             stat.summary(OK, f"{cfg.mode}, loop {'closed' if s.enabled else 'open (held)'}")
 
