@@ -201,7 +201,8 @@ def test_channel_names_are_checked(names, match):
 
 
 # ------------------------------------------------------------------- over DDS
-def _params_file(tmp_path, actuator_extra: str = "", controller_extra: str = "") -> str:
+def _params_file(tmp_path, actuator_extra: str = "", controller_extra: str = "",
+                 controller: str = "multi_controller") -> str:
     """The three-axis parameter file (channel names quoted: YAML reads a bare y as true)."""
     # /**/: the sections apply in any namespace (the lifecycle test's nodes are in /mclc)
     lines = ["/**/multi_actuator:", "  ros__parameters:", '    channels: ["x", "y", "z"]',
@@ -211,7 +212,7 @@ def _params_file(tmp_path, actuator_extra: str = "", controller_extra: str = "")
         lines += [f'    "{ch}":', "      preset: piezo", f"      gain: {p['gain']}",
                   f"      weights_seed: {p['weights_seed']}",
                   f"      safe_command: {SAFE[ch]}"]
-    lines += [actuator_extra, "/**/multi_controller:", "  ros__parameters:",
+    lines += [actuator_extra, f"/**/{controller}:", "  ros__parameters:",
               '    channels: ["x", "y", "z"]']
     for ch in CHANNELS:
         lines += [f'    "{ch}":'] + [f"      {k}: {v}" for k, v in MODES[ch].items()]
@@ -309,7 +310,10 @@ def test_nan_on_one_channel_is_that_channels_alone(graph):
                    10.0, "y's NaN counted")
     assert _count(diags, name.format("x"), "Rejected setpoints non-finite") == 0
     assert _count(diags, name.format("z"), "Rejected setpoints non-finite") == 0
-    assert diags.level(name.format("y")) == "WARN"
+    # WARN in the report after the refusal (refusals since the last report), x never
+    probe.wait_for(lambda: ("multi_controller: channel y", "WARN") in
+                   {(n, lv) for n, lv, _ in diags.history}, 10.0, "y's WARN report")
+    assert ("multi_controller: channel x", "WARN") not in {(n, lv) for n, lv, _ in diags.history}
     # the per-channel topic: a NaN on y/setpoint is y's
     before = _count(diags, name.format("y"), "Rejected setpoints non-finite")
     sp["y"].publish(Float64(data=math.nan))
@@ -431,20 +435,29 @@ def test_lifecycle_leaves_every_channel_at_its_safe_command_when_inactive(
 
 # ------------------------------------------------------------------ the benchmark
 @pytest.mark.timeout(300)
-def test_bench_loop_channels_smoke(tmp_path, ros_domain_id):
-    """bench loop --channels 2 --separate-max 2 --seconds 2: both layouts, every key, sane values."""
+def test_bench_loop_channels_smoke(tmp_path):
+    """bench loop --channels 2 --separate-max 2 --seconds 2: both layouts, every key, sane values.
+
+    On a domain of its own: this module's graph (a multi_controller of the same name, whose
+    /diagnostics the benchmark would read as its own) is still up on the session's."""
     import json
     import os
     import subprocess
     import sys
 
     from phaser_ros.apps.bench.channels import LAYOUT_KEYS
+    from phaser_ros.ros.processes import pick_domain_id
+
+    domain = pick_domain_id()
+    while domain == conftest.DOMAIN_ID:
+        domain = pick_domain_id()
 
     out = tmp_path / "channels.json"
     cmd = [sys.executable, str(conftest.REPO / "bench" / "loop.py"), "--channels", "2",
            "--separate-max", "2", "--seconds", "2", "--warmup-s", "0.5", "--json", str(out),
-           "--domain-id", str(ros_domain_id), "--log-dir", str(tmp_path / "logs")]
-    proc = subprocess.run(cmd, env=conftest.ros_env(), capture_output=True, text=True,
+           "--domain-id", str(domain), "--log-dir", str(tmp_path / "logs")]
+    proc = subprocess.run(cmd, env=conftest.ros_env(ROS_DOMAIN_ID=str(domain)),
+                          capture_output=True, text=True,
                           timeout=280)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     rows = json.loads(out.read_text())["results"]
@@ -470,15 +483,19 @@ def test_a_stale_sensor_on_one_channel_is_that_channels_alone(spawn_node, tmp_pa
     path = _params_file(tmp_path, controller_extra='    feedback_wait_us: 0.0\n'
                         '    "y": {safe_command: 0.3, stale_hold_s: 0.2}\n'
                         '    "x": {displacement_timeout_s: 1.0}\n'
-                        '    "z": {displacement_timeout_s: 1.0}')
-    spawn_node("multi_controller", "--params-file", path, "-r", f"__ns:={ns}")
+                        '    "z": {displacement_timeout_s: 1.0}',
+                        controller="multi_controller_stale")
+    # a node name of its own: /diagnostics names are "<node name>: ...", and the module's
+    # graph (its own multi_controller) is still up
+    spawn_node("multi_controller", "--params-file", path, "-r", f"__ns:={ns}",
+               "-r", "__node:=multi_controller_stale")
     with RosProbe("test_multichannel_stale") as probe:
         diags = probe.diagnostics()
         cmds = probe.record(ChannelValues, f"{ns}/command", CONTROL_QOS, _values)
         disp = probe.publisher(ChannelValues, f"{ns}/displacement", CONTROL_QOS)
         sp = {ch: probe.publisher(Float64, f"{ns}/{ch}/setpoint", SETPOINT_QOS)
               for ch in CHANNELS}
-        name = "multi_controller: channel {}"
+        name = "multi_controller_stale: channel {}"
         probe.wait_for(lambda: diags.level(name.format("z")) is not None, START_S,
                        "the controller's channel diagnostics")
 
@@ -500,11 +517,13 @@ def test_a_stale_sensor_on_one_channel_is_that_channels_alone(spawn_node, tmp_pa
 
         def y_safe():
             last = cmds.items[-20:]
+            # the report's counters may precede the loop's next cycle (the one that marks the
+            # episode): wait for a report that has counted it too
             return (levels() == ("OK", "ERROR", "OK") and len(last) == 20
-                    and all(v[1] == 0.3 and v[0] > 0.3 and v[2] > 0.3 for _, v in last))
+                    and all(v[1] == 0.3 and v[0] > 0.3 and v[2] > 0.3 for _, v in last)
+                    and _count(diags, name.format("y"), "Stale events") >= 1)
         probe.wait_for(feed((0.0, math.nan, 0.0), y_safe), 60.0,
                        "y at its safe command 0.3 on a NaN sensor, x and z closing their loops")
-        assert _count(diags, name.format("y"), "Stale events") >= 1
         assert _count(diags, name.format("y"), "Non-finite displacements") > 0
         assert _count(diags, name.format("x"), "Non-finite displacements") == 0
         assert _count(diags, name.format("x"), "Stale events") == 0

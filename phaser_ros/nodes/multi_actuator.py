@@ -124,6 +124,7 @@ class _Channel:
         self.timeouts = 0
         self.safe_cycles = 0
         self.reported_timeouts = 0
+        self.reported_rejected = 0  # non-finite commands at the last diagnostics report
 
     def reset_state(self) -> None:
         self.newest = self.prev = (0.0, 0)  # (value, stamp ns) of the last two valid commands
@@ -286,14 +287,16 @@ class MultiActuatorNode(PhaserNode):
         stat.add("Safe cycles", c.safe_cycles)
         if c.estimator is not None:
             stat.add("Ticks without their command", c.estimator.missing)
+        new, c.reported_rejected = c.rejected - c.reported_rejected, c.rejected
         if not self._driving:
             stat.summary(OK, f"{self.lifecycle_state}: safe command {c.safe:g} applied")
         elif math.isinf(age):
             stat.summary(WARN, f"no valid command received: safe command {c.safe:g}")
         elif age > self._cmd_timeout_s:
             stat.summary(ERROR, f"no valid command for {age:.3f} s: safe command {c.safe:g}")
-        elif c.rejected:
-            stat.summary(WARN, f"{c.rejected} non-finite command(s) refused")
+        elif new:
+            stat.summary(WARN, f"{new} non-finite command(s) refused since the last report "
+                               f"({c.rejected} in all)")
         else:
             stat.summary(OK, "command fresh")
 

@@ -134,7 +134,7 @@ class _Channel:
         self.rejected_out_of_range = 0
         self.bad_displacements = 0
         self.setpoints_received = 0
-        self.reported_stale = 0
+        self.reported_rejected = 0  # refused setpoints at the last diagnostics report
 
     def setpoint_ok(self, r: float) -> bool:
         """Finite and inside [setpoint_min, setpoint_max]; else counted as rejected."""
@@ -605,13 +605,15 @@ class MultiControllerNode(PhaserNode):
                  else ("queued" if any(q[0] == c.name for q in self._queue) else "no"))
         outcome = self.design_outcome.get(c.name, "")
         stat.add("Last live design", outcome or "none")
-        rejected = c.rejected_nonfinite + c.rejected_out_of_range + c.scheduled.refused
+        total = c.rejected_nonfinite + c.rejected_out_of_range + c.scheduled.refused
+        rejected, c.reported_rejected = total - c.reported_rejected, total  # since the last report
         if math.isinf(age):
             stat.summary(ERROR, f"no displacement: commanding safe value {s.safe_command:g}")
         elif age > s.displacement_timeout_s:
             stat.summary(ERROR, f"displacement stale for {age:.3f} s")
         elif rejected:
-            stat.summary(WARN, f"{rejected} setpoint(s) refused so far")
+            stat.summary(WARN, f"{rejected} setpoint(s) refused since the last report "
+                               f"({total} in all)")
         elif "failed" in outcome:
             stat.summary(WARN, outcome)
         else:
