@@ -49,9 +49,8 @@ import conftest
 rclpy = pytest.importorskip("rclpy")
 pytest.importorskip("msg_defs.msg")
 
-from lifecycle_msgs.msg import State, Transition, TransitionEvent  # noqa: E402
-from lifecycle_msgs.srv import (ChangeState, GetAvailableStates,  # noqa: E402
-                                GetAvailableTransitions, GetState)
+from lifecycle_msgs.msg import State, TransitionEvent  # noqa: E402
+from lifecycle_msgs.srv import GetAvailableStates, GetState  # noqa: E402
 from rclpy.qos import QoSProfile  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 
@@ -76,19 +75,11 @@ def get_state(probe, node: str) -> str:
 
 
 def available_transitions(probe, node: str) -> dict[str, int]:
-    """``ros2 lifecycle list <node>``: label -> transition id."""
-    resp = probe.client.call(GetAvailableTransitions, f"{node}/get_available_transitions",
-                             GetAvailableTransitions.Request(), 30.0)
-    return {t.transition.label: t.transition.id for t in resp.available_transitions}
+    return probe.available_transitions(node)
 
 
 def set_state(probe, node: str, label: str, timeout_s: float = 60.0) -> bool:
-    """``ros2 lifecycle set <node> <label>``: the id looked up in the available transitions."""
-    transitions = available_transitions(probe, node)
-    if label not in transitions:
-        return False
-    req = ChangeState.Request(transition=Transition(id=transitions[label], label=label))
-    return probe.client.call(ChangeState, f"{node}/change_state", req, timeout_s).success
+    return probe.set_state(node, label, timeout_s)
 
 
 def lifecycle_nodes(probe) -> set[str]:

@@ -328,12 +328,20 @@ def test_controller_sigkill_actuator_safe_and_new_controller_resumes_without_jum
     for attempt in range(1, RESUME_ATTEMPTS + 1):
         if attempt > 1:  # the probe missed the last start-up: kill this one, start another
             _kill(second)
-            n = len(applied)
-            probe.wait_for(lambda: len(applied) > n + 100
-                           and applied.items[-100:] == [SAFE] * 100,
-                           10.0, "actuator at its safe command after the controller was killed")
+        # The new controller closes its loop at the first displacement it receives, which can
+        # be 8 ms after its loop starts -- before the probe has matched its controller_state
+        # writer (measured: 3 of 3 restarts missed in one CI run). So the actuator, managed,
+        # stops publishing (cleanup: unconfigured, after a tick at its safe command) until
+        # the probe receives the new controller's state, then is configured and activated
+        # again: it starts at its safe command, and the new loop closes from there.
+        assert probe.set_state("/actuator", "deactivate") and probe.set_state("/actuator",
+                                                                              "cleanup")
         t_restart = time.time_ns()
         second = spawn_node("controller", params=BUMP_VISIBLE)
+        probe.wait_for(lambda: len(states) and stamp_to_ns(states.last.header.stamp)
+                       >= t_restart, START_S, "the new controller's controller_state")
+        assert probe.set_state("/actuator", "configure") and probe.set_state("/actuator",
+                                                                             "activate")
         # its start-up episode: the actuator at SAFE, the loop closed from SAFE
         if _resumed(probe, second, states, 0, t_restart,
                     f"the new controller's loop closed (attempt {attempt})"):

@@ -97,6 +97,25 @@ class RosProbe:
     def publisher(self, msg_type, topic: str, qos):
         return self.node.create_publisher(msg_type, topic, qos)
 
+    def available_transitions(self, node: str) -> dict[str, int]:
+        """``ros2 lifecycle list <node>``: label -> transition id."""
+        from lifecycle_msgs.srv import GetAvailableTransitions
+
+        resp = self.client.call(GetAvailableTransitions, f"{node}/get_available_transitions",
+                                GetAvailableTransitions.Request(), 30.0)
+        return {t.transition.label: t.transition.id for t in resp.available_transitions}
+
+    def set_state(self, node: str, label: str, timeout_s: float = 60.0) -> bool:
+        """``ros2 lifecycle set <node> <label>``; False if refused or not available now."""
+        from lifecycle_msgs.msg import Transition
+        from lifecycle_msgs.srv import ChangeState
+
+        transitions = self.available_transitions(node)
+        if label not in transitions:
+            return False
+        req = ChangeState.Request(transition=Transition(id=transitions[label], label=label))
+        return self.client.call(ChangeState, f"{node}/change_state", req, timeout_s).success
+
     def wait_for(self, predicate, timeout_s: float, what: str = "condition") -> None:
         self.client.wait_for(predicate, timeout_s, what)
 
