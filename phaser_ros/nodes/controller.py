@@ -163,7 +163,7 @@ from phaser_ros.ros.diagnostics import (
 from phaser_ros.ros.loop import RingStats
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, SETPOINT_STREAM_QOS, STATE_QOS
-from phaser_ros.ros.runtime import (executor_name, now_ns, process_nice_spec, realtime_thread,
+from phaser_ros.ros.runtime import (now_ns, prepare_executor_thread, process_nice_spec,
                                     rt_priority_spec, run_node)
 from phaser_ros.ros.stamps import stamp_to_ns
 from phaser_ros.ros.wire import CdrWriter
@@ -1015,17 +1015,9 @@ class ControllerNode(PhaserNode):
         return super().destroy_node()
 
 
-
-def _prepare(node: ControllerNode, executor) -> None:
-    rt = node.params.values["rt_priority"]
-    if rt > 1:
-        node.get_logger().info("executor thread: " + realtime_thread(rt - 1))
-    node.executor_name = executor_name(executor)
-
-
 def main(args=None) -> int:
     """Run the controller node (``ros2 run phaser_ros controller``)."""
-    return run_node("controller", ControllerNode, args, prepare=_prepare)
+    return run_node("controller", ControllerNode, args, prepare=prepare_executor_thread)
 
 
 if __name__ == "__main__":

@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import math
 import sys
-import time
 
 from std_srvs.srv import Trigger
 
@@ -207,12 +206,7 @@ class MultiActuatorNode(PhaserNode):
         """Every channel at its safe command at the next tick; return once a tick applied it."""
         n = self._inactive_ticks
         self._driving = False
-        loop = self.loop
-        end = monotonic() + max(0.5, 20.0 / self.rate_hz)
-        while (loop is not None and loop.error is None and self._inactive_ticks == n
-               and monotonic() < end):
-            time.sleep(0.2 / self.rate_hz)
-        if self._inactive_ticks == n:
+        if not self.wait_for_tick(lambda: self._inactive_ticks != n):
             self.get_logger().warning("deactivate: no loop tick applied the safe commands yet")
 
     def release_node(self) -> None:

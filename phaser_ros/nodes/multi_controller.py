@@ -90,7 +90,7 @@ from phaser_ros.ros.direct import DirectSubscription
 from phaser_ros.ros.loop import RingStats
 from phaser_ros.ros.params import LiveParameters
 from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, SETPOINT_STREAM_QOS
-from phaser_ros.ros.runtime import executor_name, now_ns, realtime_thread, run_node
+from phaser_ros.ros.runtime import now_ns, prepare_executor_thread, run_node
 
 from .controller import CONTROLLER_PARAMETERS, NODE_PARAMETERS as _SINGLE_NODE, validate_config
 from .controller import _as_parameter
@@ -636,16 +636,9 @@ class MultiControllerNode(PhaserNode):
         return super().destroy_node()
 
 
-def _prepare(node: MultiControllerNode, executor) -> None:
-    rt = node.params.values["rt_priority"]
-    if rt > 1:
-        node.get_logger().info("executor thread: " + realtime_thread(rt - 1))
-    node.executor_name = executor_name(executor)
-
-
 def main(args=None) -> int:
     """Run the multi-channel controller node (``ros2 run phaser_ros multi_controller``)."""
-    return run_node("multi_controller", MultiControllerNode, args, prepare=_prepare)
+    return run_node("multi_controller", MultiControllerNode, args, prepare=prepare_executor_thread)
 
 
 if __name__ == "__main__":

@@ -298,6 +298,17 @@ class PhaserNode(LifecycleNode):
         del self.updater.checks[1:]
 
     # --------------------------------------------------------------------- loop
+    def wait_for_tick(self, done: Callable[[], bool]) -> bool:
+        """Wait until ``done()`` (a loop tick did what was asked, e.g. applied the safe
+        command), at most max(0.5 s, 20 periods) and not once the loop has ended; its value."""
+        loop = self.loop
+        if loop is None:
+            return done()
+        end = monotonic() + max(0.5, 20.0 / loop.rate_hz)
+        while loop.error is None and not done() and monotonic() < end:
+            time.sleep(0.2 / loop.rate_hz)
+        return done()
+
     def start_loop(self, rate_hz: float, cycle: Callable[[float], float | None], *,
                    spin_s: float = 0.0, rt_priority: int = 0, cpu: int = -1,
                    phase_us: float = -1.0,

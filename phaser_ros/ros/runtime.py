@@ -257,6 +257,16 @@ def apply_process_scheduling(node, prio_granted: bool = False) -> str:
     return PROCESS_SCHEDULING
 
 
+def prepare_executor_thread(node, executor) -> None:
+    """:func:`run_node`'s ``prepare`` for the controllers: their executor thread (this one)
+    at ``SCHED_FIFO`` ``rt_priority - 1`` -- holding the GIL, a normally scheduled thread
+    preempted would keep the loop waiting -- and the executor's name for the diagnostics."""
+    rt = node.params.values["rt_priority"]
+    if rt > 1:
+        node.get_logger().info("executor thread: " + realtime_thread(rt - 1))
+    node.executor_name = executor_name(executor)
+
+
 def realtime_thread(priority: int) -> str:
     """``SCHED_FIFO`` at ``priority`` for the calling thread only (after ``rclpy.init``).
 
