@@ -298,7 +298,7 @@ def main_channels(args, env: dict, log_dir: Path, command: str, info: dict) -> i
 
     from phaser_ros.jsonable import jsonable
 
-    from .loop import cpu_seconds
+    from .loop import SpinThread, cpu_seconds
 
     bad = [n for n in args.channels if n < 1]
     if bad:
@@ -309,20 +309,12 @@ def main_channels(args, env: dict, log_dir: Path, command: str, info: dict) -> i
     make_diag(node)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    spinning = [True]
-
-    def spin():
-        while spinning[0] and rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
-
-    thread = threading.Thread(target=spin, name="probe-executor", daemon=True)
-    thread.start()
+    spinner = SpinThread(executor)
     print(f"channel scaling on ROS_DOMAIN_ID {args.domain_id} (logs in {log_dir})", flush=True)
     try:
         results = run_channels(args, node, env, log_dir, cpu_seconds)
     finally:
-        spinning[0] = False
-        thread.join(2.0)
+        spinner.stop()
         node.destroy_node()
         rclpy.try_shutdown()
     text = channel_table(results)

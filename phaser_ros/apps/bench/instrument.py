@@ -39,7 +39,6 @@ import os
 import statistics
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -52,7 +51,7 @@ from phaser_ros.ros.processes import (
     spawn,
 )
 
-from .loop import Probe, _wait, analyse
+from .loop import Probe, SpinThread, _wait, analyse
 
 __all__ = ["main", "M_RATIO_TARGET"]
 
@@ -269,14 +268,7 @@ def main(argv: list[str] | None = None, prog: str = "phaser-ros bench instrument
     extra = _Extra(node)
     executor = make_executor()
     executor.add_node(node)
-    spinning = [True]
-
-    def spin():
-        while spinning[0] and rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
-
-    spin_thread = threading.Thread(target=spin, daemon=True)
-    spin_thread.start()
+    spinner = SpinThread(executor)
     print(f"{prog}: mode {args.mode}, {args.params_file}, ROS_DOMAIN_ID {domain}, "
           f"logs in {log_dir}", flush=True)
     results: dict[str, list[dict]] = {"sim": [], "visa": []}
@@ -294,8 +286,7 @@ def main(argv: list[str] | None = None, prog: str = "phaser-ros bench instrument
                 results[driver].append(fig)
                 print(_line(driver, fig), flush=True)
     finally:
-        spinning[0] = False
-        spin_thread.join(timeout=2.0)
+        spinner.stop()
         node.destroy_node()
         rclpy.try_shutdown()
     med = {d: statistics.median([f["M_mean"] for f in figs]) if figs else math.nan

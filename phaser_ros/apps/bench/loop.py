@@ -298,6 +298,27 @@ def bare_loop_line(bare: dict) -> str:
 
 
 # --------------------------------------------------------------------- probe
+class SpinThread:
+    """A probe node's executor spun on a thread of its own (``spin_once`` every 0.1 s at
+    most) until :meth:`stop`; started at construction."""
+
+    def __init__(self, executor, name: str = "probe-executor") -> None:
+        import rclpy
+
+        self._running = True
+
+        def spin() -> None:
+            while self._running and rclpy.ok():
+                executor.spin_once(timeout_sec=0.1)
+
+        self._thread = threading.Thread(target=spin, name=name, daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._running = False
+        self._thread.join(timeout_s)
+
+
 class Probe:
     """Independent subscriber (this process): receive times of the loop's messages.
 
@@ -862,14 +883,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     probe = Probe(node, displacements=not args.no_xcheck)
     executor = make_executor()
     executor.add_node(node)
-    spinning = [True]
-
-    def spin():
-        while spinning[0] and rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
-
-    spin_thread = threading.Thread(target=spin, name="probe-executor", daemon=True)
-    spin_thread.start()
+    spinner = SpinThread(executor)
     phases: dict[str, list[Phase]] = {}
     try:
         where = f" (actuator in network namespace {args.actuator_netns})" if args.actuator_netns else ""
@@ -921,8 +935,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     finally:
         for c in reversed(children):
             c.stop()
-        spinning[0] = False
-        spin_thread.join(2.0)
+        spinner.stop()
         node.destroy_node()
         rclpy.try_shutdown()
 
