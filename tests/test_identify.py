@@ -644,20 +644,16 @@ def test_ros_identification_piezo(spawn_node, tmp_path):
     # (a skipped command hidden by the window's one-sample allowance), +54 % at 0.80 % held,
     # 3.6x and 71x with 3 CPU hogs beside it. A refused run is rerun, as identify's refusal
     # tells its user to; any other refusal fails the test.
-    refusals = []
-    for attempt in range(IDENTIFY_ATTEMPTS):
+    def run(attempt):
         out = tmp_path / f"ros{attempt}.yaml"
-        bag = tmp_path / f"run_bag{attempt}"
         code = I.main(RATE_250 + ["--max-phase-std-deg", "1.0", "--out", str(out),
-                                  "--save-bag", str(bag), "--no-progress"])
-        ros_data = json.loads(out.with_suffix(".identification.json").read_text())
-        if code == 0:
-            break
-        problems = ros_data["checks"]["problems"]
-        assert code == 1 and all(p.startswith(REFUSALS_OF_A_LOADED_RUN) for p in problems), (
-            code, problems)
-        refusals.append(problems)
-    assert code == 0, refusals
+                                  "--save-bag", str(tmp_path / f"run_bag{attempt}"),
+                                  "--no-progress"])
+        return code, out.with_suffix(".identification.json"), ""
+
+    attempt, _, refusals = _rerun_refused_as_loaded(run)
+    out, bag = tmp_path / f"ros{attempt}.yaml", tmp_path / f"run_bag{attempt}"
+    ros_data = json.loads(out.with_suffix(".identification.json").read_text())
     print(f"\nidentification accepted on attempt {attempt + 1} (refused before: {refusals}); "
           f"worst window {ros_data['checks']['max_drop_percent']:.2f} % lost or held")
     off_yaml = tmp_path / "off.yaml"
@@ -697,6 +693,26 @@ def test_ros_identification_piezo(spawn_node, tmp_path):
 
 #: what a run on a loaded machine may be refused for (and rerun)
 REFUSALS_OF_A_LOADED_RUN = ("too many lost samples", "no data above", "margin runs off the plan")
+
+
+def _rerun_refused_as_loaded(run) -> tuple[int, str, list]:
+    """``run(attempt) -> (exit code, identification JSON path, output)``, rerun while it is
+    refused as a loaded machine's run (exit 1, every problem one of
+    :data:`REFUSALS_OF_A_LOADED_RUN`), as identify's refusal tells its user to, at most
+    :data:`IDENTIFY_ATTEMPTS` times; any other outcome than exit 0 fails the test.
+
+    Returns ``(the accepted attempt, its output, the refusals before it)``.
+    """
+    refusals: list = []
+    for attempt in range(IDENTIFY_ATTEMPTS):
+        code, json_path, output = run(attempt)
+        if code == 0:
+            return attempt, output, refusals
+        problems = json.loads(Path(json_path).read_text())["checks"]["problems"]
+        assert code == 1 and problems and all(p.startswith(REFUSALS_OF_A_LOADED_RUN)
+                                              for p in problems), (code, problems, output)
+        refusals.append(problems)
+    pytest.fail(f"refused {IDENTIFY_ATTEMPTS} times as a loaded machine's run: {refusals}")
 
 
 def _assert_design_as_good(ros_yaml: Path, off_yaml: Path) -> None:
@@ -768,20 +784,15 @@ def test_ros_stalled_identify_remeasures_the_margin_run(spawn_node, ros_child_en
     with the offline one by test_ros_identification_piezo.)"""
     act = spawn_node("actuator", "-p", "preset:=piezo", "-p", "rate_hz:=250.0")
     _wait_actuator(act)
-    # a run refused as a loaded machine's (the re-measurements departed too) is rerun, as
-    # identify's refusal tells its user to; any other outcome is judged
-    refusals = []
-    for attempt in range(IDENTIFY_ATTEMPTS):
+    # a run refused as a loaded machine's (the re-measurements departed too) is rerun
+    def run(attempt):
         out = tmp_path / f"ros{attempt}.yaml"
-        bag = tmp_path / f"bag{attempt}"
-        code, output = _identify_stopped_in_margin_run(ros_child_env, out, bag)
-        if code != 1:
-            break
-        problems = json.loads(out.with_suffix(".identification.json").read_text())[
-            "checks"]["problems"]
-        assert problems and all(p.startswith(REFUSALS_OF_A_LOADED_RUN) for p in problems), output
-        refusals.append(problems)
-    assert code == 0, (refusals, output)
+        code, output = _identify_stopped_in_margin_run(ros_child_env, out, tmp_path /
+                                                       f"bag{attempt}")
+        return code, out.with_suffix(".identification.json"), output
+
+    attempt, output, _ = _rerun_refused_as_loaded(run)
+    out, bag = tmp_path / f"ros{attempt}.yaml", tmp_path / f"bag{attempt}"
     assert "re-measuring" in output, output
     data = json.loads(out.with_suffix(".identification.json").read_text())
     # the A=2 run from the stop on, carried to its end by the memory (A=5 too if it held a
