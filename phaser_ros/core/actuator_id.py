@@ -100,6 +100,10 @@ class Record:
         ``t`` of the record row the tick is (NaN where it is none).  Empty
         without an echo (offline: ``u`` is then the whole sequence).  The
         Preisach fit follows the plant's memory on it (:func:`fit_model`).
+    plant_cycle : ndarray
+        The actuator cycle of each ``plant_u`` entry (:func:`cycle_indices`
+        of the echo stamps): the grid on which departures are corrected
+        (:mod:`phaser_ros.core.departures`).
     """
 
     t: np.ndarray
@@ -113,6 +117,7 @@ class Record:
     plant_u: np.ndarray = field(default_factory=lambda: np.zeros(0))
     plant_y: np.ndarray = field(default_factory=lambda: np.zeros(0))
     plant_tau: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    plant_cycle: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 @dataclass
@@ -128,6 +133,13 @@ class SegmentResult:
     for a margin run over its run's segments before it (:func:`analyse`);
     ``used``: False for a margin run superseded by a cleaner measurement of
     the same amplitude and frequency (a re-measurement, see :func:`analyse`).
+    With the actuator's echo, a margin segment above the band has its
+    departures' modelled response taken out of the output
+    (:mod:`phaser_ros.core.departures`): ``corrected`` departures so
+    estimated through, ``correction`` the first harmonic taken out over the
+    measured one, and ``disturbed`` counts only what that cannot take out
+    (a shift of the excitation against the ticks, a run without a model, a
+    correction above ``departures.max_correction``).
     """
 
     segment: ExcitationSegment
@@ -141,6 +153,8 @@ class SegmentResult:
     held: int = 0
     disturbed: int = 0
     used: bool = True
+    corrected: int = 0
+    correction: float = 0.0
 
     @property
     def drop_fraction(self) -> float:
@@ -222,6 +236,54 @@ def _segment_result(seg: ExcitationSegment, t: np.ndarray, u: np.ndarray, y: np.
     std = math.degrees(ry / (abs(Y) * math.sqrt(n / 2.0))) if abs(Y) > 0 else math.inf
     return SegmentResult(seg, abs(r), phase, std, expected, int(n), float(ys.min()),
                          float(ys.max()), held, disturbed)
+
+
+def _results(record: Record, plan: ExcitationPlan, kinds: tuple[str, ...] = ("id", "margin")
+             ) -> list[SegmentResult]:
+    """:func:`_segment_result` of the plan's segments of ``kinds``, margin departures judged.
+
+    With the actuator's echo the margin segments above the band are
+    estimated through their departures on the actuator's ticks
+    (:func:`phaser_ros.core.departures.window_estimate`); ``disturbed`` then
+    counts the departures of a window that cannot be so estimated, and only
+    those are carried on along the run (:func:`_carry_departures`).
+    """
+    from .departures import max_correction, plant_grid, run_models, window_estimate
+
+    t, u, y, fs = record.t, record.u, record.y, record.fs_hz
+    order = np.argsort(t, kind="stable")
+    t, u, y = t[order], u[order], y[order]
+    held_t = np.sort(np.asarray(record.held_t, dtype=float))
+    dist_t = np.sort(np.asarray(record.disturbed_t, dtype=float))
+    grid = plant_grid(record, plan) if record.plant_u.size else None
+    models = run_models(grid, plan, fs) if grid is not None else {}
+    top = plan.band_hz[1] * (1 + 1e-9)
+    results = []
+    for seg in plan.segments:
+        if seg.kind not in kinds:
+            continue
+        r = _segment_result(seg, t, u, y, fs, held_t, dist_t)
+        model = models.get(float(seg.amplitude)) if (
+            seg.kind == "margin" and seg.frequency_hz > top) else None
+        if model is not None and model.b is not None and r.disturbed + _count_in(
+                dist_t, seg.t0_s - model.ring_ticks / fs, seg.t0_s):
+            est = window_estimate(seg, grid, model, plan, fs)
+            if not est.reason and est.t.size >= 8:
+                f = seg.frequency_hz
+                U, _ = lockin(est.t, est.u, f)
+                n_h = max(1, min(10, int(0.5 * fs / f) - 1, (est.t.size - 2) // 2 - 1))
+                Y, ry = lockin(est.t, est.y, f, harmonics=n_h)
+                D, _ = lockin(est.t, est.y_dev, f)
+                if abs(U) > 0 and abs(Y) > 0 and abs(D) <= max_correction(f, fs) * abs(Y):
+                    ratio = Y / U
+                    r.gain = abs(ratio)
+                    r.phase_deg = math.degrees(math.atan2(ratio.imag, ratio.real))
+                    r.phase_std_deg = math.degrees(ry / (abs(Y) * math.sqrt(est.t.size / 2.0)))
+                    r.y_min, r.y_max = float(est.y.min()), float(est.y.max())
+                    r.corrected, r.correction, r.disturbed = est.departures, abs(D) / abs(Y), 0
+        results.append(r)
+    _carry_departures(results, fs)
+    return results
 
 
 def _margin_key(seg: ExcitationSegment) -> tuple[float, float]:
@@ -311,13 +373,7 @@ def margin_runs_to_remeasure(record: Record, plan: ExcitationPlan) -> list[Excit
     gain 3 % off; after its run's lower frequencies, as in the plan, the
     same as the clean run).
     """
-    t, order = record.t, np.argsort(record.t, kind="stable")
-    t, u, y = t[order], record.u[order], record.y[order]
-    held_t = np.sort(np.asarray(record.held_t, dtype=float))
-    dist_t = np.sort(np.asarray(record.disturbed_t, dtype=float))
-    results = [_segment_result(seg, t, u, y, record.fs_hz, held_t, dist_t)
-               for seg in plan.segments if seg.kind == "margin"]
-    _carry_departures(results, record.fs_hz)
+    results = _results(record, plan, ("margin",))
     clean: set[tuple[float, float]] = set()
     originals: list[ExcitationSegment] = []
     seen: set[tuple[float, float]] = set()
@@ -408,17 +464,8 @@ def analyse(record: Record, plan: ExcitationPlan) -> Identification:
     IdentificationError
         If a segment of the identification grid has no data at all.
     """
-    t, u, y, fs = record.t, record.u, record.y, record.fs_hz
-    order = np.argsort(t, kind="stable")
-    t, u, y = t[order], u[order], y[order]
-    held_t = np.sort(np.asarray(record.held_t, dtype=float))
-    dist_t = np.sort(np.asarray(record.disturbed_t, dtype=float))
-    results = []
-    for seg in plan.segments:
-        if seg.kind in ("condition", "precondition"):
-            continue
-        results.append(_segment_result(seg, t, u, y, fs, held_t, dist_t))
-    _carry_departures(results, fs)
+    fs = record.fs_hz
+    results = _results(record, plan)
     _choose_margin_runs(results)
     ids = [r for r in results if r.segment.kind == "id"]
     if not ids:
@@ -697,6 +744,10 @@ def fit_model(ident: Identification, quasistatic_hz: tuple[float, float] | None 
         raise IdentificationError(
             f"no quasistatic sample is left more than {settle_s:g} s after a departure from "
             "the plan (a hold, a skipped or an estimated command)")
+    # the rows: those of the plan's own selection (_plan_rows) that the record has and keeps,
+    # so that a row lost or left out drops that row and moves no other
+    picked = np.isin(np.round(t * rec.fs_hz).astype(np.int64), _plan_rows(ident.plan, q, max_rows))
+    mask &= picked
     if rec.plant_u.size:
         # the memory of the sequence the plant saw: a command the actuator
         # estimated or held moves the hysteresis state the rows are fitted to
@@ -709,9 +760,34 @@ def fit_model(ident: Identification, quasistatic_hz: tuple[float, float] | None 
         end = int(np.argmax(late)) if late.any() else tau.size
         y = np.where(np.isfinite(rec.plant_y), rec.plant_y, 0.0)  # only rows are fitted
         return fit_preisach(rec.plant_u[:end], y[:end], n=n, rows=rows[:end],
-                            max_rows=max_rows)
+                            max_rows=max(max_rows, int(rows[:end].sum())))
     keep = t < last_id  # the margin runs come later: not needed for the memory
-    return fit_preisach(rec.u[keep], rec.y[keep], n=n, rows=mask[keep], max_rows=max_rows)
+    return fit_preisach(rec.u[keep], rec.y[keep], n=n, rows=mask[keep],
+                        max_rows=max(max_rows, int(mask[keep].sum())))
+
+
+def _plan_rows(plan: ExcitationPlan, q: tuple[float, float], max_rows: int) -> np.ndarray:
+    """Sample numbers (``k`` of ``k / fs_hz``) of the Preisach fit's rows on the plan itself.
+
+    The quasistatic identification samples after the conditioning, at most
+    ``max_rows`` evenly spaced, as :func:`~phaser_ros.core.inverse.fit_preisach`
+    chooses them on the offline record (:func:`fit_model` keeps those the record
+    has).  Offline on the piezo at 1 kHz with 0.3 % of the commands late, the
+    design's M came 8.9 % below the clean one's with the rows chosen evenly
+    among those left (each dropped row moved every later one) and
+    (figure in docs/identify-and-compare.md) with these.
+    """
+    from .inverse import select_fit_rows
+
+    tk = plan.samples()
+    last_id = max(s.t0_s + s.duration_s for s in plan.of_kind("id"))
+    tk = tk[tk < last_id]
+    u, _ = plan.commands(tk)
+    mask = np.zeros(tk.size, dtype=bool)
+    for s in plan.of_kind("id"):
+        if q[0] * (1 - 1e-9) <= s.frequency_hz <= q[1] * (1 + 1e-9):
+            mask |= (tk >= s.t0_s) & (tk < s.t0_s + s.duration_s)
+    return select_fit_rows(u, mask, max_rows)[0]
 
 
 #: loop delay of the ROS graph beyond the sampled loop's one period (s): the
@@ -876,15 +952,18 @@ def pair_samples(disp: Sequence[tuple[int, int, float]], applied: Sequence[tuple
     stats["not_sent"] = int(np.sum(foreign))
     stats["departures"] = int(departures_ns.size)
     stats["stale_replies_skipped"] = stats.get("stale_replies_skipped", 0)
-    plant = _plant_sequence(amap, d_st, dv, d_st[ok][first], tau_ns[first]) if applied else ()
+    plant = (_plant_sequence(amap, d_st, dv, d_st[ok][first], tau_ns[first], 1e9 / fs_hz)
+             if applied else ())
     return Record(tau_ns[first] * 1e-9, s_val[w][first], y[first], fs_hz, source, stats,
                   tau_ns[~first] * 1e-9, departures_ns * 1e-9, *plant)
 
 
 def _plant_sequence(amap: dict[int, float], d_st: np.ndarray, dv: np.ndarray,
-                    row_st: np.ndarray, row_tau_ns: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(plant_u, plant_y, plant_tau)`` of :class:`Record` from the echo ``stamp -> applied``.
+                    row_st: np.ndarray, row_tau_ns: np.ndarray, period_ns: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(plant_u, plant_y, plant_tau, plant_cycle)`` of :class:`Record` from the echo.
+
+    ``amap``: the echo, ``stamp -> applied``.
 
     ``d_st``/``dv``: the sorted displacement stamps and values; ``row_st``/
     ``row_tau_ns``: the stamps and excitation times (ns) of the record rows.
@@ -900,7 +979,7 @@ def _plant_sequence(amap: dict[int, float], d_st: np.ndarray, dv: np.ndarray,
         rpos = np.clip(np.searchsorted(a_st, row_st), 0, a_st.size - 1)
         rhit = a_st[rpos] == row_st  # every row was paired through the echo
         tau[rpos[rhit]] = row_tau_ns[rhit] * 1e-9
-    return u, y, tau
+    return u, y, tau, cycle_indices(a_st, period_ns)
 
 
 def cycle_indices(stamps_ns: np.ndarray, period_ns: float, window: int = 64) -> np.ndarray:

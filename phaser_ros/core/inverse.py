@@ -429,7 +429,7 @@ def fit_preisach(u: Any, y: Any, n: int = 24, rows: Any = None, max_rows: int = 
         raise ValueError(f"smoothing must be finite and >= 0, got {smoothing!r}")
     if isinstance(max_rows, bool) or int(max_rows) != max_rows or max_rows < 10:
         raise ValueError(f"max_rows must be an integer >= 10, got {max_rows!r}")
-    cand, lo, hi, cond = _fit_rows(ua, rows, int(max_rows))
+    cand, lo, hi, cond = select_fit_rows(ua, rows, int(max_rows))
     ii, jj = np.tril_indices(n)
     basis = _stack_bases(ua[:int(cand[-1]) + 1], set(cand.tolist()), lo, hi, n)
     a_cells = np.array([b[ii, jj] for b in basis])
@@ -462,7 +462,8 @@ def fit_preisach(u: Any, y: Any, n: int = 24, rows: Any = None, max_rows: int = 
                          report)
 
 
-def _fit_rows(ua: np.ndarray, rows: Any, max_rows: int) -> tuple[np.ndarray, float, float, int]:
+def select_fit_rows(ua: np.ndarray, rows: Any, max_rows: int
+                    ) -> tuple[np.ndarray, float, float, int]:
     """The fit's rows: ``(sample indices, input min, input max, conditioning end)``.
 
     The selected samples (mask or indices) after the input visited both its

@@ -1,0 +1,261 @@
+"""Margin cells estimated through departures of the applied input from the plan.
+
+Over ROS a command can reach the actuator after its tick.  The actuator then
+applies its own estimate of it (or holds the previous one) and the late
+command is superseded by the next: the input the plant saw departs from the
+plan at that tick.  Near the resonance the departure's ring-down moves a
+4-period window's first harmonic by tens of percent (offline on the
+simulated piezo at 1 kHz, one estimated command in the 319.9 Hz window: the
+gain 43 % off).  The departure is part of the input, and the actuator echoed
+it (``command_applied``), so its effect can be taken out of the output:
+
+* the input the plan meant at each actuator tick is known (a tick without a
+  record row between two rows in step is due the plan's command at the
+  excitation time in step with them), so the departure is
+  ``u_dev = u_applied - u_plan`` on the actuator's own grid;
+* a linear model of the plant's dynamics at the margin run's amplitude, an
+  ARX model ``A(q) y = B(q) u + d`` fitted by least squares to the run's
+  applied input and displacement on that grid (several frequencies, the
+  run's own departures included: the fit is well posed), gives the output's
+  response to the departure, ``y_dev = B/A u_dev`` (zero before the first
+  departure);
+* the lock-in of the window then uses ``y - y_dev``: the response to the
+  plan's input.
+
+What this cannot correct is reported, and the cell is played again
+(:func:`phaser_ros.core.actuator_id.margin_runs_to_remeasure`): a shift of
+the excitation against the actuator's ticks (two late commands in a row, the
+plan delayed by a tick: the intended input on the grid is undefined), a run
+whose model fails (an unstable or poorly fitting ARX), or a correction too
+large for the model's accuracy (:data:`MAX_CORRECTION`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import signal
+
+__all__ = ["ARX_ORDER", "MAX_CORRECTION", "MAX_CORRECTION_NEAR_NYQUIST",
+           "NEAR_NYQUIST_SAMPLES_PER_PERIOD", "max_correction", "MAX_MODEL_RESIDUAL", "RING_DECAY", "RunModel",
+           "PlantGrid", "WindowEstimate", "plant_grid", "run_models", "window_estimate"]
+
+#: ARX orders ``(na, nb)``: ``na`` poles, ``nb + 1`` input taps (u[c] .. u[c - nb])
+ARX_ORDER = (3, 3)
+#: a window whose correction's first harmonic exceeds this fraction of the
+#: measured one is not estimated (the model's error would dominate); offline on
+#: the piezo at 1 kHz, 0.3 % of the commands late: corrections up to 0.89 of
+#: the first harmonic left the cells within 0.7 % and 0.4 deg
+MAX_CORRECTION = 1.0
+#: below this many samples per period the limit is :data:`MAX_CORRECTION_NEAR_NYQUIST`:
+#: there the linear model of the departure's response is not enough (the same
+#: run: 395.9 Hz, 2.5 samples per period, correction 0.48, gain 7 % off; 490 Hz,
+#: 0.35, 3.7 %; 319.9 Hz, 3.1, 0.004, 0.03 %)
+NEAR_NYQUIST_SAMPLES_PER_PERIOD = 3.5
+MAX_CORRECTION_NEAR_NYQUIST = 0.05
+#: a run whose ARX one-step residual exceeds this fraction of the output's rms has no model
+MAX_MODEL_RESIDUAL = 0.05
+#: a departure acts on the ticks until its ring-down has decayed to this fraction
+RING_DECAY = 1e-4
+
+
+@dataclass
+class RunModel:
+    """ARX model of one margin amplitude's run: ``b``, ``a`` (``lfilter`` form), its fit."""
+
+    amplitude: float
+    b: np.ndarray | None
+    a: np.ndarray | None
+    residual: float  # one-step residual rms over the output rms
+    ring_ticks: int  # ticks a departure's response lasts (to RING_DECAY)
+    reason: str = ""  # why there is no model (b is None)
+
+
+def max_correction(frequency_hz: float, fs_hz: float) -> float:
+    """The largest correction (fraction of the first harmonic) a window at ``frequency_hz`` takes."""
+    if frequency_hz * NEAR_NYQUIST_SAMPLES_PER_PERIOD > fs_hz:
+        return MAX_CORRECTION_NEAR_NYQUIST
+    return MAX_CORRECTION
+
+
+def _fit_arx(u: np.ndarray, y: np.ndarray, stretches: list[tuple[int, int]],
+             order: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """Least-squares ARX ``y[c] = sum a_k y[c-k] + sum b_k u[c-k] + d`` over contiguous stretches.
+
+    Returns ``(b, a, residual)`` in :func:`scipy.signal.lfilter` form
+    (``a[0] = 1``), residual = one-step residual rms / output rms; None if
+    there are too few rows or a lag is missing everywhere.
+    """
+    na, nb = order
+    lag = max(na, nb)
+    rows_x, rows_y = [], []
+    for s, e in stretches:
+        if e - s <= lag + 1:
+            continue
+        idx = np.arange(s + lag, e)
+        cols = [y[idx - k] for k in range(1, na + 1)] + [u[idx - k] for k in range(nb + 1)]
+        x = np.column_stack(cols + [np.ones(idx.size)])
+        ok = np.all(np.isfinite(x), axis=1) & np.isfinite(y[idx])
+        rows_x.append(x[ok])
+        rows_y.append(y[idx][ok])
+    if not rows_x:
+        return None
+    x, t = np.concatenate(rows_x), np.concatenate(rows_y)
+    if t.size < 20 * x.shape[1]:
+        return None
+    coef, *_ = np.linalg.lstsq(x, t, rcond=None)
+    resid = t - x @ coef
+    spread = float(np.std(t))
+    rel = float(np.sqrt(np.mean(resid ** 2)) / spread) if spread > 0 else math.inf
+    a = np.r_[1.0, -coef[:na]]
+    b = coef[na:na + nb + 1]
+    return b, a, rel
+
+
+def _ring_ticks(a: np.ndarray) -> int:
+    r = float(np.max(np.abs(np.roots(a)))) if a.size > 1 else 0.0
+    if r <= 0.0:
+        return 1
+    return int(math.ceil(math.log(RING_DECAY) / math.log(r)))
+
+
+@dataclass
+class PlantGrid:
+    """The actuator's ticks, contiguous from its first echoed one.
+
+    ``u``: the command applied at each tick (NaN: unknown -- its echo lost
+    where the excitation did not advance in step around it); ``y``: the
+    displacement (NaN: lost); ``tau``: the excitation time of the record row
+    the tick is (NaN: none); ``c0``: the first tick's cycle number.
+    """
+
+    c0: int
+    u: np.ndarray
+    y: np.ndarray
+    tau: np.ndarray
+
+
+def plant_grid(record, plan) -> PlantGrid | None:
+    """The :class:`PlantGrid` of a record with the actuator's echo, None without one."""
+    if record.plant_u.size < 3 or record.plant_cycle.size != record.plant_u.size:
+        return None
+    fs = record.fs_hz
+    cyc = np.asarray(record.plant_cycle, dtype=np.int64)
+    c0 = int(cyc[0])
+    n = int(cyc[-1]) - c0 + 1
+    pos = cyc - c0
+    u = np.full(n, math.nan)
+    y = np.full(n, math.nan)
+    tau = np.full(n, math.nan)
+    u[pos], y[pos], tau[pos] = record.plant_u, record.plant_y, record.plant_tau
+    # a tick whose echo was lost, between two rows the excitation advanced in step over:
+    # the plan's command at it (a lost message is no departure)
+    rows = np.flatnonzero(np.isfinite(tau))
+    lost = np.flatnonzero(np.isnan(u))
+    if lost.size and rows.size > 1:
+        k = np.clip(np.searchsorted(rows, lost), 1, rows.size - 1)
+        r0, r1 = rows[k - 1], rows[k]
+        step = np.abs((tau[r1] - tau[r0]) * fs - (r1 - r0)) < 0.25
+        ok = step & (r0 < lost) & (lost < r1)
+        t_due = tau[r0] + (lost - r0) / fs
+        due, _ = plan.commands(t_due[ok])
+        u[lost[ok]] = due
+    return PlantGrid(c0, u, y, tau)
+
+
+def run_models(grid: PlantGrid, plan, fs: float, order: tuple[int, int] = ARX_ORDER
+               ) -> dict[float, RunModel]:
+    """An ARX :class:`RunModel` per margin amplitude (its segments above the band, copies too)."""
+    top = plan.band_hz[1] * (1 + 1e-9)
+    by_amp: dict[float, list] = {}
+    for seg in plan.segments:
+        if seg.kind == "margin" and seg.frequency_hz > top:
+            by_amp.setdefault(float(seg.amplitude), []).append(seg)
+    rows = np.flatnonzero(np.isfinite(grid.tau))
+    out: dict[float, RunModel] = {}
+    for amp, segs in by_amp.items():
+        stretches = []
+        for seg in segs:
+            lo, hi = np.searchsorted(grid.tau[rows], [seg.t0_s - 1e-9,
+                                                      seg.t0_s + seg.duration_s - 1e-9])
+            if hi - lo > 1:
+                stretches.append((int(rows[lo]), int(rows[hi - 1]) + 1))
+        fit = _fit_arx(grid.u, grid.y, stretches, order)
+        if fit is None:
+            out[amp] = RunModel(amp, None, None, math.nan, 0, "too few samples for the model")
+            continue
+        b, a, rel = fit
+        if not np.all(np.abs(np.roots(a)) < 1.0):
+            out[amp] = RunModel(amp, None, None, rel, 0, "the fitted model is unstable")
+        elif rel > MAX_MODEL_RESIDUAL:
+            out[amp] = RunModel(amp, None, None, rel, 0,
+                                f"the model's residual is {100 * rel:.1f} % of the output "
+                                f"(limit {100 * MAX_MODEL_RESIDUAL:g} %)")
+        else:
+            out[amp] = RunModel(amp, b, a, rel, _ring_ticks(a))
+    return out
+
+
+@dataclass
+class WindowEstimate:
+    """A margin window on the actuator's ticks, the departures' response taken out.
+
+    ``t``: excitation times of the window's ticks on the window's own
+    alignment (s); ``u``: the plan's command at them; ``y``: displacement
+    minus ``y_dev``, the modelled response to the departures of the applied
+    input from that plan over the ring-down before the window and in it;
+    ``departures``: ticks of that span whose applied command was not the
+    plan's; ``reason``: why the window cannot be estimated ('' if it can).
+    """
+
+    t: np.ndarray
+    u: np.ndarray
+    y: np.ndarray
+    y_dev: np.ndarray
+    departures: int
+    reason: str = ""
+
+
+def window_estimate(seg, grid: PlantGrid, model: RunModel, plan, fs: float) -> WindowEstimate:
+    """Estimate of one margin window through the departures before and in it.
+
+    The window's alignment is its rows' (the most common ``cycle - tau *
+    fs``); the plan's input is continued on that alignment back over the
+    model's ring-down (``ring_ticks``), the applied input's departure from
+    it filtered through the run's model (zero state at the span's start:
+    earlier departures have decayed to ``RING_DECAY``) and taken out of the
+    output.  A hold that paused the excitation, a skipped command and the
+    actuator's own estimate are all such departures.
+    """
+    empty = np.zeros(0)
+    a, b = seg.window_s
+    rows = np.flatnonzero(np.isfinite(grid.tau))
+    lo, hi = np.searchsorted(grid.tau[rows], [a - 1e-9, b - 1e-9])
+    if hi - lo < 8:
+        return WindowEstimate(empty, empty, empty, empty, 0, "too few samples in the window")
+    wr = rows[lo:hi]
+    offsets = np.round(wr - grid.tau[wr] * fs).astype(np.int64)
+    vals, counts = np.unique(offsets, return_counts=True)
+    off = int(vals[np.argmax(counts)])
+    c_a = int(math.ceil(a * fs - 1e-6)) + off  # the window's first and last tick on it
+    c_b = int(math.ceil(b * fs - 1e-6)) + off
+    c_s = c_a - model.ring_ticks
+    if c_s < 0 or c_b > grid.u.size:
+        return WindowEstimate(empty, empty, empty, empty, 0, "the ring-down span is not recorded")
+    span = np.arange(c_s, c_b)
+    u_a = grid.u[c_s:c_b]
+    if np.any(np.isnan(u_a)):
+        return WindowEstimate(empty, empty, empty, empty, 0,
+                              "a command applied in the span is unknown (its echo lost)")
+    t_span = (span - off) / fs
+    u_ref, segs = plan.commands(t_span)
+    dev = u_a - u_ref
+    moved = np.abs(dev) > 1e-9 * np.maximum(1.0, np.abs(u_ref))
+    y_dev = signal.lfilter(model.b, model.a, np.where(moved, dev, 0.0))
+    w = slice(c_a - c_s, c_b - c_s)
+    y = grid.y[c_a:c_b]
+    ok = np.isfinite(y)
+    return WindowEstimate(t_span[w][ok], u_ref[w][ok], (y - y_dev[w])[ok], y_dev[w][ok],
+                          int(moved.sum()))

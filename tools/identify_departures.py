@@ -1,0 +1,155 @@
+"""Late commands injected into an offline identification: each margin cell against the clean run.
+
+Runs the plan of ``phaser-ros identify --preset P [--quick]`` on the simulated
+transducer with the actuator's behaviour at a late command, as the ROS run
+has it: at a tick whose command has not arrived, the actuator applies its
+missing-command estimate (``MissingCommandEstimator``, the node's default
+``trend``; ``--hold`` for ``missing_command_action: hold``) and the late
+command is superseded by the next one (never applied).  The record is paired
+with :func:`phaser_ros.core.actuator_id.pair_samples` from what a ROS run
+receives (displacement, ``command_applied`` echo, the commands sent) and
+analysed as identify does.  Prints each margin cell's gain and phase error
+against the clean offline run, the cells identify would play again, and with
+``--out PREFIX`` writes the design (``.yaml``, ``.identification.json``) for
+``phaser-ros compare --config``:
+
+    .venv/bin/python tools/identify_departures.py --quick --late-rate 0.003 --seed 1 \
+        --out /tmp/dep && .venv/bin/phaser-ros compare --config /tmp/dep.yaml
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from phaser_ros.core import actuator_id as A  # noqa: E402
+from phaser_ros.core.excitation import default_plan  # noqa: E402
+from phaser_ros.core.supervisor import MissingCommandEstimator  # noqa: E402
+from phaser_ros.core.transducer import PRESETS, make_transducer  # noqa: E402
+
+
+def simulate(plan, late: set[int], plant, protocol: str = "reply") -> A.Record:
+    """The plan with the commands of the ticks ``late`` arriving after their tick, paired as ROS.
+
+    ``protocol`` 'reply' (identify's: each command is sent in reply to the
+    displacement before it): the actuator holds the previous command at a
+    late tick and the excitation pauses a tick.  'trend': the commands keep
+    their own clock; at a late tick the actuator applies its missing-command
+    estimate and the late command is superseded (never applied).
+    """
+    tau = plan.samples()
+    u_plan, seg = plan.commands(tau)
+    period, start = int(round(1e9 / plan.fs_hz)), 10**12
+    est = MissingCommandEstimator(period)
+    applied, which = [], []  # per tick: value, plan sample applied (-1: none of the plan's)
+    c, k, newest = 0, 0, -1
+    while k < tau.size:
+        if c in late:
+            if protocol == "reply":
+                applied.append(applied[-1] if applied else 0.0)
+                which.append(which[-1] if which else -1)
+            else:
+                boundary = start + (c - 1) * period
+                stamp = start + newest * period - period // 2
+                applied.append(est.command(float(u_plan[newest]), stamp, boundary)
+                               if newest >= 0 else 0.0)
+                which.append(-1)
+                k += 1  # this tick's command is superseded
+        else:
+            if protocol == "trend":
+                est.command(float(u_plan[k]), start + k * period - period // 2,
+                            start + (c - 1) * period)
+            applied.append(float(u_plan[k]))
+            which.append(k)
+            newest = k
+            k += 1
+        c += 1
+    applied = np.asarray(applied)
+    plant.reset()
+    y = np.asarray(plant.simulate(applied), dtype=float)
+    stamps = start + np.arange(applied.size, dtype=np.int64) * period
+    disp = list(zip(stamps.tolist(), (stamps + period // 10).tolist(), y.tolist()))
+    echo = list(zip(stamps.tolist(), applied.tolist()))
+    first: dict[int, int] = {}
+    for cc, kk in enumerate(which):
+        if kk >= 0:
+            first.setdefault(kk, cc)
+    sent, last = [], 0
+    for kk in range(tau.size):  # before the tick that applied it; a superseded one after its tick
+        cc = first.get(kk)
+        if cc is None:
+            pub = start + first.get(kk + 1, last) * period - period // 2
+        else:
+            pub, last = start + cc * period - period // 4, cc
+        sent.append((pub, start + int(round(tau[kk] * 1e9)), float(u_plan[kk]), int(seg[kk])))
+    return A.pair_samples(disp, echo, sent, start, plan.fs_hz, "ros")
+
+
+def margin_cells(ident: A.Identification) -> dict:
+    return {A._margin_key(r.segment): r for r in ident.results
+            if r.segment.kind == "margin" and r.used}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--preset", default="piezo", choices=("piezo", "sma"))
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--rate-hz", type=float, default=None)
+    p.add_argument("--late-rate", type=float, default=0.003,
+                   help="fraction of the ticks whose command is late")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--protocol", default="reply", choices=("reply", "trend"),
+                   help="reply: identify's (a late tick holds, the excitation pauses); trend: "
+                   "commands on their own clock, a late one estimated by the actuator")
+    p.add_argument("--out", default=None, help="write PREFIX.yaml and PREFIX.identification.json")
+    args = p.parse_args(argv)
+    kw = {"fs_hz": args.rate_hz} if args.rate_hz else {}
+    plan = default_plan(args.preset, quick=args.quick, **kw)
+    fs = plan.fs_hz
+    n = plan.samples().size
+    rng = np.random.default_rng(args.seed)
+    late = set(np.nonzero(rng.random(int(n * 1.1)) < args.late_rate)[0].tolist())
+    clean = A.analyse(A.simulate_plan(make_transducer(args.preset, fs_hz=fs), plan), plan)
+    rec = simulate(plan, late, make_transducer(args.preset, fs_hz=fs), protocol=args.protocol)
+    ident = A.analyse(rec, plan)
+    ref, got = margin_cells(clean), margin_cells(ident)
+    print(f"{len(late)} late commands, {rec.stats['departures']} departures, "
+          f"{rec.stats['not_sent']} estimated")
+    print(" A      f Hz   disturbed  gain err %  phase err deg")
+    worst = 0.0
+    for key in sorted(ref):
+        r0, r = ref[key], got[key]
+        ge = 100 * (r.gain / r0.gain - 1)
+        pe = (r.phase_deg - r0.phase_deg + 180) % 360 - 180
+        worst = max(worst, abs(ge))
+        if r.disturbed or abs(ge) > 0.5 or abs(pe) > 0.5:
+            print(f"{key[0]:4g} {key[1]:8.1f} {r.disturbed:6d} {ge:10.3f} {pe:10.3f}")
+    checks = A.check(ident, nominal_amplitude=PRESETS[args.preset].nominal_amplitude)
+    again = A.margin_runs_to_remeasure(rec, plan)
+    print(f"worst margin gain error {worst:.3f} %; cells to play again {len(again)}; "
+          f"checks ok {checks['ok']}")
+    for prob in checks["problems"]:
+        print("  problem:", prob[:300])
+    if args.out:
+        from phaser_ros.core.actuator_id import summary_dict
+
+        model = A.fit_model(ident, tuple(checks["quasistatic_hz"]))
+        js = args.out + ".identification.json"
+        config = A.design(ident, model=model, model_file=str(Path(js).resolve()))
+        config = config.replace(notes={"identified_by": "tools/identify_departures.py",
+                                       "preset": args.preset})
+        Path(js).write_text(json.dumps(summary_dict(ident, checks, config, model), indent=1))
+        config.write_yaml(args.out + ".yaml")
+        print(f"design {config.mode}, K {config.loop_gain:.6g}; wrote {args.out}.yaml")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
