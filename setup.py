@@ -101,6 +101,7 @@ setup(
             "setpoint = phaser_ros.nodes.setpoint:main",
             "multi_actuator = phaser_ros.nodes.multi_actuator:main",
             "multi_controller = phaser_ros.nodes.multi_controller:main",
+            "multi_monitor = phaser_ros.nodes.multi_monitor:main",
         ],
         # actuator drivers by name (phaser_ros.drivers); a lab's package adds its own here
         "phaser_ros.drivers": [

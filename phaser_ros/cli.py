@@ -9,7 +9,7 @@ reproduce   the paper's two experiments offline (no ROS)
 demo        the closed-loop demo over ROS 2 (actuator, controller, monitor,
             setpoint as separate processes)
 node NAME   run one node (actuator, controller, monitor, setpoint, multi_actuator,
-            multi_controller) with
+            multi_controller, multi_monitor) with
             ``--ros-args ...`` passed through
 """
 
@@ -44,6 +44,7 @@ NODES: dict[str, str] = {
     "setpoint": "phaser_ros.nodes.setpoint",
     "multi_actuator": "phaser_ros.nodes.multi_actuator",
     "multi_controller": "phaser_ros.nodes.multi_controller",
+    "multi_monitor": "phaser_ros.nodes.multi_monitor",
 }
 
 

@@ -34,7 +34,7 @@ from conftest import REPO, ros_env
 
 NODES = ("actuator", "controller", "monitor", "setpoint")
 #: every executable of the package: the launched nodes and the multi-channel ones
-EXECUTABLES = NODES + ("multi_actuator", "multi_controller")
+EXECUTABLES = NODES + ("multi_actuator", "multi_controller", "multi_monitor")
 INSTALLER = REPO / "tools" / "install_ament_layout.py"
 
 # rosdep keys of the non-ROS Python modules the code imports; every other

@@ -33,7 +33,8 @@ import pytest
 
 from conftest import REPO, ros_env
 
-NODES = ("actuator", "controller", "monitor", "setpoint", "multi_actuator", "multi_controller")
+NODES = ("actuator", "controller", "monitor", "setpoint", "multi_actuator", "multi_controller",
+         "multi_monitor")
 READY_MARK = "ROS_AUTOMATIC_DISCOVERY_RANGE="  # logged by every node once constructed
 EXECUTABLES = NODES  # in lib/phaser_ros; the phaser-ros tool is in bin/
 

@@ -15,7 +15,8 @@ import sys
 
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
 
-NODES = ["actuator", "controller", "monitor", "multi_actuator", "multi_controller", "setpoint"]
+NODES = ["actuator", "controller", "monitor", "multi_actuator", "multi_controller",
+         "multi_monitor", "setpoint"]
 
 
 def main() -> int:

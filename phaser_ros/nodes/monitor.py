@@ -55,7 +55,7 @@ from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
 from msg_defs.msg import ControllerState, HysteresisMetrics, StampedScalar
-from phaser_ros.core.measures import LoopMeasureAccumulator
+from phaser_ros.core.loop_monitor import StampedLoopMeasures
 from phaser_ros.ros.base import AUTOSTART, PhaserNode, monotonic
 from phaser_ros.ros.diagnostics import (
     CounterCheck,
@@ -155,14 +155,13 @@ class MonitorNode(PhaserNode):
     def configure_node(self) -> None:
         self.params.build_all()  # the cross-checks (m_warn <= m_error, ...)
         p = self.params.values
-        self.acc = LoopMeasureAccumulator(
+        self.acc = StampedLoopMeasures(
             p["sample_rate_hz"], dead_band=p["dead_band"], n_points=p["n_points"],
-            max_loop_s=p["max_loop_s"] if p["max_loop_s"] > 0 else None)
+            max_loop_s=p["max_loop_s"] if p["max_loop_s"] > 0 else None,
+            use_stamps=p["use_stamps"])
         in_topic, out_topic = p["input_topic"], p["output_topic"]
         self.input_name = self._resolve(in_topic, p["input_type"], p["input_field"])
         self.output_name = self._resolve(out_topic, p["output_type"], p["output_field"])
-        self.use_stamps = bool(p["use_stamps"])
-        self._t0_ns = 0
         self._last_cycle = None
         self._last_state = None
         self._x = math.nan
@@ -284,18 +283,9 @@ class MonitorNode(PhaserNode):
         self._push(self._x, y, ns)
 
     def _push(self, x: float, y: float, ns: int) -> None:
-        if not (math.isfinite(x) and math.isfinite(y)):
-            self.bad_samples += 1
-            return
         k = self.acc.count
-        t = None
-        if self.use_stamps:
-            if k == 0:
-                self._t0_ns = ns
-            t = (ns - self._t0_ns) * 1e-9  # s since the first sample after reset
-        try:
-            result = self.acc.push(x, y, t)
-        except ValueError:  # a stamp not after the previous one (clock step): skip it
+        ok, result = self.acc.push(x, y, ns)  # refuses non-finite and out-of-order samples
+        if not ok:
             self.bad_samples += 1
             return
         self.samples += 1
