@@ -44,6 +44,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,8 +67,12 @@ from phaser_ros.ros.stamps import stamp_to_ns
 
 __all__ = [
     "Analysis",
+    "ChannelAnalysis",
     "MonitorCheck",
     "analyze_bag",
+    "analyze_channels",
+    "multichannel_pair",
+    "load_channels",
     "load_pair",
     "check_monitor",
     "usable_signals",
@@ -505,6 +510,50 @@ def _monitor_name(spec: FieldSpec, msgtype: str) -> str:
     return str(spec) if msgtype == _STATE_TYPE else spec.topic
 
 
+def _check_params(sample_rate_hz, dead_band, n_points, max_loop_s) -> None:
+    """Refuse bad numeric parameters (``ValueError`` naming the value)."""
+    for name, value, ok in (("sample_rate_hz", sample_rate_hz, sample_rate_hz > 0),
+                            ("dead_band", dead_band, dead_band >= 0),
+                            ("max_loop_s", max_loop_s, max_loop_s is None or max_loop_s >= 0)):
+        if value is not None and (not ok or not math.isfinite(value)):
+            raise ValueError(f"{name} must be finite and {'> 0' if name == 'sample_rate_hz' else '>= 0'}, "
+                             f"got {value!r}")
+    if int(n_points) != n_points or n_points < 2:
+        raise ValueError(f"n_points must be an integer >= 2, got {n_points!r}")
+
+
+def _params(sample_rate_hz, use_stamps, dead_band, n_points, max_loop_s) -> dict:
+    return {"sample_rate_hz": float(sample_rate_hz), "use_stamps": bool(use_stamps),
+            "dead_band": float(dead_band), "n_points": int(n_points),
+            "max_loop_s": float(max_loop_s or 0.0)}
+
+
+def _measure(u: np.ndarray, y: np.ndarray, t_s: Optional[np.ndarray], params: dict,
+             notes: list) -> tuple[list, dict]:
+    """The loops of one pair and their summary (means over loops; NaN without a loop)."""
+    max_loop = params["max_loop_s"] or None
+    loops: list[LoopResult] = (
+        loop_measures(u, y, params["sample_rate_hz"], params["dead_band"],
+                      params["n_points"], t_s=t_s, max_loop_s=max_loop)
+        if u.size else [])
+    mnorm = [r.M_normalized for r in loops if math.isfinite(r.M_normalized)]
+    if len(mnorm) < len(loops):
+        notes.append(f"{len(loops) - len(mnorm)} loops with a flat output have no "
+                     "normalized M")
+
+    def mean(values) -> float:
+        return float(np.mean(values)) if len(values) else math.nan
+    summary = {
+        "L": mean([r.L for r in loops]),
+        "M": mean([r.M for r in loops]),
+        "M_normalized": mean(mnorm),
+        "lag_deg": mean([r.lag_deg for r in loops]),
+        "loops": len(loops),
+        "samples": int(u.size),
+    }
+    return loops, summary
+
+
 def analyze_bag(path, input: Optional[str] = None, output: Optional[str] = None, *,
                 sample_rate_hz: float = MONITOR_DEFAULTS["sample_rate_hz"],
                 use_stamps: bool = MONITOR_DEFAULTS["use_stamps"],
@@ -547,14 +596,7 @@ def analyze_bag(path, input: Optional[str] = None, output: Optional[str] = None,
     ValueError
         Bad numeric parameters.
     """
-    for name, value, ok in (("sample_rate_hz", sample_rate_hz, sample_rate_hz > 0),
-                            ("dead_band", dead_band, dead_band >= 0),
-                            ("max_loop_s", max_loop_s, max_loop_s is None or max_loop_s >= 0)):
-        if value is not None and (not ok or not math.isfinite(value)):
-            raise ValueError(f"{name} must be finite and {'> 0' if name == 'sample_rate_hz' else '>= 0'}, "
-                             f"got {value!r}")
-    if int(n_points) != n_points or n_points < 2:
-        raise ValueError(f"n_points must be an integer >= 2, got {n_points!r}")
+    _check_params(sample_rate_hz, dead_band, n_points, max_loop_s)
     own = reader is None
     reader = reader if reader is not None else BagReader(path)
     try:
@@ -574,29 +616,11 @@ def analyze_bag(path, input: Optional[str] = None, output: Optional[str] = None,
             if dropped:
                 notes.append(f"{dropped} pairs skipped: stamp not after the previous one")
             t_s = (t_ns - t_ns[0]).astype(float) * 1e-9 if t_ns.size else None
-        max_loop = max_loop_s if max_loop_s else None
-        params = {"sample_rate_hz": float(sample_rate_hz), "use_stamps": bool(use_stamps),
-                  "dead_band": float(dead_band), "n_points": int(n_points),
-                  "max_loop_s": float(max_loop_s or 0.0)}
-        loops: list[LoopResult] = (
-            loop_measures(u, y, sample_rate_hz, dead_band, int(n_points), t_s=t_s,
-                          max_loop_s=max_loop)
-            if u.size else [])
+        params = _params(sample_rate_hz, use_stamps, dead_band, n_points, max_loop_s)
+        loops, summary = _measure(u, y, t_s, params, notes)
         if not loops:
             raise BagError(f"{reader.path}: no closed loop (max -> min -> max of the input "
                            f"beyond dead band {dead_band:g}) in {u.size} samples of {a}")
-        mnorm = [r.M_normalized for r in loops if math.isfinite(r.M_normalized)]
-        if len(mnorm) < len(loops):
-            notes.append(f"{len(loops) - len(mnorm)} loops with a flat output have no "
-                         "normalized M")
-        summary = {
-            "L": float(np.mean([r.L for r in loops])),
-            "M": float(np.mean([r.M for r in loops])),
-            "M_normalized": float(np.mean(mnorm)) if mnorm else math.nan,
-            "lag_deg": float(np.mean([r.lag_deg for r in loops])),
-            "loops": len(loops),
-            "samples": int(u.size),
-        }
         check = None
         metrics = _metrics_topics(reader)
         if metrics:
@@ -604,6 +628,297 @@ def analyze_bag(path, input: Optional[str] = None, output: Optional[str] = None,
             check = check_monitor(reader, metrics[0], loops, _monitor_name(a, in_t),
                                   _monitor_name(b, out_t), a.topic)
         return Analysis(Path(path), a, b, u, y, t_ns, loops, summary, params, notes, check)
+    finally:
+        if own:
+            reader.close()
+
+
+# --------------------------------------------------------------------------
+# multi-channel bags (multi_actuator, multi_controller, multi_monitor)
+
+#: the multi-channel nodes' default pair (the multi_monitor's input_topic, output_topic)
+DEFAULT_CHANNEL_INPUT = "/setpoint_stamped"
+DEFAULT_CHANNEL_OUTPUT = "/displacement"
+_CHANNELS_TYPE = "msg_defs/msg/ChannelValues"
+_VALUE_FIELD = re.compile(r"^(?P<topic>[^\[\]]+)\.values\[(?P<index>\d+)\]$")
+
+
+@dataclass
+class ChannelAnalysis:
+    """Result of :func:`analyze_channels`: one :class:`Analysis` per channel.
+
+    Attributes
+    ----------
+    bag : Path
+    input, output : str
+        The two ``ChannelValues`` topics.
+    channels : list of str
+        Channel names, in the order of the values.
+    per_channel : dict of str to Analysis
+        Each channel's pair (``TOPIC.values[i]``), loops, summary and monitor
+        check, as a single-channel analysis.
+    refused : dict of str to int
+        Messages refused whole (number of values not the number of channels)
+        per topic.
+    notes : list of str
+    """
+
+    bag: Path
+    input: str
+    output: str
+    channels: list
+    per_channel: dict
+    refused: dict
+    notes: list = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        """The ``--json`` document: the pair, the channels, each channel's analysis."""
+        return {"bag": str(self.bag), "input": self.input, "output": self.output,
+                "channels": list(self.channels),
+                "refused_messages": dict(self.refused), "notes": self.notes,
+                "per_channel": {name: a.to_json() for name, a in self.per_channel.items()}}
+
+
+def _channel_metrics(reader: BagReader) -> dict[str, tuple[int, str, str]]:
+    """multi_monitor metrics topics -> (value index, input topic, output topic).
+
+    Recognized by their ``input_topic`` ``TOPIC.values[i]`` (first message)."""
+    out: dict[str, tuple[int, str, str]] = {}
+    for topic in _metrics_topics(reader):
+        decode = reader.decoder(topic)
+        for _, _, raw in reader.messages([topic]):
+            m = decode(raw)
+            a, b = _VALUE_FIELD.match(m.input_topic), _VALUE_FIELD.match(m.output_topic)
+            if a and b and a["index"] == b["index"]:
+                out[topic] = (int(a["index"]), a["topic"], b["topic"])
+            break
+    return out
+
+
+def multichannel_pair(reader: BagReader, input: Optional[str] = None,
+                      output: Optional[str] = None) -> Optional[tuple[str, str]]:
+    """The ``ChannelValues`` input/output topics to analyze per channel, or None.
+
+    Explicit topics: both ``ChannelValues`` -> that pair; one of them only ->
+    ``BagError`` (a per-channel input needs a per-channel output). Without
+    them: the pair of the bag's multi_monitor metrics, else
+    ``/setpoint_stamped`` -> ``/displacement`` when the bag holds both as
+    ``ChannelValues`` and no ``/controller_state`` (a single-channel bag reads
+    as before).
+    """
+    def kind(name: str) -> Optional[str]:
+        t = reader.topics.get(reader.resolve_topic(parse_spec(name).topic))
+        return None if t is None else t.msgtype
+
+    if input is not None or output is not None:
+        if input is None or output is None:
+            ins = [n for n in (input, output) if n is not None and kind(n) == _CHANNELS_TYPE]
+            if ins:
+                raise BagError(f"{ins[0]} is a ChannelValues topic: name both --input and "
+                               "--output (two ChannelValues topics, analyzed per channel)")
+            return None
+        kinds = (kind(input), kind(output))
+        if kinds == (_CHANNELS_TYPE, _CHANNELS_TYPE):
+            if parse_spec(input).topic == parse_spec(output).topic:
+                raise BagError(f"--input and --output are both {input}: a ChannelValues input "
+                               "and output are two topics")
+            for name in (input, output):
+                if parse_spec(name).field:
+                    raise BagError(f"{name}: name a ChannelValues topic without a field "
+                                   "(every channel is analyzed; --channels names them)")
+            return parse_spec(input).topic, parse_spec(output).topic
+        if _CHANNELS_TYPE in kinds:
+            raise BagError(f"{input} ({kinds[0]}) and {output} ({kinds[1]}): a ChannelValues "
+                           "topic pairs only with another ChannelValues topic")
+        return None
+    for _, (_, a, b) in sorted(_channel_metrics(reader).items()):
+        if kind(a) == _CHANNELS_TYPE and kind(b) == _CHANNELS_TYPE:
+            return a, b
+    if (kind(DEFAULT_INPUT) is None and kind(DEFAULT_CHANNEL_INPUT) == _CHANNELS_TYPE
+            and kind(DEFAULT_CHANNEL_OUTPUT) == _CHANNELS_TYPE):
+        return DEFAULT_CHANNEL_INPUT, DEFAULT_CHANNEL_OUTPUT
+    return None
+
+
+def load_channels(reader: BagReader, input_topic: str, output_topic: str,
+                  use_stamps: bool = True) -> tuple[int, list, dict, list]:
+    """Per channel, the paired samples of two ``ChannelValues`` topics (the multi_monitor's rule).
+
+    In bag (receive) order: each input message is queued
+    (:class:`~phaser_ros.core.loop_monitor.ChannelInputs`); each output
+    message is one sample per channel, paired with that channel's input in
+    force at the output's stamp; a non-finite input value is refused for its
+    channel (its previous input stays in force), a non-finite output value
+    refuses that channel's sample. The number of channels is the first
+    output message's number of values; a message of another length is
+    refused whole (counted).
+
+    Returns
+    -------
+    (n, pairs, refused, notes)
+        ``pairs[i] = (u, y, t_ns)`` of channel ``i`` (float64, float64, int64
+        arrays; with ``use_stamps`` only stamps after the previous kept one),
+        ``refused = {topic: count}``, notes (per-channel refusals).
+    """
+    from phaser_ros.core.loop_monitor import ChannelInputs
+
+    for name in (input_topic, output_topic):
+        t = reader.topic(name)  # raises, naming the bag's topics
+        if not t.decodable:
+            raise BagError(f"{reader.path}: cannot decode {name}: {t.note}")
+        if t.count == 0:
+            raise BagError(f"{reader.path}: {name} ({t.msgtype}) has no messages")
+    dec_in, dec_out = reader.decoder(input_topic), reader.decoder(output_topic)
+    n = None
+    for _, _, raw in reader.messages([output_topic]):
+        n = len(dec_out(raw).values)
+        break
+    if not n:
+        raise BagError(f"{reader.path}: {output_topic} holds ChannelValues without values")
+    inputs = ChannelInputs(n)
+    refused = {input_topic: 0, output_topic: 0}
+    us: list[list] = [[] for _ in range(n)]
+    ys: list[list] = [[] for _ in range(n)]
+    ts: list[list] = [[] for _ in range(n)]
+    last = [None] * n
+    bad_out = [0] * n
+    late = [0] * n
+    isfinite = math.isfinite
+    for topic, _, raw in reader.messages([input_topic, output_topic]):
+        m = (dec_in if topic == input_topic else dec_out)(raw)
+        values = m.values.tolist() if hasattr(m.values, "tolist") else list(m.values)
+        if len(values) != n:
+            refused[topic] += 1
+            continue
+        ns = stamp_to_ns(m.header.stamp)
+        if topic == input_topic and input_topic != output_topic:
+            inputs.add(ns, values)
+            continue
+        xs = inputs.at(ns)
+        for i in range(n):
+            x, v = xs[i], values[i]
+            if math.isnan(x):
+                continue  # no input yet
+            if not (isfinite(x) and isfinite(v)):
+                bad_out[i] += 1
+                continue
+            if use_stamps and last[i] is not None and ns <= last[i]:
+                late[i] += 1
+                continue
+            last[i] = ns
+            us[i].append(x)
+            ys[i].append(v)
+            ts[i].append(ns)
+    notes = [f"{input_topic} -> {output_topic}: each output sample paired, per channel, with "
+             "the input in force at its stamp (the newest input stamped at or before it)"]
+    for topic, k in refused.items():
+        if k:
+            notes.append(f"{k} {topic} messages refused: not {n} values")
+    if inputs.late or inputs.overflow:
+        notes.append(f"{inputs.late} input messages stamped before one in force, "
+                     f"{inputs.overflow} beyond the pending limit: refused")
+    pairs = [(np.asarray(us[i], dtype=float), np.asarray(ys[i], dtype=float),
+              np.asarray(ts[i], dtype=np.int64)) for i in range(n)]
+    per = [(i, inputs.nonfinite[i], bad_out[i], late[i]) for i in range(n)
+           if inputs.nonfinite[i] or bad_out[i] or late[i]]
+    for i, a, b, c in per:
+        notes.append(f"channel {i}: {a} non-finite input values, {b} non-finite samples, "
+                     f"{c} samples stamped not after the previous one: refused")
+    return n, pairs, refused, notes
+
+
+def _channel_names(reader: BagReader, n: int, input_topic: str,
+                   names: Optional[list], notes: list) -> tuple[list, dict]:
+    """Channel names and, per index, the multi_monitor metrics topic of that channel."""
+    by_index: dict[int, str] = {}
+    for topic, (i, a, _b) in sorted(_channel_metrics(reader).items()):
+        if reader.resolve_topic(a) == input_topic and i < n:
+            by_index.setdefault(i, topic)
+    if names is not None:
+        names = [str(x) for x in names]
+        if len(names) != n or len(set(names)) != n:
+            raise BagError(f"--channels names {len(names)} channels ({', '.join(names)}), the "
+                           f"bag's messages hold {n} values (names must be distinct)")
+        return names, by_index
+    if len(by_index) == n:
+        # /<ns>/<channel>/hysteresis_metrics -> <channel>
+        derived = [by_index[i].rstrip("/").split("/")[-2] or str(i) for i in range(n)]
+        if len(set(derived)) == n:
+            notes.append("channel names from the bag's multi_monitor metrics topics")
+            return derived, by_index
+    notes.append("channel names are their indices (name them with --channels)")
+    return [str(i) for i in range(n)], by_index
+
+
+def analyze_channels(path, input: Optional[str] = None, output: Optional[str] = None, *,
+                     channels: Optional[list] = None,
+                     sample_rate_hz: float = MONITOR_DEFAULTS["sample_rate_hz"],
+                     use_stamps: bool = MONITOR_DEFAULTS["use_stamps"],
+                     dead_band: float = MONITOR_DEFAULTS["dead_band"],
+                     n_points: int = MONITOR_DEFAULTS["n_points"],
+                     max_loop_s: Optional[float] = MONITOR_DEFAULTS["max_loop_s"],
+                     reader: Optional[BagReader] = None) -> ChannelAnalysis:
+    """Compute L, M and the lag per loop of every channel of a multi-channel bag.
+
+    Parameters
+    ----------
+    path : str or Path
+        Bag directory or ``.mcap`` / ``.db3`` file.
+    input, output : str, optional
+        The ``ChannelValues`` topics; default as :func:`multichannel_pair`.
+    channels : list of str, optional
+        Channel names in value order; default from the bag's multi_monitor
+        metrics topics (``/<channel>/hysteresis_metrics``), else the indices.
+    sample_rate_hz, use_stamps, dead_band, n_points, max_loop_s
+        As :func:`analyze_bag` (the monitors' parameters, applied to every
+        channel).
+    reader : BagReader, optional
+        An already open bag.
+
+    Returns
+    -------
+    ChannelAnalysis
+        A channel without a closed loop has an empty loop list (and a note).
+
+    Raises
+    ------
+    BagError
+        No multi-channel pair, absent or undecodable topics, names that do
+        not fit, no closed loop in any channel.
+    ValueError
+        Bad numeric parameters.
+    """
+    _check_params(sample_rate_hz, dead_band, n_points, max_loop_s)
+    own = reader is None
+    reader = reader if reader is not None else BagReader(path)
+    try:
+        notes = list(reader.notes)
+        pair = multichannel_pair(reader, input, output)
+        if pair is None:
+            raise BagError(f"{reader.path}: no pair of ChannelValues topics to analyze per "
+                           f"channel (name them with --input/--output)")
+        a, b = (reader.resolve_topic(x) for x in pair)
+        n, pairs, refused, more = load_channels(reader, a, b, use_stamps)
+        notes.extend(more)
+        names, metrics = _channel_names(reader, n, a, channels, notes)
+        params = _params(sample_rate_hz, use_stamps, dead_band, n_points, max_loop_s)
+        per: dict[str, Analysis] = {}
+        for i, (name, (u, y, t_ns)) in enumerate(zip(names, pairs)):
+            ch_notes: list[str] = []
+            t_s = (t_ns - t_ns[0]).astype(float) * 1e-9 if use_stamps and t_ns.size else None
+            loops, summary = _measure(u, y, t_s, params, ch_notes)
+            if not loops:
+                ch_notes.append(f"no closed loop in {u.size} samples of channel {name}")
+            fa, fb = FieldSpec(a, f"values[{i}]"), FieldSpec(b, f"values[{i}]")
+            check = None
+            if i in metrics and loops:
+                check = check_monitor(reader, metrics[i], loops, str(fa), str(fb), a)
+            per[name] = Analysis(Path(path), fa, fb, u, y, t_ns, loops, summary, params,
+                                 ch_notes, check)
+        if not any(x.loops for x in per.values()):
+            raise BagError(f"{reader.path}: no closed loop (max -> min -> max of the input "
+                           f"beyond dead band {dead_band:g}) in any of the {n} channels of {a}")
+        return ChannelAnalysis(Path(path), a, b, names, per, refused, notes)
     finally:
         if own:
             reader.close()
@@ -775,8 +1090,72 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"time fractions per path for M (default {d['n_points']})")
     p.add_argument("--max-loop-s", type=float, default=d["max_loop_s"],
                    help=f"discard loops open longer, s; 0 = never (default {d['max_loop_s']:g})")
+    p.add_argument("--channels", nargs="+", metavar="NAME",
+                   help="multi-channel bag: the channel names in value order (default: from "
+                        "the bag's multi_monitor metrics topics, else 0, 1, ...)")
     p.add_argument("-q", "--quiet", action="store_true", help="print the summary only")
     return p
+
+
+def _print_analysis(result: Analysis, quiet: bool, prefix: str = "") -> None:
+    s = result.summary
+    print(f"{prefix}{result.bag}: {result.input} -> {result.output}, {s['samples']} samples, "
+          f"{s['loops']} loops")
+    if not quiet:
+        print(f"{'loop':>5} {'L':>12} {'M':>12} {'M/pp':>9} {'amplitude':>10} {'period s':>9} "
+              f"{'lag deg':>8}")
+        for r in result.loops:
+            print(f"{r.index:5d} {r.L:12.6g} {r.M:12.6g} {r.M_normalized:9.5f} "
+                  f"{r.amplitude:10.5g} {r.period_s:9.4f} {r.lag_deg:8.3f}")
+    print(f"{prefix}summary: L {s['L']:.6g}  M {s['M']:.6g}  M/pp {s['M_normalized']:.5f}  "
+          f"lag {s['lag_deg']:.3f} deg")
+    if result.monitor is not None:
+        print(prefix + result.monitor.line())
+
+
+def _is_multichannel(reader: BagReader, args) -> bool:
+    """True when the bag's pair (explicit or default) is two ChannelValues topics; False
+    for a single-channel bag and for other errors (the single-channel path reports them)."""
+    try:
+        return multichannel_pair(reader, args.input, args.output) is not None
+    except BagError as exc:
+        if "ChannelValues" in str(exc):  # a mixed or malformed multi-channel request
+            return True
+        return False
+
+
+def _main_channels(bag: Path, args, reader: BagReader) -> int:
+    """The multi-channel form of :func:`main`: every channel analyzed, printed, written."""
+    try:
+        result = analyze_channels(bag, args.input, args.output, channels=args.channels,
+                                  sample_rate_hz=args.sample_rate_hz,
+                                  use_stamps=args.use_stamps, dead_band=args.dead_band,
+                                  n_points=args.n_points, max_loop_s=args.max_loop_s,
+                                  reader=reader)
+    except (BagError, ValueError) as exc:
+        print(f"phaser-ros analyze: error: {exc}", file=sys.stderr)
+        return 2
+    for note in result.notes:
+        print(f"note: {note}", file=sys.stderr)
+    print(f"{result.bag}: {len(result.channels)} channels ({', '.join(result.channels)}), "
+          f"{result.input} -> {result.output}")
+    for name, a in result.per_channel.items():
+        for note in a.notes:
+            print(f"note: channel {name}: {note}", file=sys.stderr)
+        _print_analysis(a, args.quiet, prefix=f"[{name}] ")
+    try:
+        if args.json:
+            Path(args.json).write_text(json.dumps(result.to_json(), indent=1) + "\n")
+            print(f"json: {args.json}")
+        if args.plots:
+            for name, a in result.per_channel.items():
+                if a.loops:
+                    for p in write_plots(a, Path(args.plots) / name):
+                        print(f"plot: {p}")
+    except OSError as exc:
+        print(f"phaser-ros analyze: error: cannot write output: {exc}", file=sys.stderr)
+        return 2
+    return 0
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -789,27 +1168,24 @@ def main(argv: Optional[list[str]] = None) -> int:
                   "nothing is written into a bag being read", file=sys.stderr)
             return 2
     try:
-        result = analyze_bag(bag, args.input, args.output, sample_rate_hz=args.sample_rate_hz,
-                             use_stamps=args.use_stamps, dead_band=args.dead_band, n_points=args.n_points,
-                             max_loop_s=args.max_loop_s)
-    except (BagError, ValueError) as exc:
+        reader = BagReader(bag)
+    except BagError as exc:
         print(f"phaser-ros analyze: error: {exc}", file=sys.stderr)
         return 2
+    with reader:
+        if args.channels is not None or _is_multichannel(reader, args):
+            return _main_channels(bag, args, reader)
+        try:
+            result = analyze_bag(bag, args.input, args.output,
+                                 sample_rate_hz=args.sample_rate_hz, use_stamps=args.use_stamps,
+                                 dead_band=args.dead_band, n_points=args.n_points,
+                                 max_loop_s=args.max_loop_s, reader=reader)
+        except (BagError, ValueError) as exc:
+            print(f"phaser-ros analyze: error: {exc}", file=sys.stderr)
+            return 2
     for note in result.notes:
         print(f"note: {note}", file=sys.stderr)
-    s = result.summary
-    print(f"{result.bag}: {result.input} -> {result.output}, {s['samples']} samples, "
-          f"{s['loops']} loops")
-    if not args.quiet:
-        print(f"{'loop':>5} {'L':>12} {'M':>12} {'M/pp':>9} {'amplitude':>10} {'period s':>9} "
-              f"{'lag deg':>8}")
-        for r in result.loops:
-            print(f"{r.index:5d} {r.L:12.6g} {r.M:12.6g} {r.M_normalized:9.5f} "
-                  f"{r.amplitude:10.5g} {r.period_s:9.4f} {r.lag_deg:8.3f}")
-    print(f"summary: L {s['L']:.6g}  M {s['M']:.6g}  M/pp {s['M_normalized']:.5f}  "
-          f"lag {s['lag_deg']:.3f} deg")
-    if result.monitor is not None:
-        print(result.monitor.line())
+    _print_analysis(result, args.quiet)
     try:
         if args.json:
             Path(args.json).write_text(json.dumps(result.to_json(), indent=1) + "\n")

@@ -136,7 +136,7 @@ def _msg_defs_types() -> dict:
     from rosbags.typesys import get_types_from_msg
 
     types: dict = {}
-    for name in ("StampedScalar", "ControllerState", "HysteresisMetrics"):
+    for name in ("StampedScalar", "ControllerState", "HysteresisMetrics", "ChannelValues"):
         path = find_msg_file(f"msg_defs/msg/{name}")
         if path is not None:
             types.update(get_types_from_msg(path.read_text(), f"msg_defs/msg/{name}"))
