@@ -34,6 +34,15 @@ per-loop first-harmonic lag ``lag_deg`` (degrees, positive = output lags; a
 lock-in over each loop taken as one period, so it follows a varying
 frequency or amplitude).
 
+Multi-channel bags (:func:`analyze_channels`): when the pair is two
+``msg_defs/ChannelValues`` topics (named, or by default the pair of the
+bag's ``multi_monitor`` metrics, else ``/setpoint_stamped`` ->
+``/displacement`` in a bag without ``/controller_state``), every channel is
+analyzed as above, its samples paired by the ``multi_monitor``'s rule
+(:func:`load_channels`), its loops checked against its
+``<channel>/hysteresis_metrics``; ``--plots DIR/<channel>/``, ``--json``
+``per_channel``. A single-channel bag takes the path above unchanged.
+
 Bad input (missing or corrupt bag, absent topic, non-numeric field, unknown
 type, no closed loop) prints one line and exits with status 2.  Nothing is
 written into the bag; ``--json`` and ``--plots`` refuse paths inside it.
