@@ -78,6 +78,19 @@ def test_stamped_measures_equal_the_batch_on_the_accepted_samples():
     assert m.count == 0 and m.push(0.0, 0.0, 5)[0] and m.accepted == n - 4
 
 
+def test_stamped_measures_without_stamps_time_by_index():
+    """use_stamps false: sample k at k / fs_hz whatever its stamp (a stamp going back is
+    not refused), as LoopMeasureAccumulator without times."""
+    k = np.arange(1200)
+    x = np.sin(2 * np.pi * k / 200.0)
+    y = 0.5 * np.sin(2 * np.pi * k / 200.0 - 0.3)
+    m = StampedLoopMeasures(1000.0, use_stamps=False)
+    stamps = [int(v) for v in (k * 1_000_000)[::-1]]  # decreasing: ignored
+    online = [r for i in range(k.size) if (r := m.push(float(x[i]), float(y[i]), stamps[i])[1])]
+    assert m.out_of_order == 0
+    _assert_same_loops(online, loop_measures(x, y, 1000.0))
+
+
 def test_channel_inputs_in_force_per_channel():
     inp = ChannelInputs(3, max_pending=3)
     assert inp.at(0) == [math.nan] * 3 or all(math.isnan(v) for v in inp.at(0))

@@ -24,8 +24,9 @@ Properties checked
   record`` and read by ``phaser-ros analyze``: every channel analyzed with
   its loops, JSON and plots per channel, the monitor's loops reproduced per
   channel: every monitor loop whose samples (stamp, input in force,
-  output) the bag holds all of and no others, to 1e-9 (the displacement is best effort: on a loaded machine
-  the recorder or the monitor may lose a sample, and the loop around it).
+  output) the bag holds all of and no others, to 1e-9 (the displacement is
+  best effort: on a loaded machine the recorder or the monitor may lose a
+  sample, and the loop around it).
 No timed assertions: every wait is "until, at most".
 """
 
@@ -37,8 +38,6 @@ import time
 
 import numpy as np
 import pytest
-
-import conftest
 
 rclpy = pytest.importorskip("rclpy")
 pytest.importorskip("msg_defs.msg")
@@ -274,11 +273,13 @@ def _check_synthetic_bag(bag, ns_, echo, metrics) -> None:
 def _params_file(tmp_path) -> str:
     # 500 Hz, not the default 1 kHz: less load on a shared 2-core machine
     lines = ["/**/multi_actuator:", "  ros__parameters:", '    channels: ["x", "y", "z"]',
-             "    rate_hz: 500.0", '    "x": {preset: piezo}', '    "y": {preset: piezo, gain: 1.3, weights_seed: 1}',
+             "    rate_hz: 500.0", '    "x": {preset: piezo}',
+             '    "y": {preset: piezo, gain: 1.3, weights_seed: 1}',
              '    "z": {preset: piezo, gain: 0.8, weights_seed: 2}',
              "/**/multi_controller:", "  ros__parameters:", '    channels: ["x", "y", "z"]',
              "    rate_hz: 500.0",
-             '    "x": {mode: fixed, angle_deg: 3.0}', '    "y": {mode: gain_only, loop_gain: 10.0}',
+             '    "x": {mode: fixed, angle_deg: 3.0}',
+             '    "y": {mode: gain_only, loop_gain: 10.0}',
              '    "z": {mode: fixed, angle_deg: 2.0}',
              "/**/multi_monitor:", "  ros__parameters:", '    channels: ["x", "y", "z"]',
              "    publish_samples: true", "    sample_rate_hz: 500.0"]
