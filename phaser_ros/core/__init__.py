@@ -12,6 +12,8 @@ identification  Stepped-sine / sweep identification by lock-in correlation,
 phasers         Ideal, FIR-Hilbert, PD and phase-lead phasers.
 variable_phaser Magnitude-scheduled lead phaser and magnitude estimators.
 measures        Loop measures L and M (batch and streaming), eq. 22 summary.
+loop_monitor    The monitors' shared core: one pair's measures fed with ns stamps
+                (refusals counted), the input in force per channel at a stamp.
 signals         Reference signals (sine, triangle, Fig. 18, sweeps).
 control         Closed-loop phaser controller (PI + phaser + feed-forward).
 supervisor      Per-cycle supervisory logic: stale feedback, self-stall, reference
