@@ -31,65 +31,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from phaser_ros.core import actuator_id as A  # noqa: E402
 from phaser_ros.core.excitation import default_plan  # noqa: E402
-from phaser_ros.core.supervisor import MissingCommandEstimator  # noqa: E402
+from phaser_ros.core.departures import simulate_late_commands  # noqa: E402
 from phaser_ros.core.transducer import PRESETS, make_transducer  # noqa: E402
-
-
-def simulate(plan, late: set[int], plant, protocol: str = "reply") -> A.Record:
-    """The plan with the commands of the ticks ``late`` arriving after their tick, paired as ROS.
-
-    ``protocol`` 'reply' (identify's: each command is sent in reply to the
-    displacement before it): the actuator holds the previous command at a
-    late tick and the excitation pauses a tick.  'trend': the commands keep
-    their own clock; at a late tick the actuator applies its missing-command
-    estimate and the late command is superseded (never applied).
-    """
-    tau = plan.samples()
-    u_plan, seg = plan.commands(tau)
-    period, start = int(round(1e9 / plan.fs_hz)), 10**12
-    est = MissingCommandEstimator(period)
-    applied, which = [], []  # per tick: value, plan sample applied (-1: none of the plan's)
-    c, k, newest = 0, 0, -1
-    while k < tau.size:
-        if c in late:
-            if protocol == "reply":
-                applied.append(applied[-1] if applied else 0.0)
-                which.append(which[-1] if which else -1)
-            else:
-                boundary = start + (c - 1) * period
-                stamp = start + newest * period - period // 2
-                applied.append(est.command(float(u_plan[newest]), stamp, boundary)
-                               if newest >= 0 else 0.0)
-                which.append(-1)
-                k += 1  # this tick's command is superseded
-        else:
-            if protocol == "trend":
-                est.command(float(u_plan[k]), start + k * period - period // 2,
-                            start + (c - 1) * period)
-            applied.append(float(u_plan[k]))
-            which.append(k)
-            newest = k
-            k += 1
-        c += 1
-    applied = np.asarray(applied)
-    plant.reset()
-    y = np.asarray(plant.simulate(applied), dtype=float)
-    stamps = start + np.arange(applied.size, dtype=np.int64) * period
-    disp = list(zip(stamps.tolist(), (stamps + period // 10).tolist(), y.tolist()))
-    echo = list(zip(stamps.tolist(), applied.tolist()))
-    first: dict[int, int] = {}
-    for cc, kk in enumerate(which):
-        if kk >= 0:
-            first.setdefault(kk, cc)
-    sent, last = [], 0
-    for kk in range(tau.size):  # before the tick that applied it; a superseded one after its tick
-        cc = first.get(kk)
-        if cc is None:
-            pub = start + first.get(kk + 1, last) * period - period // 2
-        else:
-            pub, last = start + cc * period - period // 4, cc
-        sent.append((pub, start + int(round(tau[kk] * 1e9)), float(u_plan[kk]), int(seg[kk])))
-    return A.pair_samples(disp, echo, sent, start, plan.fs_hz, "ros")
 
 
 def margin_cells(ident: A.Identification) -> dict:
@@ -117,7 +60,8 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(args.seed)
     late = set(np.nonzero(rng.random(int(n * 1.1)) < args.late_rate)[0].tolist())
     clean = A.analyse(A.simulate_plan(make_transducer(args.preset, fs_hz=fs), plan), plan)
-    rec = simulate(plan, late, make_transducer(args.preset, fs_hz=fs), protocol=args.protocol)
+    rec = simulate_late_commands(plan, late, make_transducer(args.preset, fs_hz=fs),
+                                 protocol=args.protocol)
     ident = A.analyse(rec, plan)
     ref, got = margin_cells(clean), margin_cells(ident)
     print(f"{len(late)} late commands, {rec.stats['departures']} departures, "

@@ -5,8 +5,8 @@ applies its own estimate of it (or holds the previous one) and the late
 command is superseded by the next: the input the plant saw departs from the
 plan at that tick.  Near the resonance the departure's ring-down moves a
 4-period window's first harmonic by tens of percent (offline on the
-simulated piezo at 1 kHz, one estimated command in the 319.9 Hz window: the
-gain 43 % off).  The departure is part of the input, and the actuator echoed
+simulated piezo at 1 kHz with 0.3 % of the commands late, margin cells up
+to 43 % off in gain and 17 deg in phase).  The departure is part of the input, and the actuator echoed
 it (``command_applied``), so its effect can be taken out of the output:
 
 * the input the plan meant at each actuator tick is known (a tick without a
@@ -39,16 +39,20 @@ import numpy as np
 from scipy import signal
 
 __all__ = ["ARX_ORDER", "MAX_CORRECTION", "MAX_CORRECTION_NEAR_NYQUIST",
-           "NEAR_NYQUIST_SAMPLES_PER_PERIOD", "max_correction", "MAX_MODEL_RESIDUAL", "RING_DECAY", "RunModel",
-           "PlantGrid", "WindowEstimate", "plant_grid", "run_models", "window_estimate"]
+           "NEAR_NYQUIST_SAMPLES_PER_PERIOD", "max_correction", "MAX_MODEL_RESIDUAL", "RING_DECAY",
+           "RunModel", "PlantGrid", "WindowEstimate", "plant_grid", "run_models",
+           "window_estimate", "simulate_late_commands"]
 
 #: ARX orders ``(na, nb)``: ``na`` poles, ``nb + 1`` input taps (u[c] .. u[c - nb])
 ARX_ORDER = (3, 3)
 #: a window whose correction's first harmonic exceeds this fraction of the
-#: measured one is not estimated (the model's error would dominate); offline on
-#: the piezo at 1 kHz, 0.3 % of the commands late: corrections up to 0.89 of
-#: the first harmonic left the cells within 0.7 % and 0.4 deg
-MAX_CORRECTION = 1.0
+#: measured one is not estimated (the model's error would dominate).  Offline
+#: on the piezo, one paused tick in a window: at 250 Hz the 60 Hz cell (4.2
+#: samples per period) with a correction of 0.62 came 0.8 % and 1.7 deg off,
+#: the 40 Hz one with 0.43, 0.2 % and 0.2 deg; at 1 kHz with 0.3 % of the
+#: commands late, corrections up to 0.48 left the cells above 3.5 samples per
+#: period within 0.7 % and 0.4 deg
+MAX_CORRECTION = 0.5
 #: below this many samples per period the limit is :data:`MAX_CORRECTION_NEAR_NYQUIST`:
 #: there the linear model of the departure's response is not enough (the same
 #: run: 395.9 Hz, 2.5 samples per period, correction 0.48, gain 7 % off; 490 Hz,
@@ -74,7 +78,7 @@ class RunModel:
 
 
 def max_correction(frequency_hz: float, fs_hz: float) -> float:
-    """The largest correction (fraction of the first harmonic) a window at ``frequency_hz`` takes."""
+    """The largest correction (of the first harmonic) a window at ``frequency_hz`` takes."""
     if frequency_hz * NEAR_NYQUIST_SAMPLES_PER_PERIOD > fs_hz:
         return MAX_CORRECTION_NEAR_NYQUIST
     return MAX_CORRECTION
@@ -259,3 +263,69 @@ def window_estimate(seg, grid: PlantGrid, model: RunModel, plan, fs: float) -> W
     ok = np.isfinite(y)
     return WindowEstimate(t_span[w][ok], u_ref[w][ok], (y - y_dev[w])[ok], y_dev[w][ok],
                           int(moved.sum()))
+
+
+def simulate_late_commands(plan, late: set[int], plant, protocol: str = "reply"):
+    """The offline twin of a ROS identify run whose commands at the ticks ``late`` came late.
+
+    Runs ``plan`` on ``plant`` (``reset``/``simulate``) one actuator tick at a
+    time and pairs what a ROS run would receive (displacement,
+    ``command_applied`` echo, the commands sent) with
+    :func:`~phaser_ros.core.actuator_id.pair_samples`: a
+    :class:`~phaser_ros.core.actuator_id.Record` with the echo.
+
+    ``protocol`` 'reply' (identify's: each command is sent in reply to the
+    displacement before it): the actuator holds the previous command at a
+    late tick and the excitation pauses a tick.  'trend': the commands keep
+    their own clock; at a late tick the actuator applies its missing-command
+    estimate and the late command is superseded (never applied).
+    """
+    from .actuator_id import pair_samples
+    from .supervisor import MissingCommandEstimator
+
+    tau = plan.samples()
+    u_plan, seg = plan.commands(tau)
+    period, start = int(round(1e9 / plan.fs_hz)), 10**12
+    est = MissingCommandEstimator(period)
+    applied, which = [], []  # per tick: value, plan sample applied (-1: none of the plan's)
+    c, k, newest = 0, 0, -1
+    while k < tau.size:
+        if c in late:
+            if protocol == "reply":
+                applied.append(applied[-1] if applied else 0.0)
+                which.append(which[-1] if which else -1)
+            else:
+                boundary = start + (c - 1) * period
+                stamp = start + newest * period - period // 2
+                applied.append(est.command(float(u_plan[newest]), stamp, boundary)
+                               if newest >= 0 else 0.0)
+                which.append(-1)
+                k += 1  # this tick's command is superseded
+        else:
+            if protocol == "trend":
+                est.command(float(u_plan[k]), start + k * period - period // 2,
+                            start + (c - 1) * period)
+            applied.append(float(u_plan[k]))
+            which.append(k)
+            newest = k
+            k += 1
+        c += 1
+    applied = np.asarray(applied)
+    plant.reset()
+    y = np.asarray(plant.simulate(applied), dtype=float)
+    stamps = start + np.arange(applied.size, dtype=np.int64) * period
+    disp = list(zip(stamps.tolist(), (stamps + period // 10).tolist(), y.tolist()))
+    echo = list(zip(stamps.tolist(), applied.tolist()))
+    first: dict[int, int] = {}
+    for cc, kk in enumerate(which):
+        if kk >= 0:
+            first.setdefault(kk, cc)
+    sent, last = [], 0
+    for kk in range(tau.size):  # before the tick that applied it; a superseded one after its tick
+        cc = first.get(kk)
+        if cc is None:
+            pub = start + first.get(kk + 1, last) * period - period // 2
+        else:
+            pub, last = start + cc * period - period // 4, cc
+        sent.append((pub, start + int(round(tau[kk] * 1e9)), float(u_plan[kk]), int(seg[kk])))
+    return pair_samples(disp, echo, sent, start, plan.fs_hz, "ros")

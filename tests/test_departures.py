@@ -1,0 +1,132 @@
+"""Margin windows estimated through departures of the applied input (core/departures.py).
+
+Offline, on the reduced piezo plan at 250 Hz that ``tests/test_identify.py``
+runs over ROS: one late command in a margin window -- the excitation paused
+a tick (identify's reply protocol) or the actuator's own estimate in its
+place -- is estimated through where the window has 4 or more samples per
+period, and refused (played again) nearer Nyquist or where the input in the
+span is unknown.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from phaser_ros.apps import identify as I
+from phaser_ros.core import actuator_id as A
+from phaser_ros.core import departures as D
+from phaser_ros.core.transducer import make_transducer
+
+RATE_250 = ["--rate-hz", "250", "--amplitudes", "0.5", "2.0", "3.5", "--frequencies", "1", "2",
+            "4", "--band-hz", "1", "4", "--margin-amplitudes", "2", "5", "--margin-frequencies",
+            "20", "40", "60", "80", "100", "120"]
+
+
+@pytest.fixture(scope="module")
+def plan():
+    args = I._parser().parse_args(["--offline", "piezo", *RATE_250])
+    return I._build_plan(args, "piezo", None)
+
+
+@pytest.fixture(scope="module")
+def clean(plan):
+    rec = D.simulate_late_commands(plan, set(), make_transducer("piezo", fs_hz=plan.fs_hz))
+    return _cells(A.analyse(rec, plan))
+
+
+def _cells(ident):
+    return {A._margin_key(r.segment): r for r in ident.results
+            if r.segment.kind == "margin" and r.used}
+
+
+def _late_in(plan, key):
+    seg = next(s for s in plan.of_kind("margin") if A._margin_key(s) == key)
+    a, b = seg.window_s
+    return {int(round(0.5 * (a + b) * plan.fs_hz))}
+
+
+def test_the_echoed_clean_run_is_the_offline_run(plan, clean):
+    """With the echo and no departure nothing is corrected: the cells are the offline lock-in."""
+    off = _cells(A.analyse(A.simulate_plan(make_transducer("piezo", fs_hz=plan.fs_hz), plan),
+                           plan))
+    for key, r in clean.items():
+        assert r.corrected == 0 and r.disturbed == 0
+        # (the ROS record's times are integer nanoseconds: equal to 1e-9)
+        assert r.gain == pytest.approx(off[key].gain, rel=1e-9)
+        assert r.phase_deg == pytest.approx(off[key].phase_deg, abs=1e-7)
+
+
+@pytest.mark.parametrize("protocol", ["reply", "trend"])
+@pytest.mark.parametrize("key", [(2.0, 40.0), (5.0, 20.0), (5.0, 40.0)])
+def test_a_late_command_in_a_margin_window_is_estimated_through(plan, clean, protocol, key):
+    """Neither refused nor played again; the cell within 0.5 % and 0.6 deg of the clean run
+    (the plain lock-in of the same data: several percent and degrees off)."""
+    rec = D.simulate_late_commands(plan, _late_in(plan, key),
+                                   make_transducer("piezo", fs_hz=plan.fs_hz), protocol)
+    assert rec.stats["departures"] >= 1
+    ident = A.analyse(rec, plan)
+    got = _cells(ident)
+    r, r0 = got[key], clean[key]
+    assert r.disturbed == 0 and r.corrected >= 1 and 0.0 < r.correction <= D.MAX_CORRECTION
+    assert r.gain == pytest.approx(r0.gain, rel=5e-3)
+    assert r.phase_deg == pytest.approx(r0.phase_deg, abs=0.6)
+    assert A.margin_runs_to_remeasure(rec, plan) == []
+    checks = A.check(ident, max_phase_std_deg=1.0)
+    assert not any(p.startswith("margin runs off the plan") for p in checks["problems"])
+    if A._wipes(r.segment, plan.fs_hz):
+        return  # 8+ samples per period: judged by lost or held samples, with or without
+    # without the echo the same record is judged as before: refused
+    bare = dataclasses.replace(rec, plant_u=np.zeros(0), plant_y=np.zeros(0),
+                               plant_tau=np.zeros(0), plant_cycle=np.zeros(0, dtype=np.int64))
+    assert _cells(A.analyse(bare, plan))[key].disturbed >= 1
+
+
+@pytest.mark.parametrize("key", [(2.0, 80.0), (5.0, 120.0)])
+def test_near_nyquist_a_departure_is_played_again(plan, key):
+    """At 3.1 and 2.1 samples per period the linear model of the departure's response is not
+    enough (offline 9-70 % off): refused, and the run played again from its lead-in."""
+    rec = D.simulate_late_commands(plan, _late_in(plan, key),
+                                   make_transducer("piezo", fs_hz=plan.fs_hz))
+    got = _cells(A.analyse(rec, plan))
+    assert got[key].disturbed >= 1 and got[key].corrected == 0
+    again = A.margin_runs_to_remeasure(rec, plan)
+    assert key in {A._margin_key(s) for s in again}
+
+
+def test_an_unknown_command_in_the_span_is_not_estimated(plan):
+    """A lost echo at a departure (the applied command unknown) leaves the window unestimated."""
+    key = (2.0, 40.0)
+    late = _late_in(plan, key)
+    rec = D.simulate_late_commands(plan, late, make_transducer("piezo", fs_hz=plan.fs_hz))
+    grid = D.plant_grid(rec, plan)
+    tick = int(np.flatnonzero(np.isnan(grid.tau) & np.isfinite(grid.u))[
+        np.argmin(np.abs(np.flatnonzero(np.isnan(grid.tau) & np.isfinite(grid.u))
+                         - (min(late) + 0)))])
+    drop = np.flatnonzero(np.asarray(rec.plant_cycle) - grid.c0 == tick)
+    keep = np.ones(rec.plant_u.size, dtype=bool)
+    keep[drop] = False
+    lossy = dataclasses.replace(rec, plant_u=rec.plant_u[keep], plant_y=rec.plant_y[keep],
+                                plant_tau=rec.plant_tau[keep],
+                                plant_cycle=rec.plant_cycle[keep])
+    seg = next(s for s in plan.of_kind("margin") if A._margin_key(s) == key)
+    g2 = D.plant_grid(lossy, plan)
+    model = D.run_models(g2, plan, plan.fs_hz)[2.0]
+    est = D.window_estimate(seg, g2, model, plan, plan.fs_hz)
+    assert "unknown" in est.reason
+    assert _cells(A.analyse(lossy, plan))[key].disturbed >= 1
+
+
+def test_run_models_are_stable_and_fit(plan):
+    """One ARX model per margin amplitude, stable, one-step residual under the limit."""
+    rec = D.simulate_late_commands(plan, set(), make_transducer("piezo", fs_hz=plan.fs_hz))
+    models = D.run_models(D.plant_grid(rec, plan), plan, plan.fs_hz)
+    assert sorted(models) == [2.0, 5.0]
+    for m in models.values():
+        assert m.b is not None, m.reason
+        assert np.all(np.abs(np.roots(m.a)) < 1.0) and m.residual < D.MAX_MODEL_RESIDUAL
+        assert m.ring_ticks > 0
+    assert D.max_correction(100.0, 250.0) == D.MAX_CORRECTION_NEAR_NYQUIST
+    assert D.max_correction(60.0, 250.0) == D.MAX_CORRECTION
