@@ -73,9 +73,19 @@ def test_a_late_command_in_a_margin_window_is_estimated_through(plan, clean, pro
     assert r.disturbed == 0 and r.corrected >= 1 and 0.0 < r.correction <= D.MAX_CORRECTION
     assert r.gain == pytest.approx(r0.gain, rel=5e-3)
     assert r.phase_deg == pytest.approx(r0.phase_deg, abs=0.6)
-    assert A.margin_runs_to_remeasure(rec, plan) == []
-    checks = A.check(ident, max_phase_std_deg=1.0)
-    assert not any(p.startswith("margin runs off the plan") for p in checks["problems"])
+    later = [x for k, x in got.items() if k[0] == key[0] and k[1] > key[1]]
+    if protocol == "reply":
+        # a hold (the excitation paused) applies no new value: the memory is as planned
+        assert A.margin_runs_to_remeasure(rec, plan) == []
+        checks = A.check(ident, max_phase_std_deg=1.0)
+        assert not any(p.startswith("margin runs off the plan") for p in checks["problems"])
+        assert all(x.disturbed == 0 for x in later)
+    else:
+        # an estimate is a value the plan did not have: it can change the memory of the run's
+        # later segments under 8 samples per period, which are then played again
+        assert r.memory is not None
+        if r.memory and not A._wipes(r.segment, plan.fs_hz):
+            assert all(x.disturbed >= 1 for x in later)
     if A._wipes(r.segment, plan.fs_hz):
         return  # 8+ samples per period: judged by lost or held samples, with or without
     # without the echo the same record is judged as before: refused
@@ -96,27 +106,34 @@ def test_near_nyquist_a_departure_is_played_again(plan, key):
     assert key in {A._margin_key(s) for s in again}
 
 
-def test_an_unknown_command_in_the_span_is_not_estimated(plan):
-    """A lost echo at a departure (the applied command unknown) leaves the window unestimated."""
+def test_a_lost_echo_in_the_span_is_bounded_or_refused(plan, clean):
+    """A tick whose echo was lost applied the command before it or the one after it: the
+    window is estimated if both give the same cell (ambiguity within MAX_AMBIGUITY), within
+    0.5 % of the clean run; a window whose span starts on an unknown command is refused."""
     key = (2.0, 40.0)
     late = _late_in(plan, key)
     rec = D.simulate_late_commands(plan, late, make_transducer("piezo", fs_hz=plan.fs_hz))
     grid = D.plant_grid(rec, plan)
-    tick = int(np.flatnonzero(np.isnan(grid.tau) & np.isfinite(grid.u))[
-        np.argmin(np.abs(np.flatnonzero(np.isnan(grid.tau) & np.isfinite(grid.u))
-                         - (min(late) + 0)))])
-    drop = np.flatnonzero(np.asarray(rec.plant_cycle) - grid.c0 == tick)
-    keep = np.ones(rec.plant_u.size, dtype=bool)
-    keep[drop] = False
+    held = np.flatnonzero(np.isnan(grid.tau) & np.isfinite(grid.u))
+    tick = int(held[np.argmin(np.abs(held - min(late)))])  # the hold: its echo lost
+    keep = np.asarray(rec.plant_cycle) - grid.c0 != tick
     lossy = dataclasses.replace(rec, plant_u=rec.plant_u[keep], plant_y=rec.plant_y[keep],
-                                plant_tau=rec.plant_tau[keep],
-                                plant_cycle=rec.plant_cycle[keep])
-    seg = next(s for s in plan.of_kind("margin") if A._margin_key(s) == key)
+                                plant_tau=rec.plant_tau[keep], plant_cycle=rec.plant_cycle[keep])
     g2 = D.plant_grid(lossy, plan)
+    assert np.isnan(g2.u[tick])  # not in step around it: unknown
+    seg = next(s for s in plan.of_kind("margin") if A._margin_key(s) == key)
     model = D.run_models(g2, plan, plan.fs_hz)[2.0]
     est = D.window_estimate(seg, g2, model, plan, plan.fs_hz)
-    assert "unknown" in est.reason
-    assert _cells(A.analyse(lossy, plan))[key].disturbed >= 1
+    assert est.reason == "" and est.ambiguity > 0.0
+    r = _cells(A.analyse(lossy, plan))[key]
+    if est.ambiguity <= D.MAX_AMBIGUITY:
+        assert r.disturbed == 0 and r.gain == pytest.approx(clean[key].gain, rel=5e-3)
+    else:
+        assert r.disturbed >= 1
+    # the span's first tick unknown: nothing to fill it from
+    g3 = dataclasses.replace(g2, u=g2.u.copy())
+    g3.u[:int(np.flatnonzero(g2.tau >= seg.window_s[0] - 1e-9)[0])] = np.nan
+    assert "unknown" in D.window_estimate(seg, g3, model, plan, plan.fs_hz).reason
 
 
 def test_run_models_are_stable_and_fit(plan):

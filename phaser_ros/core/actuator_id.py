@@ -139,7 +139,10 @@ class SegmentResult:
     estimated through, ``correction`` the first harmonic taken out over the
     measured one, and ``disturbed`` counts only what that cannot take out
     (a shift of the excitation against the ticks, a run without a model, a
-    correction above ``departures.max_correction``).
+    correction above ``departures.max_correction``); ``memory`` the
+    departures in the segment that can change the hysteresis memory (a
+    skipped or an estimated command; None without the echo: all can), the
+    ones carried on along a run (:func:`_carry_departures`).
     """
 
     segment: ExcitationSegment
@@ -155,6 +158,7 @@ class SegmentResult:
     used: bool = True
     corrected: int = 0
     correction: float = 0.0
+    memory: int | None = None
 
     @property
     def drop_fraction(self) -> float:
@@ -248,7 +252,7 @@ def _results(record: Record, plan: ExcitationPlan, kinds: tuple[str, ...] = ("id
     counts the departures of a window that cannot be so estimated, and only
     those are carried on along the run (:func:`_carry_departures`).
     """
-    from .departures import max_correction, plant_grid, run_models, window_estimate
+    from .departures import MAX_AMBIGUITY, max_correction, plant_grid, run_models, window_estimate
 
     t, u, y, fs = record.t, record.u, record.y, record.fs_hz
     order = np.argsort(t, kind="stable")
@@ -263,12 +267,14 @@ def _results(record: Record, plan: ExcitationPlan, kinds: tuple[str, ...] = ("id
         if seg.kind not in kinds:
             continue
         r = _segment_result(seg, t, u, y, fs, held_t, dist_t)
+        if grid is not None and seg.kind == "margin":
+            r.memory = _count_in(grid.memory_t, seg.t0_s, seg.t0_s + seg.duration_s)
         model = models.get(float(seg.amplitude)) if (
             seg.kind == "margin" and seg.frequency_hz > top) else None
         if model is not None and model.b is not None and r.disturbed + _count_in(
                 dist_t, seg.t0_s - model.ring_ticks / fs, seg.t0_s):
             est = window_estimate(seg, grid, model, plan, fs)
-            if not est.reason and est.t.size >= 8:
+            if not est.reason and est.t.size >= 8 and est.ambiguity <= MAX_AMBIGUITY:
                 f = seg.frequency_hz
                 U, _ = lockin(est.t, est.u, f)
                 n_h = max(1, min(10, int(0.5 * fs / f) - 1, (est.t.size - 2) // 2 - 1))
@@ -328,8 +334,11 @@ def _carry_departures(results: list[SegmentResult], fs: float) -> None:
             # its own later periods wipe what a departure in it left
             r.disturbed = carried = 0
         else:
-            carried += r.disturbed
-            r.disturbed = carried
+            # with the echo only what can change the hysteresis memory is passed on (a
+            # hold, the excitation paused, applies no new value: r.memory)
+            own = r.disturbed
+            r.disturbed = own + carried
+            carried += own if r.memory is None else r.memory
         prev = seg
 
 

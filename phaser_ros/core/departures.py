@@ -6,8 +6,8 @@ command is superseded by the next: the input the plant saw departs from the
 plan at that tick.  Near the resonance the departure's ring-down moves a
 4-period window's first harmonic by tens of percent (offline on the
 simulated piezo at 1 kHz with 0.3 % of the commands late, margin cells up
-to 43 % off in gain and 17 deg in phase).  The departure is part of the input, and the actuator echoed
-it (``command_applied``), so its effect can be taken out of the output:
+to 43 % off in gain and 17 deg in phase).  The departure is part of the
+input, and the actuator echoed it (``command_applied``), so its effect can be taken out of the output:
 
 * the input the plan meant at each actuator tick is known (a tick without a
   record row between two rows in step is due the plan's command at the
@@ -38,8 +38,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
+from .actuator_id import lockin
+
 __all__ = ["ARX_ORDER", "MAX_CORRECTION", "MAX_CORRECTION_NEAR_NYQUIST",
-           "NEAR_NYQUIST_SAMPLES_PER_PERIOD", "max_correction", "MAX_MODEL_RESIDUAL", "RING_DECAY",
+           "NEAR_NYQUIST_SAMPLES_PER_PERIOD", "max_correction", "MAX_AMBIGUITY",
+           "MAX_MODEL_RESIDUAL", "RING_DECAY",
            "RunModel", "PlantGrid", "WindowEstimate", "plant_grid", "run_models",
            "window_estimate", "simulate_late_commands"]
 
@@ -59,6 +62,9 @@ MAX_CORRECTION = 0.5
 #: 0.35, 3.7 %; 319.9 Hz, 3.1, 0.004, 0.03 %)
 NEAR_NYQUIST_SAMPLES_PER_PERIOD = 3.5
 MAX_CORRECTION_NEAR_NYQUIST = 0.05
+#: a window whose lost echoes leave its correction this uncertain (first harmonic over the
+#: measured one, :attr:`WindowEstimate.ambiguity`) is not estimated
+MAX_AMBIGUITY = 0.005
 #: a run whose ARX one-step residual exceeds this fraction of the output's rms has no model
 MAX_MODEL_RESIDUAL = 0.05
 #: a departure acts on the ticks until its ring-down has decayed to this fraction
@@ -132,13 +138,18 @@ class PlantGrid:
     ``u``: the command applied at each tick (NaN: unknown -- its echo lost
     where the excitation did not advance in step around it); ``y``: the
     displacement (NaN: lost); ``tau``: the excitation time of the record row
-    the tick is (NaN: none); ``c0``: the first tick's cycle number.
+    the tick is (NaN: none); ``c0``: the first tick's cycle number;
+    ``memory_t``: sorted excitation times (s) of the departures that can
+    change a hysteretic plant's memory -- a plan command never applied (a
+    skip) and a value the plan did not have at its tick (an estimate) -- but
+    not a hold, which applies no new value.
     """
 
     c0: int
     u: np.ndarray
     y: np.ndarray
     tau: np.ndarray
+    memory_t: np.ndarray
 
 
 def plant_grid(record, plan) -> PlantGrid | None:
@@ -166,7 +177,18 @@ def plant_grid(record, plan) -> PlantGrid | None:
         t_due = tau[r0] + (lost - r0) / fs
         due, _ = plan.commands(t_due[ok])
         u[lost[ok]] = due
-    return PlantGrid(c0, u, y, tau)
+    memory: list[float] = []
+    gaps = np.flatnonzero(np.diff(rows) > 0)
+    for g in gaps:
+        r0, r1 = int(rows[g]), int(rows[g + 1])
+        adv = int(round((tau[r1] - tau[r0]) * fs))
+        if adv > r1 - r0 or adv > 1 and r1 - r0 == 1:
+            memory.append(float(tau[r0] + 1.0 / fs))  # a plan sample skipped
+        if r1 - r0 > 1:
+            mid = u[r0 + 1:r1]
+            new_value = np.isfinite(mid) & (mid != u[r0]) & (mid != u[r1])
+            memory.extend((tau[r0] + (np.flatnonzero(new_value) + 1) / fs).tolist())
+    return PlantGrid(c0, u, y, tau, np.sort(np.asarray(memory, dtype=float)))
 
 
 def run_models(grid: PlantGrid, plan, fs: float, order: tuple[int, int] = ARX_ORDER
@@ -211,7 +233,10 @@ class WindowEstimate:
     minus ``y_dev``, the modelled response to the departures of the applied
     input from that plan over the ring-down before the window and in it;
     ``departures``: ticks of that span whose applied command was not the
-    plan's; ``reason``: why the window cannot be estimated ('' if it can).
+    plan's; ``reason``: why the window cannot be estimated ('' if it can);
+    ``ambiguity``: the first harmonic (over the measured one) by which the
+    correction differs between the two commands a tick whose echo was lost
+    can have applied (:data:`MAX_AMBIGUITY`).
     """
 
     t: np.ndarray
@@ -220,6 +245,7 @@ class WindowEstimate:
     y_dev: np.ndarray
     departures: int
     reason: str = ""
+    ambiguity: float = 0.0
 
 
 def window_estimate(seg, grid: PlantGrid, model: RunModel, plan, fs: float) -> WindowEstimate:
@@ -249,20 +275,50 @@ def window_estimate(seg, grid: PlantGrid, model: RunModel, plan, fs: float) -> W
     if c_s < 0 or c_b > grid.u.size:
         return WindowEstimate(empty, empty, empty, empty, 0, "the ring-down span is not recorded")
     span = np.arange(c_s, c_b)
-    u_a = grid.u[c_s:c_b]
-    if np.any(np.isnan(u_a)):
-        return WindowEstimate(empty, empty, empty, empty, 0,
-                              "a command applied in the span is unknown (its echo lost)")
     t_span = (span - off) / fs
-    u_ref, segs = plan.commands(t_span)
-    dev = u_a - u_ref
-    moved = np.abs(dev) > 1e-9 * np.maximum(1.0, np.abs(u_ref))
-    y_dev = signal.lfilter(model.b, model.a, np.where(moved, dev, 0.0))
+    u_ref, _ = plan.commands(t_span)
     w = slice(c_a - c_s, c_b - c_s)
     y = grid.y[c_a:c_b]
     ok = np.isfinite(y)
+    u_a = grid.u[c_s:c_b]
+    unknown = np.isnan(u_a)
+    if unknown[0]:
+        return WindowEstimate(empty, empty, empty, empty, 0,
+                              "a command applied in the span is unknown (its echo lost)")
+    # a tick whose echo was lost applied the command before it or the one after it
+    # (the actuator applies the newest): both are filtered, the mean taken out of
+    # the output, and the window refused if the two differ (ambiguity)
+    devs = []
+    for fill in ("before", "after"):
+        u_f = _filled(u_a, fill)
+        dev = u_f - u_ref
+        moved = np.abs(dev) > 1e-9 * np.maximum(1.0, np.abs(u_ref))
+        devs.append((signal.lfilter(model.b, model.a, np.where(moved, dev, 0.0)), moved))
+    y_dev = 0.5 * (devs[0][0] + devs[1][0])
+    ambiguity = 0.0
+    if unknown.any():
+        f = seg.frequency_hz
+        t_w = t_span[w][ok]
+        if t_w.size < 8:
+            return WindowEstimate(empty, empty, empty, empty, 0, "too few samples in the window")
+        d_ab, _ = lockin(t_w, (devs[0][0] - devs[1][0])[w][ok], f)
+        y1, _ = lockin(t_w, y[ok], f)
+        ambiguity = abs(d_ab) / abs(y1) if abs(y1) > 0 else math.inf
+    moved = devs[0][1] | devs[1][1]
     return WindowEstimate(t_span[w][ok], u_ref[w][ok], (y - y_dev[w])[ok], y_dev[w][ok],
-                          int(moved.sum()))
+                          int(moved.sum()), ambiguity=ambiguity)
+
+
+def _filled(u: np.ndarray, fill: str) -> np.ndarray:
+    """``u`` with its NaN entries filled from the entry before (``'before'``) or after."""
+    x = u if fill == "before" else u[::-1]
+    idx = np.where(np.isnan(x), 0, np.arange(x.size))
+    np.maximum.accumulate(idx, out=idx)
+    out = x[idx]
+    if fill != "before":
+        out = out[::-1]
+    # an unknown last entry (after) has nothing after it: the one before
+    return np.where(np.isnan(out), _filled(u, "before") if fill != "before" else out, out)
 
 
 def simulate_late_commands(plan, late: set[int], plant, protocol: str = "reply"):
