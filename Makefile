@@ -51,6 +51,7 @@ $(STAMP_DEPS): requirements.txt constraints.txt tools/setup_deps.sh
 	touch $@
 
 $(STAMP_MSGS): $(STAMP_DEPS) msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/msg/*.msg) \
+		$(wildcard msg_defs/srv/*.srv) \
 		tools/build_msg_defs.sh tools/fix_cmake_paths.py
 	tools/build_msg_defs.sh
 	touch $@

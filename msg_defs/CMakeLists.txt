@@ -1,8 +1,8 @@
 cmake_minimum_required(VERSION 3.8)
 project(msg_defs)
 
-# Interface package for phaser_ros: stamped scalars, controller state and
-# online hysteresis metrics.  Built with rosidl from the ROS 2 Jazzy wheels
+# Interface package for phaser_ros: stamped scalars, controller state,
+# online hysteresis metrics, per-channel values and the channel switch service.  Built with rosidl from the ROS 2 Jazzy wheels
 # (see tools/build_msg_defs.sh) or with colcon on a regular ROS install.
 
 find_package(ament_cmake REQUIRED)
@@ -14,6 +14,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ControllerState.msg"
   "msg/HysteresisMetrics.msg"
   "msg/ChannelValues.msg"
+  "srv/SwitchChannels.srv"
   DEPENDENCIES std_msgs
 )
 

@@ -137,7 +137,6 @@ import sys
 import time
 from collections import deque
 
-from rclpy.parameter import Parameter
 from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 
@@ -151,6 +150,7 @@ from phaser_ros.ros import defaults
 from phaser_ros.ros.base import AUTOSTART, PhaserNode, check_phase, monotonic, wall_ns
 from phaser_ros.ros.design_worker import DesignWorker
 from phaser_ros.ros.direct import DirectSubscription
+from phaser_ros.ros.feedback import TIMED_OUT, take_all, wait_for_sample
 from phaser_ros.ros.diagnostics import (
     ERROR,
     OK,
@@ -161,7 +161,7 @@ from phaser_ros.ros.diagnostics import (
     Status,
 )
 from phaser_ros.ros.loop import RingStats
-from phaser_ros.ros.params import LiveParameters, ParamSpec
+from phaser_ros.ros.params import LiveParameters, ParamSpec, set_back_parameters
 from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, SETPOINT_STREAM_QOS, STATE_QOS
 from phaser_ros.ros.runtime import (now_ns, prepare_executor_thread, process_nice_spec,
                                     rt_priority_spec, run_node)
@@ -295,11 +295,6 @@ def build_controller(values: dict) -> tuple[ControllerConfig, object]:
     config = validate_config(values)
     model = load_model(config.model_file) if config.model_file else None
     return config, make_controller(config, model=model)
-
-
-def _as_parameter(name: str, value):
-    """A ControllerConfig field value as the ROS parameter value of the same name."""
-    return spec.ros_value(spec.SPEC[name], value)
 
 
 class ControllerNode(PhaserNode):
@@ -608,8 +603,7 @@ class ControllerNode(PhaserNode):
                                  "parameters reverted to the running controller's")
             self.get_logger().error(self._build_error)
             running = self.config
-            back = [Parameter(n, value=_as_parameter(n, getattr(running, n)))
-                    for n in ROS_PARAMETERS if getattr(running, n) != getattr(r.config, n)]
+            back = set_back_parameters(running, r.config, ROS_PARAMETERS)
             result = self.set_parameters_atomically(back)
             if not result.successful:
                 self.get_logger().error(f"parameters {[b.name for b in back]} not set back: "
@@ -778,27 +772,14 @@ class ControllerNode(PhaserNode):
             in, 1 waited for it, 2 wait timed out (previous sample), 3 timed
             out and extrapolated, 4 no wait (stale feedback or wait 0).
         """
-        newest = d.take()
-        while newest is not None:  # depth 1: normally at most one
-            self._on_displacement(newest)
-            newest = d.take()
+        take_all(d, self._on_displacement)
         if self._wait_s <= 0.0 or self.sup.stale:
             return 4  # no wait while the feedback is stale (no actuator): nothing is coming
         boundary_ns = self._wall_ns(self.loop.deadline - self._phase_s)
-        if self._disp[1] >= boundary_ns:
-            return 0  # this period's (or a later one's, when catching up) is in
-        end = monotonic() + self._wait_s
-        remaining = self._wait_s
-        while d.wait(remaining):
-            newest = d.take()
-            while newest is not None:
-                self._on_displacement(newest)
-                newest = d.take()
-            if self._disp[1] >= boundary_ns:
-                return 1
-            remaining = end - monotonic()  # that was the previous period's, late: wait on
-            if remaining <= 0.0:
-                break
+        fb = wait_for_sample(d, self._on_displacement, lambda: self._disp[1], boundary_ns,
+                             self._wait_s)
+        if fb != TIMED_OUT:
+            return fb  # this period's (or a later one's, when catching up) is in
         self.feedback_wait_timeouts += 1
         if self._extrapolate:
             # this period's sample is missing: extrapolate the last two one period on, if they

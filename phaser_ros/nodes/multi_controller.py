@@ -71,11 +71,11 @@ import math
 import sys
 import time
 
-from rclpy.parameter import Parameter
 from std_msgs.msg import Float64
-from std_srvs.srv import SetBool
+from std_srvs.srv import SetBool, Trigger
 
 from msg_defs.msg import ChannelValues
+from msg_defs.srv import SwitchChannels
 from phaser_ros.core.design import make_controller
 from phaser_ros.core.multichannel import ChannelLoops, design_channels
 from phaser_ros.core.supervisor import (LoopSupervisor, ScheduledReference,
@@ -87,13 +87,13 @@ from phaser_ros.ros.channels import (channel_specs, channel_values, declare_chan
 from phaser_ros.ros.design_worker import DesignWorker
 from phaser_ros.ros.diagnostics import ERROR, OK, WARN, CounterCheck, FunctionCheck, LoopTimingCheck
 from phaser_ros.ros.direct import DirectSubscription
+from phaser_ros.ros.feedback import TIMED_OUT, take_all, wait_for_sample
 from phaser_ros.ros.loop import RingStats
-from phaser_ros.ros.params import LiveParameters
+from phaser_ros.ros.params import LiveParameters, set_back_parameters
 from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, SETPOINT_STREAM_QOS
 from phaser_ros.ros.runtime import now_ns, prepare_executor_thread, run_node
 
 from .controller import CONTROLLER_PARAMETERS, NODE_PARAMETERS as _SINGLE_NODE, validate_config
-from .controller import _as_parameter
 
 __all__ = ["MultiControllerNode", "NODE_PARAMETERS", "CHANNEL_PARAMETERS", "main"]
 
@@ -135,6 +135,18 @@ class _Channel:
         self.bad_displacements = 0
         self.setpoints_received = 0
         self.reported_rejected = 0  # refused setpoints at the last diagnostics report
+        self.refused_base = 0  # stamped refusals before the last ~/reset
+
+    def clear_refusals(self) -> None:
+        """``~/reset``: the refused-setpoint counters back to 0 (executor thread)."""
+        self.rejected_nonfinite = self.rejected_out_of_range = 0
+        self.refused_base = self.scheduled.refused
+        self.reported_rejected = 0
+
+    @property
+    def stamped_refused(self) -> int:
+        """Stamped setpoints refused since the start or the last ``~/reset``."""
+        return self.scheduled.refused - self.refused_base
 
     def setpoint_ok(self, r: float) -> bool:
         """Finite and inside [setpoint_min, setpoint_max]; else counted as rejected."""
@@ -173,7 +185,8 @@ class MultiControllerNode(PhaserNode):
         self.cmd_pub = None
         self._disp_sub = self._sps_sub = self._applied_sub = None
         self._sp_subs: list[DirectSubscription] = []
-        self._enabled_wanted = bool(p["start_enabled"])
+        #: per channel: close its loop at activate (~/enable, ~/switch_channels; the executor)
+        self._wanted = [bool(p["start_enabled"])] * self.n
         self._active = False
         self.malformed: dict[str, int] = {"displacement": 0, "command_applied": 0,
                                           "setpoint_stamped": 0}
@@ -187,7 +200,10 @@ class MultiControllerNode(PhaserNode):
         self._constructing = True
         self.autostart()
         self._constructing = False
+        # after autostart: a client that waits for these services finds the node active
         self.create_service(SetBool, "~/enable", self._on_enable)
+        self.create_service(SwitchChannels, "~/switch_channels", self._on_switch)
+        self.create_service(Trigger, "~/reset", self._on_reset)
 
     # ---------------------------------------------------------------- design
     def _channel_config(self, values: dict, ch: str):
@@ -245,6 +261,7 @@ class MultiControllerNode(PhaserNode):
         self._real = [(0.0, 0)] * n  # last two real samples per channel (value, stamp ns)
         self._real_prev = [(0.0, 0)] * n
         self._disp_ns = 0  # stamp of the newest displacement message taken
+        self._newest_ns = lambda: self._disp_ns
         self._wait_s = p["feedback_wait_us"] * 1e-6
         self._extrapolate = p["feedback_timeout_action"] == "extrapolate"
         self._phase_s = p["phase_us"] * 1e-6 if p["phase_us"] >= 0 else -1.0
@@ -284,16 +301,16 @@ class MultiControllerNode(PhaserNode):
                 f"{c.name}: {cfg.mode} K={cfg.loop_gain:g}" for c, cfg in zip(self.ch, configs)))
 
     def activate_node(self) -> None:
-        for s in self.loops.supervisors:
+        for s, on in zip(self.loops.supervisors, self._wanted):
             s.resume_cycles()
-            if self._enabled_wanted:
+            if on:
                 s.enable(True)
         self._active = True
 
     def deactivate_node(self) -> None:
         self._active = False
         sups = self.loops.supervisors
-        self._enabled_wanted = any(s.enabled for s in sups)
+        self._wanted = [s.enabled for s in sups]  # the next activate closes these again
         for s in sups:
             s.enable(False)
 
@@ -311,8 +328,7 @@ class MultiControllerNode(PhaserNode):
             self._disp_sub = self._applied_sub = self._sps_sub = None
             self._sp_subs = []
         if self.loops is not None:
-            self._enabled_wanted = self._enabled_wanted or any(
-                s.enabled for s in self.loops.supervisors)
+            self._wanted = [w or s.enabled for w, s in zip(self._wanted, self.loops.supervisors)]
         self.loops = None
         self.drop_node_checks()
 
@@ -394,9 +410,7 @@ class MultiControllerNode(PhaserNode):
             self.design_outcome[ch] = (f"design for parameters {names} failed ({r.error}); "
                                        "parameters set back to the running controller's")
             self.get_logger().error(f"channel {ch}: " + self.design_outcome[ch])
-            running = self.configs[i]
-            back = [Parameter(f"{ch}.{n}", value=_as_parameter(n, getattr(running, n)))
-                    for n in DESIGN_NAMES if getattr(running, n) != getattr(cfg, n)]
+            back = set_back_parameters(self.configs[i], cfg, DESIGN_NAMES, prefix=f"{ch}.")
             if back:
                 result = self.set_parameters_atomically(back)
                 if not result.successful:
@@ -411,16 +425,63 @@ class MultiControllerNode(PhaserNode):
                                    "bumplessly")
         self._next_build()
 
-    def _on_enable(self, request, response):
-        on = bool(request.data)
-        self._enabled_wanted = on
-        response.success = True
+    def _switch(self, on_off: dict[int, bool]) -> str:
+        """Close (True) or open (False) the loops of the channels ``on_off`` names by index.
+
+        Active: each channel's :meth:`LoopSupervisor.enable` (bumpless, the
+        loop thread sees it at its next cycle; the other channels are not
+        touched). Otherwise: what the next ``activate`` does for them.
+        """
+        for i, on in on_off.items():
+            self._wanted[i] = on
         if self.loops is None or not self._active:
-            response.message = (f"{self.lifecycle_state}: the loops stay open until activate, "
-                                f"which will {'close' if on else 'not close'} them")
-        else:
-            response.message = "; ".join(f"{c.name}: {s.enable(on)}" for c, s in
-                                         zip(self.ch, self.loops.supervisors))
+            return (f"{self.lifecycle_state}: the loops stay open until activate, which will "
+                    + ", ".join(f"{'close' if on else 'not close'} {self.channels[i]}'s"
+                                for i, on in on_off.items()))
+        sups = self.loops.supervisors
+        return "; ".join(f"{self.channels[i]}: {sups[i].enable(on)}" for i, on in on_off.items())
+
+    def _on_enable(self, request, response):
+        """``~/enable`` (std_srvs/SetBool): every channel's loop, as the single-channel node's."""
+        response.success = True
+        response.message = self._switch(dict.fromkeys(range(self.n), bool(request.data)))
+        self.get_logger().info(f"~/enable {bool(request.data)}: {response.message}")
+        return response
+
+    def _on_switch(self, request, response):
+        """``~/switch_channels`` (msg_defs/SwitchChannels): some channels' loops, strictly."""
+        enable, disable = list(request.enable), list(request.disable)
+        unknown = sorted({c for c in enable + disable if c not in self.channels})
+        both = sorted(set(enable) & set(disable))
+        if unknown or both or not (enable or disable):
+            response.success = False
+            response.message = ("refused, nothing changed: " + (
+                f"no channel(s) {unknown} (channels: {self.channels})" if unknown else
+                f"channel(s) {both} in both enable and disable" if both else
+                "no channel named (enable and disable both empty)"))
+            self.get_logger().warning(f"~/switch_channels {response.message}")
+            return response
+        order = {c: i for i, c in enumerate(self.channels)}
+        on_off = {order[c]: True for c in enable}
+        on_off.update({order[c]: False for c in disable})
+        response.success = True
+        response.message = self._switch(dict(sorted(on_off.items())))
+        self.get_logger().info(f"~/switch_channels: {response.message}")
+        return response
+
+    def _on_reset(self, request, response):
+        """``~/reset`` (std_srvs/Trigger): every channel's filters and integrator, bumplessly,
+        and its refused-setpoint counters, as the single-channel node's ``~/reset``."""
+        if self.loops is None:
+            response.success = False
+            response.message = f"{self.lifecycle_state}: no controllers to reset (configure first)"
+            return response
+        for c, s in zip(self.ch, self.loops.supervisors):
+            s.request_reset()
+            c.clear_refusals()
+        response.success = True
+        response.message = (f"{self.n} channel controllers reset (bumpless) and their "
+                            "rejected-setpoint counters cleared")
         self.get_logger().info(response.message)
         return response
 
@@ -473,25 +534,19 @@ class MultiControllerNode(PhaserNode):
                 s.command = u
 
     def _take_displacement(self) -> None:
+        """Take the newest displacement; wait for this period's if the newest is older
+        (:func:`phaser_ros.ros.feedback.wait_for_sample`, as the single-channel node)."""
         d = self._disp_sub
-        d.drain(self._on_displacement)
+        take_all(d, self._on_displacement)
         if self._wait_s <= 0.0 or all(s.stale for s in self.loops.supervisors):
             return
         if self._phase_s >= 0.0:
             boundary_ns = wall_ns(self.loop.deadline - self._phase_s)
         else:
             boundary_ns = self._prev_pub_ns  # not aligned: newer than the last command
-        if self._disp_ns >= boundary_ns:
+        if wait_for_sample(d, self._on_displacement, self._newest_ns, boundary_ns,
+                           self._wait_s) != TIMED_OUT:
             return
-        end = monotonic() + self._wait_s
-        remaining = self._wait_s
-        while d.wait(remaining):
-            d.drain(self._on_displacement)
-            if self._disp_ns >= boundary_ns:
-                return
-            remaining = end - monotonic()
-            if remaining <= 0.0:
-                break
         self.feedback_wait_timeouts += 1
         if self._extrapolate and self._phase_s >= 0.0:
             extrapolated = False
@@ -595,7 +650,7 @@ class MultiControllerNode(PhaserNode):
         stat.add("Setpoints received", c.setpoints_received)
         stat.add("Rejected setpoints non-finite", c.rejected_nonfinite)
         stat.add("Rejected setpoints out of range", c.rejected_out_of_range)
-        stat.add("Stamped setpoints refused", c.scheduled.refused)
+        stat.add("Stamped setpoints refused", c.stamped_refused)
         stat.add("Non-finite displacements", c.bad_displacements)
         stat.add("Stale events", s.stale_events)
         stat.add("Stale cycles", s.stale_cycles)
@@ -605,7 +660,7 @@ class MultiControllerNode(PhaserNode):
                  else ("queued" if any(q[0] == c.name for q in self._queue) else "no"))
         outcome = self.design_outcome.get(c.name, "")
         stat.add("Last live design", outcome or "none")
-        total = c.rejected_nonfinite + c.rejected_out_of_range + c.scheduled.refused
+        total = c.rejected_nonfinite + c.rejected_out_of_range + c.stamped_refused
         rejected, c.reported_rejected = total - c.reported_rejected, total  # since the last report
         if math.isinf(age):
             stat.summary(ERROR, f"no displacement: commanding safe value {s.safe_command:g}")

@@ -52,9 +52,11 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from phaser_ros.core.parameters import constraint_text, format_bound
+from phaser_ros.core.parameters import SPEC as _CONFIG_SPEC
+from phaser_ros.core.parameters import constraint_text, format_bound, ros_value
 
-__all__ = ["ParamSpec", "declare_parameters", "LiveParameters", "spec_table"]
+__all__ = ["ParamSpec", "declare_parameters", "LiveParameters", "spec_table", "as_parameter",
+           "set_back_parameters"]
 
 _TYPE_NAMES = {
     Parameter.Type.BOOL: "bool",
@@ -321,3 +323,35 @@ def spec_table(specs: Sequence[ParamSpec], node: str = "") -> str:
                  s.units, s.constraint_text(), "no" if s.read_only else "yes", s.description]
         rows.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
     return "\n".join(rows)
+
+
+def as_parameter(name: str, value: Any) -> Any:
+    """A ``ControllerConfig`` field's value as the ROS parameter value of the same name.
+
+    The plain Python value of the parameter's ROS type
+    (:func:`phaser_ros.core.parameters.ros_value`: a list of floats for the
+    tables, a float for a double written as an int).
+    """
+    return ros_value(_CONFIG_SPEC[name], value)
+
+
+def set_back_parameters(running, attempted, names: Iterable[str],
+                        prefix: str = "") -> list[Parameter]:
+    """The parameters that set a failed design's values back to the running controller's.
+
+    Parameters
+    ----------
+    running, attempted : ControllerConfig
+        The configuration in force and the one whose design failed.
+    names : iterable of str
+        The design parameters to compare (ControllerConfig field names).
+    prefix : str
+        Prepended to each name (``'x.'``: a channel's parameters).
+
+    Returns
+    -------
+    list of rclpy.parameter.Parameter
+        One per field that differs, for ``set_parameters_atomically``.
+    """
+    return [Parameter(prefix + n, value=as_parameter(n, getattr(running, n)))
+            for n in names if getattr(running, n) != getattr(attempted, n)]
