@@ -17,12 +17,18 @@ Helpers for tests:
   processes (keeps the ROS wheels bootstrapper's variables coherent).
 * :func:`spawn_node` / fixture ``spawn_node``: start a phaser_ros node in a
   child process; every process it started is stopped at teardown.
+* :class:`EmulatorProcess`: ``phaser-ros emulator`` in a process of its own,
+  with its control port (faults, counters, the applied commands).
 """
 
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
+import signal
+import socket
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -34,7 +40,7 @@ from phaser_ros.ros.processes import NodeProcess, child_env, node_command, pick_
 
 REPO = Path(__file__).resolve().parent.parent
 
-__all__ = ["REPO", "DOMAIN_ID", "ros_env", "spawn_node", "NodeProcess"]
+__all__ = ["REPO", "DOMAIN_ID", "ros_env", "spawn_node", "NodeProcess", "EmulatorProcess"]
 
 # --- session-wide ROS environment (must run before rclpy is imported) -------
 
@@ -243,3 +249,39 @@ def spawn_node_fixture(_node_log_dir):
     for node in reversed(started):
         code = node.stop()
         sys.stdout.write(f"\n--- {node!r} exit {code}; output:\n{node.output()[-4000:]}\n")
+
+
+# --- the instrument emulator ----------------------------------------------------
+
+
+class EmulatorProcess:
+    """``phaser-ros emulator`` in a process of its own (nice -20, its own session, as a user runs it)."""
+
+    def __init__(self, env: dict) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "phaser_ros.emulator.cli", "--port", "0", "--no-pty",
+             "--preset", "piezo", "--rate-hz", "1000", "--stats"],
+            stdout=subprocess.PIPE, text=True, env=env, start_new_session=True)
+        first = self.proc.stdout.readline().split()
+        assert first[:2] == ["emulator:", "instrument"], first
+        self.resource, self.control_port = first[2], int(first[4])
+
+    def control(self, line: str) -> str:
+        with socket.create_connection(("127.0.0.1", self.control_port), timeout=30) as c:
+            c.sendall((line + "\n").encode())
+            return c.makefile().readline().strip()
+
+    def stats(self) -> dict:
+        return json.loads(self.control("stats?"))
+
+    def applied_since(self, t0: float) -> list[tuple[float, float]]:
+        return [tuple(r) for r in json.loads(self.control(f"history? {t0}"))]
+
+    def close(self) -> int:
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.communicate()
+        return self.proc.returncode

@@ -19,12 +19,7 @@ Properties checked
 
 from __future__ import annotations
 
-import json
 import math
-import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -40,6 +35,8 @@ from phaser_ros.ros.runtime import now_ns  # noqa: E402
 from phaser_ros.ros.stamps import set_stamp  # noqa: E402
 from phaser_ros.ros.testing import RosProbe  # noqa: E402
 
+from conftest import EmulatorProcess  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 START_S = 90.0
 COMMAND_TIMEOUT_S = 0.5  # the actuator's default command_timeout_s
@@ -52,39 +49,6 @@ def probe():
     p = RosProbe("test_instrument_probe")
     yield p
     p.close()
-
-
-class EmulatorProcess:
-    """``phaser-ros emulator`` in a process of its own (nice -20, its own session, as a user runs it)."""
-
-    def __init__(self, env: dict) -> None:
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "phaser_ros.emulator.cli", "--port", "0", "--no-pty",
-             "--preset", "piezo", "--rate-hz", "1000", "--stats"],
-            stdout=subprocess.PIPE, text=True, env=env, start_new_session=True)
-        first = self.proc.stdout.readline().split()
-        assert first[:2] == ["emulator:", "instrument"], first
-        self.resource, self.control_port = first[2], int(first[4])
-
-    def control(self, line: str) -> str:
-        with socket.create_connection(("127.0.0.1", self.control_port), timeout=30) as c:
-            c.sendall((line + "\n").encode())
-            return c.makefile().readline().strip()
-
-    def stats(self) -> dict:
-        return json.loads(self.control("stats?"))
-
-    def applied_since(self, t0: float) -> list[tuple[float, float]]:
-        return [tuple(r) for r in json.loads(self.control(f"history? {t0}"))]
-
-    def close(self) -> int:
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.communicate()
-        return self.proc.returncode
 
 
 @pytest.fixture

@@ -51,8 +51,10 @@ from phaser_ros.core.transducer import PRESETS, make_transducer
 from phaser_ros.ros.base import AUTOSTART, PhaserNode, check_phase, monotonic, wall_ns
 from phaser_ros.ros.channels import (channel_specs, channel_values, declare_channels,
                                      pack_channel_values, read_channel_values)
-from phaser_ros.ros.diagnostics import ERROR, OK, WARN, CounterCheck, FunctionCheck, LoopTimingCheck
+from phaser_ros.ros.diagnostics import (ERROR, OK, WARN, CounterCheck, FunctionCheck,
+                                        LoopTimingCheck, Status)
 from phaser_ros.ros.direct import DirectSubscription
+from phaser_ros.ros.instrument import InstrumentPlant, driver_specs, driver_values, open_driver
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS
 from phaser_ros.ros.runtime import now_ns, process_nice_spec, rt_priority_spec, run_node
@@ -94,7 +96,15 @@ CHANNEL_PARAMETERS = (
     ParamSpec("command_limit", 0.0, "driver limit of this channel: commands beyond it are "
               "passed on and counted; 0 = the preset's", units="input units",
               range=(0.0, 1e6), read_only=True),
+    ParamSpec("driver", "sim",
+              "what this channel drives: 'sim' (its simulated transducer), 'visa' (an "
+              "instrument through PyVISA, the <channel>.visa.* parameters) or a plug-in of the "
+              "entry-point group phaser_ros.drivers (its parameters <channel>.<driver>.*)",
+              read_only=True),
 )
+
+#: parameters of the sim driver only (refused with another driver unless at their defaults)
+SIM_ONLY = ("gain", "weights_seed")
 
 _CHANNEL_NAMES = tuple(p.name for p in CHANNEL_PARAMETERS)
 
@@ -107,11 +117,22 @@ class _Channel:
         self.name = name
         self.info = PRESETS[values["preset"]]
         self.limit = values["command_limit"] or self.info.command_limit
+        self.driver = values["driver"]
+        self.instrument: InstrumentPlant | None = None  # set by open_instrument
         ws = values["weights_seed"]
-        self.plant = make_transducer(values["preset"], fs_hz=rate_hz,
-                                     noise_std=values["noise_std"],
-                                     seed=None if values["seed"] < 0 else values["seed"],
-                                     gain=values["gain"], weights_seed=None if ws < 0 else ws)
+        if self.driver == "sim":
+            self.plant = make_transducer(values["preset"], fs_hz=rate_hz,
+                                         noise_std=values["noise_std"],
+                                         seed=None if values["seed"] < 0 else values["seed"],
+                                         gain=values["gain"], weights_seed=None if ws < 0 else ws)
+        else:
+            self.plant = None
+            spec = {s.name: s.default for s in CHANNEL_PARAMETERS}
+            odd = [f"{name}.{k}" for k in SIM_ONLY if values[k] != spec[k]]
+            if odd:
+                raise ValueError(f"{', '.join(odd)} set, but channel {name} drives "
+                                 f"{self.driver!r}: {', '.join(SIM_ONLY)} shape the simulated "
+                                 "transducer only")
         self.safe = float(values["safe_command"])
         self.estimator = (MissingCommandEstimator(period_ns, lo=-self.limit, hi=self.limit)
                           if trend else None)
@@ -124,6 +145,25 @@ class _Channel:
         self.safe_cycles = 0
         self.reported_timeouts = 0
         self.reported_rejected = 0  # non-finite commands at the last diagnostics report
+
+    def open_instrument(self, values: dict, rate_hz: float, rt_priority: int, logger) -> None:
+        """Open this channel's driver (not ``sim``); ``ValueError`` names the channel and why."""
+        try:
+            driver = open_driver(self.driver, driver_values(self.driver, values),
+                                 preset=self.info.name, rate_hz=rate_hz,
+                                 noise_std=values["noise_std"],
+                                 seed=None if values["seed"] < 0 else values["seed"],
+                                 rt_priority=rt_priority)
+        except ValueError as exc:
+            raise ValueError(f"channel {self.name}: {exc}") from None
+        self.plant = self.instrument = InstrumentPlant(
+            driver, safe=lambda: self.safe, logger=logger, label=f"channel {self.name} instrument")
+
+    def close(self) -> None:
+        """Release the instrument (its safe command written, bounded), if any."""
+        inst, self.instrument = self.instrument, None
+        if inst is not None:
+            inst.close()
 
     def reset_state(self) -> None:
         self.newest = self.prev = (0.0, 0)  # (value, stamp ns) of the last two valid commands
@@ -140,8 +180,8 @@ class MultiActuatorNode(PhaserNode):
         super().__init__("multi_actuator", **kwargs)
         self.channels = declare_channels(self)
         self.params = LiveParameters(
-            self, NODE_PARAMETERS + channel_specs(self.channels, CHANNEL_PARAMETERS),
-            apply=self._apply, build_initial=False)
+            self, NODE_PARAMETERS + channel_specs(self.channels, CHANNEL_PARAMETERS)
+            + self._driver_specs(), apply=self._apply, build_initial=False)
         p = self.params.values
         presets = {p[f"{ch}.preset"] for ch in self.channels}
         rate = p["rate_hz"]
@@ -158,6 +198,7 @@ class MultiActuatorNode(PhaserNode):
         self.ch: list[_Channel] = []
         self.pub = self.pub_applied = None
         self._cmd_sub = None
+        self._instruments: list[_Channel] = []
         self._driving = False
         self._inactive_ticks = 0
         self.malformed = 0  # command messages of the wrong length
@@ -167,13 +208,52 @@ class MultiActuatorNode(PhaserNode):
         self.autostart()
         self.create_service(Trigger, "~/reset", self._on_reset)
 
+    def _driver_specs(self) -> tuple:
+        """``<channel>.<driver>.*`` of each channel whose ``<channel>.driver`` override (``-p
+        x.driver:=visa``, a parameter file) names a driver other than ``sim``: read before the
+        parameters are declared, since a driver's parameters depend on it."""
+        overrides = getattr(self, "_parameter_overrides", {})
+        out = []
+        for ch in self.channels:
+            given = overrides.get(f"{ch}.driver")
+            name = given.value if given is not None else "sim"
+            if isinstance(name, str):
+                out += driver_specs(name, prefix=f"{ch}.")
+        return tuple(out)
+
+    def _check_waits(self, p: dict) -> None:
+        """The instrument channels' bounded waits run one after the other in a tick: their sum
+        must stay below the period (``ValueError`` names them)."""
+        waits = {f"{ch}.{p[ch + '.driver']}.wait_us": p[f"{ch}.{p[ch + '.driver']}.wait_us"]
+                 for ch in self.channels if f"{ch}.{p[ch + '.driver']}.wait_us" in p}
+        period_us = 1e6 / self.rate_hz
+        if sum(waits.values()) >= period_us:
+            raise ValueError(f"the instrument channels' waits {waits} add up to "
+                             f"{sum(waits.values()):g} us, not below the period {period_us:g} us:"
+                             " lower them")
+
     # ---------------------------------------------------------------- lifecycle
     def configure_node(self) -> None:
         p = self.params.values
         self._period_ns = int(round(1e9 / self.rate_hz))
         trend = p["missing_command_action"] == "trend"
+        self._check_waits(p)
         self.ch = [_Channel(name, channel_values(p, name, _CHANNEL_NAMES), self.rate_hz,
                             self._period_ns, trend) for name in self.channels]
+        try:  # the instruments last, once every channel's parameters passed
+            for c in self.ch:
+                if c.driver != "sim":
+                    head = c.name + "."
+                    c.open_instrument({k[len(head):]: v for k, v in p.items()
+                                       if k.startswith(head)}, self.rate_hz,
+                                      p["rt_priority"], self.get_logger())
+        except Exception:
+            for c in self.ch:
+                c.close()
+            self.ch = []
+            raise
+        self._instruments = [c for c in self.ch if c.instrument is not None]
+        self._ua = [c.safe for c in self.ch]  # command_applied: what each sample followed
         self._cmd_timeout_s = float(p["command_timeout_s"])
         self._u = [c.safe for c in self.ch]
         self._y = [0.0] * self.n
@@ -195,7 +275,8 @@ class MultiActuatorNode(PhaserNode):
         self.get_logger().info(
             f"{self.n} channels {self.channels} at {self.rate_hz:g} Hz: " + ", ".join(
                 f"{c.name}: {c.info.name} gain {p[c.name + '.gain']:g} weights_seed "
-                f"{p[c.name + '.weights_seed']}" for c in self.ch))
+                f"{p[c.name + '.weights_seed']}" if c.instrument is None else
+                f"{c.name}: driver {c.driver!r} ({c.info.name} limits)" for c in self.ch))
 
     def activate_node(self) -> None:
         for c in self.ch:
@@ -219,7 +300,13 @@ class MultiActuatorNode(PhaserNode):
                 self.get_logger().info("every channel left at its safe command")
             except Exception as exc:  # noqa: BLE001 - the release must complete
                 self.get_logger().warning(f"cannot apply the safe commands: {exc!r}")
+            for c in self.ch:  # an instrument: its safe command written again, disconnected
+                try:
+                    c.close()
+                except Exception as exc:  # noqa: BLE001 - the release must complete
+                    self.get_logger().warning(f"channel {c.name}: closing its driver: {exc!r}")
             self.ch = []
+            self._instruments = []
         if self._cmd_sub is not None and ended:
             self._cmd_sub.destroy()
             self._cmd_sub = None
@@ -243,7 +330,12 @@ class MultiActuatorNode(PhaserNode):
         self._reset_requested = True
         self.resets += 1
         response.success = True
-        response.message = "every channel's plant reset to its initial state at the next cycle"
+        inst = [c.name for c in self.ch if c.instrument is not None]
+        response.message = ("every channel's plant reset to its initial state at the next cycle"
+                            if not inst else
+                            "the simulated channels' plants reset to their initial state at "
+                            f"the next cycle; instrument channel(s) {inst}: asked their driver "
+                            "(a driver that cannot is counted in the channel's diagnostics)")
         return response
 
     def publish_diagnostics(self):
@@ -270,6 +362,7 @@ class MultiActuatorNode(PhaserNode):
 
     def _channel_status(self, c: _Channel, stat, now_s: float) -> None:
         age = now_s - c.u_t
+        stat.add("Driver", c.driver)
         stat.add("Preset", c.info.name)
         stat.add("Applied command", c.applied)
         stat.add("Displacement", c.y)
@@ -293,6 +386,14 @@ class MultiActuatorNode(PhaserNode):
                                f"({c.rejected} in all)")
         else:
             stat.summary(OK, "command fresh")
+        if c.instrument is not None:  # the single-channel actuator's "instrument" check, here
+            inst = Status()
+            c.instrument.check(inst, now_s)
+            for key, value in inst.values:
+                if key != "Driver":
+                    stat.values.append((key, value))
+            if inst.level != OK:
+                stat.merge(inst.level, f"instrument: {inst.message}")
 
     # --------------------------------------------------------------- loop side
     def _discard(self, _sample) -> None:
@@ -359,11 +460,33 @@ class MultiActuatorNode(PhaserNode):
         y = self._y
         for i, c in enumerate(self.ch):
             c.applied = u[i]
-            y[i] = c.y = c.plant.step(u[i])
+            yi = y[i] = c.plant.step(u[i])
+            if yi == yi:  # NaN: an instrument without a new sample this tick
+                c.y = yi
+        applied = u
+        if self._instruments:
+            # an instrument channel without a new sample this tick: NaN (no value; never its
+            # old one); with one, command_applied is the command that sample followed
+            applied = self._ua
+            fresh = False
+            for i, c in enumerate(self.ch):
+                yi = y[i]
+                if c.instrument is None:
+                    applied[i] = u[i]
+                    fresh = True
+                    continue
+                c.applied = c.instrument.applied  # the safe command during a fault
+                if yi == yi:
+                    applied[i] = c.instrument.command
+                    fresh = True
+                else:
+                    applied[i] = math.nan
+            if not fresh:
+                return  # no channel has a new sample: nothing published (as the actuator)
         ns = now_ns()
         sec, nsec = divmod(ns, 1_000_000_000)
         self.pub.publish(pack_channel_values(sec, nsec, y))
-        self.pub_applied.publish(pack_channel_values(sec, nsec, u))
+        self.pub_applied.publish(pack_channel_values(sec, nsec, applied))
 
     def log_extra_summary(self) -> None:
         self.get_logger().info(

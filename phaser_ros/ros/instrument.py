@@ -32,8 +32,8 @@ from phaser_ros.drivers.visa import VisaDriver
 from .diagnostics import ERROR, OK, WARN, FunctionCheck, Status
 from .params import ParamSpec
 
-__all__ = ["DRIVER_PARAMETERS", "plugin_parameters", "driver_values", "make_plant",
-           "InstrumentPlant"]
+__all__ = ["DRIVER_PARAMETERS", "plugin_parameters", "driver_specs", "driver_values",
+           "open_driver", "make_plant", "InstrumentPlant"]
 
 
 def _spec(prefix: str, p) -> ParamSpec:
@@ -71,6 +71,57 @@ def plugin_parameters(node_or_name) -> tuple[ParamSpec, ...]:
         return ()
 
 
+def driver_specs(name: str, prefix: str = "") -> tuple[ParamSpec, ...]:
+    """The read-only ParamSpecs of driver ``name``, named ``<prefix><name>.<param>``.
+
+    () for ``sim`` (no parameters) and for a driver that does not load (an
+    unknown name: :func:`open_driver` then refuses it, naming it). The
+    multi-channel actuator declares a channel's as ``<channel>.<driver>.<param>``
+    (``prefix`` ``'x.'``).
+    """
+    if name == "sim":
+        return ()
+    try:
+        cls = VisaDriver if name == "visa" else load_driver(name)
+    except ValueError:
+        return ()
+    return tuple(_spec(prefix + name, p) for p in cls.PARAMETERS)
+
+
+def open_driver(name: str, params: dict[str, Any], *, preset: str, rate_hz: float,
+                noise_std: float = 0.0, seed: int | None = None, rt_priority: int = 0) -> Driver:
+    """Load driver ``name``, make it with ``params`` (short names) and open it.
+
+    Parameters
+    ----------
+    name : str
+        A built-in driver or a plug-in of the entry-point group.
+    params : dict
+        The driver's parameters by short name (``resource``, ``timeout_ms``).
+    preset, rate_hz, noise_std, seed
+        As :class:`phaser_ros.drivers.Driver` takes them (``rate_hz`` in Hz,
+        ``noise_std`` in output units).
+    rt_priority : int
+        The loop thread's SCHED_FIFO priority: a driver with an I/O thread
+        (``io_rt_priority``) runs it at the same one.
+
+    Raises
+    ------
+    ValueError
+        Unknown driver, a bad parameter, or an instrument that cannot be
+        opened (``driver 'visa': cannot open '...': ...``).
+    """
+    driver = load_driver(name)(params, preset=preset, rate_hz=rate_hz, noise_std=noise_std,
+                               seed=seed)
+    if hasattr(driver, "io_rt_priority"):  # its I/O thread at the loop thread's priority
+        driver.io_rt_priority = int(rt_priority)
+    try:
+        driver.open()
+    except DriverError as exc:  # a configure failure (the node stays unconfigured), with why
+        raise ValueError(f"driver {name!r}: {exc}") from None
+    return driver
+
+
 def driver_values(driver: str, values: dict[str, Any]) -> dict[str, Any]:
     """The ``<driver>.*`` entries of the node's parameter values, by short name."""
     head = driver + "."
@@ -91,14 +142,8 @@ def make_plant(node, values: dict[str, Any], rate_hz: float):
                   seed=seed)
     if name == "sim":
         return SimDriver({}, **common).plant
-    cls = load_driver(name)
-    driver = cls(driver_values(name, values), **common)
-    if hasattr(driver, "io_rt_priority"):  # its I/O thread at the loop thread's priority
-        driver.io_rt_priority = int(values.get("rt_priority", 0))
-    try:
-        driver.open()
-    except DriverError as exc:  # a configure failure (the node stays unconfigured), with why
-        raise ValueError(f"driver {name!r}: {exc}") from None
+    driver = open_driver(name, driver_values(name, values), **common,
+                         rt_priority=int(values.get("rt_priority", 0)))
     plant = InstrumentPlant(driver, safe=lambda: node._safe, logger=node.get_logger())
     node.updater.add(FunctionCheck("instrument", plant.check))
     return plant
@@ -115,12 +160,17 @@ class InstrumentPlant:
         The node's current safe command (input units).
     logger : rclpy logger or None
         Where :meth:`check` logs the driver's events.
+    label : str
+        What the log lines begin with (``'instrument'``; the multi-channel
+        actuator: ``'channel x instrument'``).
     """
 
-    def __init__(self, driver: Driver, safe: Callable[[], float], logger=None) -> None:
+    def __init__(self, driver: Driver, safe: Callable[[], float], logger=None,
+                 label: str = "instrument") -> None:
         self.driver = driver
         self.safe = safe
         self.logger = logger
+        self.label = label
         self.command = math.nan  # the command of the sample step() returned last
         self.applied = math.nan  # the command this tick handed to the driver
         self.faults = 0  # fault episodes begun
@@ -177,7 +227,7 @@ class InstrumentPlant:
             if self.logger is None:
                 continue
             # one call site per severity: rclpy refuses a call site whose severity changes
-            text = f"instrument: {ev.message}"
+            text = f"{self.label}: {ev.message}"
             if ev.level == "error":
                 self.logger.error(text)
             elif ev.level == "warn":
@@ -197,7 +247,7 @@ class InstrumentPlant:
             stat.add("Resets the instrument cannot do", self.resets_refused)
         while self._ended:
             ticks, cycles, what = self._ended.popleft()
-            self._report_error = (f"instrument fault for {ticks} ticks ({cycles} at the safe "
+            self._report_error = (f"{self.label} fault for {ticks} ticks ({cycles} at the safe "
                                   f"command {self.safe():g}): {what}; readings back")
             if self.logger is not None:
                 self.logger.warning(self._report_error)
