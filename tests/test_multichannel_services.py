@@ -22,7 +22,11 @@ no timed assertions -- every wait is "until, at most"):
   ``~/enable`` acts on every channel;
 * ``~/reset``: every channel's refused-setpoint counters cleared, the loops
   keep tracking (every displacement after the reset within the settling
-  tolerance: no jump).
+  tolerance: no jump);
+* a channel's driver that cannot be made (an unknown driver, a sim-only
+  parameter with another driver, instrument waits that add up beyond the
+  period) refuses ``configure`` with the reason naming the channel; the node
+  stays up, unconfigured.
 """
 
 from __future__ import annotations
@@ -297,3 +301,34 @@ def test_reset_clears_every_channels_counters_and_the_loops_go_on(graph):
         vals = [v[i] for _, v in after if v[i] == v[i]]
         assert vals and max(abs(v - r) for v in vals) < TOL, (CHANNELS[i], max(
             abs(v - r) for v in vals))
+
+
+# ------------------------------------------------------------------ refusals
+@pytest.mark.parametrize("channels, words", [
+    ({"x": ["driver: visa", "visa: {resource: \"EMULATOR\"}"], "y": ["driver: nosuch"]},
+     ("channel y: unknown driver 'nosuch'",)),
+    ({"x": ["driver: visa", "gain: 2.0"]}, ("x.gain set, but channel x drives 'visa'",)),
+    ({"x": ["driver: visa", "visa: {wait_us: 600.0}"],
+      "y": ["driver: visa", "visa: {wait_us: 600.0}"]}, ("add up to 1200 us",)),
+], ids=["unknown-driver", "sim-only-parameter", "waits-beyond-the-period"])
+def test_a_channels_driver_refused_at_configure_with_the_reason(graph, spawn_node, tmp_path,
+                                                                 channels, words):
+    """The node stays up, unconfigured, with the reason (naming the channel) in its lifecycle
+    report, as the single-channel actuator with an unreachable instrument."""
+    name = f"mcd_refused_{len(tmp_path.name) % 1000}"
+    lines = [f"/**/{name}:", "  ros__parameters:", f"    channels: {list(channels)}",
+             "    diagnostics_period_s: 0.25"]
+    for ch, entries in channels.items():
+        lines += [f'    "{ch}":'] + ["      " + e.replace("EMULATOR", graph["emu"].resource)
+                                     for e in entries]
+    path = tmp_path / "refused.yaml"
+    path.write_text("\n".join(lines) + "\n")
+    node = spawn_node("multi_actuator", "--params-file", str(path), "-r", f"__node:={name}")
+    diags = graph["diags"]
+    report = f"{name}: lifecycle"
+    graph["probe"].wait_for(
+        lambda: any(all(w in m for w in words) for n, _, m in diags.history if n == report),
+        START_S, "the configure refusal with its reason in /diagnostics")
+    assert node.alive()
+    assert node.stop() == 0
+    assert "Traceback" not in node.output()

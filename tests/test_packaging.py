@@ -354,3 +354,10 @@ def test_parameter_table_is_the_generated_one():
     table = (REPO / "docs" / "parameters.md").read_text(encoding="utf-8")
     assert done.stdout.strip() in table, "docs/parameters.md is stale: paste the output " \
         "of `.venv/bin/python tools/param_table.py`"
+    # every node, the multi-channel ones with their per-channel and driver parameters
+    for row in ("| actuator | `driver` |", "| controller | `loop_gain` |",
+                "| multi_actuator | `channels` |", "| multi_actuator | `<channel>.driver` |",
+                "| multi_actuator | `<channel>.visa.resource` |",
+                "| multi_controller | `<channel>.loop_gain` |",
+                "| multi_controller | `feedback_wait_us` |"):
+        assert row in table, row

@@ -64,11 +64,8 @@ def plugin_parameters(node_or_name) -> tuple[ParamSpec, ...]:
         override = getattr(node_or_name, "_parameter_overrides", {}).get("driver")
         name = override.value if override is not None else "sim"
     if not isinstance(name, str) or name in ("sim", "visa"):
-        return ()
-    try:
-        return tuple(_spec(name, p) for p in load_driver(name).PARAMETERS)
-    except ValueError:
-        return ()
+        return ()  # visa.*: in DRIVER_PARAMETERS
+    return driver_specs(name)
 
 
 def driver_specs(name: str, prefix: str = "") -> tuple[ParamSpec, ...]:
