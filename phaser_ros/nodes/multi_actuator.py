@@ -1,18 +1,42 @@
-"""Simulated multi-channel transducer node: one Preisach plant per channel, one loop.
+"""Multi-channel actuator node: one plant per channel (simulated or a driver's), one loop.
 
 The ``channels`` parameter (read-only, a string array, ros2_control's
-``joints`` convention) names the channels; each channel is a simulated
-transducer (:func:`phaser_ros.core.transducer.make_transducer`) with its own
+``joints`` convention) names the channels. Each channel drives what its
+``<channel>.driver`` (read-only) names, as the single-channel ``actuator``'s
+``driver`` does (:mod:`phaser_ros.drivers`, docs/instruments.md): ``sim``
+(the default) -- a simulated transducer
+(:func:`phaser_ros.core.transducer.make_transducer`) with its own
 ``<channel>.preset``, ``.gain`` (output scale), ``.weights_seed`` (varied
-Preisach weights, -1 = the preset's), ``.noise_std``, ``.seed`` (noise),
-``.safe_command`` and ``.command_limit`` (0 = the preset's driver limit).
+Preisach weights, -1 = the preset's), ``.noise_std`` and ``.seed`` (noise);
+``visa`` -- an instrument through PyVISA, its parameters under the channel
+key (``<channel>.visa.resource``, ...); another name -- a plug-in of the
+entry-point group ``phaser_ros.drivers`` (``<channel>.<driver>.*``). A
+driver's parameters are declared for a channel whose ``<channel>.driver``
+override names it (``-p x.driver:=visa``, a parameter file). Every channel
+has its ``.safe_command`` and ``.command_limit`` (0 = the preset's limit).
 Every cycle of the fixed-rate loop (:class:`phaser_ros.ros.loop.FixedRateLoop`,
 absolute deadlines, ``phase_us`` as the single-channel actuator) steps every
-channel and publishes one ``displacement`` and one ``command_applied``
-(``msg_defs/ChannelValues``, best effort depth 1, one stamp: the sample
-time; values in ``channels`` order). Commands come as one ``command``
-``ChannelValues`` per cycle, taken by the loop thread itself from the
-middleware (:mod:`phaser_ros.ros.direct`; no executor thread per message).
+channel in ``channels`` order and publishes one ``displacement`` and one
+``command_applied`` (``msg_defs/ChannelValues``, best effort depth 1, one
+stamp: the sample time; values in ``channels`` order). Commands come as one
+``command`` ``ChannelValues`` per cycle, taken by the loop thread itself from
+the middleware (:mod:`phaser_ros.ros.direct`; no executor thread per message).
+
+An instrument channel (:class:`phaser_ros.ros.instrument.InstrumentPlant`,
+the single-channel actuator's rules): a tick without a new sample gives NaN
+for that channel in ``displacement`` and ``command_applied`` (never its old
+value; a tick where no channel has a new sample publishes nothing), a sample
+carries the command it followed; while its driver reports a fault (no valid
+reading for ``fault_timeout_s``, garbled replies, the connection lost) the
+channel applies its ``safe_command``, the fault episodes and ticks are
+counted and its ``<node>: channel <name>`` entry is ERROR saying what is
+wrong (and once more after it ended); the other channels go on untouched.
+The drivers' bounded waits (``<channel>.visa.wait_us``) run one after the
+other in a tick: ``configure`` refuses them if they add up to the period.
+``gain`` and ``weights_seed`` shape the simulation only: set with another
+driver they are refused at ``configure``, as are an unknown driver and an
+instrument that does not open (the reason names the channel; every
+instrument already opened is closed again).
 
 Per channel, as the single-channel ``actuator`` node does for its one: a
 non-finite command value is refused (that channel's previous command stays
@@ -26,16 +50,18 @@ on by its bounded trend when this tick's command is missing
 keeps it. The other channels go on untouched. A ``command`` message whose
 number of values is not the number of channels is refused whole and counted
 (``multi_actuator: messages``); nothing is truncated. Each channel reports in
-``/diagnostics`` as ``<node>: channel <name>``.
+``/diagnostics`` as ``<node>: channel <name>``. ``~/reset``
+(``std_srvs/Trigger``) puts every simulated plant back to its initial
+hysteresis state at the next cycle (an instrument channel asks its driver;
+one that cannot is counted in the channel's entry).
 
 Managed node (docs/lifecycle.md): *inactive* -- the loop runs and publishes,
 every channel at its safe command, commands discarded; ``activate`` --
 commands applied (timeouts counted from then); ``deactivate`` -- every
 channel at its safe command from the next tick (the transition returns once
 a tick applied it); ``cleanup`` / ``shutdown`` -- the loop stops, each plant
-is stepped once more with its safe command (published) and released.
-Drivers other than the simulation are not hosted here yet (the
-single-channel ``actuator`` node hosts them).
+is stepped once more with its safe command (published) and released (an
+instrument: the safe command written, disconnected).
 """
 
 from __future__ import annotations

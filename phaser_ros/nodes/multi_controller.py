@@ -46,6 +46,23 @@ is not the number of channels is refused whole and counted
 (``<node>: messages``), never truncated. Each channel reports in
 ``/diagnostics`` as ``<node>: channel <name>``.
 
+Services. ``~/enable`` (``std_srvs/SetBool``) opens or closes every
+channel's loop, as the single-channel node's ``~/enable``; ``~/switch_channels``
+(``msg_defs/SwitchChannels``: ``enable`` and ``disable``, lists of channel
+names) those of the channels named, strictly -- a name not in ``channels``,
+or in both lists, refuses the whole request and nothing changes -- as
+ros2_control's ``controller_manager/switch_controller`` does for
+controllers. Opening a channel's loop holds its command in force (bumpless);
+closing it resumes from that command (filters and integrator re-initialized
+from the feedback and it, :meth:`LoopSupervisor.enable`); the other
+channels' loops are not touched. Both act inside *active*; called while not
+active they record what the next ``activate`` does per channel, and
+``deactivate`` keeps each channel's state for the next ``activate``
+(``start_enabled`` is every channel's initial one). ``~/reset``
+(``std_srvs/Trigger``) resets every channel's filters and integrator
+bumplessly and clears its refused-setpoint counters, as the single-channel
+node's.
+
 Managed node (docs/lifecycle.md), as the single-channel controller:
 ``configure`` validates every channel's parameters, reads its model file and
 designs its controller (channels with equal parameters share one design,
