@@ -23,6 +23,8 @@ no timed assertions -- every wait is "until, at most"):
 * ``~/reset``: every channel's refused-setpoint counters cleared, the loops
   keep tracking (every displacement after the reset within the settling
   tolerance: no jump);
+* a plug-in driver (entry-point group ``phaser_ros.drivers``) on one channel,
+  its parameters under the channel key (``y.labstage.gain``);
 * a channel's driver that cannot be made (an unknown driver, a sim-only
   parameter with another driver, instrument waits that add up beyond the
   period) refuses ``configure`` with the reason naming the channel; the node
@@ -330,5 +332,55 @@ def test_a_channels_driver_refused_at_configure_with_the_reason(graph, spawn_nod
         lambda: any(all(w in m for w in words) for n, _, m in diags.history if n == report),
         START_S, "the configure refusal with its reason in /diagnostics")
     assert node.alive()
+    assert node.stop() == 0
+    assert "Traceback" not in node.output()
+
+
+PLUGIN = '''
+from phaser_ros.drivers import Driver, DriverParam, Sample
+
+
+class LabStage(Driver):
+    """A lab's own driver: a linear stage, displacement = gain * command."""
+
+    name = "labstage"
+    PARAMETERS = (DriverParam("gain", 1.0, "displacement per command unit"),)
+
+    def exchange(self, command):
+        return Sample(command, self.params["gain"] * command)
+
+    def status(self):
+        return {"Driver": "labstage", "Gain": self.params["gain"]}
+'''
+
+
+def test_a_plug_in_driver_on_one_channel_with_its_parameters_under_the_channel(
+        graph, spawn_node, tmp_path):
+    """``y.driver: labstage`` (an entry point of phaser_ros.drivers) with ``y.labstage.gain``:
+    y's displacement is the plug-in's (gain times y's safe command, no controller here), x
+    is simulated, the plug-in's status is in y's entry."""
+    (tmp_path / "labstage.py").write_text(PLUGIN)
+    dist = tmp_path / "labstage-1.0.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: labstage\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text("[phaser_ros.drivers]\nlabstage = labstage:LabStage\n")
+    name, ns = "mcd_plugin", "/mcplug"
+    path = tmp_path / "plugin.yaml"
+    path.write_text("\n".join([
+        f"/**/{name}:", "  ros__parameters:", '    channels: ["x", "y"]',
+        "    diagnostics_period_s: 0.25", '    "x": {safe_command: 0.5}',
+        '    "y": {driver: labstage, safe_command: 1.5, labstage: {gain: 2.5}}']) + "\n")
+    probe, diags = graph["probe"], graph["diags"]
+    disp = probe.record(ChannelValues, f"{ns}/displacement", CONTROL_QOS, _values)
+    node = spawn_node("multi_actuator", "--params-file", str(path), "-r", f"__ns:={ns}",
+                      "-r", f"__node:={name}",
+                      env=conftest.ros_env(PYTHONPATH=str(tmp_path)))
+    entry = f"{name}: channel y"
+    probe.wait_for(lambda: len(disp) > 50 and diags.value(entry, "Gain") is not None, START_S,
+                   "y's displacement and the plug-in's status")
+    assert diags.value(entry, "Driver") == "labstage" and diags.value(entry, "Gain") == "2.5"
+    assert diags.value(f"{name}: channel x", "Driver") == "sim"
+    assert {v[1] for _, v in disp.items[-50:]} == {2.5 * 1.5}
+    assert all(math.isfinite(v[0]) for _, v in disp.items[-50:])
     assert node.stop() == 0
     assert "Traceback" not in node.output()

@@ -634,6 +634,70 @@ def test_controller_aligned_feedback_codes():
     assert fb == 3 and c._disp[0] == 3.0 and c.extrapolated_cycles == 1
 
 
+def test_multi_controller_waits_for_this_periods_sample_as_the_single_one():
+    """The multi-channel controller's feedback wait is the single-channel one's
+    (phaser_ros.ros.feedback): this period's message already in -- no timeout; it comes
+    during the wait -- taken; only the previous period's comes -- a timeout, and each
+    channel with two consecutive real samples extrapolated one period (one whose last
+    value was NaN keeps its last real one)."""
+    pytest.importorskip("rclpy")
+    import types
+
+    from phaser_ros.nodes.multi_controller import MultiControllerNode
+
+    period = 1_000_000
+    boundary = 999_800_000  # deadline 1 s, phase 200 us (the fake's wall clock = loop clock)
+
+    class Sub:  # samples there now, samples arriving during a wait
+        def __init__(self, now=(), later=()):
+            self.now, self.later = list(now), list(later)
+
+        def take(self):
+            return self.now.pop(0) if self.now else None
+
+        def wait(self, timeout):
+            if self.later:
+                self.now.append(self.later.pop(0))
+            return bool(self.now)
+
+    def sample(ns, values):
+        return divmod(ns, 1_000_000_000) + (list(values),)
+
+    def take(sub, extrapolate=False):
+        import phaser_ros.nodes.multi_controller as mc
+
+        n = 2
+        c = types.SimpleNamespace(
+            n=n, _disp_sub=sub, _wait_s=1e-4, _phase_s=2e-4, _period_ns=period,
+            _extrapolate=extrapolate, _prev_pub_ns=0, _disp_ns=0,
+            loops=types.SimpleNamespace(supervisors=[types.SimpleNamespace(stale=False)] * n),
+            loop=types.SimpleNamespace(deadline=1.0), ch=[types.SimpleNamespace(
+                bad_displacements=0) for _ in range(n)],
+            _y=[0.0] * n, _y_t=[-math.inf] * n, _real=[(0.0, 0)] * n,
+            _real_prev=[(0.0, 0)] * n, feedback_wait_timeouts=0, extrapolated_cycles=0)
+        c._newest_ns = lambda: c._disp_ns
+        c._on_displacement = types.MethodType(MultiControllerNode._on_displacement, c)
+        wall = mc.wall_ns
+        mc.wall_ns = lambda t: round(t * 1e9)  # the fake's clocks: wall = loop
+        try:
+            MultiControllerNode._take_displacement(c)
+        finally:
+            mc.wall_ns = wall
+        return c
+
+    this = sample(boundary + 5, (3.0, 30.0))
+    last = sample(boundary - period + 5, (2.0, math.nan))
+    before = sample(boundary - 2 * period + 5, (1.0, 10.0))
+    c = take(Sub([this]))
+    assert c._y == [3.0, 30.0] and c.feedback_wait_timeouts == 0
+    c = take(Sub([last], [this]))
+    assert c._y == [3.0, 30.0] and c.feedback_wait_timeouts == 0
+    c = take(Sub([before], [last]))  # only the previous period's came, late
+    assert c._y == [2.0, 10.0] and c.feedback_wait_timeouts == 1 and c.ch[1].bad_displacements
+    c = take(Sub([before, last]), extrapolate=True)
+    assert c._y == [3.0, 10.0] and c.extrapolated_cycles == 1  # channel 1: no consecutive pair
+
+
 def test_controller_late_cycle_pairs_the_later_feedback_with_its_reference():
     """A cycle run a period late on the next period's displacement takes the next instant's
     reference (stamped setpoints), not its own instant's: no one-sample error step."""
