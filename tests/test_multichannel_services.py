@@ -358,7 +358,8 @@ def test_a_plug_in_driver_on_one_channel_with_its_parameters_under_the_channel(
         graph, spawn_node, tmp_path):
     """``y.driver: labstage`` (an entry point of phaser_ros.drivers) with ``y.labstage.gain``:
     y's displacement is the plug-in's (gain times y's safe command, no controller here), x
-    is simulated, the plug-in's status is in y's entry."""
+    is simulated, the plug-in's status is in y's entry; ``x.visa.timeout_ms`` given for the
+    sim channel x is logged as not declared."""
     (tmp_path / "labstage.py").write_text(PLUGIN)
     dist = tmp_path / "labstage-1.0.dist-info"
     dist.mkdir()
@@ -368,7 +369,7 @@ def test_a_plug_in_driver_on_one_channel_with_its_parameters_under_the_channel(
     path = tmp_path / "plugin.yaml"
     path.write_text("\n".join([
         f"/**/{name}:", "  ros__parameters:", '    channels: ["x", "y"]',
-        "    diagnostics_period_s: 0.25", '    "x": {safe_command: 0.5}',
+        "    diagnostics_period_s: 0.25", '    "x": {safe_command: 0.5, visa: {timeout_ms: 5.0}}',
         '    "y": {driver: labstage, safe_command: 1.5, labstage: {gain: 2.5}}']) + "\n")
     probe, diags = graph["probe"], graph["diags"]
     disp = probe.record(ChannelValues, f"{ns}/displacement", CONTROL_QOS, _values)
@@ -383,4 +384,7 @@ def test_a_plug_in_driver_on_one_channel_with_its_parameters_under_the_channel(
     assert {v[1] for _, v in disp.items[-50:]} == {2.5 * 1.5}
     assert all(math.isfinite(v[0]) for _, v in disp.items[-50:])
     assert node.stop() == 0
-    assert "Traceback" not in node.output()
+    out = node.output()
+    assert "Traceback" not in out
+    # x is on sim: its visa.* is not declared, and the node says so rather than drop it silently
+    assert "['x.visa.timeout_ms'] given but not declared" in out and "x.driver = 'sim'" in out

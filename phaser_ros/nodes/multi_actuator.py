@@ -12,7 +12,9 @@ Preisach weights, -1 = the preset's), ``.noise_std`` and ``.seed`` (noise);
 key (``<channel>.visa.resource``, ...); another name -- a plug-in of the
 entry-point group ``phaser_ros.drivers`` (``<channel>.<driver>.*``). A
 driver's parameters are declared for a channel whose ``<channel>.driver``
-override names it (``-p x.driver:=visa``, a parameter file). Every channel
+override names it (``-p x.driver:=visa``, a parameter file); a channel
+parameter given but not declared (another driver's, a misspelling) is logged
+at WARN at start, not dropped silently. Every channel
 has its ``.safe_command`` and ``.command_limit`` (0 = the preset's limit).
 Every cycle of the fixed-rate loop (:class:`phaser_ros.ros.loop.FixedRateLoop`,
 absolute deadlines, ``phase_us`` as the single-channel actuator) steps every
@@ -209,6 +211,7 @@ class MultiActuatorNode(PhaserNode):
             self, NODE_PARAMETERS + channel_specs(self.channels, CHANNEL_PARAMETERS)
             + self._driver_specs(), apply=self._apply, build_initial=False)
         p = self.params.values
+        self._warn_undeclared(p)
         presets = {p[f"{ch}.preset"] for ch in self.channels}
         rate = p["rate_hz"]
         if not rate:
@@ -246,6 +249,20 @@ class MultiActuatorNode(PhaserNode):
             if isinstance(name, str):
                 out += driver_specs(name, prefix=f"{ch}.")
         return tuple(out)
+
+    def _warn_undeclared(self, declared: dict) -> None:
+        """Log the channel parameters given (``-p``, a parameter file) but not declared -- a
+        driver's for a channel whose ``<channel>.driver`` names another, a misspelling: rclpy
+        would drop them without a word."""
+        overrides = getattr(self, "_parameter_overrides", {})
+        heads = tuple(f"{ch}." for ch in self.channels)
+        stray = sorted(k for k in overrides if k.startswith(heads) and k not in declared)
+        if stray:
+            self.get_logger().warning(
+                f"parameters {stray} given but not declared, so not used: a channel's driver "
+                "parameters are declared for the driver its <channel>.driver names ("
+                + ", ".join(f"{ch}.driver = {declared[ch + '.driver']!r}" for ch in
+                            sorted({k.split('.')[0] for k in stray})) + ")")
 
     def _check_waits(self, p: dict) -> None:
         """The instrument channels' bounded waits run one after the other in a tick: their sum
