@@ -121,6 +121,17 @@ def test_msg_defs_round_trip_through_cdr(name):
     assert back == msg
 
 
+def test_switch_channels_service_fields_are_the_contracted_ones():
+    """msg_defs/srv/SwitchChannels (multi_controller's ~/switch_channels): two name lists in,
+    ros2_control's switch_controller shape; success and a message out."""
+    from msg_defs.srv import SwitchChannels
+
+    assert SwitchChannels.Request.get_fields_and_field_types() == {
+        "enable": "sequence<string>", "disable": "sequence<string>"}
+    assert SwitchChannels.Response.get_fields_and_field_types() == {
+        "success": "boolean", "message": "string"}
+
+
 def test_ament_index_knows_msg_defs():
     from ament_index_python.packages import get_package_share_directory
     from ament_index_python.resources import get_resource
@@ -129,6 +140,7 @@ def test_ament_index_knows_msg_defs():
     interfaces = set(content.split())
     for name in EXPECTED_FIELDS:
         assert f"msg/{name}.msg" in interfaces
+    assert "srv/SwitchChannels.srv" in interfaces
     assert Path(prefix).resolve() == Path(sys.prefix).resolve()
     share = Path(get_package_share_directory("msg_defs"))
     assert (share / "package.xml").is_file()
