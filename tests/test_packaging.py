@@ -122,6 +122,17 @@ def test_msg_defs_round_trip_through_cdr(name):
     assert back == msg
 
 
+def test_switch_channels_service_fields_are_the_contracted_ones():
+    """msg_defs/srv/SwitchChannels (multi_controller's ~/switch_channels): two name lists in,
+    ros2_control's switch_controller shape; success and a message out."""
+    from msg_defs.srv import SwitchChannels
+
+    assert SwitchChannels.Request.get_fields_and_field_types() == {
+        "enable": "sequence<string>", "disable": "sequence<string>"}
+    assert SwitchChannels.Response.get_fields_and_field_types() == {
+        "success": "boolean", "message": "string"}
+
+
 def test_ament_index_knows_msg_defs():
     from ament_index_python.packages import get_package_share_directory
     from ament_index_python.resources import get_resource
@@ -130,6 +141,7 @@ def test_ament_index_knows_msg_defs():
     interfaces = set(content.split())
     for name in EXPECTED_FIELDS:
         assert f"msg/{name}.msg" in interfaces
+    assert "srv/SwitchChannels.srv" in interfaces
     assert Path(prefix).resolve() == Path(sys.prefix).resolve()
     share = Path(get_package_share_directory("msg_defs"))
     assert (share / "package.xml").is_file()
@@ -355,3 +367,10 @@ def test_parameter_table_is_the_generated_one():
     table = (REPO / "docs" / "parameters.md").read_text(encoding="utf-8")
     assert done.stdout.strip() in table, "docs/parameters.md is stale: paste the output " \
         "of `.venv/bin/python tools/param_table.py`"
+    # every node, the multi-channel ones with their per-channel and driver parameters
+    for row in ("| actuator | `driver` |", "| controller | `loop_gain` |",
+                "| multi_actuator | `channels` |", "| multi_actuator | `<channel>.driver` |",
+                "| multi_actuator | `<channel>.visa.resource` |",
+                "| multi_controller | `<channel>.loop_gain` |",
+                "| multi_controller | `feedback_wait_us` |"):
+        assert row in table, row

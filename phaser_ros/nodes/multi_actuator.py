@@ -1,18 +1,44 @@
-"""Simulated multi-channel transducer node: one Preisach plant per channel, one loop.
+"""Multi-channel actuator node: one plant per channel (simulated or a driver's), one loop.
 
 The ``channels`` parameter (read-only, a string array, ros2_control's
-``joints`` convention) names the channels; each channel is a simulated
-transducer (:func:`phaser_ros.core.transducer.make_transducer`) with its own
+``joints`` convention) names the channels. Each channel drives what its
+``<channel>.driver`` (read-only) names, as the single-channel ``actuator``'s
+``driver`` does (:mod:`phaser_ros.drivers`, docs/instruments.md): ``sim``
+(the default) -- a simulated transducer
+(:func:`phaser_ros.core.transducer.make_transducer`) with its own
 ``<channel>.preset``, ``.gain`` (output scale), ``.weights_seed`` (varied
-Preisach weights, -1 = the preset's), ``.noise_std``, ``.seed`` (noise),
-``.safe_command`` and ``.command_limit`` (0 = the preset's driver limit).
+Preisach weights, -1 = the preset's), ``.noise_std`` and ``.seed`` (noise);
+``visa`` -- an instrument through PyVISA, its parameters under the channel
+key (``<channel>.visa.resource``, ...); another name -- a plug-in of the
+entry-point group ``phaser_ros.drivers`` (``<channel>.<driver>.*``). A
+driver's parameters are declared for a channel whose ``<channel>.driver``
+override names it (``-p x.driver:=visa``, a parameter file); a channel
+parameter given but not declared (another driver's, a misspelling) is logged
+at WARN at start, not dropped silently. Every channel
+has its ``.safe_command`` and ``.command_limit`` (0 = the preset's limit).
 Every cycle of the fixed-rate loop (:class:`phaser_ros.ros.loop.FixedRateLoop`,
 absolute deadlines, ``phase_us`` as the single-channel actuator) steps every
-channel and publishes one ``displacement`` and one ``command_applied``
-(``msg_defs/ChannelValues``, best effort depth 1, one stamp: the sample
-time; values in ``channels`` order). Commands come as one ``command``
-``ChannelValues`` per cycle, taken by the loop thread itself from the
-middleware (:mod:`phaser_ros.ros.direct`; no executor thread per message).
+channel in ``channels`` order and publishes one ``displacement`` and one
+``command_applied`` (``msg_defs/ChannelValues``, best effort depth 1, one
+stamp: the sample time; values in ``channels`` order). Commands come as one
+``command`` ``ChannelValues`` per cycle, taken by the loop thread itself from
+the middleware (:mod:`phaser_ros.ros.direct`; no executor thread per message).
+
+An instrument channel (:class:`phaser_ros.ros.instrument.InstrumentPlant`,
+the single-channel actuator's rules): a tick without a new sample gives NaN
+for that channel in ``displacement`` and ``command_applied`` (never its old
+value; a tick where no channel has a new sample publishes nothing), a sample
+carries the command it followed; while its driver reports a fault (no valid
+reading for ``fault_timeout_s``, garbled replies, the connection lost) the
+channel applies its ``safe_command``, the fault episodes and ticks are
+counted and its ``<node>: channel <name>`` entry is ERROR saying what is
+wrong (and once more after it ended); the other channels go on untouched.
+The drivers' bounded waits (``<channel>.visa.wait_us``) run one after the
+other in a tick: ``configure`` refuses them if they add up to the period.
+``gain`` and ``weights_seed`` shape the simulation only: set with another
+driver they are refused at ``configure``, as are an unknown driver and an
+instrument that does not open (the reason names the channel; every
+instrument already opened is closed again).
 
 Per channel, as the single-channel ``actuator`` node does for its one: a
 non-finite command value is refused (that channel's previous command stays
@@ -26,16 +52,18 @@ on by its bounded trend when this tick's command is missing
 keeps it. The other channels go on untouched. A ``command`` message whose
 number of values is not the number of channels is refused whole and counted
 (``multi_actuator: messages``); nothing is truncated. Each channel reports in
-``/diagnostics`` as ``<node>: channel <name>``.
+``/diagnostics`` as ``<node>: channel <name>``. ``~/reset``
+(``std_srvs/Trigger``) puts every simulated plant back to its initial
+hysteresis state at the next cycle (an instrument channel asks its driver;
+one that cannot is counted in the channel's entry).
 
 Managed node (docs/lifecycle.md): *inactive* -- the loop runs and publishes,
 every channel at its safe command, commands discarded; ``activate`` --
 commands applied (timeouts counted from then); ``deactivate`` -- every
 channel at its safe command from the next tick (the transition returns once
 a tick applied it); ``cleanup`` / ``shutdown`` -- the loop stops, each plant
-is stepped once more with its safe command (published) and released.
-Drivers other than the simulation are not hosted here yet (the
-single-channel ``actuator`` node hosts them).
+is stepped once more with its safe command (published) and released (an
+instrument: the safe command written, disconnected).
 """
 
 from __future__ import annotations
@@ -51,8 +79,10 @@ from phaser_ros.core.transducer import PRESETS, make_transducer
 from phaser_ros.ros.base import AUTOSTART, PhaserNode, check_phase, monotonic, wall_ns
 from phaser_ros.ros.channels import (channel_specs, channel_values, declare_channels,
                                      pack_channel_values, read_channel_values)
-from phaser_ros.ros.diagnostics import ERROR, OK, WARN, CounterCheck, FunctionCheck, LoopTimingCheck
+from phaser_ros.ros.diagnostics import (ERROR, OK, WARN, CounterCheck, FunctionCheck,
+                                        LoopTimingCheck, Status)
 from phaser_ros.ros.direct import DirectSubscription
+from phaser_ros.ros.instrument import InstrumentPlant, driver_specs, driver_values, open_driver
 from phaser_ros.ros.params import LiveParameters, ParamSpec
 from phaser_ros.ros.qos import CONTROL_QOS
 from phaser_ros.ros.runtime import now_ns, process_nice_spec, rt_priority_spec, run_node
@@ -94,7 +124,15 @@ CHANNEL_PARAMETERS = (
     ParamSpec("command_limit", 0.0, "driver limit of this channel: commands beyond it are "
               "passed on and counted; 0 = the preset's", units="input units",
               range=(0.0, 1e6), read_only=True),
+    ParamSpec("driver", "sim",
+              "what this channel drives: 'sim' (its simulated transducer), 'visa' (an "
+              "instrument through PyVISA, the <channel>.visa.* parameters) or a plug-in of the "
+              "entry-point group phaser_ros.drivers (its parameters <channel>.<driver>.*)",
+              read_only=True),
 )
+
+#: parameters of the sim driver only (refused with another driver unless at their defaults)
+SIM_ONLY = ("gain", "weights_seed")
 
 _CHANNEL_NAMES = tuple(p.name for p in CHANNEL_PARAMETERS)
 
@@ -107,11 +145,22 @@ class _Channel:
         self.name = name
         self.info = PRESETS[values["preset"]]
         self.limit = values["command_limit"] or self.info.command_limit
+        self.driver = values["driver"]
+        self.instrument: InstrumentPlant | None = None  # set by open_instrument
         ws = values["weights_seed"]
-        self.plant = make_transducer(values["preset"], fs_hz=rate_hz,
-                                     noise_std=values["noise_std"],
-                                     seed=None if values["seed"] < 0 else values["seed"],
-                                     gain=values["gain"], weights_seed=None if ws < 0 else ws)
+        if self.driver == "sim":
+            self.plant = make_transducer(values["preset"], fs_hz=rate_hz,
+                                         noise_std=values["noise_std"],
+                                         seed=None if values["seed"] < 0 else values["seed"],
+                                         gain=values["gain"], weights_seed=None if ws < 0 else ws)
+        else:
+            self.plant = None
+            spec = {s.name: s.default for s in CHANNEL_PARAMETERS}
+            odd = [f"{name}.{k}" for k in SIM_ONLY if values[k] != spec[k]]
+            if odd:
+                raise ValueError(f"{', '.join(odd)} set, but channel {name} drives "
+                                 f"{self.driver!r}: {', '.join(SIM_ONLY)} shape the simulated "
+                                 "transducer only")
         self.safe = float(values["safe_command"])
         self.estimator = (MissingCommandEstimator(period_ns, lo=-self.limit, hi=self.limit)
                           if trend else None)
@@ -124,6 +173,25 @@ class _Channel:
         self.safe_cycles = 0
         self.reported_timeouts = 0
         self.reported_rejected = 0  # non-finite commands at the last diagnostics report
+
+    def open_instrument(self, values: dict, rate_hz: float, rt_priority: int, logger) -> None:
+        """Open this channel's driver (not ``sim``); ``ValueError`` names the channel and why."""
+        try:
+            driver = open_driver(self.driver, driver_values(self.driver, values),
+                                 preset=self.info.name, rate_hz=rate_hz,
+                                 noise_std=values["noise_std"],
+                                 seed=None if values["seed"] < 0 else values["seed"],
+                                 rt_priority=rt_priority)
+        except ValueError as exc:
+            raise ValueError(f"channel {self.name}: {exc}") from None
+        self.plant = self.instrument = InstrumentPlant(
+            driver, safe=lambda: self.safe, logger=logger, label=f"channel {self.name} instrument")
+
+    def close(self) -> None:
+        """Release the instrument (its safe command written, bounded), if any."""
+        inst, self.instrument = self.instrument, None
+        if inst is not None:
+            inst.close()
 
     def reset_state(self) -> None:
         self.newest = self.prev = (0.0, 0)  # (value, stamp ns) of the last two valid commands
@@ -140,9 +208,10 @@ class MultiActuatorNode(PhaserNode):
         super().__init__("multi_actuator", **kwargs)
         self.channels = declare_channels(self)
         self.params = LiveParameters(
-            self, NODE_PARAMETERS + channel_specs(self.channels, CHANNEL_PARAMETERS),
-            apply=self._apply, build_initial=False)
+            self, NODE_PARAMETERS + channel_specs(self.channels, CHANNEL_PARAMETERS)
+            + self._driver_specs(), apply=self._apply, build_initial=False)
         p = self.params.values
+        self._warn_undeclared(p)
         presets = {p[f"{ch}.preset"] for ch in self.channels}
         rate = p["rate_hz"]
         if not rate:
@@ -158,6 +227,7 @@ class MultiActuatorNode(PhaserNode):
         self.ch: list[_Channel] = []
         self.pub = self.pub_applied = None
         self._cmd_sub = None
+        self._instruments: list[_Channel] = []
         self._driving = False
         self._inactive_ticks = 0
         self.malformed = 0  # command messages of the wrong length
@@ -167,13 +237,66 @@ class MultiActuatorNode(PhaserNode):
         self.autostart()
         self.create_service(Trigger, "~/reset", self._on_reset)
 
+    def _driver_specs(self) -> tuple:
+        """``<channel>.<driver>.*`` of each channel whose ``<channel>.driver`` override (``-p
+        x.driver:=visa``, a parameter file) names a driver other than ``sim``: read before the
+        parameters are declared, since a driver's parameters depend on it."""
+        overrides = getattr(self, "_parameter_overrides", {})
+        out = []
+        for ch in self.channels:
+            given = overrides.get(f"{ch}.driver")
+            name = given.value if given is not None else "sim"
+            if isinstance(name, str):
+                out += driver_specs(name, prefix=f"{ch}.")
+        return tuple(out)
+
+    def _warn_undeclared(self, declared: dict) -> None:
+        """Log the channel parameters given (``-p``, a parameter file) but not declared -- a
+        driver's for a channel whose ``<channel>.driver`` names another, a misspelling: rclpy
+        would drop them without a word."""
+        overrides = getattr(self, "_parameter_overrides", {})
+        heads = tuple(f"{ch}." for ch in self.channels)
+        stray = sorted(k for k in overrides if k.startswith(heads) and k not in declared)
+        if stray:
+            self.get_logger().warning(
+                f"parameters {stray} given but not declared, so not used: a channel's driver "
+                "parameters are declared for the driver its <channel>.driver names ("
+                + ", ".join(f"{ch}.driver = {declared[ch + '.driver']!r}" for ch in
+                            sorted({k.split('.')[0] for k in stray})) + ")")
+
+    def _check_waits(self, p: dict) -> None:
+        """The instrument channels' bounded waits run one after the other in a tick: their sum
+        must stay below the period (``ValueError`` names them)."""
+        waits = {f"{ch}.{p[ch + '.driver']}.wait_us": p[f"{ch}.{p[ch + '.driver']}.wait_us"]
+                 for ch in self.channels if f"{ch}.{p[ch + '.driver']}.wait_us" in p}
+        period_us = 1e6 / self.rate_hz
+        if sum(waits.values()) >= period_us:
+            raise ValueError(f"the instrument channels' waits {waits} add up to "
+                             f"{sum(waits.values()):g} us, not below the period {period_us:g} us:"
+                             " lower them")
+
     # ---------------------------------------------------------------- lifecycle
     def configure_node(self) -> None:
         p = self.params.values
         self._period_ns = int(round(1e9 / self.rate_hz))
         trend = p["missing_command_action"] == "trend"
+        self._check_waits(p)
         self.ch = [_Channel(name, channel_values(p, name, _CHANNEL_NAMES), self.rate_hz,
                             self._period_ns, trend) for name in self.channels]
+        try:  # the instruments last, once every channel's parameters passed
+            for c in self.ch:
+                if c.driver != "sim":
+                    head = c.name + "."
+                    c.open_instrument({k[len(head):]: v for k, v in p.items()
+                                       if k.startswith(head)}, self.rate_hz,
+                                      p["rt_priority"], self.get_logger())
+        except Exception:
+            for c in self.ch:
+                c.close()
+            self.ch = []
+            raise
+        self._instruments = [c for c in self.ch if c.instrument is not None]
+        self._ua = [c.safe for c in self.ch]  # command_applied: what each sample followed
         self._cmd_timeout_s = float(p["command_timeout_s"])
         self._u = [c.safe for c in self.ch]
         self._y = [0.0] * self.n
@@ -195,7 +318,8 @@ class MultiActuatorNode(PhaserNode):
         self.get_logger().info(
             f"{self.n} channels {self.channels} at {self.rate_hz:g} Hz: " + ", ".join(
                 f"{c.name}: {c.info.name} gain {p[c.name + '.gain']:g} weights_seed "
-                f"{p[c.name + '.weights_seed']}" for c in self.ch))
+                f"{p[c.name + '.weights_seed']}" if c.instrument is None else
+                f"{c.name}: driver {c.driver!r} ({c.info.name} limits)" for c in self.ch))
 
     def activate_node(self) -> None:
         for c in self.ch:
@@ -219,7 +343,13 @@ class MultiActuatorNode(PhaserNode):
                 self.get_logger().info("every channel left at its safe command")
             except Exception as exc:  # noqa: BLE001 - the release must complete
                 self.get_logger().warning(f"cannot apply the safe commands: {exc!r}")
+            for c in self.ch:  # an instrument: its safe command written again, disconnected
+                try:
+                    c.close()
+                except Exception as exc:  # noqa: BLE001 - the release must complete
+                    self.get_logger().warning(f"channel {c.name}: closing its driver: {exc!r}")
             self.ch = []
+            self._instruments = []
         if self._cmd_sub is not None and ended:
             self._cmd_sub.destroy()
             self._cmd_sub = None
@@ -243,7 +373,12 @@ class MultiActuatorNode(PhaserNode):
         self._reset_requested = True
         self.resets += 1
         response.success = True
-        response.message = "every channel's plant reset to its initial state at the next cycle"
+        inst = [c.name for c in self.ch if c.instrument is not None]
+        response.message = ("every channel's plant reset to its initial state at the next cycle"
+                            if not inst else
+                            "the simulated channels' plants reset to their initial state at "
+                            f"the next cycle; instrument channel(s) {inst}: asked their driver "
+                            "(a driver that cannot is counted in the channel's diagnostics)")
         return response
 
     def publish_diagnostics(self):
@@ -270,6 +405,7 @@ class MultiActuatorNode(PhaserNode):
 
     def _channel_status(self, c: _Channel, stat, now_s: float) -> None:
         age = now_s - c.u_t
+        stat.add("Driver", c.driver)
         stat.add("Preset", c.info.name)
         stat.add("Applied command", c.applied)
         stat.add("Displacement", c.y)
@@ -293,6 +429,14 @@ class MultiActuatorNode(PhaserNode):
                                f"({c.rejected} in all)")
         else:
             stat.summary(OK, "command fresh")
+        if c.instrument is not None:  # the single-channel actuator's "instrument" check, here
+            inst = Status()
+            c.instrument.check(inst, now_s)
+            for key, value in inst.values:
+                if key != "Driver":
+                    stat.values.append((key, value))
+            if inst.level != OK:
+                stat.merge(inst.level, f"instrument: {inst.message}")
 
     # --------------------------------------------------------------- loop side
     def _discard(self, _sample) -> None:
@@ -359,11 +503,33 @@ class MultiActuatorNode(PhaserNode):
         y = self._y
         for i, c in enumerate(self.ch):
             c.applied = u[i]
-            y[i] = c.y = c.plant.step(u[i])
+            yi = y[i] = c.plant.step(u[i])
+            if yi == yi:  # NaN: an instrument without a new sample this tick
+                c.y = yi
+        applied = u
+        if self._instruments:
+            # an instrument channel without a new sample this tick: NaN (no value; never its
+            # old one); with one, command_applied is the command that sample followed
+            applied = self._ua
+            fresh = False
+            for i, c in enumerate(self.ch):
+                yi = y[i]
+                if c.instrument is None:
+                    applied[i] = u[i]
+                    fresh = True
+                    continue
+                c.applied = c.instrument.applied  # the safe command during a fault
+                if yi == yi:
+                    applied[i] = c.instrument.command
+                    fresh = True
+                else:
+                    applied[i] = math.nan
+            if not fresh:
+                return  # no channel has a new sample: nothing published (as the actuator)
         ns = now_ns()
         sec, nsec = divmod(ns, 1_000_000_000)
         self.pub.publish(pack_channel_values(sec, nsec, y))
-        self.pub_applied.publish(pack_channel_values(sec, nsec, u))
+        self.pub_applied.publish(pack_channel_values(sec, nsec, applied))
 
     def log_extra_summary(self) -> None:
         self.get_logger().info(
