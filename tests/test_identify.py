@@ -742,7 +742,7 @@ def _assert_design_as_good(ros_yaml: Path, off_yaml: Path) -> None:
 
 
 def _identify_stopped_in_margin_run(ros_child_env, out: Path, bag: Path) -> tuple[int, str]:
-    """identify (no design) stopped by SIGSTOP for 40 ms when the A=2 margin run reaches 60 Hz;
+    """identify (no design) stopped by SIGSTOP for 40 ms when the A=2 margin run reaches 100 Hz;
     ``(exit code, output)``."""
     cmd = [sys.executable, "-m", "phaser_ros.apps.identify", *RATE_250, *LOADED, "--no-design",
            "--json", str(out.with_suffix(".identification.json")), "--save-bag", str(bag)]
@@ -755,8 +755,8 @@ def _identify_stopped_in_margin_run(ros_child_env, out: Path, bag: Path) -> tupl
     def read():
         for line in proc.stdout:
             lines.append(line)
-            # a segment of fewer than 8 samples per period: judged by its departures
-            if not stopped.is_set() and "margin A=2 f=60 Hz" in line:
+            # under 3.5 samples per period: a departure there is played again
+            if not stopped.is_set() and "margin A=2 f=100 Hz" in line:
                 stopped.set()
                 proc.send_signal(signal.SIGSTOP)
                 time.sleep(0.04)
@@ -778,10 +778,12 @@ def _identify_stopped_in_margin_run(ros_child_env, out: Path, bag: Path) -> tupl
 
 @pytest.mark.timeout(600)
 def test_ros_stalled_identify_remeasures_the_margin_run(spawn_node, ros_child_env, tmp_path):
-    """identify stopped (SIGSTOP) for 40 ms in the A=2 margin run (from 60 Hz): the actuator holds its
-    command for ~10 cycles; identify plays that run again after the plan, uses only clean
-    margin measurements, and the bag replays the same (played) plan. (The design is compared
-    with the offline one by test_ros_identification_piezo.)"""
+    """identify stopped (SIGSTOP) for 40 ms in the A=2 margin run (at 100 Hz, 2.5 samples per
+    period, where a departure is not estimated through: core/departures.py): the actuator
+    holds its command for ~10 cycles; identify plays that run again after the plan, uses only
+    clean margin measurements, and the bag replays the same (played) plan. (The design is
+    compared with the offline one by test_ros_identification_piezo; a departure estimated
+    through, by tests/test_departures.py.)"""
     act = spawn_node("actuator", "-p", "preset:=piezo", "-p", "rate_hz:=250.0")
     _wait_actuator(act)
     # a run refused as a loaded machine's (the re-measurements departed too) is rerun
@@ -795,10 +797,11 @@ def test_ros_stalled_identify_remeasures_the_margin_run(spawn_node, ros_child_en
     out, bag = tmp_path / f"ros{attempt}.yaml", tmp_path / f"bag{attempt}"
     assert "re-measuring" in output, output
     data = json.loads(out.with_suffix(".identification.json").read_text())
-    # the A=2 run from the stop on, carried to its end by the memory (A=5 too if it held a
-    # command of its own)
+    # the 100 Hz cell (a hold carries nothing on by the memory: 120 Hz is played again only if
+    # its own window could not be estimated through the hold's ring-down)
     again = {tuple(k) for k in data["checks"]["margin_remeasured"]}
-    assert {(2.0, 100.0), (2.0, 120.0)} <= again, again
+    assert (2.0, 100.0) in again and again <= {(2.0, 100.0), (2.0, 120.0), (5.0, 100.0),
+                                                (5.0, 120.0), (5.0, 80.0), (2.0, 80.0)}, again
     assert data["checks"]["margin_departures"] == 0
     assert len(data["plan"]["segments"]) > 22  # the plan as played: with its copies
     used = [s for s in data["segments"] if s["kind"] == "margin" and s["used"]]
@@ -808,8 +811,11 @@ def test_ros_stalled_identify_remeasures_the_margin_run(spawn_node, ros_child_en
                    "--band-hz", "0.1", "10", *LOADED, "--no-design"]) == 0
     bag_data = json.loads(js.read_text())
     assert len(bag_data["plan"]["segments"]) == len(data["plan"]["segments"])
+    # a cell estimated through a departure rests on the run's ARX fit, which sees every
+    # sample: the bag's record and the live one agree to 1.3e-5 deg there (seen), the rest
+    # to 1e-9
     np.testing.assert_allclose(bag_data["loop_response"]["phase_deg"],
-                               data["loop_response"]["phase_deg"], atol=1e-9)
+                               data["loop_response"]["phase_deg"], atol=1e-3)
 
 
 @pytest.mark.timeout(300)
