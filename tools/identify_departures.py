@@ -67,17 +67,20 @@ def main(argv=None) -> int:
     print(f"{len(late)} late commands, {rec.stats['departures']} departures, "
           f"{rec.stats['not_sent']} estimated")
     print(" A      f Hz   disturbed  gain err %  phase err deg")
-    worst = 0.0
+    worst = worst_ph = 0.0
     for key in sorted(ref):
         r0, r = ref[key], got[key]
         ge = 100 * (r.gain / r0.gain - 1)
         pe = (r.phase_deg - r0.phase_deg + 180) % 360 - 180
-        worst = max(worst, abs(ge))
+        if not r.disturbed:  # the cells identify uses (the others are played again)
+            worst = max(worst, abs(ge))
+            worst_ph = max(worst_ph, abs(pe))
         if r.disturbed or abs(ge) > 0.5 or abs(pe) > 0.5:
             print(f"{key[0]:4g} {key[1]:8.1f} {r.disturbed:6d} {ge:10.3f} {pe:10.3f}")
     checks = A.check(ident, nominal_amplitude=PRESETS[args.preset].nominal_amplitude)
     again = A.margin_runs_to_remeasure(rec, plan)
-    print(f"worst margin gain error {worst:.3f} %; cells to play again {len(again)}; "
+    print(f"cells used: worst gain error {worst:.3f} %, phase {worst_ph:.3f} deg; "
+          f"segments to play again {len(again)}; "
           f"checks ok {checks['ok']}")
     for prob in checks["problems"]:
         print("  problem:", prob[:300])

@@ -271,8 +271,12 @@ def _results(record: Record, plan: ExcitationPlan, kinds: tuple[str, ...] = ("id
             r.memory = _count_in(grid.memory_t, seg.t0_s, seg.t0_s + seg.duration_s)
         model = models.get(float(seg.amplitude)) if (
             seg.kind == "margin" and seg.frequency_hz > top) else None
-        if model is not None and model.b is not None and r.disturbed + _count_in(
-                dist_t, seg.t0_s - model.ring_ticks / fs, seg.t0_s):
+        # departures whose ring-down reaches the window: in the segment or before it
+        has_model = model is not None and model.b is not None
+        n_span = r.disturbed + (_count_in(dist_t, seg.t0_s - model.ring_ticks / fs, seg.t0_s)
+                                if has_model else 0)
+        if n_span and has_model:
+            r.disturbed = n_span  # unless estimated through (below)
             est = window_estimate(seg, grid, model, plan, fs)
             if not est.reason and est.t.size >= 8 and est.ambiguity <= MAX_AMBIGUITY:
                 f = seg.frequency_hz
