@@ -291,6 +291,9 @@ def _results(record: Record, plan: ExcitationPlan, kinds: tuple[str, ...] = ("id
                     r.phase_std_deg = math.degrees(ry / (abs(Y) * math.sqrt(est.t.size / 2.0)))
                     r.y_min, r.y_max = float(est.y.min()), float(est.y.max())
                     r.corrected, r.correction, r.disturbed = est.departures, abs(D) / abs(Y), 0
+                    # its held ticks are part of the input it was estimated with: only the
+                    # ticks without a displacement are lost
+                    r.received, r.held = min(r.expected, int(est.t.size)), 0
         results.append(r)
     _carry_departures(results, fs)
     return results

@@ -140,9 +140,11 @@ class PlantGrid:
     displacement (NaN: lost); ``tau``: the excitation time of the record row
     the tick is (NaN: none); ``c0``: the first tick's cycle number;
     ``memory_t``: sorted excitation times (s) of the departures that can
-    change a hysteretic plant's memory -- a plan command never applied (a
-    skip) and a value the plan did not have at its tick (an estimate) -- but
-    not a hold, which applies no new value.
+    change a hysteretic plant's memory: a skipped plan sample that was a
+    turning point of the plan, an estimated value outside the applied
+    values around it (a new extremum).  A hold applies no new value, and a
+    value between its neighbours or a skipped sample on a monotonic stretch
+    leaves the sequence of dominant extrema as it was.
     """
 
     c0: int
@@ -183,10 +185,17 @@ def plant_grid(record, plan) -> PlantGrid | None:
         r0, r1 = int(rows[g]), int(rows[g + 1])
         adv = int(round((tau[r1] - tau[r0]) * fs))
         if adv > r1 - r0 or adv > 1 and r1 - r0 == 1:
-            memory.append(float(tau[r0] + 1.0 / fs))  # a plan sample skipped
+            # plan samples skipped: a memory change if one was a turning point of the plan
+            t_skip = tau[r0] + np.arange(1, adv) / fs
+            around, _ = plan.commands(np.r_[tau[r0], t_skip, tau[r1]])
+            turn = (np.diff(np.sign(np.diff(around))) != 0)
+            if turn.any():
+                memory.append(float(t_skip[0]))
         if r1 - r0 > 1:
+            # a value never sent: a memory change if outside its neighbours (a new extremum)
             mid = u[r0 + 1:r1]
-            new_value = np.isfinite(mid) & (mid != u[r0]) & (mid != u[r1])
+            lo_v, hi_v = min(u[r0], u[r1]), max(u[r0], u[r1])
+            new_value = np.isfinite(mid) & ((mid < lo_v) | (mid > hi_v))
             memory.extend((tau[r0] + (np.flatnonzero(new_value) + 1) / fs).tolist())
     return PlantGrid(c0, u, y, tau, np.sort(np.asarray(memory, dtype=float)))
 
@@ -288,10 +297,14 @@ def window_estimate(seg, grid: PlantGrid, model: RunModel, plan, fs: float) -> W
     # a tick whose echo was lost applied the command before it or the one after it
     # (the actuator applies the newest): both are filtered, the mean taken out of
     # the output, and the window refused if the two differ (ambiguity)
+    # a row on the window's alignment applied the plan's command (as sent: its stamp is the
+    # excitation time to the nanosecond, which moves a 255 Hz command by ~5e-6)
+    tau_s = grid.tau[c_s:c_b]
+    in_step = np.isfinite(tau_s) & (np.abs(span - tau_s * fs - off) < 0.25)
     devs = []
     for fill in ("before", "after"):
         u_f = _filled(u_a, fill)
-        dev = u_f - u_ref
+        dev = np.where(in_step, 0.0, u_f - u_ref)
         moved = np.abs(dev) > 1e-9 * np.maximum(1.0, np.abs(u_ref))
         devs.append((signal.lfilter(model.b, model.a, np.where(moved, dev, 0.0)), moved))
     y_dev = 0.5 * (devs[0][0] + devs[1][0])
