@@ -147,3 +147,38 @@ def test_run_models_are_stable_and_fit(plan):
         assert m.ring_ticks > 0
     assert D.max_correction(100.0, 250.0) == D.MAX_CORRECTION_NEAR_NYQUIST
     assert D.max_correction(60.0, 250.0) == D.MAX_CORRECTION
+
+
+def test_an_estimated_window_counts_its_holds_as_input_not_losses(plan):
+    """A paused tick in a margin window: the window, estimated through, reports no held sample
+    and no loss -- the hold is part of the input it was estimated with -- while without the
+    echo it counts against the window."""
+    key = (2.0, 20.0)
+    k = min(_late_in(plan, key))
+    rec = D.simulate_late_commands(plan, {k}, make_transducer("piezo", fs_hz=plan.fs_hz))
+    r = _cells(A.analyse(rec, plan))[key]
+    assert r.corrected >= 1 and r.disturbed == 0 and r.held == 0 and r.drop_fraction == 0.0
+    bare = dataclasses.replace(rec, plant_u=np.zeros(0), plant_y=np.zeros(0),
+                               plant_tau=np.zeros(0), plant_cycle=np.zeros(0, dtype=np.int64))
+    assert _cells(A.analyse(bare, plan))[key].held == 1
+
+
+def test_memory_changes_are_new_extrema_or_skipped_turning_points(plan):
+    """PlantGrid.memory_t: a hold is none; a skipped sample counts only at a turning point."""
+    seg = next(s for s in plan.of_kind("margin") if A._margin_key(s) == (2.0, 40.0))
+    rec = D.simulate_late_commands(plan, _late_in(plan, (2.0, 40.0)),
+                                   make_transducer("piezo", fs_hz=plan.fs_hz))
+    assert D.plant_grid(rec, plan).memory_t.size == 0  # a pause: holds only
+    trend = D.simulate_late_commands(plan, _late_in(plan, (2.0, 40.0)),
+                                     make_transducer("piezo", fs_hz=plan.fs_hz), "trend")
+    g = D.plant_grid(trend, plan)
+    tk = np.flatnonzero(np.isnan(g.tau) & np.isfinite(g.u))
+    tk = tk[(tk > seg.t0_s * plan.fs_hz) & (tk < (seg.t0_s + seg.duration_s) * plan.fs_hz + 5)]
+    assert tk.size == 1
+    c = int(tk[0])
+    lo, hi = sorted((g.u[c - 1], g.u[c + 1]))
+    outside = not lo <= g.u[c] <= hi
+    skipped, _ = plan.commands(np.array([g.tau[c - 1], g.tau[c - 1] + 1 / plan.fs_hz,
+                                         g.tau[c + 1]]))
+    turning = (skipped[1] - skipped[0]) * (skipped[2] - skipped[1]) < 0
+    assert (g.memory_t.size > 0) == (outside or turning)
