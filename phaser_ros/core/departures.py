@@ -1,33 +1,32 @@
-"""Margin cells estimated through departures of the applied input from the plan.
+"""Margin windows estimated through departures of the applied input from the plan.
 
-Over ROS a command can reach the actuator after its tick.  The actuator then
-applies its own estimate of it (or holds the previous one) and the late
-command is superseded by the next: the input the plant saw departs from the
-plan at that tick.  Near the resonance the departure's ring-down moves a
-4-period window's first harmonic by tens of percent (offline on the
-simulated piezo at 1 kHz with 0.3 % of the commands late, margin cells up
-to 43 % off in gain and 17 deg in phase).  The departure is part of the
-input, and the actuator echoed it (``command_applied``), so its effect can be taken out of the output:
+Over ROS a command can reach the actuator after its tick.  identify sends
+each command in reply to the displacement before it, so the actuator holds
+the previous command and the excitation pauses a tick; commands on their
+own clock are instead estimated by the actuator and the late one is
+superseded.  Near the resonance the departure's ring-down moves a 4-period
+window's first harmonic by tens of percent (offline on the simulated piezo
+at 1 kHz with 0.3 % of the commands late, margin cells up to 43 % off in
+gain and 17 deg in phase).  The departure is part of the input, and the
+actuator echoed it (``command_applied``), so its effect can be taken out:
 
-* the input the plan meant at each actuator tick is known (a tick without a
-  record row between two rows in step is due the plan's command at the
-  excitation time in step with them), so the departure is
-  ``u_dev = u_applied - u_plan`` on the actuator's own grid;
-* a linear model of the plant's dynamics at the margin run's amplitude, an
-  ARX model ``A(q) y = B(q) u + d`` fitted by least squares to the run's
-  applied input and displacement on that grid (several frequencies, the
-  run's own departures included: the fit is well posed), gives the output's
-  response to the departure, ``y_dev = B/A u_dev`` (zero before the first
-  departure);
-* the lock-in of the window then uses ``y - y_dev``: the response to the
-  plan's input.
+* :func:`plant_grid` -- the applied input and the displacement on the
+  actuator's own ticks (``Record.plant_cycle``);
+* :func:`run_models` -- per margin amplitude an ARX model ``A(q) y = B(q) u
+  + d`` fitted by least squares to the run's applied input and displacement
+  (several frequencies, its own departures included: well posed);
+* :func:`window_estimate` -- the plan continued on the window's own
+  alignment over the model's ring-down before it, the applied input's
+  departure from it filtered through the model and taken out of the output;
+  the lock-in then estimates the response to the plan's input
+  (:func:`phaser_ros.core.actuator_id.analyse`).
 
-What this cannot correct is reported, and the cell is played again
-(:func:`phaser_ros.core.actuator_id.margin_runs_to_remeasure`): a shift of
-the excitation against the actuator's ticks (two late commands in a row, the
-plan delayed by a tick: the intended input on the grid is undefined), a run
-whose model fails (an unstable or poorly fitting ARX), or a correction too
-large for the model's accuracy (:data:`MAX_CORRECTION`).
+A window that cannot be so estimated is played again
+(:func:`phaser_ros.core.actuator_id.margin_runs_to_remeasure`): its run has
+no model (unstable, or a residual above :data:`MAX_MODEL_RESIDUAL`), the
+command at the span's start is unknown, a lost echo leaves the correction
+ambiguous (:data:`MAX_AMBIGUITY`), or the correction is too large for the
+model's accuracy (:func:`max_correction`).
 """
 
 from __future__ import annotations
