@@ -59,7 +59,7 @@ def test_the_echoed_clean_run_is_the_offline_run(plan, clean):
         assert r.phase_deg == pytest.approx(off[key].phase_deg, abs=1e-7)
 
 
-@pytest.mark.parametrize("protocol", ["reply", "trend"])
+@pytest.mark.parametrize("protocol", ["trend"])
 @pytest.mark.parametrize("key", [(2.0, 40.0), (5.0, 20.0), (5.0, 40.0)])
 def test_a_late_command_in_a_margin_window_is_estimated_through(plan, clean, protocol, key):
     """Neither refused nor played again; the cell within 0.5 % and 0.6 deg of the clean run
@@ -149,18 +149,16 @@ def test_run_models_are_stable_and_fit(plan):
     assert D.max_correction(60.0, 250.0) == D.MAX_CORRECTION
 
 
-def test_an_estimated_window_counts_its_holds_as_input_not_losses(plan):
-    """A paused tick in a margin window: the window, estimated through, reports no held sample
-    and no loss -- the hold is part of the input it was estimated with -- while without the
-    echo it counts against the window."""
-    key = (2.0, 20.0)
-    k = min(_late_in(plan, key))
-    rec = D.simulate_late_commands(plan, {k}, make_transducer("piezo", fs_hz=plan.fs_hz))
+def test_a_pause_whose_correction_exceeds_the_limit_is_played_again(plan):
+    """A paused tick in the middle of a window shifts half of it: at 40 Hz (6.25 samples per
+    period) the correction is about 0.4 of the first harmonic, above MAX_CORRECTION (0.1, the
+    limit the ROS piezo test's design holds at): refused, and the run played again."""
+    key = (2.0, 40.0)
+    rec = D.simulate_late_commands(plan, _late_in(plan, key),
+                                   make_transducer("piezo", fs_hz=plan.fs_hz))
     r = _cells(A.analyse(rec, plan))[key]
-    assert r.corrected >= 1 and r.disturbed == 0 and r.held == 0 and r.drop_fraction == 0.0
-    bare = dataclasses.replace(rec, plant_u=np.zeros(0), plant_y=np.zeros(0),
-                               plant_tau=np.zeros(0), plant_cycle=np.zeros(0, dtype=np.int64))
-    assert _cells(A.analyse(bare, plan))[key].held == 1
+    assert r.disturbed >= 1 and r.corrected == 0
+    assert key in {A._margin_key(s) for s in A.margin_runs_to_remeasure(rec, plan)}
 
 
 def test_memory_changes_are_new_extrema_or_skipped_turning_points(plan):

@@ -708,6 +708,7 @@ def _rerun_refused_as_loaded(run) -> tuple[int, str, list]:
         code, json_path, output = run(attempt)
         if code == 0:
             return attempt, output, refusals
+        assert Path(json_path).exists(), (code, output)  # an abort writes no JSON
         problems = json.loads(Path(json_path).read_text())["checks"]["problems"]
         assert code == 1 and problems and all(p.startswith(REFUSALS_OF_A_LOADED_RUN)
                                               for p in problems), (code, problems, output)

@@ -50,11 +50,10 @@ ARX_ORDER = (3, 3)
 #: a window whose correction's first harmonic exceeds this fraction of the
 #: measured one is not estimated (the model's error would dominate).  Offline
 #: on the piezo, one paused tick in a window: at 250 Hz the 60 Hz cell (4.2
-#: samples per period) with a correction of 0.62 came 0.8 % and 1.7 deg off,
-#: the 40 Hz one with 0.43, 0.2 % and 0.2 deg; at 1 kHz with 0.3 % of the
-#: commands late, corrections up to 0.48 left the cells above 3.5 samples per
-#: period within 0.7 % and 0.4 deg
-MAX_CORRECTION = 0.5
+#: samples per period) with a correction of 0.62 came 0.8 % and 1.7 deg off;
+#: over ROS at 250 Hz a limit of 0.5 let through cells that moved the design's
+#: M 33 % above the offline one (tests/test_identify.py's piezo test), 0.1 not
+MAX_CORRECTION = 0.1
 #: below this many samples per period the limit is :data:`MAX_CORRECTION_NEAR_NYQUIST`:
 #: there the linear model of the departure's response is not enough (the same
 #: run: 395.9 Hz, 2.5 samples per period, correction 0.48, gain 7 % off; 490 Hz,
