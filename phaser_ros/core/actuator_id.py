@@ -228,18 +228,30 @@ def _segment_result(seg: ExcitationSegment, t: np.ndarray, u: np.ndarray, y: np.
         return SegmentResult(seg, math.nan, math.nan, math.inf, expected, int(n), math.nan,
                              math.nan, held, disturbed)
     ts, us, ys = t[i0:i1], u[i0:i1], y[i0:i1]
-    f = seg.frequency_hz
-    U, _ = lockin(ts, us, f)
-    n_h = max(1, min(10, int(0.5 * fs / f) - 1, (n - 2) // 2 - 1))
-    Y, ry = lockin(ts, ys, f, harmonics=n_h)
+    U, Y, ry = _window_harmonics(ts, us, ys, seg.frequency_hz, fs)
     if abs(U) == 0.0:
         return SegmentResult(seg, math.nan, math.nan, math.inf, expected, int(n), math.nan,
                              math.nan, held, disturbed)
+    gain, phase, std = _response(U, Y, ry, n)
+    return SegmentResult(seg, gain, phase, std, expected, int(n), float(ys.min()),
+                         float(ys.max()), held, disturbed)
+
+
+def _window_harmonics(ts: np.ndarray, us: np.ndarray, ys: np.ndarray, f: float, fs: float
+                      ) -> tuple[complex, complex, float]:
+    """``(U1, Y1, rms residual of y)``: the lock-in of one window, y with up to 10 harmonics."""
+    U, _ = lockin(ts, us, f)
+    n_h = max(1, min(10, int(0.5 * fs / f) - 1, (ts.size - 2) // 2 - 1))
+    Y, ry = lockin(ts, ys, f, harmonics=n_h)
+    return U, Y, ry
+
+
+def _response(U: complex, Y: complex, ry: float, n: int) -> tuple[float, float, float]:
+    """``(gain, phase_deg, phase_std_deg)`` of ``Y / U`` over ``n`` samples."""
     r = Y / U
     phase = math.degrees(math.atan2(r.imag, r.real))
     std = math.degrees(ry / (abs(Y) * math.sqrt(n / 2.0))) if abs(Y) > 0 else math.inf
-    return SegmentResult(seg, abs(r), phase, std, expected, int(n), float(ys.min()),
-                         float(ys.max()), held, disturbed)
+    return abs(r), phase, std
 
 
 def _results(record: Record, plan: ExcitationPlan, kinds: tuple[str, ...] = ("id", "margin")
@@ -280,15 +292,10 @@ def _results(record: Record, plan: ExcitationPlan, kinds: tuple[str, ...] = ("id
             est = window_estimate(seg, grid, model, plan, fs)
             if not est.reason and est.t.size >= 8 and est.ambiguity <= MAX_AMBIGUITY:
                 f = seg.frequency_hz
-                U, _ = lockin(est.t, est.u, f)
-                n_h = max(1, min(10, int(0.5 * fs / f) - 1, (est.t.size - 2) // 2 - 1))
-                Y, ry = lockin(est.t, est.y, f, harmonics=n_h)
+                U, Y, ry = _window_harmonics(est.t, est.u, est.y, f, fs)
                 D, _ = lockin(est.t, est.y_dev, f)
                 if abs(U) > 0 and abs(Y) > 0 and abs(D) <= max_correction(f, fs) * abs(Y):
-                    ratio = Y / U
-                    r.gain = abs(ratio)
-                    r.phase_deg = math.degrees(math.atan2(ratio.imag, ratio.real))
-                    r.phase_std_deg = math.degrees(ry / (abs(Y) * math.sqrt(est.t.size / 2.0)))
+                    r.gain, r.phase_deg, r.phase_std_deg = _response(U, Y, ry, est.t.size)
                     r.y_min, r.y_max = float(est.y.min()), float(est.y.max())
                     r.corrected, r.correction, r.disturbed = est.departures, abs(D) / abs(Y), 0
                     # its held ticks are part of the input it was estimated with: only the
