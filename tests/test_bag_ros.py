@@ -27,6 +27,7 @@ process (MCAP, all topics) and by an in-process :class:`BagRecorder`
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import signal
@@ -173,6 +174,12 @@ def live(tmp_path_factory):
         endpoints = {t: probe.node.get_publishers_info_by_topic(t) for t in CONTROL_TOPICS}
         n0 = len(metrics)
         probe.wait_for(lambda: len(metrics) >= n0 + 6, 60.0, "6 more monitor loops", alive)
+        # SIGUSR1: the child logs what it has received so far (a parent waits on it)
+        os.kill(child.pid, signal.SIGUSR1)
+        probe.wait_for(lambda: "] counts {" in child_log.read_text(errors="replace"), 20.0,
+                       "the recorder's counts line", alive)
+        counts_line = next(ln for ln in child_log.read_text(errors="replace").splitlines()
+                           if "] counts {" in ln)
         summary = rec.stop()
         code = _stop(child)
         assert code == 0, child_log.read_text()
@@ -197,6 +204,7 @@ def live(tmp_path_factory):
                "replayed": replayed, "replay_monitor": replay_monitor,
                "diagnostics": diagnostics,
                "endpoints": endpoints, "record_log": child_log.read_text(), "probe": probe,
+               "counts_line": counts_line,
                "logs": logs}
     finally:
         if child is not None:
@@ -235,6 +243,15 @@ def _assert_reproduces_monitor(bag: Path, live_metrics: list) -> None:
         m = by_index[i]
         assert math.isclose(res.loops[j].L, m.arc_length, rel_tol=RTOL)
         assert math.isclose(res.loops[j].M, m.average_measure, rel_tol=RTOL)
+
+
+def test_record_reports_its_counts_on_sigusr1(live):
+    """The counts a running recorder reports are all in the bag it closes."""
+    reported = json.loads(live["counts_line"].split("] counts ", 1)[1])
+    assert reported["/hysteresis_metrics"] >= 6 and reported["/controller_state"] > 0, reported
+    with BagReader(live["mcap"]) as reader:
+        for topic, n in reported.items():
+            assert sum(1 for _ in reader.messages([topic])) >= n, (topic, n)
 
 
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])

@@ -798,11 +798,20 @@ def test_ros_stalled_identify_remeasures_the_margin_run(spawn_node, ros_child_en
     out, bag = tmp_path / f"ros{attempt}.yaml", tmp_path / f"bag{attempt}"
     assert "re-measuring" in output, output
     data = json.loads(out.with_suffix(".identification.json").read_text())
-    # the 100 Hz cell (a hold carries nothing on by the memory: 120 Hz is played again only if
-    # its own window could not be estimated through the hold's ring-down)
+    # the 100 Hz cell; any other cell played again departed in its first measurement too (the
+    # stop's ring-down, or a late command of a loaded machine: one CI run played A=5 40 Hz
+    # again), and none without a departure
     again = {tuple(k) for k in data["checks"]["margin_remeasured"]}
-    assert (2.0, 100.0) in again and again <= {(2.0, 100.0), (2.0, 120.0), (5.0, 100.0),
-                                                (5.0, 120.0), (5.0, 80.0), (2.0, 80.0)}, again
+    first: dict = {}
+    for s in data["segments"]:
+        if s["kind"] == "margin":
+            first.setdefault((s["amplitude"], s["frequency_hz"]), s)
+    assert (2.0, 100.0) in again, again
+    def unclean(s):  # departed, or too few samples for the lock-in (phase NaN, null in JSON)
+        return s["departures"] > 0 or s["phase_deg"] is None or not math.isfinite(s["phase_deg"])
+
+    assert all(not first[k]["used"] and unclean(first[k]) for k in again), \
+        {k: first[k] for k in again}
     assert data["checks"]["margin_departures"] == 0
     assert len(data["plan"]["segments"]) > 22  # the plan as played: with its copies
     used = [s for s in data["segments"] if s["kind"] == "margin" and s["used"]]

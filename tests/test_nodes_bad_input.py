@@ -120,3 +120,22 @@ def test_stale_displacement_commands_safe_value_and_reports_error(spawn_node, pr
     probe.wait_for(lambda: len(commands) > n + 50 and set(commands.items[-50:]) == {safe}, 10.0,
                    "safe command once the hold after the stop is over")
     assert int(diags.value("controller: feedback", "Stale events")) >= 1
+
+
+@pytest.mark.parametrize("node", ["actuator", "controller", "monitor", "setpoint",
+                                  "multi_actuator", "multi_controller", "multi_monitor"])
+def test_unparsable_params_file_is_one_error_line_not_a_traceback(node, tmp_path):
+    """rcl refuses a malformed ``--params-file`` in ``rclpy.init``: the node says so, exit 2."""
+    import subprocess
+    import sys
+
+    from conftest import REPO, ros_env
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(f"{node}:\n  ros__parameters:\n    rate_hz: [unclosed\n")
+    proc = subprocess.run([sys.executable, "-m", f"phaser_ros.nodes.{node}", "--ros-args",
+                           "--params-file", str(bad)], env=ros_env(), cwd=str(REPO),
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert f"{node}: cannot start:" in proc.stderr and "params file" in proc.stderr
+    assert "Traceback" not in proc.stderr, proc.stderr[-2000:]

@@ -474,6 +474,39 @@ class _Recorder:
                                    f"(log {self.log})")
             spin(0.1)
 
+    def counts(self, timeout_s: float, spin) -> dict[str, int] | None:
+        """The recorder's messages per topic so far (SIGUSR1, then its ``counts`` log line);
+        None if it did not answer within ``timeout_s``."""
+        import signal
+
+        before = self.log.read_text(errors="replace").count("] counts ")
+        os.kill(self.proc.pid, signal.SIGUSR1)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and self.proc.alive():
+            lines = [ln for ln in self.log.read_text(errors="replace").splitlines()
+                     if "] counts " in ln]
+            if len(lines) > before:
+                return json.loads(lines[-1].split("] counts ", 1)[1])
+            spin(0.05)
+        return None
+
+    def catch_up(self, expected: dict[str, int], timeout_s: float, spin) -> str:
+        """Wait until the recorder has received ``expected`` messages per topic (it lags on a
+        loaded machine: stopped at once, it would lose what it has not taken yet). Returns
+        '' when it has, else a note saying what it lacks."""
+        deadline = time.monotonic() + timeout_s
+        got: dict[str, int] | None = None
+        while time.monotonic() < deadline:
+            got = self.counts(max(0.1, deadline - time.monotonic()), spin)
+            if got is None:
+                break
+            if all(got.get(t, 0) >= n for t, n in expected.items()):
+                return ""
+            spin(0.2)
+        have = "no answer" if got is None else ", ".join(
+            f"{t} {got.get(t, 0)} of {n}" for t, n in expected.items())
+        return f"note: the recorder did not catch up within {timeout_s:g} s ({have})"
+
     def stop(self, timeout_s: float = 20.0) -> int:
         return self.proc.stop(timeout_s)
 
@@ -790,6 +823,13 @@ def _run_demo(args, env: dict, out_dir: Path) -> int:
                   f"transition)  L {row['L']:.4f}  M {row['M']:.5f} "
                   f"(spread {row['M_spread']:.5f})  lag {row['lag_deg']:+.3f} deg  "
                   f"[{time.monotonic() - t_run:.1f} s]", flush=True)
+        if recorder is not None and recorder.proc.alive():
+            # every loop the demo saw, in the bag too (stopped at once, a recorder behind on a
+            # loaded machine loses what it has not taken yet)
+            note = recorder.catch_up({"/hysteresis_metrics": sum(len(r.metrics) for r in runs)},
+                                     args.startup_timeout, gc.spin_for)
+            if note:
+                print(note, file=sys.stderr, flush=True)
     finally:
         listener.current = None
         if recorder is not None:

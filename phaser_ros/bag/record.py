@@ -20,7 +20,9 @@ In-process use (the demo)::
     summary = rec.stop()                       # closes the bag
 
 ``rclpy`` must be initialised (``rclpy.init()``) in the context used.  As a
-child process: ``phaser-ros record BAG`` stops cleanly on SIGINT/SIGTERM.
+child process: ``phaser-ros record BAG`` stops cleanly on SIGINT/SIGTERM, and
+on SIGUSR1 logs the messages received so far per topic (a ``counts {json}``
+line on stderr), so a parent can wait for it to catch up before stopping it.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from __future__ import annotations
 import argparse
 import collections
 import importlib
+import json
 import queue
 import re
 import signal
@@ -389,6 +392,14 @@ class BagRecorder:
         return RecordSummary(self.path, dict(self.counts), max(0.0, self._t1 - self._t0),
                              list(self.notes))
 
+    def counts_now(self) -> dict[str, int]:
+        """Messages received so far per topic (a copy, taken while the callbacks run)."""
+        while True:
+            try:
+                return dict(self.counts)
+            except RuntimeError:  # a topic was added during the copy: take it again
+                continue
+
     def __enter__(self) -> "BagRecorder":
         return self.start()
 
@@ -481,7 +492,9 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="phaser-ros record",
         description="Record the ROS graph's topics to a rosbag2 bag (metadata version 9; "
-                    "MCAP by default, as Jazzy's ros2 bag record). Stops on Ctrl-C / SIGTERM.")
+                    "MCAP by default, as Jazzy's ros2 bag record). Stops on Ctrl-C / SIGTERM; "
+                    "on SIGUSR1 logs the messages received so far per topic "
+                    "('counts {json}' on stderr).")
     p.add_argument("bag", metavar="BAG", help="bag directory to create (must not exist)")
     p.add_argument("--topics", nargs="+", metavar="TOPIC",
                    help="topics to record (default: all topics, as ros2 bag record -a)")
@@ -530,6 +543,8 @@ def main(argv: Optional[list[str]] = None) -> int:
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _on_signal)
+    report = threading.Event()
+    signal.signal(signal.SIGUSR1, lambda signum, frame: report.set())
 
     def log(line: str) -> None:
         print(f"[record] {line}", file=sys.stderr, flush=True)
@@ -556,6 +571,9 @@ def main(argv: Optional[list[str]] = None) -> int:
                 break
             if rec.error is not None:
                 break
+            if report.is_set():
+                report.clear()
+                log("counts " + json.dumps(rec.counts_now(), sort_keys=True))
             stop.wait(0.05)
     except KeyboardInterrupt:
         pass
