@@ -180,3 +180,75 @@ def test_memory_changes_are_new_extrema_or_skipped_turning_points(plan):
                                          g.tau[c + 1]]))
     turning = (skipped[1] - skipped[0]) * (skipped[2] - skipped[1]) < 0
     assert (g.memory_t.size > 0) == (outside or turning)
+
+
+def _bursts_in_id_windows(plan, fraction: float, seed: int, mean_burst: float = 4.0) -> set:
+    """Late ticks (reply protocol: holds) in bursts over the identification segments only."""
+    tau = plan.samples()
+    _, seg = plan.commands(tau)
+    kinds = [s.kind for s in plan.segments]
+    rng = np.random.default_rng(seed)
+    late, holds = set(), 0
+    for k in range(tau.size):
+        if seg[k] >= 0 and kinds[seg[k]] == "id" and rng.random() < fraction / mean_burst:
+            n = int(rng.geometric(1.0 / mean_burst))
+            late.update(range(k + holds, k + holds + n))
+            holds += n
+    return late
+
+
+@pytest.fixture(scope="module")
+def clean_ident(plan):
+    rec = D.simulate_late_commands(plan, set(), make_transducer("piezo", fs_hz=plan.fs_hz))
+    return A.analyse(rec, plan)
+
+
+def test_holds_in_identification_windows_are_input_with_the_echo(plan, clean_ident):
+    """~8 % of the identification ticks held (bursts): with the echo the windows are measured
+    through them (phase within 0.05 deg of the clean run) and not refused as losses; without the
+    echo the same holds are losses (refused); above MAX_HOLD_FRACTION refused as holds."""
+    rec = D.simulate_late_commands(plan, _bursts_in_id_windows(plan, 0.08, seed=3),
+                                   make_transducer("piezo", fs_hz=plan.fs_hz))
+    ident = A.analyse(rec, plan)
+    ids = [(r, r0) for r, r0 in zip(ident.results, clean_ident.results) if r.segment.kind == "id"]
+    assert max(r.hold_fraction for r, _ in ids) > 0.1
+    for r, r0 in ids:
+        assert r.holds_are_input and r.drop_fraction == 0.0
+        assert r.phase_deg == pytest.approx(r0.phase_deg, abs=0.05)
+        assert r.gain == pytest.approx(r0.gain, rel=1e-3)
+    checks = A.check(ident, max_phase_std_deg=1.0)
+    assert not any(p.startswith(("too many lost", "too many holds")) for p in checks["problems"])
+    print(f"worst window {checks['max_hold_percent']:.2f} % held")
+    assert 10.0 < checks["max_hold_percent"] < 100 * A.MAX_HOLD_FRACTION
+    # the same record without the echo: holds inferred by time are losses
+    no_echo = dataclasses.replace(rec, plant_u=np.zeros(0))
+    checks = A.check(A.analyse(no_echo, plan), max_phase_std_deg=1.0)
+    assert any(p.startswith("too many lost samples") for p in checks["problems"])
+    # more than half the ticks of a window held
+    heavy = D.simulate_late_commands(plan, _bursts_in_id_windows(plan, 0.7, seed=3),
+                                     make_transducer("piezo", fs_hz=plan.fs_hz))
+    checks = A.check(A.analyse(heavy, plan), max_phase_std_deg=1.0)
+    assert any(p.startswith("too many holds") for p in checks["problems"]), checks["problems"]
+
+
+def test_preisach_fit_leaves_out_a_departure_while_its_modelled_ring_lasts(plan):
+    """With the echo, a hold on a slow window is left out for its modelled ring (at 250 Hz the
+    piezo's ARX poles are at |p| 0.964: a small kick rings for some 20 ticks, much less than
+    DEPARTURE_SETTLE_S); without the echo, DEPARTURE_SETTLE_S."""
+    seg = next(s for s in plan.of_kind("id") if s.frequency_hz == 1.0 and s.amplitude == 0.5)
+    a, b = seg.window_s
+    k = int(round(0.5 * (a + b) * plan.fs_hz))
+    rec = D.simulate_late_commands(plan, {k}, make_transducer("piezo", fs_hz=plan.fs_hz))
+    ident = A.analyse(rec, plan)
+    assert rec.held_t.size == 1
+    rows = rec.t < max(s.t0_s + s.duration_s for s in plan.of_kind("id"))
+    out = A._after_departures(ident, rows, A.DEPARTURE_SETTLE_S)
+    span = out.sum() / plan.fs_hz
+    assert 0 < span < 0.5 * A.DEPARTURE_SETTLE_S, span
+    no_echo = dataclasses.replace(ident, record=dataclasses.replace(rec, plant_u=np.zeros(0)))
+    span0 = A._after_departures(no_echo, rows, A.DEPARTURE_SETTLE_S).sum() / plan.fs_hz
+    # (the hold and the tick after it, where the paused excitation resumes, are two departures)
+    assert A.DEPARTURE_SETTLE_S <= span0 <= A.DEPARTURE_SETTLE_S + 3 / plan.fs_hz, span0
+    # the ring envelope bounds the span: a kick the size of the amplitude lasts the longest
+    env = D.ring_envelope(D.run_models(D.plant_grid(rec, plan), plan, plan.fs_hz).values())
+    assert env is not None and np.all(np.diff(env) <= 0) and env[0] > 0.1

@@ -692,7 +692,8 @@ def test_ros_identification_piezo(spawn_node, tmp_path):
 
 
 #: what a run on a loaded machine may be refused for (and rerun)
-REFUSALS_OF_A_LOADED_RUN = ("too many lost samples", "no data above", "margin runs off the plan")
+REFUSALS_OF_A_LOADED_RUN = ("too many lost samples", "too many holds", "no data above",
+                            "margin runs off the plan")
 
 
 def _rerun_refused_as_loaded(run) -> tuple[int, str, list]:

@@ -159,20 +159,32 @@ class SegmentResult:
     corrected: int = 0
     correction: float = 0.0
     memory: int | None = None
+    holds_are_input: bool = False
 
     @property
     def drop_fraction(self) -> float:
-        """Missing or held samples over the expected ones (may exceed 1: a window held long).
+        """Missing (and, without the echo, held) samples over the expected ones (may exceed 1).
 
         A hold (the actuator applying the previous command again because the
-        next one came late) is counted with the losses: it is harmless for a
-        rate-independent hysteresis but distorts what the plant's own dynamics
-        see (a resonance rings, the phase shifts by tenths of a degree at 10 %
-        holds on the piezo at 10 Hz).
+        next one came late) is counted with the losses unless
+        ``holds_are_input``: it is harmless for a rate-independent hysteresis
+        but, inferred by time, distorts what the plant's own dynamics see
+        (a resonance rings, the phase shifts by tenths of a degree at 10 %
+        holds on the piezo at 10 Hz).  With the actuator's echo an
+        identification window's holds are known input (``holds_are_input``,
+        :func:`_results`): in the offline twin of a 1 kHz piezo run, 18 %
+        holds in bursts moved the window's phase by 0.019 deg; they are
+        bounded by :data:`MAX_HOLD_FRACTION` for the Preisach fit's sake.
         """
         if not self.expected:
             return 1.0
-        return (max(0, self.expected - self.received) + self.held) / self.expected
+        held = 0 if self.holds_are_input else self.held
+        return (max(0, self.expected - self.received) + held) / self.expected
+
+    @property
+    def hold_fraction(self) -> float:
+        """Held ticks over the expected samples (0 if none expected)."""
+        return self.held / self.expected if self.expected else 0.0
 
 
 def lockin(t: np.ndarray, x: np.ndarray, f_hz: float, harmonics: int = 1
@@ -279,6 +291,8 @@ def _results(record: Record, plan: ExcitationPlan, kinds: tuple[str, ...] = ("id
         if seg.kind not in kinds:
             continue
         r = _segment_result(seg, t, u, y, fs, held_t, dist_t)
+        # with the echo, an identification window's holds are input it was measured with
+        r.holds_are_input = grid is not None and seg.kind == "id"
         if grid is not None and seg.kind == "margin":
             r.memory = _count_in(grid.memory_t, seg.t0_s, seg.t0_s + seg.duration_s)
         model = models.get(float(seg.amplitude)) if (
@@ -544,6 +558,15 @@ def _quasistatic_run(freqs: np.ndarray, phase: np.ndarray, band: tuple[float, fl
 MIN_DROP_WINDOW = 100
 
 
+#: with the echo, an identification window is refused above this fraction of its ticks held
+#: (known input, not losses: SegmentResult.drop_fraction). Not for the lock-in (in the offline
+#: twin of the quick piezo plan at 1 kHz, holds in bursts of 4 over the identification grid,
+#: worst windows 18.0 / 23.5 / 46.5 % held: phases within 0.019 / 0.045 / 0.072 deg) but for
+#: the Preisach fit, which leaves each hold's transient out: its closed-loop M (compare
+#: --config) came -6.4 / +57 / +112 % from the clean run's (3950 / 3160 / 1801 of 6000 rows)
+MAX_HOLD_FRACTION = 0.2
+
+
 def _worst_drop(results: Sequence[SegmentResult]) -> tuple[float, str]:
     """Largest lost-or-held fraction over the judged units, and where (see the module doc)."""
     units: list[tuple[float, str]] = []
@@ -617,6 +640,17 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
             f"too many lost samples: {100 * fraction:.1f} % missing or held in {where}; "
             f"limit {max_drop_percent:g} %) -- commands reached the actuator late or were "
             "lost; rerun on a quieter machine (or with --rt-priority), or lower the rate")
+    as_input = [r for r in ident.results if r.holds_are_input and r.expected >= MIN_DROP_WINDOW]
+    worst_hold = max(as_input, key=lambda r: r.hold_fraction, default=None)
+    out["max_hold_percent"] = 0.0 if worst_hold is None else 100.0 * worst_hold.hold_fraction
+    if worst_hold is not None and worst_hold.hold_fraction > MAX_HOLD_FRACTION:
+        seg_h = worst_hold.segment
+        problems.append(
+            f"too many holds: {out['max_hold_percent']:.1f} % of the ticks held in the window "
+            f"A={seg_h.amplitude:g}, f={seg_h.frequency_hz:g} Hz ({worst_hold.held} held, "
+            f"{worst_hold.expected} expected; limit {100 * MAX_HOLD_FRACTION:g} %) -- the "
+            "commands reached the actuator late; rerun on a quieter machine (or with "
+            "--rt-priority), or lower the rate")
     used_margins = [r for r in ident.results if r.segment.kind == "margin" and r.used]
     departed = [r for r in used_margins if r.disturbed > max_margin_departures]
     out["margin_departures"] = int(sum(r.disturbed for r in used_margins))
@@ -733,15 +767,59 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
 DEPARTURE_SETTLE_S = 0.2
 
 
+def _after_departures(ident: Identification, rows: np.ndarray, settle_s: float) -> np.ndarray:
+    """The record rows in a departure's transient (from half a tick before it), as a mask.
+
+    With the actuator's echo and a model of the plant's dynamics (the margin
+    runs' ARX fits, :func:`phaser_ros.core.departures.run_models`), a
+    departure's transient lasts while its modelled ring -- its kick (twice
+    the largest command step beside it, input units) times
+    :func:`~phaser_ros.core.departures.ring_envelope` -- exceeds
+    :data:`~phaser_ros.core.departures.FIT_RING_TOL` of the largest
+    ``|command|`` of ``rows``, at most ``settle_s``; otherwise ``settle_s``.
+    """
+    rec = ident.record
+    t, u, fs = rec.t, rec.u, rec.fs_hz
+    deps = np.sort(np.concatenate([rec.held_t, rec.disturbed_t]))
+    out = np.zeros(t.size, dtype=bool)
+    if not deps.size or not t.size:
+        return out
+    span = np.full(deps.size, float(settle_s))
+    env = None
+    if rec.plant_u.size:
+        from .departures import FIT_RING_TOL, plant_grid, ring_envelope, run_models
+
+        env = ring_envelope(run_models(plant_grid(rec, ident.plan), ident.plan, fs).values())
+    if env is not None and rows.any():
+        tol = FIT_RING_TOL * float(np.max(np.abs(u[rows])))
+        i = np.clip(np.searchsorted(t, deps), 1, max(1, t.size - 2))
+        step = np.abs(np.diff(u))
+        kick = 2.0 * np.maximum(step[np.clip(i - 1, 0, step.size - 1)],
+                                step[np.clip(i, 0, step.size - 1)])
+        # the first tick at which the ring is below tol (env is non-increasing)
+        with np.errstate(divide="ignore"):
+            limit = np.where(kick > 0, tol / kick, np.inf)
+        n = np.searchsorted(-env, -limit, side="left")
+        span = np.minimum(n / fs, settle_s)
+    i0 = np.searchsorted(t, deps - 0.5 / fs, side="right")
+    i1 = np.searchsorted(t, deps + span, side="left")
+    cover = np.zeros(t.size + 1, dtype=np.int64)
+    np.add.at(cover, i0, 1)
+    np.add.at(cover, i1, -1)
+    return np.cumsum(cover[:-1]) > 0
+
+
 def fit_model(ident: Identification, quasistatic_hz: tuple[float, float] | None = None,
               n: int = 24, max_rows: int = 6000, settle_s: float = DEPARTURE_SETTLE_S):
     """Fit the inverse compensator's Preisach model to the identification record.
 
     Uses the samples of the identification segments whose frequency lies in
     the quasistatic range (rate-independent behaviour), after the
-    conditioning cycle, except those within ``settle_s`` (s) after a
-    departure of the applied commands from the plan (a hold, a skipped or an
-    estimated command: ``Record.held_t``, ``Record.disturbed_t``).  The
+    conditioning cycle, except those in the transient of a departure of the
+    applied commands from the plan (a hold, a skipped or an estimated
+    command: ``Record.held_t``, ``Record.disturbed_t``): ``settle_s`` (s)
+    after it, or with the echo as long as its modelled ring lasts
+    (:func:`_after_departures`, at most ``settle_s``).  The
     hysteresis memory follows the commands the plant saw
     (``Record.plant_u``) where the actuator echoed them.  See
     :func:`phaser_ros.core.inverse.fit_preisach`.
@@ -761,12 +839,12 @@ def fit_model(ident: Identification, quasistatic_hz: tuple[float, float] | None 
             mask |= (t >= s.t0_s) & (t < s.t0_s + s.duration_s)
     if not mask.any():
         raise IdentificationError(f"no identification segment inside the quasistatic range {q}")
-    for e in np.concatenate([rec.held_t, rec.disturbed_t]):
-        mask &= ~((t > e - 0.5 / rec.fs_hz) & (t < e + settle_s))
+    mask &= ~_after_departures(ident, mask, settle_s)
     if not mask.any():
         raise IdentificationError(
-            f"no quasistatic sample is left more than {settle_s:g} s after a departure from "
-            "the plan (a hold, a skipped or an estimated command)")
+            "no quasistatic sample is left outside the transients of the departures from "
+            f"the plan (a hold, a skipped or an estimated command; at most {settle_s:g} s "
+            "each)")
     # the rows: those of the plan's own selection (_plan_rows) that the record has and keeps,
     # so that a row lost or left out drops that row and moves no other
     picked = np.isin(np.round(t * rec.fs_hz).astype(np.int64), _plan_rows(ident.plan, q, max_rows))

@@ -41,7 +41,7 @@ from .actuator_id import lockin
 
 __all__ = ["ARX_ORDER", "MAX_CORRECTION", "MAX_CORRECTION_NEAR_NYQUIST",
            "NEAR_NYQUIST_SAMPLES_PER_PERIOD", "max_correction", "MAX_AMBIGUITY",
-           "MAX_MODEL_RESIDUAL", "RING_DECAY",
+           "MAX_MODEL_RESIDUAL", "RING_DECAY", "FIT_RING_TOL", "ring_envelope",
            "RunModel", "PlantGrid", "WindowEstimate", "plant_grid", "run_models",
            "window_estimate", "simulate_late_commands"]
 
@@ -67,6 +67,10 @@ MAX_AMBIGUITY = 0.005
 MAX_MODEL_RESIDUAL = 0.05
 #: a departure acts on the ticks until its ring-down has decayed to this fraction
 RING_DECAY = 1e-4
+#: the Preisach fit leaves out the rows after a departure while its modelled ring exceeds this
+#: fraction of the rows' largest |command| (:func:`ring_envelope`); measured in the offline
+#: twin (tools/identify_departures.py) against the clean fit's closed-loop M
+FIT_RING_TOL = 1e-3
 
 
 @dataclass
@@ -229,6 +233,31 @@ def run_models(grid: PlantGrid, plan, fs: float, order: tuple[int, int] = ARX_OR
         else:
             out[amp] = RunModel(amp, b, a, rel, _ring_ticks(a))
     return out
+
+
+def ring_envelope(models) -> np.ndarray | None:
+    """How long a departure rings: per tick after it, the largest later deviation of the
+    models' step response from its final value, over that final value (the longest-ringing
+    model's; non-increasing). A departure of ``du`` input units rings by at most
+    ``du * env[n]`` (input units, through the static gain) ``n`` ticks after it. None
+    without a model."""
+    env = None
+    for m in models:
+        if m.b is None:
+            continue
+        g0 = float(np.sum(m.b) / np.sum(m.a))
+        if not (math.isfinite(g0) and g0 != 0.0):
+            continue
+        n = max(2, m.ring_ticks + 1)
+        step = signal.lfilter(m.b, m.a, np.ones(n))
+        dev = np.abs(step / g0 - 1.0)
+        e = np.maximum.accumulate(dev[::-1])[::-1]
+        if env is None:
+            env = e
+        else:
+            k = max(env.size, e.size)
+            env = np.maximum(np.pad(env, (0, k - env.size)), np.pad(e, (0, k - e.size)))
+    return env
 
 
 @dataclass
