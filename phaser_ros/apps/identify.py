@@ -355,6 +355,15 @@ def _parser() -> argparse.ArgumentParser:
                      help="abort when no displacement arrives for this long (s)")
     saf.add_argument("--discovery-timeout-s", type=float, default=20.0,
                      help="wait this long for the actuator (s)")
+    mc = p.add_argument_group("multi-channel actuator (multi_actuator; docs/multichannel.md)")
+    mc.add_argument("--channel", nargs="+", metavar="NAME",
+                    help="identify these channels of the multi-channel actuator in turn, the "
+                         "others held at their safe_command ('all': every channel), and write "
+                         "one multi_controller parameter file (--out; a channel's JSON beside "
+                         "it as OUT.<name>.identification.json)")
+    mc.add_argument("--actuator-node", default="multi_actuator", metavar="NODE",
+                    help="with --channel: the multi_actuator node whose channels, presets, "
+                         "rate and safe commands are read (default multi_actuator)")
     p.add_argument("--rt-priority", type=int, default=0, metavar="P",
                    help="ROS run: ask for SCHED_FIFO priority P for this process (0 = normal); "
                         "cuts late commands on a loaded machine, needs the privilege")
@@ -540,11 +549,16 @@ def _check_amplitude_limit(args, preset: str | None, plan: ExcitationPlan) -> No
                        f"{limit:g}; refusing (lower the amplitudes or raise --max-amplitude)")
 
 
-def _run_on_ros(args, preset: str | None, plan: ExcitationPlan):
+def _run_on_ros(args, preset: str | None, plan: ExcitationPlan, channel: int | None = None,
+                channel_rest=(), channel_name: str = ""):
     """Excite the actuator over ROS 2 (SIGTERM stops it like Ctrl-C).
 
     Returns ``(plan as played, record)``: margin runs re-measured after a
-    departure from the plan are appended to it.
+    departure from the plan are appended to it.  With ``channel`` (an index,
+    ``channel_rest`` every channel's rest value): that channel of a
+    multi-channel actuator; ``--save-bag`` then writes ``SAVE_BAG/<name>``
+    with the channel's samples as ``StampedScalar`` on ``<name>/command``,
+    ``<name>/displacement`` and ``<name>/command_applied``.
     """
     import signal
 
@@ -563,7 +577,8 @@ def _run_on_ros(args, preset: str | None, plan: ExcitationPlan):
                            stall_timeout_s=args.stall_timeout_s,
                            discovery_timeout_s=args.discovery_timeout_s,
                            progress=not args.no_progress,
-                           margin_retries=args.margin_retries)
+                           margin_retries=args.margin_retries, channel=channel,
+                           channel_rest=channel_rest)
 
     def _terminate(signum, frame):  # SIGTERM: the same clean stop as Ctrl-C
         raise KeyboardInterrupt
@@ -574,10 +589,17 @@ def _run_on_ros(args, preset: str | None, plan: ExcitationPlan):
         try:
             record = runner.run()
         finally:  # also after an abort: the bag shows what happened
-            if args.save_bag:
+            if args.save_bag and channel is None:
                 write_bag(args.save_bag, runner.sent, runner.disp, runner.applied,
                           runner.labels, runner.topics, runner.frame_id)
                 print(f"wrote {args.save_bag}", file=sys.stderr)
+            elif args.save_bag:
+                bag = Path(args.save_bag) / channel_name
+                bag.parent.mkdir(parents=True, exist_ok=True)
+                write_bag(str(bag), runner.sent, runner.disp, runner.applied, runner.labels,
+                          [f"{channel_name}/{t.rsplit('/', 1)[-1]}" for t in runner.topics],
+                          preset or "")
+                print(f"wrote {bag}", file=sys.stderr)
         return runner.plan, record  # the plan as played: with its re-measured margin runs
     except IdentificationError as exc:
         raise _Exit(3 if runner.abort_reason else 2, str(exc)) from None
@@ -649,6 +671,45 @@ def _margin_remedy(args) -> str:
     return MARGIN_REMEDY
 
 
+def _checks(args, ident, plan: ExcitationPlan, preset: str | None) -> dict:
+    """:func:`~phaser_ros.core.actuator_id.check` with the command line's limits."""
+    from ..core.transducer import PRESETS
+
+    nominal = args.nominal_amplitude or plan.design.get("nominal_amplitude") or (
+        PRESETS[preset].nominal_amplitude if preset else None)
+    return check(ident, flat_tol_deg=args.flat_tol_deg, max_drop_percent=args.max_drop_percent,
+                 max_phase_std_deg=args.max_phase_std_deg, nominal_amplitude=nominal,
+                 max_uncertain_percent=args.max_uncertain_percent,
+                 min_margin_fraction=None if args.allow_extrapolated_margins else 0.3,
+                 max_margin_departures=args.max_margin_departures,
+                 margin_remedy=_margin_remedy(args))
+
+
+def _conclude(args, ident, checks: dict, preset: str | None, json_path: str | None,
+              plots: str | None):
+    """Design (unless refused or ``--no-design``), report, JSON, plots; the config.
+
+    Returns the design, or None when refused (the reasons printed; with
+    ``--no-design`` an accepted identification returns True instead).
+    """
+    config = model = None
+    if checks["ok"] and not args.no_design:
+        config, model = _design(args, ident, checks, preset, json_path)
+    print(format_report(ident, checks, config))
+    if json_path:
+        with open(json_path, "w", encoding="utf-8") as fh:
+            json.dump(summary_dict(ident, checks, config, model), fh, indent=1)
+        print(f"wrote {json_path}")
+    if plots:
+        for path in make_plots(ident, checks, plots, config):
+            print(f"wrote {path}")
+    if not checks["ok"]:
+        print("phaser-ros identify: no design written: " + "; ".join(checks["problems"]),
+              file=sys.stderr)
+        return None
+    return True if config is None else config
+
+
 def main(argv: list[str] | None = None) -> int:
     """``phaser-ros identify ...`` (see ``--help``); exit 0 on a written design.
 
@@ -656,8 +717,6 @@ def main(argv: list[str] | None = None) -> int:
     2 bad arguments, no actuator, unreadable bag; 3 aborted run (safety,
     interrupt), the actuator returned to rest.
     """
-    from ..core.transducer import PRESETS
-
     args = _parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     if args.max_margin_departures < 0 or args.margin_retries < 0:
         print("phaser-ros identify: --max-margin-departures and --margin-retries must be >= 0",
@@ -667,6 +726,10 @@ def main(argv: list[str] | None = None) -> int:
         print("phaser-ros identify: --out writes a design; leave it out with --no-design",
               file=sys.stderr)
         return 2
+    if args.channel:
+        from .identify_channels import identify_channels
+
+        return identify_channels(args)
     t_start = time.monotonic()
     try:
         if args.params_file:
@@ -686,32 +749,13 @@ def main(argv: list[str] | None = None) -> int:
     except (IdentificationError, ValueError) as exc:
         print(f"phaser-ros identify: {exc}", file=sys.stderr)
         return 2
-    nominal = args.nominal_amplitude or plan.design.get("nominal_amplitude") or (
-        PRESETS[preset].nominal_amplitude if preset else None)
-    checks = check(ident, flat_tol_deg=args.flat_tol_deg, max_drop_percent=args.max_drop_percent,
-                   max_phase_std_deg=args.max_phase_std_deg, nominal_amplitude=nominal,
-                   max_uncertain_percent=args.max_uncertain_percent,
-                   min_margin_fraction=None if args.allow_extrapolated_margins else 0.3,
-                   max_margin_departures=args.max_margin_departures,
-                   margin_remedy=_margin_remedy(args))
+    checks = _checks(args, ident, plan, preset)
     json_path = args.json or (str(Path(args.out).with_suffix(".identification.json"))
                               if args.out else None)
-    config = model = None
-    if checks["ok"] and not args.no_design:
-        config, model = _design(args, ident, checks, preset, json_path)
-    print(format_report(ident, checks, config))
-    if json_path:
-        with open(json_path, "w", encoding="utf-8") as fh:
-            json.dump(summary_dict(ident, checks, config, model), fh, indent=1)
-        print(f"wrote {json_path}")
-    if args.plots:
-        for path in make_plots(ident, checks, args.plots, config):
-            print(f"wrote {path}")
-    if not checks["ok"]:
-        print("phaser-ros identify: no design written: " + "; ".join(checks["problems"]),
-              file=sys.stderr)
+    config = _conclude(args, ident, checks, preset, json_path, args.plots)
+    if config is None:
         return 1
-    if args.out:
+    if args.out:  # (not with --no-design)
         config.write_yaml(args.out)
         print(f"wrote {args.out} (use: --ros-args --params-file {args.out})")
     print(f"runtime {time.monotonic() - t_start:.1f} s")

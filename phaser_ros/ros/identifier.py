@@ -6,6 +6,13 @@ samples, received by a thread of its own (:mod:`phaser_ros.ros.direct`),
 pairs them (:func:`phaser_ros.core.actuator_id.pair_samples`), watches the
 safety limits and ramps to rest at the end, on abort or on Ctrl-C.  The
 protocol is described in :mod:`phaser_ros.apps.identify`.
+
+With ``channel`` it identifies one channel of a multi-channel actuator
+(``multi_actuator``): the commands are ``msg_defs/ChannelValues`` holding
+every other channel at its rest value, and the channel's value is taken from
+each ``displacement`` / ``command_applied`` ``ChannelValues``; a message
+whose number of values is not the actuator's is skipped and counted
+(``DirectSubscription.undecodable``).
 """
 
 from __future__ import annotations
@@ -23,7 +30,45 @@ from ..core.excitation import (LABEL_PREFIX, ExcitationPlan, ExcitationSegment, 
                                with_repeats)
 from .stamps import set_stamp, stamp_to_ns
 
-__all__ = ["RosIdentifier", "format_hms"]
+__all__ = ["RosIdentifier", "format_hms", "ChannelSample"]
+
+
+class _Stamp:
+    __slots__ = ("sec", "nanosec")
+
+    def __init__(self, sec: int, nanosec: int) -> None:
+        self.sec, self.nanosec = sec, nanosec
+
+
+class _Header:
+    __slots__ = ("stamp", "frame_id")
+
+    def __init__(self, sec: int, nanosec: int) -> None:
+        self.stamp, self.frame_id = _Stamp(sec, nanosec), ""
+
+
+class ChannelSample:
+    """One channel's value of a ``ChannelValues`` sample, shaped as a ``StampedScalar``
+    (``header.stamp``, ``header.frame_id`` empty, ``value``)."""
+
+    __slots__ = ("header", "value")
+
+    def __init__(self, sec: int, nanosec: int, value: float) -> None:
+        self.header, self.value = _Header(sec, nanosec), value
+
+    @staticmethod
+    def decoder(index: int, count: int):
+        """CDR bytes of a ``ChannelValues`` of ``count`` values -> the sample of channel
+        ``index``; ``ValueError`` for another number of values."""
+        from .channels import read_channel_values
+
+        def decode(data: bytes) -> "ChannelSample":
+            sec, nsec, values = read_channel_values(data)
+            if len(values) != count:
+                raise ValueError(f"{len(values)} values, the actuator has {count} channels")
+            return ChannelSample(sec, nsec, values[index])
+
+        return decode
 
 
 # ---------------------------------------------------------------------------
@@ -100,6 +145,13 @@ class RosIdentifier:
         At the plan's end, margin runs in which the applied commands departed
         from the plan (:func:`~phaser_ros.core.actuator_id.margin_runs_to_remeasure`)
         are played again, after a pause at rest, up to this many rounds.
+    channel : int, optional
+        Identify this channel (index into ``channel_rest``) of a multi-channel
+        actuator: the topics carry ``msg_defs/ChannelValues``.
+    channel_rest : sequence of float
+        With ``channel``: every channel's value while this one is excited (the
+        others stay there; input units); ``rest_command`` replaces the
+        channel's own.
     """
 
     def __init__(self, plan: ExcitationPlan, command_topic: str = "command",
@@ -108,9 +160,19 @@ class RosIdentifier:
                  ramp_s: float = 0.5, stall_timeout_s: float = 1.0,
                  discovery_timeout_s: float = 20.0,
                  progress: bool = True, rest_probe_s: float = 0.5, node_name: str = "identify",
-                 log=None, margin_retries: int = 3) -> None:
+                 log=None, margin_retries: int = 3, channel: int | None = None,
+                 channel_rest=()) -> None:
         if not (isinstance(margin_retries, int) and margin_retries >= 0):
             raise ValueError(f"margin_retries must be an integer >= 0, got {margin_retries!r}")
+        self.channel = channel
+        self.channel_rest = [float(v) for v in channel_rest]
+        if channel is not None:
+            if not 0 <= channel < len(self.channel_rest):
+                raise ValueError(f"channel {channel!r} is not an index into the "
+                                 f"{len(self.channel_rest)} channels")
+            if not all(math.isfinite(v) for v in self.channel_rest):
+                raise ValueError(f"channel_rest must be finite, got {self.channel_rest!r}")
+            self.channel_rest[channel] = float(rest_command)
         self.plan = plan
         self.margin_retries = margin_retries
         self.remeasured: list[list[tuple[float, float]]] = []  # per round: (amplitude, f)
@@ -163,7 +225,11 @@ class RosIdentifier:
     def _publish(self, value: float, target_ns: int, seg: int, label: str) -> None:
         with self._pub_lock:
             msg = self._msg
-            msg.value = float(value)
+            if self.channel is None:
+                msg.value = float(value)
+            else:
+                self._values[self.channel] = float(value)
+                msg.values = self._values
             set_stamp(msg.header, target_ns)
             msg.header.frame_id = label
             t_pub = time.time_ns()
@@ -300,15 +366,17 @@ class RosIdentifier:
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
         from rclpy.signals import SignalHandlerOptions
 
-        from msg_defs.msg import StampedScalar
+        from msg_defs.msg import ChannelValues, StampedScalar
         from .direct import DirectSubscription
         from .qos import CONTROL_QOS
 
         ctx = Context()
         rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
         node = rclpy.create_node(self.node_name, context=ctx)
-        self._msg = StampedScalar()
-        self.pub = node.create_publisher(StampedScalar, self.topics[0], CONTROL_QOS)
+        msg_type = StampedScalar if self.channel is None else ChannelValues
+        self._msg = msg_type()
+        self._values = list(self.channel_rest)
+        self.pub = node.create_publisher(msg_type, self.topics[0], CONTROL_QOS)
         # same reliability/durability as CONTROL_QOS (matches the actuator's best-effort
         # publisher); a deeper queue so that a busy moment does not drop samples
         sub_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
@@ -317,8 +385,12 @@ class RosIdentifier:
         # taken by a receive thread that sleeps in rcl_wait (GIL released) and replies the
         # moment a sample is there: an executor adds ~140 us of CPU per message and its
         # scheduling jitter, and every reply later than the actuator's next tick is a hold
-        self._disp_sub = DirectSubscription(node, StampedScalar, self.topics[1], sub_qos)
-        self._applied_sub = DirectSubscription(node, StampedScalar, self.topics[2], sub_qos)
+        decoder = None if self.channel is None else ChannelSample.decoder(
+            self.channel, len(self.channel_rest))
+        self._disp_sub = DirectSubscription(node, msg_type, self.topics[1], sub_qos,
+                                            decoder=decoder)
+        self._applied_sub = DirectSubscription(node, msg_type, self.topics[2], sub_qos,
+                                               decoder=decoder)
         spinner = threading.Thread(target=self._receive, args=(ctx,), daemon=True,
                                    name="identify-receive")
         spinner.start()
@@ -473,4 +545,14 @@ class RosIdentifier:
                            "ros")
         rec.stats["stale_replies_skipped"] = self.stale
         rec.stats["keep_alive_resent"] = self.keep_alive_sent
+        if self.channel is not None:
+            rec.stats["channel"] = self.channel
+            rec.stats["channel_messages_refused"] = self.undecodable
         return rec
+
+    @property
+    def undecodable(self) -> int:
+        """Received messages skipped because they did not decode (or, with ``channel``, held
+        another number of values)."""
+        return sum(getattr(self, name).undecodable for name in ("_disp_sub", "_applied_sub")
+                   if hasattr(self, name))
