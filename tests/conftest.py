@@ -254,6 +254,38 @@ def spawn_node_fixture(_node_log_dir):
 # --- the instrument emulator ----------------------------------------------------
 
 
+
+#: a lab's own driver, registered in the phaser_ros.drivers entry-point group by
+#: :func:`install_labstage_plugin` (the plug-in tests of both actuator nodes)
+LABSTAGE_PLUGIN = '''
+from phaser_ros.drivers import Driver, DriverParam, Sample
+
+
+class LabStage(Driver):
+    """A lab's own driver: a linear stage, displacement = gain * command."""
+
+    name = "labstage"
+    PARAMETERS = (DriverParam("gain", 1.0, "displacement per command unit"),)
+
+    def exchange(self, command):
+        return Sample(command, self.params["gain"] * command)
+
+    def status(self):
+        return {"Driver": "labstage", "Gain": self.params["gain"]}
+'''
+
+
+def install_labstage_plugin(directory: Path) -> Path:
+    """Write the ``labstage`` driver module and its dist-info (entry point
+    ``phaser_ros.drivers: labstage``) into ``directory``; put it on a child's PYTHONPATH."""
+    (directory / "labstage.py").write_text(LABSTAGE_PLUGIN)
+    dist = directory / "labstage-1.0.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: labstage\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text("[phaser_ros.drivers]\nlabstage = labstage:LabStage\n")
+    return directory
+
+
 class EmulatorProcess:
     """``phaser-ros emulator`` in a process of its own (nice -20, its own session, as a user runs it)."""
 

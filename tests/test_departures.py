@@ -252,3 +252,21 @@ def test_preisach_fit_leaves_out_a_departure_while_its_modelled_ring_lasts(plan)
     # the ring envelope bounds the span: a kick the size of the amplitude lasts the longest
     env = D.ring_envelope(D.run_models(D.plant_grid(rec, plan), plan, plan.fs_hz).values())
     assert env is not None and np.all(np.diff(env) <= 0) and env[0] > 0.1
+
+
+def test_commands_sent_ahead_pair_by_their_tick_stamps(plan):
+    """identify --lead-ms: commands published 25 ticks before the tick they are stamped for
+    pair as the same stream sent just in time (by their tick stamps: detected from the lead),
+    late ones included."""
+    n = plan.samples().size
+    late = {int(k) for k in np.linspace(500, n - 500, 40)}
+    trend = D.simulate_late_commands(plan, late, make_transducer("piezo", fs_hz=plan.fs_hz),
+                                     "trend")
+    ahead = D.simulate_late_commands(plan, late, make_transducer("piezo", fs_hz=plan.fs_hz),
+                                     "ahead", lead=25)
+    assert ahead.stats["commands_sent_ahead"] and not trend.stats["commands_sent_ahead"]
+    assert ahead.stats["departures"] == trend.stats["departures"] >= 40
+    for name in ("t", "u", "y", "held_t", "disturbed_t", "plant_u"):
+        np.testing.assert_array_equal(getattr(ahead, name), getattr(trend, name), err_msg=name)
+    with pytest.raises(ValueError, match="protocol"):
+        D.simulate_late_commands(plan, set(), make_transducer("piezo"), "sideways")

@@ -743,11 +743,15 @@ def _assert_design_as_good(ros_yaml: Path, off_yaml: Path) -> None:
     assert ms[0] <= 1.25 * ms[1], f"ROS design M {ms[0]:.6g} vs offline {ms[1]:.6g}: {differ}"
 
 
-def _identify_stopped_in_margin_run(ros_child_env, out: Path, bag: Path) -> tuple[int, str]:
-    """identify (no design) stopped by SIGSTOP for 40 ms when the A=2 margin run reaches 100 Hz;
-    ``(exit code, output)``."""
-    cmd = [sys.executable, "-m", "phaser_ros.apps.identify", *RATE_250, *LOADED, "--no-design",
-           "--json", str(out.with_suffix(".identification.json")), "--save-bag", str(bag)]
+def _identify_stopped_in_margin_run(ros_child_env, out: Path, bag: Path,
+                                    extra: tuple = ()) -> tuple[int, str]:
+    """identify (no design unless ``extra`` has --out) stopped by SIGSTOP for 40 ms when the
+    A=2 margin run reaches 100 Hz (what it sends); ``(exit code, output)``."""
+    design = ("--out", str(out)) if "--out" in extra else ("--no-design", "--json",
+                                                            str(out.with_suffix(
+                                                                ".identification.json")))
+    cmd = [sys.executable, "-m", "phaser_ros.apps.identify", *RATE_250, *LOADED, *design,
+           "--save-bag", str(bag), *(a for a in extra if a != "--out")]
     # (progress lines on stderr: one per segment)
     proc = subprocess.Popen(cmd, env=ros_child_env(), cwd=str(REPO), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, start_new_session=True, text=True)
@@ -827,6 +831,52 @@ def test_ros_stalled_identify_remeasures_the_margin_run(spawn_node, ros_child_en
     # to 1e-9
     np.testing.assert_allclose(bag_data["loop_response"]["phase_deg"],
                                data["loop_response"]["phase_deg"], atol=1e-3)
+
+
+@pytest.mark.timeout(600)
+def test_ros_commands_sent_ahead_ride_out_a_stall(spawn_node, ros_child_env, tmp_path):
+    """--lead-ms 100 (25 ticks at 250 Hz) against an actuator queueing 64 commands: identify
+    stopped for 40 ms as in the stalled test above leaves no departure there -- the queued
+    commands play on -- so (2, 100 Hz) is not played again; the lags are the offline ones,
+    the design as good; the bag pairs the same (by the tick stamps, detected from the
+    commands' lead)."""
+    act = spawn_node("actuator", "-p", "preset:=piezo", "-p", "rate_hz:=250.0",
+                     "-p", "command_queue:=64")
+    _wait_actuator(act)
+
+    def run(attempt):
+        out = tmp_path / f"ahead{attempt}.yaml"
+        code, output = _identify_stopped_in_margin_run(
+            ros_child_env, out, tmp_path / f"bag{attempt}", ("--out", "--lead-ms", "100"))
+        return code, out.with_suffix(".identification.json"), output
+
+    attempt, output, _ = _rerun_refused_as_loaded(run)
+    out, bag = tmp_path / f"ahead{attempt}.yaml", tmp_path / f"bag{attempt}"
+    assert "commands sent 25 ticks (100 ms) ahead" in output, output
+    data = json.loads(out.with_suffix(".identification.json").read_text())
+    assert data["transport"]["commands_sent_ahead"] is True
+    again = {tuple(k) for k in data["checks"]["margin_remeasured"]}
+    assert (2.0, 100.0) not in again, output
+    off_yaml = tmp_path / "off.yaml"
+    assert I.main(["--offline", "piezo", *RATE_250, "--out", str(off_yaml)]) == 0
+    off = json.loads(off_yaml.with_suffix(".identification.json").read_text())
+    np.testing.assert_allclose(_lags(data), _lags(off), atol=0.5)
+    _assert_design_as_good(out, off_yaml)
+    js = tmp_path / "bag.json"
+    assert I.main(["--from-bag", str(bag), "--json", str(js), "--rate-hz", "250",
+                   "--band-hz", "0.1", "10", *LOADED, "--no-design"]) == 0
+    bag_data = json.loads(js.read_text())
+    assert bag_data["transport"]["commands_sent_ahead"] is True
+    np.testing.assert_allclose(bag_data["response"]["phase_deg"], data["response"]["phase_deg"],
+                               atol=1e-3)
+
+
+def test_lead_needs_an_actuator_that_queues(spawn_node, capsys):
+    act = spawn_node("actuator", "-p", "preset:=piezo", "-p", "rate_hz:=250.0")
+    _wait_actuator(act)
+    assert I.main([*RATE_250, "--lead-ms", "40", "--no-design", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "command_queue 0" in err and "-p command_queue:=" in err, err
 
 
 @pytest.mark.timeout(300)

@@ -35,7 +35,7 @@ from phaser_ros.ros.runtime import now_ns  # noqa: E402
 from phaser_ros.ros.stamps import set_stamp  # noqa: E402
 from phaser_ros.ros.testing import RosProbe  # noqa: E402
 
-from conftest import EmulatorProcess  # noqa: E402
+from conftest import EmulatorProcess, install_labstage_plugin  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 START_S = 90.0
@@ -179,32 +179,10 @@ def test_the_whole_path_emulator_actuator_visa_controller_monitor(spawn_node, pr
     assert stats["commands"] > 2000 and stats["connections"] == 1, stats
 
 
-PLUGIN = '''
-from phaser_ros.drivers import Driver, DriverParam, Sample
-
-
-class LabStage(Driver):
-    """A lab's own driver: a linear stage, displacement = gain * command."""
-
-    name = "labstage"
-    PARAMETERS = (DriverParam("gain", 1.0, "displacement per command unit"),)
-
-    def exchange(self, command):
-        return Sample(command, self.params["gain"] * command)
-
-    def status(self):
-        return {"Driver": "labstage", "Gain": self.params["gain"]}
-'''
-
-
 def test_a_plug_in_driver_from_the_entry_point_group_runs_in_the_node(
         spawn_node, probe, ros_child_env, tmp_path):
     """A package on the path registering phaser_ros.drivers is driven by name, with its parameters."""
-    (tmp_path / "labstage.py").write_text(PLUGIN)
-    dist = tmp_path / "labstage-1.0.dist-info"
-    dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: labstage\nVersion: 1.0\n")
-    (dist / "entry_points.txt").write_text("[phaser_ros.drivers]\nlabstage = labstage:LabStage\n")
+    install_labstage_plugin(tmp_path)
     diags = probe.diagnostics()
     disp = probe.record(StampedScalar, "displacement", CONTROL_QOS, transform=lambda m: m.value)
     applied = probe.record(StampedScalar, "command_applied", CONTROL_QOS,

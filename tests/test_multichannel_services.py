@@ -336,35 +336,13 @@ def test_a_channels_driver_refused_at_configure_with_the_reason(graph, spawn_nod
     assert "Traceback" not in node.output()
 
 
-PLUGIN = '''
-from phaser_ros.drivers import Driver, DriverParam, Sample
-
-
-class LabStage(Driver):
-    """A lab's own driver: a linear stage, displacement = gain * command."""
-
-    name = "labstage"
-    PARAMETERS = (DriverParam("gain", 1.0, "displacement per command unit"),)
-
-    def exchange(self, command):
-        return Sample(command, self.params["gain"] * command)
-
-    def status(self):
-        return {"Driver": "labstage", "Gain": self.params["gain"]}
-'''
-
-
 def test_a_plug_in_driver_on_one_channel_with_its_parameters_under_the_channel(
         graph, spawn_node, tmp_path):
     """``y.driver: labstage`` (an entry point of phaser_ros.drivers) with ``y.labstage.gain``:
     y's displacement is the plug-in's (gain times y's safe command, no controller here), x
     is simulated, the plug-in's status is in y's entry; ``x.visa.timeout_ms`` given for the
     sim channel x is logged as not declared."""
-    (tmp_path / "labstage.py").write_text(PLUGIN)
-    dist = tmp_path / "labstage-1.0.dist-info"
-    dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: labstage\nVersion: 1.0\n")
-    (dist / "entry_points.txt").write_text("[phaser_ros.drivers]\nlabstage = labstage:LabStage\n")
+    conftest.install_labstage_plugin(tmp_path)
     name, ns = "mcd_plugin", "/mcplug"
     path = tmp_path / "plugin.yaml"
     path.write_text("\n".join([

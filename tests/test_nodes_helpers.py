@@ -580,6 +580,22 @@ def test_child_env_keeps_bootstrap_variables_together(monkeypatch):
     assert env["ROS_DOMAIN_ID"] == "42" and env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"
 
 
+class _FakeReader:
+    """The displacement reader's part the feedback wait uses: samples there now, samples
+    arriving during a wait (one per wait)."""
+
+    def __init__(self, now=(), later=()):
+        self.now, self.later = list(now), list(later)
+
+    def take(self):
+        return self.now.pop(0) if self.now else None
+
+    def wait(self, timeout):
+        if self.later:
+            self.now.append(self.later.pop(0))
+        return bool(self.now)
+
+
 def test_controller_aligned_feedback_codes():
     """_take_aligned returns the trace's feedback code: 4 no wait, 0 this period's sample
     already in, 1 waited for it, 2 wait timed out, 3 timed out and extrapolated."""
@@ -598,17 +614,7 @@ def test_controller_aligned_feedback_codes():
         set_stamp(msg.header, ns)
         return msg
 
-    class Sub:  # the displacement reader: samples there now, samples arriving during a wait
-        def __init__(self, now=(), later=()):
-            self.now, self.later = list(now), list(later)
-
-        def take(self):
-            return self.now.pop(0) if self.now else None
-
-        def wait(self, timeout):
-            if self.later:
-                self.now.append(self.later.pop(0))
-            return bool(self.now)
+    Sub = _FakeReader
 
     def take(sub, wait_s=1e-4, stale=False, extrapolate=False):
         c = types.SimpleNamespace(
@@ -648,17 +654,7 @@ def test_multi_controller_waits_for_this_periods_sample_as_the_single_one():
     period = 1_000_000
     boundary = 999_800_000  # deadline 1 s, phase 200 us (the fake's wall clock = loop clock)
 
-    class Sub:  # samples there now, samples arriving during a wait
-        def __init__(self, now=(), later=()):
-            self.now, self.later = list(now), list(later)
-
-        def take(self):
-            return self.now.pop(0) if self.now else None
-
-        def wait(self, timeout):
-            if self.later:
-                self.now.append(self.later.pop(0))
-            return bool(self.now)
+    Sub = _FakeReader
 
     def sample(ns, values):
         return divmod(ns, 1_000_000_000) + (list(values),)

@@ -48,9 +48,11 @@ def main(argv=None) -> int:
     p.add_argument("--late-rate", type=float, default=0.003,
                    help="fraction of the ticks whose command is late")
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--protocol", default="reply", choices=("reply", "trend"),
-                   help="reply: identify's (a late tick holds, the excitation pauses); trend: "
-                   "commands on their own clock, a late one estimated by the actuator")
+    p.add_argument("--protocol", default="reply", choices=("reply", "trend", "ahead"),
+                   help="reply: identify's default (a late tick holds, the excitation pauses); "
+                   "trend: commands on their own clock, a late one estimated by the actuator; "
+                   "ahead: identify --lead-ms (as trend, each command sent --lead ticks ahead)")
+    p.add_argument("--lead", type=int, default=20, help="with --protocol ahead: ticks ahead")
     p.add_argument("--out", default=None, help="write PREFIX.yaml and PREFIX.identification.json")
     args = p.parse_args(argv)
     kw = {"fs_hz": args.rate_hz} if args.rate_hz else {}
@@ -61,7 +63,7 @@ def main(argv=None) -> int:
     late = set(np.nonzero(rng.random(int(n * 1.1)) < args.late_rate)[0].tolist())
     clean = A.analyse(A.simulate_plan(make_transducer(args.preset, fs_hz=fs), plan), plan)
     rec = simulate_late_commands(plan, late, make_transducer(args.preset, fs_hz=fs),
-                                 protocol=args.protocol)
+                                 protocol=args.protocol, lead=args.lead)
     ident = A.analyse(rec, plan)
     ref, got = margin_cells(clean), margin_cells(ident)
     print(f"{len(late)} late commands, {rec.stats['departures']} departures, "

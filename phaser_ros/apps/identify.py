@@ -52,7 +52,18 @@ no reply, and an actuator stall simply pauses the excitation.  Either way
 the actuator *holds* its command for a cycle rather than receiving the
 excitation late or skipping part of it -- for a rate-independent hysteresis
 a hold changes nothing, while a skipped sample near a reversal would change
-the memory.  The lock-in is a least-squares fit of ``1, cos, sin`` (plus
+the memory.
+
+With ``--lead-ms L`` (an actuator queueing commands: ``command_queue``) the
+excitation runs on the actuator's ticks instead: on each displacement
+sample every tick up to ``L`` ahead gets its plan sample, stamped inside the
+period before that tick (the tick grid from the earliest-stamped probe
+samples), and the actuator applies each at its tick. A delivery later than
+``L`` is a command the actuator estimates (a departure, as the margin
+analysis knows it), never a pause. The record pairs each echo with the
+command stamped for its tick (:func:`~phaser_ros.core.actuator_id.pair_samples`
+detects the lead). An abort or the end replaces the commands already queued
+(same stamps) by the ramp or the rest command.  The lock-in is a least-squares fit of ``1, cos, sin`` (plus
 harmonics for the noise estimate) over the (command actually applied,
 displacement) pairs against the excitation time of the applied command,
 for the command and the displacement alike, so lost samples are irregular
@@ -361,9 +372,15 @@ def _parser() -> argparse.ArgumentParser:
                          "others held at their safe_command ('all': every channel), and write "
                          "one multi_controller parameter file (--out; a channel's JSON beside "
                          "it as OUT.<name>.identification.json)")
-    mc.add_argument("--actuator-node", default="multi_actuator", metavar="NODE",
-                    help="with --channel: the multi_actuator node whose channels, presets, "
-                         "rate and safe commands are read (default multi_actuator)")
+    mc.add_argument("--actuator-node", default=None, metavar="NODE",
+                    help="the actuator node whose parameters are read: with --channel its "
+                         "channels, presets, rate and safe commands (default multi_actuator); "
+                         "with --lead-ms its command_queue (default actuator)")
+    p.add_argument("--lead-ms", type=float, default=0.0, metavar="MS",
+                   help="send each command this far ahead of the actuator tick it is stamped "
+                        "for, the excitation on the actuator's ticks (the actuator must queue "
+                        "them: command_queue); 0 (default): reply to each displacement sample, "
+                        "the excitation pausing while a reply is late")
     p.add_argument("--rt-priority", type=int, default=0, metavar="P",
                    help="ROS run: ask for SCHED_FIFO priority P for this process (0 = normal); "
                         "cuts late commands on a loaded machine, needs the privilege")
@@ -571,6 +588,7 @@ def _run_on_ros(args, preset: str | None, plan: ExcitationPlan, channel: int | N
     print(f"identify: {preset or 'unknown'} actuator at {plan.fs_hz:g} Hz, "
           f"{len(plan.segments)} segments, {format_hms(plan.duration_s)} of excitation "
           f"(max amplitude {plan.max_amplitude:g})", file=sys.stderr)
+    lead = _lead_ticks(args, plan) if channel is None else 0
     runner = RosIdentifier(plan, args.command_topic, args.displacement_topic,
                            args.applied_topic, max_displacement=args.max_displacement,
                            rest_command=args.rest_command, ramp_s=args.ramp_s,
@@ -578,7 +596,7 @@ def _run_on_ros(args, preset: str | None, plan: ExcitationPlan, channel: int | N
                            discovery_timeout_s=args.discovery_timeout_s,
                            progress=not args.no_progress,
                            margin_retries=args.margin_retries, channel=channel,
-                           channel_rest=channel_rest)
+                           channel_rest=channel_rest, lead_ticks=lead)
 
     def _terminate(signum, frame):  # SIGTERM: the same clean stop as Ctrl-C
         raise KeyboardInterrupt
@@ -609,6 +627,30 @@ def _run_on_ros(args, preset: str | None, plan: ExcitationPlan, channel: int | N
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
+
+
+def _lead_ticks(args, plan: ExcitationPlan) -> int:
+    """``--lead-ms`` in actuator ticks; with a lead, the actuator must queue that many
+    commands and more (its ``command_queue``, read from ``--actuator-node``)."""
+    if not args.lead_ms:
+        return 0
+    from ..apps.identify_channels import read_parameters
+
+    lead = max(1, int(round(args.lead_ms * 1e-3 * plan.fs_hz)))
+    need = 2 * lead + 8  # the lead, a burst after a stall, and margin
+    node = args.actuator_node or "actuator"
+    try:
+        queue = read_parameters(node, ["command_queue"], args.discovery_timeout_s)
+    except IdentificationError as exc:
+        raise _Exit(2, f"--lead-ms: {exc}") from None
+    q = queue["command_queue"]
+    if not isinstance(q, int) or q < need:
+        raise _Exit(2, f"--lead-ms {args.lead_ms:g} ({lead} ticks at {plan.fs_hz:g} Hz) needs an "
+                       f"actuator that queues at least {need} commands; {node} has "
+                       f"command_queue {q!r} (start it with -p command_queue:={max(64, need)})")
+    print(f"identify: commands sent {lead} ticks ({args.lead_ms:g} ms) ahead; {node} queues "
+          f"{q}", file=sys.stderr)
+    return lead
 
 
 def _acquire(args) -> tuple[str | None, ExcitationPlan, Any]:
@@ -726,7 +768,15 @@ def main(argv: list[str] | None = None) -> int:
         print("phaser-ros identify: --out writes a design; leave it out with --no-design",
               file=sys.stderr)
         return 2
+    if not (math.isfinite(args.lead_ms) and 0.0 <= args.lead_ms <= 1000.0):
+        print(f"phaser-ros identify: --lead-ms must be in [0, 1000], got {args.lead_ms!r}",
+              file=sys.stderr)
+        return 2
     if args.channel:
+        if args.lead_ms:
+            print("phaser-ros identify: --lead-ms is for a single-channel actuator (the "
+                  "multi_actuator has no command_queue)", file=sys.stderr)
+            return 2
         from .identify_channels import identify_channels
 
         return identify_channels(args)

@@ -39,7 +39,7 @@ from typing import Any
 
 from ..core.actuator_id import IdentificationError, analyse
 
-__all__ = ["ActuatorChannels", "read_actuator", "multi_controller_params",
+__all__ = ["ActuatorChannels", "read_parameters", "read_actuator", "multi_controller_params",
            "write_multi_controller_yaml", "identify_channels"]
 
 
@@ -56,13 +56,13 @@ class ActuatorChannels:
     limits: dict[str, float]  # 0: the preset's
 
 
-def read_actuator(node: str, timeout_s: float) -> ActuatorChannels:
-    """Read ``node``'s channels and their parameters through its parameter services.
+def read_parameters(node: str, names: list[str], timeout_s: float) -> dict[str, Any]:
+    """``node``'s parameters ``names`` (None: not declared), through its parameter services.
 
     Raises
     ------
     IdentificationError
-        No such node answering within ``timeout_s``, or no ``channels``.
+        No such node answering within ``timeout_s``.
     """
     import rclpy
     from rclpy.context import Context
@@ -75,28 +75,43 @@ def read_actuator(node: str, timeout_s: float) -> ActuatorChannels:
     ctx = Context()
     rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
     try:
-        probe = rclpy.create_node("identify_channels_probe", context=ctx)
+        probe = rclpy.create_node("identify_parameters_probe", context=ctx)
         ex = make_executor(context=ctx)
         ex.add_node(probe)
-        gc = GraphClient(probe, ex)
         try:
-            top = gc.get_parameters(target, ["channels", "rate_hz"], timeout_s=timeout_s)
-            names = [str(n) for n in (top["channels"] or [])]
-            if not names:
-                raise IdentificationError(f"{target} has no 'channels' parameter: not a "
-                                          "multi-channel actuator (multi_actuator)")
-            keys = [f"{c}.{k}" for c in names
-                    for k in ("preset", "driver", "safe_command", "command_limit")]
-            per = gc.get_parameters(target, keys, timeout_s=timeout_s)
+            return GraphClient(probe, ex).get_parameters(target, names, timeout_s=timeout_s)
         except ServiceTimeout:
             raise IdentificationError(
-                f"no multi-channel actuator: {target}/get_parameters did not answer within "
+                f"no actuator node: {target}/get_parameters did not answer within "
                 f"{timeout_s:g} s (is {node} running on this ROS_DOMAIN_ID? --actuator-node "
                 "names it)") from None
         finally:
             probe.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
+
+
+def read_actuator(node: str, timeout_s: float) -> ActuatorChannels:
+    """Read ``node``'s channels and their parameters through its parameter services.
+
+    Raises
+    ------
+    IdentificationError
+        No such node answering within ``timeout_s``, or no ``channels``.
+    """
+    target = node if node.startswith("/") else f"/{node}"
+    try:
+        top = read_parameters(target, ["channels", "rate_hz"], timeout_s)
+    except IdentificationError as exc:
+        raise IdentificationError(str(exc).replace("no actuator node", "no multi-channel "
+                                                   "actuator")) from None
+    names = [str(n) for n in (top["channels"] or [])]
+    if not names:
+        raise IdentificationError(f"{target} has no 'channels' parameter: not a multi-channel "
+                                  "actuator (multi_actuator)")
+    per = read_parameters(target, [f"{c}.{k}" for c in names
+                                   for k in ("preset", "driver", "safe_command",
+                                             "command_limit")], timeout_s)
     return ActuatorChannels(
         target, names, float(top["rate_hz"] or 0.0),
         {c: str(per[f"{c}.preset"] or "") for c in names},
@@ -181,7 +196,7 @@ def identify_channels(args) -> int:
     t_start = time.monotonic()
     try:
         base = _existing(args.out)
-        info = read_actuator(args.actuator_node, args.discovery_timeout_s)
+        info = read_actuator(args.actuator_node or "multi_actuator", args.discovery_timeout_s)
     except (IdentificationError, ValueError) as exc:
         print(f"phaser-ros identify: {exc}", file=sys.stderr)
         return 2

@@ -291,8 +291,9 @@ def _results(record: Record, plan: ExcitationPlan, kinds: tuple[str, ...] = ("id
         if seg.kind not in kinds:
             continue
         r = _segment_result(seg, t, u, y, fs, held_t, dist_t)
-        # with the echo, an identification window's holds are input it was measured with
-        r.holds_are_input = grid is not None and seg.kind == "id"
+        # with the echo, the holds of an identification window, or of a margin window slow
+        # enough to be judged like one (_wipes), are input it was measured with
+        r.holds_are_input = grid is not None and (seg.kind == "id" or _wipes(seg, fs))
         if grid is not None and seg.kind == "margin":
             r.memory = _count_in(grid.memory_t, seg.t0_s, seg.t0_s + seg.duration_s)
         model = models.get(float(seg.amplitude)) if (
@@ -558,12 +559,14 @@ def _quasistatic_run(freqs: np.ndarray, phase: np.ndarray, band: tuple[float, fl
 MIN_DROP_WINDOW = 100
 
 
-#: with the echo, an identification window is refused above this fraction of its ticks held
-#: (known input, not losses: SegmentResult.drop_fraction). Not for the lock-in (in the offline
-#: twin of the quick piezo plan at 1 kHz, holds in bursts of 4 over the identification grid,
-#: worst windows 18.0 / 23.5 / 46.5 % held: phases within 0.019 / 0.045 / 0.072 deg) but for
-#: the Preisach fit, which leaves each hold's transient out: its closed-loop M (compare
-#: --config) came -6.4 / +57 / +112 % from the clean run's (3950 / 3160 / 1801 of 6000 rows)
+#: with the echo, an identification window (or a margin window of 8+ samples per period) is
+#: refused above this fraction of its ticks held (known input, not losses:
+#: SegmentResult.drop_fraction). Not for the lock-in (in the offline twin of the quick piezo
+#: plan at 1 kHz, holds in bursts of 4 over the identification grid, worst windows 18.0 / 23.5
+#: / 46.5 % held: phases within 0.019 / 0.045 / 0.072 deg; over those margin windows, 2.5-25 %
+#: held: within 0.73 % and 0.92 deg, at 89 Hz) but for the Preisach fit, which leaves each
+#: hold's transient out: its closed-loop M (compare --config) came -6.4 / +57 / +112 % from the
+#: clean run's (3950 / 3160 / 1801 of 6000 rows)
 MAX_HOLD_FRACTION = 0.2
 
 
@@ -1006,18 +1009,26 @@ def pair_samples(disp: Sequence[tuple[int, int, float]], applied: Sequence[tuple
     n = d_st.size
     which = np.full(n, -1, dtype=np.int64)
     foreign = np.zeros(n, dtype=bool)  # an echoed command that was never sent
+    period = 1e9 / fs_hz
+    in_plan_sent = s_seg >= 0
+    # commands sent ahead of their ticks (identify --lead-ms: each stamped for its tick, the
+    # stamp logged as that tick's deadline) are paired by that stamp, not by publication
+    ahead = bool(in_plan_sent.any()) and float(
+        np.median((s_st - s_pub)[in_plan_sent])) > 2 * period
+    stats["commands_sent_ahead"] = ahead
     if applied:
         amap = {int(e[0]): float(e[1]) for e in applied}
         groups: dict[float, list[int]] = {}
         for i, v in enumerate(s_val.tolist()):
             groups.setdefault(v, []).append(i)
-        pub_l = s_pub.tolist()
+        key_l = (s_st if ahead else s_pub).tolist()
+        shift = int(period // 2) if ahead else 0  # a displacement is stamped after its tick
         for j, st in enumerate(d_st.tolist()):
             a = amap.get(st)
             if a is None:
                 continue
             idx = groups.get(a)
-            k = _bisect_indexed(pub_l, idx, st) if idx else -1
+            k = _bisect_indexed(key_l, idx, st + shift) if idx else -1
             if k >= 0:
                 which[j] = idx[k]
             elif math.isfinite(a):

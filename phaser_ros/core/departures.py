@@ -361,7 +361,8 @@ def _filled(u: np.ndarray, fill: str) -> np.ndarray:
     return np.where(np.isnan(out), _filled(u, "before") if fill != "before" else out, out)
 
 
-def simulate_late_commands(plan, late: set[int], plant, protocol: str = "reply"):
+def simulate_late_commands(plan, late: set[int], plant, protocol: str = "reply",
+                           lead: int = 10):
     """The offline twin of a ROS identify run whose commands at the ticks ``late`` came late.
 
     Runs ``plan`` on ``plant`` (``reset``/``simulate``) one actuator tick at a
@@ -374,8 +375,12 @@ def simulate_late_commands(plan, late: set[int], plant, protocol: str = "reply")
     displacement before it): the actuator holds the previous command at a
     late tick and the excitation pauses a tick.  'trend': the commands keep
     their own clock; at a late tick the actuator applies its missing-command
-    estimate and the late command is superseded (never applied).
+    estimate and the late command is superseded (never applied).  'ahead'
+    (``identify --lead-ms``): as 'trend', each command published ``lead``
+    ticks before its tick and stamped for it; a late one came after its tick.
     """
+    if protocol not in ("reply", "trend", "ahead"):
+        raise ValueError(f"protocol must be 'reply', 'trend' or 'ahead', got {protocol!r}")
     from .actuator_id import pair_samples
     from .supervisor import MissingCommandEstimator
 
@@ -398,7 +403,7 @@ def simulate_late_commands(plan, late: set[int], plant, protocol: str = "reply")
                 which.append(-1)
                 k += 1  # this tick's command is superseded
         else:
-            if protocol == "trend":
+            if protocol != "reply":
                 est.command(float(u_plan[k]), start + k * period - period // 2,
                             start + (c - 1) * period)
             applied.append(float(u_plan[k]))
@@ -421,6 +426,8 @@ def simulate_late_commands(plan, late: set[int], plant, protocol: str = "reply")
         cc = first.get(kk)
         if cc is None:
             pub = start + first.get(kk + 1, last) * period - period // 2
+        elif protocol == "ahead":  # sent lead ticks before its tick
+            pub, last = start + (cc - lead) * period - period // 2, cc
         else:
             pub, last = start + cc * period - period // 4, cc
         sent.append((pub, start + int(round(tau[kk] * 1e9)), float(u_plan[kk]), int(seg[kk])))

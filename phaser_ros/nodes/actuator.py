@@ -49,6 +49,16 @@ tick's, which did not exist at the tick's time -- but the one before it
 (:func:`phaser_ros.core.supervisor.command_for_tick`). ``hold`` keeps the
 newest as it is.
 
+Commands sent ahead (``command_queue`` N > 0, read-only; default 0): up to N
+valid commands wait, in stamp order, for the tick they are stamped for; each
+tick takes those stamped at or before its deadline and applies the newest of
+them (by the rules above, so a tick whose command is missing is estimated as
+before). A trajectory streamed some periods ahead of its ticks
+(``phaser-ros identify --lead-ms``) is then applied tick by tick without
+depending on each command arriving within its period. A command that finds
+the queue full is refused and counted (``actuator: command checks``); a
+command stamped as one already queued replaces it.
+
 Late command, command timeout: while the latest valid command is younger
 than ``command_timeout_s`` (default 0.5 s) the plant keeps being stepped
 with it -- a controller that stalls for less than that (scheduler, a
@@ -85,10 +95,13 @@ and the process exits 0 -- the actuator is left at the safe value.
 
 from __future__ import annotations
 
+import bisect
 import math
 import sys
+import threading
 from collections import deque
 
+from rclpy.qos import QoSProfile
 from std_srvs.srv import Trigger
 
 from msg_defs.msg import StampedScalar
@@ -142,6 +155,11 @@ PARAMETERS = (
               "'loop': the loop thread takes the latest command at each tick; 'executor': "
               "the subscription callback hands it over", choices=("loop", "executor"),
               read_only=True),
+    ParamSpec("command_queue", 0,
+              "commands kept for the ticks they are stamped for: 0 = the newest only (a "
+              "controller's stream); N = up to N commands stamped ahead wait for their tick "
+              "(a trajectory sent ahead: phaser-ros identify --lead-ms)", range=(0, 4096),
+              read_only=True),
     ParamSpec("missing_command_action", "trend",
               "this tick's command missing (the newest one a period or more old): 'trend' "
               "moves the newest on by its own bounded trend (smaller of the last and the "
@@ -178,6 +196,9 @@ class ActuatorNode(PhaserNode):
         self.safe_episodes = 0  # ended after the first command
         self.rejected_commands = 0
         self.commands_beyond_limit = 0
+        self.queue_full = 0  # commands refused: command_queue full
+        self._queue: list[tuple[int, float]] | None = None  # (stamp ns, value), stamp order
+        self._queue_lock = threading.Lock()
         self.resets = 0
         self._reset_requested = False
         self._episodes: deque[tuple[float, int, bool]] = deque(maxlen=256)
@@ -241,11 +262,17 @@ class ActuatorNode(PhaserNode):
             self.pub_applied = self.create_publisher(StampedScalar, "command_applied",
                                                      CONTROL_QOS)
         self.input_mode = p["input_mode"]
+        depth = int(p["command_queue"])
+        self._queue = [] if depth > 0 else None
+        # with a queue the reader keeps as many: a burst sent ahead is not cut to its newest
+        cmd_qos = CONTROL_QOS if depth == 0 else QoSProfile(
+            history=CONTROL_QOS.history, depth=depth, reliability=CONTROL_QOS.reliability,
+            durability=CONTROL_QOS.durability)
         if self.input_mode == "loop":
-            self._cmd_sub = DirectSubscription(self, StampedScalar, "command", CONTROL_QOS)
+            self._cmd_sub = DirectSubscription(self, StampedScalar, "command", cmd_qos)
         elif self._cmd_exec_sub is None:
             self._cmd_exec_sub = self.create_subscription(StampedScalar, "command",
-                                                          self._on_command, CONTROL_QOS)
+                                                          self._on_command, cmd_qos)
 
         self.timing = self.updater.add(LoopTimingCheck("loop timing", self.rate_hz))
         self.updater.add(FunctionCheck("command", self._command_status))
@@ -266,6 +293,9 @@ class ActuatorNode(PhaserNode):
         self._before_first_command = True
         if self._estimator is not None:
             self._estimator.reset()
+        if self._queue is not None:
+            with self._queue_lock:
+                self._queue.clear()
         self._driving = True
 
     def deactivate_node(self) -> None:
@@ -319,12 +349,48 @@ class ActuatorNode(PhaserNode):
         if abs(u) > self.info.command_limit:
             self.commands_beyond_limit += 1
         ns = stamp_to_ns(msg.header.stamp)
-        newest, prev = self._cmds
-        self._cmds = ((u, ns), newest if ns != newest[1] else prev)
+        if self._queue is not None:
+            if not self._enqueue(ns, u):
+                return
+        else:
+            newest, prev = self._cmds
+            self._cmds = ((u, ns), newest if ns != newest[1] else prev)
         self._u_t = monotonic()
         if self._trace is not None:
             self._cmd_ns = ns
             self._cmd_rx += 1
+
+    def _enqueue(self, ns: int, u: float) -> bool:
+        """Queue a command for the tick it is stamped for; False (counted) if the queue is
+        full. A command stamped as a queued one replaces it."""
+        with self._queue_lock:
+            q = self._queue
+            i = bisect.bisect_left(q, ns, key=lambda e: e[0])
+            if i < len(q) and q[i][0] == ns:
+                q[i] = (ns, u)
+                return True
+            if len(q) >= self.params.values["command_queue"]:
+                self.queue_full += 1
+                if self.queue_full == 1 or self.queue_full % 1000 == 0:
+                    self.get_logger().warning(
+                        f"command stamped {ns} refused: command_queue full "
+                        f"({len(q)} waiting; {self.queue_full} refused so far)")
+                return False
+            q.insert(i, (ns, u))
+            return True
+
+    def _take_due(self, deadline_ns: int) -> None:
+        """Move the queued commands due at ``deadline_ns`` into the newest/previous pair."""
+        with self._queue_lock:
+            q = self._queue
+            k = bisect.bisect_right(q, deadline_ns, key=lambda e: e[0])
+            if not k:
+                return
+            due = q[:k]
+            del q[:k]
+        newest = (due[-1][1], due[-1][0])
+        prev = (due[-2][1], due[-2][0]) if k >= 2 else self._cmds[0]
+        self._cmds = (newest, prev)
 
     def _on_reset(self, request, response):
         self._reset_requested = True
@@ -361,7 +427,9 @@ class ActuatorNode(PhaserNode):
                                   "Late cycles caught up": stats.caught_up})
             self.command_counts.update(**{"non-finite commands": self.rejected_commands,
                                           "commands beyond driver limit":
-                                              self.commands_beyond_limit})
+                                              self.commands_beyond_limit,
+                                          "commands refused, command_queue full":
+                                              self.queue_full})
         return super().publish_diagnostics()
 
     def _command_status(self, stat: Status, now_s: float) -> None:
@@ -373,6 +441,8 @@ class ActuatorNode(PhaserNode):
         stat.add("Command timeouts", self.command_timeouts)
         stat.add("Safe cycles", self.safe_cycles)
         stat.add("Safe-command episodes after the first command", self.safe_episodes)
+        if self._queue is not None:
+            stat.add("Commands queued for later ticks", len(self._queue))
         if self._estimator is not None:
             stat.add("Ticks without their command", self._estimator.missing)
             stat.add("Of them on the trend estimate", self._estimator.estimated)
@@ -402,7 +472,10 @@ class ActuatorNode(PhaserNode):
                                  self._pub_ns, 1), (self._safe, self._y))
             return
         if self._cmd_sub is not None:
-            self._cmd_sub.drain(self._on_command)  # depth 1: normally one
+            # depth 1: normally one; with command_queue those sent ahead, queued
+            self._cmd_sub.drain(self._on_command, limit=64 if self._queue is None else 4096)
+        if self._queue is not None:
+            self._take_due(wall_ns(self.loop.deadline))
         if t - self._u_t > self._cmd_timeout_s:
             if not self._timed_out:
                 self._timed_out = True

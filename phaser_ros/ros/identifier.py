@@ -152,6 +152,13 @@ class RosIdentifier:
         With ``channel``: every channel's value while this one is excited (the
         others stay there; input units); ``rest_command`` replaces the
         channel's own.
+    lead_ticks : int
+        0: reply to each displacement sample with the next command (the
+        excitation pauses while replies are late). N > 0: the excitation runs
+        on the actuator's ticks, each command sent N ticks ahead, stamped for
+        its tick (the actuator must queue them: its ``command_queue``); a
+        late or lost delivery is then a command the actuator estimates, not a
+        pause, and the analysis pairs by the tick stamps.
     """
 
     def __init__(self, plan: ExcitationPlan, command_topic: str = "command",
@@ -161,7 +168,11 @@ class RosIdentifier:
                  discovery_timeout_s: float = 20.0,
                  progress: bool = True, rest_probe_s: float = 0.5, node_name: str = "identify",
                  log=None, margin_retries: int = 3, channel: int | None = None,
-                 channel_rest=()) -> None:
+                 channel_rest=(), lead_ticks: int = 0) -> None:
+        if not (isinstance(lead_ticks, int) and lead_ticks >= 0):
+            raise ValueError(f"lead_ticks must be an integer >= 0, got {lead_ticks!r}")
+        self.lead_ticks = lead_ticks
+        self._next_i = 0  # lead_ticks: the next tick (from the plan start) without a command
         if not (isinstance(margin_retries, int) and margin_retries >= 0):
             raise ValueError(f"margin_retries must be an integer >= 0, got {margin_retries!r}")
         self.channel = channel
@@ -222,7 +233,10 @@ class RosIdentifier:
         return int(round(n * 1e9 / self.plan.fs_hz))
 
     # -------------------------------------------------------------- callbacks
-    def _publish(self, value: float, target_ns: int, seg: int, label: str) -> None:
+    def _publish(self, value: float, target_ns: int, seg: int, label: str,
+                 stamp_ns: int | None = None) -> None:
+        """Publish ``value`` stamped ``stamp_ns`` (default ``target_ns``); log it with
+        ``target_ns`` (the excitation time of a plan command)."""
         with self._pub_lock:
             msg = self._msg
             if self.channel is None:
@@ -230,12 +244,12 @@ class RosIdentifier:
             else:
                 self._values[self.channel] = float(value)
                 msg.values = self._values
-            set_stamp(msg.header, target_ns)
+            set_stamp(msg.header, target_ns if stamp_ns is None else stamp_ns)
             msg.header.frame_id = label
             t_pub = time.time_ns()
             self.pub.publish(msg)
             self._last_u = value
-            self._last_pub = (value, target_ns, seg, label, time.monotonic())
+            self._last_pub = (value, target_ns, seg, label, time.monotonic(), stamp_ns)
             self.sent.append((t_pub, target_ns, float(value), seg))
 
     def _keep_alive(self) -> None:
@@ -253,7 +267,7 @@ class RosIdentifier:
             if last is None or self.state not in ("probing", "running", "ramping", "checking"):
                 continue
             if time.monotonic() - last[4] >= period:
-                self._publish(last[0], last[1], last[2], last[3])
+                self._publish(last[0], last[1], last[2], last[3], last[5])
                 self.keep_alive_sent += 1
 
     def _on_applied(self, msg) -> None:
@@ -270,9 +284,69 @@ class RosIdentifier:
             self._begin_ramp()
 
     def _begin_ramp(self) -> None:
+        if self.lead_ticks and self.start_ns is not None:
+            # the commands already sent ahead are replaced: the ramp starts at the next tick
+            # from the command now applied, not after the queued plan has played out
+            self._resend_outstanding(self._applied_now())
         self._ramp_from = self._last_u
         self._ramp_t0 = None
         self.state = "ramping"
+
+    # ------------------------------------------------------- commands sent ahead
+    def _tick_ns(self, i: int) -> int:
+        """Deadline of tick ``i`` from the plan start (lead_ticks; ns, wall clock)."""
+        return self.start_ns + self._tau_ns(i)
+
+    def _applied_now(self) -> float:
+        """The command the actuator applied last (its echo), else the last one sent."""
+        return self.applied[-1][1] if self.applied else self._last_u
+
+    def _current_tick(self) -> int:
+        """The tick (from the plan start) of the newest displacement sample."""
+        return int((self.disp[-1][0] - self.start_ns) // self.period_ns) if self.disp else -1
+
+    def _resend_outstanding(self, value: float) -> None:
+        """Replace every command sent ahead for a tick not yet run by ``value`` (the actuator
+        replaces a queued command by one with its stamp)."""
+        half = self.period_ns // 2
+        for i in range(max(0, self._current_tick() + 1), self._next_i):
+            t = self._tick_ns(i)
+            self._publish(value, t, -1, f"{LABEL_PREFIX}:rest", t - half)
+        self._next_i = max(self._next_i, self._current_tick() + 1)
+
+    def _send_ahead(self, t_k: int) -> None:
+        """Commands for every tick up to ``lead_ticks`` after the sample stamped ``t_k``."""
+        half = self.period_ns // 2
+        horizon = t_k + self.lead_ticks * self.period_ns
+        while self.state in ("running", "checking", "ramping"):
+            i = self._next_i
+            t = self._tick_ns(i)
+            if t > horizon:
+                return
+            tau_ns = self._tau_ns(i)
+            if self.state == "running" and tau_ns * 1e-9 >= self.plan.duration_s:
+                if len(self.remeasured) < self.margin_retries and self.plan.of_kind("margin"):
+                    self._check_from = time.monotonic()
+                    self.state = "checking"
+                else:
+                    self._ramp_from, self._ramp_t0, self.state = self._last_u, None, "ramping"
+            if self.state == "running":
+                u, si = self.plan.command(tau_ns * 1e-9)
+                self._publish(self.rest_command + u, t, si,
+                              self.labels.get(si, f"{LABEL_PREFIX}:rest"), t - half)
+            elif self.state == "checking":
+                self._publish(self.rest_command, t, -1, f"{LABEL_PREFIX}:rest", t - half)
+            else:
+                if self._ramp_t0 is None:
+                    self._ramp_t0 = t
+                dt = (t - self._ramp_t0) * 1e-9
+                w = min(1.0, dt / self.ramp_s) if self.ramp_s > 0 else 1.0
+                u = self._ramp_from + (self.rest_command - self._ramp_from) * w
+                self._publish(u, t, -1, f"{LABEL_PREFIX}:rest", t - half)
+                if dt >= self.ramp_s + 0.2:
+                    self.state = "done"
+            self._next_i = i + 1
+            self._n = self._next_i
 
     def _on_disp(self, msg) -> None:
         st = msg.header.stamp
@@ -301,10 +375,14 @@ class RosIdentifier:
         lat = rx - t_k
         if 0 <= lat < self._lat_floor:
             self._lat_floor = lat
-        if lat >= self.period_ns - 2 * self._lat_floor - 50_000 and state != "ramping":
+        if (lat >= self.period_ns - 2 * self._lat_floor - 50_000 and state != "ramping"
+                and not (self.lead_ticks and state in ("running", "checking"))):
             self.stale += 1
             return
         target = t_k + self.period_ns
+        if self.lead_ticks and state in ("running", "checking", "ramping"):
+            self._send_ahead(t_k)
+            return
         if state == "checking":  # the plan has ended at zero: hold the rest command
             self._publish(self.rest_command, target, -1, f"{LABEL_PREFIX}:rest")
             return
@@ -313,10 +391,20 @@ class RosIdentifier:
             if t_k - self._probe_t0 >= self.rest_probe_s * 1e9 and len(self.disp) > 10:
                 ys = [v for (_, _, v) in self.disp[self._probe_i0:]]
                 self.y_rest = float(np.median(ys)) if ys else math.nan
+                if self.lead_ticks:
+                    # the actuator's tick grid: its earliest-stamped samples lie just after
+                    # their deadlines; the plan starts at the tick after the next one
+                    st = np.array([d[0] for d in self.disp[self._probe_i0:]], dtype=np.int64)
+                    per = self.period_ns
+                    phase = int(np.min((st - st[0] + per // 2) % per))
+                    ref = int(st[0]) - per // 2 + phase
+                    target = ref + ((t_k - ref) // per + 2) * per
                 self.labels = {sg.index: segment_label(sg, target) for sg in self.plan.segments}
-                self._n = 0
+                self._n = self._next_i = 0
                 self.start_ns = target
                 self.state = "running"
+                if self.lead_ticks:
+                    self._send_ahead(t_k)
             return
         if state == "running":
             # the excitation's own clock: sample n of the plan, one per reply, so that a
@@ -501,6 +589,8 @@ class RosIdentifier:
                 self._begin_ramp()
             return
         self.remeasured.append([(s.amplitude, s.frequency_hz) for s in again])
+        if self.lead_ticks:  # at the next tick not yet sent; on the plan's own sample grid
+            self._n = self._next_i = self._next_i + self.lead_ticks
         start_s = self._tau_ns(self._n) * 1e-9  # the excitation clock resumes at its next sample
         plan = with_repeats(self.plan, again, start_s)
         labels = dict(self.labels)
@@ -530,8 +620,12 @@ class RosIdentifier:
             progress.update(tau, self.plan.segment_at(tau))
 
     def _rest_now(self) -> None:
-        """Publish the rest command directly, a few times (best effort)."""
+        """Publish the rest command directly, a few times (best effort); commands sent ahead
+        for later ticks are replaced by it first."""
         try:
+            if self.lead_ticks and self.start_ns is not None:
+                self._next_i += self.lead_ticks  # also the ticks a late stream might reach
+                self._resend_outstanding(self.rest_command)
             for _ in range(10):
                 self._publish(self.rest_command, time.time_ns(), -1, f"{LABEL_PREFIX}:rest")
                 time.sleep(0.01)
