@@ -270,3 +270,4 @@ def test_commands_sent_ahead_pair_by_their_tick_stamps(plan):
         np.testing.assert_array_equal(getattr(ahead, name), getattr(trend, name), err_msg=name)
     with pytest.raises(ValueError, match="protocol"):
         D.simulate_late_commands(plan, set(), make_transducer("piezo"), "sideways")
+

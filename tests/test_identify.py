@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -744,9 +745,10 @@ def _assert_design_as_good(ros_yaml: Path, off_yaml: Path) -> None:
 
 
 def _identify_stopped_in_margin_run(ros_child_env, out: Path, bag: Path,
-                                    extra: tuple = ()) -> tuple[int, str]:
+                                    extra: tuple = (), also_stop: tuple = ()) -> tuple[int, str]:
     """identify (no design unless ``extra`` has --out) stopped by SIGSTOP for 40 ms when the
-    A=2 margin run reaches 100 Hz (what it sends); ``(exit code, output)``."""
+    A=2 margin run reaches 100 Hz (what it sends), with the processes ``also_stop`` (pids);
+    ``(exit code, output)``."""
     design = ("--out", str(out)) if "--out" in extra else ("--no-design", "--json",
                                                             str(out.with_suffix(
                                                                 ".identification.json")))
@@ -765,7 +767,11 @@ def _identify_stopped_in_margin_run(ros_child_env, out: Path, bag: Path,
             if not stopped.is_set() and "margin A=2 f=100 Hz" in line:
                 stopped.set()
                 proc.send_signal(signal.SIGSTOP)
+                for pid in also_stop:
+                    os.kill(pid, signal.SIGSTOP)
                 time.sleep(0.04)
+                for pid in also_stop:
+                    os.kill(pid, signal.SIGCONT)
                 proc.send_signal(signal.SIGCONT)
 
     reader = threading.Thread(target=read, daemon=True)
@@ -836,10 +842,10 @@ def test_ros_stalled_identify_remeasures_the_margin_run(spawn_node, ros_child_en
 @pytest.mark.timeout(600)
 def test_ros_commands_sent_ahead_ride_out_a_stall(spawn_node, ros_child_env, tmp_path):
     """--lead-ms 100 (25 ticks at 250 Hz) against an actuator queueing 64 commands: identify
-    stopped for 40 ms as in the stalled test above leaves no departure there -- the queued
-    commands play on -- so (2, 100 Hz) is not played again; the lags are the offline ones,
-    the design as good; the bag pairs the same (by the tick stamps, detected from the
-    commands' lead)."""
+    stopped for 40 ms as in the stalled test above, and then the actuator too (its loop
+    catches the 10 ticks up, each with its queued command, stamped at its tick), leaves no
+    departure there, so (2, 100 Hz) is not played again; the lags are the offline ones, the
+    design as good; the bag pairs the same (by the tick stamps, detected from the lead)."""
     act = spawn_node("actuator", "-p", "preset:=piezo", "-p", "rate_hz:=250.0",
                      "-p", "command_queue:=64")
     _wait_actuator(act)
@@ -847,7 +853,8 @@ def test_ros_commands_sent_ahead_ride_out_a_stall(spawn_node, ros_child_env, tmp
     def run(attempt):
         out = tmp_path / f"ahead{attempt}.yaml"
         code, output = _identify_stopped_in_margin_run(
-            ros_child_env, out, tmp_path / f"bag{attempt}", ("--out", "--lead-ms", "100"))
+            ros_child_env, out, tmp_path / f"bag{attempt}", ("--out", "--lead-ms", "100"),
+            also_stop=(act.pid,))
         return code, out.with_suffix(".identification.json"), output
 
     attempt, output, _ = _rerun_refused_as_loaded(run)

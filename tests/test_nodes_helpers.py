@@ -798,3 +798,32 @@ def test_build_generator_matches_the_core_and_refuses_bad_plans():
         build_generator({**base, "kind": "fig18", "frequencies_hz": [1.0, 2.0]}, 1000.0)
     with pytest.raises(ValueError):
         build_generator({**base, "kind": "sine", "frequency_hz": 600.0}, 1000.0)
+
+
+def test_actuator_command_queue_orders_replaces_refuses_and_takes_the_due_ones():
+    """command_queue: commands wait in stamp order (one stamped as a queued one replaces it);
+    a full queue refuses and counts; a tick takes those due at its deadline, the newest
+    applied and the one before it as the previous."""
+    pytest.importorskip("rclpy")
+    import threading
+    import types
+
+    from phaser_ros.nodes.actuator import ActuatorNode
+
+    warnings = []
+    a = types.SimpleNamespace(
+        _queue=[], _queue_lock=threading.Lock(), queue_full=0, _cmds=((0.5, 10), (0.0, 0)),
+        params=types.SimpleNamespace(values={"command_queue": 3}),
+        get_logger=lambda: types.SimpleNamespace(warning=warnings.append))
+    enqueue = types.MethodType(ActuatorNode._enqueue, a)
+    take = types.MethodType(ActuatorNode._take_due, a)
+    assert enqueue(300, 3.0) and enqueue(100, 1.0) and enqueue(200, 2.0)
+    assert a._queue == [(100, 1.0), (200, 2.0), (300, 3.0)]
+    assert enqueue(200, 2.5) and a._queue[1] == (200, 2.5)  # same stamp: replaced
+    assert not enqueue(400, 4.0) and a.queue_full == 1 and len(warnings) == 1  # full
+    take(50)  # nothing due: the pair unchanged
+    assert a._cmds == ((0.5, 10), (0.0, 0))
+    take(100)  # one due: the previous is the newest before
+    assert a._cmds == ((1.0, 100), (0.5, 10))
+    take(350)  # two due at once (a late tick): the newest applied
+    assert a._cmds == ((3.0, 300), (2.5, 200)) and a._queue == []

@@ -24,6 +24,7 @@ How the ROS run excites, times and pairs is told in :mod:`phaser_ros.apps.identi
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 from typing import Any, Sequence
@@ -1004,11 +1005,6 @@ def pair_samples(disp: Sequence[tuple[int, int, float]], applied: Sequence[tuple
     s_st = np.array([t for _, t, _, _ in sent], dtype=np.int64)
     s_val = np.array([v for _, _, v, _ in sent], dtype=float)
     s_seg = np.array([g for _, _, _, g in sent], dtype=np.int64)
-    so = np.argsort(s_pub, kind="stable")
-    s_pub, s_st, s_val, s_seg = s_pub[so], s_st[so], s_val[so], s_seg[so]
-    n = d_st.size
-    which = np.full(n, -1, dtype=np.int64)
-    foreign = np.zeros(n, dtype=bool)  # an echoed command that was never sent
     period = 1e9 / fs_hz
     in_plan_sent = s_seg >= 0
     # commands sent ahead of their ticks (identify --lead-ms: each stamped for its tick, the
@@ -1016,6 +1012,11 @@ def pair_samples(disp: Sequence[tuple[int, int, float]], applied: Sequence[tuple
     ahead = bool(in_plan_sent.any()) and float(
         np.median((s_st - s_pub)[in_plan_sent])) > 2 * period
     stats["commands_sent_ahead"] = ahead
+    so = np.lexsort((s_pub, s_st)) if ahead else np.argsort(s_pub, kind="stable")
+    s_pub, s_st, s_val, s_seg = s_pub[so], s_st[so], s_val[so], s_seg[so]
+    n = d_st.size
+    which = np.full(n, -1, dtype=np.int64)
+    foreign = np.zeros(n, dtype=bool)  # an echoed command that was never sent
     if applied:
         amap = {int(e[0]): float(e[1]) for e in applied}
         groups: dict[float, list[int]] = {}
@@ -1023,14 +1024,38 @@ def pair_samples(disp: Sequence[tuple[int, int, float]], applied: Sequence[tuple
             groups.setdefault(v, []).append(i)
         key_l = (s_st if ahead else s_pub).tolist()
         shift = int(period // 2) if ahead else 0  # a displacement is stamped after its tick
+        val_l = s_val.tolist()
+        last_q = -1  # ahead: the commands are applied in their order (one per tick, or held)
         for j, st in enumerate(d_st.tolist()):
             a = amap.get(st)
             if a is None:
                 continue
             idx = groups.get(a)
-            k = _bisect_indexed(key_l, idx, st + shift) if idx else -1
-            if k >= 0:
-                which[j] = idx[k]
+            q = -1
+            if idx and ahead:
+                # the command stamped for this tick; a tick run late (a caught-up stall) may
+                # find later ticks' commands stamped before it, and a plan repeats its values
+                # (a sine's samples about its peak): then in order -- the next command, else
+                # the last one again (a hold), else the first of that value after them (a skip)
+                k = _bisect_indexed(key_l, idx, st + shift)
+                if k >= 0 and key_l[idx[k]] > st - period:
+                    q = idx[k]
+                else:
+                    for cand in (last_q + 1, last_q):
+                        if (0 <= cand < len(val_l) and val_l[cand] == a
+                                and key_l[cand] < st + shift):
+                            q = cand
+                            break
+                    else:
+                        m = bisect.bisect_left(idx, last_q + 2)
+                        if m < len(idx) and key_l[idx[m]] < st + shift:
+                            q = idx[m]
+            if q < 0 and idx:
+                k = _bisect_indexed(key_l, idx, st + shift)
+                q = idx[k] if k >= 0 else -1
+            if q >= 0:
+                which[j] = q
+                last_q = q
             elif math.isfinite(a):
                 foreign[j] = True
         stats["pairing"] = "exact (applied-command echo, equal stamps)"

@@ -55,7 +55,12 @@ tick takes those stamped at or before its deadline and applies the newest of
 them (by the rules above, so a tick whose command is missing is estimated as
 before). A trajectory streamed some periods ahead of its ticks
 (``phaser-ros identify --lead-ms``) is then applied tick by tick without
-depending on each command arriving within its period. A command that finds
+depending on each command arriving within its period; and a loop stall of
+up to N periods is caught up, every missed tick run with its own command
+(otherwise a stall over 2 periods skips the missed ticks); with the ``sim``
+driver each sample is then stamped with its tick's deadline, the simulated
+plant's own time (as an instrument sampling on its own clock), so a
+caught-up stall is no departure from the trajectory. A command that finds
 the queue full is refused and counted (``actuator: command checks``); a
 command stamped as one already queued replaces it.
 
@@ -200,6 +205,7 @@ class ActuatorNode(PhaserNode):
         self._queue: list[tuple[int, float]] | None = None  # (stamp ns, value), stamp order
         self._queue_lock = threading.Lock()
         self.resets = 0
+        self._tick_stamps = False  # command_queue with the sim driver: samples at their tick
         self._reset_requested = False
         self._episodes: deque[tuple[float, int, bool]] = deque(maxlen=256)
         self.start_diagnostics(p["diagnostics_period_s"])
@@ -263,6 +269,7 @@ class ActuatorNode(PhaserNode):
                                                      CONTROL_QOS)
         self.input_mode = p["input_mode"]
         depth = int(p["command_queue"])
+        self._tick_stamps = depth > 0 and p["driver"] == "sim"
         self._queue = [] if depth > 0 else None
         # with a queue the reader keeps as many: a burst sent ahead is not cut to its newest
         cmd_qos = CONTROL_QOS if depth == 0 else QoSProfile(
@@ -278,9 +285,11 @@ class ActuatorNode(PhaserNode):
         self.updater.add(FunctionCheck("command", self._command_status))
         self.command_counts = self.updater.add(CounterCheck("command checks", "bad commands"))
         self.params.live = True
+        # with a queue every tick has its command: a stall up to the queue's length is caught
+        # up tick by tick (each with its own command), not skipped
         self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
                         rt_priority=p["rt_priority"], cpu=p["loop_cpu"],
-                        phase_us=p["phase_us"])
+                        phase_us=p["phase_us"], max_catch_up=max(2, depth))
         self.get_logger().info(
             f"preset {info.name!r} at {self.rate_hz:g} Hz, driver limit "
             f"+/-{info.command_limit:g}, noise {p['noise_std']:g}")
@@ -517,6 +526,9 @@ class ActuatorNode(PhaserNode):
             return
         u = getattr(self.plant, "command", u)  # an instrument: the command the sample followed
         ns = now_ns()
+        if self._tick_stamps and self.loop is not None and self.loop.running:
+            # the simulated plant's own time: its tick (a caught-up tick is not "now")
+            ns = max(wall_ns(self.loop.deadline), self._pub_ns + 1)
         self._pub_ns, self._y = ns, y
         sec, nsec = divmod(ns, 1_000_000_000)
         self.pub.publish(self._pack(sec, nsec, y))

@@ -312,8 +312,10 @@ class PhaserNode(LifecycleNode):
     def start_loop(self, rate_hz: float, cycle: Callable[[float], float | None], *,
                    spin_s: float = 0.0, rt_priority: int = 0, cpu: int = -1,
                    phase_us: float = -1.0,
-                   stall_threshold_s: float | None = None) -> FixedRateLoop:
-        """Create and start the fixed-rate loop (``phase_us < 0``: not aligned).
+                   stall_threshold_s: float | None = None,
+                   max_catch_up: int = 2) -> FixedRateLoop:
+        """Create and start the fixed-rate loop (``phase_us < 0``: not aligned; a wake-up up
+        to ``max_catch_up`` periods late runs the missed cycles, a later one skips them).
 
         A period longer than ``stall_threshold_s`` (default: 50 ms or 10
         periods, whichever is longer) is a stall: logged at WARN with its
@@ -326,7 +328,7 @@ class PhaserNode(LifecycleNode):
         self.loop = FixedRateLoop(rate_hz, cycle, name=f"{self.get_name()}-loop",
                                   spin_s=spin_s, rt_priority=rt_priority, cpu=cpu,
                                   phase_s=None if phase_us < 0 else phase_us * 1e-6,
-                                  slice_s=loop_slice_s())
+                                  slice_s=loop_slice_s(), max_catch_up=max_catch_up)
         self._window_cycles = 0
         self.set_stall_threshold(stall_threshold_s if stall_threshold_s is not None
                                  else max(0.05, 10.0 / rate_hz))
