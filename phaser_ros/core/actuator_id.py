@@ -601,8 +601,9 @@ def _worst_drop(results: Sequence[SegmentResult]) -> tuple[float, str]:
 
 
 #: the remedy a margin refusal names when its caller knows no better one
-MARGIN_REMEDY = ("rerun with real-time priority (identify --rt-priority 50, the actuator at "
-                 "rt_priority:=50)")
+MARGIN_REMEDY = ("rerun with the commands sent ahead (identify --lead-ms 20, the actuator at "
+                 "command_queue:=128) or with real-time priority (identify --rt-priority 50, "
+                 "the actuator at rt_priority:=50)")
 
 
 def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent: float = 5.0,
@@ -643,7 +644,8 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
         problems.append(
             f"too many lost samples: {100 * fraction:.1f} % missing or held in {where}; "
             f"limit {max_drop_percent:g} %) -- commands reached the actuator late or were "
-            "lost; rerun on a quieter machine (or with --rt-priority), or lower the rate")
+            "lost; rerun with the commands sent ahead (--lead-ms), on a quieter machine (or "
+            "with --rt-priority), or lower the rate")
     as_input = [r for r in ident.results if r.holds_are_input and r.expected >= MIN_DROP_WINDOW]
     worst_hold = max(as_input, key=lambda r: r.hold_fraction, default=None)
     out["max_hold_percent"] = 0.0 if worst_hold is None else 100.0 * worst_hold.hold_fraction
@@ -653,7 +655,8 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
             f"too many holds: {out['max_hold_percent']:.1f} % of the ticks held in the window "
             f"A={seg_h.amplitude:g}, f={seg_h.frequency_hz:g} Hz ({worst_hold.held} held, "
             f"{worst_hold.expected} expected; limit {100 * MAX_HOLD_FRACTION:g} %) -- the "
-            "commands reached the actuator late; rerun on a quieter machine (or with "
+            "commands reached the actuator late; rerun with the commands sent ahead "
+            "(--lead-ms), on a quieter machine (or with "
             "--rt-priority), or lower the rate")
     used_margins = [r for r in ident.results if r.segment.kind == "margin" and r.used]
     departed = [r for r in used_margins if r.disturbed > max_margin_departures]
