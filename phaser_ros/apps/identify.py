@@ -705,8 +705,8 @@ def _design(args, ident, checks: dict, preset: str | None, json_out: str | None)
 def _margin_remedy(args) -> str:
     """The one remedy a margin refusal names, for how this run was made."""
     if args.from_bag:
-        return ("record the run again with the commands sent ahead (identify --lead-ms 20, the "
-                "actuator at command_queue:=128)")
+        return ("record the run again with the commands sent ahead (identify --lead-ms 100, the "
+                "actuator at command_queue:=512)")
     if args.lead_ms > 0 or args.rt_priority > 0:
         return (f"rerun with more --margin-retries (this run: {args.margin_retries}) or at a "
                 "lower --rate-hz")

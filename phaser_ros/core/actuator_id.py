@@ -601,8 +601,8 @@ def _worst_drop(results: Sequence[SegmentResult]) -> tuple[float, str]:
 
 
 #: the remedy a margin refusal names when its caller knows no better one
-MARGIN_REMEDY = ("rerun with the commands sent ahead (identify --lead-ms 20, the actuator at "
-                 "command_queue:=128) or with real-time priority (identify --rt-priority 50, "
+MARGIN_REMEDY = ("rerun with the commands sent ahead (identify --lead-ms 100, the actuator at "
+                 "command_queue:=512) or with real-time priority (identify --rt-priority 50, "
                  "the actuator at rt_priority:=50)")
 
 

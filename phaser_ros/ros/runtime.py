@@ -536,16 +536,13 @@ def run_node(name: str, make_node, args=None, prepare=None, weight: bool = True)
     import sys
 
     from rclpy.executors import ExternalShutdownException
-    from rclpy.impl.implementation_singleton import rclpy_implementation
-
-    RCLError = rclpy_implementation.RCLError  # rcl failures (init, parse) raise it
 
     global PROCESS_SCHEDULING
     discovery = configure_middleware()  # before rclpy.init: it reads the environment
     # rclpy.init; SIGINT/SIGTERM request a clean stop; SCHED_FIFO if PHASER_ROS_RT_PRIORITY
     try:
         stop = init(args, weight=False)
-    except RCLError as exc:  # bad --ros-args: an unparsable or missing --params-file, ...
+    except RuntimeError as exc:  # rcl's RCLError: bad --ros-args, an unparsable --params-file
         print(f"{name}: cannot start: {exc}", file=sys.stderr)
         return 2
     PROCESS_SCHEDULING = stop.rt_status
