@@ -70,7 +70,7 @@ EVENT_QOS = QoSProfile(depth=100)  # reliable, volatile: rcl's transition_event 
 # ---------------------------------------------------------------- the CLI's calls
 def get_state(probe, node: str) -> str:
     """``ros2 lifecycle get <node>``."""
-    resp = probe.client.call(GetState, f"{node}/get_state", GetState.Request(), 30.0)
+    resp = probe.client.call(GetState, f"{node}/get_state", GetState.Request(), 15.0, retries=1)
     return resp.current_state.label
 
 

@@ -74,19 +74,32 @@ class GraphClient:
         cli = self.client(srv_type, name)
         self.wait_for(cli.service_is_ready, timeout_s, f"service {name}")
 
-    def call(self, srv_type: type, name: str, request=None, timeout_s: float = 10.0):
-        """Call ``name`` and return its response (raise ServiceTimeout on timeout)."""
+    def call(self, srv_type: type, name: str, request=None, timeout_s: float = 10.0,
+             retries: int = 0):
+        """Call ``name`` and return its response (raise ServiceTimeout on timeout).
+
+        ``retries``: for an idempotent service (a query), send the request again
+        when no response came within ``timeout_s`` -- a response can be lost
+        while the server's reply writer is still being matched with this
+        client's reader (a known ROS 2 service race, worst on a loaded machine).
+        """
         cli = self.client(srv_type, name)
         try:
             self.wait_for(cli.service_is_ready, timeout_s, f"service {name}")
         except TimeoutError as exc:
             raise ServiceTimeout(str(exc)) from None
-        future = cli.call_async(srv_type.Request() if request is None else request)
-        try:
-            self.wait_for(future.done, timeout_s, f"a response from {name}")
-        except TimeoutError as exc:
-            raise ServiceTimeout(str(exc)) from None
-        return future.result()
+        req = srv_type.Request() if request is None else request
+        for attempt in range(retries + 1):
+            future = cli.call_async(req)
+            try:
+                self.wait_for(future.done, timeout_s, f"a response from {name}")
+                return future.result()
+            except TimeoutError as exc:
+                cli.remove_pending_request(future)
+                if attempt == retries:
+                    raise ServiceTimeout(str(exc) + (f" ({retries + 1} requests)" if retries
+                                                     else "")) from None
+        raise AssertionError("unreachable")
 
     def trigger(self, name: str, timeout_s: float = 10.0) -> tuple[bool, str]:
         """Call a ``std_srvs/Trigger`` service; return (success, message)."""
@@ -121,7 +134,7 @@ class GraphClient:
         """Get parameters of node ``target`` as ``{name: python value}``."""
         names = list(names)
         res = self.call(GetParameters, f"{target}/get_parameters",
-                        GetParameters.Request(names=names), timeout_s)
+                        GetParameters.Request(names=names), timeout_s, retries=2)
         return {n: parameter_value_to_python(v) for n, v in zip(names, res.values)}
 
     def require(self, results) -> None:

@@ -102,7 +102,7 @@ class RosProbe:
         from lifecycle_msgs.srv import GetAvailableTransitions
 
         resp = self.client.call(GetAvailableTransitions, f"{node}/get_available_transitions",
-                                GetAvailableTransitions.Request(), 30.0)
+                                GetAvailableTransitions.Request(), 15.0, retries=1)
         return {t.transition.label: t.transition.id for t in resp.available_transitions}
 
     def set_state(self, node: str, label: str, timeout_s: float = 60.0) -> bool:
