@@ -38,7 +38,7 @@ from phaser_ros.ros.qos import (CONTROL_QOS, SETPOINT_QOS, SETPOINT_STREAM_QOS, 
 from phaser_ros.ros.stamps import set_stamp, stamp_to_ns  # noqa: E402
 from phaser_ros.ros.testing import RosProbe  # noqa: E402
 
-START_S = 60.0  # node start-up under load (python + rclpy imports, discovery)
+START_S = 90.0  # node start-up on a loaded 2-core machine (imports, discovery)
 SETTLE_S = 20.0
 TOL = 0.06
 

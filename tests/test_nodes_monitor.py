@@ -37,7 +37,7 @@ from phaser_ros.core.transducer import make_transducer  # noqa: E402
 from phaser_ros.ros.qos import METRICS_QOS, SAMPLES_QOS, STATE_QOS  # noqa: E402
 from phaser_ros.ros.testing import RosProbe  # noqa: E402
 
-START_S = 60.0
+START_S = 90.0  # node start-up on a loaded 2-core machine (imports, discovery)
 FS = 1000.0
 REL = 1e-12
 

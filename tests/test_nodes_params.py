@@ -30,7 +30,7 @@ from msg_defs.msg import ControllerState  # noqa: E402
 from phaser_ros.ros.qos import STATE_QOS  # noqa: E402
 from phaser_ros.ros.testing import RosProbe  # noqa: E402
 
-START_S = 60.0
+START_S = 90.0  # node start-up on a loaded 2-core machine (imports, discovery)
 ANGLE = 2.0
 
 

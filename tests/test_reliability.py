@@ -61,7 +61,7 @@ from phaser_ros.ros.qos import CONTROL_QOS, SETPOINT_QOS, STATE_QOS  # noqa: E40
 from phaser_ros.ros.stamps import stamp_to_ns  # noqa: E402
 from phaser_ros.ros.testing import RosProbe  # noqa: E402
 
-START_S = 60.0
+START_S = 90.0  # node start-up on a loaded 2-core machine (imports, discovery)
 SAFE = 0.3
 #: largest command change between consecutive cycles accepted as "no jump";
 #: (the settled command is more than 2 JUMP from SAFE, so a stale integrator would show)

@@ -442,6 +442,14 @@ class _Graph:
             p.interrupt()
         return {name: p.stop(timeout_s) for name, p in self.procs.items()}
 
+    def log_tail(self, name: str, lines: int = 15) -> list[str]:
+        """The last ``lines`` lines of node ``name``'s log (why it exited abnormally)."""
+        try:
+            text = self.logs[name].read_text(errors="replace")
+        except FileNotFoundError:
+            return []
+        return text.splitlines()[-lines:]
+
     def log_lines(self, name: str, needle: str) -> list[str]:
         try:
             text = self.logs[name].read_text(errors="replace")
@@ -880,6 +888,11 @@ def _report(args, out_dir: Path, runs: list[Run], modes: tuple, graph: _Graph, r
     bad_exit = {k: v for k, v in codes.items() if v != 0}
     if bad_exit:
         print(f"nodes exited abnormally: {bad_exit}", file=sys.stderr)
+        for name in bad_exit:
+            tail = graph.log_tail(name) if name in graph.logs else []
+            if tail:
+                print(f"last lines of {graph.logs[name]}:\n  " + "\n  ".join(tail),
+                      file=sys.stderr)
         return 1
     return 0 if ok else 1
 

@@ -53,13 +53,18 @@ class GraphClient:
             self.executor.spin_once(timeout_sec=min(left, 0.05))
 
     def wait_for(self, predicate: Callable[[], bool], timeout_s: float,
-                 what: str = "condition") -> None:
-        """Spin until ``predicate()`` is true; raise ``TimeoutError`` after ``timeout_s``."""
+                 what: str | Callable[[], str] = "condition") -> None:
+        """Spin until ``predicate()`` is true; raise ``TimeoutError`` after ``timeout_s``.
+
+        ``what`` names the condition in the error; a callable is called at the
+        timeout (to say what was seen instead).
+        """
         end = time.monotonic() + timeout_s
         while not predicate():
             left = end - time.monotonic()
             if left <= 0:
-                raise TimeoutError(f"timed out after {timeout_s:g} s waiting for {what}")
+                text = what() if callable(what) else what
+                raise TimeoutError(f"timed out after {timeout_s:g} s waiting for {text}")
             self.executor.spin_once(timeout_sec=min(left, 0.05))
 
     # --------------------------------------------------------------- services

@@ -546,7 +546,7 @@ def run_node(name: str, make_node, args=None, prepare=None, weight: bool = True)
         print(f"{name}: cannot start: {exc}", file=sys.stderr)
         return 2
     PROCESS_SCHEDULING = stop.rt_status
-    node = None
+    node = executor = None
     try:
         try:
             node = make_node()
@@ -583,6 +583,14 @@ def run_node(name: str, make_node, args=None, prepare=None, weight: bool = True)
     finally:
         if node is not None:
             node.shutdown()
+        if executor is not None:
+            # before the node is destroyed: the events executor's timer thread and listener
+            # callbacks still reference the node's entities until it is shut down
+            try:
+                executor.shutdown(timeout_sec=5.0)
+            except Exception as exc:  # noqa: BLE001 - the exit path must complete
+                print(f"{name}: executor shutdown failed: {exc!r}", file=sys.stderr)
+        if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
     return 1 if node is not None and node.failed else 0
