@@ -64,6 +64,19 @@ def test_channel_refuses_a_bag_or_offline_source(capsys):
     assert "--from-bag DIR/<channel>" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("text, says", [("a: [1, 2\n", "while parsing"),
+                                         ("- just a list\n", "not a ROS 2 parameter file")])
+def test_an_unreadable_out_file_is_refused_before_any_ros_work(tmp_path, capsys, text, says):
+    from phaser_ros.apps import identify as I
+
+    out = tmp_path / "multi.yaml"
+    out.write_text(text)
+    assert I.main(["--channel", "all", "--out", str(out), "--discovery-timeout-s", "2"]) == 2
+    err = capsys.readouterr().err
+    assert f"--out {out}" in err and says in err, err
+    assert out.read_text() == text  # left as it was
+
+
 def test_no_multi_actuator_is_a_clear_error(capsys):
     from phaser_ros.apps import identify as I
 

@@ -503,18 +503,25 @@ def _margin_kwargs(plan: ExcitationPlan) -> dict[str, Any]:
     return out
 
 
-def _read_params_file(path: str):
-    """The controller configuration in a ``--params-file`` the controller node takes."""
+def read_params_yaml(path: str, option: str = "--params-file") -> dict:
+    """The mapping in ROS 2 parameter file ``path``; ``ValueError`` (naming ``option``) if it
+    does not read as YAML or is not a mapping."""
     import yaml
-
-    from ..core.design import ControllerConfig
 
     try:
         doc = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
     except (OSError, yaml.YAMLError) as exc:
-        raise ValueError(f"--params-file {path}: {exc}") from None
+        raise ValueError(f"{option} {path}: {exc}") from None
     if not isinstance(doc, dict):
-        raise ValueError(f"--params-file {path}: not a ROS 2 parameter file")
+        raise ValueError(f"{option} {path}: not a ROS 2 parameter file")
+    return doc
+
+
+def _read_params_file(path: str):
+    """The controller configuration in a ``--params-file`` the controller node takes."""
+    from ..core.design import ControllerConfig
+
+    doc = read_params_yaml(path)
     try:
         return ControllerConfig.from_ros_params(doc)
     except ValueError as exc:

@@ -165,17 +165,12 @@ def write_multi_controller_yaml(path: str, doc: dict, header: str = "") -> None:
 
 
 def _existing(path: str | None) -> dict | None:
+    """The multi_controller parameter file ``--out`` already holds (None if there is none)."""
     if not path or not Path(path).exists():
         return None
-    import yaml
+    from .identify import read_params_yaml
 
-    try:
-        doc = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
-    except (OSError, yaml.YAMLError) as exc:
-        raise ValueError(f"--out {path} exists and does not read as YAML: {exc}") from None
-    if not isinstance(doc, dict):
-        raise ValueError(f"--out {path} exists and is not a ROS 2 parameter file")
-    return doc
+    return read_params_yaml(path, "--out")
 
 
 def identify_channels(args) -> int:
