@@ -219,6 +219,9 @@ class RosIdentifier:
         self.stale = 0
         self.keep_alive_sent = 0
         self._pub_lock = threading.Lock()
+        # commands sent ahead: the receive thread advances the tick counters (_n, _next_i);
+        # the main thread moves them when it appends margin runs to play again or rests
+        self._ahead_lock = threading.Lock()
         self._last_pub = None
         self._lat_floor = 10**9
         self._n = 0
@@ -381,7 +384,8 @@ class RosIdentifier:
             return
         target = t_k + self.period_ns
         if self.lead_ticks and state in ("running", "checking", "ramping"):
-            self._send_ahead(t_k)
+            with self._ahead_lock:
+                self._send_ahead(t_k)
             return
         if state == "checking":  # the plan has ended at zero: hold the rest command
             self._publish(self.rest_command, target, -1, f"{LABEL_PREFIX}:rest")
@@ -404,7 +408,8 @@ class RosIdentifier:
                 self.start_ns = target
                 self.state = "running"
                 if self.lead_ticks:
-                    self._send_ahead(t_k)
+                    with self._ahead_lock:
+                        self._send_ahead(t_k)
             return
         if state == "running":
             # the excitation's own clock: sample n of the plan, one per reply, so that a
@@ -588,6 +593,12 @@ class RosIdentifier:
             if self.state == "checking":
                 self._begin_ramp()
             return
+        with self._ahead_lock:  # the receive thread sends nothing meanwhile (lead_ticks)
+            self._append_runs(again)
+
+    def _append_runs(self, again) -> None:
+        """Append the margin runs ``again`` to the plan (state ``checking``: the actuator at
+        rest) and run them."""
         self.remeasured.append([(s.amplitude, s.frequency_hz) for s in again])
         if self.lead_ticks:  # at the next tick not yet sent; on the plan's own sample grid
             self._n = self._next_i = self._next_i + self.lead_ticks
@@ -624,8 +635,9 @@ class RosIdentifier:
         for later ticks are replaced by it first."""
         try:
             if self.lead_ticks and self.start_ns is not None:
-                self._next_i += self.lead_ticks  # also the ticks a late stream might reach
-                self._resend_outstanding(self.rest_command)
+                with self._ahead_lock:
+                    self._next_i += self.lead_ticks  # also the ticks a late stream might reach
+                    self._resend_outstanding(self.rest_command)
             for _ in range(10):
                 self._publish(self.rest_command, time.time_ns(), -1, f"{LABEL_PREFIX}:rest")
                 time.sleep(0.01)
