@@ -12,14 +12,14 @@ actuator:
 # phaser_ros controller parameters (phaser_ros.core.design)
 # command_authority_gain: 1.76708
 # crossover_hz: 42.6796
-# design_feedforward_fixed: M 0.0024289, max|r-y| 0.0158, chatter 5.38e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 20.23
-# design_feedforward_variable: M 0.002341, max|r-y| 0.01451, chatter 5.39e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 20.23
-# design_fixed: M 0.0023235, max|r-y| 0.01535, chatter 4.43e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 20.23
-# design_gain_only: M 0.0026617, max|r-y| 0.01785, chatter 2.24e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 20.23
-# design_inverse_preisach: M 0.00025907, max|r-y| 0.003729, chatter 2.31e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 8.94 Hz x100, K 19.48
-# design_inverse_preisach_fixed: M 0.00025018, max|r-y| 0.003758, chatter 2.76e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 8.94 Hz x100, K 19.48
-# design_inverse_preisach_variable: M 0.00024673, max|r-y| 0.003772, chatter 2.76e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 8.94 Hz x100, K 19.48
-# design_variable: M 0.0021933, max|r-y| 0.01403, chatter 4.43e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 20.23
+# design_feedforward_fixed: M 0.0024402, max|r-y| 0.01448, chatter 5.36e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 20.23
+# design_feedforward_variable: M 0.0023507, max|r-y| 0.01481, chatter 5.37e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 20.23
+# design_fixed: M 0.0023344, max|r-y| 0.01408, chatter 4.39e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 20.23
+# design_gain_only: M 0.0026817, max|r-y| 0.01653, chatter 2.38e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 20.23
+# design_inverse_preisach: M 0.00025907, max|r-y| 0.001709, chatter 2.49e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 8.94 Hz x100, K 19.48
+# design_inverse_preisach_fixed: M 0.00025075, max|r-y| 0.001778, chatter 2.91e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 8.94 Hz x100, K 19.48
+# design_inverse_preisach_variable: M 0.00024785, max|r-y| 0.001823, chatter 2.91e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.0531, ζp 1), lag 8.94 Hz x100, K 19.48
+# design_variable: M 0.0022018, max|r-y| 0.014, chatter 4.39e-08; PI fi=125 Hz, notch 200 Hz (ζz 0.159, ζp 1), lag 8.94 Hz x100, K 20.23
 # gain_margin_db: 6.26231
 # identified_amplitudes: [0.5, 1, 1.5, 2, 2.5, 3, 3.5]
 # identified_lag_deg: [1.54148, 2.53346, 3.19634, 3.62655, 3.88882, 4.028, 4.07604]
@@ -37,9 +37,9 @@ actuator:
 # min_return_difference_in_operating_range: 66.7842
 # model_file_of_recommended_mode: config/piezo.identification.json
 # objective: M + 0.5 max|r-y| (eq. 22, simulated on the identified model: Preisach fit + resonance dynamics)
-# objective_M: 0.00219328
-# objective_chatter_ratio: 4.4266e-08
-# objective_max_error: 0.0140292
+# objective_M: 0.00220184
+# objective_chatter_ratio: 4.39192e-08
+# objective_max_error: 0.0139992
 # operating_hz: [0.5, 2]
 # phase_margin_deg: 49.4808
 # quasistatic_hz: [0.1, 10]
@@ -54,7 +54,7 @@ controller:
   ros__parameters:
     rate_hz: 1000.0  # Hz
     mode: "variable"
-    loop_gain: 20.227023197933235  # command/output
+    loop_gain: 20.2270231979332  # command/output
     integral_hz: 125.0  # Hz
     feedforward_gain: 0.8878655061969328  # command/output
     band_hz: [0.1, 10.0]  # Hz
@@ -75,8 +75,8 @@ controller:
     pd_frequency_hz: 1.0  # Hz
     hilbert_numtaps: 0
     integral_leak_hz: 0.0  # Hz
-    notch_hz: 200.01133844807342  # Hz
-    notch_zero_damping: 0.15935376528507575
+    notch_hz: 200.01133844807325  # Hz
+    notch_zero_damping: 0.1593537652850726
     notch_pole_damping: 1.0
     lag_hz: 8.944271909999161  # Hz
     lag_ratio: 100.0

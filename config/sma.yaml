@@ -12,14 +12,14 @@ actuator:
 # phaser_ros controller parameters (phaser_ros.core.design)
 # command_authority_gain: 5.72075
 # crossover_hz: 6.46461
-# design_feedforward_fixed: M 0.031432, max|r-y| 0.1581, chatter 1.71e-06; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
-# design_feedforward_variable: M 0.03169, max|r-y| 0.1461, chatter 0.000239; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
-# design_fixed: M 0.026513, max|r-y| 0.09663, chatter 3.72e-06; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
-# design_gain_only: M 0.037841, max|r-y| 0.251, chatter 3.02e-08; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
-# design_inverse_preisach: M 0.0020423, max|r-y| 0.02416, chatter 6.06e-07; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
-# design_inverse_preisach_fixed: M 0.0013913, max|r-y| 0.01912, chatter 1.12e-07; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
-# design_inverse_preisach_variable: M 0.0013733, max|r-y| 0.01827, chatter 8.46e-08; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
-# design_variable: M 0.026092, max|r-y| 0.08004, chatter 2.28e-05; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
+# design_feedforward_fixed: M 0.031446, max|r-y| 0.158, chatter 1.77e-06; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
+# design_feedforward_variable: M 0.031696, max|r-y| 0.146, chatter 0.000239; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
+# design_fixed: M 0.026552, max|r-y| 0.09659, chatter 3.74e-06; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
+# design_gain_only: M 0.037907, max|r-y| 0.2517, chatter 3.41e-08; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
+# design_inverse_preisach: M 0.0020038, max|r-y| 0.0246, chatter 1.22e-06; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
+# design_inverse_preisach_fixed: M 0.0013482, max|r-y| 0.01929, chatter 2.98e-07; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
+# design_inverse_preisach_variable: M 0.0013403, max|r-y| 0.01855, chatter 1.98e-07; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
+# design_variable: M 0.026139, max|r-y| 0.08007, chatter 2.28e-05; PI fi=0.2 Hz, lag 4 Hz x10, K 3.385
 # gain_margin_db: 12.0443
 # identified_amplitudes: [0.7, 0.85, 1, 1.2, 1.4]
 # identified_lag_deg: [49.0535, 42.8903, 38.172, 31.5768, 26.5919]
@@ -37,9 +37,9 @@ actuator:
 # min_return_difference_in_operating_range: 7.78266
 # model_file_of_recommended_mode: config/sma.identification.json
 # objective: M + 0.5 max|r-y| (eq. 22, simulated on the identified model: Preisach fit + lowpass dynamics)
-# objective_M: 0.0260922
-# objective_chatter_ratio: 2.27838e-05
-# objective_max_error: 0.0800399
+# objective_M: 0.0261392
+# objective_chatter_ratio: 2.28045e-05
+# objective_max_error: 0.0800686
 # operating_hz: [0.01, 0.1]
 # phase_margin_deg: 45
 # quasistatic_hz: [0.01, 0.02]
@@ -54,7 +54,7 @@ controller:
   ros__parameters:
     rate_hz: 200.0  # Hz
     mode: "variable"
-    loop_gain: 3.385320570867643  # command/output
+    loop_gain: 3.3853205991674957  # command/output
     integral_hz: 0.2  # Hz
     feedforward_gain: 1.3201795949000519  # command/output
     band_hz: [0.005, 0.5]  # Hz

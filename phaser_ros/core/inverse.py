@@ -376,7 +376,7 @@ def _leg_basis(edges, n, h, lo, hi, pts, cur_u, cur_dir) -> np.ndarray:
 
 
 def fit_preisach(u: Any, y: Any, n: int = 24, rows: Any = None, max_rows: int = 6000,
-                 smoothing: float = 1e-2) -> PreisachModel:
+                 smoothing: float = 1.0) -> PreisachModel:
     """Identify ``y = c + k u + H[u]`` (piecewise-constant density) from a record.
 
     Parameters
@@ -396,7 +396,13 @@ def fit_preisach(u: Any, y: Any, n: int = 24, rows: Any = None, max_rows: int = 
         Cap on the least-squares rows.
     smoothing : float
         Weight (``>= 0``) of the penalty on density differences between
-        neighbouring cells, relative to the data term.
+        neighbouring cells, relative to the data term.  The default 1 is the
+        one that best predicts an identified amplitude left out of the fit
+        (leave-one-amplitude-out on the simulated presets' identification
+        records: the piezo's full plan is best at 1 of 0.01 ... 10, the SMA's
+        within 0.5 % of its best); at 1e-2 the density was ill-determined
+        between the identified amplitudes (a random 9 % of the rows left out
+        moved an inverse loop's M by -27 % ... +33 %, at 1 by under 1 %).
 
     Returns
     -------
