@@ -310,9 +310,9 @@ def test_preisach_fit_leaves_out_the_transient_after_a_departure():
     print(f"\nM clean {m_clean:.6g}, settled {m_settled:.6g}, raw {m_raw:.6g}; relative rms "
           f"{clean.report.relative_rms:.3g} / {settled.report.relative_rms:.3g} / "
           f"{raw.report.relative_rms:.3g}")
-    # measured: relative rms clean 7.28e-4, settled 8.30e-4, raw 1.68e-3; M 0.00223 / 0.00208 /
-    # 0.00238 (M at this level moves +-20 % with the rows the fit sees: 0.05 s left out gave
-    # 0.00317, 0.5 s 0.00263)
+    # measured: relative rms clean 7.42e-4, settled 8.46e-4, raw 1.68e-3; M 0.00182074 /
+    # 0.00181099 / 0.00183596 (at the fit's former smoothing 1e-2 M moved +-20 % with the rows
+    # the fit saw: 0.00223 / 0.00208 / 0.00238)
     assert settled.report.relative_rms <= 1.2 * clean.report.relative_rms
     assert raw.report.relative_rms > 1.5 * clean.report.relative_rms
     assert m_settled <= 1.25 * m_clean
@@ -685,10 +685,10 @@ def test_ros_identification_piezo(spawn_node, tmp_path):
     np.testing.assert_allclose(got["table_angles_deg"], cfg.table_angles_deg)
     assert ctl_node.alive()
     # closed loop of the ROS design vs the offline design: no worse than 25 %. The two
-    # identifications differ by the transport's timing (a few held or estimated commands), and
-    # the inverse-Preisach loop's M (500x below the open loop) moves +-20 % with the rows its
-    # model is fitted to (test_preisach_fit_leaves_out_the_transient_after_a_departure). Before
-    # the rows after a departure were left out of the fit, M came out 1.50x and 1.58x here.
+    # identifications differ by the transport's timing (a few held or estimated commands, the
+    # rows the fit leaves out after them). Measured beside bench loop: 1.012x, 1.030x, 0.999x;
+    # at the fit's former smoothing 1e-2 (its density ill-determined between the amplitudes)
+    # 0.85x..1.63x, a CI failure.
     _assert_design_as_good(out, off_yaml)
 
 
