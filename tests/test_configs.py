@@ -103,7 +103,25 @@ def test_shipped_design_is_a_true_integrator_with_its_margins(preset):
     doubled = dataclasses.replace(cfg, loop_gain=2.0 * cfg.loop_gain)
     assert not _meets(*_worst_margins(doubled, ident, cfg.mode))
     if preset == defaults.PRESET:
-        assert cfg == ControllerConfig.from_ros_params(dict(defaults.CONTROLLER))
+        # by meaning: the two files print the same design with their own last digits
+        assert _config_differences(cfg, ControllerConfig.from_ros_params(
+            dict(defaults.CONTROLLER))) == {}
+
+
+def _config_differences(a, b, rtol: float = 1e-9) -> dict:
+    """The fields in which two ControllerConfigs differ (numbers: beyond ``rtol``)."""
+    out = {}
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                      for v in np.ravel(np.asarray([x, y], dtype=object)))
+        if numeric and np.shape(x) == np.shape(y):
+            same = np.allclose(np.asarray(x, float), np.asarray(y, float), rtol=rtol, atol=0.0)
+        else:
+            same = x == y
+        if not same:
+            out[f.name] = (x, y)
+    return out
 
 
 def test_shipped_files_equal_the_generator_output():
