@@ -175,7 +175,7 @@ class SegmentResult:
         identification window's holds are known input (``holds_are_input``,
         :func:`_results`): in the offline twin of a 1 kHz piezo run, 18 %
         holds in bursts moved the window's phase by 0.019 deg; they are
-        bounded by :data:`MAX_HOLD_FRACTION` for the Preisach fit's sake.
+        bounded by :data:`MAX_HOLD_FRACTION`.
         """
         if not self.expected:
             return 1.0
@@ -565,9 +565,10 @@ MIN_DROP_WINDOW = 100
 #: SegmentResult.drop_fraction). Not for the lock-in (in the offline twin of the quick piezo
 #: plan at 1 kHz, holds in bursts of 4 over the identification grid, worst windows 18.0 / 23.5
 #: / 46.5 % held: phases within 0.019 / 0.045 / 0.072 deg; over those margin windows, 2.5-25 %
-#: held: within 0.73 % and 0.92 deg, at 89 Hz) but for the Preisach fit, which leaves each
-#: hold's transient out: its closed-loop M (compare --config) came -6.4 / +57 / +112 % from the
-#: clean run's (3950 / 3160 / 1801 of 6000 rows)
+#: held: within 0.73 % and 0.92 deg, at 89 Hz) nor, since the fit's smoothing 1, for the Preisach
+#: fit, which leaves each hold's transient out (3950 / 3160 / 1801 of 6000 rows; closed-loop M,
+#: compare --config, +0.99 / +1.50 / +2.66 % from the clean run's; -6.4 / +57 / +112 % at the
+#: former 1e-2): a conservative bound on a window whose excitation is mostly held
 MAX_HOLD_FRACTION = 0.2
 
 
