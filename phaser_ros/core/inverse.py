@@ -468,12 +468,21 @@ def fit_preisach(u: Any, y: Any, n: int = 24, rows: Any = None, max_rows: int = 
                          report)
 
 
+#: the input has visited an extreme when it came within this fraction of the input range of
+#: it: a sampled sine misses its peak by up to ``A (1 - cos(pi / N))`` at N samples per period
+#: (6.3e-4 of the range at the 62.5 of a 4 Hz cycle at 250 Hz), so an exact test waited for a
+#: later, better-sampled peak -- on the 250 Hz and quick piezo plans the largest amplitude's
+#: segments -- and left every row at the lower amplitudes out of the fit
+CONDITIONING_TOL = 1e-3
+
+
 def select_fit_rows(ua: np.ndarray, rows: Any, max_rows: int
                     ) -> tuple[np.ndarray, float, float, int]:
     """The fit's rows: ``(sample indices, input min, input max, conditioning end)``.
 
     The selected samples (mask or indices) after the input visited both its
-    extremes up to the last selected one, at most ``max_rows`` evenly spaced.
+    extremes up to the last selected one (within :data:`CONDITIONING_TOL` of
+    the input range), at most ``max_rows`` evenly spaced.
     """
     if rows is None:
         cand = np.arange(ua.size)
@@ -495,8 +504,9 @@ def select_fit_rows(ua: np.ndarray, rows: Any, max_rows: int
     hi = float(ua[:last + 1].max())
     if not hi > lo:
         raise ValueError(f"the input is constant ({lo!r}) up to the last row: nothing to fit")
-    i_hi = int(np.argmax(ua[:last + 1] >= hi))
-    i_lo = int(np.argmax(ua[:last + 1] <= lo))
+    tol = CONDITIONING_TOL * (hi - lo)
+    i_hi = int(np.argmax(ua[:last + 1] >= hi - tol))
+    i_lo = int(np.argmax(ua[:last + 1] <= lo + tol))
     cond = max(i_hi, i_lo)
     cand = cand[cand > cond]
     if cand.size == 0:
