@@ -310,9 +310,9 @@ def test_preisach_fit_leaves_out_the_transient_after_a_departure():
     print(f"\nM clean {m_clean:.6g}, settled {m_settled:.6g}, raw {m_raw:.6g}; relative rms "
           f"{clean.report.relative_rms:.3g} / {settled.report.relative_rms:.3g} / "
           f"{raw.report.relative_rms:.3g}")
-    # measured: relative rms clean 7.42e-4, settled 8.46e-4, raw 1.68e-3; M 0.00182074 /
-    # 0.00181099 / 0.00183596 (at the fit's former smoothing 1e-2 M moved +-20 % with the rows
-    # the fit saw: 0.00223 / 0.00208 / 0.00238)
+    # measured: relative rms clean 1.19e-3, settled 1.34e-3, raw 2.09e-3; M 0.00143867 /
+    # 0.00144056 / 0.0014392 (at the fit's former smoothing 1e-2, its rows all at A=3.5, M moved
+    # +-20 % with the rows the fit saw: 0.00223 / 0.00208 / 0.00238)
     assert settled.report.relative_rms <= 1.2 * clean.report.relative_rms
     assert raw.report.relative_rms > 1.5 * clean.report.relative_rms
     assert m_settled <= 1.25 * m_clean
@@ -686,9 +686,9 @@ def test_ros_identification_piezo(spawn_node, tmp_path):
     assert ctl_node.alive()
     # closed loop of the ROS design vs the offline design: no worse than 25 %. The two
     # identifications differ by the transport's timing (a few held or estimated commands, the
-    # rows the fit leaves out after them). Measured beside bench loop: 1.012x, 1.030x, 0.999x;
-    # at the fit's former smoothing 1e-2 (its density ill-determined between the amplitudes)
-    # 0.85x..1.63x, a CI failure.
+    # rows the fit leaves out after them). Measured beside bench loop: 1.0035x, 1.0018x,
+    # 1.0006x; with the fit's former smoothing 1e-2 and rows all at A=3.5 (its density
+    # ill-determined between the amplitudes) 0.85x..1.63x, a CI failure.
     _assert_design_as_good(out, off_yaml)
 
 
