@@ -515,8 +515,16 @@ class _Recorder:
             f"{t} {got.get(t, 0)} of {n}" for t, n in expected.items())
         return f"note: the recorder did not catch up within {timeout_s:g} s ({have})"
 
-    def stop(self, timeout_s: float = 20.0) -> int:
+    def stop(self, timeout_s: float = 60.0) -> int:
+        """SIGINT, then SIGKILL after ``timeout_s``: closing a large bag on a loaded machine
+        takes a while, and a killed recorder leaves no bag metadata."""
         return self.proc.stop(timeout_s)
+
+    def log_tail(self, lines: int = 15) -> list[str]:
+        try:
+            return self.log.read_text(errors="replace").splitlines()[-lines:]
+        except FileNotFoundError:
+            return []
 
 
 def _params_model_file(params_file: str | None) -> str:
@@ -889,10 +897,14 @@ def _report(args, out_dir: Path, runs: list[Run], modes: tuple, graph: _Graph, r
     if bad_exit:
         print(f"nodes exited abnormally: {bad_exit}", file=sys.stderr)
         for name in bad_exit:
-            tail = graph.log_tail(name) if name in graph.logs else []
+            if name in graph.logs:
+                log, tail = graph.logs[name], graph.log_tail(name)
+            elif name == "recorder" and recorder is not None:
+                log, tail = recorder.log, recorder.log_tail()
+            else:
+                continue
             if tail:
-                print(f"last lines of {graph.logs[name]}:\n  " + "\n  ".join(tail),
-                      file=sys.stderr)
+                print(f"last lines of {log}:\n  " + "\n  ".join(tail), file=sys.stderr)
         return 1
     return 0 if ok else 1
 

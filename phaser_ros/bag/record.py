@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import faulthandler
 import importlib
 import json
 import queue
@@ -364,14 +365,19 @@ class BagRecorder:
         Idempotent; safe after the context was shut down.
         """
         self._stop.set()
+        spinning = False
         if self._thread is not None:
             self._thread.join(timeout=10.0)
+            spinning = self._thread.is_alive()
         with self._lock:
             if not self._closed:
                 self._closed = True
                 self._open_gate[0] = False
                 self._t1 = time.monotonic()
-                if self._node is not None:
+                if spinning:  # destroying entities under a running executor can deadlock
+                    self.notes.append("note: the recorder's executor did not return within "
+                                      "10 s; the bag is closed, the node left to the exit")
+                elif self._node is not None:
                     try:
                         for sub in self._subs.values():
                             self._node.destroy_subscription(sub)
@@ -521,6 +527,11 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+#: a stop (bag closed, node destroyed) that takes longer than this dumps every thread's
+#: traceback to stderr (s)
+STOP_TRACEBACK_S = 15.0
+
+
 def main(argv: Optional[list[str]] = None) -> int:
     """``phaser-ros record BAG [--topics ...] [--storage mcap|sqlite3]``; exit code."""
     import rclpy
@@ -578,11 +589,14 @@ def main(argv: Optional[list[str]] = None) -> int:
     except KeyboardInterrupt:
         pass
     finally:
+        # a stop that hangs leaves every thread's traceback in the log (then goes on waiting)
+        faulthandler.dump_traceback_later(STOP_TRACEBACK_S, exit=False)
         if rec is not None:
             summary = rec.stop()
             for line in summary.lines():
                 log(line)
         rclpy.try_shutdown()
+        faulthandler.cancel_dump_traceback_later()
     return 1 if rec is not None and rec.error is not None else 0
 
 

@@ -6,6 +6,7 @@ the loop nodes' scheduling parameters are described in docs/deployment.md.
 
 from __future__ import annotations
 
+import faulthandler
 import os
 import signal
 import time
@@ -501,6 +502,11 @@ class RuntimeCheck(Check):
             stat.merge(OK, "SCHED_FIFO refused: loop at normal scheduling")
 
 
+#: a node's exit path (lifecycle shutdown, executor, destroy) that takes longer than this dumps
+#: every thread's traceback to stderr (s)
+EXIT_TRACEBACK_S = 15.0
+
+
 def run_node(name: str, make_node, args=None, prepare=None, weight: bool = True) -> int:
     """The nodes' ``main()``: middleware set-up, init, construct, spin, clean stop.
 
@@ -581,6 +587,8 @@ def run_node(name: str, make_node, args=None, prepare=None, weight: bool = True)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        # an exit that hangs leaves every thread's traceback in the log (then goes on waiting)
+        faulthandler.dump_traceback_later(EXIT_TRACEBACK_S, exit=False)
         if node is not None:
             node.shutdown()
         if executor is not None:
@@ -593,6 +601,7 @@ def run_node(name: str, make_node, args=None, prepare=None, weight: bool = True)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        faulthandler.cancel_dump_traceback_later()
     return 1 if node is not None and node.failed else 0
 
 
