@@ -437,7 +437,7 @@ class _Graph:
                 raise RuntimeError(f"node {name} exited with {p.proc.returncode}:\n"
                                    f"{p.output()[-2000:]}")
 
-    def stop(self, timeout_s: float = 10.0) -> dict[str, int]:
+    def stop(self, timeout_s: float = 30.0) -> dict[str, int]:
         for p in self.procs.values():  # all at once, then wait for each
             p.interrupt()
         return {name: p.stop(timeout_s) for name, p in self.procs.items()}

@@ -502,9 +502,9 @@ class RuntimeCheck(Check):
             stat.merge(OK, "SCHED_FIFO refused: loop at normal scheduling")
 
 
-#: a node's exit path (lifecycle shutdown, executor, destroy) that takes longer than this dumps
-#: every thread's traceback to stderr (s)
-EXIT_TRACEBACK_S = 15.0
+#: a node's exit path (lifecycle shutdown, destroy, rclpy shutdown) that takes longer than this
+#: dumps every thread's traceback to stderr (s; the demo and the tests SIGKILL after 10-30 s)
+EXIT_TRACEBACK_S = 5.0
 
 
 def run_node(name: str, make_node, args=None, prepare=None, weight: bool = True) -> int:
@@ -552,7 +552,7 @@ def run_node(name: str, make_node, args=None, prepare=None, weight: bool = True)
         print(f"{name}: cannot start: {exc}", file=sys.stderr)
         return 2
     PROCESS_SCHEDULING = stop.rt_status
-    node = executor = None
+    node = None
     try:
         try:
             node = make_node()
@@ -591,14 +591,6 @@ def run_node(name: str, make_node, args=None, prepare=None, weight: bool = True)
         faulthandler.dump_traceback_later(EXIT_TRACEBACK_S, exit=False)
         if node is not None:
             node.shutdown()
-        if executor is not None:
-            # before the node is destroyed: the events executor's timer thread and listener
-            # callbacks still reference the node's entities until it is shut down
-            try:
-                executor.shutdown(timeout_sec=5.0)
-            except Exception as exc:  # noqa: BLE001 - the exit path must complete
-                print(f"{name}: executor shutdown failed: {exc!r}", file=sys.stderr)
-        if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
         faulthandler.cancel_dump_traceback_later()
