@@ -44,6 +44,7 @@ import signal
 import subprocess
 import sys
 import time
+from typing import Callable
 
 import pytest
 
@@ -87,6 +88,14 @@ def _settled_away_from_safe(states) -> bool:
     """The last 100 closed-loop cycles all more than 2 JUMP away from SAFE."""
     last = states.items[-100:]
     return len(last) == 100 and all(abs(s.output - SAFE) > 2 * JUMP for s in last)
+
+
+def _not_settled(what: str, states) -> Callable[[], str]:
+    """A settle wait's timeout message: what the probe saw instead."""
+    def text() -> str:
+        last = [round(s.output, 4) for s in states.items[-5:]]
+        return f"{what} ({len(states)} controller_state messages, the last outputs {last})"
+    return text
 
 
 #: resumed cycles replayed offline (consecutive controller_state messages)
@@ -200,8 +209,8 @@ def test_actuator_sigkill_commands_safe_and_restart_resumes_without_jump(spawn_n
     controller = spawn_node("controller", params=BUMP_VISIBLE)
     probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
     probe.wait_for(lambda: diags.level("controller: feedback") == "OK", START_S, "feedback OK")
-    probe.wait_for(lambda: _settled_away_from_safe(states), 30.0,
-                   "closed loop settled away from the safe command")
+    probe.wait_for(lambda: _settled_away_from_safe(states), START_S,
+                   _not_settled("closed loop settled away from the safe command", states))
     _kill(actuator)
     n_kill = len(states)
     probe.wait_for(lambda: len(states) > n_kill + 100 and states.last.output == SAFE, 10.0,
@@ -215,8 +224,9 @@ def test_actuator_sigkill_commands_safe_and_restart_resumes_without_jump(spawn_n
 
     for attempt in range(1, RESUME_ATTEMPTS + 1):
         if attempt > 1:  # the probe missed the last resumption: settle, kill, restart again
-            probe.wait_for(lambda: _settled_away_from_safe(states), 30.0,
-                           "closed loop settled away from the safe command again")
+            probe.wait_for(lambda: _settled_away_from_safe(states), START_S,
+                           _not_settled("closed loop settled away from the safe command again",
+                                        states))
             _kill(actuator)
             n_kill = len(states)
             probe.wait_for(lambda: len(states) > n_kill + 100 and states.last.output == SAFE,
