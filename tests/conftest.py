@@ -127,6 +127,17 @@ def pytest_collection_modifyitems(config, items):  # noqa: D103 - pytest hook
 # --- tools/ scripts ---------------------------------------------------------
 
 
+def seen_instead(what: str, values, nodes=()):
+    """A wait's timeout message (``GraphClient.wait_for``'s callable ``what``): how many
+    values the probe recorded, the last five, and each node's last output lines."""
+    def text() -> str:
+        tails = "".join(f"; {n.name}{'' if n.alive() else ' (exited)'}: "
+                        f"{' | '.join(n.output().splitlines()[-4:])}" for n in nodes)
+        last = [round(v, 4) for v in values()[-5:]]
+        return f"{what} ({len(values())} recorded, the last {last}{tails})"
+    return text
+
+
 def load_tool(name: str):
     """Import ``tools/<name>.py`` (scripts, not a package) as a module for its tests."""
     spec = importlib.util.spec_from_file_location(name, REPO / "tools" / f"{name}.py")

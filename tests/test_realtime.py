@@ -59,7 +59,7 @@ pytest.importorskip("msg_defs.msg")
 
 from std_srvs.srv import SetBool  # noqa: E402
 
-from conftest import REPO, ros_env  # noqa: E402
+from conftest import REPO, ros_env, seen_instead  # noqa: E402
 from msg_defs.msg import ControllerState, StampedScalar  # noqa: E402
 from phaser_ros.ros.qos import CONTROL_QOS, STATE_QOS  # noqa: E402
 from phaser_ros.ros.testing import RosProbe  # noqa: E402
@@ -220,13 +220,6 @@ def test_peers_leaving_abruptly_do_not_stall_the_loops(spawn_node, probe):
     assert diags.level("actuator: command") == "OK"
 
 
-def _seen(what: str, applied, *nodes) -> str:
-    """A start-up wait's timeout message: what the probe and the nodes showed instead."""
-    tails = "; ".join(f"{n.name}{'' if n.alive() else ' (exited)'}: "
-                      f"{' | '.join(n.output().splitlines()[-4:])}" for n in nodes)
-    return (f"{what} ({len(applied)} command_applied, the last {applied.items[-5:]}; {tails})")
-
-
 def _freeze(node, seconds: float, probe) -> None:
     """SIGSTOP ``node`` for ``seconds``; the probe keeps receiving meanwhile."""
     os.killpg(node.pid, signal.SIGSTOP)
@@ -248,8 +241,8 @@ def test_frozen_controller_held_by_the_actuator_then_safe_when_dead(spawn_node, 
     probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
     probe.wait_for(lambda: len(applied) > 200 and all(abs(u - safe) > 0.2
                                                       for u in applied.items[-100:]),
-                   START_S, lambda: _seen("closed loop settled away from the safe command",
-                                          applied, actuator, controller))
+                   START_S, seen_instead("closed loop settled away from the safe command",
+                                         lambda: applied.items, (actuator, controller)))
     probe.wait_for(lambda: diags.level("actuator: command") == "OK", 10.0, "command OK")
     n = len(applied)
     step_before = max(abs(b - a) for a, b in zip(applied.items[n - 100:n],

@@ -44,7 +44,6 @@ import signal
 import subprocess
 import sys
 import time
-from typing import Callable
 
 import pytest
 
@@ -54,7 +53,7 @@ pytest.importorskip("msg_defs.msg")
 from std_msgs.msg import Float64  # noqa: E402
 from std_srvs.srv import SetBool, Trigger  # noqa: E402
 
-from conftest import REPO, ros_env  # noqa: E402
+from conftest import REPO, ros_env, seen_instead  # noqa: E402
 from msg_defs.msg import ControllerState, StampedScalar  # noqa: E402
 from phaser_ros.core.design import ControllerConfig, make_controller  # noqa: E402
 from phaser_ros.ros import defaults  # noqa: E402
@@ -84,18 +83,15 @@ def _kill(node, sig=signal.SIGKILL) -> None:
     node.proc.wait(timeout=30)
 
 
+def _outputs(states):
+    """The recorded controller outputs (a callable, read when called)."""
+    return lambda: [s.output for s in states.items]
+
+
 def _settled_away_from_safe(states) -> bool:
     """The last 100 closed-loop cycles all more than 2 JUMP away from SAFE."""
     last = states.items[-100:]
     return len(last) == 100 and all(abs(s.output - SAFE) > 2 * JUMP for s in last)
-
-
-def _not_settled(what: str, states) -> Callable[[], str]:
-    """A settle wait's timeout message: what the probe saw instead."""
-    def text() -> str:
-        last = [round(s.output, 4) for s in states.items[-5:]]
-        return f"{what} ({len(states)} controller_state messages, the last outputs {last})"
-    return text
 
 
 #: resumed cycles replayed offline (consecutive controller_state messages)
@@ -210,7 +206,8 @@ def test_actuator_sigkill_commands_safe_and_restart_resumes_without_jump(spawn_n
     probe.client.wait_for_service(SetBool, "/controller/enable", START_S)
     probe.wait_for(lambda: diags.level("controller: feedback") == "OK", START_S, "feedback OK")
     probe.wait_for(lambda: _settled_away_from_safe(states), START_S,
-                   _not_settled("closed loop settled away from the safe command", states))
+                   seen_instead("closed loop settled away from the safe command",
+                                _outputs(states), (actuator, controller)))
     _kill(actuator)
     n_kill = len(states)
     probe.wait_for(lambda: len(states) > n_kill + 100 and states.last.output == SAFE, 10.0,
@@ -225,8 +222,8 @@ def test_actuator_sigkill_commands_safe_and_restart_resumes_without_jump(spawn_n
     for attempt in range(1, RESUME_ATTEMPTS + 1):
         if attempt > 1:  # the probe missed the last resumption: settle, kill, restart again
             probe.wait_for(lambda: _settled_away_from_safe(states), START_S,
-                           _not_settled("closed loop settled away from the safe command again",
-                                        states))
+                           seen_instead("closed loop settled away from the safe command "
+                                        "again", _outputs(states), (actuator, controller)))
             _kill(actuator)
             n_kill = len(states)
             probe.wait_for(lambda: len(states) > n_kill + 100 and states.last.output == SAFE,

@@ -442,14 +442,6 @@ class _Graph:
             p.interrupt()
         return {name: p.stop(timeout_s) for name, p in self.procs.items()}
 
-    def log_tail(self, name: str, lines: int = 15) -> list[str]:
-        """The last ``lines`` lines of node ``name``'s log (why it exited abnormally)."""
-        try:
-            text = self.logs[name].read_text(errors="replace")
-        except FileNotFoundError:
-            return []
-        return text.splitlines()[-lines:]
-
     def log_lines(self, name: str, needle: str) -> list[str]:
         try:
             text = self.logs[name].read_text(errors="replace")
@@ -520,11 +512,14 @@ class _Recorder:
         takes a while, and a killed recorder leaves no bag metadata."""
         return self.proc.stop(timeout_s)
 
-    def log_tail(self, lines: int = 15) -> list[str]:
-        try:
-            return self.log.read_text(errors="replace").splitlines()[-lines:]
-        except FileNotFoundError:
-            return []
+
+
+def _log_tail(path: Path, lines: int = 15) -> list[str]:
+    """The last ``lines`` lines of a child's log (why it exited abnormally)."""
+    try:
+        return path.read_text(errors="replace").splitlines()[-lines:]
+    except FileNotFoundError:
+        return []
 
 
 def _params_model_file(params_file: str | None) -> str:
@@ -896,13 +891,10 @@ def _report(args, out_dir: Path, runs: list[Run], modes: tuple, graph: _Graph, r
     bad_exit = {k: v for k, v in codes.items() if v != 0}
     if bad_exit:
         print(f"nodes exited abnormally: {bad_exit}", file=sys.stderr)
+        logs = dict(graph.logs, **({"recorder": recorder.log} if recorder is not None else {}))
         for name in bad_exit:
-            if name in graph.logs:
-                log, tail = graph.logs[name], graph.log_tail(name)
-            elif name == "recorder" and recorder is not None:
-                log, tail = recorder.log, recorder.log_tail()
-            else:
-                continue
+            log = logs.get(name)
+            tail = _log_tail(log) if log is not None else []
             if tail:
                 print(f"last lines of {log}:\n  " + "\n  ".join(tail), file=sys.stderr)
         return 1
