@@ -37,6 +37,7 @@ import subprocess
 import sys
 import threading
 import time
+import types
 from pathlib import Path
 
 import numpy as np
@@ -801,8 +802,9 @@ def test_ros_stalled_identify_remeasures_the_margin_run(spawn_node, ros_child_en
     # a run refused as a loaded machine's (the re-measurements departed too) is rerun
     def run(attempt):
         out = tmp_path / f"ros{attempt}.yaml"
+        # a reply to each sample (no lead): the stop reaches the plant
         code, output = _identify_stopped_in_margin_run(ros_child_env, out, tmp_path /
-                                                       f"bag{attempt}")
+                                                       f"bag{attempt}", ("--lead-ms", "0"))
         return code, out.with_suffix(".identification.json"), output
 
     attempt, output, _ = _rerun_refused_as_loaded(run)
@@ -879,11 +881,35 @@ def test_ros_commands_sent_ahead_ride_out_a_stall(spawn_node, ros_child_env, tmp
 
 
 def test_lead_needs_an_actuator_that_queues(spawn_node, capsys):
-    act = spawn_node("actuator", "-p", "preset:=piezo", "-p", "rate_hz:=250.0")
-    _wait_actuator(act)
-    assert I.main([*RATE_250, "--lead-ms", "40", "--no-design", "--no-progress"]) == 2
+    """An explicit --lead-ms the actuator cannot queue is refused before anything moves; the
+    default lead (100 ms) is fitted to the actuator's queue: all of it with the actuator's
+    default queue, what a small one holds, none (a reply to each sample) without a queue."""
+    nodes = {"act_none": "0", "act_small": "30", "act_default": None}
+    for name, queue in nodes.items():
+        spawn_node("actuator", "-r", f"__node:={name}", "-r", f"__ns:=/{name}",
+                   "-p", "preset:=piezo", "-p", "rate_hz:=250.0",
+                   *(("-p", f"command_queue:={queue}") if queue else ()))
+    assert I.main([*RATE_250, "--command-topic", "/act_none/command", "--displacement-topic",
+                   "/act_none/displacement", "--applied-topic", "/act_none/command_applied",
+                   "--actuator-node", "/act_none/act_none", "--lead-ms", "40", "--no-design",
+                   "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "command_queue 0" in err and "-p command_queue:=" in err, err
+    plan = types.SimpleNamespace(fs_hz=250.0)  # all _lead_ticks reads of the plan
+
+    def lead(node: str, *extra: str) -> tuple[int, str]:
+        args = I._parser().parse_args(["--actuator-node", f"/{node}/{node}", *extra])
+        ticks = I._lead_ticks(args, plan)
+        return ticks, capsys.readouterr().err
+
+    ticks, err = lead("act_default")
+    assert ticks == 25 and "commands sent 25 ticks (100 ms) ahead" in err, err
+    ticks, err = lead("act_small")  # (30 - 8) // 2 ticks: a burst after a stall fits too
+    assert ticks == 11 and "commands sent 11 ticks (44 ms) ahead" in err, err
+    ticks, err = lead("act_none")
+    assert ticks == 0 and "commands not sent ahead" in err and "command_queue 0" in err, err
+    with pytest.raises(I._Exit, match="needs an actuator that queues at least 58"):
+        lead("act_small", "--lead-ms", "100")
 
 
 @pytest.mark.timeout(300)

@@ -803,7 +803,9 @@ def test_build_generator_matches_the_core_and_refuses_bad_plans():
 def test_actuator_command_queue_orders_replaces_refuses_and_takes_the_due_ones():
     """command_queue: commands wait in stamp order (one stamped as a queued one replaces it);
     a full queue refuses and counts; a tick takes those due at its deadline, the newest
-    applied and the one before it as the previous."""
+    applied and the one before it as the previous; while commands wait over a period past
+    the tick (ahead) the loop catches a stall up to the queue's depth, otherwise (a
+    controller's stream, due at the next tick) it keeps the plain limit, 2."""
     pytest.importorskip("rclpy")
     import threading
     import types
@@ -813,7 +815,8 @@ def test_actuator_command_queue_orders_replaces_refuses_and_takes_the_due_ones()
     warnings = []
     a = types.SimpleNamespace(
         _queue=[], _queue_lock=threading.Lock(), queue_full=0, _cmds=((0.5, 10), (0.0, 0)),
-        params=types.SimpleNamespace(values={"command_queue": 3}),
+        params=types.SimpleNamespace(values={"command_queue": 3}), _period_ns=50,
+        _ahead=False, _ahead_catch_up=3, loop=types.SimpleNamespace(max_catch_up=2),
         get_logger=lambda: types.SimpleNamespace(warning=warnings.append))
     enqueue = types.MethodType(ActuatorNode._enqueue, a)
     take = types.MethodType(ActuatorNode._take_due, a)
@@ -821,9 +824,16 @@ def test_actuator_command_queue_orders_replaces_refuses_and_takes_the_due_ones()
     assert a._queue == [(100, 1.0), (200, 2.0), (300, 3.0)]
     assert enqueue(200, 2.5) and a._queue[1] == (200, 2.5)  # same stamp: replaced
     assert not enqueue(400, 4.0) and a.queue_full == 1 and len(warnings) == 1  # full
-    take(50)  # nothing due: the pair unchanged
+    take(50)  # nothing due: the pair unchanged; 300 waits ahead
     assert a._cmds == ((0.5, 10), (0.0, 0))
+    assert a._ahead and a.loop.max_catch_up == 3
     take(100)  # one due: the previous is the newest before
-    assert a._cmds == ((1.0, 100), (0.5, 10))
-    take(350)  # two due at once (a late tick): the newest applied
+    assert a._cmds == ((1.0, 100), (0.5, 10)) and a._ahead
+    take(350)  # two due at once (a late tick): the newest applied; nothing waits
     assert a._cmds == ((3.0, 300), (2.5, 200)) and a._queue == []
+    assert not a._ahead and a.loop.max_catch_up == 2
+    assert enqueue(390, 3.9)  # stamped for the next tick (a controller's): not ahead
+    take(350)
+    assert not a._ahead and a.loop.max_catch_up == 2 and a._queue == [(390, 3.9)]
+    take(400)
+    assert a._cmds == ((3.9, 390), (3.0, 300)) and a._queue == []

@@ -43,7 +43,8 @@ per-run stepped sine (:func:`phaser_ros.core.identification.stepped_sine`,
 window spans whole periods.
 
 The *actuator's* timing defines the samples.  The excitation has its own
-clock: sample ``n`` of the plan is ``u(n / rate)``.  When a displacement
+clock: sample ``n`` of the plan is ``u(n / rate)``.  Without a lead
+(``--lead-ms 0``, or an actuator without a queue), when a displacement
 sample arrives fresh (early enough for a reply to reach the actuator before
 its next cycle: within a period minus twice the transport latency floor of
 its stamp), the identify node publishes the next excitation sample, stamped
@@ -54,8 +55,9 @@ excitation late or skipping part of it -- for a rate-independent hysteresis
 a hold changes nothing, while a skipped sample near a reversal would change
 the memory.
 
-With ``--lead-ms L`` (an actuator queueing commands: ``command_queue``) the
-excitation runs on the actuator's ticks instead: on each displacement
+By default (``--lead-ms``, 100 ms, fitted to an actuator queueing commands:
+its ``command_queue``, 512 by default) the excitation runs on the actuator's
+ticks instead: on each displacement
 sample every tick up to ``L`` ahead gets its plan sample, stamped inside the
 period before that tick (the tick grid from the earliest-stamped probe
 samples), and the actuator applies each at its tick. A delivery later than
@@ -159,6 +161,10 @@ from ..core.actuator_id import (MARGIN_REMEDY, ROS_EXTRA_DELAY_S, Identification
 from ..core.excitation import ExcitationPlan, custom_plan, default_plan, round_rate
 
 __all__ = ["format_report", "make_plots", "main"]
+
+#: the default lead (ms) of the commands sent ahead, fitted to the actuator's queue: longer
+#: than this process's stalls on a loaded 2-core machine (20 ms was not, beside bench loop)
+AUTO_LEAD_MS = 100.0
 
 
 # ---------------------------------------------------------------------------
@@ -375,12 +381,14 @@ def _parser() -> argparse.ArgumentParser:
     mc.add_argument("--actuator-node", default=None, metavar="NODE",
                     help="the actuator node whose parameters are read: with --channel its "
                          "channels, presets, rate and safe commands (default multi_actuator); "
-                         "with --lead-ms its command_queue (default actuator)")
-    p.add_argument("--lead-ms", type=float, default=0.0, metavar="MS",
+                         "for the lead its command_queue (default actuator)")
+    p.add_argument("--lead-ms", type=float, default=None, metavar="MS",
                    help="send each command this far ahead of the actuator tick it is stamped "
                         "for, the excitation on the actuator's ticks (the actuator must queue "
-                        "them: command_queue); 0 (default): reply to each displacement sample, "
-                        "the excitation pausing while a reply is late")
+                        "them: command_queue); 0: reply to each displacement sample, the "
+                        f"excitation pausing while a reply is late; default: {AUTO_LEAD_MS:g} "
+                        "ms if the actuator queues enough (its default does), the most its "
+                        "queue holds if less, 0 if it has none")
     p.add_argument("--rt-priority", type=int, default=0, metavar="P",
                    help="ROS run: ask for SCHED_FIFO priority P for this process (0 = normal); "
                         "cuts late commands on a loaded machine, needs the privilege")
@@ -637,26 +645,45 @@ def _run_on_ros(args, preset: str | None, plan: ExcitationPlan, channel: int | N
 
 
 def _lead_ticks(args, plan: ExcitationPlan) -> int:
-    """``--lead-ms`` in actuator ticks; with a lead, the actuator must queue that many
-    commands and more (its ``command_queue``, read from ``--actuator-node``)."""
-    if not args.lead_ms:
+    """The lead in actuator ticks. With a lead the actuator must queue ``2 * lead + 8``
+    commands (the lead, a burst after a stall, a margin: its ``command_queue``, read from
+    ``--actuator-node``). An explicit ``--lead-ms`` it cannot queue is refused; the default
+    (``AUTO_LEAD_MS``) is fitted to the queue, or 0 (a reply to each sample) without one.
+    Sets ``args.lead_used_ms``."""
+    auto = args.lead_ms is None
+    lead_ms = AUTO_LEAD_MS if auto else args.lead_ms
+    args.lead_used_ms = 0.0
+    if not lead_ms:
         return 0
     from ..apps.identify_channels import read_parameters
 
-    lead = max(1, int(round(args.lead_ms * 1e-3 * plan.fs_hz)))
-    need = 2 * lead + 8  # the lead, a burst after a stall, and margin
+    lead = max(1, int(round(lead_ms * 1e-3 * plan.fs_hz)))
+    need = 2 * lead + 8
     node = args.actuator_node or "actuator"
     try:
-        queue = read_parameters(node, ["command_queue"], args.discovery_timeout_s)
+        q = read_parameters(node, ["command_queue"], args.discovery_timeout_s)["command_queue"]
     except IdentificationError as exc:
-        raise _Exit(2, f"--lead-ms: {exc}") from None
-    q = queue["command_queue"]
+        if not auto:
+            raise _Exit(2, f"--lead-ms: {exc}") from None
+        q, why = None, str(exc)
+    else:
+        why = f"{node} has command_queue {q!r}"
     if not isinstance(q, int) or q < need:
-        raise _Exit(2, f"--lead-ms {args.lead_ms:g} ({lead} ticks at {plan.fs_hz:g} Hz) needs an "
-                       f"actuator that queues at least {need} commands; {node} has "
-                       f"command_queue {q!r} (start it with -p command_queue:={max(64, need)})")
-    print(f"identify: commands sent {lead} ticks ({args.lead_ms:g} ms) ahead; {node} queues "
-          f"{q}", file=sys.stderr)
+        fitted = (q - 8) // 2 if isinstance(q, int) else 0
+        if not auto:
+            raise _Exit(2, f"--lead-ms {lead_ms:g} ({lead} ticks at {plan.fs_hz:g} Hz) needs an "
+                           f"actuator that queues at least {need} commands; {why} (start it "
+                           f"with -p command_queue:={max(64, need)})")
+        if fitted < 1:
+            print(f"identify: commands not sent ahead ({why}): a reply to each displacement "
+                  "sample, the excitation pausing while a reply is late; on a loaded or "
+                  "ordinary machine at 1 kHz start the actuator with its default "
+                  "command_queue (512)", file=sys.stderr)
+            return 0
+        lead = fitted
+    args.lead_used_ms = lead * 1e3 / plan.fs_hz
+    print(f"identify: commands sent {lead} ticks ({args.lead_used_ms:g} ms) ahead; {node} "
+          f"queues {q}", file=sys.stderr)
     return lead
 
 
@@ -712,9 +739,9 @@ def _design(args, ident, checks: dict, preset: str | None, json_out: str | None)
 def _margin_remedy(args) -> str:
     """The one remedy a margin refusal names, for how this run was made."""
     if args.from_bag:
-        return ("record the run again with the commands sent ahead (identify --lead-ms 100, the "
-                "actuator at command_queue:=512)")
-    if args.lead_ms > 0 or args.rt_priority > 0:
+        return ("record the run again with the commands sent ahead (identify's default lead, "
+                "the actuator at its default command_queue, 512)")
+    if getattr(args, "lead_used_ms", 0.0) > 0 or args.rt_priority > 0:
         return (f"rerun with more --margin-retries (this run: {args.margin_retries}) or at a "
                 "lower --rate-hz")
     return MARGIN_REMEDY
@@ -775,12 +802,13 @@ def main(argv: list[str] | None = None) -> int:
         print("phaser-ros identify: --out writes a design; leave it out with --no-design",
               file=sys.stderr)
         return 2
-    if not (math.isfinite(args.lead_ms) and 0.0 <= args.lead_ms <= 1000.0):
+    if args.lead_ms is not None and not (math.isfinite(args.lead_ms)
+                                         and 0.0 <= args.lead_ms <= 1000.0):
         print(f"phaser-ros identify: --lead-ms must be in [0, 1000], got {args.lead_ms!r}",
               file=sys.stderr)
         return 2
     if args.channel:
-        if args.lead_ms:
+        if args.lead_ms:  # the default (None): no lead for the channels
             print("phaser-ros identify: --lead-ms is for a single-channel actuator (the "
                   "multi_actuator has no command_queue)", file=sys.stderr)
             return 2

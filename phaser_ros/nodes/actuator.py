@@ -49,20 +49,23 @@ tick's, which did not exist at the tick's time -- but the one before it
 (:func:`phaser_ros.core.supervisor.command_for_tick`). ``hold`` keeps the
 newest as it is.
 
-Commands sent ahead (``command_queue`` N > 0, read-only; default 0): up to N
-valid commands wait, in stamp order, for the tick they are stamped for; each
-tick takes those stamped at or before its deadline and applies the newest of
-them (by the rules above, so a tick whose command is missing is estimated as
-before). A trajectory streamed some periods ahead of its ticks
-(``phaser-ros identify --lead-ms``) is then applied tick by tick without
-depending on each command arriving within its period; and a loop stall of
-up to N periods is caught up, every missed tick run with its own command
-(otherwise a stall over 2 periods skips the missed ticks); with the ``sim``
-driver each sample is then stamped with its tick's deadline, the simulated
-plant's own time (as an instrument sampling on its own clock), so a
-caught-up stall is no departure from the trajectory. A command that finds
-the queue full is refused and counted (``actuator: command checks``); a
-command stamped as one already queued replaces it.
+Commands sent ahead (``command_queue`` N, read-only; default 512, 0 = no
+queue): up to N valid commands wait, in stamp order, for the tick they are
+stamped for; each tick takes those stamped at or before its deadline and
+applies the newest of them (by the rules above, so a tick whose command is
+missing is estimated as before). A controller's stream, each command stamped
+when it is sent, is due at the next tick and so applied exactly as without a
+queue. A trajectory streamed some periods ahead of its ticks (``phaser-ros
+identify``, its ``--lead-ms``) is applied tick by tick without depending on
+each command arriving within its period. While commands stamped more than a
+period past the tick wait (*ahead*, and only then), a loop stall of up to N
+periods is caught up, every missed tick run with its own command (otherwise,
+as for a controller's stream, a stall over 2 periods skips the missed
+ticks), and with the ``sim`` driver each sample is stamped with its tick's
+deadline, the simulated plant's own time (as an instrument sampling on its
+own clock), so a caught-up stall is no departure from the trajectory. A
+command that finds the queue full is refused and counted (``actuator:
+command checks``); a command stamped as one already queued replaces it.
 
 Late command, command timeout: while the latest valid command is younger
 than ``command_timeout_s`` (default 0.5 s) the plant keeps being stepped
@@ -160,10 +163,11 @@ PARAMETERS = (
               "'loop': the loop thread takes the latest command at each tick; 'executor': "
               "the subscription callback hands it over", choices=("loop", "executor"),
               read_only=True),
-    ParamSpec("command_queue", 0,
-              "commands kept for the ticks they are stamped for: 0 = the newest only (a "
-              "controller's stream); N = up to N commands stamped ahead wait for their tick "
-              "(a trajectory sent ahead: phaser-ros identify --lead-ms)", range=(0, 4096),
+    ParamSpec("command_queue", 512,
+              "commands kept for the ticks they are stamped for: up to N stamped ahead wait "
+              "for their tick (a trajectory sent ahead: phaser-ros identify), a controller's "
+              "stream is due at once; while commands wait ahead a stall of up to N ticks is "
+              "caught up; 0 = no queue, the newest only", range=(0, 4096),
               read_only=True),
     ParamSpec("missing_command_action", "trend",
               "this tick's command missing (the newest one a period or more old): 'trend' "
@@ -206,6 +210,8 @@ class ActuatorNode(PhaserNode):
         self._queue_lock = threading.Lock()
         self.resets = 0
         self._tick_stamps = False  # command_queue with the sim driver: samples at their tick
+        self._ahead = False  # commands wait for later ticks (loop thread): catch up, tick stamps
+        self._ahead_catch_up = 2  # the loop's max_catch_up while ahead (the queue's depth)
         self._reset_requested = False
         self._episodes: deque[tuple[float, int, bool]] = deque(maxlen=256)
         self.start_diagnostics(p["diagnostics_period_s"])
@@ -285,11 +291,13 @@ class ActuatorNode(PhaserNode):
         self.updater.add(FunctionCheck("command", self._command_status))
         self.command_counts = self.updater.add(CounterCheck("command checks", "bad commands"))
         self.params.live = True
-        # with a queue every tick has its command: a stall up to the queue's length is caught
-        # up tick by tick (each with its own command), not skipped
+        # while commands wait ahead every missed tick has its command: a stall up to the
+        # queue's length is then caught up tick by tick (_take_due widens the loop's limit)
+        self._ahead = False
+        self._ahead_catch_up = max(2, depth)
         self.start_loop(self.rate_hz, self._cycle, spin_s=p["spin_us"] * 1e-6,
                         rt_priority=p["rt_priority"], cpu=p["loop_cpu"],
-                        phase_us=p["phase_us"], max_catch_up=max(2, depth))
+                        phase_us=p["phase_us"], max_catch_up=2)
         self.get_logger().info(
             f"preset {info.name!r} at {self.rate_hz:g} Hz, driver limit "
             f"+/-{info.command_limit:g}, noise {p['noise_std']:g}")
@@ -389,14 +397,21 @@ class ActuatorNode(PhaserNode):
             return True
 
     def _take_due(self, deadline_ns: int) -> None:
-        """Move the queued commands due at ``deadline_ns`` into the newest/previous pair."""
+        """Move the queued commands due at ``deadline_ns`` into the newest/previous pair,
+        and say whether commands wait *ahead* (stamped over a period past this tick: a
+        trajectory sent ahead, not a controller's stream): only then is a stall caught up."""
         with self._queue_lock:
             q = self._queue
             k = bisect.bisect_right(q, deadline_ns, key=lambda e: e[0])
-            if not k:
-                return
+            ahead = len(q) > k and q[-1][0] > deadline_ns + self._period_ns
             due = q[:k]
-            del q[:k]
+            if k:
+                del q[:k]
+        if ahead != self._ahead:
+            self._ahead = ahead
+            self.loop.max_catch_up = self._ahead_catch_up if ahead else 2
+        if not k:
+            return
         newest = (due[-1][1], due[-1][0])
         prev = (due[-2][1], due[-2][0]) if k >= 2 else self._cmds[0]
         self._cmds = (newest, prev)
@@ -526,7 +541,7 @@ class ActuatorNode(PhaserNode):
             return
         u = getattr(self.plant, "command", u)  # an instrument: the command the sample followed
         ns = now_ns()
-        if self._tick_stamps and self.loop is not None and self.loop.running:
+        if self._tick_stamps and self._ahead and self.loop is not None and self.loop.running:
             # the simulated plant's own time: its tick (a caught-up tick is not "now")
             ns = max(wall_ns(self.loop.deadline), self._pub_ns + 1)
         self._pub_ns, self._y = ns, y

@@ -290,7 +290,9 @@ class FixedRateLoop:
     max_catch_up : int
         Woken up to this many whole periods late, run the missed cycles back
         to back (counted in :attr:`CycleStats.caught_up`); later, skip them
-        (:attr:`CycleStats.overruns`). 0 = always skip, >= 0.
+        (:attr:`CycleStats.overruns`). 0 = always skip, >= 0. The attribute
+        may be changed while the loop runs (read at each late wake-up): the
+        actuator widens it while commands stamped for later ticks wait.
     slice_s : float
         Under normal scheduling (``rt_priority`` 0), the EEVDF time slice
         asked for the loop thread (s; the kernel takes 100 us .. 100 ms;
@@ -430,7 +432,6 @@ class FixedRateLoop:
         cycle = self._cycle
         sleep = self._sleep
         sleep_until = self._sleep_until
-        max_catch_up = self.max_catch_up
         now = self._clock
         # deadline k = base + k * period (a product, no accumulated rounding)
         if self.phase_s is None:
@@ -456,7 +457,7 @@ class FixedRateLoop:
                 late = t - deadline
                 if late >= period:  # woke after whole deadlines
                     missed = int(late / period)
-                    if missed <= max_catch_up:
+                    if missed <= self.max_catch_up:  # read here: may change while running
                         stats.caught_up += 1  # run it now; the next ones follow at once
                     else:  # a stall: skip them, back on the grid
                         stats.overruns += missed
