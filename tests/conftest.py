@@ -300,10 +300,10 @@ def install_labstage_plugin(directory: Path) -> Path:
 class EmulatorProcess:
     """``phaser-ros emulator`` in a process of its own (nice -20, its own session, as a user runs it)."""
 
-    def __init__(self, env: dict) -> None:
+    def __init__(self, env: dict, rate_hz: float = 1000.0) -> None:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "phaser_ros.emulator.cli", "--port", "0", "--no-pty",
-             "--preset", "piezo", "--rate-hz", "1000", "--stats"],
+             "--preset", "piezo", "--rate-hz", f"{rate_hz:g}", "--stats"],
             stdout=subprocess.PIPE, text=True, env=env, start_new_session=True)
         first = self.proc.stdout.readline().split()
         assert first[:2] == ["emulator:", "instrument"], first

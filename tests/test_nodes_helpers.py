@@ -355,6 +355,37 @@ def test_fixed_rate_loop_catches_up_a_single_late_wake_and_skips_a_stall():
         FixedRateLoop(1000.0, lambda t: None, slice_s=1e-6)
 
 
+def test_fixed_rate_loop_reads_max_catch_up_at_each_late_wake():
+    """``max_catch_up`` changed while the loop runs (the actuator widens it while commands
+    wait ahead for their ticks) applies from the next late wake-up: a 4.5-period stall after
+    it is caught up deadline by deadline, none skipped."""
+    p = 1e-3
+    fake = FakeTime()
+    deadlines = []
+    holder = []
+
+    def work(i, fake):
+        deadlines.append(holder[0].deadline)
+        if i == 25:
+            holder[0].max_catch_up = 8
+        fake.t += 4.5 * p if i == 30 else 0.0
+
+    orig = FixedRateLoop.__init__
+
+    def init(self, *a, **kw):
+        orig(self, *a, **kw)
+        holder.append(self)
+
+    FixedRateLoop.__init__ = init
+    try:
+        loop, base, _ = _run_fake(1000.0, 45, fake, work=work)
+    finally:
+        FixedRateLoop.__init__ = orig
+    d = np.round((np.array(deadlines) - base) / p).astype(int)
+    assert list(d) == list(range(1, len(d) + 1))  # every deadline its cycle
+    assert loop.stats.overruns == 0 and loop.stats.caught_up == 3  # 3.5, 2.5, 1.5 late
+
+
 def test_fixed_rate_loop_splits_input_wait_from_compute_and_reports_period_error():
     """A cycle that waits for its input returns when it was ready: the wait and the
     compute time are recorded apart; period error is ``|T - T0|`` over the ring."""

@@ -645,8 +645,9 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
         problems.append(
             f"too many lost samples: {100 * fraction:.1f} % missing or held in {where}; "
             f"limit {max_drop_percent:g} %) -- commands reached the actuator late or were "
-            "lost; rerun with the commands sent ahead (--lead-ms), on a quieter machine (or "
-            "with --rt-priority), or lower the rate")
+            "lost; rerun with the commands sent ahead (identify's default lead, an actuator "
+            "with a command_queue), on a quieter machine (or with --rt-priority), or lower "
+            "the rate")
     as_input = [r for r in ident.results if r.holds_are_input and r.expected >= MIN_DROP_WINDOW]
     worst_hold = max(as_input, key=lambda r: r.hold_fraction, default=None)
     out["max_hold_percent"] = 0.0 if worst_hold is None else 100.0 * worst_hold.hold_fraction
@@ -657,8 +658,8 @@ def check(ident: Identification, *, flat_tol_deg: float = 1.0, max_drop_percent:
             f"A={seg_h.amplitude:g}, f={seg_h.frequency_hz:g} Hz ({worst_hold.held} held, "
             f"{worst_hold.expected} expected; limit {100 * MAX_HOLD_FRACTION:g} %) -- the "
             "commands reached the actuator late; rerun with the commands sent ahead "
-            "(--lead-ms), on a quieter machine (or with "
-            "--rt-priority), or lower the rate")
+            "(identify's default lead, an actuator with a command_queue), on a quieter "
+            "machine (or with --rt-priority), or lower the rate")
     used_margins = [r for r in ident.results if r.segment.kind == "margin" and r.used]
     departed = [r for r in used_margins if r.disturbed > max_margin_departures]
     out["margin_departures"] = int(sum(r.disturbed for r in used_margins))
