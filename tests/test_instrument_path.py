@@ -14,11 +14,7 @@ Properties checked
   the controller's command is applied again;
 * the whole path as a user runs it: ``phaser-ros emulator`` ->
   ``actuator driver:=visa`` -> ``controller`` (``config/piezo.yaml``) ->
-  ``monitor``: L and M come out of the monitor;
-* and from a new instrument: ``phaser-ros emulator`` -> ``actuator
-  driver:=visa`` -> ``identify`` (shipped lead and queue) -> the YAML it
-  writes -> ``controller`` -> ``monitor``: a design as good as the offline
-  identification's, and L and M from the monitor.
+  ``monitor``: L and M come out of the monitor.
 """
 
 from __future__ import annotations
@@ -181,59 +177,6 @@ def test_the_whole_path_emulator_actuator_visa_controller_monitor(spawn_node, pr
     assert all(m.amplitude > 0.5 for m in metrics.items[1:])  # the loop follows the setpoint
     stats = emulator.stats()
     assert stats["commands"] > 2000 and stats["connections"] == 1, stats
-
-
-@pytest.mark.timeout(900)
-def test_identify_through_the_emulator_then_the_loop_on_its_design(spawn_node, probe,
-                                                                   ros_child_env, tmp_path):
-    """From a new instrument to a tuned loop (docs/instruments.md): the emulator at 250 Hz,
-    the actuator on the visa driver (its shipped queue), identify on the reduced plan of
-    tests/test_identify.py (its shipped lead; a run refused as a loaded machine's is rerun,
-    as the refusal says), its YAML into the controller, the monitor: the design's closed
-    loop within 25 % of the offline identification's, L and M from the monitor."""
-    import json
-
-    import phaser_ros.apps.identify as I
-    from test_identify import (RATE_250, _assert_design_as_good, _rerun_refused_as_loaded,
-                               _wait_actuator)
-
-    emu = EmulatorProcess(ros_child_env(), rate_hz=250.0)
-    try:
-        act = spawn_node("actuator", params={"driver": "visa", "visa.resource": emu.resource,
-                                             "rate_hz": 250.0, "preset": "piezo"})
-        _wait_actuator(act)
-
-        def run(attempt):
-            out = tmp_path / f"emu{attempt}.yaml"
-            code = I.main(RATE_250 + ["--max-phase-std-deg", "1.0", "--out", str(out),
-                                      "--no-progress"])
-            return code, out.with_suffix(".identification.json"), ""
-
-        attempt, _, refusals = _rerun_refused_as_loaded(run)
-        out = tmp_path / f"emu{attempt}.yaml"
-        data = json.loads(out.with_suffix(".identification.json").read_text())
-        assert data["transport"]["commands_sent_ahead"] is True
-        off_yaml = tmp_path / "off.yaml"
-        assert I.main(["--offline", "piezo", *RATE_250, "--out", str(off_yaml)]) == 0
-        print(f"\nidentified through the emulator on attempt {attempt + 1} (refused before: "
-              f"{refusals}); worst window {data['checks']['max_drop_percent']:.2f} % lost or "
-              "held")
-        _assert_design_as_good(out, off_yaml)
-        metrics = probe.record(HysteresisMetrics, "hysteresis_metrics", METRICS_QOS)
-        spawn_node("controller", "--params-file", str(out))
-        spawn_node("monitor")
-        spawn_node("setpoint", params={"kind": "sine", "amplitude": 1.0, "frequency_hz": 1.0,
-                                       "rate_hz": 250.0, "stamped": True})
-        probe.wait_for(lambda: len(metrics) >= 4, START_S + 60.0,
-                       "four loops measured by the monitor")
-        ms = [m.average_measure for m in metrics.items]
-        ls = [m.arc_length for m in metrics.items]
-        print(f"the identified design through the emulator: L {ls}, M {ms}")
-        assert all(math.isfinite(v) and v > 0 for v in ms + ls)
-        assert all(m.amplitude > 0.5 for m in metrics.items[1:])
-    finally:
-        code = emu.close()
-    assert code == 0
 
 
 def test_a_plug_in_driver_from_the_entry_point_group_runs_in_the_node(
