@@ -882,9 +882,10 @@ def test_ros_commands_sent_ahead_ride_out_a_stall(spawn_node, ros_child_env, tmp
 
 def test_lead_needs_an_actuator_that_queues(spawn_node, capsys):
     """An explicit --lead-ms the actuator cannot queue is refused before anything moves; the
-    default lead (100 ms) is fitted to the actuator's queue: all of it with the actuator's
-    default queue, what a small one holds, none (a reply to each sample) without a queue."""
-    nodes = {"act_none": "0", "act_small": "30", "act_default": None}
+    default lead (100 ms) is fitted to the actuator's queue: all of it with a queue of 512
+    (what identify at 1 kHz wants), what a small one holds, none (a reply to each sample)
+    without a queue (the actuator's default)."""
+    nodes = {"act_none": None, "act_small": "30", "act_default": "512"}
     for name, queue in nodes.items():
         spawn_node("actuator", "-r", f"__node:={name}", "-r", f"__ns:=/{name}",
                    "-p", "preset:=piezo", "-p", "rate_hz:=250.0",

@@ -56,8 +56,8 @@ a hold changes nothing, while a skipped sample near a reversal would change
 the memory.
 
 By default (``--lead-ms``, 100 ms, fitted to an actuator queueing commands:
-its ``command_queue``, 512 by default) the excitation runs on the actuator's
-ticks instead: on each displacement
+its ``command_queue``, e.g. ``-p command_queue:=512``) the excitation runs on
+the actuator's ticks instead: on each displacement
 sample every tick up to ``L`` ahead gets its plan sample, stamped inside the
 period before that tick (the tick grid from the earliest-stamped probe
 samples), and the actuator applies each at its tick. A delivery later than
@@ -387,7 +387,7 @@ def _parser() -> argparse.ArgumentParser:
                         "for, the excitation on the actuator's ticks (the actuator must queue "
                         "them: command_queue); 0: reply to each displacement sample, the "
                         f"excitation pausing while a reply is late; default: {AUTO_LEAD_MS:g} "
-                        "ms if the actuator queues enough (its default does), the most its "
+                        "ms if the actuator queues enough (command_queue:=512), the most its "
                         "queue holds if less, 0 if it has none")
     p.add_argument("--rt-priority", type=int, default=0, metavar="P",
                    help="ROS run: ask for SCHED_FIFO priority P for this process (0 = normal); "
@@ -677,8 +677,8 @@ def _lead_ticks(args, plan: ExcitationPlan) -> int:
         if fitted < 1:
             print(f"identify: commands not sent ahead ({why}): a reply to each displacement "
                   "sample, the excitation pausing while a reply is late; on a loaded or "
-                  "ordinary machine at 1 kHz start the actuator with its default "
-                  "command_queue (512)", file=sys.stderr)
+                  "ordinary machine at 1 kHz start the actuator with "
+                  "-p command_queue:=512", file=sys.stderr)
             return 0
         lead = fitted
     args.lead_used_ms = lead * 1e3 / plan.fs_hz
@@ -740,7 +740,7 @@ def _margin_remedy(args) -> str:
     """The one remedy a margin refusal names, for how this run was made."""
     if args.from_bag:
         return ("record the run again with the commands sent ahead (identify's default lead, "
-                "the actuator at its default command_queue, 512)")
+                "the actuator at command_queue:=512)")
     if getattr(args, "lead_used_ms", 0.0) > 0 or args.rt_priority > 0:
         return (f"rerun with more --margin-retries (this run: {args.margin_retries}) or at a "
                 "lower --rate-hz")

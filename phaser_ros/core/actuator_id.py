@@ -603,7 +603,7 @@ def _worst_drop(results: Sequence[SegmentResult]) -> tuple[float, str]:
 
 #: the remedy a margin refusal names when its caller knows no better one
 MARGIN_REMEDY = ("rerun with the commands sent ahead (identify's default lead, the actuator at "
-                 "its default command_queue, 512) or with real-time priority (identify "
+                 "command_queue:=512) or with real-time priority (identify "
                  "--rt-priority 50, the actuator at rt_priority:=50)")
 
 

@@ -49,8 +49,8 @@ tick's, which did not exist at the tick's time -- but the one before it
 (:func:`phaser_ros.core.supervisor.command_for_tick`). ``hold`` keeps the
 newest as it is.
 
-Commands sent ahead (``command_queue`` N, read-only; default 512, 0 = no
-queue): up to N valid commands wait, in stamp order, for the tick they are
+Commands sent ahead (``command_queue`` N, read-only; default 0 = no queue;
+``phaser-ros identify`` at 1 kHz wants 512): up to N valid commands wait, in stamp order, for the tick they are
 stamped for; each tick takes those stamped at or before its deadline and
 applies the newest of them (by the rules above, so a tick whose command is
 missing is estimated as before). A controller's stream, each command stamped
@@ -163,7 +163,7 @@ PARAMETERS = (
               "'loop': the loop thread takes the latest command at each tick; 'executor': "
               "the subscription callback hands it over", choices=("loop", "executor"),
               read_only=True),
-    ParamSpec("command_queue", 512,
+    ParamSpec("command_queue", 0,
               "commands kept for the ticks they are stamped for: up to N stamped ahead wait "
               "for their tick (a trajectory sent ahead: phaser-ros identify), a controller's "
               "stream is due at once; while commands wait ahead a stall of up to N ticks is "
