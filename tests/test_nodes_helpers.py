@@ -208,14 +208,15 @@ class FakeTime:
 
 
 def _run_fake(rate_hz, n_cycles, fake, work=None, **kw):
-    """Run a FixedRateLoop on the calling thread with ``fake`` time for ``n_cycles``."""
+    """Run a FixedRateLoop on the calling thread with ``fake`` time for ``n_cycles``;
+    ``work(i, fake, loop)`` runs in each cycle ``i`` (1-based)."""
     starts = []
     loop = None
 
     def cycle(t):
         starts.append(t)
         if work is not None:
-            work(len(starts), fake)
+            work(len(starts), fake, loop)
         if len(starts) >= n_cycles:
             loop._running = False
 
@@ -292,7 +293,7 @@ def test_fixed_rate_loop_skips_missed_cycles_without_burst():
     """
     p = 1e-3
 
-    def stall(i, fake):
+    def stall(i, fake, loop):
         if i == 20:
             fake.t += 10.5 * p  # the 20th cycle's work takes ten and a half periods
 
@@ -319,23 +320,12 @@ def test_fixed_rate_loop_catches_up_a_single_late_wake_and_skips_a_stall():
     late = {10: 1.5 * p, 20: 2.5 * p, 30: 4.5 * p}
     fake = FakeTime()
     deadlines = []
-    holder = []
 
-    def work(i, fake):
-        deadlines.append(holder[0].deadline)
+    def work(i, fake, loop):
+        deadlines.append(loop.deadline)
         fake.t += late.get(i, 0.0)
 
-    orig = FixedRateLoop.__init__
-
-    def init(self, *a, **kw):
-        orig(self, *a, **kw)
-        holder.append(self)
-
-    FixedRateLoop.__init__ = init
-    try:
-        loop, base, starts = _run_fake(1000.0, 45, fake, work=work)
-    finally:
-        FixedRateLoop.__init__ = orig
+    loop, base, starts = _run_fake(1000.0, 45, fake, work=work)
     d = np.round((np.array(deadlines) - base) / p).astype(int)
     steps = np.diff(d)
     assert list(d[:30]) == list(range(1, 31))  # no deadline lost after the 1.5 / 2.5 overruns
@@ -362,25 +352,14 @@ def test_fixed_rate_loop_reads_max_catch_up_at_each_late_wake():
     p = 1e-3
     fake = FakeTime()
     deadlines = []
-    holder = []
 
-    def work(i, fake):
-        deadlines.append(holder[0].deadline)
+    def work(i, fake, loop):
+        deadlines.append(loop.deadline)
         if i == 25:
-            holder[0].max_catch_up = 8
+            loop.max_catch_up = 8
         fake.t += 4.5 * p if i == 30 else 0.0
 
-    orig = FixedRateLoop.__init__
-
-    def init(self, *a, **kw):
-        orig(self, *a, **kw)
-        holder.append(self)
-
-    FixedRateLoop.__init__ = init
-    try:
-        loop, base, _ = _run_fake(1000.0, 45, fake, work=work)
-    finally:
-        FixedRateLoop.__init__ = orig
+    loop, base, _ = _run_fake(1000.0, 45, fake, work=work)
     d = np.round((np.array(deadlines) - base) / p).astype(int)
     assert list(d) == list(range(1, len(d) + 1))  # every deadline its cycle
     assert loop.stats.overruns == 0 and loop.stats.caught_up == 3  # 3.5, 2.5, 1.5 late
